@@ -1,0 +1,63 @@
+"""Clocks: where a component's `now` comes from.
+
+Components never read the wall clock themselves; a driver hands them `now`. In lockstep the driver
+owns a `SimClock` and advances it; in real time a `Pacer` turns the wall clock into simulated time
+(with a speed factor) and sleeps so that a loop runs at its rate.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+# Simulated time 0 corresponds to this Unix time unless a run sets its own epoch; it is what MAVLink
+# signing timestamps and tlog times are computed from, so lockstep runs stay bit-for-bit repeatable.
+DEFAULT_EPOCH_UNIX = 1_800_000_000.0
+
+
+@dataclass
+class SimClock:
+    """Simulated seconds since the run started, advanced only by the lockstep driver."""
+
+    now: float = 0.0
+    epoch_unix: float = DEFAULT_EPOCH_UNIX
+
+    def advance(self, dt: float) -> float:
+        self.now += dt
+        return self.now
+
+    def unix(self) -> float:
+        return self.epoch_unix + self.now
+
+
+class Pacer:
+    """Paces a fixed-rate loop against the wall clock; `now` is simulated seconds (speed × wall)."""
+
+    def __init__(self, rate_hz: float, speed: float = 1.0, epoch_unix: float | None = None) -> None:
+        if rate_hz <= 0 or speed <= 0:
+            raise ValueError("rate_hz and speed must be positive")
+        self.period = 1.0 / rate_hz
+        self.speed = speed
+        self._t0 = time.monotonic()
+        self.epoch_unix = time.time() if epoch_unix is None else epoch_unix
+        self._next = self._t0
+        self.overruns = 0
+
+    @property
+    def now(self) -> float:
+        return (time.monotonic() - self._t0) * self.speed
+
+    def unix(self) -> float:
+        return self.epoch_unix + self.now
+
+    def wait(self) -> float:
+        """Sleep until the next tick; return simulated `now`. A late tick is counted, not made up."""
+        self._next += self.period / self.speed
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            self.overruns += 1
+            if delay < -0.5:
+                self._next = time.monotonic()  # far behind: resynchronise instead of bursting
+        return self.now

@@ -1,0 +1,151 @@
+"""Datagram links: the one transport seam every MAVLink path goes through.
+
+A link moves whole datagrams (one or more MAVLink frames each). Two implementations share one
+interface so that the same component runs in both modes (DESIGN §3):
+
+- `MemoryLink` pairs for lockstep: in-process, deterministic, no sockets;
+- `UdpLink` for real time: a real UDP socket on loopback, PX4/MAVSDK URL conventions:
+  `udpin://HOST:PORT` binds and answers whoever wrote last (like a GCS), `udpout://HOST:PORT` sends
+  to a fixed peer from an ephemeral (or given) local port (like PX4 SITL towards 14550/14540+i).
+
+Endpoints are URLs (MAVSDK style). Non-loopback hosts are refused unless explicitly allowed, since on
+this project nothing may leave the host by accident (a docker network opts in with allow_remote).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import socket
+from collections import deque
+from typing import Protocol
+from urllib.parse import urlsplit
+
+
+class LinkError(Exception):
+    """A link URL that cannot be opened, with what to do about it."""
+
+
+class Link(Protocol):
+    def send(self, data: bytes) -> None: ...
+
+    def recv(self) -> list[bytes]:
+        """Every datagram that arrived since the last call, oldest first; never blocks."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class MemoryLink:
+    """One end of an in-process datagram pipe. Create ends with `memory_pair()`."""
+
+    def __init__(self) -> None:
+        self._inbox: deque[bytes] = deque()
+        self.peer: MemoryLink | None = None
+        self.closed = False
+        self.sent = 0
+
+    def send(self, data: bytes) -> None:
+        if self.closed or self.peer is None or self.peer.closed:
+            return
+        self.sent += 1
+        self.peer._inbox.append(bytes(data))
+
+    def recv(self) -> list[bytes]:
+        out = list(self._inbox)
+        self._inbox.clear()
+        return out
+
+    def close(self) -> None:
+        self.closed = True
+        self._inbox.clear()
+
+
+def memory_pair() -> tuple[MemoryLink, MemoryLink]:
+    a, b = MemoryLink(), MemoryLink()
+    a.peer, b.peer = b, a
+    return a, b
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class UdpLink:
+    """A UDP socket speaking datagrams to one peer (udpout) or to whoever wrote last (udpin)."""
+
+    MAX_DRAIN = 512  # datagrams per recv() call, so one flood cannot starve a control loop
+
+    def __init__(self, url: str, allow_remote: bool | None = None, local_port: int = 0) -> None:
+        parts = urlsplit(url)
+        if parts.scheme not in ("udpin", "udpout") or parts.hostname is None or parts.port is None:
+            raise LinkError(f"link URL {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
+        if allow_remote is None:
+            allow_remote = os.environ.get("SWARM_SITL_ALLOW_REMOTE", "") == "1"
+        host = parts.hostname
+        if not allow_remote and not _is_loopback(host):
+            raise LinkError(
+                f"link URL {url!r}: {host} is not loopback; set SWARM_SITL_ALLOW_REMOTE=1 to send off-host"
+            )
+        self.url = url
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+        self.peers: list[tuple[str, int]] = []
+        addr = socket.getaddrinfo(host, parts.port, family, socket.SOCK_DGRAM)[0][4]
+        if parts.scheme == "udpin":
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._sock.bind(addr)
+            self._fixed_peer = False
+        else:
+            self._sock.bind(("::1" if family == socket.AF_INET6 else "127.0.0.1", local_port))
+            self.peers = [(str(addr[0]), int(addr[1]))]
+            self._fixed_peer = True
+        self.sent = 0
+        self.send_errors = 0
+
+    @property
+    def local_port(self) -> int:
+        return int(self._sock.getsockname()[1])
+
+    def send(self, data: bytes) -> None:
+        for peer in self.peers:
+            try:
+                self._sock.sendto(data, peer)
+                self.sent += 1
+            except OSError:
+                # Nobody listening yet (ICMP unreachable) is normal for a vehicle before its GCS starts.
+                self.send_errors += 1
+
+    def recv(self) -> list[bytes]:
+        out: list[bytes] = []
+        for _ in range(self.MAX_DRAIN):
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue  # ICMP error from an earlier send; the next datagram may be fine
+            if not self._fixed_peer:
+                peer = (addr[0], addr[1])
+                if peer not in self.peers:
+                    self.peers.append(peer)
+                    del self.peers[:-8]  # answer at most the 8 most recent clients
+            out.append(data)
+        return out
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def open_link(url: str, allow_remote: bool | None = None) -> UdpLink:
+    """Open a real-time link from a URL (`udpin://127.0.0.1:14540`, `udpout://127.0.0.1:14550`)."""
+    return UdpLink(url, allow_remote=allow_remote)
