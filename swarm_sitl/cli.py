@@ -1,0 +1,165 @@
+"""`swarm-sitl`: the user's interface. Each subcommand's --help says the rest.
+
+Imports are lazy so `swarm-sitl --help` and light commands start at once. Errors a user can fix
+(a broken scenario file, a missing key, a port in use) end with one line naming what was wrong and
+exit code 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+
+class UserError(Exception):
+    """Something the user can fix; printed as one line."""
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="conops-motor-fault", help="built-in name or path to a .toml file")
+    p.add_argument("--agents", type=int, help="number of agents (overrides the scenario)")
+    p.add_argument("--seed", type=int, help="random seed (overrides the scenario)")
+    p.add_argument("--duration", type=float, help="simulated seconds to run (overrides the scenario)")
+    p.add_argument("--out", help="run folder (default runs/<scenario>-<timestamp>/)")
+    p.add_argument("--keys", default="keys", help="key directory; missing keys are generated there")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="swarm-sitl",
+        description="Software-in-the-loop stack for fail-operational drone swarms (JSBSim hexacopters, "
+        "a CAN safety monitor per drone, a market-based swarm coordinator over a signed MAVLink mesh).",
+    )
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="the swarm in real time, one OS process per component per agent")
+    _scenario_args(p)
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--no-dashboard", action="store_true", help="plain log lines instead of the live dashboard")
+    p.add_argument("--vehicles-only", action="store_true", help="start only the vehicles (no FMU, no SCM)")
+
+    p = sub.add_parser("sim", help="the same scenario in lockstep in one process, faster than real time")
+    _scenario_args(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-report", action="store_true", help="skip report.html (faster)")
+
+    p = sub.add_parser("campaign", help="many lockstep runs with randomised faults; monitor coverage")
+    _scenario_args(p)
+    p.add_argument("--runs", type=int, default=20, help="number of runs")
+    p.add_argument("--kinds", default="motor_efficiency,gnss_degrade,battery_sag,radio_loss",
+                   help="comma-separated fault kinds to draw from")
+
+    p = sub.add_parser("analyze", help="CTMC reliability model and the coverage sensitivity table (paper §V-B)")
+    p.add_argument("--lambda-fc", type=float, default=1e-4, help="flight computer failure rate per hour")
+    p.add_argument("--lambda-monitor-hw", type=float, default=1e-8, help="undetected FMU hw failure rate per hour")
+    p.add_argument("--target", type=float, default=1e-7, help="hazard target per flight hour")
+    p.add_argument("--flight-hours", type=float, default=1.0, help="mission duration for the CTMC solution")
+    p.add_argument("--campaign", help="campaign.json from `swarm-sitl campaign` to check measured coverage")
+
+    p = sub.add_parser("compose", help="write a docker-compose file for N agents")
+    p.add_argument("--agents", type=int, default=4)
+    p.add_argument("--output", "-o", default="-", help="file to write, - for stdout")
+
+    p = sub.add_parser("vehicle", help="one bare vehicle in real time on the PX4 ports of agent I (no FMU/SCM)")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="options of the vehicle process (see --help)")
+
+    p = sub.add_parser("keys", help="generate the swarm, link and SMI keys for N agents")
+    p.add_argument("--agents", type=int, default=4)
+    p.add_argument("--dir", default="keys")
+    p.add_argument("--overwrite", action="store_true")
+    return ap
+
+
+def _cmd_keys(a: argparse.Namespace) -> int:
+    from sitl_core.keys import generate_keys
+
+    written = generate_keys(a.dir, a.agents, overwrite=a.overwrite)
+    print(f"{len(written)} key file(s) written to {a.dir}/ (mode 0600); existing ones kept")
+    return 0
+
+
+def _cmd_vehicle(a: argparse.Namespace) -> int:
+    from sim_bridge.process import main as vehicle_main
+
+    return vehicle_main(list(a.args))
+
+
+def _cmd_sim(a: argparse.Namespace) -> int:
+    from swarm_sitl.world import sim_main
+
+    return sim_main(a)
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    from swarm_sitl.realtime import run_main
+
+    return run_main(a)
+
+
+def _cmd_campaign(a: argparse.Namespace) -> int:
+    from swarm_sitl.campaign import campaign_main
+
+    return campaign_main(a)
+
+
+def _cmd_analyze(a: argparse.Namespace) -> int:
+    from swarm_sitl.analyze import analyze_main
+
+    return analyze_main(a)
+
+
+def _cmd_compose(a: argparse.Namespace) -> int:
+    from swarm_sitl.compose import render_compose
+
+    text = render_compose(a.agents)
+    if a.output == "-":
+        sys.stdout.write(text)
+    else:
+        with open(a.output, "w") as f:
+            f.write(text)
+        print(f"wrote {a.output} for {a.agents} agents")
+    return 0
+
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "run": _cmd_run,
+    "sim": _cmd_sim,
+    "campaign": _cmd_campaign,
+    "analyze": _cmd_analyze,
+    "compose": _cmd_compose,
+    "vehicle": _cmd_vehicle,
+    "keys": _cmd_keys,
+}
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Error types that mean 'the input was wrong', collected from the parts that define them."""
+    errors: list[type[BaseException]] = [UserError]
+    for module, name in (
+        ("swarm_sitl.scenario", "ScenarioError"),
+        ("sitl_core.keys", "KeyMaterialError"),
+        ("sitl_core.links", "LinkError"),
+    ):
+        try:
+            mod = __import__(module, fromlist=[name])
+            errors.append(getattr(mod, name))
+        except (ImportError, AttributeError):
+            continue
+    return tuple(errors)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as exc:
+        print(f"swarm-sitl {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
