@@ -1,0 +1,19 @@
+"""Errors of the fmu_gateway package: one root, a few kinds a caller may want to tell apart."""
+
+from __future__ import annotations
+
+
+class FmuGatewayError(Exception):
+    """Root of every error raised on purpose by fmu_gateway."""
+
+
+class SmiConfigError(FmuGatewayError, ValueError):
+    """An SMI bus URL, key file or parameter is unusable; the message says what to change."""
+
+
+class SmiBackendUnavailable(SmiConfigError):
+    """The requested CAN backend cannot run on this host (e.g. socketcan without AF_CAN)."""
+
+
+class SmiCodecError(FmuGatewayError, ValueError):
+    """A frame that does not match the DBC (unknown id, wrong length)."""

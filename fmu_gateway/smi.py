@@ -1,0 +1,167 @@
+"""SMI frame codec: the DBC (`smi.dbc`) is the only description of the frames.
+
+Every SMI frame is CAN FD with a standard 11-bit id. Its payload is
+``authentic signals ‖ freshness (6 B) ‖ MAC (8 B)``; the last 14 bytes are the SecOC trailer
+(`fmu_gateway.secoc`), described in the DBC as `SecFreshness`/`SecMac` so any CAN tool decodes a capture.
+
+cantools encodes one 48-byte frame in ~30 µs (strict mode) and decodes in ~7 µs. The FMU hot path
+(4 agents × ~450 frames per simulated second, each encoded once and decoded twice) cannot afford that
+at ≥10× real time, so `SmiCodec` derives a `struct` layout from the DBC once at load and checks that
+the DBC fits one (byte-aligned little-endian 8/16/32-bit signals). `CantoolsCodec` is the reference
+implementation; tests prove both give identical bytes and values.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import cantools
+from cantools.database.can import Database, Message
+
+from fmu_gateway.errors import SmiCodecError
+
+TRAILER_LEN = 14  # 6-byte freshness + 8-byte truncated CMAC
+SEC_SIGNALS = ("SecFreshness", "SecMac")
+
+# Frame names (DBC message names) used across the package; ids come from the DBC.
+FMU_SUPERVISORY = "FMU_SUPERVISORY"
+FMU_HEALTH = "FMU_HEALTH"
+FMU_HEARTBEAT = "FMU_HEARTBEAT"
+SCM_HEARTBEAT = "SCM_HEARTBEAT"
+FCS_STATUS = "FCS_STATUS"
+MOTOR_RPM = "MOTOR_RPM"
+BATTERY = "BATTERY"
+GNSS = "GNSS"
+LINK = "LINK"
+
+NOT_AVAILABLE_U16 = 65535  # raw value meaning "no data" for ages and the velocity limit
+
+
+def dbc_path() -> Path:
+    return Path(str(resources.files("fmu_gateway").joinpath("smi.dbc")))
+
+
+def load_database(path: Path | None = None) -> Database:
+    db = cantools.database.load_file(str(path or dbc_path()))
+    assert isinstance(db, Database)
+    return db
+
+
+_STRUCT_CHAR = {(8, False): "B", (16, False): "H", (32, False): "I", (8, True): "b", (16, True): "h", (32, True): "i"}
+
+
+@dataclass(frozen=True)
+class _Field:
+    name: str
+    scale: float
+    offset: float
+    raw_min: int
+    raw_max: int
+    integral: bool  # scale 1, offset 0: no float conversion on decode
+
+
+@dataclass(frozen=True)
+class FrameLayout:
+    """One DBC message compiled to a struct layout over its authentic (pre-trailer) bytes."""
+
+    name: str
+    frame_id: int
+    length: int  # CAN FD DLC in bytes, trailer included
+    cycle_s: float  # GenMsgCycleTime from the DBC (0 = event only)
+    fields: tuple[_Field, ...]
+    packer: struct.Struct
+
+    @property
+    def auth_len(self) -> int:
+        return self.length - TRAILER_LEN
+
+
+def _compile(msg: Message) -> FrameLayout:
+    auth_len = msg.length - TRAILER_LEN
+    fmt, fields, pos = "<", [], 0
+    for sig in sorted((s for s in msg.signals if s.name not in SEC_SIGNALS), key=lambda s: s.start):
+        key = (sig.length, sig.is_signed)
+        if sig.byte_order != "little_endian" or sig.start % 8 or key not in _STRUCT_CHAR:
+            raise SmiCodecError(f"{msg.name}.{sig.name}: only byte-aligned little-endian 8/16/32-bit signals")
+        gap = sig.start // 8 - pos
+        if gap < 0:
+            raise SmiCodecError(f"{msg.name}.{sig.name} overlaps the previous signal")
+        fmt += "x" * gap + _STRUCT_CHAR[key]
+        pos = sig.start // 8 + sig.length // 8
+        lo, hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+        scale, offset = float(sig.scale), float(sig.offset)
+        fields.append(_Field(sig.name, scale, offset, lo, hi, scale == 1.0 and offset == 0.0))
+    if pos > auth_len:
+        raise SmiCodecError(f"{msg.name}: signals ({pos} B) overlap the {TRAILER_LEN}-byte SecOC trailer")
+    fmt += "x" * (auth_len - pos)
+    cycle = msg.cycle_time or 0
+    return FrameLayout(msg.name, msg.frame_id, msg.length, cycle / 1000.0, tuple(fields), struct.Struct(fmt))
+
+
+class SmiCodec:
+    """Struct codec compiled from the DBC. `encode` saturates out-of-range values (a sensor reading
+    beyond the signal range is sent as the range end, never as a wrapped number)."""
+
+    def __init__(self, db: Database | None = None) -> None:
+        self.db = db or load_database()
+        self.layouts: dict[str, FrameLayout] = {m.name: _compile(m) for m in self.db.messages}
+        self.by_id: dict[int, FrameLayout] = {lay.frame_id: lay for lay in self.layouts.values()}
+
+    def layout(self, name: str) -> FrameLayout:
+        try:
+            return self.layouts[name]
+        except KeyError:
+            raise SmiCodecError(f"no SMI frame named {name!r}") from None
+
+    def encode(self, name: str, values: dict[str, float]) -> bytes:
+        """Authentic payload (`auth_len` bytes) for frame `name`; missing signals are sent as 0."""
+        lay = self.layout(name)
+        raws = []
+        for f in lay.fields:
+            v = float(values.get(f.name, 0.0))
+            if math.isnan(v):
+                raw = f.raw_max  # 'no data'
+            elif math.isinf(v):
+                raw = f.raw_max if v > 0 else f.raw_min
+            else:
+                raw = round((v - f.offset) / f.scale)
+                raw = f.raw_min if raw < f.raw_min else f.raw_max if raw > f.raw_max else raw
+            raws.append(raw)
+        return lay.packer.pack(*raws)
+
+    def decode(self, frame_id: int, auth: bytes) -> tuple[str, dict[str, float]]:
+        """Decode the authentic payload of frame `frame_id` into physical values."""
+        lay = self.by_id.get(frame_id)
+        if lay is None:
+            raise SmiCodecError(f"unknown SMI frame id 0x{frame_id:03x}")
+        if len(auth) != lay.auth_len:
+            raise SmiCodecError(f"{lay.name}: {len(auth)} authentic bytes, expected {lay.auth_len}")
+        raws = lay.packer.unpack(auth)
+        out: dict[str, float] = {}
+        for f, raw in zip(lay.fields, raws, strict=True):
+            out[f.name] = raw if f.integral else raw * f.scale + f.offset
+        return lay.name, out
+
+
+class CantoolsCodec:
+    """Reference codec through cantools itself (slow; used by tests and capture decoding)."""
+
+    def __init__(self, db: Database | None = None) -> None:
+        self.db = db or load_database()
+
+    def encode(self, name: str, values: dict[str, float]) -> bytes:
+        msg = self.db.get_message_by_name(name)
+        full: dict[str, Any] = {s.name: values.get(s.name, 0) for s in msg.signals}
+        full.update({k: 0 for k in SEC_SIGNALS})
+        return bytes(msg.encode(full, padding=False, strict=True)[: msg.length - TRAILER_LEN])
+
+    def decode(self, frame_id: int, auth: bytes) -> tuple[str, dict[str, float]]:
+        msg = self.db.get_message_by_frame_id(frame_id)
+        vals = msg.decode(bytes(auth) + bytes(TRAILER_LEN), decode_choices=False, scaling=True)
+        assert isinstance(vals, dict)
+        return msg.name, {k: float(v) for k, v in vals.items() if k not in SEC_SIGNALS}  # type: ignore[arg-type]
