@@ -24,8 +24,8 @@ import cantools
 from cantools.database.can import Database, Message
 
 from fmu_gateway.errors import SmiCodecError
+from fmu_gateway.secoc import TRAILER_LEN  # 6-byte freshness + 8-byte truncated CMAC
 
-TRAILER_LEN = 14  # 6-byte freshness + 8-byte truncated CMAC
 SEC_SIGNALS = ("SecFreshness", "SecMac")
 
 # Frame names (DBC message names) used across the package; ids come from the DBC.
