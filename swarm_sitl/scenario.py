@@ -1,0 +1,608 @@
+"""Scenarios: what a run flies, read from a TOML file and checked field by field.
+
+Public API:
+- `Scenario` (+ `Origin`, `Agents`, `Area`, `Camera`, `Wind`, `Mesh`, `Geofence`, `FaultSpec`, `Targets`,
+  `Params`): frozen dataclasses. Positions are local metres (north, east) from `origin`.
+- `load_scenario(name_or_path) -> Scenario`: a built-in name (``conops-motor-fault``) or a path to a file.
+- `parse_scenario(text, source="<string>") -> Scenario`: the same from TOML text.
+- `list_scenarios() -> list[str]`, `scenarios_dir() -> Path`, `DEFAULT_SCENARIO`.
+- `with_agents(scenario, n) -> Scenario`: `--agents N`; regenerates the homes, drops faults on agents that
+  no longer exist (listed in `Scenario.notes` so the CLI can say so).
+- `with_overrides(scenario, seed=None, duration_s=None) -> Scenario`.
+- `agent_id(index) -> str` ("A", "B", ..., "Z", "AA", ...) and `agent_index(id) -> int` (0-based).
+- `local_to_geo(origin, north, east) -> (lat, lon)`, `geo_to_local(origin, lat, lon) -> (north, east)`.
+- `FAULT_KINDS`, `VEHICLE_FAULT_KINDS` (= `sim_bridge.api.FaultKind` values), `SWARM_FAULT_KINDS`.
+- `ScenarioError(path, field, reason)`: str() is "file: field: reason", one line.
+
+Built-ins live in the repository's ``scenarios/`` folder; `$SWARM_SITL_SCENARIOS` points elsewhere
+(the docker image sets it), so the same names work from an editable install and from the image.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from sim_bridge.api import FaultKind
+
+DEFAULT_SCENARIO = "conops-motor-fault"
+VEHICLE_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in FaultKind)
+# Faults the swarm world injects itself (the vehicle model knows nothing of them).
+SWARM_FAULT_KINDS: tuple[str, ...] = (
+    "agent_loss",  # the whole agent goes silent (power loss): no mesh, no telemetry
+    "scm_crash",  # companion process killed (SIGKILL-like): its heartbeat stops
+    "scm_freeze",  # companion deadlocks: alive but sends nothing new
+    "scm_rogue_setpoint",  # companion sends setpoints at `magnitude` m/s toward outside the geofence
+    "forged_health",  # an attacker broadcasts a health vector for `agent` without the swarm key
+    "forged_bid",  # an attacker injects auction bids without the swarm key
+    "replay",  # an attacker replays captured signed mesh frames
+)
+FAULT_KINDS: tuple[str, ...] = VEHICLE_FAULT_KINDS + SWARM_FAULT_KINDS
+HOME_LAYOUTS = ("line", "grid", "circle")
+EARTH_RADIUS_M = 6_378_137.0
+
+Point = tuple[float, float]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be flown. `str()` names the file, the field and the reason on one line."""
+
+    def __init__(self, path: str, field_name: str, reason: str) -> None:
+        super().__init__(f"{path}: {field_name}: {reason}")
+        self.path = path
+        self.field = field_name
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Origin:
+    lat: float = 47.397742
+    lon: float = 8.545594
+    alt: float = 488.0  # AMSL metres of the local frame's zero
+
+
+@dataclass(frozen=True)
+class Agents:
+    count: int = 4
+    layout: str = "line"  # how homes are generated when `homes` is not given
+    spacing_m: float = 6.0
+    homes: tuple[Point, ...] = ()  # explicit homes; empty = generated from the layout
+
+    @property
+    def ids(self) -> list[str]:
+        return [agent_id(i) for i in range(self.count)]
+
+
+@dataclass(frozen=True)
+class Area:
+    polygon: tuple[Point, ...] = ((20.0, -40.0), (20.0, 40.0), (100.0, 40.0), (100.0, -40.0))
+    sectors: int | None = None  # None = one per agent
+    cell_m: float = 10.0  # coverage grid cell edge
+
+
+@dataclass(frozen=True)
+class Camera:
+    altitude_m: float = 20.0  # search altitude above home
+    footprint_m: float = 10.0  # swath width on the ground
+    speed_ms: float = 5.0  # search speed
+
+
+@dataclass(frozen=True)
+class Wind:
+    n: float = 0.0
+    e: float = 0.0
+    gust: float = 0.0
+
+
+@dataclass(frozen=True)
+class Mesh:
+    loss: float = 0.0  # packet loss probability 0..1
+    delay_s: float = 0.01
+    range_m: float = 1000.0
+
+
+@dataclass(frozen=True)
+class Geofence:
+    polygon: tuple[Point, ...] = ()  # empty = area and homes with `margin_m` around them
+    alt_min_m: float = 0.0
+    alt_max_m: float = 60.0
+    margin_m: float = 30.0
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    t_s: float
+    agent: int  # 0-based index (A = 0)
+    kind: str
+    instance: int = 0
+    magnitude: float = 1.0
+    duration_s: float | None = None  # None = lasts to the end of the run
+
+    @property
+    def agent_id(self) -> str:
+        return agent_id(self.agent)
+
+    @property
+    def is_vehicle_fault(self) -> bool:
+        return self.kind in VEHICLE_FAULT_KINDS
+
+    @property
+    def vehicle_kind(self) -> FaultKind | None:
+        return FaultKind(self.kind) if self.is_vehicle_fault else None
+
+
+@dataclass(frozen=True)
+class Targets:
+    count: int = 0
+    positions: tuple[Point, ...] = ()  # explicit; otherwise `count` drawn inside the area from the seed
+
+
+@dataclass(frozen=True)
+class Params:
+    fmu: dict[str, float] = field(default_factory=dict)
+    vehicle: dict[str, float] = field(default_factory=dict)
+    planner: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    duration_s: float = 180.0
+    seed: int = 1
+    origin: Origin = Origin()
+    agents: Agents = Agents()
+    area: Area = Area()
+    camera: Camera = Camera()
+    wind: Wind = Wind()
+    mesh: Mesh = Mesh()
+    geofence: Geofence = Geofence()
+    faults: tuple[FaultSpec, ...] = ()
+    targets: Targets = Targets()
+    params: Params = field(default_factory=Params)
+    source: str = "<string>"
+    notes: tuple[str, ...] = ()  # things the loader changed and the user should be told
+
+    @property
+    def agent_ids(self) -> list[str]:
+        return self.agents.ids
+
+    @property
+    def sector_count(self) -> int:
+        return self.area.sectors if self.area.sectors is not None else self.agents.count
+
+    def homes(self) -> list[Point]:
+        """Home of each agent, local metres (north, east) from the origin."""
+        if self.agents.homes:
+            return list(self.agents.homes)
+        return layout_homes(self.agents.count, self.agents.layout, self.agents.spacing_m)
+
+    def geofence_polygon(self) -> list[Point]:
+        """The geofence, or the bounding box of area and homes grown by the margin."""
+        if self.geofence.polygon:
+            return list(self.geofence.polygon)
+        pts = list(self.area.polygon) + self.homes()
+        m = self.geofence.margin_m
+        n0, n1 = min(p[0] for p in pts) - m, max(p[0] for p in pts) + m
+        e0, e1 = min(p[1] for p in pts) - m, max(p[1] for p in pts) + m
+        return [(n0, e0), (n0, e1), (n1, e1), (n1, e0)]
+
+    def target_positions(self) -> list[Point]:
+        """Explicit targets, or `count` points inside the area drawn from the scenario's seed."""
+        if self.targets.positions:
+            return list(self.targets.positions)
+        rng = random.Random(self.seed * 7919 + 17)
+        poly = list(self.area.polygon)
+        n0, n1 = min(p[0] for p in poly), max(p[0] for p in poly)
+        e0, e1 = min(p[1] for p in poly), max(p[1] for p in poly)
+        out: list[Point] = []
+        for _ in range(10_000):  # bounded rejection sampling
+            if len(out) >= self.targets.count:
+                break
+            p = (rng.uniform(n0, n1), rng.uniform(e0, e1))
+            if point_in_polygon(p, poly):
+                out.append((round(p[0], 2), round(p[1], 2)))
+        return out
+
+    def home_geo(self, index: int) -> tuple[float, float, float]:
+        n, e = self.homes()[index]
+        lat, lon = local_to_geo(self.origin, n, e)
+        return lat, lon, self.origin.alt
+
+
+# ---------------------------------------------------------------- geometry helpers
+
+
+def agent_id(index: int) -> str:
+    """0 -> "A", 25 -> "Z", 26 -> "AA" (spreadsheet columns)."""
+    if index < 0:
+        raise ValueError(f"agent index must be >= 0, got {index}")
+    s = ""
+    i = index + 1
+    while i:
+        i, r = divmod(i - 1, 26)
+        s = chr(ord("A") + r) + s
+    return s
+
+
+def agent_index(ident: str | int) -> int:
+    """"A" -> 0, "AA" -> 26; an int is taken as a 0-based index already."""
+    if isinstance(ident, int):
+        return ident
+    s = ident.strip().upper()
+    if not s or not s.isalpha() or not s.isascii():
+        raise ValueError(f"not an agent id: {ident!r}")
+    n = 0
+    for ch in s:
+        n = n * 26 + (ord(ch) - ord("A") + 1)
+    return n - 1
+
+
+def layout_homes(count: int, layout: str, spacing_m: float) -> list[Point]:
+    """Homes around the origin: a line along east, a square grid, or a circle."""
+    if layout == "line":
+        off = (count - 1) / 2.0
+        return [(0.0, round((i - off) * spacing_m, 3)) for i in range(count)]
+    if layout == "grid":
+        cols = max(1, math.ceil(math.sqrt(count)))
+        return [(-(i // cols) * spacing_m, (i % cols - (cols - 1) / 2.0) * spacing_m) for i in range(count)]
+    if layout == "circle":
+        # The chord between neighbours is 2 r sin(pi/n): pick r so it equals the spacing.
+        r = spacing_m / (2 * math.sin(math.pi / count)) if count > 1 else 0.0
+        r = max(r, spacing_m)
+        return [
+            (round(r * math.cos(2 * math.pi * i / count), 3), round(r * math.sin(2 * math.pi * i / count), 3))
+            for i in range(count)
+        ]
+    raise ValueError(f"unknown layout {layout!r} (expected one of {', '.join(HOME_LAYOUTS)})")
+
+
+def local_to_geo(origin: Origin, north: float, east: float) -> tuple[float, float]:
+    """Flat-earth conversion; good to centimetres over the few km a scenario spans."""
+    lat = origin.lat + math.degrees(north / EARTH_RADIUS_M)
+    lon = origin.lon + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(origin.lat))))
+    return lat, lon
+
+
+def geo_to_local(origin: Origin, lat: float, lon: float) -> tuple[float, float]:
+    north = math.radians(lat - origin.lat) * EARTH_RADIUS_M
+    east = math.radians(lon - origin.lon) * EARTH_RADIUS_M * math.cos(math.radians(origin.lat))
+    return north, east
+
+
+def point_in_polygon(p: Point, poly: list[Point] | tuple[Point, ...]) -> bool:
+    """Even-odd rule on (north, east) points."""
+    x, y = p
+    inside = False
+    n = len(poly)
+    for i in range(n):
+        x1, y1 = poly[i]
+        x2, y2 = poly[(i + 1) % n]
+        if (y1 > y) != (y2 > y):
+            xc = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+            if x < xc:
+                inside = not inside
+    return inside
+
+
+def polygon_area(poly: list[Point] | tuple[Point, ...]) -> float:
+    s = 0.0
+    for i in range(len(poly)):
+        x1, y1 = poly[i]
+        x2, y2 = poly[(i + 1) % len(poly)]
+        s += x1 * y2 - x2 * y1
+    return abs(s) / 2.0
+
+
+# ---------------------------------------------------------------- loading
+
+
+def scenarios_dir() -> Path:
+    env = os.environ.get("SWARM_SITL_SCENARIOS")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def list_scenarios() -> list[str]:
+    d = scenarios_dir()
+    return sorted(p.stem for p in d.glob("*.toml")) if d.is_dir() else []
+
+
+def _display_path(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
+    """A built-in by name, or a TOML file by path. Raises ScenarioError naming file, field and reason."""
+    s = os.fspath(name_or_path)
+    path = Path(s)
+    if not (s.endswith(".toml") or os.sep in s or "/" in s) or not path.exists():
+        builtin = scenarios_dir() / f"{s}.toml"
+        if builtin.exists():
+            path = builtin
+        elif not path.exists():
+            known = ", ".join(list_scenarios()) or "none found in " + str(scenarios_dir())
+            raise ScenarioError(s, "scenario", f"no such file or built-in scenario (built-ins: {known})")
+    shown = _display_path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(shown, "file", f"cannot read: {e}") from None
+    return parse_scenario(text, source=shown, default_name=path.stem)
+
+
+def parse_scenario(text: str, source: str = "<string>", default_name: str = "scenario") -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(source, "toml", str(e)) from None
+    return _build(_Table(data, source, ""), default_name)
+
+
+class _Table:
+    """Reads one TOML table, knows its dotted path for error messages, and refuses unknown keys."""
+
+    def __init__(self, data: Any, source: str, path: str) -> None:
+        self.source = source
+        self.path = path
+        if not isinstance(data, dict):
+            self.fail("", f"expected a table, got {type(data).__name__}")
+        self.data: dict[str, Any] = data
+        self.used: set[str] = set()
+
+    def where(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path and key else (key or self.path or "<root>")
+
+    def fail(self, key: str, reason: str) -> None:
+        raise ScenarioError(self.source, self.where(key), reason)
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = None) -> Any:
+        self.used.add(key)
+        return self.data.get(key, default)
+
+    def num(self, key: str, default: float, lo: float | None = None, hi: float | None = None) -> float:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            self.fail(key, f"expected a number, got {v!r}")
+        v = float(v)
+        if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+            self.fail(key, f"{v:g} is out of range [{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]")
+        return v
+
+    def integer(self, key: str, default: int, lo: int | None = None, hi: int | None = None) -> int:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(key, f"expected an integer, got {v!r}")
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            self.fail(key, f"{v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+        return int(v)
+
+    def text(self, key: str, default: str) -> str:
+        v = self.raw(key, default)
+        if not isinstance(v, str):
+            self.fail(key, f"expected a string, got {v!r}")
+        return str(v)
+
+    def sub(self, key: str) -> _Table:
+        return _Table(self.raw(key, {}), self.source, self.where(key))
+
+    def points(self, key: str, min_len: int = 0) -> tuple[Point, ...]:
+        v = self.raw(key, [])
+        if not isinstance(v, list):
+            self.fail(key, f"expected a list of [a, b] pairs, got {v!r}")
+        out: list[Point] = []
+        for i, p in enumerate(v):
+            ok = isinstance(p, list) and len(p) == 2
+            ok = ok and all(isinstance(c, int | float) and not isinstance(c, bool) for c in p)
+            if not ok:
+                self.fail(f"{key}[{i}]", f"expected a pair of numbers, got {p!r}")
+            out.append((float(p[0]), float(p[1])))
+        if v and len(out) < min_len:
+            self.fail(key, f"needs at least {min_len} points, got {len(out)}")
+        return tuple(out)
+
+    def done(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            self.fail(unknown[0], f"unknown key (expected one of {', '.join(sorted(self.used))})")
+
+
+def _build(root: _Table, default_name: str) -> Scenario:
+    name = root.text("name", default_name)
+    description = root.text("description", "")
+    duration = root.num("duration_s", 180.0, lo=1.0, hi=86_400.0)
+    seed = root.integer("seed", 1, lo=0)
+    origin = _origin(root.sub("origin"))
+    agents = _agents(root.sub("agents"))
+    area = _area(root.sub("area"), origin, agents.count)
+    camera = _camera(root.sub("camera"))
+    wind_t = root.sub("wind")
+    wind = Wind(wind_t.num("n", 0.0, -30, 30), wind_t.num("e", 0.0, -30, 30), wind_t.num("gust", 0.0, 0, 30))
+    wind_t.done()
+    mesh_t = root.sub("mesh")
+    mesh = Mesh(mesh_t.num("loss", 0.0, 0, 1), mesh_t.num("delay_s", 0.01, 0, 10), mesh_t.num("range_m", 1000.0, 1))
+    mesh_t.done()
+    geofence = _geofence(root.sub("geofence"), origin)
+    faults = _faults(root, agents.count, duration)
+    targets = _targets(root.sub("targets"))
+    params = _params(root.sub("params"))
+    root.done()
+    return Scenario(
+        name=name, description=description, duration_s=duration, seed=seed, origin=origin, agents=agents,
+        area=area, camera=camera, wind=wind, mesh=mesh, geofence=geofence, faults=faults, targets=targets,
+        params=params, source=root.source,
+    )  # fmt: skip
+
+
+def _origin(t: _Table) -> Origin:
+    o = Origin(t.num("lat", Origin.lat, -89.0, 89.0), t.num("lon", Origin.lon, -180.0, 180.0), t.num("alt", Origin.alt, -500, 9000))
+    t.done()
+    return o
+
+
+def _agents(t: _Table) -> Agents:
+    count = t.integer("count", 4, lo=1, hi=256)
+    layout = t.text("layout", "line")
+    if layout not in HOME_LAYOUTS:
+        t.fail("layout", f"unknown layout {layout!r} (expected one of {', '.join(HOME_LAYOUTS)})")
+    spacing = t.num("spacing_m", 6.0, lo=1.0, hi=1000.0)
+    homes = t.points("homes")
+    if homes and len(homes) != count:
+        t.fail("homes", f"{len(homes)} homes given for count = {count}")
+    t.done()
+    return Agents(count, layout, spacing, homes)
+
+
+def _polygon(t: _Table, origin: Origin, required: bool) -> tuple[Point, ...]:
+    """`polygon` in local metres [north, east], or `polygon_latlon` in degrees [lat, lon]."""
+    local = t.points("polygon", min_len=3)
+    geo = t.points("polygon_latlon", min_len=3)
+    if local and geo:
+        t.fail("polygon_latlon", "give either polygon (metres) or polygon_latlon (degrees), not both")
+    if geo:
+        local = tuple(geo_to_local(origin, lat, lon) for lat, lon in geo)
+    if local and polygon_area(local) < 1.0:
+        t.fail("polygon", "polygon has no area")
+    if required and not local:
+        t.fail("polygon", "missing (a list of at least 3 [north, east] points)")
+    return local
+
+
+def _area(t: _Table, origin: Origin, count: int) -> Area:
+    poly = _polygon(t, origin, required=False) or Area.polygon
+    sectors: int | None = None
+    if t.has("sectors"):
+        sectors = t.integer("sectors", count, lo=1, hi=1024)
+    cell = t.num("cell_m", 10.0, lo=0.5, hi=1000.0)
+    t.done()
+    return Area(poly, sectors, cell)
+
+
+def _camera(t: _Table) -> Camera:
+    c = Camera(t.num("altitude_m", 20.0, 2.0, 500.0), t.num("footprint_m", 10.0, 0.5, 500.0), t.num("speed_ms", 5.0, 0.1, 30.0))
+    t.done()
+    return c
+
+
+def _geofence(t: _Table, origin: Origin) -> Geofence:
+    poly = _polygon(t, origin, required=False)
+    lo = t.num("alt_min_m", 0.0, -100.0, 10_000.0)
+    hi = t.num("alt_max_m", 60.0, -100.0, 10_000.0)
+    if hi <= lo:
+        t.fail("alt_max_m", f"must be above alt_min_m ({hi:g} <= {lo:g})")
+    margin = t.num("margin_m", 30.0, 0.0, 10_000.0)
+    t.done()
+    return Geofence(poly, lo, hi, margin)
+
+
+def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
+    raw = root.raw("faults", [])
+    if not isinstance(raw, list):
+        root.fail("faults", "expected an array of tables ([[faults]])")
+    out = []
+    for i, item in enumerate(raw):
+        t = _Table(item, root.source, f"faults[{i}]")
+        t_s = t.num("t_s", 0.0, lo=0.0)
+        if not t.has("t_s"):
+            t.fail("t_s", "missing (seconds after the start)")
+        if t_s > duration:
+            t.fail("t_s", f"{t_s:g} s is after the end of the run (duration_s = {duration:g})")
+        agent = _fault_agent(t, count)
+        kind = t.text("kind", "")
+        if kind not in FAULT_KINDS:
+            t.fail("kind", f"unknown kind {kind!r} (expected one of {', '.join(FAULT_KINDS)})")
+        instance = t.integer("instance", 0, lo=0, hi=64)
+        if kind in (FaultKind.MOTOR_EFFICIENCY.value, FaultKind.MOTOR_OFF.value) and not 1 <= instance <= 6:
+            t.fail("instance", f"motor faults need instance = motor 1..6, got {instance}")
+        magnitude = t.num("magnitude", 1.0, lo=0.0, hi=1000.0)
+        if kind in ("motor_efficiency", "battery_sag", "radio_loss") and magnitude > 1.0:
+            t.fail("magnitude", f"{kind} takes a fraction 0..1, got {magnitude:g}")
+        dur: float | None = None
+        if t.has("duration_s"):
+            dur = t.num("duration_s", 0.0, lo=0.0)
+        t.done()
+        out.append(FaultSpec(t_s, agent, kind, instance, magnitude, dur))
+    return tuple(sorted(out, key=lambda f: f.t_s))
+
+
+def _fault_agent(t: _Table, count: int) -> int:
+    v = t.raw("agent", None)
+    if v is None:
+        t.fail("agent", "missing (a letter A, B, ... or a 0-based index)")
+    if isinstance(v, bool) or not isinstance(v, int | str):
+        t.fail("agent", f"expected a letter or an index, got {v!r}")
+    try:
+        idx = agent_index(v)
+    except ValueError as e:
+        t.fail("agent", str(e))
+    if not 0 <= idx < count:
+        t.fail("agent", f"agent {v!r} does not exist (agents.count = {count}: {agent_id(0)}..{agent_id(count - 1)})")
+    return idx
+
+
+def _targets(t: _Table) -> Targets:
+    positions = t.points("positions")
+    count = t.integer("count", len(positions), lo=0, hi=10_000)
+    if positions and count != len(positions):
+        t.fail("count", f"{count} does not match the {len(positions)} positions given")
+    t.done()
+    return Targets(count, positions)
+
+
+def _params(t: _Table) -> Params:
+    groups: dict[str, dict[str, float]] = {}
+    for g in ("fmu", "vehicle", "planner"):
+        sub = t.sub(g)
+        vals: dict[str, float] = {}
+        for k in list(sub.data):
+            if not k.replace("_", "").isalnum():
+                sub.fail(k, "parameter names are letters, digits and _")
+            vals[k] = sub.num(k, 0.0)
+        sub.done()
+        groups[g] = vals
+    t.done()
+    return Params(groups["fmu"], groups["vehicle"], groups["planner"])
+
+
+# ---------------------------------------------------------------- overrides
+
+
+def with_agents(sc: Scenario, n: int) -> Scenario:
+    """The scenario flown by `n` agents: homes regenerated from the layout; faults on missing agents dropped."""
+    if n < 1:
+        raise ScenarioError(sc.source, "agents.count", f"--agents must be >= 1, got {n}")
+    if n == sc.agents.count:
+        return sc
+    kept = tuple(f for f in sc.faults if f.agent < n)
+    notes = list(sc.notes)
+    notes += [f"fault {f.kind} at {f.t_s:g} s on agent {f.agent_id} dropped: only {n} agents" for f in sc.faults if f.agent >= n]
+    agents = replace(sc.agents, count=n, homes=())
+    if sc.agents.homes:
+        notes.append(f"explicit homes replaced by a {sc.agents.layout} layout for {n} agents")
+    return replace(sc, agents=agents, faults=kept, notes=tuple(notes))
+
+
+def with_overrides(sc: Scenario, seed: int | None = None, duration_s: float | None = None) -> Scenario:
+    """`--seed` and `--duration`; faults after the new end are dropped with a note."""
+    out = sc
+    if seed is not None:
+        out = replace(out, seed=seed)
+    if duration_s is not None:
+        if duration_s <= 0:
+            raise ScenarioError(sc.source, "duration_s", f"--duration must be > 0, got {duration_s:g}")
+        late = [f for f in out.faults if f.t_s > duration_s]
+        notes = out.notes + tuple(f"fault {f.kind} at {f.t_s:g} s dropped: after --duration {duration_s:g}" for f in late)
+        out = replace(out, duration_s=duration_s, faults=tuple(f for f in out.faults if f.t_s <= duration_s), notes=notes)
+    return out
