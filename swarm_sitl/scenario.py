@@ -255,10 +255,7 @@ def layout_homes(count: int, layout: str, spacing_m: float) -> list[Point]:
         # The chord between neighbours is 2 r sin(pi/n): pick r so it equals the spacing.
         r = spacing_m / (2 * math.sin(math.pi / count)) if count > 1 else 0.0
         r = max(r, spacing_m)
-        return [
-            (round(r * math.cos(2 * math.pi * i / count), 3), round(r * math.sin(2 * math.pi * i / count), 3))
-            for i in range(count)
-        ]
+        return [(r * math.cos(2 * math.pi * i / count), r * math.sin(2 * math.pi * i / count)) for i in range(count)]
     raise ValueError(f"unknown layout {layout!r} (expected one of {', '.join(HOME_LAYOUTS)})")
 
 
