@@ -136,22 +136,26 @@ class SmiAuth:
 
     def verify(self, can_id: int, data: bytes, auth_len: int) -> bytes | None:
         """Return the authentic bytes if the frame is authentic and fresh, else None (counted)."""
+        return self.check(can_id, data, auth_len)[0]
+
+    def check(self, can_id: int, data: bytes, auth_len: int) -> tuple[bytes | None, str]:
+        """Like `verify`, also saying why a frame was refused ("" when accepted)."""
         if len(data) < auth_len + TRAILER_LEN:
-            self.rejected["length"] += 1
-            return None
+            return self._refuse("length")
         auth = bytes(data[:auth_len])
         fv = int.from_bytes(data[auth_len : auth_len + FV_LEN], "little")
         tag = bytes(data[auth_len + FV_LEN : auth_len + TRAILER_LEN])
         if not hmac.compare_digest(tag, self._mac(can_id, auth, fv)):
-            self.rejected["bad_mac"] += 1
-            return None
+            return self._refuse("bad_mac")
         last = self._rx_fv.get(can_id)
         if last is not None and fv <= last:
-            self.rejected["replay"] += 1
-            return None
+            return self._refuse("replay")
         if last is None and self._min_first is not None and fv < self._min_first():
-            self.rejected["stale_first"] += 1
-            return None
+            return self._refuse("stale_first")
         self._rx_fv[can_id] = fv
         self.accepted += 1
-        return auth
+        return auth, ""
+
+    def _refuse(self, reason: str) -> tuple[None, str]:
+        self.rejected[reason] += 1
+        return None, reason

@@ -1,0 +1,75 @@
+"""An authenticated SMI endpoint: DBC codec + SecOC + bus, the one object every SMI node talks through.
+
+`send(name, values, now)` encodes with the DBC layout, appends the SecOC trailer and sends.
+`poll(now)` drains the bus and returns only authentic, fresh, well-formed frames, decoded; everything
+else is counted in `rejected` by reason (and reported to `on_reject`) and changes nothing.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from functools import lru_cache
+
+from fmu_gateway.bus import MAX_DRAIN, SmiBus
+from fmu_gateway.errors import SmiCodecError
+from fmu_gateway.secoc import SmiAuth
+from fmu_gateway.smi import SmiCodec
+
+RejectCallback = Callable[[str, int], None]  # (reason, can id)
+
+
+@lru_cache(maxsize=1)
+def default_codec() -> SmiCodec:
+    """One compiled codec per process: loading the DBC costs ~50 ms, compiled layouts are immutable."""
+    return SmiCodec()
+
+
+class SmiEndpoint:
+    def __init__(
+        self,
+        bus: SmiBus,
+        auth: SmiAuth,
+        codec: SmiCodec | None = None,
+        on_reject: RejectCallback | None = None,
+    ) -> None:
+        self.bus = bus
+        self.auth = auth
+        self.codec = codec or default_codec()
+        self.on_reject = on_reject
+        self.rejected: Counter[str] = Counter()
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def send(self, name: str, values: dict[str, float], now: float) -> bool:
+        lay = self.codec.layout(name)
+        data = self.auth.protect(lay.frame_id, self.codec.encode(name, values))
+        return self.bus.send(lay.frame_id, data, now)
+
+    def poll(self, now: float, max_frames: int = MAX_DRAIN) -> list[tuple[str, dict[str, float]]]:
+        out: list[tuple[str, dict[str, float]]] = []
+        for msg in self.bus.drain(max_frames):
+            frame_id = msg.arbitration_id
+            lay = self.codec.by_id.get(frame_id)
+            if lay is None or msg.is_extended_id:
+                self._reject("unknown_id", frame_id)
+                continue
+            auth, reason = self.auth.check(frame_id, bytes(msg.data), lay.auth_len)
+            if auth is None:
+                self._reject(reason, frame_id)
+                continue
+            try:
+                out.append(self.codec.decode(frame_id, auth))
+            except SmiCodecError:  # cannot happen for a verified frame of a known id, but never crash
+                self._reject("malformed", frame_id)
+        return out
+
+    def _reject(self, reason: str, frame_id: int) -> None:
+        self.rejected[reason] += 1
+        if self.on_reject is not None:
+            self.on_reject(reason, frame_id)
+
+    def close(self) -> None:
+        self.bus.close()

@@ -1,0 +1,144 @@
+"""SMI bus factory and authenticated endpoints over real python-can buses."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+from fmu_gateway import smi
+from fmu_gateway.bus import DEFAULT_GROUP, check_multicast_group, open_smi_bus
+from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.errors import SmiBackendUnavailable, SmiConfigError
+from fmu_gateway.secoc import SmiAuth
+
+KEY = bytes(range(16))
+
+
+@pytest.mark.parametrize(
+    "group",
+    ["ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", "ff02::1", "ff05::1234", "239.74.163.2", "fe80::1", "::1", "nonsense"],
+)
+def test_groups_that_could_leave_the_host_are_refused(group: str) -> None:
+    with pytest.raises(SmiConfigError):
+        check_multicast_group(group)
+
+
+def test_interface_local_group_is_accepted_and_wider_only_on_request() -> None:
+    assert check_multicast_group(DEFAULT_GROUP) == DEFAULT_GROUP
+    assert check_multicast_group("ff15::1", allow_wider_scope=True) == "ff15::1"
+    with pytest.raises(SmiConfigError, match="interface-local"):
+        open_smi_bus("udpmc://[ff15::1]:43999")
+
+
+def test_socketcan_unavailable_is_a_typed_error() -> None:
+    with pytest.raises(SmiBackendUnavailable):
+        bus = open_smi_bus("socketcan://vcan0")
+        bus.close()  # only reached on a host with vcan0
+
+
+def test_unknown_scheme_is_refused() -> None:
+    with pytest.raises(SmiConfigError, match="expected"):
+        open_smi_bus("tcp://127.0.0.1:1")
+
+
+def _pair(url_a: str, url_b: str, capture: str | None = None) -> tuple[SmiEndpoint, SmiEndpoint]:
+    a = SmiEndpoint(open_smi_bus(url_a, capture=capture), SmiAuth(KEY, 0))
+    b = SmiEndpoint(open_smi_bus(url_b), SmiAuth(KEY, 0))
+    return a, b
+
+
+def test_virtual_bus_carries_authenticated_frames_and_capture_decodes(tmp_path: Path) -> None:
+    cap = tmp_path / "smi.asc"
+    fmu, fcs = _pair("virtual://t_virtual", "virtual://t_virtual", capture=str(cap))
+    fcs.send(smi.BATTERY, {"Voltage": 22.5, "Current": 14.2, "Soc": 80.0}, now=1.0)
+    got = fmu.poll(now=1.0)
+    assert len(got) == 1 and got[0][0] == smi.BATTERY
+    assert got[0][1] == pytest.approx({"Voltage": 22.5, "Current": 14.2, "Soc": 80.0})
+    fmu.send(smi.FMU_HEALTH, {"SigmaProp": 1}, now=1.004)
+    assert fcs.poll(now=1.004)[0][1]["SigmaProp"] == 1
+    fmu.close()
+    fcs.close()
+    db = cantools.database.load_file(str(smi.dbc_path()))
+    frames = list(can.LogReader(str(cap)))
+    assert [f.arbitration_id for f in frames] == [0x110, 0x018]
+    assert all(f.is_fd for f in frames)
+    decoded = db.decode_message(frames[0].arbitration_id, frames[0].data)
+    assert decoded["Voltage"] == pytest.approx(22.5)
+
+
+def test_virtual_bus_rejects_unknown_ids_and_forgeries() -> None:
+    fmu, fcs = _pair("virtual://t_reject", "virtual://t_reject")
+    fcs.bus.send(0x7FF, bytes(24))
+    fcs.bus.send(0x110, bytes(24))
+    assert fmu.poll(0.0) == []
+    assert fmu.rejected == {"unknown_id": 1, "bad_mac": 1}
+    fmu.close()
+    fcs.close()
+
+
+def test_udp_multicast_drops_own_frames_in_process() -> None:
+    url = f"udpmc://[{DEFAULT_GROUP}]:{43900 + os.getpid() % 50}"
+    a, b = _pair(url, url)
+    try:
+        a.send(smi.GNSS, {"Hdop": 0.9, "Satellites": 12, "FixType": 3}, 0.0)
+        deadline = time.monotonic() + 2.0
+        got: list[tuple[str, dict[str, float]]] = []
+        while not got and time.monotonic() < deadline:
+            got = b.poll(0.0)
+            time.sleep(0.005)
+        assert got and got[0][0] == smi.GNSS
+        assert a.poll(0.0) == [] and a.bus.dropped_own == 1
+    finally:
+        a.close()
+        b.close()
+
+
+SENDER = r"""
+import sys, time
+from fmu_gateway import smi
+from fmu_gateway.bus import open_smi_bus
+from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.secoc import SmiAuth
+url, n = sys.argv[1], int(sys.argv[2])
+ep = SmiEndpoint(open_smi_bus(url), SmiAuth(bytes(range(16)), 0))
+sys.stdin.readline()  # the receiver is listening
+for i in range(n):
+    ep.send(smi.BATTERY, {"Voltage": 20.0 + i * 0.01, "Current": 1.0, "Soc": 50.0}, time.time())
+    time.sleep(0.002)  # 500 frames/s: the SMI's real load per agent
+ep.bus.bus.send(__import__("can").Message(arbitration_id=0x110, data=bytes(24), is_fd=True, is_extended_id=False))
+ep.close()
+"""
+
+
+def test_udp_multicast_between_two_processes_is_authenticated_end_to_end() -> None:
+    url = f"udpmc://[{DEFAULT_GROUP}]:{43950 + os.getpid() % 40}"
+    rx = SmiEndpoint(open_smi_bus(url), SmiAuth(KEY, 0))
+    proc = subprocess.Popen([sys.executable, "-c", SENDER, url, "300"], stdin=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.5)  # let the sender import and join the group
+        assert proc.stdin is not None
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        volts: list[float] = []
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            volts += [v["Voltage"] for _, v in rx.poll(0.0)]
+            if proc.poll() is not None and rx.rejected["bad_mac"]:
+                break
+            time.sleep(0.002)
+        assert len(volts) >= 200  # loss is allowed, desynchronisation is not
+        assert volts == sorted(volts) and volts[0] >= 20.0
+        assert rx.rejected["bad_mac"] == 1  # the unauthenticated frame at the end
+        assert rx.rejected["replay"] == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(5)
+        rx.close()
