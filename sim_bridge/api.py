@@ -144,6 +144,16 @@ class VehicleState:
     gnss: GnssState = field(default_factory=GnssState)
     radio: RadioState = field(default_factory=RadioState)
     fcs_ok: bool = True  # flight control system self-check (rate loop alive, no NaN)
+    # --- added by sim_bridge.vehicle (append-only; defaults keep older constructors working) ---
+    pos_est_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the autopilot's estimate (GNSS-aided)
+    vel_est_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gyro_meas: tuple[float, float, float] = (0.0, 0.0, 0.0)  # IMU with noise and bias, rad/s
+    accel_meas: tuple[float, float, float] = (0.0, 0.0, -9.81)  # IMU specific force with noise, m/s^2
+    failed_motor: int | None = None  # the rotor hex-to-quad switched off (its opposite is off too)
+    mission_count: int = 0
+    mission_finished: bool = False  # last item reached (PX4 then loiters in AUTO_MISSION)
+    faults: tuple[str, ...] = ()  # active injected faults, e.g. ("motor_efficiency:5:0.40",)
+    wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)  # current wind incl. gust, m/s
 
 
 class CommandRefused(Exception):

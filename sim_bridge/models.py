@@ -1,0 +1,358 @@
+"""Vehicle component models: motors, battery/BMS, GNSS, IMU and radio.
+
+The motor and battery models run every physics step, so they use plain floats and lists (per-step
+numpy on a handful of numbers costs more than the arithmetic; FACTS.md). GNSS and radio update at
+their own slower rates. All randomness comes from one numpy Generator per vehicle, so a seed fixes
+every noise sequence.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# ----------------------------------------------------------------------------------------- motors
+
+
+@dataclass
+class MotorParams:
+    tau_s: float = 0.05  # first-order rpm lag (SIM_MOTOR_TAU)
+    rpm_max: float = 6000.0  # at full pack voltage
+    rpm_idle: float = 1000.0  # armed, spinning, negligible lift
+    thrust_max_n: float = 40.0  # per motor at rpm_max: hover uses ~41 %
+    current_idle_a: float = 0.4
+    # Electrical current per motor ~ K * T^1.5 (ideal rotor power ~ T^1.5): 11 A at 16.3 N hover.
+    current_k: float = 0.167
+    # Extra current while accelerating the rotor: A per (rpm/s).
+    current_accel_k: float = 2.0e-4
+    v_nominal: float = 25.2  # pack voltage at which rpm_max holds
+
+
+class MotorBank:
+    """Six motors with first-order rpm lag, thrust = k * rpm^2 and per-motor efficiency faults.
+
+    A thrust loss L (efficiency 1 - L) models a damaged motor/ESC that cannot reach its commanded rpm:
+    its rpm settles at sqrt(1 - L) * rpm_cmd (so thrust at (1 - L) of the command), and its current
+    rises by 1 / (1 - L) for the same thrust because the shortfall turns into heat.
+    """
+
+    def __init__(self, params: MotorParams, dt: float, n: int = 6) -> None:
+        self.n = n
+        self.dt = dt
+        self.params = params
+        self.rpm_cmd = [0.0] * n
+        self.rpm = [0.0] * n
+        self.thrust = [0.0] * n
+        self.current = [0.0] * n
+        self.efficiency = [1.0] * n
+        self._sqrt_eff = [1.0] * n
+        self.total_current = 0.0
+        self.total_thrust = 0.0
+        self.set_params(params)
+
+    def set_params(self, params: MotorParams) -> None:
+        self.params = params
+        self.k_thrust = params.thrust_max_n / (params.rpm_max * params.rpm_max)
+        self._alpha = 1.0 - math.exp(-self.dt / params.tau_s)
+        self._rpm_max_now = params.rpm_max
+
+    def set_efficiency(self, motor: int, efficiency: float) -> None:
+        """`motor` is 0-based; `efficiency` 0 (off) .. 1 (healthy)."""
+        eff = min(1.0, max(0.0, efficiency))
+        self.efficiency[motor] = eff
+        self._sqrt_eff[motor] = math.sqrt(eff)
+
+    def set_supply_voltage(self, volts: float) -> None:
+        # A sagging pack lowers the top speed the ESCs can reach.
+        p = self.params
+        self._rpm_max_now = p.rpm_max * max(0.0, min(1.0, volts / p.v_nominal))
+
+    def rpm_for_thrust(self, thrust_n: float) -> float:
+        return math.sqrt(thrust_n / self.k_thrust) if thrust_n > 0.0 else 0.0
+
+    def update(self, cmd: list[float]) -> None:
+        """Advance one dt towards the commanded rpm `cmd` (already clamped by the caller)."""
+        rpm = self.rpm
+        thrust = self.thrust
+        current = self.current
+        sq = self._sqrt_eff
+        eff = self.efficiency
+        a = self._alpha
+        k = self.k_thrust
+        p = self.params
+        i0 = p.current_idle_a
+        ki = p.current_k
+        kacc = p.current_accel_k / self.dt
+        top = self._rpm_max_now
+        tot_i = 0.0
+        tot_t = 0.0
+        for i in range(self.n):
+            c = cmd[i]
+            self.rpm_cmd[i] = c
+            target = (c if c < top else top) * sq[i]
+            w_old = rpm[i]
+            w = w_old + a * (target - w_old)
+            rpm[i] = w
+            t = k * w * w
+            thrust[i] = t
+            tot_t += t
+            e = eff[i]
+            if e <= 0.0 or c <= 0.0:
+                amps = 0.0
+            else:
+                dw = w - w_old
+                amps = (i0 + ki * t * math.sqrt(t)) / e + (kacc * dw if dw > 0.0 else 0.0)
+            current[i] = amps
+            tot_i += amps
+        self.total_current = tot_i
+        self.total_thrust = tot_t
+
+
+# ---------------------------------------------------------------------------------------- battery
+
+# 6S LiPo open-circuit voltage per cell against state of charge (typical discharge curve).
+_OCV_SOC = (0.0, 0.05, 0.10, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70, 0.80, 0.90, 1.00)
+_OCV_V = (3.27, 3.50, 3.61, 3.69, 3.74, 3.78, 3.82, 3.87, 3.93, 4.00, 4.08, 4.20)
+
+
+def cell_ocv(soc: float) -> float:
+    """Open-circuit cell voltage at state of charge `soc` (0..1), piecewise linear."""
+    if soc <= 0.0:
+        return _OCV_V[0]
+    if soc >= 1.0:
+        return _OCV_V[-1]
+    for i in range(1, len(_OCV_SOC)):
+        if soc <= _OCV_SOC[i]:
+            s0, s1 = _OCV_SOC[i - 1], _OCV_SOC[i]
+            v0, v1 = _OCV_V[i - 1], _OCV_V[i]
+            return v0 + (v1 - v0) * (soc - s0) / (s1 - s0)
+    return _OCV_V[-1]
+
+
+@dataclass
+class BatteryParams:
+    cells: int = 6
+    capacity_mah: float = 16000.0
+    r_internal_ohm: float = 0.018  # whole pack (3 mOhm per cell)
+    avionics_current_a: float = 1.5  # FMU, companion, radio
+    sag_r_factor: float = 10.0  # BATTERY_SAG magnitude 1 -> internal resistance x (1 + 10)
+
+
+class Battery:
+    """6S pack: OCV(SoC) minus I*R sag, coulomb counting, and a BATTERY_SAG fault.
+
+    BATTERY_SAG with magnitude m (0..1) multiplies the internal resistance by (1 + sag_r_factor*m) and
+    removes a fraction m/2 of the remaining charge at once, like a cell going bad.
+    """
+
+    def __init__(self, params: BatteryParams, dt: float, soc: float = 1.0) -> None:
+        self.params = params
+        self.dt = dt
+        self.soc = soc
+        self.consumed_mah = 0.0
+        self.current = 0.0
+        self.sag = 0.0
+        self._r = params.r_internal_ohm
+        self._ocv = cell_ocv(soc) * params.cells
+        self.voltage = self._ocv
+        self._mah_per_amp_step = dt / 3.6  # A * dt[s] -> mAh
+        self._steps_to_ocv = 0
+
+    def set_sag(self, magnitude: float) -> None:
+        m = min(1.0, max(0.0, magnitude))
+        p = self.params
+        self.soc = max(0.0, self.soc * (1.0 - 0.5 * (m - self.sag))) if m > self.sag else self.soc
+        self.sag = m
+        self._r = p.r_internal_ohm * (1.0 + p.sag_r_factor * m)
+        self._ocv = cell_ocv(self.soc) * p.cells
+
+    def update(self, motor_current_a: float) -> float:
+        """Draw `motor_current_a` plus avionics for one dt; returns the terminal voltage."""
+        i = motor_current_a + self.params.avionics_current_a
+        self.current = i
+        dmah = i * self._mah_per_amp_step
+        self.consumed_mah += dmah
+        self.soc -= dmah / self.params.capacity_mah
+        if self.soc < 0.0:
+            self.soc = 0.0
+        self._steps_to_ocv -= 1
+        if self._steps_to_ocv <= 0:  # the OCV moves slowly: refresh it at ~10 Hz
+            self._steps_to_ocv = 25
+            self._ocv = cell_ocv(self.soc) * self.params.cells
+        v = self._ocv - i * self._r
+        self.voltage = v if v > 0.0 else 0.0
+        return self.voltage
+
+
+# ------------------------------------------------------------------------------------------- GNSS
+
+
+@dataclass
+class GnssParams:
+    rate_hz: float = 10.0
+    uere_m: float = 0.6  # 1-sigma horizontal error per unit HDOP (per axis: / sqrt 2)
+    vdop_ratio: float = 1.4
+    bias_tau_s: float = 30.0  # slowly wandering part of the error (multipath, atmosphere)
+    hdop_nominal: float = 0.8
+    satellites_nominal: int = 14
+    degrade_ramp_s: float = 10.0  # GNSS_DEGRADE: HDOP ramps to the target over this time
+
+
+class Gnss:
+    """GNSS receiver: fix, satellites, HDOP/VDOP and a position error whose size follows HDOP.
+
+    The error is a first-order Gauss-Markov bias (tau bias_tau_s) plus white noise, both scaled by
+    the current HDOP, so a degraded constellation both widens the scatter and drags the fix away.
+    """
+
+    def __init__(self, params: GnssParams, rng: np.random.Generator) -> None:
+        self.params = params
+        self.rng = rng
+        self.hdop = params.hdop_nominal
+        self.hdop_target = params.hdop_nominal
+        self.enabled = True
+        self.fix_type = 3
+        self.satellites = params.satellites_nominal
+        self.err_n = self.err_e = self.err_d = 0.0
+        self._bn = self._be = self._bd = 0.0
+        self.dt = 1.0 / params.rate_hz
+        self._a = math.exp(-self.dt / params.bias_tau_s)
+        self._b = math.sqrt(1.0 - self._a * self._a)
+
+    @property
+    def vdop(self) -> float:
+        return self.hdop * self.params.vdop_ratio
+
+    @property
+    def eph_m(self) -> float:
+        return self.hdop * self.params.uere_m
+
+    @property
+    def epv_m(self) -> float:
+        return self.vdop * self.params.uere_m
+
+    def degrade(self, hdop_target: float) -> None:
+        self.hdop_target = hdop_target
+
+    def clear(self) -> None:
+        self.enabled = True
+        self.hdop_target = self.params.hdop_nominal
+
+    def update(self) -> None:
+        """Advance one GNSS epoch (1 / rate_hz)."""
+        p = self.params
+        if not self.enabled:
+            self.fix_type = 0
+            self.satellites = 0
+            return
+        rate = (max(self.hdop_target, p.hdop_nominal) - p.hdop_nominal) / p.degrade_ramp_s * self.dt
+        rate = max(rate, 0.5 * self.dt)  # recover at >= 0.5 HDOP/s after CLEAR
+        if self.hdop < self.hdop_target:
+            self.hdop = min(self.hdop_target, self.hdop + rate)
+        elif self.hdop > self.hdop_target:
+            self.hdop = max(self.hdop_target, self.hdop - rate)
+        # Fewer satellites as HDOP grows (roughly HDOP ~ 1/sqrt(sats) geometry), and fix lost at large HDOP.
+        self.satellites = max(0, min(p.satellites_nominal, int(round(11.0 / max(self.hdop, 0.1) ** 0.8))))
+        self.fix_type = 3 if self.hdop < 10.0 and self.satellites >= 5 else (2 if self.hdop < 20.0 else 0)
+        z = self.rng.standard_normal(6)
+        sigma_h = self.hdop * p.uere_m / math.sqrt(2.0)
+        sigma_v = self.vdop * p.uere_m
+        a, b = self._a, self._b
+        self._bn = a * self._bn + b * float(z[0])
+        self._be = a * self._be + b * float(z[1])
+        self._bd = a * self._bd + b * float(z[2])
+        # 80 % of the variance in the slow bias, 20 % white.
+        self.err_n = sigma_h * (0.894 * self._bn + 0.447 * float(z[3]))
+        self.err_e = sigma_h * (0.894 * self._be + 0.447 * float(z[4]))
+        self.err_d = sigma_v * (0.894 * self._bd + 0.447 * float(z[5]))
+
+
+# -------------------------------------------------------------------------------------------- IMU
+
+
+@dataclass
+class ImuParams:
+    gyro_noise_rad_s: float = 0.003
+    accel_noise_ms2: float = 0.05
+    gyro_bias_rad_s: float = 0.001
+
+
+class Imu:
+    """Gyro and accelerometer with white noise and a constant per-vehicle gyro bias."""
+
+    def __init__(self, params: ImuParams, rng: np.random.Generator) -> None:
+        self.params = params
+        self.rng = rng
+        self.gyro_bias = tuple(float(x) * params.gyro_bias_rad_s for x in rng.standard_normal(3))
+
+    def measure(
+        self, rates: tuple[float, float, float], accel: tuple[float, float, float]
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        z = self.rng.standard_normal(6)
+        g, a, b = self.params.gyro_noise_rad_s, self.params.accel_noise_ms2, self.gyro_bias
+        gyro = (rates[0] + b[0] + g * float(z[0]), rates[1] + b[1] + g * float(z[1]), rates[2] + b[2] + g * float(z[2]))
+        acc = (accel[0] + a * float(z[3]), accel[1] + a * float(z[4]), accel[2] + a * float(z[5]))
+        return gyro, acc
+
+
+# ------------------------------------------------------------------------------------------ radio
+
+
+@dataclass(frozen=True)
+class RadioParams:
+    tx_power_dbm: float = 20.0
+    freq_mhz: float = 2400.0
+    path_loss_exponent: float = 2.5  # log-distance model; 2 = free space, 2.5..3 over open ground
+    noise_floor_dbm: float = -105.0
+    snr_50_db: float = 4.0  # SNR at which half of the packets are lost
+    snr_width_db: float = 1.5  # steepness of the loss curve
+    shadowing_db: float = 2.0  # 1-sigma log-normal fading added by RadioLink
+
+
+def radio_link(
+    distance_m: float, params: RadioParams = RadioParams(), extra_loss_db: float = 0.0
+) -> tuple[float, float]:
+    """(SNR dB, packet loss probability) of a link over `distance_m` (log-distance path loss).
+
+    PL(d) = FSPL(1 m) + 10 n log10(d / 1 m); loss follows a logistic curve in SNR centred on
+    snr_50_db. Pure, so the mesh can apply the same model between agents.
+    """
+    d = distance_m if distance_m > 1.0 else 1.0
+    fspl_1m = 20.0 * math.log10(params.freq_mhz) - 27.55  # free-space loss at 1 m, dB
+    path_loss = fspl_1m + 10.0 * params.path_loss_exponent * math.log10(d) + extra_loss_db
+    snr = params.tx_power_dbm - path_loss - params.noise_floor_dbm
+    x = (snr - params.snr_50_db) / params.snr_width_db
+    loss = 1.0 / (1.0 + math.exp(x)) if x > -50.0 else 1.0
+    if x > 50.0:
+        loss = 0.0
+    return snr, loss
+
+
+def radio_rssi_dbm(snr_db: float, params: RadioParams = RadioParams()) -> float:
+    return snr_db + params.noise_floor_dbm
+
+
+class RadioLink:
+    """The vehicle's link to its ground station at home: SNR with slow fading, loss, RADIO_LOSS fault."""
+
+    def __init__(self, params: RadioParams, rng: np.random.Generator) -> None:
+        self.params = params
+        self.rng = rng
+        self.fault_loss = 0.0
+        self.snr_db = 30.0
+        self.loss = 0.0
+        self._fade = 0.0
+
+    def update(self, distance_m: float) -> None:
+        self._fade = 0.9 * self._fade + 0.436 * self.params.shadowing_db * float(self.rng.standard_normal())
+        snr, loss = radio_link(distance_m, self.params, extra_loss_db=-self._fade)
+        if self.fault_loss >= 1.0:
+            snr = -20.0  # jammed / radio dead: no usable signal
+        self.snr_db = snr
+        self.loss = max(loss, self.fault_loss)
+
+    @property
+    def rssi_dbm(self) -> float:
+        return radio_rssi_dbm(self.snr_db, self.params)

@@ -1,0 +1,616 @@
+"""One simulated hexacopter: JSBSim body + motor/battery/GNSS/IMU/radio models + PX4-like autopilot.
+
+`Vehicle` implements `sim_bridge.api.VehicleAPI`. Time advances only in `step()` (one physics dt);
+nothing here reads the wall clock, so the same seed and the same command sequence give the same
+trajectory whether the caller paces it in real time or in lockstep.
+
+Rates: physics, motors, battery and the cascaded controller run every step (250 Hz); mode logic
+(guidance) at 50 Hz; GNSS and radio at 10 Hz. The autopilot flies on its navigation estimate (true
+state + a GNSS-driven error), so GNSS faults move the vehicle the way they would on a real one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge import geo
+from sim_bridge.api import (
+    Allocation,
+    BatteryState,
+    CommandRefused,
+    FaultKind,
+    FlightMode,
+    GeoPoint,
+    GnssState,
+    MissionItem,
+    MotorState,
+    RadioState,
+    VehicleState,
+)
+from sim_bridge.control import ControlGains, FlightController, rotor_geometry
+from sim_bridge.fdm import ARM_M, IXX, IYY, IZZ, MASS_KG, HexaFdm
+from sim_bridge.guidance import Guidance
+from sim_bridge.models import (
+    Battery,
+    BatteryParams,
+    Gnss,
+    GnssParams,
+    Imu,
+    ImuParams,
+    MotorBank,
+    MotorParams,
+    RadioLink,
+    RadioParams,
+)
+
+DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
+K_Q = 0.016  # rotor drag torque per newton of thrust, m (typical for 15-18" props)
+GUIDANCE_DIV = 5  # guidance every 5 physics steps (50 Hz at dt = 4 ms)
+SENSOR_DIV = 25  # GNSS and radio every 25 steps (10 Hz)
+NAV_TAU_S = 1.0  # how quickly the navigation estimate follows the GNSS error
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    default: float
+    lo: float
+    hi: float
+    doc: str
+
+
+# PX4 names where PX4 has the parameter; SIM_* for the simulated airframe itself.
+PARAM_SPECS: dict[str, ParamSpec] = {
+    "MIS_TAKEOFF_ALT": ParamSpec(10.0, 0.5, 500.0, "takeoff altitude above home, m"),
+    "RTL_RETURN_ALT": ParamSpec(30.0, 0.0, 500.0, "RTL cruise altitude above home, m"),
+    "MPC_XY_CRUISE": ParamSpec(5.0, 0.5, 20.0, "horizontal speed in AUTO modes, m/s"),
+    "MPC_XY_VEL_MAX": ParamSpec(12.0, 0.5, 20.0, "horizontal speed limit, m/s"),
+    "MPC_Z_VEL_MAX_UP": ParamSpec(3.0, 0.5, 8.0, "climb rate limit, m/s"),
+    "MPC_Z_VEL_MAX_DN": ParamSpec(1.5, 0.5, 4.0, "descent rate limit, m/s"),
+    "MPC_TKO_SPEED": ParamSpec(1.5, 0.5, 5.0, "takeoff climb rate, m/s"),
+    "MPC_LAND_SPEED": ParamSpec(0.7, 0.2, 2.0, "final landing descent rate, m/s"),
+    "MPC_LAND_ALT1": ParamSpec(5.0, 0.5, 50.0, "below this height the descent slows to MPC_LAND_SPEED, m"),
+    "MPC_TILTMAX_AIR": ParamSpec(35.0, 10.0, 60.0, "tilt limit, deg"),
+    "NAV_ACC_RAD": ParamSpec(1.0, 0.2, 50.0, "default waypoint acceptance radius, m"),
+    "COM_DISARM_LAND": ParamSpec(2.0, 0.0, 20.0, "auto-disarm this long after touchdown, s (0: at once)"),
+    "COM_DISARM_PRFLT": ParamSpec(10.0, 0.0, 60.0, "auto-disarm if armed but not taken off, s (0: never)"),
+    "COM_OF_LOSS_T": ParamSpec(0.5, 0.1, 10.0, "offboard setpoint timeout before hold, s"),
+    "SYS_FAILURE_EN": ParamSpec(0.0, 0.0, 1.0, "allow MAV_CMD_INJECT_FAILURE (checked by the shim)"),
+    "SIM_MOTOR_TAU": ParamSpec(0.05, 0.005, 0.5, "motor rpm time constant, s"),
+    "SIM_MOTOR_TMAX": ParamSpec(40.0, 20.0, 80.0, "thrust of one motor at full rpm, N"),
+    "SIM_BAT_CAP": ParamSpec(16000.0, 1000.0, 50000.0, "battery capacity, mAh"),
+    "SIM_GPS_UERE": ParamSpec(0.6, 0.05, 5.0, "GNSS horizontal error per unit HDOP, m"),
+}
+
+_WIND_MAX = 40.0
+
+
+class Vehicle:
+    """A hexacopter with a PX4-like autopilot. See `sim_bridge.api.VehicleAPI` for the contract."""
+
+    def __init__(
+        self,
+        sysid: int = 1,
+        home: GeoPoint = DEFAULT_HOME,
+        seed: int = 0,
+        dt: float = 1.0 / 250.0,
+        params: dict[str, float] | None = None,
+    ) -> None:
+        if not 1 <= sysid <= 255:
+            raise ValueError(f"sysid must be 1..255, got {sysid}")
+        if not 1.0 / 2000.0 <= dt <= 1.0 / 50.0:
+            raise ValueError(f"dt must be 0.5..20 ms, got {dt}")
+        self.sysid = sysid
+        self.dt = dt
+        self.home = home
+        self.seed = seed
+        self._params = {k: s.default for k, s in PARAM_SPECS.items()}
+        for k, v in (params or {}).items():
+            self._check_param(k, v)
+            self._params[k] = float(v)
+        # Independent streams so that reading the IMU (only on demand) never shifts the GNSS noise.
+        streams = np.random.SeedSequence([seed, sysid]).spawn(4)
+        self._rng_gnss, self._rng_imu, self._rng_radio, self._rng_wind = (np.random.default_rng(s) for s in streams)
+        self.fdm = HexaFdm(home, dt)
+        self.motors = MotorBank(self._motor_params(), dt)
+        self.battery = Battery(BatteryParams(capacity_mah=self._params["SIM_BAT_CAP"]), dt)
+        self.gnss = Gnss(GnssParams(uere_m=self._params["SIM_GPS_UERE"]), self._rng_gnss)
+        self.imu = Imu(ImuParams(), self._rng_imu)
+        self.radio = RadioLink(RadioParams(), self._rng_radio)
+        mp = self.motors.params
+        self.ctrl = FlightController(
+            dt, MASS_KG, (IXX, IYY, IZZ), ARM_M, K_Q,
+            thrust_min_n=self.motors.k_thrust * mp.rpm_idle ** 2, thrust_max_n=mp.thrust_max_n,
+            gains=ControlGains(tilt_max_rad=math.radians(self._params["MPC_TILTMAX_AIR"])),
+        )  # fmt: skip
+        self._spin = [g[2] * K_Q for g in rotor_geometry(ARM_M)]
+        self._t = 0.0
+        self._steps = 0
+        self._armed = False
+        self._landed = True
+        self._crashed = False
+        self._crash_reason = ""
+        self._mode = FlightMode.AUTO_LOITER
+        self._vlimit: float | None = None
+        self._faults: dict[str, str] = {}
+        self._messages: list[tuple[int, str]] = []
+        # navigation estimate error (metres), follows the GNSS error through a first-order filter
+        self._nav_n = self._nav_e = self._nav_d = 0.0
+        self._nav_a = 1.0 - math.exp(-SENSOR_DIV * dt / NAV_TAU_S)
+        # wind: mean + first-order gust process
+        self._wind_mean = (0.0, 0.0)
+        self._gust_sigma = 0.0
+        self._gust = [0.0, 0.0, 0.0]
+        self._wind = (0.0, 0.0, 0.0)
+        self._rpm_cmd = [0.0] * 6
+        self._max_tilt_since_reset = 0.0
+        self._state: VehicleState | None = None
+        self.guidance = Guidance(self)
+        self._apply_limits()
+
+    # ------------------------------------------------------------------ helpers used by Guidance
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    @property
+    def landed(self) -> bool:
+        return self._landed
+
+    @property
+    def crashed(self) -> bool:
+        return self._crashed
+
+    @property
+    def mode(self) -> FlightMode:
+        return self._mode
+
+    def param(self, name: str) -> float:
+        return self._params[name]
+
+    def est_position(self) -> tuple[float, float, float]:
+        f = self.fdm
+        return (f.n + self._nav_n, f.e + self._nav_e, f.d + self._nav_d)
+
+    def message(self, severity: int, text: str) -> None:
+        """Queue a STATUSTEXT-worthy event (MAV_SEVERITY: 2 critical .. 6 info) for the shim."""
+        self._messages.append((severity, text))
+        del self._messages[:-50]  # bounded: nobody draining must not grow memory
+
+    def drain_messages(self) -> list[tuple[int, str]]:
+        """Events since the last call, oldest first: (MAV_SEVERITY, text)."""
+        out, self._messages = self._messages, []
+        return out
+
+    def _set_mode(self, mode: FlightMode) -> None:
+        if mode is not self._mode:
+            self._mode = mode
+            self._state = None
+        self._apply_limits()
+
+    def _apply_limits(self) -> None:
+        """Fold MPC_* params, the mode and the supervisory velocity limit into the controller."""
+        p = self._params
+        c = self.ctrl
+        auto = self._mode is not FlightMode.OFFBOARD
+        vxy = min(p["MPC_XY_CRUISE"], p["MPC_XY_VEL_MAX"]) if auto else p["MPC_XY_VEL_MAX"]
+        vup = p["MPC_TKO_SPEED"] if self._mode is FlightMode.AUTO_TAKEOFF else p["MPC_Z_VEL_MAX_UP"]
+        vdn = p["MPC_Z_VEL_MAX_DN"]
+        if self._vlimit is not None:
+            vxy, vup, vdn = min(vxy, self._vlimit), min(vup, self._vlimit), min(vdn, self._vlimit)
+        c.vxy_max, c.vz_up, c.vz_dn = vxy, vup, vdn
+
+    def _motor_params(self) -> MotorParams:
+        return MotorParams(tau_s=self._params["SIM_MOTOR_TAU"], thrust_max_n=self._params["SIM_MOTOR_TMAX"])
+
+    # ---------------------------------------------------------------------------------- physics
+    def step(self) -> None:
+        """Advance physics, sensors, guidance and controller by one dt."""
+        self._steps += 1
+        self._t = self._steps * self.dt  # no accumulated float drift over long runs
+        self._state = None
+        if self._crashed:
+            if self.fdm.ok:
+                self.fdm.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            return
+        if self._steps % SENSOR_DIV == 0:
+            self._update_sensors()
+        if self._steps % GUIDANCE_DIV == 0:
+            self.guidance.update()
+            self._check_landed()
+        f = self.fdm
+        m = self.motors
+        cmd = self._rpm_cmd
+        if self._armed:
+            if self.guidance.ground_idle():
+                self.ctrl.reset()
+                idle = m.params.rpm_idle
+                active = self.ctrl._active
+                for i in range(6):
+                    cmd[i] = idle if active[i] else 0.0
+            else:
+                thrust = self.ctrl.update(
+                    f.n + self._nav_n, f.e + self._nav_e, f.d + self._nav_d,
+                    f.vn, f.ve, f.vd, f.phi, f.theta, f.psi, f.p, f.q, f.r,
+                )  # fmt: skip
+                kt = m.k_thrust
+                lo = m.params.rpm_idle
+                hi = m.params.rpm_max
+                active = self.ctrl._active
+                for i in range(6):
+                    if active[i]:
+                        w = math.sqrt(thrust[i] / kt) if thrust[i] > 0.0 else 0.0
+                        cmd[i] = lo if w < lo else (hi if w > hi else w)
+                    else:
+                        cmd[i] = 0.0
+        else:
+            for i in range(6):
+                cmd[i] = 0.0
+        m.update(cmd)
+        m.set_supply_voltage(self.battery.update(m.total_current))
+        t = m.thrust
+        s = self._spin
+        yaw = s[0] * t[0] + s[1] * t[1] + s[2] * t[2] + s[3] * t[3] + s[4] * t[4] + s[5] * t[5]
+        if not f.step(t[0], t[1], t[2], t[3], t[4], t[5], yaw):
+            self._crash("physics diverged (vehicle tumbled)")
+
+    def _crash(self, reason: str) -> None:
+        if not self._crashed:
+            self._crashed = True
+            self._crash_reason = reason
+            self._armed = False
+            self.message(2, f"CRASH: {reason}")
+
+    def _update_sensors(self) -> None:
+        """GNSS epoch, navigation error, radio link and wind gusts (10 Hz)."""
+        g = self.gnss
+        g.update()
+        a = self._nav_a
+        if g.fix_type >= 3:
+            self._nav_n += a * (g.err_n - self._nav_n)
+            self._nav_e += a * (g.err_e - self._nav_e)
+            self._nav_d += a * (0.3 * g.err_d - self._nav_d)  # baro carries the altitude
+        else:
+            # dead reckoning on the IMU: the horizontal estimate random-walks (~0.3 m/s drift)
+            z = self._rng_gnss.standard_normal(2)
+            k = 0.3 * math.sqrt(SENSOR_DIV * self.dt)
+            self._nav_n += k * float(z[0])
+            self._nav_e += k * float(z[1])
+        f = self.fdm
+        self.radio.update(math.sqrt(f.n * f.n + f.e * f.e + f.d * f.d))
+        if self._gust_sigma > 0.0:
+            dtw = SENSOR_DIV * self.dt
+            a_g = math.exp(-dtw / 2.0)
+            b_g = self._gust_sigma * math.sqrt(1.0 - a_g * a_g)
+            z = self._rng_wind.standard_normal(3)
+            for i in range(3):
+                self._gust[i] = a_g * self._gust[i] + b_g * float(z[i]) * (0.5 if i == 2 else 1.0)
+            self._write_wind()
+
+    def _write_wind(self) -> None:
+        wn, we = self._wind_mean
+        self._wind = (wn + self._gust[0], we + self._gust[1], self._gust[2])
+        self.fdm.set_wind_ned(*self._wind)
+
+    def _check_landed(self) -> None:
+        """Land detector (50 Hz): skids loaded and no vertical motion means landed."""
+        f = self.fdm
+        wow = f.weight_on_wheels()
+        tilt = math.acos(max(-1.0, min(1.0, math.cos(f.phi) * math.cos(f.theta))))
+        if wow and tilt > math.radians(70.0):
+            self._crash("flipped over on the ground")
+            return
+        if self._landed:
+            if not wow and f.d < -0.1:
+                self._landed = False
+                self.guidance.on_takeoff()
+        elif wow and abs(f.vd) < 0.5 and f.vn * f.vn + f.ve * f.ve < 1.0:
+            if f.vd > 4.0:
+                self._crash(f"hard impact at {f.vd:.1f} m/s")
+                return
+            self._landed_time = getattr(self, "_landed_time", 0.0) + GUIDANCE_DIV * self.dt
+            if self._landed_time >= 0.3:
+                self._landed = True
+                self._landed_time = 0.0
+                self.guidance.on_touchdown()
+        else:
+            self._landed_time = 0.0
+            if wow and f.vd > 4.0:
+                self._crash(f"hard impact at {f.vd:.1f} m/s")
+
+    # ---------------------------------------------------------------------------------- state
+    @property
+    def state(self) -> VehicleState:
+        """Snapshot after the last step (built on first read after a step; do not mutate)."""
+        if self._state is None:
+            self._state = self._build_state()
+        return self._state
+
+    def _build_state(self) -> VehicleState:
+        f = self.fdm
+        pos = (f.n, f.e, f.d)
+        est = self.est_position()
+        m = self.motors
+        g = self.gnss
+        gn = geo.ned_to_geo(self.home, f.n + g.err_n, f.e + g.err_e, f.d + g.err_d)
+        psi = (f.psi + math.pi) % (2.0 * math.pi) - math.pi
+        accel = f.specific_force_body() if f.ok else (0.0, 0.0, 0.0)
+        rates = (f.p, f.q, f.r)
+        gyro, acc_meas = self.imu.measure(rates, accel)
+        gd = self.guidance
+        return VehicleState(
+            t=self._t,
+            pos_ned=pos,
+            vel_ned=(f.vn, f.ve, f.vd),
+            euler=(f.phi, f.theta, psi),
+            quat=_euler_to_quat(f.phi, f.theta, psi),
+            rates=rates,
+            accel_body=accel,
+            geo=geo.ned_to_geo(self.home, *pos),
+            home=self.home,
+            armed=self._armed,
+            landed=self._landed,
+            mode=self._mode,
+            allocation=self.ctrl.allocation,
+            velocity_limit=self._vlimit,
+            crashed=self._crashed,
+            crash_reason=self._crash_reason,
+            mission_current=gd.mission_current,
+            mission_reached=gd.mission_reached,
+            motors=MotorState(list(m.rpm_cmd), list(m.rpm), list(m.current), list(m.thrust)),
+            battery=BatteryState(
+                self.battery.voltage, self.battery.current, self.battery.soc, self.battery.consumed_mah,
+                self.battery.params.cells,
+            ),
+            gnss=GnssState(
+                g.fix_type, g.satellites, g.hdop, g.vdop,
+                gn.lat_deg if g.fix_type else 0.0, gn.lon_deg if g.fix_type else 0.0,
+                gn.alt_amsl_m if g.fix_type else 0.0, g.eph_m if g.fix_type else 99.0,
+            ),  # fmt: skip
+            radio=RadioState(self.radio.snr_db, self.radio.rssi_dbm, self.radio.loss),
+            fcs_ok=f.ok and not self._crashed,
+            pos_est_ned=est,
+            vel_est_ned=(f.vn, f.ve, f.vd),
+            gyro_meas=gyro,
+            accel_meas=acc_meas,
+            failed_motor=self.ctrl.failed_motor,
+            mission_count=len(gd.mission),
+            mission_finished=gd.mission_finished,
+            faults=tuple(self._faults.values()),
+            wind_ned=self._wind,
+        )
+
+    # ---------------------------------------------------------------------------------- commands
+    def arm(self) -> None:
+        if self._crashed:
+            raise CommandRefused(f"Arming denied: vehicle crashed ({self._crash_reason})", temporarily=False)
+        if self._armed:
+            return
+        if not self._landed:
+            raise CommandRefused("Arming denied: not landed")
+        if self.gnss.fix_type < 3:
+            raise CommandRefused("Arming denied: no 3D GNSS fix")
+        if self.battery.soc < 0.1:
+            raise CommandRefused(f"Arming denied: battery low ({self.battery.soc:.0%})")
+        self._armed = True
+        self._state = None
+        self.guidance.on_arm()
+        self.message(6, "Armed")
+
+    def disarm(self, force: bool = False) -> None:
+        if not self._armed:
+            return
+        if not self._landed and not force:
+            raise CommandRefused("Disarming denied: not landed (use force)")
+        self._armed = False
+        self._state = None
+        self.message(6, "Disarmed" + (" (forced)" if force and not self._landed else ""))
+
+    def set_mode(self, mode: FlightMode) -> None:
+        self._require_alive()
+        self.guidance.set_mode(mode)
+
+    def takeoff(self, alt_rel_m: float | None = None) -> None:
+        self._require_alive()
+        alt = self._params["MIS_TAKEOFF_ALT"] if alt_rel_m is None else _finite("alt_rel_m", alt_rel_m)
+        if not 0.5 <= alt <= 500.0:
+            raise ValueError(f"takeoff altitude must be 0.5..500 m, got {alt}")
+        if not self._armed:
+            raise CommandRefused("Takeoff denied: not armed")
+        self.guidance.takeoff(alt)
+
+    def land(self) -> None:
+        self._require_alive()
+        if not self._armed:
+            raise CommandRefused("Land denied: not armed")
+        self.guidance.land()
+
+    def return_to_launch(self, alt_rel_m: float | None = None) -> None:
+        self._require_alive()
+        alt = self._params["RTL_RETURN_ALT"] if alt_rel_m is None else _finite("alt_rel_m", alt_rel_m)
+        if not 0.0 <= alt <= 500.0:
+            raise ValueError(f"RTL altitude must be 0..500 m, got {alt}")
+        if not self._armed:
+            raise CommandRefused("RTL denied: not armed")
+        self.guidance.rtl(alt)
+
+    def reposition(self, north_m: float, east_m: float, alt_rel_m: float, yaw: float | None = None) -> None:
+        self._require_alive()
+        n, e, a = _finite("north_m", north_m), _finite("east_m", east_m), _finite("alt_rel_m", alt_rel_m)
+        _check_range(n, e)
+        if not 0.5 <= a <= 500.0:
+            raise ValueError(f"reposition altitude must be 0.5..500 m above home, got {a}")
+        if yaw is not None and not math.isfinite(yaw):
+            yaw = None  # MAVLink sends NaN for "keep the current heading"
+        if not self._armed or self._landed:
+            raise CommandRefused("Reposition denied: not flying")
+        self.guidance.reposition(n, e, -a, yaw)
+
+    def set_position_setpoint(self, north_m: float, east_m: float, down_m: float, yaw: float | None = None) -> None:
+        n, e, d = _finite("north_m", north_m), _finite("east_m", east_m), _finite("down_m", down_m)
+        _check_range(n, e)
+        if not -500.0 <= d <= 5.0:
+            raise ValueError(f"down_m must be -500..5 m, got {d}")
+        if yaw is not None and not math.isfinite(yaw):
+            yaw = None
+        self.guidance.offboard_position(n, e, d, yaw)
+
+    def set_velocity_setpoint(self, vn: float, ve: float, vd: float, yaw_rate: float | None = None) -> None:
+        for name, v in (("vn", vn), ("ve", ve), ("vd", vd)):
+            if not -30.0 <= _finite(name, v) <= 30.0:
+                raise ValueError(f"{name} must be -30..30 m/s, got {v}")
+        if yaw_rate is not None and not math.isfinite(yaw_rate):
+            yaw_rate = None
+        if yaw_rate is not None and abs(yaw_rate) > 6.3:
+            raise ValueError(f"yaw_rate must be within +-6.3 rad/s, got {yaw_rate}")
+        self.guidance.offboard_velocity(vn, ve, vd, yaw_rate)
+
+    def set_mission(self, items: list[MissionItem]) -> None:
+        self.guidance.set_mission(items)
+
+    def set_mission_current(self, seq: int) -> None:
+        self.guidance.set_mission_current(seq)
+
+    def set_velocity_limit(self, v_max: float | None) -> None:
+        if v_max is not None and not 0.1 <= _finite("v_max", v_max) <= 50.0:
+            raise ValueError(f"velocity limit must be 0.1..50 m/s or None, got {v_max}")
+        self._vlimit = None if v_max is None else float(v_max)
+        self._state = None
+        self._apply_limits()
+
+    def set_allocation(self, allocation: Allocation, failed_motor: int | None = None) -> None:
+        if not isinstance(allocation, Allocation):
+            raise ValueError(f"unknown allocation {allocation!r}")
+        if allocation is Allocation.HEX_TO_QUAD and (failed_motor is None or not 1 <= failed_motor <= 6):
+            raise ValueError(f"hex-to-quad needs failed_motor 1..6, got {failed_motor!r}")
+        self.ctrl.set_allocation(allocation, failed_motor)
+        self._state = None
+        if allocation is Allocation.HEX_TO_QUAD:
+            self.message(4, f"Allocation hex-to-quad: motors {failed_motor} and {(failed_motor - 1 + 3) % 6 + 1} off")  # type: ignore[operator]
+        else:
+            self.message(5, "Allocation hexa")
+
+    def inject_fault(self, kind: FaultKind, instance: int = 0, magnitude: float = 1.0) -> None:
+        """Make a model suffer `kind`. CLEAR's instance: 0 all, 1..6 that motor, 7 battery, 8 GNSS, 9 radio."""
+        mag = _finite("magnitude", magnitude)
+        if kind in (FaultKind.MOTOR_EFFICIENCY, FaultKind.MOTOR_OFF):
+            if not 1 <= instance <= 6:
+                raise ValueError(f"motor instance must be 1..6, got {instance}")
+            loss = 1.0 if kind is FaultKind.MOTOR_OFF else mag
+            if not 0.0 <= loss <= 1.0:
+                raise ValueError(f"thrust loss must be 0..1, got {mag}")
+            self.motors.set_efficiency(instance - 1, 1.0 - loss)
+            self._faults[f"motor{instance}"] = f"{kind.value}:{instance}:{loss:.2f}"
+        elif kind is FaultKind.BATTERY_SAG:
+            if not 0.0 <= mag <= 1.0:
+                raise ValueError(f"battery sag must be 0..1, got {mag}")
+            self.battery.set_sag(mag)
+            self._faults["battery"] = f"{kind.value}:{mag:.2f}"
+        elif kind is FaultKind.GNSS_DEGRADE:
+            if not self.gnss.params.hdop_nominal <= mag <= 50.0:
+                raise ValueError(f"GNSS_DEGRADE target HDOP must be {self.gnss.params.hdop_nominal}..50, got {mag}")
+            self.gnss.degrade(mag)
+            self._faults["gnss"] = f"{kind.value}:{mag:.1f}"
+        elif kind is FaultKind.GNSS_OFF:
+            self.gnss.enabled = False
+            self._faults["gnss"] = kind.value
+        elif kind is FaultKind.RADIO_LOSS:
+            if not 0.0 <= mag <= 1.0:
+                raise ValueError(f"radio loss must be 0..1, got {mag}")
+            self.radio.fault_loss = mag
+            self._faults["radio"] = f"{kind.value}:{mag:.2f}"
+        elif kind is FaultKind.CLEAR:
+            self._clear_fault(instance)
+        else:
+            raise ValueError(f"unknown fault kind {kind!r}")
+        self._state = None
+        self.message(4, f"Fault {kind.value} instance {instance} magnitude {mag:g}")
+
+    def _clear_fault(self, instance: int) -> None:
+        if not 0 <= instance <= 9:
+            raise ValueError(f"CLEAR instance must be 0 (all), 1..6 motor, 7 battery, 8 GNSS, 9 radio; got {instance}")
+        motors = range(1, 7) if instance == 0 else ([instance] if instance <= 6 else [])
+        for i in motors:
+            self.motors.set_efficiency(i - 1, 1.0)
+            self._faults.pop(f"motor{i}", None)
+        if instance in (0, 7):
+            self.battery.set_sag(0.0)
+            self._faults.pop("battery", None)
+        if instance in (0, 8):
+            self.gnss.clear()
+            self._faults.pop("gnss", None)
+        if instance in (0, 9):
+            self.radio.fault_loss = 0.0
+            self._faults.pop("radio", None)
+
+    def set_wind(self, north_ms: float, east_ms: float, gust_ms: float = 0.0) -> None:
+        n, e, gst = _finite("north_ms", north_ms), _finite("east_ms", east_ms), _finite("gust_ms", gust_ms)
+        if math.hypot(n, e) > _WIND_MAX or not 0.0 <= gst <= 20.0:
+            raise ValueError(f"wind must be <= {_WIND_MAX} m/s and gust 0..20 m/s, got ({n}, {e}), {gst}")
+        self._wind_mean = (n, e)
+        self._gust_sigma = gst
+        if gst == 0.0:
+            self._gust = [0.0, 0.0, 0.0]
+        self._write_wind()
+
+    def set_param(self, name: str, value: float) -> None:
+        self._check_param(name, value)
+        self._params[name] = float(value)
+        if name in ("SIM_MOTOR_TAU", "SIM_MOTOR_TMAX"):
+            self.motors.set_params(self._motor_params())
+            self.ctrl.thrust_max = self.motors.params.thrust_max_n
+        elif name == "MPC_TILTMAX_AIR":
+            self.ctrl.gains.tilt_max_rad = math.radians(value)
+        elif name == "SIM_BAT_CAP":
+            self.battery.params.capacity_mah = float(value)
+        elif name == "SIM_GPS_UERE":
+            self.gnss.params.uere_m = float(value)
+        self._apply_limits()
+
+    def get_params(self) -> dict[str, float]:
+        return dict(self._params)
+
+    @staticmethod
+    def _check_param(name: str, value: float) -> None:
+        spec = PARAM_SPECS.get(name)
+        if spec is None:
+            raise ValueError(f"unknown parameter {name!r}")
+        if not isinstance(value, int | float) or not math.isfinite(value) or not spec.lo <= value <= spec.hi:
+            raise ValueError(f"{name} must be {spec.lo:g}..{spec.hi:g} ({spec.doc}), got {value!r}")
+
+    def _require_alive(self) -> None:
+        if self._crashed:
+            raise CommandRefused(f"vehicle crashed ({self._crash_reason})", temporarily=False)
+
+
+def _finite(name: str, v: float) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {v!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {v!r}")
+    return x
+
+
+def _check_range(n: float, e: float) -> None:
+    if math.hypot(n, e) > 20000.0:
+        raise ValueError(f"setpoint {n:.0f} N {e:.0f} E is more than 20 km from home")
+
+
+def _euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
