@@ -1,0 +1,468 @@
+"""Decentralised task allocation: sealed-bid sequential single-item auction, cleared by every agent.
+
+Paper §IV-C: agent i bids J_ij = w_d·||p_i - p_task_j|| + P(H_i, TaskType_j) (Eq. 9) with the penalty
+P of Eq. 10. How the market runs (argued in docs/swarm.md):
+
+- Time is cut into *epochs*. Any agent opens epoch e+1 when something the assignment depends on
+  changes for it (its own health vector, a participant lost, a new agent heard, its bundle finished
+  with sectors left). An agent that hears of a higher epoch joins it at once.
+- In an epoch every live agent broadcasts its sealed bids once (chunks of `SWARM_BID`, re-broadcast
+  until every live peer shows that it cleared the epoch). FAILED agents abstain (one empty chunk, so
+  that nobody waits for them).
+- Once an agent holds the complete bid set of every agent it considers alive, it *clears the market*
+  itself with `clear_market`, a deterministic function of (tasks, bids). All agents that hold the same
+  bids compute the same assignment: conflict-free by construction (each task has one winner) and
+  agreement is visible as an equal `digest` for the epoch. A digest mismatch (two agents cleared with
+  different bid sets, e.g. a bid from an agent that died mid-epoch reached only some) opens a new epoch.
+- Clearing: (1) search tasks one per agent, lowest (J, agent id, task id) first, then pairwise swaps
+  while they lower the total; (2) relay tasks to agents still without a task; (3) remaining search
+  tasks one at a time to the agent whose bundle would then finish earliest (marginal cost), ties by id.
+
+`Market.step(now, alive, snapshot, inbox) -> outgoing` is pure: no clock, no I/O, no randomness.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.health import Health, Sigma
+from companion.mission import RELAY, SEARCH, Point, Task
+
+INF = math.inf
+BID_CHUNK = 16  # costs per SWARM_BID frame (dialect array size)
+AWARD_CHUNK = 20  # tasks per SWARM_AWARD frame
+UNASSIGNED = 255
+
+
+@dataclass(frozen=True)
+class AuctionParams:
+    w_d: float = 1.0  # distance weight of Eq. 9 (cost per metre)
+    lambda_deg: float = 50.0  # LAMBDA_DEG: penalty of a DEGRADED agent on a relay task (Eq. 10)
+    w_work: float = 1.0  # weight of a sector's sweep length in the bundle load (stage 3)
+    rebroadcast_s: float = 0.02  # re-send bids/award while some live peer has not agreed
+    mismatch_backoff_s: float = 0.25  # at most one mismatch-triggered epoch per this interval
+
+
+def f32(x: float) -> float:
+    """Round to what a float field on the wire carries, so own and received bids compare equal."""
+    return float(np.float32(x))
+
+
+def penalty(health: Health, kind: int, lambda_deg: float) -> float:
+    """P(H_i, TaskType_j), Eq. 10. FAILED agents do not bid at all (see `bids_for`)."""
+    if health.nominal:
+        return 0.0
+    if kind == SEARCH:
+        return INF
+    return lambda_deg
+
+
+def cost(params: AuctionParams, pos: Point, health: Health, task: Task) -> float:
+    """J_ij of Eq. 9."""
+    p = penalty(health, task.kind, params.lambda_deg)
+    if p == INF:
+        return INF
+    return params.w_d * math.dist(pos, task.entry) + p
+
+
+def can_bid(health: Health) -> bool:
+    return health.worst != Sigma.FAILED
+
+
+# ------------------------------------------------------------------------------------ messages
+@dataclass(frozen=True)
+class BidChunk:
+    epoch: int
+    agent: int
+    chunk: int
+    n_chunks: int
+    costs: tuple[tuple[int, float], ...]  # (task id, J)
+    pos: Point
+    health: Health
+    completed: int  # sectors the bidder knows to be fully searched (bitmask)
+
+
+@dataclass(frozen=True)
+class AwardChunk:
+    epoch: int
+    agent: int
+    digest: int
+    participants: int  # bitmask of agents
+    chunk: int
+    n_chunks: int
+    winners: tuple[tuple[int, int], ...]  # (task id, agent)
+
+
+@dataclass(frozen=True)
+class PeerView:
+    """What a peer said of its market state (from SWARM_AGENT_STATE or SWARM_AWARD)."""
+
+    agent: int
+    epoch: int
+    cleared_epoch: int
+    digest: int
+
+
+@dataclass(frozen=True)
+class Bid:
+    agent: int
+    costs: Mapping[int, float]
+    pos: Point
+    health: Health
+    completed: int
+
+
+@dataclass(frozen=True)
+class Assignment:
+    epoch: int
+    bundles: Mapping[int, tuple[int, ...]]  # agent -> ordered task ids (empty tuple = no task)
+    participants: frozenset[int]
+    digest: int
+
+    def bundle(self, agent: int) -> tuple[int, ...]:
+        return tuple(self.bundles.get(agent, ()))
+
+    def winners(self) -> dict[int, int]:
+        return {t: a for a, b in self.bundles.items() for t in b}
+
+
+def assignment_digest(epoch: int, bundles: Mapping[int, tuple[int, ...]]) -> int:
+    text = repr((epoch, sorted((a, tuple(b)) for a, b in bundles.items())))
+    return (zlib.crc32(text.encode()) & 0xFFFFFFFF) or 1  # 0 means "none" on the wire
+
+
+# ------------------------------------------------------------------------------------ clearing
+TIE_COST = 0.01  # cost added per agent rank, so equal bids go to the lower agent id (< 1 cm of w_d·distance)
+
+
+def _stage1(agents: list[int], tasks: list[int], J: dict[int, dict[int, float]]) -> dict[int, int]:
+    """One search task per agent, minimum total cost: Bertsekas' auction (forward, Gauss-Seidel, with
+    epsilon scaling) over the sealed bids. Agents take turns in id order; each bids for its best task
+    (ties: lowest task id) raising the price by its margin over the second best + eps; a task goes to
+    the highest bid. With eps_final the result is within K·eps_final of the optimum; TIE_COST per
+    agent rank makes equal bids go to the lower id. Infeasible pairs (J = inf) never win."""
+    if not agents or not tasks:
+        return {}
+    k = max(len(agents), len(tasks))
+    finite = [J[a][t] for a in agents for t in tasks if J[a].get(t, INF) < INF]
+    if not finite:
+        return {}
+    big_u = 10.0 * (max(finite) + 1.0) + 1.0  # worse than any real task, better than impossible
+    big_inf = 1000.0 * big_u
+    # benefit[i][j]: rows are agents (padded with dummy agents), columns tasks (padded with "none")
+    benefit = [[0.0] * k for _ in range(k)]
+    for i in range(k):
+        for j in range(k):
+            if i < len(agents) and j < len(tasks):
+                c = J[agents[i]].get(tasks[j], INF)
+                benefit[i][j] = -(c + TIE_COST * i) if c < INF else -big_inf
+            elif i < len(agents):
+                benefit[i][j] = -big_u  # agent left without a task
+    owner = _forward_auction(benefit, k)
+    got = {}
+    for j, i in enumerate(owner):
+        if i is not None and i < len(agents) and j < len(tasks) and J[agents[i]].get(tasks[j], INF) < INF:
+            got[agents[i]] = tasks[j]
+    return got
+
+
+def _forward_auction(benefit: list[list[float]], k: int) -> list[int | None]:
+    span = max(max(r) for r in benefit) - min(min(r) for r in benefit)
+    eps_final = 1e-4 / k
+    eps = max(span / 8.0, eps_final)
+    prices = [0.0] * k
+    owner: list[int | None] = [None] * k
+    while True:
+        owner = [None] * k
+        assigned: list[int | None] = [None] * k
+        queue = list(range(k))
+        for _ in range(200_000):  # bounded; eps scaling keeps the real count to a few hundred
+            if not queue:
+                break
+            i = queue.pop(0)
+            row = benefit[i]
+            best_j, best_v, second_v = 0, -math.inf, -math.inf
+            for j in range(k):
+                v = row[j] - prices[j]
+                if v > best_v:
+                    best_j, second_v, best_v = j, best_v, v
+                elif v > second_v:
+                    second_v = v
+            if second_v == -math.inf:
+                second_v = best_v
+            prices[best_j] += best_v - second_v + eps
+            prev = owner[best_j]
+            owner[best_j] = i
+            assigned[i] = best_j
+            if prev is not None:
+                assigned[prev] = None
+                queue.append(prev)
+        if eps <= eps_final:
+            return owner
+        eps = max(eps / 6.0, eps_final)
+
+
+def clear_market(tasks: Mapping[int, Task], bids: Mapping[int, Bid], params: AuctionParams, epoch: int) -> Assignment:
+    """The deterministic result of one epoch's market (same inputs -> same assignment, everywhere)."""
+    completed = 0
+    for b in bids.values():
+        completed |= b.completed
+    open_search = sorted(t for t, task in tasks.items() if task.kind == SEARCH and not (completed >> t) & 1)
+    relays = sorted(t for t, task in tasks.items() if task.kind == RELAY)
+    bidders = sorted(a for a, b in bids.items() if b.costs)
+    J = {a: dict(bids[a].costs) for a in bidders}
+    first = _stage1(bidders, open_search, J)
+    bundles: dict[int, list[int]] = {a: [] for a in sorted(bids)}
+    for a, t in first.items():
+        bundles[a].append(t)
+    # Stage 2: relay tasks to agents that hold nothing yet (degraded ones price in LAMBDA_DEG).
+    free = [a for a in bidders if not bundles[a]]
+    for c, a, t in sorted((J[a].get(t, INF), a, t) for a in free for t in relays):
+        if c < INF and not bundles[a] and all(t not in b for b in bundles.values()):
+            bundles[a].append(t)
+    # Stage 3: leftover search tasks, each to the agent whose bundle then ends soonest.
+    load: dict[int, float] = {}
+    end: dict[int, Point] = {}
+    for a, t in first.items():
+        load[a] = J[a][t] + params.w_work * tasks[t].work_m
+        end[a] = tasks[t].end
+    left = [t for t in open_search if t not in first.values()]
+    while left:
+        best: tuple[float, int, int] | None = None
+        for a in sorted(load):
+            for t in left:
+                if J[a].get(t, INF) == INF:
+                    continue
+                c = load[a] + params.w_d * math.dist(end[a], tasks[t].entry) + params.w_work * tasks[t].work_m
+                if best is None or (c, a, t) < best:
+                    best = (c, a, t)
+        if best is None:
+            break  # nobody able: the rest stays unassigned (reported as orphaned by the checks)
+        c, a, t = best
+        bundles[a].append(t)
+        load[a], end[a] = c, tasks[t].end
+        left.remove(t)
+    frozen = {a: tuple(b) for a, b in bundles.items()}
+    return Assignment(epoch, frozen, frozenset(bids), assignment_digest(epoch, frozen))
+
+
+def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, health: Health, completed: int,
+             params: AuctionParams) -> list[BidChunk]:
+    """This agent's sealed bids for an epoch, chunked as they go on the wire (float32 rounded)."""
+    pos32 = (f32(pos[0]), f32(pos[1]))
+    costs: list[tuple[int, float]] = []
+    if can_bid(health):
+        for t in sorted(tasks):
+            c = cost(params, pos32, health, tasks[t])
+            if c < INF:
+                costs.append((t, f32(c)))
+    parts = [costs[i : i + BID_CHUNK] for i in range(0, len(costs), BID_CHUNK)] or [[]]
+    return [BidChunk(epoch, agent, k, len(parts), tuple(p), pos32, health, completed) for k, p in enumerate(parts)]
+
+
+def award_chunks(agent: int, a: Assignment) -> list[AwardChunk]:
+    items = sorted(a.winners().items())
+    parts = [items[i : i + AWARD_CHUNK] for i in range(0, len(items), AWARD_CHUNK)] or [[]]
+    mask = sum(1 << p for p in a.participants if p < 64)
+    return [AwardChunk(a.epoch, agent, a.digest, mask, k, len(parts), tuple(p)) for k, p in enumerate(parts)]
+
+
+# ------------------------------------------------------------------------------------ market
+@dataclass(frozen=True)
+class Snapshot:
+    """What the local agent contributes to a bid: where it is, its health, what it knows is done."""
+
+    pos: Point
+    health: Health
+    completed: int
+
+
+@dataclass
+class MarketStats:
+    epochs_opened: int = 0  # epochs this agent opened itself
+    epochs_joined: int = 0
+    clearings: int = 0
+    mismatches: int = 0
+    bids_ignored: int = 0  # stale, duplicate or inconsistent bid chunks
+
+
+@dataclass
+class Market:
+    """One agent's side of the market. Drive it with `step`; read `assignment`, `epoch`, `digest`."""
+
+    agent: int
+    tasks: Mapping[int, Task]
+    params: AuctionParams = field(default_factory=AuctionParams)
+    epoch: int = 0
+    assignment: Assignment | None = None
+    stats: MarketStats = field(default_factory=MarketStats)
+    events: list[dict[str, object]] = field(default_factory=list)  # drained by the caller
+    _chunks: dict[int, dict[int, BidChunk]] = field(default_factory=dict)  # agent -> chunk -> bid
+    _peers: dict[int, PeerView] = field(default_factory=dict)
+    _trigger: str | None = None
+    _last_send: float = -math.inf
+    _last_mismatch: float = -math.inf
+    _mine: list[BidChunk] = field(default_factory=list)
+    _pending: dict[int, list[BidChunk]] = field(default_factory=dict)  # bids of epochs not joined yet
+
+    @property
+    def digest(self) -> int:
+        return self.assignment.digest if self.assignment else 0
+
+    @property
+    def cleared_epoch(self) -> int:
+        return self.assignment.epoch if self.assignment else 0
+
+    @property
+    def cleared(self) -> bool:
+        return self.assignment is not None and self.assignment.epoch == self.epoch
+
+    def trigger(self, reason: str) -> None:
+        """Ask for a new epoch at the next step (first reason wins for the event log)."""
+        self._trigger = self._trigger or reason
+
+    # ---------------------------------------------------------------- one step
+    def step(self, now: float, alive: Iterable[int], snap: Snapshot,
+             inbox: Iterable[BidChunk | AwardChunk | PeerView]) -> list[BidChunk | AwardChunk]:
+        live = set(alive) | {self.agent}
+        out: list[BidChunk | AwardChunk] = []
+        for m in inbox:
+            self._receive(m)
+        self._roster_triggers(live)
+        highest = max([self.epoch] + [p.epoch for p in self._peers.values()])
+        if highest > self.epoch:
+            # A newer epoch also answers any trigger of ours: our bids in it carry a fresh snapshot.
+            self._open(now, highest, snap, self._trigger or "joined", opened=False)
+            out.extend(self._mine)
+        elif self._trigger is not None:
+            self._open(now, highest + 1, snap, self._trigger, opened=True)
+            out.extend(self._mine)
+        if self.epoch == 0:
+            return out
+        if not self.cleared and self._complete_bidders() >= live:
+            self._clear(now)
+            out.extend(award_chunks(self.agent, self.assignment))  # type: ignore[arg-type]
+            self._last_send = now
+        self._check_mismatch(now, live)
+        if not out and now - self._last_send >= self.params.rebroadcast_s and not self._agreed(live):
+            out.extend(self._mine)
+            if self.cleared:
+                out.extend(award_chunks(self.agent, self.assignment))  # type: ignore[arg-type]
+            self._last_send = now
+        return out
+
+    def _receive(self, m: BidChunk | AwardChunk | PeerView) -> None:
+        if m.agent == self.agent:
+            return
+        if isinstance(m, BidChunk):
+            self._note_peer(PeerView(m.agent, m.epoch, self._peer(m.agent).cleared_epoch, self._peer(m.agent).digest))
+            if m.epoch < self.epoch or m.chunk >= m.n_chunks:
+                self.stats.bids_ignored += 1
+                return
+            if m.epoch > self.epoch:
+                self._pending.setdefault(m.epoch, []).append(m)
+                return
+            self._store(m)
+        elif isinstance(m, AwardChunk):
+            self._note_peer(PeerView(m.agent, m.epoch, m.epoch, m.digest))
+        else:
+            self._note_peer(m)
+
+    def _store(self, m: BidChunk) -> None:
+        held = self._chunks.setdefault(m.agent, {})
+        prev = held.get(m.chunk)
+        if prev is not None:
+            self.stats.bids_ignored += prev != m  # a sealed bid is not revised within its epoch
+            return
+        if held and next(iter(held.values())).n_chunks != m.n_chunks:
+            self.stats.bids_ignored += 1
+            return
+        held[m.chunk] = m
+
+    def _peer(self, agent: int) -> PeerView:
+        return self._peers.get(agent, PeerView(agent, 0, 0, 0))
+
+    def _note_peer(self, v: PeerView) -> None:
+        old = self._peer(v.agent)
+        if (v.epoch, v.cleared_epoch) >= (old.epoch, old.cleared_epoch):
+            self._peers[v.agent] = v
+
+    def _roster_triggers(self, live: set[int]) -> None:
+        if not self.cleared or self.assignment is None:
+            return
+        lost = sorted(self.assignment.participants - live)
+        joined = sorted(live - self.assignment.participants)
+        if lost:
+            self.trigger(f"lost {lost}")
+        elif joined:
+            self.trigger(f"joined {joined}")
+
+    def _open(self, now: float, epoch: int, snap: Snapshot, reason: str, opened: bool) -> None:
+        self.epoch = epoch
+        self._trigger = None
+        self._chunks = {}
+        for e in [e for e in self._pending if e <= epoch]:
+            for m in self._pending.pop(e):
+                if e == epoch:
+                    self._store(m)
+        self._mine = bids_for(self.agent, epoch, self.tasks, snap.pos, snap.health, snap.completed, self.params)
+        for m in self._mine:
+            self._store_own(m)
+        self._last_send = now
+        if opened:
+            self.stats.epochs_opened += 1
+        else:
+            self.stats.epochs_joined += 1
+        self.events.append({"event": "auction", "epoch": epoch, "reason": reason, "opened": opened})
+
+    def _store_own(self, m: BidChunk) -> None:
+        self._chunks.setdefault(self.agent, {})[m.chunk] = m
+
+    def _complete_bidders(self) -> set[int]:
+        return {a for a, ch in self._chunks.items() if ch and len(ch) == next(iter(ch.values())).n_chunks}
+
+    def _bids(self) -> dict[int, Bid]:
+        out = {}
+        for a in sorted(self._complete_bidders()):
+            ch = self._chunks[a]
+            head = ch[0]
+            costs = {t: c for k in sorted(ch) for t, c in ch[k].costs}
+            out[a] = Bid(a, costs, head.pos, head.health, head.completed)
+        return out
+
+    def _clear(self, now: float) -> None:
+        self.assignment = clear_market(self.tasks, self._bids(), self.params, self.epoch)
+        self.stats.clearings += 1
+        self.events.append({
+            "event": "award", "epoch": self.epoch, "digest": self.assignment.digest,
+            "bundle": list(self.assignment.bundle(self.agent)),
+            "participants": sorted(self.assignment.participants),
+        })
+
+    def _agreed(self, live: set[int]) -> bool:
+        if not self.cleared:
+            return False
+        return all(
+            self._peer(a).cleared_epoch == self.epoch and self._peer(a).digest == self.digest
+            for a in live if a != self.agent
+        )
+
+    def _check_mismatch(self, now: float, live: set[int]) -> None:
+        if not self.cleared or now - self._last_mismatch < self.params.mismatch_backoff_s:
+            return
+        for a in sorted(live - {self.agent}):
+            p = self._peer(a)
+            if p.cleared_epoch == self.epoch and p.digest not in (0, self.digest):
+                self.stats.mismatches += 1
+                self._last_mismatch = now
+                self.trigger(f"digest mismatch with {a}")
+                return
+
+    def agreed_with(self, live: Iterable[int]) -> bool:
+        """True when every agent in `live` reported this agent's epoch and digest."""
+        return self._agreed(set(live) | {self.agent})

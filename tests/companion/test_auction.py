@@ -1,0 +1,135 @@
+"""Auction: Eq. 9-10 cost, deterministic winner rule, conflict-free clearing, convergence under loss."""
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.auction import (
+    INF,
+    AuctionParams,
+    Bid,
+    Market,
+    PeerView,
+    Snapshot,
+    bids_for,
+    clear_market,
+    cost,
+    penalty,
+)
+from companion.health import Health, Sigma
+from companion.mission import RELAY, SEARCH, MissionSpec, Task, build_mission
+
+P = AuctionParams(w_d=1.0, lambda_deg=50.0)
+NOM = Health()
+DEG = Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)
+FAIL = Health(Sigma.FAILED, Sigma.NOMINAL, Sigma.NOMINAL)
+SEARCH_T = Task(0, SEARCH, (30.0, 40.0), 100.0)
+RELAY_T = Task(1000, RELAY, (0.0, 0.0), 0.0)
+
+
+def test_cost_function_eq_9_10() -> None:
+    assert cost(P, (0.0, 0.0), NOM, SEARCH_T) == pytest.approx(50.0)
+    assert cost(P, (0.0, 0.0), DEG, SEARCH_T) == INF  # priced out of agility tasks
+    assert cost(P, (3.0, 4.0), DEG, RELAY_T) == pytest.approx(5.0 + 50.0)  # finite relay penalty
+    assert penalty(NOM, RELAY, 50.0) == 0.0
+    assert bids_for(3, 1, {0: SEARCH_T, 1000: RELAY_T}, (0, 0), FAIL, 0, P)[0].costs == ()  # FAILED abstains
+
+
+def _bid(agent: int, tasks: dict[int, Task], pos: tuple[float, float], health: Health = NOM) -> Bid:
+    chunks = bids_for(agent, 1, tasks, pos, health, 0, P)
+    return Bid(agent, {t: c for ch in chunks for t, c in ch.costs}, chunks[0].pos, health, 0)
+
+
+def test_winner_rule_lowest_cost_ties_by_agent_id() -> None:
+    tasks = {0: Task(0, SEARCH, (10.0, 0.0), 10.0)}
+    bids = {2: _bid(2, tasks, (0.0, 0.0)), 1: _bid(1, tasks, (20.0, 0.0)), 3: _bid(3, tasks, (25.0, 0.0))}
+    a = clear_market(tasks, bids, P, 1)
+    assert a.winners() == {0: 1}  # 1 and 2 both at 10 m: the lower id wins; 3 is farther
+    bids[3] = _bid(3, tasks, (11.0, 0.0))
+    assert clear_market(tasks, bids, P, 1).winners() == {0: 3}
+
+
+def test_conops_degraded_agent_becomes_relay_and_others_take_its_sectors() -> None:
+    m = build_mission(MissionSpec(((20.0, -40.0), (20.0, 40.0), (100.0, 40.0), (100.0, -40.0)), sectors=4,
+                                  footprint_m=10.0))
+    starts = {0: (25.0, -35.0), 1: (25.0, -15.0), 2: (25.0, 5.0), 3: (25.0, 25.0)}
+    bids = {a: _bid(a, m.tasks, p) for a, p in starts.items()}
+    nominal = clear_market(m.tasks, bids, P, 1)
+    assert sorted(len(b) for b in nominal.bundles.values()) == [1, 1, 1, 1]
+    assert set(nominal.winners()) == {0, 1, 2, 3}  # every sector, no relay while all are needed
+    bids[3] = _bid(3, m.tasks, starts[3], DEG)
+    after = clear_market(m.tasks, bids, P, 2)
+    assert after.bundle(3) == (1000,)  # D: relay
+    won = [t for a in (0, 1, 2) for t in after.bundle(a)]
+    assert sorted(won) == [0, 1, 2, 3]  # healthy agents hold all four sectors, each exactly once
+    assert after.digest != nominal.digest
+
+
+def test_clearing_is_conflict_free_and_close_to_optimum() -> None:
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(7)
+    worst = 1.0
+    for _ in range(30):
+        n = 8
+        tasks = {j: Task(j, SEARCH, tuple(rng.uniform(0, 500, 2)), 100.0) for j in range(n)}
+        bids = {a: _bid(a, tasks, tuple(rng.uniform(0, 500, 2))) for a in range(n)}
+        a = clear_market(tasks, bids, P, 1)
+        w = a.winners()
+        assert len(w) == n and len(set(w.values())) == n  # each task one winner, each agent one task
+        C = np.array([[bids[i].costs[j] for j in range(n)] for i in range(n)])
+        r, c = linear_sum_assignment(C)
+        total = sum(bids[ag].costs[t] for t, ag in w.items())
+        worst = max(worst, total / C[r, c].sum())
+    assert worst < 1.15
+
+
+def _run_markets(n: int, loss: float, seed: int, health_change_at: float = 1.0,
+                 max_t: float = 5.0) -> tuple[list[Market], float]:
+    """Logic test: n markets over an in-test broadcast medium dropping messages with `loss`."""
+    m = build_mission(MissionSpec(((0.0, 0.0), (0.0, 200.0), (200.0, 200.0), (200.0, 0.0)), sectors=n,
+                                  footprint_m=10.0))
+    rng = np.random.default_rng(seed)
+    markets = [Market(i, m.tasks, P) for i in range(n)]
+    pos = {i: (float(i * 10), 0.0) for i in range(n)}
+    inbox: dict[int, list] = {i: [] for i in range(n)}
+    for mk in markets:
+        mk.trigger("start")
+    dt, t, agreed_at = 0.02, 0.0, math.inf
+    changed = False
+    while t < max_t:
+        t += dt
+        if t >= health_change_at and not changed:
+            changed = True
+            markets[n - 1].trigger("health")
+        for mk in markets:
+            h = DEG if changed and mk.agent == n - 1 else NOM
+            views = [PeerView(o.agent, o.epoch, o.cleared_epoch, o.digest) for o in markets if o is not mk]
+            # peer views arrive like AGENT_STATE: lossy too
+            views = [v for v in views if rng.random() >= loss]
+            out = mk.step(t, range(n), Snapshot(pos[mk.agent], h, 0), inbox[mk.agent] + views)
+            inbox[mk.agent] = []
+            for msg in out:
+                for o in range(n):
+                    if o != mk.agent and rng.random() >= loss:
+                        inbox[o].append(msg)
+        if changed and math.isinf(agreed_at):
+            digests = {(mk.cleared_epoch, mk.digest) for mk in markets}
+            last = markets[n - 1].assignment
+            if len(digests) == 1 and markets[0].cleared and last is not None and last.epoch >= 2:
+                agreed_at = t - health_change_at
+    return markets, agreed_at
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.1, 0.3])
+def test_markets_converge_to_one_assignment_under_loss(loss: float) -> None:
+    for seed in range(3):
+        markets, agreed = _run_markets(8, loss, seed)
+        assert agreed < 2.0, f"no agreement (loss {loss}, seed {seed})"
+        a = markets[0].assignment
+        assert all(mk.assignment == a for mk in markets)
+        w = a.winners()
+        assert len(w) == len(set(w))  # conflict-free
+        assert 7 not in [ag for t, ag in w.items() if t < 1000]  # degraded agent holds no search sector
+        assert sorted(t for t in w if t < 1000) == list(range(8))  # all sectors still covered
