@@ -1,0 +1,221 @@
+"""Safety contracts C_prop, C_nav, C_comm and the SCM watchdog (paper §III-C, §IV-A). PURE.
+
+Mechanism and policy apart (PX4 commander failsafe style): each contract is a function
+``(now, report, state, params) -> (state, actions)`` stating which actions its guarantee G demands;
+`_impose` is the one place that decides how actions combine and latch:
+
+- `Action` is ordered; among the flight-mode actions (HOLD < RTB < LAND) the most severe wins.
+- The constraint actions (ENFORCE_SAFE_ENVELOPE, DEGRADED_ALLOCATION) add up: an RTB with a failed
+  motor keeps the hex-to-quad allocation and the speed cap.
+- Everything latches: RTB and LAND are never withdrawn by the FMU and nothing the SCM sends can undo
+  them (the gateway refuses SCM mode changes meanwhile). The only exception is the SCM watchdog's
+  HOLD, which is released if the SCM comes back within SCM_GRACE_S (a restarted companion); after
+  the grace the HOLD becomes a latched RTB.
+
+Policy table (which row demands what):
+
+| health fault                               | actions                                   |
+|--------------------------------------------|-------------------------------------------|
+| RPM_MISMATCH (one motor, or an opposite pair)| ENFORCE_SAFE_ENVELOPE + DEGRADED_ALLOCATION |
+| RPM_MISMATCH (two motors not opposite)     | ENFORCE_SAFE_ENVELOPE + LAND              |
+| V_CRIT, STALE_BATTERY                      | ENFORCE_SAFE_ENVELOPE + RTB               |
+| STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
+| HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
+| HB_TIMEOUT, SNR, STALE_LINK (C_comm)       | RTB                                       |
+| SCM heartbeat > TAU_TIMEOUT (watchdog)     | HOLD, then RTB after SCM_GRACE_S          |
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, replace
+
+from fmu_gateway.health import Fault, HealthReport, Sigma
+from fmu_gateway.params import FmuParams
+
+
+class Action(enum.IntEnum):
+    """Supervisory actions, ordered by severity (a later one takes precedence)."""
+
+    NONE = 0
+    ENFORCE_SAFE_ENVELOPE = 1
+    DEGRADED_ALLOCATION = 2
+    HOLD = 3
+    RTB = 4
+    LAND = 5
+
+
+MODE_ACTIONS = (Action.HOLD, Action.RTB, Action.LAND)
+
+
+def opposite_motor(motor: int) -> int:
+    """Rotor i sits at 30° + 60°·(i-1) (sim_bridge.control): the opposite one is 3 positions on."""
+    return (motor - 1 + 3) % 6 + 1
+
+
+def motor_mask(motors: frozenset[int] | set[int]) -> int:
+    return sum(1 << (m - 1) for m in motors)
+
+
+@dataclass(frozen=True)
+class Supervision:
+    """What the FMU imposes on the flight core; the content of FMU_SUPERVISORY."""
+
+    mode: Action = Action.NONE  # NONE, HOLD, RTB or LAND
+    envelope: bool = False
+    v_safe: float = 0.0
+    allocation: bool = False
+    motor_mask: int = 0
+    rtb_alt: float = 0.0
+
+    @property
+    def failed_motor(self) -> int | None:
+        """Lowest masked motor (the one hex-to-quad is built around), None if none."""
+        for i in range(6):
+            if self.motor_mask & (1 << i):
+                return i + 1
+        return None
+
+    def actions(self) -> list[Action]:
+        """Active actions, most severe first."""
+        out: list[Action] = [self.mode] if self.mode is not Action.NONE else []
+        if self.allocation:
+            out.append(Action.DEGRADED_ALLOCATION)
+        if self.envelope:
+            out.append(Action.ENFORCE_SAFE_ENVELOPE)
+        return out
+
+
+@dataclass(frozen=True)
+class ContractState:
+    supervision: Supervision = Supervision()
+    latched_mode: Action = Action.NONE  # RTB/LAND once demanded
+    hold: bool = False  # the SCM watchdog's (releasable) HOLD
+    scm_seen: bool = False
+    scm_lost_at: float | None = None
+    causes: dict[str, str] = field(default_factory=dict)  # action name -> why (first cause)
+
+
+@dataclass(frozen=True)
+class Demand:
+    action: Action
+    cause: str
+
+
+def _impose(state: ContractState, demands: list[Demand], params: FmuParams) -> tuple[ContractState, list[Demand]]:
+    """Merge demands into the latched supervision; return the demands that changed something."""
+    sup, latched, hold = state.supervision, state.latched_mode, state.hold
+    causes = dict(state.causes)
+    changed: list[Demand] = []
+    for d in demands:
+        before = (sup, latched)
+        if d.action is Action.ENFORCE_SAFE_ENVELOPE:
+            v = params.V_SAFE if not sup.envelope else min(sup.v_safe, params.V_SAFE)
+            sup = replace(sup, envelope=True, v_safe=v)
+        elif d.action is Action.DEGRADED_ALLOCATION:
+            mask = sup.motor_mask | _mask_from_cause(d.cause)
+            sup = replace(sup, allocation=True, motor_mask=mask)
+        elif d.action in (Action.RTB, Action.LAND):
+            latched = max(latched, d.action)
+        if (sup, latched) != before:
+            changed.append(d)
+            causes.setdefault(d.action.name, d.cause)
+    mode = max(latched, Action.HOLD if hold else Action.NONE)
+    sup = replace(sup, mode=mode, rtb_alt=params.RTB_ALT)
+    return replace(state, supervision=sup, latched_mode=latched, causes=causes), changed
+
+
+def _mask_from_cause(cause: str) -> int:
+    # DEGRADED_ALLOCATION causes are "motor:<n>" so the mask travels with the demand.
+    if cause.startswith("motor:"):
+        return 1 << (int(cause.split(":", 1)[1]) - 1)
+    return 0
+
+
+def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
+    """Propulsion: sigma_prop DEGRADED ⇒ ||v_cmd|| ≤ v_safe (+ allocation / RTB / LAND by cause)."""
+    f = report.faults
+    demands: list[Demand] = []
+    if report.vector.prop >= Sigma.DEGRADED:
+        demands.append(Demand(Action.ENFORCE_SAFE_ENVELOPE, _first(f, PROP_ROWS)))
+    if f & Fault.RPM_MISMATCH:
+        failed = sorted(report.failed_motors)
+        if len(failed) == 1 or (len(failed) == 2 and opposite_motor(failed[0]) == failed[1]):
+            demands.append(Demand(Action.DEGRADED_ALLOCATION, f"motor:{failed[0]}"))
+        else:
+            demands.append(Demand(Action.LAND, f"motors {failed}: beyond hex-to-quad"))
+    if f & (Fault.V_CRIT | Fault.STALE_BATTERY):
+        demands.append(Demand(Action.RTB, _first(f, Fault.V_CRIT | Fault.STALE_BATTERY)))
+    if f & (Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT):
+        demands.append(Demand(Action.LAND, _first(f, Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT)))
+    return _impose(state, demands, params)
+
+
+def C_nav(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
+    """Navigation: HDOP > HDOP_MAX (or no 3D fix, or GNSS silent) ⇒ sigma_nav FAILED ∧ Mode ← LAND."""
+    rows = Fault.HDOP | Fault.GNSS_FIX | Fault.STALE_GNSS
+    demands = [Demand(Action.LAND, _first(report.faults, rows))] if report.faults & rows else []
+    return _impose(state, demands, params)
+
+
+def C_comm(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
+    """Communication: heartbeat timeout ∨ SNR < SNR_MIN ⇒ sigma_comm FAILED ∧ Mode ← RTB."""
+    rows = Fault.HB_TIMEOUT | Fault.SNR | Fault.STALE_LINK
+    demands = [Demand(Action.RTB, _first(report.faults, rows))] if report.faults & rows else []
+    return _impose(state, demands, params)
+
+
+def scm_watchdog(
+    now: float, t_last_scm_hb: float | None, state: ContractState, params: FmuParams
+) -> tuple[ContractState, list[Demand]]:
+    """SCM crash or freeze: heartbeat silent > TAU_TIMEOUT ⇒ HOLD; still silent SCM_GRACE_S later ⇒ RTB.
+
+    Armed by the first heartbeat (an SCM that has not booted yet is not a lost one)."""
+    if t_last_scm_hb is None:
+        return state, []
+    state = replace(state, scm_seen=True)
+    silent = now - t_last_scm_hb > params.TAU_TIMEOUT
+    demands: list[Demand] = []
+    if not silent:
+        if state.hold:  # came back within the grace: release the HOLD, keep anything latched
+            state = replace(state, hold=False, scm_lost_at=None)
+            demands.append(Demand(Action.NONE, "scm heartbeat resumed"))
+            state, _ = _impose(state, [], params)
+        return state, demands
+    lost_at = state.scm_lost_at if state.scm_lost_at is not None else t_last_scm_hb + params.TAU_TIMEOUT
+    state = replace(state, scm_lost_at=lost_at)
+    if now - lost_at >= params.SCM_GRACE_S:
+        state = replace(state, hold=False)
+        return _impose(state, [Demand(Action.RTB, "scm lost")], params)
+    if not state.hold and state.latched_mode is Action.NONE:
+        state = replace(state, hold=True)
+        demands.append(Demand(Action.HOLD, "scm heartbeat timeout"))
+        state, _ = _impose(state, [], params)
+        state = replace(state, causes={**state.causes, "HOLD": "scm heartbeat timeout"})
+    return state, demands
+
+
+def evaluate_contracts(
+    now: float, report: HealthReport, t_last_scm_hb: float | None, state: ContractState, params: FmuParams
+) -> tuple[ContractState, list[Demand]]:
+    """All contracts in a fixed order; returns the new state and every demand that changed it."""
+    changed: list[Demand] = []
+    for contract in (C_prop, C_nav, C_comm):
+        state, c = contract(now, report, state, params)
+        changed += c
+    state, c = scm_watchdog(now, t_last_scm_hb, state, params)
+    return state, changed + c
+
+
+PROP_ROWS = (
+    Fault.RPM_MISMATCH | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
+)
+
+
+def _first(faults: Fault, rows: Fault) -> str:
+    """Name of the lowest set bit of faults ∩ rows (a stable cause label)."""
+    hit = faults & rows
+    for row in Fault:
+        if row and hit & row:
+            return str(row.name)
+    return ""

@@ -1,0 +1,276 @@
+"""Health vector H_i = <sigma_nav, sigma_prop, sigma_comm> from atomic signals (paper Table IV). PURE.
+
+No clock, no I/O: every method takes `now` and the latest signals. The monitor feeds it what arrived
+on the SMI; tests feed it a story on a stepped clock.
+
+Table IV rows, each behind a persistence filter (N consecutive evaluations) so noise never trips one:
+
+| row                     | condition                                   | sigma          |
+|-------------------------|---------------------------------------------|----------------|
+| RPM mismatch (motor i)  | abs(rpm_meas_i - rpm_expected_i) > EPS_RPM  | prop DEGRADED  |
+| battery voltage         | V_batt <= V_CRIT                            | prop DEGRADED  |
+| GNSS HDOP               | HDOP > HDOP_MAX                             | nav FAILED     |
+| heartbeat timeout       | t - t_last_hb > TAU_TIMEOUT                 | comm FAILED    |
+| SNR                     | SNR < SNR_MIN                               | comm FAILED    |
+
+plus: GNSS fix below 3D → nav FAILED; FCS self-check false → prop DEGRADED; and a module whose frames
+stop (no authentic frame for max(STALE_MIN_S, STALE_PERIODS × its DBC cycle)) is itself a fault of its
+component.
+
+`rpm_expected` is the commanded rpm passed through the motor's own first-order lag (MOTOR_TAU) and
+voltage limit: the measured rpm legitimately trails the command by up to ~50 ms in every manoeuvre,
+so comparing against the raw command would either trip in nominal flight or need an EPS_RPM so large
+that a 40 % thrust loss (rpm → 0.775 × command) took hundreds of ms to show.
+
+Faults latch: a motor, a pack or a receiver does not heal in flight, and un-declaring a fault would
+let the SCM undo the contract's action. `reset()` is for the ground (after disarm / maintenance).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+from fmu_gateway.params import FmuParams
+
+
+class Sigma(enum.IntEnum):
+    """Functional state; ordered so that max() is the more severe."""
+
+    NOMINAL = 0
+    DEGRADED = 1
+    FAILED = 2
+
+
+class Fault(enum.IntFlag):
+    """Atomic fault rows; the value is the bit in FMU_HEALTH.FaultFlags."""
+
+    NONE = 0
+    RPM_MISMATCH = 1 << 0
+    V_CRIT = 1 << 1
+    HDOP = 1 << 2
+    HB_TIMEOUT = 1 << 3
+    SNR = 1 << 4
+    STALE_MOTORS = 1 << 5
+    STALE_BATTERY = 1 << 6
+    STALE_GNSS = 1 << 7
+    STALE_LINK = 1 << 8
+    STALE_FCS = 1 << 9
+    FCS_FAULT = 1 << 10
+    GNSS_FIX = 1 << 11
+    SCM_LOST = 1 << 12  # set by the SCM watchdog (contracts), shown in the same flags
+
+
+NAV, PROP, COMM = "nav", "prop", "comm"
+
+# The policy: which row degrades which component, and how far.
+FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
+    Fault.RPM_MISMATCH: (PROP, Sigma.DEGRADED),
+    Fault.V_CRIT: (PROP, Sigma.DEGRADED),
+    Fault.STALE_MOTORS: (PROP, Sigma.DEGRADED),
+    Fault.STALE_BATTERY: (PROP, Sigma.DEGRADED),
+    Fault.STALE_FCS: (PROP, Sigma.DEGRADED),
+    Fault.FCS_FAULT: (PROP, Sigma.DEGRADED),
+    Fault.HDOP: (NAV, Sigma.FAILED),
+    Fault.GNSS_FIX: (NAV, Sigma.FAILED),
+    Fault.STALE_GNSS: (NAV, Sigma.FAILED),
+    Fault.HB_TIMEOUT: (COMM, Sigma.FAILED),
+    Fault.SNR: (COMM, Sigma.FAILED),
+    Fault.STALE_LINK: (COMM, Sigma.FAILED),
+}
+
+
+@dataclass(frozen=True)
+class HealthVector:
+    nav: Sigma = Sigma.NOMINAL
+    prop: Sigma = Sigma.NOMINAL
+    comm: Sigma = Sigma.NOMINAL
+
+    def as_list(self) -> list[str]:
+        """The summary.json form: ["NOMINAL", "DEGRADED", "NOMINAL"]."""
+        return [self.nav.name, self.prop.name, self.comm.name]
+
+    @property
+    def nominal(self) -> bool:
+        return self.nav == self.prop == self.comm == Sigma.NOMINAL
+
+    @classmethod
+    def from_faults(cls, faults: Fault) -> HealthVector:
+        worst = {NAV: Sigma.NOMINAL, PROP: Sigma.NOMINAL, COMM: Sigma.NOMINAL}
+        for row, (comp, sigma) in FAULT_EFFECT.items():
+            if faults & row and sigma > worst[comp]:
+                worst[comp] = sigma
+        return cls(worst[NAV], worst[PROP], worst[COMM])
+
+
+@dataclass
+class Signals:
+    """Latest authentic atomic signals and when they arrived (None = never). Filled by the monitor."""
+
+    motors_t: float | None = None
+    rpm_cmd: list[float] = field(default_factory=lambda: [0.0] * 6)
+    rpm_meas: list[float] = field(default_factory=lambda: [0.0] * 6)
+    battery_t: float | None = None
+    v_batt: float = math.nan
+    i_batt: float = 0.0
+    soc: float = math.nan
+    gnss_t: float | None = None
+    hdop: float = math.nan
+    satellites: int = 0
+    fix_type: int = 0
+    link_t: float | None = None
+    snr_db: float = math.nan
+    link_hb_age: float | None = None  # s at link_t; None = not reported
+    fcs_t: float | None = None
+    fcs_ok: bool = True
+    scm_t: float | None = None
+    mesh_hb_age: float | None = None  # s at scm_t; None = no mesh heartbeat yet
+
+
+class Debounce:
+    """Trips after `n` consecutive true updates; any false update restarts the count."""
+
+    __slots__ = ("n", "count")
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.count = 0
+
+    def update(self, cond: bool) -> bool:
+        self.count = self.count + 1 if cond else 0
+        return self.count >= self.n
+
+
+@dataclass(frozen=True)
+class HealthReport:
+    vector: HealthVector
+    faults: Fault  # every latched fault
+    new: Fault  # faults that tripped at this evaluation
+    failed_motors: frozenset[int]  # 1-based
+    residual_rpm: tuple[float, ...]  # |rpm_meas - rpm_expected| per motor, last sample
+
+    @property
+    def failed_motor(self) -> int:
+        """The first failed motor (1..6), 0 if none: FMU_HEALTH.FailedMotor."""
+        return min(self.failed_motors) if self.failed_motors else 0
+
+
+# Frame cycle times (s) used for staleness; they mirror GenMsgCycleTime in smi.dbc.
+DEFAULT_CYCLES = {"motors": 0.004, "battery": 0.02, "gnss": 0.1, "link": 0.1, "fcs": 0.02, "scm": 0.05}
+STALE_FAULT = {
+    "motors": Fault.STALE_MOTORS,
+    "battery": Fault.STALE_BATTERY,
+    "gnss": Fault.STALE_GNSS,
+    "link": Fault.STALE_LINK,
+    "fcs": Fault.STALE_FCS,
+}
+
+
+class HealthDeriver:
+    """Derives H_i from signals. Call `on_motor_sample` for every motor frame, `evaluate` every tick."""
+
+    def __init__(self, params: FmuParams, start_t: float, cycles: dict[str, float] | None = None) -> None:
+        self.p = params
+        self.start_t = start_t
+        self.cycles = dict(DEFAULT_CYCLES if cycles is None else cycles)
+        self.reset(start_t)
+
+    def reset(self, now: float) -> None:
+        p = self.p
+        self.start_t = now
+        self.latched = Fault.NONE
+        self.failed_motors: set[int] = set()
+        self._expected: list[float] | None = None
+        self._v_bus = math.nan
+        self._residual = [0.0] * 6
+        self._rpm_db = [Debounce(p.N_PERSIST_RPM) for _ in range(6)]
+        self._batt_db = Debounce(p.N_PERSIST_BATT)
+        self._hdop_db = Debounce(p.N_PERSIST_GNSS)
+        self._fix_db = Debounce(p.N_PERSIST_GNSS)
+        self._snr_db = Debounce(p.N_PERSIST_SNR)
+        self._fcs_db = Debounce(3)
+        self._pending = Fault.NONE
+
+    # ------------------------------------------------------------------ motors (per sample)
+    def on_motor_sample(
+        self, rpm_cmd: list[float], rpm_meas: list[float], sample_dt: float | None, v_bus: float = math.nan
+    ) -> None:
+        """One MOTOR_RPM sample; `sample_dt` = time since the previous sample (None for the first),
+        `v_bus` = the ESC supply voltage carried in the same frame."""
+        p = self.p
+        v_prev, self._v_bus = self._v_bus, v_bus
+        if self._expected is None or sample_dt is None:
+            self._expected = list(rpm_meas)  # start the model where the motors are
+            return
+        if sample_dt <= 0.0:
+            return
+        alpha = 1.0 - math.exp(-sample_dt / p.MOTOR_TAU)
+        top = p.MOTOR_RPM_MAX
+        # The ESC's speed limit follows the supply voltage of the previous sample (the rotor cannot
+        # respond within one sample); NaN = unknown, no limit applied.
+        if v_prev == v_prev and v_prev > 0.0:
+            top *= min(1.0, v_prev / p.MOTOR_V_NOM)
+        exp_ = self._expected
+        for i in range(6):
+            c = rpm_cmd[i]
+            exp_[i] += alpha * ((c if c < top else top) - exp_[i])
+            r = abs(rpm_meas[i] - exp_[i])
+            self._residual[i] = r
+            if self._rpm_db[i].update(r > p.EPS_RPM) and (i + 1) not in self.failed_motors:
+                self.failed_motors.add(i + 1)
+                self._pending |= Fault.RPM_MISMATCH
+
+    # ------------------------------------------------------------------ every FMU tick
+    def evaluate(self, now: float, s: Signals) -> HealthReport:
+        p = self.p
+        active = self._pending
+        self._pending = Fault.NONE
+        if s.battery_t is not None and self._batt_db.update(s.v_batt <= p.V_CRIT):
+            active |= Fault.V_CRIT
+        if s.gnss_t is not None:
+            if self._hdop_db.update(not s.hdop <= p.HDOP_MAX):  # NaN HDOP counts as bad
+                active |= Fault.HDOP
+            if self._fix_db.update(s.fix_type < p.GNSS_MIN_FIX):
+                active |= Fault.GNSS_FIX
+        if s.link_t is not None and self._snr_db.update(not s.snr_db >= p.SNR_MIN):
+            active |= Fault.SNR
+        if s.fcs_t is not None and self._fcs_db.update(not s.fcs_ok):
+            active |= Fault.FCS_FAULT
+        if self._heartbeat_timed_out(now, s):
+            active |= Fault.HB_TIMEOUT
+        active |= self._stale(now, s)
+        new = active & ~self.latched
+        self.latched |= active
+        return HealthReport(
+            HealthVector.from_faults(self.latched),
+            self.latched,
+            new,
+            frozenset(self.failed_motors),
+            tuple(self._residual),
+        )
+
+    def _heartbeat_timed_out(self, now: float, s: Signals) -> bool:
+        tau = self.p.TAU_TIMEOUT
+        if s.link_t is not None and s.link_hb_age is not None and s.link_hb_age + (now - s.link_t) > tau:
+            return True
+        # The mesh age is only extrapolated while the SCM reporting it is fresh; a silent SCM is the
+        # watchdog's case (HOLD, then RTB), which must not be pre-empted by a guessed mesh age.
+        scm_fresh = max(self.p.STALE_MIN_S, self.p.STALE_PERIODS * self.cycles["scm"])
+        if s.scm_t is None or now - s.scm_t > scm_fresh or s.mesh_hb_age is None:
+            return False
+        return s.mesh_hb_age + (now - s.scm_t) > tau
+
+    def _stale(self, now: float, s: Signals) -> Fault:
+        p = self.p
+        out = Fault.NONE
+        seen = {"motors": s.motors_t, "battery": s.battery_t, "gnss": s.gnss_t, "link": s.link_t, "fcs": s.fcs_t}
+        for group, t_last in seen.items():
+            timeout = max(p.STALE_MIN_S, p.STALE_PERIODS * self.cycles[group])
+            if t_last is None:
+                late = now - self.start_t > p.STARTUP_GRACE_S + timeout
+            else:
+                late = now - t_last > timeout
+            if late:
+                out |= STALE_FAULT[group]
+        return out

@@ -1,0 +1,72 @@
+"""FMU parameters: the paper's thresholds plus the persistence filters, visible as MAVLink parameters.
+
+Defaults are argued in docs/safety_monitor.md against the modelled vehicle (sim_bridge.models:
+6000 rpm motors with a 50 ms lag, 6S 16 Ah pack, GNSS with uere 0.6 m/HDOP, 2.4 GHz radio) and PX4
+practice. Names are the MAVLink parameter ids (≤ 16 characters), so a GCS shows the same names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+
+from fmu_gateway.errors import SmiConfigError
+
+
+@dataclass(frozen=True)
+class FmuParams:
+    FMU_RATE_HZ: float = 250.0  # f_update
+    TAU_MAX: float = 0.1  # detect + enforce bound, s (paper §III-C)
+    # C_prop: RPM mismatch against the lag-model expected rpm
+    EPS_RPM: float = 150.0  # rpm; ~4 % of hover rpm (3840)
+    N_PERSIST_RPM: int = 3  # consecutive motor samples over EPS_RPM (12 ms at 250 Hz)
+    MOTOR_TAU: float = 0.05  # s, first-order rpm lag of the ESC/motor (vehicle's SIM_MOTOR_TAU)
+    MOTOR_RPM_MAX: float = 6000.0  # rpm at MOTOR_V_NOM: commands above the voltage limit saturate
+    MOTOR_V_NOM: float = 25.2  # V
+    # C_prop: battery
+    V_CRIT: float = 19.2  # V, 3.2 V/cell under load (6S)
+    N_PERSIST_BATT: int = 125  # ticks (0.5 s): a thrust transient may dip below briefly
+    # C_nav
+    HDOP_MAX: float = 5.0  # EPH = 3 m with the receiver's 0.6 m/HDOP (PX4 fails position at 5 m)
+    GNSS_MIN_FIX: int = 3  # 3D fix required
+    N_PERSIST_GNSS: int = 75  # ticks (0.3 s): at least 3 consecutive 10 Hz samples
+    # C_comm
+    TAU_TIMEOUT: float = 2.0  # s, mesh heartbeat and SCM heartbeat timeout
+    SNR_MIN: float = 6.0  # dB; the radio loses ~20 % of packets there, 50 % at 4 dB
+    N_PERSIST_SNR: int = 250  # ticks (1 s): fading (2 dB shadowing) must not trip it
+    # stale signals (a module that stops reporting is itself a fault)
+    STALE_PERIODS: float = 10.0  # cycle times without a valid frame
+    STALE_MIN_S: float = 0.25  # but never less than this (udp_multicast drops bursts)
+    STARTUP_GRACE_S: float = 2.0  # modules may be silent this long after the FMU starts
+    # contracts
+    V_SAFE: float = 2.0  # m/s velocity cap when sigma_prop is DEGRADED
+    RTB_ALT: float = 0.0  # m above home for RTB; 0 = the autopilot's own (per-agent corridor)
+    SCM_GRACE_S: float = 5.0  # HOLD this long after the SCM goes silent, then RTB
+    FMU_HB_TIMEOUT: float = 0.5  # s; the autopilot lands on its own when the FMU is silent this long
+
+    def with_updates(self, **values: float) -> FmuParams:
+        """A copy with some values changed (names as above); unknown names raise SmiConfigError."""
+        known = {f.name: f.type for f in fields(self)}
+        out: dict[str, float | int] = {}
+        for name, value in values.items():
+            if name not in known:
+                raise SmiConfigError(f"unknown FMU parameter {name!r}; known: {', '.join(sorted(known))}")
+            out[name] = int(value) if known[name] in (int, "int") else float(value)
+        new = dataclasses.replace(self, **out)  # type: ignore[arg-type]
+        new.validate()
+        return new
+
+    def validate(self) -> None:
+        if self.FMU_RATE_HZ <= 0 or self.MOTOR_TAU <= 0 or self.TAU_TIMEOUT <= 0:
+            raise SmiConfigError("FMU_RATE_HZ, MOTOR_TAU and TAU_TIMEOUT must be positive")
+        if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR) < 1:
+            raise SmiConfigError("persistence counts must be at least 1")
+        if self.V_SAFE <= 0:
+            raise SmiConfigError("V_SAFE must be positive")
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.FMU_RATE_HZ

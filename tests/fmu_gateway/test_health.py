@@ -1,0 +1,169 @@
+"""Table IV rows as fault stories on a stepped clock (250 Hz), pure health derivation only."""
+
+from __future__ import annotations
+
+from fmu_story import HOVER_RPM, Story
+
+from fmu_gateway.health import Fault, HealthDeriver, HealthVector, Sigma, Signals
+from fmu_gateway.params import FmuParams
+
+
+def _warm(**kw: object) -> Story:
+    return Story(**kw).run(3.0)  # type: ignore[arg-type]
+
+
+def test_nominal_manoeuvring_flight_with_noise_never_trips() -> None:
+    st = Story(rpm_noise=15.0, manoeuvre=True).run(120.0)
+    assert st.report.faults == Fault.NONE
+    assert st.report.vector == HealthVector()
+    assert max(st.report.residual_rpm) < FmuParams().EPS_RPM
+
+
+def test_raw_command_comparison_would_trip_on_the_lag() -> None:
+    # Why the lag model: with the 50 ms lag, |cmd - meas| of a ±25 % step is ~960 rpm for tens of ms.
+    st = Story(manoeuvre=True).run(2.0)
+    assert st.report.faults == Fault.NONE
+    raw = max(abs(c - m) for c, m in zip(st.s.rpm_cmd, st.s.rpm_meas, strict=True))
+    assert raw > 0.0  # lagging at the last sample
+    assert max(st.report.residual_rpm) < 5.0
+
+
+def test_motor5_loses_40pct_thrust_degrades_prop_within_50ms() -> None:
+    st = _warm(rpm_noise=15.0)
+    onset = st.t
+    st.eff[4] = 0.6
+    st.run(0.2)
+    t_detect = st.first_time(lambda rep, _c: rep.faults & Fault.RPM_MISMATCH)
+    assert t_detect is not None and t_detect - onset <= 0.05
+    assert st.report.failed_motors == {5}
+    assert st.report.failed_motor == 5
+    assert st.report.vector == HealthVector(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)
+
+
+def test_motor_off_is_detected_faster_than_a_partial_loss() -> None:
+    st = _warm()
+    onset = st.t
+    st.eff[1] = 0.0
+    st.run(0.1)
+    t_detect = st.first_time(lambda rep, _c: rep.faults & Fault.RPM_MISMATCH)
+    assert t_detect is not None and t_detect - onset <= 0.025
+    assert st.report.failed_motors == {2}
+
+
+def test_commands_beyond_the_voltage_limit_are_not_a_mismatch() -> None:
+    st = _warm()
+    st.v_batt = 20.0  # top speed 6000*20/25.2 = 4762 rpm
+    st.cmd = [5800.0] * 6
+    st.run(2.0)
+    assert not st.report.faults & Fault.RPM_MISMATCH
+
+
+def test_battery_transient_below_v_crit_is_filtered_sustained_sag_degrades() -> None:
+    st = _warm()
+    st.v_batt = 18.5
+    st.run(0.3)  # a climb transient: shorter than N_PERSIST_BATT (0.5 s)
+    assert not st.report.faults & Fault.V_CRIT
+    st.v_batt = 22.0
+    st.run(1.0)
+    st.v_batt = 18.5
+    onset = st.t
+    st.run(1.0)
+    t = st.first_time(lambda rep, _c: rep.faults & Fault.V_CRIT)
+    assert t is not None and 0.45 <= t - onset <= 0.55
+    assert st.report.vector.prop == Sigma.DEGRADED
+
+
+def test_hdop_spike_is_filtered_sustained_hdop_fails_nav() -> None:
+    st = _warm()
+    st.hdop = 9.0
+    st.run(0.1)  # one 10 Hz sample
+    st.hdop = 0.8
+    st.run(1.0)
+    assert not st.report.faults & Fault.HDOP
+    st.hdop = 6.0
+    st.run(1.0)
+    assert st.report.faults & Fault.HDOP
+    assert st.report.vector.nav == Sigma.FAILED
+
+
+def test_lost_3d_fix_fails_nav() -> None:
+    st = _warm()
+    st.fix = 2
+    st.run(1.0)
+    assert st.report.faults & Fault.GNSS_FIX and st.report.vector.nav == Sigma.FAILED
+
+
+def test_snr_fade_is_filtered_sustained_low_snr_fails_comm() -> None:
+    st = _warm()
+    st.snr = 3.0
+    st.run(0.6)
+    st.snr = 20.0
+    st.run(1.0)
+    assert not st.report.faults & Fault.SNR
+    st.snr = 3.0
+    st.run(1.5)
+    assert st.report.faults & Fault.SNR and st.report.vector.comm == Sigma.FAILED
+
+
+def test_mesh_heartbeat_timeout_fails_comm() -> None:
+    st = _warm()
+    st.mesh_age = 0.6  # the SCM now reports a growing age: no mesh heartbeat arrives
+    onset = st.t - 0.6
+    st.run(2.0)
+    t = st.first_time(lambda rep, _c: rep.faults & Fault.HB_TIMEOUT)
+    assert t is not None and abs((t - onset) - FmuParams().TAU_TIMEOUT) < 0.06
+    assert st.report.vector.comm == Sigma.FAILED
+
+
+def test_radio_heartbeat_age_fails_comm() -> None:
+    st = _warm()
+    st.link_hb_age = 2.5
+    st.run(0.2)
+    assert st.report.faults & Fault.HB_TIMEOUT
+
+
+def test_a_module_that_stops_reporting_is_a_fault_of_its_component() -> None:
+    st = _warm()
+    st.silent = {"gnss"}
+    st.run(0.9)
+    assert not st.report.faults & Fault.STALE_GNSS  # 10 cycles of 100 ms = 1 s
+    st.run(0.3)
+    assert st.report.faults & Fault.STALE_GNSS and st.report.vector.nav == Sigma.FAILED
+    st2 = _warm()
+    st2.silent = {"motors"}
+    st2.run(0.3)
+    assert st2.report.faults & Fault.STALE_MOTORS and st2.report.vector.prop == Sigma.DEGRADED
+
+
+def test_modules_may_be_silent_during_startup_grace_only() -> None:
+    h = HealthDeriver(FmuParams(), start_t=10.0)
+    assert h.evaluate(11.9, Signals()).faults == Fault.NONE
+    late = h.evaluate(12.5, Signals()).faults
+    assert late & Fault.STALE_MOTORS and late & Fault.STALE_BATTERY and not late & Fault.STALE_GNSS
+    assert h.evaluate(13.5, Signals()).faults & Fault.STALE_GNSS
+
+
+def test_fcs_self_check_failure_degrades_prop() -> None:
+    st = _warm()
+    st.fcs_ok = False
+    st.run(0.2)
+    assert st.report.faults & Fault.FCS_FAULT
+
+
+def test_faults_latch_until_reset() -> None:
+    st = _warm()
+    st.hdop = 7.0
+    st.run(1.0)
+    st.hdop = 0.8
+    st.run(3.0)
+    assert st.report.faults & Fault.HDOP
+    st.h.reset(st.t)
+    st.run(1.0)
+    assert st.report.faults == Fault.NONE
+
+
+def test_severity_is_ordered() -> None:
+    assert Sigma.NOMINAL < Sigma.DEGRADED < Sigma.FAILED
+    v = HealthVector.from_faults(Fault.V_CRIT | Fault.HDOP)
+    assert v.as_list() == ["FAILED", "DEGRADED", "NOMINAL"]
+    assert HOVER_RPM > FmuParams().EPS_RPM * 10
