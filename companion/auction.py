@@ -165,9 +165,9 @@ def _stage1(agents: list[int], tasks: list[int], J: dict[int, dict[int, float]])
                 benefit[i][j] = -big_u  # agent left without a task
     owner = _forward_auction(benefit, k)
     got = {}
-    for j, i in enumerate(owner):
-        if i is not None and i < len(agents) and j < len(tasks) and J[agents[i]].get(tasks[j], INF) < INF:
-            got[agents[i]] = tasks[j]
+    for j, row in enumerate(owner):
+        if row is not None and row < len(agents) and j < len(tasks) and J[agents[row]].get(tasks[j], INF) < INF:
+            got[agents[row]] = tasks[j]
     return got
 
 
