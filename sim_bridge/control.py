@@ -75,12 +75,12 @@ class ControlGains:
     yaw_p: float = 2.0
     rate_p: float = 14.0  # angular accel per rad/s of error
     rate_i: float = 6.0
-    rate_p_yaw: float = 4.0
-    rate_i_yaw: float = 1.0
+    rate_p_yaw: float = 2.0
+    rate_i_yaw: float = 0.5
     acc_xy_max: float = 3.0  # deceleration budget of the approach profile, m/s^2
     tilt_max_rad: float = math.radians(35.0)
     rate_max: float = 3.0  # roll/pitch rate limit, rad/s
-    yaw_rate_max: float = math.radians(60.0)
+    yaw_rate_max: float = math.radians(45.0)
 
 
 class FlightController:
@@ -126,6 +126,7 @@ class FlightController:
         self.failed_motor: int | None = None
         self.set_allocation(Allocation.HEXA, None)
         self.out = [0.0] * N_ROTORS
+        self._yaw_part = [0.0] * N_ROTORS
         # last inner-loop values, for telemetry and tests
         self.roll_sp = self.pitch_sp = 0.0
         self.collective_n = 0.0
@@ -251,10 +252,11 @@ class FlightController:
         return self._mix(collective, roll_t, pitch_t, yaw_t)
 
     def _mix(self, collective: float, roll_t: float, pitch_t: float, yaw_t: float) -> list[float]:
-        """Thrust per rotor; on saturation give up yaw first, then collective, then attitude."""
+        """Thrust per rotor; on saturation give up yaw first (scaled down), then collective, then attitude."""
         lo = self.thrust_min
         hi = self.thrust_max
         out = self.out
+        yaw_part = self._yaw_part
         c = self._coeffs
         act = self._active
         umin = 1e9
@@ -262,38 +264,39 @@ class FlightController:
         for i in range(N_ROTORS):
             if act[i]:
                 ci = c[i]
-                u = ci[1] * roll_t + ci[2] * pitch_t + ci[3] * yaw_t
+                u = ci[1] * roll_t + ci[2] * pitch_t
                 out[i] = u
+                yaw_part[i] = ci[3] * yaw_t
                 if u < umin:
                     umin = u
                 if u > umax:
                     umax = u
         base = collective / self._n_active
-        if base + umin < lo or base + umax > hi:
-            # drop yaw and retry with roll/pitch only
-            umin = 1e9
-            umax = -1e9
+        span = umax - umin
+        room = hi - lo
+        if span > room:  # roll/pitch alone saturate: scale them, centre the collective, no yaw
+            k = room / span
             for i in range(N_ROTORS):
-                if act[i]:
-                    ci = c[i]
-                    u = ci[1] * roll_t + ci[2] * pitch_t
-                    out[i] = u
-                    if u < umin:
-                        umin = u
-                    if u > umax:
-                        umax = u
-            span = umax - umin
-            room = hi - lo
-            if span > room:  # attitude alone saturates: scale it, centre the collective
-                k = room / span
-                for i in range(N_ROTORS):
-                    out[i] *= k
-                umin *= k
-                base = lo - umin
-            elif base + umin < lo:
+                out[i] *= k
+            base = lo - umin * k
+            k_yaw = 0.0
+        else:
+            if base + umin < lo:
                 base = lo - umin
             elif base + umax > hi:
                 base = hi - umax
+            # largest share of the yaw demand that keeps every rotor inside [lo, hi]
+            k_yaw = 1.0
+            for i in range(N_ROTORS):
+                w = yaw_part[i]
+                if w > 0.0:
+                    lim = (hi - base - out[i]) / w
+                elif w < 0.0:
+                    lim = (lo - base - out[i]) / w
+                else:
+                    continue
+                if lim < k_yaw:
+                    k_yaw = lim if lim > 0.0 else 0.0
         for i in range(N_ROTORS):
-            out[i] = out[i] + base if act[i] else 0.0
+            out[i] = out[i] + base + k_yaw * yaw_part[i] if act[i] else 0.0
         return out

@@ -245,8 +245,8 @@ class Guidance:
         self._idle_time += self.dt
         limit = v.param("COM_DISARM_LAND") if self._has_flown else v.param("COM_DISARM_PRFLT")
         if (self._has_flown or limit > 0.0) and self._idle_time >= limit:
+            v.message(6, "Landed: auto-disarm" if self._has_flown else "No takeoff: auto-disarm")
             v.disarm()
-            v.message(6, "Landed: disarmed" if self._has_flown else "Disarmed: no takeoff")
 
     def _land_setpoint(self) -> None:
         """Hold horizontally, descend fast high up and slowly near the ground."""

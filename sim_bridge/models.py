@@ -33,9 +33,11 @@ class MotorParams:
 class MotorBank:
     """Six motors with first-order rpm lag, thrust = k * rpm^2 and per-motor efficiency faults.
 
-    A thrust loss L (efficiency 1 - L) models a damaged motor/ESC that cannot reach its commanded rpm:
-    its rpm settles at sqrt(1 - L) * rpm_cmd (so thrust at (1 - L) of the command), and its current
-    rises by 1 / (1 - L) for the same thrust because the shortfall turns into heat.
+    A thrust loss L (efficiency e = 1 - L) models a damaged motor/ESC that cannot reach its commanded
+    rpm: its rpm settles at sqrt(e) * rpm_cmd (thrust at e of the command). Its current follows the
+    effort the ESC puts in, i.e. the thrust a healthy motor would make at that rpm (T / e): once the
+    controller raises the command to get the thrust back, the current is (1/e)^1.5 of the healthy
+    value (x 2.15 at 40 % loss). That is the ESC-current signature PX4's motor-failure check uses.
     """
 
     def __init__(self, params: MotorParams, dt: float, n: int = 6) -> None:
@@ -94,6 +96,8 @@ class MotorBank:
             target = (c if c < top else top) * sq[i]
             w_old = rpm[i]
             w = w_old + a * (target - w_old)
+            if target == 0.0 and w < 1.0:
+                w = 0.0  # a stopped rotor stops (no endless exponential tail)
             rpm[i] = w
             t = k * w * w
             thrust[i] = t
@@ -103,7 +107,8 @@ class MotorBank:
                 amps = 0.0
             else:
                 dw = w - w_old
-                amps = (i0 + ki * t * math.sqrt(t)) / e + (kacc * dw if dw > 0.0 else 0.0)
+                effort = t / e
+                amps = i0 + ki * effort * math.sqrt(effort) + (kacc * dw if dw > 0.0 else 0.0)
             current[i] = amps
             tot_i += amps
         self.total_current = tot_i

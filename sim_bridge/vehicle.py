@@ -215,12 +215,12 @@ class Vehicle:
         self._steps += 1
         self._t = self._steps * self.dt  # no accumulated float drift over long runs
         self._state = None
+        if self._steps % SENSOR_DIV == 0:
+            self._update_sensors()
         if self._crashed:
             if self.fdm.ok:
                 self.fdm.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             return
-        if self._steps % SENSOR_DIV == 0:
-            self._update_sensors()
         if self._steps % GUIDANCE_DIV == 0:
             self.guidance.update()
             self._check_landed()
@@ -259,6 +259,11 @@ class Vehicle:
         yaw = s[0] * t[0] + s[1] * t[1] + s[2] * t[2] + s[3] * t[3] + s[4] * t[4] + s[5] * t[5]
         if not f.step(t[0], t[1], t[2], t[3], t[4], t[5], yaw):
             self._crash("physics diverged (vehicle tumbled)")
+
+    def advance(self, seconds: float) -> None:
+        """Step for `seconds` of simulated time (lockstep callers and tests)."""
+        for _ in range(int(round(seconds / self.dt))):
+            self.step()
 
     def _crash(self, reason: str) -> None:
         if not self._crashed:

@@ -1,0 +1,343 @@
+"""Vehicle behaviour through the VehicleAPI: modes, missions, offboard, refusals, determinism."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from sim_bridge.api import (
+    Allocation,
+    CommandRefused,
+    FaultKind,
+    FlightMode,
+    GeoPoint,
+    MissionItem,
+    VehicleAPI,
+    VehicleState,
+)
+from sim_bridge.vehicle import DEFAULT_HOME, PARAM_SPECS, Vehicle
+
+
+def hovering(seed: int = 0, alt: float = 10.0) -> Vehicle:
+    v = Vehicle(seed=seed)
+    v.arm()
+    v.takeoff(alt)
+    v.advance(12.0)
+    return v
+
+
+def horiz_err(st: VehicleState, n: float, e: float, estimate: bool = True) -> float:
+    p = st.pos_est_ned if estimate else st.pos_ned
+    return math.hypot(p[0] - n, p[1] - e)
+
+
+def run_until(v: Vehicle, cond, timeout_s: float) -> float:
+    """Step until cond(state) holds; returns the simulated seconds it took (fails on timeout)."""
+    t0 = v.state.t
+    while not cond(v.state):
+        assert v.state.t - t0 < timeout_s, f"timed out after {timeout_s} s in {v.state.mode}"
+        v.advance(0.1)
+    return v.state.t - t0
+
+
+def test_vehicle_implements_the_api() -> None:
+    v: VehicleAPI = Vehicle()
+    assert v.dt == pytest.approx(1 / 250)
+    for name in VehicleAPI.__dict__:
+        if not name.startswith("_"):
+            assert hasattr(v, name), name
+
+
+def test_initial_state_on_ground_fills_every_field() -> None:
+    v = Vehicle(sysid=3, seed=7)
+    v.advance(0.5)
+    st = v.state
+    assert st.landed and not st.armed and not st.crashed and st.fcs_ok
+    assert st.t == pytest.approx(0.5)
+    assert abs(st.pos_ned[2]) < 0.02
+    assert st.geo.lat_deg == pytest.approx(DEFAULT_HOME.lat_deg, abs=1e-6)
+    assert st.home == DEFAULT_HOME
+    assert st.gnss.fix_type == 3 and st.gnss.satellites >= 10
+    assert st.gnss.lat_deg == pytest.approx(DEFAULT_HOME.lat_deg, abs=2e-5)
+    assert 24.0 < st.battery.voltage_v <= 25.2 and st.battery.soc > 0.99 and st.battery.cells == 6
+    assert st.accel_body[2] == pytest.approx(-9.8, abs=0.1)
+    assert st.accel_meas[2] == pytest.approx(-9.8, abs=0.3)
+    assert st.quat[0] == pytest.approx(1.0, abs=1e-4)
+    assert st.radio.loss < 0.01 and st.radio.snr_db > 20.0
+    assert st.motors.rpm_meas == [0.0] * 6
+    assert v.state is st  # cached until the next step
+
+
+def test_takeoff_to_10m_and_hold() -> None:
+    v = Vehicle()
+    v.arm()
+    v.takeoff()  # MIS_TAKEOFF_ALT = 10
+    assert v.state.mode is FlightMode.AUTO_TAKEOFF
+    took = run_until(v, lambda s: s.mode is FlightMode.AUTO_LOITER, 15.0)
+    assert 5.0 < took < 10.0  # climbs at MPC_TKO_SPEED 1.5 m/s
+    assert not v.state.landed
+    v.advance(2.0)  # takeoff completes 0.8 m below the target, like PX4; let it settle
+    worst = 0.0
+    for _ in range(50):
+        v.advance(0.1)
+        worst = max(worst, abs(-v.state.pos_est_ned[2] - 10.0))
+    assert worst < 0.5
+
+
+def test_reposition_50m_reaches_and_holds_within_1m() -> None:
+    v = hovering()
+    v.reposition(50.0, 0.0, 10.0)
+    took = run_until(v, lambda s: horiz_err(s, 50.0, 0.0) < 1.0 and abs(s.vel_ned[0]) < 0.5, 30.0)
+    assert took < 20.0  # 5 m/s cruise
+    worst_est = worst_true = 0.0
+    for _ in range(100):  # hold for 10 s
+        v.advance(0.1)
+        worst_est = max(worst_est, horiz_err(v.state, 50.0, 0.0))
+        worst_true = max(worst_true, horiz_err(v.state, 50.0, 0.0, estimate=False))
+    assert worst_est < 1.0
+    assert worst_true < 1.5  # truth differs from the estimate by the GNSS error
+    assert abs(-v.state.pos_est_ned[2] - 10.0) < 0.5
+
+
+def test_mission_of_four_waypoints_is_flown_in_order() -> None:
+    v = Vehicle()
+    wps = [(20.0, 0.0, 10.0), (20.0, 20.0, 12.0), (0.0, 20.0, 12.0), (0.0, 0.0, 10.0)]
+    v.set_mission([MissionItem(i, 16, n, e, a) for i, (n, e, a) in enumerate(wps)])
+    v.set_mode(FlightMode.AUTO_MISSION)
+    v.arm()
+    reached_order = []
+    while not v.state.mission_finished:
+        assert v.state.t < 80.0
+        v.advance(0.1)
+        st = v.state
+        if st.mission_reached >= 0 and (not reached_order or reached_order[-1] != st.mission_reached):
+            reached_order.append(st.mission_reached)
+            n, e, a = wps[st.mission_reached]
+            assert horiz_err(st, n, e) < 1.5 and abs(-st.pos_est_ned[2] - a) < 1.0
+    assert reached_order == [0, 1, 2, 3]
+    st = v.state
+    assert st.mission_current == 3 and st.mission_count == 4 and st.mode is FlightMode.AUTO_MISSION
+    v.advance(3.0)  # then loiters at the last waypoint
+    assert horiz_err(v.state, 0.0, 0.0) < 1.0
+
+
+def test_mission_with_land_item_lands_and_disarms() -> None:
+    v = hovering()
+    v.set_mission([MissionItem(0, 16, 10.0, 0.0, 10.0), MissionItem(1, 21, 10.0, 5.0, 0.0)])
+    v.set_mode(FlightMode.AUTO_MISSION)
+    run_until(v, lambda s: not s.armed, 40.0)
+    st = v.state
+    assert st.landed and st.mission_finished and st.mission_reached == 1
+    assert horiz_err(st, 10.0, 5.0) < 1.0
+
+
+def test_rtl_returns_lands_and_disarms() -> None:
+    v = hovering()
+    v.reposition(30.0, -20.0, 10.0)
+    v.advance(15.0)
+    v.return_to_launch()  # RTL_RETURN_ALT = 30 m: climbs first
+    max_alt = 0.0
+    while v.state.armed:
+        assert v.state.t < 120.0
+        v.advance(0.1)
+        max_alt = max(max_alt, -v.state.pos_ned[2])
+    st = v.state
+    assert max_alt == pytest.approx(30.0, abs=1.5)
+    assert st.landed and not st.crashed
+    assert horiz_err(st, 0.0, 0.0) < 1.0
+    assert abs(st.pos_ned[2]) < 0.05
+
+
+def test_rtl_with_explicit_altitude_and_land_in_place() -> None:
+    v = hovering()
+    v.reposition(40.0, 0.0, 10.0)
+    v.advance(12.0)
+    v.return_to_launch(12.0)
+    v.advance(4.0)
+    st = v.state
+    assert st.mode is FlightMode.AUTO_RTL
+    assert -st.pos_est_ned[2] == pytest.approx(12.0, abs=0.8)
+    assert st.vel_ned[0] < -2.0  # on its way home
+    v.land()  # land where it is now, not at home
+    run_until(v, lambda s: not s.armed, 30.0)
+    st = v.state
+    assert st.landed and st.mode is FlightMode.AUTO_LAND
+    assert 15.0 < st.pos_ned[0] < 40.0
+
+
+def test_offboard_velocity_then_stream_loss_holds() -> None:
+    v = hovering()
+    with pytest.raises(CommandRefused):
+        v.set_mode(FlightMode.OFFBOARD)  # no setpoints yet
+    v.set_velocity_setpoint(2.0, 0.0, 0.0)
+    v.set_mode(FlightMode.OFFBOARD)
+    n0 = v.state.pos_ned[0]
+    for _ in range(100):  # 5 s of a 20 Hz stream
+        v.set_velocity_setpoint(2.0, 0.0, 0.0)
+        v.advance(0.05)
+    st = v.state
+    assert st.mode is FlightMode.OFFBOARD
+    assert st.vel_ned[0] == pytest.approx(2.0, abs=0.2)
+    assert st.pos_ned[0] - n0 == pytest.approx(9.0, abs=1.5)
+    v.advance(1.0)  # stream stops: hold after COM_OF_LOSS_T
+    assert v.state.mode is FlightMode.AUTO_LOITER
+    v.advance(4.0)
+    assert abs(v.state.vel_ned[0]) < 0.3
+    assert any("Offboard" in text for _, text in v.drain_messages())
+
+
+def test_offboard_position_setpoint() -> None:
+    v = hovering()
+    v.set_position_setpoint(5.0, 5.0, -15.0, yaw=math.radians(90))
+    v.set_mode(FlightMode.OFFBOARD)
+    for _ in range(200):
+        v.set_position_setpoint(5.0, 5.0, -15.0, yaw=math.radians(90))
+        v.advance(0.05)
+    st = v.state
+    assert horiz_err(st, 5.0, 5.0) < 0.5 and st.pos_est_ned[2] == pytest.approx(-15.0, abs=0.3)
+    assert st.euler[2] == pytest.approx(math.radians(90), abs=math.radians(3))
+
+
+def test_velocity_limit_caps_speed() -> None:
+    v = hovering()
+    v.set_velocity_limit(2.0)
+    v.reposition(40.0, 0.0, 10.0)
+    vmax = 0.0
+    for _ in range(100):
+        v.advance(0.1)
+        vmax = max(vmax, math.hypot(v.state.vel_ned[0], v.state.vel_ned[1]))
+    assert vmax < 2.3 and v.state.velocity_limit == 2.0
+    v.set_velocity_limit(None)
+    v.advance(4.0)
+    assert math.hypot(*v.state.vel_ned[:2]) > 3.0
+
+
+def test_same_seed_same_commands_same_trajectory_different_seed_differs() -> None:
+    def run(seed: int) -> tuple:
+        v = Vehicle(seed=seed)
+        v.arm()
+        v.takeoff(8.0)
+        v.advance(9.0)
+        v.inject_fault(FaultKind.GNSS_DEGRADE, magnitude=3.0)
+        v.set_wind(3.0, -2.0, gust_ms=1.0)
+        v.reposition(10.0, 10.0, 8.0)
+        v.advance(5.0)
+        s = v.state
+        return s.pos_ned + s.vel_ned + s.euler + (s.battery.voltage_v, s.gnss.lat_deg)
+
+    a, b, c = run(5), run(5), run(6)
+    assert a == b
+    assert a != c
+
+
+def test_bad_commands_are_refused_and_vehicle_keeps_flying() -> None:
+    v = Vehicle()
+    with pytest.raises(CommandRefused):
+        v.takeoff()  # disarmed
+    with pytest.raises(CommandRefused):
+        v.land()
+    with pytest.raises(CommandRefused):
+        v.set_mode(FlightMode.AUTO_MISSION)  # no mission
+    with pytest.raises(CommandRefused):
+        v.set_mode(FlightMode.POSCTL)  # no RC
+    v.arm()
+    v.takeoff()
+    v.advance(12.0)
+    with pytest.raises(ValueError):
+        v.takeoff(-3.0)
+    with pytest.raises(ValueError):
+        v.reposition(float("nan"), 0.0, 10.0)
+    with pytest.raises(ValueError):
+        v.reposition(1e6, 0.0, 10.0)
+    with pytest.raises(ValueError):
+        v.set_param("MPC_XY_VEL_MAX", 1000.0)
+    with pytest.raises(ValueError):
+        v.set_param("NO_SUCH_PARAM", 1.0)
+    with pytest.raises(ValueError):
+        v.set_allocation(Allocation.HEX_TO_QUAD)  # which motor?
+    with pytest.raises(ValueError):
+        v.set_velocity_setpoint(100.0, 0.0, 0.0)
+    with pytest.raises(ValueError):
+        v.inject_fault(FaultKind.MOTOR_EFFICIENCY, instance=9, magnitude=0.4)
+    with pytest.raises(ValueError):
+        v.set_mission([MissionItem(0, 16, 0, 0, 10), MissionItem(5, 16, 0, 0, 10)])
+    with pytest.raises(ValueError):
+        v.set_velocity_limit(-1.0)
+    with pytest.raises(CommandRefused):
+        v.disarm()  # in the air
+    v.advance(3.0)
+    st = v.state
+    assert st.armed and not st.landed and st.mode is FlightMode.AUTO_LOITER
+    assert abs(-st.pos_est_ned[2] - 10.0) < 0.5 and horiz_err(st, 0.0, 0.0) < 1.0
+
+
+def test_arm_refused_when_crashed_or_without_fix() -> None:
+    v = Vehicle()
+    v.inject_fault(FaultKind.GNSS_OFF)
+    v.advance(0.2)
+    with pytest.raises(CommandRefused, match="GNSS"):
+        v.arm()
+    v.inject_fault(FaultKind.CLEAR, instance=8)
+    v.advance(0.2)
+    v.arm()
+    v.takeoff(10.0)
+    v.advance(10.0)
+    v.disarm(force=True)
+    v.advance(4.0)
+    assert v.state.crashed
+    with pytest.raises(CommandRefused) as exc:
+        v.arm()
+    assert not exc.value.temporarily
+
+
+def test_auto_disarm_when_armed_but_never_taking_off() -> None:
+    v = Vehicle(params={"COM_DISARM_PRFLT": 3.0})
+    v.arm()
+    v.advance(2.0)
+    assert v.state.armed and v.state.motors.rpm_meas[0] > 500.0  # idling
+    v.advance(1.5)
+    assert not v.state.armed
+
+
+def test_params_round_trip_and_affect_the_model() -> None:
+    v = Vehicle(params={"MIS_TAKEOFF_ALT": 6.0})
+    p = v.get_params()
+    assert set(PARAM_SPECS) <= set(p) and p["MIS_TAKEOFF_ALT"] == 6.0
+    v.set_param("SIM_MOTOR_TAU", 0.1)
+    assert v.motors.params.tau_s == 0.1
+    v.arm()
+    v.takeoff()
+    run_until(v, lambda s: s.mode is FlightMode.AUTO_LOITER, 15.0)
+    assert -v.state.pos_est_ned[2] == pytest.approx(6.0, abs=0.8)
+    with pytest.raises(ValueError):
+        Vehicle(params={"MIS_TAKEOFF_ALT": -1.0})
+
+
+def test_faults_show_in_state_and_clear() -> None:
+    v = hovering()
+    v.inject_fault(FaultKind.RADIO_LOSS, magnitude=1.0)
+    v.inject_fault(FaultKind.BATTERY_SAG, magnitude=0.2)
+    v.inject_fault(FaultKind.GNSS_DEGRADE, magnitude=6.0)
+    v0 = v.state.battery.voltage_v
+    v.advance(12.0)
+    st = v.state
+    assert st.radio.loss == 1.0
+    assert st.gnss.hdop == pytest.approx(6.0) and st.gnss.eph_m > 3.0
+    assert st.battery.voltage_v < v0 - 1.0
+    assert len(st.faults) == 3
+    v.inject_fault(FaultKind.CLEAR)
+    v.advance(15.0)
+    st = v.state
+    assert st.faults == () and st.radio.loss < 0.01 and st.gnss.hdop == pytest.approx(0.8)
+
+
+def test_home_elsewhere_reports_geodetic_position() -> None:
+    home = GeoPoint(-33.8688, 151.2093, 20.0)
+    v = Vehicle(home=home)
+    v.arm()
+    v.takeoff(5.0)
+    v.advance(8.0)
+    st = v.state
+    assert st.geo.alt_amsl_m == pytest.approx(25.0, abs=0.5)
+    assert st.geo.lat_deg == pytest.approx(home.lat_deg, abs=1e-5)
