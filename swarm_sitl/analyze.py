@@ -141,18 +141,29 @@ def trials_needed(required: float, confidence: float = 0.95) -> int:
     return math.floor(math.log(1 - confidence) / math.log(required)) + 1
 
 
-def campaign_coverage(paths: Iterable[str | Path]) -> tuple[int, int]:
-    """(contained, injected) over the faults of every summary.json found at or under `paths`."""
+def _faults_of(doc: object) -> list[dict[str, object]]:
+    """Faults of a summary, of a campaign file ({"runs": [...]} / {"summaries": [...]}) or of a list of them."""
+    if isinstance(doc, list):
+        return [f for d in doc for f in _faults_of(d)]
+    if not isinstance(doc, dict):
+        return []
+    if isinstance(doc.get("faults"), list):
+        return [f for f in doc["faults"] if isinstance(f, dict)]
+    for key in ("runs", "summaries"):
+        if isinstance(doc.get(key), list):
+            return [f for r in doc[key] for f in _faults_of(r.get("summary", r) if isinstance(r, dict) else r)]
+    return []
+
+
+def campaign_coverage(paths: Iterable[str | Path] | str | Path) -> tuple[int, int]:
+    """(contained, injected) over the faults of summary.json files (folders searched) or campaign JSON files."""
+    if isinstance(paths, str | Path):
+        paths = [paths]
     files: list[Path] = []
     for p in map(Path, paths):
         files += sorted(p.rglob("summary.json")) if p.is_dir() else [p]
-    k = n = 0
-    for f in files:
-        d = json.loads(f.read_text(encoding="utf-8"))
-        for fault in d.get("faults", []):
-            n += 1
-            k += bool(fault.get("contained"))
-    return k, n
+    faults = [f for file in files for f in _faults_of(json.loads(file.read_text(encoding="utf-8")))]
+    return sum(1 for f in faults if f.get("contained") is True), len(faults)
 
 
 @dataclass(frozen=True)
@@ -186,7 +197,8 @@ def add_analyze_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--lambda-monitor-hw", type=float, default=LAMBDA_MONITOR_HW, help="undetected FMU hardware failure rate (default 1e-8)")
     p.add_argument("--target", type=float, default=HAZARDOUS_TARGET, help="Hazardous target per flight hour (default 1e-7)")
     p.add_argument("--coverage", type=float, default=None, help="C_monitor for the CTMC solution (default: the required one)")
-    p.add_argument("--hours", type=float, default=1.0, help="flight duration for the CTMC solution (default 1 h)")
+    p.add_argument("--flight-hours", "--hours", dest="flight_hours", type=float, default=1.0,
+                   help="flight duration for the CTMC solution (default 1 h)")
     p.add_argument("--lambda-safe", type=float, default=None, help="secondary failure rate from S1 (default λ_FC)")
     p.add_argument("--campaign", nargs="*", default=[], metavar="PATH", help="summary.json files or folders of a campaign")
     p.add_argument("--contained", type=int, default=None, help="contained faults (with --injected) instead of --campaign")
@@ -207,6 +219,11 @@ def analyze_main(args: argparse.Namespace | list[str] | None = None) -> int:
     """Print the sensitivity table, the CTMC solution, and (given one) a campaign's coverage check."""
     if not isinstance(args, argparse.Namespace):
         args = add_analyze_args(argparse.ArgumentParser(prog="swarm-sitl analyze", description=__doc__.splitlines()[0])).parse_args(args)
+    # A parser built elsewhere (the CLI) may define only some options: the rest take their defaults.
+    defaults = vars(add_analyze_args(argparse.ArgumentParser()).parse_args([]))
+    args = argparse.Namespace(**{**defaults, **{k: v for k, v in vars(args).items() if v is not None or k not in defaults}})
+    if isinstance(args.campaign, str | Path):
+        args.campaign = [args.campaign]
     out = sys.stdout
     out.write(f"Required monitor coverage for λ_haz < {args.target:g}/FH (λ_monitor_hw = {args.lambda_monitor_hw:g}/FH), paper Table VI\n")
     out.write(f"{'λ_FC /FH':>10}  {'C_monitor >':>12}  {'CTMC P_Haz/FH (λ_safe=0)':>24}  implementation\n")
@@ -214,8 +231,8 @@ def analyze_main(args: argparse.Namespace | list[str] | None = None) -> int:
         out.write(f"{r.lambda_fc:>10.0e}  {_fmt_c(r.required):>12}  {r.ctmc_hazard_at_required:>24.3e}  {r.implementation}\n")
     req = required_coverage(args.lambda_fc, args.target, args.lambda_monitor_hw)
     c = req if args.coverage is None else args.coverage
-    res = solve_ctmc(Rates(args.lambda_fc, min(max(c, 0.0), 1.0), args.lambda_monitor_hw, args.lambda_safe), args.hours)
-    out.write(f"\nCTMC, λ_FC = {args.lambda_fc:g}/FH, C_monitor = {_fmt_c(c)}, {args.hours:g} h: "
+    res = solve_ctmc(Rates(args.lambda_fc, min(max(c, 0.0), 1.0), args.lambda_monitor_hw, args.lambda_safe), args.flight_hours)
+    out.write(f"\nCTMC, λ_FC = {args.lambda_fc:g}/FH, C_monitor = {_fmt_c(c)}, {args.flight_hours:g} h: "
               f"P(S0) = {res.p_nominal:.9f}, P(S1) = {res.p_safe:.3e}, P(S_Haz) = {res.p_hazard:.3e} "
               f"({res.hazard_per_hour:.3e}/FH; first order {hazard_rate(args.lambda_fc, c, args.lambda_monitor_hw):.3e}/FH)\n")
     out.write(f"Secondary failure during a {T_RTB_H * 60:.0f} min RTB: ≤ λ_FC·t_RTB = {args.lambda_fc * T_RTB_H:.2e}\n")

@@ -89,3 +89,17 @@ def test_campaign_coverage_reads_summaries_and_main_prints(tmp_path: Path, capsy
     out = capsys.readouterr().out
     assert "0.99991" in out and "0.9991" in out and "0.991" in out and "0.91" in out
     assert "3/4 contained" in out and "does NOT meet" in out
+
+
+def test_campaign_file_formats_and_a_partial_namespace(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    camp = tmp_path / "campaign.json"
+    camp.write_text(json.dumps({"runs": [{"summary": _summary([True, False])}, _summary([True])]}))
+    assert campaign_coverage(camp) == (2, 3)
+    assert campaign_coverage([camp, tmp_path / "missing-is-not-here"] [:1]) == (2, 3)
+    # The CLI's own parser may define only some options; the rest take their defaults.
+    ns = argparse.Namespace(command="analyze", lambda_fc=1e-4, lambda_monitor_hw=1e-8, target=1e-7, flight_hours=1.0,
+                            campaign=str(camp))  # fmt: skip
+    assert analyze_main(ns) == 0
+    assert "2/3 contained" in capsys.readouterr().out
