@@ -97,7 +97,9 @@ def test_campaign_file_formats_and_a_partial_namespace(tmp_path: Path, capsys: p
     camp = tmp_path / "campaign.json"
     camp.write_text(json.dumps({"runs": [{"summary": _summary([True, False])}, _summary([True])]}))
     assert campaign_coverage(camp) == (2, 3)
-    assert campaign_coverage([camp, tmp_path / "missing-is-not-here"] [:1]) == (2, 3)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "summary.json").write_text(json.dumps(_summary([True])))
+    assert campaign_coverage([camp, tmp_path / "run"]) == (3, 4)
     # The CLI's own parser may define only some options; the rest take their defaults.
     ns = argparse.Namespace(command="analyze", lambda_fc=1e-4, lambda_monitor_hw=1e-8, target=1e-7, flight_hours=1.0,
                             campaign=str(camp))  # fmt: skip
