@@ -190,12 +190,18 @@ def fig_coverage(run: _Run) -> str:
     return _png(fig)
 
 
+def _event_agent(e: dict[str, Any]) -> str | None:
+    a = e.get("agent")
+    return agent_id(a) if isinstance(a, int) and not isinstance(a, bool) and a >= 0 else a if isinstance(a, str) else None
+
+
 def _health_series(run: _Run, a: str) -> list[tuple[float, list[str]]]:
-    """(t, [σ_nav, σ_prop, σ_comm]) from the trajectory samples and any health_change events, in time order."""
+    """(t, [σ_nav, σ_prop, σ_comm]) from the trajectory samples and from events that carry the agent's own
+    health ("health_vector" or "health"; not peer_health, which is what a neighbour believes), in time order."""
     pts = [(r["t"], [str(r.get(k, "NOMINAL")) for k in SIGMA_NAMES]) for r in run.traj.get(a, [])]
     for e in run.events:
-        hv = e.get("health_vector")
-        if e.get("agent") == a and isinstance(hv, list) and len(hv) == 3:
+        hv = e.get("health_vector", e.get("health"))
+        if "peer" not in e and _event_agent(e) == a and isinstance(hv, list) and len(hv) == 3:
             pts.append((float(e["t"]), [str(s).upper() for s in hv]))
     return sorted(pts, key=lambda p: p[0])
 

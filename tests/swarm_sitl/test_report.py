@@ -111,3 +111,16 @@ def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
            out.resolve().as_uri()]  # fmt: skip
     subprocess.run(cmd, check=False, capture_output=True, timeout=60)
     assert shot.exists() and shot.read_bytes().startswith(PNG_MAGIC) and shot.stat().st_size > 50_000
+
+
+def test_health_timeline_takes_the_agents_own_health_events(tmp_path: Path) -> None:
+    from swarm_sitl.report import _health_series, _load
+
+    folder = RunFolder.create(tmp_path / "ev", "x")
+    with EventLog(folder.events) as ev:
+        ev.emit(1.0, 3, "fmu_detection", health=["NOMINAL", "DEGRADED", "NOMINAL"])  # agent as index (D)
+        ev.emit(1.1, 0, "peer_health", peer=3, health=["NOMINAL", "DEGRADED", "NOMINAL"])  # A's belief about D
+        ev.emit(2.0, "D", "health_change", health_vector=["FAILED", "DEGRADED", "NOMINAL"])
+    run = _load(folder.path)
+    assert _health_series(run, "D") == [(1.0, ["NOMINAL", "DEGRADED", "NOMINAL"]), (2.0, ["FAILED", "DEGRADED", "NOMINAL"])]
+    assert _health_series(run, "A") == []
