@@ -24,7 +24,7 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display on CI or in containers
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Patch, Polygon  # noqa: E402
+from matplotlib.patches import Patch, Polygon, Rectangle  # noqa: E402
 
 from swarm_sitl.runfolder import RunFolder, read_coverage, read_events, read_trajectory  # noqa: E402
 from swarm_sitl.scenario import agent_id  # noqa: E402
@@ -125,12 +125,27 @@ def _poly(ax: Any, pts: list[list[float]], **kw: Any) -> None:
         ax.add_patch(Polygon([(e, n) for n, e in pts], closed=True, **kw))
 
 
+def _cells(ax: Any, geo: dict[str, Any]) -> None:
+    """Planner sectors as their cells (one colour per sector); searched cells drawn darker."""
+    size = float(geo.get("cell_m") or 10.0)
+    searched = {tuple(p) for p in geo.get("searched_cells", [])}
+    for k, cells in enumerate(geo.get("sector_cells", [])):
+        rgb = _colour(k)[:3]
+        for n, e in cells:
+            alpha = 0.35 if (n, e) in searched else 0.12
+            ax.add_patch(Rectangle((e - size / 2, n - size / 2), size, size, fc=(*rgb, alpha), ec=(*rgb, 0.4), lw=0.4))
+        if cells:
+            ax.text(sum(c[1] for c in cells) / len(cells), sum(c[0] for c in cells) / len(cells), f"S{k}", ha="center",
+                    va="center", fontsize=8, color="#333")  # fmt: skip
+
+
 def fig_map(run: _Run) -> str:
     """Paths (east right, north up), area, sectors, geofence, homes, targets, fault markers."""
     fig, ax = plt.subplots(figsize=(7.5, 6.5))
     geo = run.geo
     _poly(ax, geo.get("geofence", []), fill=False, ec="#d62728", ls="--", lw=1.2, label="geofence")
     _poly(ax, geo.get("area", []), fc="#e8f0fe", ec="#1f4e9c", lw=1.5, label="search area")
+    _cells(ax, geo)
     for i, sec in enumerate(geo.get("sectors", [])):
         _poly(ax, sec, fc=(*_colour(i)[:3], 0.12), ec=_colour(i), lw=0.8, ls=":")
         if sec:

@@ -12,8 +12,9 @@ Public API:
 - `validate_summary(d: dict) -> None` raises `SummaryError` naming the offending field.
 - `write_summary(path_or_folder, summary: Summary | dict) -> Path`, `read_summary(path_or_folder) -> dict`.
 - `Recorder(folder, min_interval_s=0.5)`: the world feeds it during a run:
-  `.set_geometry(area, sectors=..., cell_m=..., geofence=..., alt_band=..., homes=..., targets=..., origin=...)`,
-  `.geometry_from_scenario(scenario, sectors=None)`,
+  `.set_geometry(area, sectors=(), cell_m=10, geofence=(), alt_band=None, homes=None, targets=(), origin=None,
+  sector_cells=(), **extra)`,
+  `.geometry_from_scenario(scenario, sectors=(), sector_cells=(), cell_m=None)`, `.searched_cells(centres)`,
   `.sample(t, agent, north, east, alt, mode, health_vector, task, battery_soc)` (throttled per agent),
   `.coverage(t, fraction)`, `.close()`. Files: trajectory.csv, coverage.csv, geometry.json.
 - `read_trajectory(path) -> dict[agent_id, list[row dict]]`, `read_coverage(path) -> list[(t, fraction)]`.
@@ -389,15 +390,17 @@ class Recorder:
         self._cov = csv.writer(self._cov_f)
         self._cov.writerow(("t", "fraction"))
         self.samples = 0
+        self._geo: dict[str, Any] = {}
 
     def set_geometry(
         self, area: Sequence[Sequence[float]], sectors: Iterable[Sequence[Sequence[float]]] = (), cell_m: float = 10.0,
         geofence: Sequence[Sequence[float]] = (), alt_band: tuple[float, float] | None = None,
         homes: dict[str, Sequence[float]] | None = None, targets: Iterable[Sequence[float]] = (),
-        origin: dict[str, float] | None = None, **extra: Any,
+        origin: dict[str, float] | None = None, sector_cells: Iterable[Iterable[Sequence[float]]] = (), **extra: Any,
     ) -> None:  # fmt: skip
-        """Polygons are lists of (north, east) metres; `sectors[i]` belongs to whatever the planner says."""
-        geo = {
+        """Polygons are lists of (north, east) metres. Sectors either as polygons (`sectors`) or, as the
+        planner makes them, as the centres of their cells (`sector_cells[k]`, squares of `cell_m`)."""
+        geo: dict[str, Any] = {
             "area": [list(map(float, p)) for p in area],
             "sectors": [[list(map(float, p)) for p in s] for s in sectors],
             "cell_m": float(cell_m),
@@ -406,15 +409,29 @@ class Recorder:
             "homes": {k: list(map(float, v)) for k, v in (homes or {}).items()},
             "targets": [list(map(float, p)) for p in targets],
             "origin": origin or {},
+            "sector_cells": [[[round(float(c), 3) for c in p] for p in cells] for cells in sector_cells],
+            "searched_cells": [],
         }
         geo.update({k: _jsonable(v) for k, v in extra.items()})
+        self._geo = geo
+        self._write_geometry()
+
+    def searched_cells(self, centres: Iterable[Sequence[float]]) -> None:
+        """The cells searched by the end of the run (centres), drawn darker on the map."""
+        self._geo["searched_cells"] = [[round(float(c), 3) for c in p] for p in centres]
+        self._write_geometry()
+
+    def _write_geometry(self) -> None:
         tmp = self.folder.geometry.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(geo, indent=1), encoding="utf-8")
+        tmp.write_text(json.dumps(self._geo, indent=1), encoding="utf-8")
         os.replace(tmp, self.folder.geometry)
 
-    def geometry_from_scenario(self, sc: Scenario, sectors: Iterable[Sequence[Sequence[float]]] = ()) -> None:
+    def geometry_from_scenario(
+        self, sc: Scenario, sectors: Iterable[Sequence[Sequence[float]]] = (),
+        sector_cells: Iterable[Iterable[Sequence[float]]] = (), cell_m: float | None = None,
+    ) -> None:  # fmt: skip
         self.set_geometry(
-            sc.area.polygon, sectors=sectors, cell_m=sc.area.cell_m, geofence=sc.geofence_polygon(),
+            sc.area.polygon, sectors=sectors, sector_cells=sector_cells, cell_m=cell_m or sc.area.cell_m, geofence=sc.geofence_polygon(),
             alt_band=(sc.geofence.alt_min_m, sc.geofence.alt_max_m), homes=dict(zip(sc.agent_ids, sc.homes(), strict=True)),
             targets=sc.target_positions(), origin={"lat": sc.origin.lat, "lon": sc.origin.lon, "alt": sc.origin.alt},
             scenario=sc.name,

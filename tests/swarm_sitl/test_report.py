@@ -21,10 +21,12 @@ def make_run(root: Path) -> RunFolder:
     """A small run as the world would record it: four agents sweep their sectors, D's motor 5 fails at 60 s."""
     sc = load_scenario("conops-motor-fault")
     folder = RunFolder.create(root / "run", sc.name)
-    sectors = [[(20, -40 + 20 * i), (20, -20 + 20 * i), (100, -20 + 20 * i), (100, -40 + 20 * i)] for i in range(4)]
+    # Sectors as the planner makes them: runs of 10 m cells, two columns each.
+    sector_cells = [[(25.0 + 10 * r, -35.0 + 10 * c) for c in (2 * k, 2 * k + 1) for r in range(8)] for k in range(4)]
     homes = sc.homes()
     with Recorder(folder, min_interval_s=0.5) as rec, EventLog(folder.events) as ev:
-        rec.geometry_from_scenario(sc, sectors=sectors)
+        rec.geometry_from_scenario(sc, sector_cells=sector_cells)
+        rec.searched_cells([c for cells in sector_cells[:3] for c in cells])
         ev.emit(60.0, "D", "fault_onset", kind="motor_efficiency", instance=5, magnitude=0.4)
         ev.emit(60.032, "D", "health_change", health_vector=["NOMINAL", "DEGRADED", "NOMINAL"])
         for k in range(0, 1201):

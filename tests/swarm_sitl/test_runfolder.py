@@ -142,7 +142,9 @@ def test_recorder_throttles_and_saves_what_the_report_needs(tmp_path: Path) -> N
     folder = RunFolder.create(tmp_path / "r", "x")
     sc = load_scenario("conops-motor-fault")
     with Recorder(folder, min_interval_s=0.5) as rec:
-        rec.geometry_from_scenario(sc, sectors=[[(20, -40), (20, -20), (100, -20), (100, -40)]])
+        rec.geometry_from_scenario(sc, sectors=[[(20, -40), (20, -20), (100, -20), (100, -40)]],
+                                   sector_cells=[[(25, -35), (35, -35)], [(25, -25)]])  # fmt: skip
+        rec.searched_cells([(25, -35)])
         recorded = 0
         for k in range(101):  # 10 s at 10 Hz for two agents
             t = k * 0.1
@@ -158,4 +160,5 @@ def test_recorder_throttles_and_saves_what_the_report_needs(tmp_path: Path) -> N
     assert cov[0] == (0.0, 0.0) and cov[-1] == (10.0, 1.0)
     geo = json.loads(folder.geometry.read_text())
     assert geo["area"][0] == [20.0, -40.0] and len(geo["sectors"]) == 1 and set(geo["homes"]) == {"A", "B", "C", "D"}
+    assert geo["sector_cells"] == [[[25, -35], [35, -35]], [[25, -25]]] and geo["searched_cells"] == [[25, -35]]
     assert geo["alt_band"] == [0.0, 60.0] and len(geo["targets"]) == 3 and geo["scenario"] == "conops-motor-fault"
