@@ -3,7 +3,7 @@
 Public API:
 - `RunFolder.create(out_dir: str | Path | None, scenario_name: str, root="runs", now=None) -> RunFolder`
   (default ``runs/<scenario>-<UTC timestamp>/``); `RunFolder.open(path)` for an existing one.
-  Paths: `.summary`, `.events`, `.report`, `.trajectory`, `.coverage`, `.geometry`, `.scenario_copy`,
+  `.save_scenario(scenario) -> Path` (scenario.toml as flown). Paths: `.summary`, `.events`, `.report`, `.trajectory`, `.coverage`, `.geometry`, `.scenario_copy`,
   `.tlog(agent_id)` -> agent_<id>.tlog, `.smi_log(agent_id, ext="log")` -> smi_<id>.log.
 - `EventLog(path)`: `.emit(t, agent, event, **fields)` writes one JSON object per line, flushed per line;
   `.close()`, context manager. `read_events(path) -> list[dict]` skips a torn last line.
@@ -114,6 +114,14 @@ class RunFolder:
     @property
     def scenario_copy(self) -> Path:
         return self.path / "scenario.toml"
+
+    def save_scenario(self, sc: Scenario) -> Path:
+        """The scenario as flown (overrides applied), so the run can be repeated from the folder."""
+        from swarm_sitl.scenario import scenario_to_toml
+
+        notes = "".join(f"# note: {n}\n" for n in sc.notes)
+        self.scenario_copy.write_text(f"# flown from {sc.source}\n{notes}" + scenario_to_toml(sc), encoding="utf-8")
+        return self.scenario_copy
 
     def tlog(self, agent: str) -> Path:
         return self.path / f"agent_{agent}.tlog"

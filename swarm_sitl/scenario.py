@@ -9,6 +9,8 @@ Public API:
 - `with_agents(scenario, n) -> Scenario`: `--agents N`; regenerates the homes, drops faults on agents that
   no longer exist (listed in `Scenario.notes` so the CLI can say so).
 - `with_overrides(scenario, seed=None, duration_s=None) -> Scenario`.
+- `scenario_to_toml(scenario) -> str`: what was actually flown (after overrides), loadable again; the run
+  folder keeps it as scenario.toml.
 - `agent_id(index) -> str` ("A", "B", ..., "Z", "AA", ...) and `agent_index(id) -> int` (0-based).
 - `local_to_geo(origin, north, east) -> (lat, lon)`, `geo_to_local(origin, lat, lon) -> (north, east)`.
 - `FAULT_KINDS`, `VEHICLE_FAULT_KINDS` (= `sim_bridge.api.FaultKind` values), `SWARM_FAULT_KINDS`.
@@ -603,3 +605,50 @@ def with_overrides(sc: Scenario, seed: int | None = None, duration_s: float | No
         notes = out.notes + tuple(f"fault {f.kind} at {f.t_s:g} s dropped: after --duration {duration_s:g}" for f in late)
         out = replace(out, duration_s=duration_s, faults=tuple(f for f in out.faults if f.t_s <= duration_s), notes=notes)
     return out
+
+
+# ---------------------------------------------------------------- writing back
+
+
+def _tv(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_tv(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def scenario_to_toml(sc: Scenario) -> str:
+    """TOML text that `parse_scenario` turns back into the same scenario (source and notes aside)."""
+    out = [f"name = {_tv(sc.name)}", f"description = {_tv(sc.description)}", f"duration_s = {_tv(sc.duration_s)}",
+           f"seed = {sc.seed}"]  # fmt: skip
+
+    def table(name: str, items: dict[str, Any]) -> None:
+        out.append(f"\n[{name}]")
+        out.extend(f"{k} = {_tv(v)}" for k, v in items.items() if v is not None and v != ())
+
+    table("origin", {"lat": sc.origin.lat, "lon": sc.origin.lon, "alt": sc.origin.alt})
+    table("agents", {"count": sc.agents.count, "layout": sc.agents.layout, "spacing_m": sc.agents.spacing_m,
+                     "homes": sc.agents.homes})  # fmt: skip
+    table("area", {"polygon": sc.area.polygon, "sectors": sc.area.sectors, "cell_m": sc.area.cell_m})
+    table("camera", {"altitude_m": sc.camera.altitude_m, "footprint_m": sc.camera.footprint_m, "speed_ms": sc.camera.speed_ms})
+    table("wind", {"n": sc.wind.n, "e": sc.wind.e, "gust": sc.wind.gust})
+    table("mesh", {"loss": sc.mesh.loss, "delay_s": sc.mesh.delay_s, "range_m": sc.mesh.range_m})
+    table("geofence", {"polygon": sc.geofence.polygon, "alt_min_m": sc.geofence.alt_min_m, "alt_max_m": sc.geofence.alt_max_m,
+                       "margin_m": sc.geofence.margin_m})  # fmt: skip
+    table("targets", {"count": sc.targets.count, "positions": sc.targets.positions})
+    for group in ("fmu", "vehicle", "planner"):
+        table(f"params.{group}", dict(getattr(sc.params, group)))
+    for f in sc.faults:
+        out.append("\n[[faults]]")
+        out += [f"t_s = {_tv(f.t_s)}", f"agent = {_tv(f.agent_id)}", f"kind = {_tv(f.kind)}", f"instance = {f.instance}",
+                f"magnitude = {_tv(f.magnitude)}"]  # fmt: skip
+        if f.duration_s is not None:
+            out.append(f"duration_s = {_tv(f.duration_s)}")
+    return "\n".join(out) + "\n"

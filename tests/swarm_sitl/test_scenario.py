@@ -172,3 +172,27 @@ def test_overrides() -> None:
     short = with_overrides(sc, seed=7, duration_s=30.0)
     assert short.seed == 7 and short.duration_s == 30.0 and short.faults == () and short.notes
     assert with_overrides(sc, duration_s=100.0).faults == sc.faults
+
+
+def test_scenario_to_toml_round_trips_every_builtin_and_overrides() -> None:
+    from dataclasses import replace
+
+    from swarm_sitl.scenario import Params, Targets, scenario_to_toml
+
+    for n in list_scenarios():
+        sc = with_agents(load_scenario(n), 6)
+        assert replace(parse_scenario(scenario_to_toml(sc)), source=sc.source, notes=sc.notes) == sc, n
+    odd = replace(load_scenario(DEFAULT_SCENARIO), description='say "hi" \\ bye', targets=Targets(1, ((30.0, 1.0),)),
+                  params=Params({"V_SAFE": 2.0}, {}, {"LAMBDA_DEG": 3.5}))  # fmt: skip
+    assert replace(parse_scenario(scenario_to_toml(odd)), source=odd.source) == odd
+
+
+def test_run_folder_keeps_the_scenario_as_flown(tmp_path: Path) -> None:
+    from swarm_sitl.runfolder import RunFolder
+
+    sc = with_agents(load_scenario(DEFAULT_SCENARIO), 2)
+    p = RunFolder.create(tmp_path / "r", sc.name).save_scenario(sc)
+    text = p.read_text()
+    assert "# note: fault motor_efficiency" in text
+    again = load_scenario(p)
+    assert again.agents.count == 2 and again.faults == ()
