@@ -154,3 +154,14 @@ def test_gcs_relay_bounds_its_peer_tables() -> None:
         relay.close()
         for s in socks:
             s.close()
+
+
+def test_secret_files_are_the_names_swarm_sitl_keys_writes(tmp_path: Path) -> None:
+    from sitl_core.keys import generate_keys
+    from swarm_sitl.compose import secret_names
+
+    written = {p.name for p in generate_keys(tmp_path, 3)}
+    wanted = {f for i in range(3) for f in secret_names(i).values()}
+    assert wanted == written
+    text = render_compose(3, keys_dir=str(tmp_path))
+    assert all(f"file: {tmp_path}/{name}" in text for name in written)
