@@ -560,15 +560,37 @@ def _targets(t: _Table) -> Targets:
     return Targets(count, positions)
 
 
+def _known_params(group: str) -> dict[str, tuple[float, float]] | None:
+    """Names (and ranges) of a parameter group from the part that owns it; None = not checkable here."""
+    try:
+        if group == "fmu":
+            from dataclasses import fields
+
+            from fmu_gateway.params import FmuParams
+
+            return {f.name: (-math.inf, math.inf) for f in fields(FmuParams)}
+        if group == "vehicle":
+            from sim_bridge.vehicle import PARAM_SPECS
+
+            return {k: (v.lo, v.hi) for k, v in PARAM_SPECS.items()}
+    except ImportError:
+        return None
+    return None  # planner: the companion takes free-form tuning values
+
+
 def _params(t: _Table) -> Params:
     groups: dict[str, dict[str, float]] = {}
     for g in ("fmu", "vehicle", "planner"):
         sub = t.sub(g)
+        known = _known_params(g) if sub.data else None
         vals: dict[str, float] = {}
         for k in list(sub.data):
             if not k.replace("_", "").isalnum():
                 sub.fail(k, "parameter names are letters, digits and _")
-            vals[k] = sub.num(k, 0.0)
+            if known is not None and k not in known:
+                sub.fail(k, f"unknown {g} parameter (expected one of {', '.join(sorted(known))})")
+            lo, hi = known[k] if known is not None else (None, None)
+            vals[k] = sub.num(k, 0.0, lo=None if lo == -math.inf else lo, hi=None if hi == math.inf else hi)
         sub.done()
         groups[g] = vals
     t.done()

@@ -100,6 +100,8 @@ def _err(text: str, tmp_path: Path) -> ScenarioError:
         (("[agents]", "[geofence]\nalt_min_m = 50\nalt_max_m = 10\n[agents]"), "geofence.alt_max_m", "above alt_min_m"),
         (("[agents]", "[params.fmu]\nV_SAFE = 'fast'\n[agents]"), "params.fmu.V_SAFE", "expected a number"),
         (("[agents]", "[params.autopilot]\nX = 1\n[agents]"), "params.autopilot", "unknown key"),
+        (("[agents]", "[params.fmu]\nV_SAF = 2\n[agents]"), "params.fmu.V_SAF", "unknown fmu parameter (expected one of"),
+        (("[agents]", "[params.vehicle]\nMIS_TAKEOFF_ALT = 9000\n[agents]"), "params.vehicle.MIS_TAKEOFF_ALT", "out of range"),
     ],
 )
 def test_broken_files_name_file_field_and_reason(tmp_path: Path, edit: tuple[str, str], field: str, reason: str) -> None:
@@ -165,6 +167,12 @@ def test_homes_keep_their_spacing_in_every_layout() -> None:
         homes = sc.homes()
         d = min(math.dist(a, b) for i, a in enumerate(homes) for b in homes[i + 1 :])
         assert d >= 5.0 - 1e-6, layout
+
+
+def test_known_parameters_are_accepted() -> None:
+    sc = parse_scenario("[params.fmu]\nV_SAFE = 1.5\nEPS_RPM = 200\n[params.vehicle]\nMIS_TAKEOFF_ALT = 15\n[params.planner]\nW_D = 2\n")
+    assert sc.params.fmu == {"V_SAFE": 1.5, "EPS_RPM": 200.0} and sc.params.vehicle == {"MIS_TAKEOFF_ALT": 15.0}
+    assert sc.params.planner == {"W_D": 2.0}
 
 
 def test_overrides() -> None:
