@@ -82,7 +82,7 @@ class Agents:
 
 @dataclass(frozen=True)
 class Area:
-    polygon: tuple[Point, ...] = ((20.0, -40.0), (20.0, 40.0), (100.0, 40.0), (100.0, -40.0))
+    polygon: tuple[Point, ...] = ((20.0, -40.0), (20.0, 40.0), (140.0, 40.0), (140.0, -40.0))
     sectors: int | None = None  # None = one per agent
     cell_m: float = 10.0  # coverage grid cell edge
 
