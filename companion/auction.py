@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import zlib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -252,13 +252,19 @@ def clear_market(tasks: Mapping[int, Task], bids: Mapping[int, Bid], params: Auc
 
 
 def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, health: Health, completed: int,
-             params: AuctionParams) -> list[BidChunk]:
-    """This agent's sealed bids for an epoch, chunked as they go on the wire (float32 rounded)."""
+             params: AuctionParams, entries: Mapping[int, Point] | None = None) -> list[BidChunk]:
+    """This agent's sealed bids for an epoch, chunked as they go on the wire (float32 rounded).
+
+    `entries` moves a task's p_task_j to where its work resumes as this agent knows it (the next
+    unsearched cell of a half-swept sector), so the agent already sweeping it is the cheapest."""
     pos32 = (f32(pos[0]), f32(pos[1]))
     costs: list[tuple[int, float]] = []
     if can_bid(health):
         for t in sorted(tasks):
-            c = cost(params, pos32, health, tasks[t])
+            task = tasks[t]
+            if entries is not None and t in entries:
+                task = replace(task, entry=entries[t])
+            c = cost(params, pos32, health, task)
             if c < INF:
                 costs.append((t, f32(c)))
     parts = [costs[i : i + BID_CHUNK] for i in range(0, len(costs), BID_CHUNK)] or [[]]
@@ -280,6 +286,7 @@ class Snapshot:
     pos: Point
     health: Health
     completed: int
+    entries: Mapping[int, Point] | None = None  # where each task's work resumes (see bids_for)
 
 
 @dataclass
@@ -410,7 +417,8 @@ class Market:
             for m in self._pending.pop(e):
                 if e == epoch:
                     self._store(m)
-        self._mine = bids_for(self.agent, epoch, self.tasks, snap.pos, snap.health, snap.completed, self.params)
+        self._mine = bids_for(self.agent, epoch, self.tasks, snap.pos, snap.health, snap.completed, self.params,
+                              snap.entries)
         for m in self._mine:
             self._store_own(m)
         self._last_send = now

@@ -1,0 +1,89 @@
+"""Configuration of one Swarm Coordination Module (all agents of a run share everything but `agent_id`).
+
+`SwarmConfig.from_scenario(scenario)` reads a `swarm_sitl.scenario.Scenario` (duck-typed: only its
+attributes are used, so this module does not import the launcher). Planner parameters from the
+scenario's `[params.planner]` table override the defaults by name (W_D, LAMBDA_DEG, W_WORK,
+AGENT_TIMEOUT_S, RATE_HZ, STATE_RATE_HZ, RTB_BASE_ALT_M, RTB_STEP_M, RELAY_HOP_M, BATTERY_RETURN,
+BATTERY_LAND, CONTINGENCY_WAIT_S, START_S, ROSTER_GRACE_S).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from companion.auction import AuctionParams
+from companion.fsm import FsmParams
+from companion.mission import MissionSpec, Point, Target
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    agents: tuple[int, ...]  # every agent of the swarm, 0-based (A = 0)
+    mission: MissionSpec
+    origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0)  # lat, lon, alt AMSL of the swarm frame
+    homes: dict[int, Point] = field(default_factory=dict)  # swarm-frame homes (fallback if no HOME_POSITION)
+    targets: tuple[Target, ...] = ()  # simulated ground truth the camera model looks for
+    auction: AuctionParams = field(default_factory=AuctionParams)
+    fsm: FsmParams = field(default_factory=FsmParams)
+    rate_hz: float = 50.0  # step() rate the driver should keep (the market re-sends on this tick)
+    state_rate_hz: float = 10.0  # SWARM_AGENT_STATE (mesh heartbeat)
+    setpoint_rate_hz: float = 20.0  # SET_POSITION_TARGET_LOCAL_NED stream (PX4 needs >= 2 Hz, we send 20)
+    coverage_period_s: float = 1.0  # full re-broadcast of the coverage view (loss repair)
+    camera_hz: float = 5.0  # detection frames per second
+    detect_p_max: float = 0.9
+    agent_timeout_s: float = 1.5  # mesh heartbeat timeout: agent removed from the roster
+    start_s: float = 0.0  # simulated time the mission starts (IDLE -> PREFLIGHT)
+    roster_grace_s: float = 2.0  # first auction when every agent was heard, or this long after start
+    mark_radius_m: float | None = None  # how close to a cell centre counts as imaged (None = cell/2)
+    autopilot_sysid: int | None = None  # None = agent_id + 1 (PX4 SITL instance convention)
+    autopilot_compid: int = 1
+    mesh_compid: int = 191  # onboard computer
+
+    def ap_sysid(self, agent_id: int) -> int:
+        return self.autopilot_sysid if self.autopilot_sysid is not None else agent_id + 1
+
+    @staticmethod
+    def mesh_sysid(agent_id: int) -> int:
+        return agent_id + 1
+
+    @classmethod
+    def from_scenario(cls, sc: Any, **overrides: Any) -> SwarmConfig:
+        planner = dict(getattr(sc.params, "planner", {}) or {})
+        p = {k.upper(): float(v) for k, v in planner.items()}
+        mission = MissionSpec(
+            polygon=tuple((float(a), float(b)) for a, b in sc.area.polygon),
+            sectors=int(sc.sector_count),
+            altitude_m=float(sc.camera.altitude_m),
+            footprint_m=float(sc.camera.footprint_m),
+            cell_m=float(sc.area.cell_m) if sc.area.cell_m else None,
+            speed_ms=float(sc.camera.speed_ms),
+            relay_hop_m=p.get("RELAY_HOP_M", 0.4 * float(sc.mesh.range_m)),
+        )
+        fsm = FsmParams(
+            search_alt_m=float(sc.camera.altitude_m),
+            rtb_base_alt_m=p.get("RTB_BASE_ALT_M", 20.0),
+            rtb_step_m=p.get("RTB_STEP_M", 5.0),
+            battery_return=p.get("BATTERY_RETURN", FsmParams.battery_return),
+            battery_land=p.get("BATTERY_LAND", FsmParams.battery_land),
+            contingency_wait_s=p.get("CONTINGENCY_WAIT_S", FsmParams.contingency_wait_s),
+        )
+        auction = AuctionParams(
+            w_d=p.get("W_D", 1.0), lambda_deg=p.get("LAMBDA_DEG", 50.0), w_work=p.get("W_WORK", 1.0)
+        )
+        targets = tuple(Target(i, float(n), float(e)) for i, (n, e) in enumerate(sc.target_positions()))
+        cfg = cls(
+            agents=tuple(range(int(sc.agents.count))),
+            mission=mission,
+            origin=(float(sc.origin.lat), float(sc.origin.lon), float(sc.origin.alt)),
+            homes={i: (float(h[0]), float(h[1])) for i, h in enumerate(sc.homes())},
+            targets=targets,
+            auction=auction,
+            fsm=fsm,
+            rate_hz=p.get("RATE_HZ", 50.0),
+            state_rate_hz=p.get("STATE_RATE_HZ", 10.0),
+            agent_timeout_s=p.get("AGENT_TIMEOUT_S", 1.5),
+            start_s=p.get("START_S", 0.0),
+            roster_grace_s=p.get("ROSTER_GRACE_S", 2.0),
+        )
+        return replace(cfg, **overrides) if overrides else cfg

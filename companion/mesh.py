@@ -1,0 +1,234 @@
+"""Mesh transports: how signed mesh frames travel between companions.
+
+Every transport hands out `Link`s (sitl_core.links: `send`, `recv`, `close`), so a companion wraps
+its link in a `MavEndpoint(dialect=load_dialect(), key=swarm_key)` whatever the medium is: the
+endpoint signs, checks signatures the safe way and counts rejections.
+
+- `LockstepMesh`: an in-process broadcast medium for lockstep runs and benchmarks. Per ordered pair
+  (sender, receiver) a frame is lost with 1 - (1 - p_link)(1 - extra_loss)(1 - node loss) and
+  otherwise delivered after the link's delay, where (p_link, delay) = `link_model(distance_m)` from
+  the nodes' positions (the world sets them from the vehicles each step). Loss draws come from the
+  seeded numpy Generator in send order, so a run is repeatable for a seed.
+- `UdpMeshLink`: real time, each agent binds 127.0.0.1:port and unicasts every frame to its peers'
+  ports (no radio model: loopback delivers everything).
+- `companion.mesh_hub`: real time with the radio model, a ground relay process that every agent sends
+  to and that forwards with loss and delay from the positions in SWARM_AGENT_STATE.
+`open_mesh_link(url)` opens either real-time form from a URL (see its docstring).
+"""
+
+from __future__ import annotations
+
+import heapq
+import ipaddress
+import math
+import socket
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+from sitl_core.links import LinkError, UdpLink
+
+LinkModel = Callable[[float], tuple[float, float]]  # distance_m -> (loss probability, delay s)
+Vec3 = tuple[float, float, float]
+
+
+def radio_link_model(base_delay_s: float = 0.002, range_m: float | None = None) -> LinkModel:
+    """The vehicles' radio model (sim_bridge.models.radio_link) as a mesh link model; optionally a hard
+    range beyond which nothing arrives. Delay = base + time of flight (negligible) + 1 ms per 300 m."""
+    from sim_bridge.models import radio_link
+
+    def model(d: float) -> tuple[float, float]:
+        if range_m is not None and d > range_m:
+            return 1.0, base_delay_s
+        return radio_link(d)[1], base_delay_s + d / 300_000.0
+
+    return model
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def ideal_link(d: float) -> tuple[float, float]:
+    return 0.0, 0.0
+
+
+@dataclass
+class MeshStats:
+    sent: int = 0  # frames handed to the medium (one per sender, before fan-out)
+    delivered: int = 0  # (frame, receiver) pairs delivered
+    dropped: int = 0  # (frame, receiver) pairs lost
+    injected: int = 0
+
+
+class LockstepMesh:
+    """Deterministic in-process broadcast medium. `clock()` is simulated time in seconds."""
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        clock: Callable[[], float],
+        link_model: LinkModel | None = None,
+        extra_loss: float = 0.0,
+    ) -> None:
+        if not 0.0 <= extra_loss <= 1.0:
+            raise ValueError(f"extra_loss {extra_loss} outside 0..1")
+        self.rng = rng
+        self.clock = clock
+        self.link_model: LinkModel = link_model or ideal_link
+        self.extra_loss = extra_loss
+        self.stats = MeshStats()
+        self._nodes: dict[int, MeshLink] = {}
+        self._pos: dict[int, Vec3] = {}
+        self._node_loss: dict[int, float] = {}
+        self._queue: list[tuple[float, int, int, bytes]] = []
+        self._seq = 0
+        self._taps: list[Callable[[int, bytes], None]] = []
+
+    def attach(self, node: int) -> MeshLink:
+        if node in self._nodes:
+            raise ValueError(f"mesh node {node} attached twice")
+        link = MeshLink(self, node)
+        self._nodes[node] = link
+        return link
+
+    def detach(self, node: int) -> None:
+        self._nodes.pop(node, None)
+
+    def set_position(self, node: int, pos_ned: Vec3) -> None:
+        self._pos[node] = pos_ned
+
+    def set_node_loss(self, node: int, loss: float) -> None:
+        """Radio trouble at one node (1.0 = silent in both directions, e.g. agent power loss)."""
+        self._node_loss[node] = min(1.0, max(0.0, loss))
+
+    def tap(self, callback: Callable[[int, bytes], None]) -> None:
+        """See every frame sent (an eavesdropper for replay scenarios, a capture for logs)."""
+        self._taps.append(callback)
+
+    def inject(self, data: bytes, to: Iterable[int] | None = None, delay_s: float = 0.0) -> None:
+        """Put a frame on the air that no companion sent (forged or replayed), lossless."""
+        self.stats.injected += 1
+        for dst in sorted(self._nodes if to is None else to):
+            self._push(self.clock() + delay_s, dst, data)
+
+    def distance(self, a: int, b: int) -> float:
+        pa, pb = self._pos.get(a), self._pos.get(b)
+        return math.dist(pa, pb) if pa is not None and pb is not None else 0.0
+
+    def _push(self, t: float, dst: int, data: bytes) -> None:
+        heapq.heappush(self._queue, (t, self._seq, dst, data))
+        self._seq += 1
+
+    def _broadcast(self, src: int, data: bytes) -> None:
+        self.stats.sent += 1
+        for cb in self._taps:
+            cb(src, data)
+        now = self.clock()
+        src_loss = self._node_loss.get(src, 0.0)
+        for dst in sorted(self._nodes):
+            if dst == src:
+                continue
+            p_link, delay = self.link_model(self.distance(src, dst))
+            keep = (1 - p_link) * (1 - self.extra_loss) * (1 - src_loss) * (1 - self._node_loss.get(dst, 0.0))
+            if keep < 1.0 and self.rng.random() >= keep:
+                self.stats.dropped += 1
+                continue
+            self._push(now + delay, dst, data)
+
+    def _collect(self, node: int) -> list[bytes]:
+        now = self.clock()
+        while self._queue and self._queue[0][0] <= now:
+            t, _, dst, data = heapq.heappop(self._queue)
+            link = self._nodes.get(dst)
+            if link is not None:
+                link._inbox.append(data)
+                self.stats.delivered += 1
+        out = self._nodes[node]._inbox if node in self._nodes else []
+        if node in self._nodes:
+            self._nodes[node]._inbox = []
+        return out
+
+
+class MeshLink:
+    """One node's end of a LockstepMesh (a sitl_core `Link`)."""
+
+    def __init__(self, mesh: LockstepMesh, node: int) -> None:
+        self.mesh = mesh
+        self.node = node
+        self._inbox: list[bytes] = []
+        self.closed = False
+
+    def send(self, data: bytes) -> None:
+        if not self.closed:
+            self.mesh._broadcast(self.node, bytes(data))
+
+    def recv(self) -> list[bytes]:
+        return [] if self.closed else self.mesh._collect(self.node)
+
+    def close(self) -> None:
+        self.closed = True
+        self.mesh.detach(self.node)
+
+
+class UdpMeshLink:
+    """Real-time mesh without a hub: bind 127.0.0.1:port, unicast each frame to every peer port."""
+
+    MAX_DRAIN = 512
+
+    def __init__(self, port: int, peers: Iterable[int], host: str = "127.0.0.1") -> None:
+        if not _is_loopback(host):
+            raise LinkError(f"mesh host {host}: only loopback is allowed (use the hub for a docker network)")
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind((host, port))
+        self._sock.setblocking(False)
+        self.peers = [(host, p) for p in peers if p != port]
+        self.sent = 0
+        self.send_errors = 0
+
+    def send(self, data: bytes) -> None:
+        for peer in self.peers:
+            try:
+                self._sock.sendto(data, peer)
+                self.sent += 1
+            except OSError:
+                self.send_errors += 1  # a peer not up yet
+
+    def recv(self) -> list[bytes]:
+        out: list[bytes] = []
+        for _ in range(self.MAX_DRAIN):
+            try:
+                data, _ = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue
+            out.append(data)
+        return out
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def open_mesh_link(url: str) -> UdpMeshLink | UdpLink:
+    """`udp://127.0.0.1:PORT?peers=P1,P2,...` (peer-to-peer) or `hub://127.0.0.1:PORT` (via a Mesh Hub)."""
+    parts = urlsplit(url)
+    if parts.hostname is None or parts.port is None:
+        raise LinkError(f"mesh URL {url!r}: expected udp://HOST:PORT?peers=... or hub://HOST:PORT")
+    if parts.scheme == "udp":
+        peers = [int(p) for p in ",".join(parse_qs(parts.query).get("peers", [])).split(",") if p]
+        return UdpMeshLink(parts.port, peers, parts.hostname)
+    if parts.scheme == "hub":
+        return UdpLink(f"udpout://{parts.hostname}:{parts.port}")
+    raise LinkError(f"mesh URL {url!r}: scheme must be udp or hub")

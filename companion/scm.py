@@ -1,0 +1,563 @@
+"""The Swarm Coordination Module of one agent: mesh, market, mission FSM, setpoints through the FMU.
+
+    scm = SwarmCoordinator(agent_id, config, mesh=MavEndpoint(...swarm key, dialect=load_dialect()),
+                           fmu=MavEndpoint(...agent link key), smi=ScmPort(...) or None,
+                           health_fn=None, on_event=callback, rng=np.random.default_rng(seed))
+    every 1/config.rate_hz:  scm.step(now)
+
+Per step: read own telemetry from the FMU link (HEARTBEAT, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
+HOME_POSITION, SYS_STATUS, EXTENDED_SYS_STATE, COMMAND_ACK, STATUSTEXT), the health vector from the SMI
+(`ScmPort.step`, which also sends the SCM heartbeat the FMU watches) or from `health_fn(now)`, the mesh
+(peers' states, bids, awards, coverage, targets); update the roster; run the market and the FSM; send
+commands and the setpoint stream to the autopilot (its sysid, through the FMU gateway), and the mesh
+traffic. The decision logic lives in the pure modules (auction, fsm, mission); this class only moves
+data between them and the links.
+
+Swarm frame: local metres (north, east) from `config.origin`; altitudes are metres above home (the
+vehicle's relative altitude), positive up.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from companion import wire
+from companion.auction import AwardChunk, BidChunk, Market, PeerView, Snapshot
+from companion.config import SwarmConfig
+from companion.fsm import FsmInput, FsmState, Role, State
+from companion.fsm import step as fsm_step
+from companion.health import NOMINAL_HEALTH, Health, as_health
+from companion.mission import RELAY, SEARCH, CoverageMap, Mission, build_mission, detect
+from sim_bridge.api import FlightMode, GeoPoint
+from sim_bridge.geo import geo_to_ned
+
+Event = dict[str, Any]
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_DO_SET_MODE = 176
+MAV_MODE_BASE = 129  # custom mode enabled | safety armed, as MAVSDK sends it
+POSITION_ONLY = 0x0DF8  # SET_POSITION_TARGET type_mask: ignore velocity, acceleration, yaw, yaw rate
+MAV_FRAME_LOCAL_NED = 1
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+
+
+@dataclass
+class Telemetry:
+    """Own vehicle as last reported through the FMU link."""
+
+    heartbeat_t: float | None = None
+    armed: bool = False
+    mode: str | None = None
+    pos: tuple[float, float, float] | None = None  # swarm frame n, e, altitude above home
+    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    geo: tuple[float, float] | None = None  # lat, lon
+    home: tuple[float, float] | None = None  # swarm frame
+    home_amsl: float | None = None
+    battery: float | None = None
+    landed_state: int | None = None
+    acks: list[tuple[int, int]] = field(default_factory=list)
+
+
+@dataclass
+class Peer:
+    agent: int
+    last_heard: float
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    health: Health = NOMINAL_HEALTH
+    health_t: float = 0.0
+    state: int = 0
+    lost: bool = False
+
+
+@dataclass
+class ScmStats:
+    inconsistent: int = 0  # signed frames whose content contradicts their sender (refused)
+    commands_sent: int = 0
+    commands_refused: int = 0  # COMMAND_ACK other than accepted / in progress
+    setpoints_sent: int = 0
+    coverage_frames: int = 0
+
+
+class SwarmCoordinator:
+    def __init__(
+        self,
+        agent_id: int,
+        config: SwarmConfig,
+        mesh: Any,
+        fmu: Any | None = None,
+        smi: Any | None = None,
+        *,
+        health_fn: Callable[[float], Any] | None = None,
+        on_event: Callable[[Event], None] | None = None,
+        rng: np.random.Generator | None = None,
+        mission: Mission | None = None,
+    ) -> None:
+        self.agent_id = agent_id
+        self.config = config
+        self.mesh = mesh
+        self.fmu = fmu
+        self.smi = smi
+        self.health_fn = health_fn
+        self.on_event = on_event
+        self.rng = rng if rng is not None else np.random.default_rng(agent_id)
+        self.mission = mission or build_mission(config.mission)
+        self.market = Market(agent_id, self.mission.tasks, config.auction)
+        self.coverage = CoverageMap(self.mission.cells_total)
+        self.fsm = FsmState(agent_id=agent_id)
+        self.telemetry = Telemetry()
+        self.peers: dict[int, Peer] = {}
+        self.health: Health = NOMINAL_HEALTH
+        self.health_known = smi is None and health_fn is None
+        self.health_seq = 0
+        self.searched_by_me: dict[int, float] = {}
+        self.targets_found: dict[int, tuple[float, int]] = {}  # target id -> (t, finder)
+        self.stats = ScmStats()
+        self.started = False
+        self._ap = config.ap_sysid(agent_id)
+        self._next = {"state": -math.inf, "setpoint": -math.inf, "coverage": -math.inf, "camera": -math.inf,
+                      "hb": -math.inf}
+        self._streaming_since: float | None = None
+        self._first_trigger_done = False
+        self._done_epoch = -1
+        self._last_fsm_state = self.fsm.state
+        self._now = 0.0
+        self._t0: float | None = None
+        self._mark_r = config.mark_radius_m if config.mark_radius_m is not None else 0.5 * self.mission.grid.size
+        self._origin = GeoPoint(*config.origin)
+        self._chain_reject()
+
+    # ------------------------------------------------------------------ public view
+    @property
+    def state(self) -> State:
+        return self.fsm.state
+
+    @property
+    def epoch(self) -> int:
+        return self.market.epoch
+
+    @property
+    def cleared_epoch(self) -> int:
+        return self.market.cleared_epoch
+
+    @property
+    def digest(self) -> int:
+        return self.market.digest
+
+    @property
+    def bundle(self) -> tuple[int, ...]:
+        a = self.market.assignment
+        return a.bundle(self.agent_id) if a else ()
+
+    @property
+    def role(self) -> Role:
+        kinds = {self.mission.tasks[t].kind for t in self.bundle}
+        if RELAY in kinds:
+            return Role.RELAY
+        if SEARCH in kinds and self._next_cell() is not None:
+            return Role.SEARCH
+        return Role.NONE
+
+    def alive(self) -> set[int]:
+        """The roster: self and every agent heard within agent_timeout_s."""
+        return {self.agent_id} | {a for a, p in self.peers.items() if not p.lost}
+
+    def security(self) -> dict[str, int]:
+        c = self.mesh.counters
+        return {"rejected_unsigned": c.rejected_unsigned, "rejected_bad_signature": c.rejected_bad_signature,
+                "rejected_replay": c.rejected_replay, "rejected_malformed": c.rejected_malformed,
+                "rejected_inconsistent": self.stats.inconsistent}
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "agent": self.agent_id, "state": self.state.name, "role": self.role.name, "bundle": list(self.bundle),
+            "epoch": self.epoch, "cleared_epoch": self.cleared_epoch, "digest": self.digest,
+            "auctions": self.market.stats.clearings, "market": dict(self.market.stats.__dict__),
+            "health": self.health.names(), "cells_searched_by_me": len(self.searched_by_me),
+            "cells_known_searched": self.coverage.count, "cells_total": self.mission.cells_total,
+            "targets_found": sorted(self.targets_found), "security": self.security(),
+            "scm": dict(self.stats.__dict__),
+        }
+
+    def go(self) -> None:
+        """Start the mission now (otherwise it starts at config.start_s)."""
+        self.started = True
+
+    # ------------------------------------------------------------------ the step
+    def step(self, now: float) -> None:
+        self._now = now
+        if self._t0 is None:
+            self._t0 = now
+        self._read_fmu(now)
+        self._read_health(now)
+        inbox = self._read_mesh(now)
+        self._update_roster(now)
+        if not self.started and now >= self.config.start_s:
+            self.started = True
+        self._run_market(now, inbox)
+        self._run_fsm(now)
+        self._mark_and_detect(now)
+        self._periodic(now)
+
+    # ------------------------------------------------------------------ inputs
+    def _emit(self, event: str, **fields: Any) -> None:
+        if self.on_event is not None:
+            self.on_event({"t": round(self._now, 4), "agent": self.agent_id, "event": event, **fields})
+
+    def _chain_reject(self) -> None:
+        prev = getattr(self.mesh, "on_reject", None)
+
+        def on_reject(r: Any) -> None:
+            self._emit("rejection", link="mesh", reason=r.reason, msgid=r.msgid, src=r.src, detail=r.detail)
+            if prev is not None:
+                prev(r)
+
+        if hasattr(self.mesh, "on_reject"):
+            self.mesh.on_reject = on_reject
+
+    def _read_fmu(self, now: float) -> None:
+        if self.fmu is None:
+            return
+        tm = self.telemetry
+        for m in self.fmu.recv():
+            kind = m.get_type()
+            if m.get_srcSystem() != self._ap:
+                continue
+            if kind == "HEARTBEAT" and m.get_srcComponent() == self.config.autopilot_compid:
+                tm.heartbeat_t = now
+                armed = bool(m.base_mode & 128)
+                cm = int(m.custom_mode)
+                fm = FlightMode.from_main_sub((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+                mode = fm.name if fm else f"custom_{cm:#x}"
+                if mode != tm.mode or armed != tm.armed:
+                    self._emit("mode_change", mode=mode, armed=armed, previous=tm.mode)
+                tm.mode, tm.armed = mode, armed
+            elif kind == "GLOBAL_POSITION_INT":
+                tm.geo = (m.lat / 1e7, m.lon / 1e7)
+                n, e, _ = geo_to_ned(self._origin, GeoPoint(m.lat / 1e7, m.lon / 1e7, self._origin.alt_amsl_m))
+                tm.pos = (n, e, m.relative_alt / 1000.0)
+                tm.vel = (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
+                if tm.home_amsl is None:
+                    tm.home_amsl = m.alt / 1000.0 - m.relative_alt / 1000.0
+            elif kind == "HOME_POSITION":
+                n, e, _ = geo_to_ned(self._origin, GeoPoint(m.latitude / 1e7, m.longitude / 1e7, self._origin.alt_amsl_m))
+                tm.home = (n, e)
+                tm.home_amsl = m.altitude / 1000.0
+            elif kind == "SYS_STATUS" and m.battery_remaining >= 0:
+                tm.battery = m.battery_remaining / 100.0
+            elif kind == "EXTENDED_SYS_STATE":
+                tm.landed_state = int(m.landed_state)
+            elif kind == "COMMAND_ACK":
+                tm.acks.append((int(m.command), int(m.result)))
+                del tm.acks[:-16]
+                if m.result not in (0, 5):  # ACCEPTED, IN_PROGRESS
+                    self.stats.commands_refused += 1
+                    self._emit("rejection", link="fmu", command=int(m.command), result=int(m.result))
+            elif kind == "STATUSTEXT":
+                self._emit("statustext", severity=int(m.severity), text=str(m.text).rstrip("\x00"))
+
+    def _read_health(self, now: float) -> None:
+        raw: Any = None
+        if self.smi is not None:
+            age = self._mesh_hb_age(now)
+            self.smi.step(now, state=int(self.fsm.state), mesh_hb_age=age)
+            raw = getattr(self.smi, "health", None)
+        elif self.health_fn is not None:
+            raw = self.health_fn(now)
+        if raw is None:
+            return
+        h = as_health(raw)
+        self.health_known = True
+        if h != self.health:
+            old, self.health = self.health, h
+            self.health_seq = (self.health_seq + 1) % 65536
+            self._emit("health_change", health=h.names(), previous=old.names())
+            self.market.trigger(f"health {'/'.join(h.names())}")
+            self._send_state(now)  # propagate at once, not at the next heartbeat tick
+
+    def _mesh_hb_age(self, now: float) -> float | None:
+        heard = [p.last_heard for p in self.peers.values()]
+        return now - max(heard) if heard else None
+
+    def _read_mesh(self, now: float) -> list[BidChunk | AwardChunk | PeerView]:
+        inbox: list[BidChunk | AwardChunk | PeerView] = []
+        sysid_of = SwarmConfig.mesh_sysid
+        for m in self.mesh.recv():
+            kind = m.get_type()
+            if not kind.startswith("SWARM_"):
+                continue
+            try:
+                a = int(m.agent_id)
+                if sysid_of(a) != m.get_srcSystem() or a == self.agent_id:
+                    raise wire.WireError(f"agent {a} from sysid {m.get_srcSystem()}")
+                if kind == "SWARM_AGENT_STATE":
+                    self._on_state(now, m)
+                    inbox.append(wire.peer_view(m))
+                elif kind == "SWARM_BID":
+                    b = wire.decode_bid(m, sysid_of)
+                    self._heard(now, a, health=b.health)
+                    inbox.append(b)
+                elif kind == "SWARM_AWARD":
+                    inbox.append(wire.decode_award(m, sysid_of))
+                    self._heard(now, a)
+                elif kind == "SWARM_COVERAGE":
+                    self.coverage.merge(int(m.offset), m.bitmap)
+                    self._heard(now, a)
+                elif kind == "SWARM_TARGET_REPORT":
+                    self._heard(now, a)
+                    if int(m.target_id) not in self.targets_found:
+                        self.targets_found[int(m.target_id)] = (now, a)
+            except (wire.WireError, ValueError) as exc:
+                self.stats.inconsistent += 1
+                self._emit("rejection", link="mesh", reason="inconsistent", detail=str(exc)[:80])
+        return inbox
+
+    def _heard(self, now: float, agent: int, health: Health | None = None) -> Peer:
+        p = self.peers.get(agent)
+        if p is None:
+            p = self.peers[agent] = Peer(agent, now, health_t=now)
+            self._emit("agent_heard", peer=agent)
+        if p.lost:
+            p.lost = False
+            self._emit("agent_rejoined", peer=agent)
+        p.last_heard = now
+        if health is not None and health != p.health:
+            p.health, p.health_t = health, now
+            self._emit("health_seen", peer=agent, health=health.names())
+        return p
+
+    def _on_state(self, now: float, m: Any) -> None:
+        p = self._heard(now, int(m.agent_id), health=wire.state_health(m))
+        p.pos = (float(m.x), float(m.y), float(m.z))
+        p.state = int(m.fsm_state)
+
+    def _update_roster(self, now: float) -> None:
+        for p in self.peers.values():
+            if not p.lost and now - p.last_heard > self.config.agent_timeout_s:
+                p.lost = True
+                self._emit("agent_lost", peer=p.agent, last_heard=round(p.last_heard, 4))
+
+    # ------------------------------------------------------------------ market
+    def _position(self) -> tuple[float, float, float]:
+        if self.telemetry.pos is not None:
+            return self.telemetry.pos
+        h = self.config.homes.get(self.agent_id, (0.0, 0.0))
+        return (h[0], h[1], 0.0)
+
+    def _bundle_done_with_work_left(self) -> bool:
+        if not (self.market.cleared and self.bundle and self.health.nominal) or self._done_epoch == self.market.epoch:
+            return False
+        if self.role != Role.NONE or self.coverage.complete():
+            return False
+        return any(not self.coverage.sector_done(self.mission, t) for t in self.mission.search_task_ids())
+
+    def _run_market(self, now: float, inbox: list[BidChunk | AwardChunk | PeerView]) -> None:
+        if not self.started or not self.health_known:
+            return
+        if not self._first_trigger_done:
+            everyone = set(self.config.agents) <= self.alive()
+            if not everyone and now - (self._t0 or 0.0) < self.config.roster_grace_s:
+                return
+            self._first_trigger_done = True
+            if self.market.epoch == 0:
+                self.market.trigger("mission start")
+        pos = self._position()
+        snap = Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission), self._entries())
+        if self._bundle_done_with_work_left():
+            # Our bundle is done while sectors remain: re-auction so that idle hands take them.
+            self._done_epoch = self.market.epoch
+            self.market.trigger("bundle done")
+        out = self.market.step(now, self.alive(), snap, inbox)
+        for ev in self.market.events:
+            name = str(ev.pop("event"))
+            self._emit(name, **ev)
+        self.market.events.clear()
+        for msg in out:
+            if isinstance(msg, BidChunk):
+                self.mesh.send(wire.encode_bid(self.mesh.mav, msg))
+            else:
+                self.mesh.send(wire.encode_award(self.mesh.mav, msg))
+
+    # ------------------------------------------------------------------ mission
+    def _entries(self) -> dict[int, tuple[float, float]]:
+        out = {}
+        for t in self.mission.search_task_ids():
+            nxt = next((c for c in self.mission.tasks[t].cells if not self.coverage.bits[c]), None)
+            if nxt is not None:
+                out[t] = self.mission.grid.centres[nxt]
+        return out
+
+    def _next_cell(self) -> int | None:
+        for t in self.bundle:
+            task = self.mission.tasks[t]
+            if task.kind != SEARCH:
+                continue
+            for c in task.cells:
+                if not self.coverage.bits[c]:
+                    return c
+        return None
+
+    def _goal(self, role: Role) -> tuple[float, float] | None:
+        if role == Role.RELAY:
+            relay = next(t for t in self.bundle if self.mission.tasks[t].kind == RELAY)
+            return self.mission.tasks[relay].entry
+        if role == Role.SEARCH:
+            c = self._next_cell()
+            return self.mission.grid.centres[c] if c is not None else None
+        return None
+
+    def _home(self) -> tuple[float, float]:
+        if self.telemetry.home is not None:
+            return self.telemetry.home
+        return self.config.homes.get(self.agent_id, (0.0, 0.0))
+
+    def _run_fsm(self, now: float) -> None:
+        tm = self.telemetry
+        role = self.role
+        pos = self._position()
+        landed = tm.landed_state == 1 if tm.landed_state is not None else (not tm.armed and pos[2] < 0.5)
+        inp = FsmInput(
+            now=now, health=self.health, pos=pos, home=self._home(), armed=tm.armed, landed=landed, mode=tm.mode,
+            battery=tm.battery, start=self.started and self.health_known and self.market.cleared_epoch > 0,
+            role=role, goal=self._goal(role), mission_complete=self.coverage.complete(),
+            cleared_epoch=self.market.cleared_epoch, streaming_since=self._streaming_since,
+        )
+        out = fsm_step(self.fsm, inp, self.config.fsm)
+        self.fsm = out.state
+        for old, new, why in out.transitions:
+            self._emit("fsm", previous=old.name, state=new.name, reason=why)
+        for cmd in out.commands:
+            self._command(cmd, out.takeoff_alt)
+        if out.setpoint is None:
+            self._streaming_since = None
+        else:
+            if self._streaming_since is None:
+                self._streaming_since = now
+            if now >= self._next["setpoint"]:
+                self._next["setpoint"] = now + 1.0 / self.config.setpoint_rate_hz
+                self._send_setpoint(now, out.setpoint)
+        if self.fsm.state != self._last_fsm_state:
+            self._last_fsm_state = self.fsm.state
+            self._send_state(now)
+
+    def _command(self, cmd: str, takeoff_alt: float | None) -> None:
+        if self.fmu is None:
+            return
+        nan = math.nan
+        if cmd == "arm":
+            args = (MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        elif cmd == "takeoff":
+            amsl = nan
+            if takeoff_alt is not None and self.telemetry.home_amsl is not None:
+                amsl = self.telemetry.home_amsl + takeoff_alt
+            args = (MAV_CMD_NAV_TAKEOFF, nan, 0.0, 0.0, nan, nan, nan, amsl)
+        elif cmd == "offboard":
+            args = (MAV_CMD_DO_SET_MODE, float(MAV_MODE_BASE), 6.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        elif cmd == "land":
+            args = (MAV_CMD_NAV_LAND, 0.0, 0.0, 0.0, nan, nan, nan, nan)
+        else:
+            raise ValueError(f"unknown FSM command {cmd!r}")
+        self.fmu.send(self.fmu.mav.command_long_encode(self._ap, self.config.autopilot_compid, args[0], 0, *args[1:]))
+        self.stats.commands_sent += 1
+        self._emit("command", command=cmd)
+
+    def _send_setpoint(self, now: float, sp: tuple[float, float, float]) -> None:
+        if self.fmu is None:
+            return
+        hn, he = self._home()
+        self.fmu.send(self.fmu.mav.set_position_target_local_ned_encode(
+            int(now * 1000) & 0xFFFFFFFF, self._ap, self.config.autopilot_compid, MAV_FRAME_LOCAL_NED, POSITION_ONLY,
+            sp[0] - hn, sp[1] - he, -sp[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ))
+        self.stats.setpoints_sent += 1
+
+    def _mark_and_detect(self, now: float) -> None:
+        if self.fsm.state != State.SEARCH or self.telemetry.pos is None:
+            return
+        n, e, alt = self.telemetry.pos
+        if abs(alt - self.config.fsm.search_alt_m) > 2.0 * self.config.fsm.alt_tol_m:
+            return
+        mine = {c for t in self.bundle for c in self.mission.tasks[t].cells}
+        c = self.mission.grid.index_at(n, e)
+        near = c is not None and c in mine and math.dist((n, e), self.mission.grid.centres[c]) <= self._mark_r
+        if near and c is not None and self.coverage.mark(c):
+            self.searched_by_me[c] = now
+            self._emit("cell_searched", cell=c)
+            self._send_coverage_chunk(c // self.coverage.CHUNK_CELLS)
+        if now >= self._next["camera"] and self.config.targets:
+            self._next["camera"] = now + 1.0 / self.config.camera_hz
+            reach = self.mission.grid.size * math.sqrt(0.5)  # footprint corner
+            for t, p in detect((n, e), self.config.targets, set(self.targets_found), reach, self.rng):
+                self.targets_found[t.target_id] = (now, self.agent_id)
+                self._emit("target_found", target=t.target_id, p=round(p, 3), pos=[round(n, 2), round(e, 2)])
+                self.mesh.send(self.mesh.mav.swarm_target_report_encode(
+                    int(now * 1000) & 0xFFFFFFFF, t.north, t.east, p, t.target_id, self.agent_id))
+
+    # ------------------------------------------------------------------ outputs
+    def _send_coverage_chunk(self, k: int) -> None:
+        off, bits = self.coverage.chunk(k)
+        self.mesh.send(self.mesh.mav.swarm_coverage_encode(off, self.mission.cells_total, self.agent_id, bits))
+        self.stats.coverage_frames += 1
+
+    def _send_state(self, now: float) -> None:
+        tm = self.telemetry
+        pos = self._position()
+        task = next(iter(self.bundle), wire.NO_TASK)
+        lat, lon = tm.geo if tm.geo is not None else (self._origin.lat_deg, self._origin.lon_deg)
+        batt = -1 if tm.battery is None else int(round(100 * tm.battery))
+        h = self.health
+        self.mesh.send(self.mesh.mav.swarm_agent_state_encode(
+            int(now * 1000) & 0xFFFFFFFF, self.market.epoch, self.market.digest, self.market.cleared_epoch,
+            int(lat * 1e7), int(lon * 1e7), pos[0], pos[1], -pos[2], tm.vel[0], tm.vel[1], tm.vel[2],
+            task, self.health_seq, min(self.coverage.count, 65535), self.agent_id,
+            int(h.nav), int(h.prop), int(h.comm), int(self.fsm.state), int(self.role), batt,
+        ))
+        self._next["state"] = now + 1.0 / self.config.state_rate_hz
+
+    def _periodic(self, now: float) -> None:
+        if now >= self._next["state"]:
+            self._send_state(now)
+        if now >= self._next["coverage"]:
+            self._next["coverage"] = now + self.config.coverage_period_s
+            if self.coverage.count:
+                for k in range(self.coverage.n_chunks()):
+                    self._send_coverage_chunk(k)
+        if self.fmu is not None and now >= self._next["hb"]:
+            self._next["hb"] = now + 1.0
+            self.fmu.send(self.fmu.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, 4))
+
+
+# ---------------------------------------------------------------------- swarm-level checks
+def swarm_agreed(coords: Iterable[SwarmCoordinator], live: Iterable[int] | None = None) -> bool:
+    """True when every live agent holds the same cleared assignment (same epoch and digest)."""
+    cs = [c for c in coords if live is None or c.agent_id in set(live)]
+    views = {(c.cleared_epoch, c.digest) for c in cs}
+    return len(views) == 1 and next(iter(views))[1] != 0
+
+
+def coverage_audit(coords: Iterable[SwarmCoordinator], live: Iterable[int] | None = None) -> dict[str, int]:
+    """Cells searched (by anyone), searched twice (duplicated) and neither searched nor assigned to a
+    live agent (orphaned). `live` = agents still able to work (default: all given)."""
+    cs = list(coords)
+    if not cs:
+        return {"cells_total": 0, "cells_searched": 0, "orphaned": 0, "duplicated": 0}
+    mission = cs[0].mission
+    count: dict[int, int] = {}
+    for c in cs:
+        for cell in c.searched_by_me:
+            count[cell] = count.get(cell, 0) + 1
+    live_set = set(live) if live is not None else {c.agent_id for c in cs}
+    assigned: set[int] = set()
+    for c in cs:
+        if c.agent_id in live_set:
+            for t in c.bundle:
+                assigned.update(mission.tasks[t].cells)
+    orphaned = sum(1 for cell in range(mission.cells_total) if cell not in count and cell not in assigned)
+    return {"cells_total": mission.cells_total, "cells_searched": len(count), "orphaned": orphaned,
+            "duplicated": sum(1 for v in count.values() if v > 1)}
