@@ -14,6 +14,7 @@ import base64
 import html
 import io
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -315,6 +316,23 @@ def summary_html(s: dict[str, Any]) -> str:
     return "<table class=summary>" + "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in cells) + "</table>"
 
 
+def agents_html(run: _Run) -> str:
+    """Per agent: distance flown, time not NOMINAL, final mode, task and battery (from trajectory.csv)."""
+    rows = []
+    for a in _agents(run):
+        tr = run.traj.get(a, [])
+        if not tr:
+            rows.append(f"<tr><td>{_e(a)}</td><td colspan=5>no samples</td></tr>")
+            continue
+        dist = sum(math.dist((p["north"], p["east"]), (q["north"], q["east"])) for p, q in zip(tr, tr[1:], strict=False))
+        off = sum(q["t"] - p["t"] for p, q in zip(tr, tr[1:], strict=False) if any(p.get(k) != "NOMINAL" for k in SIGMA_NAMES))
+        last = tr[-1]
+        rows.append(f"<tr><td>{_e(a)}</td><td>{dist:.0f} m</td><td>{off:.1f} s</td><td>{_e(last.get('mode', ''))}</td>"
+                    f"<td>{_e(last.get('task', '') or '—')}</td><td>{100 * last['battery_soc']:.0f} %</td></tr>")  # fmt: skip
+    return ("<table class=agents><tr><th>agent</th><th>distance flown</th><th>time not NOMINAL</th><th>final mode</th>"
+            "<th>final task</th><th>battery at end</th></tr>" + "".join(rows) + "</table>")  # fmt: skip
+
+
 def events_html(events: list[dict[str, Any]], limit: int = 400) -> str:
     rows = []
     for e in events[:limit]:
@@ -340,7 +358,7 @@ def build_report_html(run_dir: str | os.PathLike[str]) -> str:
     imgs = [("Map of paths and sectors", fig_map(run)), ("Coverage over time", fig_coverage(run)),
             ("Health-vector timeline", fig_health(run))]  # fmt: skip
     body = [f"<h1>Swarm SITL run: {_e(title)}</h1>", f"<p>Run folder <code>{_e(run.folder.path)}</code></p>",
-            "<h2>Summary</h2>", summary_html(s), "<h2>ConOps timing (paper §V-D)</h2>", conops_html(s.get("faults", []))]  # fmt: skip
+            "<h2>Summary</h2>", summary_html(s), agents_html(run), "<h2>ConOps timing (paper §V-D)</h2>", conops_html(s.get("faults", []))]  # fmt: skip
     for name, b64 in imgs:
         body.append(f"<h2>{_e(name)}</h2><img alt='{_e(name)}' src='data:image/png;base64,{b64}'>")
     body += ["<h2>Events</h2>", events_html(run.events)]

@@ -80,7 +80,7 @@ def test_report_parses_and_embeds_three_pngs(tmp_path: Path) -> None:
         assert png.startswith(PNG_MAGIC) and len(png) > 10_000  # a real plot, not an empty canvas
     text = " ".join(p.text)
     for needle in ("Detect", "≤ 50 ms", "32 ms", "≤ 100 ms", "64 ms", "≤ 200 ms", "180 ms", "≤ 500 ms", "710 ms",
-                   "over", "contained", "64/64 cells", "2 unsigned", "motor_efficiency on agent D"):  # fmt: skip
+                   "over", "contained", "64/64 cells", "2 unsigned", "motor_efficiency on agent D", "distance flown", "relay"):  # fmt: skip
         assert needle in text, needle
     assert "table" in p.tags
 
