@@ -165,3 +165,12 @@ def test_secret_files_are_the_names_swarm_sitl_keys_writes(tmp_path: Path) -> No
     assert wanted == written
     text = render_compose(3, keys_dir=str(tmp_path))
     assert all(f"file: {tmp_path}/{name}" in text for name in written)
+
+
+def test_relay_command_starts_and_stops_by_itself() -> None:
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "swarm_sitl.compose", "relay", "--gcs", "127.0.0.1:0", "--vehicles",
+                        "127.0.0.1:0", "--max-s", "0.3"], capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("gcs-relay: vehicles -> 127.0.0.1:")
