@@ -3,6 +3,8 @@
 URLs (python-can interface in brackets):
 - ``virtual://<channel>`` [virtual]: in-process, for lockstep; every node of an agent opens the same
   channel (e.g. ``virtual://agent0``).
+- ``local://<channel>`` [fmu_gateway.localbus.LocalBus]: the same in one thread, without virtual's
+  per-receiver deep copies (5-10x cheaper per frame); the lockstep world's choice.
 - ``udpmc://[ff11:…]:PORT`` [udp_multicast]: between processes on one host. The group must be IPv6
   *interface-local* (scope nibble 1, ff11::/16): the kernel loops it back and never transmits it.
   ``udpmc://`` alone means `DEFAULT_GROUP` on port ``DEFAULT_PORT + agent_id``. Any other scope and any
@@ -26,6 +28,7 @@ from urllib.parse import parse_qs, urlsplit
 import can
 
 from fmu_gateway.errors import SmiBackendUnavailable, SmiConfigError
+from fmu_gateway.localbus import LocalBus
 
 DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"  # python-can's group, interface-local scope
 DEFAULT_PORT = 43200
@@ -88,6 +91,8 @@ class SmiBus:
 
     def drain(self, max_frames: int = MAX_DRAIN) -> list[can.Message]:
         """Every frame waiting (at most `max_frames`), oldest first; never blocks."""
+        if isinstance(self.bus, LocalBus) and self._writer is None:
+            return self.bus.drain_nowait(max_frames)  # own frames are never looped back there
         out: list[can.Message] = []
         recv = self.bus.recv
         for _ in range(max_frames):
@@ -159,6 +164,8 @@ def open_smi_bus(
         bus: can.BusABC = can.Bus(
             interface="virtual", channel=channel, receive_own_messages=False, preserve_timestamps=True, **kw
         )
+    elif scheme == "local":
+        bus = LocalBus(channel=(parts.netloc + parts.path).strip("/") or f"agent{agent_id}")
     elif scheme == "udpmc":
         try:
             port = parts.port
@@ -168,5 +175,5 @@ def open_smi_bus(
     elif scheme == "socketcan":
         bus = _open_socketcan(parts.netloc or "vcan0")
     else:
-        raise SmiConfigError(f"SMI URL {url!r}: expected virtual://CHANNEL, udpmc://[ff11::…]:PORT or socketcan://IF")
+        raise SmiConfigError(f"SMI URL {url!r}: expected virtual://CHANNEL, local://CHANNEL, udpmc://[ff11::…]:PORT or socketcan://IF")
     return SmiBus(bus, url, capture=capture)

@@ -102,27 +102,37 @@ class Demand:
     cause: str
 
 
+def _satisfied(sup: Supervision, latched: Action, d: Demand, params: FmuParams) -> bool:
+    if d.action is Action.ENFORCE_SAFE_ENVELOPE:
+        return sup.envelope and sup.v_safe <= params.V_SAFE
+    if d.action is Action.DEGRADED_ALLOCATION:
+        m = _mask_from_cause(d.cause)
+        return sup.allocation and sup.motor_mask & m == m
+    if d.action in (Action.RTB, Action.LAND):
+        return latched >= d.action
+    return True
+
+
 def _impose(state: ContractState, demands: list[Demand], params: FmuParams) -> tuple[ContractState, list[Demand]]:
     """Merge demands into the latched supervision; return the demands that changed something."""
     sup, latched, hold = state.supervision, state.latched_mode, state.hold
+    todo = [d for d in demands if not _satisfied(sup, latched, d, params)]
+    mode = max(latched, Action.HOLD if hold else Action.NONE)
+    if not todo and sup.mode == mode and sup.rtb_alt == params.RTB_ALT:
+        return state, []  # the every-tick case: nothing new, no allocation
     causes = dict(state.causes)
-    changed: list[Demand] = []
-    for d in demands:
-        before = (sup, latched)
+    for d in todo:
         if d.action is Action.ENFORCE_SAFE_ENVELOPE:
             v = params.V_SAFE if not sup.envelope else min(sup.v_safe, params.V_SAFE)
             sup = replace(sup, envelope=True, v_safe=v)
         elif d.action is Action.DEGRADED_ALLOCATION:
-            mask = sup.motor_mask | _mask_from_cause(d.cause)
-            sup = replace(sup, allocation=True, motor_mask=mask)
+            sup = replace(sup, allocation=True, motor_mask=sup.motor_mask | _mask_from_cause(d.cause))
         elif d.action in (Action.RTB, Action.LAND):
             latched = max(latched, d.action)
-        if (sup, latched) != before:
-            changed.append(d)
-            causes.setdefault(d.action.name, d.cause)
+        causes.setdefault(d.action.name, d.cause)
     mode = max(latched, Action.HOLD if hold else Action.NONE)
     sup = replace(sup, mode=mode, rtb_alt=params.RTB_ALT)
-    return replace(state, supervision=sup, latched_mode=latched, causes=causes), changed
+    return replace(state, supervision=sup, latched_mode=latched, causes=causes), todo
 
 
 def _mask_from_cause(cause: str) -> int:
@@ -135,6 +145,8 @@ def _mask_from_cause(cause: str) -> int:
 def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
     """Propulsion: sigma_prop DEGRADED ⇒ ||v_cmd|| ≤ v_safe (+ allocation / RTB / LAND by cause)."""
     f = report.faults
+    if not f:
+        return _impose(state, [], params)
     demands: list[Demand] = []
     if report.vector.prop >= Sigma.DEGRADED:
         demands.append(Demand(Action.ENFORCE_SAFE_ENVELOPE, _first(f, PROP_ROWS)))
@@ -153,6 +165,8 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
 
 def C_nav(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
     """Navigation: HDOP > HDOP_MAX (or no 3D fix, or GNSS silent) ⇒ sigma_nav FAILED ∧ Mode ← LAND."""
+    if not report.faults:
+        return _impose(state, [], params)
     rows = Fault.HDOP | Fault.GNSS_FIX | Fault.STALE_GNSS
     demands = [Demand(Action.LAND, _first(report.faults, rows))] if report.faults & rows else []
     return _impose(state, demands, params)
@@ -160,6 +174,8 @@ def C_nav(now: float, report: HealthReport, state: ContractState, params: FmuPar
 
 def C_comm(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
     """Communication: heartbeat timeout ∨ SNR < SNR_MIN ⇒ sigma_comm FAILED ∧ Mode ← RTB."""
+    if not report.faults:
+        return _impose(state, [], params)
     rows = Fault.HB_TIMEOUT | Fault.SNR | Fault.STALE_LINK
     demands = [Demand(Action.RTB, _first(report.faults, rows))] if report.faults & rows else []
     return _impose(state, demands, params)
@@ -173,7 +189,8 @@ def scm_watchdog(
     Armed by the first heartbeat (an SCM that has not booted yet is not a lost one)."""
     if t_last_scm_hb is None:
         return state, []
-    state = replace(state, scm_seen=True)
+    if not state.scm_seen:
+        state = replace(state, scm_seen=True)
     silent = now - t_last_scm_hb > params.TAU_TIMEOUT
     demands: list[Demand] = []
     if not silent:
@@ -200,9 +217,10 @@ def evaluate_contracts(
 ) -> tuple[ContractState, list[Demand]]:
     """All contracts in a fixed order; returns the new state and every demand that changed it."""
     changed: list[Demand] = []
-    for contract in (C_prop, C_nav, C_comm):
-        state, c = contract(now, report, state, params)
-        changed += c
+    if report.faults:  # with no fault the three contracts demand nothing (their own first line)
+        for contract in (C_prop, C_nav, C_comm):
+            state, c = contract(now, report, state, params)
+            changed += c
     state, c = scm_watchdog(now, t_last_scm_hb, state, params)
     return state, changed + c
 

@@ -32,12 +32,17 @@ class SmiEndpoint:
         auth: SmiAuth,
         codec: SmiCodec | None = None,
         on_reject: RejectCallback | None = None,
+        accept: set[str] | None = None,
     ) -> None:
         self.bus = bus
         self.auth = auth
         self.codec = codec or default_codec()
         self.on_reject = on_reject
         self.rejected: Counter[str] = Counter()
+        # Frames of the DBC meant for other nodes are skipped before any crypto (a CAN controller's
+        # acceptance filter); ids outside the DBC are still refused and counted.
+        self._accept = None if accept is None else {self.codec.layout(n).frame_id for n in accept}
+        self.ignored = 0
 
     @property
     def rejected_total(self) -> int:
@@ -48,6 +53,12 @@ class SmiEndpoint:
         data = self.auth.protect(lay.frame_id, self.codec.encode(name, values))
         return self.bus.send(lay.frame_id, data, now)
 
+    def send_seq(self, name: str, seq: list[float], now: float) -> bool:
+        """Hot-path send: physical values in the DBC layout's signal order (see SmiCodec.encode_seq)."""
+        lay = self.codec.layout(name)
+        data = self.auth.protect(lay.frame_id, self.codec.encode_seq(lay, seq))
+        return self.bus.send(lay.frame_id, data, now)
+
     def poll(self, now: float, max_frames: int = MAX_DRAIN) -> list[tuple[str, dict[str, float]]]:
         out: list[tuple[str, dict[str, float]]] = []
         for msg in self.bus.drain(max_frames):
@@ -55,6 +66,9 @@ class SmiEndpoint:
             lay = self.codec.by_id.get(frame_id)
             if lay is None or msg.is_extended_id:
                 self._reject("unknown_id", frame_id)
+                continue
+            if self._accept is not None and frame_id not in self._accept:
+                self.ignored += 1
                 continue
             auth, reason = self.auth.check(frame_id, bytes(msg.data), lay.auth_len)
             if auth is None:

@@ -148,13 +148,14 @@ class HealthReport:
     faults: Fault  # every latched fault
     new: Fault  # faults that tripped at this evaluation
     failed_motors: frozenset[int]  # 1-based
-    residual_rpm: tuple[float, ...]  # |rpm_meas - rpm_expected| per motor, last sample
 
     @property
     def failed_motor(self) -> int:
         """The first failed motor (1..6), 0 if none: FMU_HEALTH.FailedMotor."""
         return min(self.failed_motors) if self.failed_motors else 0
 
+
+VBUS_WINDOW = 64  # motor samples (256 ms at 250 Hz): covers a flight core refreshing its limit at 10 Hz
 
 # Frame cycle times (s) used for staleness; they mirror GenMsgCycleTime in smi.dbc.
 DEFAULT_CYCLES = {"motors": 0.004, "battery": 0.02, "gnss": 0.1, "link": 0.1, "fcs": 0.02, "scm": 0.05}
@@ -182,15 +183,30 @@ class HealthDeriver:
         self.latched = Fault.NONE
         self.failed_motors: set[int] = set()
         self._expected: list[float] | None = None
-        self._v_bus = math.nan
+        self._expected_lo: list[float] = [0.0] * 6
+        self._v_window = [p.MOTOR_V_NOM] * VBUS_WINDOW  # until measured: no limit below rpm_max
+        self._v_idx = 0
+        self._alpha_dt, self._alpha = -1.0, 0.0
+        # Staleness timeouts per group, fixed for the parameters (evaluated every tick).
+        self._stale_rows = tuple(
+            (attr, max(p.STALE_MIN_S, p.STALE_PERIODS * self.cycles[group]), bit) for attr, group, bit in _STALE_ROWS
+        )
+        self._scm_fresh = max(p.STALE_MIN_S, p.STALE_PERIODS * self.cycles["scm"])
         self._residual = [0.0] * 6
-        self._rpm_db = [Debounce(p.N_PERSIST_RPM) for _ in range(6)]
+        self._rpm_counts = [0] * 6  # consecutive samples over EPS_RPM, per motor
         self._batt_db = Debounce(p.N_PERSIST_BATT)
         self._hdop_db = Debounce(p.N_PERSIST_GNSS)
         self._fix_db = Debounce(p.N_PERSIST_GNSS)
         self._snr_db = Debounce(p.N_PERSIST_SNR)
         self._fcs_db = Debounce(3)
-        self._pending = Fault.NONE
+        self._pending = 0
+        self._report = HealthReport(HealthVector(), Fault.NONE, Fault.NONE, frozenset())
+        self.max_residual_rpm = 0.0  # largest residual seen while no motor is declared failed
+
+    @property
+    def residual_rpm(self) -> tuple[float, ...]:
+        """abs(rpm_meas - rpm_expected) per motor at the last sample."""
+        return tuple(self._residual)
 
     # ------------------------------------------------------------------ motors (per sample)
     def on_motor_sample(
@@ -199,56 +215,80 @@ class HealthDeriver:
         """One MOTOR_RPM sample; `sample_dt` = time since the previous sample (None for the first),
         `v_bus` = the ESC supply voltage carried in the same frame."""
         p = self.p
-        v_prev, self._v_bus = self._v_bus, v_bus
+        if v_bus == v_bus and v_bus > 0.0:  # not NaN
+            vb = self._v_window
+            vb[self._v_idx] = v_bus
+            self._v_idx = (self._v_idx + 1) % len(vb)
         if self._expected is None or sample_dt is None:
             self._expected = list(rpm_meas)  # start the model where the motors are
+            self._expected_lo = list(rpm_meas)
             return
         if sample_dt <= 0.0:
             return
-        alpha = 1.0 - math.exp(-sample_dt / p.MOTOR_TAU)
-        top = p.MOTOR_RPM_MAX
-        # The ESC's speed limit follows the supply voltage of the previous sample (the rotor cannot
-        # respond within one sample); NaN = unknown, no limit applied.
-        if v_prev == v_prev and v_prev > 0.0:
-            top *= min(1.0, v_prev / p.MOTOR_V_NOM)
-        exp_ = self._expected
-        for i in range(6):
+        if sample_dt != self._alpha_dt:  # samples are evenly spaced: exp() once, not per sample
+            self._alpha_dt, self._alpha = sample_dt, 1.0 - math.exp(-sample_dt / p.MOTOR_TAU)
+        alpha = self._alpha
+        # The ESCs cannot exceed an rpm set by the supply voltage, but when the flight core refreshes
+        # that limit is its own business (every step, or 10 Hz): so the expected rpm is an interval,
+        # from the limit at the highest to the one at the lowest voltage of the last VBUS_WINDOW samples.
+        # Below both limits (all normal flight) the interval is one value.
+        k = p.MOTOR_RPM_MAX / p.MOTOR_V_NOM
+        top_hi = min(p.MOTOR_RPM_MAX, k * max(self._v_window))
+        top_lo = min(p.MOTOR_RPM_MAX, k * min(self._v_window))
+        exp_, exp_lo, res, counts = self._expected, self._expected_lo, self._residual, self._rpm_counts
+        eps, n_trip = p.EPS_RPM, p.N_PERSIST_RPM
+        for i in range(6):  # the 250 Hz inner loop: plain floats, debounce counters inlined
             c = rpm_cmd[i]
-            exp_[i] += alpha * ((c if c < top else top) - exp_[i])
-            r = abs(rpm_meas[i] - exp_[i])
-            self._residual[i] = r
-            if self._rpm_db[i].update(r > p.EPS_RPM) and (i + 1) not in self.failed_motors:
-                self.failed_motors.add(i + 1)
-                self._pending |= Fault.RPM_MISMATCH
+            e = exp_[i] + alpha * ((c if c < top_hi else top_hi) - exp_[i])
+            exp_[i] = e
+            lo = exp_lo[i] + alpha * ((c if c < top_lo else top_lo) - exp_lo[i])
+            exp_lo[i] = lo
+            m = rpm_meas[i]
+            r = lo - m if m < lo else (m - e if m > e else 0.0)
+            res[i] = r
+            if r > eps:
+                counts[i] += 1
+                if counts[i] >= n_trip and (i + 1) not in self.failed_motors:
+                    self.failed_motors.add(i + 1)
+                    self._pending |= _RPM
+            else:
+                counts[i] = 0
+        if not self.failed_motors:
+            m = max(res)
+            if m > self.max_residual_rpm:
+                self.max_residual_rpm = m
 
     # ------------------------------------------------------------------ every FMU tick
     def evaluate(self, now: float, s: Signals) -> HealthReport:
+        # Plain ints inside: IntFlag arithmetic costs ~1 µs per operation, and this runs every tick.
         p = self.p
         active = self._pending
-        self._pending = Fault.NONE
+        self._pending = 0
         if s.battery_t is not None and self._batt_db.update(s.v_batt <= p.V_CRIT):
-            active |= Fault.V_CRIT
+            active |= _V_CRIT
         if s.gnss_t is not None:
             if self._hdop_db.update(not s.hdop <= p.HDOP_MAX):  # NaN HDOP counts as bad
-                active |= Fault.HDOP
+                active |= _HDOP
             if self._fix_db.update(s.fix_type < p.GNSS_MIN_FIX):
-                active |= Fault.GNSS_FIX
+                active |= _GNSS_FIX
         if s.link_t is not None and self._snr_db.update(not s.snr_db >= p.SNR_MIN):
-            active |= Fault.SNR
+            active |= _SNR
         if s.fcs_t is not None and self._fcs_db.update(not s.fcs_ok):
-            active |= Fault.FCS_FAULT
+            active |= _FCS_FAULT
         if self._heartbeat_timed_out(now, s):
-            active |= Fault.HB_TIMEOUT
+            active |= _HB_TIMEOUT
         active |= self._stale(now, s)
-        new = active & ~self.latched
-        self.latched |= active
-        return HealthReport(
-            HealthVector.from_faults(self.latched),
-            self.latched,
-            new,
-            frozenset(self.failed_motors),
-            tuple(self._residual),
+        latched = int(self.latched)
+        new = active & ~latched
+        if new == 0:
+            if self._report.new:  # the previous report announced new faults; this one does not
+                self._report = HealthReport(self._report.vector, self.latched, Fault.NONE, self._report.failed_motors)
+            return self._report
+        self.latched = Fault(latched | active)
+        self._report = HealthReport(
+            HealthVector.from_faults(self.latched), self.latched, Fault(new), frozenset(self.failed_motors)
         )
+        return self._report
 
     def _heartbeat_timed_out(self, now: float, s: Signals) -> bool:
         tau = self.p.TAU_TIMEOUT
@@ -256,21 +296,21 @@ class HealthDeriver:
             return True
         # The mesh age is only extrapolated while the SCM reporting it is fresh; a silent SCM is the
         # watchdog's case (HOLD, then RTB), which must not be pre-empted by a guessed mesh age.
-        scm_fresh = max(self.p.STALE_MIN_S, self.p.STALE_PERIODS * self.cycles["scm"])
-        if s.scm_t is None or now - s.scm_t > scm_fresh or s.mesh_hb_age is None:
+        if s.scm_t is None or now - s.scm_t > self._scm_fresh or s.mesh_hb_age is None:
             return False
         return s.mesh_hb_age + (now - s.scm_t) > tau
 
-    def _stale(self, now: float, s: Signals) -> Fault:
-        p = self.p
-        out = Fault.NONE
-        seen = {"motors": s.motors_t, "battery": s.battery_t, "gnss": s.gnss_t, "link": s.link_t, "fcs": s.fcs_t}
-        for group, t_last in seen.items():
-            timeout = max(p.STALE_MIN_S, p.STALE_PERIODS * self.cycles[group])
-            if t_last is None:
-                late = now - self.start_t > p.STARTUP_GRACE_S + timeout
-            else:
-                late = now - t_last > timeout
+    def _stale(self, now: float, s: Signals) -> int:
+        grace = self.p.STARTUP_GRACE_S
+        out = 0
+        for attr, timeout, bit in self._stale_rows:
+            t_last = getattr(s, attr)
+            late = now - self.start_t > grace + timeout if t_last is None else now - t_last > timeout
             if late:
-                out |= STALE_FAULT[group]
+                out |= bit
         return out
+
+
+_RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)
+_SNR, _FCS_FAULT, _HB_TIMEOUT = int(Fault.SNR), int(Fault.FCS_FAULT), int(Fault.HB_TIMEOUT)
+_STALE_ROWS = tuple((f"{g}_t", g, int(f)) for g, f in STALE_FAULT.items())

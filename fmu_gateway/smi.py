@@ -76,6 +76,16 @@ class FrameLayout:
     fields: tuple[_Field, ...]
     packer: struct.Struct
 
+    def __post_init__(self) -> None:
+        # Flat tuples for the hot path (attribute lookups on _Field per signal cost more than the maths).
+        object.__setattr__(self, "names", tuple(f.name for f in self.fields))
+        object.__setattr__(self, "integral", all(f.integral for f in self.fields))
+        object.__setattr__(self, "_conv", tuple((f.scale, f.offset, f.raw_min, f.raw_max) for f in self.fields))
+        object.__setattr__(self, "_so", tuple((f.scale, f.offset) for f in self.fields))
+        object.__setattr__(
+            self, "_scaled", tuple((i, f.scale, f.offset) for i, f in enumerate(self.fields) if not f.integral)
+        )
+
     @property
     def auth_len(self) -> int:
         return self.length - TRAILER_LEN
@@ -103,6 +113,15 @@ def _compile(msg: Message) -> FrameLayout:
     return FrameLayout(msg.name, msg.frame_id, msg.length, cycle / 1000.0, tuple(fields), struct.Struct(fmt))
 
 
+def _raw(v: float, scale: float, offset: float, lo: int, hi: int) -> int:
+    if v != v:  # NaN: 'no data'
+        return hi
+    if v in (math.inf, -math.inf):
+        return hi if v > 0 else lo
+    raw = round((v - offset) / scale)
+    return lo if raw < lo else hi if raw > hi else raw
+
+
 class SmiCodec:
     """Struct codec compiled from the DBC. `encode` saturates out-of-range values (a sensor reading
     beyond the signal range is sent as the range end, never as a wrapped number)."""
@@ -118,21 +137,24 @@ class SmiCodec:
         except KeyError:
             raise SmiCodecError(f"no SMI frame named {name!r}") from None
 
+    def choices(self, name: str, signal: str) -> dict[str, int]:
+        """Value table of a signal from the DBC (VAL_), name -> raw value."""
+        sig = self.db.get_message_by_name(name).get_signal_by_name(signal)
+        return {str(v): int(k) for k, v in (sig.choices or {}).items()}
+
     def encode(self, name: str, values: dict[str, float]) -> bytes:
         """Authentic payload (`auth_len` bytes) for frame `name`; missing signals are sent as 0."""
         lay = self.layout(name)
-        raws = []
-        for f in lay.fields:
-            v = float(values.get(f.name, 0.0))
-            if math.isnan(v):
-                raw = f.raw_max  # 'no data'
-            elif math.isinf(v):
-                raw = f.raw_max if v > 0 else f.raw_min
-            else:
-                raw = round((v - f.offset) / f.scale)
-                raw = f.raw_min if raw < f.raw_min else f.raw_max if raw > f.raw_max else raw
-            raws.append(raw)
-        return lay.packer.pack(*raws)
+        get = values.get
+        return self.encode_seq(lay, [get(n, 0.0) for n in lay.names])  # type: ignore[attr-defined]
+
+    def encode_seq(self, lay: FrameLayout, seq: list[float]) -> bytes:
+        """Hot-path encode: `seq` holds the physical values in the layout's signal order."""
+        try:  # fast path: finite, in-range values (NaN/inf raise in round, out-of-range in pack)
+            return lay.packer.pack(*[round((v - o) / s) for v, (s, o) in zip(seq, lay._so, strict=True)])  # type: ignore[attr-defined]
+        except (ValueError, OverflowError, struct.error):
+            raws = [_raw(float(v), *c) for v, c in zip(seq, lay._conv, strict=True)]  # type: ignore[attr-defined]
+            return lay.packer.pack(*raws)
 
     def decode(self, frame_id: int, auth: bytes) -> tuple[str, dict[str, float]]:
         """Decode the authentic payload of frame `frame_id` into physical values."""
@@ -141,10 +163,10 @@ class SmiCodec:
             raise SmiCodecError(f"unknown SMI frame id 0x{frame_id:03x}")
         if len(auth) != lay.auth_len:
             raise SmiCodecError(f"{lay.name}: {len(auth)} authentic bytes, expected {lay.auth_len}")
-        raws = lay.packer.unpack(auth)
-        out: dict[str, float] = {}
-        for f, raw in zip(lay.fields, raws, strict=True):
-            out[f.name] = raw if f.integral else raw * f.scale + f.offset
+        out = dict(zip(lay.names, lay.packer.unpack(auth), strict=True))  # type: ignore[attr-defined]
+        names = lay.names  # type: ignore[attr-defined]
+        for i, sc, off in lay._scaled:  # type: ignore[attr-defined]
+            out[names[i]] = out[names[i]] * sc + off
         return lay.name, out
 
 

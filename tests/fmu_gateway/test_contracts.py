@@ -21,7 +21,7 @@ P = FmuParams()
 
 
 def _report(faults: Fault, failed: frozenset[int] = frozenset()) -> HealthReport:
-    return HealthReport(HealthVector.from_faults(faults), faults, faults, failed, (0.0,) * 6)
+    return HealthReport(HealthVector.from_faults(faults), faults, faults, failed)
 
 
 def test_nominal_flight_demands_nothing() -> None:

@@ -16,7 +16,7 @@ def test_nominal_manoeuvring_flight_with_noise_never_trips() -> None:
     st = Story(rpm_noise=15.0, manoeuvre=True).run(120.0)
     assert st.report.faults == Fault.NONE
     assert st.report.vector == HealthVector()
-    assert max(st.report.residual_rpm) < FmuParams().EPS_RPM
+    assert max(st.h.residual_rpm) < FmuParams().EPS_RPM
 
 
 def test_raw_command_comparison_would_trip_on_the_lag() -> None:
@@ -25,7 +25,7 @@ def test_raw_command_comparison_would_trip_on_the_lag() -> None:
     assert st.report.faults == Fault.NONE
     raw = max(abs(c - m) for c, m in zip(st.s.rpm_cmd, st.s.rpm_meas, strict=True))
     assert raw > 0.0  # lagging at the last sample
-    assert max(st.report.residual_rpm) < 5.0
+    assert max(st.h.residual_rpm) < 5.0
 
 
 def test_motor5_loses_40pct_thrust_degrades_prop_within_50ms() -> None:

@@ -1,0 +1,57 @@
+"""`local://<channel>`: an in-process python-can bus for lockstep, without python-can virtual's copies.
+
+python-can's `virtual` bus deep-copies every frame for every receiver and goes through a locked
+queue: ~20 µs per frame and receiver here, which alone would cost a 4-agent lockstep world most of
+its ≥10× real-time budget (bench/bench_fmu_latency.py prints both). This bus is a `can.BusABC` like
+any other (filters, context manager, shutdown), single-threaded by design (lockstep steps every node
+from one thread), and hands the *same* `can.Message` object to every receiver: SMI nodes never
+mutate a received frame (they copy `msg.data` into bytes before verifying it).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import can
+from can import CanProtocol
+
+_CHANNELS: dict[str, list[LocalBus]] = {}
+
+
+class LocalBus(can.BusABC):
+    def __init__(self, channel: str = "local-0", rx_queue_size: int = 100_000, **kwargs: Any) -> None:
+        super().__init__(channel=channel, **kwargs)
+        self.channel_id = channel
+        self.channel_info = f"local in-process bus {channel}"
+        self._can_protocol = CanProtocol.CAN_FD
+        self._queue: deque[can.Message] = deque(maxlen=rx_queue_size)  # a full queue drops the oldest
+        self._peers = _CHANNELS.setdefault(channel, [])
+        self._peers.append(self)
+        self._open = True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._open:
+            raise can.CanOperationError("local bus is shut down")
+        for peer in self._peers:
+            if peer is not self:
+                peer._queue.append(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._queue:
+            return self._queue.popleft(), False
+        return None, False
+
+    def drain_nowait(self, max_frames: int) -> list[can.Message]:
+        """Up to `max_frames` queued frames at once (the SMI drain's fast path; no filters set)."""
+        q = self._queue
+        n = min(len(q), max_frames)
+        return [q.popleft() for _ in range(n)]
+
+    def shutdown(self) -> None:
+        if self._open:
+            self._open = False
+            self._peers.remove(self)
+            if not self._peers:
+                _CHANNELS.pop(self.channel_id, None)
+        super().shutdown()

@@ -1,0 +1,294 @@
+"""The FMU component: the Safety Monitor of one agent (paper §III-C, §IV-A).
+
+`SafetyMonitor.step(now)` is called at FMU_RATE_HZ (lockstep: by the world on the simulated clock;
+real time: by `python -m fmu_gateway`). Each tick it
+
+1. drains the SMI and keeps only authentic, fresh frames (everything else is counted and reported);
+2. updates the atomic signals and derives H_i (fmu_gateway.health);
+3. runs C_prop, C_nav, C_comm and the SCM watchdog (fmu_gateway.contracts);
+4. publishes FMU_SUPERVISORY and FMU_HEALTH on change and every DBC cycle, and FMU_HEARTBEAT;
+5. emits events and keeps the numbers summary.json needs.
+
+Timing: a fault that trips at tick k is commanded in the FMU_SUPERVISORY sent in the same tick; the
+vehicle's SMI node applies it at its next step and reports it in FCS_STATUS, which is when the
+detection's `enforced_s` is stamped ("the contract's action took effect on the vehicle").
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from fmu_gateway import smi
+from fmu_gateway.bus import SmiBus
+from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
+from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.health import Fault, HealthDeriver, HealthReport, HealthVector, Signals
+from fmu_gateway.params import FmuParams
+from fmu_gateway.secoc import SmiAuth
+
+EventSink = Callable[[dict[str, Any]], None]
+REJECTION_EVENT_PERIOD_S = 1.0  # a flood is reported once a second per reason, counted exactly
+SAMPLE_TIME_UNIT_S = 1e-4
+FAST_REPEATS = 3  # a changed FMU_SUPERVISORY / FMU_HEALTH goes out in this many consecutive ticks
+MODULE_FRAMES = {smi.MOTOR_RPM, smi.BATTERY, smi.GNSS, smi.LINK, smi.SCM_HEARTBEAT, smi.FCS_STATUS}
+_CMD_KEYS = tuple(f"RpmCmd{i}" for i in range(1, 7))
+_MEAS_KEYS = tuple(f"RpmMeas{i}" for i in range(1, 7))
+_CYCLE_OF = {"motors": smi.MOTOR_RPM, "battery": smi.BATTERY, "gnss": smi.GNSS, "link": smi.LINK,
+             "fcs": smi.FCS_STATUS, "scm": smi.SCM_HEARTBEAT}
+
+
+@dataclass
+class Detection:
+    """One fault the FMU declared: what summary.json's faults[] needs from the FMU side."""
+
+    fault: str  # health.Fault row name
+    detected_s: float
+    health_vector: list[str]
+    actions: list[str]
+    motor: int | None = None
+    enforced_s: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class FcsView:
+    """The flight core's own report (FCS_STATUS), used to confirm enforcement."""
+
+    t: float | None = None
+    mode: str = ""
+    allocation: str = "HEXA"
+    vel_limit: float | None = None
+    armed: bool = False
+    landed: bool = True
+
+
+@dataclass
+class _Due:
+    cycle: float
+    next_t: float = -math.inf
+
+    def due(self, now: float) -> bool:
+        if now + 1e-9 < self.next_t:
+            return False
+        # Keep the phase (no drift) unless we fell a whole cycle behind.
+        self.next_t = self.next_t + self.cycle if now - self.next_t < self.cycle else now + self.cycle
+        return True
+
+
+@dataclass
+class MonitorCounters:
+    ticks: int = 0
+    frames_accepted: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+
+    @property
+    def rejected_smi_auth(self) -> int:
+        return sum(self.rejected.values())
+
+
+class SafetyMonitor:
+    """FMU of agent `agent_id` on SMI `bus`, authenticating with `auth`."""
+
+    def __init__(
+        self,
+        agent_id: int,
+        bus: SmiBus,
+        auth: SmiAuth,
+        params: FmuParams | None = None,
+        *,
+        on_event: EventSink | None = None,
+        start_t: float = 0.0,
+    ) -> None:
+        self.agent_id = agent_id
+        self.params = params or FmuParams()
+        self.params.validate()
+        self.ep = SmiEndpoint(bus, auth, on_reject=self._on_reject, accept=MODULE_FRAMES)
+        self.on_event = on_event
+        self.events: list[dict[str, Any]] = []  # kept only when no on_event sink is given
+        self._keep_events = on_event is None
+        self._tick_now = start_t
+        cycles = {group: self.ep.codec.layout(frame).cycle_s for group, frame in _CYCLE_OF.items()}
+        self.health = HealthDeriver(self.params, start_t, cycles)
+        self.signals = Signals()
+        self.contracts = ContractState()
+        self.report = HealthReport(HealthVector(), Fault.NONE, Fault.NONE, frozenset())
+        self.fcs = FcsView()
+        self.detections: list[Detection] = []
+        self.counters = MonitorCounters()
+        self._start_t = start_t
+        self._last_sample_raw: int | None = None
+        self._revision = 0
+        self._hb_counter = 0
+        self._sent_sup: Supervision | None = None
+        self._sent_health: tuple[Any, ...] | None = None
+        self._repeat_sup = 0
+        self._repeat_health = 0
+        lay = self.ep.codec.layout
+        self._due = {n: _Due(lay(n).cycle_s) for n in (smi.FMU_SUPERVISORY, smi.FMU_HEALTH, smi.FMU_HEARTBEAT)}
+        self._mode_names = {v: k for k, v in self.ep.codec.choices(smi.FCS_STATUS, "Mode").items()}
+        self._alloc_names = {v: k for k, v in self.ep.codec.choices(smi.FCS_STATUS, "Allocation").items()}
+        self._rejection_window: dict[str, tuple[float, int]] = {}
+
+    # ------------------------------------------------------------------------- public
+    @property
+    def vector(self) -> HealthVector:
+        return self.report.vector
+
+    @property
+    def supervision(self) -> Supervision:
+        return self.contracts.supervision
+
+    def step(self, now: float) -> None:
+        """One FMU evaluation at time `now` (s)."""
+        self.counters.ticks += 1
+        self._tick_now = now  # rejections are reported from inside poll()
+        for name, values in self.ep.poll(now):
+            self.counters.frames_accepted += 1
+            self._ingest(now, name, values)
+        before = self.report
+        self.report = self.health.evaluate(now, self.signals)
+        self.contracts, changed = evaluate_contracts(now, self.report, self.signals.scm_t, self.contracts, self.params)
+        if self.report.new:
+            self._record_detections(now, self.report, changed)
+        if self.report is not before and (self.report.vector != before.vector or self.report.faults != before.faults):
+            self._emit(now, "health_change", health_vector=self.report.vector.as_list(),
+                       faults=_names(self.report.faults), new=_names(self.report.new),
+                       failed_motor=self.report.failed_motor or None)
+        for d in changed:
+            self._emit(now, "enforcement", action=d.action.name, cause=d.cause, phase="commanded",
+                       supervision=_sup_dict(self.contracts.supervision))
+        self._confirm_enforcement(now)
+        self._publish(now)
+
+    def summary_security(self) -> dict[str, int]:
+        return {"rejected_smi_auth": self.counters.rejected_smi_auth}
+
+    def close(self) -> None:
+        self.ep.close()
+
+    # ------------------------------------------------------------------------- ingest
+    def _ingest(self, now: float, name: str, v: dict[str, float]) -> None:
+        s = self.signals
+        if name == smi.MOTOR_RPM:
+            cmd = [v[k] for k in _CMD_KEYS]
+            meas = [v[k] for k in _MEAS_KEYS]
+            raw = int(v["SampleTime"])
+            dt = None if self._last_sample_raw is None else ((raw - self._last_sample_raw) % 65536) * SAMPLE_TIME_UNIT_S
+            self._last_sample_raw = raw
+            self.health.on_motor_sample(cmd, meas, dt, v["VBus"])
+            s.motors_t, s.rpm_cmd, s.rpm_meas = now, cmd, meas
+        elif name == smi.BATTERY:
+            s.battery_t, s.v_batt, s.i_batt, s.soc = now, v["Voltage"], v["Current"], v["Soc"]
+        elif name == smi.GNSS:
+            s.gnss_t, s.hdop, s.satellites, s.fix_type = now, v["Hdop"], int(v["Satellites"]), int(v["FixType"])
+        elif name == smi.LINK:
+            s.link_t, s.snr_db = now, v["Snr"]
+            s.link_hb_age = None if v["HbAgeMs"] >= smi.NOT_AVAILABLE_U16 else v["HbAgeMs"] / 1000.0
+        elif name == smi.SCM_HEARTBEAT:
+            s.scm_t = now
+            s.mesh_hb_age = None if v["MeshHbAgeMs"] >= smi.NOT_AVAILABLE_U16 else v["MeshHbAgeMs"] / 1000.0
+        elif name == smi.FCS_STATUS:
+            s.fcs_t, s.fcs_ok = now, bool(v["FcsOk"])
+            f = self.fcs
+            f.t, f.armed, f.landed = now, bool(v["Armed"]), bool(v["Landed"])
+            f.mode = self._mode_names.get(int(v["Mode"]), "")
+            f.allocation = self._alloc_names.get(int(v["Allocation"]), "HEXA")
+            f.vel_limit = None if v["VelLimit"] >= 655.0 else v["VelLimit"]
+        # FMU_* frames from another FMU on our bus would be ignored here by design.
+
+    # ------------------------------------------------------------------ detections
+    def _record_detections(self, now: float, rep: HealthReport, changed: list[Demand]) -> None:
+        actions = [a.name for a in self.contracts.supervision.actions()]
+        for row in Fault:
+            if row and rep.new & row:
+                motor = rep.failed_motor if row is Fault.RPM_MISMATCH else None
+                det = Detection(str(row.name), now, rep.vector.as_list(), actions, motor)
+                self.detections.append(det)
+                self._emit(now, "detection", fault=det.fault, motor=motor, health_vector=det.health_vector,
+                           actions=actions)
+
+    def _in_effect(self, sup: Supervision) -> bool:
+        """Does the flight core's last report show every action of `sup` in effect?"""
+        f = self.fcs
+        if f.t is None:
+            return False
+        if sup.allocation and f.allocation != "HEX_TO_QUAD":
+            return False
+        if sup.envelope and (f.vel_limit is None or f.vel_limit > sup.v_safe + 0.01):
+            return False
+        wanted = {Action.LAND: ("AUTO_LAND",), Action.RTB: ("AUTO_RTL", "AUTO_LAND"),
+                  Action.HOLD: ("AUTO_LOITER", "AUTO_RTL", "AUTO_LAND")}.get(sup.mode)
+        return wanted is None or f.mode in wanted or (f.landed and not f.armed)
+
+    def _confirm_enforcement(self, now: float) -> None:
+        pending = [d for d in self.detections if d.enforced_s is None]
+        if pending and self._in_effect(self.contracts.supervision):
+            for d in pending:
+                d.enforced_s = now
+                self._emit(now, "enforcement", phase="in_effect", fault=d.fault,
+                           latency_s=round(now - d.detected_s, 6), actions=d.actions)
+
+    # ------------------------------------------------------------------------ publish
+    def _publish(self, now: float) -> None:
+        sup = self.contracts.supervision
+        if sup != self._sent_sup:
+            self._revision = (self._revision + 1) % 256
+            self._repeat_sup = FAST_REPEATS
+            self._sent_sup = sup
+        cyclic = self._due[smi.FMU_SUPERVISORY].due(now)
+        if self._repeat_sup or cyclic:
+            self._repeat_sup = max(0, self._repeat_sup - 1)
+            self.ep.send_seq(smi.FMU_SUPERVISORY, [  # layout order, see smi.dbc
+                int(sup.mode), int(sup.envelope), int(sup.allocation), sup.motor_mask, sup.v_safe, sup.rtb_alt,
+                self._revision,
+            ], now)
+        rep = self.report
+        faults = int(rep.faults) | (int(Fault.SCM_LOST) if self.contracts.scm_lost_at is not None else 0)
+        key = (rep.vector, faults, rep.failed_motor)
+        if key != self._sent_health:
+            self._sent_health = key
+            self._repeat_health = FAST_REPEATS
+        cyclic = self._due[smi.FMU_HEALTH].due(now)
+        if self._repeat_health or cyclic:
+            self._repeat_health = max(0, self._repeat_health - 1)
+            vec = rep.vector
+            self.ep.send_seq(smi.FMU_HEALTH, [int(vec.nav), int(vec.prop), int(vec.comm), rep.failed_motor, faults], now)
+        if self._due[smi.FMU_HEARTBEAT].due(now):
+            self._hb_counter = (self._hb_counter + 1) % 256
+            state = 2 if sup.actions() else 1
+            uptime_ms = int(max(0.0, now - self._start_t) * 1000) & 0xFFFFFFFF
+            self.ep.send_seq(smi.FMU_HEARTBEAT, [self._hb_counter, state, uptime_ms], now)
+
+    # -------------------------------------------------------------------------- events
+    def _on_reject(self, reason: str, can_id: int) -> None:
+        self.counters.rejected[reason] += 1
+        t = self._tick_now
+        first, n = self._rejection_window.get(reason, (-math.inf, 0))
+        if t - first >= REJECTION_EVENT_PERIOD_S:
+            self._rejection_window[reason] = (t, 0)
+            self._emit(t, "rejection", reason=reason, can_id=can_id, suppressed_before=n,
+                       total=self.counters.rejected[reason])
+        else:
+            self._rejection_window[reason] = (first, n + 1)
+
+    def _emit(self, now: float, event: str, **fields: Any) -> None:
+        ev = {"t": round(now, 6), "agent": self.agent_id, "event": event, **fields}
+        if self.on_event is not None:
+            self.on_event(ev)
+        if self._keep_events:
+            self.events.append(ev)
+
+
+def _names(f: Fault) -> list[str]:
+    return [str(r.name) for r in Fault if r and f & r]
+
+
+def _sup_dict(s: Supervision) -> dict[str, Any]:
+    return {"mode": s.mode.name, "envelope": s.envelope, "v_safe": s.v_safe, "allocation": s.allocation,
+            "motor_mask": s.motor_mask}

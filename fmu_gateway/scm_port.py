@@ -1,0 +1,85 @@
+"""The companion's (SCM's) port on the SMI: read the FMU's health vector, send the SCM heartbeat.
+
+    port = ScmPort(bus, auth, agent_id)
+    port.step(now, state=fsm_state_code, mesh_hb_age=age_s_or_None)   # every companion tick
+    port.health            -> HealthVector | None   (None until the first authentic FMU_HEALTH)
+    port.health_t          -> float | None          (arrival time of that frame)
+    port.failed_motor      -> int                   (1..6, 0 = none)
+    port.faults            -> health.Fault flags
+    port.supervision       -> contracts.Supervision | None (what the FMU currently imposes)
+    port.fmu_alive(now)    -> bool                  (an FMU frame within FMU_HB_TIMEOUT)
+    port.on_health         = callback(now, HealthVector) on every change (optional)
+
+`step` polls and sends the heartbeat at the DBC cycle (SCM_HEARTBEAT, 50 ms); `poll(now)` and
+`send_heartbeat(now, ...)` are there to do the two separately. The heartbeat must come from the
+SCM's own main loop, not from a side thread: it is how the FMU notices a crashed or frozen SCM
+(paper §IV-A). `mesh_hb_age` is the age (s) of the last valid mesh heartbeat from any neighbour,
+None while the SCM has no neighbour; the FMU's C_comm uses it for t - t_last_hb > TAU_TIMEOUT.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+from fmu_gateway import smi
+from fmu_gateway.bus import SmiBus
+from fmu_gateway.contracts import Action, Supervision
+from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.health import Fault, HealthVector, Sigma
+from fmu_gateway.params import FmuParams
+from fmu_gateway.secoc import SmiAuth
+
+
+class ScmPort:
+    def __init__(self, bus: SmiBus, auth: SmiAuth, agent_id: int, params: FmuParams | None = None) -> None:
+        self.agent_id = agent_id
+        self.params = params or FmuParams()
+        self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_HEALTH, smi.FMU_SUPERVISORY, smi.FMU_HEARTBEAT})
+        self.health: HealthVector | None = None
+        self.health_t: float | None = None
+        self.faults = Fault.NONE
+        self.failed_motor = 0
+        self.supervision: Supervision | None = None
+        self.fmu_t: float | None = None
+        self.on_health: Callable[[float, HealthVector], None] | None = None
+        self._counter = 0
+        self._cycle = self.ep.codec.layout(smi.SCM_HEARTBEAT).cycle_s
+        self._next_hb = -math.inf
+
+    def step(self, now: float, state: int = 0, mesh_hb_age: float | None = None) -> None:
+        self.poll(now)
+        if now + 1e-9 >= self._next_hb:
+            self._next_hb = now + self._cycle
+            self.send_heartbeat(now, state, mesh_hb_age)
+
+    def poll(self, now: float) -> None:
+        for name, v in self.ep.poll(now):
+            if name == smi.FMU_HEALTH:
+                vec = HealthVector(Sigma(int(v["SigmaNav"])), Sigma(int(v["SigmaProp"])), Sigma(int(v["SigmaComm"])))
+                self.faults = Fault(int(v["FaultFlags"]) & sum(int(f) for f in Fault))
+                self.failed_motor = int(v["FailedMotor"])
+                if vec != self.health and self.on_health is not None:
+                    self.on_health(now, vec)
+                self.health, self.health_t, self.fmu_t = vec, now, now
+            elif name == smi.FMU_SUPERVISORY:
+                mode = int(v["ModeCmd"])
+                self.supervision = Supervision(
+                    mode=Action(mode) if mode in Action._value2member_map_ else Action.NONE,
+                    envelope=bool(v["EnvelopeActive"]), v_safe=v["VSafe"], allocation=bool(v["AllocActive"]),
+                    motor_mask=int(v["MotorMask"]), rtb_alt=v["RtbAlt"],
+                )
+                self.fmu_t = now
+            elif name == smi.FMU_HEARTBEAT:
+                self.fmu_t = now
+
+    def send_heartbeat(self, now: float, state: int = 0, mesh_hb_age: float | None = None) -> None:
+        self._counter = (self._counter + 1) % 256
+        age = smi.NOT_AVAILABLE_U16 if mesh_hb_age is None else min(mesh_hb_age * 1000.0, smi.NOT_AVAILABLE_U16 - 1)
+        self.ep.send(smi.SCM_HEARTBEAT, {"Counter": self._counter, "State": state & 0xFF, "MeshHbAgeMs": age}, now)
+
+    def fmu_alive(self, now: float) -> bool:
+        return self.fmu_t is not None and now - self.fmu_t <= self.params.FMU_HB_TIMEOUT
+
+    def close(self) -> None:
+        self.ep.close()

@@ -1,0 +1,182 @@
+"""The vehicle's side of the SMI: publishes atomic signals, obeys the FMU's supervisory commands.
+
+`SmiNode(vehicle, bus, auth, agent_id).step(now)` is called after every physics step. It
+
+- publishes from `vehicle.state` at the DBC cycle times: MOTOR_RPM every 4 ms (the FMU's own rate:
+  the RPM mismatch is the fastest fault to diverge, tau_max ≈ 93 ms), BATTERY and FCS_STATUS every
+  20 ms (FCS_STATUS also at once when mode, allocation or speed cap change, so the FMU sees an
+  enforcement take effect one step after commanding it), GNSS and LINK every 100 ms (the receiver's
+  and radio's native rates);
+- applies authenticated FMU_SUPERVISORY frames: ENFORCE_SAFE_ENVELOPE → set_velocity_limit(v_safe),
+  DEGRADED_ALLOCATION → set_allocation(HEX_TO_QUAD, failed motor), LAND → land(),
+  RTB → return_to_launch(alt), HOLD → AUTO_LOITER; and re-applies them if anything else (a GCS,
+  the SCM through a path that bypasses the gateway) moves the vehicle out of the enforced mode;
+- lands the vehicle by itself when the FMU heartbeat has been silent for FMU_HB_TIMEOUT (armed by
+  the first FMU heartbeat: a vehicle on a bench without an FMU is not "lost").
+
+Only authentic frames count: forged, replayed or tampered ones are refused by the SecOC layer.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+from fmu_gateway import smi
+from fmu_gateway.bus import SmiBus
+from fmu_gateway.contracts import Action
+from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.params import FmuParams
+from fmu_gateway.secoc import SmiAuth
+from sim_bridge.api import Allocation, CommandRefused, FlightMode, VehicleAPI
+
+EventSink = Callable[[dict[str, Any]], None]
+REASSERT_PERIOD_S = 0.25
+# Modes compatible with each enforced flight-mode action (an RTL ends in a landing, for instance).
+COMPATIBLE = {
+    Action.LAND: (FlightMode.AUTO_LAND,),
+    Action.RTB: (FlightMode.AUTO_RTL, FlightMode.AUTO_LAND),
+    Action.HOLD: (FlightMode.AUTO_LOITER, FlightMode.AUTO_RTL, FlightMode.AUTO_LAND),
+}
+
+
+class _Cycle:
+    __slots__ = ("cycle", "next_t")
+
+    def __init__(self, cycle: float) -> None:
+        self.cycle = cycle
+        self.next_t = -math.inf
+
+    def due(self, now: float) -> bool:
+        if now + 1e-9 < self.next_t:
+            return False
+        self.next_t = self.next_t + self.cycle if now - self.next_t < self.cycle else now + self.cycle
+        return True
+
+
+class SmiNode:
+    """SMI node of the flight-critical core (FCS, BMS, GNSS, COM) of one vehicle."""
+
+    def __init__(
+        self,
+        vehicle: VehicleAPI,
+        bus: SmiBus,
+        auth: SmiAuth,
+        agent_id: int,
+        params: FmuParams | None = None,
+        *,
+        on_event: EventSink | None = None,
+    ) -> None:
+        self.vehicle = vehicle
+        self.agent_id = agent_id
+        self.params = params or FmuParams()
+        self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_SUPERVISORY, smi.FMU_HEARTBEAT})
+        self.on_event = on_event
+        codec = self.ep.codec
+        self._cycles = {n: _Cycle(codec.layout(n).cycle_s) for n in (smi.MOTOR_RPM, smi.BATTERY, smi.GNSS, smi.LINK, smi.FCS_STATUS)}
+        self._mode_ids = codec.choices(smi.FCS_STATUS, "Mode")
+        self.supervision: dict[str, float] | None = None  # last authentic FMU_SUPERVISORY
+        self.fmu_hb_t: float | None = None
+        self.fmu_lost = False
+        self.refused: list[str] = []
+        self.applied: list[tuple[float, str]] = []
+        self._last_fcs: tuple[Any, ...] | None = None
+        self._last_reassert = -math.inf
+        self._link_hb_age: float | None = None
+
+    def set_link_heartbeat_age(self, age_s: float | None) -> None:
+        """Age of the last heartbeat heard over the radio (None = not known); sent in LINK.HbAgeMs."""
+        self._link_hb_age = age_s
+
+    # ------------------------------------------------------------------------ step
+    def step(self, now: float) -> None:
+        for name, values in self.ep.poll(now):
+            if name == smi.FMU_HEARTBEAT:
+                self.fmu_hb_t = now
+            elif name == smi.FMU_SUPERVISORY:
+                self.fmu_hb_t = now  # a supervisory frame is as good a sign of life
+                if self.supervision is None or values != self.supervision:
+                    self.supervision = values
+                    self._apply(now, values, reassert=False)
+        if self.supervision is not None and now - self._last_reassert >= REASSERT_PERIOD_S:
+            self._apply(now, self.supervision, reassert=True)
+        self._fmu_watchdog(now)
+        self._publish(now)
+
+    # ------------------------------------------------------------------ supervision
+    def _apply(self, now: float, v: dict[str, float], reassert: bool) -> None:
+        """Bring the vehicle in line with the supervisory state; only act where it differs."""
+        self._last_reassert = now
+        veh, st = self.vehicle, self.vehicle.state
+        if v["EnvelopeActive"] and (st.velocity_limit is None or st.velocity_limit > v["VSafe"] + 1e-3):
+            self._do(now, "ENFORCE_SAFE_ENVELOPE", lambda: veh.set_velocity_limit(v["VSafe"]))
+        mask = int(v["MotorMask"])
+        if v["AllocActive"] and mask and st.allocation is not Allocation.HEX_TO_QUAD:
+            failed = next(i + 1 for i in range(6) if mask & (1 << i))
+            self._do(now, "DEGRADED_ALLOCATION", lambda: veh.set_allocation(Allocation.HEX_TO_QUAD, failed))
+        mode = Action(int(v["ModeCmd"])) if int(v["ModeCmd"]) in Action._value2member_map_ else Action.NONE
+        if mode in COMPATIBLE and st.mode not in COMPATIBLE[mode] and st.armed and not st.landed:
+            if mode is Action.LAND:
+                self._do(now, "LAND", veh.land)
+            elif mode is Action.RTB:
+                alt = v["RtbAlt"] or None
+                self._do(now, "RTB", lambda: veh.return_to_launch(alt))
+            else:
+                self._do(now, "HOLD", lambda: veh.set_mode(FlightMode.AUTO_LOITER))
+
+    def _do(self, now: float, what: str, call: Callable[[], None]) -> None:
+        try:
+            call()
+        except (CommandRefused, ValueError) as exc:
+            self.refused.append(f"{what}: {exc}")
+            self._emit(now, "command_refused", action=what, reason=str(exc))
+            return
+        self.applied.append((now, what))
+        self._emit(now, "supervisory_applied", action=what)
+
+    def _fmu_watchdog(self, now: float) -> None:
+        if self.fmu_hb_t is None or self.fmu_lost:
+            return
+        if now - self.fmu_hb_t > self.params.FMU_HB_TIMEOUT:
+            self.fmu_lost = True
+            st = self.vehicle.state
+            self._emit(now, "fmu_lost", silent_s=round(now - self.fmu_hb_t, 3))
+            if st.armed and not st.landed and st.mode is not FlightMode.AUTO_LAND:
+                self._do(now, "LAND (FMU silent)", self.vehicle.land)
+        # A returning FMU is followed again through its supervisory frames; the landing stands.
+
+    # ---------------------------------------------------------------------- publish
+    def _publish(self, now: float) -> None:
+        st = self.vehicle.state
+        send, due = self.ep.send, self._cycles
+        if due[smi.MOTOR_RPM].due(now):
+            m = st.motors  # layout order: RpmCmd1..6, RpmMeas1..6, SampleTime, VBus
+            sample = int(round(now * 10_000)) % 65536
+            self.ep.send_seq(smi.MOTOR_RPM, [*m.rpm_cmd, *m.rpm_meas, sample, st.battery.voltage_v], now)
+        if due[smi.BATTERY].due(now):
+            b = st.battery
+            send(smi.BATTERY, {"Voltage": b.voltage_v, "Current": b.current_a, "Soc": b.soc * 100.0}, now)
+        if due[smi.GNSS].due(now):
+            g = st.gnss
+            send(smi.GNSS, {"Hdop": g.hdop, "Satellites": g.satellites, "FixType": g.fix_type, "Eph": g.eph_m}, now)
+        if due[smi.LINK].due(now):
+            age = self._link_hb_age
+            hb = smi.NOT_AVAILABLE_U16 if age is None else min(age * 1000.0, smi.NOT_AVAILABLE_U16 - 1)
+            send(smi.LINK, {"Snr": st.radio.snr_db, "Loss": st.radio.loss * 100.0, "HbAgeMs": hb}, now)
+        fcs = (st.fcs_ok and not st.crashed, st.mode, st.allocation, st.armed, st.landed, st.velocity_limit)
+        if due[smi.FCS_STATUS].due(now) or fcs != self._last_fcs:
+            self._last_fcs = fcs
+            send(smi.FCS_STATUS, {
+                "FcsOk": int(fcs[0]), "Mode": self._mode_ids.get(st.mode.name, 0),
+                "Allocation": 1 if st.allocation is Allocation.HEX_TO_QUAD else 0,
+                "Armed": int(st.armed), "Landed": int(st.landed),
+                "VelLimit": math.nan if st.velocity_limit is None else st.velocity_limit,
+            }, now)
+
+    def _emit(self, now: float, event: str, **fields: Any) -> None:
+        if self.on_event is not None:
+            self.on_event({"t": round(now, 6), "agent": self.agent_id, "event": event, **fields})
+
+    def close(self) -> None:
+        self.ep.close()
