@@ -17,9 +17,12 @@ COPY companion ./companion
 COPY swarm_sitl ./swarm_sitl
 COPY scenarios ./scenarios
 COPY docker/entrypoint.sh /usr/local/bin/swarm-sitl-entrypoint
+# The mesh dialect is generated once at build time (mavgen), not by every container at start.
 RUN pip install --no-cache-dir -e . \
- && chmod 0755 /usr/local/bin/swarm-sitl-entrypoint \
- && useradd --system --home /var/lib/swarm-sitl --create-home swarm
+ && python -c "from companion.dialect import load_dialect; load_dialect()" \
+ && chmod 0755 /usr/local/bin/swarm-sitl-entrypoint
+
+# Root inside the container: the sim container creates vcan0 (NET_ADMIN) in the agent's namespace.
 
 # Built-in scenarios by name, wherever the package is installed.
 ENV SWARM_SITL_SCENARIOS=/opt/swarm-sitl/scenarios \
