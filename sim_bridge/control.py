@@ -23,7 +23,11 @@ from sim_bridge.api import Allocation
 
 G = 9.80665
 N_ROTORS = 6
+PI = math.pi
 TWO_PI = 2.0 * math.pi
+I_LIM = 3.0  # rate-integrator clamp, rad/s^2 of angular acceleration
+# module-level names: the 250 Hz loop looks these up faster than math.<name>
+sqrt, sin, cos, atan2 = math.sqrt, math.sin, math.cos, math.atan2
 
 
 def rotor_geometry(arm_m: float = 0.5) -> list[tuple[float, float, float]]:
@@ -108,7 +112,7 @@ class FlightController:
         self.k_q = k_q
         self.thrust_min = thrust_min_n
         self.thrust_max = thrust_max_n
-        self.gains = gains or ControlGains()
+        self.set_gains(gains or ControlGains())
         # setpoints
         self.xy_pos = True
         self.z_pos = True
@@ -125,8 +129,6 @@ class FlightController:
         self.allocation = Allocation.HEXA
         self.failed_motor: int | None = None
         self.set_allocation(Allocation.HEXA, None)
-        self.out = [0.0] * N_ROTORS
-        self._yaw_part = [0.0] * N_ROTORS
         # last inner-loop values, for telemetry and tests
         self.roll_sp = self.pitch_sp = 0.0
         self.collective_n = 0.0
@@ -140,12 +142,27 @@ class FlightController:
         self._coeffs = coeffs
         self._active = active
         self._n_active = sum(active)
+        self._idx = [i for i in range(N_ROTORS) if active[i]]
+        self._rp_coeffs = [(coeffs[i][1], coeffs[i][2]) for i in self._idx]
+        self._yaw_coeffs = [coeffs[i][3] for i in self._idx]
+        self._hexa_coeffs = tuple((c[1], c[2], c[3]) for c in coeffs)
+        self.out = [0.0] * N_ROTORS
         self.allocation = allocation
         self.failed_motor = failed_motor if allocation is Allocation.HEX_TO_QUAD else None
 
     @property
     def active(self) -> list[bool]:
         return list(self._active)
+
+    def set_gains(self, gains: ControlGains) -> None:
+        """Use `gains` (the hot loop reads a flattened copy, so change gains only through here)."""
+        self.gains = gains
+        g = gains
+        self._g = (
+            g.pos_p, g.pos_p_z, g.vel_p, g.vel_i * self.dt, g.vel_p_z, g.vel_i_z * self.dt,
+            g.att_p, g.yaw_p, g.rate_p, g.rate_i * self.dt, g.rate_p_yaw, g.rate_i_yaw * self.dt,
+            g.acc_xy_max, G * math.tan(g.tilt_max_rad), g.tilt_max_rad, g.rate_max, g.yaw_rate_max,
+        )  # fmt: skip
 
     def update(
         self,
@@ -154,130 +171,139 @@ class FlightController:
         phi: float, theta: float, psi: float,
         p: float, q: float, r: float,
     ) -> list[float]:  # fmt: skip
-        g = self.gains
-        dt = self.dt
-        # --- position -> velocity (horizontal): P with an approach profile that respects a_max
+        (kp, kp_z, kv, kvi, kv_z, kvi_z, katt, kyaw, krate, krate_i, krate_y, krate_yi,
+         acc_max, amax, tmax, rm, yrm) = self._g  # fmt: skip
+        # --- position -> velocity (horizontal): P with an approach profile that respects acc_max
         if self.xy_pos:
             en = self.sp_n - n
             ee = self.sp_e - e
-            vn_sp = g.pos_p * en + self.sp_vn
-            ve_sp = g.pos_p * ee + self.sp_ve
-            dist = math.sqrt(en * en + ee * ee)
-            vcap = math.sqrt(2.0 * g.acc_xy_max * 0.5 * dist)  # half the budget: margin for lag
-            vcap = vcap if vcap < self.vxy_max else self.vxy_max
+            vn_sp = kp * en + self.sp_vn
+            ve_sp = kp * ee + self.sp_ve
+            vcap = sqrt(acc_max * sqrt(en * en + ee * ee))  # = sqrt(2 * a/2 * dist): margin for lag
+            if vcap > self.vxy_max:
+                vcap = self.vxy_max
         else:
             vn_sp = self.sp_vn
             ve_sp = self.sp_ve
             vcap = self.vxy_max
-        vh = math.sqrt(vn_sp * vn_sp + ve_sp * ve_sp)
-        if vh > vcap and vh > 1e-9:
-            k = vcap / vh
+        vh2 = vn_sp * vn_sp + ve_sp * ve_sp
+        if vh2 > vcap * vcap and vh2 > 1e-18:
+            k = vcap / sqrt(vh2)
             vn_sp *= k
             ve_sp *= k
-        # vertical
-        vd_sp = g.pos_p_z * (self.sp_d - d) + self.sp_vd if self.z_pos else self.sp_vd
+        vd_sp = kp_z * (self.sp_d - d) + self.sp_vd if self.z_pos else self.sp_vd
         if vd_sp < -self.vz_up:
             vd_sp = -self.vz_up
         elif vd_sp > self.vz_dn:
             vd_sp = self.vz_dn
-        # --- velocity -> acceleration (PI), tilt-limited
+        # --- velocity -> acceleration (PI), tilt-limited, conditional integration (no wind-up)
         evn = vn_sp - vn
         eve = ve_sp - ve
         evd = vd_sp - vd
-        an = g.vel_p * evn + self.i_vn
-        ae = g.vel_p * eve + self.i_ve
-        ad = g.vel_p_z * evd + self.i_vd
-        amax = G * math.tan(g.tilt_max_rad)
-        ah = math.sqrt(an * an + ae * ae)
-        sat_xy = ah > amax
-        if sat_xy:
-            k = amax / ah
+        an = kv * evn + self.i_vn
+        ae = kv * eve + self.i_ve
+        ad = kv_z * evd + self.i_vd
+        ah2 = an * an + ae * ae
+        if ah2 > amax * amax:
+            k = amax / sqrt(ah2)
             an *= k
             ae *= k
-        else:  # conditional integration: no wind-up while the tilt limit is active
-            self.i_vn += g.vel_i * evn * dt
-            self.i_ve += g.vel_i * eve * dt
+        else:
+            self.i_vn += kvi * evn
+            self.i_ve += kvi * eve
         if ad > 0.7 * G:
-            ad = 0.7 * G  # never command a dive faster than 0.3 g of lift
+            ad = 0.7 * G  # never command less than 0.3 g of lift
         elif ad < -0.8 * G:
             ad = -0.8 * G
         else:
-            self.i_vd += g.vel_i_z * evd * dt
+            self.i_vd += kvi_z * evd
         # --- acceleration -> attitude and collective thrust
-        cy = math.cos(psi)
-        sy = math.sin(psi)
-        a_fwd = cy * an + sy * ae
-        a_right = -sy * an + cy * ae
+        cy = cos(psi)
+        sy = sin(psi)
         lift = G - ad
-        pitch_sp = -math.atan2(a_fwd, lift)
-        roll_sp = math.atan2(a_right * math.cos(pitch_sp), lift)
-        tmax = g.tilt_max_rad
-        pitch_sp = tmax if pitch_sp > tmax else (-tmax if pitch_sp < -tmax else pitch_sp)
-        roll_sp = tmax if roll_sp > tmax else (-tmax if roll_sp < -tmax else roll_sp)
+        pitch_sp = -atan2(cy * an + sy * ae, lift)
+        roll_sp = atan2((cy * ae - sy * an) * cos(pitch_sp), lift)
+        if pitch_sp > tmax:
+            pitch_sp = tmax
+        elif pitch_sp < -tmax:
+            pitch_sp = -tmax
+        if roll_sp > tmax:
+            roll_sp = tmax
+        elif roll_sp < -tmax:
+            roll_sp = -tmax
         self.roll_sp = roll_sp
         self.pitch_sp = pitch_sp
-        tilt_cos = math.cos(phi) * math.cos(theta)
-        if tilt_cos < 0.5:
-            tilt_cos = 0.5
-        collective = self.mass * lift / tilt_cos
+        tilt_cos = cos(phi) * cos(theta)
+        collective = self.mass * lift / (tilt_cos if tilt_cos > 0.5 else 0.5)
         self.collective_n = collective
-        # --- attitude -> body rates
-        p_sp = g.att_p * (roll_sp - phi)
-        q_sp = g.att_p * (pitch_sp - theta)
-        rm = g.rate_max
-        p_sp = rm if p_sp > rm else (-rm if p_sp < -rm else p_sp)
-        q_sp = rm if q_sp > rm else (-rm if q_sp < -rm else q_sp)
+        # --- attitude -> body rates (P), rates -> torques (PI)
+        p_sp = katt * (roll_sp - phi)
+        q_sp = katt * (pitch_sp - theta)
+        if p_sp > rm:
+            p_sp = rm
+        elif p_sp < -rm:
+            p_sp = -rm
+        if q_sp > rm:
+            q_sp = rm
+        elif q_sp < -rm:
+            q_sp = -rm
         if self.sp_yaw_rate is None:
-            ey = (self.sp_yaw - psi + math.pi) % TWO_PI - math.pi
-            r_sp = g.yaw_p * ey
+            r_sp = kyaw * ((self.sp_yaw - psi + PI) % TWO_PI - PI)
         else:
             r_sp = self.sp_yaw_rate
-        yrm = g.yaw_rate_max
-        r_sp = yrm if r_sp > yrm else (-yrm if r_sp < -yrm else r_sp)
-        # --- rates -> torques (PI)
+        if r_sp > yrm:
+            r_sp = yrm
+        elif r_sp < -yrm:
+            r_sp = -yrm
         ep = p_sp - p
         eq = q_sp - q
         er = r_sp - r
-        self.i_p += g.rate_i * ep * dt
-        self.i_q += g.rate_i * eq * dt
-        self.i_r += g.rate_i_yaw * er * dt
-        # integrator clamps: enough to trim a lost 40 % rotor, not enough to wind up a flip
-        ilim = 3.0
-        self.i_p = ilim if self.i_p > ilim else (-ilim if self.i_p < -ilim else self.i_p)
-        self.i_q = ilim if self.i_q > ilim else (-ilim if self.i_q < -ilim else self.i_q)
-        self.i_r = ilim if self.i_r > ilim else (-ilim if self.i_r < -ilim else self.i_r)
-        roll_t = self.ixx * (g.rate_p * ep + self.i_p)
-        pitch_t = self.iyy * (g.rate_p * eq + self.i_q)
-        yaw_t = self.izz * (g.rate_p_yaw * er + self.i_r)
-        return self._mix(collective, roll_t, pitch_t, yaw_t)
+        # integrator clamps: enough to trim a weak rotor, not enough to wind up a flip
+        i_p = self.i_p + krate_i * ep
+        i_q = self.i_q + krate_i * eq
+        i_r = self.i_r + krate_yi * er
+        self.i_p = i_p = I_LIM if i_p > I_LIM else (-I_LIM if i_p < -I_LIM else i_p)
+        self.i_q = i_q = I_LIM if i_q > I_LIM else (-I_LIM if i_q < -I_LIM else i_q)
+        self.i_r = i_r = I_LIM if i_r > I_LIM else (-I_LIM if i_r < -I_LIM else i_r)
+        return self._mix(
+            collective, self.ixx * (krate * ep + i_p), self.iyy * (krate * eq + i_q), self.izz * (krate_y * er + i_r)
+        )
 
     def _mix(self, collective: float, roll_t: float, pitch_t: float, yaw_t: float) -> list[float]:
-        """Thrust per rotor; on saturation give up yaw first (scaled down), then collective, then attitude."""
+        """Thrust per rotor (N). Fast path for the unsaturated hexa; everything else in _mix_general."""
+        if self._n_active != N_ROTORS:
+            return self._mix_general(collective, roll_t, pitch_t, yaw_t)
+        (a0, b0, c0), (a1, b1, c1), (a2, b2, c2), (a3, b3, c3), (a4, b4, c4), (a5, b5, c5) = self._hexa_coeffs
+        base = collective * (1.0 / N_ROTORS)
+        t0 = base + a0 * roll_t + b0 * pitch_t + c0 * yaw_t
+        t1 = base + a1 * roll_t + b1 * pitch_t + c1 * yaw_t
+        t2 = base + a2 * roll_t + b2 * pitch_t + c2 * yaw_t
+        t3 = base + a3 * roll_t + b3 * pitch_t + c3 * yaw_t
+        t4 = base + a4 * roll_t + b4 * pitch_t + c4 * yaw_t
+        t5 = base + a5 * roll_t + b5 * pitch_t + c5 * yaw_t
+        if min(t0, t1, t2, t3, t4, t5) < self.thrust_min or max(t0, t1, t2, t3, t4, t5) > self.thrust_max:
+            return self._mix_general(collective, roll_t, pitch_t, yaw_t)
+        self.out = out = [t0, t1, t2, t3, t4, t5]
+        return out
+
+    def _mix_general(self, collective: float, roll_t: float, pitch_t: float, yaw_t: float) -> list[float]:
+        """Any allocation, with saturation: give up yaw first (scaled down), then collective, then attitude."""
         lo = self.thrust_min
         hi = self.thrust_max
-        out = self.out
-        yaw_part = self._yaw_part
-        c = self._coeffs
-        act = self._active
-        umin = 1e9
-        umax = -1e9
-        for i in range(N_ROTORS):
-            if act[i]:
-                ci = c[i]
-                u = ci[1] * roll_t + ci[2] * pitch_t
-                out[i] = u
-                yaw_part[i] = ci[3] * yaw_t
-                if u < umin:
-                    umin = u
-                if u > umax:
-                    umax = u
+        u = [0.0] * self._n_active
+        w = [0.0] * self._n_active
+        for j, (a, b) in enumerate(self._rp_coeffs):
+            u[j] = a * roll_t + b * pitch_t
+            w[j] = self._yaw_coeffs[j] * yaw_t
+        umin = min(u)
+        umax = max(u)
         base = collective / self._n_active
         span = umax - umin
         room = hi - lo
+        k_yaw = 1.0
         if span > room:  # roll/pitch alone saturate: scale them, centre the collective, no yaw
             k = room / span
-            for i in range(N_ROTORS):
-                out[i] *= k
+            u = [x * k for x in u]
             base = lo - umin * k
             k_yaw = 0.0
         else:
@@ -286,17 +312,18 @@ class FlightController:
             elif base + umax > hi:
                 base = hi - umax
             # largest share of the yaw demand that keeps every rotor inside [lo, hi]
-            k_yaw = 1.0
-            for i in range(N_ROTORS):
-                w = yaw_part[i]
-                if w > 0.0:
-                    lim = (hi - base - out[i]) / w
-                elif w < 0.0:
-                    lim = (lo - base - out[i]) / w
+            for j in range(self._n_active):
+                wj = w[j]
+                if wj > 0.0:
+                    lim = (hi - base - u[j]) / wj
+                elif wj < 0.0:
+                    lim = (lo - base - u[j]) / wj
                 else:
                     continue
                 if lim < k_yaw:
                     k_yaw = lim if lim > 0.0 else 0.0
-        for i in range(N_ROTORS):
-            out[i] = out[i] + base + k_yaw * yaw_part[i] if act[i] else 0.0
+        out = [0.0] * N_ROTORS
+        for j, i in enumerate(self._idx):
+            out[i] = u[j] + base + k_yaw * w[j]
+        self.out = out
         return out

@@ -9,9 +9,12 @@ every noise sequence.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+sqrt = math.sqrt  # module-level: the per-step loops look it up faster than math.sqrt
 
 # ----------------------------------------------------------------------------------------- motors
 
@@ -50,6 +53,7 @@ class MotorBank:
         self.current = [0.0] * n
         self.efficiency = [1.0] * n
         self._sqrt_eff = [1.0] * n
+        self._rpm_prev = [0.0] * n
         self.total_current = 0.0
         self.total_thrust = 0.0
         self.set_params(params)
@@ -74,45 +78,114 @@ class MotorBank:
     def rpm_for_thrust(self, thrust_n: float) -> float:
         return math.sqrt(thrust_n / self.k_thrust) if thrust_n > 0.0 else 0.0
 
-    def update(self, cmd: list[float]) -> None:
-        """Advance one dt towards the commanded rpm `cmd` (already clamped by the caller)."""
+    def drive(self, thrust_sp: Sequence[float], active: Sequence[bool]) -> None:
+        """Advance one dt with the ESCs commanded to the rpm that makes `thrust_sp` (N) on a healthy
+        motor; inactive motors are commanded off, active ones never below idle."""
+        k = self.k_thrust
+        lo = self.params.rpm_idle
+        hi = self.params.rpm_max
+        cmd = self.rpm_cmd
+        for i in range(self.n):
+            if active[i]:
+                t = thrust_sp[i]
+                w = sqrt(t / k) if t > 0.0 else 0.0
+                cmd[i] = lo if w < lo else (hi if w > hi else w)
+            else:
+                cmd[i] = 0.0
+        self._advance()
+
+    def drive6(self, thrust_sp: Sequence[float]) -> None:
+        """drive() for six active motors, unrolled: this runs every physics step in normal flight and
+        costs a third of the looped version."""
+        ik = 1.0 / self.k_thrust
+        lo = self.params.rpm_idle
+        hi = self.params.rpm_max
+        t0, t1, t2, t3, t4, t5 = thrust_sp
+        c0 = sqrt(t0 * ik) if t0 > 0.0 else 0.0
+        c1 = sqrt(t1 * ik) if t1 > 0.0 else 0.0
+        c2 = sqrt(t2 * ik) if t2 > 0.0 else 0.0
+        c3 = sqrt(t3 * ik) if t3 > 0.0 else 0.0
+        c4 = sqrt(t4 * ik) if t4 > 0.0 else 0.0
+        c5 = sqrt(t5 * ik) if t5 > 0.0 else 0.0
+        c0 = lo if c0 < lo else (hi if c0 > hi else c0)
+        c1 = lo if c1 < lo else (hi if c1 > hi else c1)
+        c2 = lo if c2 < lo else (hi if c2 > hi else c2)
+        c3 = lo if c3 < lo else (hi if c3 > hi else c3)
+        c4 = lo if c4 < lo else (hi if c4 > hi else c4)
+        c5 = lo if c5 < lo else (hi if c5 > hi else c5)
+        self.rpm_cmd = [c0, c1, c2, c3, c4, c5]
+        top = self._rpm_max_now
+        a = self._alpha
+        s0, s1, s2, s3, s4, s5 = self._sqrt_eff
+        r0, r1, r2, r3, r4, r5 = self.rpm
+        # commanded rpm is never 0 here (idle floor), so only a dead motor (s = 0) has target 0
+        r0 += a * ((c0 if c0 < top else top) * s0 - r0)
+        r1 += a * ((c1 if c1 < top else top) * s1 - r1)
+        r2 += a * ((c2 if c2 < top else top) * s2 - r2)
+        r3 += a * ((c3 if c3 < top else top) * s3 - r3)
+        r4 += a * ((c4 if c4 < top else top) * s4 - r4)
+        r5 += a * ((c5 if c5 < top else top) * s5 - r5)
+        if min(r0, r1, r2, r3, r4, r5) < 1.0:
+            self.rpm = [r0, r1, r2, r3, r4, r5]
+            for i in range(6):
+                if self._sqrt_eff[i] == 0.0 and self.rpm[i] < 1.0:
+                    self.rpm[i] = 0.0
+            r0, r1, r2, r3, r4, r5 = self.rpm
+        else:
+            self.rpm = [r0, r1, r2, r3, r4, r5]
+        k = self.k_thrust
+        self.thrust = [k * r0 * r0, k * r1 * r1, k * r2 * r2, k * r3 * r3, k * r4 * r4, k * r5 * r5]
+
+    def update(self, cmd: Sequence[float]) -> None:
+        """Advance one dt towards the commanded rpm `cmd`."""
+        self.rpm_cmd[:] = cmd
+        self._advance()
+
+    def _advance(self) -> None:
+        cmd = self.rpm_cmd
         rpm = self.rpm
         thrust = self.thrust
-        current = self.current
         sq = self._sqrt_eff
-        eff = self.efficiency
         a = self._alpha
         k = self.k_thrust
-        p = self.params
-        i0 = p.current_idle_a
-        ki = p.current_k
-        kacc = p.current_accel_k / self.dt
         top = self._rpm_max_now
-        tot_i = 0.0
-        tot_t = 0.0
         for i in range(self.n):
             c = cmd[i]
-            self.rpm_cmd[i] = c
             target = (c if c < top else top) * sq[i]
-            w_old = rpm[i]
-            w = w_old + a * (target - w_old)
+            w = rpm[i]
+            w += a * (target - w)
             if target == 0.0 and w < 1.0:
                 w = 0.0  # a stopped rotor stops (no endless exponential tail)
             rpm[i] = w
-            t = k * w * w
-            thrust[i] = t
-            tot_t += t
-            e = eff[i]
-            if e <= 0.0 or c <= 0.0:
+            thrust[i] = k * w * w
+
+    def update_currents(self, elapsed_s: float) -> float:
+        """Refresh per-motor currents (A) from the rpm change over the last `elapsed_s`; returns the total.
+
+        Called at the guidance rate (50 Hz), not every step: the battery integrates charge over that
+        interval and the ESC current is a telemetry signal, so 20 ms resolution is enough.
+        """
+        p = self.params
+        i0 = p.current_idle_a
+        ki = p.current_k
+        kacc = p.current_accel_k / elapsed_s
+        prev = self._rpm_prev
+        tot = 0.0
+        for i in range(self.n):
+            e = self.efficiency[i]
+            w = self.rpm[i]
+            if e <= 0.0 or self.rpm_cmd[i] <= 0.0:
                 amps = 0.0
             else:
-                dw = w - w_old
-                effort = t / e
-                amps = i0 + ki * effort * math.sqrt(effort) + (kacc * dw if dw > 0.0 else 0.0)
-            current[i] = amps
-            tot_i += amps
-        self.total_current = tot_i
-        self.total_thrust = tot_t
+                dw = w - prev[i]
+                effort = self.thrust[i] / e
+                amps = i0 + ki * effort * sqrt(effort) + (kacc * dw if dw > 0.0 else 0.0)
+            prev[i] = w
+            self.current[i] = amps
+            tot += amps
+        self.total_current = tot
+        self.total_thrust = sum(self.thrust)
+        return tot
 
 
 # ---------------------------------------------------------------------------------------- battery
@@ -173,16 +246,16 @@ class Battery:
         self._r = p.r_internal_ohm * (1.0 + p.sag_r_factor * m)
         self._ocv = cell_ocv(self.soc) * p.cells
 
-    def update(self, motor_current_a: float) -> float:
-        """Draw `motor_current_a` plus avionics for one dt; returns the terminal voltage."""
+    def update(self, motor_current_a: float, steps: int = 1) -> float:
+        """Draw `motor_current_a` plus avionics for `steps` dt; returns the terminal voltage."""
         i = motor_current_a + self.params.avionics_current_a
         self.current = i
-        dmah = i * self._mah_per_amp_step
+        dmah = i * self._mah_per_amp_step * steps
         self.consumed_mah += dmah
         self.soc -= dmah / self.params.capacity_mah
         if self.soc < 0.0:
             self.soc = 0.0
-        self._steps_to_ocv -= 1
+        self._steps_to_ocv -= steps
         if self._steps_to_ocv <= 0:  # the OCV moves slowly: refresh it at ~10 Hz
             self._steps_to_ocv = 25
             self._ocv = cell_ocv(self.soc) * self.params.cells

@@ -51,6 +51,7 @@ K_Q = 0.016  # rotor drag torque per newton of thrust, m (typical for 15-18" pro
 GUIDANCE_DIV = 5  # guidance every 5 physics steps (50 Hz at dt = 4 ms)
 SENSOR_DIV = 25  # GNSS and radio every 25 steps (10 Hz)
 NAV_TAU_S = 1.0  # how quickly the navigation estimate follows the GNSS error
+ZERO6 = (0.0,) * 6
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,6 @@ class Vehicle:
         self._gust_sigma = 0.0
         self._gust = [0.0, 0.0, 0.0]
         self._wind = (0.0, 0.0, 0.0)
-        self._rpm_cmd = [0.0] * 6
         self._max_tilt_since_reset = 0.0
         self._state: VehicleState | None = None
         self.guidance = Guidance(self)
@@ -222,38 +222,26 @@ class Vehicle:
                 self.fdm.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             return
         if self._steps % GUIDANCE_DIV == 0:
+            self.battery.update(self.motors.update_currents(GUIDANCE_DIV * self.dt), GUIDANCE_DIV)
             self.guidance.update()
             self._check_landed()
         f = self.fdm
         m = self.motors
-        cmd = self._rpm_cmd
-        if self._armed:
-            if self.guidance.ground_idle():
-                self.ctrl.reset()
-                idle = m.params.rpm_idle
-                active = self.ctrl._active
-                for i in range(6):
-                    cmd[i] = idle if active[i] else 0.0
-            else:
-                thrust = self.ctrl.update(
-                    f.n + self._nav_n, f.e + self._nav_e, f.d + self._nav_d,
-                    f.vn, f.ve, f.vd, f.phi, f.theta, f.psi, f.p, f.q, f.r,
-                )  # fmt: skip
-                kt = m.k_thrust
-                lo = m.params.rpm_idle
-                hi = m.params.rpm_max
-                active = self.ctrl._active
-                for i in range(6):
-                    if active[i]:
-                        w = math.sqrt(thrust[i] / kt) if thrust[i] > 0.0 else 0.0
-                        cmd[i] = lo if w < lo else (hi if w > hi else w)
-                    else:
-                        cmd[i] = 0.0
+        if not self._armed:
+            m.update(ZERO6)
+        elif self.guidance._idle:
+            self.ctrl.reset()
+            m.drive(ZERO6, self.ctrl._active)  # zero thrust demand = idle rpm on the active rotors
         else:
-            for i in range(6):
-                cmd[i] = 0.0
-        m.update(cmd)
-        m.set_supply_voltage(self.battery.update(m.total_current))
+            c = self.ctrl
+            thrust = c.update(
+                f.n + self._nav_n, f.e + self._nav_e, f.d + self._nav_d,
+                f.vn, f.ve, f.vd, f.phi, f.theta, f.psi, f.p, f.q, f.r,
+            )  # fmt: skip
+            if c._n_active == 6:
+                m.drive6(thrust)
+            else:
+                m.drive(thrust, c._active)
         t = m.thrust
         s = self._spin
         yaw = s[0] * t[0] + s[1] * t[1] + s[2] * t[2] + s[3] * t[3] + s[4] * t[4] + s[5] * t[5]
@@ -274,6 +262,7 @@ class Vehicle:
 
     def _update_sensors(self) -> None:
         """GNSS epoch, navigation error, radio link and wind gusts (10 Hz)."""
+        self.motors.set_supply_voltage(self.battery.voltage)  # top rpm follows the pack (10 Hz is plenty)
         g = self.gnss
         g.update()
         a = self._nav_a
@@ -572,6 +561,7 @@ class Vehicle:
             self.ctrl.thrust_max = self.motors.params.thrust_max_n
         elif name == "MPC_TILTMAX_AIR":
             self.ctrl.gains.tilt_max_rad = math.radians(value)
+            self.ctrl.set_gains(self.ctrl.gains)
         elif name == "SIM_BAT_CAP":
             self.battery.params.capacity_mah = float(value)
         elif name == "SIM_GPS_UERE":

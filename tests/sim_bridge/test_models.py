@@ -29,6 +29,12 @@ from sim_bridge.models import (
 DT = 1.0 / 250.0
 
 
+def spin(m: MotorBank, cmd: list[float], steps: int) -> None:
+    for _ in range(steps):
+        m.update(cmd)
+        m.update_currents(DT)
+
+
 def test_motor_first_order_lag_reaches_63pct_after_tau() -> None:
     m = MotorBank(MotorParams(tau_s=0.048), DT)
     cmd = [4000.0] * 6
@@ -52,27 +58,22 @@ def test_motor_efficiency_fault_rpm_falls_short_and_current_rises() -> None:
     m = MotorBank(MotorParams(), DT)
     m.set_efficiency(4, 0.6)
     cmd = [4000.0] * 6
-    for _ in range(500):
-        m.update(cmd)
+    spin(m, cmd, 500)
     assert m.rpm[4] == pytest.approx(math.sqrt(0.6) * 4000.0, rel=1e-3)
     assert m.thrust[4] == pytest.approx(0.6 * m.thrust[0], rel=1e-3)
     # same command: the ESC's effort (and so its current) is that of the healthy motor ...
     assert m.current[4] == pytest.approx(m.current[0], rel=1e-3)
     # ... and to make the healthy thrust it must be driven harder: current x (1/0.6)^1.5
-    m.update([4000.0] * 4 + [4000.0 / math.sqrt(0.6)] + [4000.0])
-    for _ in range(500):
-        m.update([4000.0] * 4 + [4000.0 / math.sqrt(0.6)] + [4000.0])
+    spin(m, [4000.0] * 4 + [4000.0 / math.sqrt(0.6)] + [4000.0], 500)
     assert m.thrust[4] == pytest.approx(m.thrust[0], rel=1e-3)
     assert m.current[4] > 1.9 * m.current[0]
 
 
 def test_motor_off_stops() -> None:
     m = MotorBank(MotorParams(), DT)
-    for _ in range(250):
-        m.update([4000.0] * 6)
+    spin(m, [4000.0] * 6, 250)
     m.set_efficiency(0, 0.0)
-    for _ in range(250):
-        m.update([4000.0] * 6)
+    spin(m, [4000.0] * 6, 250)
     assert m.rpm[0] == 0.0 and m.thrust[0] == 0.0 and m.current[0] == 0.0
 
 
@@ -81,6 +82,14 @@ def test_cell_ocv_monotonic_full_and_empty() -> None:
     v = [cell_ocv(s) for s in socs]
     assert all(b >= a for a, b in zip(v, v[1:], strict=False))
     assert v[-1] == pytest.approx(4.2) and v[0] < 3.4
+
+
+def test_motor_current_spikes_while_spinning_up() -> None:
+    m = MotorBank(MotorParams(), DT)
+    spin(m, [3000.0] * 6, 500)
+    steady = m.current[0]
+    spin(m, [5000.0] * 6, 2)
+    assert m.current[0] > 2.0 * steady
 
 
 def test_battery_sags_under_load_and_counts_charge() -> None:
