@@ -314,8 +314,12 @@ def list_scenarios() -> list[str]:
 
 
 def _display_path(path: Path) -> str:
+    """Relative to the working directory when inside it (as the user typed it), else absolute."""
+    cwd = Path.cwd().resolve()
+    if cwd == Path(cwd.anchor):
+        return str(path.resolve())
     try:
-        return str(path.resolve().relative_to(Path.cwd().resolve()))
+        return str(path.resolve().relative_to(cwd))
     except ValueError:
         return str(path)
 
