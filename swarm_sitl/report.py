@@ -344,6 +344,25 @@ def events_html(events: list[dict[str, Any]], limit: int = 400) -> str:
             f"<th>event</th><th>fields</th></tr>{''.join(rows)}</table>{more}</details>")  # fmt: skip
 
 
+_HINTS = (
+    (".tlog", "MAVLink telemetry: <code>mavlogdump.py FILE</code> or MAVExplorer"),
+    ("smi_", "SMI capture (python-can log): decode with <code>fmu_gateway/smi.dbc</code>, e.g. <code>cantools decode</code>"),
+    ("events.jsonl", "one JSON event per line"),
+    ("summary.json", "the machine-readable result (DESIGN.md §5)"),
+)
+
+
+def files_html(folder: RunFolder) -> str:
+    """What else the folder holds and how to open it."""
+    rows = []
+    for p in sorted(folder.path.iterdir()):
+        if not p.is_file() or p.name.endswith(".tmp") or p.name == "report.html":
+            continue
+        hint = next((h for key, h in _HINTS if key in p.name), "")
+        rows.append(f"<tr><td><code>{_e(p.name)}</code></td><td>{p.stat().st_size / 1024:.1f} kB</td><td>{hint}</td></tr>")
+    return "<table class=files><tr><th>file</th><th>size</th><th>open with</th></tr>" + "".join(rows) + "</table>"
+
+
 CSS = """body{font-family:sans-serif;margin:1.5em auto;max-width:980px;color:#222}
 h1{font-size:1.5em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.4em}h3{font-size:1em}
 table{border-collapse:collapse;margin:.4em 0}td,th{border:1px solid #ccc;padding:.25em .6em;text-align:left;font-size:.9em}
@@ -361,7 +380,7 @@ def build_report_html(run_dir: str | os.PathLike[str]) -> str:
             "<h2>Summary</h2>", summary_html(s), agents_html(run), "<h2>ConOps timing (paper §V-D)</h2>", conops_html(s.get("faults", []))]  # fmt: skip
     for name, b64 in imgs:
         body.append(f"<h2>{_e(name)}</h2><img alt='{_e(name)}' src='data:image/png;base64,{b64}'>")
-    body += ["<h2>Events</h2>", events_html(run.events)]
+    body += ["<h2>Events</h2>", events_html(run.events), "<h2>Files in this run folder</h2>", files_html(run.folder)]
     return (f"<!DOCTYPE html>\n<html lang=en><head><meta charset=utf-8><title>{_e(title)} — swarm-sitl report</title>"
             f"<style>{CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")  # fmt: skip
 

@@ -83,6 +83,7 @@ def test_report_parses_and_embeds_three_pngs(tmp_path: Path) -> None:
                    "over", "contained", "64/64 cells", "2 unsigned", "motor_efficiency on agent D", "distance flown", "relay"):  # fmt: skip
         assert needle in text, needle
     assert "table" in p.tags
+    assert "trajectory.csv" in text and "summary.json" in text  # the files section lists what else is there
 
 
 def test_report_from_a_folder_with_only_a_summary(tmp_path: Path) -> None:
