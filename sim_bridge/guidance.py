@@ -37,7 +37,7 @@ class Guidance:
         self.c = vehicle.ctrl
         self.dt = vehicle.dt * 5  # called every GUIDANCE_DIV steps
         self.mission: list[MissionItem] = []
-        self.mission_current = 0
+        self._cur = 0
         self.mission_reached = -1
         self.mission_finished = False
         self._phase = ""  # sub-state of TAKEOFF/MISSION/RTL/LAND
@@ -50,6 +50,11 @@ class Guidance:
         self._has_flown = False
         self._idle_time = 0.0
         self._hold_here(on_ground=True)
+
+    @property
+    def mission_current(self) -> int:
+        """MissionItem.seq of the item being flown (the shim's seqs may have gaps for DO_* items)."""
+        return self.mission[self._cur].seq if self.mission else 0
 
     # --------------------------------------------------------------- per-step (cheap) queries
     def ground_idle(self) -> bool:
@@ -97,7 +102,7 @@ class Guidance:
             if not self.mission:
                 raise CommandRefused("Mission denied: no mission uploaded")
             if self.mission_finished:
-                self.mission_current = 0
+                self._cur = 0
                 self.mission_reached = -1
                 self.mission_finished = False
             self._enter(mode, "start")
@@ -159,33 +164,44 @@ class Guidance:
         self._update_idle()
 
     def set_mission(self, items: list[MissionItem]) -> None:
+        """Replace the mission (an empty list clears it). Seqs must increase; gaps are allowed."""
+        last = -1
         for i, it in enumerate(items):
-            if it.seq != i:
-                raise ValueError(f"mission item {i} has seq {it.seq}: items must be numbered 0..n-1")
+            if not isinstance(it.seq, int) or it.seq <= last:
+                raise ValueError(f"mission item {i} has seq {it.seq!r}: seqs must increase")
+            last = it.seq
             if it.command not in NAV_COMMANDS and it.command < FIRST_NON_NAV_CMD:
-                raise ValueError(f"mission item {i}: unsupported command {it.command}")
+                raise ValueError(f"mission item {it.seq}: unsupported command {it.command}")
             vals = (it.north_m, it.east_m, it.alt_rel_m, it.hold_s, it.acceptance_m)
             if not all(isinstance(x, int | float) and math.isfinite(x) for x in vals):
-                raise ValueError(f"mission item {i}: non-finite field")
+                raise ValueError(f"mission item {it.seq}: non-finite field")
             if math.hypot(it.north_m, it.east_m) > 20000.0 or not -10.0 <= it.alt_rel_m <= 500.0:
-                raise ValueError(f"mission item {i}: position out of range")
+                raise ValueError(f"mission item {it.seq}: position out of range")
             if it.hold_s < 0.0 or it.hold_s > 3600.0 or it.acceptance_m < 0.0:
-                raise ValueError(f"mission item {i}: hold_s or acceptance_m out of range")
+                raise ValueError(f"mission item {it.seq}: hold_s or acceptance_m out of range")
         self.mission = list(items)
-        self.mission_current = 0
+        self._cur = 0
         self.mission_reached = -1
         self.mission_finished = False
         if self.v.mode is FlightMode.AUTO_MISSION:
-            self._phase = "start"
+            if self.mission:
+                self._phase = "start"
+            else:  # mission cleared while flying it: hold, as PX4 does
+                self._enter(FlightMode.AUTO_LOITER)
+                self._hold_here(on_ground=self.v.landed)
         self.v._state = None
 
     def set_mission_current(self, seq: int) -> None:
-        if not isinstance(seq, int) or not 0 <= seq < max(1, len(self.mission)):
-            raise ValueError(f"mission item {seq!r} does not exist ({len(self.mission)} items)")
-        self.mission_current = seq
+        """Continue from the item with MissionItem.seq `seq` (or the first item after it)."""
+        if not isinstance(seq, int) or not self.mission or not 0 <= seq <= self.mission[-1].seq:
+            top = self.mission[-1].seq if self.mission else -1
+            raise ValueError(f"mission item {seq!r} does not exist (seqs 0..{top})")
+        self._cur = next(i for i, it in enumerate(self.mission) if it.seq >= seq)
         self.mission_finished = False
         if self.v.mode is FlightMode.AUTO_MISSION:
             self._phase = "start" if self.v.landed else "item"
+            if not self.v.landed:
+                self._start_item()
         self.v._state = None
 
     # --------------------------------------------------------------------------- events
@@ -202,7 +218,7 @@ class Guidance:
     def on_touchdown(self) -> None:
         self._idle_time = 0.0
         if self.v.mode is FlightMode.AUTO_MISSION and self._phase == "land":
-            self.mission_reached = self.mission_current
+            self.mission_reached = self.mission[self._cur].seq
             self.mission_finished = True
         self._hold_here(on_ground=True)
         self._update_idle()
@@ -279,7 +295,7 @@ class Guidance:
         n, e, d = v.est_position()
         if self._phase == "start":
             if v.landed:
-                first = self.mission[self.mission_current]
+                first = self.mission[self._cur]
                 alt = first.alt_rel_m if first.command == CMD_TAKEOFF else v.param("MIS_TAKEOFF_ALT")
                 self._pos_target(n, e, -max(alt, 1.0), v.fdm.psi)
                 self._phase = "takeoff"
@@ -288,12 +304,12 @@ class Guidance:
             return
         if self._phase == "takeoff":
             if not v.landed and abs(d - c.sp_d) < ALT_ACCEPT_M:
-                if self.mission[self.mission_current].command == CMD_TAKEOFF:
+                if self.mission[self._cur].command == CMD_TAKEOFF:
                     self._item_reached()
                 else:
                     self._start_item()
             return
-        item = self.mission[self.mission_current]
+        item = self.mission[self._cur]
         if self._phase == "item":
             dist = math.hypot(c.sp_n - n, c.sp_e - e)
             acc = item.acceptance_m if item.acceptance_m > 0.0 else v.param("NAV_ACC_RAD")
@@ -315,16 +331,16 @@ class Guidance:
     def _start_item(self) -> None:
         """Begin flying mission item `mission_current` (skipping non-navigation items)."""
         v = self.v
-        while self.mission_current < len(self.mission):
-            item = self.mission[self.mission_current]
+        while self._cur < len(self.mission):
+            item = self.mission[self._cur]
             if item.command < FIRST_NON_NAV_CMD:
                 break
             self.mission_reached = item.seq
-            self.mission_current += 1
-        if self.mission_current >= len(self.mission):
+            self._cur += 1
+        if self._cur >= len(self.mission):
             self._finish()
             return
-        item = self.mission[self.mission_current]
+        item = self.mission[self._cur]
         n, e, d = v.est_position()
         if item.command == CMD_RTL:
             self.mission_reached = item.seq
@@ -339,16 +355,16 @@ class Guidance:
         self._phase = "item"
 
     def _item_reached(self) -> None:
-        self.mission_reached = self.mission[self.mission_current].seq
+        self.mission_reached = self.mission[self._cur].seq
         self.v.message(6, f"Mission item {self.mission_reached} reached")
-        if self.mission_current + 1 >= len(self.mission):
+        if self._cur + 1 >= len(self.mission):
             self._finish()
         else:
-            self.mission_current += 1
+            self._cur += 1
             self._start_item()
 
     def _finish(self) -> None:
-        self.mission_current = len(self.mission) - 1
+        self._cur = len(self.mission) - 1
         self.mission_finished = True
         self._phase = "done"
         self.v.message(6, "Mission finished: holding")

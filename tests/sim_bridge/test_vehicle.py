@@ -122,6 +122,40 @@ def test_mission_of_four_waypoints_is_flown_in_order() -> None:
     assert horiz_err(v.state, 0.0, 0.0) < 1.0
 
 
+def test_mission_progress_uses_item_seqs_with_gaps_and_jumps() -> None:
+    """The shim drops DO_* items and keeps the original seqs: progress is reported in those seqs."""
+    v = hovering()
+    v.set_mission([MissionItem(1, 16, 10.0, 0.0, 10.0), MissionItem(3, 16, 10.0, 10.0, 10.0),
+                   MissionItem(4, 16, 0.0, 10.0, 10.0)])  # fmt: skip
+    v.set_mode(FlightMode.AUTO_MISSION)
+    assert v.state.mission_current == 1
+    run_until(v, lambda s: s.mission_reached == 1, 20.0)
+    assert v.state.mission_current == 3
+    v.set_mission_current(2)  # a skipped DO_* seq: continue with the next NAV item
+    assert v.state.mission_current == 3
+    v.set_mission_current(4)
+    run_until(v, lambda s: s.mission_finished, 30.0)
+    assert v.state.mission_reached == 4 and horiz_err(v.state, 0.0, 10.0) < 1.5
+    with pytest.raises(ValueError):
+        v.set_mission_current(9)
+    v.set_mission([])  # clear
+    assert v.state.mission_count == 0 and v.state.mode is FlightMode.AUTO_LOITER
+
+
+def test_clearing_the_mission_while_flying_it_holds() -> None:
+    v = hovering()
+    v.set_mission([MissionItem(0, 16, 30.0, 0.0, 10.0)])
+    v.set_mode(FlightMode.AUTO_MISSION)
+    v.advance(3.0)
+    v.set_mission([])
+    assert v.state.mode is FlightMode.AUTO_LOITER
+    with pytest.raises(CommandRefused):
+        v.set_mode(FlightMode.AUTO_MISSION)
+    n_stop = v.state.pos_ned[0]
+    v.advance(5.0)
+    assert abs(v.state.pos_ned[0] - n_stop) < 4.0 and v.state.pos_ned[0] < 25.0
+
+
 def test_mission_with_land_item_lands_and_disarms() -> None:
     v = hovering()
     v.set_mission([MissionItem(0, 16, 10.0, 0.0, 10.0), MissionItem(1, 21, 10.0, 5.0, 0.0)])
@@ -261,7 +295,7 @@ def test_bad_commands_are_refused_and_vehicle_keeps_flying() -> None:
     with pytest.raises(ValueError):
         v.inject_fault(FaultKind.MOTOR_EFFICIENCY, instance=9, magnitude=0.4)
     with pytest.raises(ValueError):
-        v.set_mission([MissionItem(0, 16, 0, 0, 10), MissionItem(5, 16, 0, 0, 10)])
+        v.set_mission([MissionItem(3, 16, 0, 0, 10), MissionItem(1, 16, 0, 0, 10)])  # seqs must increase
     with pytest.raises(ValueError):
         v.set_velocity_limit(-1.0)
     with pytest.raises(CommandRefused):
