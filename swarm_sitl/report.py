@@ -300,6 +300,8 @@ def summary_html(s: dict[str, Any]) -> str:
     faults = s.get("faults", [])
     contained = sum(1 for f in faults if f.get("contained"))
     done = cov.get("complete_s")
+    sep = float(safety.get("min_separation_m", 0))
+    sep_s = f"{sep:.1f} m" if sep >= 0 else "n/a (fewer than two agents flew)"  # the runner writes -1 then
     cells = [
         ("Run", f"{s.get('mode')} · seed {s.get('seed')} · {s.get('agents')} agents · {float(s.get('sim_time_s', 0)):.1f} s simulated"
                 f" in {float(s.get('wall_time_s', 0)):.1f} s wall ({float(s.get('real_time_factor', 0)):.1f}× real time)"),
@@ -309,7 +311,7 @@ def summary_html(s: dict[str, Any]) -> str:
         ("Tasks", f"{tasks.get('auctions')} auctions, {tasks.get('orphaned')} orphaned, {tasks.get('duplicated')} duplicated"),
         ("Targets", f"{tg.get('found')}/{tg.get('total')} found" + (f", first at {tg['first_found_s']:.1f} s" if tg.get("first_found_s") is not None else "")),
         ("Safety", f"{safety.get('crashes')} crashes, {safety.get('geofence_breaches')} geofence breaches, min separation "
-                   f"{float(safety.get('min_separation_m', 0)):.1f} m, {safety.get('spurious_enforcements')} spurious enforcements"),
+                   f"{sep_s}, {safety.get('spurious_enforcements')} spurious enforcements"),
         ("Security (rejected)", f"{sec.get('rejected_unsigned')} unsigned, {sec.get('rejected_bad_signature')} bad signature, "
                                 f"{sec.get('rejected_replay')} replayed, {sec.get('rejected_smi_auth')} SMI authentication"),
     ]  # fmt: skip
