@@ -358,20 +358,33 @@ class ImuParams:
 
 
 class Imu:
-    """Gyro and accelerometer with white noise and a constant per-vehicle gyro bias."""
+    """Gyro and accelerometer with white noise and a constant per-vehicle gyro bias.
+
+    Noise is drawn from the generator in blocks (one numpy call per 256 samples): a reading may be
+    taken every physics step, and one small numpy call per reading would cost more than the rest.
+    """
+
+    BLOCK = 256
 
     def __init__(self, params: ImuParams, rng: np.random.Generator) -> None:
         self.params = params
         self.rng = rng
         self.gyro_bias = tuple(float(x) * params.gyro_bias_rad_s for x in rng.standard_normal(3))
+        self._noise: list[float] = []
+        self._k = 0
 
     def measure(
         self, rates: tuple[float, float, float], accel: tuple[float, float, float]
     ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        z = self.rng.standard_normal(6)
+        k = self._k
+        if k + 6 > len(self._noise):
+            self._noise = self.rng.standard_normal(6 * self.BLOCK).tolist()
+            k = 0
+        self._k = k + 6
+        z0, z1, z2, z3, z4, z5 = self._noise[k : k + 6]
         g, a, b = self.params.gyro_noise_rad_s, self.params.accel_noise_ms2, self.gyro_bias
-        gyro = (rates[0] + b[0] + g * float(z[0]), rates[1] + b[1] + g * float(z[1]), rates[2] + b[2] + g * float(z[2]))
-        acc = (accel[0] + a * float(z[3]), accel[1] + a * float(z[4]), accel[2] + a * float(z[5]))
+        gyro = (rates[0] + b[0] + g * z0, rates[1] + b[1] + g * z1, rates[2] + b[2] + g * z2)
+        acc = (accel[0] + a * z3, accel[1] + a * z4, accel[2] + a * z5)
         return gyro, acc
 
 

@@ -52,6 +52,8 @@ GUIDANCE_DIV = 5  # guidance every 5 physics steps (50 Hz at dt = 4 ms)
 SENSOR_DIV = 25  # GNSS and radio every 25 steps (10 Hz)
 NAV_TAU_S = 1.0  # how quickly the navigation estimate follows the GNSS error
 ZERO6 = (0.0,) * 6
+PI = math.pi
+TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -147,6 +149,12 @@ class Vehicle:
         self._wind = (0.0, 0.0, 0.0)
         self._max_tilt_since_reset = 0.0
         self._state: VehicleState | None = None
+        self._gnss_state: GnssState | None = None
+        self._battery_state: BatteryState | None = None
+        self._radio_state: RadioState | None = None
+        m_lat, m_lon = geo.metres_per_radian(home.lat_deg)
+        self._deg_per_m_lat = math.degrees(1.0 / m_lat)
+        self._deg_per_m_lon = math.degrees(1.0 / m_lon)
         self.guidance = Guidance(self)
         self._apply_limits()
 
@@ -223,6 +231,7 @@ class Vehicle:
             return
         if self._steps % GUIDANCE_DIV == 0:
             self.battery.update(self.motors.update_currents(GUIDANCE_DIV * self.dt), GUIDANCE_DIV)
+            self._battery_state = None
             self.guidance.update()
             self._check_landed()
         f = self.fdm
@@ -263,6 +272,7 @@ class Vehicle:
     def _update_sensors(self) -> None:
         """GNSS epoch, navigation error, radio link and wind gusts (10 Hz)."""
         self.motors.set_supply_voltage(self.battery.voltage)  # top rpm follows the pack (10 Hz is plenty)
+        self._gnss_state = self._radio_state = None
         g = self.gnss
         g.update()
         a = self._nav_a
@@ -327,58 +337,70 @@ class Vehicle:
         return self._state
 
     def _build_state(self) -> VehicleState:
+        # Readers (the SMI node) may take a snapshot every step, so this is kept lean: slow-changing
+        # parts (GNSS, radio: 10 Hz; battery: 50 Hz) are cached and rebuilt only after they change.
         f = self.fdm
-        pos = (f.n, f.e, f.d)
-        est = self.est_position()
         m = self.motors
-        g = self.gnss
-        gn = geo.ned_to_geo(self.home, f.n + g.err_n, f.e + g.err_e, f.d + g.err_d)
-        psi = (f.psi + math.pi) % (2.0 * math.pi) - math.pi
+        psi = (f.psi + PI) % TWO_PI - PI
         accel = f.specific_force_body() if f.ok else (0.0, 0.0, 0.0)
         rates = (f.p, f.q, f.r)
+        vel = (f.vn, f.ve, f.vd)
         gyro, acc_meas = self.imu.measure(rates, accel)
         gd = self.guidance
+        home = self.home
+        if self._gnss_state is None:
+            self._gnss_state = self._build_gnss_state()
+        if self._battery_state is None:
+            b = self.battery
+            self._battery_state = BatteryState(b.voltage, b.current, b.soc, b.consumed_mah, b.params.cells)
+        if self._radio_state is None:
+            r = self.radio
+            self._radio_state = RadioState(r.snr_db, r.rssi_dbm, r.loss)
         return VehicleState(
-            t=self._t,
-            pos_ned=pos,
-            vel_ned=(f.vn, f.ve, f.vd),
-            euler=(f.phi, f.theta, psi),
-            quat=_euler_to_quat(f.phi, f.theta, psi),
-            rates=rates,
-            accel_body=accel,
-            geo=geo.ned_to_geo(self.home, *pos),
-            home=self.home,
-            armed=self._armed,
-            landed=self._landed,
-            mode=self._mode,
-            allocation=self.ctrl.allocation,
-            velocity_limit=self._vlimit,
-            crashed=self._crashed,
-            crash_reason=self._crash_reason,
-            mission_current=gd.mission_current,
-            mission_reached=gd.mission_reached,
-            motors=MotorState(list(m.rpm_cmd), list(m.rpm), list(m.current), list(m.thrust)),
-            battery=BatteryState(
-                self.battery.voltage, self.battery.current, self.battery.soc, self.battery.consumed_mah,
-                self.battery.params.cells,
+            self._t,
+            (f.n, f.e, f.d),
+            vel,
+            (f.phi, f.theta, psi),
+            _euler_to_quat(f.phi, f.theta, psi),
+            rates,
+            accel,
+            GeoPoint(
+                home.lat_deg + f.n * self._deg_per_m_lat, home.lon_deg + f.e * self._deg_per_m_lon,
+                home.alt_amsl_m - f.d,
             ),
-            gnss=GnssState(
-                g.fix_type, g.satellites, g.hdop, g.vdop,
-                gn.lat_deg if g.fix_type else 0.0, gn.lon_deg if g.fix_type else 0.0,
-                gn.alt_amsl_m if g.fix_type else 0.0, g.eph_m if g.fix_type else 99.0,
-            ),  # fmt: skip
-            radio=RadioState(self.radio.snr_db, self.radio.rssi_dbm, self.radio.loss),
-            fcs_ok=f.ok and not self._crashed,
-            pos_est_ned=est,
-            vel_est_ned=(f.vn, f.ve, f.vd),
-            gyro_meas=gyro,
-            accel_meas=acc_meas,
-            failed_motor=self.ctrl.failed_motor,
-            mission_count=len(gd.mission),
-            mission_finished=gd.mission_finished,
-            faults=tuple(self._faults.values()),
-            wind_ned=self._wind,
-        )
+            home,
+            self._armed,
+            self._landed,
+            self._mode,
+            self.ctrl.allocation,
+            self._vlimit,
+            self._crashed,
+            self._crash_reason,
+            gd.mission_current,
+            gd.mission_reached,
+            MotorState(list(m.rpm_cmd), list(m.rpm), list(m.current), list(m.thrust)),
+            self._battery_state,
+            self._gnss_state,
+            self._radio_state,
+            f.ok and not self._crashed,
+            (f.n + self._nav_n, f.e + self._nav_e, f.d + self._nav_d),
+            vel,
+            gyro,
+            acc_meas,
+            self.ctrl.failed_motor,
+            len(gd.mission),
+            gd.mission_finished,
+            tuple(self._faults.values()),
+            self._wind,
+        )  # fmt: skip  (positional: VehicleState's field order, about 2x faster than keywords)
+
+    def _build_gnss_state(self) -> GnssState:
+        f = self.fdm
+        g = self.gnss
+        if not g.fix_type:
+            return GnssState(0, g.satellites, g.hdop, g.vdop, 0.0, 0.0, 0.0, 99.0)
+        gn = geo.ned_to_geo(self.home, f.n + g.err_n, f.e + g.err_e, f.d + g.err_d)
+        return GnssState(g.fix_type, g.satellites, g.hdop, g.vdop, gn.lat_deg, gn.lon_deg, gn.alt_amsl_m, g.eph_m)
 
     # ---------------------------------------------------------------------------------- commands
     def arm(self) -> None:
@@ -523,7 +545,7 @@ class Vehicle:
             self._clear_fault(instance)
         else:
             raise ValueError(f"unknown fault kind {kind!r}")
-        self._state = None
+        self._state = self._gnss_state = self._battery_state = self._radio_state = None
         self.message(4, f"Fault {kind.value} instance {instance} magnitude {mag:g}")
 
     def _clear_fault(self, instance: int) -> None:

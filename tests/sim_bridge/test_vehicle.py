@@ -265,6 +265,22 @@ def test_same_seed_same_commands_same_trajectory_different_seed_differs() -> Non
     assert a != c
 
 
+def test_reading_state_does_not_change_the_trajectory() -> None:
+    """IMU noise is drawn only when a snapshot is built, from its own stream: readers cannot perturb."""
+
+    def run(read_every_step: bool) -> tuple:
+        v = Vehicle(seed=2)
+        v.arm()
+        v.takeoff(5.0)
+        for _ in range(1500):
+            v.step()
+            if read_every_step:
+                _ = v.state.gyro_meas
+        return v.state.pos_ned + v.state.euler
+
+    assert run(True) == run(False)
+
+
 def test_bad_commands_are_refused_and_vehicle_keeps_flying() -> None:
     v = Vehicle()
     with pytest.raises(CommandRefused):
