@@ -3,7 +3,8 @@
     port = ScmPort(bus, auth, agent_id)
     port.step(now, state=fsm_state_code, mesh_hb_age=age_s_or_None)   # every companion tick
     port.health            -> HealthVector | None   (None until the first authentic FMU_HEALTH)
-    port.health_t          -> float | None          (arrival time of that frame)
+    port.health_t          -> float | None          (arrival time of the latest FMU_HEALTH)
+    port.health_changed_t  -> float | None          (when the vector last changed: propagation stamp)
     port.failed_motor      -> int                   (1..6, 0 = none)
     port.faults            -> health.Fault flags
     port.supervision       -> contracts.Supervision | None (what the FMU currently imposes)
@@ -38,6 +39,7 @@ class ScmPort:
         self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_HEALTH, smi.FMU_SUPERVISORY, smi.FMU_HEARTBEAT})
         self.health: HealthVector | None = None
         self.health_t: float | None = None
+        self.health_changed_t: float | None = None
         self.faults = Fault.NONE
         self.failed_motor = 0
         self.supervision: Supervision | None = None
@@ -59,8 +61,10 @@ class ScmPort:
                 vec = HealthVector(Sigma(int(v["SigmaNav"])), Sigma(int(v["SigmaProp"])), Sigma(int(v["SigmaComm"])))
                 self.faults = Fault(int(v["FaultFlags"]) & sum(int(f) for f in Fault))
                 self.failed_motor = int(v["FailedMotor"])
-                if vec != self.health and self.on_health is not None:
-                    self.on_health(now, vec)
+                if vec != self.health:
+                    self.health_changed_t = now
+                    if self.on_health is not None:
+                        self.on_health(now, vec)
                 self.health, self.health_t, self.fmu_t = vec, now, now
             elif name == smi.FMU_SUPERVISORY:
                 mode = int(v["ModeCmd"])
