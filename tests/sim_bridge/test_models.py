@@ -190,7 +190,7 @@ def test_radio_loss_fault_overrides_link() -> None:
     assert r.loss == 1.0 and r.snr_db < 0.0
 
 
-def _effectiveness(alloc: Allocation, failed: int | None, k_q: float = 0.016) -> np.ndarray:
+def _effectiveness(alloc: Allocation, failed: int | None, k_q: float = 0.016) -> tuple[np.ndarray, np.ndarray]:
     coeffs, active = allocation_matrix(alloc, failed, 0.5, k_q)
     geo_ = rotor_geometry(0.5)
     b = np.array([[1.0] * 6, [-g[1] for g in geo_], [g[0] for g in geo_], [g[2] * k_q for g in geo_]])

@@ -157,3 +157,19 @@ def test_forced_disarm_in_air_falls_and_crashes() -> None:
     st = v.state
     assert st.crashed and "impact" in st.crash_reason
     assert not st.armed and not st.fcs_ok
+
+
+@pytest.mark.parametrize("delay_s, tilt_limit", [(0.05, 12.0), (0.10, 25.0)])
+def test_dead_rotor_is_survived_when_hex_to_quad_comes_within_tau_max(delay_s: float, tilt_limit: float) -> None:
+    """The paper's τ_max ≈ 100 ms: isolating a dead rotor within it keeps the vehicle (measured 7° / 16°)."""
+    v = hovering()
+    v.inject_fault(FaultKind.MOTOR_OFF, instance=5)
+    t1, a1 = fly_and_measure(v, delay_s, 10.0)
+    v.set_allocation(Allocation.HEX_TO_QUAD, failed_motor=5)
+    t2, a2 = fly_and_measure(v, 6.0, 10.0)
+    print(f"\nmotor 5 off, hex-to-quad after {delay_s * 1000:.0f} ms: max tilt {max(t1, t2):.1f} deg")
+    assert not v.state.crashed
+    assert max(t1, t2) < tilt_limit and max(a1, a2) < 1.0
+    v.reposition(20.0, 0.0, 10.0)  # and it still flies: position control without yaw authority
+    v.advance(12.0)
+    assert math.hypot(v.state.pos_est_ned[0] - 20.0, v.state.pos_est_ned[1]) < 1.0

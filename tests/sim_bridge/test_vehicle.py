@@ -106,7 +106,7 @@ def test_mission_of_four_waypoints_is_flown_in_order() -> None:
     v.set_mission([MissionItem(i, 16, n, e, a) for i, (n, e, a) in enumerate(wps)])
     v.set_mode(FlightMode.AUTO_MISSION)
     v.arm()
-    reached_order = []
+    reached_order: list[int] = []
     while not v.state.mission_finished:
         assert v.state.t < 80.0
         v.advance(0.1)
