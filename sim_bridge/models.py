@@ -215,7 +215,7 @@ class BatteryParams:
     capacity_mah: float = 16000.0
     r_internal_ohm: float = 0.018  # whole pack (3 mOhm per cell)
     avionics_current_a: float = 1.5  # FMU, companion, radio
-    sag_r_factor: float = 10.0  # BATTERY_SAG magnitude 1 -> internal resistance x (1 + 10)
+    sag_r_factor: float = 4.0  # BATTERY_SAG magnitude 1 -> internal resistance x 5 (still flies, sags hard)
 
 
 class Battery:

@@ -113,7 +113,7 @@ def test_battery_sag_fault_deepens_the_drop_and_takes_charge() -> None:
     soc = b.soc
     b.set_sag(0.5)
     drop_bad = b.update(0.0) - b.update(60.0)
-    assert drop_bad == pytest.approx(drop_ok * (1 + 10 * 0.5), rel=1e-6)
+    assert drop_bad == pytest.approx(drop_ok * (1 + b.params.sag_r_factor * 0.5), rel=1e-6)
     assert b.soc == pytest.approx(soc * 0.75, rel=1e-3)
 
 
