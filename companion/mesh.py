@@ -21,6 +21,7 @@ from __future__ import annotations
 import heapq
 import ipaddress
 import math
+import os
 import socket
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -179,20 +180,34 @@ class MeshLink:
 
 
 class UdpMeshLink:
-    """Real-time mesh without a hub: bind 127.0.0.1:port, unicast each frame to every peer port."""
+    """Real-time mesh without a hub: bind host:port, unicast each frame to every peer (host, port).
+
+    Only loopback unless `allow_remote` (or SWARM_SITL_ALLOW_REMOTE=1, e.g. on a docker network where
+    each agent has its own address): nothing leaves the host by accident."""
 
     MAX_DRAIN = 512
 
-    def __init__(self, port: int, peers: Iterable[int], host: str = "127.0.0.1") -> None:
-        if not _is_loopback(host):
-            raise LinkError(f"mesh host {host}: only loopback is allowed (use the hub for a docker network)")
+    def __init__(self, port: int, peers: Iterable[int | tuple[str, int]], host: str = "127.0.0.1",
+                 allow_remote: bool | None = None) -> None:
+        if allow_remote is None:
+            allow_remote = os.environ.get("SWARM_SITL_ALLOW_REMOTE", "") == "1"
+        plist = [(host if host not in ("0.0.0.0", "::") else "127.0.0.1", p) if isinstance(p, int) else p
+                 for p in peers]
+        for h in [host] + [h for h, _ in plist]:
+            if not allow_remote and not _is_loopback(h):
+                raise LinkError(f"mesh host {h}: not loopback; set SWARM_SITL_ALLOW_REMOTE=1 to use a network")
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._sock.bind((host, port))
         self._sock.setblocking(False)
-        self.peers = [(host, p) for p in peers if p != port]
+        me = self._sock.getsockname()[1]
+        self.peers = [(socket.gethostbyname(h), p) for h, p in plist if not (p == me and _is_loopback(h))]
         self.sent = 0
         self.send_errors = 0
+
+    @property
+    def local_port(self) -> int:
+        return int(self._sock.getsockname()[1])
 
     def send(self, data: bytes) -> None:
         for peer in self.peers:
@@ -221,13 +236,28 @@ class UdpMeshLink:
         self._sock.close()
 
 
+def parse_peers(text: str) -> list[int | tuple[str, int]]:
+    """"14601,14602" (ports on the bind host) or "host:port,host:port"."""
+    out: list[int | tuple[str, int]] = []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        if ":" in item:
+            h, _, p = item.rpartition(":")
+            out.append((h, int(p)))
+        else:
+            out.append(int(item))
+    return out
+
+
 def open_mesh_link(url: str) -> UdpMeshLink | UdpLink:
-    """`udp://127.0.0.1:PORT?peers=P1,P2,...` (peer-to-peer) or `hub://127.0.0.1:PORT` (via a Mesh Hub)."""
+    """`udp://127.0.0.1:PORT?peers=P1,P2,...` or `...?peers=HOST:PORT,...` (peer-to-peer), or
+    `hub://127.0.0.1:PORT` (every frame to a Mesh Hub, which relays it through the radio model)."""
     parts = urlsplit(url)
     if parts.hostname is None or parts.port is None:
         raise LinkError(f"mesh URL {url!r}: expected udp://HOST:PORT?peers=... or hub://HOST:PORT")
     if parts.scheme == "udp":
-        peers = [int(p) for p in ",".join(parse_qs(parts.query).get("peers", [])).split(",") if p]
+        peers = parse_peers(",".join(parse_qs(parts.query).get("peers", [])))
         return UdpMeshLink(parts.port, peers, parts.hostname)
     if parts.scheme == "hub":
         return UdpLink(f"udpout://{parts.hostname}:{parts.port}")

@@ -1,0 +1,168 @@
+"""The companion (SCM) as a real-time process: `python -m companion --agent I ...` (or `swarm-sitl node
+companion`, which calls `main`).
+
+    python -m companion --agent 0 --scenario conops-motor-fault \\
+        --mesh 'udp://127.0.0.1:14600?peers=14601,14602,14603' \\
+        --fmu-link udpout://127.0.0.1:14580 --keys keys/ --smi udpmc:// [--duration 300] [--speed 1]
+
+Mesh: `udp://HOST:PORT?peers=...` (peer to peer), `hub://127.0.0.1:PORT` (through `python -m
+companion.mesh_hub`, which applies the radio model), or --mesh-bind HOST:PORT with --mesh-peers
+(or $SWARM_SITL_MESH_PEERS) as docker-compose passes them. Keys: --keys DIR (swarm.key,
+agent<i>.link.key, agent<i>.smi.key; $SWARM_SITL_KEY_* override) or the single files --swarm-key,
+--key (link) and --smi-key. Without --smi the health vector is taken as NOMINAL (a bench set-up
+without an FMU; said on start). Stops after --duration seconds or on SIGTERM/SIGINT, closing its
+sockets, and prints its summary as one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+from typing import Any
+
+import numpy as np
+
+from companion.config import SwarmConfig
+from companion.dialect import load_dialect
+from companion.mesh import UdpMeshLink, open_mesh_link, parse_peers
+from companion.scm import SwarmCoordinator
+from sitl_core.clock import Pacer
+from sitl_core.links import LinkError, open_link
+from sitl_core.mav import MavEndpoint, load_key
+
+PRINTED_EVENTS = {"auction", "award", "fsm", "health_change", "agent_lost", "agent_rejoined", "target_found",
+                  "mode_change"}
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m companion", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agent", required=True, help="agent index (0-based) or letter (A = 0)")
+    ap.add_argument("--scenario", required=True, help="built-in scenario name or TOML path")
+    ap.add_argument("--mesh", help="udp://HOST:PORT?peers=... or hub://HOST:PORT")
+    ap.add_argument("--mesh-bind", help="HOST:PORT to bind (with --mesh-peers)")
+    ap.add_argument("--mesh-peers", default=os.environ.get("SWARM_SITL_MESH_PEERS", ""), help="PORT,... or HOST:PORT,...")
+    ap.add_argument("--fmu-link", default=os.environ.get("SWARM_SITL_FMU_LINK"),
+                    help="MAVLink URL of the FMU gateway's companion port (udpout://127.0.0.1:PORT)")
+    ap.add_argument("--keys", help="key directory (swarm-sitl keys)")
+    ap.add_argument("--swarm-key", help="swarm mesh signing key file (32 bytes or 64 hex)")
+    ap.add_argument("--key", help="this agent's link signing key file")
+    ap.add_argument("--smi", default=os.environ.get("SWARM_SITL_SMI"), help="SMI bus URL (udpmc://, socketcan://vcan0)")
+    ap.add_argument("--smi-key", help="this agent's SMI key file (16 bytes)")
+    ap.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds")
+    ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    ap.add_argument("--events", help="append events as JSON lines to this file")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def _agent_index(text: str) -> int:
+    return int(text) if text.strip().isdigit() else sum((ord(c) - 64) * 26**k for k, c in enumerate(reversed(text.upper()))) - 1
+
+
+def _key(args: argparse.Namespace, kind: str, agent: int, explicit: str | None) -> bytes | None:
+    if explicit:
+        if kind == "smi":
+            from fmu_gateway.secoc import load_key as load_smi_key
+
+            return load_smi_key(explicit)
+        return load_key(explicit)
+    if args.keys:
+        from sitl_core import keys
+
+        return keys.load(args.keys, kind, None if kind == "swarm" else agent)
+    return None
+
+
+def _mesh_link(args: argparse.Namespace) -> Any:
+    if args.mesh:
+        return open_mesh_link(args.mesh)
+    if args.mesh_bind:
+        host, _, port = args.mesh_bind.rpartition(":")
+        return UdpMeshLink(int(port), parse_peers(args.mesh_peers), host or "127.0.0.1")
+    raise LinkError("no mesh: give --mesh URL or --mesh-bind HOST:PORT with --mesh-peers")
+
+
+def _smi_port(args: argparse.Namespace, agent: int) -> Any:
+    if not args.smi:
+        return None
+    from fmu_gateway.bus import open_smi_bus
+    from fmu_gateway.scm_port import ScmPort
+    from fmu_gateway.secoc import SmiAuth, wallclock_freshness
+
+    key = _key(args, "smi", agent, args.smi_key)
+    if key is None:
+        raise LinkError("--smi needs --smi-key or --keys")
+    url = args.smi if args.smi != "auto" else "udpmc://"
+    return ScmPort(open_smi_bus(url, agent), SmiAuth(key, agent, freshness_start=wallclock_freshness()), agent)
+
+
+def run(args: argparse.Namespace) -> int:
+    from swarm_sitl.scenario import load_scenario  # the launcher's scenario format, loaded only here
+
+    agent = _agent_index(args.agent)
+    sc = load_scenario(args.scenario)
+    cfg = SwarmConfig.from_scenario(sc)
+    if agent not in cfg.agents:
+        raise LinkError(f"agent {args.agent} not in scenario {sc.name} ({len(cfg.agents)} agents)")
+    swarm_key = _key(args, "swarm", agent, args.swarm_key)
+    if swarm_key is None:
+        raise LinkError("the mesh is signed: give --swarm-key FILE or --keys DIR")
+    pacer = Pacer(cfg.rate_hz, speed=args.speed)
+    mesh = MavEndpoint(_mesh_link(args), SwarmConfig.mesh_sysid(agent), cfg.mesh_compid, dialect=load_dialect(),
+                       key=swarm_key, clock=pacer.unix)
+    fmu = None
+    if args.fmu_link:
+        fmu = MavEndpoint(open_link(args.fmu_link), cfg.ap_sysid(agent), cfg.mesh_compid,
+                          key=_key(args, "link", agent, args.key), clock=pacer.unix)
+    smi = _smi_port(args, agent)
+    events = open(args.events, "a") if args.events else None  # noqa: SIM115 - closed in finally
+
+    def on_event(ev: dict[str, Any]) -> None:
+        if events is not None:
+            events.write(json.dumps(ev) + "\n")
+        if not args.quiet and ev["event"] in PRINTED_EVENTS:
+            print(json.dumps(ev), flush=True)
+
+    scm = SwarmCoordinator(agent, cfg, mesh, fmu, smi, on_event=on_event, rng=np.random.default_rng(sc.seed * 1000 + agent))
+    if smi is None:
+        print(f"companion {agent}: no --smi, health vector taken as NOMINAL", file=sys.stderr)
+    if fmu is None:
+        print(f"companion {agent}: no --fmu-link, coordination only (nothing is flown)", file=sys.stderr)
+    stop = {"flag": False}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        while not stop["flag"] and pacer.now < args.duration:
+            scm.step(pacer.now)
+            pacer.wait()
+    finally:
+        print(json.dumps({"summary": scm.summary(), "overruns": pacer.overruns}), flush=True)
+        mesh.close()
+        if fmu is not None:
+            fmu.close()
+        if smi is not None:
+            smi.close()
+        if events is not None:
+            events.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return run(args)
+    except (LinkError, ValueError, OSError) as exc:
+        print(f"companion: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

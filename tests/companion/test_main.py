@@ -1,0 +1,81 @@
+"""Real-time processes: two `python -m companion` over a UDP loopback mesh agree; SIGTERM stops cleanly;
+the Mesh Hub relays frames and applies loss."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from companion.dialect import load_dialect
+from companion.mesh import open_mesh_link
+from companion.mesh_hub import MeshHub
+from sitl_core.mav import MavEndpoint
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _spawn(i: int, key: Path, ports: list[int], duration: float) -> subprocess.Popen[str]:
+    peers = ",".join(str(p) for p in ports)
+    cmd = [sys.executable, "-m", "companion", "--agent", str(i), "--scenario", "conops-motor-fault",
+           "--mesh", f"udp://127.0.0.1:{ports[i]}?peers={peers}", "--swarm-key", str(key),
+           "--duration", str(duration), "--quiet"]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _summary(p: subprocess.Popen[str]) -> dict:
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    line = [x for x in out.splitlines() if x.startswith('{"summary"')][-1]
+    return json.loads(line)["summary"]
+
+
+def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
+    key = tmp_path / "swarm.key"
+    key.write_text(os.urandom(32).hex())
+    base = 47000 + os.getpid() % 900
+    ports = [base, base + 1]
+    procs = [_spawn(0, key, ports, 60.0), _spawn(1, key, ports, 60.0)]
+    time.sleep(8.0)  # start-up (imports) + roster grace (2 of the 4 agents never come) + one auction
+    for p in procs:
+        os.kill(p.pid, signal.SIGTERM)
+    s0, s1 = (_summary(p) for p in procs)
+    assert s0["cleared_epoch"] >= 1 and (s0["cleared_epoch"], s0["digest"]) == (s1["cleared_epoch"], s1["digest"])
+    assert set(s0["bundle"]).isdisjoint(s1["bundle"])  # conflict-free across processes
+    assert s0["security"]["rejected_bad_signature"] == 0
+
+
+def test_bad_key_file_is_refused_with_a_message(tmp_path: Path) -> None:
+    key = tmp_path / "swarm.key"
+    key.write_text("too short")
+    p = _spawn(0, key, [47990, 47991], 1.0)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 2 and "signing key" in err
+
+
+def test_mesh_hub_relays_between_agents_and_applies_loss() -> None:
+    d = load_dialect()
+    key = os.urandom(32)
+    for loss, expect_some in ((0.0, True), (1.0, False)):
+        hub = MeshHub(0, lambda dist: (0.0, 0.0), extra_loss=loss)
+        a, b = open_mesh_link(f"hub://127.0.0.1:{hub.port}"), open_mesh_link(f"hub://127.0.0.1:{hub.port}")
+        ea = MavEndpoint(a, 1, 191, dialect=d, key=key, clock=time.time)
+        eb = MavEndpoint(b, 2, 191, dialect=d, key=key, clock=time.time)
+        try:
+            got = []
+            for k in range(60):
+                if k < 5:  # both announce themselves so the hub learns their addresses
+                    eb.send(eb.mav.swarm_target_report_encode(0, 0.0, 0.0, 0.1, 1, 1))
+                ea.send(ea.mav.swarm_target_report_encode(k, 1.0, 2.0, 0.5, 9, 0))
+                hub.poll()
+                time.sleep(0.005)
+                hub.poll()
+                got += [m for m in eb.recv() if m.target_id == 9]
+            assert bool(got) == expect_some
+            assert (hub.stats["dropped"] > 0) == (loss > 0)
+        finally:
+            hub.close()
+            a.close()
+            b.close()
