@@ -1,7 +1,7 @@
 """Benchmark: the full Vehicle.step loop beside raw JSBSim stepping of the same hexa10 model.
 
-For 1, 8 and 16 vehicles in one process, prints vehicle-steps per second and the real-time factor
-(simulated seconds per wall second, for the whole group) of:
+For 1, 8 and 16 vehicles in one process, prints vehicle-steps per CPU second and the real-time factor
+it allows (simulated seconds per CPU second, for the whole group, on one core) of:
   raw      FGFDMExec.run() alone
   raw+io   run() plus the property I/O a vehicle does (7 writes, 12 reads through cached nodes)
   full     Vehicle.step(): physics + motors + battery + sensors + guidance + cascaded controller
@@ -24,18 +24,21 @@ DT = 1.0 / 250.0
 
 
 def _timed(step_all, n_vehicles: int, seconds: float) -> float:
-    """Vehicle-steps per second of `step_all` (which steps every vehicle once) for ~`seconds` wall."""
+    """Vehicle-steps per CPU second of `step_all` (which steps every vehicle once), run ~`seconds`.
+
+    CPU time of this process, not wall time: on a shared machine the wall clock also counts the time
+    other processes held the core, which says nothing about what a step costs.
+    """
     step_all()  # warm up
     rounds = 0
-    t0 = time.perf_counter()
-    deadline = t0 + seconds
+    t0 = time.process_time()
+    deadline = time.perf_counter() + seconds
     while True:
         for _ in range(50):
             step_all()
         rounds += 50
-        now = time.perf_counter()
-        if now >= deadline:
-            return rounds * n_vehicles / (now - t0)
+        if time.perf_counter() >= deadline:
+            return rounds * n_vehicles / (time.process_time() - t0)
 
 
 def bench_raw(n: int, seconds: float) -> float:
@@ -81,7 +84,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="interleaved repeats; the best of each is shown")
     ap.add_argument("--counts", type=int, nargs="+", default=[1, 8, 16], help="vehicles per process")
     args = ap.parse_args()
-    print(f"dt = {DT * 1000:.1f} ms; steps/s = vehicle-steps per wall second; RTF = sim s per wall s (group)")
+    print(f"dt = {DT * 1000:.1f} ms; steps/s = vehicle-steps per CPU second; RTF = sim s per CPU s (group)")
     print(f"{'N':>3} | {'raw steps/s':>11} {'RTF':>6} | {'raw+io':>9} {'RTF':>6} | {'full':>9} {'RTF':>6} "
           f"| {'us/step':>7} | {'full/raw+io':>11} {'full/raw':>8}")
     for n in args.counts:

@@ -429,6 +429,8 @@ class Vehicle:
         self.message(6, "Disarmed" + (" (forced)" if force and not self._landed else ""))
 
     def set_mode(self, mode: FlightMode) -> None:
+        if not isinstance(mode, FlightMode):
+            raise ValueError(f"unknown flight mode {mode!r}")
         self._require_alive()
         self.guidance.set_mode(mode)
 

@@ -314,6 +314,12 @@ def test_bad_commands_are_refused_and_vehicle_keeps_flying() -> None:
         v.set_mission([MissionItem(3, 16, 0, 0, 10), MissionItem(1, 16, 0, 0, 10)])  # seqs must increase
     with pytest.raises(ValueError):
         v.set_velocity_limit(-1.0)
+    with pytest.raises(ValueError):
+        v.set_mode("AUTO_RTL")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        v.inject_fault("motor_off", 1)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        v.set_wind(100.0, 0.0)
     with pytest.raises(CommandRefused):
         v.disarm()  # in the air
     v.advance(3.0)
