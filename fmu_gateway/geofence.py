@@ -1,0 +1,68 @@
+"""Geofence: a polygon in the vehicle's local frame (north/east metres from home) and an altitude band.
+
+PURE. `Geofence.contains(north, east, alt_rel)`; a point on the edge counts as inside. Global points
+are brought into the local frame with an equirectangular projection around home (error < 1 mm at the
+kilometre scale of a search area).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from fmu_gateway.errors import SmiConfigError
+
+EARTH_R = 6_378_137.0
+
+
+@dataclass(frozen=True)
+class Geofence:
+    polygon: tuple[tuple[float, float], ...]  # (north, east) vertices, any orientation
+    alt_min: float = 0.0  # m above home; below it only landing is allowed (the caller's rule)
+    alt_max: float = 120.0  # EU open category ceiling
+
+    def __post_init__(self) -> None:
+        if len(self.polygon) < 3:
+            raise SmiConfigError("geofence polygon needs at least 3 vertices")
+        if not self.alt_min < self.alt_max:
+            raise SmiConfigError(f"geofence altitude band empty: {self.alt_min} .. {self.alt_max}")
+
+    @classmethod
+    def square(cls, half_side_m: float = 2000.0, alt_min: float = 0.0, alt_max: float = 120.0) -> Geofence:
+        h = half_side_m
+        return cls(((h, h), (h, -h), (-h, -h), (-h, h)), alt_min, alt_max)
+
+    def contains_ne(self, north: float, east: float) -> bool:
+        """Even-odd ray casting, boundary inclusive."""
+        inside = False
+        pts = self.polygon
+        j = len(pts) - 1
+        for i in range(len(pts)):
+            (ni, ei), (nj, ej) = pts[i], pts[j]
+            if _on_segment(north, east, ni, ei, nj, ej):
+                return True
+            if (ei > east) != (ej > east):
+                n_cross = ni + (east - ei) * (nj - ni) / (ej - ei)
+                if north < n_cross:
+                    inside = not inside
+            j = i
+        return inside
+
+    def contains(self, north: float, east: float, alt_rel: float) -> bool:
+        if not all(math.isfinite(v) for v in (north, east, alt_rel)):
+            return False
+        return self.alt_min <= alt_rel <= self.alt_max and self.contains_ne(north, east)
+
+
+def _on_segment(n: float, e: float, n1: float, e1: float, n2: float, e2: float) -> bool:
+    cross = (n2 - n1) * (e - e1) - (e2 - e1) * (n - n1)
+    if abs(cross) > 1e-9 * max(1.0, abs(n2 - n1) + abs(e2 - e1)):
+        return False
+    return min(n1, n2) - 1e-9 <= n <= max(n1, n2) + 1e-9 and min(e1, e2) - 1e-9 <= e <= max(e1, e2) + 1e-9
+
+
+def geo_to_ne(home_lat: float, home_lon: float, lat: float, lon: float) -> tuple[float, float]:
+    """North/east metres of (lat, lon) from home (degrees)."""
+    north = math.radians(lat - home_lat) * EARTH_R
+    east = math.radians(lon - home_lon) * EARTH_R * math.cos(math.radians(home_lat))
+    return north, east
