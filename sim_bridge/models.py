@@ -388,6 +388,36 @@ class Imu:
         return gyro, acc
 
 
+class EscTelemetry:
+    """What the ESCs report: rpm with ~0.4 % jitter (eRPM sampling) and current with ~2 % noise.
+
+    This is the noise the monitor's EPS_RPM threshold has to sit above. A stopped motor reads 0.
+    Block-drawn like the IMU, from its own generator, so reading it never changes the flight.
+    """
+
+    BLOCK = 128
+
+    def __init__(self, rng: np.random.Generator, rpm_rel: float = 0.004, current_rel: float = 0.02) -> None:
+        self.rng = rng
+        self.rpm_rel = rpm_rel
+        self.current_rel = current_rel
+        self._noise: list[float] = []
+        self._k = 0
+
+    def measure(self, rpm: Sequence[float], current: Sequence[float]) -> tuple[list[float], list[float]]:
+        n = len(rpm)
+        k = self._k
+        if k + 2 * n > len(self._noise):
+            self._noise = self.rng.standard_normal(2 * n * self.BLOCK).tolist()
+            k = 0
+        self._k = k + 2 * n
+        z = self._noise
+        sr, sc = self.rpm_rel, self.current_rel
+        rpm_m = [w * (1.0 + sr * z[k + i]) for i, w in enumerate(rpm)]
+        cur_m = [c * (1.0 + sc * z[k + n + i]) for i, c in enumerate(current)]
+        return rpm_m, cur_m
+
+
 # ------------------------------------------------------------------------------------------ radio
 
 

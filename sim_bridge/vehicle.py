@@ -36,6 +36,7 @@ from sim_bridge.guidance import Guidance
 from sim_bridge.models import (
     Battery,
     BatteryParams,
+    EscTelemetry,
     Gnss,
     GnssParams,
     Imu,
@@ -114,13 +115,16 @@ class Vehicle:
             self._check_param(k, v)
             self._params[k] = float(v)
         # Independent streams so that reading the IMU (only on demand) never shifts the GNSS noise.
-        streams = np.random.SeedSequence([seed, sysid]).spawn(4)
-        self._rng_gnss, self._rng_imu, self._rng_radio, self._rng_wind = (np.random.default_rng(s) for s in streams)
+        streams = np.random.SeedSequence([seed, sysid]).spawn(5)
+        self._rng_gnss, self._rng_imu, self._rng_radio, self._rng_wind, rng_esc = (
+            np.random.default_rng(s) for s in streams
+        )
         self.fdm = HexaFdm(home, dt)
         self.motors = MotorBank(self._motor_params(), dt)
         self.battery = Battery(BatteryParams(capacity_mah=self._params["SIM_BAT_CAP"]), dt)
         self.gnss = Gnss(GnssParams(uere_m=self._params["SIM_GPS_UERE"]), self._rng_gnss)
         self.imu = Imu(ImuParams(), self._rng_imu)
+        self.esc = EscTelemetry(rng_esc)
         self.radio = RadioLink(RadioParams(), self._rng_radio)
         mp = self.motors.params
         self.ctrl = FlightController(
@@ -378,7 +382,7 @@ class Vehicle:
             self._crash_reason,
             gd.mission_current,
             gd.mission_reached,
-            MotorState(list(m.rpm_cmd), list(m.rpm), list(m.current), list(m.thrust)),
+            MotorState(list(m.rpm_cmd), *self.esc.measure(m.rpm, m.current), list(m.thrust)),
             self._battery_state,
             self._gnss_state,
             self._radio_state,

@@ -14,6 +14,7 @@ from sim_bridge.control import allocation_matrix, opposite_motor, rotor_geometry
 from sim_bridge.models import (
     Battery,
     BatteryParams,
+    EscTelemetry,
     Gnss,
     GnssParams,
     Imu,
@@ -166,6 +167,17 @@ def test_imu_noise_has_the_configured_size() -> None:
     imu = Imu(ImuParams(gyro_noise_rad_s=0.01, gyro_bias_rad_s=0.0), np.random.default_rng(3))
     xs = [imu.measure((0.0, 0.0, 0.0), (0.0, 0.0, -9.8))[0][0] for _ in range(4000)]
     assert statistics.pstdev(xs) == pytest.approx(0.01, rel=0.05)
+
+
+def test_esc_telemetry_jitter_and_stopped_motor_reads_zero() -> None:
+    esc = EscTelemetry(np.random.default_rng(4))
+    rpm_reads = []
+    for _ in range(3000):
+        rpm, cur = esc.measure([4000.0, 0.0], [11.0, 0.0])
+        rpm_reads.append(rpm[0])
+        assert rpm[1] == 0.0 and cur[1] == 0.0
+    assert statistics.pstdev(rpm_reads) == pytest.approx(16.0, rel=0.1)  # 0.4 % of 4000 rpm
+    assert statistics.fmean(rpm_reads) == pytest.approx(4000.0, abs=1.0)
 
 
 def test_radio_link_snr_falls_with_distance_and_loss_rises() -> None:
