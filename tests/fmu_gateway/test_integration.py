@@ -66,7 +66,7 @@ def test_hdop_rise_fails_nav_and_lands() -> None:
 def test_battery_sag_degrades_prop_and_returns() -> None:
     rig = Rig().fly()
     onset = rig.t
-    rig.v.inject_fault(FaultKind.BATTERY_SAG, 0, 0.6)
+    rig.v.inject_fault(FaultKind.BATTERY_SAG, 0, 1.0)  # R x5: ~16.5 V at hover
     rig.run(1.5)
     detected, enforced = _detection(rig, "V_CRIT")
     assert 0.4 <= detected - onset <= 0.7  # persistence of 0.5 s, by design
