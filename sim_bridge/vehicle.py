@@ -151,7 +151,7 @@ class Vehicle:
         self._gust_sigma = 0.0
         self._gust = [0.0, 0.0, 0.0]
         self._wind = (0.0, 0.0, 0.0)
-        self._max_tilt_since_reset = 0.0
+        self._landed_time = 0.0
         self._state: VehicleState | None = None
         self._gnss_state: GnssState | None = None
         self._battery_state: BatteryState | None = None
@@ -230,9 +230,7 @@ class Vehicle:
         if self._steps % SENSOR_DIV == 0:
             self._update_sensors()
         if self._crashed:
-            if self.fdm.ok:
-                self.fdm.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-            return
+            return  # the wreck stays where it hit (an inverted body has no skids to stop on)
         if self._steps % GUIDANCE_DIV == 0:
             self.battery.update(self.motors.update_currents(GUIDANCE_DIV * self.dt), GUIDANCE_DIV)
             self._battery_state = None
@@ -314,15 +312,15 @@ class Vehicle:
         if wow and tilt > math.radians(70.0):
             self._crash("flipped over on the ground")
             return
+        if f.d > 0.25:  # CG below skid height: the frame itself hit the ground
+            self._crash(f"struck the ground at {f.vd:.1f} m/s, tilt {math.degrees(tilt):.0f} deg")
+            return
         if self._landed:
             if not wow and f.d < -0.1:
                 self._landed = False
                 self.guidance.on_takeoff()
         elif wow and abs(f.vd) < 0.5 and f.vn * f.vn + f.ve * f.ve < 1.0:
-            if f.vd > 4.0:
-                self._crash(f"hard impact at {f.vd:.1f} m/s")
-                return
-            self._landed_time = getattr(self, "_landed_time", 0.0) + GUIDANCE_DIV * self.dt
+            self._landed_time += GUIDANCE_DIV * self.dt
             if self._landed_time >= 0.3:
                 self._landed = True
                 self._landed_time = 0.0
