@@ -252,14 +252,15 @@ def clear_market(tasks: Mapping[int, Task], bids: Mapping[int, Bid], params: Auc
 
 
 def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, health: Health, completed: int,
-             params: AuctionParams, entries: Mapping[int, Point] | None = None) -> list[BidChunk]:
+             params: AuctionParams, entries: Mapping[int, Point] | None = None, able: bool = True) -> list[BidChunk]:
     """This agent's sealed bids for an epoch, chunked as they go on the wire (float32 rounded).
 
     `entries` moves a task's p_task_j to where its work resumes as this agent knows it (the next
-    unsearched cell of a half-swept sector), so the agent already sweeping it is the cheapest."""
+    unsearched cell of a half-swept sector), so the agent already sweeping it is the cheapest.
+    `able=False` abstains whatever the health says (the FMU imposes RTB or LAND: no task can be flown)."""
     pos32 = (f32(pos[0]), f32(pos[1]))
     costs: list[tuple[int, float]] = []
-    if can_bid(health):
+    if able and can_bid(health):
         for t in sorted(tasks):
             task = tasks[t]
             if entries is not None and t in entries:
@@ -287,6 +288,7 @@ class Snapshot:
     health: Health
     completed: int
     entries: Mapping[int, Point] | None = None  # where each task's work resumes (see bids_for)
+    able: bool = True  # False: abstain (the FMU has taken the vehicle home or down)
 
 
 @dataclass
@@ -418,7 +420,7 @@ class Market:
                 if e == epoch:
                     self._store(m)
         self._mine = bids_for(self.agent, epoch, self.tasks, snap.pos, snap.health, snap.completed, self.params,
-                              snap.entries)
+                              snap.entries, snap.able)
         for m in self._mine:
             self._store_own(m)
         self._last_send = now

@@ -12,6 +12,8 @@ Fault handling (driven by the health vector the FMU publishes, paper §IV-B): an
 a flying state goes through EXECUTE_CONTINGENCY, which picks the path:
 - sigma_nav FAILED or sigma_prop FAILED: RTB impossible -> EMERGENCY_LAND where it is;
 - sigma_comm FAILED, sigma_nav DEGRADED, battery low: RTB possible -> RETURN;
+- the FMU imposes LAND (its C_prop/C_nav) -> EMERGENCY_LAND; it imposes RTB (C_comm, V_crit) -> RETURN,
+  where the companion stops streaming setpoints while the autopilot is in AUTO_RTL/AUTO_LAND;
 - sigma_prop DEGRADED: fail-operational -> hold, wait for the re-auction; a relay award -> TRANSIT to
   the relay point, anything else (or no award within `contingency_wait_s`) -> RETURN.
 A low battery during RETURN ends the mission with a controlled LAND where the agent is.
@@ -93,6 +95,7 @@ class FsmInput:
     mission_complete: bool = False
     cleared_epoch: int = 0  # epoch of the assignment `role` comes from
     streaming_since: float | None = None  # when the setpoint stream started (None = not streaming)
+    imposed: str | None = None  # what the FMU imposes on the flight core: None, "HOLD", "RTB" or "LAND"
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,10 @@ def _contingency(out: FsmOutput, inp: FsmInput, p: FsmParams) -> None:
     if s.state not in FLYING and s.state not in (State.RETURN, State.LAND):
         return
     here = (inp.pos[0], inp.pos[1], inp.pos[2])
+    if inp.imposed == "LAND" and s.state not in (State.EMERGENCY_LAND, State.LAND):
+        _go(out, State.EXECUTE_CONTINGENCY, now, "FMU imposes LAND")
+        _go(out, State.EMERGENCY_LAND, now, "FMU imposes LAND: RTB impossible")
+        return
     if h.nav == Sigma.FAILED or h.prop == Sigma.FAILED:
         if s.state not in (State.EMERGENCY_LAND,):
             why = "nav FAILED" if h.nav == Sigma.FAILED else "prop FAILED"
@@ -143,7 +150,9 @@ def _contingency(out: FsmOutput, inp: FsmInput, p: FsmParams) -> None:
     if s.state in (State.RETURN, State.LAND):
         return
     rtb_reason = ""
-    if h.comm == Sigma.FAILED:
+    if inp.imposed == "RTB":
+        rtb_reason = "FMU imposes RTB"
+    elif h.comm == Sigma.FAILED:
         rtb_reason = "comm FAILED"
     elif h.nav == Sigma.DEGRADED:
         rtb_reason = "nav DEGRADED"
@@ -234,7 +243,9 @@ def _degraded_flow(out: FsmOutput, inp: FsmInput, p: FsmParams) -> None:
     s, now = out.state, inp.now
     hold = s.hold or inp.pos
     out.setpoint = hold
-    if inp.cleared_epoch > s.fault_epoch and inp.role == Role.RELAY:
+    if inp.mode in MODES_HANDLED_ELSEWHERE:
+        _go(out, State.RETURN, now, f"degraded and {inp.mode}: the FMU brings it home", hold=hold)
+    elif inp.cleared_epoch > s.fault_epoch and inp.role == Role.RELAY:
         _go(out, State.TRANSIT, now, "degraded: relay award (fail-operational)", hold=None)
     elif inp.cleared_epoch > s.fault_epoch or now - s.since >= p.contingency_wait_s:
         _go(out, State.RETURN, now, "degraded: no relay task, RTB", hold=hold)

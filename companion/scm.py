@@ -116,6 +116,7 @@ class SwarmCoordinator:
         self.health: Health = NOMINAL_HEALTH
         self.health_known = smi is None and health_fn is None
         self.health_seq = 0
+        self.imposed: str | None = None  # FMU supervision: None, "HOLD", "RTB", "LAND"
         self.searched_by_me: dict[int, float] = {}
         self.targets_found: dict[int, tuple[float, int]] = {}  # target id -> (t, finder)
         self.stats = ScmStats()
@@ -268,6 +269,7 @@ class SwarmCoordinator:
             age = self._mesh_hb_age(now)
             self.smi.step(now, state=int(self.fsm.state), mesh_hb_age=age)
             raw = getattr(self.smi, "health", None)
+            self._read_supervision(now, getattr(self.smi, "supervision", None))
         elif self.health_fn is not None:
             raw = self.health_fn(now)
         if raw is None:
@@ -280,6 +282,21 @@ class SwarmCoordinator:
             self._emit("health_change", health=h.names(), previous=old.names())
             self.market.trigger(f"health {'/'.join(h.names())}")
             self._send_state(now)  # propagate at once, not at the next heartbeat tick
+
+    def _read_supervision(self, now: float, sup: Any) -> None:
+        mode = getattr(getattr(sup, "mode", None), "name", None)
+        imposed = mode if mode in ("HOLD", "RTB", "LAND") else None
+        if imposed != self.imposed:
+            self._emit("fmu_supervision", imposed=imposed, previous=self.imposed)
+            if imposed in ("RTB", "LAND") or self.imposed in ("RTB", "LAND"):
+                self.market.trigger(f"FMU imposes {imposed}")  # we can no longer fly tasks: re-auction
+            self.imposed = imposed
+
+    def _able(self) -> bool:
+        """Can this agent fly tasks? Not when the FMU (or a GCS) has taken it home or down."""
+        if self.imposed in ("RTB", "LAND"):
+            return False
+        return self.fsm.state not in (State.RETURN, State.LAND, State.EMERGENCY_LAND, State.LANDED)
 
     def _mesh_hb_age(self, now: float) -> float | None:
         heard = [p.last_heard for p in self.peers.values()]
@@ -368,7 +385,8 @@ class SwarmCoordinator:
             if self.market.epoch == 0:
                 self.market.trigger("mission start")
         pos = self._position()
-        snap = Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission), self._entries())
+        snap = Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission), self._entries(),
+                        self._able())
         if self._bundle_done_with_work_left():
             # Our bundle is done while sectors remain: re-auction so that idle hands take them.
             self._done_epoch = self.market.epoch
@@ -426,12 +444,15 @@ class SwarmCoordinator:
             now=now, health=self.health, pos=pos, home=self._home(), armed=tm.armed, landed=landed, mode=tm.mode,
             battery=tm.battery, start=self.started and self.health_known and self.market.cleared_epoch > 0,
             role=role, goal=self._goal(role), mission_complete=self.coverage.complete(),
-            cleared_epoch=self.market.cleared_epoch, streaming_since=self._streaming_since,
+            cleared_epoch=self.market.cleared_epoch, streaming_since=self._streaming_since, imposed=self.imposed,
         )
         out = fsm_step(self.fsm, inp, self.config.fsm)
         self.fsm = out.state
+        leaving = (State.RETURN, State.LAND, State.EMERGENCY_LAND, State.LANDED)
         for old, new, why in out.transitions:
             self._emit("fsm", previous=old.name, state=new.name, reason=why)
+            if new in leaving and old not in leaving and self.bundle and not self.coverage.complete():
+                self.market.trigger(f"leaving the mission ({why})")  # its tasks go to the others
         for cmd in out.commands:
             self._command(cmd, out.takeoff_alt)
         if out.setpoint is None:

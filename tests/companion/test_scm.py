@@ -138,3 +138,37 @@ def test_forged_and_replayed_bids_rejected_and_change_no_award() -> None:
     assert all(c.epoch < 999 for c in r.coords)
     rejections = [e for e in r.events if e["event"] == "rejection"]
     assert {e["reason"] for e in rejections} >= {"bad_signature", "unsigned", "replay"}
+
+
+def test_comm_failed_agent_returns_and_its_sector_is_reassigned() -> None:
+    r = Rig(4, seed=7)
+    r.run(15)
+    sector = r.coords[2].bundle
+    r.health[2] = Health(Sigma.NOMINAL, Sigma.NOMINAL, Sigma.FAILED)
+    r.run(3)
+    c = r.coords[2]
+    assert c.state == State.RETURN and c.bundle == ()  # abstained in the re-auction
+    others = {t for o in r.coords if o.agent_id != 2 for t in o.bundle}
+    assert set(sector) <= others
+    r.run(150, until=lambda r: all(x.coverage.complete() for x in r.coords) and c.state == State.LANDED)
+    assert c.state == State.LANDED
+    check_mission_done(r)
+
+
+def test_fmu_imposed_rtb_is_followed_and_not_fought() -> None:
+    r = Rig(4, seed=8)
+    r.run(15)
+    c = r.coords[1]
+    ap = r.aps[1]
+
+    class Sup:  # what ScmPort.supervision carries (fmu_gateway.contracts.Supervision has mode.name)
+        class mode:  # noqa: N801
+            name = "RTB"
+
+    c._read_supervision(r.clock.now, Sup())
+    ap.mode = ap.mode.AUTO_RTL  # the FMU switched the autopilot to RTL
+    ap.target = (ap.home[0], ap.home[1], ap.alt)
+    sent = c.stats.setpoints_sent
+    r.run(2)
+    assert c.state == State.RETURN and c.bundle == ()
+    assert c.stats.setpoints_sent == sent  # no setpoint stream against the FMU's mode lock
