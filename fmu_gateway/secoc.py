@@ -60,7 +60,7 @@ def load_key(path: str | Path) -> bytes:
         mode = p.stat().st_mode
         raw = p.read_bytes()
     except OSError as exc:
-        raise SmiConfigError(f"SMI key {p}: {exc.strerror}; create one with generate_key_file()") from None
+        raise SmiConfigError(f"SMI key {p}: {exc.strerror}; create keys with `swarm-sitl keys --agents N`") from None
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise SmiConfigError(f"SMI key {p}: permissions {oct(mode & 0o777)} too open; run chmod 600 {p}")
     text = raw.strip()

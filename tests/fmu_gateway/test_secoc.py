@@ -128,7 +128,7 @@ def test_key_file_checks(tmp_path: Path) -> None:
     os.chmod(short, 0o600)
     with pytest.raises(SmiConfigError, match="hex digits"):
         secoc.load_key(short)
-    with pytest.raises(SmiConfigError, match="generate_key_file"):
+    with pytest.raises(SmiConfigError, match="swarm-sitl keys"):
         secoc.load_key(tmp_path / "missing.key")
     with pytest.raises(SmiConfigError):
         secoc.SmiAuth(b"short", 0)

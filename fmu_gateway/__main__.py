@@ -1,0 +1,150 @@
+"""`python -m fmu_gateway`: one agent's FMU (Safety Monitor + Lock and Filter gateway) in real time.
+
+    python -m fmu_gateway --agent 0 --smi 'udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:43200' \
+        --key keys/agent0.smi.key --scm-link udpin://127.0.0.1:15640 --ap-link udpout://127.0.0.1:15540 \
+        --link-key keys/agent0.link.key --events run/fmu0.jsonl --capture run/smi0.blf
+
+The loop runs at FMU_RATE_HZ paced by the wall clock (× --speed), steps the monitor, polls the
+gateway, and stops on SIGTERM/SIGINT or after --duration simulated seconds. On exit it prints one
+JSON line: counters, detections and the security numbers summary.json needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any, TextIO
+
+from fmu_gateway.bus import open_smi_bus
+from fmu_gateway.errors import FmuGatewayError
+from fmu_gateway.geofence import Geofence
+from fmu_gateway.monitor import SafetyMonitor
+from fmu_gateway.params import FmuParams
+from fmu_gateway.secoc import FRESHNESS_TICKS_PER_S, SmiAuth, load_key, wallclock_freshness
+from sitl_core.clock import Pacer
+from sitl_core.links import LinkError
+
+FIRST_FRAME_MAX_AGE_S = 60.0  # like MAVLink signing: a new stream may lag at most a minute
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m fmu_gateway", description=__doc__.split("\n\n")[0])
+    p.add_argument("--agent", type=int, required=True, help="agent index I (MAVLink sysid I+1)")
+    p.add_argument("--smi", required=True, help="SMI bus URL: udpmc://[ff11::…]:PORT, socketcan://IF, virtual://CH")
+    p.add_argument("--key", required=True, help="SMI (SecOC) key file, 16 bytes / 32 hex digits, mode 0600")
+    p.add_argument("--allow-wider-scope", action="store_true", help="accept a multicast group beyond interface-local")
+    p.add_argument("--scm-link", help="MAVLink link URL towards the companion, e.g. udpin://127.0.0.1:15640")
+    p.add_argument("--ap-link", help="MAVLink link URL towards the autopilot, e.g. udpout://127.0.0.1:15540")
+    p.add_argument("--link-key", help="MAVLink signing key file of the agent's links (32 bytes / 64 hex)")
+    p.add_argument("--fence-square", type=float, default=2000.0, help="geofence: square of this half side, m")
+    p.add_argument("--fence-alt", default="0,120", help="geofence altitude band above home, 'min,max' m")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="FMU parameter override")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
+    p.add_argument("--events", help="append events as JSON lines to this file")
+    p.add_argument("--capture", help="SMI capture file (.blf, .asc or .log)")
+    return p
+
+
+def _params(items: list[str]) -> FmuParams:
+    values: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            values[name.strip()] = float(value)
+        except ValueError:
+            raise FmuGatewayError(f"--param {item!r}: expected NAME=NUMBER") from None
+        if not sep:
+            raise FmuGatewayError(f"--param {item!r}: expected NAME=NUMBER")
+    return FmuParams().with_updates(**values)
+
+
+class FmuProcess:
+    def __init__(self, a: argparse.Namespace, stack: ExitStack) -> None:
+        self.args = a
+        self.params = _params(a.param)
+        self.stop_requested = False
+        self.events_file: TextIO | None = None
+        if a.events:
+            Path(a.events).parent.mkdir(parents=True, exist_ok=True)
+            self.events_file = stack.enter_context(open(a.events, "a", encoding="utf-8"))  # noqa: SIM115
+        floor = int(FIRST_FRAME_MAX_AGE_S * FRESHNESS_TICKS_PER_S)
+        auth = SmiAuth(load_key(a.key), a.agent, freshness_start=wallclock_freshness(),
+                       min_first_freshness=lambda: wallclock_freshness() - floor)
+        bus = open_smi_bus(a.smi, a.agent, allow_wider_scope=a.allow_wider_scope, capture=a.capture)
+        stack.callback(bus.close)
+        self.pacer = Pacer(self.params.FMU_RATE_HZ, a.speed)
+        self.monitor = SafetyMonitor(a.agent, bus, auth, self.params, on_event=self._event)
+        self.gateway: Any = None
+        if a.scm_link or a.ap_link:
+            self.gateway = self._gateway(a, stack)
+
+    def _gateway(self, a: argparse.Namespace, stack: ExitStack) -> Any:
+        from fmu_gateway.gateway import LockFilterGateway
+        from sitl_core.links import open_link
+        from sitl_core.mav import load_key as load_link_key
+
+        if not (a.scm_link and a.ap_link):
+            raise FmuGatewayError("the gateway needs both --scm-link and --ap-link")
+        lo, hi = (float(x) for x in a.fence_alt.split(","))
+        key = load_link_key(a.link_key) if a.link_key else None
+        scm, ap = open_link(a.scm_link), open_link(a.ap_link)
+        stack.callback(scm.close)
+        stack.callback(ap.close)
+        return LockFilterGateway(
+            a.agent, scm, ap, self.monitor, params=self.params, fence=Geofence.square(a.fence_square, lo, hi),
+            key=key, clock=self.pacer.unix, on_event=self._event,
+        )
+
+    def _event(self, ev: dict[str, Any]) -> None:
+        if self.events_file is not None:
+            self.events_file.write(json.dumps(ev) + "\n")
+            self.events_file.flush()
+
+    def run(self) -> dict[str, Any]:
+        duration = self.args.duration
+        now = self.pacer.now
+        while not self.stop_requested and (duration is None or now < duration):
+            self.monitor.step(now)
+            if self.gateway is not None:
+                self.gateway.poll(now)
+            now = self.pacer.wait()
+        m = self.monitor
+        out: dict[str, Any] = {
+            "agent": self.args.agent, "sim_s": round(now, 3), "ticks": m.counters.ticks,
+            "overruns": self.pacer.overruns, "frames_accepted": m.counters.frames_accepted,
+            "health_vector": m.vector.as_list(), "supervision": [a.name for a in m.supervision.actions()],
+            "detections": [d.as_dict() for d in m.detections],
+            "security": {**m.summary_security(), "rejected_by_reason": dict(m.counters.rejected)},
+        }
+        if self.gateway is not None:
+            out["security"].update(self.gateway.security())
+            out["gateway"] = dict(self.gateway.counters)
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    with ExitStack() as stack:
+        try:
+            proc = FmuProcess(a, stack)
+        except (FmuGatewayError, LinkError, OSError, ValueError) as exc:
+            print(f"fmu_gateway: error: {exc}", file=sys.stderr)
+            return 2
+
+        def stop(signum: int, frame: object) -> None:
+            proc.stop_requested = True
+
+        previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        stack.callback(lambda: [signal.signal(s, h) for s, h in previous.items()])
+        print(f"fmu {a.agent} monitoring {a.smi} at {proc.params.FMU_RATE_HZ:g} Hz", flush=True)
+        print(json.dumps(proc.run()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
