@@ -14,6 +14,7 @@ autopilot_mission.py; commands: autopilot_commands.py; telemetry: autopilot_stre
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -42,6 +43,9 @@ PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICI
 PARAMS_PER_TICK = 20  # a full list is spread over tx ticks instead of one burst of datagrams
 TEXT_BURST, TEXT_PER_S = 10.0, 5.0  # STATUSTEXT budget per link, so a flood of bad input cannot flood back
 WATCH_PERIOD_S = 0.05  # mission progress and vehicle events at 20 Hz: reading the state snapshot costs
+FTP_HEADER = struct.Struct("<HBBBBBBI")  # seq, session, opcode, size, req_opcode, burst_complete, pad, offset
+FTP_OP_OPEN_FILE_RO, FTP_OP_NAK = 4, 129
+FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
 _POS_IGNORE = 0b111
 _VEL_IGNORE = 0b111000
 _YAW_IGNORE, _YAW_RATE_IGNORE = 1024, 2048
@@ -319,6 +323,18 @@ class Autopilot:
         if msg.tc1 == 0:  # a request: answer with our time (ns) and echo theirs
             self.send(link, link.ep.mav.timesync_encode(int(now * 1e9), msg.ts1))
 
+    def _on_ftp(self, link: AutopilotLink, msg: Any, now: float) -> None:
+        """No MAVLink FTP here: NAK every request at once, so that clients that try FTP first
+        (MAVProxy fetches parameters over FTP) fall back to the parameter protocol without waiting."""
+        payload = bytes(msg.payload)
+        if len(payload) < FTP_HEADER.size:
+            return
+        seq, session, opcode = FTP_HEADER.unpack_from(payload)[:3]
+        error = FTP_ERR_FILE_NOT_FOUND if opcode == FTP_OP_OPEN_FILE_RO else FTP_ERR_UNKNOWN_COMMAND
+        reply = FTP_HEADER.pack((seq + 1) & 0xFFFF, session, FTP_OP_NAK, 1, opcode, 0, 0, 0) + bytes([error])
+        peer = (msg.get_srcSystem(), msg.get_srcComponent())
+        self.send(link, link.ep.mav.file_transfer_protocol_encode(0, *peer, list(reply.ljust(251, b"\0"))))
+
     _handlers: dict[str, Any] = {
         "COMMAND_LONG": _on_command,
         "COMMAND_INT": _on_command,
@@ -337,6 +353,7 @@ class Autopilot:
         "SET_POSITION_TARGET_LOCAL_NED": _on_target_local,
         "SET_POSITION_TARGET_GLOBAL_INT": _on_target_global,
         "TIMESYNC": _on_timesync,
+        "FILE_TRANSFER_PROTOCOL": _on_ftp,
     }
 
     # ------------------------------------------------------- watch and send

@@ -106,7 +106,8 @@ def landed_state(st: VehicleState) -> int:
 def sensor_health(st: VehicleState) -> int:
     """SYS_STATUS health bits: what PX4's own estimator and checks would say about this state."""
     gnss = st.gnss
-    bits = SENSOR_GYRO | SENSOR_ACCEL | SENSOR_MAG | SENSOR_BARO | SENSOR_AHRS
+    # GEOFENCE is not present, but its health bit says "no breach": MAVProxy reads the bit regardless.
+    bits = SENSOR_GYRO | SENSOR_ACCEL | SENSOR_MAG | SENSOR_BARO | SENSOR_AHRS | M.MAV_SYS_STATUS_GEOFENCE
     gps_ok = gnss.fix_type >= 3 and gnss.eph_m <= EPH_MAX_M
     if gps_ok:
         bits |= SENSOR_GPS
