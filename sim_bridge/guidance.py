@@ -35,7 +35,7 @@ class Guidance:
     def __init__(self, vehicle: Vehicle) -> None:
         self.v = vehicle
         self.c = vehicle.ctrl
-        self.dt = vehicle.dt * 5  # called every GUIDANCE_DIV steps
+        self.dt = vehicle.dt * vehicle.guidance_div  # called every guidance_div physics steps
         self.mission: list[MissionItem] = []
         self._cur = 0
         self.mission_reached = -1

@@ -257,7 +257,7 @@ class Battery:
             self.soc = 0.0
         self._steps_to_ocv -= steps
         if self._steps_to_ocv <= 0:  # the OCV moves slowly: refresh it at ~10 Hz
-            self._steps_to_ocv = 25
+            self._steps_to_ocv = max(1, round(0.1 / self.dt))
             self._ocv = cell_ocv(self.soc) * self.params.cells
         v = self._ocv - i * self._r
         self.voltage = v if v > 0.0 else 0.0

@@ -49,8 +49,8 @@ from sim_bridge.models import (
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
 K_Q = 0.016  # rotor drag torque per newton of thrust, m (typical for 15-18" props)
-GUIDANCE_DIV = 5  # guidance every 5 physics steps (50 Hz at dt = 4 ms)
-SENSOR_DIV = 25  # GNSS and radio every 25 steps (10 Hz)
+GUIDANCE_PERIOD_S = 0.02  # mode logic, land detector, motor currents and battery at 50 Hz
+SENSOR_PERIOD_S = 0.1  # GNSS, radio and gusts at 10 Hz
 NAV_TAU_S = 1.0  # how quickly the navigation estimate follows the GNSS error
 ZERO6 = (0.0,) * 6
 PI = math.pi
@@ -108,6 +108,8 @@ class Vehicle:
             raise ValueError(f"dt must be 0.5..20 ms, got {dt}")
         self.sysid = sysid
         self.dt = dt
+        self.guidance_div = max(1, round(GUIDANCE_PERIOD_S / dt))  # in physics steps
+        self.sensor_div = max(1, round(SENSOR_PERIOD_S / dt))
         self.home = home
         self.seed = seed
         self._params = {k: s.default for k, s in PARAM_SPECS.items()}
@@ -122,7 +124,9 @@ class Vehicle:
         self.fdm = HexaFdm(home, dt)
         self.motors = MotorBank(self._motor_params(), dt)
         self.battery = Battery(BatteryParams(capacity_mah=self._params["SIM_BAT_CAP"]), dt)
-        self.gnss = Gnss(GnssParams(uere_m=self._params["SIM_GPS_UERE"]), self._rng_gnss)
+        self.gnss = Gnss(
+            GnssParams(rate_hz=1.0 / (self.sensor_div * dt), uere_m=self._params["SIM_GPS_UERE"]), self._rng_gnss
+        )
         self.imu = Imu(ImuParams(), self._rng_imu)
         self.esc = EscTelemetry(rng_esc)
         self.radio = RadioLink(RadioParams(), self._rng_radio)
@@ -145,7 +149,7 @@ class Vehicle:
         self._messages: list[tuple[int, str]] = []
         # navigation estimate error (metres), follows the GNSS error through a first-order filter
         self._nav_n = self._nav_e = self._nav_d = 0.0
-        self._nav_a = 1.0 - math.exp(-SENSOR_DIV * dt / NAV_TAU_S)
+        self._nav_a = 1.0 - math.exp(-self.sensor_div * dt / NAV_TAU_S)
         # wind: mean + first-order gust process
         self._wind_mean = (0.0, 0.0)
         self._gust_sigma = 0.0
@@ -227,12 +231,12 @@ class Vehicle:
         self._steps += 1
         self._t = self._steps * self.dt  # no accumulated float drift over long runs
         self._state = None
-        if self._steps % SENSOR_DIV == 0:
+        if self._steps % self.sensor_div == 0:
             self._update_sensors()
         if self._crashed:
             return  # the wreck stays where it hit (an inverted body has no skids to stop on)
-        if self._steps % GUIDANCE_DIV == 0:
-            self.battery.update(self.motors.update_currents(GUIDANCE_DIV * self.dt), GUIDANCE_DIV)
+        if self._steps % self.guidance_div == 0:
+            self.battery.update(self.motors.update_currents(self.guidance_div * self.dt), self.guidance_div)
             self._battery_state = None
             self.guidance.update()
             self._check_landed()
@@ -285,13 +289,13 @@ class Vehicle:
         else:
             # dead reckoning on the IMU: the horizontal estimate random-walks (~0.3 m/s drift)
             z = self._rng_gnss.standard_normal(2)
-            k = 0.3 * math.sqrt(SENSOR_DIV * self.dt)
+            k = 0.3 * math.sqrt(self.sensor_div * self.dt)
             self._nav_n += k * float(z[0])
             self._nav_e += k * float(z[1])
         f = self.fdm
         self.radio.update(math.sqrt(f.n * f.n + f.e * f.e + f.d * f.d))
         if self._gust_sigma > 0.0:
-            dtw = SENSOR_DIV * self.dt
+            dtw = self.sensor_div * self.dt
             a_g = math.exp(-dtw / 2.0)
             b_g = self._gust_sigma * math.sqrt(1.0 - a_g * a_g)
             z = self._rng_wind.standard_normal(3)
@@ -320,7 +324,7 @@ class Vehicle:
                 self._landed = False
                 self.guidance.on_takeoff()
         elif wow and abs(f.vd) < 0.5 and f.vn * f.vn + f.ve * f.ve < 1.0:
-            self._landed_time += GUIDANCE_DIV * self.dt
+            self._landed_time += self.guidance_div * self.dt
             if self._landed_time >= 0.3:
                 self._landed = True
                 self._landed_time = 0.0

@@ -388,6 +388,19 @@ def test_faults_show_in_state_and_clear() -> None:
     assert st.faults == () and st.radio.loss < 0.01 and st.gnss.hdop == pytest.approx(0.8)
 
 
+@pytest.mark.parametrize("dt", [1 / 500, 1 / 125])
+def test_other_physics_rates_fly_the_same_mission(dt: float) -> None:
+    v = Vehicle(dt=dt)
+    v.arm()
+    v.takeoff(8.0)
+    v.advance(10.0)
+    v.reposition(15.0, 5.0, 8.0)
+    v.advance(12.0)
+    st = v.state
+    assert horiz_err(st, 15.0, 5.0) < 1.0 and -st.pos_est_ned[2] == pytest.approx(8.0, abs=0.5)
+    assert st.t == pytest.approx(22.0)
+
+
 def test_home_elsewhere_reports_geodetic_position() -> None:
     home = GeoPoint(-33.8688, 151.2093, 20.0)
     v = Vehicle(home=home)
