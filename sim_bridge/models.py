@@ -75,6 +75,10 @@ class MotorBank:
         p = self.params
         self._rpm_max_now = p.rpm_max * max(0.0, min(1.0, volts / p.v_nominal))
 
+    def max_thrust_now(self) -> float:
+        """Thrust of a healthy motor at the top rpm the present pack voltage allows."""
+        return self.k_thrust * self._rpm_max_now * self._rpm_max_now
+
     def rpm_for_thrust(self, thrust_n: float) -> float:
         return math.sqrt(thrust_n / self.k_thrust) if thrust_n > 0.0 else 0.0
 

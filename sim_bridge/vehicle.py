@@ -277,7 +277,9 @@ class Vehicle:
 
     def _update_sensors(self) -> None:
         """GNSS epoch, navigation error, radio link and wind gusts (10 Hz)."""
-        self.motors.set_supply_voltage(self.battery.voltage)  # top rpm follows the pack (10 Hz is plenty)
+        m = self.motors
+        m.set_supply_voltage(self.battery.voltage)  # top rpm follows the pack (10 Hz is plenty)
+        self.ctrl.thrust_max = m.max_thrust_now()  # so the mixer desaturates against the real limit
         self._gnss_state = self._radio_state = None
         g = self.gnss
         g.update()
