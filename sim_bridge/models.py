@@ -196,7 +196,7 @@ class MotorBank:
 
 # 6S LiPo open-circuit voltage per cell against state of charge (typical discharge curve).
 _OCV_SOC = (0.0, 0.05, 0.10, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70, 0.80, 0.90, 1.00)
-_OCV_V = (3.27, 3.50, 3.61, 3.69, 3.74, 3.78, 3.82, 3.87, 3.93, 4.00, 4.08, 4.20)
+_OCV_V = (3.00, 3.45, 3.61, 3.69, 3.74, 3.78, 3.82, 3.87, 3.93, 4.00, 4.08, 4.20)
 
 
 def cell_ocv(soc: float) -> float:
@@ -223,7 +223,7 @@ class BatteryParams:
 
 
 class Battery:
-    """6S pack: OCV(SoC) minus I*R sag, coulomb counting, and a BATTERY_SAG fault.
+    """6S pack: OCV(SoC) minus I*R sag, coulomb counting, a BMS cut-off at empty, and BATTERY_SAG.
 
     BATTERY_SAG with magnitude m (0..1) multiplies the internal resistance by (1 + sag_r_factor*m) and
     removes a fraction m/2 of the remaining charge at once, like a cell going bad.
@@ -236,6 +236,7 @@ class Battery:
         self.consumed_mah = 0.0
         self.current = 0.0
         self.sag = 0.0
+        self.cutoff = False
         self._r = params.r_internal_ohm
         self._ocv = cell_ocv(soc) * params.cells
         self.voltage = self._ocv
@@ -252,19 +253,23 @@ class Battery:
 
     def update(self, motor_current_a: float, steps: int = 1) -> float:
         """Draw `motor_current_a` plus avionics for `steps` dt; returns the terminal voltage."""
+        if self.cutoff:
+            self.current = self.voltage = 0.0
+            return 0.0
         i = motor_current_a + self.params.avionics_current_a
         self.current = i
         dmah = i * self._mah_per_amp_step * steps
         self.consumed_mah += dmah
         self.soc -= dmah / self.params.capacity_mah
-        if self.soc < 0.0:
+        if self.soc <= 0.0:
             self.soc = 0.0
+            self.cutoff = True  # the BMS disconnects an empty pack: no more power, ever
         self._steps_to_ocv -= steps
         if self._steps_to_ocv <= 0:  # the OCV moves slowly: refresh it at ~10 Hz
             self._steps_to_ocv = max(1, round(0.1 / self.dt))
             self._ocv = cell_ocv(self.soc) * self.params.cells
         v = self._ocv - i * self._r
-        self.voltage = v if v > 0.0 else 0.0
+        self.voltage = v if v > 0.0 and not self.cutoff else 0.0
         return self.voltage
 
 

@@ -156,6 +156,7 @@ class Vehicle:
         self._gust = [0.0, 0.0, 0.0]
         self._wind = (0.0, 0.0, 0.0)
         self._landed_time = 0.0
+        self._bat_level = 0  # 0 ok, 1 low, 2 critical, 3 cut off: for one-time warnings
         self._state: VehicleState | None = None
         self._gnss_state: GnssState | None = None
         self._battery_state: BatteryState | None = None
@@ -279,6 +280,7 @@ class Vehicle:
         """GNSS epoch, navigation error, radio link and wind gusts (10 Hz)."""
         m = self.motors
         m.set_supply_voltage(self.battery.voltage)  # top rpm follows the pack (10 Hz is plenty)
+        self._battery_warnings()
         self.ctrl.thrust_max = m.max_thrust_now()  # so the mixer desaturates against the real limit
         self._gnss_state = self._radio_state = None
         g = self.gnss
@@ -304,6 +306,15 @@ class Vehicle:
             for i in range(3):
                 self._gust[i] = a_g * self._gust[i] + b_g * float(z[i]) * (0.5 if i == 2 else 1.0)
             self._write_wind()
+
+    def _battery_warnings(self) -> None:
+        """STATUSTEXT at PX4's BAT_LOW_THR / BAT_CRIT_THR levels and at the BMS cut-off (once each)."""
+        b = self.battery
+        level = 3 if b.cutoff else (2 if b.soc < 0.07 else (1 if b.soc < 0.15 else 0))
+        if level > self._bat_level:
+            text = {1: "Low battery", 2: "Critical battery: land now", 3: "Battery empty: BMS cut-off"}[level]
+            self.message(4 if level == 1 else 2, f"{text} ({b.soc:.0%}, {b.voltage:.1f} V)")
+        self._bat_level = level
 
     def _write_wind(self) -> None:
         wn, we = self._wind_mean

@@ -108,6 +108,14 @@ def test_battery_sags_under_load_and_counts_charge() -> None:
     assert soc0 - b.soc == pytest.approx(minute_mah / 16000.0, rel=1e-9)
 
 
+def test_battery_empty_cuts_off() -> None:
+    b = Battery(BatteryParams(capacity_mah=100.0), DT)
+    while b.soc > 0.0:
+        v = b.update(50.0, steps=25)
+        assert v > 0.0 or b.cutoff
+    assert b.cutoff and b.update(0.0) == 0.0
+
+
 def test_battery_sag_fault_deepens_the_drop_and_takes_charge() -> None:
     b = Battery(BatteryParams(), DT)
     drop_ok = b.update(0.0) - b.update(60.0)

@@ -388,6 +388,19 @@ def test_faults_show_in_state_and_clear() -> None:
     assert st.faults == () and st.radio.loss < 0.01 and st.gnss.hdop == pytest.approx(0.8)
 
 
+def test_empty_battery_warns_then_cuts_off_and_the_vehicle_falls() -> None:
+    v = Vehicle(params={"SIM_BAT_CAP": 2000.0})  # ~100 s of hover
+    v.arm()
+    v.takeoff(10.0)
+    run_until(v, lambda s: s.crashed, 200.0)
+    texts = [t for _, t in v.drain_messages()]
+    assert any(t.startswith("Low battery") for t in texts)
+    assert any(t.startswith("Critical battery") for t in texts)
+    assert any("cut-off" in t for t in texts)
+    st = v.state
+    assert st.battery.voltage_v == 0.0 and st.battery.soc == 0.0 and not st.armed
+
+
 @pytest.mark.parametrize("dt", [1 / 500, 1 / 125])
 def test_other_physics_rates_fly_the_same_mission(dt: float) -> None:
     v = Vehicle(dt=dt)
