@@ -98,8 +98,13 @@ def check_command(cmd: int, p: list[float], sup: Supervision, fence: Geofence, p
             return Verdict("reject", f"{sup.mode.name} enforced by FMU")
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM and round(p[1]) == FORCE_DISARM_MAGIC:
             return Verdict("reject", f"{sup.mode.name} enforced by FMU")
-    if cmd == M.MAV_CMD_NAV_TAKEOFF and math.isfinite(p[6]) and not fence.alt_min <= p[6] <= fence.alt_max:
-        return Verdict("reject", f"takeoff alt {p[6]:.0f} m outside fence")
+    if cmd == M.MAV_CMD_NAV_TAKEOFF and math.isfinite(p[6]):
+        # param 7 is AMSL (MAVLink/PX4), the fence band is above home.
+        if pose.home is None:
+            return Verdict("reject", "takeoff: home unknown")
+        alt = p[6] - pose.home[2]
+        if not fence.alt_min <= alt <= fence.alt_max:
+            return Verdict("reject", f"takeoff alt {alt:.0f} m above home outside fence")
     if cmd == M.MAV_CMD_DO_REPOSITION and math.isfinite(p[4]) and math.isfinite(p[5]):
         if pose.home is None:
             return Verdict("reject", "reposition: home unknown")

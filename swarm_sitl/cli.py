@@ -86,7 +86,7 @@ def _cmd_vehicle(a: argparse.Namespace) -> int:
 
 
 def _cmd_sim(a: argparse.Namespace) -> int:
-    from swarm_sitl.world import sim_main
+    from swarm_sitl.runner import sim_main
 
     return sim_main(a)
 

@@ -1,0 +1,147 @@
+"""Attacks and rogue behaviour the lockstep world injects (scenario fault kinds that no model has).
+
+- forged_health: an intruder without the keys claims agent X is FAILED, on X's SMI (an FMU_HEALTH
+  frame with a wrong CMAC key) and on the mesh (a SWARM_AGENT_STATE signed with a wrong key);
+- forged_bid: an intruder bids for every task in X's name on the mesh with a wrong key;
+- replay: an eavesdropper re-broadcasts genuine signed mesh frames it recorded earlier;
+- scm_rogue_setpoint: X's own companion (which holds the link key: a DAL D software failure, not an
+  intruder) streams setpoints at `magnitude` m/s and to a point far outside the geofence.
+Every attack runs for `duration_s` (default 5 s) at 10 Hz: bounded in count and time. The defences are
+the components' own; the world only counts what they reject.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from fmu_gateway import smi
+from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.secoc import SmiAuth
+from sitl_core.mav import MavEndpoint
+from swarm_sitl.scenario import FaultSpec
+
+if TYPE_CHECKING:
+    from swarm_sitl.world import World
+
+ATTACK_RATE_HZ = 10.0
+DEFAULT_ATTACK_S = 5.0
+REPLAY_BUFFER = 400
+# SET_POSITION_TARGET type_mask bits: ignore position (0x7), velocity (0x38), accel (0x1C0), yaw rate 0x800
+USE_VELOCITY = 0x7 | 0x1C0 | 0x400 | 0x800
+USE_POSITION = 0x38 | 0x1C0 | 0x400 | 0x800
+
+
+class _InjectLink:
+    """A link whose frames go straight on the air (no companion sent them)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def send(self, data: bytes) -> None:
+        self.world.mesh.inject(data)
+
+    def recv(self) -> list[bytes]:
+        return []
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class _Running:
+    fault: FaultSpec
+    until: float
+    next_t: float
+    sent: int = 0
+
+
+class Attacker:
+    def __init__(self, world: World, rng: np.random.Generator) -> None:
+        self.world = world
+        self.rng = rng
+        self.running: list[_Running] = []
+        self.recorded: deque[bytes] = deque(maxlen=REPLAY_BUFFER)
+        self._replaying = False
+        world.mesh.tap(self._record)
+
+    def _record(self, src: int, data: bytes) -> None:
+        if not self._replaying:
+            self.recorded.append(data)
+
+    def start(self, f: FaultSpec) -> None:
+        now = self.world.clock.now
+        self.running.append(_Running(f, now + (f.duration_s or DEFAULT_ATTACK_S), now))
+
+    def step(self, now: float) -> None:
+        if not self.running:
+            return
+        for r in self.running:
+            if now >= r.next_t and now < r.until:
+                r.next_t = now + 1.0 / ATTACK_RATE_HZ
+                r.sent += 1
+                getattr(self, "_" + r.fault.kind)(now, r)
+        self.running = [r for r in self.running if now < r.until]
+
+    # --------------------------------------------------------------------- attacks
+    def _intruder_key(self, n: int) -> bytes:
+        return self.rng.bytes(n)
+
+    def _mesh_intruder(self, agent: int) -> MavEndpoint:
+        return MavEndpoint(_InjectLink(self.world), agent + 1, self.world.config.mesh_compid,
+                           dialect=self.world.dialect, key=self._intruder_key(32), clock=self.world.clock.unix)
+
+    def _forged_health(self, now: float, r: _Running) -> None:
+        a = self.world.agents[r.fault.agent]
+        # On the agent's SMI: an FMU_HEALTH saying every function FAILED, under a guessed key.
+        bus = a.fmu.ep.bus
+        forger = SmiEndpoint(bus, SmiAuth(self._intruder_key(16), a.index, freshness_start=10**9))
+        forger.send(smi.FMU_HEALTH, {"SigmaNav": 2, "SigmaProp": 2, "SigmaComm": 2, "FailedMotor": 1,
+                                     "FaultFlags": 0}, now)
+        # On the mesh: the same claim in the agent's name.
+        ep = self._mesh_intruder(a.index)
+        n, e, d = a.pos_swarm()
+        ep.send(ep.mav.swarm_agent_state_encode(
+            time_ms=int(now * 1000), epoch=a.scm.epoch + 1, digest=0, cleared_epoch=a.scm.cleared_epoch,
+            lat=0, lon=0, x=n, y=e, z=-d, vx=0.0, vy=0.0, vz=0.0, task_id=65535, health_seq=60000 + r.sent,
+            cells_searched=0, agent_id=a.index, sigma_nav=2, sigma_prop=2, sigma_comm=2, fsm_state=0, role=0,
+            battery=100,
+        ))
+
+    def _forged_bid(self, now: float, r: _Running) -> None:
+        a = self.world.agents[r.fault.agent]
+        ep = self._mesh_intruder(a.index)
+        ids = list(range(16))
+        ep.send(ep.mav.swarm_bid_encode(
+            completed=0, epoch=a.scm.epoch, x=0.0, y=0.0, cost=[0.0] * 16, task_ids=ids, agent_id=a.index,
+            sigma_nav=0, sigma_prop=0, sigma_comm=0, chunk=0, n_chunks=1, count=16,
+        ))
+
+    def _replay(self, now: float, r: _Running) -> None:
+        if not self.recorded:
+            return
+        frames = list(self.recorded)
+        pick = self.rng.integers(0, len(frames), size=min(8, len(frames)))
+        self._replaying = True
+        try:
+            for k in pick:
+                self.world.mesh.inject(frames[int(k)])
+        finally:
+            self._replaying = False
+
+    def _scm_rogue_setpoint(self, now: float, r: _Running) -> None:
+        a = self.world.agents[r.fault.agent]
+        ep = a.endpoints["scm"]
+        mav: Any = ep.mav
+        sysid = a.index + 1
+        speed = r.fault.magnitude if r.fault.magnitude > 1.0 else 30.0
+        if r.sent % 2:
+            ep.send(mav.set_position_target_local_ned_encode(
+                int(now * 1000), sysid, 1, 1, USE_VELOCITY, 0, 0, 0, speed, 0.0, 0.0, 0, 0, 0, 0, 0))
+        else:
+            far = 10_000.0  # 10 km north: far outside any geofence
+            ep.send(mav.set_position_target_local_ned_encode(
+                int(now * 1000), sysid, 1, 1, USE_POSITION, far, 0.0, -20.0, 0, 0, 0, 0, 0, 0, 0, 0))
