@@ -60,10 +60,18 @@ class SwarmConfig:
             speed_ms=float(sc.camera.speed_ms),
             relay_hop_m=p.get("RELAY_HOP_M", 0.4 * float(sc.mesh.range_m)),
         )
+        n = int(sc.agents.count)
+        base = p.get("RTB_BASE_ALT_M", 20.0)
+        step = p.get("RTB_STEP_M", 5.0)
+        fence = getattr(getattr(sc, "geofence", None), "alt_max_m", None)
+        if fence is not None and n > 1 and "RTB_STEP_M" not in p:
+            # Keep every corridor 5 m under the geofence ceiling (the gateway refuses setpoints above
+            # it); the step shrinks for big swarms, but never below 2 m of vertical separation.
+            step = max(2.0, min(step, (float(fence) - 5.0 - base) / (n - 1)))
         fsm = FsmParams(
             search_alt_m=float(sc.camera.altitude_m),
-            rtb_base_alt_m=p.get("RTB_BASE_ALT_M", 20.0),
-            rtb_step_m=p.get("RTB_STEP_M", 5.0),
+            rtb_base_alt_m=base,
+            rtb_step_m=step,
             battery_return=p.get("BATTERY_RETURN", FsmParams.battery_return),
             battery_land=p.get("BATTERY_LAND", FsmParams.battery_land),
             contingency_wait_s=p.get("CONTINGENCY_WAIT_S", FsmParams.contingency_wait_s),

@@ -27,3 +27,15 @@ def test_as_health_accepts_fmu_health_vector_names_and_ints() -> None:
     assert as_health(v) == Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)
     assert as_health(["FAILED", "NOMINAL", "NOMINAL"]).nav == Sigma.FAILED
     assert as_health((0, 0, 2)).worst == Sigma.FAILED and not as_health((0, 0, 2)).nominal
+
+
+def test_rtb_corridors_stay_under_the_geofence_ceiling() -> None:
+    from swarm_sitl.scenario import load_scenario, with_agents
+
+    for n in (4, 8, 12):
+        sc = with_agents(load_scenario("conops-motor-fault"), n)
+        cfg = SwarmConfig.from_scenario(sc)
+        top = cfg.fsm.corridor_alt(n - 1)
+        assert top <= sc.geofence.alt_max_m - 5.0 + 1e-9
+        assert cfg.fsm.rtb_step_m >= 2.0 and cfg.fsm.corridor_alt(0) == 20.0
+    assert SwarmConfig.from_scenario(with_agents(load_scenario("conops-motor-fault"), 4)).fsm.rtb_step_m == 5.0
