@@ -1,0 +1,140 @@
+"""The vehicle process (`python -m sim_bridge`) over real loopback UDP: PX4 port roles, signing on a
+link given a key, the FMU link's low-rate profile, a readable tlog, bad input on the wire, clean exits."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import VehicleProcess, free_udp_port, wait_until
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_bridge.process import main
+from sitl_core.links import UdpLink
+from sitl_core.mav import MavEndpoint
+
+M = mavlink2
+
+
+def listen(port: int, key: bytes | None = None) -> MavEndpoint:
+    """A GCS-side endpoint bound where the vehicle sends (udpin), answering whoever wrote."""
+    clock = time.time if key else None
+    return MavEndpoint(UdpLink(f"udpin://127.0.0.1:{port}"), 255, 190, key=key, clock=clock)
+
+
+def collect(ep: MavEndpoint, seconds: float) -> list[Any]:
+    out: list[Any] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        out.extend(ep.recv())
+        time.sleep(0.01)
+    return out
+
+
+def ack_for(ep: MavEndpoint, command: int, timeout_s: float = 3.0, seen: list[Any] | None = None) -> Any:
+    """The COMMAND_ACK for `command`, or None; everything else received goes into `seen`."""
+    found: list[Any] = []
+
+    def got() -> bool:
+        for m in ep.recv():
+            if m.get_type() == "COMMAND_ACK" and m.command == command:
+                found.append(m)
+            elif seen is not None:
+                seen.append(m)
+        return bool(found)
+
+    wait_until(got, timeout_s, 0.01)
+    return found[0] if found else None
+
+
+def test_signed_gcs_link_unsigned_api_link_and_fmu_profile(tmp_path: Path) -> None:
+    key = os.urandom(32)
+    keyfile = tmp_path / "gcs.key"
+    keyfile.write_text(key.hex())
+    gcs_port, api_port, fmu_port = free_udp_port(), free_udp_port(), free_udp_port()
+    gcs, api = listen(gcs_port, key), listen(api_port)
+    fmu_peer = MavEndpoint(UdpLink(f"udpout://127.0.0.1:{fmu_port}"), 1, 200)
+    tlog = tmp_path / "agent0.tlog"
+    args = ["--id", "0", "--gcs", f"udpout://127.0.0.1:{gcs_port}", "--key", str(keyfile),
+            "--api", f"udpout://127.0.0.1:{api_port}", "--fmu-link", f"udpin://127.0.0.1:{fmu_port}",
+            "--tlog", str(tlog), "--speed", "2"]
+    with VehicleProcess(args) as vp:
+        assert "(signed)" in vp.ready_line
+        fmu_peer.send(fmu_peer.mav.heartbeat_encode(18, 8, 0, 0, 0, 3))  # the vehicle learns where the FMU is
+        gcs_msgs = collect(gcs, 2.0)
+        collect(api, 0.1)  # fills the API endpoint's counters
+        fmu_msgs = fmu_peer.recv()
+        # GCS link: every frame signed, and they pass our signature check
+        assert gcs_msgs and gcs.counters.rejected_bad_signature == 0
+        assert gcs.counters.accepted_signed == gcs.counters.received > 50
+        # API link: unsigned (MAVSDK cannot sign)
+        assert api.counters.accepted_unsigned > 50 and api.counters.accepted_signed == 0
+        # the GCS link refuses an unsigned command (no ACK); a signed one is answered
+        raw = MavEndpoint(gcs.link, 255, 190)
+        raw.send(raw.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+        assert ack_for(gcs, M.MAV_CMD_REQUEST_MESSAGE, 1.0) is None
+        gcs.send(gcs.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+        assert ack_for(gcs, M.MAV_CMD_REQUEST_MESSAGE).result == M.MAV_RESULT_ACCEPTED
+        # the API link takes unsigned commands
+        api.send(api.mav.command_long_encode(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0))
+        assert ack_for(api, 31999).result == M.MAV_RESULT_UNSUPPORTED
+        # FMU link: low rate (ATTITUDE 10 Hz vs 50 Hz on the GCS link)
+        time.sleep(1.0)
+        fmu_msgs += fmu_peer.recv()
+        att_fmu = sum(m.get_type() == "ATTITUDE" for m in fmu_msgs)
+        att_gcs = sum(m.get_type() == "ATTITUDE" for m in gcs_msgs)
+        assert 0 < att_fmu < att_gcs / 2
+    assert vp.proc.returncode == 0 and "stopped" in vp.stdout
+    log: Any = mavutil.mavlink_connection(str(tlog))
+    types = set()
+    while (m := log.recv_match()) is not None:
+        types.add(m.get_type())
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "COMMAND_LONG", "COMMAND_ACK"} <= types
+
+
+def test_garbage_on_the_wire_is_survived(tmp_path: Path) -> None:
+    api_port = free_udp_port()
+    api = listen(api_port)
+    with VehicleProcess(["--id", "2", "--gcs", "none", "--api", f"udpout://127.0.0.1:{api_port}", "--speed", "2"]):
+        first = collect(api, 0.5)
+        hb = next(m for m in first if m.get_type() == "HEARTBEAT")
+        assert hb.get_srcSystem() == 3  # sysid = id + 1
+        for i in range(200):
+            api.link.send(os.urandom(i % 40 + 1))
+        api.send(api.mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        seen: list[Any] = []
+        assert ack_for(api, M.MAV_CMD_COMPONENT_ARM_DISARM, seen=seen) is None  # for sysid 1, not us: silence
+        api.send(api.mav.command_long_encode(3, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        assert ack_for(api, M.MAV_CMD_COMPONENT_ARM_DISARM, seen=seen).result == M.MAV_RESULT_ACCEPTED
+        later = seen + collect(api, 0.5)
+        assert any(m.get_type() == "HEARTBEAT" for m in later)
+        assert any(m.get_type() == "STATUSTEXT" and "dropped frames" in m.text for m in first + later)
+
+
+def test_sigint_stops_cleanly_and_duration_bounds_the_run() -> None:
+    vp = VehicleProcess(["--id", "1", "--gcs", "none", "--api", "none"])
+    os.kill(vp.pid, signal.SIGINT)
+    assert vp.proc.wait(10) == 0
+    vp.stop()
+    assert "stopped" in vp.stdout
+    t0 = time.monotonic()
+    assert main(["--id", "1", "--gcs", "none", "--api", "none", "--duration", "1.0", "--speed", "4"]) == 0
+    assert time.monotonic() - t0 < 5.0
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--home", "1,2"], "--home"),
+    (["--param", "NO_SUCH=1"], "unknown parameter"),
+    (["--gcs", "udpout://10.1.2.3:14550"], "not loopback"),
+    (["--key", "/nonexistent/key"], "key"),
+    (["--speed", "0"], "--speed"),
+    (["--smi", "virtual://x"], "--smi-key"),
+])
+def test_bad_arguments_say_what_is_wrong(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--api", "none", *argv]) == 2
+    assert needle in capsys.readouterr().err
