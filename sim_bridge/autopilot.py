@@ -42,7 +42,7 @@ CAPABILITIES = (
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL  # reads as PX4 v1.14.0
 PARAMS_PER_TICK = 20  # a full list is spread over tx ticks instead of one burst of datagrams
 TEXT_BURST, TEXT_PER_S = 10.0, 5.0  # STATUSTEXT budget per link, so a flood of bad input cannot flood back
-WATCH_PERIOD_S = 0.05  # mission progress and vehicle events at 20 Hz: reading the state snapshot costs
+WATCH_EVERY_TICKS = 5  # mission progress and vehicle events every 5th tx tick (10 Hz at 50 Hz)
 FTP_HEADER = struct.Struct("<HBBBBBBI")  # seq, session, opcode, size, req_opcode, burst_complete, pad, offset
 FTP_OP_OPEN_FILE_RO, FTP_OP_NAK = 4, 129
 FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
@@ -103,7 +103,7 @@ class Autopilot:
         self.stats: Counter[str] = Counter()
         self._period = 1.0 / rate_hz if rate_hz else 0.0
         self._next_poll = -math.inf
-        self._next_watch = -math.inf
+        self._tick = 0
         self._next_tx = -math.inf
         self.tx_period_s = 1.0 / tx_rate_hz
         self._last_t = 0.0
@@ -144,13 +144,14 @@ class Autopilot:
                 self._handle_safely(link, msg, now)
         self._last_t = now
         try:
-            if now >= self._next_watch:
-                self._next_watch = now + WATCH_PERIOD_S
-                self._watch(now)
             self.mission.poll(self.links[0].ep.mav if self.links else None, now)
             if now >= self._next_tx:
-                # Streams go out on a common tick, so the vehicle's state snapshot is built once per tick.
+                # Streams and the watch go out on a common tick, so that the vehicle builds its state
+                # snapshot (the costly part) at most once per tick.
                 self._next_tx = max(self._next_tx + self.tx_period_s, now)
+                if self._tick % WATCH_EVERY_TICKS == 0:
+                    self._watch(now)
+                self._tick += 1
                 self._transmit(now)
         except Exception as exc:  # noqa: BLE001
             self.stats["internal_errors"] += 1

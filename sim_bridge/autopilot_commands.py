@@ -88,6 +88,7 @@ class Commands:
             C.MAV_CMD_DO_SET_MISSION_CURRENT: self.set_mission_current,
             C.MAV_CMD_DO_PAUSE_CONTINUE: self.pause_continue,
             C.MAV_CMD_DO_FLIGHTTERMINATION: self.terminate,
+            C.MAV_CMD_DO_CHANGE_SPEED: self.change_speed,
         }
 
     def handle(self, cmd: Cmd, link: Any) -> Result:
@@ -187,6 +188,16 @@ class Commands:
     def terminate(self, cmd: Cmd, link: Any) -> Result:
         if cmd.p(1) > 0.5:
             self.ap.vehicle.disarm(force=True)
+        return ACCEPTED, ""
+
+    def change_speed(self, cmd: Cmd, link: Any) -> Result:
+        """MAVSDK set_current_speed: p2 = horizontal speed (m/s) in AUTO modes; -1/-2 mean no change."""
+        speed = cmd.p(2)
+        if speed in (-1.0, -2.0):
+            return ACCEPTED, ""
+        if not math.isfinite(speed) or speed <= 0:
+            return DENIED, "change speed: speed must be > 0 m/s"
+        self.ap.params.set("MPC_XY_CRUISE", speed)  # ValueError (out of range) -> DENIED with its reason
         return ACCEPTED, ""
 
     # ------------------------------------------------------------ faults

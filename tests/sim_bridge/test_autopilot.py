@@ -210,3 +210,11 @@ def test_timesync_is_answered(h: Harness) -> None:
     h.send(h.mav.timesync_encode(0, 123456789))
     ts = h.wait("TIMESYNC")
     assert ts.ts1 == 123456789 and ts.tc1 > 0
+
+
+def test_change_speed_sets_the_cruise_speed(h: Harness) -> None:
+    assert h.command(M.MAV_CMD_DO_CHANGE_SPEED, 1, 8.0, -1).result == M.MAV_RESULT_ACCEPTED
+    assert h.vehicle.get_params()["MPC_XY_CRUISE"] == 8.0
+    assert h.command(M.MAV_CMD_DO_CHANGE_SPEED, 1, 99.0, -1).result == M.MAV_RESULT_DENIED
+    assert h.command(M.MAV_CMD_DO_CHANGE_SPEED, 1, -1.0, -1).result == M.MAV_RESULT_ACCEPTED
+    assert h.vehicle.get_params()["MPC_XY_CRUISE"] == 8.0
