@@ -55,7 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lambda-monitor-hw", type=float, default=1e-8, help="undetected FMU hw failure rate per hour")
     p.add_argument("--target", type=float, default=1e-7, help="hazard target per flight hour")
     p.add_argument("--flight-hours", type=float, default=1.0, help="mission duration for the CTMC solution")
-    p.add_argument("--campaign", help="campaign.json from `swarm-sitl campaign` to check measured coverage")
+    p.add_argument("--campaign", nargs="*", default=[], metavar="PATH",
+                   help="campaign.json or run folders from `swarm-sitl campaign`: check the measured coverage")
 
     p = sub.add_parser("compose", help="write a docker-compose file for N agents")
     p.add_argument("--agents", type=int, default=4)
@@ -140,6 +141,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("swarm_sitl.scenario", "ScenarioError"),
         ("sitl_core.keys", "KeyMaterialError"),
         ("sitl_core.links", "LinkError"),
+        ("swarm_sitl.campaign", "CampaignError"),
+        ("fmu_gateway.errors", "SmiConfigError"),
     ):
         try:
             mod = __import__(module, fromlist=[name])
