@@ -348,7 +348,7 @@ def events_html(events: list[dict[str, Any]], limit: int = 400) -> str:
 
 _HINTS = (
     (".tlog", "MAVLink telemetry: <code>mavlogdump.py FILE</code> or MAVExplorer"),
-    ("smi_", "SMI capture (python-can log): decode with <code>fmu_gateway/smi.dbc</code>, e.g. <code>cantools decode</code>"),
+    ("smi_", "SMI capture (candump -L format): <code>python -m cantools decode fmu_gateway/smi.dbc &lt; FILE</code>"),
     ("events.jsonl", "one JSON event per line"),
     ("summary.json", "the machine-readable result (DESIGN.md §5)"),
 )
