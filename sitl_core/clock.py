@@ -7,12 +7,16 @@ owns a `SimClock` and advances it; in real time a `Pacer` turns the wall clock i
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
 # Simulated time 0 corresponds to this Unix time unless a run sets its own epoch; it is what MAVLink
 # signing timestamps and tlog times are computed from, so lockstep runs stay bit-for-bit repeatable.
 DEFAULT_EPOCH_UNIX = 1_800_000_000.0
+# A real-time launcher sets this (Unix seconds) in its children's environment so that every process's
+# simulated time 0 is the same instant and their event times line up (swarm_sitl.realtime).
+START_ENV = "SWARM_SITL_START_UNIX"
 
 
 @dataclass
@@ -40,8 +44,19 @@ class Pacer:
         self.speed = speed
         self._t0 = time.monotonic()
         self.epoch_unix = time.time() if epoch_unix is None else epoch_unix
+        shared = os.environ.get(START_ENV) if epoch_unix is None else None
+        if shared:
+            self._start_at_shared_epoch(float(shared))
         self._next = self._t0
         self.overruns = 0
+
+    def _start_at_shared_epoch(self, start_unix: float) -> None:
+        """Simulated 0 = `start_unix`: wait for it if it is ahead (a start barrier), else count from it."""
+        ahead = start_unix - time.time()
+        if ahead > 0:
+            time.sleep(ahead)
+        self._t0 = time.monotonic() - max(0.0, -ahead)
+        self.epoch_unix = start_unix
 
     @property
     def now(self) -> float:
