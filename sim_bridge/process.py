@@ -58,7 +58,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home", help="home as lat,lon,alt_amsl (default PX4's Zurich home)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the vehicle models (default 0)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a vehicle parameter at start")
+    p.add_argument("--wind", help="steady wind and gust as north,east,gust m/s (default calm)")
+    p.add_argument("--events", help="append the SMI node's events (e.g. supervisory_applied) as JSON lines here")
     return p
+
+
+def parse_wind(text: str) -> tuple[float, float, float]:
+    try:
+        n, e, gust = (float(x) for x in text.split(","))
+    except ValueError:
+        raise UsageError(f"--wind {text!r}: expected north,east,gust in m/s (e.g. 3,2,1)") from None
+    if not all(abs(x) < 50 for x in (n, e, gust)) or gust < 0:
+        raise UsageError(f"--wind {text!r}: |wind| must be < 50 m/s and gust >= 0")
+    return n, e, gust
 
 
 def parse_home(text: str | None) -> GeoPoint:
@@ -100,6 +112,8 @@ class VehicleProcess:
             self.vehicle = Vehicle(sysid=self.sysid, home=parse_home(a.home), seed=a.seed, params=parse_params(a.param))
         except ValueError as exc:
             raise UsageError(str(exc)) from None
+        if a.wind:
+            self.vehicle.set_wind(*parse_wind(a.wind))
         self.pacer = Pacer(1.0 / self.vehicle.dt, a.speed)
         self.tlog: BinaryIO | None = stack.enter_context(open(a.tlog, "ab")) if a.tlog else None  # noqa: SIM115
         self.stack = stack
@@ -150,7 +164,20 @@ class VehicleProcess:
             raise UsageError(f"SMI {a.smi}: {exc}") from None
         self.stack.callback(bus.close)
         self.urls["smi"] = a.smi
-        return SmiNode(self.vehicle, bus, auth, a.id)
+        return SmiNode(self.vehicle, bus, auth, a.id, on_event=self._events_sink())
+
+    def _events_sink(self) -> Any:
+        if not self.args.events:
+            return None
+        import json
+
+        f = self.stack.enter_context(open(self.args.events, "a", encoding="utf-8"))  # noqa: SIM115
+
+        def sink(ev: dict[str, Any]) -> None:
+            f.write(json.dumps(ev, default=str) + "\n")
+            f.flush()
+
+        return sink
 
     def run(self) -> dict[str, float]:
         v, ap, smi, pacer = self.vehicle, self.autopilot, self.smi, self.pacer
