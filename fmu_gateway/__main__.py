@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--link-key", help="MAVLink signing key file of the agent's links (32 bytes / 64 hex)")
     p.add_argument("--fence-square", type=float, default=2000.0, help="geofence: square of this half side, m")
     p.add_argument("--fence-alt", default="0,120", help="geofence altitude band above home, 'min,max' m")
+    p.add_argument("--fence-poly", help="geofence polygon in the vehicle's local frame, 'n,e;n,e;...' m "
+                   "(replaces --fence-square)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="FMU parameter override")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
@@ -61,6 +63,18 @@ def _params(items: list[str]) -> FmuParams:
         if not sep:
             raise FmuGatewayError(f"--param {item!r}: expected NAME=NUMBER")
     return FmuParams().with_updates(**values)
+
+
+def _fence(a: argparse.Namespace, lo: float, hi: float) -> Geofence:
+    if not a.fence_poly:
+        return Geofence.square(a.fence_square, lo, hi)
+    try:
+        poly = tuple((float(n), float(e)) for n, e in (v.split(",") for v in a.fence_poly.split(";")))
+    except ValueError:
+        raise FmuGatewayError(f"--fence-poly {a.fence_poly!r}: expected 'n,e;n,e;...' in metres") from None
+    if len(poly) < 3:
+        raise FmuGatewayError(f"--fence-poly: a polygon needs at least 3 vertices, got {len(poly)}")
+    return Geofence(poly, lo, hi)
 
 
 class FmuProcess:
@@ -96,7 +110,7 @@ class FmuProcess:
         stack.callback(scm.close)
         stack.callback(ap.close)
         return LockFilterGateway(
-            a.agent, scm, ap, self.monitor, params=self.params, fence=Geofence.square(a.fence_square, lo, hi),
+            a.agent, scm, ap, self.monitor, params=self.params, fence=_fence(a, lo, hi),
             key=key, clock=self.pacer.unix, on_event=self._event,
         )
 
