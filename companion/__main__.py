@@ -140,8 +140,14 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
+        view: tuple[int, int] | None = None
         while not stop["flag"] and pacer.now < args.duration:
             scm.step(pacer.now)
+            if (scm.cleared_epoch, scm.digest) != view:
+                # The lockstep world tracks this from outside; a process says it itself (summarize reads it).
+                view = (scm.cleared_epoch, scm.digest)
+                on_event({"t": round(pacer.now, 4), "agent": agent, "event": "assignment", "epoch": view[0],
+                          "digest": f"{view[1]:x}"})
             pacer.wait()
     finally:
         print(json.dumps({"summary": scm.summary(), "overruns": pacer.overruns}), flush=True)
