@@ -18,7 +18,7 @@ class FmuParams:
     FMU_RATE_HZ: float = 250.0  # f_update
     TAU_MAX: float = 0.1  # detect + enforce bound, s (paper §III-C)
     # C_prop: RPM mismatch against the lag-model expected rpm
-    EPS_RPM: float = 150.0  # rpm; ~4 % of hover rpm (3840)
+    EPS_RPM: float = 100.0  # rpm; 2.6 % of hover rpm (3840), > 4 sigma of the ESC rpm jitter at full rpm
     N_PERSIST_RPM: int = 3  # consecutive motor samples over EPS_RPM (12 ms at 250 Hz)
     MOTOR_TAU: float = 0.05  # s, first-order rpm lag of the ESC/motor (vehicle's SIM_MOTOR_TAU)
     MOTOR_RPM_MAX: float = 6000.0  # rpm at MOTOR_V_NOM: commands above the voltage limit saturate

@@ -1,0 +1,256 @@
+"""FMU latency benchmark: detect and detect+enforce latency over injected faults, in lockstep.
+
+    python bench/bench_fmu_latency.py [--faults 200] [--nominal-s 600] [--seed 1] [--scheme local]
+
+One agent — JSBSim Vehicle + SmiNode + SafetyMonitor + ScmPort on one in-process python-can bus —
+stepped together at 250 Hz (the order the lockstep world uses). For each injected motor fault:
+  detect          = detected_s - onset  (the FMU declared it)
+  detect+enforce  = enforced_s - onset  (FCS_STATUS shows the commanded action in effect)
+beside the paper's budgets (50 ms / 100 ms) and tau_max computed from the vehicle's own parameters.
+Then nominal flight (repositions, wind, gusts, sensor noise) counting spurious enforcements, and the
+SMI's CPU cost per simulated second for the local:// and virtual:// buses side by side.
+Timings printed here are measurements on this machine, not assertions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fmu_gateway.bus import open_smi_bus  # noqa: E402
+from fmu_gateway.monitor import SafetyMonitor  # noqa: E402
+from fmu_gateway.params import FmuParams  # noqa: E402
+from fmu_gateway.scm_port import ScmPort  # noqa: E402
+from fmu_gateway.secoc import SmiAuth  # noqa: E402
+from sim_bridge.api import Allocation, FaultKind  # noqa: E402
+from sim_bridge.fdm import ARM_M, IXX, MASS_KG  # noqa: E402
+from sim_bridge.models import MotorParams  # noqa: E402
+from sim_bridge.smi_node import SmiNode  # noqa: E402
+from sim_bridge.vehicle import Vehicle  # noqa: E402
+
+KEY = bytes(range(16))
+DETECT_BUDGET_S, ENFORCE_BUDGET_S = 0.050, 0.100  # paper §V-D
+
+
+def tau_max(delta_f_n: float, phi_max_deg: float = 30.0) -> float:
+    """Paper §III-C: sqrt(2 Δφ_max / φ̈), φ̈ = ΔF·l_arm / Ixx."""
+    phi_dd = delta_f_n * ARM_M / IXX
+    return math.sqrt(2.0 * math.radians(phi_max_deg) / phi_dd)
+
+
+class Agent:
+    def __init__(self, url: str, seed: int, params: FmuParams, vparams: dict[str, float] | None = None) -> None:
+        self.params = params
+        self.v = Vehicle(sysid=1, seed=seed, params=vparams)
+        self.node_auth, self.fmu_auth = SmiAuth(KEY, 0), SmiAuth(KEY, 0)
+        self.node = SmiNode(self.v, open_smi_bus(url), self.node_auth, 0, params)
+        self.fmu_bus = open_smi_bus(url)
+        self.fmu = SafetyMonitor(0, self.fmu_bus, self.fmu_auth, params)
+        self.scm = ScmPort(open_smi_bus(url), SmiAuth(KEY, 0), 0, params)
+        self.cpu_smi = 0.0
+        self.cpu_vehicle = 0.0
+
+    def tick(self) -> None:
+        c0 = time.process_time()
+        self.v.step()
+        t = self.v.state.t
+        c1 = time.process_time()
+        self.node.step(t)
+        self.fmu.step(t)
+        self.scm.step(t, 1, None)
+        c2 = time.process_time()
+        self.cpu_vehicle += c1 - c0
+        self.cpu_smi += c2 - c1
+
+    def run(self, s: float) -> None:
+        for _ in range(int(round(s / self.v.dt))):
+            self.tick()
+
+    def fly(self, alt: float = 15.0) -> None:
+        self.run(0.5)
+        self.v.arm()
+        self.v.takeoff(alt)
+        self.run(12.0)
+
+    def fresh_fmu(self) -> None:
+        """A new monitor (health and contracts from scratch) on the same bus and freshness counter."""
+        self.fmu = SafetyMonitor(0, self.fmu_bus, self.fmu_auth, self.params, start_t=self.v.state.t)
+        self.node.supervision = None
+
+    def restore(self) -> None:
+        # Drop the old monitor's frames still queued for the vehicle, or it would re-apply them.
+        self.node.ep.poll(self.v.state.t)
+        self.v.inject_fault(FaultKind.CLEAR, 0)
+        self.v.set_allocation(Allocation.HEXA)
+        self.v.set_velocity_limit(None)
+        self.fresh_fmu()
+
+
+@dataclass
+class Sample:
+    kind: str
+    detect: float | None
+    enforce: float | None
+    tilt_deg: float  # largest |roll|, |pitch| in the 400 ms after onset
+    tilt0_deg: float  # at onset (a manoeuvre already under way)
+
+
+PARAMS = FmuParams()
+
+
+def campaign(n: int, seed: int, scheme: str) -> tuple[list[Sample], Agent]:
+    rng = np.random.default_rng(seed)
+    params = PARAMS
+    agent = Agent(f"{scheme}://bench-faults", seed, params, {"SIM_BAT_CAP": 50000.0})
+    agent.fly()
+    out: list[Sample] = []
+    for k in range(n):
+        if -agent.v.state.pos_ned[2] < 5.0 or agent.v.state.battery.soc < 0.35:  # re-launch if needed
+            agent = Agent(f"{scheme}://bench-faults-{k}", seed + k, params, {"SIM_BAT_CAP": 50000.0})
+            agent.fly()
+        agent.run(float(rng.uniform(0.3, 0.7)))  # random phase against the FMU tick and the 10 Hz sensors
+        motor = int(rng.integers(1, 7))
+        off = k % 4 == 3
+        loss = 1.0 if off else float(rng.uniform(0.3, 0.6))
+        kind = "motor off" if off else "motor -30..60 %"
+        onset = agent.v.state.t
+        agent.v.inject_fault(FaultKind.MOTOR_OFF if off else FaultKind.MOTOR_EFFICIENCY, motor, loss)
+        e0 = agent.v.state.euler
+        tilt0 = max(abs(e0[0]), abs(e0[1]))
+        tilt = 0.0
+        for _ in range(int(0.4 / agent.v.dt)):
+            agent.tick()
+            e = agent.v.state.euler
+            tilt = max(tilt, abs(e[0]), abs(e[1]))
+        det = next((d for d in agent.fmu.detections if d.fault == "RPM_MISMATCH"), None)
+        out.append(Sample(
+            kind, None if det is None else det.detected_s - onset,
+            None if det is None or det.enforced_s is None else det.enforced_s - onset, math.degrees(tilt), math.degrees(tilt0),
+        ))  # fmt: skip
+        agent.restore()
+        agent.run(3.0)  # back to the hexa allocation and the hold point before the next fault
+    return out, agent
+
+
+def nominal(seconds: float, seed: int, scheme: str) -> dict[str, float]:
+    """Repositions every 20 s within 150 m, 8 m/s mean wind with 3 m/s gusts, fresh pack per 20 min."""
+    rng = np.random.default_rng(seed + 99)
+    params = PARAMS
+    done, spurious, legs = 0.0, 0, 0
+    max_res, min_v, max_hdop, min_snr = 0.0, math.inf, 0.0, math.inf
+    # What the persistence filter sees: the smallest of the last N_PERSIST_RPM residuals of a motor.
+    n_p = params.N_PERSIST_RPM
+    hist: list[list[float]] = [[0.0] * n_p for _ in range(6)]
+    max_persistent = 0.0
+    while done < seconds:
+        legs += 1
+        a = Agent(f"{scheme}://bench-nominal-{legs}", seed + 1000 + legs, params, {"SIM_BAT_CAP": 50000.0})
+        a.v.set_wind(float(rng.uniform(-6, 6)), float(rng.uniform(-6, 6)), 3.0)
+        a.fly(20.0)
+        a.fresh_fmu()
+        leg = min(1200.0, seconds - done)
+        t_leg = 0.0
+        while t_leg < leg:
+            a.v.reposition(float(rng.uniform(-150, 150)), float(rng.uniform(-150, 150)), float(rng.uniform(10, 40)))
+            for i in range(int(20.0 / a.v.dt)):
+                a.tick()
+                res = a.fmu.health.residual_rpm
+                for m in range(6):
+                    hist[m][i % n_p] = res[m]
+                    low = min(hist[m])
+                    if low > max_persistent:
+                        max_persistent = low
+                st = a.v.state
+                if st.t % 0.1 < a.v.dt:
+                    min_v = min(min_v, st.battery.voltage_v)
+                    max_hdop = max(max_hdop, st.gnss.hdop)
+                    min_snr = min(min_snr, st.radio.snr_db)
+            t_leg += 20.0
+        spurious += sum(1 for e in a.fmu.events if e["event"] == "enforcement" and e.get("phase") == "commanded")
+        max_res = max(max_res, a.fmu.health.max_residual_rpm)
+        done += leg
+    return {"sim_s": done, "spurious": spurious, "max_residual": max_res, "min_v": min_v, "max_hdop": max_hdop,
+            "min_snr": min_snr, "legs": legs, "max_persistent": max_persistent}
+
+
+def smi_cost(scheme: str, seconds: float = 20.0) -> tuple[float, float]:
+    a = Agent(f"{scheme}://bench-cost", 5, PARAMS)
+    a.fly()
+    a.cpu_smi = a.cpu_vehicle = 0.0
+    a.run(seconds)
+    return a.cpu_smi / seconds * 1000.0, a.cpu_vehicle / seconds * 1000.0
+
+
+def pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else math.nan
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--faults", type=int, default=200)
+    ap.add_argument("--nominal-s", type=float, default=600.0, help="simulated seconds of nominal flight (3600 = 1 h)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scheme", default="local", choices=["local", "virtual"])
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="FMU parameter override")
+    a = ap.parse_args()
+    global PARAMS
+    PARAMS = FmuParams().with_updates(**{k: float(v) for k, v in (x.split("=", 1) for x in a.param)})
+    p = PARAMS
+    mp = MotorParams()
+    k = mp.thrust_max_n / mp.rpm_max**2
+    hover = MASS_KG * 9.80665 / 6
+    print(f"vehicle: m={MASS_KG} kg, l_arm={ARM_M} m, Ixx={IXX} kg m^2, hover thrust/motor {hover:.1f} N, max {mp.thrust_max_n:.0f} N, k={k:.3g}")
+    print("tau_max = sqrt(2*30deg / (dF*l/Ixx)):")
+    for label, df in (("paper dF = 60 N", 60.0), ("motor off at hover", hover), ("40 % loss at hover", 0.4 * hover),
+                      ("motor off at full thrust", mp.thrust_max_n)):
+        print(f"  {label:<26} dF={df:5.1f} N  tau_max={tau_max(df) * 1000:6.1f} ms")
+    print(f"FMU: {p.FMU_RATE_HZ:g} Hz, EPS_RPM={p.EPS_RPM:g}, N_PERSIST_RPM={p.N_PERSIST_RPM}, MOTOR_TAU={p.MOTOR_TAU}")
+
+    w0 = time.perf_counter()
+    samples, _ = campaign(a.faults, a.seed, a.scheme)
+    print(f"\n{a.faults} injected motor faults in lockstep ({a.scheme}://, {time.perf_counter() - w0:.0f} s wall)")
+    hdr = f"{'fault':<17}{'n':>4}{'missed':>7}{'det p50':>9}{'det p99':>9}{'d+e p50':>9}{'d+e p99':>9}{'d+e max':>9}{'tilt max':>9}"
+    print(hdr + "\n" + "-" * len(hdr))
+    for kind in sorted({s.kind for s in samples}) + ["all"]:
+        ss = [s for s in samples if kind in ("all", s.kind)]
+        det = [s.detect * 1000 for s in ss if s.detect is not None]
+        enf = [s.enforce * 1000 for s in ss if s.enforce is not None]
+        print(f"{kind:<17}{len(ss):>4}{len(ss) - len(enf):>7}{pct(det, 50):>8.1f}m{pct(det, 99):>8.1f}m"
+              f"{pct(enf, 50):>8.1f}m{pct(enf, 99):>8.1f}m{max(enf, default=math.nan):>8.1f}m{max(s.tilt_deg for s in ss):>8.1f}d")
+    print(f"{'paper budget':<17}{'':>4}{'':>7}{DETECT_BUDGET_S * 1000:>8.0f}m{DETECT_BUDGET_S * 1000:>8.0f}m"
+          f"{ENFORCE_BUDGET_S * 1000:>8.0f}m{ENFORCE_BUDGET_S * 1000:>8.0f}m{'':>9}{30:>8.0f}d")
+    enf_all = [s.enforce for s in samples if s.enforce is not None]
+    if enf_all:
+        print(f"detect+enforce p99 / TAU_MAX = {pct(enf_all, 99) / p.TAU_MAX:.2f};  "
+              f"within 100 ms: {sum(e <= 0.1 for e in enf_all)}/{len(samples)}")
+
+    w0 = time.perf_counter()
+    nom = nominal(a.nominal_s, a.seed, a.scheme)
+    print(f"\nnominal flight: {nom['sim_s']:.0f} s simulated in {nom['legs']} legs ({time.perf_counter() - w0:.0f} s wall), "
+          f"wind up to 8.5 m/s + 3 m/s gusts, repositions every 20 s")
+    print(f"  spurious enforcements: {nom['spurious']}")
+    print(f"  max RPM residual {nom['max_residual']:.1f} rpm vs EPS_RPM {p.EPS_RPM:g} (margin x{p.EPS_RPM / max(nom['max_residual'], 1e-9):.1f})")
+    print(f"  max over time of min(last {p.N_PERSIST_RPM} residuals) {nom['max_persistent']:.1f} rpm: what the persistence "
+          f"filter compares with EPS_RPM (margin x{p.EPS_RPM / max(nom['max_persistent'], 1e-9):.1f})")
+    print(f"  min V_batt {nom['min_v']:.2f} V vs V_CRIT {p.V_CRIT}; max HDOP {nom['max_hdop']:.2f} vs {p.HDOP_MAX}; "
+          f"min SNR {nom['min_snr']:.1f} dB vs {p.SNR_MIN}")
+
+    print("\nSMI cost per simulated second of one agent (CPU, node + FMU + SCM port), beside the vehicle:")
+    for scheme in ("local", "virtual"):
+        smi_ms, veh_ms = smi_cost(scheme)
+        print(f"  {scheme+'://':<11} SMI {smi_ms:6.1f} ms   vehicle {veh_ms:6.1f} ms   ratio SMI/vehicle {smi_ms / veh_ms:4.2f}")
+    _ = statistics  # keep the import for readers extending the table
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
