@@ -25,6 +25,7 @@ G = 9.80665
 N_ROTORS = 6
 PI = math.pi
 TWO_PI = 2.0 * math.pi
+LIMIT_DECEL = 1.0  # m/s^2 (about 6 deg of tilt) when a speed limit drops below the present speed
 I_LIM = 3.0  # rate-integrator clamp, rad/s^2 of angular acceleration
 # module-level names: the 250 Hz loop looks these up faster than math.<name>
 sqrt, sin, cos, atan2 = math.sqrt, math.sin, math.cos, math.atan2
@@ -122,6 +123,7 @@ class FlightController:
         self.sp_yaw_rate: float | None = None  # None: hold sp_yaw
         # limits (the vehicle folds in MPC_* params and the supervisory velocity limit)
         self.vxy_max = 10.0
+        self._vlim = 10.0  # the limit in force, braking down to vxy_max
         self.vz_up = 3.0
         self.vz_dn = 1.5
         # integrators
@@ -173,6 +175,19 @@ class FlightController:
     ) -> list[float]:  # fmt: skip
         (kp, kp_z, kv, kvi, kv_z, kvi_z, katt, kyaw, krate, krate_i, krate_y, krate_yi,
          acc_max, amax, tmax, rm, yrm) = self._g  # fmt: skip
+        # A lowered speed limit (V_SAFE on a degraded airframe) is reached by braking at
+        # LIMIT_DECEL, not by the hardest stop the tilt limit allows.
+        vlim = self._vlim
+        if vlim > self.vxy_max:
+            speed = sqrt(vn * vn + ve * ve)
+            if vlim > speed:
+                vlim = speed
+            vlim -= LIMIT_DECEL * self.dt
+            if vlim < self.vxy_max:
+                vlim = self.vxy_max
+        else:
+            vlim = self.vxy_max
+        self._vlim = vlim
         # --- position -> velocity (horizontal): P with an approach profile that respects acc_max
         if self.xy_pos:
             en = self.sp_n - n
@@ -180,12 +195,12 @@ class FlightController:
             vn_sp = kp * en + self.sp_vn
             ve_sp = kp * ee + self.sp_ve
             vcap = sqrt(acc_max * sqrt(en * en + ee * ee))  # = sqrt(2 * a/2 * dist): margin for lag
-            if vcap > self.vxy_max:
-                vcap = self.vxy_max
+            if vcap > vlim:
+                vcap = vlim
         else:
             vn_sp = self.sp_vn
             ve_sp = self.sp_ve
-            vcap = self.vxy_max
+            vcap = vlim
         vh2 = vn_sp * vn_sp + ve_sp * ve_sp
         if vh2 > vcap * vcap and vh2 > 1e-18:
             k = vcap / sqrt(vh2)

@@ -247,6 +247,21 @@ def test_velocity_limit_caps_speed() -> None:
     assert math.hypot(*v.state.vel_ned[:2]) > 3.0
 
 
+def test_lowered_velocity_limit_brakes_gently() -> None:
+    """V_SAFE imposed at cruise speed: brake at ~1 m/s^2 (a few degrees), not at the tilt limit."""
+    v = hovering()
+    v.reposition(200.0, 0.0, 10.0)
+    v.advance(15.0)
+    assert v.state.vel_ned[0] > 4.5
+    v.set_velocity_limit(2.0)
+    max_pitch = 0.0
+    for _ in range(40):
+        v.advance(0.1)
+        max_pitch = max(max_pitch, math.degrees(v.state.euler[1]))
+    assert max_pitch < 8.0
+    assert v.state.vel_ned[0] == pytest.approx(2.0, abs=0.2)
+
+
 def test_same_seed_same_commands_same_trajectory_different_seed_differs() -> None:
     def run(seed: int) -> tuple:
         v = Vehicle(seed=seed)
