@@ -114,7 +114,7 @@ class VehicleProcess:
             raise UsageError(str(exc)) from None
         if a.wind:
             self.vehicle.set_wind(*parse_wind(a.wind))
-        self.pacer = Pacer(1.0 / self.vehicle.dt, a.speed)
+        self.pacer = Pacer(1.0 / self.vehicle.dt, a.speed)  # made again at the end, once setup is done
         self.tlog: BinaryIO | None = stack.enter_context(open(a.tlog, "ab")) if a.tlog else None  # noqa: SIM115
         self.stack = stack
         self.urls: dict[str, str] = {}
@@ -132,6 +132,9 @@ class VehicleProcess:
                                    epoch_unix=self.pacer.epoch_unix)
         self.smi: Any = self._smi_node() if a.smi else None
         self.stop_requested = False
+        # A fresh pacer, so that the loop does not start behind by the setup time (and then race).
+        self.pacer = Pacer(1.0 / self.vehicle.dt, a.speed)
+        self.autopilot.telemetry.epoch_unix = self.pacer.epoch_unix
 
     def _endpoint(self, url: str, key_file: str | None) -> MavEndpoint:
         try:
@@ -145,7 +148,7 @@ class VehicleProcess:
                 key = load_key(key_file)
             except (OSError, ValueError) as exc:
                 raise UsageError(f"key {key_file}: {exc}") from None
-        return MavEndpoint(link, self.sysid, 1, key=key, clock=self.pacer.unix, tlog=self.tlog)
+        return MavEndpoint(link, self.sysid, 1, key=key, clock=lambda: self.pacer.unix(), tlog=self.tlog)
 
     def _smi_node(self) -> Any:
         # Imported here: the SMI (python-can, SecOC) is only needed when a bus is asked for.
