@@ -138,3 +138,13 @@ def test_sigint_stops_cleanly_and_duration_bounds_the_run() -> None:
 def test_bad_arguments_say_what_is_wrong(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--api", "none", *argv]) == 2
     assert needle in capsys.readouterr().err
+
+
+def test_runs_with_an_smi_bus(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from fmu_gateway.secoc import generate_key_file
+
+    key = generate_key_file(tmp_path / "smi.key")
+    argv = ["--gcs", "none", "--api", "none", "--smi", "virtual://shim-test", "--smi-key", str(key),
+            "--duration", "0.5", "--speed", "4"]
+    assert main(argv) == 0
+    assert "smi virtual://shim-test" in capsys.readouterr().out
