@@ -79,3 +79,116 @@ def test_fmu_process_detects_hdop_and_commands_land_over_udp_multicast(tmp_path:
     assert any(e["event"] == "detection" and e["fault"] == "HDOP" for e in lines)
     frames = list(can.LogReader(str(capture)))
     assert {f.arbitration_id for f in frames} >= {0x010, 0x018, 0x020, 0x100, 0x110, 0x120}
+
+
+SCM = r"""
+import sys, time
+from fmu_gateway.bus import open_smi_bus
+from fmu_gateway.scm_port import ScmPort
+from fmu_gateway.secoc import SmiAuth, load_key, wallclock_freshness
+url, key = sys.argv[1], sys.argv[2]
+port = ScmPort(open_smi_bus(url), SmiAuth(load_key(key), 0, freshness_start=wallclock_freshness()), 0)
+print("scm up", flush=True)
+t0 = time.monotonic()
+while time.monotonic() - t0 < 60.0:  # bounded; the test stops or kills us long before
+    port.step(time.monotonic() - t0, state=1)
+    time.sleep(0.02)
+"""
+
+
+def _start_fmu(tmp_path: Path, url: str, key_file: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "fmu_gateway", "--agent", "0", "--smi", url, "--key", str(key_file),
+         "--param", "TAU_TIMEOUT=1.0", "--param", "SCM_GRACE_S=2.0", "--param", "STARTUP_GRACE_S=30",
+         "--duration", "40", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def _watch_mode(ep: SmiEndpoint, seconds: float) -> list[tuple[float, int]]:
+    """(time, ModeCmd) of every FMU_SUPERVISORY seen within `seconds` (bounded loop)."""
+    out = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        for name, v in ep.poll(0.0):
+            if name == smi.FMU_SUPERVISORY:
+                out.append((time.monotonic(), int(v["ModeCmd"])))
+        time.sleep(0.01)
+    return out
+
+
+def test_scm_frozen_then_killed_hold_release_and_return(tmp_path: Path) -> None:
+    key_file = generate_key_file(tmp_path / "agent0.smi.key")
+    url = f"udpmc://[{DEFAULT_GROUP}]:{44400 + os.getpid() % 200}"
+    fmu = _start_fmu(tmp_path, url, key_file)
+    scm = subprocess.Popen([sys.executable, "-c", SCM, url, str(key_file)], stdout=subprocess.PIPE, text=True)
+    vehicle = SmiEndpoint(open_smi_bus(url), SmiAuth(load_key(key_file), 0, freshness_start=wallclock_freshness()))
+    try:
+        assert fmu.stdout is not None and scm.stdout is not None
+        assert "monitoring" in fmu.stdout.readline() and "scm up" in scm.stdout.readline()
+        modes = _watch_mode(vehicle, 1.5)
+        assert modes and modes[-1][1] == Action.NONE  # SCM alive
+        scm.send_signal(signal.SIGSTOP)  # frozen
+        modes = _watch_mode(vehicle, 1.6)
+        assert modes[-1][1] == Action.HOLD
+        scm.send_signal(signal.SIGCONT)  # back within the grace
+        modes = _watch_mode(vehicle, 0.8)
+        assert modes[-1][1] == Action.NONE
+        scm.kill()  # SIGKILL: gone for good
+        scm.wait(5)
+        modes = _watch_mode(vehicle, 2.0)
+        assert modes[-1][1] == Action.HOLD
+        modes = _watch_mode(vehicle, 1.6)
+        assert modes[-1][1] == Action.RTB
+        fmu.send_signal(signal.SIGTERM)
+        out, err = fmu.communicate(timeout=10)
+        assert fmu.returncode == 0, err
+        assert "RTB" in json.loads(out.strip().splitlines()[-1])["supervision"]
+    finally:
+        for p in (fmu, scm):
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.kill()
+                p.wait(5)
+        vehicle.close()
+
+
+def test_gateway_process_clamps_and_fences_over_udp(tmp_path: Path) -> None:
+    from sitl_core.links import UdpLink
+    from sitl_core.mav import MavEndpoint
+
+    key_file = generate_key_file(tmp_path / "agent0.smi.key")
+    link_key = tmp_path / "agent0.link.key"
+    link_key.write_text(bytes(range(32)).hex())
+    base = 45000 + os.getpid() % 300
+    url = f"udpmc://[{DEFAULT_GROUP}]:{base}"
+    ap_link = UdpLink(f"udpin://127.0.0.1:{base + 1}")
+    fmu = _start_fmu(tmp_path, url, key_file, "--scm-link", f"udpin://127.0.0.1:{base + 2}",
+                     "--ap-link", f"udpout://127.0.0.1:{base + 1}", "--link-key", str(link_key), "--fence-square", "500")
+    clock = time.time
+    ap = MavEndpoint(ap_link, 1, 1, key=bytes(range(32)), clock=clock)
+    scm = MavEndpoint(UdpLink(f"udpout://127.0.0.1:{base + 2}"), 1, 191, key=bytes(range(32)), clock=clock)
+    try:
+        assert fmu.stdout is not None and "monitoring" in fmu.stdout.readline()
+        vel_mask, pos_mask = 0b110111000111, 0b110111111000
+        got: list[object] = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 5.0 and len(got) < 1:  # bounded
+            scm.send(scm.mav.set_position_target_local_ned_encode(0, 1, 1, 1, vel_mask, 0, 0, 0, 30.0, 0, 0, 0, 0, 0, 0, 0))
+            scm.send(scm.mav.set_position_target_local_ned_encode(0, 1, 1, 1, pos_mask, 900.0, 0, -20, 0, 0, 0, 0, 0, 0, 0, 0))
+            time.sleep(0.1)
+            got += [m for m in ap.recv() if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        assert got, "no setpoint reached the autopilot"
+        assert all(abs(m.vx - 12.0) < 1e-3 and m.type_mask == vel_mask for m in got)  # clamped; the fenced one never
+        texts = [m.text for m in scm.recv() if m.get_type() == "STATUSTEXT"]
+        assert any("geofence" in t for t in texts)
+        fmu.send_signal(signal.SIGTERM)
+        out, err = fmu.communicate(timeout=10)
+        summary = json.loads(out.strip().splitlines()[-1])
+        assert summary["gateway"]["clamped"] >= 1 and summary["gateway"]["rejected_geofence"] >= 1
+    finally:
+        if fmu.poll() is None:
+            fmu.kill()
+            fmu.wait(5)
+        ap.close()
+        scm.close()
