@@ -61,7 +61,8 @@ class SwarmConfig:
             relay_hop_m=p.get("RELAY_HOP_M", 0.4 * float(sc.mesh.range_m)),
         )
         n = int(sc.agents.count)
-        base = p.get("RTB_BASE_ALT_M", 20.0)
+        # Corridors start one step above the search altitude, so no transit crosses a sweeping agent.
+        base = p.get("RTB_BASE_ALT_M", float(sc.camera.altitude_m) + 5.0)
         step = p.get("RTB_STEP_M", 5.0)
         fence = getattr(getattr(sc, "geofence", None), "alt_max_m", None)
         if fence is not None and n > 1 and "RTB_STEP_M" not in p:

@@ -33,6 +33,7 @@ from companion.fsm import FsmInput, FsmState, Role, State
 from companion.fsm import step as fsm_step
 from companion.health import NOMINAL_HEALTH, Health, as_health
 from companion.mission import RELAY, SEARCH, CoverageMap, Mission, build_mission, detect
+from companion.separation import deconflict
 from sim_bridge.api import FlightMode, GeoPoint
 from sim_bridge.geo import geo_to_ned
 
@@ -125,6 +126,7 @@ class SwarmCoordinator:
         self._next = {"state": -math.inf, "setpoint": -math.inf, "coverage": -math.inf, "camera": -math.inf,
                       "hb": -math.inf}
         self._streaming_since: float | None = None
+        self._yielding: int | None = None
         self._first_trigger_done = False
         self._done_epoch = -1
         self._last_fsm_state = self.fsm.state
@@ -462,10 +464,24 @@ class SwarmCoordinator:
                 self._streaming_since = now
             if now >= self._next["setpoint"]:
                 self._next["setpoint"] = now + 1.0 / self.config.setpoint_rate_hz
-                self._send_setpoint(now, out.setpoint)
+                self._send_setpoint(now, self._separated(now, out.setpoint))
         if self.fsm.state != self._last_fsm_state:
             self._last_fsm_state = self.fsm.state
             self._send_state(now)
+
+    def _separated(self, now: float, sp: tuple[float, float, float]) -> tuple[float, float, float]:
+        if self.telemetry.pos is None:
+            return sp
+        peers = [(p.agent, (p.pos[0], p.pos[1], -p.pos[2])) for p in self.peers.values()
+                 if not p.lost and now - p.last_heard < 1.0 and -p.pos[2] > 1.0]
+        out, yielded = deconflict(self.agent_id, self.telemetry.pos, sp, peers)
+        if yielded != self._yielding:
+            if yielded is not None:
+                self._emit("yield", peer=yielded)
+            else:
+                self._emit("yield_end", peer=self._yielding)
+            self._yielding = yielded
+        return out
 
     def _command(self, cmd: str, takeoff_alt: float | None) -> None:
         if self.fmu is None:

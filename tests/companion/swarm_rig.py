@@ -11,6 +11,7 @@ from swarm_kinematic import KinematicAutopilot
 
 from companion.config import SwarmConfig
 from companion.dialect import load_dialect
+from companion.fsm import FsmParams
 from companion.health import Health
 from companion.mesh import LockstepMesh
 from companion.mission import MissionSpec, Target
@@ -35,6 +36,7 @@ class Rig:
         self.config = SwarmConfig(
             agents=tuple(range(n)), mission=MissionSpec(tuple(polygon), sectors or n, footprint_m=10.0),
             origin=(47.397742, 8.545594, 488.0), homes=homes, targets=targets,
+            fsm=FsmParams(search_alt_m=20.0, rtb_base_alt_m=25.0, rtb_step_m=5.0),
         )
         origin = GeoPoint(*self.config.origin)
         self.health: dict[int, Health] = {i: Health() for i in range(n)}

@@ -37,5 +37,5 @@ def test_rtb_corridors_stay_under_the_geofence_ceiling() -> None:
         cfg = SwarmConfig.from_scenario(sc)
         top = cfg.fsm.corridor_alt(n - 1)
         assert top <= sc.geofence.alt_max_m - 5.0 + 1e-9
-        assert cfg.fsm.rtb_step_m >= 2.0 and cfg.fsm.corridor_alt(0) == 20.0
+        assert cfg.fsm.rtb_step_m >= 2.0 and cfg.fsm.corridor_alt(0) == sc.camera.altitude_m + 5.0
     assert SwarmConfig.from_scenario(with_agents(load_scenario("conops-motor-fault"), 4)).fsm.rtb_step_m == 5.0

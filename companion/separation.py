@@ -1,0 +1,42 @@
+"""Strategic separation between agents of the swarm, applied to the setpoint the FSM asks for. PURE.
+
+Transit and return fly in per-agent altitude corridors, so two agents meet only while one of them
+changes altitude (climbing from the search altitude into its corridor, descending into a sector)
+through another's altitude. Rule, from the peers' last SWARM_AGENT_STATE: if a peer is within H_SEP
+horizontally and its altitude lies in the band this agent is about to sweep (current to target
+altitude, widened by V_SEP), the agent with the HIGHER id yields: it holds its altitude and backs
+away horizontally from the peer; the lower id carries on. One agent of every pair yields and it moves
+apart, so the pair cannot deadlock. (The paper's reactive OD&CAS layer is the vehicle's; this is the
+coordination layer's share.)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+Vec3 = tuple[float, float, float]  # north, east, altitude up
+
+H_SEP_M = 10.0
+V_SEP_M = 4.0
+
+
+def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[tuple[int, Vec3]],
+               h_sep: float = H_SEP_M, v_sep: float = V_SEP_M) -> tuple[Vec3, int | None]:
+    """(setpoint to fly, id of the peer yielded to or None)."""
+    lo = min(pos[2], setpoint[2]) - v_sep
+    hi = max(pos[2], setpoint[2]) + v_sep
+    worst: tuple[float, int, Vec3] | None = None
+    for pid, p in peers:
+        if pid >= me:
+            continue  # we yield only to lower ids; higher ids yield to us
+        dh = math.dist(pos[:2], p[:2])
+        if dh < h_sep and lo <= p[2] <= hi and (worst is None or dh < worst[0]):
+            worst = (dh, pid, p)
+    if worst is None:
+        return setpoint, None
+    dh, pid, p = worst
+    # Exactly above each other: any fixed direction, the same every time.
+    away = (1.0, 0.0) if dh < 1e-6 else ((pos[0] - p[0]) / dh, (pos[1] - p[1]) / dh)
+    target = (pos[0] + away[0] * h_sep, pos[1] + away[1] * h_sep, pos[2])
+    return target, pid

@@ -1,0 +1,16 @@
+"""Separation rule: the higher id yields when a lower id sits in the altitude band it is about to sweep."""
+
+from companion.separation import H_SEP_M, deconflict
+
+
+def test_higher_id_holds_altitude_and_backs_away() -> None:
+    sp, who = deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 25.0))])
+    assert who == 0 and sp[2] == 20.0  # no climb through agent 0's altitude
+    assert sp[0] < 0.0 and abs(sp[0]) == H_SEP_M  # moves away from the peer
+
+
+def test_lower_id_carries_on_and_no_conflict_outside_band_or_range() -> None:
+    assert deconflict(0, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(2, (3.0, 0.0, 25.0))]) == ((0.0, 0.0, 30.0), None)
+    assert deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (30.0, 0.0, 25.0))])[1] is None  # far
+    assert deconflict(2, (0.0, 0.0, 20.0), (50.0, 0.0, 20.0), [(0, (3.0, 0.0, 25.0))])[1] is None  # 5 m above
+    assert deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 40.0))])[1] is None  # above band
