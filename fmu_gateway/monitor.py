@@ -156,6 +156,11 @@ class SafetyMonitor:
         self.contracts, changed = evaluate_contracts(now, self.report, self.signals.scm_t, self.contracts, self.params)
         if self.report.new:
             self._record_detections(now, self.report, changed)
+        if any(d.action is Action.HOLD for d in changed):  # the SCM watchdog fired: a fault of its own
+            det = Detection("SCM_LOST", now, self.report.vector.as_list(), [Action.HOLD.name])
+            self.detections.append(det)
+            self._emit(now, "detection", fault=det.fault, motor=None, health_vector=det.health_vector,
+                       actions=det.actions)
         if self.report is not before and (self.report.vector != before.vector or self.report.faults != before.faults):
             self._emit(now, "health_change", health_vector=self.report.vector.as_list(),
                        faults=_names(self.report.faults), new=_names(self.report.new),

@@ -84,6 +84,8 @@ def test_scm_heartbeat_stops_hold_then_return() -> None:
     rig.run(P.TAU_TIMEOUT + 0.3)
     assert rig.fmu.supervision.mode is Action.HOLD
     assert rig.v.state.mode is FlightMode.AUTO_LOITER
+    detected, enforced = _detection(rig, "SCM_LOST")
+    assert detected - stop == pytest.approx(P.TAU_TIMEOUT, abs=0.15) and enforced is not None
     rig.run(2.0)
     assert rig.fmu.supervision.mode is Action.RTB
     assert rig.v.state.mode is FlightMode.AUTO_RTL
