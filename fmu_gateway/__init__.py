@@ -1,1 +1,6 @@
-"""fmu_gateway."""
+"""fmu_gateway: the Safety Monitor (FMU) of one agent — see docs/safety_monitor.md.
+
+SMI protocol: smi.dbc + smi (codec), secoc (authentication), bus/localbus/endpoint (transport).
+Pure safety logic: health (H_i from Table IV), contracts (C_prop, C_nav, C_comm, SCM watchdog).
+Components: monitor.SafetyMonitor, scm_port.ScmPort, gateway.LockFilterGateway; `python -m fmu_gateway`.
+"""
