@@ -25,7 +25,7 @@ G = 9.80665
 N_ROTORS = 6
 PI = math.pi
 TWO_PI = 2.0 * math.pi
-LIMIT_DECEL = 1.0  # m/s^2 (about 6 deg of tilt) when a speed limit drops below the present speed
+LIMIT_ACCEL = 1.0  # m/s^2 (about 6 deg of tilt): acc_slew while a supervisory speed limit is in force
 I_LIM = 3.0  # rate-integrator clamp, rad/s^2 of angular acceleration
 # module-level names: the 250 Hz loop looks these up faster than math.<name>
 sqrt, sin, cos, atan2 = math.sqrt, math.sin, math.cos, math.atan2
@@ -123,7 +123,8 @@ class FlightController:
         self.sp_yaw_rate: float | None = None  # None: hold sp_yaw
         # limits (the vehicle folds in MPC_* params and the supervisory velocity limit)
         self.vxy_max = 10.0
-        self._vlim = 10.0  # the limit in force, braking down to vxy_max
+        self.acc_slew = 3.0  # m/s^2: rate limit of the horizontal velocity setpoint
+        self._vsp_n = self._vsp_e = 0.0
         self.vz_up = 3.0
         self.vz_dn = 1.5
         # integrators
@@ -135,9 +136,12 @@ class FlightController:
         self.roll_sp = self.pitch_sp = 0.0
         self.collective_n = 0.0
 
-    def reset(self) -> None:
+    def reset(self, vn: float = 0.0, ve: float = 0.0) -> None:
+        """Clear the integrators; the setpoint slew restarts from the present velocity."""
         self.i_vn = self.i_ve = self.i_vd = 0.0
         self.i_p = self.i_q = self.i_r = 0.0
+        self._vsp_n = vn
+        self._vsp_e = ve
 
     def set_allocation(self, allocation: Allocation, failed_motor: int | None) -> None:
         coeffs, active = allocation_matrix(allocation, failed_motor, self.arm_m, self.k_q)
@@ -175,37 +179,40 @@ class FlightController:
     ) -> list[float]:  # fmt: skip
         (kp, kp_z, kv, kvi, kv_z, kvi_z, katt, kyaw, krate, krate_i, krate_y, krate_yi,
          acc_max, amax, tmax, rm, yrm) = self._g  # fmt: skip
-        # A lowered speed limit (V_SAFE on a degraded airframe) is reached by braking at
-        # LIMIT_DECEL, not by the hardest stop the tilt limit allows.
-        vlim = self._vlim
-        if vlim > self.vxy_max:
-            speed = sqrt(vn * vn + ve * ve)
-            if vlim > speed:
-                vlim = speed
-            vlim -= LIMIT_DECEL * self.dt
-            if vlim < self.vxy_max:
-                vlim = self.vxy_max
-        else:
-            vlim = self.vxy_max
-        self._vlim = vlim
+        slew = self.acc_slew
         # --- position -> velocity (horizontal): P with an approach profile that respects acc_max
         if self.xy_pos:
             en = self.sp_n - n
             ee = self.sp_e - e
             vn_sp = kp * en + self.sp_vn
             ve_sp = kp * ee + self.sp_ve
-            vcap = sqrt(acc_max * sqrt(en * en + ee * ee))  # = sqrt(2 * a/2 * dist): margin for lag
-            if vcap > vlim:
-                vcap = vlim
+            # v = sqrt(2 a dist) with a = acc_max / 2 (margin for lag), and below the slew rate
+            acc_prof = acc_max if acc_max < 1.6 * slew else 1.6 * slew
+            vcap = sqrt(acc_prof * sqrt(en * en + ee * ee))
+            if vcap > self.vxy_max:
+                vcap = self.vxy_max
         else:
             vn_sp = self.sp_vn
             ve_sp = self.sp_ve
-            vcap = vlim
+            vcap = self.vxy_max
         vh2 = vn_sp * vn_sp + ve_sp * ve_sp
         if vh2 > vcap * vcap and vh2 > 1e-18:
             k = vcap / sqrt(vh2)
             vn_sp *= k
             ve_sp *= k
+        # The horizontal velocity setpoint moves at most acc_slew per second (PX4's MPC_ACC_HOR):
+        # a setpoint step (offboard, or V_SAFE clamped upstream) becomes a bounded acceleration,
+        # so a degraded airframe is not thrown to the tilt limit.
+        dvn = vn_sp - self._vsp_n
+        dve = ve_sp - self._vsp_e
+        dv2 = dvn * dvn + dve * dve
+        step = slew * self.dt
+        if dv2 > step * step:
+            k = step / sqrt(dv2)
+            vn_sp = self._vsp_n + dvn * k
+            ve_sp = self._vsp_e + dve * k
+        self._vsp_n = vn_sp
+        self._vsp_e = ve_sp
         vd_sp = kp_z * (self.sp_d - d) + self.sp_vd if self.z_pos else self.sp_vd
         if vd_sp < -self.vz_up:
             vd_sp = -self.vz_up

@@ -30,7 +30,7 @@ from sim_bridge.api import (
     RadioState,
     VehicleState,
 )
-from sim_bridge.control import ControlGains, FlightController, rotor_geometry
+from sim_bridge.control import LIMIT_ACCEL, ControlGains, FlightController, rotor_geometry
 from sim_bridge.fdm import ARM_M, IXX, IYY, IZZ, MASS_KG, HexaFdm
 from sim_bridge.guidance import Guidance
 from sim_bridge.models import (
@@ -76,6 +76,7 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "MPC_TKO_SPEED": ParamSpec(1.5, 0.5, 5.0, "takeoff climb rate, m/s"),
     "MPC_LAND_SPEED": ParamSpec(0.7, 0.2, 2.0, "final landing descent rate, m/s"),
     "MPC_LAND_ALT1": ParamSpec(5.0, 0.5, 50.0, "below this height the descent slows to MPC_LAND_SPEED, m"),
+    "MPC_ACC_HOR": ParamSpec(3.0, 0.5, 10.0, "horizontal acceleration limit (setpoint slew), m/s^2"),
     "MPC_TILTMAX_AIR": ParamSpec(35.0, 10.0, 60.0, "tilt limit, deg"),
     "NAV_ACC_RAD": ParamSpec(1.0, 0.2, 50.0, "default waypoint acceptance radius, m"),
     "COM_DISARM_LAND": ParamSpec(2.0, 0.0, 20.0, "auto-disarm this long after touchdown, s (0: at once)"),
@@ -219,9 +220,11 @@ class Vehicle:
         vxy = min(p["MPC_XY_CRUISE"], p["MPC_XY_VEL_MAX"]) if auto else p["MPC_XY_VEL_MAX"]
         vup = p["MPC_TKO_SPEED"] if self._mode is FlightMode.AUTO_TAKEOFF else p["MPC_Z_VEL_MAX_UP"]
         vdn = p["MPC_Z_VEL_MAX_DN"]
+        acc = p["MPC_ACC_HOR"]
         if self._vlimit is not None:
             vxy, vup, vdn = min(vxy, self._vlimit), min(vup, self._vlimit), min(vdn, self._vlimit)
-        c.vxy_max, c.vz_up, c.vz_dn = vxy, vup, vdn
+            acc = min(acc, LIMIT_ACCEL)  # supervised (degraded): gentle manoeuvres only
+        c.vxy_max, c.vz_up, c.vz_dn, c.acc_slew = vxy, vup, vdn, acc
 
     def _motor_params(self) -> MotorParams:
         return MotorParams(tau_s=self._params["SIM_MOTOR_TAU"], thrust_max_n=self._params["SIM_MOTOR_TMAX"])
@@ -246,7 +249,7 @@ class Vehicle:
         if not self._armed:
             m.update(ZERO6)
         elif self.guidance._idle:
-            self.ctrl.reset()
+            self.ctrl.reset(f.vn, f.ve)
             m.drive(ZERO6, self.ctrl._active)  # zero thrust demand = idle rpm on the active rotors
         else:
             c = self.ctrl

@@ -262,6 +262,24 @@ def test_lowered_velocity_limit_brakes_gently() -> None:
     assert v.state.vel_ned[0] == pytest.approx(2.0, abs=0.2)
 
 
+def test_offboard_velocity_step_under_supervision_is_slewed() -> None:
+    """The FMU clamps SCM setpoints to V_SAFE: the step 5.7 -> 2 m/s must not become a hard stop."""
+    v = hovering()
+    v.set_velocity_setpoint(5.7, 0.0, 0.0)
+    v.set_mode(FlightMode.OFFBOARD)
+    for _ in range(160):
+        v.set_velocity_setpoint(5.7, 0.0, 0.0)
+        v.advance(0.05)
+    v.set_velocity_limit(2.0)
+    max_tilt = 0.0
+    for _ in range(100):
+        v.set_velocity_setpoint(2.0, 0.0, 0.0)
+        v.advance(0.05)
+        max_tilt = max(max_tilt, math.degrees(abs(v.state.euler[1])))
+    assert max_tilt < 8.0
+    assert v.state.vel_ned[0] == pytest.approx(2.0, abs=0.15)
+
+
 def test_same_seed_same_commands_same_trajectory_different_seed_differs() -> None:
     def run(seed: int) -> tuple:
         v = Vehicle(seed=seed)
