@@ -115,7 +115,7 @@ class Autopilot:
     def add_endpoint(self, ep: MavEndpoint, profile: str = "gcs", name: str | None = None) -> AutopilotLink:
         if profile not in PROFILES:
             raise ValueError(f"stream profile {profile!r}: expected one of {sorted(PROFILES)}")
-        link = AutopilotLink(ep, name or f"{profile}{len(self.links)}", StreamSchedule(PROFILES[profile]))
+        link = AutopilotLink(ep, name or f"{profile}{len(self.links)}", StreamSchedule(PROFILES[profile], self.tx_period_s))
         previous = ep.on_reject
 
         def on_reject(r: Rejection) -> None:
@@ -129,12 +129,11 @@ class Autopilot:
 
     # -------------------------------------------------------------- the loop
     def poll(self, now: float) -> None:
-        """Receive, handle, watch and transmit. Never raises."""
+        """Receive, handle, watch and transmit. Never raises. Cheap (~1 µs) when nothing is waiting."""
         if now < self._next_poll:
             return
         self._next_poll = now + self._period if self._period else now
         for link in self.links:
-            link.text_tokens = min(TEXT_BURST, link.text_tokens + (now - self._last_t) * TEXT_PER_S)
             try:
                 msgs = link.ep.recv()
             except Exception:  # noqa: BLE001 - a link must not take the vehicle down
@@ -142,17 +141,21 @@ class Autopilot:
                 continue
             for msg in msgs:
                 self._handle_safely(link, msg, now)
-        self._last_t = now
+        if now < self._next_tx and self.mission.idle:
+            return
         try:
             self.mission.poll(self.links[0].ep.mav if self.links else None, now)
             if now >= self._next_tx:
                 # Streams and the watch go out on a common tick, so that the vehicle builds its state
                 # snapshot (the costly part) at most once per tick.
                 self._next_tx = max(self._next_tx + self.tx_period_s, now)
+                for link in self.links:
+                    link.text_tokens = min(TEXT_BURST, link.text_tokens + (now - self._last_t) * TEXT_PER_S)
+                self._last_t = now
                 if self._tick % WATCH_EVERY_TICKS == 0:
                     self._watch(now)
+                self._transmit(now, self._tick)
                 self._tick += 1
-                self._transmit(now)
         except Exception as exc:  # noqa: BLE001
             self.stats["internal_errors"] += 1
             self.broadcast_text(CRITICAL, f"shim error: {type(exc).__name__}")
@@ -384,12 +387,12 @@ class Autopilot:
             self.text(link, WARNING, f"dropped frames: {parts}")
             link.rejections_reported = total
 
-    def _transmit(self, now: float) -> None:
+    def _transmit(self, now: float, tick: int) -> None:
         st: Any = None  # the vehicle builds its snapshot on first read after a step: only when needed
         cache: dict[int, Any] = {}  # one message object per poll, packed once per link
         for link in self.links:
             mav = link.ep.mav
-            due = link.schedule.due(now)
+            due = link.schedule.due(tick)
             if link.deferred:
                 due = due + link.deferred
                 link.deferred = []

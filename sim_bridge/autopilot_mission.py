@@ -138,6 +138,11 @@ class MissionServer:
         self.uploads_done = 0
         self.on_text: Callable[[str], None] = lambda text: None
 
+    @property
+    def idle(self) -> bool:
+        """No upload in progress (nothing for poll() to time out)."""
+        return self._upload is None
+
     # ------------------------------------------------------------ upload
     def on_count(self, mav: Any, msg: Any, reply: Callable[[Any], None], now: float) -> None:
         peer = (msg.get_srcSystem(), msg.get_srcComponent())

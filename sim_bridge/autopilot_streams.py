@@ -61,7 +61,7 @@ GCS_PROFILE: dict[int, float] = {
     SYS_STATUS: 2.0,
     GPS_RAW_INT: 5.0,
     GLOBAL_POSITION_INT: 50.0,
-    LOCAL_POSITION_NED: 30.0,
+    LOCAL_POSITION_NED: 25.0,
     ATTITUDE: 50.0,
     ATTITUDE_QUATERNION: 50.0,
     EXTENDED_SYS_STATE: 5.0,
@@ -238,36 +238,37 @@ class Telemetry:
 
 
 class StreamSchedule:
-    """Which messages one link gets and when next. Intervals in simulated seconds (0 = off)."""
+    """Which messages one link gets and when, counted in transmit ticks.
 
-    def __init__(self, rates_hz: dict[int, float]) -> None:
-        self.default = {mid: 1.0 / hz for mid, hz in rates_hz.items() if hz > 0}
-        self.interval: dict[int, float] = dict(self.default)
-        self.next_due: dict[int, float] = {mid: 0.0 for mid in self.interval}
-        self._earliest = 0.0
+    Every interval is a whole number of ticks and every stream starts at tick 0, so streams of related
+    rates (10, 2, 1 Hz on a 50 Hz tick) fall on the same ticks: the vehicle's state snapshot is then
+    built once for all of them (floating-point due times drift apart and cost a snapshot each)."""
+
+    def __init__(self, rates_hz: dict[int, float], tick_s: float) -> None:
+        self.tick_s = tick_s
+        self.default = {mid: self._ticks(1.0 / hz) for mid, hz in rates_hz.items() if hz > 0}
+        self.every: dict[int, int] = dict(self.default)
+
+    def _ticks(self, interval_s: float) -> int:
+        return max(1, round(interval_s / self.tick_s))
+
+    @property
+    def interval(self) -> dict[int, float]:
+        """Current interval of each stream, seconds."""
+        return {mid: n * self.tick_s for mid, n in self.every.items()}
 
     def set_interval(self, msgid: int, interval_s: float | None) -> None:
         """None restores the default; 0 or less stops the stream."""
         if interval_s is None:
-            interval_s = self.default.get(msgid, 0.0)
-        if interval_s <= 0:
-            self.interval.pop(msgid, None)
-            self.next_due.pop(msgid, None)
+            if msgid in self.default:
+                self.every[msgid] = self.default[msgid]
+            else:
+                self.every.pop(msgid, None)
+        elif interval_s <= 0:
+            self.every.pop(msgid, None)
         else:
-            self.interval[msgid] = interval_s
-            self.next_due[msgid] = 0.0  # send one now, then at the new rate
-        self._earliest = 0.0
+            self.every[msgid] = self._ticks(interval_s)
 
-    def due(self, now: float) -> list[int]:
-        """Message ids to send now; advances their schedules. Cheap when nothing is due."""
-        if now < self._earliest:
-            return []
-        out = []
-        for mid, t in self.next_due.items():
-            if now >= t:
-                out.append(mid)
-                nxt = t + self.interval[mid]
-                # Behind by more than one period (a stall, or a rate raised): restart from now.
-                self.next_due[mid] = nxt if nxt > now else now + self.interval[mid]
-        self._earliest = min(self.next_due.values(), default=math.inf)
-        return out
+    def due(self, tick: int) -> list[int]:
+        """Message ids to send on this tick."""
+        return [mid for mid, n in self.every.items() if tick % n == 0]
