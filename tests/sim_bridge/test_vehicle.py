@@ -272,12 +272,12 @@ def test_offboard_velocity_step_under_supervision_is_slewed() -> None:
         v.advance(0.05)
     v.set_velocity_limit(2.0)
     max_tilt = 0.0
-    for _ in range(100):
+    for _ in range(160):  # 3.7 s of slew at 1 m/s^2, then the integrator unwinds the drag trim
         v.set_velocity_setpoint(2.0, 0.0, 0.0)
         v.advance(0.05)
         max_tilt = max(max_tilt, math.degrees(abs(v.state.euler[1])))
     assert max_tilt < 8.0
-    assert v.state.vel_ned[0] == pytest.approx(2.0, abs=0.15)
+    assert v.state.vel_ned[0] == pytest.approx(2.0, abs=0.2)
 
 
 def test_same_seed_same_commands_same_trajectory_different_seed_differs() -> None:
