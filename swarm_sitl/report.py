@@ -273,6 +273,25 @@ def _ms(v: float | None) -> str:
     return "—" if v is None else f"{v:.0f} ms" if v >= 10 else f"{v:.1f} ms"
 
 
+ATTACK_KINDS = ("forged_health", "forged_bid", "replay")
+TIMEOUT_KINDS = ("agent_loss", "scm_crash", "scm_freeze")
+
+
+def _kind_note(f: dict[str, Any], tilt_limit: float = 30.0) -> str:
+    """Why a fault's table reads as it does: the §V-D budgets are for faults the FMU sees in its signals."""
+    kind = str(f.get("kind"))
+    why = []
+    if kind in ATTACK_KINDS:
+        why.append("An attack on the mesh, not a vehicle fault: nothing should be detected, enforced or reallocated; "
+                   "see the rejection counters under Security.")  # fmt: skip
+    elif kind in TIMEOUT_KINDS:
+        why.append("Noticed by a heartbeat timeout (TAU_TIMEOUT), so detection is expected to exceed the 50 ms budget "
+                   "written for faults the FMU sees in its signals.")  # fmt: skip
+    if not f.get("contained") and float(f.get("max_tilt_deg", 0)) >= tilt_limit:
+        why.append(f"Not contained because the tilt reached {float(f['max_tilt_deg']):.1f}° (limit {tilt_limit:.0f}°).")
+    return f"<p class=note>{' '.join(why)}</p>" if why else ""
+
+
 def conops_html(faults: list[dict[str, Any]]) -> str:
     if not faults:
         return "<p>No faults were injected in this run.</p>"
@@ -287,7 +306,7 @@ def conops_html(faults: list[dict[str, Any]]) -> str:
             f"<td class='{r.verdict.replace(' ', '-')}'>{r.verdict}</td></tr>"
             for r in conops_rows(f)
         )
-        parts.append(head + "<table class=conops><tr><th>step (paper §V-D)</th><th>paper budget</th>"
+        parts.append(head + _kind_note(f) + "<table class=conops><tr><th>step (paper §V-D)</th><th>paper budget</th>"
                      f"<th>measured after onset</th><th></th></tr>{rows}</table>")  # fmt: skip
     return "\n".join(parts)
 
@@ -369,7 +388,7 @@ CSS = """body{font-family:sans-serif;margin:1.5em auto;max-width:980px;color:#22
 h1{font-size:1.5em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.4em}h3{font-size:1em}
 table{border-collapse:collapse;margin:.4em 0}td,th{border:1px solid #ccc;padding:.25em .6em;text-align:left;font-size:.9em}
 th{background:#f3f3f3}.within{color:#1a7f1a;font-weight:bold}.over,.bad{color:#c00;font-weight:bold}
-.not-reached{color:#888}img{max-width:100%;border:1px solid #eee}code{font-size:.85em}"""
+.not-reached{color:#888}.note{color:#555;font-style:italic}img{max-width:100%;border:1px solid #eee}code{font-size:.85em}"""
 
 
 def build_report_html(run_dir: str | os.PathLike[str]) -> str:

@@ -127,3 +127,15 @@ def test_health_timeline_takes_the_agents_own_health_events(tmp_path: Path) -> N
     run = _load(folder.path)
     assert _health_series(run, "D") == [(1.0, ["NOMINAL", "DEGRADED", "NOMINAL"]), (2.0, ["FAILED", "DEGRADED", "NOMINAL"])]
     assert _health_series(run, "A") == []
+
+
+def test_conops_notes_explain_attacks_timeouts_and_tilt() -> None:
+    from swarm_sitl.report import conops_html
+
+    base = {"agent": 0, "onset_s": 1.0, "detected_s": None, "enforced_s": None, "propagated_s": None,
+            "reallocated_s": None, "health_vector": ["NOMINAL"] * 3, "contained": True, "max_tilt_deg": 2.0}  # fmt: skip
+    assert "An attack on the mesh" in conops_html([{**base, "kind": "forged_health"}])
+    assert "heartbeat timeout" in conops_html([{**base, "kind": "agent_loss"}])
+    html = conops_html([{**base, "kind": "scm_rogue_setpoint", "contained": False, "max_tilt_deg": 33.8}])
+    assert "tilt reached 33.8°" in html and "NOT contained" in html
+    assert "class=note" not in conops_html([{**base, "kind": "motor_efficiency"}])
