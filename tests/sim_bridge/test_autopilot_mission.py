@@ -147,3 +147,32 @@ def test_global_position_setpoint_in_offboard() -> None:
         h.run(0.05)
     st = h.vehicle.state
     assert abs(st.pos_ned[0] - 10.0) < 0.7 and abs(st.pos_ned[1] + 5.0) < 0.7 and abs(h.alt() - 12.0) < 0.7
+
+
+def test_legacy_float_items_upload_and_download() -> None:
+    """MISSION_ITEM (float degrees, what older GCSs and MAVProxy's `wp` speak) works both ways."""
+    h = Harness()
+    home = h.vehicle.home
+    g = ned_to_geo(home, 12.0, 0.0, 0.0)
+    item = h.mav.mission_item_encode(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_WAYPOINT, 1, 1,
+                                     0, 0, 0, 0, g.lat_deg, g.lon_deg, 9.0, 0)
+    assert upload(h, [item]).type == M.MAV_MISSION_ACCEPTED
+    assert abs(h.vehicle.guidance.mission[0].north_m - 12.0) < 0.05
+    h.send(h.mav.mission_request_encode(1, 1, 0, 0))
+    back = h.wait("MISSION_ITEM")
+    assert abs(back.x - g.lat_deg) < 1e-6 and back.z == 9.0
+
+
+def test_reposition_by_command_long_in_degrees() -> None:
+    h = Harness()
+    h.fly_to(6.0)
+    g = ned_to_geo(h.vehicle.home, -8.0, 6.0, 0.0)
+    ack = h.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, g.lat_deg, g.lon_deg,
+                    h.vehicle.home.alt_amsl_m + 6.0)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    assert h.run(15.0, lambda: math.hypot(h.vehicle.state.pos_ned[0] + 8.0, h.vehicle.state.pos_ned[1] - 6.0) < 0.5)
+    # NaN position = stay, only the altitude changes
+    ack = h.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, math.nan, math.nan, h.vehicle.home.alt_amsl_m + 9.0)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    assert h.run(10.0, lambda: abs(h.alt() - 9.0) < 0.3)
+    assert math.hypot(h.vehicle.state.pos_ned[0] + 8.0, h.vehicle.state.pos_ned[1] - 6.0) < 1.0
