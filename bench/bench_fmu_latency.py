@@ -190,6 +190,120 @@ def smi_cost(scheme: str, seconds: float = 20.0) -> tuple[float, float]:
     return a.cpu_smi / seconds * 1000.0, a.cpu_vehicle / seconds * 1000.0
 
 
+def realtime(n: int, seed: int) -> list[tuple[float, float]]:
+    """Real time, separate processes: `python -m sim_bridge` + `python -m fmu_gateway` on a udp_multicast
+    SMI; the bench flies the vehicle over MAVLink, injects motor 5 -40 % (MAV_CMD_INJECT_FAILURE) and
+    watches the SMI itself. Latency is measured in wall time from sending the command (so it includes
+    the MAVLink hop, < 1 vehicle tick), detection at the first FMU_HEALTH with sigma_prop DEGRADED,
+    enforcement at the first FCS_STATUS showing hex-to-quad. Fresh processes per fault (the FMU latches)."""
+    import os
+    import signal
+    import subprocess
+    import tempfile
+
+    from pymavlink.dialects.v20 import common as M
+
+    from fmu_gateway import smi
+    from fmu_gateway.bus import DEFAULT_GROUP
+    from fmu_gateway.endpoint import SmiEndpoint
+    from fmu_gateway.secoc import generate_key_file, load_key, wallclock_freshness
+    from sitl_core.links import UdpLink
+    from sitl_core.mav import MavEndpoint
+
+    out: list[tuple[float, float]] = []
+    tmp = Path(tempfile.mkdtemp(prefix="fmu-rt-"))
+    key_file = generate_key_file(tmp / "smi.key")
+    py = sys.executable
+    root = str(Path(__file__).resolve().parents[1])
+    for k in range(n):
+        port = 46500 + (os.getpid() + 7 * k) % 400
+        url = f"udpmc://[{DEFAULT_GROUP}]:{port}"
+        api_port = port + 500
+        api = MavEndpoint(UdpLink(f"udpin://127.0.0.1:{api_port}"), 255, 190)
+        procs = [
+            subprocess.Popen([py, "-m", "sim_bridge", "--smi", url, "--smi-key", str(key_file), "--gcs", "none",
+                              "--api", f"udpout://127.0.0.1:{api_port}", "--duration", "40", "--seed", str(seed + k)],
+                             cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+            subprocess.Popen([py, "-m", "fmu_gateway", "--agent", "0", "--smi", url, "--key", str(key_file),
+                              "--duration", "40"], cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+        ]
+        sniff = SmiEndpoint(open_smi_bus(url), SmiAuth(load_key(key_file), 0, freshness_start=wallclock_freshness()))
+        try:
+            res = _realtime_one(api, sniff, M, smi)
+            if res is not None:
+                out.append(res)
+        finally:
+            for p in procs:
+                p.send_signal(signal.SIGTERM)
+            for p in procs:
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+            sniff.close()
+            api.close()
+    return out
+
+
+def _realtime_one(api: object, sniff: object, M: object, smi: object) -> tuple[float, float] | None:  # noqa: N803
+    from typing import Any
+
+    a: Any = api
+    m: Any = M
+    s: Any = sniff
+    sm: Any = smi
+    t0 = time.monotonic()
+
+    def wait_for(pred: object, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for msg in a.recv():
+                if pred(msg):  # type: ignore[operator]
+                    return True
+            s.poll(0.0)  # keep the sniffer's queue short
+            time.sleep(0.002)
+        return False
+
+    if not wait_for(lambda x: x.get_type() == "HEARTBEAT", 10.0):
+        print("  realtime: no HEARTBEAT from the vehicle", file=sys.stderr)
+        return None
+
+    def cmd(c: int, *p: float) -> None:
+        params = list(p) + [0.0] * (7 - len(p))
+        a.send(a.mav.command_long_encode(1, 1, c, 0, *params))
+
+    import struct
+
+    one_int32 = struct.unpack("<f", struct.pack("<i", 1))[0]  # PX4 carries INT32 parameters bytewise
+    a.send(a.mav.param_set_encode(1, 1, b"SYS_FAILURE_EN", one_int32, m.MAV_PARAM_TYPE_INT32))
+    time.sleep(0.3)
+    cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    time.sleep(0.3)
+    cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 10.0)  # AMSL; default home
+    if not wait_for(lambda x: x.get_type() == "GLOBAL_POSITION_INT" and x.relative_alt > 9000, 20.0):
+        print("  realtime: the vehicle did not climb to 9 m", file=sys.stderr)
+        return None
+    time.sleep(1.0)
+    for _ in s.poll(0.0):
+        pass
+    t_cmd = time.monotonic()
+    cmd(m.MAV_CMD_INJECT_FAILURE, m.FAILURE_UNIT_SYSTEM_MOTOR, m.FAILURE_TYPE_SLOW, 5, 0.4)
+    t_det = t_enf = None
+    while time.monotonic() - t_cmd < 1.0 and t_enf is None:
+        for name, v in s.poll(0.0):
+            now = time.monotonic()
+            if name == sm.FMU_HEALTH and v["SigmaProp"] >= 1 and t_det is None:
+                t_det = now
+            if name == sm.FCS_STATUS and v["Allocation"] == 1 and t_enf is None:
+                t_enf = now
+        time.sleep(0.0005)
+    _ = t0
+    if t_det is None or t_enf is None:
+        print(f"  realtime: no detection/enforcement seen within 1 s ({t_det}, {t_enf})", file=sys.stderr)
+        return None
+    return t_det - t_cmd, t_enf - t_cmd
+
+
 def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else math.nan
 
@@ -201,6 +315,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scheme", default="local", choices=["local", "virtual"])
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="FMU parameter override")
+    ap.add_argument("--realtime", type=int, default=0, help="also N real-time faults (separate processes, ~12 s each)")
     a = ap.parse_args()
     global PARAMS
     PARAMS = FmuParams().with_updates(**{k: float(v) for k, v in (x.split("=", 1) for x in a.param)})
@@ -243,6 +358,16 @@ def main() -> int:
           f"filter compares with EPS_RPM (margin x{p.EPS_RPM / max(nom['max_persistent'], 1e-9):.1f})")
     print(f"  min V_batt {nom['min_v']:.2f} V vs V_CRIT {p.V_CRIT}; max HDOP {nom['max_hdop']:.2f} vs {p.HDOP_MAX}; "
           f"min SNR {nom['min_snr']:.1f} dB vs {p.SNR_MIN}")
+
+    if a.realtime:
+        w0 = time.perf_counter()
+        rt = realtime(a.realtime, a.seed)
+        det = [d * 1000 for d, _ in rt]
+        enf = [e * 1000 for _, e in rt]
+        print(f"\nreal time, processes on udp_multicast: {len(rt)}/{a.realtime} motor 5 -40 % faults measured "
+              f"({time.perf_counter() - w0:.0f} s wall; from the inject command)")
+        print(f"  detect p50 {pct(det, 50):.1f} ms p99 {pct(det, 99):.1f} ms   detect+enforce p50 {pct(enf, 50):.1f} ms "
+              f"p99 {pct(enf, 99):.1f} ms max {max(enf, default=math.nan):.1f} ms   (budgets 50 / 100 ms)")
 
     print("\nSMI cost per simulated second of one agent (CPU, node + FMU + SCM port), beside the vehicle:")
     for scheme in ("local", "virtual"):
