@@ -159,6 +159,8 @@ class Vehicle:
         self._landed_time = 0.0
         self._bat_level = 0  # 0 ok, 1 low, 2 critical, 3 cut off: for one-time warnings
         self._state: VehicleState | None = None
+        self._esc: tuple[list[float], list[float]] | None = None
+        self._esc_step = -1
         self._gnss_state: GnssState | None = None
         self._battery_state: BatteryState | None = None
         self._radio_state: RadioState | None = None
@@ -400,7 +402,7 @@ class Vehicle:
             self._crash_reason,
             gd.mission_current,
             gd.mission_reached,
-            MotorState(list(m.rpm_cmd), *self.esc.measure(m.rpm, m.current), list(m.thrust)),
+            MotorState(list(m.rpm_cmd), *self._esc_sample(), list(m.thrust)),
             self._battery_state,
             self._gnss_state,
             self._radio_state,
@@ -415,6 +417,19 @@ class Vehicle:
             tuple(self._faults.values()),
             self._wind,
         )  # fmt: skip  (positional: VehicleState's field order, about 2x faster than keywords)
+
+    def _esc_sample(self) -> tuple[list[float], list[float]]:
+        """ESC telemetry (rpm, current) of this step: drawn once, shared by state and motor_telemetry."""
+        if self._esc is None or self._esc_step != self._steps:
+            self._esc = self.esc.measure(self.motors.rpm, self.motors.current)
+            self._esc_step = self._steps
+        return self._esc
+
+    def motor_telemetry(self) -> tuple[list[float], list[float], list[float], float]:
+        """(rpm_cmd, rpm_meas, current_a, battery voltage) exactly as `state` reports them, without
+        building the whole snapshot (~1 us instead of ~6): for a 250 Hz MOTOR_RPM publisher."""
+        rpm, cur = self._esc_sample()
+        return list(self.motors.rpm_cmd), list(rpm), list(cur), self.battery.voltage
 
     def _build_gnss_state(self) -> GnssState:
         f = self.fdm

@@ -69,6 +69,16 @@ def test_initial_state_on_ground_fills_every_field() -> None:
     assert v.state is st  # cached until the next step
 
 
+def test_motor_telemetry_matches_state() -> None:
+    v = hovering()
+    cmd, rpm, cur, volts = v.motor_telemetry()
+    st = v.state
+    assert (cmd, rpm, cur, volts) == (st.motors.rpm_cmd, st.motors.rpm_meas, st.motors.current_a,
+                                      st.battery.voltage_v)  # fmt: skip
+    v.step()
+    assert v.motor_telemetry()[1] != rpm  # a new sample each step
+
+
 def test_takeoff_to_10m_and_hold() -> None:
     v = Vehicle()
     v.arm()
