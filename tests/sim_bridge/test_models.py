@@ -10,7 +10,7 @@ import pytest
 
 from sim_bridge import geo
 from sim_bridge.api import Allocation, GeoPoint
-from sim_bridge.control import allocation_matrix, opposite_motor, rotor_geometry
+from sim_bridge.control import FlightController, allocation_matrix, opposite_motor, rotor_geometry
 from sim_bridge.models import (
     Battery,
     BatteryParams,
@@ -237,3 +237,48 @@ def test_geo_round_trip_and_scale() -> None:
     assert (n, e, d) == pytest.approx((1000.0, -500.0, -30.0), abs=1e-6)
     assert p.alt_amsl_m == pytest.approx(518.0)
     assert (p.lat_deg - home.lat_deg) * 111_200 == pytest.approx(1000.0, rel=0.01)
+
+
+def _controller() -> FlightController:
+    return FlightController(DT, 10.0, (0.25, 0.25, 0.45), 0.5, 0.016, thrust_min_n=1.1, thrust_max_n=40.0)
+
+
+def _moments(thrust: list[float], k_q: float = 0.016) -> tuple[float, float, float, float]:
+    g = rotor_geometry(0.5)
+    return (
+        sum(thrust),
+        sum(-gi[1] * t for gi, t in zip(g, thrust, strict=True)),
+        sum(gi[0] * t for gi, t in zip(g, thrust, strict=True)),
+        sum(gi[2] * k_q * t for gi, t in zip(g, thrust, strict=True)),
+    )
+
+
+def test_mixer_unsaturated_reproduces_demand() -> None:
+    c = _controller()
+    out = c._mix(98.0, 0.5, -0.3, 0.2)
+    assert _moments(out) == pytest.approx((98.0, 0.5, -0.3, 0.2), abs=1e-9)
+
+
+def test_mixer_gives_up_yaw_first_and_keeps_roll_pitch() -> None:
+    c = _controller()
+    out = c._mix(98.0, 2.0, 1.0, 50.0)  # yaw far beyond rotor drag authority
+    f, roll, pitch, yaw = _moments(out)
+    assert all(1.1 - 1e-9 <= t <= 40.0 + 1e-9 for t in out)
+    assert (f, roll, pitch) == pytest.approx((98.0, 2.0, 1.0), abs=1e-9)
+    assert 0.0 < yaw < 50.0  # as much yaw as fits, same sign
+
+
+def test_mixer_scales_attitude_when_it_alone_saturates() -> None:
+    c = _controller()
+    out = c._mix(98.0, 100.0, 0.0, 0.0)
+    _, roll, pitch, _ = _moments(out)
+    assert all(1.1 - 1e-9 <= t <= 40.0 + 1e-9 for t in out)
+    assert roll > 10.0 and abs(pitch) < 1e-9
+
+
+def test_quad_mixer_leaves_failed_pair_off() -> None:
+    c = _controller()
+    c.set_allocation(Allocation.HEX_TO_QUAD, 5)
+    out = c._mix(98.0, 0.5, 0.5, 0.0)
+    assert out[4] == 0.0 and out[1] == 0.0
+    assert _moments(out)[:3] == pytest.approx((98.0, 0.5, 0.5), abs=1e-9)
