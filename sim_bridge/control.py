@@ -155,6 +155,7 @@ class FlightController:
         self.out = [0.0] * N_ROTORS
         self.allocation = allocation
         self.failed_motor = failed_motor if allocation is Allocation.HEX_TO_QUAD else None
+        self.i_r = 0.0  # the quad cannot yaw: whatever the yaw integrator held is stale either way
 
     @property
     def active(self) -> list[bool]:

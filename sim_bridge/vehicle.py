@@ -544,7 +544,10 @@ class Vehicle:
             raise ValueError(f"unknown allocation {allocation!r}")
         if allocation is Allocation.HEX_TO_QUAD and (failed_motor is None or not 1 <= failed_motor <= 6):
             raise ValueError(f"hex-to-quad needs failed_motor 1..6, got {failed_motor!r}")
+        was_quad = self.ctrl.allocation is Allocation.HEX_TO_QUAD
         self.ctrl.set_allocation(allocation, failed_motor)
+        if was_quad and allocation is Allocation.HEXA and self.ctrl.sp_yaw_rate is None:
+            self.ctrl.sp_yaw = self.fdm.psi  # keep the heading the quad drifted to; no snap back
         self._state = None
         if allocation is Allocation.HEX_TO_QUAD:
             self.message(4, f"Allocation hex-to-quad: motors {failed_motor} and {(failed_motor - 1 + 3) % 6 + 1} off")  # type: ignore[operator]
