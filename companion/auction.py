@@ -42,7 +42,9 @@ UNASSIGNED = 255
 @dataclass(frozen=True)
 class AuctionParams:
     w_d: float = 1.0  # distance weight of Eq. 9 (cost per metre)
-    lambda_deg: float = 50.0  # LAMBDA_DEG: penalty of a DEGRADED agent on a relay task (Eq. 10)
+    # LAMBDA_DEG (Eq. 10): a degraded agent at the relay point (J = 20) keeps it against healthy agents
+    # farther than 20 m, so an idle healthy agent does not fly over to take the role it cannot improve.
+    lambda_deg: float = 20.0
     w_work: float = 1.0  # weight of a sector's sweep length in the bundle load (stage 3)
     rebroadcast_s: float = 0.02  # re-send bids/award while some live peer has not agreed
     mismatch_backoff_s: float = 0.25  # at most one mismatch-triggered epoch per this interval

@@ -78,7 +78,7 @@ class SwarmConfig:
             contingency_wait_s=p.get("CONTINGENCY_WAIT_S", FsmParams.contingency_wait_s),
         )
         auction = AuctionParams(
-            w_d=p.get("W_D", 1.0), lambda_deg=p.get("LAMBDA_DEG", 50.0), w_work=p.get("W_WORK", 1.0)
+            w_d=p.get("W_D", 1.0), lambda_deg=p.get("LAMBDA_DEG", AuctionParams.lambda_deg), w_work=p.get("W_WORK", 1.0)
         )
         targets = tuple(Target(i, float(n), float(e)) for i, (n, e) in enumerate(sc.target_positions()))
         cfg = cls(
