@@ -1,9 +1,10 @@
 """Vehicle component models: motors, battery/BMS, GNSS, IMU and radio.
 
-The motor and battery models run every physics step, so they use plain floats and lists (per-step
-numpy on a handful of numbers costs more than the arithmetic; FACTS.md). GNSS and radio update at
-their own slower rates. All randomness comes from one numpy Generator per vehicle, so a seed fixes
-every noise sequence.
+The rotor dynamics run every physics step, so they use plain floats and lists (per-step numpy on a
+handful of numbers costs more than the arithmetic; FACTS.md); motor currents and the battery update
+at the guidance rate, GNSS and radio at their own slower rates. Randomness comes from numpy
+Generators the vehicle seeds, so a seed fixes every noise sequence; on-demand sensors (IMU, ESC
+telemetry) draw their noise in blocks.
 """
 
 from __future__ import annotations

@@ -4,9 +4,15 @@
 nothing here reads the wall clock, so the same seed and the same command sequence give the same
 trajectory whether the caller paces it in real time or in lockstep.
 
-Rates: physics, motors, battery and the cascaded controller run every step (250 Hz); mode logic
-(guidance) at 50 Hz; GNSS and radio at 10 Hz. The autopilot flies on its navigation estimate (true
-state + a GNSS-driven error), so GNSS faults move the vehicle the way they would on a real one.
+Rates: physics, rotor dynamics and the cascaded controller run every step (250 Hz at the default
+dt); mode logic (guidance), the land detector, motor currents and the battery at 50 Hz; GNSS, radio
+and gusts at 10 Hz. The autopilot flies on its navigation estimate (true state + a GNSS-driven
+error), so GNSS faults move the vehicle the way they would on a real one. Randomness: one
+SeedSequence([seed, sysid]) split into independent streams (GNSS, IMU, radio, wind, ESC), so sensor
+reads that happen only on demand (IMU, ESC telemetry) never change the trajectory.
+
+Beyond VehicleAPI: `advance(seconds)`, `drain_messages()` (STATUSTEXT-worthy events),
+`motor_telemetry()` (cheap 250 Hz motor sample) and PARAM_SPECS (names, defaults, ranges).
 """
 
 from __future__ import annotations
