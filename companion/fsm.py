@@ -217,7 +217,10 @@ def _mission_flow(out: FsmOutput, inp: FsmInput, p: FsmParams, corridor: float) 
         out.state = replace(out.state, hold=None)
     dist = math.dist((n, e), inp.goal)
     if inp.role == Role.RELAY:
-        out.setpoint = (inp.goal[0], inp.goal[1], corridor)
+        if alt < corridor - p.alt_tol_m and dist > p.arrive_m:
+            out.setpoint = (n, e, corridor)  # climb into the corridor first, then cross to the relay point
+        else:
+            out.setpoint = (inp.goal[0], inp.goal[1], corridor)
         if s.state != State.RELAY and dist <= p.arrive_m:
             _go(out, State.RELAY, now, "at relay point")
         elif s.state == State.SEARCH:

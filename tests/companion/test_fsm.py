@@ -90,7 +90,9 @@ def test_prop_degraded_becomes_relay_when_awarded() -> None:
         State.EXECUTE_CONTINGENCY
     assert st.setpoint == (41.0, 1.0, 20.0)  # holds while the swarm re-auctions
     assert st.run(0.3, role=Role.RELAY, goal=(10.0, 0.0), cleared_epoch=2) == State.TRANSIT
-    assert st.setpoint == (10.0, 0.0, 30.0)
+    assert st.setpoint == (41.0, 1.0, 30.0)  # first up into the corridor where it is
+    st.run(0.2, pos=(41.0, 1.0, 30.0))
+    assert st.setpoint == (10.0, 0.0, 30.0)  # then across to the relay point
     assert st.run(0.2, pos=(10.0, 0.0, 30.0)) == State.RELAY
     assert st.run(1.0) == State.RELAY  # stays a relay (fail-operational)
     assert st.run(0.2, mission_complete=True, role=Role.NONE, goal=None) == State.RETURN
