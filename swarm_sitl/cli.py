@@ -8,6 +8,7 @@ exit code 2; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -50,13 +51,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--kinds", default="motor_efficiency,gnss_degrade,battery_sag,radio_loss",
                    help="comma-separated fault kinds to draw from")
 
-    p = sub.add_parser("analyze", help="CTMC reliability model and the coverage sensitivity table (paper §V-B)")
-    p.add_argument("--lambda-fc", type=float, default=1e-4, help="flight computer failure rate per hour")
-    p.add_argument("--lambda-monitor-hw", type=float, default=1e-8, help="undetected FMU hw failure rate per hour")
-    p.add_argument("--target", type=float, default=1e-7, help="hazard target per flight hour")
-    p.add_argument("--flight-hours", type=float, default=1.0, help="mission duration for the CTMC solution")
-    p.add_argument("--campaign", nargs="*", default=[], metavar="PATH",
-                   help="campaign.json or run folders from `swarm-sitl campaign`: check the measured coverage")
+    p = sub.add_parser("analyze", help="CTMC reliability model and the coverage sensitivity table (paper §V-B)",
+                       add_help=False)
+    p.add_argument("args", nargs=argparse.REMAINDER, help="options of analyze (see swarm-sitl analyze --help)")
 
     p = sub.add_parser("compose", help="write a docker-compose file for N agents")
     p.add_argument("--agents", type=int, default=4)
@@ -105,9 +102,11 @@ def _cmd_campaign(a: argparse.Namespace) -> int:
 
 
 def _cmd_analyze(a: argparse.Namespace) -> int:
+    # analyze has its own parser (swarm_sitl.analyze.add_analyze_args); it needs scipy, which the other
+    # commands should not pay for at start-up.
     from swarm_sitl.analyze import analyze_main
 
-    return analyze_main(a)
+    return analyze_main(list(a.args))
 
 
 def _cmd_compose(a: argparse.Namespace) -> int:
@@ -152,15 +151,26 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return tuple(errors)
 
 
+# Commands whose options belong to another part's own parser: everything after the name is theirs.
+PASSTHROUGH = ("analyze", "vehicle")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PASSTHROUGH:
+        args = argparse.Namespace(command=argv[0], args=argv[1:])
+    else:
+        args = _parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `swarm-sitl analyze | head`: the reader left, nothing is wrong
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keep the interpreter's final flush quiet
+        return 0
     except _user_errors() as exc:
-        print(f"swarm-sitl {args.command}: {exc}", file=sys.stderr)
+        print(f"swarm-sitl {args.command}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
 
 

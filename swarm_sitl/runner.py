@@ -23,9 +23,10 @@ def scenario_from_args(a: argparse.Namespace) -> Scenario:
     sc = load_scenario(a.scenario)
     if getattr(a, "agents", None):
         sc = with_agents(sc, a.agents)
-        for note in sc.notes:
-            print(f"note: {note}", file=sys.stderr)
-    return with_overrides(sc, seed=getattr(a, "seed", None), duration_s=getattr(a, "duration", None))
+    sc = with_overrides(sc, seed=getattr(a, "seed", None), duration_s=getattr(a, "duration", None))
+    for note in sc.notes:
+        print(f"note: {note}", file=sys.stderr)
+    return sc
 
 
 def key_loader(keys_dir: str | Path, agents: int) -> Callable[[str, int | None], bytes]:

@@ -88,7 +88,7 @@ class World:
         self.rng = np.random.default_rng(scenario.seed)
         self.events = EventLog(folder.events)
         self.recorder = Recorder(folder, min_interval_s=1.0 / SAMPLE_HZ)
-        self.recorder.geometry_from_scenario(scenario)
+        folder.save_scenario(scenario)
         self.dialect = load_dialect()
         self.mesh = LockstepMesh(
             np.random.default_rng(scenario.seed + 7919), lambda: self.clock.now,
@@ -100,6 +100,10 @@ class World:
         self.keys = keys
         self.tlogs: list[Any] = []
         self.agents = [self._build_agent(i) for i in range(scenario.agents.count)]
+        mission = self.agents[0].scm.mission
+        self.recorder.geometry_from_scenario(
+            scenario, sector_cells=[[mission.grid.centres[c] for c in cells] for cells in mission.sector_cells],
+            cell_m=mission.grid.size)
         self.watch = SafetyWatch(scenario, [a.home_ne for a in self.agents])
         self.faults = sorted(scenario.faults, key=lambda f: f.t_s)
         self._next_fault = 0
@@ -260,6 +264,9 @@ class World:
         return [a.index for a in self.agents if a.scm_running and not a.vehicle.state.crashed]
 
     def close(self) -> None:
+        mission = self.agents[0].scm.mission
+        searched = {c for a in self.agents for c in a.scm.searched_by_me}
+        self.recorder.searched_cells([mission.grid.centres[c] for c in sorted(searched)])
         for a in self.agents:
             for part in (a.smi_node, a.fmu, a.scm_port):
                 part.close()
