@@ -66,3 +66,21 @@ def test_enforcement_before_any_fault_is_spurious():
     evs = [ev(10.0, 0, "fmu", "enforcement", phase="commanded", action="RTB")] + conops_events()
     assert spurious_enforcements(evs) == 1
     assert spurious_enforcements(conops_events()) == 0
+
+
+def test_an_agent_whose_radio_died_is_known_by_being_dropped():
+    """Radio loss: D's σ_comm FAILED cannot reach anyone; neighbours learn by dropping D, and the
+    remaining three agree without it."""
+    hf = ["NOMINAL", "NOMINAL", "FAILED"]
+    evs = [
+        *[ev(0.0, a, "scm", "assignment", epoch=1, digest="aa") for a in range(4)],
+        ev(40.0, 3, "world", "fault_onset", kind="radio_loss", instance=0, magnitude=1.0),
+        ev(41.1, 3, "fmu", "detection", fault="SNR_LOW", health_vector=hf),
+        ev(41.5, 0, "scm", "agent_lost", peer=3),
+        ev(41.6, 1, "scm", "agent_lost", peer=3),
+        ev(41.7, 2, "scm", "agent_lost", peer=3),
+        *[ev(41.8, a, "scm", "assignment", epoch=2, digest="dd") for a in (0, 1, 2)],
+    ]
+    (rec,) = fault_records(evs, [0, 1, 2, 3], {}, end_s=100.0)
+    assert rec["health_vector"] == hf
+    assert (rec["detected_s"], rec["propagated_s"], rec["reallocated_s"]) == (41.1, 41.7, 41.8)
