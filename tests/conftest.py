@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -33,17 +34,20 @@ class VehicleProcess:
 
     def __init__(self, args: list[str], ready_timeout_s: float = 20.0) -> None:
         self.args = args
+        self.stdout = ""
+        self.stderr = ""
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sim_bridge", *args], cwd=ROOT, stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
         assert self.proc.stdout is not None
-        self.ready_line = self.proc.stdout.readline()  # blocks until ready (or the process dies)
+        self.ready_line = ""
+        # Wait for the ready line, but not forever: a process that hangs in setup fails the test.
+        if select.select([self.proc.stdout], [], [], ready_timeout_s)[0]:
+            self.ready_line = self.proc.stdout.readline()
         if "ready" not in self.ready_line:
             self.stop()
             raise RuntimeError(f"vehicle did not start: {self.ready_line!r} {self.stderr[-2000:]}")
-        self.stdout = ""
-        self.stderr = ""
 
     @property
     def pid(self) -> int:
