@@ -218,3 +218,16 @@ def test_change_speed_sets_the_cruise_speed(h: Harness) -> None:
     assert h.command(M.MAV_CMD_DO_CHANGE_SPEED, 1, 99.0, -1).result == M.MAV_RESULT_DENIED
     assert h.command(M.MAV_CMD_DO_CHANGE_SPEED, 1, -1.0, -1).result == M.MAV_RESULT_ACCEPTED
     assert h.vehicle.get_params()["MPC_XY_CRUISE"] == 8.0
+
+
+def test_gps_failure_clears_the_health_bits(h: Harness) -> None:
+    h.set_param("SYS_FAILURE_EN", 1, int32=True)
+    assert h.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_OFF, 0).result == M.MAV_RESULT_ACCEPTED
+    h.run(1.5)
+    ss = h.take("SYS_STATUS")[-1]
+    assert ss.onboard_control_sensors_present & SENSOR_GPS
+    assert not ss.onboard_control_sensors_health & SENSOR_GPS and not ss.onboard_control_sensors_health & SENSOR_PREARM
+    assert h.take("GPS_RAW_INT")[-1].fix_type < 3
+    h.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_OK, 0)
+    h.run(2.0)
+    assert h.take("SYS_STATUS")[-1].onboard_control_sensors_health & SENSOR_GPS
