@@ -43,30 +43,28 @@ def _first(events: Sequence[Event], source: str, event: str, agent: int, t0: flo
     return None
 
 
-def propagation_time(events: Sequence[Event], subject: int, health: Sequence[str], t0: float,
+def propagation_time(events: Sequence[Event], subject: int, health: Sequence[str] | None, t0: float,
                      live: Sequence[int]) -> float | None:
-    """When the last live neighbour of `subject` first held `health` for it."""
+    """When the last live neighbour of `subject` knew of its fault: it held the new `health` for it, or
+    (a subject whose radio or companion went silent cannot tell anyone) it had dropped it as lost."""
     need = {a for a in live if a != subject}
+    if not need:
+        return None
     held: dict[int, float] = {}
     for e in events:
-        if e["t"] < t0 or not _is(e, "scm", "health_seen") or e.get("peer") != subject:
+        if e["t"] < t0 or e.get("peer") != subject or e["agent"] not in need or e["agent"] in held:
             continue
-        if e["agent"] in need and list(e["health"]) == list(health):
-            held.setdefault(e["agent"], e["t"])
-            if len(held) == len(need):
-                return max(held.values())
-    return None if need else t0
-
-
-def loss_propagation_time(events: Sequence[Event], subject: int, t0: float, live: Sequence[int]) -> float | None:
-    need = {a for a in live if a != subject}
-    held: dict[int, float] = {}
-    for e in events:
-        if e["t"] >= t0 and _is(e, "scm", "agent_lost") and e.get("peer") == subject and e["agent"] in need:
-            held.setdefault(e["agent"], e["t"])
+        seen = _is(e, "scm", "health_seen") and health is not None and list(e["health"]) == list(health)
+        if seen or _is(e, "scm", "agent_lost"):
+            held[e["agent"]] = e["t"]
             if len(held) == len(need):
                 return max(held.values())
     return None
+
+
+def dropped_after(events: Sequence[Event], t0: float) -> set[int]:
+    """Agents some companion removed from its roster after t0 (cut off: they cannot agree with the rest)."""
+    return {e["peer"] for e in events if e["t"] >= t0 and _is(e, "scm", "agent_lost")}
 
 
 def agreement_time(events: Sequence[Event], t0: float, live: Sequence[int]) -> float | None:
@@ -118,7 +116,7 @@ def fault_records(events: Sequence[Event], agents: Sequence[int], tilt: dict[int
                 rec["detected_s"] = min(x["t"] for x in (det, fmu_det) if x is not None)
             rec["health_vector"] = list(LOST_H) if kind == "agent_loss" else list(
                 (fmu_det or {}).get("health_vector", NOMINAL_H))
-            rec["propagated_s"] = loss_propagation_time(events, a, t0, live_others)
+            rec["propagated_s"] = propagation_time(events, a, None, t0, live_others)
             rec["reallocated_s"] = agreement_time(events, t0, live_others)
         else:
             det = _first(events, "fmu", "detection", a, t0, t1)
@@ -129,7 +127,8 @@ def fault_records(events: Sequence[Event], agents: Sequence[int], tilt: dict[int
                 rec["health_vector"] = list(det.get("health_vector", NOMINAL_H))
             if rec["health_vector"] != NOMINAL_H:
                 rec["propagated_s"] = propagation_time(events, a, rec["health_vector"], t0, live)
-                rec["reallocated_s"] = agreement_time(events, t0, live)
+                cut_off = dropped_after(events, t0)
+                rec["reallocated_s"] = agreement_time(events, t0, [x for x in live if x not in cut_off])
         enf = _first(events, "vehicle", "supervisory_applied", a, t0, t1)
         if enf is None and kind == "scm_rogue_setpoint" and rec["detected_s"] is not None:
             enf = {"t": rec["detected_s"]}  # the gateway's refusal is the enforcement: the setpoint never flew
