@@ -231,3 +231,33 @@ def test_gps_failure_clears_the_health_bits(h: Harness) -> None:
     h.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_OK, 0)
     h.run(2.0)
     assert h.take("SYS_STATUS")[-1].onboard_control_sensors_health & SENSOR_GPS
+
+
+def test_motor_off_without_reallocation_crashes_and_is_reported() -> None:
+    """One rotor off under the normal hexa allocation (no FMU to switch to hex-to-quad) flips the
+    vehicle (FACTS: ~216 ms to flip); the shim says so and refuses to fly on."""
+    h = Harness()
+    h.fly_to(10.0)
+    h.set_param("SYS_FAILURE_EN", 1, int32=True)
+    assert h.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OFF, 1).result == 0
+    assert h.run(10.0, lambda: h.vehicle.state.crashed)
+    h.run(1.5)
+    texts = h.take("STATUSTEXT")
+    assert any(t.severity <= M.MAV_SEVERITY_CRITICAL and "CRASH" in t.text for t in texts)
+    assert h.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_EMERGENCY
+    assert h.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_DENIED
+
+
+def test_qgroundcontrol_connect_sequence(h: Harness) -> None:
+    """What QGroundControl asks on connect gets an answer it can use (and no waiting on timeouts)."""
+    for mtype in (M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY):
+        h.send(h.mav.mission_request_list_encode(1, 1, mtype))
+        count = h.wait("MISSION_COUNT", lambda m, t=mtype: m.mission_type == t)
+        assert count is not None and count.count == 0
+    assert h.command(M.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1).result == M.MAV_RESULT_UNSUPPORTED
+    assert h.command(M.MAV_CMD_REQUEST_MESSAGE, 395).result == M.MAV_RESULT_UNSUPPORTED  # COMPONENT_INFORMATION
+    assert h.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION).result == M.MAV_RESULT_ACCEPTED
+    assert h.wait("HOME_POSITION") is not None
+    h.send(h.mav.file_transfer_protocol_encode(0, 1, 1, list(bytes([7, 0, 0, 4, 1] + [0] * 246))))
+    ftp = h.wait("FILE_TRANSFER_PROTOCOL")
+    assert ftp is not None and ftp.payload[3] == 129 and ftp.payload[12] == 10  # NAK, file not found
