@@ -15,7 +15,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -88,7 +88,7 @@ def vehicle_process() -> Iterator[type[VehicleProcess]]:
         vp.stop()
 
 
-def wait_until(pred, timeout_s: float, period_s: float = 0.05) -> bool:  # type: ignore[no-untyped-def]
+def wait_until(pred: Callable[[], object], timeout_s: float, period_s: float = 0.05) -> bool:
     """Poll `pred()` until true or the wall-clock timeout passes."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:

@@ -23,6 +23,7 @@ NAN = math.nan
 class Harness:
     def __init__(self, sysid: int = 1, params: dict[str, float] | None = None, key: bytes | None = None) -> None:
         self.sysid = sysid
+        self.now = 0.0
         self.vehicle = Vehicle(sysid=sysid, params=params)
         a, b = memory_pair()
         clock = (lambda: 1_800_000_000.0 + self.now) if key else None
@@ -30,7 +31,6 @@ class Harness:
         self.client = MavEndpoint(b, GCS_SYS, GCS_COMP, key=key, clock=clock)
         self.wire = b  # the client's raw link end, for hand-made frames
         self.ap = Autopilot(self.vehicle, sysid, [self.ep])
-        self.now = 0.0
         self.inbox: list[Any] = []
 
     @property

@@ -252,7 +252,7 @@ def test_qgroundcontrol_connect_sequence(h: Harness) -> None:
     """What QGroundControl asks on connect gets an answer it can use (and no waiting on timeouts)."""
     for mtype in (M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY):
         h.send(h.mav.mission_request_list_encode(1, 1, mtype))
-        count = h.wait("MISSION_COUNT", lambda m, t=mtype: m.mission_type == t)
+        count = h.wait("MISSION_COUNT", lambda m, t=mtype: bool(m.mission_type == t))  # type: ignore[misc]
         assert count is not None and count.count == 0
     assert h.command(M.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1).result == M.MAV_RESULT_UNSUPPORTED
     assert h.command(M.MAV_CMD_REQUEST_MESSAGE, 395).result == M.MAV_RESULT_UNSUPPORTED  # COMPONENT_INFORMATION

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator
 
 import pytest
 from autopilot_harness import Harness
@@ -24,7 +25,7 @@ def h() -> Harness:
 
 
 @pytest.fixture(autouse=True)
-def still_flying(h: Harness):  # type: ignore[no-untyped-def]
+def still_flying(h: Harness) -> Iterator[None]:
     yield
     h.run(1.0)
     st = h.vehicle.state
