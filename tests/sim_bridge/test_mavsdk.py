@@ -244,3 +244,35 @@ async def _text_containing(gen: AsyncIterator[Any], needle: str) -> str:
         if needle in st.text:
             return str(st.text)
     return ""
+
+
+@pytest.mark.slow
+def test_two_vehicles_on_one_port_are_told_apart_by_sysid() -> None:
+    """FACTS: MAVSDK sends every packet to every peer of a udpin port, so a command for sysid 2 also
+    reaches sysid 1; the shim's target_system filter keeps vehicle 1 out of it."""
+    async def body() -> None:
+        port = free_udp_port()
+        common = ["--gcs", "none", "--api", f"udpout://127.0.0.1:{port}", "--speed", "2"]
+        with VehicleProcess(["--id", "0", *common]), VehicleProcess(["--id", "1", *common]):
+            config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+            async with Mavsdk(config) as mavsdk:
+                await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+
+                async def both() -> list[Any]:
+                    while len(systems := await mavsdk.get_systems()) < 2:
+                        await asyncio.sleep(0.1)
+                    return systems
+
+                systems = await asyncio.wait_for(both(), 10.0)
+                drones = {}
+                for s in systems:
+                    d = Drone(s)
+                    await d.until(d.telemetry.subscribe_health, lambda h: h.is_armable, 10.0)
+                    hb_sysid = await d.param.get_param_int("MAV_SYS_ID")
+                    drones[hb_sysid] = d
+                assert sorted(drones) == [1, 2]
+                await drones[2].action.arm()
+                await drones[2].until(drones[2].telemetry.subscribe_armed, lambda a: a is True, 5.0)
+                await asyncio.sleep(0.5)
+                assert await drones[1].latest(drones[1].telemetry.subscribe_armed) is False
+    run(body)
