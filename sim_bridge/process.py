@@ -177,6 +177,10 @@ class VehicleProcess:
         f = self.stack.enter_context(open(self.args.events, "a", encoding="utf-8"))  # noqa: SIM115
 
         def sink(ev: dict[str, Any]) -> None:
+            # Stamped on the loop's pacer (self.pacer, looked up now: it is made again after setup), the clock
+            # the other processes of a run share (a shared start epoch); the physics' own step time, which
+            # lags it when ticks run late, is kept as t_vehicle.
+            ev = {**ev, "t": round(self.pacer.now, 6), "t_vehicle": ev.get("t")}
             f.write(json.dumps(ev, default=str) + "\n")
             f.flush()
 
