@@ -124,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     def on_event(ev: dict[str, Any]) -> None:
         if events is not None:
             events.write(json.dumps(ev) + "\n")
+            events.flush()  # a launcher tails this file live (dashboard) and a crash loses at most one event
         if not args.quiet and ev["event"] in PRINTED_EVENTS:
             print(json.dumps(ev), flush=True)
 
