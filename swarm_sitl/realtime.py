@@ -1,0 +1,597 @@
+"""`swarm-sitl run`: the swarm in real time, one OS process per component per agent (docs/realtime.md).
+
+Per agent i, wired like the lockstep world (swarm_sitl/world.py), with real sockets:
+
+    companion --udp, signed (link key)--> fmu_gateway --udp, signed--> sim_bridge (FMU link, low-rate profile)
+        |                                      |                            |  GCS link --> GcsRelay --> 14550
+        +------ SMI: udp_multicast on ff11:: (interface-local), a port per agent, SecOC -------+  API link --> 14540+i
+    companions <--- mesh over UDP loopback through the Mesh Hub (radio model + scenario loss) --->
+
+Every process writes its events to its own JSON-lines file under `<run>/events/`; all share one start
+epoch ($SWARM_SITL_START_UNIX, read by sitl_core.clock.Pacer), so their times are simulated seconds on
+one axis (simulated = speed × wall seconds since the epoch). At the end the launcher merges them with
+its own `world` events into events.jsonl (sorted by t) and derives summary.json with the SAME functions
+as lockstep (swarm_sitl.summarize). The launcher itself is the `world`: it injects the scenario's faults
+at their times and watches the vehicles' ground truth through the GCS relay (swarm_sitl.gcs_relay).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import common as M
+
+from companion.config import SwarmConfig
+from companion.mission import build_mission
+from fmu_gateway.bus import DEFAULT_GROUP
+from sim_bridge.api import VehicleState
+from sitl_core.clock import START_FILE_ENV
+from sitl_core.keys import key_name
+from swarm_sitl.gcs_relay import GcsRelay, Telemetry
+from swarm_sitl.metrics import SafetyWatch
+from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, validate_summary, write_summary
+from swarm_sitl.runner import key_loader, scenario_from_args
+from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
+from swarm_sitl.summarize import fault_records, spurious_enforcements
+from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
+
+PORT_OFFSET_ENV = "SWARM_SITL_PORT_OFFSET"  # shifts EVERY port (also 14550/14540+i): runs beside a live swarm
+READY_TIMEOUT_S = 90.0  # how long the start barrier waits for every process to finish setting up
+GCS_PORT, API_PORT_BASE = 14550, 14540  # PX4 SITL conventions
+INTERNAL_BASE, PORTS_PER_AGENT, HUB_PORT = 15500, 10, 15490  # clear of 14540-14559, 14560+, 18570, 4560
+MAX_AGENTS = 10  # API port 14540+10 would be the GCS port
+GATEWAY_EVENTS = {"filter", "rejection"}  # the fmu_gateway process writes monitor and gateway events to one file
+# FaultSpec.kind -> (FAILURE_UNIT, FAILURE_TYPE) of MAV_CMD_INJECT_FAILURE (sim_bridge/autopilot_commands.py)
+INJECT = {
+    "motor_efficiency": (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_WRONG),
+    "motor_off": (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OFF),
+    "battery_sag": (M.FAILURE_UNIT_SYSTEM_BATTERY, M.FAILURE_TYPE_WRONG),
+    "gnss_degrade": (M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_WRONG),
+    "gnss_off": (M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_OFF),
+    "radio_loss": (M.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL, M.FAILURE_TYPE_OFF),
+}
+SIGNAL_FAULTS = {"scm_crash": signal.SIGKILL, "scm_freeze": signal.SIGSTOP, "agent_loss": signal.SIGKILL}
+SHOWN_EVENTS = {"fault_onset", "detection", "supervisory_applied", "health_change", "agent_lost", "award",
+                "target_found", "process_exit", "crash", "geofence_breach", "fault_injection"}
+
+
+@dataclass(frozen=True)
+class Ports:
+    """Every UDP port of a run; `offset` shifts all of them (docs/realtime.md has the table)."""
+
+    offset: int = 0
+
+    @property
+    def gcs(self) -> int:
+        return GCS_PORT + self.offset
+
+    @property
+    def hub(self) -> int:
+        return HUB_PORT + self.offset
+
+    def api(self, i: int) -> int:
+        return API_PORT_BASE + self.offset + i
+
+    def _agent(self, i: int, k: int) -> int:
+        return INTERNAL_BASE + self.offset + PORTS_PER_AGENT * i + k
+
+    def relay(self, i: int) -> int:  # the vehicle's GCS link lands here
+        return self._agent(i, 0)
+
+    def fmu_ap(self, i: int) -> int:  # sim_bridge --fmu-link udpin (gateway -> autopilot)
+        return self._agent(i, 1)
+
+    def gw_scm(self, i: int) -> int:  # fmu_gateway --scm-link udpin (companion -> gateway)
+        return self._agent(i, 2)
+
+    def smi(self, i: int) -> int:  # udp_multicast port of agent i's SMI on the ff11:: group
+        return self._agent(i, 4)
+
+    def smi_url(self, i: int) -> str:
+        return f"udpmc://[{DEFAULT_GROUP}]:{self.smi(i)}"
+
+
+def ports_from_env() -> Ports:
+    raw = os.environ.get(PORT_OFFSET_ENV, "0")
+    try:
+        off = int(raw)
+    except ValueError:
+        raise ValueError(f"${PORT_OFFSET_ENV}={raw!r}: expected an integer port offset") from None
+    if not 0 <= off <= 40000:
+        raise ValueError(f"${PORT_OFFSET_ENV}={off}: expected 0..40000")
+    return Ports(off)
+
+
+# ---------------------------------------------------------------------------- process specs
+def _fence_arg(sc: Scenario, i: int) -> str:
+    """The scenario's geofence in agent i's local frame, as the lockstep world gives its gateway."""
+    hn, he = sc.homes()[i]
+    return ";".join(f"{n - hn:.2f},{e - he:.2f}" for n, e in sc.geofence_polygon())
+
+
+def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Ports, speed: float,
+                vehicles_only: bool) -> list[ProcSpec]:
+    ident, ev = agent_id(i), folder.path / "events"
+    bound = str(sc.duration_s + 30.0)  # a safety bound: children end even if the launcher is SIGKILLed
+    link_key, smi_key = str(keys / key_name("link", i)), str(keys / key_name("smi", i))
+    lat, lon, alt = sc.home_geo(i)
+    w = sc.wind
+    vehicle = ["--id", str(i), "--speed", f"{speed:g}", "--gcs", f"udpout://127.0.0.1:{ports.relay(i)}",
+               "--api", f"udpout://127.0.0.1:{ports.api(i)}", "--tlog", str(folder.tlog(ident)),
+               f"--home={lat:.7f},{lon:.7f},{alt:.2f}", "--seed", str(sc.seed * 1000 + i),
+               f"--wind={w.n:g},{w.e:g},{w.gust:g}", "--duration", bound,
+               "--events", str(ev / f"{ident}.vehicle.jsonl")]
+    vehicle += [x for k, v in sc.params.vehicle.items() for x in (f"--param={k}={v:g}",)]
+    if vehicles_only:
+        return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder.path / "logs" / f"{ident}.vehicle.log")]
+    vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", link_key,
+                "--smi", ports.smi_url(i), "--smi-key", smi_key]
+    g = sc.geofence
+    fmu = ["--agent", str(i), "--smi", ports.smi_url(i), "--key", smi_key,
+           "--scm-link", f"udpin://127.0.0.1:{ports.gw_scm(i)}", "--ap-link", f"udpout://127.0.0.1:{ports.fmu_ap(i)}",
+           "--link-key", link_key, f"--fence-poly={_fence_arg(sc, i)}", f"--fence-alt={g.alt_min_m:g},{g.alt_max_m:g}",
+           "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.fmu.jsonl"),
+           "--capture", str(folder.smi_log(ident))]
+    fmu += [x for k, v in sc.params.fmu.items() for x in (f"--param={k}={v:g}",)]
+    scm = ["--agent", str(i), "--scenario", str(folder.scenario_copy), "--mesh", f"hub://127.0.0.1:{ports.hub}",
+           "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(keys), "--smi", ports.smi_url(i),
+           "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.scm.jsonl"), "--quiet"]
+    logs = folder.path / "logs"
+    return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), logs / f"{ident}.vehicle.log"),
+            ProcSpec(f"{ident}.fmu", python_module("fmu_gateway", *fmu), logs / f"{ident}.fmu.log"),
+            ProcSpec(f"{ident}.companion", python_module("companion", *scm), logs / f"{ident}.companion.log")]
+
+
+def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float) -> ProcSpec:
+    argv = python_module("companion.mesh_hub", "--port", str(ports.hub), "--loss", f"{sc.mesh.loss:g}",
+                         "--range", f"{sc.mesh.range_m:g}", "--delay", f"{sc.mesh.delay_s / speed:g}",
+                         "--seed", str(sc.seed + 7919), "--duration", str(sc.duration_s / speed + 60.0))
+    return ProcSpec("mesh_hub", argv, folder.path / "logs" / "mesh_hub.log")
+
+
+# ---------------------------------------------------------------------------- event files
+class EventTail:
+    """Reads the complete lines appended to a JSON-lines file since the last call."""
+
+    def __init__(self, path: Path, source: str) -> None:
+        self.path, self.source, self._pos = path, source, 0
+
+    def read(self) -> list[dict[str, Any]]:
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self._pos)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        end = data.rfind(b"\n") + 1
+        self._pos += end
+        return [e for e in (_parse(line, self.source) for line in data[:end].splitlines()) if e is not None]
+
+
+def _parse(line: bytes, source: str) -> dict[str, Any] | None:
+    try:
+        e = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    if not isinstance(e, dict) or "event" not in e or "t" not in e:
+        return None
+    if "source" not in e:
+        e["source"] = "gateway" if source == "fmu" and e["event"] in GATEWAY_EVENTS else source
+    return e
+
+
+def merge_events(folder: RunFolder) -> list[dict[str, Any]]:
+    """All processes' events and the launcher's, sorted by time, written as events.jsonl."""
+    events: list[dict[str, Any]] = []
+    for f in sorted((folder.path / "events").glob("*.jsonl")):  # <agent>.<source>.jsonl, launcher.world.jsonl
+        events += EventTail(f, f.name.split(".")[1]).read()
+    events.sort(key=lambda e: float(e["t"]))
+    with folder.events.open("w", encoding="utf-8") as out:
+        for e in events:
+            out.write(json.dumps(e, separators=(",", ":"), default=str) + "\n")
+    return events
+
+
+# ---------------------------------------------------------------------------- the run
+class RealtimeRun:
+    """Starts the processes, plays the `world` (faults, ground truth, trajectory) and writes the folder."""
+
+    def __init__(self, sc: Scenario, folder: RunFolder, keys: Path, ports: Ports, speed: float,
+                 vehicles_only: bool = False, log: Any = None) -> None:
+        self.sc, self.folder, self.keys, self.ports = sc, folder, keys, ports
+        self.speed, self.vehicles_only = speed, vehicles_only
+        self.n = sc.agents.count
+        self.log = log or (lambda line: print(line, flush=True))
+        self.homes = sc.homes()
+        (folder.path / "events").mkdir(exist_ok=True)
+        self.world_file = folder.path / "events" / "launcher.world.jsonl"
+        self.events = EventLog(self.world_file)
+        self.recorder = Recorder(folder, min_interval_s=0.5)
+        self.recorder.geometry_from_scenario(sc)
+        self.watch = SafetyWatch(sc, self.homes)
+        self.sup = Supervisor(on_event=self._process_event)
+        self.relay = GcsRelay([ports.relay(i) for i in range(self.n)], ("127.0.0.1", ports.gcs),
+                              on_attitude=self._attitude)
+        self.mission = build_mission(SwarmConfig.from_scenario(sc).mission)
+        self.faults = sorted(sc.faults, key=lambda f: f.t_s)
+        self.pending: list[tuple[FaultSpec, float, int]] = []  # vehicle faults awaiting an ACK: (f, t_sent, tries)
+        self.killed: set[str] = set()  # processes stopped on purpose by a fault
+        self.tails = [EventTail(f, f.name.split(".")[1]) for f in
+                      (folder.path / "events" / f"{agent_id(i)}.{s}.jsonl" for i in range(self.n)
+                       for s in ("vehicle", "fmu", "scm"))]
+        self.view: dict[str, Any] = {"health": {}, "task": {}, "cells": {}, "recent": []}
+        self.cpu: dict[str, float] = {}
+        self.stop_requested = False
+        self.echo = False  # print notable events as lines (no dashboard)
+        self.epoch_unix = math.inf  # set by start() once every process is ready
+        self.started = False
+        self.coverage_complete_s: float | None = None
+
+    # ------------------------------------------------------------------ time
+    def now(self) -> float:
+        """Simulated seconds since the shared epoch (negative before it)."""
+        return (time.time() - self.epoch_unix) * self.speed
+
+    def _emit(self, agent: int | None, event: str, **fields: Any) -> None:
+        t = max(0.0, self.now())
+        self.events.emit(t, agent, event, source="world", **fields)
+        self._remember({"t": t, "agent": agent, "event": event, "source": "world", **fields})
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> None:
+        """Spawn every process, wait until each one's loop is ready (the start barrier), then set the epoch."""
+        start_file = self.folder.path / "logs" / "start_epoch"
+        specs = [] if self.vehicles_only else [hub_spec(self.sc, self.folder, self.ports, self.speed)]
+        for i in range(self.n):
+            specs += agent_specs(self.sc, i, self.folder, self.keys, self.ports, self.speed, self.vehicles_only)
+        for s in specs:
+            s.env[START_FILE_ENV] = str(start_file)
+            self.sup.start(s)
+        paced = [p for name, p in self.sup.procs.items() if name != "mesh_hub"]  # the hub has no Pacer
+        t0, deadline = time.monotonic(), time.monotonic() + READY_TIMEOUT_S
+        while time.monotonic() < deadline and not self.stop_requested:
+            ready = {int(f.name.rsplit(".", 1)[1]) for f in start_file.parent.glob("start_epoch.ready.*")}
+            if all(p.popen.pid in ready or p.popen.poll() is not None for p in paced):
+                break
+            self.relay.poll(0.05)
+        self.epoch_unix = time.time() + 0.2
+        tmp = start_file.with_suffix(".tmp")
+        tmp.write_text(f"{self.epoch_unix:.6f}")
+        os.replace(tmp, start_file)
+        self.started = True
+        self.log(f"{len(specs)} processes started and ready in {time.monotonic() - t0:.1f} s; simulated time 0 now")
+
+    def endpoints_text(self) -> str:
+        p = self.ports
+        lines = [f"GCS endpoints ({self.n} agents, sysid 1..{self.n}):",
+                 f"  QGroundControl / any GCS: listen on UDP {p.gcs} (all agents, via the launcher's relay)",
+                 f"  MAVProxy: mavproxy.py --master=udpin:127.0.0.1:{p.gcs}   (one vehicle: --master=udpin:127.0.0.1:{p.api(0)})"]
+        lines += [f"  MAVSDK agent {agent_id(i)} (sysid {i + 1}): udpin://127.0.0.1:{p.api(i)}" for i in range(self.n)]
+        lines.append(f"  run folder: {self.folder.path}")
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------------ loop
+    def run(self, end_s: float) -> float:
+        """Until `end_s` simulated seconds (or a stop request); returns wall seconds since the epoch."""
+        last_house, last_slow = 0.0, 0.0
+        while not self.stop_requested and self.now() < end_s:
+            self.relay.poll(0.01)
+            mono = time.monotonic()
+            if mono - last_house >= 0.1:
+                last_house = mono
+                self._housekeeping(self.now())
+            if mono - last_slow >= 0.5:
+                last_slow = mono
+                self.sup.poll()
+                self._tail_events()
+                self._sample_cpu()
+        return time.time() - self.epoch_unix
+
+    def _housekeeping(self, now: float) -> None:
+        if now < 0:
+            return
+        while self.faults and self.faults[0].t_s <= now:
+            self._inject(self.faults.pop(0), now)
+        self._retry_pending(now)
+        for i, tm in enumerate(self.relay.telemetry):
+            if tm.heard_wall is not None and not tm.failure_injection_enabled:
+                self.relay.enable_failure_injection(i, i + 1)  # bounded: once per 0.1 s until confirmed
+            pos = self._pos(i, tm)
+            if pos is not None:
+                ident = agent_id(i)
+                self.recorder.sample(now, ident, pos[0], pos[1], -pos[2], tm.mode,
+                                     self.view["health"].get(i, ["NOMINAL"] * 3), self.view["task"].get(i), tm.battery_soc)
+        self.watch.separation(now, [(i, p, tm.landed) for i, tm in enumerate(self.relay.telemetry)
+                                    if (p := self._pos(i, tm)) is not None])
+
+    def _pos(self, i: int, tm: Telemetry) -> tuple[float, float, float] | None:
+        if tm.ned is None:
+            return None
+        return (tm.ned[0] + self.homes[i][0], tm.ned[1] + self.homes[i][1], tm.ned[2])
+
+    def _attitude(self, i: int, tm: Telemetry) -> None:
+        """Every ATTITUDE message: tilt, crash and geofence ground truth (as SafetyWatch.observe in lockstep)."""
+        now, pos = self.now(), self._pos(i, tm)
+        if pos is None or now < 0:
+            return
+        st = VehicleState(euler=(tm.roll, tm.pitch, 0.0), crashed=tm.emergency, landed=tm.landed,
+                          crash_reason=next((t for t in reversed(tm.texts) if "crash" in t.lower()), "emergency"))
+        for ev in self.watch.observe(now, i, pos, st):
+            self._emit(i, ev.pop("event"), **ev)
+
+    # ------------------------------------------------------------------ faults
+    def _inject(self, f: FaultSpec, now: float) -> None:
+        ident = agent_id(f.agent)
+        self._emit(f.agent, "fault_onset", kind=f.kind, instance=f.instance, magnitude=f.magnitude)
+        if f.kind in INJECT:
+            self._send_failure(f)
+            self.pending.append((f, now, 1))
+        elif f.kind in SIGNAL_FAULTS and not self.vehicles_only:
+            name = f"{ident}.companion"
+            self.killed.add(name)
+            self.sup.signal(name, SIGNAL_FAULTS[f.kind])
+            self._emit(f.agent, "fault_injection", kind=f.kind, via=f"signal {SIGNAL_FAULTS[f.kind].name} to {name}")
+        else:
+            self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result="not supported in real time")
+
+    def _send_failure(self, f: FaultSpec) -> None:
+        unit, ftype = INJECT[f.kind]
+        if f.kind == "radio_loss" and f.magnitude < 1.0:
+            ftype = M.FAILURE_TYPE_WRONG  # the shim's partial loss (50 %)
+        instance = f.instance if unit == M.FAILURE_UNIT_SYSTEM_MOTOR else 0
+        self.relay.inject_failure(f.agent, f.agent + 1, unit, ftype, instance, f.magnitude)
+
+    def _retry_pending(self, now: float) -> None:
+        keep = []
+        for f, t_sent, tries in self.pending:
+            result = self.relay.telemetry[f.agent].acks.get(M.MAV_CMD_INJECT_FAILURE)
+            if result is not None:
+                self._emit(f.agent, "fault_injection", kind=f.kind, via="MAV_CMD_INJECT_FAILURE", result=result, tries=tries)
+            elif tries >= 10:
+                self._emit(f.agent, "fault_injection", kind=f.kind, via="MAV_CMD_INJECT_FAILURE", result=None, tries=tries)
+            elif now - t_sent >= 0.3 * self.speed:
+                self._send_failure(f)
+                keep.append((f, now, tries + 1))
+            else:
+                keep.append((f, t_sent, tries))
+        self.pending = keep
+
+    # ------------------------------------------------------------------ processes and events
+    def _process_event(self, ev: dict[str, Any]) -> None:
+        name = ev["process"]
+        expected = name in self.killed
+        agent = next((i for i in range(self.n) if name.startswith(agent_id(i) + ".")), None)
+        self._emit(agent, "process_exit", process=name, code=ev["code"], expected=expected)
+        if not expected:
+            self.log(f"process {name} exited with code {ev['code']} (not restarted; log {ev['log']})")
+
+    def _tail_events(self) -> None:
+        for tail in self.tails:
+            for e in tail.read():
+                self._remember(e)
+
+    def _remember(self, e: dict[str, Any]) -> None:
+        a, name = e.get("agent"), e["event"]
+        if name == "health_change" and e.get("source") == "fmu":
+            self.view["health"][a] = e.get("health_vector")
+        elif name == "fsm":
+            self.view["task"][a] = e.get("state")
+        elif name == "cell_searched":
+            self.view["cells"].setdefault(e.get("cell"), set()).add(a)
+            frac = len(self.view["cells"]) / max(1, self.mission.cells_total)
+            self.recorder.coverage(float(e["t"]), frac)
+            if frac >= 1.0 and self.coverage_complete_s is None:
+                self.coverage_complete_s = round(float(e["t"]), 3)
+        if name in SHOWN_EVENTS:
+            who = agent_id(a) if isinstance(a, int) else "-"
+            extra = {k: v for k, v in e.items() if k not in ("t", "agent", "event", "source")}
+            line = f"{float(e['t']):7.2f} {who} {e.get('source', '?')}/{name} {json.dumps(extra, default=str)[:70]}"
+            self.view["recent"] = (self.view["recent"] + [line])[-8:]
+            if self.echo:
+                self.log(line)
+
+    def _sample_cpu(self) -> None:
+        tick = os.sysconf("SC_CLK_TCK")
+        for name, p in self.sup.procs.items():
+            try:
+                fields = Path(f"/proc/{p.popen.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                self.cpu[name] = (int(fields[11]) + int(fields[12])) / tick
+            except (OSError, IndexError, ValueError):
+                continue
+
+    # ------------------------------------------------------------------ dashboard
+    def snapshot(self) -> Any:
+        from swarm_sitl.dashboard import AgentView, SwarmView
+
+        agents = []
+        for i, tm in enumerate(self.relay.telemetry):
+            age = None if tm.heard_wall is None else time.monotonic() - tm.heard_wall
+            link = "—" if age is None else ("ok" if age < 2 else "LOST") + f" {age * 1000:.0f} ms"
+            pos = self._pos(i, tm)
+            scm = self.sup.procs.get(f"{agent_id(i)}.companion")
+            alive = age is not None and age < 3 and (scm is None or (scm.exit_code is None and f"{agent_id(i)}.companion" not in self.killed))
+            agents.append(AgentView(agent_id(i), tm.mode, self.view["health"].get(i, ["NOMINAL"] * 3),
+                                    str(self.view["task"].get(i) or "—"), tm.battery_soc, link, tm.armed, alive,
+                                    None if pos is None else (pos[0], pos[1], -pos[2])))
+        cov = len(self.view["cells"]) / max(1, self.mission.cells_total)
+        return SwarmView(max(0.0, self.now()), agents, cov, tuple(self.view["recent"]),
+                         title=f"{self.sc.name} (real time ×{self.speed:g})")
+
+    # ------------------------------------------------------------------ end
+    def stop(self) -> None:
+        self.sup.stop_all(timeout_s=8.0)
+        self._tail_events()
+        self.relay.close()
+        self.events.close()
+        self.recorder.close()
+
+
+# ---------------------------------------------------------------------------- outputs
+def _last_json(log: Path) -> dict[str, Any]:
+    """The JSON summary line a process prints on exit (its last line that parses)."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return {}
+    for line in reversed(lines):
+        if line.startswith("{"):
+            try:
+                out = json.loads(line)
+                return out if isinstance(out, dict) else {}
+            except json.JSONDecodeError:
+                continue
+    return {}
+
+
+VEHICLE_END = re.compile(r"stopped: ([\d.]+) s simulated in ([\d.]+) s \(x([\d.]+), (\d+) late ticks\)")
+
+
+def process_report(run: RealtimeRun, wall_s: float) -> list[dict[str, Any]]:
+    out = []
+    for name, p in run.sup.procs.items():
+        rec: dict[str, Any] = {"process": name, "pid": p.popen.pid, "exit_code": p.exit_code,
+                               "killed_by_fault": name in run.killed, "cpu_s": round(run.cpu.get(name, 0.0), 2),
+                               "cpu_pct": round(100 * run.cpu.get(name, 0.0) / max(wall_s, 1e-9), 1)}
+        text = p.spec.log.read_text(errors="replace") if p.spec.log.exists() else ""
+        m = VEHICLE_END.search(text)
+        if m:
+            rec.update(sim_s=float(m[1]), late_ticks=int(m[4]))  # the vehicle physics time reached at the end
+        js = _last_json(p.spec.log)
+        if "overruns" in js:
+            rec["overruns"] = js["overruns"]
+        out.append(rec)
+    return out
+
+
+def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, wall_s: float,
+                  procs: list[dict[str, Any]]) -> dict[str, Any]:
+    n, sc = run.n, run.sc
+    logs = {p["process"]: _last_json(run.sup.procs[p["process"]].spec.log) for p in procs}
+    scm = {i: logs.get(f"{agent_id(i)}.companion", {}).get("summary", {}) for i in range(n)}
+    fmu = {i: logs.get(f"{agent_id(i)}.fmu", {}).get("security", {}) for i in range(n)}
+    searched: dict[Any, set[int]] = {}
+    found: dict[Any, float] = {}
+    for e in events:
+        if e["event"] == "cell_searched" and e.get("source") == "scm":
+            searched.setdefault(e.get("cell"), set()).add(e["agent"])
+        elif e["event"] == "target_found" and e.get("source") == "scm":
+            found[e.get("target")] = min(float(e["t"]), found.get(e.get("target"), math.inf))
+    live = [i for i in range(n) if f"{agent_id(i)}.companion" not in run.killed and i not in run.watch.crashed]
+    assigned = {c for i in live for t in scm[i].get("bundle", []) if t in run.mission.tasks
+                for c in run.mission.tasks[t].cells}
+    total = run.mission.cells_total
+    security = {k: 0 for k in ("rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_smi_auth")}
+    for i in range(n):
+        for k in security:
+            security[k] += int(fmu[i].get(k, 0)) + int(scm[i].get("security", {}).get(k, 0))
+    # What "keeps up" means: the slowest vehicle's physics time at the end over the wall time since the
+    # epoch (its own x-factor counts the wait for the epoch too). Without vehicle lines: the nominal speed.
+    veh_rtf = [p["sim_s"] / max(wall_s, 1e-9) for p in procs if "sim_s" in p]
+    summary = {
+        "scenario": sc.name, "mode": "realtime", "seed": sc.seed, "agents": n,
+        "sim_time_s": round(sim_s, 3), "wall_time_s": round(wall_s, 3),
+        "real_time_factor": round(min(veh_rtf), 3) if veh_rtf else round(sim_s / max(wall_s, 1e-9), 3),
+        "faults": fault_records(events, list(range(n)), run.watch.tilt, sim_s),
+        "coverage": {"cells_total": total, "cells_searched": len(searched),
+                     "fraction": round(min(1.0, len(searched) / max(1, total)), 4), "complete_s": run.coverage_complete_s},
+        "tasks": {"auctions": max((int(s.get("auctions", 0)) for s in scm.values()), default=0),
+                  "orphaned": sum(1 for c in range(total) if c not in searched and c not in assigned) if any(scm.values()) else 0,
+                  "duplicated": sum(1 for v in searched.values() if len(v) > 1)},
+        "targets": {"total": len(sc.target_positions()), "found": len(found),
+                    "first_found_s": min(found.values()) if found else None},
+        "safety": {"crashes": len(run.watch.crashed), "geofence_breaches": run.watch.breaches,
+                   "min_separation_m": round(run.watch.min_separation_m, 2) if math.isfinite(run.watch.min_separation_m) else -1.0,
+                   "spurious_enforcements": spurious_enforcements(events)},
+        "security": security,
+    }
+    validate_summary(summary)
+    return summary
+
+
+def finish(run: RealtimeRun, wall_s: float, report: bool = True) -> dict[str, Any]:
+    sim_s = max(0.0, wall_s * run.speed)
+    events = merge_events(run.folder)
+    procs = process_report(run, wall_s)
+    (run.folder.path / "processes.json").write_text(json.dumps(procs, indent=1), encoding="utf-8")
+    summary = build_summary(run, events, sim_s, wall_s, procs)
+    write_summary(run.folder, summary)
+    if report:
+        from swarm_sitl.report import write_report
+
+        write_report(run.folder.path)
+    return summary
+
+
+# ---------------------------------------------------------------------------- CLI
+def run_main(args: argparse.Namespace) -> int:
+    from swarm_sitl.cli import UserError
+
+    sc = scenario_from_args(args)
+    if not 1 <= sc.agents.count <= MAX_AGENTS:
+        raise UserError(f"--agents {sc.agents.count}: real time supports 1..{MAX_AGENTS} (API ports 14540+i stop at 14549)")
+    if not 0.05 <= args.speed <= 20:
+        raise UserError(f"--speed {args.speed}: expected 0.05..20")
+    key_loader(args.keys, sc.agents.count)  # generates missing keys in --keys (0600)
+    ports = ports_from_env()
+    folder = RunFolder.create(args.out, sc.name)
+    folder.save_scenario(sc)
+    try:
+        run = RealtimeRun(sc, folder, Path(args.keys).resolve(), ports, args.speed, args.vehicles_only)
+    except OSError as exc:
+        raise UserError(f"cannot bind the GCS relay ports {ports.relay(0)}..: {exc} (another run? set ${PORT_OFFSET_ENV})") from None
+
+    def on_signal(signum: int, frame: Any) -> None:
+        run.stop_requested = True
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    dash: threading.Thread | None = None
+    try:
+        run.start()
+        print(run.endpoints_text(), flush=True)
+        if not args.no_dashboard and sys.stdout.isatty():
+            from swarm_sitl.dashboard import run_dashboard
+
+            dash = threading.Thread(target=run_dashboard, args=(run.snapshot, lambda: run.stop_requested),
+                                    daemon=True)
+            dash.start()
+        else:
+            run.echo = True  # plain lines instead of the dashboard
+        wall = run.run(sc.duration_s)
+    finally:
+        interrupted = run.stop_requested
+        run.stop_requested = True
+        if dash is not None:
+            dash.join(timeout=2.0)
+        run.stop()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    wall = max(0.0, time.time() - run.epoch_unix) if interrupted else wall
+    summary = finish(run, wall)
+    _print_end(run, summary, interrupted)
+    return 130 if interrupted else 0
+
+
+def _print_end(run: RealtimeRun, s: dict[str, Any], interrupted: bool) -> None:
+    print(("interrupted: " if interrupted else "") + f"{s['scenario']}: {s['sim_time_s']:.1f} s simulated in "
+          f"{s['wall_time_s']:.1f} s at speed {run.speed:g}; slowest vehicle x{s['real_time_factor']:.2f} real time")
+    for p in json.loads((run.folder.path / "processes.json").read_text()):
+        print(f"  {p['process']:<14} exit {p['exit_code']!s:<4} cpu {p['cpu_pct']:5.1f} %"
+              + (f"  late ticks {p['late_ticks']}" if "late_ticks" in p else "")
+              + ("  (killed by fault)" if p["killed_by_fault"] else ""))
+    for f in s["faults"]:
+        d, t0 = f["detected_s"], f["onset_s"]
+        detect = "-" if d is None else f"{(d - t0) * 1000:.0f} ms"
+        print(f"fault {f['kind']} on agent {agent_id(f['agent'])} at {t0:.2f} s: detected {detect}, "
+              f"H={'/'.join(f['health_vector'])}, max tilt {f['max_tilt_deg']:.1f} deg, contained={f['contained']}")
+    print(f"run folder: {run.folder.path}")

@@ -1,0 +1,279 @@
+"""`swarm-sitl run`: the swarm in real OS processes, watched by a real MAVSDK client and a pymavlink GCS.
+
+The slow tests start the launcher as a subprocess in its own session (stopped by its pid whatever
+happens) with every port shifted by $SWARM_SITL_PORT_OFFSET, so they cannot clash with a live swarm
+on 14550/14540+i or with another test run. The fast tests check the launcher's pieces on their own:
+port layout, the geofence argument, event tailing and merging, the shared start epoch.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sitl_core.clock import START_ENV, START_FILE_ENV, Pacer
+from swarm_sitl.realtime import (
+    API_PORT_BASE,
+    GCS_PORT,
+    MAX_AGENTS,
+    EventTail,
+    Ports,
+    _fence_arg,
+    merge_events,
+)
+from swarm_sitl.runfolder import RunFolder, read_summary, validate_summary
+from swarm_sitl.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+SOURCES = {"world", "fmu", "gateway", "vehicle", "scm"}
+
+
+# ------------------------------------------------------------------------------ fast: the pieces
+def test_ports_do_not_collide_with_each_other_or_the_px4_ports() -> None:
+    for p in (Ports(0), Ports(7000)):
+        px4 = {p.gcs} | {p.api(i) for i in range(MAX_AGENTS)}
+        internal = [p.hub] + [f(i) for i in range(MAX_AGENTS) for f in (p.relay, p.fmu_ap, p.gw_scm, p.smi)]
+        assert len(set(internal)) == len(internal), "two internal links share a port"
+        assert not px4 & set(internal)
+        assert p.gcs == GCS_PORT + p.offset and p.api(3) == API_PORT_BASE + 3 + p.offset
+        assert p.smi_url(0).startswith("udpmc://[ff11:"), "the SMI must stay interface-local"
+
+
+def test_geofence_argument_is_the_scenario_fence_in_the_agents_local_frame() -> None:
+    sc = load_scenario("conops-motor-fault")
+    for i in (0, 3):
+        hn, he = sc.homes()[i]
+        got = [float(x) for v in _fence_arg(sc, i).split(";") for x in v.split(",")]
+        want = [c for n, e in sc.geofence_polygon() for c in (n - hn, e - he)]
+        assert got == pytest.approx(want, abs=0.01)
+        assert he != 0.0  # agents A and D sit off the origin, so the shift is really applied
+
+
+def test_event_tail_reads_only_complete_lines_and_tags_gateway_events(tmp_path: Path) -> None:
+    f = tmp_path / "A.fmu.jsonl"
+    f.write_text('{"t": 1.0, "agent": 0, "event": "detection"}\n{"t": 1.1, "agent": 0, "event": "filt')
+    tail = EventTail(f, "fmu")
+    assert [e["event"] for e in tail.read()] == ["detection"]
+    with f.open("a") as w:
+        w.write('er", "verdict": "clamped"}\nnot json\n')
+    got = tail.read()
+    assert [(e["event"], e["source"]) for e in got] == [("filter", "gateway")]
+    assert tail.read() == []
+
+
+def test_merge_sorts_every_file_by_time_and_names_the_source(tmp_path: Path) -> None:
+    folder = RunFolder.create(tmp_path / "run", "x")
+    ev = folder.path / "events"
+    ev.mkdir()
+    (ev / "A.vehicle.jsonl").write_text('{"t": 2.0, "agent": 0, "event": "supervisory_applied"}\n')
+    (ev / "A.scm.jsonl").write_text('{"t": 3.0, "agent": 0, "event": "award"}\n{"t": 0.5, "agent": 0, "event": "fsm"}\n')
+    (ev / "launcher.world.jsonl").write_text('{"t": 1.0, "agent": 0, "event": "fault_onset", "source": "world"}\n')
+    merged = merge_events(folder)
+    assert [(e["t"], e["source"]) for e in merged] == [(0.5, "scm"), (1.0, "world"), (2.0, "vehicle"), (3.0, "scm")]
+    assert len(folder.events.read_text().splitlines()) == 4
+
+
+def test_shared_start_epoch_holds_time_at_zero_until_the_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
+    start = time.time() + 0.4
+    monkeypatch.setenv(START_ENV, f"{start:.6f}")
+    p = Pacer(100.0, speed=2.0)
+    assert p.now == 0.0 and p.epoch_unix == pytest.approx(start)
+    p.wait()  # the barrier: the first tick comes after the epoch
+    assert time.time() >= start
+    assert 0.0 < p.now < 0.2
+
+
+def test_start_barrier_waits_for_the_launchers_epoch_after_the_process_says_ready(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    start_file = tmp_path / "start_epoch"
+    monkeypatch.setenv(START_FILE_ENV, str(start_file))
+    p = Pacer(100.0)
+    assert p.now == 0.0
+    epoch: list[float] = []
+
+    def launcher() -> None:  # sees the ready marker, then announces the epoch
+        while not list(tmp_path.glob("start_epoch.ready.*")):
+            time.sleep(0.01)
+        time.sleep(0.2)
+        epoch.append(time.time() + 0.1)
+        start_file.write_text(f"{epoch[0]:.6f}")
+
+    th = threading.Thread(target=launcher)
+    th.start()
+    p.wait()
+    th.join()
+    assert time.time() >= epoch[0] and p.epoch_unix == pytest.approx(epoch[0])
+    assert (tmp_path / f"start_epoch.ready.{os.getpid()}").exists()
+    assert 0.0 < p.now < 0.1
+
+
+# ------------------------------------------------------------------------------ slow: real processes
+def _offset() -> int:
+    return 20000 + 100 * (os.getpid() % 80)  # < 65535 for every port; differs between concurrent runs
+
+
+def _launch(tmp_path: Path, offset: int, *args: str) -> subprocess.Popen[bytes]:
+    env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(offset), PYTHONUNBUFFERED="1")
+    out = open(tmp_path / "launcher.out", "wb")  # noqa: SIM115 - the child owns it
+    cmd = [sys.executable, "-m", "swarm_sitl", "run", "--no-dashboard", "--out", str(tmp_path / "run"),
+           "--keys", str(tmp_path / "keys"), *args]
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _stop(p: subprocess.Popen[bytes]) -> None:
+    if p.poll() is None:
+        os.kill(p.pid, signal.SIGTERM)
+        try:
+            p.wait(20)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+class GcsListener(threading.Thread):
+    """A pymavlink GCS on the run's GCS port: which sysids sent a HEARTBEAT (bounded by `until`)."""
+
+    def __init__(self, port: int, until: float) -> None:
+        super().__init__(daemon=True)
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+        self.until = until
+        self.sysids: set[int] = set()
+
+    def run(self) -> None:
+        while time.monotonic() < self.until and len(self.sysids) < 4:
+            m = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if m is not None and m.get_srcComponent() == 1:
+                self.sysids.add(m.get_srcSystem())
+        self.conn.close()
+
+
+async def _mavsdk_watch(port: int, timeout_s: float) -> dict[str, Any]:
+    """MAVSDK-Python 4.1 on agent A's API port: position, armed, flight mode while the swarm flies."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.telemetry import FlightMode
+
+    seen: dict[str, Any] = {"armed": set(), "modes": set(), "positions": []}
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await mavsdk.first_autopilot(timeout_s=timeout_s)
+        assert system is not None, "MAVSDK did not discover agent A"
+        t = TelemetryAsync(system)
+
+        async def first(gen: Any) -> Any:
+            async for x in gen:
+                return x
+
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not (True in seen["armed"] and "OFFBOARD" in seen["modes"]):
+            try:  # the vehicles are quiet until the shared start epoch: keep asking until the deadline
+                seen["positions"].append(await asyncio.wait_for(first(t.subscribe_position()), 3))
+                seen["armed"].add(await asyncio.wait_for(first(t.subscribe_armed()), 3))
+                seen["modes"].add(FlightMode(await asyncio.wait_for(first(t.subscribe_flight_mode()), 3)).name)
+            except TimeoutError:
+                seen["timeouts"] = seen.get("timeouts", 0) + 1
+            await asyncio.sleep(0.5)
+    return seen
+
+
+def _send_unsigned_setpoints(port: int, n: int = 5) -> None:
+    """An intruder on loopback writes unsigned setpoints straight to agent A's gateway companion port."""
+    import socket
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    frame = mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0b110111111000, 0, 0, -30, 0, 0, 0, 0, 0, 0, 0, 0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for _ in range(n):
+            s.sendto(frame.pack(mav), ("127.0.0.1", port))
+            time.sleep(0.05)
+
+
+@pytest.mark.slow
+def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_path: Path) -> None:
+    off = _offset()
+    ports = Ports(off)
+    gcs = GcsListener(ports.gcs, time.monotonic() + 60)
+    gcs.start()
+    proc = _launch(tmp_path, off, "--scenario", "conops-motor-fault", "--duration", "56", "--speed", "2")
+    try:
+        seen = asyncio.run(_mavsdk_watch(ports.api(0), timeout_s=45))
+        _send_unsigned_setpoints(ports.gw_scm(0))
+        rc = proc.wait(100)
+    finally:
+        _stop(proc)
+    gcs.join(5)
+    log = (tmp_path / "launcher.out").read_text()
+    assert rc == 0, log[-3000:]
+    # MAVSDK read agent A's telemetry while the companion flew it.
+    sc = load_scenario("conops-motor-fault")
+    lat0, lon0, _ = sc.home_geo(0)
+    assert seen["positions"] and all(abs(p.latitude_deg - lat0) < 0.003 and abs(p.longitude_deg - lon0) < 0.003
+                                     for p in seen["positions"])
+    assert True in seen["armed"] and "OFFBOARD" in seen["modes"], seen
+    # The GCS port saw all four vehicles.
+    assert gcs.sysids == {1, 2, 3, 4}, gcs.sysids
+    folder = tmp_path / "run"
+    summary = read_summary(folder)
+    validate_summary(summary)
+    assert summary["mode"] == "realtime" and summary["agents"] == 4
+    assert summary["sim_time_s"] == pytest.approx(56, abs=1.0)
+    procs = json.loads((folder / "processes.json").read_text())
+    assert len(procs) == 13 and all(p["exit_code"] == 0 for p in procs), procs
+    events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
+    assert {e["source"] for e in events} >= SOURCES
+    assert [e["t"] for e in events] == sorted(e["t"] for e in events)
+    # The motor fault at 50 s reached agent D in real time and the FMU caught it.
+    (fault,) = summary["faults"]
+    assert fault["agent"] == 3 and fault["kind"] == "motor_efficiency"
+    assert fault["detected_s"] is not None and fault["health_vector"][1] == "DEGRADED", fault
+    assert summary["security"]["rejected_unsigned"] >= 1, "the intruder's unsigned setpoints were not counted"
+    assert any(e["source"] == "gateway" and e["event"] == "rejection" for e in events)
+    for a in "ABCD":
+        assert (folder / f"agent_{a}.tlog").stat().st_size > 10_000
+        assert (folder / f"smi_{a}.log").stat().st_size > 10_000
+    assert (folder / "report.html").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_sigint_mid_run_stops_every_process_and_still_writes_the_run_folder(tmp_path: Path) -> None:
+    off = _offset() + 50
+    proc = _launch(tmp_path, off, "--agents", "2", "--duration", "300", "--speed", "1")
+    folder = tmp_path / "run"
+    try:
+        deadline = time.monotonic() + 40
+        # Mid-run: some simulated time has passed and the companions are talking.
+        while time.monotonic() < deadline and not any("award" in f.read_text() for f in
+                                                      (folder / "events").glob("*.scm.jsonl")):
+            time.sleep(0.5)
+        os.kill(proc.pid, signal.SIGINT)
+        rc = proc.wait(40)
+    finally:
+        _stop(proc)
+    log = (tmp_path / "launcher.out").read_text()
+    assert rc == 130, log[-3000:]
+    summary = read_summary(folder)
+    validate_summary(summary)
+    assert summary["mode"] == "realtime" and 0 < summary["sim_time_s"] < 100
+    procs = json.loads((folder / "processes.json").read_text())
+    assert len(procs) == 7 and all(p["exit_code"] == 0 for p in procs), procs
+    for p in procs:
+        with pytest.raises(ProcessLookupError):
+            os.kill(p["pid"], 0)  # gone, not left behind
+    assert (folder / "events.jsonl").stat().st_size > 0 and (folder / "report.html").exists()
+    assert (folder / "agent_A.tlog").stat().st_size > 0
