@@ -59,6 +59,7 @@ class AutopilotLink:
     ep: MavEndpoint
     name: str
     schedule: StreamSchedule
+    profile: str = "gcs"
     param_queue: deque[str] = field(default_factory=deque)
     deferred: list[int] = field(default_factory=list)  # one-shot messages (REQUEST_MESSAGE) for the next tx
     text_tokens: float = TEXT_BURST
@@ -115,7 +116,8 @@ class Autopilot:
     def add_endpoint(self, ep: MavEndpoint, profile: str = "gcs", name: str | None = None) -> AutopilotLink:
         if profile not in PROFILES:
             raise ValueError(f"stream profile {profile!r}: expected one of {sorted(PROFILES)}")
-        link = AutopilotLink(ep, name or f"{profile}{len(self.links)}", StreamSchedule(PROFILES[profile], self.tx_period_s))
+        schedule = StreamSchedule(PROFILES[profile], self.tx_period_s)
+        link = AutopilotLink(ep, name or f"{profile}{len(self.links)}", schedule, profile)
         previous = ep.on_reject
 
         def on_reject(r: Rejection) -> None:
@@ -339,6 +341,24 @@ class Autopilot:
         peer = (msg.get_srcSystem(), msg.get_srcComponent())
         self.send(link, link.ep.mav.file_transfer_protocol_encode(0, *peer, list(reply.ljust(251, b"\0"))))
 
+    def _on_statustext(self, link: AutopilotLink, msg: Any, now: float) -> None:
+        """The FMU gateway's messages ("FMU H=NDN HEX2QUAD,VSAFE") reach the GCS and API links, sent
+        under the FMU's own component id so a GCS shows who said it. Texts from elsewhere stay put."""
+        if link.profile != "fmu":
+            return
+        for other in self.links:
+            if other is link or other.text_tokens < 1.0:
+                continue
+            other.text_tokens -= 1.0
+            mav = other.ep.mav
+            own = mav.srcComponent
+            mav.srcComponent = msg.get_srcComponent()
+            try:
+                self.send(other, mav.statustext_encode(msg.severity, _text_bytes(msg.text)))
+            finally:
+                mav.srcComponent = own
+        self.stats["texts_relayed"] += 1
+
     _handlers: dict[str, Any] = {
         "COMMAND_LONG": _on_command,
         "COMMAND_INT": _on_command,
@@ -358,6 +378,7 @@ class Autopilot:
         "SET_POSITION_TARGET_GLOBAL_INT": _on_target_global,
         "TIMESYNC": _on_timesync,
         "FILE_TRANSFER_PROTOCOL": _on_ftp,
+        "STATUSTEXT": _on_statustext,
     }
 
     # ------------------------------------------------------- watch and send
@@ -446,6 +467,11 @@ def _param_name(raw: Any) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", "replace")
     return str(raw).split("\x00", 1)[0]
+
+
+def _text_bytes(raw: Any) -> bytes:
+    text = raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)
+    return text.split("\x00", 1)[0][:50].encode("ascii", "replace")
 
 
 def _finite(*xs: float) -> bool:

@@ -35,6 +35,8 @@ Result = tuple[int, str]
 FORCE_MAGIC = 21196  # PX4/ArduPilot: param2 of COMPONENT_ARM_DISARM forcing a disarm in the air
 INT32_UNSET = 2**31 - 1  # COMMAND_INT x/y "not set"
 DEFAULT_MOTOR_LOSS = 0.4  # thrust loss of an injected WRONG/SLOW motor failure (paper §V-D: 40 %)
+# Vehicle.inject_fault(CLEAR, instance): 1..6 one motor, 7 battery, 8 GNSS, 9 radio (0 would clear all).
+CLEAR_BATTERY, CLEAR_GNSS, CLEAR_RADIO = 7, 8, 9
 DEGRADED_HDOP = 8.0  # HDOP of an injected WRONG GPS failure: above any sane HDOP_MAX
 
 
@@ -229,19 +231,19 @@ class Commands:
             return FaultKind.MOTOR_EFFICIENCY, inst, loss
         if unit == M.FAILURE_UNIT_SYSTEM_BATTERY:
             if ok:
-                return FaultKind.CLEAR, 0, 0.0
+                return FaultKind.CLEAR, CLEAR_BATTERY, 0.0
             sag = extra if math.isfinite(extra) and 0 < extra <= 1 else 0.5
             return FaultKind.BATTERY_SAG, 0, sag
         if unit == M.FAILURE_UNIT_SENSOR_GPS:
             if ok:
-                return FaultKind.CLEAR, 0, 0.0
+                return FaultKind.CLEAR, CLEAR_GNSS, 0.0
             if ftype == M.FAILURE_TYPE_OFF:
                 return FaultKind.GNSS_OFF, 0, 1.0
             hdop = extra if math.isfinite(extra) and extra > 0 else DEGRADED_HDOP
             return FaultKind.GNSS_DEGRADE, 0, hdop
         if unit in (M.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL, M.FAILURE_UNIT_SYSTEM_RC_SIGNAL):
             if ok:
-                return FaultKind.CLEAR, 0, 0.0
+                return FaultKind.CLEAR, CLEAR_RADIO, 0.0
             loss = 1.0 if ftype == M.FAILURE_TYPE_OFF else 0.5
             return FaultKind.RADIO_LOSS, 0, loss
         return UNSUPPORTED, f"failure unit {unit} not simulated (motor 101, battery 100, gps 4, comm 105)"

@@ -12,6 +12,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.api import FlightMode
 from sim_bridge.autopilot_streams import SENSOR_GPS, SENSOR_PREARM
+from sitl_core.links import memory_pair
+from sitl_core.mav import MavEndpoint
 
 M = mavlink2
 
@@ -261,3 +263,27 @@ def test_qgroundcontrol_connect_sequence(h: Harness) -> None:
     h.send(h.mav.file_transfer_protocol_encode(0, 1, 1, list(bytes([7, 0, 0, 4, 1] + [0] * 246))))
     ftp = h.wait("FILE_TRANSFER_PROTOCOL")
     assert ftp is not None and ftp.payload[3] == 129 and ftp.payload[12] == 10  # NAK, file not found
+
+
+def test_fmu_statustext_is_relayed_to_the_gcs_link_under_the_fmu_compid(h: Harness) -> None:
+    fmu_end, fmu_side = memory_pair()
+    h.ap.add_endpoint(MavEndpoint(fmu_end, 1, 1), "fmu")
+    fmu = MavEndpoint(fmu_side, 1, 25)
+    fmu.statustext(M.MAV_SEVERITY_WARNING, "FMU H=NDN HEX2QUAD,VSAFE")
+    h.run(0.1)
+    relayed = [m for m in h.take("STATUSTEXT") if "FMU H=" in m.text]
+    assert len(relayed) == 1 and relayed[0].get_srcComponent() == 25 and relayed[0].severity == M.MAV_SEVERITY_WARNING
+    # a GCS's own STATUSTEXT is not echoed anywhere
+    h.client.statustext(M.MAV_SEVERITY_INFO, "from the gcs")
+    h.run(0.1)
+    assert not any(m.get_type() == "STATUSTEXT" and "from the gcs" in m.text for m in fmu.recv())
+    assert h.ap.stats["texts_relayed"] == 1
+
+
+def test_clearing_one_failure_leaves_the_others(h: Harness) -> None:
+    h.set_param("SYS_FAILURE_EN", 1, int32=True)
+    h.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_WRONG, 4)
+    h.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_WRONG, 0)
+    assert len(h.vehicle.state.faults) == 2
+    assert h.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_OK, 0).result == 0
+    assert h.vehicle.state.faults == ("motor_efficiency:4:0.40",)
