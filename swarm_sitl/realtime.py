@@ -471,13 +471,19 @@ def process_report(run: RealtimeRun, wall_s: float) -> list[dict[str, Any]]:
         if "overruns" in js:
             rec["overruns"] = js["overruns"]
         out.append(rec)
+    import resource
+
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    out.append({"process": "launcher", "pid": os.getpid(), "exit_code": None, "killed_by_fault": False,
+                "cpu_s": round(me.ru_utime + me.ru_stime, 2),
+                "cpu_pct": round(100 * (me.ru_utime + me.ru_stime) / max(wall_s, 1e-9), 1)})
     return out
 
 
 def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, wall_s: float,
                   procs: list[dict[str, Any]]) -> dict[str, Any]:
     n, sc = run.n, run.sc
-    logs = {p["process"]: _last_json(run.sup.procs[p["process"]].spec.log) for p in procs}
+    logs = {p["process"]: _last_json(run.sup.procs[p["process"]].spec.log) for p in procs if p["process"] in run.sup.procs}
     scm = {i: logs.get(f"{agent_id(i)}.companion", {}).get("summary", {}) for i in range(n)}
     fmu = {i: logs.get(f"{agent_id(i)}.fmu", {}).get("security", {}) for i in range(n)}
     searched: dict[Any, set[int]] = {}

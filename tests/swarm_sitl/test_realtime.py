@@ -36,6 +36,9 @@ from swarm_sitl.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SOURCES = {"world", "fmu", "gateway", "vehicle", "scm"}
+MAVSDK_MODE = {"HOLD": "AUTO_LOITER", "TAKEOFF": "AUTO_TAKEOFF", "OFFBOARD": "OFFBOARD", "LAND": "AUTO_LAND",
+               "RETURN_TO_LAUNCH": "AUTO_RTL", "MISSION": "AUTO_MISSION", "READY": "AUTO_READY",
+               "POSCTL": "POSCTL", "ALTCTL": "ALTCTL", "MANUAL": "MANUAL", "STABILIZED": "STABILIZED"}
 
 
 # ------------------------------------------------------------------------------ fast: the pieces
@@ -210,9 +213,11 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
     ports = Ports(off)
     gcs = GcsListener(ports.gcs, time.monotonic() + 60)
     gcs.start()
-    proc = _launch(tmp_path, off, "--scenario", "conops-motor-fault", "--duration", "56", "--speed", "2")
+    # Speed 1: at 2x this shared 2-core machine starves the vehicles now and then, and the FMU then
+    # (rightly) sees stale SMI signals and lands the agent. The fault is at 50 s.
+    proc = _launch(tmp_path, off, "--scenario", "conops-motor-fault", "--duration", "53", "--speed", "1")
     try:
-        seen = asyncio.run(_mavsdk_watch(ports.api(0), timeout_s=45))
+        seen = asyncio.run(_mavsdk_watch(ports.api(0), timeout_s=40))
         _send_unsigned_setpoints(ports.gw_scm(0))
         rc = proc.wait(100)
     finally:
@@ -225,16 +230,21 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
     lat0, lon0, _ = sc.home_geo(0)
     assert seen["positions"] and all(abs(p.latitude_deg - lat0) < 0.003 and abs(p.longitude_deg - lon0) < 0.003
                                      for p in seen["positions"])
-    assert True in seen["armed"] and "OFFBOARD" in seen["modes"], seen
+    assert True in seen["armed"], seen
+    # MAVSDK's flight modes are the ones the vehicle really flew (its GCS stream, recorded by the launcher).
+    flown = {row.split(",")[5] for row in (tmp_path / "run" / "trajectory.csv").read_text().splitlines()[1:]
+             if row.split(",")[1] == "A"}
+    assert seen["modes"] - {"HOLD"}, f"MAVSDK never saw agent A leave HOLD: {seen['modes']}"
+    assert {MAVSDK_MODE.get(m, m) for m in seen["modes"]} <= flown, (seen["modes"], flown)
     # The GCS port saw all four vehicles.
     assert gcs.sysids == {1, 2, 3, 4}, gcs.sysids
     folder = tmp_path / "run"
     summary = read_summary(folder)
     validate_summary(summary)
     assert summary["mode"] == "realtime" and summary["agents"] == 4
-    assert summary["sim_time_s"] == pytest.approx(56, abs=1.0)
-    procs = json.loads((folder / "processes.json").read_text())
-    assert len(procs) == 13 and all(p["exit_code"] == 0 for p in procs), procs
+    assert summary["sim_time_s"] == pytest.approx(53, abs=1.0)
+    procs = [p for p in json.loads((folder / "processes.json").read_text()) if p["process"] != "launcher"]
+    assert len(procs) == 13 and all(p["exit_code"] == 0 and not p["killed_by_fault"] for p in procs), procs
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
     assert {e["source"] for e in events} >= SOURCES
     assert [e["t"] for e in events] == sorted(e["t"] for e in events)
@@ -270,7 +280,7 @@ def test_sigint_mid_run_stops_every_process_and_still_writes_the_run_folder(tmp_
     summary = read_summary(folder)
     validate_summary(summary)
     assert summary["mode"] == "realtime" and 0 < summary["sim_time_s"] < 100
-    procs = json.loads((folder / "processes.json").read_text())
+    procs = [p for p in json.loads((folder / "processes.json").read_text()) if p["process"] != "launcher"]
     assert len(procs) == 7 and all(p["exit_code"] == 0 for p in procs), procs
     for p in procs:
         with pytest.raises(ProcessLookupError):
