@@ -571,6 +571,7 @@ def run_main(args: argparse.Namespace) -> int:
             dash = threading.Thread(target=run_dashboard, args=(run.snapshot, lambda: run.stop_requested),
                                     daemon=True)
             dash.start()
+            run.log = lambda line: None  # the dashboard shows process exits among its events; no prints under it
         else:
             run.echo = True  # plain lines instead of the dashboard
         wall = run.run(sc.duration_s)
