@@ -218,7 +218,7 @@ def realtime(n: int, seed: int) -> list[tuple[float, float]]:
     for k in range(n):
         port = 46500 + (os.getpid() + 7 * k) % 400
         url = f"udpmc://[{DEFAULT_GROUP}]:{port}"
-        api_port = port + 500
+        api_port = 49000 + (os.getpid() + 7 * k) % 400
         api = MavEndpoint(UdpLink(f"udpin://127.0.0.1:{api_port}"), 255, 190)
         procs = [
             subprocess.Popen([py, "-m", "sim_bridge", "--smi", url, "--smi-key", str(key_file), "--gcs", "none",
@@ -264,7 +264,7 @@ def _realtime_one(api: object, sniff: object, M: object, smi: object) -> tuple[f
             time.sleep(0.002)
         return False
 
-    if not wait_for(lambda x: x.get_type() == "HEARTBEAT", 10.0):
+    if not wait_for(lambda x: x.get_type() == "HEARTBEAT", 20.0):
         print("  realtime: no HEARTBEAT from the vehicle", file=sys.stderr)
         return None
 
@@ -276,10 +276,19 @@ def _realtime_one(api: object, sniff: object, M: object, smi: object) -> tuple[f
 
     one_int32 = struct.unpack("<f", struct.pack("<i", 1))[0]  # PX4 carries INT32 parameters bytewise
     a.send(a.mav.param_set_encode(1, 1, b"SYS_FAILURE_EN", one_int32, m.MAV_PARAM_TYPE_INT32))
-    time.sleep(0.3)
-    cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-    time.sleep(0.3)
-    cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 10.0)  # AMSL; default home
+
+    def accepted(c: int) -> bool:
+        return wait_for(lambda x: x.get_type() == "COMMAND_ACK" and x.command == c and x.result == 0, 1.0)
+
+    # The vehicle may refuse to arm for a moment after boot (prearm): retry, bounded.
+    for _ in range(10):
+        cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        if accepted(m.MAV_CMD_COMPONENT_ARM_DISARM):
+            break
+    for _ in range(5):
+        cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 10.0)  # AMSL; default home
+        if accepted(m.MAV_CMD_NAV_TAKEOFF):
+            break
     if not wait_for(lambda x: x.get_type() == "GLOBAL_POSITION_INT" and x.relative_alt > 9000, 20.0):
         print("  realtime: the vehicle did not climb to 9 m", file=sys.stderr)
         return None
