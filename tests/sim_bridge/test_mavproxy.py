@@ -32,11 +32,14 @@ class Client:
         self.conn: Any = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250,
                                                     source_component=190)
         self.last: dict[str, Any] = {}
+        self.acks: list[Any] = []  # every COMMAND_ACK: MAVProxy's own commands are answered too
 
     def pump(self) -> None:
         while (m := self.conn.recv_match(blocking=False)) is not None:
             if m.get_srcSystem() == 1:
                 self.last[m.get_type()] = m
+                if m.get_type() == "COMMAND_ACK":
+                    self.acks.append(m)
 
     def until(self, pred: Any, timeout_s: float) -> bool:
         def check() -> bool:
@@ -63,10 +66,14 @@ def _stop(proc: subprocess.Popen[str]) -> None:
             proc.wait()
 
 
+@pytest.mark.slow  # ~15 s alone, 30 s on a loaded box: MAVProxy is a Python relay
 @pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy not installed")
 def test_mavproxy_fetches_params_forwards_and_flies(tmp_path: Path) -> None:
     master, out = free_udp_port(), free_udp_port()
-    args = ["--id", "0", "--gcs", f"udpout://127.0.0.1:{master}", "--api", "none", "--speed", "3"]
+    # COM_DISARM_PRFLT=0: no auto-disarm between arming and takeoff (10 s simulated is 3 s of wall time
+    # at 3x, less than a loaded box may take between the two steps)
+    args = ["--id", "0", "--gcs", f"udpout://127.0.0.1:{master}", "--api", "none", "--speed", "3",
+            "--param", "COM_DISARM_PRFLT=0"]
     log = tmp_path / "mavproxy.txt"
     with VehicleProcess(args), open(log, "w") as logf:
         mp = subprocess.Popen([MAVPROXY, f"--master=udpin:127.0.0.1:{master}", f"--out=udpout:127.0.0.1:{out}"],
@@ -94,23 +101,32 @@ def test_mavproxy_fetches_params_forwards_and_flies(tmp_path: Path) -> None:
             for confirmation in range(4):
                 c.conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, confirmation,
                                              1, 0, 0, 0, 0, 0, 0)
-                if c.until(lambda last: "COMMAND_ACK" in last and last["COMMAND_ACK"].result == 0, 1.5):
+                if c.until(lambda last: any(a.command == 400 and a.target_system == 250 for a in c.acks), 1.5):
                     break
-            assert "COMMAND_ACK" in c.last, log.read_text()
-            assert c.last["COMMAND_ACK"].target_system == 250
+            ours = [a for a in c.acks if a.command == 400 and a.target_system == 250]
+            assert ours and ours[0].result == 0, log.read_text()
+            assert ours[0].target_component == 190
             armed = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             assert c.until(lambda last: last["HEARTBEAT"].base_mode & armed, 5.0)
 
-            # MAVProxy's own commands: takeoff by mode, then land by mode
-            say("long DO_SET_MODE 1 4 2")
+            # MAVProxy's own commands: takeoff by mode, then land by mode (said again if not taken up,
+            # as a user would: MAVProxy's `long` does not retry a command that got no ACK)
+            def mode_by_mavproxy(main: int, sub: int) -> None:
+                want = (main << 16) | (sub << 24)
+                for _ in range(3):
+                    say(f"long DO_SET_MODE 1 {main} {sub}")
+                    if c.until(lambda last: last["HEARTBEAT"].custom_mode == want, 3.0):
+                        return
+
+            mode_by_mavproxy(4, 2)
             loiter = (4 << 16) | (3 << 24)
             assert c.until(lambda last: last.get("GLOBAL_POSITION_INT") is not None
                            and last["GLOBAL_POSITION_INT"].relative_alt > 9_000
                            and last["HEARTBEAT"].custom_mode == loiter, 20.0), "takeoff did not reach hold at 10 m"
-            say("long DO_SET_MODE 1 4 6")
+            mode_by_mavproxy(4, 6)
             assert c.until(lambda last: not last["HEARTBEAT"].base_mode & armed, 40.0), "did not land and disarm"
             text = log.read_text()
-            assert "DO_SET_MODE: ACCEPTED" in text and "Takeoff complete" in text
+            assert "DO_SET_MODE: ACCEPTED" in text  # MAVProxy saw its own commands answered
         finally:
             _stop(mp)
             time.sleep(0.1)
