@@ -1,15 +1,17 @@
 """GCS relay of the real-time launcher: every vehicle's GCS link passes through here on its way to 14550.
 
-    vehicle i  --udpout-->  127.0.0.1:<relay port i>  [relay]  --from its own port i'-->  127.0.0.1:14550 (QGC)
-                <-- replies to the vehicle's address --        <-- replies to port i' --
+    vehicle i  --udpout-->  127.0.0.1:<relay port i>  [relay]  --from one upstream port-->  127.0.0.1:14550 (QGC)
+    every vehicle <-- each GCS datagram, to all vehicles --    <-- replies to that port --
 
 Why a relay and not the vehicles sending to 14550 directly: the launcher needs ground truth from every
 vehicle (position for trajectory/separation/geofence, attitude for `max_tilt_deg`, crash, mode,
 battery) without a second telemetry stream per vehicle, and it needs a MAVLink path to each vehicle to
 inject faults (MAV_CMD_INJECT_FAILURE) that stays free for MAVSDK (which owns the API port 14540+i).
 The relay forwards raw datagrams both ways without touching them (a GCS sees exactly what PX4 SITL
-would send; one upstream socket per vehicle, so a GCS sees one peer per vehicle and its replies reach
-the right one) and parses a copy of the vehicle-to-GCS traffic for the launcher.
+would send) and parses a copy of the vehicle-to-GCS traffic for the launcher. Upstream it uses one
+socket for all vehicles, like mavlink-router: a GCS sees one peer carrying sysids 1..N, and whatever it
+sends is passed to every vehicle, which filters on target_system. So a GCS that answers only the last
+address it heard from (pymavlink, MAVProxy) still reaches every vehicle.
 
 Bounded: each `poll()` drains at most `MAX_DRAIN` datagrams per socket.
 """
@@ -67,7 +69,9 @@ class GcsRelay:
         self.clock = clock or time.monotonic
         self.gcs_addr = gcs_addr
         self.down: list[socket.socket] = []  # vehicle side, bound where vehicle i sends its GCS link
-        self.up: list[socket.socket] = []  # GCS side, one ephemeral port per vehicle
+        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # GCS side, one ephemeral port for all
+        self.up.bind(("127.0.0.1", 0))
+        self.up.setblocking(False)
         self.vehicle_addr: list[tuple[str, int] | None] = [None] * len(vehicle_ports)
         self.telemetry = [Telemetry() for _ in vehicle_ports]
         self.on_attitude = on_attitude
@@ -75,26 +79,21 @@ class GcsRelay:
         for port in vehicle_ports:
             d = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             d.bind(("127.0.0.1", port))
-            u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            u.bind(("127.0.0.1", 0))
-            for s in (d, u):
-                s.setblocking(False)
+            d.setblocking(False)
             self.down.append(d)
-            self.up.append(u)
             p = mavlink2.MAVLink(None)
             p.robust_parsing = True
             self._parsers.append(p)
-        self._owner = {s.fileno(): (i, s is self.down[i]) for i in range(len(vehicle_ports))
-                       for s in (self.down[i], self.up[i])}
+        self._owner = {d.fileno(): i for i, d in enumerate(self.down)}
         self._mav = mavlink2.MAVLink(None, srcSystem=LAUNCHER_SYSID, srcComponent=LAUNCHER_COMPID)
         self._mav.robust_parsing = True
         self.forwarded = {"to_gcs": 0, "to_vehicle": 0}
 
     # ------------------------------------------------------------------ forwarding
     def poll(self, timeout_s: float) -> None:
-        ready, _, _ = select.select(self.down + self.up, [], [], max(0.0, timeout_s))
+        ready, _, _ = select.select([*self.down, self.up], [], [], max(0.0, timeout_s))
         for s in ready:
-            i, is_down = self._owner[s.fileno()]
+            i = self._owner.get(s.fileno())
             for _ in range(MAX_DRAIN):
                 try:
                     data, addr = s.recvfrom(65535)
@@ -102,12 +101,13 @@ class GcsRelay:
                     break
                 except OSError:
                     continue  # ICMP port unreachable from an earlier send: nobody on 14550 yet
-                if is_down:
+                if i is not None:
                     self.vehicle_addr[i] = (addr[0], addr[1])
-                    self._sendto(self.up[i], data, self.gcs_addr, "to_gcs")
+                    self._sendto(self.up, data, self.gcs_addr, "to_gcs")
                     self._observe(i, data)
-                elif self.vehicle_addr[i] is not None:
-                    self._sendto(self.down[i], data, self.vehicle_addr[i], "to_vehicle")
+                else:  # from the GCS: to every vehicle heard so far (they filter on target_system)
+                    for k, va in enumerate(self.vehicle_addr):
+                        self._sendto(self.down[k], data, va, "to_vehicle")
 
     def _sendto(self, s: socket.socket, data: bytes, addr: tuple[str, int] | None, counter: str) -> None:
         if addr is None:
@@ -173,5 +173,5 @@ class GcsRelay:
                                                           instance, extra, 0, 0, 0))
 
     def close(self) -> None:
-        for s in self.down + self.up:
+        for s in [*self.down, self.up]:
             s.close()

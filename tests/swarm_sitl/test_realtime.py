@@ -145,7 +145,10 @@ def _stop(p: subprocess.Popen[bytes]) -> None:
 
 
 class GcsListener(threading.Thread):
-    """A pymavlink GCS on the run's GCS port: which sysids sent a HEARTBEAT (bounded by `until`)."""
+    """A pymavlink GCS on the run's GCS port: which sysids sent a HEARTBEAT, and which answered its
+    PARAM_REQUEST_READ addressed to them (the relay's way back to each vehicle); bounded by `until`."""
+
+    PARAM = "MIS_TAKEOFF_ALT"  # nobody else asks for it, so its PARAM_VALUE answers this GCS
 
     def __init__(self, port: int, until: float) -> None:
         super().__init__(daemon=True)
@@ -154,12 +157,22 @@ class GcsListener(threading.Thread):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
         self.until = until
         self.sysids: set[int] = set()
+        self.answered: set[int] = set()
+        self._asked: dict[int, float] = {}
 
     def run(self) -> None:
-        while time.monotonic() < self.until and len(self.sysids) < 4:
-            m = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+        while time.monotonic() < self.until and len(self.answered) < 4:
+            m = self.conn.recv_match(type=["HEARTBEAT", "PARAM_VALUE"], blocking=True, timeout=0.5)
             if m is not None and m.get_srcComponent() == 1:
-                self.sysids.add(m.get_srcSystem())
+                sysid = m.get_srcSystem()
+                if m.get_type() == "HEARTBEAT":
+                    self.sysids.add(sysid)
+                elif str(m.param_id).rstrip("\x00") == self.PARAM:
+                    self.answered.add(sysid)
+            for sysid in self.sysids - self.answered:  # ask each vehicle, again every second
+                if time.monotonic() - self._asked.get(sysid, -1e9) > 1.0:
+                    self._asked[sysid] = time.monotonic()
+                    self.conn.mav.param_request_read_send(sysid, 1, self.PARAM.encode(), -1)
         self.conn.close()
 
 
@@ -238,6 +251,7 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
     assert {MAVSDK_MODE.get(m, m) for m in seen["modes"]} <= flown, (seen["modes"], flown)
     # The GCS port saw all four vehicles.
     assert gcs.sysids == {1, 2, 3, 4}, gcs.sysids
+    assert gcs.answered == {1, 2, 3, 4}, f"GCS requests did not reach every vehicle: {gcs.answered}"
     folder = tmp_path / "run"
     summary = read_summary(folder)
     validate_summary(summary)
