@@ -68,12 +68,14 @@ class AutopilotLink:
 
 
 class Autopilot:
-    """PX4-style MAVLink autopilot shim. See the module docstring; names of profiles: "gcs", "api", "fmu".
+    """PX4-style MAVLink autopilot shim (see the module docstring).
 
+    `profiles` parallels `endpoints`: "gcs" or "api" (PX4-like rates) or "fmu" (low rate, lockstep).
     `rate_hz` (None = every call) lets poll() skip calls, for a driver that calls it every physics step
     but wants the receive side slower; `tx_rate_hz` is the tick streams are sent on (the fastest a
-    stream can be). `wall_speed` is simulated seconds per wall second (the process's --speed): timeouts that wait for a
-    real client (mission item requests) are meant in wall time and scale with it.
+    stream can be). `wall_speed` is simulated seconds per wall second (the process's --speed):
+    timeouts that wait for a real client (mission item requests) are meant in wall time and scale
+    with it. `epoch_unix` is the Unix time of now=0 (SYSTEM_TIME).
     """
 
     def __init__(
@@ -91,6 +93,8 @@ class Autopilot:
     ) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid {sysid} out of range 1..255")
+        if profiles is not None and len(profiles) != len(endpoints):
+            raise ValueError(f"{len(profiles)} profiles for {len(endpoints)} endpoints")
         self.vehicle = vehicle
         self.sysid, self.compid = sysid, compid
         self.params = ParamTable(vehicle, sysid)
