@@ -67,6 +67,13 @@ class SmiBus:
         self.bus = bus
         self.url = url
         self._writer: can.Listener | None = can.Logger(capture) if capture else None
+        # A .log capture is written line by line here (python-can's writer costs ~4x more per frame);
+        # same bytes as can.CanutilsLogWriter for the frames SMI nodes send, the rest goes through it.
+        self._log_line = None
+        if isinstance(self._writer, can.CanutilsLogWriter):
+            ch = self._writer.channel
+            self._log_channel = f"can{ch}" if isinstance(ch, int) or (isinstance(ch, str) and ch.isdigit()) else ch
+            self._log_line = self._writer.file.write
         self.own_ids: set[int] = set()
         self.sent = 0
         self.received = 0
@@ -86,13 +93,30 @@ class SmiBus:
             return False
         self.sent += 1
         if self._writer is not None:
-            self._writer.on_message_received(msg)
+            self._capture(msg)
         return True
+
+    def _capture(self, msg: can.Message) -> None:
+        w = self._writer
+        assert w is not None
+        if self._log_line is None or msg.channel is not None or msg.is_extended_id or msg.is_error_frame \
+                or msg.is_remote_frame or not msg.is_fd or msg.bitrate_switch or msg.error_state_indicator:
+            w.on_message_received(msg)
+            return
+        first = w.last_timestamp  # type: ignore[attr-defined]  # CanutilsLogWriter: the first frame's time
+        if first is None:
+            first = w.last_timestamp = msg.timestamp or 0.0  # type: ignore[attr-defined]
+        ts = msg.timestamp if msg.timestamp is not None and msg.timestamp >= first else first
+        rx = " R\n" if msg.is_rx else " T\n"
+        self._log_line(f"({ts:f}) {self._log_channel} {msg.arbitration_id:03X}##0{msg.data.hex().upper()}{rx}")
 
     def drain(self, max_frames: int = MAX_DRAIN) -> list[can.Message]:
         """Every frame waiting (at most `max_frames`), oldest first; never blocks."""
-        if isinstance(self.bus, LocalBus) and self._writer is None:
-            return self.bus.drain_nowait(max_frames)  # own frames are never looped back there
+        if isinstance(self.bus, LocalBus) and not self.bus.filters:
+            frames = self.bus.drain_nowait(max_frames)
+            if self._writer is None or not frames:
+                return frames  # own frames are never looped back there
+            return self._drained(frames)
         out: list[can.Message] = []
         recv = self.bus.recv
         for _ in range(max_frames):
@@ -104,7 +128,20 @@ class SmiBus:
                 continue
             self.received += 1
             if self._writer is not None:
-                self._writer.on_message_received(msg)
+                self._capture(msg)
+            out.append(msg)
+        return out
+
+    def _drained(self, frames: list[can.Message]) -> list[can.Message]:
+        """The capture side of a LocalBus drain: what the recv() loop above does per frame."""
+        out: list[can.Message] = []
+        own = self.own_ids
+        for msg in frames:
+            if msg.arbitration_id in own:
+                self.dropped_own += 1
+                continue
+            self.received += 1
+            self._capture(msg)
             out.append(msg)
         return out
 

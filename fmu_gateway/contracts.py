@@ -30,7 +30,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field, replace
 
-from fmu_gateway.health import Fault, HealthReport, Sigma
+from fmu_gateway.health import Fault, HealthReport
 from fmu_gateway.params import FmuParams
 
 
@@ -148,7 +148,7 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
     if not f:
         return _impose(state, [], params)
     demands: list[Demand] = []
-    if report.vector.prop >= Sigma.DEGRADED:
+    if f & PROP_ROWS:  # sigma_prop DEGRADED from a latched fault (not from a module still booting)
         demands.append(Demand(Action.ENFORCE_SAFE_ENVELOPE, _first(f, PROP_ROWS)))
     if f & Fault.RPM_MISMATCH:
         failed = sorted(report.failed_motors)

@@ -60,8 +60,11 @@ class SmiEndpoint:
         return self.bus.send(lay.frame_id, data, now)
 
     def poll(self, now: float, max_frames: int = MAX_DRAIN) -> list[tuple[str, dict[str, float]]]:
+        frames = self.bus.drain(max_frames)
+        if not frames:
+            return []
         out: list[tuple[str, dict[str, float]]] = []
-        for msg in self.bus.drain(max_frames):
+        for msg in frames:
             frame_id = msg.arbitration_id
             lay = self.codec.by_id.get(frame_id)
             if lay is None or msg.is_extended_id:

@@ -15,7 +15,8 @@ Table IV rows, each behind a persistence filter (N consecutive evaluations) so n
 
 plus: GNSS fix below 3D → nav FAILED; FCS self-check false → prop DEGRADED; and a module whose frames
 stop (no authentic frame for max(STALE_MIN_S, STALE_PERIODS × its DBC cycle)) is itself a fault of its
-component.
+component. A module never heard from at all is reported (`HealthReport.missing`, in the vector) but
+neither latched nor handed to the contracts.
 
 `rpm_expected` is the commanded rpm passed through the motor's own first-order lag (MOTOR_TAU) and
 voltage limit: the measured rpm legitimately trails the command by up to ~50 ms in every manoeuvre,
@@ -148,6 +149,7 @@ class HealthReport:
     faults: Fault  # every latched fault
     new: Fault  # faults that tripped at this evaluation
     failed_motors: frozenset[int]  # 1-based
+    missing: Fault = Fault.NONE  # modules never heard from (past the grace): in the vector, not latched
 
     @property
     def failed_motor(self) -> int:
@@ -277,16 +279,19 @@ class HealthDeriver:
             active |= _FCS_FAULT
         if self._heartbeat_timed_out(now, s):
             active |= _HB_TIMEOUT
-        active |= self._stale(now, s)
+        stale, missing = self._stale(now, s)
+        active |= stale
         latched = int(self.latched)
         new = active & ~latched
-        if new == 0:
-            if self._report.new:  # the previous report announced new faults; this one does not
-                self._report = HealthReport(self._report.vector, self.latched, Fault.NONE, self._report.failed_motors)
+        prev = self._report
+        if new == 0 and missing == int(prev.missing):
+            if prev.new:  # the previous report announced new faults; this one does not
+                self._report = HealthReport(prev.vector, self.latched, Fault.NONE, prev.failed_motors, prev.missing)
             return self._report
         self.latched = Fault(latched | active)
         self._report = HealthReport(
-            HealthVector.from_faults(self.latched), self.latched, Fault(new), frozenset(self.failed_motors)
+            HealthVector.from_faults(self.latched | missing), self.latched, Fault(new), frozenset(self.failed_motors),
+            Fault(missing),
         )
         return self._report
 
@@ -300,15 +305,22 @@ class HealthDeriver:
             return False
         return s.mesh_hb_age + (now - s.scm_t) > tau
 
-    def _stale(self, now: float, s: Signals) -> int:
+    def _stale(self, now: float, s: Signals) -> tuple[int, int]:
+        """(stale, missing): modules that stopped reporting, and modules never heard from.
+
+        A module that went silent is an in-flight fault and latches. One that has never reported is a
+        boot-order or pre-flight problem (it shows in H_i so nobody launches on it) but must not latch:
+        in real time the FMU often starts seconds before the vehicle process."""
         grace = self.p.STARTUP_GRACE_S
-        out = 0
+        stale = missing = 0
         for attr, timeout, bit in self._stale_rows:
             t_last = getattr(s, attr)
-            late = now - self.start_t > grace + timeout if t_last is None else now - t_last > timeout
-            if late:
-                out |= bit
-        return out
+            if t_last is None:
+                if now - self.start_t > grace + timeout:
+                    missing |= bit
+            elif now - t_last > timeout:
+                stale |= bit
+        return stale, missing
 
 
 _RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)

@@ -45,8 +45,14 @@ class LocalBus(can.BusABC):
     def drain_nowait(self, max_frames: int) -> list[can.Message]:
         """Up to `max_frames` queued frames at once (the SMI drain's fast path; no filters set)."""
         q = self._queue
-        n = min(len(q), max_frames)
-        return [q.popleft() for _ in range(n)]
+        if not q:
+            return []
+        n = len(q)
+        if n <= max_frames:
+            out = list(q)
+            q.clear()
+            return out
+        return [q.popleft() for _ in range(max_frames)]
 
     def shutdown(self) -> None:
         if self._open:

@@ -161,10 +161,10 @@ class SafetyMonitor:
             self.detections.append(det)
             self._emit(now, "detection", fault=det.fault, motor=None, health_vector=det.health_vector,
                        actions=det.actions)
-        if self.report is not before and (self.report.vector != before.vector or self.report.faults != before.faults):
-            self._emit(now, "health_change", health_vector=self.report.vector.as_list(),
-                       faults=_names(self.report.faults), new=_names(self.report.new),
-                       failed_motor=self.report.failed_motor or None)
+        rep = self.report
+        if rep is not before and (rep.vector != before.vector or rep.faults != before.faults or rep.missing != before.missing):
+            self._emit(now, "health_change", health_vector=rep.vector.as_list(), faults=_names(rep.faults),
+                       new=_names(rep.new), missing=_names(rep.missing), failed_motor=rep.failed_motor or None)
         for d in changed:
             self._emit(now, "enforcement", action=d.action.name, cause=d.cause, phase="commanded",
                        supervision=_sup_dict(self.contracts.supervision))
@@ -254,7 +254,7 @@ class SafetyMonitor:
                 self._revision,
             ], now)
         rep = self.report
-        faults = int(rep.faults) | (int(Fault.SCM_LOST) if self.contracts.scm_lost_at is not None else 0)
+        faults = int(rep.faults) | int(rep.missing) | (int(Fault.SCM_LOST) if self.contracts.scm_lost_at is not None else 0)
         key = (rep.vector, faults, rep.failed_motor)
         if key != self._sent_health:
             self._sent_health = key

@@ -145,3 +145,14 @@ def test_actions_are_ordered_by_severity() -> None:
     state, _ = C_prop(0.0, _report(Fault.V_CRIT), ContractState(), P)
     state, _ = C_nav(0.0, _report(Fault.HDOP), state, P)
     assert state.supervision.actions() == [Action.LAND, Action.ENFORCE_SAFE_ENVELOPE]
+
+
+def test_a_module_still_booting_demands_nothing() -> None:
+    st = Story()
+    st.silent = {"motors", "battery", "gnss", "link", "fcs"}
+    st.run(P.STARTUP_GRACE_S + 2.0)
+    assert st.report.missing and st.report.vector.prop >= 1
+    assert st.state.supervision == Supervision()  # no latched LAND waiting for the takeoff
+    st.silent = set()
+    st.run(1.0)
+    assert st.report.vector == HealthVector() and st.state.supervision == Supervision()

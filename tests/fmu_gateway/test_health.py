@@ -135,12 +135,18 @@ def test_a_module_that_stops_reporting_is_a_fault_of_its_component() -> None:
     assert st2.report.faults & Fault.STALE_MOTORS and st2.report.vector.prop == Sigma.DEGRADED
 
 
-def test_modules_may_be_silent_during_startup_grace_only() -> None:
+def test_modules_never_heard_from_are_reported_but_not_latched() -> None:
     h = HealthDeriver(FmuParams(), start_t=10.0)
-    assert h.evaluate(11.9, Signals()).faults == Fault.NONE
-    late = h.evaluate(12.5, Signals()).faults
-    assert late & Fault.STALE_MOTORS and late & Fault.STALE_BATTERY and not late & Fault.STALE_GNSS
-    assert h.evaluate(13.5, Signals()).faults & Fault.STALE_GNSS
+    assert h.evaluate(11.9, Signals()).missing == Fault.NONE  # startup grace
+    late = h.evaluate(12.5, Signals())
+    assert late.missing & Fault.STALE_MOTORS and late.missing & Fault.STALE_BATTERY
+    assert not late.missing & Fault.STALE_GNSS  # its timeout is 10 cycles of 100 ms
+    assert late.faults == Fault.NONE and late.vector.prop == Sigma.DEGRADED  # shown, not latched
+    assert h.evaluate(13.5, Signals()).missing & Fault.STALE_GNSS
+    s = Signals(motors_t=14.0, battery_t=14.0, gnss_t=14.0, link_t=14.0, fcs_t=14.0, v_batt=23.0, hdop=0.8,
+                fix_type=3, snr_db=30.0)
+    booted = h.evaluate(14.0, s)  # the vehicle process came up late: nothing remains
+    assert booted.missing == Fault.NONE and booted.faults == Fault.NONE and booted.vector.nominal
 
 
 def test_fcs_self_check_failure_degrades_prop() -> None:
