@@ -215,6 +215,11 @@ class RealtimeRun:
         self.log = log or (lambda line: print(line, flush=True))
         self.homes = sc.homes()
         (folder.path / "events").mkdir(exist_ok=True)
+        (folder.path / "logs").mkdir(exist_ok=True)
+        # A reused --out folder: the processes append, and an old epoch file would release the barrier at once.
+        for old in [*(folder.path / "events").glob("*.jsonl"), *(folder.path / "logs").glob("*"),
+                    *folder.path.glob("agent_*.tlog")]:
+            old.unlink()
         self.world_file = folder.path / "events" / "launcher.world.jsonl"
         self.events = EventLog(self.world_file)
         self.recorder = Recorder(folder, min_interval_s=0.5)
@@ -232,6 +237,7 @@ class RealtimeRun:
                        for s in ("vehicle", "fmu", "scm"))]
         self.view: dict[str, Any] = {"health": {}, "task": {}, "cells": {}, "recent": []}
         self.cpu: dict[str, float] = {}
+        self._enable_tries = [0] * self.n
         self.stop_requested = False
         self.echo = False  # print notable events as lines (no dashboard)
         self.epoch_unix = math.inf  # set by start() once every process is ready
@@ -305,8 +311,9 @@ class RealtimeRun:
             self._inject(self.faults.pop(0), now)
         self._retry_pending(now)
         for i, tm in enumerate(self.relay.telemetry):
-            if tm.heard_wall is not None and not tm.failure_injection_enabled:
-                self.relay.enable_failure_injection(i, i + 1)  # bounded: once per 0.1 s until confirmed
+            if tm.heard_wall is not None and not tm.failure_injection_enabled and self._enable_tries[i] < 50:
+                self._enable_tries[i] += 1  # bounded: once per 0.1 s until confirmed, at most 50 times
+                self.relay.enable_failure_injection(i, i + 1)
             pos = self._pos(i, tm)
             if pos is not None:
                 ident = agent_id(i)
