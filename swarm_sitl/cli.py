@@ -62,6 +62,10 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("vehicle", help="one bare vehicle in real time on the PX4 ports of agent I (no FMU/SCM)")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of the vehicle process (see --help)")
 
+    p = sub.add_parser("node", help="one component of one agent, as a docker-compose container runs it",
+                       add_help=False)
+    p.add_argument("args", nargs=argparse.REMAINDER, help="see swarm-sitl node --help")
+
     p = sub.add_parser("keys", help="generate the swarm, link and SMI keys for N agents")
     p.add_argument("--agents", type=int, default=4)
     p.add_argument("--dir", default="keys")
@@ -81,6 +85,12 @@ def _cmd_vehicle(a: argparse.Namespace) -> int:
     from sim_bridge.process import main as vehicle_main
 
     return vehicle_main(list(a.args))
+
+
+def _cmd_node(a: argparse.Namespace) -> int:
+    from swarm_sitl.node import node_main
+
+    return node_main(a.args)
 
 
 def _cmd_sim(a: argparse.Namespace) -> int:
@@ -130,6 +140,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "compose": _cmd_compose,
     "vehicle": _cmd_vehicle,
     "keys": _cmd_keys,
+    "node": _cmd_node,
 }
 
 
@@ -152,7 +163,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 
 # Commands whose options belong to another part's own parser: everything after the name is theirs.
-PASSTHROUGH = ("analyze", "vehicle")
+PASSTHROUGH = ("analyze", "vehicle", "node")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
