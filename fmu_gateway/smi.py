@@ -151,8 +151,13 @@ class SmiCodec:
     def encode_seq(self, lay: FrameLayout, seq: list[float]) -> bytes:
         """Hot-path encode: `seq` holds the physical values in the layout's signal order."""
         try:  # fast path: finite, in-range values (NaN/inf raise in round, out-of-range in pack)
-            return lay.packer.pack(*[round((v - o) / s) for v, (s, o) in zip(seq, lay._so, strict=True)])  # type: ignore[attr-defined]
-        except (ValueError, OverflowError, struct.error):
+            # round(v) is round((v - 0.0) / 1.0) exactly, so unscaled signals skip the arithmetic.
+            raws = list(map(round, seq))
+            if lay._scaled:  # type: ignore[attr-defined]
+                for i, s, o in lay._scaled:  # type: ignore[attr-defined]
+                    raws[i] = round((seq[i] - o) / s)
+            return lay.packer.pack(*raws)
+        except (ValueError, OverflowError, IndexError, struct.error):  # IndexError: seq too short
             raws = [_raw(float(v), *c) for v, c in zip(seq, lay._conv, strict=True)]  # type: ignore[attr-defined]
             return lay.packer.pack(*raws)
 
