@@ -111,6 +111,7 @@ class SmiAuth:
         self._cmac = cmac.CMAC(algorithms.AES(key))  # copied per frame: 3x cheaper than a new CMAC
         self._tx_fv = max(0, freshness_start - 1)
         self._rx_fv: dict[int, int] = {}
+        self._data_id: dict[int, bytes] = {}
         self._min_first = min_first_freshness
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
@@ -121,8 +122,11 @@ class SmiAuth:
         return sum(self.rejected.values())
 
     def _mac(self, can_id: int, auth: bytes, fv: int) -> bytes:
+        prefix = self._data_id.get(can_id)
+        if prefix is None:  # data_id bytes per CAN id, packed once
+            prefix = self._data_id[can_id] = struct.pack(">I", (self.agent_id << 16) | can_id)
         c = self._cmac.copy()
-        c.update(struct.pack(">I", (self.agent_id << 16) | can_id) + auth + struct.pack(">Q", fv))
+        c.update(prefix + auth + fv.to_bytes(8, "big"))
         return c.finalize()[:MAC_LEN]
 
     def protect(self, can_id: int, auth: bytes) -> bytes:
