@@ -129,6 +129,9 @@ class SafetyMonitor:
         self._sent_health: tuple[Any, ...] | None = None
         self._repeat_sup = 0
         self._repeat_health = 0
+        self._sent_report: HealthReport | None = None
+        self._sent_scm_lost = False
+        self._health_faults = 0
         lay = self.ep.codec.layout
         self._due = {n: _Due(lay(n).cycle_s) for n in (smi.FMU_SUPERVISORY, smi.FMU_HEALTH, smi.FMU_HEARTBEAT)}
         self._mode_names = {v: k for k, v in self.ep.codec.choices(smi.FCS_STATUS, "Mode").items()}
@@ -242,7 +245,8 @@ class SafetyMonitor:
     # ------------------------------------------------------------------------ publish
     def _publish(self, now: float) -> None:
         sup = self.contracts.supervision
-        if sup != self._sent_sup:
+        # Identity first: the pure contracts hand back the very same objects when nothing changed.
+        if sup is not self._sent_sup and sup != self._sent_sup:
             self._revision = (self._revision + 1) % 256
             self._repeat_sup = FAST_REPEATS
             self._sent_sup = sup
@@ -254,11 +258,15 @@ class SafetyMonitor:
                 self._revision,
             ], now)
         rep = self.report
-        faults = int(rep.faults) | int(rep.missing) | (int(Fault.SCM_LOST) if self.contracts.scm_lost_at is not None else 0)
-        key = (rep.vector, faults, rep.failed_motor)
-        if key != self._sent_health:
-            self._sent_health = key
-            self._repeat_health = FAST_REPEATS
+        scm_lost = self.contracts.scm_lost_at is not None
+        if rep is not self._sent_report or scm_lost != self._sent_scm_lost:
+            faults = int(rep.faults) | int(rep.missing) | (int(Fault.SCM_LOST) if scm_lost else 0)
+            key = (rep.vector, faults, rep.failed_motor)
+            self._sent_report, self._sent_scm_lost, self._health_faults = rep, scm_lost, faults
+            if key != self._sent_health:
+                self._sent_health = key
+                self._repeat_health = FAST_REPEATS
+        faults = self._health_faults
         cyclic = self._due[smi.FMU_HEALTH].due(now)
         if self._repeat_health or cyclic:
             self._repeat_health = max(0, self._repeat_health - 1)
