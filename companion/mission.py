@@ -201,7 +201,11 @@ class CoverageMap:
     CHUNK_CELLS = 256
 
     def __init__(self, cells_total: int) -> None:
+        # Change `bits` only through mark()/merge(): the per-sector view below is cached on _version
+        # (the coordinator asks for it every step; cells change a few times a second).
         self.bits = np.zeros(cells_total, dtype=bool)
+        self._version = 0
+        self._mask_of: tuple[int, Mission, int] | None = None  # (version, mission, completed mask)
 
     @property
     def count(self) -> int:
@@ -212,6 +216,7 @@ class CoverageMap:
         if self.bits[cell]:
             return False
         self.bits[cell] = True
+        self._version += 1
         return True
 
     def n_chunks(self) -> int:
@@ -233,16 +238,27 @@ class CoverageMap:
         seg = part[: len(self.bits) - offset]
         new = np.flatnonzero(seg & ~self.bits[offset : offset + len(seg)]) + offset
         self.bits[offset : offset + len(seg)] |= seg
+        if len(new):
+            self._version += 1
         return [int(i) for i in new]
 
     def sector_done(self, mission: Mission, sector: int) -> bool:
+        if 0 <= sector < len(mission.sector_cells):
+            return bool(self.completed_mask(mission) >> sector & 1)
+        return self._sector_done(mission, sector)  # out of range: whatever indexing says (IndexError)
+
+    def _sector_done(self, mission: Mission, sector: int) -> bool:
         return bool(self.bits[list(mission.sector_cells[sector])].all())
 
     def completed_mask(self, mission: Mission) -> int:
+        cached = self._mask_of
+        if cached is not None and cached[0] == self._version and cached[1] is mission:
+            return cached[2]
         mask = 0
         for k in range(len(mission.sector_cells)):
-            if self.sector_done(mission, k):
+            if self._sector_done(mission, k):
                 mask |= 1 << k
+        self._mask_of = (self._version, mission, mask)
         return mask
 
     def complete(self) -> bool:
