@@ -46,6 +46,10 @@ class AuctionParams:
     # farther than 20 m, so an idle healthy agent does not fly over to take the role it cannot improve.
     lambda_deg: float = 20.0
     w_work: float = 1.0  # weight of a sector's sweep length in the bundle load (stage 3)
+    # Planner term beside Eq. 9: taking a task another agent held in the last assignment costs this
+    # much more (metres of w_d·distance), so a re-auction does not swap two sweeping agents' sectors
+    # for a few metres' gain; the holder, when it can still bid, keeps its task.
+    reassign_penalty: float = 30.0
     rebroadcast_s: float = 0.02  # re-send bids/award while some live peer has not agreed
     mismatch_backoff_s: float = 0.25  # at most one mismatch-triggered epoch per this interval
 
@@ -254,12 +258,14 @@ def clear_market(tasks: Mapping[int, Task], bids: Mapping[int, Bid], params: Auc
 
 
 def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, health: Health, completed: int,
-             params: AuctionParams, entries: Mapping[int, Point] | None = None, able: bool = True) -> list[BidChunk]:
+             params: AuctionParams, entries: Mapping[int, Point] | None = None, able: bool = True,
+             held: Mapping[int, int] | None = None) -> list[BidChunk]:
     """This agent's sealed bids for an epoch, chunked as they go on the wire (float32 rounded).
 
     `entries` moves a task's p_task_j to where its work resumes as this agent knows it (the next
     unsearched cell of a half-swept sector), so the agent already sweeping it is the cheapest.
-    `able=False` abstains whatever the health says (the FMU imposes RTB or LAND: no task can be flown)."""
+    `able=False` abstains whatever the health says (the FMU imposes RTB or LAND: no task can be flown).
+    `held` (task -> agent of the last assignment) adds `reassign_penalty` to tasks someone else held."""
     pos32 = (f32(pos[0]), f32(pos[1]))
     costs: list[tuple[int, float]] = []
     if able and can_bid(health):
@@ -268,6 +274,8 @@ def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, heal
             if entries is not None and t in entries:
                 task = replace(task, entry=entries[t])
             c = cost(params, pos32, health, task)
+            if held is not None and held.get(t, agent) != agent:
+                c += params.reassign_penalty
             if c < INF:
                 costs.append((t, f32(c)))
     parts = [costs[i : i + BID_CHUNK] for i in range(0, len(costs), BID_CHUNK)] or [[]]
@@ -421,8 +429,9 @@ class Market:
             for m in self._pending.pop(e):
                 if e == epoch:
                     self._store(m)
+        held = self.assignment.winners() if self.assignment is not None else None
         self._mine = bids_for(self.agent, epoch, self.tasks, snap.pos, snap.health, snap.completed, self.params,
-                              snap.entries, snap.able)
+                              snap.entries, snap.able, held)
         for m in self._mine:
             self._store_own(m)
         self._last_send = now

@@ -74,6 +74,7 @@ class FsmParams:
     battery_return: float = 0.25  # fraction left: return
     battery_land: float = 0.10  # fraction left during RETURN: land where it is
     contingency_wait_s: float = 3.0  # how long a degraded agent waits for a relay award
+    land_handover_alt_m: float = 4.0  # RETURN descends in offboard to here, then commands LAND
 
     def corridor_alt(self, agent_id: int) -> float:
         return self.rtb_base_alt_m + self.rtb_step_m * agent_id
@@ -269,8 +270,12 @@ def _return_flow(out: FsmOutput, inp: FsmInput, p: FsmParams, corridor: float) -
         out.setpoint = (start[0], start[1], corridor)  # first into the corridor, where we are
     elif math.dist((n, e), inp.home) > p.arrive_m:
         out.setpoint = (inp.home[0], inp.home[1], corridor)
+    elif alt > p.land_handover_alt_m + p.alt_tol_m:
+        # Descend under offboard control (where the swarm's separation rule still applies) and hand
+        # over to the autopilot's LAND only near the ground.
+        out.setpoint = (inp.home[0], inp.home[1], p.land_handover_alt_m)
     else:
-        _go(out, State.LAND, now, "above home")
+        _go(out, State.LAND, now, "above home, low")
 
 
 def step(state: FsmState, inp: FsmInput, params: FsmParams) -> FsmOutput:

@@ -70,7 +70,8 @@ class Telemetry:
 class Peer:
     agent: int
     last_heard: float
-    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)  # swarm frame, z down
+    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
     health: Health = NOMINAL_HEALTH
     health_t: float = 0.0
     state: int = 0
@@ -354,6 +355,7 @@ class SwarmCoordinator:
     def _on_state(self, now: float, m: Any) -> None:
         p = self._heard(now, int(m.agent_id), health=wire.state_health(m))
         p.pos = (float(m.x), float(m.y), float(m.z))
+        p.vel = (float(m.vx), float(m.vy), float(m.vz))
         p.state = int(m.fsm_state)
 
     def _update_roster(self, now: float) -> None:
@@ -472,8 +474,8 @@ class SwarmCoordinator:
     def _separated(self, now: float, sp: tuple[float, float, float]) -> tuple[float, float, float]:
         if self.telemetry.pos is None:
             return sp
-        peers = [(p.agent, (p.pos[0], p.pos[1], -p.pos[2])) for p in self.peers.values()
-                 if not p.lost and now - p.last_heard < 1.0 and -p.pos[2] > 1.0]
+        peers = [(p.agent, (p.pos[0], p.pos[1], -p.pos[2]), math.hypot(p.vel[0], p.vel[1]))
+                 for p in self.peers.values() if not p.lost and now - p.last_heard < 1.0 and -p.pos[2] > 1.0]
         out, yielded = deconflict(self.agent_id, self.telemetry.pos, sp, peers)
         if yielded != self._yielding:
             if yielded is not None:

@@ -17,25 +17,33 @@ from collections.abc import Iterable
 
 Vec3 = tuple[float, float, float]  # north, east, altitude up
 
-H_SEP_M = 10.0
+H_SEP_M = 10.0  # against a peer moving horizontally (> 1 m/s)
+H_SEP_STILL_M = 5.5  # both only hovering or moving vertically (descents above homes 6 m apart may overlap)
 V_SEP_M = 4.0
 
 
-def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[tuple[int, Vec3]],
-               h_sep: float = H_SEP_M, v_sep: float = V_SEP_M) -> tuple[Vec3, int | None]:
-    """(setpoint to fly, id of the peer yielded to or None)."""
+def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[tuple[int, Vec3] | tuple[int, Vec3, float]],
+               h_sep: float = H_SEP_M, v_sep: float = V_SEP_M,
+               h_sep_still: float = H_SEP_STILL_M) -> tuple[Vec3, int | None]:
+    """(setpoint to fly, id of the peer yielded to or None). A peer is (id, position) or
+    (id, position, horizontal speed); without a speed it is taken as moving."""
     lo = min(pos[2], setpoint[2]) - v_sep
     hi = max(pos[2], setpoint[2]) + v_sep
     worst: tuple[float, int, Vec3] | None = None
-    for pid, p in peers:
+    me_moving = math.dist(pos[:2], setpoint[:2]) > 1.0  # the small radius only when both go straight up/down
+    for peer in peers:
+        pid, p = peer[0], peer[1]
         if pid >= me:
             continue  # we yield only to lower ids; higher ids yield to us
+        moving = me_moving or len(peer) < 3 or peer[2] > 1.0
         dh = math.dist(pos[:2], p[:2])
-        if dh < h_sep and lo <= p[2] <= hi and (worst is None or dh < worst[0]):
+        if dh < (h_sep if moving else h_sep_still) and lo <= p[2] <= hi and (worst is None or dh < worst[0]):
             worst = (dh, pid, p)
     if worst is None:
         return setpoint, None
     dh, pid, p = worst
+    if abs(p[2] - pos[2]) >= v_sep:
+        return (pos[0], pos[1], pos[2]), pid  # clear vertically for now: just stop climbing/descending here
     # Exactly above each other: any fixed direction, the same every time.
     away = (1.0, 0.0) if dh < 1e-6 else ((pos[0] - p[0]) / dh, (pos[1] - p[1]) / dh)
     target = (pos[0] + away[0] * h_sep, pos[1] + away[1] * h_sep, pos[2])

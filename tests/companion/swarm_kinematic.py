@@ -32,6 +32,7 @@ class KinematicAutopilot:
         self.setpoint_seen = False
         self.next_pub = 0.0
         self.battery = 1.0
+        self.vel = (0.0, 0.0)
         self.offboard_refused = 0
 
     def _ack(self, cmd: int, result: int, sys: int, comp: int) -> None:
@@ -80,7 +81,9 @@ class KinematicAutopilot:
         tn, te, ta = self.target
         d = math.dist((self.n, self.e), (tn, te))
         step = min(d, self.speed * dt)
+        self.vel = (0.0, 0.0)
         if d > 1e-9:
+            self.vel = ((tn - self.n) / d * step / dt, (te - self.e) / d * step / dt)
             self.n += (tn - self.n) / d * step
             self.e += (te - self.e) / d * step
         self.alt += max(-self.climb * dt, min(self.climb * dt, ta - self.alt))
@@ -96,7 +99,8 @@ class KinematicAutopilot:
         self.ep.send(mav.heartbeat_encode(13, 12, base, (main << 16) | (sub << 24), 4))
         g = ned_to_geo(self.origin, self.n, self.e, -self.alt)
         self.ep.send(mav.global_position_int_encode(int(now * 1000), int(g.lat_deg * 1e7), int(g.lon_deg * 1e7),
-                                                    int(g.alt_amsl_m * 1000), int(self.alt * 1000), 0, 0, 0, 0))
+                                                    int(g.alt_amsl_m * 1000), int(self.alt * 1000),
+                                                    int(self.vel[0] * 100), int(self.vel[1] * 100), 0, 0))
         h = ned_to_geo(self.origin, self.home[0], self.home[1], 0.0)
         self.ep.send(mav.home_position_encode(int(h.lat_deg * 1e7), int(h.lon_deg * 1e7), int(h.alt_amsl_m * 1000),
                                               0, 0, 0, [1, 0, 0, 0], 0, 0, 0))

@@ -61,7 +61,9 @@ def test_nominal_flow_arm_takeoff_offboard_search_return_land() -> None:
     assert st.setpoint == (60.0, 0.0, 30.0)  # first climb into the corridor where it is
     st.run(0.2, pos=(60.0, 0.0, 30.0))
     assert st.setpoint == (0.0, 0.0, 30.0)  # then home at the corridor altitude
-    assert st.run(0.2, pos=(0.5, 0.0, 30.0)) == State.LAND and "land" in st.commands
+    assert st.run(0.2, pos=(0.5, 0.0, 30.0)) == State.RETURN
+    assert st.setpoint == (0.0, 0.0, 4.0)  # offboard descent to the hand-over altitude
+    assert st.run(0.2, pos=(0.5, 0.0, 4.5)) == State.LAND and "land" in st.commands
     assert st.run(0.2, mode="AUTO_LAND") == State.LAND
     assert st.run(0.2, landed=True, armed=False) == State.LANDED and st.setpoint is None
 

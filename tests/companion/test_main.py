@@ -17,19 +17,34 @@ from sitl_core.mav import MavEndpoint
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _spawn(i: int, key: Path, ports: list[int], duration: float) -> subprocess.Popen[str]:
+def _spawn(i: int, key: Path, ports: list[int], duration: float, quiet: bool = True) -> subprocess.Popen[str]:
     peers = ",".join(str(p) for p in ports)
     cmd = [sys.executable, "-m", "companion", "--agent", str(i), "--scenario", "conops-motor-fault",
            "--mesh", f"udp://127.0.0.1:{ports[i]}?peers={peers}", "--swarm-key", str(key),
-           "--duration", str(duration), "--quiet"]
+           "--duration", str(duration)] + (["--quiet"] if quiet else [])
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _summary(p: subprocess.Popen[str]) -> dict:
-    out, err = p.communicate(timeout=30)
+def _summary(p: subprocess.Popen[str], head: str = "") -> dict:
+    out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
-    line = [x for x in out.splitlines() if x.startswith('{"summary"')][-1]
+    line = [x for x in (head + out).splitlines() if x.startswith('{"summary"')][-1]
     return json.loads(line)["summary"]
+
+
+def _wait_for(p: subprocess.Popen[str], event: str, timeout_s: float = 90.0) -> str:
+    """Read p's event lines until one is `event` (so the process is up and running its loop)."""
+    assert p.stdout is not None
+    seen = ""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        line = p.stdout.readline()
+        if not line:
+            break
+        seen += line
+        if f'"event": "{event}"' in line:
+            return seen
+    raise AssertionError(f"no {event} event from the companion: {seen[-500:]}")
 
 
 def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
@@ -37,11 +52,13 @@ def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
     key.write_text(os.urandom(32).hex())
     base = 47000 + os.getpid() % 900
     ports = [base, base + 1]
-    procs = [_spawn(0, key, ports, 60.0), _spawn(1, key, ports, 60.0)]
-    time.sleep(8.0)  # start-up (imports) + roster grace (2 of the 4 agents never come) + one auction
+    procs = [_spawn(0, key, ports, 120.0, quiet=False), _spawn(1, key, ports, 120.0, quiet=False)]
+    # start-up (imports) + roster grace (2 of the 4 agents never come) + one auction, however loaded
+    heads = [_wait_for(p, "award") for p in procs]
+    time.sleep(0.5)  # let the awards cross
     for p in procs:
         os.kill(p.pid, signal.SIGTERM)
-    s0, s1 = (_summary(p) for p in procs)
+    s0, s1 = (_summary(p, h) for p, h in zip(procs, heads, strict=True))
     assert s0["cleared_epoch"] >= 1 and (s0["cleared_epoch"], s0["digest"]) == (s1["cleared_epoch"], s1["digest"])
     assert set(s0["bundle"]).isdisjoint(s1["bundle"])  # conflict-free across processes
     assert s0["security"]["rejected_bad_signature"] == 0

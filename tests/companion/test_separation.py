@@ -5,8 +5,17 @@ from companion.separation import H_SEP_M, deconflict
 
 def test_higher_id_holds_altitude_and_backs_away() -> None:
     sp, who = deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 25.0))])
-    assert who == 0 and sp[2] == 20.0  # no climb through agent 0's altitude
-    assert sp[0] < 0.0 and abs(sp[0]) == H_SEP_M  # moves away from the peer
+    assert who == 0 and sp == (0.0, 0.0, 20.0)  # 5 m below agent 0: stop climbing, stay here
+    sp, who = deconflict(2, (0.0, 0.0, 23.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 25.0))])
+    assert who == 0 and sp[2] == 23.0  # too close in altitude: hold it and back away
+    assert sp[0] < 0.0 and abs(sp[0]) == H_SEP_M
+
+
+def test_parallel_vertical_descents_6_m_apart_do_not_block() -> None:
+    # both straight down above homes 6 m apart, the lower id hovering: no yield
+    assert deconflict(1, (0.0, 6.0, 30.0), (0.0, 6.0, 4.0), [(0, (0.0, 0.0, 25.0, ), 0.0)])[1] is None
+    # the same peer moving horizontally at 5 m/s blocks
+    assert deconflict(1, (0.0, 6.0, 30.0), (0.0, 6.0, 4.0), [(0, (0.0, 0.0, 25.0), 5.0)])[1] == 0
 
 
 def test_lower_id_carries_on_and_no_conflict_outside_band_or_range() -> None:
