@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
 import sys
 import time
 from dataclasses import dataclass
@@ -317,6 +316,17 @@ def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else math.nan
 
 
+def _print_nominal(nom: dict[str, float], p: FmuParams, wall: float) -> None:
+    print(f"\nnominal flight: {nom['sim_s']:.0f} s simulated in {nom['legs']} legs ({wall:.0f} s wall), "
+          f"wind up to 8.5 m/s + 3 m/s gusts, repositions every 20 s")
+    print(f"  spurious enforcements: {nom['spurious']}")
+    print(f"  max RPM residual {nom['max_residual']:.1f} rpm vs EPS_RPM {p.EPS_RPM:g} (margin x{p.EPS_RPM / max(nom['max_residual'], 1e-9):.1f})")
+    print(f"  max over time of min(last {p.N_PERSIST_RPM} residuals) {nom['max_persistent']:.1f} rpm: what the persistence "
+          f"filter compares with EPS_RPM (margin x{p.EPS_RPM / max(nom['max_persistent'], 1e-9):.1f})")
+    print(f"  min V_batt {nom['min_v']:.2f} V vs V_CRIT {p.V_CRIT}; max HDOP {nom['max_hdop']:.2f} vs {p.HDOP_MAX}; "
+          f"min SNR {nom['min_snr']:.1f} dB vs {p.SNR_MIN}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--faults", type=int, default=200)
@@ -340,7 +350,7 @@ def main() -> int:
     print(f"FMU: {p.FMU_RATE_HZ:g} Hz, EPS_RPM={p.EPS_RPM:g}, N_PERSIST_RPM={p.N_PERSIST_RPM}, MOTOR_TAU={p.MOTOR_TAU}")
 
     w0 = time.perf_counter()
-    samples, _ = campaign(a.faults, a.seed, a.scheme)
+    samples, _ = campaign(a.faults, a.seed, a.scheme) if a.faults else ([], None)
     print(f"\n{a.faults} injected motor faults in lockstep ({a.scheme}://, {time.perf_counter() - w0:.0f} s wall)")
     hdr = f"{'fault':<17}{'n':>4}{'missed':>7}{'det p50':>9}{'det p99':>9}{'d+e p50':>9}{'d+e p99':>9}{'d+e max':>9}{'tilt max':>9}"
     print(hdr + "\n" + "-" * len(hdr))
@@ -349,7 +359,7 @@ def main() -> int:
         det = [s.detect * 1000 for s in ss if s.detect is not None]
         enf = [s.enforce * 1000 for s in ss if s.enforce is not None]
         print(f"{kind:<17}{len(ss):>4}{len(ss) - len(enf):>7}{pct(det, 50):>8.1f}m{pct(det, 99):>8.1f}m"
-              f"{pct(enf, 50):>8.1f}m{pct(enf, 99):>8.1f}m{max(enf, default=math.nan):>8.1f}m{max(s.tilt_deg for s in ss):>8.1f}d")
+              f"{pct(enf, 50):>8.1f}m{pct(enf, 99):>8.1f}m{max(enf, default=math.nan):>8.1f}m{max((s.tilt_deg for s in ss), default=math.nan):>8.1f}d")
     print(f"{'paper budget':<17}{'':>4}{'':>7}{DETECT_BUDGET_S * 1000:>8.0f}m{DETECT_BUDGET_S * 1000:>8.0f}m"
           f"{ENFORCE_BUDGET_S * 1000:>8.0f}m{ENFORCE_BUDGET_S * 1000:>8.0f}m{'':>9}{30:>8.0f}d")
     enf_all = [s.enforce for s in samples if s.enforce is not None]
@@ -358,15 +368,9 @@ def main() -> int:
               f"within 100 ms: {sum(e <= 0.1 for e in enf_all)}/{len(samples)}")
 
     w0 = time.perf_counter()
-    nom = nominal(a.nominal_s, a.seed, a.scheme)
-    print(f"\nnominal flight: {nom['sim_s']:.0f} s simulated in {nom['legs']} legs ({time.perf_counter() - w0:.0f} s wall), "
-          f"wind up to 8.5 m/s + 3 m/s gusts, repositions every 20 s")
-    print(f"  spurious enforcements: {nom['spurious']}")
-    print(f"  max RPM residual {nom['max_residual']:.1f} rpm vs EPS_RPM {p.EPS_RPM:g} (margin x{p.EPS_RPM / max(nom['max_residual'], 1e-9):.1f})")
-    print(f"  max over time of min(last {p.N_PERSIST_RPM} residuals) {nom['max_persistent']:.1f} rpm: what the persistence "
-          f"filter compares with EPS_RPM (margin x{p.EPS_RPM / max(nom['max_persistent'], 1e-9):.1f})")
-    print(f"  min V_batt {nom['min_v']:.2f} V vs V_CRIT {p.V_CRIT}; max HDOP {nom['max_hdop']:.2f} vs {p.HDOP_MAX}; "
-          f"min SNR {nom['min_snr']:.1f} dB vs {p.SNR_MIN}")
+    nom = nominal(a.nominal_s, a.seed, a.scheme) if a.nominal_s > 0 else None
+    if nom is not None:
+        _print_nominal(nom, p, time.perf_counter() - w0)
 
     if a.realtime:
         w0 = time.perf_counter()
@@ -377,12 +381,12 @@ def main() -> int:
               f"({time.perf_counter() - w0:.0f} s wall; from the inject command)")
         print(f"  detect p50 {pct(det, 50):.1f} ms p99 {pct(det, 99):.1f} ms   detect+enforce p50 {pct(enf, 50):.1f} ms "
               f"p99 {pct(enf, 99):.1f} ms max {max(enf, default=math.nan):.1f} ms   (budgets 50 / 100 ms)")
+        print(f"  detect+enforce sorted: {' '.join(f'{e:.0f}' for e in sorted(enf))} ms")
 
     print("\nSMI cost per simulated second of one agent (CPU, node + FMU + SCM port), beside the vehicle:")
     for scheme in ("local", "virtual"):
         smi_ms, veh_ms = smi_cost(scheme)
         print(f"  {scheme+'://':<11} SMI {smi_ms:6.1f} ms   vehicle {veh_ms:6.1f} ms   ratio SMI/vehicle {smi_ms / veh_ms:4.2f}")
-    _ = statistics  # keep the import for readers extending the table
     return 0
 
 
