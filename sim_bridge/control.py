@@ -123,7 +123,7 @@ class FlightController:
         self.sp_yaw_rate: float | None = None  # None: hold sp_yaw
         # limits (the vehicle folds in MPC_* params and the supervisory velocity limit)
         self.vxy_max = 10.0
-        self.acc_slew = 3.0  # m/s^2: rate limit of the horizontal velocity setpoint
+        self.acc_slew = 10.0  # m/s^2: rate limit of the horizontal velocity setpoint
         self._vsp_n = self._vsp_e = 0.0
         self.vz_up = 3.0
         self.vz_dn = 1.5
@@ -201,9 +201,10 @@ class FlightController:
             k = vcap / sqrt(vh2)
             vn_sp *= k
             ve_sp *= k
-        # The horizontal velocity setpoint moves at most acc_slew per second (PX4's MPC_ACC_HOR):
-        # a setpoint step (offboard, or V_SAFE clamped upstream) becomes a bounded acceleration,
-        # so a degraded airframe is not thrown to the tilt limit.
+        # The horizontal velocity setpoint moves at most acc_slew per second. Healthy: 10 m/s^2, i.e.
+        # setpoints pass (the tilt limit binds first), as PX4 offboard does and as the search pattern
+        # needs. Supervised (velocity limit set, degraded airframe): LIMIT_ACCEL, so a setpoint step
+        # (V_SAFE clamped upstream) becomes a gentle deceleration, not a stop at the tilt limit.
         dvn = vn_sp - self._vsp_n
         dve = ve_sp - self._vsp_e
         dv2 = dvn * dvn + dve * dve

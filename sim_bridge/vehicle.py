@@ -82,7 +82,7 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "MPC_TKO_SPEED": ParamSpec(1.5, 0.5, 5.0, "takeoff climb rate, m/s"),
     "MPC_LAND_SPEED": ParamSpec(0.7, 0.2, 2.0, "final landing descent rate, m/s"),
     "MPC_LAND_ALT1": ParamSpec(5.0, 0.5, 50.0, "below this height the descent slows to MPC_LAND_SPEED, m"),
-    "MPC_ACC_HOR": ParamSpec(3.0, 0.5, 10.0, "horizontal acceleration limit (setpoint slew), m/s^2"),
+    "MPC_ACC_HOR": ParamSpec(10.0, 0.5, 15.0, "velocity-setpoint slew, m/s^2 (10: setpoints pass as in PX4 offboard)"),
     "MPC_TILTMAX_AIR": ParamSpec(35.0, 10.0, 60.0, "tilt limit, deg"),
     "NAV_ACC_RAD": ParamSpec(1.0, 0.2, 50.0, "default waypoint acceptance radius, m"),
     "COM_DISARM_LAND": ParamSpec(2.0, 0.0, 20.0, "auto-disarm this long after touchdown, s (0: at once)"),
@@ -436,6 +436,13 @@ class Vehicle:
         building the whole snapshot (~1 us instead of ~6): for a 250 Hz MOTOR_RPM publisher."""
         rpm, cur = self._esc_sample()
         return list(self.motors.rpm_cmd), list(rpm), list(cur), self.battery.voltage
+
+    def fcs_report(self) -> tuple[bool, FlightMode, Allocation, bool, bool, float | None]:
+        """(fcs_ok, mode, allocation, armed, landed, velocity_limit) exactly as `state` reports them
+        (fcs_ok is already false once crashed), without the snapshot: the SMI node checks it every step
+        to send FCS_STATUS on change, and a snapshot per step was its largest cost."""
+        return (self.fdm.ok and not self._crashed, self._mode, self.ctrl.allocation, self._armed, self._landed,
+                self._vlimit)
 
     def _build_gnss_state(self) -> GnssState:
         f = self.fdm
