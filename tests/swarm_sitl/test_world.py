@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def conops(tmp_path_factory):
     out = tmp_path_factory.mktemp("conops")
-    sc = with_overrides(load_scenario("conops-motor-fault"), duration_s=120.0)
+    sc = with_overrides(load_scenario("conops-motor-fault"), duration_s=135.0)  # search ends near 117 s
     return run_lockstep(sc, out=out / "run", keys_dir=out / "keys", report=True)
 
 
@@ -33,6 +33,7 @@ def test_motor_fault_is_detected_enforced_propagated_and_reallocated_within_budg
     assert f["enforced_s"] - onset <= 0.100
     assert f["propagated_s"] - onset <= 0.200
     assert f["reallocated_s"] - onset <= 0.500
+    assert f["contained"] and f["max_tilt_deg"] < 30.0
 
 
 def test_search_completes_without_crash_orphan_or_duplicate(conops):
