@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -346,8 +346,9 @@ class Market:
         self._trigger = self._trigger or reason
 
     # ---------------------------------------------------------------- one step
-    def step(self, now: float, alive: Iterable[int], snap: Snapshot,
+    def step(self, now: float, alive: Iterable[int], snap: Snapshot | Callable[[], Snapshot],
              inbox: Iterable[BidChunk | AwardChunk | PeerView]) -> list[BidChunk | AwardChunk]:
+        """`snap` may be a callable: it is then evaluated only when this step opens or joins an epoch."""
         live = set(alive) | {self.agent}
         out: list[BidChunk | AwardChunk] = []
         for m in inbox:
@@ -421,7 +422,10 @@ class Market:
         elif joined:
             self.trigger(f"joined {joined}")
 
-    def _open(self, now: float, epoch: int, snap: Snapshot, reason: str, opened: bool) -> None:
+    def _open(self, now: float, epoch: int, snap: Snapshot | Callable[[], Snapshot], reason: str,
+              opened: bool) -> None:
+        if callable(snap):
+            snap = snap()
         self.epoch = epoch
         self._trigger = None
         self._chunks = {}

@@ -388,9 +388,11 @@ class SwarmCoordinator:
             self._first_trigger_done = True
             if self.market.epoch == 0:
                 self.market.trigger("mission start")
-        pos = self._position()
-        snap = Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission), self._entries(),
-                        self._able())
+        def snap() -> Snapshot:  # built only when the market opens or joins an epoch
+            pos = self._position()
+            return Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission),
+                            self._entries(), self._able())
+
         if self._bundle_done_with_work_left():
             # Our bundle is done while sectors remain: re-auction so that idle hands take them.
             self._done_epoch = self.market.epoch
