@@ -142,3 +142,19 @@ def test_udp_multicast_between_two_processes_is_authenticated_end_to_end() -> No
             proc.kill()
         proc.wait(5)
         rx.close()
+
+
+def test_local_bus_delivers_to_peers_only_and_cleans_up() -> None:
+    a, b, c = (open_smi_bus("local://t_local") for _ in range(3))
+    a.send(0x110, bytes(24), 1.0)
+    assert a.drain() == []  # never its own frame
+    got_b, got_c = b.drain(), c.drain()
+    assert len(got_b) == len(got_c) == 1 and got_b[0].arbitration_id == 0x110 and got_b[0].is_fd
+    for _ in range(5):
+        b.send(0x120, bytes(24), 2.0)
+    assert len(c.drain(max_frames=3)) == 3 and len(c.drain()) == 2  # bounded drain keeps the rest
+    from fmu_gateway.localbus import _CHANNELS
+
+    for bus in (a, b, c):
+        bus.close()
+    assert "t_local" not in _CHANNELS
