@@ -10,12 +10,26 @@ or alters signatures: like a radio it only carries frames, the receivers' MavEnd
 
 Bounded: at most `MAX_QUEUE` frames wait for delivery (older ones are dropped and counted) and the
 loop ends after --duration seconds or on SIGTERM/SIGINT.
+
+Control (only with `--control-key FILE`, the swarm key): a datagram `CONTROL_MAGIC ‖ HMAC-SHA256(key,
+body) ‖ body` (JSON, built by `control_datagram`; `n` must rise, so a recorded one cannot be replayed)
+is a command to the hub itself, never relayed. The real-time launcher plays the scenario's world with it:
+- `{"op": "tap", "on": true, "n": N}`: the sender becomes a tap. It gets a copy of every datagram the
+  agents send (an eavesdropper in radio range), and what it sends is put on the air to every agent
+  without the hub learning an address or a position from it (an intruder's transmitter: a frame in
+  agent X's name does not divert X's traffic), except back to the sysid the frame claims;
+- `{"op": "loss", "sysid": S, "p": P, "n": N}`: frames from and to mesh sysid S are also dropped with
+  probability P (a radio_loss fault on that agent; P = 0 clears it).
+Control datagrams without a key, with a bad tag or an old `n` are dropped and counted.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import heapq
+import hmac
+import json
 import math
 import signal
 import socket
@@ -29,11 +43,21 @@ from companion.dialect import load_dialect
 from companion.mesh import LinkModel, radio_link_model
 
 MAX_QUEUE = 20_000
+MAX_TAPS = 4
+CONTROL_MAGIC = b"SWHC1"  # a MAVLink frame starts with 0xFD or 0xFE, so this never is one
+TAG_LEN = 32
+
+
+def control_datagram(key: bytes, body: dict[str, Any]) -> bytes:
+    """A hub command authenticated with the swarm key (see the module doc)."""
+    payload = json.dumps(body, separators=(",", ":"), sort_keys=True).encode()
+    return CONTROL_MAGIC + hmac.new(key, payload, hashlib.sha256).digest() + payload
 
 
 class MeshHub:
     def __init__(self, port: int, link_model: LinkModel, extra_loss: float = 0.0, seed: int = 1,
-                 host: str = "127.0.0.1", clock: Callable[[], float] = time.monotonic) -> None:
+                 host: str = "127.0.0.1", clock: Callable[[], float] = time.monotonic,
+                 control_key: bytes | None = None) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
@@ -50,12 +74,17 @@ class MeshHub:
         self._queue: list[tuple[float, int, tuple[str, int], bytes]] = []
         self._seq = 0
         self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0}
+        self.control_key = control_key
+        self.taps: list[tuple[str, int]] = []
+        self.node_loss: dict[int, float] = {}  # mesh sysid -> extra loss both ways (control "loss")
+        self._control_n = -1
+        self.control_stats = {"control": 0, "control_refused": 0, "injected": 0, "tapped": 0}
 
     @property
     def port(self) -> int:
         return int(self.sock.getsockname()[1])
 
-    def _learn(self, data: bytes, addr: tuple[str, int]) -> int | None:
+    def _learn(self, data: bytes, addr: tuple[str, int], learn: bool = True) -> int | None:
         try:
             msgs = self._parser.parse_buffer(data) or []
         except Exception:  # a radio carries garbage too; the receivers count it as malformed
@@ -66,11 +95,37 @@ class MeshHub:
             if m.get_type() == "BAD_DATA":
                 continue
             sysid = m.get_srcSystem()
-            if m.get_type() == "SWARM_AGENT_STATE":
+            if learn and m.get_type() == "SWARM_AGENT_STATE":
                 self.pos[sysid] = (float(m.x), float(m.y), float(m.z))
-        if sysid is not None:
+        if sysid is not None and learn:
             self.addr_of[sysid] = addr
         return sysid
+
+    def _control(self, data: bytes, addr: tuple[str, int]) -> None:
+        tag, payload = data[len(CONTROL_MAGIC):len(CONTROL_MAGIC) + TAG_LEN], data[len(CONTROL_MAGIC) + TAG_LEN:]
+        try:
+            ok = self.control_key is not None and hmac.compare_digest(
+                tag, hmac.new(self.control_key, payload, hashlib.sha256).digest())
+            body = json.loads(payload) if ok else {}
+            n = int(body["n"]) if ok else -1
+        except (ValueError, KeyError, TypeError):
+            ok, n, body = False, -1, {}
+        if not ok or n <= self._control_n or body.get("op") not in ("tap", "loss"):
+            self.control_stats["control_refused"] += 1
+            return
+        self._control_n = n
+        self.control_stats["control"] += 1
+        if body["op"] == "tap":
+            if addr in self.taps:
+                self.taps.remove(addr)
+            if body.get("on", True):
+                self.taps = (self.taps + [addr])[-MAX_TAPS:]
+        else:
+            p = min(1.0, max(0.0, float(body.get("p", 0.0))))
+            if p > 0.0:
+                self.node_loss[int(body["sysid"])] = p
+            else:
+                self.node_loss.pop(int(body["sysid"]), None)
 
     def poll(self) -> None:
         now = self.clock()
@@ -81,14 +136,26 @@ class MeshHub:
                 break
             except OSError:
                 continue
+            addr = (addr[0], addr[1])
+            if data.startswith(CONTROL_MAGIC):
+                self._control(data, addr)
+                continue
             self.stats["received"] += 1
-            src = self._learn(data, (addr[0], addr[1]))
+            injected = addr in self.taps
+            src = self._learn(data, addr, learn=not injected)
+            if injected:
+                self.control_stats["injected"] += 1
+            else:
+                self._copy_to_taps(data)
             for dst, daddr in sorted(self.addr_of.items()):
                 if daddr == addr or dst == src:
                     continue
                 d = math.dist(self.pos.get(src or -1, (0, 0, 0)), self.pos.get(dst, (0, 0, 0)))
                 p_link, delay = self.link_model(d)
-                if self.rng.random() >= (1 - p_link) * (1 - self.extra_loss):
+                keep = (1 - p_link) * (1 - self.extra_loss)
+                if self.node_loss:
+                    keep *= (1 - self.node_loss.get(src or -1, 0.0)) * (1 - self.node_loss.get(dst, 0.0))
+                if self.rng.random() >= keep:
                     self.stats["dropped"] += 1
                     continue
                 if len(self._queue) >= MAX_QUEUE:
@@ -103,6 +170,14 @@ class MeshHub:
                 self.stats["forwarded"] += 1
             except OSError:
                 self.stats["dropped"] += 1
+
+    def _copy_to_taps(self, data: bytes) -> None:
+        for tap in self.taps:
+            try:
+                self.sock.sendto(data, tap)
+                self.control_stats["tapped"] += 1
+            except OSError:
+                continue  # the tap went away; it stays until replaced (at most MAX_TAPS)
 
     def run(self, duration_s: float, rate_hz: float = 1000.0) -> None:
         stop = {"flag": False}
@@ -130,14 +205,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delay", type=float, default=0.002, help="base delay, s")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=600.0)
+    ap.add_argument("--control-key", help="swarm key file (hex): accept authenticated control datagrams")
     a = ap.parse_args(argv)
-    hub = MeshHub(a.port, radio_link_model(a.delay, a.range), a.loss, a.seed)
+    key = None
+    if a.control_key:
+        with open(a.control_key) as f:
+            key = bytes.fromhex(f.read().strip())
+    hub = MeshHub(a.port, radio_link_model(a.delay, a.range), a.loss, a.seed, control_key=key)
     print(f"mesh hub on 127.0.0.1:{hub.port}, loss {a.loss:.0%}, range {a.range:g} m", flush=True)
     try:
         hub.run(a.duration)
     finally:
         hub.close()
-        print(f"mesh hub stopped: {hub.stats}", flush=True)
+        print(f"mesh hub stopped: {hub.stats}" + (f" control {hub.control_stats}" if key else ""), flush=True)
     return 0
 
 
