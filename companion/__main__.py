@@ -151,7 +151,10 @@ def run(args: argparse.Namespace) -> int:
                           "digest": f"{view[1]:x}"})
             pacer.wait()
     finally:
-        print(json.dumps({"summary": scm.summary(), "overruns": pacer.overruns}), flush=True)
+        # The SMI frames this companion refused (a forged FMU_HEALTH: wrong CMAC) for summary.json.
+        smi_sec = {} if smi is None else {"rejected_smi_auth": smi.ep.rejected_total,
+                                          "rejected_by_reason": dict(smi.ep.rejected)}
+        print(json.dumps({"summary": scm.summary(), "overruns": pacer.overruns, "smi_security": smi_sec}), flush=True)
         mesh.close()
         if fmu is not None:
             fmu.close()
