@@ -84,6 +84,10 @@ class SmiNode:
         self._last_fcs: tuple[Any, ...] | None = None
         self._last_reassert = -math.inf
         self._link_hb_age: float | None = None
+        # Cheap per-step views of sim_bridge.vehicle.Vehicle (optional: any VehicleAPI works through `state`).
+        self._telemetry: Callable[[], tuple[list[float], list[float], list[float], float]] | None = getattr(
+            vehicle, "motor_telemetry", None)
+        self._fcs_report: Callable[[], tuple[Any, ...]] | None = getattr(vehicle, "fcs_report", None)
 
     def set_link_heartbeat_age(self, age_s: float | None) -> None:
         """Age of the last heartbeat heard over the radio (None = not known); sent in LINK.HbAgeMs."""
@@ -148,24 +152,39 @@ class SmiNode:
 
     # ---------------------------------------------------------------------- publish
     def _publish(self, now: float) -> None:
-        st = self.vehicle.state
         send, due = self.ep.send, self._cycles
         if due[smi.MOTOR_RPM].due(now):
-            m = st.motors  # layout order: RpmCmd1..6, RpmMeas1..6, SampleTime, VBus
             sample = int(round(now * 10_000)) % 65536
-            self.ep.send_seq(smi.MOTOR_RPM, [*m.rpm_cmd, *m.rpm_meas, sample, st.battery.voltage_v], now)
-        if due[smi.BATTERY].due(now):
+            if self._telemetry is not None:  # layout order: RpmCmd1..6, RpmMeas1..6, SampleTime, VBus
+                cmd, meas, _, vbus = self._telemetry()
+                self.ep.send_seq(smi.MOTOR_RPM, [*cmd, *meas, sample, vbus], now)
+            else:
+                st = self.vehicle.state
+                m = st.motors
+                self.ep.send_seq(smi.MOTOR_RPM, [*m.rpm_cmd, *m.rpm_meas, sample, st.battery.voltage_v], now)
+        bat = due[smi.BATTERY].due(now)
+        gnss = due[smi.GNSS].due(now)
+        link = due[smi.LINK].due(now)
+        fcs_due = due[smi.FCS_STATUS].due(now)
+        if self._fcs_report is not None:
+            fcs = self._fcs_report()
+        else:
+            st = self.vehicle.state
+            fcs = (st.fcs_ok and not st.crashed, st.mode, st.allocation, st.armed, st.landed, st.velocity_limit)
+        if not (bat or gnss or link or fcs_due or fcs != self._last_fcs):
+            return  # the 4 ms in 5 that carry only MOTOR_RPM need no vehicle snapshot
+        st = self.vehicle.state
+        if bat:
             b = st.battery
             send(smi.BATTERY, {"Voltage": b.voltage_v, "Current": b.current_a, "Soc": b.soc * 100.0}, now)
-        if due[smi.GNSS].due(now):
+        if gnss:
             g = st.gnss
             send(smi.GNSS, {"Hdop": g.hdop, "Satellites": g.satellites, "FixType": g.fix_type, "Eph": g.eph_m}, now)
-        if due[smi.LINK].due(now):
+        if link:
             age = self._link_hb_age
             hb = smi.NOT_AVAILABLE_U16 if age is None else min(age * 1000.0, smi.NOT_AVAILABLE_U16 - 1)
             send(smi.LINK, {"Snr": st.radio.snr_db, "Loss": st.radio.loss * 100.0, "HbAgeMs": hb}, now)
-        fcs = (st.fcs_ok and not st.crashed, st.mode, st.allocation, st.armed, st.landed, st.velocity_limit)
-        if due[smi.FCS_STATUS].due(now) or fcs != self._last_fcs:
+        if fcs_due or fcs != self._last_fcs:
             self._last_fcs = fcs
             send(smi.FCS_STATUS, {
                 "FcsOk": int(fcs[0]), "Mode": self._mode_ids.get(st.mode.name, 0),
