@@ -188,6 +188,7 @@ class HealthDeriver:
         self._expected_lo: list[float] = [0.0] * 6
         self._v_window = [p.MOTOR_V_NOM] * VBUS_WINDOW  # until measured: no limit below rpm_max
         self._v_idx = 0
+        self._v_hi = self._v_lo = p.MOTOR_V_NOM  # max/min of _v_window, kept as samples come in
         self._alpha_dt, self._alpha = -1.0, 0.0
         # Staleness timeouts per group, fixed for the parameters (evaluated every tick).
         self._stale_rows = tuple(
@@ -219,8 +220,18 @@ class HealthDeriver:
         p = self.p
         if v_bus == v_bus and v_bus > 0.0:  # not NaN
             vb = self._v_window
-            vb[self._v_idx] = v_bus
-            self._v_idx = (self._v_idx + 1) % len(vb)
+            i = self._v_idx
+            old, vb[i] = vb[i], v_bus
+            self._v_idx = (i + 1) % len(vb)
+            if v_bus != old:  # the window's max/min are rescanned only when the value leaving was one
+                if v_bus >= self._v_hi:
+                    self._v_hi = v_bus
+                elif old == self._v_hi:
+                    self._v_hi = max(vb)
+                if v_bus <= self._v_lo:
+                    self._v_lo = v_bus
+                elif old == self._v_lo:
+                    self._v_lo = min(vb)
         if self._expected is None or sample_dt is None:
             self._expected = list(rpm_meas)  # start the model where the motors are
             self._expected_lo = list(rpm_meas)
@@ -235,8 +246,8 @@ class HealthDeriver:
         # from the limit at the highest to the one at the lowest voltage of the last VBUS_WINDOW samples.
         # Below both limits (all normal flight) the interval is one value.
         k = p.MOTOR_RPM_MAX / p.MOTOR_V_NOM
-        top_hi = min(p.MOTOR_RPM_MAX, k * max(self._v_window))
-        top_lo = min(p.MOTOR_RPM_MAX, k * min(self._v_window))
+        top_hi = min(p.MOTOR_RPM_MAX, k * self._v_hi)
+        top_lo = min(p.MOTOR_RPM_MAX, k * self._v_lo)
         exp_, exp_lo, res, counts = self._expected, self._expected_lo, self._residual, self._rpm_counts
         eps, n_trip = p.EPS_RPM, p.N_PERSIST_RPM
         for i in range(6):  # the 250 Hz inner loop: plain floats, debounce counters inlined
