@@ -117,6 +117,8 @@ class SwarmCoordinator:
         self.peers: dict[int, Peer] = {}
         self.health: Health = NOMINAL_HEALTH
         self.health_known = smi is None and health_fn is None
+        self._health_raw: Any = None  # last frozen health input and its conversion (as_health per step)
+        self._health_conv: Health = NOMINAL_HEALTH
         self.health_seq = 0
         self.imposed: str | None = None  # FMU supervision: None, "HOLD", "RTB", "LAND"
         self.searched_by_me: dict[int, float] = {}
@@ -277,7 +279,13 @@ class SwarmCoordinator:
             raw = self.health_fn(now)
         if raw is None:
             return
-        h = as_health(raw)
+        if raw is self._health_raw:  # the SMI port replaces its (frozen) vector on every FMU_HEALTH frame
+            h = self._health_conv
+        else:
+            h = as_health(raw)
+            params = getattr(type(raw), "__dataclass_params__", None)
+            if params is not None and params.frozen:  # only an immutable input may be remembered by identity
+                self._health_raw, self._health_conv = raw, h
         self.health_known = True
         if h != self.health:
             old, self.health = self.health, h
