@@ -405,7 +405,8 @@ class Market:
         held[m.chunk] = m
 
     def _peer(self, agent: int) -> PeerView:
-        return self._peers.get(agent, PeerView(agent, 0, 0, 0))
+        p = self._peers.get(agent)  # not .get(agent, PeerView(...)): that builds the default on every call
+        return p if p is not None else PeerView(agent, 0, 0, 0)
 
     def _note_peer(self, v: PeerView) -> None:
         old = self._peer(v.agent)
