@@ -83,7 +83,7 @@ class ControlGains:
     rate_p_yaw: float = 2.0
     rate_i_yaw: float = 0.5
     acc_xy_max: float = 3.0  # deceleration budget of the approach profile, m/s^2
-    tilt_max_rad: float = math.radians(35.0)
+    tilt_max_rad: float = math.radians(28.0)
     rate_max: float = 3.0  # roll/pitch rate limit, rad/s
     yaw_rate_max: float = math.radians(45.0)
 
@@ -168,7 +168,7 @@ class FlightController:
         self._g = (
             g.pos_p, g.pos_p_z, g.vel_p, g.vel_i * self.dt, g.vel_p_z, g.vel_i_z * self.dt,
             g.att_p, g.yaw_p, g.rate_p, g.rate_i * self.dt, g.rate_p_yaw, g.rate_i_yaw * self.dt,
-            g.acc_xy_max, G * math.tan(g.tilt_max_rad), g.tilt_max_rad, g.rate_max, g.yaw_rate_max,
+            g.acc_xy_max, math.tan(g.tilt_max_rad), g.tilt_max_rad, g.rate_max, g.yaw_rate_max,
         )  # fmt: skip
 
     def update(
@@ -179,7 +179,7 @@ class FlightController:
         p: float, q: float, r: float,
     ) -> list[float]:  # fmt: skip
         (kp, kp_z, kv, kvi, kv_z, kvi_z, katt, kyaw, krate, krate_i, krate_y, krate_yi,
-         acc_max, amax, tmax, rm, yrm) = self._g  # fmt: skip
+         acc_max, tan_tmax, tmax, rm, yrm) = self._g  # fmt: skip
         slew = self.acc_slew
         # --- position -> velocity (horizontal): P with an approach profile that respects acc_max
         if self.xy_pos:
@@ -227,6 +227,16 @@ class FlightController:
         an = kv * evn + self.i_vn
         ae = kv * eve + self.i_ve
         ad = kv_z * evd + self.i_vd
+        if ad > 0.7 * G:
+            ad = 0.7 * G  # never command less than 0.3 g of lift
+        elif ad < -0.8 * G:
+            ad = -0.8 * G
+        else:
+            self.i_vd += kvi_z * evd
+        lift = G - ad
+        # The tilt is atan(a_h / lift): limit a_h against the lift actually commanded, so a
+        # descending turn cannot tilt past the limit (a fixed g*tan(max) would allow ~60 deg).
+        amax = lift * tan_tmax
         ah2 = an * an + ae * ae
         if ah2 > amax * amax:
             k = amax / sqrt(ah2)
@@ -235,16 +245,9 @@ class FlightController:
         else:
             self.i_vn += kvi * evn
             self.i_ve += kvi * eve
-        if ad > 0.7 * G:
-            ad = 0.7 * G  # never command less than 0.3 g of lift
-        elif ad < -0.8 * G:
-            ad = -0.8 * G
-        else:
-            self.i_vd += kvi_z * evd
         # --- acceleration -> attitude and collective thrust
         cy = cos(psi)
         sy = sin(psi)
-        lift = G - ad
         pitch_sp = -atan2(cy * an + sy * ae, lift)
         roll_sp = atan2((cy * ae - sy * an) * cos(pitch_sp), lift)
         if pitch_sp > tmax:

@@ -83,7 +83,8 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "MPC_LAND_SPEED": ParamSpec(0.7, 0.2, 2.0, "final landing descent rate, m/s"),
     "MPC_LAND_ALT1": ParamSpec(5.0, 0.5, 50.0, "below this height the descent slows to MPC_LAND_SPEED, m"),
     "MPC_ACC_HOR": ParamSpec(10.0, 0.5, 15.0, "velocity-setpoint slew, m/s^2 (10: setpoints pass as in PX4 offboard)"),
-    "MPC_TILTMAX_AIR": ParamSpec(35.0, 10.0, 60.0, "tilt limit, deg"),
+    # 28 deg (PX4: 45) keeps manoeuvre peaks under the paper's 30 deg containment line.
+    "MPC_TILTMAX_AIR": ParamSpec(28.0, 10.0, 60.0, "tilt limit, deg"),
     "NAV_ACC_RAD": ParamSpec(1.0, 0.2, 50.0, "default waypoint acceptance radius, m"),
     "COM_DISARM_LAND": ParamSpec(2.0, 0.0, 20.0, "auto-disarm this long after touchdown, s (0: at once)"),
     "COM_DISARM_PRFLT": ParamSpec(10.0, 0.0, 60.0, "auto-disarm if armed but not taken off, s (0: never)"),

@@ -290,6 +290,57 @@ def test_offboard_velocity_step_under_supervision_is_slewed() -> None:
     assert v.state.vel_ned[0] == pytest.approx(2.0, abs=0.2)
 
 
+@pytest.mark.parametrize("quad", [False, True])
+def test_velocity_cap_5_to_2_mid_flight_keeps_tilt_under_30(quad: bool) -> None:
+    """The FMU's V_SAFE cap arriving at cruise, with or without the motor fault and hex-to-quad."""
+    v = hovering()
+    v.set_velocity_setpoint(5.0, 0.0, 0.0)
+    v.set_mode(FlightMode.OFFBOARD)
+    max_tilt = 0.0
+    for _ in range(120):
+        v.set_velocity_setpoint(5.0, 0.0, 0.0)
+        v.advance(0.05)
+        max_tilt = max(max_tilt, _tilt(v.state))
+    if quad:
+        v.inject_fault(FaultKind.MOTOR_EFFICIENCY, instance=5, magnitude=0.4)
+        v.advance(0.02)
+        v.set_allocation(Allocation.HEX_TO_QUAD, failed_motor=5)
+    v.set_velocity_limit(2.0)
+    cap_tilt = 0.0
+    for _ in range(120):
+        v.set_velocity_setpoint(2.0 if quad else 5.0, 0.0, 0.0)  # clamped upstream, or not
+        for _ in range(12):
+            v.step()
+            cap_tilt = max(cap_tilt, _tilt(v.state))
+    print(f"\nV cap 5 -> 2 m/s, quad={quad}: max tilt {max_tilt:.1f} deg accelerating, {cap_tilt:.1f} deg capped")
+    assert max_tilt < 30.0  # the 0 -> 5 m/s step runs into MPC_TILTMAX_AIR (28 deg)
+    assert cap_tilt < 10.0  # the cap itself is a gentle 1 m/s^2 deceleration
+    assert math.hypot(*v.state.vel_ned[:2]) == pytest.approx(2.0, abs=0.25)
+    assert not v.state.crashed
+
+
+def _tilt(st: VehicleState) -> float:
+    return math.degrees(math.acos(math.cos(st.euler[0]) * math.cos(st.euler[1])))
+
+
+def test_tilt_limit_holds_in_a_hard_descending_turn() -> None:
+    """Lift-relative tilt limit: reversing at 8 m/s while descending stays at MPC_TILTMAX_AIR."""
+    v = hovering(alt=30.0)
+    v.advance(8.0)
+    v.set_velocity_setpoint(8.0, 0.0, 0.0)
+    v.set_mode(FlightMode.OFFBOARD)
+    for _ in range(120):
+        v.set_velocity_setpoint(8.0, 0.0, 0.0)
+        v.advance(0.05)
+    max_tilt = 0.0
+    for _ in range(100):
+        v.set_velocity_setpoint(-8.0, 0.0, 1.5)
+        for _ in range(12):
+            v.step()
+            max_tilt = max(max_tilt, _tilt(v.state))
+    assert max_tilt < v.get_params()["MPC_TILTMAX_AIR"] + 2.0
+
+
 def test_same_seed_same_commands_same_trajectory_different_seed_differs() -> None:
     def run(seed: int) -> tuple:
         v = Vehicle(seed=seed)
