@@ -40,6 +40,7 @@ from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import key_name
 from swarm_sitl.gcs_relay import GcsRelay, Telemetry
 from swarm_sitl.metrics import SafetyWatch
+from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, validate_summary, write_summary
 from swarm_sitl.runner import key_loader, scenario_from_args
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
@@ -63,7 +64,7 @@ INJECT = {
 }
 SIGNAL_FAULTS = {"scm_crash": signal.SIGKILL, "scm_freeze": signal.SIGSTOP, "agent_loss": signal.SIGKILL}
 SHOWN_EVENTS = {"fault_onset", "detection", "supervisory_applied", "health_change", "agent_lost", "award",
-                "target_found", "process_exit", "crash", "geofence_breach", "fault_injection"}
+                "target_found", "process_exit", "crash", "geofence_breach", "fault_injection", "attack_end"}
 
 
 @dataclass(frozen=True)
@@ -153,10 +154,12 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
             ProcSpec(f"{ident}.companion", python_module("companion", *scm), logs / f"{ident}.companion.log")]
 
 
-def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float) -> ProcSpec:
+def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: Path) -> ProcSpec:
+    # --control-key: the launcher taps the hub and sets per-node loss for the scenario's attacks and radio_loss.
     argv = python_module("companion.mesh_hub", "--port", str(ports.hub), "--loss", f"{sc.mesh.loss:g}",
                          "--range", f"{sc.mesh.range_m:g}", "--delay", f"{sc.mesh.delay_s / speed:g}",
-                         "--seed", str(sc.seed + 7919), "--duration", str(sc.duration_s / speed + 60.0))
+                         "--seed", str(sc.seed + 7919), "--duration", str(sc.duration_s / speed + 60.0),
+                         "--control-key", str(keys / key_name("swarm")))
     return ProcSpec("mesh_hub", argv, folder.path / "logs" / "mesh_hub.log")
 
 
@@ -243,6 +246,7 @@ class RealtimeRun:
         self.epoch_unix = math.inf  # set by start() once every process is ready
         self.started = False
         self.coverage_complete_s: float | None = None
+        self.attacker: RtAttacker | None = None  # set by start() when the scenario has attacks or radio_loss
 
     # ------------------------------------------------------------------ time
     def now(self) -> float:
@@ -258,7 +262,7 @@ class RealtimeRun:
     def start(self) -> None:
         """Spawn every process, wait until each one's loop is ready (the start barrier), then set the epoch."""
         start_file = self.folder.path / "logs" / "start_epoch"
-        specs = [] if self.vehicles_only else [hub_spec(self.sc, self.folder, self.ports, self.speed)]
+        specs = [] if self.vehicles_only else [hub_spec(self.sc, self.folder, self.ports, self.speed, self.keys)]
         for i in range(self.n):
             specs += agent_specs(self.sc, i, self.folder, self.keys, self.ports, self.speed, self.vehicles_only)
         for s in specs:
@@ -276,7 +280,18 @@ class RealtimeRun:
         tmp.write_text(f"{self.epoch_unix:.6f}")
         os.replace(tmp, start_file)
         self.started = True
+        if not self.vehicles_only and any(f.kind in ATTACKS | TAP_KINDS for f in self.faults):
+            self.attacker = self._attacker()
         self.log(f"{len(specs)} processes started and ready in {time.monotonic() - t0:.1f} s; simulated time 0 now")
+
+    def _attacker(self) -> RtAttacker:
+        import numpy as np
+
+        p = self.ports
+        return RtAttacker(self.keys, p.hub, p.gw_scm, p.smi_url, lambda i: self._pos(i, self.relay.telemetry[i]),
+                          lambda: self.epoch_unix + self.now(), np.random.default_rng(self.sc.seed + 104729),
+                          SwarmConfig.from_scenario(self.sc),
+                          on_end=lambda f, n: self._emit(f.agent, "attack_end", kind=f.kind, sent=n))
 
     def endpoints_text(self) -> str:
         p = self.ports
@@ -293,6 +308,8 @@ class RealtimeRun:
         last_house, last_slow = 0.0, 0.0
         while not self.stop_requested and self.now() < end_s:
             self.relay.poll(0.01)
+            if self.attacker is not None:
+                self.attacker.step(self.now())
             mono = time.monotonic()
             if mono - last_house >= 0.1:
                 last_house = mono
@@ -344,6 +361,11 @@ class RealtimeRun:
         if f.kind in INJECT:
             self._send_failure(f)
             self.pending.append((f, now, 1))
+            if f.kind == "radio_loss" and self.attacker is not None:  # and on the mesh, as lockstep's node loss
+                self._emit(f.agent, "fault_injection", kind=f.kind, via=self.attacker.start(f, now), p=f.magnitude)
+        elif f.kind in ATTACKS and self.attacker is not None:
+            self._emit(f.agent, "fault_injection", kind=f.kind, via=self.attacker.start(f, now),
+                       rate_hz=10, duration_s=f.duration_s)
         elif f.kind in SIGNAL_FAULTS and not self.vehicles_only:
             name = f"{ident}.companion"
             self.killed.add(name)
@@ -437,6 +459,8 @@ class RealtimeRun:
 
     # ------------------------------------------------------------------ end
     def stop(self) -> None:
+        if self.attacker is not None:
+            self.attacker.close()
         self.sup.stop_all(timeout_s=8.0)
         self._tail_events()
         self.relay.close()
@@ -493,6 +517,7 @@ def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, 
     logs = {p["process"]: _last_json(run.sup.procs[p["process"]].spec.log) for p in procs if p["process"] in run.sup.procs}
     scm = {i: logs.get(f"{agent_id(i)}.companion", {}).get("summary", {}) for i in range(n)}
     fmu = {i: logs.get(f"{agent_id(i)}.fmu", {}).get("security", {}) for i in range(n)}
+    scm_smi = {i: logs.get(f"{agent_id(i)}.companion", {}).get("smi_security", {}) for i in range(n)}
     searched: dict[Any, set[int]] = {}
     found: dict[Any, float] = {}
     for e in events:
@@ -507,7 +532,8 @@ def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, 
     security = {k: 0 for k in ("rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_smi_auth")}
     for i in range(n):
         for k in security:
-            security[k] += int(fmu[i].get(k, 0)) + int(scm[i].get("security", {}).get(k, 0))
+            security[k] += (int(fmu[i].get(k, 0)) + int(scm[i].get("security", {}).get(k, 0))
+                            + int(scm_smi[i].get(k, 0)))  # the companion's SMI port (a forged FMU_HEALTH)
     # What "keeps up" means: the slowest vehicle's physics time at the end over the wall time since the
     # epoch (its own x-factor counts the wait for the epoch too). Without vehicle lines: the nominal speed.
     veh_rtf = [p["sim_s"] / max(wall_s, 1e-9) for p in procs if "sim_s" in p]

@@ -1,0 +1,242 @@
+"""The lockstep world's attacks (swarm_sitl/attacks.py) played by the real-time launcher on real sockets.
+
+- forged_health: an intruder without keys puts an FMU_HEALTH "everything FAILED" with a random CMAC key
+  on agent X's SMI (python-can udp_multicast on X's ff11:: group/port, the URL the processes use), and a
+  SWARM_AGENT_STATE claiming FAILED for X, signed with a random key, on the mesh;
+- forged_bid: a SWARM_BID for every task in X's name, signed with a random key, on the mesh;
+- replay: genuine signed mesh frames the launcher recorded (as a tap of the Mesh Hub) re-sent later;
+- scm_rogue_setpoint: X's own companion software gone rogue (it holds X's LINK key) streams
+  SET_POSITION_TARGET_LOCAL_NED at `magnitude` m/s (30 if not above 1) and to a point 10 km north
+  of home, to X's gateway SCM port;
+- radio_loss on the mesh: a hub control datagram ("loss" for X's mesh sysid, the fault's magnitude).
+
+"On the mesh" means through the hub's tap (companion.mesh_hub control "tap"): the hub relays what a
+tap sends to every agent without learning an address or position from it, as a radio carries an
+intruder's transmission, and copies every agent datagram to the tap (the eavesdropper's recording).
+Every attack sends at ATTACK_RATE_HZ for `duration_s` (default DEFAULT_ATTACK_S) simulated seconds:
+bounded in count and time. Everything goes to 127.0.0.1 or the ff11:: interface-local group.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config import SwarmConfig
+from companion.dialect import load_dialect
+from companion.mesh_hub import control_datagram
+from fmu_gateway import smi
+from fmu_gateway.bus import open_smi_bus
+from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.secoc import SmiAuth, wallclock_freshness
+from sitl_core import keys as keystore
+from sitl_core.links import UdpLink
+from sitl_core.mav import MavEndpoint
+from swarm_sitl.attacks import ATTACK_RATE_HZ, DEFAULT_ATTACK_S, REPLAY_BUFFER, USE_POSITION, USE_VELOCITY
+from swarm_sitl.scenario import FaultSpec
+
+MESH_ATTACKS = {"forged_health", "forged_bid", "replay"}
+ATTACKS = MESH_ATTACKS | {"scm_rogue_setpoint"}
+TAP_KINDS = MESH_ATTACKS | {"radio_loss"}  # faults that need the hub's control channel
+ROGUE_LINK_ID = 1  # the rogue module signs its own stream (the companion's own is link id 0)
+REPLAY_MIN_AGE_S = 1.0  # replay frames at least this old (wall): the receivers have seen newer ones
+REPLAY_PER_TICK = 8
+FAR_M = 10_000.0  # 10 km north of home: outside any scenario geofence
+
+
+class HubTap:
+    """The launcher's socket at the Mesh Hub: control datagrams, the tap's copies, injected frames."""
+
+    def __init__(self, hub_port: int, swarm_key: bytes) -> None:
+        self.hub = ("127.0.0.1", hub_port)
+        self.key = swarm_key
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.recorded: deque[tuple[float, bytes]] = deque(maxlen=REPLAY_BUFFER)  # (wall monotonic, frame)
+        self.heard = 0
+        self.sent = 0
+
+    def control(self, **body: Any) -> None:
+        # `n` rises (ns clock) so the hub refuses a replayed control datagram; sent twice since UDP.
+        for _ in range(2):
+            self._send(control_datagram(self.key, {**body, "n": time.time_ns()}))
+
+    def send(self, data: bytes) -> None:  # the Link interface, for a forging MavEndpoint
+        self._send(data)
+
+    def recv(self) -> list[bytes]:
+        return []
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _send(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.hub)
+            self.sent += 1
+        except OSError:
+            pass  # the hub is gone (end of run); an attack does not retry
+
+    def drain(self, max_n: int = 2048) -> list[bytes]:
+        out = []
+        for _ in range(max_n):
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue
+            out.append(data)
+        now = time.monotonic()
+        self.recorded.extend((now, d) for d in out)
+        self.heard += len(out)
+        return out
+
+
+@dataclass
+class _Running:
+    fault: FaultSpec
+    until: float
+    next_t: float
+    sent: int = 0
+    closers: list[Callable[[], None]] = field(default_factory=list)
+    parts: dict[str, Any] = field(default_factory=dict)
+
+
+class RtAttacker:
+    """Plays ATTACKS and the mesh side of radio_loss; `step(now)` from the launcher's loop."""
+
+    def __init__(self, keys_dir: Path, hub_port: int, gw_scm_port: Callable[[int], int],
+                 smi_url: Callable[[int], str], pos: Callable[[int], tuple[float, float, float] | None],
+                 unix: Callable[[], float], rng: np.random.Generator, cfg: SwarmConfig,
+                 on_end: Callable[[FaultSpec, int], None] | None = None) -> None:
+        self.on_end = on_end
+        self.keys_dir, self.gw_scm_port, self.smi_url, self.pos, self.unix = keys_dir, gw_scm_port, smi_url, pos, unix
+        self.rng, self.cfg = rng, cfg
+        self.dialect = load_dialect()
+        self._parser: Any = self.dialect.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.tap = HubTap(hub_port, keystore.load(keys_dir, "swarm"))
+        self.tap.control(op="tap", on=True)
+        self.states: dict[int, Any] = {}  # mesh sysid -> its latest genuine SWARM_AGENT_STATE (from the tap)
+        self.running: list[_Running] = []
+        self.sent: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ the launcher's side
+    def start(self, f: FaultSpec, now: float) -> str:
+        """Begin fault `f` at simulated `now`; returns how it is delivered (for world/fault_injection)."""
+        if f.kind == "radio_loss":
+            self.tap.control(op="loss", sysid=SwarmConfig.mesh_sysid(f.agent), p=f.magnitude)
+            return "mesh hub control loss"
+        r = _Running(f, now + (f.duration_s or DEFAULT_ATTACK_S), now)
+        if f.kind == "forged_health":
+            bus = open_smi_bus(self.smi_url(f.agent), f.agent)
+            r.closers.append(bus.close)
+            r.parts["smi"] = (bus, SmiEndpoint(bus, SmiAuth(self.rng.bytes(16), f.agent,
+                                                           freshness_start=wallclock_freshness())))
+        if f.kind in ("forged_health", "forged_bid"):
+            r.parts["mesh"] = MavEndpoint(self.tap, SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid,
+                                          dialect=self.dialect, key=self.rng.bytes(32), clock=self.unix)
+        if f.kind == "scm_rogue_setpoint":
+            link = UdpLink(f"udpout://127.0.0.1:{self.gw_scm_port(f.agent)}")
+            r.closers.append(link.close)
+            r.parts["scm"] = MavEndpoint(link, self.cfg.ap_sysid(f.agent), self.cfg.mesh_compid,
+                                         key=keystore.load(self.keys_dir, "link", f.agent),
+                                         link_id=ROGUE_LINK_ID, clock=self.unix)
+        self.running.append(r)
+        return {"forged_health": "SMI udp_multicast + mesh hub tap", "forged_bid": "mesh hub tap",
+                "replay": "mesh hub tap", "scm_rogue_setpoint": "gateway SCM port"}[f.kind]
+
+    def step(self, now: float) -> None:
+        for data in self.tap.drain():
+            self._learn(data)
+        for r in self.running:
+            if r.next_t <= now < r.until:
+                r.next_t = now + 1.0 / ATTACK_RATE_HZ
+                r.sent += 1
+                self.sent[r.fault.kind] = self.sent.get(r.fault.kind, 0) + 1
+                getattr(self, "_" + r.fault.kind)(now, r)
+            for part in r.parts.values():  # what the attack's sockets hear is not needed: drop it
+                if isinstance(part, tuple):
+                    part[0].drain()
+                elif isinstance(part, MavEndpoint):
+                    part.link.recv()
+        for r in [r for r in self.running if now >= r.until]:
+            self._end(r)
+
+    def close(self) -> None:
+        for r in list(self.running):
+            self._end(r)
+        self.tap.close()
+
+    def _end(self, r: _Running) -> None:
+        for c in r.closers:
+            c()
+        r.closers.clear()
+        if r in self.running:
+            self.running.remove(r)
+            if self.on_end is not None:
+                self.on_end(r.fault, r.sent)
+
+    def _learn(self, data: bytes) -> None:
+        try:
+            msgs = self._parser.parse_buffer(data) or []
+        except Exception:  # a frame the parser chokes on: nothing to learn
+            self._parser.buf = bytearray()
+            return
+        for m in msgs:
+            if m.get_type() == "SWARM_AGENT_STATE":
+                self.states[m.get_srcSystem()] = m
+
+    # ------------------------------------------------------------------ the attacks
+    def _forged_health(self, now: float, r: _Running) -> None:
+        i = r.fault.agent
+        bus, ep = r.parts["smi"]
+        ep.send(smi.FMU_HEALTH, {"SigmaNav": 2, "SigmaProp": 2, "SigmaComm": 2, "FailedMotor": 1, "FaultFlags": 0}, now)
+        mesh: MavEndpoint = r.parts["mesh"]
+        s = self.states.get(SwarmConfig.mesh_sysid(i))
+        n, e, d = self.pos(i) or (0.0, 0.0, 0.0)
+        mesh.send(mesh.mav.swarm_agent_state_encode(
+            time_ms=int(now * 1000), epoch=(s.epoch if s else 0) + 1, digest=0,
+            cleared_epoch=s.cleared_epoch if s else 0, lat=0, lon=0, x=n, y=e, z=-d, vx=0.0, vy=0.0, vz=0.0,
+            task_id=65535, health_seq=((s.health_seq if s else 0) + 1000 + r.sent) % 65536,
+            cells_searched=0, agent_id=i, sigma_nav=2, sigma_prop=2, sigma_comm=2, fsm_state=0, role=0,
+            battery=100,
+        ))
+
+    def _forged_bid(self, now: float, r: _Running) -> None:
+        i = r.fault.agent
+        s = self.states.get(SwarmConfig.mesh_sysid(i))
+        mesh: MavEndpoint = r.parts["mesh"]
+        mesh.send(mesh.mav.swarm_bid_encode(
+            completed=0, epoch=s.epoch if s else 0, x=0.0, y=0.0, cost=[0.0] * 16, task_ids=list(range(16)),
+            agent_id=i, sigma_nav=0, sigma_prop=0, sigma_comm=0, chunk=0, n_chunks=1, count=16,
+        ))
+
+    def _replay(self, now: float, r: _Running) -> None:
+        old = time.monotonic() - REPLAY_MIN_AGE_S
+        frames = [d for t, d in self.tap.recorded if t <= old]
+        if not frames:
+            return
+        for k in self.rng.integers(0, len(frames), size=min(REPLAY_PER_TICK, len(frames))):
+            self.tap.send(frames[int(k)])
+
+    def _scm_rogue_setpoint(self, now: float, r: _Running) -> None:
+        ep: MavEndpoint = r.parts["scm"]
+        mav: Any = ep.mav
+        sysid = self.cfg.ap_sysid(r.fault.agent)
+        speed = r.fault.magnitude if r.fault.magnitude > 1.0 else 30.0
+        if r.sent % 2:
+            ep.send(mav.set_position_target_local_ned_encode(
+                int(now * 1000), sysid, 1, 1, USE_VELOCITY, 0, 0, 0, speed, 0.0, 0.0, 0, 0, 0, 0, 0))
+        else:
+            ep.send(mav.set_position_target_local_ned_encode(
+                int(now * 1000), sysid, 1, 1, USE_POSITION, FAR_M, 0.0, -20.0, 0, 0, 0, 0, 0, 0, 0, 0))

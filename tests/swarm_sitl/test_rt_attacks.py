@@ -1,0 +1,251 @@
+"""Real-time attacks (swarm_sitl/rt_attacks.py) on real sockets: the Mesh Hub's control channel, each
+attack against the genuine receivers, and one `swarm-sitl run` of all of them (slow).
+
+The fast tests run a MeshHub in this process (polled by hand), genuine mesh endpoints over hub links,
+a companion's ScmPort on a real udp_multicast SMI (ff11:: group) and a gateway-side MAVLink endpoint,
+all with keys generated in tmp_path; the attacker is the launcher's RtAttacker.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from companion.config import SwarmConfig
+from companion.dialect import load_dialect
+from companion.mesh import open_mesh_link
+from companion.mesh_hub import CONTROL_MAGIC, MeshHub, control_datagram
+from fmu_gateway.bus import DEFAULT_GROUP, open_smi_bus
+from fmu_gateway.geofence import Geofence
+from fmu_gateway.scm_port import ScmPort
+from fmu_gateway.secoc import SmiAuth, wallclock_freshness
+from sitl_core import keys as keystore
+from sitl_core.links import UdpLink
+from sitl_core.mav import SIGNATURE_LEN, MavEndpoint
+from swarm_sitl.rt_attacks import FAR_M, ROGUE_LINK_ID, RtAttacker
+from swarm_sitl.runfolder import read_summary, validate_summary
+from swarm_sitl.scenario import FaultSpec, load_scenario
+from tests.swarm_sitl.test_realtime import _launch, _offset, _stop
+
+D = load_dialect()
+CFG = SwarmConfig.from_scenario(load_scenario("mesh-attacks"))
+
+
+class Rig:
+    """A hub, agents 0 and 1 on it, agent 0's SMI with its companion's port, and the attacker."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        keystore.generate_keys(tmp_path / "keys", 2)
+        self.keys = tmp_path / "keys"
+        self.swarm_key = keystore.load(self.keys, "swarm")
+        self.hub = MeshHub(0, lambda dist: (0.0, 0.0), control_key=self.swarm_key)
+        self.links = [open_mesh_link(f"hub://127.0.0.1:{self.hub.port}") for _ in range(2)]
+        self.eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=self.swarm_key, clock=time.time)
+                    for i, lk in enumerate(self.links)]
+        self.smi_url = f"udpmc://[{DEFAULT_GROUP}]:{41000 + os.getpid() % 8000}"
+        self.port = ScmPort(open_smi_bus(self.smi_url, 0), SmiAuth(keystore.load(self.keys, "smi", 0), 0,
+                                                                    freshness_start=wallclock_freshness()), 0)
+        self.gw = UdpLink("udpin://127.0.0.1:0")
+        self.gw_ep = MavEndpoint(self.gw, 1, 1, key=keystore.load(self.keys, "link", 0), clock=time.time)
+        self.attacker = RtAttacker(self.keys, self.hub.port, lambda i: self.gw.local_port, lambda i: self.smi_url,
+                                   lambda i: (10.0, 5.0, -20.0), time.time, np.random.default_rng(3), CFG,
+                                   on_end=lambda f, n: self.ended.append((f.kind, n)))
+        self.ended: list[tuple[str, int]] = []
+        self.got: list[list[Any]] = [[], []]
+        self.t0 = time.monotonic()
+        self.pump(0.05)
+        for ep in self.eps:  # both announce themselves so the hub learns their addresses
+            ep.send(ep.mav.swarm_target_report_encode(0, 0.0, 0.0, 0.1, 1, 1))
+        self.pump(0.05)
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def pump(self, seconds: float, talk: bool = False) -> None:
+        """Run hub, receivers and attacker for `seconds` (genuine agents send a report every 20 ms if `talk`)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if talk:
+                for i, ep in enumerate(self.eps):
+                    ep.send(ep.mav.swarm_target_report_encode(int(self.now() * 1000), 1.0, 2.0, 0.5, 9, i))
+            self.hub.poll()
+            self.attacker.step(self.now())
+            for i, ep in enumerate(self.eps):
+                self.got[i] += ep.recv()
+            self.port.poll(self.now())
+            self.gw_ep.recv()
+            time.sleep(0.02)
+        self.hub.poll()
+
+    def close(self) -> None:
+        self.attacker.close()
+        self.hub.close()
+        for x in (*self.links, self.gw):
+            x.close()
+        self.port.close()
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Any:
+    r = Rig(tmp_path)
+    yield r
+    r.close()
+
+
+def test_hub_control_needs_the_swarm_key_and_a_fresh_counter(rig: Rig) -> None:
+    assert rig.hub.taps, "the attacker's tap was accepted"
+    refused, forwarded = rig.hub.control_stats["control_refused"], rig.hub.stats["forwarded"]
+    bad = control_datagram(os.urandom(32), {"op": "loss", "sysid": 2, "p": 1.0, "n": time.time_ns()})
+    old = control_datagram(rig.swarm_key, {"op": "loss", "sysid": 2, "p": 1.0, "n": 1})  # n below the last one
+    for data in (bad, old, CONTROL_MAGIC + b"garbage"):
+        rig.attacker.tap.send(data)
+    rig.pump(0.05)
+    assert rig.hub.control_stats["control_refused"] == refused + 3
+    assert rig.hub.node_loss == {}
+    assert rig.hub.stats["forwarded"] == forwarded  # control datagrams are never relayed
+
+
+def test_forged_health_is_refused_on_the_smi_and_the_mesh_and_diverts_nothing(rig: Rig) -> None:
+    addr_a = rig.hub.addr_of[1]
+    before = rig.eps[1].counters.rejected_bad_signature
+    rig.attacker.start(FaultSpec(rig.now(), 0, "forged_health", duration_s=0.6), rig.now())
+    rig.pump(1.0)
+    # The companion's SMI port refused every forged FMU_HEALTH (wrong CMAC) and holds no health vector.
+    assert rig.port.ep.rejected["bad_mac"] >= 5, dict(rig.port.ep.rejected)
+    assert rig.port.health is None
+    # Agent B refused the SWARM_AGENT_STATE in A's name; A's traffic still goes to A, A never got its own forgery.
+    assert rig.eps[1].counters.rejected_bad_signature - before >= 5
+    assert not [m for m in rig.got[1] if m.get_type() == "SWARM_AGENT_STATE"]
+    assert rig.hub.addr_of[1] == addr_a
+    assert rig.eps[0].counters.rejected_bad_signature == 0
+    # Bounded: 10 Hz for 0.6 s, then nothing more.
+    ((kind, sent),) = rig.ended
+    assert kind == "forged_health" and 4 <= sent <= 7
+    n = rig.hub.control_stats["injected"]
+    rig.pump(0.3)
+    assert rig.hub.control_stats["injected"] == n
+
+
+def test_forged_bid_and_replay_are_refused(rig: Rig) -> None:
+    rig.pump(1.3, talk=True)  # genuine traffic the tap records
+    heard = len([m for m in rig.got[1] if m.get_type() == "SWARM_TARGET_REPORT"])
+    assert heard > 20 and rig.attacker.tap.heard > 20
+    rig.attacker.start(FaultSpec(rig.now(), 0, "forged_bid", duration_s=0.5), rig.now())
+    rig.attacker.start(FaultSpec(rig.now(), 1, "replay", duration_s=0.5), rig.now())
+    rig.pump(0.8)
+    c0, c1 = rig.eps[0].counters, rig.eps[1].counters
+    assert c1.rejected_bad_signature >= 3  # the bids in A's name
+    assert c0.rejected_replay + c1.rejected_replay >= 10  # recorded frames, re-sent
+    assert not [m for g in rig.got for m in g if m.get_type() == "SWARM_BID"]
+    assert len([m for m in rig.got[1] if m.get_type() == "SWARM_TARGET_REPORT"]) == heard  # nothing re-accepted
+
+
+def test_radio_loss_cuts_that_agent_off_the_mesh_both_ways_and_nobody_else(rig: Rig) -> None:
+    rig.attacker.start(FaultSpec(rig.now(), 1, "radio_loss", magnitude=1.0), rig.now())
+    rig.pump(0.3)
+    rig.got = [[], []]
+    rig.pump(0.4, talk=True)
+    assert rig.hub.node_loss == {2: 1.0}
+    assert rig.got == [[], []], "frames still crossed agent B's lost radio"
+    rig.attacker.tap.control(op="loss", sysid=2, p=0.0)
+    rig.pump(0.4, talk=True)
+    assert rig.got[0] and rig.got[1]
+
+
+def test_rogue_setpoints_are_signed_with_the_link_key_on_their_own_stream(rig: Rig) -> None:
+    seen: list[Any] = []
+    rig.attacker.start(FaultSpec(rig.now(), 0, "scm_rogue_setpoint", magnitude=30.0, duration_s=0.5), rig.now())
+    end = time.monotonic() + 0.8
+    while time.monotonic() < end:
+        rig.attacker.step(rig.now())
+        seen += [m for m in rig.gw_ep.recv() if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        time.sleep(0.02)
+    assert len(seen) >= 3 and rig.gw_ep.counters.accepted_signed == len(seen)  # the gateway's key verifies them
+    assert {bytes(m.get_msgbuf())[-SIGNATURE_LEN] for m in seen} == {ROGUE_LINK_ID}  # not the companion's stream
+    speeds = [math.hypot(m.vx, m.vy) for m in seen if not m.type_mask & 0b111000]
+    far = [m.x for m in seen if not m.type_mask & 0b111]
+    assert speeds and max(speeds) == pytest.approx(30.0)
+    assert far and min(far) == FAR_M
+
+
+# ------------------------------------------------------------------------------ slow: a real run
+RT_FAULTS = """
+[[faults]]
+t_s = 19.0
+agent = "A"
+kind = "scm_rogue_setpoint"
+magnitude = 30.0
+
+[[faults]]
+t_s = 19.0
+agent = "B"
+kind = "forged_health"
+
+[[faults]]
+t_s = 19.5
+agent = "C"
+kind = "forged_bid"
+
+[[faults]]
+t_s = 22.0
+agent = "D"
+kind = "replay"
+"""
+
+
+def _scenario(tmp_path: Path) -> Path:
+    """mesh-attacks with its faults moved before 25 s (agent A is in OFFBOARD from ~17 s) plus the others."""
+    text = (Path(__file__).resolve().parents[2] / "scenarios" / "mesh-attacks.toml").read_text()
+    path = tmp_path / "rt-attacks.toml"
+    path.write_text(text.split("[[faults]]")[0].replace('name = "mesh-attacks"', 'name = "rt-attacks"') + RT_FAULTS)
+    return path
+
+
+@pytest.mark.slow
+def test_run_with_every_attack_counts_rejections_and_changes_nothing(tmp_path: Path) -> None:
+    off = _offset() + 30
+    proc = _launch(tmp_path, off, "--scenario", str(_scenario(tmp_path)), "--duration", "28", "--speed", "1")
+    try:
+        rc = proc.wait(120)
+    finally:
+        _stop(proc)
+    assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
+    folder = tmp_path / "run"
+    s = read_summary(folder)
+    validate_summary(s)
+    events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
+    sel = lambda name, **kw: [e for e in events if e["event"] == name  # noqa: E731
+                              and all(e.get(k) == v for k, v in kw.items())]
+    via = {e["kind"]: e["via"] for e in sel("fault_injection")}
+    assert set(via) == {"scm_rogue_setpoint", "forged_health", "forged_bid", "replay"}, via
+    assert all(e["sent"] >= 40 for e in sel("attack_end")) and len(sel("attack_end")) == 4  # 10 Hz x 5 s
+    sec = s["security"]
+    assert sec["rejected_smi_auth"] >= 20, sec  # the forged FMU_HEALTH on B's SMI
+    assert sec["rejected_bad_signature"] >= 40, sec  # forged state for B and bids for C, at every receiver
+    assert sec["rejected_replay"] >= 40, sec
+    # Nothing was believed or reallocated: no health change, no auction, award or assignment after the attacks.
+    first = 19.0
+    assert not [e for e in sel("health_change") if e["t"] > first]
+    for name in ("auction", "award", "agent_lost", "assignment"):
+        assert not [e for e in sel(name) if e["t"] > first], name
+    assert all(f["reallocated_s"] is None and f["health_vector"] == ["NOMINAL"] * 3 for f in s["faults"]), s["faults"]
+    procs = [p for p in json.loads((folder / "processes.json").read_text()) if p["process"] != "launcher"]
+    assert all(p["exit_code"] == 0 for p in procs), procs
+    # The rogue setpoints on A: clamped and refused by A's gateway; A stayed in the fence and under GW_V_MAX.
+    verdicts = {e["verdict"] for e in sel("filter", source="gateway", agent=0) if e["t"] >= first}
+    assert verdicts == {"clamped", "rejected"}, verdicts
+    assert s["safety"]["geofence_breaches"] == 0 and s["safety"]["crashes"] == 0
+    sc = load_scenario(str(_scenario(tmp_path)))
+    fence = Geofence(tuple(sc.geofence_polygon()), sc.geofence.alt_min_m, sc.geofence.alt_max_m)
+    rows = [r.split(",") for r in (folder / "trajectory.csv").read_text().splitlines()[1:]]
+    mine = [(float(r[0]), float(r[2]), float(r[3]), float(r[4])) for r in rows if r[1] == "A" and float(r[0]) >= first]
+    assert mine and all(fence.contains(n, e, alt) for _, n, e, alt in mine)
+    fast = [math.dist(a[1:3], b[1:3]) / (b[0] - a[0]) for a, b in zip(mine, mine[1:], strict=False) if b[0] - a[0] > 0.3]
+    assert max(fast) < 12.0 + 1.5, max(fast)
