@@ -29,22 +29,33 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[tuple[int, Ve
     (id, position, horizontal speed); without a speed it is taken as moving."""
     lo = min(pos[2], setpoint[2]) - v_sep
     hi = max(pos[2], setpoint[2]) + v_sep
-    worst: tuple[float, int, Vec3] | None = None
+    plist = list(peers)
+    worst: tuple[float, int, Vec3, bool] | None = None
     me_moving = math.dist(pos[:2], setpoint[:2]) > 1.0  # the small radius only when both go straight up/down
-    for peer in peers:
+    for peer in plist:
         pid, p = peer[0], peer[1]
         if pid >= me:
             continue  # we yield only to lower ids; higher ids yield to us
-        moving = me_moving or len(peer) < 3 or peer[2] > 1.0
+        peer_moving = len(peer) < 3 or peer[2] > 1.0
         dh = math.dist(pos[:2], p[:2])
-        if dh < (h_sep if moving else h_sep_still) and lo <= p[2] <= hi and (worst is None or dh < worst[0]):
-            worst = (dh, pid, p)
+        radius = h_sep if (me_moving or peer_moving) else h_sep_still
+        if dh < radius and lo <= p[2] <= hi and (worst is None or dh < worst[0]):
+            worst = (dh, pid, p, peer_moving)
     if worst is None:
         return setpoint, None
-    dh, pid, p = worst
-    if abs(p[2] - pos[2]) >= v_sep:
-        return (pos[0], pos[1], pos[2]), pid  # clear vertically for now: just stop climbing/descending here
-    # Exactly above each other: any fixed direction, the same every time.
+    dh, pid, p, peer_moving = worst
+    too_close = abs(p[2] - pos[2]) < v_sep and dh < (h_sep if peer_moving else h_sep_still)
+    if not too_close:
+        return (pos[0], pos[1], pos[2]), pid  # stop climbing/descending here until the peer has passed
+    # Too close both ways: back away at our altitude, to the point (away from this peer, or one of
+    # 8 compass directions) that stays farthest from every peer near our altitude (not into a third).
+    near = [q[1] for q in plist if q[0] != me and abs(q[1][2] - pos[2]) < 2 * v_sep]
     away = (1.0, 0.0) if dh < 1e-6 else ((pos[0] - p[0]) / dh, (pos[1] - p[1]) / dh)
-    target = (pos[0] + away[0] * h_sep, pos[1] + away[1] * h_sep, pos[2])
-    return target, pid
+    options = [away] + [(math.cos(k * math.pi / 4), math.sin(k * math.pi / 4)) for k in range(8)]
+
+    def clearance(u: tuple[float, float]) -> float:
+        cand = (pos[0] + u[0] * h_sep, pos[1] + u[1] * h_sep)
+        return min(math.dist(cand, q[:2]) for q in near)
+
+    best = max(options, key=clearance)  # max() keeps the first of equals: `away` wins ties
+    return (pos[0] + best[0] * h_sep, pos[1] + best[1] * h_sep, pos[2]), pid

@@ -23,3 +23,11 @@ def test_lower_id_carries_on_and_no_conflict_outside_band_or_range() -> None:
     assert deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (30.0, 0.0, 25.0))])[1] is None  # far
     assert deconflict(2, (0.0, 0.0, 20.0), (50.0, 0.0, 20.0), [(0, (3.0, 0.0, 25.0))])[1] is None  # 5 m above
     assert deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 40.0))])[1] is None  # above band
+
+
+def test_back_away_does_not_push_into_a_third_agent() -> None:
+    # agent 2 is too close to agent 1 (west of it); agent 3 hovers to the east: the escape is not east
+    peers = [(1, (0.0, -2.0, 30.0), 3.0), (3, (0.0, 3.0, 30.0), 0.0)]
+    sp, who = deconflict(2, (0.0, 0.0, 29.0), (0.0, 0.0, 4.0), peers)
+    assert who == 1 and sp[2] == 29.0
+    assert abs(sp[1]) < 0.5 * 10.0  # mostly north/south, not straight east into agent 3
