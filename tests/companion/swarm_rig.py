@@ -85,8 +85,11 @@ class Rig:
 
     def min_separation(self) -> float:
         best = float("inf")
-        for i, a in enumerate(self.aps):
-            for b in self.aps[i + 1:]:
+        # A silenced agent's point freezes where it was (no more steps); it would have fallen, so it
+        # does not count.
+        aps = [ap for i, ap in enumerate(self.aps) if i not in self.silent]
+        for i, a in enumerate(aps):
+            for b in aps[i + 1:]:
                 if a.alt > 1.0 and b.alt > 1.0:
                     best = min(best, float(np.linalg.norm([a.n - b.n, a.e - b.e, a.alt - b.alt])))
         return best
