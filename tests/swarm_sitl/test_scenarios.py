@@ -165,8 +165,8 @@ def test_link_loss_the_swarm_drops_c_and_reallocates_within_budget(link_loss):
     assert agreed[0] - max(e["t"] for e in lost if e) <= REALLOCATE_BUDGET_S
 
 
-@pytest.mark.xfail(reason="summarize.py takes propagation of a radio_loss from health_seen (which a dead radio "
-                          "never sends) and counts C in the agreement; see notes/requests.md", strict=False)
+@pytest.mark.xfail(reason="summarize.py leaves every agent the cut-off C dropped (A, B, D) out of the agreement, "
+                          "so reallocated_s stays null; see notes/requests.md", strict=False)
 def test_link_loss_summary_has_propagation_and_reallocation_times(link_loss):
     rec = link_loss.fault("radio_loss", agent=2)
     assert rec["propagated_s"] is not None and rec["reallocated_s"] is not None
@@ -285,6 +285,21 @@ def test_mass_rtb_keeps_separation_on_the_way_home(mass_rtb):
         d0 = math.dist((float(at_fault["north"]), float(at_fault["east"])), home)
         d1 = math.dist((float(end["north"]), float(end["east"])), home)
         assert d1 <= 0.6 * d0 or d1 < 3.0, (ident, d0, d1)
+
+
+@pytest.mark.xfail(reason="every vehicle has the same RTL_RETURN_ALT (30 m) and FMU RTB_ALT 0 means the autopilot's "
+                          "own, so an FMU-imposed RTB flies no per-agent corridor; see notes/requests.md", strict=False)
+def test_mass_rtb_returns_in_altitude_corridors_by_agent_id(mass_rtb):
+    rows = _trajectory(mass_rtb)
+    homes = dict(zip("ABCD", mass_rtb.scenario.homes(), strict=False))
+    cruise = {}
+    for ident, home in homes.items():
+        alts = sorted(float(r["alt"]) for r in rows if r["agent"] == ident and r["mode"] == "AUTO_RTL"
+                      and math.dist((float(r["north"]), float(r["east"])), home) > 5.0)
+        assert alts, ident
+        cruise[ident] = alts[len(alts) // 2]
+    values = sorted(cruise.values())
+    assert all(b - a >= 2.0 for a, b in zip(values, values[1:], strict=False)), cruise
 
 
 # ---------------------------------------------------------------------- forged health
