@@ -4,6 +4,7 @@ the Mesh Hub relays frames and applies loss."""
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -15,6 +16,17 @@ from companion.mesh_hub import MeshHub
 from sitl_core.mav import MavEndpoint
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 def _spawn(i: int, key: Path, ports: list[int], duration: float, quiet: bool = True) -> subprocess.Popen[str]:
@@ -50,8 +62,7 @@ def _wait_for(p: subprocess.Popen[str], event: str, timeout_s: float = 90.0) -> 
 def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
     key = tmp_path / "swarm.key"
     key.write_text(os.urandom(32).hex())
-    base = 47000 + os.getpid() % 900
-    ports = [base, base + 1]
+    ports = free_udp_ports(2)
     procs = [_spawn(0, key, ports, 120.0, quiet=False), _spawn(1, key, ports, 120.0, quiet=False)]
     # start-up (imports) + roster grace (2 of the 4 agents never come) + one auction, however loaded
     heads = [_wait_for(p, "award") for p in procs]
@@ -67,7 +78,7 @@ def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
 def test_bad_key_file_is_refused_with_a_message(tmp_path: Path) -> None:
     key = tmp_path / "swarm.key"
     key.write_text("too short")
-    p = _spawn(0, key, [47990, 47991], 1.0)
+    p = _spawn(0, key, free_udp_ports(2), 1.0)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 2 and "signing key" in err
 

@@ -60,8 +60,9 @@ def test_lockstep_range_from_positions_and_node_loss() -> None:
 def test_signed_mesh_frames_between_udp_peers_on_loopback() -> None:
     d = load_dialect()
     key = os.urandom(32)
-    base = 40000 + os.getpid() % 10000
-    la, lb = UdpMeshLink(base, [base + 1]), UdpMeshLink(base + 1, [base])
+    la = UdpMeshLink(0, [])
+    lb = UdpMeshLink(0, [la.local_port])
+    la.peers = [("127.0.0.1", lb.local_port)]
     try:
         clock = time.time
         ea = MavEndpoint(la, 1, 191, dialect=d, key=key, clock=clock)
