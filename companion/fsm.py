@@ -196,7 +196,7 @@ def _nominal(out: FsmOutput, inp: FsmInput, p: FsmParams) -> None:
     elif s.state in (State.LAND, State.EMERGENCY_LAND):
         if inp.landed and not inp.armed:
             _go(out, State.LANDED, now, "on the ground, disarmed")
-        elif inp.mode != "AUTO_LAND":
+        elif inp.mode != "AUTO_LAND" and inp.imposed != "LAND":  # the FMU's own LAND needs no help
             _retry(out, now, p, "land")
 
 

@@ -120,3 +120,10 @@ def test_prop_failed_during_return_lands_immediately() -> None:
     st = flying_search()
     st.run(0.1, health=Health(Sigma.NOMINAL, Sigma.NOMINAL, Sigma.FAILED))
     assert st.run(0.1, health=Health(Sigma.NOMINAL, Sigma.FAILED, Sigma.FAILED)) == State.EMERGENCY_LAND
+
+
+def test_fmu_imposed_land_is_not_commanded_again() -> None:
+    st = flying_search()
+    n = len(st.commands)
+    assert st.run(0.3, imposed="LAND") == State.EMERGENCY_LAND
+    assert "land" not in st.commands[n:]  # the gateway would refuse it: LAND is the FMU's already
