@@ -91,7 +91,8 @@ def campaign_main(a: argparse.Namespace) -> int:
     root.mkdir(parents=True, exist_ok=True)
     summaries = []
     for k, sc in enumerate(plans):
-        s = run_lockstep(sc, out=root / sc.name, keys_dir=a.keys, report=False)
+        # No SMI capture: at ~40 kB per agent per simulated second it would dominate a campaign's disk use.
+        s = run_lockstep(sc, out=root / sc.name, keys_dir=a.keys, report=False, capture=False)
         f = s["faults"][0]
         det = "-" if f["detected_s"] is None else f"{1000 * (f['detected_s'] - f['onset_s']):.0f} ms"
         print(f"[{k + 1}/{len(plans)}] {f['kind']} agent {f['agent']} at {f['onset_s']:.1f} s: detect {det}, "

@@ -36,12 +36,13 @@ def key_loader(keys_dir: str | Path, agents: int) -> Callable[[str, int | None],
 
 
 def run_lockstep(scenario: Scenario, out: str | Path | None = None, keys_dir: str | Path = "keys",
-                 progress: Callable[[float], None] | None = None, report: bool = True) -> dict[str, Any]:
+                 progress: Callable[[float], None] | None = None, report: bool = True,
+                 capture: bool = True) -> dict[str, Any]:
     """Fly `scenario` in lockstep; write the run folder; return summary.json's content."""
     from swarm_sitl.world import World
 
     folder = RunFolder.create(out, scenario.name)
-    world = World(scenario, folder, key_loader(keys_dir, scenario.agents.count))
+    world = World(scenario, folder, key_loader(keys_dir, scenario.agents.count), capture=capture)
     try:
         wall = world.run(progress=progress)
         summary = build_summary(world, wall)

@@ -51,6 +51,7 @@ PHYSICS_HZ = 250
 SAMPLE_HZ = 2.0  # trajectory samples for the report
 WATCH_HZ = 50.0  # tilt / geofence / separation checks
 STATE_DIGEST_HZ = 50.0  # how often assignment digests are compared
+LINK_HZ = 50.0  # MAVLink hops (gateway, autopilot rx/tx): PX4's own offboard/telemetry handling is <= 50 Hz
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -80,8 +81,11 @@ class Agent:
 class World:
     """Builds the swarm of a scenario and runs it in lockstep; see the module docstring."""
 
-    def __init__(self, scenario: Scenario, folder: RunFolder, keys: Callable[[str, int | None], bytes]) -> None:
+    def __init__(self, scenario: Scenario, folder: RunFolder, keys: Callable[[str, int | None], bytes],
+                 capture: bool = True) -> None:
+        """`capture=False` skips the SMI captures (~40 kB per agent per simulated second): campaigns."""
         self.sc = scenario
+        self.capture = capture
         self.folder = folder
         self.clock = SimClock()
         self.dt = 1.0 / PHYSICS_HZ
@@ -137,7 +141,7 @@ class World:
                           params=dict(sc.params.vehicle))
         vehicle.set_wind(sc.wind.n, sc.wind.e, sc.wind.gust)
         smi_key, link_key = self.keys("smi", i), self.keys("link", i)
-        capture = str(self.folder.smi_log(ident))
+        capture = str(self.folder.smi_log(ident)) if self.capture else None
         # One local:// bus per agent; each node has its own handle on it, as on a real CAN bus.
         bus_v = open_smi_bus(f"local://run{id(self)}-agent{i}", i, capture=capture)
         bus_f = open_smi_bus(f"local://run{id(self)}-agent{i}", i)
@@ -177,6 +181,7 @@ class World:
             "scm": max(1, round(PHYSICS_HZ / self.config.rate_hz)),
             "watch": max(1, round(PHYSICS_HZ / WATCH_HZ)),
             "digest": max(1, round(PHYSICS_HZ / STATE_DIGEST_HZ)),
+            "link": max(1, round(PHYSICS_HZ / LINK_HZ)),
         }
         wall0 = time.perf_counter()
         for k in range(n_ticks):
@@ -191,13 +196,15 @@ class World:
         self._apply_faults(now)
         run_fmu = k % every["fmu"] == 0
         run_scm = k % every["scm"] == 0
+        run_link = k % every["link"] == 0
         for a in self.agents:
             a.vehicle.step()
             a.smi_node.step(now)
             if run_fmu:
                 a.fmu.step(now)
-            a.gateway.poll(now)
-            a.autopilot.poll(now)
+            if run_link:
+                a.gateway.poll(now)
+                a.autopilot.poll(now)
             if run_scm and a.scm_running:
                 a.scm.step(now)
         if run_scm:
