@@ -178,30 +178,36 @@ def test_rogue_setpoints_are_signed_with_the_link_key_on_their_own_stream(rig: R
 # ------------------------------------------------------------------------------ slow: a real run
 RT_FAULTS = """
 [[faults]]
-t_s = 19.0
+t_s = 17.0
+agent = "B"
+kind = "forged_health"
+
+[[faults]]
+t_s = 17.5
+agent = "C"
+kind = "forged_bid"
+
+[[faults]]
+t_s = 18.0
 agent = "A"
 kind = "scm_rogue_setpoint"
 magnitude = 30.0
 
 [[faults]]
 t_s = 19.0
-agent = "B"
-kind = "forged_health"
-
-[[faults]]
-t_s = 19.5
-agent = "C"
-kind = "forged_bid"
-
-[[faults]]
-t_s = 22.0
 agent = "D"
 kind = "replay"
+
+[[faults]]
+t_s = 24.5
+agent = "C"
+kind = "radio_loss"
+magnitude = 1.0
 """
 
 
 def _scenario(tmp_path: Path) -> Path:
-    """mesh-attacks with its faults moved before 25 s (agent A is in OFFBOARD from ~17 s) plus the others."""
+    """mesh-attacks with every attack between 17 and 24 s (agent A flies OFFBOARD from ~17 s), then C's radio lost."""
     text = (Path(__file__).resolve().parents[2] / "scenarios" / "mesh-attacks.toml").read_text()
     path = tmp_path / "rt-attacks.toml"
     path.write_text(text.split("[[faults]]")[0].replace('name = "mesh-attacks"', 'name = "rt-attacks"') + RT_FAULTS)
@@ -211,38 +217,48 @@ def _scenario(tmp_path: Path) -> Path:
 @pytest.mark.slow
 def test_run_with_every_attack_counts_rejections_and_changes_nothing(tmp_path: Path) -> None:
     off = _offset() + 30
-    proc = _launch(tmp_path, off, "--scenario", str(_scenario(tmp_path)), "--duration", "28", "--speed", "1")
+    proc = _launch(tmp_path, off, "--scenario", str(_scenario(tmp_path)), "--duration", "29", "--speed", "1")
     try:
         rc = proc.wait(120)
     finally:
         _stop(proc)
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
-    folder = tmp_path / "run"
+    _check_attack_run(tmp_path / "run", _scenario(tmp_path))
+
+
+def _check_attack_run(folder: Path, scenario: Path) -> None:
     s = read_summary(folder)
     validate_summary(s)
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
     sel = lambda name, **kw: [e for e in events if e["event"] == name  # noqa: E731
                               and all(e.get(k) == v for k, v in kw.items())]
-    via = {e["kind"]: e["via"] for e in sel("fault_injection")}
-    assert set(via) == {"scm_rogue_setpoint", "forged_health", "forged_bid", "replay"}, via
+    via: dict[str, set[str]] = {}
+    for e in sel("fault_injection"):
+        via.setdefault(e["kind"], set()).add(e["via"])
+    assert set(via) == {"scm_rogue_setpoint", "forged_health", "forged_bid", "replay", "radio_loss"}, via
+    assert via["radio_loss"] == {"MAV_CMD_INJECT_FAILURE", "mesh hub control loss"}  # the vehicle and the mesh
     assert all(e["sent"] >= 40 for e in sel("attack_end")) and len(sel("attack_end")) == 4  # 10 Hz x 5 s
     sec = s["security"]
     assert sec["rejected_smi_auth"] >= 20, sec  # the forged FMU_HEALTH on B's SMI
     assert sec["rejected_bad_signature"] >= 40, sec  # forged state for B and bids for C, at every receiver
     assert sec["rejected_replay"] >= 40, sec
-    # Nothing was believed or reallocated: no health change, no auction, award or assignment after the attacks.
-    first = 19.0
-    assert not [e for e in sel("health_change") if e["t"] > first]
-    for name in ("auction", "award", "agent_lost", "assignment"):
-        assert not [e for e in sel(name) if e["t"] > first], name
-    assert all(f["reallocated_s"] is None and f["health_vector"] == ["NOMINAL"] * 3 for f in s["faults"]), s["faults"]
+    # Nothing was believed or reallocated: no health change, auction, award or assignment during the attacks.
+    first, loss = 17.0, 24.5
+    during = lambda name: [e for e in sel(name) if first < e["t"] < loss]  # noqa: E731
+    for name in ("health_change", "auction", "award", "agent_lost", "assignment"):
+        assert not during(name), (name, during(name))
+    attacks = [f for f in s["faults"] if f["kind"] != "radio_loss"]
+    assert all(f["reallocated_s"] is None and f["health_vector"] == ["NOMINAL"] * 3 for f in attacks), attacks
+    # C's radio lost at 24.5 s: the hub cut C off the mesh both ways, so the others lost it (and C them).
+    lost = {(e["agent"], e.get("peer")) for e in sel("agent_lost") if e["t"] > loss}
+    assert {(0, 2), (1, 2), (3, 2)} <= lost, lost
     procs = [p for p in json.loads((folder / "processes.json").read_text()) if p["process"] != "launcher"]
     assert all(p["exit_code"] == 0 for p in procs), procs
     # The rogue setpoints on A: clamped and refused by A's gateway; A stayed in the fence and under GW_V_MAX.
     verdicts = {e["verdict"] for e in sel("filter", source="gateway", agent=0) if e["t"] >= first}
     assert verdicts == {"clamped", "rejected"}, verdicts
     assert s["safety"]["geofence_breaches"] == 0 and s["safety"]["crashes"] == 0
-    sc = load_scenario(str(_scenario(tmp_path)))
+    sc = load_scenario(scenario)
     fence = Geofence(tuple(sc.geofence_polygon()), sc.geofence.alt_min_m, sc.geofence.alt_max_m)
     rows = [r.split(",") for r in (folder / "trajectory.csv").read_text().splitlines()[1:]]
     mine = [(float(r[0]), float(r[2]), float(r[3]), float(r[4])) for r in rows if r[1] == "A" and float(r[0]) >= first]
