@@ -103,8 +103,10 @@ def landed_state(st: VehicleState) -> int:
     return M.MAV_LANDED_STATE_IN_AIR
 
 
-def sensor_health(st: VehicleState) -> int:
-    """SYS_STATUS health bits: what PX4's own estimator and checks would say about this state."""
+def sensor_health(st: VehicleState, fmu_health: tuple[int, int, int] | None = None) -> int:
+    """SYS_STATUS health bits: what PX4's own estimator and checks would say about this state, and, when
+    the Safety Monitor's health vector is known, its verdict: sigma_nav not NOMINAL clears GPS and AHRS,
+    sigma_prop not NOMINAL clears MOTOR_OUTPUTS (and BATTERY when FAILED), any non-NOMINAL clears PREARM."""
     gnss = st.gnss
     # GEOFENCE is not present, but its health bit says "no breach": MAVProxy reads the bit regardless.
     bits = SENSOR_GYRO | SENSOR_ACCEL | SENSOR_MAG | SENSOR_BARO | SENSOR_AHRS | M.MAV_SYS_STATUS_GEOFENCE
@@ -117,6 +119,16 @@ def sensor_health(st: VehicleState) -> int:
         bits |= SENSOR_BATTERY
     if gps_ok and st.fcs_ok and not st.crashed and st.battery.soc > BATTERY_LOW_SOC:
         bits |= SENSOR_PREARM
+    if fmu_health is not None:
+        nav, prop, comm = fmu_health
+        if nav:
+            bits &= ~(SENSOR_GPS | SENSOR_AHRS)
+        if prop:
+            bits &= ~SENSOR_MOTORS
+        if prop >= 2:
+            bits &= ~SENSOR_BATTERY
+        if nav or prop or comm:
+            bits &= ~SENSOR_PREARM
     return bits
 
 
@@ -139,6 +151,8 @@ class Telemetry:
         self.sysid = sysid
         self.mission_total = 0
         self.epoch_unix = 0.0  # SYSTEM_TIME's Unix time at now=0; the process sets the real one
+        # Where the FMU's health vector comes from (sim_bridge.smi_node.SmiNode), if this vehicle has one.
+        self.fmu_health: Callable[[], tuple[int, int, int] | None] = lambda: None
         self.encoders: dict[int, Callable[[Any, VehicleState, float], Any]] = {
             HEARTBEAT: self.heartbeat,
             SYS_STATUS: self.sys_status,
@@ -168,7 +182,7 @@ class Telemetry:
     def sys_status(self, mav: Any, st: VehicleState, now: float) -> Any:
         b = st.battery
         return mav.sys_status_encode(
-            SENSORS_PRESENT, SENSORS_PRESENT, sensor_health(st), 250,
+            SENSORS_PRESENT, SENSORS_PRESENT, sensor_health(st, self.fmu_health()), 250,
             int(b.voltage_v * 1000) & 0xFFFF, _i16(b.current_a * 100), int(max(0.0, min(1.0, b.soc)) * 100),
             0, 0, 0, 0, 0, 0,
         )

@@ -131,6 +131,9 @@ class VehicleProcess:
         self.autopilot = Autopilot(self.vehicle, self.sysid, endpoints, profiles=profiles, wall_speed=a.speed,
                                    epoch_unix=self.pacer.epoch_unix)
         self.smi: Any = self._smi_node() if a.smi else None
+        if self.smi is not None:
+            smi_node = self.smi
+            self.autopilot.telemetry.fmu_health = lambda: smi_node.fmu_health
         self.stop_requested = False
         # A fresh pacer, so that the loop does not start behind by the setup time (and then race).
         self.pacer = Pacer(1.0 / self.vehicle.dt, a.speed)

@@ -71,7 +71,10 @@ class SmiNode:
         self.vehicle = vehicle
         self.agent_id = agent_id
         self.params = params or FmuParams()
-        self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_SUPERVISORY, smi.FMU_HEARTBEAT})
+        self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_SUPERVISORY, smi.FMU_HEARTBEAT, smi.FMU_HEALTH})
+        # The FMU's last authentic health vector (sigma_nav, sigma_prop, sigma_comm as 0/1/2), for the
+        # autopilot's SYS_STATUS health bits: how a GCS sees the monitor's verdict.
+        self.fmu_health: tuple[int, int, int] | None = None
         self.on_event = on_event
         codec = self.ep.codec
         self._cycles = {n: _Cycle(codec.layout(n).cycle_s) for n in (smi.MOTOR_RPM, smi.BATTERY, smi.GNSS, smi.LINK, smi.FCS_STATUS)}
@@ -98,6 +101,8 @@ class SmiNode:
         for name, values in self.ep.poll(now):
             if name == smi.FMU_HEARTBEAT:
                 self.fmu_hb_t = now
+            elif name == smi.FMU_HEALTH:
+                self.fmu_health = (int(values["SigmaNav"]), int(values["SigmaProp"]), int(values["SigmaComm"]))
             elif name == smi.FMU_SUPERVISORY:
                 self.fmu_hb_t = now  # a supervisory frame is as good a sign of life
                 if self.supervision is None or values != self.supervision:

@@ -154,6 +154,7 @@ class World:
         gw_down, ap_end = memory_pair()
         ap_ep = self._endpoint(ap_end, i + 1, 1, link_key, "autopilot", i)
         autopilot = Autopilot(vehicle, i + 1, [ap_ep], profiles=["fmu"], epoch_unix=self.clock.epoch_unix)
+        autopilot.telemetry.fmu_health = lambda: smi_node.fmu_health
         gateway = LockFilterGateway(i, gw_up, gw_down, fmu, params=self.fmu_params, fence=self._geofence(home_ne),
                                     key=link_key, clock=self.clock.unix, on_event=self._emit("gateway"))
         scm_fmu_ep = self._endpoint(scm_end, i + 1, self.config.mesh_compid, link_key, "scm", i)

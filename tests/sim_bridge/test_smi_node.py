@@ -139,3 +139,23 @@ def test_link_heartbeat_age_is_reported() -> None:
     b.run(0.3)
     assert b.last[smi.LINK]["HbAgeMs"] == pytest.approx(1234, abs=1)
     b.close()
+
+
+def test_fmu_health_vector_reaches_the_gcs_as_sys_status_bits():
+    """The monitor's verdict is visible to a GCS: SYS_STATUS health bits follow the FMU's health vector."""
+    from sim_bridge.autopilot_streams import SENSOR_GPS, SENSOR_MOTORS, SENSOR_PREARM, sensor_health
+    from sim_bridge.vehicle import Vehicle
+
+    b = Bench()
+    b.fmu.send(smi.FMU_HEALTH, {"SigmaNav": 0, "SigmaProp": 1, "SigmaComm": 0, "FailedMotor": 5, "FaultFlags": 0}, 0.0)
+    b.run(0.02)
+    assert b.node.fmu_health == (0, 1, 0)  # an authentic FMU_HEALTH frame is kept for the autopilot
+    b.close()
+    st = Vehicle(seed=1).state
+    nominal = sensor_health(st, (0, 0, 0))
+    assert nominal & SENSOR_GPS and nominal & SENSOR_MOTORS and nominal & SENSOR_PREARM
+    prop = sensor_health(st, (0, 1, 0))
+    assert prop & SENSOR_GPS and not prop & SENSOR_MOTORS and not prop & SENSOR_PREARM
+    nav = sensor_health(st, (2, 0, 0))
+    assert not nav & SENSOR_GPS and nav & SENSOR_MOTORS
+    assert sensor_health(st, None) == sensor_health(st)  # no FMU: the vehicle's own checks only
