@@ -37,7 +37,7 @@ from companion.mission import build_mission
 from fmu_gateway.bus import DEFAULT_GROUP
 from sim_bridge.api import VehicleState
 from sitl_core.clock import START_FILE_ENV
-from sitl_core.keys import key_name
+from sitl_core.keys import KeyMaterialError, key_name
 from swarm_sitl.gcs_relay import GcsRelay, Telemetry
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
@@ -281,7 +281,10 @@ class RealtimeRun:
         os.replace(tmp, start_file)
         self.started = True
         if not self.vehicles_only and any(f.kind in ATTACKS | TAP_KINDS for f in self.faults):
-            self.attacker = self._attacker()
+            try:
+                self.attacker = self._attacker()
+            except (OSError, ValueError, KeyMaterialError) as exc:  # the run goes on; those faults say why
+                self.log(f"attacks disabled: {exc}")
         self.log(f"{len(specs)} processes started and ready in {time.monotonic() - t0:.1f} s; simulated time 0 now")
 
     def _attacker(self) -> RtAttacker:
@@ -362,10 +365,9 @@ class RealtimeRun:
             self._send_failure(f)
             self.pending.append((f, now, 1))
             if f.kind == "radio_loss" and self.attacker is not None:  # and on the mesh, as lockstep's node loss
-                self._emit(f.agent, "fault_injection", kind=f.kind, via=self.attacker.start(f, now), p=f.magnitude)
+                self._start_attack(f, now, p=f.magnitude)
         elif f.kind in ATTACKS and self.attacker is not None:
-            self._emit(f.agent, "fault_injection", kind=f.kind, via=self.attacker.start(f, now),
-                       rate_hz=10, duration_s=f.duration_s)
+            self._start_attack(f, now, rate_hz=10, duration_s=f.duration_s)
         elif f.kind in SIGNAL_FAULTS and not self.vehicles_only:
             name = f"{ident}.companion"
             self.killed.add(name)
@@ -373,6 +375,13 @@ class RealtimeRun:
             self._emit(f.agent, "fault_injection", kind=f.kind, via=f"signal {SIGNAL_FAULTS[f.kind].name} to {name}")
         else:
             self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result="not supported in real time")
+
+    def _start_attack(self, f: FaultSpec, now: float, **fields: Any) -> None:
+        assert self.attacker is not None
+        try:
+            self._emit(f.agent, "fault_injection", kind=f.kind, via=self.attacker.start(f, now), **fields)
+        except (OSError, ValueError, KeyMaterialError) as exc:  # e.g. the SMI group cannot be joined
+            self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result=f"error: {exc}")
 
     def _send_failure(self, f: FaultSpec) -> None:
         unit, ftype = INJECT[f.kind]

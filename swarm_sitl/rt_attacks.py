@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 from companion.config import SwarmConfig
@@ -138,7 +139,10 @@ class RtAttacker:
             return "mesh hub control loss"
         r = _Running(f, now + (f.duration_s or DEFAULT_ATTACK_S), now)
         if f.kind == "forged_health":
-            bus = open_smi_bus(self.smi_url(f.agent), f.agent)
+            try:
+                bus = open_smi_bus(self.smi_url(f.agent), f.agent)
+            except can.CanError as exc:  # the launcher reports OSError/ValueError as a failed injection
+                raise OSError(f"SMI {self.smi_url(f.agent)}: {exc}") from None
             r.closers.append(bus.close)
             r.parts["smi"] = (bus, SmiEndpoint(bus, SmiAuth(self.rng.bytes(16), f.agent,
                                                            freshness_start=wallclock_freshness())))
