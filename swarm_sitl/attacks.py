@@ -33,6 +33,40 @@ REPLAY_BUFFER = 400
 # SET_POSITION_TARGET type_mask bits: ignore position (0x7), velocity (0x38), accel (0x1C0), yaw rate 0x800
 USE_VELOCITY = 0x7 | 0x1C0 | 0x400 | 0x800
 USE_POSITION = 0x38 | 0x1C0 | 0x400 | 0x800
+FAR_M = 10_000.0  # 10 km north: far outside any geofence
+FORGED_FMU_HEALTH: dict[str, float] = {"SigmaNav": 2, "SigmaProp": 2, "SigmaComm": 2, "FailedMotor": 1, "FaultFlags": 0}
+
+
+# The frames, shared with the real-time launcher's attacks (swarm_sitl/rt_attacks.py).
+def forged_state(mav: Any, now: float, agent: int, pos_ned: tuple[float, float, float], epoch: int,
+                 cleared_epoch: int, health_seq: int) -> Any:
+    """A SWARM_AGENT_STATE saying `agent` is FAILED on every function (encoded with the forger's `mav`)."""
+    n, e, d = pos_ned
+    return mav.swarm_agent_state_encode(
+        time_ms=int(now * 1000), epoch=epoch, digest=0, cleared_epoch=cleared_epoch,
+        lat=0, lon=0, x=n, y=e, z=-d, vx=0.0, vy=0.0, vz=0.0, task_id=65535, health_seq=health_seq,
+        cells_searched=0, agent_id=agent, sigma_nav=2, sigma_prop=2, sigma_comm=2, fsm_state=0, role=0,
+        battery=100,
+    )
+
+
+def forged_bid(mav: Any, agent: int, epoch: int) -> Any:
+    """A SWARM_BID of cost 0 for tasks 0..15 in `agent`'s name."""
+    return mav.swarm_bid_encode(
+        completed=0, epoch=epoch, x=0.0, y=0.0, cost=[0.0] * 16, task_ids=list(range(16)), agent_id=agent,
+        sigma_nav=0, sigma_prop=0, sigma_comm=0, chunk=0, n_chunks=1, count=16,
+    )
+
+
+def rogue_setpoint(mav: Any, now: float, sysid: int, magnitude: float, k: int) -> Any:
+    """The k-th rogue setpoint: odd k a velocity of `magnitude` m/s north (30 if not above 1), even k a
+    position FAR_M north of home."""
+    if k % 2:
+        speed = magnitude if magnitude > 1.0 else 30.0
+        return mav.set_position_target_local_ned_encode(
+            int(now * 1000), sysid, 1, 1, USE_VELOCITY, 0, 0, 0, speed, 0.0, 0.0, 0, 0, 0, 0, 0)
+    return mav.set_position_target_local_ned_encode(
+        int(now * 1000), sysid, 1, 1, USE_POSITION, FAR_M, 0.0, -20.0, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
 class _InjectLink:
@@ -99,26 +133,16 @@ class Attacker:
         # On the agent's SMI: an FMU_HEALTH saying every function FAILED, under a guessed key.
         bus = a.fmu.ep.bus
         forger = SmiEndpoint(bus, SmiAuth(self._intruder_key(16), a.index, freshness_start=10**9))
-        forger.send(smi.FMU_HEALTH, {"SigmaNav": 2, "SigmaProp": 2, "SigmaComm": 2, "FailedMotor": 1,
-                                     "FaultFlags": 0}, now)
+        forger.send(smi.FMU_HEALTH, FORGED_FMU_HEALTH, now)
         # On the mesh: the same claim in the agent's name.
         ep = self._mesh_intruder(a.index)
-        n, e, d = a.pos_swarm()
-        ep.send(ep.mav.swarm_agent_state_encode(
-            time_ms=int(now * 1000), epoch=a.scm.epoch + 1, digest=0, cleared_epoch=a.scm.cleared_epoch,
-            lat=0, lon=0, x=n, y=e, z=-d, vx=0.0, vy=0.0, vz=0.0, task_id=65535, health_seq=60000 + r.sent,
-            cells_searched=0, agent_id=a.index, sigma_nav=2, sigma_prop=2, sigma_comm=2, fsm_state=0, role=0,
-            battery=100,
-        ))
+        ep.send(forged_state(ep.mav, now, a.index, a.pos_swarm(), a.scm.epoch + 1, a.scm.cleared_epoch,
+                             60000 + r.sent))
 
     def _forged_bid(self, now: float, r: _Running) -> None:
         a = self.world.agents[r.fault.agent]
         ep = self._mesh_intruder(a.index)
-        ids = list(range(16))
-        ep.send(ep.mav.swarm_bid_encode(
-            completed=0, epoch=a.scm.epoch, x=0.0, y=0.0, cost=[0.0] * 16, task_ids=ids, agent_id=a.index,
-            sigma_nav=0, sigma_prop=0, sigma_comm=0, chunk=0, n_chunks=1, count=16,
-        ))
+        ep.send(forged_bid(ep.mav, a.index, a.scm.epoch))
 
     def _replay(self, now: float, r: _Running) -> None:
         if not self.recorded:
@@ -135,13 +159,4 @@ class Attacker:
     def _scm_rogue_setpoint(self, now: float, r: _Running) -> None:
         a = self.world.agents[r.fault.agent]
         ep = a.endpoints["scm"]
-        mav: Any = ep.mav
-        sysid = a.index + 1
-        speed = r.fault.magnitude if r.fault.magnitude > 1.0 else 30.0
-        if r.sent % 2:
-            ep.send(mav.set_position_target_local_ned_encode(
-                int(now * 1000), sysid, 1, 1, USE_VELOCITY, 0, 0, 0, speed, 0.0, 0.0, 0, 0, 0, 0, 0))
-        else:
-            far = 10_000.0  # 10 km north: far outside any geofence
-            ep.send(mav.set_position_target_local_ned_encode(
-                int(now * 1000), sysid, 1, 1, USE_POSITION, far, 0.0, -20.0, 0, 0, 0, 0, 0, 0, 0, 0))
+        ep.send(rogue_setpoint(ep.mav, now, a.index + 1, r.fault.magnitude, r.sent))

@@ -40,7 +40,15 @@ from fmu_gateway.secoc import SmiAuth, wallclock_freshness
 from sitl_core import keys as keystore
 from sitl_core.links import UdpLink
 from sitl_core.mav import MavEndpoint
-from swarm_sitl.attacks import ATTACK_RATE_HZ, DEFAULT_ATTACK_S, REPLAY_BUFFER, USE_POSITION, USE_VELOCITY
+from swarm_sitl.attacks import (
+    ATTACK_RATE_HZ,
+    DEFAULT_ATTACK_S,
+    FORGED_FMU_HEALTH,
+    REPLAY_BUFFER,
+    forged_bid,
+    forged_state,
+    rogue_setpoint,
+)
 from swarm_sitl.scenario import FaultSpec
 
 MESH_ATTACKS = {"forged_health", "forged_bid", "replay"}
@@ -49,7 +57,6 @@ TAP_KINDS = MESH_ATTACKS | {"radio_loss"}  # faults that need the hub's control 
 ROGUE_LINK_ID = 1  # the rogue module signs its own stream (the companion's own is link id 0)
 REPLAY_MIN_AGE_S = 1.0  # replay frames at least this old (wall): the receivers have seen newer ones
 REPLAY_PER_TICK = 8
-FAR_M = 10_000.0  # 10 km north of home: outside any scenario geofence
 
 
 class HubTap:
@@ -203,27 +210,19 @@ class RtAttacker:
     # ------------------------------------------------------------------ the attacks
     def _forged_health(self, now: float, r: _Running) -> None:
         i = r.fault.agent
-        bus, ep = r.parts["smi"]
-        ep.send(smi.FMU_HEALTH, {"SigmaNav": 2, "SigmaProp": 2, "SigmaComm": 2, "FailedMotor": 1, "FaultFlags": 0}, now)
+        _bus, ep = r.parts["smi"]
+        ep.send(smi.FMU_HEALTH, FORGED_FMU_HEALTH, now)
         mesh: MavEndpoint = r.parts["mesh"]
-        s = self.states.get(SwarmConfig.mesh_sysid(i))
-        n, e, d = self.pos(i) or (0.0, 0.0, 0.0)
-        mesh.send(mesh.mav.swarm_agent_state_encode(
-            time_ms=int(now * 1000), epoch=(s.epoch if s else 0) + 1, digest=0,
-            cleared_epoch=s.cleared_epoch if s else 0, lat=0, lon=0, x=n, y=e, z=-d, vx=0.0, vy=0.0, vz=0.0,
-            task_id=65535, health_seq=((s.health_seq if s else 0) + 1000 + r.sent) % 65536,
-            cells_searched=0, agent_id=i, sigma_nav=2, sigma_prop=2, sigma_comm=2, fsm_state=0, role=0,
-            battery=100,
-        ))
+        s = self.states.get(SwarmConfig.mesh_sysid(i))  # the agent's latest genuine state, heard by the tap
+        epoch, cleared, seq = (s.epoch, s.cleared_epoch, s.health_seq) if s else (0, 0, 0)
+        mesh.send(forged_state(mesh.mav, now, i, self.pos(i) or (0.0, 0.0, 0.0), epoch + 1, cleared,
+                               (seq + 1000 + r.sent) % 65536))
 
     def _forged_bid(self, now: float, r: _Running) -> None:
         i = r.fault.agent
         s = self.states.get(SwarmConfig.mesh_sysid(i))
         mesh: MavEndpoint = r.parts["mesh"]
-        mesh.send(mesh.mav.swarm_bid_encode(
-            completed=0, epoch=s.epoch if s else 0, x=0.0, y=0.0, cost=[0.0] * 16, task_ids=list(range(16)),
-            agent_id=i, sigma_nav=0, sigma_prop=0, sigma_comm=0, chunk=0, n_chunks=1, count=16,
-        ))
+        mesh.send(forged_bid(mesh.mav, i, s.epoch if s else 0))
 
     def _replay(self, now: float, r: _Running) -> None:
         old = time.monotonic() - REPLAY_MIN_AGE_S
@@ -235,12 +234,4 @@ class RtAttacker:
 
     def _scm_rogue_setpoint(self, now: float, r: _Running) -> None:
         ep: MavEndpoint = r.parts["scm"]
-        mav: Any = ep.mav
-        sysid = self.cfg.ap_sysid(r.fault.agent)
-        speed = r.fault.magnitude if r.fault.magnitude > 1.0 else 30.0
-        if r.sent % 2:
-            ep.send(mav.set_position_target_local_ned_encode(
-                int(now * 1000), sysid, 1, 1, USE_VELOCITY, 0, 0, 0, speed, 0.0, 0.0, 0, 0, 0, 0, 0))
-        else:
-            ep.send(mav.set_position_target_local_ned_encode(
-                int(now * 1000), sysid, 1, 1, USE_POSITION, FAR_M, 0.0, -20.0, 0, 0, 0, 0, 0, 0, 0, 0))
+        ep.send(rogue_setpoint(ep.mav, now, self.cfg.ap_sysid(r.fault.agent), r.fault.magnitude, r.sent))

@@ -29,7 +29,8 @@ from fmu_gateway.secoc import SmiAuth, wallclock_freshness
 from sitl_core import keys as keystore
 from sitl_core.links import UdpLink
 from sitl_core.mav import SIGNATURE_LEN, MavEndpoint
-from swarm_sitl.rt_attacks import FAR_M, ROGUE_LINK_ID, RtAttacker
+from swarm_sitl.attacks import FAR_M
+from swarm_sitl.rt_attacks import ROGUE_LINK_ID, RtAttacker
 from swarm_sitl.runfolder import read_summary, validate_summary
 from swarm_sitl.scenario import FaultSpec, load_scenario
 from tests.swarm_sitl.test_realtime import _launch, _offset, _stop
