@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from sitl_core.keys import key_name
 from swarm_sitl.cli import UserError
 from swarm_sitl.realtime import Ports, _fence_arg
+from swarm_sitl.runner import vehicle_params
 from swarm_sitl.scenario import Scenario, load_scenario
 
 COMPONENTS = ("sim_bridge", "fmu_gateway", "companion")
@@ -54,7 +55,7 @@ def component_argv(component: str, sc: Scenario, i: int, keys: str, smi: str, a:
                 "--smi", smi, "--smi-key", smi_key]
         argv += ["--api", a.api_url] if a.api_url else []
         argv += ["--gcs", a.gcs_url] if a.gcs_url else []
-        return argv + [f"--param={k}={v:g}" for k, v in sc.params.vehicle.items()]
+        return argv + [f"--param={k}={v:g}" for k, v in vehicle_params(sc, i).items()]
     if component == "fmu_gateway":
         g = sc.geofence
         argv = ["--agent", str(i), "--smi", smi, "--key", smi_key,

@@ -42,7 +42,7 @@ from swarm_sitl.gcs_relay import GcsRelay, Telemetry
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, validate_summary, write_summary
-from swarm_sitl.runner import key_loader, scenario_from_args
+from swarm_sitl.runner import key_loader, scenario_from_args, vehicle_params
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
 from swarm_sitl.summarize import fault_records, spurious_enforcements
 from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
@@ -133,7 +133,7 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
                f"--home={lat:.7f},{lon:.7f},{alt:.2f}", "--seed", str(sc.seed * 1000 + i),
                f"--wind={w.n:g},{w.e:g},{w.gust:g}", "--duration", bound,
                "--events", str(ev / f"{ident}.vehicle.jsonl")]
-    vehicle += [x for k, v in sc.params.vehicle.items() for x in (f"--param={k}={v:g}",)]
+    vehicle += [f"--param={k}={v:g}" for k, v in vehicle_params(sc, i).items()]
     if vehicles_only:
         return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder.path / "logs" / f"{ident}.vehicle.log")]
     vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", link_key,

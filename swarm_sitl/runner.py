@@ -29,6 +29,16 @@ def scenario_from_args(a: argparse.Namespace) -> Scenario:
     return sc
 
 
+def vehicle_params(sc: Scenario, agent: int) -> dict[str, float]:
+    """Agent `agent`'s vehicle parameters: the scenario's, plus its RTB altitude corridor (paper §IV-B:
+    pre-allocated altitudes by agent id) as RTL_RETURN_ALT, so an RTB the FMU enforces flies in the same
+    corridor as one the companion chooses. A scenario that sets RTL_RETURN_ALT keeps its value."""
+    from companion.config import SwarmConfig
+
+    corridor = SwarmConfig.from_scenario(sc).fsm.corridor_alt(agent)
+    return {"RTL_RETURN_ALT": round(corridor, 2), **sc.params.vehicle}
+
+
 def key_loader(keys_dir: str | Path, agents: int) -> Callable[[str, int | None], bytes]:
     """Keys from `keys_dir`, generating missing ones there first (0600, never in the repo)."""
     keyfiles.generate_keys(keys_dir, agents)
@@ -87,7 +97,7 @@ def build_summary(world: Any, wall_s: float) -> dict[str, Any]:
         "tasks": {"auctions": max((a.scm.market.stats.clearings for a in world.agents), default=0),
                   "orphaned": audit["orphaned"], "duplicated": audit["duplicated"]},
         "targets": {"total": len(world.sc.target_positions()), "found": len(found),
-                    "first_found_s": min(found.values()) if found else None},
+                    "first_found_s": round(min(found.values()), 3) if found else None},
         "safety": {"crashes": len(world.watch.crashed), "geofence_breaches": world.watch.breaches,
                    "min_separation_m": round(world.watch.min_separation_m, 2)
                    if world.watch.min_separation_m != float("inf") else -1.0,

@@ -62,9 +62,11 @@ def propagation_time(events: Sequence[Event], subject: int, health: Sequence[str
     return None
 
 
-def dropped_after(events: Sequence[Event], t0: float) -> set[int]:
-    """Agents some companion removed from its roster after t0 (cut off: they cannot agree with the rest)."""
-    return {e["peer"] for e in events if e["t"] >= t0 and _is(e, "scm", "agent_lost")}
+def dropped_after(events: Sequence[Event], t0: float, subject: int) -> set[int]:
+    """Agents the others removed from their rosters after t0 (cut off: they cannot agree with the rest).
+    What the faulty `subject` itself drops does not count: cut off, it drops everyone else."""
+    return {e["peer"] for e in events
+            if e["t"] >= t0 and _is(e, "scm", "agent_lost") and e["agent"] != subject}
 
 
 def agreement_time(events: Sequence[Event], t0: float, live: Sequence[int]) -> float | None:
@@ -127,9 +129,13 @@ def fault_records(events: Sequence[Event], agents: Sequence[int], tilt: dict[int
                 rec["health_vector"] = list(det.get("health_vector", NOMINAL_H))
             if rec["health_vector"] != NOMINAL_H:
                 rec["propagated_s"] = propagation_time(events, a, rec["health_vector"], t0, live)
-                cut_off = dropped_after(events, t0)
+                cut_off = dropped_after(events, t0, a)
                 rec["reallocated_s"] = agreement_time(events, t0, [x for x in live if x not in cut_off])
-        enf = _first(events, "vehicle", "supervisory_applied", a, t0, t1)
+        # The first action applied on the vehicle, or the FMU seeing its demand already in effect (a HOLD
+        # of a vehicle that was loitering anyway needs no action, yet it is enforced from then on).
+        applied = [x for x in (_first(events, "vehicle", "supervisory_applied", a, t0, t1),
+                               _first_in_effect(events, a, t0, t1)) if x is not None]
+        enf = min(applied, key=lambda x: x["t"]) if applied else None
         if enf is None and kind == "scm_rogue_setpoint" and rec["detected_s"] is not None:
             enf = {"t": rec["detected_s"]}  # the gateway's refusal is the enforcement: the setpoint never flew
         if enf is not None:
@@ -140,6 +146,14 @@ def fault_records(events: Sequence[Event], agents: Sequence[int], tilt: dict[int
             and rec["max_tilt_deg"] < MAX_TILT_DEG
         out.append(rec)
     return out
+
+
+def _first_in_effect(events: Sequence[Event], agent: int, t0: float, t1: float) -> Event | None:
+    for e in events:
+        if t0 <= e["t"] < t1 and e.get("agent") == agent and _is(e, "fmu", "enforcement") \
+                and e.get("phase") == "in_effect":
+            return e
+    return None
 
 
 def spurious_enforcements(events: Sequence[Event]) -> int:

@@ -45,6 +45,7 @@ from sitl_core.mav import MavEndpoint
 from swarm_sitl import attacks
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder
+from swarm_sitl.runner import vehicle_params
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
 
 PHYSICS_HZ = 250
@@ -138,7 +139,7 @@ class World:
         lat, lon, alt = sc.home_geo(i)
         home_ne = sc.homes()[i]
         vehicle = Vehicle(sysid=i + 1, home=GeoPoint(lat, lon, alt), seed=sc.seed * 1000 + i, dt=self.dt,
-                          params=dict(sc.params.vehicle))
+                          params=vehicle_params(sc, i))
         vehicle.set_wind(sc.wind.n, sc.wind.e, sc.wind.gust)
         smi_key, link_key = self.keys("smi", i), self.keys("link", i)
         capture = str(self.folder.smi_log(ident)) if self.capture else None

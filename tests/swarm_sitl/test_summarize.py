@@ -79,8 +79,23 @@ def test_an_agent_whose_radio_died_is_known_by_being_dropped():
         ev(41.5, 0, "scm", "agent_lost", peer=3),
         ev(41.6, 1, "scm", "agent_lost", peer=3),
         ev(41.7, 2, "scm", "agent_lost", peer=3),
+        *[ev(41.6, 3, "scm", "agent_lost", peer=p) for p in (0, 1, 2)],  # cut off, D drops everyone
         *[ev(41.8, a, "scm", "assignment", epoch=2, digest="dd") for a in (0, 1, 2)],
     ]
     (rec,) = fault_records(evs, [0, 1, 2, 3], {}, end_s=100.0)
     assert rec["health_vector"] == hf
     assert (rec["detected_s"], rec["propagated_s"], rec["reallocated_s"]) == (41.1, 41.7, 41.8)
+
+
+def test_a_hold_already_in_effect_is_enforced_when_the_fmu_sees_it():
+    """SCM crash: the autopilot was already loitering (offboard loss), so the FMU's HOLD needs no vehicle
+    action; it is enforced when the FMU sees it in effect, not 5 s later at the RTB."""
+    evs = [
+        ev(40.0, 1, "world", "fault_onset", kind="scm_crash", instance=0, magnitude=1.0),
+        ev(42.0, 1, "fmu", "detection", fault="SCM_LOST", health_vector=["NOMINAL"] * 3),
+        ev(42.0, 1, "fmu", "enforcement", phase="commanded", action="HOLD"),
+        ev(42.004, 1, "fmu", "enforcement", phase="in_effect", fault="SCM_LOST"),
+        ev(47.0, 1, "vehicle", "supervisory_applied", action="RTB"),
+    ]
+    (rec,) = fault_records(evs, [0, 1, 2, 3], {}, end_s=100.0)
+    assert rec["enforced_s"] == 42.004
