@@ -211,6 +211,11 @@ class CoverageMap:
     def count(self) -> int:
         return int(self.bits.sum())
 
+    @property
+    def version(self) -> int:
+        """Bumped whenever a cell becomes searched: derived views may be cached on it."""
+        return self._version
+
     def mark(self, cell: int) -> bool:
         """Mark a cell; True when it was new."""
         if self.bits[cell]:

@@ -119,6 +119,7 @@ class SwarmCoordinator:
         self.health_known = smi is None and health_fn is None
         self._health_raw: Any = None  # last frozen health input and its conversion (as_health per step)
         self._health_conv: Health = NOMINAL_HEALTH
+        self._role_of: tuple[Any, CoverageMap, int, Role] | None = None  # (assignment, coverage, version, role)
         self.health_seq = 0
         self.imposed: str | None = None  # FMU supervision: None, "HOLD", "RTB", "LAND"
         self.searched_by_me: dict[int, float] = {}
@@ -163,6 +164,16 @@ class SwarmCoordinator:
 
     @property
     def role(self) -> Role:
+        # Asked several times per step; it changes only with the (frozen) assignment or a searched cell.
+        a, cov = self.market.assignment, self.coverage
+        cached = self._role_of
+        if cached is not None and cached[0] is a and cached[1] is cov and cached[2] == cov.version:
+            return cached[3]
+        role = self._derive_role()
+        self._role_of = (a, cov, cov.version, role)
+        return role
+
+    def _derive_role(self) -> Role:
         kinds = {self.mission.tasks[t].kind for t in self.bundle}
         if RELAY in kinds:
             return Role.RELAY
