@@ -206,6 +206,7 @@ class CoverageMap:
         self.bits = np.zeros(cells_total, dtype=bool)
         self._version = 0
         self._mask_of: tuple[int, Mission, int] | None = None  # (version, mission, completed mask)
+        self._complete_at, self._complete = -1, False  # complete() as of version _complete_at
 
     @property
     def count(self) -> int:
@@ -267,7 +268,9 @@ class CoverageMap:
         return mask
 
     def complete(self) -> bool:
-        return bool(self.bits.all())
+        if self._complete_at != self._version:  # asked every step; cells change a few times a second
+            self._complete_at, self._complete = self._version, bool(self.bits.all())
+        return self._complete
 
 
 # --------------------------------------------------------------------------------- targets
