@@ -495,7 +495,7 @@ class SwarmCoordinator:
     def _separated(self, now: float, sp: tuple[float, float, float]) -> tuple[float, float, float]:
         if self.telemetry.pos is None:
             return sp
-        peers = [(p.agent, (p.pos[0], p.pos[1], -p.pos[2]), math.hypot(p.vel[0], p.vel[1]))
+        peers = [(p.agent, (p.pos[0], p.pos[1], -p.pos[2]), (p.vel[0], p.vel[1]))
                  for p in self.peers.values() if not p.lost and now - p.last_heard < 1.0 and -p.pos[2] > 1.0]
         out, yielded = deconflict(self.agent_id, self.telemetry.pos, sp, peers)
         if yielded != self._yielding:

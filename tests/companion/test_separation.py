@@ -13,9 +13,9 @@ def test_higher_id_holds_altitude_and_backs_away() -> None:
 
 def test_parallel_vertical_descents_6_m_apart_do_not_block() -> None:
     # both straight down above homes 6 m apart, the lower id hovering: no yield
-    assert deconflict(1, (0.0, 6.0, 30.0), (0.0, 6.0, 4.0), [(0, (0.0, 0.0, 25.0, ), 0.0)])[1] is None
+    assert deconflict(1, (0.0, 6.0, 30.0), (0.0, 6.0, 4.0), [(0, (0.0, 0.0, 25.0), (0.0, 0.0))])[1] is None
     # the same peer moving horizontally at 5 m/s blocks
-    assert deconflict(1, (0.0, 6.0, 30.0), (0.0, 6.0, 4.0), [(0, (0.0, 0.0, 25.0), 5.0)])[1] == 0
+    assert deconflict(1, (0.0, 6.0, 30.0), (0.0, 6.0, 4.0), [(0, (0.0, 0.0, 25.0), (0.0, 5.0))])[1] == 0
 
 
 def test_lower_id_carries_on_and_no_conflict_outside_band_or_range() -> None:
@@ -27,7 +27,14 @@ def test_lower_id_carries_on_and_no_conflict_outside_band_or_range() -> None:
 
 def test_back_away_does_not_push_into_a_third_agent() -> None:
     # agent 2 is too close to agent 1 (west of it); agent 3 hovers to the east: the escape is not east
-    peers = [(1, (0.0, -2.0, 30.0), 3.0), (3, (0.0, 3.0, 30.0), 0.0)]
+    peers = [(1, (0.0, -2.0, 30.0), (0.0, 3.0)), (3, (0.0, 3.0, 30.0), (0.0, 0.0))]
     sp, who = deconflict(2, (0.0, 0.0, 29.0), (0.0, 0.0, 4.0), peers)
     assert who == 1 and sp[2] == 29.0
     assert abs(sp[1]) < 0.5 * 10.0  # mostly north/south, not straight east into agent 3
+
+
+def test_predicted_track_counts_not_only_the_present_position() -> None:
+    # agent 0 is 15 m west now but flies east at 5 m/s: within 2 s it passes right by agent 1's descent
+    me, sp = (0.0, 0.0, 30.0), (0.0, 0.0, 4.0)
+    assert deconflict(1, me, sp, [(0, (0.0, -15.0, 25.0), (0.0, 5.0))])[1] == 0
+    assert deconflict(1, me, sp, [(0, (0.0, -15.0, 25.0), (0.0, -5.0))])[1] is None  # flying away
