@@ -165,8 +165,6 @@ def test_link_loss_the_swarm_drops_c_and_reallocates_within_budget(link_loss):
     assert agreed[0] - max(e["t"] for e in lost if e) <= REALLOCATE_BUDGET_S
 
 
-@pytest.mark.xfail(reason="summarize.py leaves every agent the cut-off C dropped (A, B, D) out of the agreement, "
-                          "so reallocated_s stays null; see notes/requests.md", strict=False)
 def test_link_loss_summary_has_propagation_and_reallocation_times(link_loss):
     rec = link_loss.fault("radio_loss", agent=2)
     assert rec["propagated_s"] is not None and rec["reallocated_s"] is not None
@@ -201,16 +199,13 @@ def test_scm_crash_holds_then_returns(scm_crash):
     commanded = [(e["t"], e["action"]) for e in scm_crash.select("enforcement", 1, "fmu", after=t0, phase="commanded")]
     assert [a for _, a in commanded][:2] == ["HOLD", "RTB"], commanded
     assert commanded[1][0] - commanded[0][0] == pytest.approx(P.SCM_GRACE_S, abs=0.1)
-    assert scm_crash.applied(1, after=t0)[-1] == "RTB" and rec["enforced_s"] >= commanded[1][0]
+    assert scm_crash.applied(1, after=t0)[-1] == "RTB"
     # what B flew: loiter (HOLD) while the FMU waits for its SCM, then RTL
     modes = _modes(scm_crash, "B")
     assert {m for t, m in modes if commanded[0][0] + 0.5 <= t < commanded[1][0]} == {"AUTO_LOITER"}
     assert {m for t, m in modes if t >= commanded[1][0] + 0.5} == {"AUTO_RTL"}
 
 
-@pytest.mark.xfail(reason="summarize.py takes enforced_s from vehicle/supervisory_applied only; a HOLD already in "
-                          "effect (the autopilot loitered on offboard loss) emits none, so enforced_s is the RTB "
-                          "SCM_GRACE_S later; see notes/requests.md", strict=False)
 def test_scm_crash_enforced_when_the_hold_took_effect(scm_crash):
     rec = scm_crash.fault("scm_crash", agent=1)
     det = scm_crash.first("detection", 1, "fmu", after=rec["onset_s"])
@@ -287,8 +282,6 @@ def test_mass_rtb_keeps_separation_on_the_way_home(mass_rtb):
         assert d1 <= 0.6 * d0 or d1 < 3.0, (ident, d0, d1)
 
 
-@pytest.mark.xfail(reason="every vehicle has the same RTL_RETURN_ALT (30 m) and FMU RTB_ALT 0 means the autopilot's "
-                          "own, so an FMU-imposed RTB flies no per-agent corridor; see notes/requests.md", strict=False)
 def test_mass_rtb_returns_in_altitude_corridors_by_agent_id(mass_rtb):
     rows = _trajectory(mass_rtb)
     homes = dict(zip("ABCD", mass_rtb.scenario.homes(), strict=False))
