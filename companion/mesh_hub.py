@@ -72,6 +72,7 @@ class MeshHub:
         self.addr_of: dict[int, tuple[str, int]] = {}  # mesh sysid -> address
         self.pos: dict[int, tuple[float, float, float]] = {}
         self._queue: list[tuple[float, int, tuple[str, int], bytes]] = []
+        self._last_due: dict[tuple[int | None, int], float] = {}  # (src, dst) -> last delivery time
         self._seq = 0
         self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0}
         self.control_key = control_key
@@ -161,7 +162,12 @@ class MeshHub:
                 if len(self._queue) >= MAX_QUEUE:
                     self.stats["overflow"] += 1
                     continue
-                heapq.heappush(self._queue, (now + delay, self._seq, daddr, data))
+                # A radio link is FIFO: the delay follows the distance, which changes between frames, but
+                # a frame never overtakes an earlier one of the same sender to the same receiver (MAVLink
+                # signing would refuse the overtaken one as a replay).
+                due = max(now + delay, self._last_due.get((src, dst), -math.inf))
+                self._last_due[(src, dst)] = due
+                heapq.heappush(self._queue, (due, self._seq, daddr, data))
                 self._seq += 1
         while self._queue and self._queue[0][0] <= now:
             _, _, daddr, data = heapq.heappop(self._queue)

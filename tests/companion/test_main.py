@@ -107,3 +107,36 @@ def test_mesh_hub_relays_between_agents_and_applies_loss() -> None:
             hub.close()
             a.close()
             b.close()
+
+
+def test_mesh_hub_keeps_each_senders_frames_in_order() -> None:
+    """A link's delay follows the distance, which changes between frames; a later frame with a shorter
+    delay must still not overtake an earlier one (signing would refuse the overtaken frame as a replay)."""
+    d = load_dialect()
+    key = os.urandom(32)
+    delays = iter([0.2, 0.0] * 40)  # every second frame would arrive first without the FIFO rule
+    hub = MeshHub(0, lambda dist: (0.0, next(delays, 0.0)))
+    a, b = open_mesh_link(f"hub://127.0.0.1:{hub.port}"), open_mesh_link(f"hub://127.0.0.1:{hub.port}")
+    ea = MavEndpoint(a, 1, 191, dialect=d, key=key, clock=time.time)
+    eb = MavEndpoint(b, 2, 191, dialect=d, key=key, clock=time.time)
+    try:
+        for _ in range(3):  # b announces itself so the hub learns its address
+            eb.send(eb.mav.swarm_target_report_encode(0, 0.0, 0.0, 0.1, 1, 1))
+            time.sleep(0.01)
+            hub.poll()
+        got: list[int] = []
+        for k in range(20):
+            ea.send(ea.mav.swarm_target_report_encode(k, 1.0, 2.0, 0.5, 9, 0))
+            time.sleep(0.01)
+            hub.poll()
+            got += [int(m.time_ms) for m in eb.recv() if m.target_id == 9]
+        for _ in range(40):
+            time.sleep(0.01)
+            hub.poll()
+            got += [int(m.time_ms) for m in eb.recv() if m.target_id == 9]
+        assert got == sorted(got) and len(got) == 20
+        assert eb.counters.rejected_replay == 0
+    finally:
+        hub.close()
+        a.close()
+        b.close()
