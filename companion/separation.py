@@ -5,9 +5,10 @@ changes altitude (climbing from the search altitude into its corridor, descendin
 towards home) through another's altitude. Rule, from the peers' last SWARM_AGENT_STATE (position and
 velocity): if a peer comes within H_SEP horizontally in the next LOOKAHEAD_S (straight-line
 prediction) and its altitude lies in the band this agent is about to sweep (current to target altitude,
-widened by V_SEP), the agent with the HIGHER id yields: it stops its altitude change where it is and,
-when the peer is also within V_SEP of its altitude, backs away to the side that stays clearest of every
-peer's predicted track. The lower id carries on. One agent of every pair yields, so a pair cannot
+widened by V_SEP), the agent with the HIGHER id yields: from a moving peer it stops its altitude change
+where it is (and backs away when the peer is also within V_SEP of its altitude); from a peer that stays
+(a relay, a hovering agent) it steps aside, since waiting would never end. Backing away goes to the side
+that stays clearest of every peer's predicted track. The lower id carries on. One agent of every pair yields, so a pair cannot
 deadlock. (The paper's reactive OD&CAS layer is the vehicle's; this is the coordination layer's share.)
 """
 
@@ -65,8 +66,9 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
         return setpoint, None
     dh, pid, p, moving = worst
     too_close = abs(p[2] - pos[2]) < v_sep and dh < (h_sep if moving else h_sep_still)
-    if not too_close:
+    if moving and not too_close:
         return (pos[0], pos[1], pos[2]), pid  # stop climbing/descending here until the peer has passed
+    # A peer that stays (a relay, a hovering agent) never passes: step aside instead of waiting for it.
     # Too close both ways: back away at our altitude to the side (away from this peer, or one of 8
     # compass directions) that stays farthest from every nearby peer's predicted track.
     near = [(a, b) for q, qp, _, (a, b) in tracks if q != me and abs(qp[2] - pos[2]) < 2 * v_sep]

@@ -5,7 +5,9 @@ from companion.separation import H_SEP_M, deconflict
 
 def test_higher_id_holds_altitude_and_backs_away() -> None:
     sp, who = deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 25.0))])
-    assert who == 0 and sp == (0.0, 0.0, 20.0)  # 5 m below agent 0: stop climbing, stay here
+    assert who == 0 and sp == (0.0, 0.0, 20.0)  # 5 m below a moving agent 0: stop climbing, stay here
+    sp, who = deconflict(2, (0.0, 0.0, 20.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 25.0), (0.0, 0.0))])
+    assert who == 0 and sp[2] == 20.0 and sp[0] < 0.0  # agent 0 hovers there (a relay): step aside
     sp, who = deconflict(2, (0.0, 0.0, 23.0), (0.0, 0.0, 30.0), [(0, (3.0, 0.0, 25.0))])
     assert who == 0 and sp[2] == 23.0  # too close in altitude: hold it and back away
     assert sp[0] < 0.0 and abs(sp[0]) == H_SEP_M
