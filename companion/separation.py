@@ -71,7 +71,8 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
     # A peer that stays (a relay, a hovering agent) never passes: step aside instead of waiting for it.
     # Too close both ways: back away at our altitude to the side (away from this peer, or one of 8
     # compass directions) that stays farthest from every nearby peer's predicted track.
-    near = [(a, b) for q, qp, _, (a, b) in tracks if q != me and abs(qp[2] - pos[2]) < 2 * v_sep]
+    near = [(a, b) for q, qp, _, (a, b) in tracks
+            if q != me and (q == pid or lo <= qp[2] <= hi or abs(qp[2] - pos[2]) < 2 * v_sep)]
     dn, de = pos[0] - p[0], pos[1] - p[1]
     d0 = math.hypot(dn, de)
     away = (1.0, 0.0) if d0 < 1e-6 else (dn / d0, de / d0)

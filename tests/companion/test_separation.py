@@ -40,3 +40,9 @@ def test_predicted_track_counts_not_only_the_present_position() -> None:
     me, sp = (0.0, 0.0, 30.0), (0.0, 0.0, 4.0)
     assert deconflict(1, me, sp, [(0, (0.0, -15.0, 25.0), (0.0, 5.0))])[1] == 0
     assert deconflict(1, me, sp, [(0, (0.0, -15.0, 25.0), (0.0, -5.0))])[1] is None  # flying away
+
+
+def test_step_aside_from_a_relay_far_above_in_the_band() -> None:
+    # climbing from 20 to 40 under a relay hovering at 30, 3 m away (10 m above: not "near" in altitude)
+    sp, who = deconflict(3, (0.0, 0.0, 20.0), (0.0, 0.0, 40.0), [(1, (3.0, 0.0, 30.0), (0.0, 0.0))])
+    assert who == 1 and sp[2] == 20.0 and sp[0] < 0.0
