@@ -1,5 +1,10 @@
 """Separation rule: the higher id yields when a lower id sits in the altitude band it is about to sweep."""
 
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from companion.separation import H_SEP_M, deconflict
 
 
@@ -46,3 +51,19 @@ def test_step_aside_from_a_relay_far_above_in_the_band() -> None:
     # climbing from 20 to 40 under a relay hovering at 30, 3 m away (10 m above: not "near" in altitude)
     sp, who = deconflict(3, (0.0, 0.0, 20.0), (0.0, 0.0, 40.0), [(1, (3.0, 0.0, 30.0), (0.0, 0.0))])
     assert who == 1 and sp[2] == 20.0 and sp[0] < 0.0
+
+
+coord = st.floats(-50, 50)
+alt = st.floats(0, 60)
+vel = st.tuples(st.floats(-8, 8), st.floats(-8, 8))
+
+
+@settings(max_examples=300, deadline=None)
+@given(me=st.integers(0, 7), pos=st.tuples(coord, coord, alt), sp=st.tuples(coord, coord, alt),
+       peers=st.lists(st.tuples(st.integers(0, 7), st.tuples(coord, coord, alt), vel), max_size=7))
+def test_deconflict_always_returns_a_finite_setpoint(me, pos, sp, peers) -> None:  # type: ignore[no-untyped-def]
+    out, who = deconflict(me, pos, sp, peers)
+    assert all(math.isfinite(x) for x in out)
+    assert who is None or who < me  # only lower ids are yielded to
+    if who is not None:
+        assert out[2] == pos[2]  # a yielding agent never changes altitude
