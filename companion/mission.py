@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sitl_core.geometry import point_in_polygon
+
 Point = tuple[float, float]
 
 SEARCH = 0  # task types, as in the dialect's SWARM_TASK_TYPE
@@ -64,19 +66,6 @@ class Task:
         return self.exit if self.exit is not None else self.entry
 
 
-def point_in_polygon(p: Point, poly: Sequence[Point]) -> bool:
-    """Even-odd rule; points exactly on an edge count as inside for the lower/left edges."""
-    x, y = p
-    inside = False
-    n = len(poly)
-    for i in range(n):
-        x1, y1 = poly[i]
-        x2, y2 = poly[(i + 1) % n]
-        if (y1 > y) != (y2 > y):
-            xc = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
-            if x < xc:
-                inside = not inside
-    return inside
 
 
 @dataclass

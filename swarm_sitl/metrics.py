@@ -10,7 +10,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from sim_bridge.api import VehicleState
-from swarm_sitl.scenario import Scenario, point_in_polygon
+from sitl_core.geometry import point_in_polygon
+from swarm_sitl.scenario import Scenario
 
 Vec3 = tuple[float, float, float]
 

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from sim_bridge.api import FaultKind
+from sitl_core.geometry import point_in_polygon
 
 DEFAULT_SCENARIO = "conops-motor-fault"
 VEHICLE_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in FaultKind)
@@ -274,19 +275,6 @@ def geo_to_local(origin: Origin, lat: float, lon: float) -> tuple[float, float]:
     return north, east
 
 
-def point_in_polygon(p: Point, poly: list[Point] | tuple[Point, ...]) -> bool:
-    """Even-odd rule on (north, east) points."""
-    x, y = p
-    inside = False
-    n = len(poly)
-    for i in range(n):
-        x1, y1 = poly[i]
-        x2, y2 = poly[(i + 1) % n]
-        if (y1 > y) != (y2 > y):
-            xc = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
-            if x < xc:
-                inside = not inside
-    return inside
 
 
 def polygon_area(poly: list[Point] | tuple[Point, ...]) -> float:
