@@ -19,7 +19,6 @@ endpoint signs, checks signatures the safe way and counts rejections.
 from __future__ import annotations
 
 import heapq
-import ipaddress
 import math
 import os
 import socket
@@ -29,7 +28,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from sitl_core.links import LinkError, UdpLink
+from sitl_core.links import LinkError, UdpLink, UdpSocketLink, _is_loopback
 
 LinkModel = Callable[[float], tuple[float, float]]  # distance_m -> (loss probability, delay s)
 Vec3 = tuple[float, float, float]
@@ -46,15 +45,6 @@ def radio_link_model(base_delay_s: float = 0.002, range_m: float | None = None) 
         return radio_link(d)[1], base_delay_s + d / 300_000.0
 
     return model
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def ideal_link(d: float) -> tuple[float, float]:
@@ -179,13 +169,11 @@ class MeshLink:
         self.mesh.detach(self.node)
 
 
-class UdpMeshLink:
+class UdpMeshLink(UdpSocketLink):
     """Real-time mesh without a hub: bind host:port, unicast each frame to every peer (host, port).
 
     Only loopback unless `allow_remote` (or SWARM_SITL_ALLOW_REMOTE=1, e.g. on a docker network where
     each agent has its own address): nothing leaves the host by accident."""
-
-    MAX_DRAIN = 512
 
     def __init__(self, port: int, peers: Iterable[int | tuple[str, int]], host: str = "127.0.0.1",
                  allow_remote: bool | None = None) -> None:
@@ -196,44 +184,12 @@ class UdpMeshLink:
         for h in [host] + [h for h, _ in plist]:
             if not allow_remote and not _is_loopback(h):
                 raise LinkError(f"mesh host {h}: not loopback; set SWARM_SITL_ALLOW_REMOTE=1 to use a network")
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._sock.bind((host, port))
-        self._sock.setblocking(False)
-        me = self._sock.getsockname()[1]
-        self.peers = [(socket.gethostbyname(h), p) for h, p in plist if not (p == me and _is_loopback(h))]
-        self.sent = 0
-        self.send_errors = 0
-
-    @property
-    def local_port(self) -> int:
-        return int(self._sock.getsockname()[1])
-
-    def send(self, data: bytes) -> None:
-        for peer in self.peers:
-            try:
-                self._sock.sendto(data, peer)
-                self.sent += 1
-            except OSError:
-                self.send_errors += 1  # a peer not up yet
-
-    def recv(self) -> list[bytes]:
-        out: list[bytes] = []
-        for _ in range(self.MAX_DRAIN):
-            try:
-                data, _ = self._sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                continue
-            out.append(data)
-        return out
-
-    def fileno(self) -> int:
-        return self._sock.fileno()
-
-    def close(self) -> None:
-        self._sock.close()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+        me = sock.getsockname()[1]
+        peer_addrs = [(socket.gethostbyname(h), p) for h, p in plist if not (p == me and _is_loopback(h))]
+        super().__init__(sock, peer_addrs, learn_peers=False)
 
 
 def parse_peers(text: str) -> list[int | tuple[str, int]]:

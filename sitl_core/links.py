@@ -76,36 +76,17 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
-class UdpLink:
-    """A UDP socket speaking datagrams to one peer (udpout) or to whoever wrote last (udpin)."""
+class UdpSocketLink:
+    """A non-blocking UDP socket as a Link: sends each datagram to every peer in `peers`; with
+    `learn_peers` (udpin), a new sender becomes a peer, so replies reach whoever wrote last."""
 
     MAX_DRAIN = 512  # datagrams per recv() call, so one flood cannot starve a control loop
 
-    def __init__(self, url: str, allow_remote: bool | None = None, local_port: int = 0) -> None:
-        parts = urlsplit(url)
-        if parts.scheme not in ("udpin", "udpout") or parts.hostname is None or parts.port is None:
-            raise LinkError(f"link URL {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
-        if allow_remote is None:
-            allow_remote = os.environ.get("SWARM_SITL_ALLOW_REMOTE", "") == "1"
-        host = parts.hostname
-        if not allow_remote and not _is_loopback(host):
-            raise LinkError(
-                f"link URL {url!r}: {host} is not loopback; set SWARM_SITL_ALLOW_REMOTE=1 to send off-host"
-            )
-        self.url = url
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self._sock = socket.socket(family, socket.SOCK_DGRAM)
-        self._sock.setblocking(False)
-        self.peers: list[tuple[str, int]] = []
-        addr = socket.getaddrinfo(host, parts.port, family, socket.SOCK_DGRAM)[0][4]
-        if parts.scheme == "udpin":
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            self._sock.bind(addr)
-            self._fixed_peer = False
-        else:
-            self._sock.bind(("::1" if family == socket.AF_INET6 else "127.0.0.1", local_port))
-            self.peers = [(str(addr[0]), int(addr[1]))]
-            self._fixed_peer = True
+    def __init__(self, sock: socket.socket, peers: list[tuple[str, int]], learn_peers: bool) -> None:
+        sock.setblocking(False)
+        self._sock = sock
+        self.peers = peers
+        self._learn = learn_peers
         self.sent = 0
         self.send_errors = 0
 
@@ -131,7 +112,7 @@ class UdpLink:
                 break
             except OSError:
                 continue  # ICMP error from an earlier send; the next datagram may be fine
-            if not self._fixed_peer:
+            if self._learn:
                 peer = (addr[0], addr[1])
                 if peer not in self.peers:
                     self.peers.append(peer)
@@ -144,6 +125,33 @@ class UdpLink:
 
     def close(self) -> None:
         self._sock.close()
+
+
+class UdpLink(UdpSocketLink):
+    """A UDP link from a URL: udpin binds and answers whoever wrote last, udpout sends to a fixed peer."""
+
+    def __init__(self, url: str, allow_remote: bool | None = None, local_port: int = 0) -> None:
+        parts = urlsplit(url)
+        if parts.scheme not in ("udpin", "udpout") or parts.hostname is None or parts.port is None:
+            raise LinkError(f"link URL {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
+        if allow_remote is None:
+            allow_remote = os.environ.get("SWARM_SITL_ALLOW_REMOTE", "") == "1"
+        host = parts.hostname
+        if not allow_remote and not _is_loopback(host):
+            raise LinkError(
+                f"link URL {url!r}: {host} is not loopback; set SWARM_SITL_ALLOW_REMOTE=1 to send off-host"
+            )
+        self.url = url
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        addr = socket.getaddrinfo(host, parts.port, family, socket.SOCK_DGRAM)[0][4]
+        if parts.scheme == "udpin":
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind(addr)
+            super().__init__(sock, [], learn_peers=True)
+        else:
+            sock.bind(("::1" if family == socket.AF_INET6 else "127.0.0.1", local_port))
+            super().__init__(sock, [(str(addr[0]), int(addr[1]))], learn_peers=False)
 
 
 def open_link(url: str, allow_remote: bool | None = None) -> UdpLink:
