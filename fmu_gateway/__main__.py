@@ -25,6 +25,7 @@ from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
 from fmu_gateway.secoc import FRESHNESS_TICKS_PER_S, SmiAuth, load_key, wallclock_freshness
+from sitl_core.cliargs import parse_name_values
 from sitl_core.clock import Pacer
 from sitl_core.links import LinkError
 
@@ -53,15 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _params(items: list[str]) -> FmuParams:
-    values: dict[str, float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        try:
-            values[name.strip()] = float(value)
-        except ValueError:
-            raise FmuGatewayError(f"--param {item!r}: expected NAME=NUMBER") from None
-        if not sep:
-            raise FmuGatewayError(f"--param {item!r}: expected NAME=NUMBER")
+    try:
+        values = parse_name_values(items)
+    except ValueError as exc:
+        raise FmuGatewayError(str(exc)) from None
     return FmuParams().with_updates(**values)
 
 

@@ -26,6 +26,7 @@ from typing import Any, BinaryIO
 from sim_bridge.api import GeoPoint
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.vehicle import DEFAULT_HOME, Vehicle
+from sitl_core.cliargs import parse_name_values
 from sitl_core.clock import Pacer
 from sitl_core.links import LinkError, open_link
 from sitl_core.mav import MavEndpoint, load_key
@@ -86,16 +87,10 @@ def parse_home(text: str | None) -> GeoPoint:
 
 
 def parse_params(items: list[str]) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise UsageError(f"--param {item!r}: expected NAME=VALUE with a number") from None
-        if not sep:
-            raise UsageError(f"--param {item!r}: expected NAME=VALUE")
-    return out
+    try:
+        return parse_name_values(items)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 class VehicleProcess:
