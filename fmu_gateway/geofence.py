@@ -1,6 +1,8 @@
 """Geofence: a polygon in the vehicle's local frame (north/east metres from home) and an altitude band.
 
-PURE. `Geofence.contains(north, east, alt_rel)`; a point on the edge counts as inside. Global points
+PURE. `Geofence.contains(north, east, alt_rel)`; a point on the edge counts as inside.
+`contains_segment_ne` asks the same of a straight path (a non-convex polygon can have both ends of a
+leg inside and the middle outside); anything non-finite is outside (fail closed). Global points
 are brought into the local frame with an equirectangular projection around home (error < 1 mm at the
 kilometre scale of a search area).
 """
@@ -52,6 +54,40 @@ class Geofence:
         if not all(math.isfinite(v) for v in (north, east, alt_rel)):
             return False
         return self.alt_min <= alt_rel <= self.alt_max and self.contains_ne(north, east)
+
+    def contains_segment_ne(self, n1: float, e1: float, n2: float, e2: float) -> bool:
+        """The whole straight segment (n1, e1) -> (n2, e2) inside the polygon (boundary inclusive).
+
+        The segment is cut where it meets any edge; every piece between two cuts is wholly inside or
+        wholly outside, so testing each piece's midpoint (and the ends) decides."""
+        if not all(math.isfinite(v) for v in (n1, e1, n2, e2)):
+            return False
+        if not (self.contains_ne(n1, e1) and self.contains_ne(n2, e2)):
+            return False
+        dn, de = n2 - n1, e2 - e1
+        length2 = dn * dn + de * de
+        if length2 == 0.0:
+            return True
+        cuts = [0.0, 1.0]
+        pts = self.polygon
+        for i in range(len(pts)):
+            (an, ae), (bn, be) = pts[i - 1], pts[i]
+            en, ee = bn - an, be - ae
+            denom = dn * ee - de * en
+            wn, we = an - n1, ae - e1
+            if abs(denom) > 1e-12 * math.sqrt(length2 * (en * en + ee * ee)):
+                t = (wn * ee - we * en) / denom
+                s = (wn * de - we * dn) / denom
+                if 0.0 <= t <= 1.0 and -1e-12 <= s <= 1.0 + 1e-12:
+                    cuts.append(t)
+            elif abs(wn * de - we * dn) <= 1e-9 * math.sqrt(length2):  # collinear: the overlap's ends
+                for qn, qe in ((an, ae), (bn, be)):
+                    t = ((qn - n1) * dn + (qe - e1) * de) / length2
+                    if 0.0 < t < 1.0:
+                        cuts.append(t)
+        cuts.sort()
+        return all(self.contains_ne(n1 + dn * (a + b) / 2, e1 + de * (a + b) / 2)
+                   for a, b in zip(cuts, cuts[1:], strict=False) if b - a > 1e-12)
 
 
 def _on_segment(n: float, e: float, n1: float, e1: float, n2: float, e2: float) -> bool:
