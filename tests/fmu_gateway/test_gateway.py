@@ -17,7 +17,8 @@ from fmu_gateway.params import FmuParams
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
 
-KEY = bytes(range(32))
+KEY = bytes(range(32))  # SCM <-> gateway
+AP_KEY = bytes(range(100, 132))  # gateway <-> autopilot: another trust boundary, another key (DESIGN §2)
 SYS, SCM_COMP = 1, 191
 HOME = (47.3977419, 8.5455938, 488.0)
 
@@ -36,16 +37,17 @@ class Setup:
         clock = lambda: self.clock_t  # noqa: E731
         self.view = View()
         self.events: list[dict[str, Any]] = []
-        self.gw = LockFilterGateway(0, gw_scm, gw_ap, self.view, key=KEY, clock=clock, on_event=self.events.append,
-                                    fence=Geofence.square(500.0, 0.0, 100.0))
+        self.gw = LockFilterGateway(0, gw_scm, gw_ap, self.view, key=KEY, ap_key=AP_KEY, clock=clock,
+                                    on_event=self.events.append, fence=Geofence.square(500.0, 0.0, 100.0))
         self.scm = MavEndpoint(scm_side, SYS, SCM_COMP, key=KEY, clock=clock)
-        self.ap = MavEndpoint(ap_side, SYS, 1, key=KEY, clock=clock)
+        self.ap = MavEndpoint(ap_side, SYS, 1, key=AP_KEY, clock=clock)
         self.scm_raw, self.ap_raw = scm_side, ap_side
         # the autopilot tells where home is (the gateway learns it from the telemetry)
         self.ap.send(self.ap.mav.home_position_encode(int(HOME[0] * 1e7), int(HOME[1] * 1e7), int(HOME[2] * 1e3), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
         self.ap.send(self.ap.mav.local_position_ned_encode(0, 10.0, 20.0, -15.0, 0, 0, 0))
         self.step()
         self.scm.recv()
+        self.ap.recv()  # the gateway's first HEARTBEAT and its MIS_TAKEOFF_ALT request
 
     def step(self) -> None:
         self.clock_t += 0.01
@@ -70,12 +72,16 @@ def _pos_sp(ep: MavEndpoint, n: float, e: float, d: float) -> Any:
     return ep.mav.set_position_target_local_ned_encode(0, SYS, 1, M.MAV_FRAME_LOCAL_NED, mask, n, e, d, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
-def test_telemetry_is_forwarded_byte_for_byte() -> None:
+def test_telemetry_is_forwarded_byte_for_byte_and_re_signed_under_the_scm_key() -> None:
     s = Setup()
     sent = s.ap.send(s.ap.mav.attitude_encode(1000, 0.1, 0.2, 0.3, 0, 0, 0))
     s.step()
-    got = s.scm_raw.recv()
-    assert sent in got
+    (got,) = s.scm_raw.recv()
+    assert got[:-13] == sent[:-13]  # header (autopilot's ids, seq), payload and CRC byte for byte
+    assert got[-13] == 7 and got[-6:] != sent[-6:]  # a new signature, on the gateway's link id
+    (msg,) = s.scm.parse(got)  # valid under the SCM hop's key...
+    assert msg.get_type() == "ATTITUDE" and (msg.get_srcSystem(), msg.get_srcComponent()) == (SYS, 1)
+    assert s.scm.parse(sent) == [] and s.scm.counters.rejected_bad_signature == 1  # ...the original is not
 
 
 def test_a_30ms_setpoint_is_clamped_nominal_and_to_v_safe_when_degraded() -> None:
