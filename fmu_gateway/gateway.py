@@ -116,6 +116,7 @@ DENY_RULES = (
     "param_set",  # any parameter write (FMU's: echoed unchanged)
     "mission",  # mission protocol: not the normal mission, an item outside an upload
     "unknown",  # the check needs what the telemetry has not told (home, position, default altitude)
+    "undecodable",  # a well-formed, genuinely signed frame whose id is not in the common dialect
     "malformed",  # cannot be re-signed (not MAVLink 2, unknown flags)
 )
 
@@ -590,33 +591,33 @@ def check_mission_item(msg: Any, ctx: Context, prev: tuple[float, float] | None)
         return deny("mission", f"mission type {msg.mission_type} not allowed"), None
     cmd = msg.command
     if cmd not in MISSION_NAV_CMDS:
-        return deny("not_allowed", f"mission item {seq}: command {cmd} not allowed"), None
+        return deny("not_allowed", f"item {seq}: command {cmd} not allowed"), None
     p1, p2, p3, p4, z = msg.param1, msg.param2, msg.param3, msg.param4, msg.z
     if any(math.isinf(x) for x in (p1, p2, p3, p4)) or not math.isfinite(z):
-        return deny("nonfinite", f"mission item {seq}: non-finite field"), None
+        return deny("nonfinite", f"item {seq}: non-finite field"), None
     if cmd in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME) and not (math.isnan(p1) or 0 <= p1 <= HOLD_MAX_S):
-        return deny("range", f"mission item {seq}: hold time {p1:g}"), None
+        return deny("range", f"item {seq}: hold time {p1:g}"), None
     if cmd == M.MAV_CMD_NAV_WAYPOINT and not (math.isnan(p2) or p2 >= 0):
-        return deny("range", f"mission item {seq}: acceptance radius {p2:g}"), None
+        return deny("range", f"item {seq}: acceptance radius {p2:g}"), None
     home = ctx.pose.home
     frame = msg.frame
     if frame == M.MAV_FRAME_LOCAL_NED:
         n, e, alt = msg.x / 1e4, msg.y / 1e4, -z
     elif frame in _GLOBAL:
         if home is None:
-            return deny("unknown", "mission item: home unknown"), None
+            return deny("unknown", "item: home unknown"), None
         if msg.x == 0 and msg.y == 0:
             if prev is None:
-                return deny("unknown", f"mission item {seq}: previous item unknown"), None
+                return deny("unknown", f"item {seq}: previous item unknown"), None
             n, e = prev
         else:
             ne = _latlon_ne(msg.x / 1e7, msg.y / 1e7, home)
             if ne is None:
-                return deny("range", f"mission item {seq}: lat/lon out of range"), None
+                return deny("range", f"item {seq}: lat/lon out of range"), None
             n, e = ne
         alt = _rel_alt(z, frame, home)
     else:
-        return deny("frame", f"mission item {seq}: frame {frame} not supported"), None
+        return deny("frame", f"item {seq}: frame {frame} not supported"), None
     point = (n, e, alt)
     fence = ctx.fence
     start = prev if prev is not None else (0.0, 0.0)
@@ -629,7 +630,7 @@ def check_mission_item(msg: Any, ctx: Context, prev: tuple[float, float] | None)
     else:
         ok = fence.contains(n, e, alt) and fence.contains_segment_ne(*start, n, e)
     if not ok:
-        return deny("geofence", f"mission item {seq} outside geofence"), None
+        return deny("geofence", f"item {seq} outside geofence"), None
     return FORWARD, point
 
 
@@ -689,6 +690,8 @@ MESSAGE_CHECKS: dict[str, Callable[[Any, Context], Verdict]] = {
 
 def check_message(msg: Any, ctx: Context, sysid: int) -> Verdict:
     """Source, target and the allow-list for one SCM message (mission upload state aside)."""
+    if isinstance(msg, M.MAVLink_unknown):  # pymavlink's stand-in for an id it has no definition of
+        return deny("undecodable", f"message {msg.get_type()[8:]} not in common dialect")  # "UNKNOWN_<id>"
     v = check_source((msg.get_srcSystem(), msg.get_srcComponent()), sysid) or check_target(msg, sysid)
     if v is not None:
         return v
@@ -867,7 +870,7 @@ class LockFilterGateway:
             return v
         up = self._upload
         if up is None or not 0 <= msg.seq < up.count:
-            return deny("mission", f"mission item {msg.seq} outside an upload")
+            return deny("mission", f"item {msg.seq} outside an upload")
         prev: tuple[float, float] | None = (0.0, 0.0)
         if msg.seq > 0:
             last = up.points.get(msg.seq - 1)

@@ -56,7 +56,7 @@ class Setup:
     def to_ap(self, msg: Any) -> list[Any]:
         self.scm.send(msg)
         self.step()
-        return [m for m in self.ap.recv() if m.get_type() not in ("HEARTBEAT", "STATUSTEXT")]
+        return [m for m in self.ap.recv() if m.get_srcComponent() != FMU_COMPID]  # not the gateway's own frames
 
     def scm_inbox(self) -> list[Any]:
         return self.scm.recv()
