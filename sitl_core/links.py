@@ -10,16 +10,27 @@ interface so that the same component runs in both modes (DESIGN §3):
 
 Endpoints are URLs (MAVSDK style). Non-loopback hosts are refused unless explicitly allowed, since on
 this project nothing may leave the host by accident (a docker network opts in with allow_remote).
+A udpout link binds the loopback when its destination is loopback and the wildcard otherwise (a
+socket bound to 127.0.0.1 cannot send to another host or container: EINVAL); either way it sends
+only to the destination of its URL.
+
+Send failures are counted (`send_errors`, `last_send_error`) and the first one of a link is logged
+(logger ``sitl_core.links``, WARNING, with the destination and errno), so a link that never delivers
+is not silent.
 """
 
 from __future__ import annotations
 
+import errno
 import ipaddress
+import logging
 import os
 import socket
 from collections import deque
 from typing import Protocol
 from urllib.parse import urlsplit
+
+log = logging.getLogger(__name__)
 
 
 class LinkError(Exception):
@@ -76,6 +87,15 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def udpout_bind_host(dest_host: str, family: int = socket.AF_INET) -> str:
+    """Local address a udpout socket binds for destination `dest_host` (an IP address): the loopback
+    for a loopback destination (it is then unreachable from elsewhere), else the wildcard, since a
+    socket bound to the loopback cannot send off it (EINVAL)."""
+    if family == socket.AF_INET6:
+        return "::1" if _is_loopback(dest_host) else "::"
+    return "127.0.0.1" if _is_loopback(dest_host) else "0.0.0.0"
+
+
 class UdpSocketLink:
     """A non-blocking UDP socket as a Link: sends each datagram to every peer in `peers`; with
     `learn_peers` (udpin), a new sender becomes a peer, so replies reach whoever wrote last."""
@@ -89,19 +109,52 @@ class UdpSocketLink:
         self._learn = learn_peers
         self.sent = 0
         self.send_errors = 0
+        self._last_send_error: str | None = None
+        self._only_from: set[tuple[str, int]] | None = None  # drop datagrams from anyone else
+        self.name = "udp link"  # shown in the send-failure warning; UdpLink uses its URL
 
     @property
     def local_port(self) -> int:
         return int(self._sock.getsockname()[1])
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The address the socket is bound to (host, port)."""
+        addr = self._sock.getsockname()
+        return str(addr[0]), int(addr[1])
+
+    @property
+    def last_send_error(self) -> str | None:
+        """The most recent failed send as "HOST:PORT: [Errno N] reason" (None while every send went out)."""
+        return self._last_send_error
+
+    @property
+    def stats(self) -> dict[str, object]:
+        """What a process can report about this link: datagrams sent, sends that failed, the last failure."""
+        return {"sent": self.sent, "send_errors": self.send_errors, "last_send_error": self._last_send_error}
 
     def send(self, data: bytes) -> None:
         for peer in self.peers:
             try:
                 self._sock.sendto(data, peer)
                 self.sent += 1
-            except OSError:
-                # Nobody listening yet (ICMP unreachable) is normal for a vehicle before its GCS starts.
+            except OSError as exc:
+                # Counted, never raised: a control loop must not stop because one peer is unreachable.
                 self.send_errors += 1
+                code = errno.errorcode.get(exc.errno or 0, str(exc.errno))
+                self._last_send_error = f"{peer[0]}:{peer[1]}: [{code}] {exc.strerror or exc}"
+                if self.send_errors == 1:
+                    log.warning(
+                        "%s: send to %s:%s from %s failed: %s (errno %s); further failures are only counted "
+                        "(send_errors)", self.name, peer[0], peer[1], self._bound(), exc.strerror or exc, code,
+                    )  # fmt: skip
+
+    def _bound(self) -> str:
+        try:
+            host, port = self.local_address
+        except OSError:
+            return "?"
+        return f"{host}:{port}"
 
     def recv(self) -> list[bytes]:
         out: list[bytes] = []
@@ -112,6 +165,8 @@ class UdpSocketLink:
                 break
             except OSError:
                 continue  # ICMP error from an earlier send; the next datagram may be fine
+            if self._only_from is not None and (addr[0], addr[1]) not in self._only_from:
+                continue
             if self._learn:
                 peer = (addr[0], addr[1])
                 if peer not in self.peers:
@@ -143,15 +198,25 @@ class UdpLink(UdpSocketLink):
             )
         self.url = url
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        sock = socket.socket(family, socket.SOCK_DGRAM)
         addr = socket.getaddrinfo(host, parts.port, family, socket.SOCK_DGRAM)[0][4]
-        if parts.scheme == "udpin":
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.bind(addr)
-            super().__init__(sock, [], learn_peers=True)
-        else:
-            sock.bind(("::1" if family == socket.AF_INET6 else "127.0.0.1", local_port))
-            super().__init__(sock, [(str(addr[0]), int(addr[1]))], learn_peers=False)
+        dest = (str(addr[0]), int(addr[1]))
+        if not allow_remote and not _is_loopback(dest[0]):  # e.g. "localhost" resolving elsewhere
+            raise LinkError(f"link URL {url!r}: {host} resolves to {dest[0]}, not loopback")
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            if parts.scheme == "udpin":
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                sock.bind(addr)
+            else:
+                sock.bind((udpout_bind_host(dest[0], family), local_port))
+        except OSError:
+            sock.close()
+            raise
+        super().__init__(sock, [] if parts.scheme == "udpin" else [dest], learn_peers=parts.scheme == "udpin")
+        self.name = url
+        if parts.scheme == "udpout" and not _is_loopback(dest[0]):
+            # Bound to the wildcard: reachable from the network, so listen only to the peer we send to.
+            self._only_from = {dest}
 
 
 def open_link(url: str, allow_remote: bool | None = None) -> UdpLink:
