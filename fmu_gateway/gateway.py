@@ -702,25 +702,34 @@ def check_message(msg: Any, ctx: Context, sysid: int) -> Verdict:
 
 
 # ------------------------------------------------------------------------------ re-signing
+_SIGNATURE_HEAD = struct.Struct("<BQ")  # link id, 48-bit timestamp (+2 bytes cut off)
+
+
 def resign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
     """`frame` (MAVLink 2) signed under `key`: header, payload and CRC stay byte for byte (an unsigned
     frame gets the signed flag, hence a new CRC); only the 13-byte signature is new. PURE."""
     if len(frame) < M.HEADER_LEN_V2 + 2 or frame[0] != M.PROTOCOL_MARKER_V2:
         raise ValueError("not a MAVLink 2 frame")
     end = M.HEADER_LEN_V2 + frame[1] + 2
-    if len(frame) < end or frame[2] & ~M.MAVLINK_IFLAG_SIGNED:
+    flags = frame[2]
+    if len(frame) < end or flags & ~M.MAVLINK_IFLAG_SIGNED:
         raise ValueError("truncated frame or unknown incompat flags")
-    core = bytearray(frame[:end])
-    if not core[2] & M.MAVLINK_IFLAG_SIGNED:
-        core[2] |= M.MAVLINK_IFLAG_SIGNED
-        cls = M.mavlink_map.get(core[7] | core[8] << 8 | core[9] << 16)
+    core = frame[:end]
+    if not flags & M.MAVLINK_IFLAG_SIGNED:
+        buf = bytearray(core)
+        buf[2] |= M.MAVLINK_IFLAG_SIGNED
+        cls = M.mavlink_map.get(buf[7] | buf[8] << 8 | buf[9] << 16)
         if cls is None:
             raise ValueError("message id not in the common dialect")
-        crc = M.x25crc(core[1:end - 2])
+        crc = M.x25crc(buf[1:end - 2])
         crc.accumulate(struct.pack("B", cls.crc_extra))
-        core[end - 2:end] = struct.pack("<H", crc.crc)
-    trailer = struct.pack("<BQ", link_id, timestamp)[:7]
-    return bytes(core) + trailer + hashlib.sha256(key + core + trailer).digest()[:6]
+        buf[end - 2:end] = struct.pack("<H", crc.crc)
+        core = bytes(buf)
+    trailer = _SIGNATURE_HEAD.pack(link_id, timestamp)[:7]
+    tag = hashlib.sha256(key)
+    tag.update(core)
+    tag.update(trailer)
+    return core + trailer + tag.digest()[:6]
 
 
 class _Signer:
