@@ -55,9 +55,19 @@ def _parser() -> argparse.ArgumentParser:
                        add_help=False)
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of analyze (see swarm-sitl analyze --help)")
 
-    p = sub.add_parser("compose", help="write a docker-compose file for N agents")
-    p.add_argument("--agents", type=int, default=4)
-    p.add_argument("--output", "-o", default="-", help="file to write, - for stdout")
+    p = sub.add_parser(
+        "compose", help="write a docker-compose file for N agents",
+        description="Write a docker-compose file: three containers per agent (sim, fmu, scm) and a GCS relay "
+        "(docs/operations.md). A built-in scenario flown as is goes by name; any other (a file, or a built-in "
+        "adapted to --agents) is embedded in the file.",
+    )  # fmt: skip
+    p.add_argument("--agents", type=int, metavar="N",
+                   help="number of agents (default: the scenario's agents.count, 4 for the default scenario); "
+                   "without --scenario the default scenario is adapted to N (faults on missing agents dropped, "
+                   "with a note); with --scenario it must equal the scenario's agents.count")  # fmt: skip
+    p.add_argument("--scenario", metavar="NAME|PATH",
+                   help="built-in scenario name or path to a .toml file (default: conops-motor-fault)")
+    p.add_argument("--output", "-o", default="-", metavar="FILE", help="file to write (default: - for stdout)")
 
     p = sub.add_parser("vehicle", help="one bare vehicle in real time on the PX4 ports of agent I (no FMU/SCM)")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of the vehicle process (see --help)")
@@ -120,16 +130,9 @@ def _cmd_analyze(a: argparse.Namespace) -> int:
 
 
 def _cmd_compose(a: argparse.Namespace) -> int:
-    from swarm_sitl.compose import render_compose
+    from swarm_sitl.compose import compose_main
 
-    text = render_compose(a.agents)
-    if a.output == "-":
-        sys.stdout.write(text)
-    else:
-        with open(a.output, "w") as f:
-            f.write(text)
-        print(f"wrote {a.output} for {a.agents} agents")
-    return 0
+    return compose_main(a)
 
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {

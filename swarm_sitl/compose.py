@@ -6,15 +6,24 @@ the three processes of one vehicle share its internal network. The SMI there is 
 when the entrypoint could create vcan (host has the module, the sim container has NET_ADMIN), else
 ``udpmc://`` on an interface-local (ff11::) group, which stays inside that namespace. The swarm mesh goes
 between agents by unicast to the peers' service names (container networks carry multicast poorly and
-overlay networks not at all). Keys are docker secrets from ``./keys/`` (``swarm-sitl keys``; never
+overlay networks not at all). Docker disables IPv6 in containers on a bridge without IPv6
+(``net.ipv6.conf.{all,lo}.disable_ipv6=1``), which the ff11:: SMI needs: each sim service sets both
+sysctls to 0 for its namespace. Keys are docker secrets from ``./keys/`` (``swarm-sitl keys``; never
 committed), each container getting only the keys it needs, under ``/run/secrets/``.
 
 Ports published on the host's loopback: ``14540+i`` (MAVSDK, ``udpout://127.0.0.1:14540+i``) on agent
 i's sim, and 14550 on ``gcs-relay`` (QGroundControl: a UDP link to server 127.0.0.1:14550).
 
+The scenario: a built-in flown as is goes by name (the image has the built-ins); any other (a file, or a
+built-in adapted to ``--agents``) is embedded in the compose file (``x-scenario``) and written by the
+entrypoint to ``/run/swarm-sitl/scenario.toml`` in each container, so the containers need no host file.
+
 Public API:
-- `render_compose(agents, image=IMAGE, scenario=DEFAULT_SCENARIO, keys_dir="./keys", publish_host="127.0.0.1") -> str`
-  (deterministic; the committed docker-compose.yml is `render_compose(4)`).
+- `render_compose(agents, image=IMAGE, scenario=DEFAULT_SCENARIO, keys_dir="./keys", publish_host="127.0.0.1",
+  scenario_toml=None) -> str` (deterministic; the committed docker-compose.yml is `render_compose(4)`).
+- `plan_compose(scenario=None, agents=None) -> ComposePlan`: what `swarm-sitl compose --scenario --agents`
+  renders; a scenario whose ``agents.count`` differs from ``--agents`` is refused (ScenarioError).
+- `compose_main(args) -> int`: the `swarm-sitl compose` command (its options are in swarm_sitl/cli.py).
 - `component_command(component, agent, scenario) -> list[str]`, `api_port(agent) -> int`, `COMPONENTS`, `MESH_PORT`, `GCS_PORT`.
 - `secret_names(agent) -> dict[str, str]` (secret name -> file name inside /run/secrets).
 - `GcsRelay(vehicle_addr, gcs_addr, max_peers=64)`: `.poll(timeout)`, `.run(stop, max_s)`, `.close()`.
@@ -24,13 +33,23 @@ Public API:
 from __future__ import annotations
 
 import argparse
+import os
 import selectors
 import socket
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from swarm_sitl.scenario import DEFAULT_SCENARIO, agent_id
+from swarm_sitl.scenario import (
+    DEFAULT_SCENARIO,
+    ScenarioError,
+    agent_id,
+    load_scenario,
+    scenario_to_toml,
+    scenarios_dir,
+    with_agents,
+)
 
 IMAGE = "swarm-sitl:latest"
 GCS_PORT = 14550  # QGroundControl
@@ -39,6 +58,10 @@ API_PORT = 14540  # + i: MAVSDK / offboard API of agent i
 MESH_PORT = 14600  # companion <-> companion, unicast between agents' namespaces
 COMPONENTS = ("sim", "fmu", "scm")
 SECRETS_DIR = "/run/secrets"
+SCENARIO_FILE = "/run/swarm-sitl/scenario.toml"  # where the entrypoint writes an embedded scenario
+MAX_AGENTS = 26 * 27
+# The ff11:: SMI fallback needs IPv6, which Docker turns off in containers on a bridge without it.
+IPV6_SYSCTLS = {"net.ipv6.conf.all.disable_ipv6": "0", "net.ipv6.conf.lo.disable_ipv6": "0"}
 
 # One place that says how each component is started; options the lead's launcher uses too.
 _COMPONENT_SUBCOMMAND = {"sim": "sim_bridge", "fmu": "fmu_gateway", "scm": "companion"}
@@ -77,22 +100,31 @@ def _q(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def _service(component: str, agent: int, agents: int, image: str, scenario: str, publish_host: str) -> list[str]:
+def _service(component: str, agent: int, agents: int, image: str, scenario: str, publish_host: str,
+             embedded: bool = False) -> list[str]:  # fmt: skip
     a = agent_id(agent).lower()
     name = f"agent-{a}-{component}"
     peers = ",".join(f"agent-{agent_id(j).lower()}-sim:{MESH_PORT}" for j in range(agents) if j != agent)
     env = {"SWARM_SITL_AGENT": str(agent), "SWARM_SITL_COMPONENT": component, "SWARM_SITL_SMI": "auto"}
     if component == "scm":
         env["SWARM_SITL_MESH_PEERS"] = peers
+    env_lines = [f"      {k}: {_q(v)}" for k, v in env.items()]
+    if embedded:
+        env_lines.append("      SWARM_SITL_SCENARIO_TOML: *scenario")
     out = [f"  {name}:", f"    image: {image}", "    build:", "      context: .", "      dockerfile: docker/Dockerfile",
            "    init: true"]  # fmt: skip
     if component == "sim":
-        out += ["    hostname: " + name, "    cap_add:", "      - NET_ADMIN", "    networks:", "      - swarm",
+        # The namespace owner: the fmu/scm containers join it, so its sysctls are theirs too.
+        out += ["    hostname: " + name, "    cap_add:", "      - NET_ADMIN", "    sysctls:"]
+        out += [f"      {k}: {_q(v)}" for k, v in IPV6_SYSCTLS.items()]
+        out += ["    networks:", "      - swarm", "    depends_on:", "      - gcs-relay",  # its GCS link resolves the name
                 "    ports:", f"      - {_q(f'{publish_host}:{api_port(agent)}:{api_port(agent)}/udp')}"]  # fmt: skip
     else:
         prev = "sim" if component == "fmu" else "fmu"
         out += [f"    network_mode: {_q('service:agent-' + a + '-sim')}", "    depends_on:", f"      - agent-{a}-{prev}"]
-    out += ["    environment:"] + [f"      {k}: {_q(v)}" for k, v in env.items()]
+        if component == "scm":  # it resolves its mesh peers' names when it starts: they must exist by then
+            out += [f"      - agent-{agent_id(j).lower()}-sim" for j in range(agents) if j != agent]
+    out += ["    environment:"] + env_lines
     out += ["    command:"] + [f"      - {_q(c)}" for c in component_command(component, agent, scenario)]
     out += ["    secrets:"]
     targets = secret_names(agent)
@@ -102,20 +134,38 @@ def _service(component: str, agent: int, agents: int, image: str, scenario: str,
     return out
 
 
+def _yaml_block(text: str) -> list[str]:
+    """A YAML literal block scalar (``|``) of `text`, indented for a top-level key."""
+    body = text if text.endswith("\n") else text + "\n"
+    return ["  " + line if line else "" for line in body.splitlines()]
+
+
 def render_compose(
     agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENARIO, keys_dir: str = "./keys",
-    publish_host: str = "127.0.0.1",
+    publish_host: str = "127.0.0.1", scenario_toml: str | None = None,
 ) -> str:  # fmt: skip
-    """The compose file for `agents` agents; same inputs give the same bytes."""
-    if not 1 <= agents <= 26 * 27:
-        raise ValueError(f"agents must be 1..702, got {agents}")
-    lines = [f"# Generated by `swarm-sitl compose --agents {agents}` (swarm_sitl/compose.py); do not edit by hand.",
+    """The compose file for `agents` agents; same inputs give the same bytes.
+
+    `scenario` is what the containers load by name (a built-in of the image). With `scenario_toml`
+    the scenario's text is embedded instead and the containers load it from SCENARIO_FILE; `scenario`
+    then only names it in the header."""
+    if not 1 <= agents <= MAX_AGENTS:
+        raise ValueError(f"agents must be 1..{MAX_AGENTS}, got {agents}")
+    embedded = scenario_toml is not None
+    what = f"{agents} agents, scenario {scenario}" + (" (embedded below)" if embedded else "")
+    lines = [f"# Generated by `swarm-sitl compose` (swarm_sitl/compose.py): {what}; do not edit by hand.",
              "# Keys: run `swarm-sitl keys --agents N` first (writes ./keys/, never committed).",
-             "# QGroundControl: UDP link to 127.0.0.1:14550.  MAVSDK agent i: udpout://127.0.0.1:1454<i>.",
-             'version: "3.8"', "", "services:"]  # fmt: skip
+             "# QGroundControl: UDP link to 127.0.0.1:14550.  MAVSDK agent i: udpout://127.0.0.1:<14540+i>",
+             "# (14700+i from the 11th agent on); the containers listen, the client sends first.",
+             'version: "3.8"', ""]  # fmt: skip
+    if scenario_toml is not None:
+        lines += [f"# The scenario flown ({scenario}), written to {SCENARIO_FILE} by the entrypoint.",
+                  "x-scenario: &scenario |"] + _yaml_block(scenario_toml) + [""]  # fmt: skip
+    lines += ["services:"]
+    flown = SCENARIO_FILE if embedded else scenario
     for i in range(agents):
         for c in COMPONENTS:
-            lines += _service(c, i, agents, image, scenario, publish_host)
+            lines += _service(c, i, agents, image, flown, publish_host, embedded)
     lines += ["  gcs-relay:", f"    image: {image}", "    build:", "      context: .", "      dockerfile: docker/Dockerfile",
               "    init: true", "    networks:", "      - swarm", "    ports:", f"      - {_q(f'{publish_host}:{GCS_PORT}:{GCS_PORT}/udp')}",
               "    environment:", '      SWARM_SITL_COMPONENT: "relay"', "    command:"]  # fmt: skip
@@ -129,6 +179,63 @@ def render_compose(
         for s, f in list(secret_names(i).items())[1:]:
             lines += [f"  {s}:", f"    file: {keys_dir}/{f}"]
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- the `swarm-sitl compose` command
+
+
+@dataclass(frozen=True)
+class ComposePlan:
+    """What `swarm-sitl compose` renders: the agent count, the scenario's name, its text when embedded."""
+
+    agents: int
+    scenario: str  # a built-in's name as the containers load it, or the name of the embedded scenario
+    scenario_toml: str | None  # None: the containers load `scenario` by name from the image
+    notes: tuple[str, ...] = ()  # what adapting the scenario to the agent count dropped
+
+
+def _is_builtin_name(s: str) -> bool:
+    """True when `load_scenario(s)` would read the built-in of that name (the image has it too)."""
+    looks_like_path = s.endswith(".toml") or "/" in s or os.sep in s
+    return not (looks_like_path and os.path.exists(s)) and (scenarios_dir() / f"{s}.toml").exists()
+
+
+def plan_compose(scenario: str | None = None, agents: int | None = None) -> ComposePlan:
+    """`--scenario` and `--agents` of `swarm-sitl compose`: neither gives the 4-agent default; only
+    --scenario takes its agent count; only --agents adapts the default scenario (faults on agents that
+    do not exist are dropped, see `notes`); both must agree, else ScenarioError naming agents.count."""
+    sc = load_scenario(scenario or DEFAULT_SCENARIO)
+    if agents is not None and not 1 <= agents <= MAX_AGENTS:
+        raise ScenarioError(sc.source, "agents.count", f"--agents must be 1..{MAX_AGENTS}, got {agents}")
+    if scenario is not None and agents is not None and agents != sc.agents.count:
+        raise ScenarioError(
+            sc.source, "agents.count",
+            f"the scenario has {sc.agents.count} agents but --agents is {agents} "
+            f"(give only one of them, or a scenario for {agents} agents)",
+        )  # fmt: skip
+    flown = with_agents(sc, agents) if agents is not None else sc
+    if not 1 <= flown.agents.count <= MAX_AGENTS:
+        raise ScenarioError(sc.source, "agents.count", f"compose supports 1..{MAX_AGENTS} agents, got {flown.agents.count}")
+    name = scenario or DEFAULT_SCENARIO
+    if flown is sc and _is_builtin_name(name):
+        return ComposePlan(sc.agents.count, name, None, flown.notes)
+    return ComposePlan(flown.agents.count, flown.name, scenario_to_toml(flown), flown.notes)
+
+
+def compose_main(a: argparse.Namespace) -> int:
+    """`swarm-sitl compose` (options defined in swarm_sitl/cli.py): writes the file, says what it adapted."""
+    plan = plan_compose(a.scenario, a.agents)
+    for note in plan.notes:
+        print(f"swarm-sitl compose: note: {note}", file=sys.stderr)
+    text = render_compose(plan.agents, scenario=plan.scenario, scenario_toml=plan.scenario_toml)
+    if a.output == "-":
+        sys.stdout.write(text)
+    else:
+        with open(a.output, "w", encoding="utf-8") as f:
+            f.write(text)
+        how = "embedded in the file" if plan.scenario_toml is not None else "built-in of the image"
+        print(f"wrote {a.output} for {plan.agents} agents, scenario {plan.scenario} ({how})")
+    return 0
 
 
 # ---------------------------------------------------------------- GCS relay
@@ -225,15 +332,13 @@ def relay_main(argv: list[str] | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import sys
-
+    """``python -m swarm_sitl.compose relay …`` (the relay container), else the same as `swarm-sitl compose`."""
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["relay"]:
         return relay_main(args[1:])
-    ap = argparse.ArgumentParser(prog="python -m swarm_sitl.compose", description="print the compose file for N agents")
-    ap.add_argument("--agents", type=int, default=4)
-    sys.stdout.write(render_compose(ap.parse_args(args).agents))
-    return 0
+    from swarm_sitl.cli import main as cli_main
+
+    return cli_main(["compose", *args])
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
-"""docker-compose.yml: generated, committed byte for byte, valid for docker-compose; the entrypoint's SMI
-choice; and the GCS relay that fans MAVLink out between vehicles and ground stations (on loopback)."""
+"""docker-compose.yml: generated, committed byte for byte, valid for docker-compose; `swarm-sitl compose`'s
+--scenario/--agents; the entrypoint's SMI choice; the build context (.dockerignore); and the GCS relay that
+fans MAVLink out between vehicles and ground stations (on loopback). Tests that need a Docker engine skip,
+with the reason, where none answers."""
 
 from __future__ import annotations
 
@@ -8,15 +10,36 @@ import re
 import shutil
 import socket
 import subprocess
+import sys
+import textwrap
 import time
+import uuid
 from pathlib import Path
 
 import pytest
 
-from swarm_sitl.compose import GcsRelay, api_port, render_compose
+from swarm_sitl.cli import main as cli_main
+from swarm_sitl.compose import SCENARIO_FILE, GcsRelay, api_port, plan_compose, render_compose
+from swarm_sitl.scenario import load_scenario, parse_scenario, scenario_to_toml, with_agents
 
 REPO = Path(__file__).resolve().parents[2]
 DOCKER_COMPOSE = shutil.which("docker-compose")
+DOCKER = shutil.which("docker")
+
+
+def _docker_engine_answers() -> str | None:
+    """None when a Docker engine answers, else why not (the skip reason)."""
+    if DOCKER is None:
+        return "no docker CLI installed"
+    try:
+        r = subprocess.run([DOCKER, "version", "--format", "{{.Server.Version}}"], capture_output=True, text=True,
+                           timeout=20)  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"docker engine does not answer: {exc}"
+    return None if r.returncode == 0 else f"docker engine does not answer: {(r.stderr or r.stdout).strip()[:200]}"
+
+
+NO_ENGINE = _docker_engine_answers()
 
 
 def _services(text: str) -> dict[str, str]:
@@ -63,6 +86,98 @@ def test_api_ports_never_collide_with_the_gcs_port() -> None:
     assert '"127.0.0.1:14710:14710/udp"' in render_compose(12)
 
 
+def test_sim_services_turn_ipv6_on_for_the_ff11_smi() -> None:
+    """Docker sets net.ipv6.conf.{all,lo}.disable_ipv6=1 on a bridge without IPv6: the udpmc:// SMI died."""
+    svc = _services(render_compose(2))
+    want = '    sysctls:\n      net.ipv6.conf.all.disable_ipv6: "0"\n      net.ipv6.conf.lo.disable_ipv6: "0"\n'
+    for a in "ab":
+        assert want in svc[f"agent-{a}-sim"]
+        # The fmu/scm containers join the sim's namespace: its sysctls are theirs (compose refuses theirs).
+        assert "sysctls" not in svc[f"agent-{a}-fmu"] and "sysctls" not in svc[f"agent-{a}-scm"]
+        assert "      - gcs-relay" in svc[f"agent-{a}-sim"]  # the GCS link resolves the relay's name at start
+    # A companion resolves its mesh peers' names at start: it waits for their sims.
+    assert "      - agent-a-fmu\n      - agent-b-sim\n" in svc["agent-a-scm"]
+    assert "      - agent-b-fmu\n      - agent-a-sim\n" in svc["agent-b-scm"]
+    assert "sysctls" not in svc["gcs-relay"]
+
+
+def _compose_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    rc = cli_main(["compose", *args])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_compose_refuses_a_scenario_whose_agent_count_differs(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = _compose_cli(capsys, "--agents", "2", "--scenario", "conops-motor-fault")
+    assert rc == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1, err
+    assert "agents.count" in err and "conops-motor-fault" in err and "4 agents" in err and "--agents is 2" in err
+
+
+def test_compose_takes_the_count_of_a_scenario_given_alone(tmp_path: Path) -> None:
+    plan = plan_compose("link-loss")
+    assert plan.agents == load_scenario("link-loss").agents.count and plan.scenario == "link-loss"
+    assert plan.scenario_toml is None  # a built-in as is: the containers load it by name
+    two = tmp_path / "two.toml"
+    two.write_text(scenario_to_toml(with_agents(load_scenario("conops-motor-fault"), 2)), encoding="utf-8")
+    plan = plan_compose(str(two))
+    assert plan.agents == 2 and plan.scenario_toml is not None  # a file: embedded, the image does not have it
+    assert plan_compose(str(two), 2).agents == 2  # both, agreeing
+
+
+def test_compose_with_only_agents_adapts_the_default_and_says_what_it_dropped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    out_file = tmp_path / "c.yml"
+    rc, out, err = _compose_cli(capsys, "--agents", "2", "-o", str(out_file))
+    assert rc == 0 and "2 agents" in out
+    assert "agent D dropped" in err  # the ConOps fault on D, who does not exist with 2 agents
+    text = out_file.read_text(encoding="utf-8")
+    svc = _services(text)
+    assert set(svc) == {f"agent-{a}-{c}" for a in "ab" for c in ("sim", "fmu", "scm")} | {"gcs-relay"}
+    assert f'"{SCENARIO_FILE}"' in svc["agent-a-sim"] and "SWARM_SITL_SCENARIO_TOML: *scenario" in svc["agent-b-scm"]
+    flown = parse_scenario(_embedded_scenario(text))
+    assert flown.agents.count == 2 and flown.faults == ()
+
+
+def _embedded_scenario(text: str) -> str:
+    block = text.split("x-scenario: &scenario |\n", 1)[1].split("\nservices:\n", 1)[0]
+    return textwrap.dedent(block)
+
+
+def test_the_default_compose_loads_the_built_in_by_name() -> None:
+    plan = plan_compose()
+    assert (plan.agents, plan.scenario, plan.scenario_toml) == (4, "conops-motor-fault", None)
+    text = render_compose(4)
+    assert "x-scenario" not in text and '"conops-motor-fault"' in text
+
+
+def test_an_embedded_scenario_is_the_scenario_flown() -> None:
+    sc = with_agents(load_scenario("conops-motor-fault"), 3)
+    text = render_compose(3, scenario=sc.name, scenario_toml=scenario_to_toml(sc))
+    assert text == render_compose(3, scenario=sc.name, scenario_toml=scenario_to_toml(sc))  # deterministic
+    assert parse_scenario(_embedded_scenario(text)) == parse_scenario(scenario_to_toml(sc))
+
+
+def test_compose_help_documents_every_option(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        cli_main(["compose", "--help"])
+    text = capsys.readouterr().out
+    for opt in ("--agents N", "--scenario NAME|PATH", "--output FILE", "-o FILE", "agents.count"):
+        assert opt in text, opt
+
+
+@pytest.mark.skipif(DOCKER_COMPOSE is None, reason="docker-compose (Debian package, 1.29) not installed")
+def test_docker_compose_reads_the_sysctls_and_the_embedded_scenario(tmp_path: Path) -> None:
+    sc = with_agents(load_scenario("conops-motor-fault"), 2)
+    (tmp_path / "docker-compose.yml").write_text(render_compose(2, scenario=sc.name, scenario_toml=scenario_to_toml(sc)))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COMPOSE_")}
+    r = subprocess.run([str(DOCKER_COMPOSE), "config"], cwd=tmp_path, capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "net.ipv6.conf.lo.disable_ipv6: '0'" in r.stdout or 'net.ipv6.conf.lo.disable_ipv6: "0"' in r.stdout
+    assert r.stdout.count("SWARM_SITL_SCENARIO_TOML:") == 6 and "count = 2" in r.stdout
+
+
 @pytest.mark.skipif(DOCKER_COMPOSE is None, reason="docker-compose (Debian package, 1.29) not installed")
 @pytest.mark.parametrize("agents", [4, 12])
 def test_docker_compose_config_accepts_it(tmp_path: Path, agents: int) -> None:
@@ -101,6 +216,30 @@ def test_entrypoint_picks_the_smi_transport(tmp_path: Path, component: str, vcan
                        text=True, timeout=30)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == f"run --smi {want}"
+
+
+def test_entrypoint_writes_an_embedded_scenario(tmp_path: Path) -> None:
+    toml = scenario_to_toml(with_agents(load_scenario("conops-motor-fault"), 2))
+    target = tmp_path / "run" / "scenario.toml"
+    env = {**_fake_ip(tmp_path, True), "SWARM_SITL_COMPONENT": "fmu", "SWARM_SITL_AGENT": "0",
+           "SWARM_SITL_SCENARIO_TOML": toml, "SWARM_SITL_SCENARIO_FILE": str(target)}  # fmt: skip
+    r = subprocess.run(["sh", str(REPO / "docker" / "entrypoint.sh"), "echo", "run"], env=env, capture_output=True,
+                       text=True, timeout=30)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert parse_scenario(target.read_text(encoding="utf-8")) == parse_scenario(toml)
+
+
+@pytest.mark.parametrize("disabled", ["1", "0"])
+def test_entrypoint_says_when_ipv6_is_off_for_the_udpmc_smi(tmp_path: Path, disabled: str) -> None:
+    conf = tmp_path / "sys" / "net" / "ipv6" / "conf" / "lo"
+    conf.mkdir(parents=True)
+    (conf / "disable_ipv6").write_text(disabled + "\n")
+    env = {**_fake_ip(tmp_path, False), "SWARM_SITL_COMPONENT": "sim", "SWARM_SITL_AGENT": "1",
+           "SWARM_SITL_SYSCTL_DIR": str(tmp_path / "sys")}  # fmt: skip
+    r = subprocess.run(["sh", str(REPO / "docker" / "entrypoint.sh"), "echo", "run"], env=env, capture_output=True,
+                       text=True, timeout=30)  # fmt: skip
+    assert r.returncode == 0 and r.stdout.strip() == "run --smi udpmc://"
+    assert ("IPv6 is disabled" in r.stderr) == (disabled == "1"), r.stderr
 
 
 def test_entrypoint_leaves_the_relay_alone(tmp_path: Path) -> None:
@@ -174,3 +313,110 @@ def test_relay_command_starts_and_stops_by_itself() -> None:
                         "127.0.0.1:0", "--max-s", "0.3"], capture_output=True, text=True, timeout=30)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("gcs-relay: vehicles -> 127.0.0.1:")
+
+
+# ---------------------------------------------------------------- build context (.dockerignore)
+
+
+def _dockerignore_patterns(path: Path) -> list[tuple[bool, str]]:
+    out = []
+    for raw in path.read_text(encoding="utf-8").splitlines():
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        neg = line.startswith("!")
+        out.append((neg, os.path.normpath(line.lstrip("!").strip()).lstrip("/")))
+    return out
+
+
+def _pattern_matches(pattern: str, path: str) -> bool:
+    """Docker's rule: a pattern matches a path or any of its parent directories; ** spans directories."""
+    rx = re.escape(pattern).replace(r"\*\*/", "(.*/)?").replace(r"\*\*", ".*").replace(r"\*", "[^/]*")
+    rx = rx.replace(r"\?", "[^/]")
+    parts = path.split("/")
+    return any(re.fullmatch(rx, "/".join(parts[:i])) for i in range(1, len(parts) + 1))
+
+
+def _excluded(patterns: list[tuple[bool, str]], path: str) -> bool:
+    excluded = False
+    for neg, pat in patterns:  # the last matching line wins
+        if _pattern_matches(pat, path):
+            excluded = not neg
+    return excluded
+
+
+NEVER_IN_CONTEXT = ["keys/swarm.key", "keys/agent0.link.key", ".venv/bin/python", ".venv/lib/python3.11/site-packages/x.py",
+                    "runs/conops-motor-fault-1/summary.json", ".git/HEAD", "tests/swarm_sitl/test_compose.py",
+                    ".pytest_cache/v/x", ".mypy_cache/3.11/x.json", "swarm_sitl/__pycache__/cli.cpython-311.pyc",
+                    "companion/_generated/swarm_mesh.py", "swarm_sitl.egg-info/PKG-INFO", "sitl_core/keys/a.key",
+                    "swarm_sitl/agent0.smi.key", ".hypothesis/examples/x", "my-notes.txt"]  # fmt: skip
+ALWAYS_IN_CONTEXT = ["pyproject.toml", "sitl_core/links.py", "swarm_sitl/compose.py", "companion/dialect/swarm_mesh.xml",
+                     "fmu_gateway/smi.dbc", "sim_bridge/__init__.py", "scenarios/conops-motor-fault.toml",
+                     "docker/entrypoint.sh"]  # fmt: skip
+
+
+def test_dockerignore_keeps_keys_and_the_venv_out_of_the_build_context() -> None:
+    patterns = _dockerignore_patterns(REPO / ".dockerignore")
+    for p in NEVER_IN_CONTEXT:
+        assert _excluded(patterns, p), p
+    for p in ALWAYS_IN_CONTEXT:
+        assert not _excluded(patterns, p), p
+    # BuildKit reads docker/Dockerfile.dockerignore instead: the same rules.
+    assert _dockerignore_patterns(REPO / "docker" / "Dockerfile.dockerignore") == patterns
+
+
+def test_everything_the_dockerfile_copies_is_in_the_context() -> None:
+    patterns = _dockerignore_patterns(REPO / ".dockerignore")
+    sources = re.findall(r"^COPY (?!--from)(\S+) ", (REPO / "docker" / "Dockerfile").read_text(), flags=re.M)
+    assert sources and all(not _excluded(patterns, s) and (REPO / s).exists() for s in sources), sources
+
+
+def test_the_pattern_matcher_follows_dockers_rules() -> None:
+    assert _pattern_matches("*", "keys/swarm.key") and _pattern_matches("**/*.key", "a/b/c.key")
+    assert _pattern_matches("**/keys", "keys") and not _pattern_matches("*.key", "a/x.key")
+
+
+@pytest.mark.skipif(NO_ENGINE is not None, reason=str(NO_ENGINE))
+def test_docker_sends_no_keys_and_no_venv_to_the_builder(tmp_path: Path) -> None:
+    """The real engine's reading of .dockerignore: a FROM-scratch image of the context, listed."""
+    ctx = tmp_path / "ctx"
+    for p in NEVER_IN_CONTEXT + ALWAYS_IN_CONTEXT:
+        (ctx / p).parent.mkdir(parents=True, exist_ok=True)
+        (ctx / p).write_text("x")
+    shutil.copy(REPO / ".dockerignore", ctx / ".dockerignore")
+    tag = f"swarm-sitl-context-probe:{uuid.uuid4().hex[:8]}"
+    env = {**os.environ, "DOCKER_BUILDKIT": "0"}  # docker-compose 1.29's legacy builder
+    r = subprocess.run([str(DOCKER), "build", "-q", "-t", tag, "-f", "-", str(ctx)], input="FROM scratch\nCOPY . /ctx/\n",
+                       capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cid = ""
+    try:
+        cid = subprocess.run([str(DOCKER), "create", tag, "none"], capture_output=True, text=True, check=True).stdout.strip()
+        listing = subprocess.run(f"{DOCKER} export {cid} | tar -t", shell=True, capture_output=True, text=True, check=True)
+        files = {f.removeprefix("ctx/") for f in listing.stdout.split() if f.startswith("ctx/") and not f.endswith("/")}
+        assert files == set(ALWAYS_IN_CONTEXT), sorted(files)
+    finally:
+        if cid:
+            subprocess.run([str(DOCKER), "rm", cid], capture_output=True)
+        subprocess.run([str(DOCKER), "rmi", tag], capture_output=True)
+
+
+@pytest.mark.skipif(NO_ENGINE is not None, reason=str(NO_ENGINE))
+def test_the_built_image_has_no_keys_and_no_compiler() -> None:
+    """On the image `docker-compose build` made (skips when there is none: building takes minutes)."""
+    probe = subprocess.run([str(DOCKER), "image", "inspect", "swarm-sitl:latest"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip("image swarm-sitl:latest not built (docker-compose build)")
+    script = ("find / -xdev \\( -name '*.key' -o -name keys -o -name .venv -o -name .git \\) -print 2>/dev/null; "
+              "for c in gcc cc g++ make; do command -v $c; done; "
+              "python -B -c 'import sim_bridge.process, fmu_gateway.__main__, companion.__main__, swarm_sitl.node'")  # fmt: skip
+    r = subprocess.run([str(DOCKER), "run", "--rm", "--network", "none", "--entrypoint", "sh", "swarm-sitl:latest", "-c",
+                        script], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "", r.stdout
+
+
+def test_python_m_compose_is_the_same_command() -> None:
+    r = subprocess.run([sys.executable, "-m", "swarm_sitl.compose", "--agents", "3", "--scenario", "conops-motor-fault"],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)  # fmt: skip
+    assert r.returncode == 2 and "agents.count" in r.stderr
