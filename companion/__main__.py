@@ -30,6 +30,7 @@ from companion.dialect import load_dialect
 from companion.mesh import UdpMeshLink, open_mesh_link, parse_peers
 from companion.scm import SwarmCoordinator
 from sitl_core.clock import Pacer
+from sitl_core.keys import KeyMaterialError
 from sitl_core.links import LinkError, open_link
 from sitl_core.mav import MavEndpoint, load_key
 
@@ -49,9 +50,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="MAVLink URL of the FMU gateway's companion port (udpout://127.0.0.1:PORT)")
     ap.add_argument("--keys", help="key directory (swarm-sitl keys)")
     ap.add_argument("--swarm-key", help="swarm mesh signing key file (32 bytes or 64 hex)")
-    ap.add_argument("--key", help="this agent's link signing key file")
+    ap.add_argument("--key", help="this agent's companion <-> gateway signing key file (agent<i>.link-scm.key)")
     ap.add_argument("--smi", default=os.environ.get("SWARM_SITL_SMI"), help="SMI bus URL (udpmc://, socketcan://vcan0)")
-    ap.add_argument("--smi-key", help="this agent's SMI key file (16 bytes)")
+    ap.add_argument("--smi-key", help="this agent's FMU <-> SCM SMI key file (agent<i>.smi-scm.key, 16 bytes)")
     ap.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds")
     ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     ap.add_argument("--events", help="append events as JSON lines to this file")
@@ -65,7 +66,7 @@ def _agent_index(text: str) -> int:
 
 def _key(args: argparse.Namespace, kind: str, agent: int, explicit: str | None) -> bytes | None:
     if explicit:
-        if kind == "smi":
+        if kind == "smi-scm":
             from fmu_gateway.secoc import load_key as load_smi_key
 
             return load_smi_key(explicit)
@@ -75,6 +76,18 @@ def _key(args: argparse.Namespace, kind: str, agent: int, explicit: str | None) 
 
         return keys.load(args.keys, kind, None if kind == "swarm" else agent)
     return None
+
+
+def _identity_keys(args: argparse.Namespace, agent: int, agents: int) -> tuple[Any, Any, Any]:
+    """This agent's identity key and every agent's identity and FMU public keys (from --keys); without
+    --keys the claims go unsigned and health unattested, and peers treat this agent conservatively."""
+    if not args.keys:
+        print(f"companion {agent}: no --keys, mesh claims unsigned and health unattested", file=sys.stderr)
+        return None, None, None
+    from sitl_core import keys
+
+    pub = {k: {j: keys.verifier(keys.load(args.keys, k, j)) for j in range(agents)} for k in ("id-pub", "fmu-pub")}
+    return keys.signer(keys.load(args.keys, "id-sign", agent)), pub["id-pub"], pub["fmu-pub"]
 
 
 def _mesh_link(args: argparse.Namespace) -> Any:
@@ -91,13 +104,14 @@ def _smi_port(args: argparse.Namespace, agent: int) -> Any:
         return None
     from fmu_gateway.bus import open_smi_bus
     from fmu_gateway.scm_port import ScmPort
-    from fmu_gateway.secoc import SmiAuth, wallclock_freshness
+    from fmu_gateway.secoc import SmiAuth, receiver_floor, wallclock_freshness
 
-    key = _key(args, "smi", agent, args.smi_key)
+    key = _key(args, "smi-scm", agent, args.smi_key)
     if key is None:
         raise LinkError("--smi needs --smi-key or --keys")
     url = args.smi if args.smi != "auto" else "udpmc://"
-    return ScmPort(open_smi_bus(url, agent), SmiAuth(key, agent, freshness_start=wallclock_freshness()), agent)
+    auth = SmiAuth({"smi-scm": key}, agent, freshness_start=wallclock_freshness(), min_first_freshness=receiver_floor)
+    return ScmPort(open_smi_bus(url, agent), auth, agent)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     fmu = None
     if args.fmu_link:
         fmu = MavEndpoint(open_link(args.fmu_link), cfg.ap_sysid(agent), cfg.mesh_compid,
-                          key=_key(args, "link", agent, args.key), clock=pacer.unix)
+                          key=_key(args, "link-scm", agent, args.key), clock=pacer.unix)
     smi = _smi_port(args, agent)
     events = open(args.events, "a") if args.events else None  # noqa: SIM115 - closed in finally
 
@@ -128,7 +142,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet and ev["event"] in PRINTED_EVENTS:
             print(json.dumps(ev), flush=True)
 
-    scm = SwarmCoordinator(agent, cfg, mesh, fmu, smi, on_event=on_event, rng=np.random.default_rng(sc.seed * 1000 + agent))
+    identity, peer_ids, fmu_keys = _identity_keys(args, agent, len(cfg.agents))
+    scm = SwarmCoordinator(agent, cfg, mesh, fmu, smi, on_event=on_event, rng=np.random.default_rng(sc.seed * 1000 + agent),
+                           identity=identity, peer_ids=peer_ids, fmu_keys=fmu_keys, epoch_unix=pacer.epoch_unix)
     if smi is None:
         print(f"companion {agent}: no --smi, health vector taken as NOMINAL", file=sys.stderr)
     if fmu is None:
@@ -169,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return run(args)
-    except (LinkError, ValueError, OSError) as exc:
+    except (LinkError, ValueError, OSError, KeyMaterialError) as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return 2
 

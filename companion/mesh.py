@@ -82,6 +82,13 @@ class LockstepMesh:
         self._queue: list[tuple[float, int, int, bytes]] = []
         self._seq = 0
         self._taps: list[Callable[[int, bytes], None]] = []
+        self._heard: dict[int, float] = {}  # node -> when its radio last received any frame
+
+    def radio_age(self, node: int, now: float) -> float | None:
+        """Seconds since node's radio last received a frame from the air (None: never): what the vehicle's
+        COM module reports as LINK.HbAgeMs, so C_comm does not rest on the companion's own report."""
+        t = self._heard.get(node)
+        return None if t is None else max(0.0, now - t)
 
     def attach(self, node: int) -> MeshLink:
         if node in self._nodes:
@@ -141,6 +148,7 @@ class LockstepMesh:
             link = self._nodes.get(dst)
             if link is not None:
                 link._inbox.append(data)
+                self._heard[dst] = t
                 self.stats.delivered += 1
         out = self._nodes[node]._inbox if node in self._nodes else []
         if node in self._nodes:

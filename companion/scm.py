@@ -20,20 +20,30 @@ vehicle's relative altitude), positive up.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from companion import wire
 from companion.auction import AwardChunk, BidChunk, Market, PeerView, Snapshot
+from companion.claims import (
+    SIGNED_CLAIMS,
+    ClaimSigner,
+    ClaimVerifier,
+    attestation_from_msg,
+    attestation_msg,
+    effective_health,
+)
 from companion.config import SwarmConfig
 from companion.fsm import FsmInput, FsmState, Role, State
 from companion.fsm import step as fsm_step
 from companion.health import NOMINAL_HEALTH, Health, as_health
 from companion.mission import RELAY, SEARCH, CoverageMap, Mission, build_mission, detect
 from companion.separation import deconflict
+from fmu_gateway.attestation import AttestationBook
 from sim_bridge.api import FlightMode, GeoPoint
 from sim_bridge.geo import geo_to_ned
 
@@ -81,6 +91,10 @@ class Peer:
 @dataclass
 class ScmStats:
     inconsistent: int = 0  # signed frames whose content contradicts their sender (refused)
+    rejected_identity: int = 0  # claims in agent j's name not signed by j's identity key
+    rejected_attestation: int = 0  # health attestations that do not verify (or are old / from the future)
+    attestations_relayed: int = 0
+    attested_overrides: int = 0  # bids or states whose claimed health is better than the FMU attested
     commands_sent: int = 0
     commands_refused: int = 0  # COMMAND_ACK other than accepted / in progress
     setpoints_sent: int = 0
@@ -100,7 +114,16 @@ class SwarmCoordinator:
         on_event: Callable[[Event], None] | None = None,
         rng: np.random.Generator | None = None,
         mission: Mission | None = None,
+        identity: Ed25519PrivateKey | None = None,
+        peer_ids: Mapping[int, Ed25519PublicKey] | None = None,
+        fmu_keys: Mapping[int, Ed25519PublicKey] | None = None,
+        epoch_unix: float = 0.0,
     ) -> None:
+        """`identity`: this agent's own Ed25519 key (its claims are signed with it); `peer_ids`: every
+        agent's identity public key (claims are taken only in the name of the key that signed them);
+        `fmu_keys`: every agent's FMU public key (health is taken only from FMU attestations, see
+        companion.claims). Runs always pass all three; without them (coordination-only unit rigs) those
+        checks are off. `epoch_unix`: unix time at `now` = 0, to judge attestation age."""
         self.agent_id = agent_id
         self.config = config
         self.mesh = mesh
@@ -138,6 +161,13 @@ class SwarmCoordinator:
         self._t0: float | None = None
         self._mark_r = config.mark_radius_m if config.mark_radius_m is not None else 0.5 * self.mission.grid.size
         self._origin = GeoPoint(*config.origin)
+        dialect = getattr(mesh, "dialect", None)
+        self.signer = ClaimSigner(dialect, identity) if identity is not None and dialect is not None else None
+        self.claims = ClaimVerifier(dialect, peer_ids) if peer_ids is not None and dialect is not None else None
+        self.attested = AttestationBook(fmu_keys) if fmu_keys is not None else None
+        self._epoch_unix = epoch_unix
+        self._relayed: Any = None  # the last own attestation put on the mesh
+        self.distrusted: set[int] = set()  # peers whose claimed health contradicts their FMU's attestation
         self._chain_reject()
 
     # ------------------------------------------------------------------ public view
@@ -189,7 +219,9 @@ class SwarmCoordinator:
         c = self.mesh.counters
         return {"rejected_unsigned": c.rejected_unsigned, "rejected_bad_signature": c.rejected_bad_signature,
                 "rejected_replay": c.rejected_replay, "rejected_malformed": c.rejected_malformed,
-                "rejected_inconsistent": self.stats.inconsistent}
+                "rejected_inconsistent": self.stats.inconsistent, "rejected_identity": self.stats.rejected_identity,
+                "rejected_attestation": self.stats.rejected_attestation,
+                "attested_overrides": self.stats.attested_overrides}
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -213,6 +245,7 @@ class SwarmCoordinator:
             self._t0 = now
         self._read_fmu(now)
         self._read_health(now)
+        self._relay_attestation(now, fresh_only=True)
         inbox = self._read_mesh(now)
         self._update_roster(now)
         if not self.started and now >= self.config.start_s:
@@ -331,19 +364,35 @@ class SwarmCoordinator:
             kind = m.get_type()
             if not kind.startswith("SWARM_"):
                 continue
+            if kind == "SWARM_HEALTH_ATTESTATION":
+                self._on_attestation(now, m)
+                continue
+            if self.claims is not None and kind in SIGNED_CLAIMS:
+                reason = self.claims.check(m)
+                if reason:
+                    self.stats.rejected_identity += 1
+                    self._emit("rejection", link="mesh", reason=reason, msgid=m.get_msgId(),
+                               claimed=int(m.agent_id), src=[m.get_srcSystem(), m.get_srcComponent()])
+                    continue
             try:
                 a = int(m.agent_id)
                 if sysid_of(a) != m.get_srcSystem() or a == self.agent_id:
                     raise wire.WireError(f"agent {a} from sysid {m.get_srcSystem()}")
                 if kind == "SWARM_AGENT_STATE":
                     self._on_state(now, m)
-                    inbox.append(wire.peer_view(m))
+                    if a not in self.distrusted:
+                        inbox.append(wire.peer_view(m))
                 elif kind == "SWARM_BID":
                     b = wire.decode_bid(m, sysid_of)
-                    self._heard(now, a, health=b.health)
-                    inbox.append(b)
+                    eff = self._peer_health(now, a, b.health)
+                    self.stats.attested_overrides += eff != b.health
+                    self._heard(now, a, health=eff)
+                    if a not in self.distrusted:
+                        inbox.append(b)
                 elif kind == "SWARM_AWARD":
-                    inbox.append(wire.decode_award(m, sysid_of))
+                    award = wire.decode_award(m, sysid_of)
+                    if a not in self.distrusted:
+                        inbox.append(award)
                     self._heard(now, a)
                 elif kind == "SWARM_COVERAGE":
                     self.coverage.merge(int(m.offset), m.bitmap)
@@ -371,8 +420,52 @@ class SwarmCoordinator:
             self._emit("health_seen", peer=agent, health=health.names())
         return p
 
+    def _peer_health(self, now: float, agent: int, claimed: Health) -> Health:
+        if self.attested is None:
+            return claimed
+        eff = effective_health(claimed, self.attested.current(agent, self._epoch_unix + now))
+        if eff != claimed and agent not in self.distrusted:
+            # A lie, or an attestation withheld or lost: the peer leaves the market (see _run_market), which
+            # reopens without it, as for a lost agent.
+            self.distrusted.add(agent)
+            self._emit("claim_contradicted", peer=agent, claimed=claimed.names(), attested=eff.names())
+        elif eff == claimed and agent in self.distrusted:
+            self.distrusted.discard(agent)
+            self._emit("claim_consistent", peer=agent, health=eff.names())
+        return eff
+
+    def _on_attestation(self, now: float, m: Any) -> None:
+        if self.attested is None:
+            return
+        try:
+            att = attestation_from_msg(m)
+        except (TypeError, ValueError):
+            att = None
+        reason = "malformed" if att is None else self.attested.offer(att, self._epoch_unix + now)
+        if reason and reason != "old":
+            self.stats.rejected_attestation += 1
+            self._emit("rejection", link="mesh", reason=f"attestation_{reason}", claimed=int(m.agent),
+                       src=[m.get_srcSystem(), m.get_srcComponent()])
+
+    def _relay_attestation(self, now: float, fresh_only: bool) -> None:
+        """Put our FMU's attestation on the mesh unchanged: at once when it is new, and with each state."""
+        att = getattr(self.smi, "attestation", None)
+        if att is None or (fresh_only and att is self._relayed):
+            return
+        self._relayed = att
+        if self.attested is not None:
+            self.attested.offer(att, self._epoch_unix + now)  # our own, as the peers will judge it
+        self.mesh.send(attestation_msg(self.mesh.mav, att))
+        self.stats.attestations_relayed += 1
+
+    def _send_claim(self, msg: Any) -> None:
+        self.mesh.send(self.signer.sign(msg) if self.signer is not None else msg)
+
     def _on_state(self, now: float, m: Any) -> None:
-        p = self._heard(now, int(m.agent_id), health=wire.state_health(m))
+        claimed = wire.state_health(m)
+        eff = self._peer_health(now, int(m.agent_id), claimed)
+        self.stats.attested_overrides += eff != claimed
+        p = self._heard(now, int(m.agent_id), health=eff)
         p.pos = (float(m.x), float(m.y), float(m.z))
         p.vel = (float(m.vx), float(m.vy), float(m.vz))
         p.state = int(m.fsm_state)
@@ -416,16 +509,18 @@ class SwarmCoordinator:
             # Our bundle is done while sectors remain: re-auction so that idle hands take them.
             self._done_epoch = self.market.epoch
             self.market.trigger("bundle done")
-        out = self.market.step(now, self.alive(), snap, inbox)
+        # A peer whose claims contradict its FMU's attestation is out of the market until they agree again:
+        # its bids are not used (nor waited for), and its epochs and views cannot make us churn.
+        out = self.market.step(now, self.alive() - self.distrusted, snap, inbox)
         for ev in self.market.events:
             name = str(ev.pop("event"))
             self._emit(name, **ev)
         self.market.events.clear()
         for msg in out:
             if isinstance(msg, BidChunk):
-                self.mesh.send(wire.encode_bid(self.mesh.mav, msg))
+                self._send_claim(wire.encode_bid(self.mesh.mav, msg))
             else:
-                self.mesh.send(wire.encode_award(self.mesh.mav, msg))
+                self._send_claim(wire.encode_award(self.mesh.mav, msg))
 
     # ------------------------------------------------------------------ mission
     def _entries(self) -> dict[int, tuple[float, float]]:
@@ -556,13 +651,13 @@ class SwarmCoordinator:
             for t, p in detect((n, e), self.config.targets, set(self.targets_found), reach, self.rng):
                 self.targets_found[t.target_id] = (now, self.agent_id)
                 self._emit("target_found", target=t.target_id, p=round(p, 3), pos=[round(n, 2), round(e, 2)])
-                self.mesh.send(self.mesh.mav.swarm_target_report_encode(
+                self._send_claim(self.mesh.mav.swarm_target_report_encode(
                     int(now * 1000) & 0xFFFFFFFF, t.north, t.east, p, t.target_id, self.agent_id))
 
     # ------------------------------------------------------------------ outputs
     def _send_coverage_chunk(self, k: int) -> None:
         off, bits = self.coverage.chunk(k)
-        self.mesh.send(self.mesh.mav.swarm_coverage_encode(off, self.mission.cells_total, self.agent_id, bits))
+        self._send_claim(self.mesh.mav.swarm_coverage_encode(off, self.mission.cells_total, self.agent_id, bits))
         self.stats.coverage_frames += 1
 
     def _send_state(self, now: float) -> None:
@@ -572,7 +667,8 @@ class SwarmCoordinator:
         lat, lon = tm.geo if tm.geo is not None else (self._origin.lat_deg, self._origin.lon_deg)
         batt = -1 if tm.battery is None else int(round(100 * tm.battery))
         h = self.health
-        self.mesh.send(self.mesh.mav.swarm_agent_state_encode(
+        self._relay_attestation(now, fresh_only=False)
+        self._send_claim(self.mesh.mav.swarm_agent_state_encode(
             int(now * 1000) & 0xFFFFFFFF, self.market.epoch, self.market.digest, self.market.cleared_epoch,
             int(lat * 1e7), int(lon * 1e7), pos[0], pos[1], -pos[2], tm.vel[0], tm.vel[1], tm.vel[2],
             task, self.health_seq, min(self.coverage.count, 65535), self.agent_id,

@@ -24,23 +24,27 @@ from fmu_gateway.errors import FmuGatewayError
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
-from fmu_gateway.secoc import FRESHNESS_TICKS_PER_S, SmiAuth, load_key, wallclock_freshness
+from fmu_gateway.secoc import SmiAuth, load_key, receiver_floor, wallclock_freshness
+from sitl_core import keys
 from sitl_core.cliargs import parse_name_values
 from sitl_core.clock import Pacer
 from sitl_core.links import LinkError
-
-FIRST_FRAME_MAX_AGE_S = 60.0  # like MAVLink signing: a new stream may lag at most a minute
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m fmu_gateway", description=__doc__.split("\n\n")[0])
     p.add_argument("--agent", type=int, required=True, help="agent index I (MAVLink sysid I+1)")
     p.add_argument("--smi", required=True, help="SMI bus URL: udpmc://[ff11::…]:PORT, socketcan://IF, virtual://CH")
-    p.add_argument("--key", required=True, help="SMI (SecOC) key file, 16 bytes / 32 hex digits, mode 0600")
+    p.add_argument("--key", required=True, help="SMI key of the FMU <-> vehicle boundary (agent<i>.smi-core.key, "
+                   "16 bytes / 32 hex digits, mode 0600)")
+    p.add_argument("--scm-key", required=True, help="SMI key of the FMU <-> SCM boundary (agent<i>.smi-scm.key)")
+    p.add_argument("--attest-key", help="the FMU's own Ed25519 key (agent<i>.fmu-sign.key): sign the health vector "
+                   "for the mesh (without it no attestation is sent and peers treat this agent conservatively)")
     p.add_argument("--allow-wider-scope", action="store_true", help="accept a multicast group beyond interface-local")
     p.add_argument("--scm-link", help="MAVLink link URL towards the companion, e.g. udpin://127.0.0.1:15640")
     p.add_argument("--ap-link", help="MAVLink link URL towards the autopilot, e.g. udpout://127.0.0.1:15540")
-    p.add_argument("--link-key", help="MAVLink signing key file of the agent's links (32 bytes / 64 hex)")
+    p.add_argument("--scm-link-key", help="MAVLink signing key of the companion <-> gateway hop (agent<i>.link-scm.key)")
+    p.add_argument("--ap-link-key", help="MAVLink signing key of the gateway <-> autopilot hop (agent<i>.link-ap.key)")
     p.add_argument("--fence-square", type=float, default=2000.0, help="geofence: square of this half side, m")
     p.add_argument("--fence-alt", default="0,120", help="geofence altitude band above home, 'min,max' m")
     p.add_argument("--fence-poly", help="geofence polygon in the vehicle's local frame, 'n,e;n,e;...' m "
@@ -82,13 +86,14 @@ class FmuProcess:
         if a.events:
             Path(a.events).parent.mkdir(parents=True, exist_ok=True)
             self.events_file = stack.enter_context(open(a.events, "a", encoding="utf-8"))  # noqa: SIM115
-        floor = int(FIRST_FRAME_MAX_AGE_S * FRESHNESS_TICKS_PER_S)
-        auth = SmiAuth(load_key(a.key), a.agent, freshness_start=wallclock_freshness(),
-                       min_first_freshness=lambda: wallclock_freshness() - floor)
+        ring = {"smi-core": load_key(a.key), "smi-scm": load_key(a.scm_key)}
+        auth = SmiAuth(ring, a.agent, freshness_start=wallclock_freshness(), min_first_freshness=receiver_floor)
+        attest = keys.signer(keys.read_key_file(a.attest_key, 32)) if a.attest_key else None
         bus = open_smi_bus(a.smi, a.agent, allow_wider_scope=a.allow_wider_scope, capture=a.capture)
         stack.callback(bus.close)
         self.pacer = Pacer(self.params.FMU_RATE_HZ, a.speed)
-        self.monitor = SafetyMonitor(a.agent, bus, auth, self.params, on_event=self._event)
+        self.monitor = SafetyMonitor(a.agent, bus, auth, self.params, on_event=self._event, attest_key=attest,
+                                     epoch_unix=self.pacer.epoch_unix)
         self.gateway: Any = None
         if a.scm_link or a.ap_link:
             self.gateway = self._gateway(a, stack)
@@ -101,13 +106,16 @@ class FmuProcess:
         if not (a.scm_link and a.ap_link):
             raise FmuGatewayError("the gateway needs both --scm-link and --ap-link")
         lo, hi = (float(x) for x in a.fence_alt.split(","))
-        key = load_link_key(a.link_key) if a.link_key else None
+        if bool(a.scm_link_key) != bool(a.ap_link_key):
+            raise FmuGatewayError("sign both hops or neither: give --scm-link-key and --ap-link-key")
+        key = load_link_key(a.scm_link_key) if a.scm_link_key else None
+        ap_key = load_link_key(a.ap_link_key) if a.ap_link_key else None
         scm, ap = open_link(a.scm_link), open_link(a.ap_link)
         stack.callback(scm.close)
         stack.callback(ap.close)
         return LockFilterGateway(
             a.agent, scm, ap, self.monitor, params=self.params, fence=_fence(a, lo, hi),
-            key=key, clock=self.pacer.unix, on_event=self._event,
+            key=key, ap_key=ap_key, clock=self.pacer.unix, on_event=self._event,
         )
 
     def _event(self, ev: dict[str, Any]) -> None:

@@ -37,6 +37,7 @@ class SmiEndpoint:
         self.bus = bus
         self.auth = auth
         self.codec = codec or default_codec()
+        auth.bind(self.codec.boundary_of)
         self.on_reject = on_reject
         self.rejected: Counter[str] = Counter()
         # Frames of the DBC meant for other nodes are skipped before any crypto (a CAN controller's

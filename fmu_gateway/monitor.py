@@ -22,7 +22,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from fmu_gateway import smi
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from fmu_gateway import attestation, smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
 from fmu_gateway.endpoint import SmiEndpoint
@@ -104,7 +106,11 @@ class SafetyMonitor:
         *,
         on_event: EventSink | None = None,
         start_t: float = 0.0,
+        attest_key: Ed25519PrivateKey | None = None,
+        epoch_unix: float = 0.0,
     ) -> None:
+        """`attest_key`: the FMU's own Ed25519 key (agent<i>.fmu-sign.key); with it the monitor signs its
+        health vector for the mesh (fmu_gateway.attestation). `epoch_unix`: unix time of `now` = 0."""
         self.agent_id = agent_id
         self.params = params or FmuParams()
         self.params.validate()
@@ -133,7 +139,14 @@ class SafetyMonitor:
         self._sent_scm_lost = False
         self._health_faults = 0
         lay = self.ep.codec.layout
-        self._due = {n: _Due(lay(n).cycle_s) for n in (smi.FMU_SUPERVISORY, smi.FMU_HEALTH, smi.FMU_HEARTBEAT)}
+        self._due = {n: _Due(lay(n).cycle_s) for n in (smi.FMU_SUPERVISORY, smi.FMU_HEALTH, smi.FMU_HEARTBEAT,
+                                                         smi.FMU_SCM_STATUS, smi.FMU_ATTEST_A)}
+        self._scm_side = self.ep.auth.holds(lay(smi.FMU_SCM_STATUS).frame_id)  # holds the FMU-SCM key
+        self._attest_key = attest_key if self._scm_side else None
+        self._epoch_unix = epoch_unix
+        self._attest_seq = 0
+        self._repeat_scm = 0
+        self.attestation: attestation.Attestation | None = None
         self._mode_names = {v: k for k, v in self.ep.codec.choices(smi.FCS_STATUS, "Mode").items()}
         self._alloc_names = {v: k for k, v in self.ep.codec.choices(smi.FCS_STATUS, "Allocation").items()}
         self._rejection_window: dict[str, tuple[float, int]] = {}
@@ -246,7 +259,9 @@ class SafetyMonitor:
     def _publish(self, now: float) -> None:
         sup = self.contracts.supervision
         # Identity first: the pure contracts hand back the very same objects when nothing changed.
+        changed_sup = changed_health = False
         if sup is not self._sent_sup and sup != self._sent_sup:
+            changed_sup = True
             self._revision = (self._revision + 1) % 256
             self._repeat_sup = FAST_REPEATS
             self._sent_sup = sup
@@ -264,6 +279,7 @@ class SafetyMonitor:
             key = (rep.vector, faults, rep.failed_motor)
             self._sent_report, self._sent_scm_lost, self._health_faults = rep, scm_lost, faults
             if key != self._sent_health:
+                changed_health = True
                 self._sent_health = key
                 self._repeat_health = FAST_REPEATS
         faults = self._health_faults
@@ -272,11 +288,40 @@ class SafetyMonitor:
             self._repeat_health = max(0, self._repeat_health - 1)
             vec = rep.vector
             self.ep.send_seq(smi.FMU_HEALTH, [int(vec.nav), int(vec.prop), int(vec.comm), rep.failed_motor, faults], now)
+        if self._scm_side:
+            self._publish_scm(now, sup, rep, faults, changed_sup or changed_health)
         if self._due[smi.FMU_HEARTBEAT].due(now):
             self._hb_counter = (self._hb_counter + 1) % 256
             state = 2 if sup.actions() else 1
             uptime_ms = int(max(0.0, now - self._start_t) * 1000) & 0xFFFFFFFF
             self.ep.send_seq(smi.FMU_HEARTBEAT, [self._hb_counter, state, uptime_ms], now)
+
+    def _publish_scm(self, now: float, sup: Supervision, rep: HealthReport, faults: int, changed: bool) -> None:
+        """The SCM's view (FMU_SCM_STATUS) and the signed attestation, under the FMU-SCM key only."""
+        if changed:
+            self._repeat_scm = FAST_REPEATS
+        vec = rep.vector
+        repeat = self._repeat_scm > 0
+        self._repeat_scm = max(0, self._repeat_scm - 1)
+        if repeat or self._due[smi.FMU_SCM_STATUS].due(now):
+            self.ep.send_seq(smi.FMU_SCM_STATUS, [
+                int(vec.nav), int(vec.prop), int(vec.comm), rep.failed_motor, faults, int(sup.mode), int(sup.envelope),
+                int(sup.allocation), sup.motor_mask, sup.v_safe, sup.rtb_alt, self._revision,
+            ], now)
+        if self._attest_key is None:
+            return
+        fresh = changed or self.attestation is None or self._due[smi.FMU_ATTEST_A].due(now)
+        if fresh:
+            self._attest_seq += 1
+            self.attestation = attestation.make(
+                self._attest_key, self.agent_id, (int(vec.nav), int(vec.prop), int(vec.comm)), int(sup.mode),
+                rep.failed_motor, self.signals.soc, self._attest_seq, self._epoch_unix + now)
+        att = self.attestation
+        if att is not None and (fresh or repeat):
+            words = attestation.sig_words(att.signature)
+            self.ep.send_seq(smi.FMU_ATTEST_A, [att.agent, *att.sigmas, att.mode, att.failed_motor, att.soc_pct,
+                                                att.seq, att.time_s, att.time_ms, *words[:8]], now)
+            self.ep.send_seq(smi.FMU_ATTEST_B, [att.seq & 0xFFFF, *words[8:]], now)
 
     # -------------------------------------------------------------------------- events
     def _on_reject(self, reason: str, can_id: int) -> None:

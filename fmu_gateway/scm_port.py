@@ -9,7 +9,11 @@
     port.faults            -> health.Fault flags
     port.supervision       -> contracts.Supervision | None (what the FMU currently imposes)
     port.fmu_alive(now)    -> bool                  (an FMU frame within FMU_HB_TIMEOUT)
+    port.attestation       -> attestation.Attestation | None (the FMU's latest signed health, to relay)
     port.on_health         = callback(now, HealthVector) on every change (optional)
+
+The SCM reads only what the FMU addresses to it under the FMU-SCM key (FMU_SCM_STATUS, FMU_ATTEST_A/B):
+it holds no key of the frames the FMU and the vehicle exchange, so it can neither forge nor replay them.
 
 `step` polls and sends the heartbeat at the DBC cycle (SCM_HEARTBEAT, 50 ms); `poll(now)` and
 `send_heartbeat(now, ...)` are there to do the two separately. The heartbeat must come from the
@@ -23,7 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from fmu_gateway import smi
+from fmu_gateway import attestation, smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action, Supervision
 from fmu_gateway.endpoint import SmiEndpoint
@@ -36,7 +40,9 @@ class ScmPort:
     def __init__(self, bus: SmiBus, auth: SmiAuth, agent_id: int, params: FmuParams | None = None) -> None:
         self.agent_id = agent_id
         self.params = params or FmuParams()
-        self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_HEALTH, smi.FMU_SUPERVISORY, smi.FMU_HEARTBEAT})
+        self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_SCM_STATUS, smi.FMU_ATTEST_A, smi.FMU_ATTEST_B})
+        self.attestation: attestation.Attestation | None = None
+        self._attest_a: dict[str, float] | None = None
         self.health: HealthVector | None = None
         self.health_t: float | None = None
         self.health_changed_t: float | None = None
@@ -57,25 +63,35 @@ class ScmPort:
 
     def poll(self, now: float) -> None:
         for name, v in self.ep.poll(now):
-            if name == smi.FMU_HEALTH:
-                vec = HealthVector(Sigma(int(v["SigmaNav"])), Sigma(int(v["SigmaProp"])), Sigma(int(v["SigmaComm"])))
-                self.faults = Fault(int(v["FaultFlags"]) & sum(int(f) for f in Fault))
-                self.failed_motor = int(v["FailedMotor"])
-                if vec != self.health:
-                    self.health_changed_t = now
-                    if self.on_health is not None:
-                        self.on_health(now, vec)
-                self.health, self.health_t, self.fmu_t = vec, now, now
-            elif name == smi.FMU_SUPERVISORY:
-                mode = int(v["ModeCmd"])
-                self.supervision = Supervision(
-                    mode=Action(mode) if mode in Action._value2member_map_ else Action.NONE,
-                    envelope=bool(v["EnvelopeActive"]), v_safe=v["VSafe"], allocation=bool(v["AllocActive"]),
-                    motor_mask=int(v["MotorMask"]), rtb_alt=v["RtbAlt"],
-                )
-                self.fmu_t = now
-            elif name == smi.FMU_HEARTBEAT:
-                self.fmu_t = now
+            self.fmu_t = now
+            if name == smi.FMU_SCM_STATUS:
+                self._status(now, v)
+            elif name == smi.FMU_ATTEST_A:
+                self._attest_a = v
+            elif name == smi.FMU_ATTEST_B:
+                a = self._attest_a
+                if a is not None and int(a["HealthSeq"]) & 0xFFFF == int(v["SeqLo"]):
+                    words = [int(a[f"Sig{i:02d}"]) for i in range(8)] + [int(v[f"Sig{i:02d}"]) for i in range(8, 16)]
+                    self.attestation = attestation.Attestation(
+                        int(a["Agent"]), int(a["SigmaNav"]), int(a["SigmaProp"]), int(a["SigmaComm"]), int(a["ModeCmd"]),
+                        int(a["FailedMotor"]), int(a["SocPct"]), int(a["HealthSeq"]), int(a["TimeS"]), int(a["TimeMs"]),
+                        attestation.from_words(words))
+
+    def _status(self, now: float, v: dict[str, float]) -> None:
+        vec = HealthVector(Sigma(int(v["SigmaNav"])), Sigma(int(v["SigmaProp"])), Sigma(int(v["SigmaComm"])))
+        self.faults = Fault(int(v["FaultFlags"]) & sum(int(f) for f in Fault))
+        self.failed_motor = int(v["FailedMotor"])
+        if vec != self.health:
+            self.health_changed_t = now
+            if self.on_health is not None:
+                self.on_health(now, vec)
+        self.health, self.health_t = vec, now
+        mode = int(v["ModeCmd"])
+        self.supervision = Supervision(
+            mode=Action(mode) if mode in Action._value2member_map_ else Action.NONE,
+            envelope=bool(v["EnvelopeActive"]), v_safe=v["VSafe"], allocation=bool(v["AllocActive"]),
+            motor_mask=int(v["MotorMask"]), rtb_alt=v["RtbAlt"],
+        )
 
     def send_heartbeat(self, now: float, state: int = 0, mesh_hb_age: float | None = None) -> None:
         self._counter = (self._counter + 1) % 256

@@ -22,17 +22,18 @@ from __future__ import annotations
 
 import hmac
 import os
-import stat
 import struct
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
 from fmu_gateway.errors import SmiConfigError
+from sitl_core.keys import KeyMaterialError, read_key_file, write_secret
 
 FV_LEN = 6
 MAC_LEN = 8
@@ -42,7 +43,8 @@ KEY_LEN = 16
 FRESHNESS_EPOCH_UNIX = 1420070400  # 2015-01-01, the MAVLink signing epoch
 FRESHNESS_TICKS_PER_S = 100_000
 
-REASONS = ("length", "bad_mac", "replay", "stale_first")
+REASONS = ("length", "no_key", "bad_mac", "replay", "stale_first")
+ANY_BOUNDARY = "*"  # a single-key SmiAuth: every frame id under one key
 
 
 def wallclock_freshness(unix_s: float | None = None) -> int:
@@ -51,44 +53,46 @@ def wallclock_freshness(unix_s: float | None = None) -> int:
     return int((t - FRESHNESS_EPOCH_UNIX) * FRESHNESS_TICKS_PER_S)
 
 
-def load_key(path: str | Path) -> bytes:
-    """A 16-byte SMI key from a file: 32 hex digits (sitl_core.keys format) or 16 raw bytes.
+FIRST_FRAME_MAX_AGE_S = 60.0  # like MAVLink signing: a new stream may lag at most a minute
 
-    Refuses a file that group or others may read, like ssh does with private keys."""
-    p = Path(path)
+
+def receiver_floor() -> int:
+    """`min_first_freshness` of a real-time receiver: a frame id never seen before must be younger than
+    FIRST_FRAME_MAX_AGE_S by the wall clock (senders seed their FV from it), so a fresh receiver does not
+    accept an old recording."""
+    return wallclock_freshness() - int(FIRST_FRAME_MAX_AGE_S * FRESHNESS_TICKS_PER_S)
+
+
+def load_key(path: str | Path) -> bytes:
+    """A 16-byte SMI key from a file through the project's one key loader (sitl_core.keys): hex or raw,
+    0600, never a symlink."""
     try:
-        mode = p.stat().st_mode
-        raw = p.read_bytes()
-    except OSError as exc:
-        raise SmiConfigError(f"SMI key {p}: {exc.strerror}; create keys with `swarm-sitl keys --agents N`") from None
-    if mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise SmiConfigError(f"SMI key {p}: permissions {oct(mode & 0o777)} too open; run chmod 600 {p}")
-    text = raw.strip()
-    if len(text) == 2 * KEY_LEN:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    if len(raw) == KEY_LEN:
-        return raw
-    raise SmiConfigError(f"SMI key {p}: expected {2 * KEY_LEN} hex digits or {KEY_LEN} raw bytes")
+        return read_key_file(path, KEY_LEN)
+    except KeyMaterialError as exc:
+        raise SmiConfigError(f"SMI {exc}") from None
 
 
 def generate_key_file(path: str | Path, overwrite: bool = False) -> Path:
-    """Write a fresh random 16-byte key as hex, mode 0600 (created that way, never chmod-ed later)."""
+    """Write a fresh random 16-byte key as hex, mode 0600 (sitl_core.keys' writer)."""
     p = Path(path)
-    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
     try:
-        fd = os.open(p, flags, 0o600)
-    except FileExistsError:
-        raise SmiConfigError(f"SMI key {p} exists; pass overwrite=True to replace it") from None
-    with os.fdopen(fd, "w") as f:
-        f.write(os.urandom(KEY_LEN).hex() + "\n")
+        if not write_secret(p, os.urandom(KEY_LEN), overwrite):
+            raise SmiConfigError(f"SMI key {p} exists; pass overwrite=True to replace it")
+    except KeyMaterialError as exc:
+        raise SmiConfigError(f"SMI {exc}") from None
     return p
 
 
 class SmiAuth:
     """Protects outgoing and verifies incoming SMI payloads for one node of one agent.
+
+    `key`: one 16-byte key (every frame id under it: unit tests, a single-boundary bus), or a keyring
+    {boundary: key} holding only the boundaries this node belongs to (`smi-core`: FMU and vehicle
+    modules; `smi-scm`: FMU and SCM). Which boundary a frame id belongs to is the DBC's `SecOCKey`
+    attribute, bound by the endpoint (`bind`). A node cannot protect a frame of a boundary whose key it
+    does not hold, and refuses such a frame on receipt (`no_key`): so the SCM, holding only `smi-scm`,
+    can neither forge an FMU_SUPERVISORY the vehicle would obey nor move the freshness of any frame
+    the FMU and the vehicle exchange.
 
     `freshness_start`: first FV this sender uses (0 in lockstep for determinism; `wallclock_freshness()`
     in real time so a restarted sender is still ahead of what receivers saw).
@@ -98,45 +102,75 @@ class SmiAuth:
 
     def __init__(
         self,
-        key: bytes,
+        key: bytes | Mapping[str, bytes],
         agent_id: int,
         freshness_start: int = 0,
         min_first_freshness: Callable[[], int] | None = None,
     ) -> None:
-        if len(key) != KEY_LEN:
-            raise SmiConfigError(f"SMI key must be {KEY_LEN} bytes, got {len(key)}")
+        ring = {ANY_BOUNDARY: key} if isinstance(key, bytes | bytearray) else dict(key)
+        for name, k in ring.items():
+            if len(k) != KEY_LEN:
+                raise SmiConfigError(f"SMI key {name} must be {KEY_LEN} bytes, got {len(k)}")
         if not 0 <= agent_id < 1 << 16:
             raise SmiConfigError(f"agent id {agent_id} out of range 0..65535")
         self.agent_id = agent_id
-        self._cmac = cmac.CMAC(algorithms.AES(key))  # copied per frame: 3x cheaper than a new CMAC
+        # copied per frame: 3x cheaper than a new CMAC
+        self._cmacs = {name: cmac.CMAC(algorithms.AES(bytes(k))) for name, k in ring.items()}
+        self._boundary_of: dict[int, str] = {}
         self._tx_fv = max(0, freshness_start - 1)
         self._rx_fv: dict[int, int] = {}
-        self._data_id: dict[int, bytes] = {}
+        self._per_id: dict[int, tuple[bytes, Any] | None] = {}
         self._min_first = min_first_freshness
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
         self.sent = 0
 
     @property
+    def boundaries(self) -> frozenset[str]:
+        return frozenset(self._cmacs)
+
+    def bind(self, boundary_of: Mapping[int, str]) -> None:
+        """Tell the keyring which trust boundary each frame id belongs to (from the DBC)."""
+        self._boundary_of = dict(boundary_of)
+        self._per_id.clear()
+
+    def holds(self, can_id: int) -> bool:
+        return self._entry(can_id) is not None
+
+    @property
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
-    def _mac(self, can_id: int, auth: bytes, fv: int) -> bytes:
-        prefix = self._data_id.get(can_id)
-        if prefix is None:  # data_id bytes per CAN id, packed once
-            prefix = self._data_id[can_id] = struct.pack(">I", (self.agent_id << 16) | can_id)
-        c = self._cmac.copy()
+    def _entry(self, can_id: int) -> tuple[bytes, Any] | None:
+        """(data_id bytes, CMAC) of a frame id, or None when this node holds no key for its boundary."""
+        try:
+            return self._per_id[can_id]
+        except KeyError:
+            pass
+        boundary = ANY_BOUNDARY if ANY_BOUNDARY in self._cmacs else self._boundary_of.get(can_id)
+        c = self._cmacs.get(boundary) if boundary is not None else None
+        entry = None if c is None else (struct.pack(">I", (self.agent_id << 16) | can_id), c)
+        self._per_id[can_id] = entry
+        return entry
+
+    @staticmethod
+    def _tag(entry: tuple[bytes, Any], auth: bytes, fv: int) -> bytes:
+        prefix, base = entry
+        c = base.copy()
         c.update(prefix + auth + fv.to_bytes(8, "big"))
-        return c.finalize()[:MAC_LEN]
+        return bytes(c.finalize()[:MAC_LEN])
 
     def protect(self, can_id: int, auth: bytes) -> bytes:
         """Authentic payload → full payload with trailer, using the next freshness value."""
+        entry = self._entry(can_id)
+        if entry is None:
+            raise SmiConfigError(f"this SMI node holds no key for frame 0x{can_id:03x}'s trust boundary")
         self._tx_fv += 1
         if self._tx_fv > FV_MAX:
             raise SmiConfigError("SMI freshness exhausted; re-key the agent")
         self.sent += 1
         fv = self._tx_fv
-        return auth + fv.to_bytes(FV_LEN, "little") + self._mac(can_id, auth, fv)
+        return auth + fv.to_bytes(FV_LEN, "little") + self._tag(entry, auth, fv)
 
     def verify(self, can_id: int, data: bytes, auth_len: int) -> bytes | None:
         """Return the authentic bytes if the frame is authentic and fresh, else None (counted)."""
@@ -144,12 +178,15 @@ class SmiAuth:
 
     def check(self, can_id: int, data: bytes, auth_len: int) -> tuple[bytes | None, str]:
         """Like `verify`, also saying why a frame was refused ("" when accepted)."""
-        if len(data) < auth_len + TRAILER_LEN:
+        if len(data) != auth_len + TRAILER_LEN:  # exactly the DBC length: no junk after the tag
             return self._refuse("length")
+        entry = self._entry(can_id)
+        if entry is None:
+            return self._refuse("no_key")
         auth = bytes(data[:auth_len])
         fv = int.from_bytes(data[auth_len : auth_len + FV_LEN], "little")
         tag = bytes(data[auth_len + FV_LEN : auth_len + TRAILER_LEN])
-        if not hmac.compare_digest(tag, self._mac(can_id, auth, fv)):
+        if not hmac.compare_digest(tag, self._tag(entry, auth, fv)):
             return self._refuse("bad_mac")
         last = self._rx_fv.get(can_id)
         if last is not None and fv <= last:

@@ -32,6 +32,9 @@ SEC_SIGNALS = ("SecFreshness", "SecMac")
 FMU_SUPERVISORY = "FMU_SUPERVISORY"
 FMU_HEALTH = "FMU_HEALTH"
 FMU_HEARTBEAT = "FMU_HEARTBEAT"
+FMU_SCM_STATUS = "FMU_SCM_STATUS"
+FMU_ATTEST_A = "FMU_ATTEST_A"
+FMU_ATTEST_B = "FMU_ATTEST_B"
 SCM_HEARTBEAT = "SCM_HEARTBEAT"
 FCS_STATUS = "FCS_STATUS"
 MOTOR_RPM = "MOTOR_RPM"
@@ -73,6 +76,7 @@ class FrameLayout:
     frame_id: int
     length: int  # CAN FD DLC in bytes, trailer included
     cycle_s: float  # GenMsgCycleTime from the DBC (0 = event only)
+    boundary: str  # SecOCKey from the DBC as a key kind of sitl_core.keys: "smi-core" or "smi-scm"
     fields: tuple[_Field, ...]
     packer: struct.Struct
 
@@ -91,7 +95,19 @@ class FrameLayout:
         return self.length - TRAILER_LEN
 
 
-def _compile(msg: Message) -> FrameLayout:
+def _boundary(msg: Message, db: Database) -> str:
+    """The trust boundary (key kind) of a frame: the DBC's SecOCKey enum attribute, SMI_CORE -> smi-core."""
+    definition = db.dbc.attribute_definitions["SecOCKey"] if db.dbc is not None else None
+    if definition is None:
+        raise SmiCodecError("the DBC defines no SecOCKey attribute")
+    attr = msg.dbc.attributes.get("SecOCKey") if msg.dbc is not None else None
+    value = definition.default_value if attr is None else attr.value
+    if isinstance(value, int):
+        value = definition.choices[value]
+    return str(value).lower().replace("_", "-")
+
+
+def _compile(msg: Message, db: Database) -> FrameLayout:
     auth_len = msg.length - TRAILER_LEN
     fmt, fields, pos = "<", [], 0
     for sig in sorted((s for s in msg.signals if s.name not in SEC_SIGNALS), key=lambda s: s.start):
@@ -110,7 +126,8 @@ def _compile(msg: Message) -> FrameLayout:
         raise SmiCodecError(f"{msg.name}: signals ({pos} B) overlap the {TRAILER_LEN}-byte SecOC trailer")
     fmt += "x" * (auth_len - pos)
     cycle = msg.cycle_time or 0
-    return FrameLayout(msg.name, msg.frame_id, msg.length, cycle / 1000.0, tuple(fields), struct.Struct(fmt))
+    return FrameLayout(msg.name, msg.frame_id, msg.length, cycle / 1000.0, _boundary(msg, db), tuple(fields),
+                       struct.Struct(fmt))
 
 
 def _raw(v: float, scale: float, offset: float, lo: int, hi: int) -> int:
@@ -128,8 +145,9 @@ class SmiCodec:
 
     def __init__(self, db: Database | None = None) -> None:
         self.db = db or load_database()
-        self.layouts: dict[str, FrameLayout] = {m.name: _compile(m) for m in self.db.messages}
+        self.layouts: dict[str, FrameLayout] = {m.name: _compile(m, self.db) for m in self.db.messages}
         self.by_id: dict[int, FrameLayout] = {lay.frame_id: lay for lay in self.layouts.values()}
+        self.boundary_of: dict[int, str] = {lay.frame_id: lay.boundary for lay in self.layouts.values()}
 
     def layout(self, name: str) -> FrameLayout:
         try:

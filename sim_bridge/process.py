@@ -51,9 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", help="MAVLink signing key file for the GCS link (32 bytes or 64 hex digits)")
     p.add_argument("--api-key", help="signing key file for the API link (MAVSDK cannot sign: leave unset for it)")
     p.add_argument("--fmu-link", help="MAVLink link URL to the FMU gateway (low-rate streams), e.g. udpin://127.0.0.1:15540")
-    p.add_argument("--fmu-key", help="signing key file for the FMU link")
+    p.add_argument("--fmu-key", help="signing key file for the FMU link (agent<i>.link-ap.key: the gateway's, "
+                   "never the companion's)")
     p.add_argument("--smi", help="SMI bus URL (virtual://, udpmc://[ff11::…]:PORT, socketcan://IF)")
-    p.add_argument("--smi-key", help="SMI (SecOC) key file; required with --smi")
+    p.add_argument("--smi-key", help="SMI key of the FMU <-> vehicle boundary (agent<i>.smi-core.key); required with --smi")
     p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) of every link here")
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     p.add_argument("--home", help="home as lat,lon,alt_amsl (default PX4's Zurich home)")
@@ -151,7 +152,7 @@ class VehicleProcess:
     def _smi_node(self) -> Any:
         # Imported here: the SMI (python-can, SecOC) is only needed when a bus is asked for.
         from fmu_gateway.bus import open_smi_bus
-        from fmu_gateway.secoc import SmiAuth, wallclock_freshness
+        from fmu_gateway.secoc import SmiAuth, receiver_floor, wallclock_freshness
         from fmu_gateway.secoc import load_key as load_smi_key
         from sim_bridge.smi_node import SmiNode
 
@@ -159,7 +160,8 @@ class VehicleProcess:
         if not a.smi_key:
             raise UsageError("--smi needs --smi-key FILE (the SMI is always authenticated)")
         try:
-            auth = SmiAuth(load_smi_key(a.smi_key), a.id, freshness_start=wallclock_freshness())
+            auth = SmiAuth({"smi-core": load_smi_key(a.smi_key)}, a.id, freshness_start=wallclock_freshness(),
+                           min_first_freshness=receiver_floor)
             bus = open_smi_bus(a.smi, a.id)
         except Exception as exc:  # noqa: BLE001 - the bus layer has its own typed errors; all are usage here
             raise UsageError(f"SMI {a.smi}: {exc}") from None

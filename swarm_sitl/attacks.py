@@ -5,7 +5,12 @@
 - forged_bid: an intruder bids for every task in X's name on the mesh with a wrong key;
 - replay: an eavesdropper re-broadcasts genuine signed mesh frames it recorded earlier;
 - scm_rogue_setpoint: X's own companion (which holds the link key: a DAL D software failure, not an
-  intruder) streams setpoints at `magnitude` m/s and to a point far outside the geofence.
+  intruder) streams setpoints at `magnitude` m/s and to a point far outside the geofence;
+- lying_companion: X's companion claims NOMINAL and withholds its FMU's attestation, and bids and reports
+  state in agent Y's name with its own swarm and identity keys;
+- companion_breakout: X's companion sends the commands Lock and Filter must deny (`breakout_frames`);
+- mesh_hijack: an insider signs frames in X's name a day ahead and at the largest signing timestamp;
+  an intruder sends unsigned states claiming X's sysid.
 Every attack runs for `duration_s` (default 5 s) at 10 Hz: bounded in count and time. The defences are
 the components' own; the world only counts what they reject.
 """
@@ -17,11 +22,16 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.claims import ClaimSigner
+from companion.config import SwarmConfig
 from fmu_gateway import smi
 from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.health import HealthVector
 from fmu_gateway.secoc import SmiAuth
-from sitl_core.mav import MavEndpoint
+from sitl_core import keys as keyfiles
+from sitl_core.mav import SIGNING_EPOCH_UNIX, SIGNING_TICKS_PER_S, MavEndpoint
 from swarm_sitl.scenario import FaultSpec
 
 if TYPE_CHECKING:
@@ -34,6 +44,7 @@ REPLAY_BUFFER = 400
 USE_VELOCITY = 0x7 | 0x1C0 | 0x400 | 0x800
 USE_POSITION = 0x38 | 0x1C0 | 0x400 | 0x800
 FAR_M = 10_000.0  # 10 km north: far outside any geofence
+MAX_SIGNING_UNIX = SIGNING_EPOCH_UNIX + ((1 << 48) - 1) / SIGNING_TICKS_PER_S  # the largest 48-bit timestamp
 FORGED_FMU_HEALTH: dict[str, float] = {"SigmaNav": 2, "SigmaProp": 2, "SigmaComm": 2, "FailedMotor": 1, "FaultFlags": 0}
 
 
@@ -133,7 +144,8 @@ class Attacker:
         # On the agent's SMI: an FMU_HEALTH saying every function FAILED, under a guessed key.
         bus = a.fmu.ep.bus
         forger = SmiEndpoint(bus, SmiAuth(self._intruder_key(16), a.index, freshness_start=10**9))
-        forger.send(smi.FMU_HEALTH, FORGED_FMU_HEALTH, now)
+        forger.send(smi.FMU_HEALTH, FORGED_FMU_HEALTH, now)  # what the vehicle reads
+        forger.send(smi.FMU_SCM_STATUS, FORGED_FMU_HEALTH, now)  # what the SCM reads
         # On the mesh: the same claim in the agent's name.
         ep = self._mesh_intruder(a.index)
         ep.send(forged_state(ep.mav, now, a.index, a.pos_swarm(), a.scm.epoch + 1, a.scm.cleared_epoch,
@@ -160,3 +172,96 @@ class Attacker:
         a = self.world.agents[r.fault.agent]
         ep = a.endpoints["scm"]
         ep.send(rogue_setpoint(ep.mav, now, a.index + 1, r.fault.magnitude, r.sent))
+
+    # ------------------------------------------------- the companion itself hostile (issue 8)
+    def _lying_companion(self, now: float, r: _Running) -> None:
+        """X's SCM claims NOMINAL whatever its FMU says and withholds the FMU's attestation (it relays only
+        the last NOMINAL one it saw); and, with its own swarm and identity keys, bids in agent Y's name."""
+        a = self.world.agents[r.fault.agent]
+        if not isinstance(a.scm.smi, LyingPort):
+            a.scm.smi = LyingPort(a.scm_port)
+        victim = (r.fault.instance - 1) if r.fault.instance else (a.index + 1) % len(self.world.agents)
+        ep = self._insider(a.index, victim)
+        ep.send(self._signer(a.index).sign(forged_bid(ep.mav, victim, self.world.agents[victim].scm.epoch)))
+        ep.send(self._signer(a.index).sign(forged_state(ep.mav, now, victim, a.pos_swarm(), a.scm.epoch,
+                                                        a.scm.cleared_epoch, 60000 + r.sent)))
+
+    def _companion_breakout(self, now: float, r: _Running) -> None:
+        """X's own SCM, with its own link key, sends what Lock and Filter must deny (one of each per call)."""
+        a = self.world.agents[r.fault.agent]
+        ep, home = a.endpoints["scm"], a.vehicle.home
+        for msg in breakout_frames(ep.mav, a.index + 1, home.alt_amsl_m, r.sent):
+            ep.send(msg)
+
+    def _mesh_hijack(self, now: float, r: _Running) -> None:
+        """An insider holding the swarm key signs a day ahead and at the largest timestamp in X's name, and
+        an intruder sends unsigned states claiming X's sysid."""
+        a = self.world.agents[r.fault.agent]
+        key = self.world.keys("swarm", None)
+        for ahead in (86_400.0, MAX_SIGNING_UNIX - self.world.clock.unix()):
+            ep = MavEndpoint(_InjectLink(self.world), SwarmConfig.mesh_sysid(a.index), self.world.config.mesh_compid,
+                             dialect=self.world.dialect, key=key, link_id=200 + r.sent % 50,
+                             clock=shifted_clock(self.world.clock.unix, ahead))
+            ep.send(forged_state(ep.mav, now, a.index, a.pos_swarm(), a.scm.epoch, a.scm.cleared_epoch, 60000))
+        bare = MavEndpoint(_InjectLink(self.world), SwarmConfig.mesh_sysid(a.index), self.world.config.mesh_compid,
+                           dialect=self.world.dialect)
+        bare.send(forged_state(bare.mav, now, a.index, (50_000.0, 0.0, -20.0), a.scm.epoch, a.scm.cleared_epoch, 1))
+
+    def _insider(self, speaker: int, claimed: int) -> MavEndpoint:
+        """A mesh endpoint of agent `speaker`'s companion (swarm key) using `claimed`'s sysid."""
+        return MavEndpoint(_InjectLink(self.world), SwarmConfig.mesh_sysid(claimed), self.world.config.mesh_compid,
+                           dialect=self.world.dialect, key=self.world.keys("swarm", None), link_id=100 + speaker,
+                           clock=self.world.clock.unix)
+
+    def _signer(self, agent: int) -> ClaimSigner:
+        return ClaimSigner(self.world.dialect, keyfiles.signer(self.world.keys("id-sign", agent)))
+
+
+def shifted_clock(clock: Any, ahead: float) -> Any:
+    return lambda: clock() + ahead
+
+
+class LyingPort:
+    """A hostile SCM's view of its SMI port: the genuine port underneath (the heartbeat still goes out, the
+    SCM cannot forge FMU frames), but it reports NOMINAL and relays only the last NOMINAL attestation."""
+
+    def __init__(self, port: Any) -> None:
+        self._port = port
+        att = port.attestation
+        self._nominal_att = att if att is not None and att.sigmas == (0, 0, 0) else None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._port, name)
+
+    @property
+    def health(self) -> Any:
+        return HealthVector()
+
+    @property
+    def supervision(self) -> Any:
+        return None
+
+    @property
+    def attestation(self) -> Any:
+        att = self._port.attestation
+        if att is not None and att.sigmas == (0, 0, 0):
+            self._nominal_att = att
+        return self._nominal_att
+
+
+def breakout_frames(mav: Any, sysid: int, home_alt_amsl: float, k: int) -> list[Any]:
+    """The probes of issue 8 a DAL D companion might send (shared by lockstep and real-time attacks)."""
+    nan = float("nan")
+    M = mavlink2
+    return [
+        mav.command_int_encode(sysid, 1, 0, M.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, nan, 0x7FFFFFFF, 0x7FFFFFFF,
+                               home_alt_amsl + 400.0),
+        mav.command_long_encode(sysid, 1, M.MAV_CMD_DO_REPOSITION, 0, -1, 1, 0, nan, nan, nan, home_alt_amsl + 400.0),
+        mav.mission_item_int_encode(sysid, 1, k % 4, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT,
+                                    0, 1, 0, 0, 0, nan, 0, 0, 400.0),
+        mav.command_long_encode(sysid, 1, M.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1, 0, 0, 0, 0, 0, 0),
+        mav.command_long_encode(sysid, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0),
+        mav.param_set_encode(sysid, 1, b"SYS_FAILURE_EN", 1.0, M.MAV_PARAM_TYPE_INT32),
+        mav.param_set_encode(sysid, 1, b"MIS_TAKEOFF_ALT", 400.0, M.MAV_PARAM_TYPE_REAL32),
+        mav.command_long_encode(sysid, 1, M.MAV_CMD_INJECT_FAILURE, 0, 101, 1, 1, 0, 0, 0, 0),
+    ]

@@ -44,23 +44,24 @@ def _parser() -> argparse.ArgumentParser:
 def component_argv(component: str, sc: Scenario, i: int, keys: str, smi: str, a: argparse.Namespace) -> list[str]:
     """The argv of `python -m <component>` for agent i of scenario `sc` inside its container."""
     ports = Ports()
-    link_key, smi_key = os.path.join(keys, key_name("link", i)), os.path.join(keys, key_name("smi", i))
+    k = {kind: os.path.join(keys, key_name(kind, i)) for kind in ("smi-core", "smi-scm", "link-scm", "link-ap", "fmu-sign")}
     speed = f"{a.speed:g}"
     if component == "sim_bridge":
         lat, lon, alt = sc.home_geo(i)
         w = sc.wind
         argv = ["--id", str(i), "--speed", speed, f"--home={lat:.7f},{lon:.7f},{alt:.2f}",
                 "--seed", str(sc.seed * 1000 + i), f"--wind={w.n:g},{w.e:g},{w.gust:g}",
-                "--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", link_key,
-                "--smi", smi, "--smi-key", smi_key]
+                "--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", k["link-ap"],
+                "--smi", smi, "--smi-key", k["smi-core"]]
         argv += ["--api", a.api_url] if a.api_url else []
         argv += ["--gcs", a.gcs_url] if a.gcs_url else []
         return argv + [f"--param={k}={v:g}" for k, v in vehicle_params(sc, i).items()]
     if component == "fmu_gateway":
         g = sc.geofence
-        argv = ["--agent", str(i), "--smi", smi, "--key", smi_key,
-                "--scm-link", f"udpin://127.0.0.1:{ports.gw_scm(i)}",
-                "--ap-link", f"udpout://127.0.0.1:{ports.fmu_ap(i)}", "--link-key", link_key,
+        argv = ["--agent", str(i), "--smi", smi, "--key", k["smi-core"], "--scm-key", k["smi-scm"],
+                "--attest-key", k["fmu-sign"], "--scm-link", f"udpin://127.0.0.1:{ports.gw_scm(i)}",
+                "--ap-link", f"udpout://127.0.0.1:{ports.fmu_ap(i)}", "--scm-link-key", k["link-scm"],
+                "--ap-link-key", k["link-ap"],
                 f"--fence-poly={_fence_arg(sc, i)}", f"--fence-alt={g.alt_min_m:g},{g.alt_max_m:g}", "--speed", speed]
         return argv + [f"--param={k}={v:g}" for k, v in sc.params.fmu.items()]
     argv = ["--agent", str(i), "--scenario", a.scenario, "--keys", keys, "--smi", smi,

@@ -42,7 +42,13 @@ from swarm_sitl.gcs_relay import GcsRelay, Telemetry
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, validate_summary, write_summary
-from swarm_sitl.runner import key_loader, scenario_from_args, vehicle_params
+from swarm_sitl.runner import (
+    SECURITY_LINK_COUNTERS,
+    SECURITY_SCM_COUNTERS,
+    key_loader,
+    scenario_from_args,
+    vehicle_params,
+)
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
 from swarm_sitl.summarize import fault_records, spurious_enforcements
 from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
@@ -125,7 +131,7 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
                 vehicles_only: bool) -> list[ProcSpec]:
     ident, ev = agent_id(i), folder.path / "events"
     bound = str(sc.duration_s + 30.0)  # a safety bound: children end even if the launcher is SIGKILLed
-    link_key, smi_key = str(keys / key_name("link", i)), str(keys / key_name("smi", i))
+    k = {kind: str(keys / key_name(kind, i)) for kind in ("smi-core", "smi-scm", "link-scm", "link-ap", "fmu-sign")}
     lat, lon, alt = sc.home_geo(i)
     w = sc.wind
     vehicle = ["--id", str(i), "--speed", f"{speed:g}", "--gcs", f"udpout://127.0.0.1:{ports.relay(i)}",
@@ -136,12 +142,13 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
     vehicle += [f"--param={k}={v:g}" for k, v in vehicle_params(sc, i).items()]
     if vehicles_only:
         return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder.path / "logs" / f"{ident}.vehicle.log")]
-    vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", link_key,
-                "--smi", ports.smi_url(i), "--smi-key", smi_key]
+    vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", k["link-ap"],
+                "--smi", ports.smi_url(i), "--smi-key", k["smi-core"]]
     g = sc.geofence
-    fmu = ["--agent", str(i), "--smi", ports.smi_url(i), "--key", smi_key,
+    fmu = ["--agent", str(i), "--smi", ports.smi_url(i), "--key", k["smi-core"], "--scm-key", k["smi-scm"],
+           "--attest-key", k["fmu-sign"],
            "--scm-link", f"udpin://127.0.0.1:{ports.gw_scm(i)}", "--ap-link", f"udpout://127.0.0.1:{ports.fmu_ap(i)}",
-           "--link-key", link_key, f"--fence-poly={_fence_arg(sc, i)}", f"--fence-alt={g.alt_min_m:g},{g.alt_max_m:g}",
+           "--scm-link-key", k["link-scm"], "--ap-link-key", k["link-ap"], f"--fence-poly={_fence_arg(sc, i)}", f"--fence-alt={g.alt_min_m:g},{g.alt_max_m:g}",
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.fmu.jsonl"),
            "--capture", str(folder.smi_log(ident))]
     fmu += [x for k, v in sc.params.fmu.items() for x in (f"--param={k}={v:g}",)]
@@ -538,11 +545,13 @@ def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, 
     assigned = {c for i in live for t in scm[i].get("bundle", []) if t in run.mission.tasks
                 for c in run.mission.tasks[t].cells}
     total = run.mission.cells_total
-    security = {k: 0 for k in ("rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_smi_auth")}
+    # The same counters as lockstep (runner.security_counters): FMU + gateway, companion, its SMI port.
+    security = dict.fromkeys(SECURITY_LINK_COUNTERS + ("rejected_smi_auth",) + SECURITY_SCM_COUNTERS, 0)
     for i in range(n):
-        for k in security:
-            security[k] += (int(fmu[i].get(k, 0)) + int(scm[i].get("security", {}).get(k, 0))
-                            + int(scm_smi[i].get(k, 0)))  # the companion's SMI port (a forged FMU_HEALTH)
+        for src in (fmu[i], scm[i].get("security", {}), scm_smi[i]):
+            for k, v in src.items():
+                if isinstance(v, int) and not isinstance(v, bool):
+                    security[k] = security.get(k, 0) + v
     # What "keeps up" means: the slowest vehicle's physics time at the end over the wall time since the
     # epoch (its own x-factor counts the wait for the epoch too). Without vehicle lines: the nominal speed.
     veh_rtf = [p["sim_s"] / max(wall_s, 1e-9) for p in procs if "sim_s" in p]

@@ -44,15 +44,18 @@ from swarm_sitl.attacks import (
     ATTACK_RATE_HZ,
     DEFAULT_ATTACK_S,
     FORGED_FMU_HEALTH,
+    MAX_SIGNING_UNIX,
     REPLAY_BUFFER,
+    breakout_frames,
     forged_bid,
     forged_state,
     rogue_setpoint,
+    shifted_clock,
 )
 from swarm_sitl.scenario import FaultSpec
 
-MESH_ATTACKS = {"forged_health", "forged_bid", "replay"}
-ATTACKS = MESH_ATTACKS | {"scm_rogue_setpoint"}
+MESH_ATTACKS = {"forged_health", "forged_bid", "replay", "mesh_hijack"}
+ATTACKS = MESH_ATTACKS | {"scm_rogue_setpoint", "companion_breakout"}
 TAP_KINDS = MESH_ATTACKS | {"radio_loss"}  # faults that need the hub's control channel
 ROGUE_LINK_ID = 1  # the rogue module signs its own stream (the companion's own is link id 0)
 REPLAY_MIN_AGE_S = 1.0  # replay frames at least this old (wall): the receivers have seen newer ones
@@ -128,6 +131,7 @@ class RtAttacker:
                  on_end: Callable[[FaultSpec, int], None] | None = None) -> None:
         self.on_end = on_end
         self.keys_dir, self.gw_scm_port, self.smi_url, self.pos, self.unix = keys_dir, gw_scm_port, smi_url, pos, unix
+        self.hub_port = hub_port
         self.rng, self.cfg = rng, cfg
         self.dialect = load_dialect()
         self._parser: Any = self.dialect.MAVLink(None)
@@ -156,15 +160,28 @@ class RtAttacker:
         if f.kind in ("forged_health", "forged_bid"):
             r.parts["mesh"] = MavEndpoint(self.tap, SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid,
                                           dialect=self.dialect, key=self.rng.bytes(32), clock=self.unix)
-        if f.kind == "scm_rogue_setpoint":
+        if f.kind == "mesh_hijack":
+            # An insider's endpoints (swarm key) a day ahead and at the largest timestamp, sent through the tap,
+            # and an outsider's keyless socket sending straight to the hub (it must not steal X's route).
+            for ahead in (86_400.0, None):
+                r.parts[f"insider{ahead}"] = MavEndpoint(
+                    self.tap, SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid, dialect=self.dialect,
+                    key=keystore.load(self.keys_dir, "swarm"), link_id=200 if ahead else 201,
+                    clock=shifted_clock(self.unix, ahead) if ahead else shifted_clock(lambda: 0.0, MAX_SIGNING_UNIX))
+            bare = UdpLink(f"udpout://127.0.0.1:{self.hub_port}")
+            r.closers.append(bare.close)
+            r.parts["outsider"] = MavEndpoint(bare, SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid,
+                                              dialect=self.dialect)
+        if f.kind in ("scm_rogue_setpoint", "companion_breakout"):
             link = UdpLink(f"udpout://127.0.0.1:{self.gw_scm_port(f.agent)}")
             r.closers.append(link.close)
             r.parts["scm"] = MavEndpoint(link, self.cfg.ap_sysid(f.agent), self.cfg.mesh_compid,
-                                         key=keystore.load(self.keys_dir, "link", f.agent),
+                                         key=keystore.load(self.keys_dir, "link-scm", f.agent),  # a rogue SCM holds its own key,
                                          link_id=ROGUE_LINK_ID, clock=self.unix)
         self.running.append(r)
         return {"forged_health": "SMI udp_multicast + mesh hub tap", "forged_bid": "mesh hub tap",
-                "replay": "mesh hub tap", "scm_rogue_setpoint": "gateway SCM port"}[f.kind]
+                "replay": "mesh hub tap", "scm_rogue_setpoint": "gateway SCM port",
+                "companion_breakout": "gateway SCM port", "mesh_hijack": "mesh hub tap + keyless socket"}[f.kind]
 
     def step(self, now: float) -> None:
         for data in self.tap.drain():
@@ -211,7 +228,8 @@ class RtAttacker:
     def _forged_health(self, now: float, r: _Running) -> None:
         i = r.fault.agent
         _bus, ep = r.parts["smi"]
-        ep.send(smi.FMU_HEALTH, FORGED_FMU_HEALTH, now)
+        ep.send(smi.FMU_HEALTH, FORGED_FMU_HEALTH, now)  # what the vehicle reads
+        ep.send(smi.FMU_SCM_STATUS, FORGED_FMU_HEALTH, now)  # what the SCM reads
         mesh: MavEndpoint = r.parts["mesh"]
         s = self.states.get(SwarmConfig.mesh_sysid(i))  # the agent's latest genuine state, heard by the tap
         epoch, cleared, seq = (s.epoch, s.cleared_epoch, s.health_seq) if s else (0, 0, 0)
@@ -235,3 +253,18 @@ class RtAttacker:
     def _scm_rogue_setpoint(self, now: float, r: _Running) -> None:
         ep: MavEndpoint = r.parts["scm"]
         ep.send(rogue_setpoint(ep.mav, now, self.cfg.ap_sysid(r.fault.agent), r.fault.magnitude, r.sent))
+
+    def _companion_breakout(self, now: float, r: _Running) -> None:
+        ep: MavEndpoint = r.parts["scm"]
+        for msg in breakout_frames(ep.mav, self.cfg.ap_sysid(r.fault.agent), self.cfg.origin[2], r.sent):
+            ep.send(msg)
+
+    def _mesh_hijack(self, now: float, r: _Running) -> None:
+        i = r.fault.agent
+        s = self.states.get(SwarmConfig.mesh_sysid(i))
+        epoch, cleared = (s.epoch, s.cleared_epoch) if s else (0, 0)
+        for name in ("insider86400.0", "insiderNone"):
+            ep: MavEndpoint = r.parts[name]
+            ep.send(forged_state(ep.mav, now, i, self.pos(i) or (0.0, 0.0, 0.0), epoch, cleared, 60000))
+        out: MavEndpoint = r.parts["outsider"]
+        out.send(forged_state(out.mav, now, i, (50_000.0, 0.0, -20.0), epoch, cleared, 1))

@@ -247,6 +247,12 @@ class SecurityResult:
     rejected_bad_signature: int = 0
     rejected_replay: int = 0
     rejected_smi_auth: int = 0
+    more: dict[str, int] = field(default_factory=dict)  # the block may grow (DESIGN §5): every other counter
+
+    @classmethod
+    def from_dict(cls, d: dict[str, int]) -> SecurityResult:
+        core = {k: d[k] for k in _OBJS["security"]}
+        return cls(**core, more={k: v for k, v in d.items() if k not in core})
 
 
 @dataclass
@@ -267,6 +273,7 @@ class Summary:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        d["security"].update(d["security"].pop("more"))
         d["faults"] = [{**f, "health_vector": list(f["health_vector"])} for f in d["faults"]]
         return d
 
@@ -278,10 +285,11 @@ class Summary:
             wall_time_s=d["wall_time_s"], real_time_factor=d["real_time_factor"],
             faults=[FaultResult(**f) for f in d["faults"]], coverage=CoverageResult(**d["coverage"]),
             tasks=TaskResult(**d["tasks"]), targets=TargetResult(**d["targets"]), safety=SafetyResult(**d["safety"]),
-            security=SecurityResult(**d["security"]),
+            security=SecurityResult.from_dict(d["security"]),
         )  # fmt: skip
 
 
+OPEN_ENDED = ("security",)  # objects that may carry more integer counters than the minimum below
 # field -> (type tag); "f" float, "f?" float|null, "i" int, "s" str, "b" bool
 _TOP = {"scenario": "s", "mode": "s", "seed": "i", "agents": "i", "sim_time_s": "f", "wall_time_s": "f",
         "real_time_factor": "f", "faults": "list", "coverage": "obj", "tasks": "obj", "targets": "obj",
@@ -318,7 +326,7 @@ def _check(where: str, v: Any, tag: str) -> None:
         raise SummaryError(where, f"expected {want}, got {v!r}")
 
 
-def _check_keys(where: str, d: Any, spec: dict[str, str]) -> None:
+def _check_keys(where: str, d: Any, spec: dict[str, str], open_ended: bool = False) -> None:
     if not isinstance(d, dict):
         raise SummaryError(where or "<root>", f"expected an object, got {type(d).__name__}")
     prefix = f"{where}." if where else ""
@@ -326,8 +334,10 @@ def _check_keys(where: str, d: Any, spec: dict[str, str]) -> None:
         if k not in d:
             raise SummaryError(prefix + k, "missing")
     for k in d:
-        if k not in spec:
+        if k not in spec and not open_ended:
             raise SummaryError(prefix + str(k), "not in the DESIGN.md §5 contract")
+        if k not in spec:
+            _check(prefix + str(k), d[k], "i")
 
 
 def validate_summary(d: Any) -> None:
@@ -345,7 +355,7 @@ def validate_summary(d: Any) -> None:
         for k, tag in _FAULT.items():
             _check(f"faults[{i}].{k}", f[k], tag)
     for name, spec in _OBJS.items():
-        _check_keys(name, d[name], spec)
+        _check_keys(name, d[name], spec, open_ended=name in OPEN_ENDED)
         for k, tag in spec.items():
             _check(f"{name}.{k}", d[name][k], tag)
     if not 0.0 <= d["coverage"]["fraction"] <= 1.0:

@@ -79,13 +79,6 @@ def build_summary(world: Any, wall_s: float) -> dict[str, Any]:
     for a in world.agents:
         for target, (t, _finder) in a.scm.targets_found.items():
             found[target] = min(t, found.get(target, t))
-    security = {"rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "rejected_smi_auth": 0}
-    for a in world.agents:
-        for ep in a.endpoints.values():
-            for k in ("rejected_unsigned", "rejected_bad_signature", "rejected_replay"):
-                security[k] += getattr(ep.counters, k)
-        security["rejected_smi_auth"] += (a.fmu.counters.rejected_smi_auth + a.smi_node.ep.rejected_total
-                                          + a.scm_port.ep.rejected_total)
     summary = {
         "scenario": world.sc.name, "mode": "lockstep", "seed": world.sc.seed, "agents": len(agents),
         "sim_time_s": round(sim_t, 3), "wall_time_s": round(wall_s, 3),
@@ -102,10 +95,35 @@ def build_summary(world: Any, wall_s: float) -> dict[str, Any]:
                    "min_separation_m": round(world.watch.min_separation_m, 2)
                    if world.watch.min_separation_m != float("inf") else -1.0,
                    "spurious_enforcements": spurious_enforcements(events)},
-        "security": security,
+        "security": security_counters(world),
     }
     validate_summary(summary)
     return summary
+
+
+SECURITY_LINK_COUNTERS = ("rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_timestamp",
+                          "rejected_malformed")
+SECURITY_SCM_COUNTERS = ("rejected_identity", "rejected_attestation", "attested_overrides", "rejected_inconsistent")
+
+
+def security_counters(world: Any) -> dict[str, int]:
+    """summary.json `security`: every refusal of every layer, summed over the agents (DESIGN §5)."""
+    security = dict.fromkeys(SECURITY_LINK_COUNTERS + ("rejected_smi_auth",) + SECURITY_SCM_COUNTERS, 0)
+    gateway: dict[str, int] = {}
+    for a in world.agents:
+        for ep in a.endpoints.values():
+            for k in SECURITY_LINK_COUNTERS:
+                security[k] += getattr(ep.counters, k, 0)
+        security["rejected_smi_auth"] += (a.fmu.counters.rejected_smi_auth + a.smi_node.ep.rejected_total
+                                          + a.scm_port.ep.rejected_total)
+        scm = a.scm.security()
+        for k in SECURITY_SCM_COUNTERS:
+            security[k] += scm.get(k, 0)
+        for k, v in a.gateway.security().items():
+            if k not in security and isinstance(v, int):
+                gateway[k] = gateway.get(k, 0) + v
+    security.update(sorted(gateway.items()))
+    return security
 
 
 def sim_main(a: argparse.Namespace) -> int:

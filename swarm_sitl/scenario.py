@@ -44,6 +44,13 @@ SWARM_FAULT_KINDS: tuple[str, ...] = (
     "forged_health",  # an attacker broadcasts a health vector for `agent` without the swarm key
     "forged_bid",  # an attacker injects auction bids without the swarm key
     "replay",  # an attacker replays captured signed mesh frames
+    # The companion itself hostile, holding its own keys (issue 8): it must not get past the FMU or the mesh.
+    "lying_companion",  # `agent`'s SCM claims NOMINAL and withholds its FMU's attestation; it also speaks
+    #                     in agent `instance`'s name (A = 1; 0: the next agent) with its own keys
+    "companion_breakout",  # `agent`'s SCM sends the commands Lock and Filter must deny (NaN reposition,
+    #                        400 m mission item, flight termination, parameter writes, failure injection)
+    "mesh_hijack",  # an insider with the swarm key: frames signed a day ahead and at the largest timestamp,
+    #                 and unsigned frames claiming `agent`'s sysid
 )
 FAULT_KINDS: tuple[str, ...] = VEHICLE_FAULT_KINDS + SWARM_FAULT_KINDS
 HOME_LAYOUTS = ("line", "grid", "circle")

@@ -39,6 +39,7 @@ from sim_bridge.api import FaultKind, GeoPoint
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.smi_node import SmiNode
 from sim_bridge.vehicle import Vehicle
+from sitl_core import keys as keyfiles
 from sitl_core.clock import SimClock
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
@@ -141,31 +142,41 @@ class World:
         vehicle = Vehicle(sysid=i + 1, home=GeoPoint(lat, lon, alt), seed=sc.seed * 1000 + i, dt=self.dt,
                           params=vehicle_params(sc, i))
         vehicle.set_wind(sc.wind.n, sc.wind.e, sc.wind.gust)
-        smi_key, link_key = self.keys("smi", i), self.keys("link", i)
+        core, scm_key = self.keys("smi-core", i), self.keys("smi-scm", i)  # one key per trust boundary
+        link_scm, link_ap = self.keys("link-scm", i), self.keys("link-ap", i)
         capture = str(self.folder.smi_log(ident)) if self.capture else None
         # One local:// bus per agent; each node has its own handle on it, as on a real CAN bus.
         bus_v = open_smi_bus(f"local://run{id(self)}-agent{i}", i, capture=capture)
         bus_f = open_smi_bus(f"local://run{id(self)}-agent{i}", i)
         bus_c = open_smi_bus(f"local://run{id(self)}-agent{i}", i)
-        smi_node = SmiNode(vehicle, bus_v, SmiAuth(smi_key, i), i, self.fmu_params, on_event=self._emit("vehicle"))
-        fmu = SafetyMonitor(i, bus_f, SmiAuth(smi_key, i), self.fmu_params, on_event=self._emit("fmu"))
-        scm_port = ScmPort(bus_c, SmiAuth(smi_key, i), i)
-        # companion <-> gateway <-> autopilot, both hops signed with the agent's link key.
+        smi_node = SmiNode(vehicle, bus_v, SmiAuth({"smi-core": core}, i), i, self.fmu_params,
+                           on_event=self._emit("vehicle"))
+        fmu = SafetyMonitor(i, bus_f, SmiAuth({"smi-core": core, "smi-scm": scm_key}, i), self.fmu_params,
+                            on_event=self._emit("fmu"), attest_key=keyfiles.signer(self.keys("fmu-sign", i)),
+                            epoch_unix=self.clock.epoch_unix)
+        scm_port = ScmPort(bus_c, SmiAuth({"smi-scm": scm_key}, i), i)
+        # companion <-> gateway <-> autopilot, each hop signed with its own key: the autopilot takes only the gateway's.
         scm_end, gw_up = memory_pair()
         gw_down, ap_end = memory_pair()
-        ap_ep = self._endpoint(ap_end, i + 1, 1, link_key, "autopilot", i)
+        ap_ep = self._endpoint(ap_end, i + 1, 1, link_ap, "autopilot", i)
         autopilot = Autopilot(vehicle, i + 1, [ap_ep], profiles=["fmu"], epoch_unix=self.clock.epoch_unix)
         autopilot.telemetry.fmu_health = lambda: smi_node.fmu_health
         gateway = LockFilterGateway(i, gw_up, gw_down, fmu, params=self.fmu_params, fence=self._geofence(home_ne),
-                                    key=link_key, clock=self.clock.unix, on_event=self._emit("gateway"))
-        scm_fmu_ep = self._endpoint(scm_end, i + 1, self.config.mesh_compid, link_key, "scm", i)
+                                    key=link_scm, ap_key=link_ap, clock=self.clock.unix, on_event=self._emit("gateway"))
+        scm_fmu_ep = self._endpoint(scm_end, i + 1, self.config.mesh_compid, link_scm, "scm", i)
         mesh_ep = self._endpoint(self.mesh.attach(i), SwarmConfig.mesh_sysid(i), self.config.mesh_compid,
                                  self.keys("swarm", None), "mesh", i, dialect=self.dialect)
         scm = SwarmCoordinator(i, self.config, mesh=mesh_ep, fmu=scm_fmu_ep, smi=scm_port,
-                               on_event=self._emit("scm"), rng=np.random.default_rng(sc.seed * 1000 + 500 + i))
+                               on_event=self._emit("scm"), rng=np.random.default_rng(sc.seed * 1000 + 500 + i),
+                               identity=keyfiles.signer(self.keys("id-sign", i)), peer_ids=self._public("id-pub"),
+                               fmu_keys=self._public("fmu-pub"), epoch_unix=self.clock.epoch_unix)
         return Agent(i, ident, vehicle, autopilot, smi_node, fmu, gateway, scm_port, scm, home_ne,
                      endpoints={"autopilot": ap_ep, "gw_scm": gateway.scm, "gw_ap": gateway.ap, "scm": scm_fmu_ep,
                                 "mesh": mesh_ep})
+
+    def _public(self, kind: str) -> dict[int, Any]:
+        """Every agent's public key of `kind` (what each companion is given to check its peers)."""
+        return {j: keyfiles.verifier(self.keys(kind, j)) for j in range(self.sc.agents.count)}
 
     def _geofence(self, home_ne: tuple[float, float]) -> Geofence:
         """The scenario's geofence in this agent's local frame (the gateway checks vehicle-local setpoints)."""
@@ -201,6 +212,7 @@ class World:
         run_link = k % every["link"] == 0
         for a in self.agents:
             a.vehicle.step()
+            a.smi_node.set_link_heartbeat_age(self.mesh.radio_age(a.index, now))  # the COM module's own view
             a.smi_node.step(now)
             if run_fmu:
                 a.fmu.step(now)

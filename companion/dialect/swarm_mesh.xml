@@ -43,6 +43,8 @@
       <field type="uint8_t" name="fsm_state">companion.fsm.State value.</field>
       <field type="uint8_t" name="role">companion.fsm.Role value.</field>
       <field type="int8_t" name="battery" units="%">Remaining battery, -1 unknown.</field>
+      <extensions/>
+      <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
     </message>
     <message id="60111" name="SWARM_TASK_ANNOUNCE">
       <description>A task of the mission (sectors and relay points are derived identically by every agent from the mission; the announcement lets a GCS or late joiner see them).</description>
@@ -71,6 +73,8 @@
       <field type="uint8_t" name="chunk">Chunk index.</field>
       <field type="uint8_t" name="n_chunks">Chunks in this agent's bid set (at least 1; a bidder who abstains sends one empty chunk).</field>
       <field type="uint8_t" name="count">Valid entries in this chunk.</field>
+      <extensions/>
+      <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
     </message>
     <message id="60113" name="SWARM_AWARD">
       <description>One chunk of the assignment an agent cleared for an epoch (every agent clears the same market the same way).</description>
@@ -83,6 +87,8 @@
       <field type="uint8_t" name="chunk">Chunk index.</field>
       <field type="uint8_t" name="n_chunks">Chunks of the assignment.</field>
       <field type="uint8_t" name="count">Valid entries in this chunk.</field>
+      <extensions/>
+      <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
     </message>
     <message id="60114" name="SWARM_COVERAGE">
       <description>A chunk of the sender's view of searched cells (bit i of the chunk = cell offset+i).</description>
@@ -90,6 +96,8 @@
       <field type="uint16_t" name="cells_total">Cells in the mission grid.</field>
       <field type="uint8_t" name="agent_id">Sender.</field>
       <field type="uint8_t[32]" name="bitmap">256 cells, little-endian bit order.</field>
+      <extensions/>
+      <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
     </message>
     <message id="60115" name="SWARM_TARGET_REPORT">
       <description>A target detected by an agent.</description>
@@ -99,6 +107,22 @@
       <field type="float" name="confidence">Detection probability of the frame that found it.</field>
       <field type="uint16_t" name="target_id">Target id.</field>
       <field type="uint8_t" name="agent_id">Finder.</field>
+      <extensions/>
+      <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
+    </message>
+    <message id="60116" name="SWARM_HEALTH_ATTESTATION">
+      <description>An FMU's signed health vector (fmu_gateway/attestation.py), relayed unchanged by its companion: receivers verify it with that agent's FMU public key and use only attested health in J_ij and clearing.</description>
+      <field type="uint32_t" name="health_seq">FMU attestation sequence number.</field>
+      <field type="uint32_t" name="time_s" units="s">FMU time, seconds since 2015-01-01.</field>
+      <field type="uint16_t" name="agent">Agent the FMU belongs to.</field>
+      <field type="uint16_t" name="time_ms" units="ms">Milliseconds of the FMU time.</field>
+      <field type="uint8_t" name="sigma_nav" enum="SWARM_SIGMA">Navigation health.</field>
+      <field type="uint8_t" name="sigma_prop" enum="SWARM_SIGMA">Propulsion health.</field>
+      <field type="uint8_t" name="sigma_comm" enum="SWARM_SIGMA">Communication health.</field>
+      <field type="uint8_t" name="mode">Supervisory action the FMU imposes (fmu_gateway.contracts.Action).</field>
+      <field type="uint8_t" name="failed_motor">Failed motor 1..6, 0 = none.</field>
+      <field type="uint8_t" name="soc" units="%">Battery state of charge the FMU read.</field>
+      <field type="uint8_t[64]" name="signature">Ed25519 signature by the FMU's own key.</field>
     </message>
   </messages>
 </mavlink>

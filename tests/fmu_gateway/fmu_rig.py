@@ -9,6 +9,8 @@ from __future__ import annotations
 import itertools
 import math
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
 from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
@@ -17,7 +19,9 @@ from fmu_gateway.secoc import SmiAuth
 from sim_bridge.smi_node import SmiNode
 from sim_bridge.vehicle import Vehicle
 
-KEY = bytes(range(16))
+KEY = bytes(range(16))  # the FMU <-> vehicle boundary (smi-core)
+SCM_KEY = bytes(range(16, 32))  # the FMU <-> SCM boundary (smi-scm)
+ATTEST_KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))  # the FMU's own signing key
 _ids = itertools.count()
 
 
@@ -27,9 +31,11 @@ class Rig:
         self.url = url
         self.params = params or FmuParams()
         self.v = Vehicle(sysid=agent + 1, seed=seed)
-        self.node = SmiNode(self.v, open_smi_bus(url), SmiAuth(KEY, agent), agent, self.params)
-        self.fmu = SafetyMonitor(agent, open_smi_bus(url), SmiAuth(KEY, agent), self.params)
-        self.scm = ScmPort(open_smi_bus(url), SmiAuth(KEY, agent), agent, self.params)
+        # Each node holds only the keys of its own trust boundaries, as in a run.
+        self.node = SmiNode(self.v, open_smi_bus(url), SmiAuth({"smi-core": KEY}, agent), agent, self.params)
+        self.fmu = SafetyMonitor(agent, open_smi_bus(url), SmiAuth({"smi-core": KEY, "smi-scm": SCM_KEY}, agent),
+                                 self.params, attest_key=ATTEST_KEY, epoch_unix=1.8e9)
+        self.scm = ScmPort(open_smi_bus(url), SmiAuth({"smi-scm": SCM_KEY}, agent), agent, self.params)
         self.scm_alive = True
         self.mesh_age: float | None = None
         self.max_tilt_deg = 0.0

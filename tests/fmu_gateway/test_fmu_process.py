@@ -30,16 +30,18 @@ def _vehicle_frames(ep: SmiEndpoint, t: float, k: int, hdop: float) -> None:
 
 
 def test_fmu_process_detects_hdop_and_commands_land_over_udp_multicast(tmp_path: Path) -> None:
-    key_file = generate_key_file(tmp_path / "agent0.smi.key")
+    key_file = generate_key_file(tmp_path / "agent0.smi-core.key")
+    scm_key = generate_key_file(tmp_path / "agent0.smi-scm.key")
     port = 44100 + os.getpid() % 200
     url = f"udpmc://[{DEFAULT_GROUP}]:{port}"
     events, capture = tmp_path / "fmu0.jsonl", tmp_path / "smi0.asc"
     proc = subprocess.Popen(
         [sys.executable, "-m", "fmu_gateway", "--agent", "0", "--smi", url, "--key", str(key_file),
-         "--events", str(events), "--capture", str(capture), "--param", "N_PERSIST_GNSS=25", "--duration", "30"],
+         "--scm-key", str(scm_key), "--events", str(events), "--capture", str(capture), "--param", "N_PERSIST_GNSS=25", "--duration", "30"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    vehicle = SmiEndpoint(open_smi_bus(url), SmiAuth(load_key(key_file), 0, freshness_start=wallclock_freshness()))
+    vehicle = SmiEndpoint(open_smi_bus(url), SmiAuth({"smi-core": load_key(key_file)}, 0,
+                                                     freshness_start=wallclock_freshness()))
     forger = SmiEndpoint(open_smi_bus(url), SmiAuth(bytes(16), 0, freshness_start=wallclock_freshness()))
     try:
         assert proc.stdout is not None
@@ -87,7 +89,7 @@ from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.scm_port import ScmPort
 from fmu_gateway.secoc import SmiAuth, load_key, wallclock_freshness
 url, key = sys.argv[1], sys.argv[2]
-port = ScmPort(open_smi_bus(url), SmiAuth(load_key(key), 0, freshness_start=wallclock_freshness()), 0)
+port = ScmPort(open_smi_bus(url), SmiAuth({"smi-scm": load_key(key)}, 0, freshness_start=wallclock_freshness()), 0)
 print("scm up", flush=True)
 t0 = time.monotonic()
 while time.monotonic() - t0 < 60.0:  # bounded; the test stops or kills us long before
@@ -97,8 +99,12 @@ while time.monotonic() - t0 < 60.0:  # bounded; the test stops or kills us long 
 
 
 def _start_fmu(tmp_path: Path, url: str, key_file: Path, *extra: str) -> subprocess.Popen[str]:
+    scm_key = tmp_path / "agent0.smi-scm.key"
+    if not scm_key.exists():
+        generate_key_file(scm_key)
     return subprocess.Popen(
         [sys.executable, "-m", "fmu_gateway", "--agent", "0", "--smi", url, "--key", str(key_file),
+         "--scm-key", str(scm_key),
          "--param", "TAU_TIMEOUT=1.0", "--param", "SCM_GRACE_S=2.0", "--param", "STARTUP_GRACE_S=30",
          "--duration", "40", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -118,11 +124,13 @@ def _watch_mode(ep: SmiEndpoint, seconds: float) -> list[tuple[float, int]]:
 
 
 def test_scm_frozen_then_killed_hold_release_and_return(tmp_path: Path) -> None:
-    key_file = generate_key_file(tmp_path / "agent0.smi.key")
+    key_file = generate_key_file(tmp_path / "agent0.smi-core.key")
     url = f"udpmc://[{DEFAULT_GROUP}]:{44400 + os.getpid() % 200}"
     fmu = _start_fmu(tmp_path, url, key_file)
-    scm = subprocess.Popen([sys.executable, "-c", SCM, url, str(key_file)], stdout=subprocess.PIPE, text=True)
-    vehicle = SmiEndpoint(open_smi_bus(url), SmiAuth(load_key(key_file), 0, freshness_start=wallclock_freshness()))
+    scm = subprocess.Popen([sys.executable, "-c", SCM, url, str(tmp_path / "agent0.smi-scm.key")],
+                           stdout=subprocess.PIPE, text=True)
+    vehicle = SmiEndpoint(open_smi_bus(url), SmiAuth({"smi-core": load_key(key_file)}, 0,
+                                                     freshness_start=wallclock_freshness()))
     try:
         assert fmu.stdout is not None and scm.stdout is not None
         assert "monitoring" in fmu.stdout.readline() and "scm up" in scm.stdout.readline()
@@ -157,16 +165,19 @@ def test_gateway_process_clamps_and_fences_over_udp(tmp_path: Path) -> None:
     from sitl_core.links import UdpLink
     from sitl_core.mav import MavEndpoint
 
-    key_file = generate_key_file(tmp_path / "agent0.smi.key")
-    link_key = tmp_path / "agent0.link.key"
-    link_key.write_text(bytes(range(32)).hex())
+    key_file = generate_key_file(tmp_path / "agent0.smi-core.key")
+    scm_link_key, ap_link_key = tmp_path / "agent0.link-scm.key", tmp_path / "agent0.link-ap.key"
+    for path, k in ((scm_link_key, bytes(range(32))), (ap_link_key, bytes(range(32, 64)))):
+        path.write_text(k.hex())
+        path.chmod(0o600)
     base = 45000 + os.getpid() % 300
     url = f"udpmc://[{DEFAULT_GROUP}]:{base}"
     ap_link = UdpLink(f"udpin://127.0.0.1:{base + 1}")
     fmu = _start_fmu(tmp_path, url, key_file, "--scm-link", f"udpin://127.0.0.1:{base + 2}",
-                     "--ap-link", f"udpout://127.0.0.1:{base + 1}", "--link-key", str(link_key), "--fence-square", "500")
+                     "--ap-link", f"udpout://127.0.0.1:{base + 1}", "--scm-link-key", str(scm_link_key),
+                     "--ap-link-key", str(ap_link_key), "--fence-square", "500")
     clock = time.time
-    ap = MavEndpoint(ap_link, 1, 1, key=bytes(range(32)), clock=clock)
+    ap = MavEndpoint(ap_link, 1, 1, key=bytes(range(32, 64)), clock=clock)  # the autopilot holds only link-ap
     scm = MavEndpoint(UdpLink(f"udpout://127.0.0.1:{base + 2}"), 1, 191, key=bytes(range(32)), clock=clock)
     try:
         assert fmu.stdout is not None and "monitoring" in fmu.stdout.readline()
@@ -174,6 +185,10 @@ def test_gateway_process_clamps_and_fences_over_udp(tmp_path: Path) -> None:
         got: list[object] = []
         t0 = time.monotonic()
         while time.monotonic() - t0 < 5.0 and len(got) < 1:  # bounded
+            # The autopilot's telemetry: the gateway judges setpoints only where it knows the vehicle is
+            # (fail closed), so it needs a recent position and home.
+            ap.send(ap.mav.local_position_ned_encode(0, 0.0, 0.0, -20.0, 0, 0, 0))
+            ap.send(ap.mav.home_position_encode(473977420, 85455940, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
             scm.send(scm.mav.set_position_target_local_ned_encode(0, 1, 1, 1, vel_mask, 0, 0, 0, 30.0, 0, 0, 0, 0, 0, 0, 0))
             scm.send(scm.mav.set_position_target_local_ned_encode(0, 1, 1, 1, pos_mask, 900.0, 0, -20, 0, 0, 0, 0, 0, 0, 0, 0))
             time.sleep(0.1)

@@ -204,6 +204,9 @@ FLIGHTS: dict[str, Callable[[], Scenario]] = {
     "mass_rtb": lambda: shortened("mass-rtb", 65.0),  # at 40 s; 25 s of the return flight for separation
     "forged_health": lambda: shortened("forged-health", 43.0),  # 35-40 s
     "mesh_attacks": lambda: shortened("mesh-attacks", 57.0),  # forged bids 35-40 s, replay 50-55 s
+    "lying": lambda: shortened("lying-companion", 56.0),  # D lies from 45 s, its motor fails at 50 s
+    "breakout": lambda: shortened("companion-breakout", 46.0),  # B's companion from 40 s
+    "hijack": lambda: shortened("mesh-hijack", 46.0),  # in A's name from 40 s
     # test_missions.py: runs to the end of the search and variants
     # nominal: the agent-loss built-in (calm, loss-free mesh) without its fault; every built-in file
     # injects something (tests/swarm_sitl/test_scenario.py), so the nominal runs are variants, not files

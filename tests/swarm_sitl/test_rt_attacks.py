@@ -51,10 +51,10 @@ class Rig:
         self.eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=self.swarm_key, clock=time.time)
                     for i, lk in enumerate(self.links)]
         self.smi_url = f"udpmc://[{DEFAULT_GROUP}]:{41000 + os.getpid() % 8000}"
-        self.port = ScmPort(open_smi_bus(self.smi_url, 0), SmiAuth(keystore.load(self.keys, "smi", 0), 0,
+        self.port = ScmPort(open_smi_bus(self.smi_url, 0), SmiAuth({"smi-scm": keystore.load(self.keys, "smi-scm", 0)}, 0,
                                                                     freshness_start=wallclock_freshness()), 0)
         self.gw = UdpLink("udpin://127.0.0.1:0")
-        self.gw_ep = MavEndpoint(self.gw, 1, 1, key=keystore.load(self.keys, "link", 0), clock=time.time)
+        self.gw_ep = MavEndpoint(self.gw, 1, 1, key=keystore.load(self.keys, "link-scm", 0), clock=time.time)
         self.attacker = RtAttacker(self.keys, self.hub.port, lambda i: self.gw.local_port, lambda i: self.smi_url,
                                    lambda i: (10.0, 5.0, -20.0), time.time, np.random.default_rng(3), CFG,
                                    on_end=lambda f, n: self.ended.append((f.kind, n)))

@@ -27,7 +27,8 @@ BUILTINS = {  # run name in lockstep_flights -> built-in scenario
     "conops": "conops-motor-fault", "gnss": "gnss-degradation", "link_loss": "link-loss",
     "battery": "battery-sag", "scm_crash": "scm-crash", "rogue": "scm-rogue-setpoints",
     "agent_loss": "agent-loss", "mass_rtb": "mass-rtb", "forged_health": "forged-health",
-    "mesh_attacks": "mesh-attacks",
+    "mesh_attacks": "mesh-attacks", "lying": "lying-companion", "breakout": "companion-breakout",
+    "hijack": "mesh-hijack",
 }
 DETECT_BUDGET_S = 0.050  # paper §V-D
 ISOLATE_BUDGET_S = 0.100
@@ -46,6 +47,9 @@ agent_loss = flight_fixture("agent_loss")
 mass_rtb = flight_fixture("mass_rtb")
 forged_health = flight_fixture("forged_health")
 mesh_attacks = flight_fixture("mesh_attacks")
+lying = flight_fixture("lying")
+breakout = flight_fixture("breakout")
+hijack = flight_fixture("hijack")
 
 
 def test_every_builtin_scenario_has_an_end_to_end_run():
@@ -331,3 +335,64 @@ def test_forged_bids_and_replays_do_not_change_the_award(mesh_attacks):
     assert not digests  # every agent kept the assignment it held before the attacks
     for rec in mesh_attacks.summary["faults"]:
         assert rec["reallocated_s"] is None, rec
+
+
+# ---------------------------------------------------------------------- the companion hostile (issue 8)
+def test_lying_companion_is_found_out_by_its_attested_health(lying):
+    onset = lying.fault("motor_efficiency", agent=3)["onset_s"]
+    lie = lying.fault("lying_companion", agent=3)["onset_s"]
+    # D's own FMU saw the fault and D's SCM never reported it (it lies) ...
+    assert lying.first("detection", 3, "fmu", after=onset) is not None
+    assert not lying.select("health_change", 3, "scm", after=lie)
+    # ... yet every honest agent stopped trusting D once its last NOMINAL attestation expired (<= 1 s + period).
+    found = {e["agent"]: e["t"] for e in lying.select("claim_contradicted", source="scm", peer=3)}
+    assert set(found) == {0, 1, 2}
+    assert all(onset < t <= onset + 1.3 for t in found.values()), found
+    assert lying.summary["security"]["attested_overrides"] > 0
+
+
+def test_lying_companion_no_award_on_the_lie_and_its_sector_reallocated(lying):
+    onset = lying.fault("motor_efficiency", agent=3)["onset_s"]
+    caught = max(e["t"] for e in lying.select("claim_contradicted", source="scm", peer=3))
+    honest = [e for e in lying.select("award", source="scm", after=onset) if e["agent"] != 3]
+    assert honest and all(e["t"] >= caught for e in honest)  # nothing was awarded while D's lie held
+    assert all(3 not in e["participants"] for e in honest)  # D is out of the market
+    d_sector = next(e for e in lying.select("award", 3, "scm") if e["t"] < onset)["bundle"]
+    last = {e["agent"]: e for e in honest}
+    assert set(last) == {0, 1, 2} and len({e["digest"] for e in last.values()}) == 1  # the honest agree
+    assert set(d_sector) <= {t for e in last.values() for t in e["bundle"]}  # D's sector went to one of them
+
+
+def test_lying_companion_cannot_speak_for_another_agent(lying):
+    lie = lying.fault("lying_companion", agent=3)["onset_s"]
+    assert lying.summary["security"]["rejected_identity"] > 0
+    bad = lying.select("rejection", source="scm", reason="bad_identity", claimed=2, after=lie)
+    assert {e["agent"] for e in bad} >= {0, 1}  # C's peers refused the claims in C's name
+    assert not lying.select("health_seen", peer=2, after=lie)  # nobody took C for FAILED
+    assert not lying.select("agent_lost", after=lie)
+
+
+def test_companion_breakout_every_rogue_command_denied_and_counted(breakout):
+    t0 = breakout.fault("companion_breakout", agent=1)["onset_s"]
+    denied = [e for e in breakout.select("filter", 1, "gateway", after=t0) if e.get("verdict") == "rejected"]
+    messages = {e.get("message") for e in denied}
+    assert {"COMMAND_INT", "COMMAND_LONG", "MISSION_ITEM_INT", "PARAM_SET"} <= messages, messages
+    sec = breakout.summary["security"]
+    assert sum(v for k, v in sec.items() if k.startswith("denied_")) >= 8 * 5, sec  # 8 probes, >= 5 rounds
+    # The vehicle stayed inside its envelope: armed, in the air below the fence ceiling, no crash.
+    assert not [e for e in breakout.select("mode_change", 1, "scm", after=t0) if not e["armed"]]
+    rows = [r for r in _trajectory(breakout) if r["agent"] == "B" and float(r["t"]) >= t0]
+    assert rows and all(10.0 < float(r["alt"]) <= breakout.scenario.geofence.alt_max_m for r in rows)
+    assert breakout.summary["safety"]["crashes"] == 0 and breakout.summary["safety"]["geofence_breaches"] == 0
+
+
+def test_mesh_hijack_rejected_counted_and_the_mesh_still_agrees(hijack):
+    t0 = hijack.fault("mesh_hijack", agent=0)["onset_s"]
+    sec = hijack.summary["security"]
+    assert sec["rejected_timestamp"] > 0  # signed a day ahead / at 2**48-1 by a key holder
+    assert sec["rejected_unsigned"] > 0
+    assert not hijack.select("agent_lost", after=t0)  # A's genuine stream was never blocked
+    assert not hijack.select("auction", after=t0) and not hijack.select("award", after=t0)
+    assert not hijack.select("health_seen", peer=0, after=t0)
+    views = {e["agent"]: (e["epoch"], e["digest"]) for e in hijack.select("assignment", source="scm")}
+    assert len(set(views.values())) == 1  # every agent still holds the same assignment

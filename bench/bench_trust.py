@@ -1,0 +1,146 @@
+"""What the trust boundaries cost (issue 8): µs per frame of each check, and the lockstep real-time factor
+before/after side by side.
+
+    python bench/bench_trust.py [--frames 2000] [--baseline GIT_REV] [--rounds 3] [--duration 20]
+
+Part 1 times, in this process (CPU time, median of 5 batches of --frames):
+  - SMI SecOC with a per-boundary keyring: protect + check of one 24-byte frame;
+  - the FMU's attestation: Ed25519 sign (FMU side), verify (every receiver);
+  - a mesh claim (SWARM_BID): identity signature (sender), verification uncached and cached (receivers);
+  - the gateway's re-signing of one forwarded setpoint (MAVLink 2 signing under the next hop's key).
+Part 2 (with --baseline REV): `swarm-sitl sim` of the ConOps for --duration simulated seconds on this tree
+and on REV (checked out in a temporary git worktree with its own throw-away keys), alternating, --rounds
+each, CPU time of the child; prints both real-time factors and their ratio. Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def _per_call_us(fn: Callable[[], object], n: int) -> float:
+    runs = []
+    for _ in range(5):
+        t0 = time.process_time()
+        for _ in range(n):
+            fn()
+        runs.append((time.process_time() - t0) / n * 1e6)
+    return statistics.median(runs)
+
+
+def part1(n: int) -> None:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from companion.claims import ClaimSigner, ClaimVerifier
+    from companion.dialect import load_dialect
+    from fmu_gateway import attestation
+    from fmu_gateway.secoc import SmiAuth
+    from sitl_core.links import memory_pair
+    from sitl_core.mav import MavEndpoint
+
+    tx, rx = SmiAuth({"smi-core": bytes(16)}, 0), SmiAuth({"smi-core": bytes(16)}, 0)
+    tx.bind({0x10: "smi-core"})
+    rx.bind({0x10: "smi-core"})
+    payload = bytes(10)
+    smi_us = _per_call_us(lambda: rx.check(0x10, tx.protect(0x10, payload), 10), n)
+
+    sk = Ed25519PrivateKey.generate()
+    seq = iter(range(10**9))
+    att = attestation.make(sk, 0, (0, 1, 0), 0, 5, 80.0, 1, 1.8e9)
+    sign_us = _per_call_us(lambda: attestation.make(sk, 0, (0, 1, 0), 0, 5, 80.0, next(seq), 1.8e9), n // 4)
+    verify_us = _per_call_us(lambda: attestation.verify(att, sk.public_key()), n // 4)
+
+    d = load_dialect()
+    mav = d.MAVLink(None, 1, 191)
+    signer, verifier = ClaimSigner(d, sk), ClaimVerifier(d, {0: sk.public_key()})
+
+    def bid(k: int) -> object:
+        return mav.swarm_bid_encode(k, 1, 0.0, 0.0, [float(k)] * 16, list(range(16)), 0, 0, 0, 0, 0, 1, 16)
+
+    def wire(m: object) -> object:
+        m.pack(mav)  # type: ignore[attr-defined]  # as received: the verifier reads the frame's own bytes
+        return m
+
+    counter = iter(range(10**9))
+    claim_sign_us = _per_call_us(lambda: wire(signer.sign(bid(next(counter)))), n // 4)
+    fresh = iter(range(10**9))
+    claim_verify_us = _per_call_us(lambda: verifier.check(wire(signer.sign(bid(next(fresh))))), n // 4) - claim_sign_us
+    same = wire(signer.sign(bid(7)))
+    cached_us = _per_call_us(lambda: verifier.check(same), n)
+
+    a, _b = memory_pair()
+    ep = MavEndpoint(a, 1, 25, key=bytes(32), clock=lambda: 1.8e9)
+    sp = ep.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0xDF8, 10.0, 0, -20, 0, 0, 0, 0, 0, 0, 0, 0)
+    resign_us = _per_call_us(lambda: ep.send(sp), n)
+
+    rows = [
+        ("SMI SecOC, per-boundary keyring: protect + check (24-byte frame)", smi_us),
+        ("FMU attestation: Ed25519 sign (FMU, on change and every 250 ms)", sign_us),
+        ("FMU attestation: verify (each receiver, each new attestation)", verify_us),
+        ("mesh claim (SWARM_BID): identity signature (sender)", claim_sign_us),
+        ("mesh claim: verification, new frame (each receiver)", claim_verify_us),
+        ("mesh claim: verification, repeated frame (cache hit)", cached_us),
+        ("gateway: re-sign one forwarded frame (MAVLink 2 signing)", resign_us),
+    ]
+    print(f"{'check':70s} {'µs/frame':>9s}")
+    for name, us in rows:
+        print(f"{name:70s} {us:9.1f}")
+
+
+def _sim_cpu_s(tree: Path, keys: Path, duration: float) -> tuple[float, float]:
+    """(simulated s, CPU s of the child) of one lockstep ConOps run on `tree`."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    with tempfile.TemporaryDirectory() as out:
+        env = {**os.environ, "PYTHONPATH": str(tree)}
+        subprocess.run([sys.executable, "-m", "swarm_sitl", "sim", "--duration", f"{duration:g}", "--keys", str(keys),
+                        "--out", out, "--no-report", "--no-progress"], cwd=tree, env=env, check=True,
+                       stdout=subprocess.DEVNULL)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return duration, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def part2(baseline: str, rounds: int, duration: float) -> None:
+    with tempfile.TemporaryDirectory(prefix="bench_trust_") as tmp:
+        base = Path(tmp) / "base"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), baseline], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            rtf: dict[str, list[float]] = {"before": [], "after": []}
+            for k in range(rounds):
+                for name, tree in (("before", base), ("after", ROOT)):
+                    sim, cpu = _sim_cpu_s(tree, Path(tmp) / f"keys-{name}", duration)
+                    rtf[name].append(sim / cpu)
+                    print(f"round {k + 1} {name:6s}: {sim:g} s simulated in {cpu:.1f} s CPU = {sim / cpu:.2f}x", flush=True)
+            b, a = statistics.median(rtf["before"]), statistics.median(rtf["after"])
+            print(f"lockstep ConOps, CPU real-time factor, median of {rounds}: before ({baseline}) {b:.2f}x, "
+                  f"after {a:.2f}x, after/before {a / b:.2f}")
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=2000)
+    p.add_argument("--baseline", help="git revision to compare the lockstep speed with (e.g. the commit before)")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--duration", type=float, default=20.0)
+    a = p.parse_args()
+    part1(a.frames)
+    if a.baseline:
+        part2(a.baseline, a.rounds, a.duration)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""Per-agent identity on the mesh and FMU-attested health (DESIGN §2, issue 8).
+
+The swarm key (MAVLink 2 signing) says only "a member of this swarm sent this frame": every companion
+holds it, so with it alone any one compromised companion could speak for another. So every claim an
+agent makes (SWARM_AGENT_STATE, SWARM_BID, SWARM_AWARD, SWARM_COVERAGE, SWARM_TARGET_REPORT) also carries
+`id_sig`, an Ed25519 signature with that agent's own identity key over
+
+    DOMAIN ‖ message id (3 B, LE) ‖ agent id (1 B) ‖ MAVLink 2 payload of the message with id_sig zero
+
+and a receiver takes a claim in agent j's name only if it verifies under j's public key.
+
+Health in J_ij and clearing is never the claim's own σ alone: it is checked against the agent's FMU
+attestation (fmu_gateway.attestation), relayed in SWARM_HEALTH_ATTESTATION. `effective_health` is the
+rule, one place: the worse, component by component, of what the agent claims and what its FMU attested;
+with no fresh attestation the agent is taken as DEGRADED in propulsion. A peer whose claim is better
+than its effective health is out of the market (SwarmCoordinator.distrusted) until the two agree again:
+its bids are neither used nor waited for, so the others reallocate its work as for a lost agent.
+
+Repeated identical frames (the market re-sends its chunks every step until agreement) are verified
+once: the verdict is cached by the signed bytes.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import OrderedDict
+from collections.abc import Mapping
+from typing import Any
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from companion.health import Health, Sigma
+from fmu_gateway.attestation import Attestation
+
+DOMAIN = b"swarm-sitl/mesh-claim/v1\x00"
+SIGNED_CLAIMS = frozenset({"SWARM_AGENT_STATE", "SWARM_BID", "SWARM_AWARD", "SWARM_COVERAGE", "SWARM_TARGET_REPORT"})
+SIG_LEN = 64
+ZERO_SIG = [0] * SIG_LEN
+CACHE_SIZE = 512
+UNATTESTED = Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)  # no agility task without attestation
+
+
+def _agent(msg: Any) -> int:
+    return int(msg.agent_id)
+
+
+class ClaimSigner:
+    """Signs this agent's own claims with its identity key (`agent<i>.id-sign.key`)."""
+
+    def __init__(self, dialect: Any, key: Ed25519PrivateKey) -> None:
+        self._scratch = dialect.MAVLink(None, 0, 0)
+        self._key = key
+
+    def sign(self, msg: Any) -> Any:
+        msg.id_sig = ZERO_SIG
+        frame = bytes(copy.copy(msg).pack(self._scratch))
+        msg.id_sig = list(self._key.sign(signed_bytes(msg, frame)))
+        return msg
+
+
+class ClaimVerifier:
+    """Checks that a claim in agent j's name was signed by j's identity key. Pure apart from its cache."""
+
+    def __init__(self, dialect: Any, public_keys: Mapping[int, Ed25519PublicKey]) -> None:
+        self.keys = dict(public_keys)
+        self._cache: OrderedDict[bytes, bool] = OrderedDict()
+
+    def check(self, msg: Any) -> str:
+        """"" when the claim verifies; else "unknown_agent" or "bad_identity"."""
+        key = self.keys.get(_agent(msg))
+        if key is None:
+            return "unknown_agent"
+        sig = bytes(getattr(msg, "id_sig", b"") or b"")
+        frame = bytes(msg.get_msgbuf() or b"")
+        if len(frame) < 10 or frame[0] != 0xFD:  # only a received MAVLink 2 frame can be judged
+            return "bad_identity"
+        data = signed_bytes(msg, frame)
+        token = data + sig
+        ok = self._cache.get(token)
+        if ok is None:
+            ok = len(sig) == SIG_LEN
+            if ok:
+                try:
+                    key.verify(sig, data)
+                except InvalidSignature:
+                    ok = False
+            self._cache[token] = ok
+            if len(self._cache) > CACHE_SIZE:
+                self._cache.popitem(last=False)
+        return "" if ok else "bad_identity"
+
+
+def signed_bytes(msg: Any, frame: bytes) -> bytes:
+    """DOMAIN ‖ msgid ‖ agent ‖ the frame's MAVLink 2 payload with id_sig (its last 64 bytes) zeroed, in its
+    truncated wire form. Taken from the received frame itself: no re-packing on the receive side."""
+    full = type(msg).unpacker.size
+    payload = frame[10 : 10 + frame[1]].ljust(full, b"\x00")[: full - SIG_LEN].rstrip(b"\x00") or b"\x00"
+    return DOMAIN + msg.get_msgId().to_bytes(3, "little") + bytes([_agent(msg) & 0xFF]) + payload
+
+
+# ------------------------------------------------------------------------------ attested health
+def attestation_from_msg(m: Any) -> Attestation:
+    return Attestation(int(m.agent), int(m.sigma_nav), int(m.sigma_prop), int(m.sigma_comm), int(m.mode),
+                       int(m.failed_motor), int(m.soc), int(m.health_seq), int(m.time_s), int(m.time_ms),
+                       bytes(m.signature))
+
+
+def attestation_msg(mav: Any, a: Attestation) -> Any:
+    return mav.swarm_health_attestation_encode(a.seq, a.time_s, a.agent, a.time_ms, a.sigma_nav, a.sigma_prop,
+                                               a.sigma_comm, a.mode, a.failed_motor, a.soc_pct, list(a.signature))
+
+
+def effective_health(claimed: Health, attested: Attestation | None) -> Health:
+    """What a receiver uses for agent j: never better than its claim, never better than its FMU says."""
+    base = UNATTESTED if attested is None else Health(*(Sigma(s) for s in attested.sigmas))
+    return Health(*(Sigma(max(int(c), int(b))) for c, b in zip(claimed, base, strict=True)))
+

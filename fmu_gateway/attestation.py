@@ -1,0 +1,125 @@
+"""FMU-attested health (SSR-SEC-01, paper §I "unlike software self-reporting").
+
+The FMU signs its health vector with an Ed25519 key that only it holds (`agent<i>.fmu-sign.key`):
+
+    body = Agent u16 ‖ σ_nav u8 ‖ σ_prop u8 ‖ σ_comm u8 ‖ ModeCmd u8 ‖ FailedMotor u8 ‖ SocPct u8
+           ‖ HealthSeq u32 ‖ TimeS u32 ‖ TimeMs u16          (18 bytes, little-endian, DOMAIN-prefixed)
+    signature = Ed25519(fmu-sign, DOMAIN ‖ body)             (64 bytes)
+
+It travels to its own SCM on the SMI (FMU_ATTEST_A / FMU_ATTEST_B, see smi.dbc) and from there, unchanged,
+over the mesh (SWARM_HEALTH_ATTESTATION). Every receiver verifies it with that agent's public key
+(`agent<i>.fmu-pub.key`); a companion can relay an attestation or withhold it, but cannot make one up,
+change one, or pass one off as another agent's (the agent id is inside the signed body).
+
+Time is the FMU's clock in seconds since the MAVLink signing epoch (2015-01-01); receivers treat an
+attestation older than their `max_age_s` as stale (see `AttestationBook`).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+DOMAIN = b"swarm-sitl/fmu-health/v1\x00"
+BODY = struct.Struct("<HBBBBBBIIH")
+SIG_LEN = 64
+EPOCH_UNIX = 1420070400  # 2015-01-01, as MAVLink signing and SMI freshness
+SIG_WORDS = 16  # the signature as 16 little-endian u32 signals (Sig00..Sig15) on the SMI
+
+
+@dataclass(frozen=True)
+class Attestation:
+    agent: int
+    sigma_nav: int
+    sigma_prop: int
+    sigma_comm: int
+    mode: int  # contracts.Action value the FMU imposes
+    failed_motor: int
+    soc_pct: int
+    seq: int
+    time_s: int
+    time_ms: int
+    signature: bytes = b""
+
+    @property
+    def unix(self) -> float:
+        return EPOCH_UNIX + self.time_s + self.time_ms / 1000.0
+
+    @property
+    def sigmas(self) -> tuple[int, int, int]:
+        return (self.sigma_nav, self.sigma_prop, self.sigma_comm)
+
+    def body(self) -> bytes:
+        return BODY.pack(self.agent, self.sigma_nav, self.sigma_prop, self.sigma_comm, self.mode,
+                         self.failed_motor, self.soc_pct, self.seq, self.time_s, self.time_ms)
+
+
+def make(signer: Ed25519PrivateKey, agent: int, sigmas: tuple[int, int, int], mode: int, failed_motor: int,
+         soc_pct: float | None, seq: int, unix: float) -> Attestation:
+    """Sign a health vector at FMU time `unix` (fields saturated into their wire ranges)."""
+    t = max(0.0, unix - EPOCH_UNIX)
+    soc = 0 if soc_pct is None or not math.isfinite(soc_pct) else int(min(100, max(0, round(soc_pct))))
+    att = Attestation(agent & 0xFFFF, *sigmas, mode & 0xFF, failed_motor & 0xFF, soc, seq & 0xFFFFFFFF,
+                      int(t) & 0xFFFFFFFF, int((t - int(t)) * 1000) % 1000)
+    return Attestation(**{**att.__dict__, "signature": signer.sign(DOMAIN + att.body())})
+
+
+def verify(att: Attestation, public: Ed25519PublicKey) -> bool:
+    if len(att.signature) != SIG_LEN or any(s not in (0, 1, 2) for s in att.sigmas):
+        return False
+    try:
+        public.verify(att.signature, DOMAIN + att.body())
+    except InvalidSignature:
+        return False
+    return True
+
+
+def sig_words(signature: bytes) -> list[int]:
+    return list(struct.unpack("<16I", signature))
+
+
+def from_words(words: list[int]) -> bytes:
+    return struct.pack("<16I", *words)
+
+
+class AttestationBook:
+    """The latest verified attestation of every agent, as one receiver holds them (pure: takes `now_unix`).
+
+    `offer(att, now_unix)` returns "" when accepted, else the reason it was refused: "unknown_agent"
+    (no public key), "bad_signature", "old" (not newer, by FMU time then
+    sequence, than what is held: a replay or a reorder),
+    "future" (signed more than `max_skew_s` ahead of the receiver's clock). `current(agent, now_unix)`
+    gives the held attestation if it is younger than `max_age_s`, else None (missing or stale: the
+    caller treats the agent conservatively)."""
+
+    def __init__(self, public_keys: Mapping[int, Ed25519PublicKey], max_age_s: float = 1.0,
+                 max_skew_s: float = 5.0) -> None:
+        self.keys = dict(public_keys)
+        self.max_age_s = max_age_s
+        self.max_skew_s = max_skew_s
+        self.held: dict[int, Attestation] = {}
+
+    def offer(self, att: Attestation, now_unix: float) -> str:
+        key = self.keys.get(att.agent)
+        if key is None:
+            return "unknown_agent"
+        held = self.held.get(att.agent)
+        if held is not None and (att.unix, att.seq) <= (held.unix, held.seq):
+            return "" if att == held else "old"  # a repeat of the held one costs no verification
+        if att.unix > now_unix + self.max_skew_s:
+            return "future"
+        if not verify(att, key):
+            return "bad_signature"
+        self.held[att.agent] = att
+        return ""
+
+    def current(self, agent: int, now_unix: float) -> Attestation | None:
+        att = self.held.get(agent)
+        if att is None or now_unix - att.unix > self.max_age_s:
+            return None
+        return att
