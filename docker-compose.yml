@@ -42,10 +42,10 @@ services:
       - "--gcs-url"
       - "udpout://gcs-relay:14560"
     secrets:
-      - source: agent0_link_key
-        target: agent0.link.key
-      - source: agent0_smi_key
-        target: agent0.smi.key
+      - source: agent0_smi_core
+        target: agent0.smi-core.key
+      - source: agent0_link_ap
+        target: agent0.link-ap.key
     restart: "no"
   agent-a-fmu:
     image: swarm-sitl:latest
@@ -71,10 +71,16 @@ services:
       - "--keys"
       - "/run/secrets"
     secrets:
-      - source: agent0_link_key
-        target: agent0.link.key
-      - source: agent0_smi_key
-        target: agent0.smi.key
+      - source: agent0_smi_core
+        target: agent0.smi-core.key
+      - source: agent0_smi_scm
+        target: agent0.smi-scm.key
+      - source: agent0_link_scm
+        target: agent0.link-scm.key
+      - source: agent0_link_ap
+        target: agent0.link-ap.key
+      - source: agent0_fmu_sign
+        target: agent0.fmu-sign.key
     restart: "no"
   agent-a-scm:
     image: swarm-sitl:latest
@@ -106,12 +112,30 @@ services:
       - "--mesh-bind"
       - "0.0.0.0:14600"
     secrets:
-      - source: swarm_key
+      - source: swarm
         target: swarm.key
-      - source: agent0_link_key
-        target: agent0.link.key
-      - source: agent0_smi_key
-        target: agent0.smi.key
+      - source: agent0_smi_scm
+        target: agent0.smi-scm.key
+      - source: agent0_link_scm
+        target: agent0.link-scm.key
+      - source: agent0_id_sign
+        target: agent0.id-sign.key
+      - source: agent0_fmu_pub
+        target: agent0.fmu-pub.key
+      - source: agent0_id_pub
+        target: agent0.id-pub.key
+      - source: agent1_fmu_pub
+        target: agent1.fmu-pub.key
+      - source: agent1_id_pub
+        target: agent1.id-pub.key
+      - source: agent2_fmu_pub
+        target: agent2.fmu-pub.key
+      - source: agent2_id_pub
+        target: agent2.id-pub.key
+      - source: agent3_fmu_pub
+        target: agent3.fmu-pub.key
+      - source: agent3_id_pub
+        target: agent3.id-pub.key
     restart: "no"
   agent-b-sim:
     image: swarm-sitl:latest
@@ -150,10 +174,10 @@ services:
       - "--gcs-url"
       - "udpout://gcs-relay:14560"
     secrets:
-      - source: agent1_link_key
-        target: agent1.link.key
-      - source: agent1_smi_key
-        target: agent1.smi.key
+      - source: agent1_smi_core
+        target: agent1.smi-core.key
+      - source: agent1_link_ap
+        target: agent1.link-ap.key
     restart: "no"
   agent-b-fmu:
     image: swarm-sitl:latest
@@ -179,10 +203,16 @@ services:
       - "--keys"
       - "/run/secrets"
     secrets:
-      - source: agent1_link_key
-        target: agent1.link.key
-      - source: agent1_smi_key
-        target: agent1.smi.key
+      - source: agent1_smi_core
+        target: agent1.smi-core.key
+      - source: agent1_smi_scm
+        target: agent1.smi-scm.key
+      - source: agent1_link_scm
+        target: agent1.link-scm.key
+      - source: agent1_link_ap
+        target: agent1.link-ap.key
+      - source: agent1_fmu_sign
+        target: agent1.fmu-sign.key
     restart: "no"
   agent-b-scm:
     image: swarm-sitl:latest
@@ -214,12 +244,30 @@ services:
       - "--mesh-bind"
       - "0.0.0.0:14600"
     secrets:
-      - source: swarm_key
+      - source: swarm
         target: swarm.key
-      - source: agent1_link_key
-        target: agent1.link.key
-      - source: agent1_smi_key
-        target: agent1.smi.key
+      - source: agent1_smi_scm
+        target: agent1.smi-scm.key
+      - source: agent1_link_scm
+        target: agent1.link-scm.key
+      - source: agent1_id_sign
+        target: agent1.id-sign.key
+      - source: agent0_fmu_pub
+        target: agent0.fmu-pub.key
+      - source: agent0_id_pub
+        target: agent0.id-pub.key
+      - source: agent1_fmu_pub
+        target: agent1.fmu-pub.key
+      - source: agent1_id_pub
+        target: agent1.id-pub.key
+      - source: agent2_fmu_pub
+        target: agent2.fmu-pub.key
+      - source: agent2_id_pub
+        target: agent2.id-pub.key
+      - source: agent3_fmu_pub
+        target: agent3.fmu-pub.key
+      - source: agent3_id_pub
+        target: agent3.id-pub.key
     restart: "no"
   agent-c-sim:
     image: swarm-sitl:latest
@@ -258,10 +306,10 @@ services:
       - "--gcs-url"
       - "udpout://gcs-relay:14560"
     secrets:
-      - source: agent2_link_key
-        target: agent2.link.key
-      - source: agent2_smi_key
-        target: agent2.smi.key
+      - source: agent2_smi_core
+        target: agent2.smi-core.key
+      - source: agent2_link_ap
+        target: agent2.link-ap.key
     restart: "no"
   agent-c-fmu:
     image: swarm-sitl:latest
@@ -287,10 +335,16 @@ services:
       - "--keys"
       - "/run/secrets"
     secrets:
-      - source: agent2_link_key
-        target: agent2.link.key
-      - source: agent2_smi_key
-        target: agent2.smi.key
+      - source: agent2_smi_core
+        target: agent2.smi-core.key
+      - source: agent2_smi_scm
+        target: agent2.smi-scm.key
+      - source: agent2_link_scm
+        target: agent2.link-scm.key
+      - source: agent2_link_ap
+        target: agent2.link-ap.key
+      - source: agent2_fmu_sign
+        target: agent2.fmu-sign.key
     restart: "no"
   agent-c-scm:
     image: swarm-sitl:latest
@@ -322,12 +376,30 @@ services:
       - "--mesh-bind"
       - "0.0.0.0:14600"
     secrets:
-      - source: swarm_key
+      - source: swarm
         target: swarm.key
-      - source: agent2_link_key
-        target: agent2.link.key
-      - source: agent2_smi_key
-        target: agent2.smi.key
+      - source: agent2_smi_scm
+        target: agent2.smi-scm.key
+      - source: agent2_link_scm
+        target: agent2.link-scm.key
+      - source: agent2_id_sign
+        target: agent2.id-sign.key
+      - source: agent0_fmu_pub
+        target: agent0.fmu-pub.key
+      - source: agent0_id_pub
+        target: agent0.id-pub.key
+      - source: agent1_fmu_pub
+        target: agent1.fmu-pub.key
+      - source: agent1_id_pub
+        target: agent1.id-pub.key
+      - source: agent2_fmu_pub
+        target: agent2.fmu-pub.key
+      - source: agent2_id_pub
+        target: agent2.id-pub.key
+      - source: agent3_fmu_pub
+        target: agent3.fmu-pub.key
+      - source: agent3_id_pub
+        target: agent3.id-pub.key
     restart: "no"
   agent-d-sim:
     image: swarm-sitl:latest
@@ -366,10 +438,10 @@ services:
       - "--gcs-url"
       - "udpout://gcs-relay:14560"
     secrets:
-      - source: agent3_link_key
-        target: agent3.link.key
-      - source: agent3_smi_key
-        target: agent3.smi.key
+      - source: agent3_smi_core
+        target: agent3.smi-core.key
+      - source: agent3_link_ap
+        target: agent3.link-ap.key
     restart: "no"
   agent-d-fmu:
     image: swarm-sitl:latest
@@ -395,10 +467,16 @@ services:
       - "--keys"
       - "/run/secrets"
     secrets:
-      - source: agent3_link_key
-        target: agent3.link.key
-      - source: agent3_smi_key
-        target: agent3.smi.key
+      - source: agent3_smi_core
+        target: agent3.smi-core.key
+      - source: agent3_smi_scm
+        target: agent3.smi-scm.key
+      - source: agent3_link_scm
+        target: agent3.link-scm.key
+      - source: agent3_link_ap
+        target: agent3.link-ap.key
+      - source: agent3_fmu_sign
+        target: agent3.fmu-sign.key
     restart: "no"
   agent-d-scm:
     image: swarm-sitl:latest
@@ -430,12 +508,30 @@ services:
       - "--mesh-bind"
       - "0.0.0.0:14600"
     secrets:
-      - source: swarm_key
+      - source: swarm
         target: swarm.key
-      - source: agent3_link_key
-        target: agent3.link.key
-      - source: agent3_smi_key
-        target: agent3.smi.key
+      - source: agent3_smi_scm
+        target: agent3.smi-scm.key
+      - source: agent3_link_scm
+        target: agent3.link-scm.key
+      - source: agent3_id_sign
+        target: agent3.id-sign.key
+      - source: agent0_fmu_pub
+        target: agent0.fmu-pub.key
+      - source: agent0_id_pub
+        target: agent0.id-pub.key
+      - source: agent1_fmu_pub
+        target: agent1.fmu-pub.key
+      - source: agent1_id_pub
+        target: agent1.id-pub.key
+      - source: agent2_fmu_pub
+        target: agent2.fmu-pub.key
+      - source: agent2_id_pub
+        target: agent2.id-pub.key
+      - source: agent3_fmu_pub
+        target: agent3.fmu-pub.key
+      - source: agent3_id_pub
+        target: agent3.id-pub.key
     restart: "no"
   gcs-relay:
     image: swarm-sitl:latest
@@ -465,21 +561,69 @@ networks:
     driver: bridge
 
 secrets:
-  swarm_key:
+  swarm:
     file: ./keys/swarm.key
-  agent0_link_key:
-    file: ./keys/agent0.link.key
-  agent0_smi_key:
-    file: ./keys/agent0.smi.key
-  agent1_link_key:
-    file: ./keys/agent1.link.key
-  agent1_smi_key:
-    file: ./keys/agent1.smi.key
-  agent2_link_key:
-    file: ./keys/agent2.link.key
-  agent2_smi_key:
-    file: ./keys/agent2.smi.key
-  agent3_link_key:
-    file: ./keys/agent3.link.key
-  agent3_smi_key:
-    file: ./keys/agent3.smi.key
+  agent0_smi_core:
+    file: ./keys/agent0.smi-core.key
+  agent0_smi_scm:
+    file: ./keys/agent0.smi-scm.key
+  agent0_link_scm:
+    file: ./keys/agent0.link-scm.key
+  agent0_link_ap:
+    file: ./keys/agent0.link-ap.key
+  agent0_fmu_sign:
+    file: ./keys/agent0.fmu-sign.key
+  agent0_fmu_pub:
+    file: ./keys/agent0.fmu-pub.key
+  agent0_id_sign:
+    file: ./keys/agent0.id-sign.key
+  agent0_id_pub:
+    file: ./keys/agent0.id-pub.key
+  agent1_smi_core:
+    file: ./keys/agent1.smi-core.key
+  agent1_smi_scm:
+    file: ./keys/agent1.smi-scm.key
+  agent1_link_scm:
+    file: ./keys/agent1.link-scm.key
+  agent1_link_ap:
+    file: ./keys/agent1.link-ap.key
+  agent1_fmu_sign:
+    file: ./keys/agent1.fmu-sign.key
+  agent1_fmu_pub:
+    file: ./keys/agent1.fmu-pub.key
+  agent1_id_sign:
+    file: ./keys/agent1.id-sign.key
+  agent1_id_pub:
+    file: ./keys/agent1.id-pub.key
+  agent2_smi_core:
+    file: ./keys/agent2.smi-core.key
+  agent2_smi_scm:
+    file: ./keys/agent2.smi-scm.key
+  agent2_link_scm:
+    file: ./keys/agent2.link-scm.key
+  agent2_link_ap:
+    file: ./keys/agent2.link-ap.key
+  agent2_fmu_sign:
+    file: ./keys/agent2.fmu-sign.key
+  agent2_fmu_pub:
+    file: ./keys/agent2.fmu-pub.key
+  agent2_id_sign:
+    file: ./keys/agent2.id-sign.key
+  agent2_id_pub:
+    file: ./keys/agent2.id-pub.key
+  agent3_smi_core:
+    file: ./keys/agent3.smi-core.key
+  agent3_smi_scm:
+    file: ./keys/agent3.smi-scm.key
+  agent3_link_scm:
+    file: ./keys/agent3.link-scm.key
+  agent3_link_ap:
+    file: ./keys/agent3.link-ap.key
+  agent3_fmu_sign:
+    file: ./keys/agent3.fmu-sign.key
+  agent3_fmu_pub:
+    file: ./keys/agent3.fmu-pub.key
+  agent3_id_sign:
+    file: ./keys/agent3.id-sign.key
+  agent3_id_pub:
+    file: ./keys/agent3.id-pub.key

@@ -41,6 +41,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from sitl_core.keys import HOLDERS, KINDS, PUBLIC_KINDS, key_name
 from swarm_sitl.scenario import (
     DEFAULT_SCENARIO,
     ScenarioError,
@@ -84,15 +85,28 @@ def component_command(component: str, agent: int, scenario: str) -> list[str]:
     return base
 
 
+def _secret(kind: str, agent: int | None) -> tuple[str, str]:
+    """(docker secret name, file name under /run/secrets) of one key."""
+    f = key_name(kind, agent)
+    return f.replace(".key", "").replace(".", "_").replace("-", "_"), f
+
+
 def secret_names(agent: int) -> dict[str, str]:
-    return {"swarm_key": "swarm.key", f"agent{agent}_link_key": f"agent{agent}.link.key",
-            f"agent{agent}_smi_key": f"agent{agent}.smi.key"}  # fmt: skip
+    """Every secret of agent `agent` (and the swarm key), name -> file name."""
+    out = dict([_secret("swarm", None)])
+    out.update(_secret(k, agent) for k in KINDS if k != "swarm")
+    return out
 
 
-def _needs(component: str, agent: int) -> list[str]:
-    names = list(secret_names(agent))
-    # Only the companion talks on the mesh: only it holds the swarm key.
-    return names if component == "scm" else names[1:]
+def _needs(component: str, agent: int, agents: int) -> list[str]:
+    """Only the keys of this component's trust boundaries (sitl_core.keys.HOLDERS): the companion never gets
+    a key of the FMU <-> vehicle frames or of the autopilot's link; only it holds the swarm key; every
+    companion reads every agent's public keys to check attestations and claims."""
+    part = {"sim": "vehicle", "fmu": "fmu", "scm": "companion"}[component]
+    names = [_secret(k, None if k == "swarm" else agent)[0] for k in HOLDERS[part]]
+    if part == "companion":
+        names += [_secret(k, j)[0] for j in range(agents) for k in PUBLIC_KINDS]
+    return names
 
 
 def _q(s: str) -> str:
@@ -127,8 +141,10 @@ def _service(component: str, agent: int, agents: int, image: str, scenario: str,
     out += ["    environment:"] + env_lines
     out += ["    command:"] + [f"      - {_q(c)}" for c in component_command(component, agent, scenario)]
     out += ["    secrets:"]
-    targets = secret_names(agent)
-    for s in _needs(component, agent):
+    targets = {}
+    for j in range(agents):
+        targets.update(secret_names(j))
+    for s in _needs(component, agent, agents):
         out += [f"      - source: {s}", f"        target: {targets[s]}"]
     out += ["    restart: \"no\""]  # a crashed component is reported, not silently restarted
     return out
@@ -172,12 +188,11 @@ def render_compose(
     lines += [f"      - {_q(c)}" for c in ["python", "-m", "swarm_sitl.compose", "relay", "--gcs", f"0.0.0.0:{GCS_PORT}",
                                              "--vehicles", f"0.0.0.0:{GCS_RELAY_VEHICLE_PORT}"]]  # fmt: skip
     lines += ['    restart: "no"', "", "networks:", "  swarm:", "    driver: bridge", "", "secrets:"]
-    for s, f in secret_names(0).items():
-        if s == "swarm_key":
-            lines += [f"  {s}:", f"    file: {keys_dir}/{f}"]
+    every = dict([_secret("swarm", None)])
     for i in range(agents):
-        for s, f in list(secret_names(i).items())[1:]:
-            lines += [f"  {s}:", f"    file: {keys_dir}/{f}"]
+        every.update(secret_names(i))
+    for s, f in every.items():
+        lines += [f"  {s}:", f"    file: {keys_dir}/{f}"]
     return "\n".join(lines) + "\n"
 
 

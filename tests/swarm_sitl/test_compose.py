@@ -67,16 +67,24 @@ def test_three_components_per_agent_sharing_the_sims_namespace() -> None:
     assert '"127.0.0.1:14550:14550/udp"' in svc["gcs-relay"]
     # The mesh is unicast to the other agents by service name; nobody lists itself.
     assert 'SWARM_SITL_MESH_PEERS: "agent-a-sim:14600,agent-c-sim:14600"' in svc["agent-b-scm"]
-    # Each container gets only its agent's keys; only the companion holds the swarm key.
-    assert "agent1.link.key" in svc["agent-b-fmu"] and "agent0" not in svc["agent-b-fmu"]
-    assert "swarm.key" in svc["agent-b-scm"] and "swarm.key" not in svc["agent-b-sim"]
+    # Each container gets only the keys of its own trust boundaries (sitl_core.keys.HOLDERS).
+    targets = {c: set(re.findall(r"target: (\S+)", svc[f"agent-b-{c}"])) for c in ("sim", "fmu", "scm")}
+    assert targets["sim"] == {"agent1.smi-core.key", "agent1.link-ap.key"}
+    assert targets["fmu"] == {"agent1.smi-core.key", "agent1.smi-scm.key", "agent1.link-scm.key", "agent1.link-ap.key",
+                              "agent1.fmu-sign.key"}
+    # The companion never holds a key of the layers that police it, only its own identity, and every agent's
+    # public keys to check attestations and claims.
+    assert not {"agent1.smi-core.key", "agent1.link-ap.key", "agent1.fmu-sign.key"} & targets["scm"]
+    assert {"swarm.key", "agent1.smi-scm.key", "agent1.link-scm.key", "agent1.id-sign.key"} <= targets["scm"]
+    assert {f"agent{j}.{k}.key" for j in range(3) for k in ("fmu-pub", "id-pub")} <= targets["scm"]
+    assert not any(".id-sign." in t and "agent1" not in t for t in targets["scm"])
 
 
 def test_keys_are_referenced_files_never_inline() -> None:
     text = render_compose(4)
     secrets = text.split("\nsecrets:\n", 1)[1]
     files = re.findall(r"file: (\S+)", secrets)
-    assert len(files) == 1 + 2 * 4 and all(f.startswith("./keys/") for f in files)
+    assert len(files) == 1 + 8 * 4 and all(f.startswith("./keys/") for f in files)  # swarm + 8 per agent
     assert not re.search(r"[0-9a-f]{32}", text)  # no key material in the file
 
 
@@ -189,7 +197,7 @@ def test_docker_compose_config_accepts_it(tmp_path: Path, agents: int) -> None:
     assert len(r.stdout.split()) == 3 * agents + 1
     r = subprocess.run([str(DOCKER_COMPOSE), "config"], cwd=tmp_path, capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 0, r.stderr
-    assert "network_mode: service:agent-d-sim" in r.stdout and "target: agent3.smi.key" in r.stdout
+    assert "network_mode: service:agent-d-sim" in r.stdout and "target: agent3.smi-core.key" in r.stdout
 
 
 def _fake_ip(tmp_path: Path, vcan_exists: bool) -> dict[str, str]:
