@@ -16,6 +16,7 @@ each, CPU time of the child; prints both real-time factors and their ratio. Noth
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import resource
 import statistics
@@ -85,6 +86,18 @@ def part1(n: int) -> None:
     sp = ep.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0xDF8, 10.0, 0, -20, 0, 0, 0, 0, 0, 0, 0, 0)
     resign_us = _per_call_us(lambda: ep.send(sp), n)
 
+    from companion.aead import AeadLink
+
+    air_a, air_b = memory_pair()
+    tx_aead, rx_aead = AeadLink(air_a, bytes(32), 0), AeadLink(air_b, bytes(32), 1)
+    frame = bytes(same.get_msgbuf())  # type: ignore[attr-defined]
+
+    def seal_open() -> None:
+        tx_aead.send(frame)
+        rx_aead.recv()
+
+    aead_us = _per_call_us(seal_open, n)
+
     rows = [
         ("SMI SecOC, per-boundary keyring: protect + check (24-byte frame)", smi_us),
         ("FMU attestation: Ed25519 sign (FMU, on change and every 250 ms)", sign_us),
@@ -93,20 +106,21 @@ def part1(n: int) -> None:
         ("mesh claim: verification, new frame (each receiver)", claim_verify_us),
         ("mesh claim: verification, repeated frame (cache hit)", cached_us),
         ("gateway: re-sign one forwarded frame (MAVLink 2 signing)", resign_us),
+        (f"mesh AEAD (optional): seal + open one {len(frame)}-byte frame, ChaCha20-Poly1305", aead_us),
     ]
     print(f"{'check':70s} {'µs/frame':>9s}")
     for name, us in rows:
         print(f"{name:70s} {us:9.1f}")
 
 
-def _sim_cpu_s(tree: Path, keys: Path, duration: float) -> tuple[float, float]:
-    """(simulated s, CPU s of the child) of one lockstep ConOps run on `tree`."""
+def _sim_cpu_s(tree: Path, keys: Path, duration: float, scenario: str = "conops-motor-fault") -> tuple[float, float]:
+    """(simulated s, CPU s of the child) of one lockstep run of `scenario` on `tree`."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     with tempfile.TemporaryDirectory() as out:
         env = {**os.environ, "PYTHONPATH": str(tree)}
-        subprocess.run([sys.executable, "-m", "swarm_sitl", "sim", "--duration", f"{duration:g}", "--keys", str(keys),
-                        "--out", out, "--no-report", "--no-progress"], cwd=tree, env=env, check=True,
-                       stdout=subprocess.DEVNULL)
+        subprocess.run([sys.executable, "-m", "swarm_sitl", "sim", "--scenario", scenario, "--duration", f"{duration:g}",
+                        "--keys", str(keys), "--out", out + "/run", "--no-report", "--no-progress"], cwd=tree, env=env,
+                       check=True, stdout=subprocess.DEVNULL)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return duration, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
@@ -117,15 +131,22 @@ def part2(baseline: str, rounds: int, duration: float) -> None:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), baseline], check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            rtf: dict[str, list[float]] = {"before": [], "after": []}
+            from swarm_sitl.scenario import load_scenario, scenario_to_toml
+
+            conops = load_scenario("conops-motor-fault")
+            sealed = Path(tmp) / "conops-aead.toml"
+            sealed.write_text(scenario_to_toml(dataclasses.replace(conops, mesh=dataclasses.replace(conops.mesh, aead=True))))
+            runs = (("before", base, "conops-motor-fault"), ("after", ROOT, "conops-motor-fault"),
+                    ("after+AEAD", ROOT, str(sealed)))
+            rtf: dict[str, list[float]] = {name: [] for name, _, _ in runs}
             for k in range(rounds):
-                for name, tree in (("before", base), ("after", ROOT)):
-                    sim, cpu = _sim_cpu_s(tree, Path(tmp) / f"keys-{name}", duration)
+                for name, tree, scenario in runs:
+                    sim, cpu = _sim_cpu_s(tree, Path(tmp) / f"keys-{name}", duration, scenario)
                     rtf[name].append(sim / cpu)
-                    print(f"round {k + 1} {name:6s}: {sim:g} s simulated in {cpu:.1f} s CPU = {sim / cpu:.2f}x", flush=True)
-            b, a = statistics.median(rtf["before"]), statistics.median(rtf["after"])
+                    print(f"round {k + 1} {name:10s}: {sim:g} s simulated in {cpu:.1f} s CPU = {sim / cpu:.2f}x", flush=True)
+            b, a, e = (statistics.median(rtf[n]) for n, _, _ in runs)
             print(f"lockstep ConOps, CPU real-time factor, median of {rounds}: before ({baseline}) {b:.2f}x, "
-                  f"after {a:.2f}x, after/before {a / b:.2f}")
+                  f"after {a:.2f}x (x{a / b:.2f}), after with mesh AEAD {e:.2f}x (x{e / b:.2f})")
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False)
 

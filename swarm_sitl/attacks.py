@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.aead import AeadLink
 from companion.claims import ClaimSigner
 from companion.config import SwarmConfig
 from fmu_gateway import smi
@@ -199,7 +200,7 @@ class Attacker:
         a = self.world.agents[r.fault.agent]
         key = self.world.keys("swarm", None)
         for ahead in (86_400.0, MAX_SIGNING_UNIX - self.world.clock.unix()):
-            ep = MavEndpoint(_InjectLink(self.world), SwarmConfig.mesh_sysid(a.index), self.world.config.mesh_compid,
+            ep = MavEndpoint(self._member_air(a.index), SwarmConfig.mesh_sysid(a.index), self.world.config.mesh_compid,
                              dialect=self.world.dialect, key=key, link_id=200 + r.sent % 50,
                              clock=shifted_clock(self.world.clock.unix, ahead))
             ep.send(forged_state(ep.mav, now, a.index, a.pos_swarm(), a.scm.epoch, a.scm.cleared_epoch, 60000))
@@ -207,9 +208,14 @@ class Attacker:
                            dialect=self.world.dialect)
         bare.send(forged_state(bare.mav, now, a.index, (50_000.0, 0.0, -20.0), a.scm.epoch, a.scm.cleared_epoch, 1))
 
+    def _member_air(self, node: int) -> Any:
+        """The air as a swarm member transmits on it: sealed when the mesh is encrypted (it holds the key)."""
+        air: Any = _InjectLink(self.world)
+        return AeadLink(air, self.world.keys("swarm", None), 1000 + node) if self.world.sc.mesh.aead else air
+
     def _insider(self, speaker: int, claimed: int) -> MavEndpoint:
         """A mesh endpoint of agent `speaker`'s companion (swarm key) using `claimed`'s sysid."""
-        return MavEndpoint(_InjectLink(self.world), SwarmConfig.mesh_sysid(claimed), self.world.config.mesh_compid,
+        return MavEndpoint(self._member_air(speaker), SwarmConfig.mesh_sysid(claimed), self.world.config.mesh_compid,
                            dialect=self.world.dialect, key=self.world.keys("swarm", None), link_id=100 + speaker,
                            clock=self.world.clock.unix)
 

@@ -108,7 +108,7 @@ SECURITY_SCM_COUNTERS = ("rejected_identity", "rejected_attestation", "attested_
 
 def security_counters(world: Any) -> dict[str, int]:
     """summary.json `security`: every refusal of every layer, summed over the agents (DESIGN §5)."""
-    security = dict.fromkeys(SECURITY_LINK_COUNTERS + ("rejected_smi_auth",) + SECURITY_SCM_COUNTERS, 0)
+    security = dict.fromkeys(SECURITY_LINK_COUNTERS + ("rejected_smi_auth", "rejected_aead") + SECURITY_SCM_COUNTERS, 0)
     gateway: dict[str, int] = {}
     for a in world.agents:
         for ep in a.endpoints.values():
@@ -116,6 +116,7 @@ def security_counters(world: Any) -> dict[str, int]:
                 security[k] += getattr(ep.counters, k, 0)
         security["rejected_smi_auth"] += (a.fmu.counters.rejected_smi_auth + a.smi_node.ep.rejected_total
                                           + a.scm_port.ep.rejected_total)
+        security["rejected_aead"] += getattr(a.endpoints["mesh"].link, "rejected_aead", 0)
         scm = a.scm.security()
         for k in SECURITY_SCM_COUNTERS:
             security[k] += scm.get(k, 0)

@@ -114,6 +114,7 @@ class Mesh:
     loss: float = 0.0  # packet loss probability 0..1
     delay_s: float = 0.01
     range_m: float = 1000.0
+    aead: bool = False  # encrypt every mesh datagram (ChaCha20-Poly1305, companion/aead.py; paper H-07)
 
 
 @dataclass(frozen=True)
@@ -387,6 +388,12 @@ class _Table:
             self.fail(key, f"{v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
         return int(v)
 
+    def flag(self, key: str, default: bool) -> bool:
+        v = self.raw(key, default)
+        if not isinstance(v, bool):
+            self.fail(key, f"expected true or false, got {v!r}")
+        return v
+
     def text(self, key: str, default: str) -> str:
         v = self.raw(key, default)
         if not isinstance(v, str):
@@ -430,7 +437,8 @@ def _build(root: _Table, default_name: str) -> Scenario:
     wind = Wind(wind_t.num("n", 0.0, -30, 30), wind_t.num("e", 0.0, -30, 30), wind_t.num("gust", 0.0, 0, 30))
     wind_t.done()
     mesh_t = root.sub("mesh")
-    mesh = Mesh(mesh_t.num("loss", 0.0, 0, 1), mesh_t.num("delay_s", 0.01, 0, 10), mesh_t.num("range_m", 1000.0, 1))
+    mesh = Mesh(mesh_t.num("loss", 0.0, 0, 1), mesh_t.num("delay_s", 0.01, 0, 10), mesh_t.num("range_m", 1000.0, 1),
+                mesh_t.flag("aead", False))
     mesh_t.done()
     geofence = _geofence(root.sub("geofence"), origin)
     faults = _faults(root, agents.count, duration)
@@ -660,7 +668,7 @@ def scenario_to_toml(sc: Scenario) -> str:
     table("area", {"polygon": sc.area.polygon, "sectors": sc.area.sectors, "cell_m": sc.area.cell_m})
     table("camera", {"altitude_m": sc.camera.altitude_m, "footprint_m": sc.camera.footprint_m, "speed_ms": sc.camera.speed_ms})
     table("wind", {"n": sc.wind.n, "e": sc.wind.e, "gust": sc.wind.gust})
-    table("mesh", {"loss": sc.mesh.loss, "delay_s": sc.mesh.delay_s, "range_m": sc.mesh.range_m})
+    table("mesh", {"loss": sc.mesh.loss, "delay_s": sc.mesh.delay_s, "range_m": sc.mesh.range_m, "aead": sc.mesh.aead})
     table("geofence", {"polygon": sc.geofence.polygon, "alt_min_m": sc.geofence.alt_min_m, "alt_max_m": sc.geofence.alt_max_m,
                        "margin_m": sc.geofence.margin_m})  # fmt: skip
     table("targets", {"count": sc.targets.count, "positions": sc.targets.positions})

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.aead import AeadLink
 from companion.config import SwarmConfig
 from companion.dialect import load_dialect
 from companion.mesh import LockstepMesh, radio_link_model
@@ -164,7 +165,10 @@ class World:
         gateway = LockFilterGateway(i, gw_up, gw_down, fmu, params=self.fmu_params, fence=self._geofence(home_ne),
                                     key=link_scm, ap_key=link_ap, clock=self.clock.unix, on_event=self._emit("gateway"))
         scm_fmu_ep = self._endpoint(scm_end, i + 1, self.config.mesh_compid, link_scm, "scm", i)
-        mesh_ep = self._endpoint(self.mesh.attach(i), SwarmConfig.mesh_sysid(i), self.config.mesh_compid,
+        air: Any = self.mesh.attach(i)
+        if sc.mesh.aead:  # members only can read the air (paper H-07); off by default
+            air = AeadLink(air, self.keys("swarm", None), i)
+        mesh_ep = self._endpoint(air, SwarmConfig.mesh_sysid(i), self.config.mesh_compid,
                                  self.keys("swarm", None), "mesh", i, dialect=self.dialect)
         scm = SwarmCoordinator(i, self.config, mesh=mesh_ep, fmu=scm_fmu_ep, smi=scm_port,
                                on_event=self._emit("scm"), rng=np.random.default_rng(sc.seed * 1000 + 500 + i),
