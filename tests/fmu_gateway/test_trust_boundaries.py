@@ -7,6 +7,7 @@ and SCM port of one agent (tests/fmu_gateway/fmu_rig.py), each holding only its 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -20,6 +21,7 @@ from fmu_gateway.errors import SmiConfigError
 from fmu_gateway.health import Sigma
 from fmu_gateway.secoc import FV_MAX, SmiAuth, receiver_floor, wallclock_freshness
 from sim_bridge.api import FaultKind
+from sitl_core.mav import MavEndpoint
 
 FMU_PUB = ATTEST_KEY.public_key()
 
@@ -139,3 +141,43 @@ def test_attestation_book_rules() -> None:
     assert book.current(0, t + 1.2) == a2
     assert book.current(0, t + 5.0) is None  # stale: the caller treats the agent conservatively
     assert book.current(1, t) is None  # never heard
+
+
+# ------------------------------------------------------------------------------ the autopilot's link
+def test_the_autopilot_takes_commands_only_under_the_gateways_key() -> None:
+    """Landed-tree probe: one link key shared by companion, gateway and autopilot let any path to the
+    autopilot's port skip the gateway. The autopilot's FMU link now holds only link-ap."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "sim_bridge"))
+    from autopilot_harness import Harness, M
+
+    link_ap, link_scm = bytes(range(32)), bytes(range(32, 64))
+    h = Harness(key=link_ap)
+    rogue = MavEndpoint(h.wire, 1, 191, key=link_scm, clock=lambda: 1_800_000_000.0 + h.now)  # the companion's key
+    rogue.send(rogue.mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+    h.run(0.5)
+    assert h.ep.counters.rejected_bad_signature == 1 and not h.vehicle.state.armed
+    ack = h.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)  # the gateway's key: accepted
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED and h.vehicle.state.armed
+
+
+def test_the_world_wires_a_key_per_hop_and_c_comm_from_the_vehicles_radio(tmp_path: Path) -> None:
+    from swarm_sitl.runfolder import RunFolder
+    from swarm_sitl.runner import key_loader
+    from swarm_sitl.scenario import load_scenario, with_overrides
+    from swarm_sitl.world import World
+
+    sc = with_overrides(load_scenario("conops-motor-fault"), duration_s=1.0)
+    world = World(sc, RunFolder.create(tmp_path / "run", sc.name), key_loader(tmp_path / "keys", 4), capture=False)
+    try:
+        world.run()
+        for a in world.agents:  # the companion's key is never the autopilot's (landed tree: one shared key)
+            scm_key = a.endpoints["scm"].mav.signing.secret_key
+            ap_key = a.endpoints["autopilot"].mav.signing.secret_key
+            assert scm_key and ap_key and scm_key != ap_key
+        ages = [a.smi_node._link_hb_age for a in world.agents]
+        assert all(age is not None and 0.0 <= age < 0.2 for age in ages), ages  # the radio heard its peers
+        assert all(a.fmu.signals.link_hb_age is not None for a in world.agents)  # and the FMU got it on LINK
+    finally:
+        world.close()
