@@ -6,12 +6,17 @@ is compared, and tags are compared with `!=`. So this endpoint parses with a key
 (which only strips the signature) and verifies each signed frame itself:
 
 1. the 48-bit tag = SHA-256(key ‖ frame without tag)[:6], compared with `hmac.compare_digest`;
-2. only then the replay check: per stream (link id, sysid, compid) the timestamp must rise, and a new
-   stream may not lag our own clock by more than one minute (MAVLink 2 signing spec);
+2. only then the timestamp checks, all against *our own* clock at receive time, never against what
+   others sent: a frame more than `max_ahead_s` (5 s) ahead of it is refused ("timestamp"); per stream
+   (link id, sysid, compid) the timestamp must rise, and no frame may be older than our clock minus one
+   minute (MAVLink 2 signing spec; "replay"), known stream or not, so the window moves on while we idle;
 3. only then is the stream's timestamp recorded.
 
-Sending uses pymavlink's signing (correct on that side) with the timestamp taken from `clock`, so a
-lockstep run signs with simulated time and stays deterministic.
+That check is `SigningVerifier`, also used by `companion.mesh_hub` to decide which frames it may learn
+routes from. Sending uses pymavlink's signing (correct on that side) with the timestamp max(own clock,
+last sent + 1), clamped to 48 bits (never wrapping); what we receive never moves it. The clock is
+`clock` (a lockstep run passes simulated Unix time and stays deterministic: then the wall clock is never
+read); an endpoint without one signs and checks against `time.time`.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ from __future__ import annotations
 import hashlib
 import hmac
 import struct
+import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any, BinaryIO
 
@@ -30,12 +36,25 @@ from sitl_core.links import Link
 
 SIGNING_EPOCH_UNIX = 1420070400  # 2015-01-01T00:00:00Z
 SIGNING_TICKS_PER_S = 100_000  # 10 µs units
-NEW_STREAM_MAX_LAG_TICKS = 60 * SIGNING_TICKS_PER_S
+MAX_LAG_S = 60.0  # MAVLink 2 signing: a frame may lag our clock by at most one minute
+MAX_AHEAD_S = 5.0  # and may not be further ahead of it than this (clock skew between processes)
+MAX_TIMESTAMP = 2**48 - 1
 SIGNATURE_LEN = 13  # link id (1) + timestamp (6) + tag (6)
 
 
 def signing_timestamp(unix_s: float) -> int:
     return int((unix_s - SIGNING_EPOCH_UNIX) * SIGNING_TICKS_PER_S)
+
+
+def is_signed(buf: bytes) -> bool:
+    """A MAVLink 2 frame with the signed flag set."""
+    return len(buf) > 2 and buf[0] == 0xFD and (buf[2] & mavlink2.MAVLINK_IFLAG_SIGNED) != 0
+
+
+def signature_fields(buf: bytes) -> tuple[int, int]:
+    """(link id, timestamp) of a signed frame."""
+    (timestamp,) = struct.unpack("<Q", buf[-12:-6] + b"\x00\x00")
+    return buf[-SIGNATURE_LEN], timestamp
 
 
 def load_key(path: str) -> bytes:
@@ -62,6 +81,7 @@ class LinkCounters:
     rejected_unsigned: int = 0
     rejected_bad_signature: int = 0
     rejected_replay: int = 0
+    rejected_timestamp: int = 0  # signed, valid tag, but too far ahead of our clock
     rejected_malformed: int = 0
     sent: int = 0
 
@@ -71,17 +91,63 @@ class LinkCounters:
 
 @dataclass
 class Rejection:
-    reason: str  # "unsigned" | "bad_signature" | "replay" | "malformed"
+    reason: str  # "unsigned" | "bad_signature" | "replay" | "timestamp" | "malformed"
     msgid: int | None
     src: tuple[int, int] | None
     detail: str = ""
 
 
-@dataclass
-class _SigningState:
-    key: bytes
-    streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
-    newest: int = 0  # highest timestamp seen or sent, our notion of "now"
+class SendClock:
+    """Signing timestamps for one sender: its own clock, at least one tick above the last one, clamped to
+    48 bits (at the top it repeats, and receivers refuse the repeats as replays, rather than wrapping to
+    0). Nothing received ever moves it."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self.clock = clock
+        self.last = -1
+
+    def next(self) -> int:
+        self.last = min(MAX_TIMESTAMP, max(0, signing_timestamp(self.clock()), self.last + 1))
+        return self.last
+
+
+class SigningVerifier:
+    """The receive side of MAVLink 2 signing, in the safe order (module doc): tag, timestamps, record.
+
+    `clock` (Unix seconds) is our own notion of now; None skips the two checks against it (ahead of it,
+    older than it minus `max_lag_s`) and keeps only "each stream's timestamp rises", for a relay that
+    does not share the senders' time axis (companion.mesh_hub).
+    """
+
+    def __init__(self, key: bytes, clock: Callable[[], float] | None, *, max_ahead_s: float = MAX_AHEAD_S,
+                 max_lag_s: float = MAX_LAG_S) -> None:
+        if len(key) != 32:
+            raise ValueError("MAVLink signing key must be 32 bytes")
+        self.key = key
+        self.clock = clock
+        self.max_ahead = int(max_ahead_s * SIGNING_TICKS_PER_S)
+        self.max_lag = int(max_lag_s * SIGNING_TICKS_PER_S)
+        self.streams: dict[tuple[int, int, int], int] = {}  # (link id, sysid, compid) -> last timestamp
+
+    def verify(self, buf: bytes, msgid: int | None, src: tuple[int, int]) -> Rejection | None:
+        """None if the signed frame `buf` is genuine and fresh (and then its timestamp is recorded)."""
+        tag = hashlib.sha256(self.key + buf[:-6]).digest()[:6]
+        if not hmac.compare_digest(tag, buf[-6:]):
+            return Rejection("bad_signature", msgid, src)
+        link_id, timestamp = signature_fields(buf)
+        now = signing_timestamp(self.clock()) if self.clock is not None else None
+        if now is not None and timestamp > now + self.max_ahead:
+            return Rejection("timestamp", msgid, src,
+                             f"timestamp {(timestamp - now) / SIGNING_TICKS_PER_S:.1f} s ahead of our clock")
+        stream = (link_id, src[0], src[1])
+        last = self.streams.get(stream)
+        if last is not None and timestamp <= last:
+            return Rejection("replay", msgid, src, f"timestamp {timestamp} <= {last}")
+        if now is not None and timestamp + self.max_lag < now:
+            return Rejection("replay", msgid, src,
+                             f"{(now - timestamp) / SIGNING_TICKS_PER_S:.0f} s older than our clock")
+        self.streams[stream] = timestamp
+        return None
 
 
 class MavEndpoint:
@@ -89,7 +155,9 @@ class MavEndpoint:
 
     `key` set: outgoing frames are signed; incoming frames must carry a valid, fresh signature unless
     their message id is in `allow_unsigned` (or `require_signed=False`, used on links where MAVSDK,
-    which cannot sign, is a client). `on_reject` is told about every refused frame.
+    which cannot sign, is a client). `on_reject` is told about every refused frame. `clock` (Unix
+    seconds, default `time.time` for signing) is what signing timestamps are taken from and checked
+    against; `max_ahead_s` bounds how far ahead of it a received frame may be.
     """
 
     def __init__(
@@ -106,9 +174,8 @@ class MavEndpoint:
         clock: Callable[[], float] | None = None,
         tlog: BinaryIO | None = None,
         on_reject: Callable[[Rejection], None] | None = None,
+        max_ahead_s: float = MAX_AHEAD_S,
     ) -> None:
-        if key is not None and len(key) != 32:
-            raise ValueError("MAVLink signing key must be 32 bytes")
         self.link = link
         self.dialect = dialect
         self.clock = clock
@@ -121,24 +188,21 @@ class MavEndpoint:
         self.mav.robust_parsing = True
         self._parser: Any = dialect.MAVLink(None, srcSystem=srcsys, srcComponent=srccomp)
         self._parser.robust_parsing = True
-        self._signing: _SigningState | None = None
+        sign_clock = clock if clock is not None else time.time
+        self._send_clock = SendClock(sign_clock)
+        self._verifier: SigningVerifier | None = None
         if key is not None:
-            now = signing_timestamp(clock()) if clock else 0
+            self._verifier = SigningVerifier(key, sign_clock, max_ahead_s=max_ahead_s)
             self.mav.signing.secret_key = key
             self.mav.signing.sign_outgoing = True
-            self.mav.signing.timestamp = now
             self.mav.signing.link_id = link_id
-            self._signing = _SigningState(key=key, newest=now)
 
     # ---------------------------------------------------------------- sending
     def send(self, msg: Any) -> bytes:
-        if self._signing is not None and self.clock is not None:
-            now = signing_timestamp(self.clock())
-            self.mav.signing.timestamp = max(self.mav.signing.timestamp, now, self._signing.newest + 1)
+        if self._verifier is not None:
+            self.mav.signing.timestamp = self._send_clock.next()
         buf: bytes = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
-        if self._signing is not None:
-            self._signing.newest = max(self._signing.newest, self.mav.signing.timestamp)
         self.link.send(buf)
         self.counters.sent += 1
         self._log(buf)
@@ -182,9 +246,9 @@ class MavEndpoint:
 
     def _admit(self, m: Any) -> bool:
         buf = bytes(m.get_msgbuf())
-        signed = len(buf) > 0 and buf[0] == 0xFD and (buf[2] & mavlink2.MAVLINK_IFLAG_SIGNED) != 0
+        signed = is_signed(buf)
         src = (m.get_srcSystem(), m.get_srcComponent())
-        if self._signing is None:
+        if self._verifier is None:
             self.counters.accepted_signed += signed
             self.counters.accepted_unsigned += not signed
             return True
@@ -193,23 +257,9 @@ class MavEndpoint:
                 self.counters.accepted_unsigned += 1
                 return True
             return self._reject(Rejection("unsigned", m.get_msgId(), src))
-        return self._check_signature(buf, m.get_msgId(), src)
-
-    def _check_signature(self, buf: bytes, msgid: int, src: tuple[int, int]) -> bool:
-        assert self._signing is not None
-        tag = hashlib.sha256(self._signing.key + buf[:-6]).digest()[:6]
-        if not hmac.compare_digest(tag, buf[-6:]):
-            return self._reject(Rejection("bad_signature", msgid, src))
-        link_id = buf[-SIGNATURE_LEN]
-        (timestamp,) = struct.unpack("<Q", buf[-12:-6] + b"\x00\x00")
-        stream = (link_id, src[0], src[1])
-        last = self._signing.streams.get(stream)
-        if last is not None and timestamp <= last:
-            return self._reject(Rejection("replay", msgid, src, f"timestamp {timestamp} <= {last}"))
-        if last is None and timestamp + NEW_STREAM_MAX_LAG_TICKS < self._signing.newest:
-            return self._reject(Rejection("replay", msgid, src, "new stream older than one minute"))
-        self._signing.streams[stream] = timestamp
-        self._signing.newest = max(self._signing.newest, timestamp)
+        rejection = self._verifier.verify(buf, m.get_msgId(), src)
+        if rejection is not None:
+            return self._reject(rejection)
         self.counters.accepted_signed += 1
         return True
 

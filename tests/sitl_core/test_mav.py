@@ -3,11 +3,21 @@
 from __future__ import annotations
 
 import os
+import time
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_core.links import UdpLink, memory_pair
-from sitl_core.mav import MavEndpoint, load_key
+from sitl_core.mav import (
+    MAX_TIMESTAMP,
+    SIGNING_EPOCH_UNIX,
+    SIGNING_TICKS_PER_S,
+    MavEndpoint,
+    load_key,
+    signature_fields,
+    signing_timestamp,
+)
 
 
 class Clock:
@@ -108,8 +118,6 @@ def test_udp_loopback_round_trip():
             got = server.recv()
             if got:
                 break
-            import time
-
             time.sleep(0.005)
         assert got == [b"ping"]
         server.send(b"pong")  # udpin answers the peer it heard from
@@ -139,3 +147,128 @@ def test_load_key_accepts_hex_and_rejects_wrong_length(tmp_path):
     bad.write_bytes(b"short")
     with pytest.raises(ValueError, match="expected 32"):
         load_key(str(bad))
+
+
+# ------------------------------------------------------------ signing timestamps (issue #8, probes A1-A4)
+DAY_S = 86_400.0
+
+
+def signed_frame(key: bytes, timestamp: int, sysid: int = 1, compid: int = 1) -> bytes:
+    """A HEARTBEAT signed by a key holder with any timestamp it likes (pymavlink's own signing)."""
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = key, True, timestamp
+    return bytes(mav.heartbeat_encode(13, 12, 0, 0, 0).pack(mav))
+
+
+def sent_timestamp(buf: bytes) -> int:
+    return signature_fields(buf)[1]
+
+
+def test_future_timestamp_of_a_key_holder_is_refused_and_blocks_nothing(pair):
+    """A1: one frame a day ahead neither blocks the stream it impersonates nor moves our send clock."""
+    tx, rx, a, _, clock = pair
+    ahead = MavEndpoint(a, 1, 1, key=rx.mav.signing.secret_key, clock=lambda: clock.t + DAY_S)
+    ahead.send(heartbeat(ahead))
+    assert rx.recv() == []
+    assert rx.counters.rejected_timestamp == 1 and rx.counters.rejected_replay == 0
+    tx.send(heartbeat(tx))
+    assert len(rx.recv()) == 1  # the genuine stream goes on
+    assert sent_timestamp(rx.send(heartbeat(rx))) == signing_timestamp(clock.t)
+
+
+def test_received_timestamps_never_move_our_send_clock(pair):
+    """A1: even an accepted frame a little ahead of our clock (within the skew bound) leaves it alone."""
+    _, rx, a, _, clock = pair
+    ahead = MavEndpoint(a, 1, 1, key=rx.mav.signing.secret_key, clock=lambda: clock.t + 2.0)
+    ahead.send(heartbeat(ahead))
+    assert len(rx.recv()) == 1
+    first = sent_timestamp(rx.send(heartbeat(rx)))
+    assert first == signing_timestamp(clock.t)
+    assert sent_timestamp(rx.send(heartbeat(rx))) == first + 1  # same clock reading: last sent + 1
+
+
+def test_ahead_bound_is_a_keyword():
+    clock, key, (_, b) = Clock(), os.urandom(32), memory_pair()
+    strict = MavEndpoint(b, 2, 1, key=key, clock=clock, max_ahead_s=0.5)
+    b._inbox.append(signed_frame(key, signing_timestamp(clock.t + 1.0)))
+    assert strict.recv() == [] and strict.counters.rejected_timestamp == 1
+
+
+def test_top_timestamp_cannot_wrap_our_clock(pair):
+    """A2: a frame at 2**48-1 is refused, and our next frames still carry our clock, not 0."""
+    _, rx, _, b, clock = pair
+    b._inbox.append(signed_frame(rx.mav.signing.secret_key, MAX_TIMESTAMP))
+    assert rx.recv() == [] and rx.counters.rejected_timestamp == 1
+    assert sent_timestamp(rx.send(heartbeat(rx))) == signing_timestamp(clock.t)
+
+
+def test_sending_clamps_at_48_bits_instead_of_wrapping():
+    """A2: a clock past the 48-bit range signs 2**48-1 (repeats are refused as replays), never 0."""
+    top = SIGNING_EPOCH_UNIX + (MAX_TIMESTAMP + 10**6) / SIGNING_TICKS_PER_S
+    a, _ = memory_pair()
+    ep = MavEndpoint(a, 1, 1, key=os.urandom(32), clock=lambda: top)
+    assert [sent_timestamp(ep.send(heartbeat(ep))) for _ in range(3)] == [MAX_TIMESTAMP] * 3
+
+
+def test_new_stream_lag_is_measured_against_our_clock_and_a_resynchronised_peer_is_accepted(pair):
+    """A3: a key holder far ahead cannot poison our notion of now; a peer 70 s behind is refused while
+    it lags and accepted once its clock is corrected."""
+    _, rx, a, _, clock = pair
+    key = rx.mav.signing.secret_key
+    poison = MavEndpoint(a, 9, 1, key=key, clock=lambda: clock.t + DAY_S)
+    poison.send(heartbeat(poison))
+    assert rx.recv() == []
+    offset = [-70.0]
+    late = MavEndpoint(a, 3, 1, key=key, clock=lambda: clock.t + offset[0])
+    late.send(heartbeat(late))
+    assert rx.recv() == []
+    assert rx.counters.rejected_replay == 1
+    offset[0] = 0.0  # its clock catches up (NTP, GNSS time)
+    for _ in range(3):
+        clock.t += 0.1
+        late.send(heartbeat(late))
+        assert len(rx.recv()) == 1
+    assert rx.counters.accepted_signed == 3
+
+
+def test_acceptance_window_moves_on_while_idle(pair):
+    """A4: a receiver idle for 10 min refuses a 630 s old capture, of a stream it never recorded and of
+    one it did."""
+    tx, rx, _, b, clock = pair
+    key = rx.mav.signing.secret_key
+    other = MavEndpoint(memory_pair()[0], 4, 1, key=key, clock=clock)
+    unseen = other.send(heartbeat(other))  # captured off the air, never delivered to rx
+    tx.send(heartbeat(tx))
+    assert len(rx.recv()) == 1  # stream (0, 1, 1) recorded
+    clock.t += 0.01
+    known = tx.send(heartbeat(tx))
+    b._inbox.clear()  # ...and this one captured but lost
+    clock.t += 630.0
+    b._inbox.extend([unseen, known])
+    assert rx.recv() == []
+    assert rx.counters.rejected_replay == 2 and rx.counters.accepted_signed == 1
+    clock.t += 0.01
+    tx.send(heartbeat(tx))
+    assert len(rx.recv()) == 1  # fresh frames still pass
+
+
+def test_keyed_endpoint_without_clock_signs_with_unix_time():
+    a, b = memory_pair()
+    key = os.urandom(32)
+    tx, rx = MavEndpoint(a, 1, 1, key=key), MavEndpoint(b, 2, 1, key=key)
+    before = signing_timestamp(time.time())
+    ts = sent_timestamp(tx.send(heartbeat(tx)))
+    assert before <= ts <= signing_timestamp(time.time())
+    assert len(rx.recv()) == 1
+
+
+def test_a_given_clock_is_the_only_time_read(pair, monkeypatch):
+    """Lockstep determinism: with `clock=` the wall clock is never consulted, sending or receiving."""
+    tx, rx, *_ = pair
+
+    def no_wall_clock() -> float:
+        raise AssertionError("wall clock read")
+
+    monkeypatch.setattr(time, "time", no_wall_clock)
+    tx.send(heartbeat(tx))
+    assert len(rx.recv()) == 1
