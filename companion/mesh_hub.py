@@ -3,10 +3,17 @@
 Every companion sends its mesh frames to the hub (`--mesh hub://127.0.0.1:PORT`); the hub forwards
 each datagram to every other agent it has heard from, dropping it with the same loss model as the
 lockstep mesh (`link_model(distance)` from the senders' and receivers' positions in their last
-SWARM_AGENT_STATE, plus an extra scenario loss) and delaying it by the model's delay. It never checks
-or alters signatures: like a radio it only carries frames, the receivers' MavEndpoints judge them.
+SWARM_AGENT_STATE, plus an extra scenario loss) and delaying it by the model's delay. Like a radio it
+carries every frame unchanged, the receivers' MavEndpoints judge them; but it learns an agent's address
+and position only from frames whose MAVLink 2 signature verifies under the swarm key (`--swarm-key
+FILE`; without it `--control-key FILE` is taken as the swarm key, as the launcher's is), checked by
+`sitl_core.mav.SigningVerifier` (tag, then each stream's timestamp must rise). A frame that does not
+verify is relayed but changes no route and no position (`unverified` in the stats); a sysid already
+bound to one address moves to another only with a verified frame newer than the last seen from that
+sysid, so a replayed genuine frame from a new address cannot steal a route. A hub without a swarm key
+learns from every frame (no protection: tests and hand-run experiments only).
 
-    python -m companion.mesh_hub --port 14650 [--loss 0.1] [--range 1000] [--duration 600]
+    python -m companion.mesh_hub --port 14650 --swarm-key keys/swarm.key [--loss 0.1] [--range 1000]
 
 Bounded: at most `MAX_QUEUE` frames wait for delivery (older ones are dropped and counted) and the
 loop ends after --duration seconds or on SIGTERM/SIGINT.
@@ -20,7 +27,10 @@ is a command to the hub itself, never relayed. The real-time launcher plays the 
   agent X's name does not divert X's traffic), except back to the sysid the frame claims;
 - `{"op": "loss", "sysid": S, "p": P, "n": N}`: frames from and to mesh sysid S are also dropped with
   probability P (a radio_loss fault on that agent; P = 0 clears it).
-Control datagrams without a key, with a bad tag or an old `n` are dropped and counted.
+Control datagrams without a key, with a bad tag or an old `n` are dropped and counted (`control_refused`);
+authentic ones whose body is not one of these two objects (an unknown op or field, a wrong type, `p`
+not a finite number in [0, 1], `sysid` not an integer 1..255, `n` not an integer) are dropped and counted
+as `control_rejected` in the stats. Nothing a datagram holds makes `poll` raise.
 """
 
 from __future__ import annotations
@@ -35,17 +45,19 @@ import signal
 import socket
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
 from companion.dialect import load_dialect
 from companion.mesh import LinkModel, radio_link_model
+from sitl_core.mav import SigningVerifier, is_signed, load_key, signature_fields
 
 MAX_QUEUE = 20_000
 MAX_TAPS = 4
 CONTROL_MAGIC = b"SWHC1"  # a MAVLink frame starts with 0xFD or 0xFE, so this never is one
 TAG_LEN = 32
+CONTROL_FIELDS = {"tap": {"op", "n", "on"}, "loss": {"op", "n", "sysid", "p"}}  # allowed keys per op
 
 
 def control_datagram(key: bytes, body: dict[str, Any]) -> bytes:
@@ -54,10 +66,32 @@ def control_datagram(key: bytes, body: dict[str, Any]) -> bytes:
     return CONTROL_MAGIC + hmac.new(key, payload, hashlib.sha256).digest() + payload
 
 
+def _is_int(v: Any) -> TypeGuard[int]:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def valid_control_body(body: Any) -> bool:
+    """An authenticated control body is one of the two commands of the module doc, with sane values."""
+    if not isinstance(body, dict) or not isinstance(body.get("op"), str) or body["op"] not in CONTROL_FIELDS:
+        return False
+    if not set(body) <= CONTROL_FIELDS[body["op"]] or not _is_int(body.get("n")) or body["n"] < 0:
+        return False
+    if body["op"] == "tap":
+        return isinstance(body.get("on", True), bool)
+    p, sysid = body.get("p", 0.0), body.get("sysid")
+    if not _is_int(sysid) or not 1 <= sysid <= 255 or isinstance(p, bool) or not isinstance(p, int | float):
+        return False
+    return math.isfinite(p) and 0.0 <= p <= 1.0
+
+
 class MeshHub:
     def __init__(self, port: int, link_model: LinkModel, extra_loss: float = 0.0, seed: int = 1,
                  host: str = "127.0.0.1", clock: Callable[[], float] = time.monotonic,
-                 control_key: bytes | None = None) -> None:
+                 control_key: bytes | None = None, swarm_key: bytes | None = None,
+                 signing_clock: Callable[[], float] | None = None) -> None:
+        """`swarm_key`: learn routes and positions only from frames signed with it (module doc).
+        `signing_clock`: the agents' signing time (Unix seconds) if the caller has it; the hub then also
+        refuses to learn from frames too far ahead of it or a minute behind (MavEndpoint's checks)."""
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
@@ -74,7 +108,10 @@ class MeshHub:
         self._queue: list[tuple[float, int, tuple[str, int], bytes]] = []
         self._last_due: dict[tuple[int | None, int], float] = {}  # (src, dst) -> last delivery time
         self._seq = 0
-        self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0}
+        self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0, "unverified": 0,
+                      "control_rejected": 0}
+        self.verifier = SigningVerifier(swarm_key, signing_clock) if swarm_key is not None else None
+        self._newest: dict[int, int] = {}  # mesh sysid -> newest verified signing timestamp
         self.control_key = control_key
         self.taps: list[tuple[str, int]] = []
         self.node_loss: dict[int, float] = {}  # mesh sysid -> extra loss both ways (control "loss")
@@ -96,25 +133,47 @@ class MeshHub:
             if m.get_type() == "BAD_DATA":
                 continue
             sysid = m.get_srcSystem()
-            if learn and m.get_type() == "SWARM_AGENT_STATE":
-                self.pos[sysid] = (float(m.x), float(m.y), float(m.z))
-        if sysid is not None and learn:
+            if not learn or not self._trusted(m, addr):
+                continue
             self.addr_of[sysid] = addr
+            xyz = (float(m.x), float(m.y), float(m.z)) if m.get_type() == "SWARM_AGENT_STATE" else None
+            if xyz is not None and all(map(math.isfinite, xyz)):
+                self.pos[sysid] = xyz
         return sysid
+
+    def _trusted(self, m: Any, addr: tuple[str, int]) -> bool:
+        """May frame `m`, heard from `addr`, teach the hub its sender's address and position?"""
+        if self.verifier is None:
+            return True
+        buf, sysid = bytes(m.get_msgbuf()), m.get_srcSystem()
+        if not is_signed(buf) or self.verifier.verify(buf, m.get_msgId(), (sysid, m.get_srcComponent())):
+            self.stats["unverified"] += 1
+            return False
+        timestamp = signature_fields(buf)[1]
+        newest = self._newest.get(sysid, -1)
+        if self.addr_of.get(sysid, addr) != addr and timestamp <= newest:
+            self.stats["unverified"] += 1  # genuine but older than what the bound address sent: a replay
+            return False
+        self._newest[sysid] = max(newest, timestamp)
+        return True
 
     def _control(self, data: bytes, addr: tuple[str, int]) -> None:
         tag, payload = data[len(CONTROL_MAGIC):len(CONTROL_MAGIC) + TAG_LEN], data[len(CONTROL_MAGIC) + TAG_LEN:]
-        try:
-            ok = self.control_key is not None and hmac.compare_digest(
-                tag, hmac.new(self.control_key, payload, hashlib.sha256).digest())
-            body = json.loads(payload) if ok else {}
-            n = int(body["n"]) if ok else -1
-        except (ValueError, KeyError, TypeError):
-            ok, n, body = False, -1, {}
-        if not ok or n <= self._control_n or body.get("op") not in ("tap", "loss"):
+        if self.control_key is None or not hmac.compare_digest(
+                tag, hmac.new(self.control_key, payload, hashlib.sha256).digest()):
             self.control_stats["control_refused"] += 1
             return
-        self._control_n = n
+        try:
+            body = json.loads(payload)
+        except (ValueError, RecursionError):  # not JSON (or not UTF-8, a ValueError too), or absurdly nested
+            body = None
+        if not valid_control_body(body):
+            self.stats["control_rejected"] += 1
+            return
+        if body["n"] <= self._control_n:
+            self.control_stats["control_refused"] += 1
+            return
+        self._control_n = body["n"]
         self.control_stats["control"] += 1
         if body["op"] == "tap":
             if addr in self.taps:
@@ -122,7 +181,7 @@ class MeshHub:
             if body.get("on", True):
                 self.taps = (self.taps + [addr])[-MAX_TAPS:]
         else:
-            p = min(1.0, max(0.0, float(body.get("p", 0.0))))
+            p = float(body.get("p", 0.0))
             if p > 0.0:
                 self.node_loss[int(body["sysid"])] = p
             else:
@@ -212,13 +271,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=600.0)
     ap.add_argument("--control-key", help="swarm key file (hex): accept authenticated control datagrams")
+    ap.add_argument("--swarm-key", help="swarm key file: learn routes only from frames signed with it "
+                    "(default: the --control-key file)")
     a = ap.parse_args(argv)
     key = None
     if a.control_key:
         with open(a.control_key) as f:
             key = bytes.fromhex(f.read().strip())
-    hub = MeshHub(a.port, radio_link_model(a.delay, a.range), a.loss, a.seed, control_key=key)
-    print(f"mesh hub on 127.0.0.1:{hub.port}, loss {a.loss:.0%}, range {a.range:g} m", flush=True)
+    swarm_key = load_key(a.swarm_key) if a.swarm_key else key
+    hub = MeshHub(a.port, radio_link_model(a.delay, a.range), a.loss, a.seed, control_key=key, swarm_key=swarm_key)
+    print(f"mesh hub on 127.0.0.1:{hub.port}, loss {a.loss:.0%}, range {a.range:g} m, "
+          + ("learning only from signed frames" if swarm_key else "no swarm key: learning from every frame"),
+          flush=True)
     try:
         hub.run(a.duration)
     finally:

@@ -1,0 +1,274 @@
+"""The Mesh Hub learns routes and positions only from frames signed with the swarm key, and survives
+any authenticated control body (issue #8, probes B1-B3). Real UDP sockets on 127.0.0.1, free ports."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import math
+import os
+import socket
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+
+from companion.dialect import load_dialect
+from companion.mesh import open_mesh_link
+from companion.mesh_hub import CONTROL_MAGIC, MeshHub, control_datagram, main
+from sitl_core.links import memory_pair
+from sitl_core.mav import MavEndpoint
+
+D = load_dialect()
+COMP = 191
+FAR = 50_000.0
+
+
+def in_range(d: float) -> tuple[float, float]:
+    """No loss and no delay within 1 km, nothing beyond."""
+    return (0.0, 0.0) if d <= 1000.0 else (1.0, 0.0)
+
+
+def state(ep: MavEndpoint, x: float) -> Any:
+    return ep.mav.swarm_agent_state_encode(
+        time_ms=0, epoch=0, digest=0, cleared_epoch=0, lat=0, lon=0, x=x, y=0.0, z=-20.0, vx=0.0, vy=0.0,
+        vz=0.0, task_id=65535, health_seq=0, cells_searched=0, agent_id=ep.mav.srcSystem - 1, sigma_nav=0,
+        sigma_prop=0, sigma_comm=0, fsm_state=0, role=0, battery=-1)
+
+
+def report(ep: MavEndpoint, k: int) -> Any:
+    return ep.mav.swarm_target_report_encode(k, 1.0, 2.0, 0.5, 9, 0)
+
+
+class Net:
+    """A hub with the swarm key and signed agents on hub links; an attacker's plain UDP socket."""
+
+    def __init__(self, link_model: Callable[[float], tuple[float, float]] = in_range, agents: int = 2,
+                 control: bool = False, **hub_kwargs: Any) -> None:
+        self.key = os.urandom(32)
+        hub_kwargs.setdefault("swarm_key", self.key)
+        if control:
+            hub_kwargs["control_key"] = self.key
+        self.hub = MeshHub(0, link_model, **hub_kwargs)
+        self.links = [open_mesh_link(f"hub://127.0.0.1:{self.hub.port}") for _ in range(agents)]
+        self.eps = [MavEndpoint(lk, i + 1, COMP, dialect=D, key=self.key, clock=time.time)
+                    for i, lk in enumerate(self.links)]
+        self.attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.attacker.bind(("127.0.0.1", 0))
+        self.attacker.setblocking(False)
+        self.got: list[list[Any]] = [[] for _ in self.eps]
+
+    def addr(self, i: int) -> tuple[str, int]:
+        return ("127.0.0.1", self.links[i].local_port)
+
+    def attack(self, data: bytes) -> None:
+        self.attacker.sendto(data, ("127.0.0.1", self.hub.port))
+
+    def attacker_heard(self) -> int:
+        n = 0
+        for _ in range(10_000):
+            try:
+                self.attacker.recvfrom(65535)
+                n += 1
+            except BlockingIOError:
+                return n
+        return n
+
+    def pump(self, until: Callable[[], bool], rounds: int = 400) -> bool:
+        """Poll the hub and the agents until `until()` (at most `rounds` × 5 ms)."""
+        for _ in range(rounds):
+            self.hub.poll()
+            for i, ep in enumerate(self.eps):
+                self.got[i] += ep.recv()
+            if until():
+                return True
+            time.sleep(0.005)
+        return False
+
+    def received(self, n: int) -> bool:
+        return self.pump(lambda: self.hub.stats["received"] >= n)
+
+    def announce(self, xs: tuple[float, ...] = (0.0, 100.0)) -> None:
+        for ep, x in zip(self.eps, xs, strict=False):
+            ep.send(state(ep, x))
+        assert self.pump(lambda: len(self.hub.addr_of) == len(self.eps))
+        assert self.hub.addr_of == {i + 1: self.addr(i) for i in range(len(self.eps))}
+
+    def reports_heard(self, i: int) -> int:
+        return len([m for m in self.got[i] if m.get_type() == "SWARM_TARGET_REPORT"])
+
+    def close(self) -> None:
+        self.hub.close()
+        self.attacker.close()
+        for lk in self.links:
+            lk.close()
+
+
+@pytest.fixture
+def net() -> Iterator[Net]:
+    n = Net()
+    yield n
+    n.close()
+
+
+def plain(sysid: int) -> Any:
+    """A pymavlink object of the project dialect, without a key."""
+    return D.MAVLink(None, srcSystem=sysid, srcComponent=COMP)
+
+
+def send_ten(net: Net, frm: int = 0, to: int = 1) -> int:
+    before = net.reports_heard(to)
+    for k in range(10):
+        net.eps[frm].send(report(net.eps[frm], k))
+    net.pump(lambda: net.reports_heard(to) - before >= 10)
+    net.pump(lambda: False, rounds=10)  # and nothing more arrives
+    return net.reports_heard(to) - before
+
+
+def test_unsigned_heartbeat_in_an_agents_name_diverts_nothing(net: Net) -> None:
+    """B1: before, one unsigned HEARTBEAT claiming sysid 2 routed all of agent 2's traffic to the attacker."""
+    net.announce()
+    received = net.hub.stats["received"]
+    net.attack(bytes(plain(2).heartbeat_encode(13, 12, 0, 0, 0).pack(plain(2))))
+    assert net.received(received + 1)
+    assert net.hub.addr_of[2] == net.addr(1)
+    assert net.hub.stats["unverified"] == 1
+    assert send_ten(net) == 10
+    assert net.attacker_heard() == 0
+
+
+def test_unsigned_agent_state_far_away_moves_no_position(net: Net) -> None:
+    """B2: before, an unsigned SWARM_AGENT_STATE at 50 km moved agent 1 out of range: 0/10 delivered."""
+    net.announce()
+    assert send_ten(net) == 10
+    received = net.hub.stats["received"]
+    forger = MavEndpoint(memory_pair()[0], 1, COMP, dialect=D)
+    net.attack(state(forger, FAR).pack(forger.mav))
+    assert net.received(received + 1)
+    assert net.hub.pos[1] == (0.0, 0.0, -20.0)
+    assert net.hub.stats["unverified"] == 1
+    assert send_ten(net) == 10
+
+
+def test_frame_signed_with_another_key_is_relayed_but_teaches_nothing(net: Net) -> None:
+    net.announce()
+    received = net.hub.stats["received"]
+    forger = MavEndpoint(memory_pair()[0], 2, COMP, dialect=D, key=os.urandom(32), clock=time.time)
+    net.attack(state(forger, FAR).pack(forger.mav))
+    assert net.received(received + 1)
+    assert net.hub.addr_of[2] == net.addr(1) and net.hub.pos[2] == (100.0, 0.0, -20.0)
+    assert net.hub.stats["unverified"] == 1
+    # Carried like a radio carries it: agent 1 got it, and its endpoint refused it.
+    assert net.pump(lambda: net.eps[0].counters.rejected_bad_signature == 1)
+
+
+def test_replayed_genuine_frames_from_a_new_address_do_not_steal_the_route(net: Net) -> None:
+    """A replay of the same stream fails the stream check; an older genuine frame of another stream of
+    the same sysid (never seen by the hub) verifies but is not newer than what agent 2 last sent."""
+    side, _ = memory_pair()
+    other_stream = MavEndpoint(side, 2, COMP + 1, dialect=D, key=net.key, clock=time.time)
+    older = other_stream.send(state(other_stream, FAR))  # captured off the air, never reached the hub
+    net.announce()
+    recorded = net.eps[1].send(state(net.eps[1], 100.0))
+    assert net.pump(lambda: net.hub.stats["received"] >= 3)
+    received = net.hub.stats["received"]
+    for frame in (recorded, older):
+        net.attack(frame)
+    assert net.received(received + 2)
+    assert net.hub.addr_of[2] == net.addr(1)
+    assert net.hub.pos[2] == (100.0, 0.0, -20.0)
+    assert net.hub.stats["unverified"] == 2
+    assert send_ten(net) == 10
+
+
+def test_an_agent_that_comes_back_on_a_new_address_is_followed() -> None:
+    """A restarted companion (new socket, newer timestamps) takes its route back."""
+    net = Net()
+    try:
+        net.announce()
+        net.links[1].close()
+        net.links[1] = open_mesh_link(f"hub://127.0.0.1:{net.hub.port}")
+        net.eps[1] = MavEndpoint(net.links[1], 2, COMP, dialect=D, key=net.key, clock=time.time)
+        net.eps[1].send(state(net.eps[1], 200.0))
+        assert net.pump(lambda: net.hub.addr_of[2] == net.addr(1))
+        assert net.hub.pos[2] == (200.0, 0.0, -20.0)
+        assert send_ten(net) == 10
+    finally:
+        net.close()
+
+
+def test_with_the_agents_clock_a_frame_far_ahead_teaches_nothing() -> None:
+    net = Net(signing_clock=time.time)
+    try:
+        net.announce()
+        ahead = MavEndpoint(memory_pair()[0], 2, COMP, dialect=D, key=net.key, clock=lambda: time.time() + 86_400)
+        received = net.hub.stats["received"]
+        net.attack(ahead.send(state(ahead, FAR)))
+        assert net.received(received + 1)
+        assert net.hub.addr_of[2] == net.addr(1) and net.hub.stats["unverified"] == 1
+        assert send_ten(net, frm=1, to=0) == 10
+    finally:
+        net.close()
+
+
+def raw_control(key: bytes, payload: bytes) -> bytes:
+    return CONTROL_MAGIC + hmac.new(key, payload, hashlib.sha256).digest() + payload
+
+
+MALFORMED = [
+    b"not json", b"\xff\xfe", b"[]", b"null", b"42", b'"loss"', b"[" * 60_000,
+    b'{"op":"loss","sysid":2,"p":NaN,"n":5}', b'{"op":"loss","sysid":2,"p":Infinity,"n":5}',
+    *(json.dumps(b).encode() for b in (
+        {"op": "loss", "p": 0.5, "n": 5},
+        {"op": "loss", "sysid": "2", "p": 0.5, "n": 5},
+        {"op": "loss", "sysid": 2.0, "p": 0.5, "n": 5},
+        {"op": "loss", "sysid": True, "p": 0.5, "n": 5},
+        {"op": "loss", "sysid": 0, "p": 0.5, "n": 5},
+        {"op": "loss", "sysid": 300, "p": 0.5, "n": 5},
+        {"op": "loss", "sysid": 2, "p": 1.5, "n": 5},
+        {"op": "loss", "sysid": 2, "p": -0.1, "n": 5},
+        {"op": "loss", "sysid": 2, "p": "0.5", "n": 5},
+        {"op": "loss", "sysid": 2, "p": [0.5], "n": 5},
+        {"op": "loss", "sysid": 2, "p": 0.5},
+        {"op": "loss", "sysid": 2, "p": 0.5, "n": "5"},
+        {"op": "loss", "sysid": 2, "p": 0.5, "n": 5.5},
+        {"op": "loss", "sysid": 2, "p": 0.5, "n": -1},
+        {"op": "loss", "sysid": 2, "p": 0.5, "n": 5, "extra": 1},
+        {"op": "tap", "on": "yes", "n": 5},
+        {"op": "reboot", "n": 5},
+        {"op": ["tap"], "n": 5},
+        {"n": 5},
+    )),
+]
+
+
+def test_malformed_authenticated_control_is_refused_never_raised() -> None:
+    """B3: before, e.g. a loss command without sysid or a deeply nested body raised out of poll."""
+    net = Net(control=True)
+    try:
+        for payload in MALFORMED:
+            net.attack(raw_control(net.key, payload))
+            assert net.pump(lambda: False, rounds=2) is False  # polled, did not raise
+        assert net.pump(lambda: net.hub.stats["control_rejected"] == len(MALFORMED))
+        assert net.hub.node_loss == {} and net.hub.taps == []
+        assert net.hub.control_stats["control"] == 0 and net.hub.stats["forwarded"] == 0
+        # The channel still works, and `n` was not advanced by what was refused.
+        net.attack(control_datagram(net.key, {"op": "loss", "sysid": 2, "p": 0.25, "n": 1}))
+        net.attack(control_datagram(net.key, {"op": "tap", "n": 2}))
+        assert net.pump(lambda: net.hub.control_stats["control"] == 2)
+        assert net.hub.node_loss == {2: 0.25} and len(net.hub.taps) == 1
+        assert math.isclose(net.hub.node_loss[2], 0.25)
+    finally:
+        net.close()
+
+
+def test_cli_takes_the_swarm_key_from_either_option(tmp_path: Any, capsys: Any) -> None:
+    key = tmp_path / "swarm.key"
+    key.write_text(os.urandom(32).hex())
+    for opt in ("--swarm-key", "--control-key"):
+        assert main(["--port", "0", "--duration", "0", opt, str(key)]) == 0
+        assert "learning only from signed frames" in capsys.readouterr().out
+    assert main(["--port", "0", "--duration", "0"]) == 0
+    assert "no swarm key" in capsys.readouterr().out
