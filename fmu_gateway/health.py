@@ -159,8 +159,18 @@ class HealthReport:
 
 VBUS_WINDOW = 64  # motor samples (256 ms at 250 Hz): covers a flight core refreshing its limit at 10 Hz
 
-# Frame cycle times (s) used for staleness; they mirror GenMsgCycleTime in smi.dbc.
-DEFAULT_CYCLES = {"motors": 0.004, "battery": 0.02, "gnss": 0.1, "link": 0.1, "fcs": 0.02, "scm": 0.05}
+# The SMI frame whose cycle time (GenMsgCycleTime in smi.dbc, the only place it is written) sets each
+# group's staleness limit.
+CYCLE_FRAME = {"motors": "MOTOR_RPM", "battery": "BATTERY", "gnss": "GNSS", "link": "LINK", "fcs": "FCS_STATUS",
+               "scm": "SCM_HEARTBEAT"}
+
+
+def dbc_cycles() -> dict[str, float]:
+    """Cycle time (s) of every group, read from the DBC."""
+    from fmu_gateway.endpoint import default_codec  # the codec imports the SMI stack; only needed here
+
+    codec = default_codec()
+    return {group: codec.layout(frame).cycle_s for group, frame in CYCLE_FRAME.items()}
 STALE_FAULT = {
     "motors": Fault.STALE_MOTORS,
     "battery": Fault.STALE_BATTERY,
@@ -176,7 +186,7 @@ class HealthDeriver:
     def __init__(self, params: FmuParams, start_t: float, cycles: dict[str, float] | None = None) -> None:
         self.p = params
         self.start_t = start_t
-        self.cycles = dict(DEFAULT_CYCLES if cycles is None else cycles)
+        self.cycles = dbc_cycles() if cycles is None else dict(cycles)
         self.reset(start_t)
 
     def reset(self, now: float) -> None:

@@ -28,7 +28,7 @@ from fmu_gateway import attestation, smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
 from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.health import Fault, HealthDeriver, HealthReport, HealthVector, Signals
+from fmu_gateway.health import Fault, HealthDeriver, HealthReport, HealthVector, Signals, dbc_cycles
 from fmu_gateway.params import FmuParams
 from fmu_gateway.secoc import SmiAuth
 
@@ -39,8 +39,6 @@ FAST_REPEATS = 3  # a changed FMU_SUPERVISORY / FMU_HEALTH goes out in this many
 MODULE_FRAMES = {smi.MOTOR_RPM, smi.BATTERY, smi.GNSS, smi.LINK, smi.SCM_HEARTBEAT, smi.FCS_STATUS}
 _CMD_KEYS = tuple(f"RpmCmd{i}" for i in range(1, 7))
 _MEAS_KEYS = tuple(f"RpmMeas{i}" for i in range(1, 7))
-_CYCLE_OF = {"motors": smi.MOTOR_RPM, "battery": smi.BATTERY, "gnss": smi.GNSS, "link": smi.LINK,
-             "fcs": smi.FCS_STATUS, "scm": smi.SCM_HEARTBEAT}
 
 
 @dataclass
@@ -119,8 +117,7 @@ class SafetyMonitor:
         self.events: list[dict[str, Any]] = []  # kept only when no on_event sink is given
         self._keep_events = on_event is None
         self._tick_now = start_t
-        cycles = {group: self.ep.codec.layout(frame).cycle_s for group, frame in _CYCLE_OF.items()}
-        self.health = HealthDeriver(self.params, start_t, cycles)
+        self.health = HealthDeriver(self.params, start_t, dbc_cycles())
         self.signals = Signals()
         self.contracts = ContractState()
         self.report = HealthReport(HealthVector(), Fault.NONE, Fault.NONE, frozenset())
