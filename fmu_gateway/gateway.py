@@ -55,7 +55,7 @@ from fmu_gateway.geofence import Geofence, geo_to_ne
 from fmu_gateway.health import HealthVector, Sigma
 from fmu_gateway.params import FmuParams
 from sitl_core.links import Link
-from sitl_core.mav import MavEndpoint, Rejection, signing_timestamp
+from sitl_core.mav import MavEndpoint, Rejection, SendClock
 
 M = mavlink2
 FMU_COMPID = M.MAV_COMP_ID_USER1
@@ -70,7 +70,6 @@ FORCE_DISARM_MAGIC = 21196
 INT32_UNSET = 2**31 - 1  # COMMAND_INT x/y "not set" (the autopilot reads it as NaN)
 MISSION_MAX_ITEMS = 1000
 HOLD_MAX_S = 3600.0
-MAX_SIGNING_TIMESTAMP = 2**48 - 1
 
 _GLOBAL_AMSL = frozenset({M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT})
 _GLOBAL_REL = frozenset({M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
@@ -739,11 +738,10 @@ class _Signer:
     def __init__(self, key: bytes, clock: Callable[[], float]) -> None:
         if len(key) != 32:
             raise ValueError("MAVLink signing key must be 32 bytes")
-        self.key, self.clock, self.last = key, clock, -1
+        self.key, self.stamps = key, SendClock(clock)  # the one send-clock rule (sitl_core.mav)
 
     def __call__(self, frame: bytes) -> bytes:
-        self.last = min(MAX_SIGNING_TIMESTAMP, max(0, signing_timestamp(self.clock()), self.last + 1))
-        return resign_frame(frame, self.key, GATEWAY_LINK_ID, self.last)
+        return resign_frame(frame, self.key, GATEWAY_LINK_ID, self.stamps.next())
 
 
 @dataclass

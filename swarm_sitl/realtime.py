@@ -162,11 +162,12 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
 
 
 def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: Path) -> ProcSpec:
-    # --control-key: the launcher taps the hub and sets per-node loss for the scenario's attacks and radio_loss.
+    # --control-key: the launcher taps the hub and sets per-node loss for the scenario's attacks and radio_loss;
+    # --swarm-key: the hub learns routes and positions only from frames that verify under it.
     argv = python_module("companion.mesh_hub", "--port", str(ports.hub), "--loss", f"{sc.mesh.loss:g}",
                          "--range", f"{sc.mesh.range_m:g}", "--delay", f"{sc.mesh.delay_s / speed:g}",
                          "--seed", str(sc.seed + 7919), "--duration", str(sc.duration_s / speed + 60.0),
-                         "--control-key", str(keys / key_name("swarm")))
+                         "--control-key", str(keys / key_name("swarm")), "--swarm-key", str(keys / key_name("swarm")))
     return ProcSpec("mesh_hub", argv, folder.path / "logs" / "mesh_hub.log")
 
 
@@ -236,8 +237,7 @@ class RealtimeRun:
         self.recorder.geometry_from_scenario(sc)
         self.watch = SafetyWatch(sc, self.homes)
         self.sup = Supervisor(on_event=self._process_event)
-        self.relay = GcsRelay([ports.relay(i) for i in range(self.n)], ("127.0.0.1", ports.gcs),
-                              on_attitude=self._attitude)
+        self.relay = self._make_relay()
         self.mission = build_mission(SwarmConfig.from_scenario(sc).mission)
         self.faults = sorted(sc.faults, key=lambda f: f.t_s)
         self.pending: list[tuple[FaultSpec, float, int]] = []  # vehicle faults awaiting an ACK: (f, t_sent, tries)
@@ -254,6 +254,18 @@ class RealtimeRun:
         self.started = False
         self.coverage_complete_s: float | None = None
         self.attacker: RtAttacker | None = None  # set by start() when the scenario has attacks or radio_loss
+
+    def _make_relay(self) -> GcsRelay:
+        """The vehicles' GCS links land here (127.0.0.1, a port each); the GCS listens on ports.gcs."""
+        return GcsRelay([self.ports.relay(i) for i in range(self.n)], ("127.0.0.1", self.ports.gcs),
+                        on_attitude=self._attitude)
+
+    def process_logs(self) -> dict[str, Path]:
+        """Each component process's stdout/stderr log, by process name (`A.companion`, `A.fmu`, ...)."""
+        return {name: p.spec.log for name, p in self.sup.procs.items()}
+
+    def process_report(self, wall_s: float) -> list[dict[str, Any]]:
+        return process_report(self, wall_s)
 
     # ------------------------------------------------------------------ time
     def now(self) -> float:
@@ -504,33 +516,43 @@ def _last_json(log: Path) -> dict[str, Any]:
 VEHICLE_END = re.compile(r"stopped: ([\d.]+) s simulated in ([\d.]+) s \(x([\d.]+), (\d+) late ticks\)")
 
 
+def log_figures(log: Path) -> dict[str, Any]:
+    """What a process's log says at its end: the vehicle's physics time and late ticks, loop overruns."""
+    rec: dict[str, Any] = {}
+    text = log.read_text(errors="replace") if log.exists() else ""
+    m = VEHICLE_END.search(text)
+    if m:
+        rec.update(sim_s=float(m[1]), late_ticks=int(m[4]))  # the vehicle physics time reached at the end
+    js = _last_json(log)
+    if "overruns" in js:
+        rec["overruns"] = js["overruns"]
+    return rec
+
+
+def launcher_record(wall_s: float, name: str = "launcher") -> dict[str, Any]:
+    """processes.json's line for this process itself."""
+    import resource
+
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    return {"process": name, "pid": os.getpid(), "exit_code": None, "killed_by_fault": False,
+            "cpu_s": round(me.ru_utime + me.ru_stime, 2),
+            "cpu_pct": round(100 * (me.ru_utime + me.ru_stime) / max(wall_s, 1e-9), 1)}
+
+
 def process_report(run: RealtimeRun, wall_s: float) -> list[dict[str, Any]]:
     out = []
     for name, p in run.sup.procs.items():
         rec: dict[str, Any] = {"process": name, "pid": p.popen.pid, "exit_code": p.exit_code,
                                "killed_by_fault": name in run.killed, "cpu_s": round(run.cpu.get(name, 0.0), 2),
                                "cpu_pct": round(100 * run.cpu.get(name, 0.0) / max(wall_s, 1e-9), 1)}
-        text = p.spec.log.read_text(errors="replace") if p.spec.log.exists() else ""
-        m = VEHICLE_END.search(text)
-        if m:
-            rec.update(sim_s=float(m[1]), late_ticks=int(m[4]))  # the vehicle physics time reached at the end
-        js = _last_json(p.spec.log)
-        if "overruns" in js:
-            rec["overruns"] = js["overruns"]
-        out.append(rec)
-    import resource
-
-    me = resource.getrusage(resource.RUSAGE_SELF)
-    out.append({"process": "launcher", "pid": os.getpid(), "exit_code": None, "killed_by_fault": False,
-                "cpu_s": round(me.ru_utime + me.ru_stime, 2),
-                "cpu_pct": round(100 * (me.ru_utime + me.ru_stime) / max(wall_s, 1e-9), 1)})
-    return out
+        out.append({**rec, **log_figures(p.spec.log)})
+    return [*out, launcher_record(wall_s)]
 
 
 def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, wall_s: float,
                   procs: list[dict[str, Any]]) -> dict[str, Any]:
     n, sc = run.n, run.sc
-    logs = {p["process"]: _last_json(run.sup.procs[p["process"]].spec.log) for p in procs if p["process"] in run.sup.procs}
+    logs = {name: _last_json(log) for name, log in run.process_logs().items()}
     scm = {i: logs.get(f"{agent_id(i)}.companion", {}).get("summary", {}) for i in range(n)}
     fmu = {i: logs.get(f"{agent_id(i)}.fmu", {}).get("security", {}) for i in range(n)}
     scm_smi = {i: logs.get(f"{agent_id(i)}.companion", {}).get("smi_security", {}) for i in range(n)}
@@ -579,7 +601,7 @@ def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, 
 def finish(run: RealtimeRun, wall_s: float, report: bool = True) -> dict[str, Any]:
     sim_s = max(0.0, wall_s * run.speed)
     events = merge_events(run.folder)
-    procs = process_report(run, wall_s)
+    procs = run.process_report(wall_s)
     (run.folder.path / "processes.json").write_text(json.dumps(procs, indent=1), encoding="utf-8")
     summary = build_summary(run, events, sim_s, wall_s, procs)
     write_summary(run.folder, summary)

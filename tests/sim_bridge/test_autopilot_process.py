@@ -24,7 +24,9 @@ M = mavlink2
 def listen(port: int, key: bytes | None = None) -> MavEndpoint:
     """A GCS-side endpoint bound where the vehicle sends (udpin), answering whoever wrote."""
     clock = time.time if key else None
-    return MavEndpoint(UdpLink(f"udpin://127.0.0.1:{port}"), 255, 190, key=key, clock=clock)
+    # The vehicles here run at --speed 2+ and sign with their simulated clock, which runs ahead of this
+    # wall-clock GCS by a second per second: allow it (the signature and the per-stream rise still hold).
+    return MavEndpoint(UdpLink(f"udpin://127.0.0.1:{port}"), 255, 190, key=key, clock=clock, max_ahead_s=3600.0)
 
 
 def collect(ep: MavEndpoint, seconds: float) -> list[Any]:
