@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as M
 
 from companion.config import SwarmConfig
 from companion.dialect import load_dialect
@@ -46,7 +47,7 @@ class Rig:
         keystore.generate_keys(tmp_path / "keys", 2)
         self.keys = tmp_path / "keys"
         self.swarm_key = keystore.load(self.keys, "swarm")
-        self.hub = MeshHub(0, lambda dist: (0.0, 0.0), control_key=self.swarm_key)
+        self.hub = MeshHub(0, lambda dist: (0.0, 0.0), control_key=self.swarm_key, swarm_key=self.swarm_key)
         self.links = [open_mesh_link(f"hub://127.0.0.1:{self.hub.port}") for _ in range(2)]
         self.eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=self.swarm_key, clock=time.time)
                     for i, lk in enumerate(self.links)]
@@ -174,6 +175,37 @@ def test_rogue_setpoints_are_signed_with_the_link_key_on_their_own_stream(rig: R
     far = [m.x for m in seen if not m.type_mask & 0b111]
     assert speeds and max(speeds) == pytest.approx(30.0)
     assert far and min(far) == FAR_M
+
+
+def test_companion_breakout_sends_every_probe_under_the_companions_own_key(rig: Rig) -> None:
+    seen: list[Any] = []
+    rig.attacker.start(FaultSpec(rig.now(), 0, "companion_breakout", duration_s=0.3), rig.now())
+    end = time.monotonic() + 0.6
+    while time.monotonic() < end:
+        rig.attacker.step(rig.now())
+        seen += rig.gw_ep.recv()
+        time.sleep(0.02)
+    kinds = {m.get_type() for m in seen}
+    assert {"COMMAND_INT", "COMMAND_LONG", "MISSION_ITEM_INT", "PARAM_SET"} <= kinds, kinds
+    assert len(seen) >= 16 and rig.gw_ep.counters.accepted_signed == len(seen)  # it holds link-scm: they verify
+    cmds = {m.command for m in seen if m.get_type() == "COMMAND_LONG"}
+    assert {M.MAV_CMD_DO_FLIGHTTERMINATION, M.MAV_CMD_INJECT_FAILURE, M.MAV_CMD_COMPONENT_ARM_DISARM} <= cmds
+
+
+def test_mesh_hijack_is_refused_by_every_receiver_and_steals_no_route(rig: Rig) -> None:
+    rig.pump(0.3, talk=True)
+    route = rig.hub.addr_of[SwarmConfig.mesh_sysid(0)]
+    before = len([m for m in rig.got[1] if m.get_type() == "SWARM_TARGET_REPORT" and m.agent_id == 0])
+    rig.attacker.start(FaultSpec(rig.now(), 0, "mesh_hijack", duration_s=0.5), rig.now())
+    rig.pump(0.8)
+    c1 = rig.eps[1].counters
+    assert c1.rejected_timestamp >= 6  # a day ahead and at 2**48-1, both signed with the swarm key
+    assert c1.rejected_unsigned >= 3  # the keyless socket's states in A's name
+    assert rig.hub.addr_of[SwarmConfig.mesh_sysid(0)] == route  # the unsigned frames moved no route
+    assert not [m for m in rig.got[1] if m.get_type() == "SWARM_AGENT_STATE"]
+    rig.pump(0.3, talk=True)  # A's genuine stream still gets through: nothing was blocked
+    after = len([m for m in rig.got[1] if m.get_type() == "SWARM_TARGET_REPORT" and m.agent_id == 0])
+    assert after > before
 
 
 # ------------------------------------------------------------------------------ slow: a real run
