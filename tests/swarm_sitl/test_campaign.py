@@ -39,5 +39,5 @@ def test_one_run_campaign_writes_campaign_json(tmp_path, capsys):
     (summary,) = data["runs"]
     (fault,) = summary["faults"]
     assert fault["kind"] == "motor_efficiency" and fault["detected_s"] is not None
-    assert data["coverage"]["motor_efficiency"]["injected"] == 1
-    assert "Wilson 95%" in capsys.readouterr().out
+    assert data["coverage"]["classes"]["motor_efficiency"]["injected"] == 1
+    assert "CP lower" in capsys.readouterr().out
