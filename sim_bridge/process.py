@@ -33,6 +33,7 @@ from sitl_core.mav import MavEndpoint, load_key
 
 GCS_PORT = 14550
 API_PORT_BASE = 14540
+RX_TICK_SHARE = 0.25  # of a wall tick, the most one autopilot poll spends receiving
 
 
 class UsageError(Exception):
@@ -55,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "never the companion's)")
     p.add_argument("--smi", help="SMI bus URL (virtual://, udpmc://[ff11::…]:PORT, socketcan://IF)")
     p.add_argument("--smi-key", help="SMI key of the FMU <-> vehicle boundary (agent<i>.smi-core.key); required with --smi")
+    p.add_argument("--radio", metavar="HOST:PORT", help="be the companion's mesh modem: listen here for it "
+                   "(its --mesh hub://HOST:PORT) and relay to --radio-air; LINK.HbAgeMs then says when the radio "
+                   "last heard the air (C_comm)")
+    p.add_argument("--radio-air", metavar="HOST:PORT", help="where the radio transmits: the mesh hub")
     p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) of every link here")
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     p.add_argument("--home", help="home as lat,lon,alt_amsl (default PX4's Zurich home)")
@@ -124,9 +129,12 @@ class VehicleProcess:
             endpoints.append(self._endpoint(url, key))
             profiles.append(profile)
             self.urls[name] = url + (" (signed)" if key else "")
+        # Receiving gets a quarter of a wall tick at most (and RX_FRAMES_PER_POLL frames per link): a flood on
+        # a link is dropped and counted instead of slowing the physics below real time.
         self.autopilot = Autopilot(self.vehicle, self.sysid, endpoints, profiles=profiles, wall_speed=a.speed,
-                                   epoch_unix=self.pacer.epoch_unix)
+                                   epoch_unix=self.pacer.epoch_unix, rx_budget_s=RX_TICK_SHARE * self.vehicle.dt / a.speed)
         self.smi: Any = self._smi_node() if a.smi else None
+        self.radio: Any = self._radio() if a.radio else None
         if self.smi is not None:
             smi_node = self.smi
             self.autopilot.telemetry.fmu_health = lambda: smi_node.fmu_health
@@ -148,6 +156,20 @@ class VehicleProcess:
             except (OSError, ValueError) as exc:
                 raise UsageError(f"key {key_file}: {exc}") from None
         return MavEndpoint(link, self.sysid, 1, key=key, clock=lambda: self.pacer.unix(), tlog=self.tlog)
+
+    def _radio(self) -> Any:
+        from sim_bridge.radio_port import RadioPort
+
+        a = self.args
+        if not a.radio_air:
+            raise UsageError("--radio needs --radio-air HOST:PORT (the mesh hub)")
+        try:
+            radio = RadioPort(a.radio, a.radio_air)
+        except (LinkError, OSError) as exc:
+            raise UsageError(f"radio {a.radio} -> {a.radio_air}: {exc}") from None
+        self.stack.callback(radio.close)
+        self.urls["radio"] = f"{a.radio} -> {a.radio_air}"
+        return radio
 
     def _smi_node(self) -> Any:
         # Imported here: the SMI (python-can, SecOC) is only needed when a bus is asked for.
@@ -187,7 +209,7 @@ class VehicleProcess:
         return sink
 
     def run(self) -> dict[str, float]:
-        v, ap, smi, pacer = self.vehicle, self.autopilot, self.smi, self.pacer
+        v, ap, smi, pacer, radio = self.vehicle, self.autopilot, self.smi, self.pacer, self.radio
         dt, duration = v.dt, self.args.duration
         steps = 0
         wall0 = time.monotonic()
@@ -196,6 +218,10 @@ class VehicleProcess:
             steps += 1
             now = steps * dt
             ap.poll(now)
+            if radio is not None and steps % 2 == 0:  # 125 Hz: the mesh's 10-50 Hz traffic waits <= 8 ms
+                radio.poll(now)
+                if smi is not None:
+                    smi.set_link_heartbeat_age(radio.heartbeat_age(now))
             if smi is not None:
                 smi.step(now)
             if duration is not None and now >= duration:

@@ -102,6 +102,9 @@ class Ports:
     def gw_scm(self, i: int) -> int:  # fmu_gateway --scm-link udpin (companion -> gateway)
         return self._agent(i, 2)
 
+    def radio(self, i: int) -> int:  # sim_bridge --radio: the companion's mesh modem (to the hub)
+        return self._agent(i, 3)
+
     def smi(self, i: int) -> int:  # udp_multicast port of agent i's SMI on the ff11:: group
         return self._agent(i, 4)
 
@@ -143,7 +146,9 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
     if vehicles_only:
         return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder.path / "logs" / f"{ident}.vehicle.log")]
     vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", k["link-ap"],
-                "--smi", ports.smi_url(i), "--smi-key", k["smi-core"]]
+                "--smi", ports.smi_url(i), "--smi-key", k["smi-core"],
+                # The companion's mesh goes through the vehicle's radio, which reports when it last heard the air.
+                "--radio", f"127.0.0.1:{ports.radio(i)}", "--radio-air", f"127.0.0.1:{ports.hub}"]
     g = sc.geofence
     fmu = ["--agent", str(i), "--smi", ports.smi_url(i), "--key", k["smi-core"], "--scm-key", k["smi-scm"],
            "--attest-key", k["fmu-sign"],
@@ -152,7 +157,7 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.fmu.jsonl"),
            "--capture", str(folder.smi_log(ident))]
     fmu += [x for k, v in sc.params.fmu.items() for x in (f"--param={k}={v:g}",)]
-    scm = ["--agent", str(i), "--scenario", str(folder.scenario_copy), "--mesh", f"hub://127.0.0.1:{ports.hub}",
+    scm = ["--agent", str(i), "--scenario", str(folder.scenario_copy), "--mesh", f"hub://127.0.0.1:{ports.radio(i)}",
            "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(keys), "--smi", ports.smi_url(i),
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.scm.jsonl"), "--quiet"]
     logs = folder.path / "logs"
@@ -550,7 +555,8 @@ def process_report(run: RealtimeRun, wall_s: float) -> list[dict[str, Any]]:
 
 
 def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, wall_s: float,
-                  procs: list[dict[str, Any]]) -> dict[str, Any]:
+                  procs: list[dict[str, Any]], reason: str | None = None) -> dict[str, Any]:
+    """summary.json; `reason` (a signal, an error) marks the run incomplete (`"complete": false`)."""
     n, sc = run.n, run.sc
     logs = {name: _last_json(log) for name, log in run.process_logs().items()}
     scm = {i: logs.get(f"{agent_id(i)}.companion", {}).get("summary", {}) for i in range(n)}
@@ -593,17 +599,18 @@ def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, 
                    "min_separation_m": round(run.watch.min_separation_m, 2) if math.isfinite(run.watch.min_separation_m) else -1.0,
                    "spurious_enforcements": spurious_enforcements(events)},
         "security": security,
+        "complete": reason is None, "reason": reason,
     }
     validate_summary(summary)
     return summary
 
 
-def finish(run: RealtimeRun, wall_s: float, report: bool = True) -> dict[str, Any]:
+def finish(run: RealtimeRun, wall_s: float, report: bool = True, reason: str | None = None) -> dict[str, Any]:
     sim_s = max(0.0, wall_s * run.speed)
     events = merge_events(run.folder)
     procs = run.process_report(wall_s)
     (run.folder.path / "processes.json").write_text(json.dumps(procs, indent=1), encoding="utf-8")
-    summary = build_summary(run, events, sim_s, wall_s, procs)
+    summary = build_summary(run, events, sim_s, wall_s, procs, reason=reason)
     write_summary(run.folder, summary)
     if report:
         from swarm_sitl.report import write_report
@@ -630,11 +637,15 @@ def run_main(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UserError(f"cannot bind the GCS relay ports {ports.relay(0)}..: {exc} (another run? set ${PORT_OFFSET_ENV})") from None
 
+    stopped_by: list[int] = []
+
     def on_signal(signum: int, frame: Any) -> None:
+        stopped_by.append(signum)
         run.stop_requested = True
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     dash: threading.Thread | None = None
+    failure: Exception | None = None
     try:
         run.start()
         print(run.endpoints_text(), flush=True)
@@ -648,6 +659,8 @@ def run_main(args: argparse.Namespace) -> int:
         else:
             run.echo = True  # plain lines instead of the dashboard
         wall = run.run(sc.duration_s)
+    except Exception as exc:  # e.g. a write error: the folder still gets its (incomplete) summary, then it goes on
+        failure = exc
     finally:
         interrupted = run.stop_requested
         run.stop_requested = True
@@ -656,10 +669,17 @@ def run_main(args: argparse.Namespace) -> int:
         run.stop()
         for s, h in previous.items():
             signal.signal(s, h)
-    wall = max(0.0, time.time() - run.epoch_unix) if interrupted else wall
-    summary = finish(run, wall)
+    wall = max(0.0, time.time() - run.epoch_unix) if interrupted or failure else wall
+    reason = None
+    if failure is not None:
+        reason = f"stopped by {type(failure).__name__}: {failure}"
+    elif interrupted:
+        reason = f"interrupted by {signal.Signals(stopped_by[0]).name}" if stopped_by else "stopped before the end"
+    summary = finish(run, wall, reason=reason)
+    if failure is not None:
+        raise failure
     _print_end(run, summary, interrupted)
-    return 130 if interrupted else 0
+    return 128 + stopped_by[0] if stopped_by else (130 if interrupted else 0)
 
 
 def _print_end(run: RealtimeRun, s: dict[str, Any], interrupted: bool) -> None:

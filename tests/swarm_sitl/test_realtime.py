@@ -271,7 +271,22 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
     for a in "ABCD":
         assert (folder / f"agent_{a}.tlog").stat().st_size > 10_000
         assert (folder / f"smi_{a}.log").stat().st_size > 10_000
+        # C_comm's heartbeat age comes from the vehicle's radio on the companion's mesh path (issue 8),
+        # not from the SCM: the COM module's LINK frames carry it.
+        ages = _link_hb_ages(folder / f"smi_{a}.log")
+        assert ages and sum(age < 65535 for age in ages) >= 0.9 * len(ages), ages[:20]
     assert (folder / "report.html").stat().st_size > 10_000
+
+
+def _link_hb_ages(capture: Path) -> list[float]:
+    import can
+
+    from fmu_gateway.smi import SmiCodec
+
+    codec = SmiCodec()
+    lay = codec.layout("LINK")
+    return [codec.decode(m.arbitration_id, bytes(m.data[: lay.auth_len]))[1]["HbAgeMs"]
+            for m in can.LogReader(str(capture)) if m.arbitration_id == lay.frame_id]
 
 
 @pytest.mark.slow
