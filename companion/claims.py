@@ -17,27 +17,26 @@ than its effective health is out of the market (SwarmCoordinator.distrusted) unt
 its bids are neither used nor waited for, so the others reallocate its work as for a lost agent.
 
 Repeated identical frames (the market re-sends its chunks every step until agreement) are verified
-once: the verdict is cached by the signed bytes.
+once, and so is one frame heard by many receivers in one process (lockstep): the verdict of a
+(public key, signed bytes, signature) triple is the same for every receiver, so one cache serves them
+all (`fmu_gateway.attestation.verified`).
 """
 
 from __future__ import annotations
 
 import copy
-from collections import OrderedDict
 from collections.abc import Mapping
 from typing import Any
 
-from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from companion.health import Health, Sigma
-from fmu_gateway.attestation import Attestation
+from fmu_gateway.attestation import Attestation, verified
 
 DOMAIN = b"swarm-sitl/mesh-claim/v1\x00"
 SIGNED_CLAIMS = frozenset({"SWARM_AGENT_STATE", "SWARM_BID", "SWARM_AWARD", "SWARM_COVERAGE", "SWARM_TARGET_REPORT"})
 SIG_LEN = 64
 ZERO_SIG = [0] * SIG_LEN
-CACHE_SIZE = 512
 UNATTESTED = Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)  # no agility task without attestation
 
 
@@ -60,11 +59,10 @@ class ClaimSigner:
 
 
 class ClaimVerifier:
-    """Checks that a claim in agent j's name was signed by j's identity key. Pure apart from its cache."""
+    """Checks that a claim in agent j's name was signed by j's identity key. Pure apart from the cache."""
 
     def __init__(self, dialect: Any, public_keys: Mapping[int, Ed25519PublicKey]) -> None:
         self.keys = dict(public_keys)
-        self._cache: OrderedDict[bytes, bool] = OrderedDict()
 
     def check(self, msg: Any) -> str:
         """"" when the claim verifies; else "unknown_agent" or "bad_identity"."""
@@ -75,20 +73,7 @@ class ClaimVerifier:
         frame = bytes(msg.get_msgbuf() or b"")
         if len(frame) < 10 or frame[0] != 0xFD:  # only a received MAVLink 2 frame can be judged
             return "bad_identity"
-        data = signed_bytes(msg, frame)
-        token = data + sig
-        ok = self._cache.get(token)
-        if ok is None:
-            ok = len(sig) == SIG_LEN
-            if ok:
-                try:
-                    key.verify(sig, data)
-                except InvalidSignature:
-                    ok = False
-            self._cache[token] = ok
-            if len(self._cache) > CACHE_SIZE:
-                self._cache.popitem(last=False)
-        return "" if ok else "bad_identity"
+        return "" if verified(key, sig, signed_bytes(msg, frame)) else "bad_identity"
 
 
 def signed_bytes(msg: Any, frame: bytes) -> bytes:

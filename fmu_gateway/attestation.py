@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 
 DOMAIN = b"swarm-sitl/fmu-health/v1\x00"
 BODY = struct.Struct("<HBBBBBBIIH")
@@ -70,13 +72,33 @@ def make(signer: Ed25519PrivateKey, agent: int, sigmas: tuple[int, int, int], mo
 
 
 def verify(att: Attestation, public: Ed25519PublicKey) -> bool:
-    if len(att.signature) != SIG_LEN or any(s not in (0, 1, 2) for s in att.sigmas):
+    if any(s not in (0, 1, 2) for s in att.sigmas):
         return False
-    try:
-        public.verify(att.signature, DOMAIN + att.body())
-    except InvalidSignature:
+    return verified(public, att.signature, DOMAIN + att.body())
+
+
+_VERDICTS: OrderedDict[bytes, bool] = OrderedDict()
+VERDICT_CACHE = 4096
+
+
+def verified(public: Ed25519PublicKey, signature: bytes, data: bytes) -> bool:
+    """Ed25519 verification with a process-wide cache of verdicts: the same (key, data, signature) is
+    checked once however many receivers hear it (lockstep runs every agent in one process) and however
+    often it is re-sent. A verdict depends on nothing else, so sharing it leaks no trust."""
+    if len(signature) != SIG_LEN:
         return False
-    return True
+    token = public.public_bytes(Encoding.Raw, PublicFormat.Raw) + signature + data
+    ok = _VERDICTS.get(token)
+    if ok is None:
+        try:
+            public.verify(signature, data)
+            ok = True
+        except InvalidSignature:
+            ok = False
+        _VERDICTS[token] = ok
+        if len(_VERDICTS) > VERDICT_CACHE:
+            _VERDICTS.popitem(last=False)
+    return ok
 
 
 def sig_words(signature: bytes) -> list[int]:

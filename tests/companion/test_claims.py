@@ -53,10 +53,13 @@ def test_any_changed_field_breaks_the_signature() -> None:
 
 
 def test_repeated_frames_are_verified_once_and_still_judged_alike() -> None:
-    v = ClaimVerifier(D, {1: KEYS[1].public_key()})
-    m = _received(ClaimSigner(D, KEYS[1]).sign(_bid(1)), sysid=2)
-    assert [v.check(m) for _ in range(3)] == ["", "", ""]
-    assert len(v._cache) == 1
+    v1, v2 = (ClaimVerifier(D, {1: KEYS[1].public_key()}) for _ in range(2))  # two receivers, one process
+    m = _received(ClaimSigner(D, KEYS[1]).sign(_bid(1, cost=3.25)), sysid=2)
+    before = len(attestation._VERDICTS)
+    assert [v1.check(m), v2.check(m), v1.check(m)] == ["", "", ""]
+    assert len(attestation._VERDICTS) == before + 1  # one Ed25519 verification for the three
+    forged = _received(ClaimSigner(D, KEYS[0]).sign(_bid(1, cost=3.25)), sysid=2)
+    assert [v1.check(forged), v2.check(forged)] == ["bad_identity", "bad_identity"]  # a cached "no" stays no
 
 
 def test_attestation_round_trips_through_the_mesh_message_unchanged() -> None:
