@@ -50,11 +50,17 @@ class ClaimSigner:
     def __init__(self, dialect: Any, key: Ed25519PrivateKey) -> None:
         self._scratch = dialect.MAVLink(None, 0, 0)
         self._key = key
+        self._last: dict[bytes, list[int]] = {}  # Ed25519 is deterministic: a re-sent chunk keeps its signature
 
     def sign(self, msg: Any) -> Any:
         msg.id_sig = ZERO_SIG
-        frame = bytes(copy.copy(msg).pack(self._scratch))
-        msg.id_sig = list(self._key.sign(signed_bytes(msg, frame)))
+        data = signed_bytes(msg, bytes(copy.copy(msg).pack(self._scratch)))
+        sig = self._last.get(data)
+        if sig is None:
+            if len(self._last) >= 64:
+                self._last.clear()
+            sig = self._last[data] = list(self._key.sign(data))
+        msg.id_sig = sig
         return msg
 
 
