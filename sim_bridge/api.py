@@ -59,6 +59,16 @@ class FaultKind(enum.Enum):
     GNSS_OFF = "gnss_off"
     RADIO_LOSS = "radio_loss"  # magnitude = packet loss 0..1 (1 = link dead)
     CLEAR = "clear"  # instance selects which (0 = all)
+    # --- added for the fault-injection campaign (issue 10) ---
+    MOTOR_STUCK = "motor_stuck"  # instance = motor 1..6 turns at magnitude x rpm_max whatever it is told (even off)
+    ESC_STALE = "esc_stale"  # instance = motor 1..6: its ESC telemetry (rpm, current) freezes; the motor is fine
+    BATTERY_CELL_LOSS = "battery_cell_loss"  # instance = cells shorted 1..2: the pack voltage drops by their share
+    SOC_WRONG = "soc_wrong"  # the gauge reports magnitude (0..1) as state of charge from now on (FHA F5)
+    GNSS_BIAS = "gnss_bias"  # the fix drifts at magnitude m/s toward instance x 10 deg (0..35), HDOP unchanged
+    FC_OUTPUT_FROZEN = "fc_output_frozen"  # the flight computer's six motor outputs freeze where they are
+    FC_ALLOC_WRONG = "fc_alloc_wrong"  # instance = motor 1..6: its allocation output is multiplied by magnitude (0..3)
+    FC_OUTPUT_SATURATED = "fc_output_saturated"  # instance = motor 1..6: its output pinned at magnitude x max thrust
+    FC_OUTPUT_INVERTED = "fc_output_inverted"  # the outputs' differential (roll, pitch, yaw torque) part inverted
 
 
 @dataclass(frozen=True)

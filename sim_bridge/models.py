@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 sqrt = math.sqrt  # module-level: the per-step loops look it up faster than math.sqrt
+_ALL_ACTIVE = (True,) * 6
 
 # ----------------------------------------------------------------------------------------- motors
 
@@ -55,6 +56,8 @@ class MotorBank:
         self.efficiency = [1.0] * n
         self._sqrt_eff = [1.0] * n
         self._rpm_prev = [0.0] * n
+        self.stuck: list[float | None] = [None] * n  # MOTOR_STUCK: the rpm a motor turns at whatever it is told
+        self._override = False  # any motor stuck: drive6's fast path is skipped
         self.total_current = 0.0
         self.total_thrust = 0.0
         self.set_params(params)
@@ -70,6 +73,11 @@ class MotorBank:
         eff = min(1.0, max(0.0, efficiency))
         self.efficiency[motor] = eff
         self._sqrt_eff[motor] = math.sqrt(eff)
+
+    def set_stuck(self, motor: int, rpm: float | None) -> None:
+        """`motor` (0-based) turns at `rpm` from now on, whatever it is commanded (None: free again)."""
+        self.stuck[motor] = None if rpm is None else max(0.0, float(rpm))
+        self._override = any(x is not None for x in self.stuck)
 
     def set_supply_voltage(self, volts: float) -> None:
         # A sagging pack lowers the top speed the ESCs can reach.
@@ -102,6 +110,9 @@ class MotorBank:
     def drive6(self, thrust_sp: Sequence[float]) -> None:
         """drive() for six active motors, unrolled: this runs every physics step in normal flight and
         costs a third of the looped version."""
+        if self._override:
+            self.drive(thrust_sp, _ALL_ACTIVE)
+            return
         ik = 1.0 / self.k_thrust
         lo = self.params.rpm_idle
         hi = self.params.rpm_max
@@ -154,9 +165,14 @@ class MotorBank:
         a = self._alpha
         k = self.k_thrust
         top = self._rpm_max_now
+        stuck = self.stuck if self._override else None
         for i in range(self.n):
             c = cmd[i]
             target = (c if c < top else top) * sq[i]
+            if stuck is not None:
+                held = stuck[i]
+                if held is not None:
+                    target = held if held < top else top
             w = rpm[i]
             w += a * (target - w)
             if target == 0.0 and w < 1.0:
@@ -179,7 +195,7 @@ class MotorBank:
         for i in range(self.n):
             e = self.efficiency[i]
             w = self.rpm[i]
-            if e <= 0.0 or self.rpm_cmd[i] <= 0.0:
+            if e <= 0.0 or (self.rpm_cmd[i] <= 0.0 and self.stuck[i] is None):
                 amps = 0.0
             else:
                 dw = w - prev[i]
@@ -238,6 +254,8 @@ class Battery:
         self.current = 0.0
         self.sag = 0.0
         self.cutoff = False
+        self.cells_lost = 0  # BATTERY_CELL_LOSS: shorted cells add nothing to the pack voltage
+        self.soc_report: float | None = None  # SOC_WRONG: what the gauge says instead of the truth
         self._r = params.r_internal_ohm
         self._ocv = cell_ocv(soc) * params.cells
         self.voltage = self._ocv
@@ -250,7 +268,16 @@ class Battery:
         self.soc = max(0.0, self.soc * (1.0 - 0.5 * (m - self.sag))) if m > self.sag else self.soc
         self.sag = m
         self._r = p.r_internal_ohm * (1.0 + p.sag_r_factor * m)
-        self._ocv = cell_ocv(self.soc) * p.cells
+        self._ocv = cell_ocv(self.soc) * (p.cells - self.cells_lost)
+
+    def set_cells_lost(self, cells: int) -> None:
+        self.cells_lost = max(0, min(self.params.cells - 1, int(cells)))
+        self._ocv = cell_ocv(self.soc) * (self.params.cells - self.cells_lost)
+
+    @property
+    def soc_reported(self) -> float:
+        """The gauge's state of charge (the truth unless SOC_WRONG)."""
+        return self.soc if self.soc_report is None else self.soc_report
 
     def update(self, motor_current_a: float, steps: int = 1) -> float:
         """Draw `motor_current_a` plus avionics for `steps` dt; returns the terminal voltage."""
@@ -268,7 +295,7 @@ class Battery:
         self._steps_to_ocv -= steps
         if self._steps_to_ocv <= 0:  # the OCV moves slowly: refresh it at ~10 Hz
             self._steps_to_ocv = max(1, round(0.1 / self.dt))
-            self._ocv = cell_ocv(self.soc) * self.params.cells
+            self._ocv = cell_ocv(self.soc) * (self.params.cells - self.cells_lost)
         v = self._ocv - i * self._r
         self.voltage = v if v > 0.0 and not self.cutoff else 0.0
         return self.voltage
@@ -305,6 +332,8 @@ class Gnss:
         self.satellites = params.satellites_nominal
         self.err_n = self.err_e = self.err_d = 0.0
         self._bn = self._be = self._bd = 0.0
+        self.drift_ne = (0.0, 0.0)  # GNSS_BIAS: m/s the fix walks away, invisible in HDOP
+        self._off_n = self._off_e = 0.0
         self.dt = 1.0 / params.rate_hz
         self._a = math.exp(-self.dt / params.bias_tau_s)
         self._b = math.sqrt(1.0 - self._a * self._a)
@@ -327,6 +356,8 @@ class Gnss:
     def clear(self) -> None:
         self.enabled = True
         self.hdop_target = self.params.hdop_nominal
+        self.drift_ne = (0.0, 0.0)
+        self._off_n = self._off_e = 0.0
 
     def update(self) -> None:
         """Advance one GNSS epoch (1 / rate_hz)."""
@@ -355,6 +386,11 @@ class Gnss:
         self.err_n = sigma_h * (0.894 * self._bn + 0.447 * float(z[3]))
         self.err_e = sigma_h * (0.894 * self._be + 0.447 * float(z[4]))
         self.err_d = sigma_v * (0.894 * self._bd + 0.447 * float(z[5]))
+        if self.drift_ne != (0.0, 0.0):
+            self._off_n += self.drift_ne[0] * self.dt
+            self._off_e += self.drift_ne[1] * self.dt
+            self.err_n += self._off_n
+            self.err_e += self._off_e
 
 
 # -------------------------------------------------------------------------------------------- IMU
@@ -413,6 +449,7 @@ class EscTelemetry:
         self.current_rel = current_rel
         self._noise: list[float] = []
         self._k = 0
+        self.frozen: dict[int, tuple[float, float] | None] = {}  # ESC_STALE: motor -> its last report
 
     def measure(self, rpm: Sequence[float], current: Sequence[float]) -> tuple[list[float], list[float]]:
         n = len(rpm)
@@ -425,6 +462,11 @@ class EscTelemetry:
         sr, sc = self.rpm_rel, self.current_rel
         rpm_m = [w * (1.0 + sr * z[k + i]) for i, w in enumerate(rpm)]
         cur_m = [c * (1.0 + sc * z[k + n + i]) for i, c in enumerate(current)]
+        if self.frozen:
+            for i, held in self.frozen.items():
+                if held is None:
+                    self.frozen[i] = held = (rpm_m[i], cur_m[i])
+                rpm_m[i], cur_m[i] = held
         return rpm_m, cur_m
 
 

@@ -154,6 +154,8 @@ class Vehicle:
         self._mode = FlightMode.AUTO_LOITER
         self._vlimit: float | None = None
         self._faults: dict[str, str] = {}
+        self._fc_fault: tuple[FaultKind, int, float] | None = None  # FC_* faults: the flight computer's outputs
+        self._fc_frozen: list[float] = []
         self._messages: list[tuple[int, str]] = []
         # navigation estimate error (metres), follows the GNSS error through a first-order filter
         self._nav_n = self._nav_e = self._nav_d = 0.0
@@ -266,6 +268,8 @@ class Vehicle:
                 f.n + self._nav_n, f.e + self._nav_e, f.d + self._nav_d,
                 f.vn, f.ve, f.vd, f.phi, f.theta, f.psi, f.p, f.q, f.r,
             )  # fmt: skip
+            if self._fc_fault is not None:
+                thrust = self._fc_output(thrust)
             if c._n_active == 6:
                 m.drive6(thrust)
             else:
@@ -275,6 +279,27 @@ class Vehicle:
         yaw = s[0] * t[0] + s[1] * t[1] + s[2] * t[2] + s[3] * t[3] + s[4] * t[4] + s[5] * t[5]
         if not f.step(t[0], t[1], t[2], t[3], t[4], t[5], yaw):
             self._crash("physics diverged (vehicle tumbled)")
+
+    def _fc_output(self, thrust: list[float]) -> list[float]:
+        """What a faulty flight computer sends the ESCs instead of its controller's demand (FC_* faults).
+        The ESCs do as told, so the rpm they report matches the (wrong) command."""
+        kind, inst, mag = self._fc_fault  # type: ignore[misc]
+        if kind is FaultKind.FC_OUTPUT_FROZEN:
+            if not self._fc_frozen:
+                self._fc_frozen = list(thrust)
+            return self._fc_frozen
+        out = list(thrust)
+        if kind is FaultKind.FC_ALLOC_WRONG:
+            out[inst - 1] *= mag
+        elif kind is FaultKind.FC_OUTPUT_SATURATED:
+            out[inst - 1] = mag * self.ctrl.thrust_max
+        elif kind is FaultKind.FC_OUTPUT_INVERTED:
+            act = self.ctrl._active
+            live = [i for i in range(6) if act[i]]
+            mean = sum(out[i] for i in live) / len(live)
+            for i in live:
+                out[i] = 2.0 * mean - out[i]
+        return out
 
     def advance(self, seconds: float) -> None:
         """Step for `seconds` of simulated time (lockstep callers and tests)."""
@@ -383,7 +408,7 @@ class Vehicle:
             self._gnss_state = self._build_gnss_state()
         if self._battery_state is None:
             b = self.battery
-            self._battery_state = BatteryState(b.voltage, b.current, b.soc, b.consumed_mah, b.params.cells)
+            self._battery_state = BatteryState(b.voltage, b.current, b.soc_reported, b.consumed_mah, b.params.cells)
         if self._radio_state is None:
             r = self.radio
             self._radio_state = RadioState(r.snr_db, r.rssi_dbm, r.loss)
@@ -597,6 +622,41 @@ class Vehicle:
                 raise ValueError(f"radio loss must be 0..1, got {mag}")
             self.radio.fault_loss = mag
             self._faults["radio"] = f"{kind.value}:{mag:.2f}"
+        elif kind in (FaultKind.MOTOR_STUCK, FaultKind.ESC_STALE):
+            if not 1 <= instance <= 6:
+                raise ValueError(f"motor instance must be 1..6, got {instance}")
+            if kind is FaultKind.MOTOR_STUCK:
+                if not 0.0 <= mag <= 1.0:
+                    raise ValueError(f"stuck rpm must be 0..1 of rpm_max, got {mag}")
+                self.motors.set_stuck(instance - 1, mag * self.motors.params.rpm_max)
+            else:
+                self.esc.frozen[instance - 1] = None  # frozen at its next report
+            self._faults[f"motor{instance}"] = f"{kind.value}:{instance}:{mag:.2f}"
+        elif kind is FaultKind.BATTERY_CELL_LOSS:
+            if not 1 <= instance <= 2:
+                raise ValueError(f"cells lost must be 1..2, got {instance}")
+            self.battery.set_cells_lost(instance)
+            self._faults["battery"] = f"{kind.value}:{instance}"
+        elif kind is FaultKind.SOC_WRONG:
+            if not 0.0 <= mag <= 1.0:
+                raise ValueError(f"reported state of charge must be 0..1, got {mag}")
+            self.battery.soc_report = mag
+            self._faults["soc"] = f"{kind.value}:{mag:.2f}"
+        elif kind is FaultKind.GNSS_BIAS:
+            if not 0 <= instance <= 35 or not 0.0 <= mag <= 20.0:
+                raise ValueError(f"GNSS drift needs direction 0..35 (x 10 deg) and 0..20 m/s, got {instance}, {mag}")
+            a = math.radians(10.0 * instance)
+            self.gnss.drift_ne = (mag * math.cos(a), mag * math.sin(a))
+            self._faults["gnss"] = f"{kind.value}:{instance}:{mag:.2f}"
+        elif kind in (FaultKind.FC_OUTPUT_FROZEN, FaultKind.FC_ALLOC_WRONG, FaultKind.FC_OUTPUT_SATURATED,
+                      FaultKind.FC_OUTPUT_INVERTED):
+            if kind in (FaultKind.FC_ALLOC_WRONG, FaultKind.FC_OUTPUT_SATURATED) and not 1 <= instance <= 6:
+                raise ValueError(f"motor instance must be 1..6, got {instance}")
+            if not 0.0 <= mag <= (3.0 if kind is FaultKind.FC_ALLOC_WRONG else 1.0):
+                raise ValueError(f"{kind.value} magnitude out of range, got {mag}")
+            self._fc_fault = (kind, instance, mag)
+            self._fc_frozen = []
+            self._faults["fc"] = f"{kind.value}:{instance}:{mag:.2f}"
         elif kind is FaultKind.CLEAR:
             self._clear_fault(instance)
         else:
@@ -605,15 +665,23 @@ class Vehicle:
         self.message(4, f"Fault {kind.value} instance {instance} magnitude {mag:g}")
 
     def _clear_fault(self, instance: int) -> None:
-        if not 0 <= instance <= 9:
-            raise ValueError(f"CLEAR instance must be 0 (all), 1..6 motor, 7 battery, 8 GNSS, 9 radio; got {instance}")
+        if not 0 <= instance <= 10:
+            raise ValueError(f"CLEAR instance must be 0 (all), 1..6 motor, 7 battery, 8 GNSS, 9 radio, 10 flight computer; got {instance}")
         motors = range(1, 7) if instance == 0 else ([instance] if instance <= 6 else [])
         for i in motors:
             self.motors.set_efficiency(i - 1, 1.0)
+            self.motors.set_stuck(i - 1, None)
+            self.esc.frozen.pop(i - 1, None)
             self._faults.pop(f"motor{i}", None)
         if instance in (0, 7):
             self.battery.set_sag(0.0)
+            self.battery.set_cells_lost(0)
+            self.battery.soc_report = None
             self._faults.pop("battery", None)
+            self._faults.pop("soc", None)
+        if instance in (0, 10):
+            self._fc_fault = None
+            self._faults.pop("fc", None)
         if instance in (0, 8):
             self.gnss.clear()
             self._faults.pop("gnss", None)

@@ -1,0 +1,145 @@
+"""The one-agent fault harness: the world's components and keys, deterministic runs, and what the monitor
+does with a few faults of each family (the findings of docs/campaign.md included: flight-computer output
+faults and GNSS drift go undetected)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from sim_bridge.api import FaultKind
+from sim_bridge.vehicle import Vehicle
+from swarm_sitl.classify import Outcome, classify
+from swarm_sitl.harness import POST_S, SETTLE_S, Harness, Leg, RunSpec, result_digest, run_spec
+
+
+def spec(kind: str, instance: int = 0, magnitude: float = 1.0, **kw: object) -> RunSpec:
+    base: dict[str, object] = {"seed": 12345, "fault_class": kind, "kind": kind, "instance": instance,
+                               "magnitude": magnitude, "onset_s": 2.0, "altitude_m": 15.0, "speed_ms": 5.0,
+                               "heading_deg": 40.0, "bound_s": 0.1}
+    base.update(kw)
+    return RunSpec(**base)  # type: ignore[arg-type]
+
+
+def test_parts_hold_only_their_trust_boundaries_keys() -> None:
+    h = Harness(spec("motor_efficiency", 1, 0.0))
+    try:
+        assert h.smi_node.ep.auth.boundaries == frozenset({"smi-core"})
+        assert h.fmu.ep.auth.boundaries == frozenset({"smi-core", "smi-scm"})
+        assert h.scm_port.ep.auth.boundaries == frozenset({"smi-scm"})
+        assert h.gateway.scm is not h.gateway.ap
+        # the companion's link key is not the autopilot's: everything it sends is re-signed by the gateway
+        assert h.companion.ep.mav.signing.secret_key != h.autopilot.links[0].ep.mav.signing.secret_key
+    finally:
+        h.close()
+
+
+def test_a_run_is_a_function_of_its_spec() -> None:
+    s = spec("motor_efficiency", 3, 0.5, phase="turn", wind_n=3.0, gust=1.0)
+    a, b = run_spec(s), run_spec(s.to_dict())
+    assert a["wall_s"] >= 0 and result_digest(a) == result_digest(b)
+    assert a["fault"]["class"] == "motor_efficiency" and a["spec"] == s.to_dict()
+
+
+def test_no_fault_flies_the_whole_window_inside_its_envelope() -> None:
+    r = run_spec(spec("motor_efficiency", 2, 0.0, phase="turn", speed_ms=8.0))
+    f = r["fault"]
+    assert r["end"] == "window" and r["spurious"] == 0 and f["envelope_ok"] and f["detected_s"] is None
+    assert math.isclose(r["sim_s"] - f["onset_s"], POST_S, abs_tol=0.01)
+    assert classify(f).outcome is Outcome.BENIGN and f["min_separation_m"] > 5.0
+
+
+def test_motor_loss_is_covered_and_the_run_ends_once_contained() -> None:
+    r = run_spec(spec("motor_efficiency", 5, 0.6, bound_s=0.25))
+    f = r["fault"]
+    v = classify(f)
+    assert v.outcome is Outcome.COVERED and v.latency_s is not None and v.latency_s < 0.05
+    assert r["end"] == "contained" and f["enforced_s"] is not None
+    assert r["sim_s"] == pytest.approx(f["enforced_s"] + SETTLE_S, abs=0.03)
+
+
+def test_scm_crash_is_caught_by_the_watchdog() -> None:
+    f = run_spec(spec("scm_crash", bound_s=2.1))["fault"]
+    v = classify(f)
+    assert v.outcome is Outcome.COVERED and 1.9 < (v.latency_s or 0) < 2.1
+
+
+def test_flight_computer_output_fault_goes_undetected_and_is_hazardous() -> None:
+    # Finding (docs/campaign.md): the RPM check compares the ESCs with the flight computer's own command,
+    # so a wrong command from the flight computer itself is invisible to it.
+    r = run_spec(spec("fc_output_inverted"))
+    v = classify(r["fault"])
+    assert v.outcome is Outcome.HAZARDOUS and not v.detected and r["end"] == "hazardous"
+
+
+def test_gnss_drift_leaves_the_envelope_undetected() -> None:
+    r = run_spec(spec("gnss_bias", 9, 1.5, bound_s=1.0))
+    f = r["fault"]
+    assert r["end"] == "left envelope undetected" and not f["envelope_ok"] and "cross-track" in f["envelope"]
+    assert classify(f).outcome is Outcome.HAZARDOUS
+
+
+def test_leg_geometry() -> None:
+    leg = Leg(spec("x", phase="turn", speed_ms=6.0))
+    assert leg.carrot(0.0) == (0.0, 0.0)
+    assert leg.cross_track(*leg.carrot(3.7)) < 1e-6
+    n, e = leg.neighbour(1.0)
+    assert math.isclose(math.hypot(n, e), 10.0, abs_tol=1e-9)  # one lane to the side at the start
+    hover = Leg(spec("x", phase="hover", onset_s=5.0))
+    assert math.dist(hover.carrot(100.0), hover.carrot(2.0)) < 1e-9  # arrives, then holds over the cell
+
+
+# ---------------------------------------------------------------- the new vehicle fault kinds
+
+
+def _hover() -> Vehicle:
+    v = Vehicle(seed=3)
+    v.advance(0.5)
+    v.arm()
+    v.takeoff(8.0)
+    v.advance(8.0)
+    return v
+
+
+def test_motor_stuck_ignores_even_off() -> None:
+    v = _hover()
+    v.inject_fault(FaultKind.MOTOR_STUCK, 2, 0.7)
+    v.advance(0.5)
+    assert v.motors.rpm[1] == pytest.approx(0.7 * 6000.0, rel=0.02)
+    assert abs(v.state.motors.rpm_cmd[1] - v.motors.rpm[1]) > 100.0  # the FMU's RPM check can see it
+    v.inject_fault(FaultKind.CLEAR, 2)
+    assert v.motors.stuck[1] is None
+
+
+def test_esc_stale_and_battery_and_gnss_faults() -> None:
+    v = _hover()
+    v.inject_fault(FaultKind.ESC_STALE, 4)
+    v.advance(0.1)
+    first = v.state.motors.rpm_meas[3]
+    v.advance(0.5)
+    assert v.state.motors.rpm_meas[3] == first
+    volts = v.battery.voltage
+    v.inject_fault(FaultKind.BATTERY_CELL_LOSS, 1)
+    v.advance(0.5)
+    assert v.battery.voltage < volts * 0.9
+    v.inject_fault(FaultKind.SOC_WRONG, 0, 0.05)
+    v.advance(0.1)
+    assert v.state.battery.soc == pytest.approx(0.05) and v.battery.soc > 0.5
+    n0 = v.state.pos_est_ned[0] - v.state.pos_ned[0]
+    v.inject_fault(FaultKind.GNSS_BIAS, 0, 1.0)  # 1 m/s north
+    v.advance(5.0)
+    assert v.state.gnss.hdop < 1.0  # nothing in the receiver's own figures
+    assert abs((v.state.pos_est_ned[0] - v.state.pos_ned[0]) - n0) > 2.0
+
+
+def test_fc_faults_reach_the_motors_and_the_rpm_report_agrees() -> None:
+    v = _hover()
+    v.inject_fault(FaultKind.FC_ALLOC_WRONG, 1, 0.5)
+    v.advance(0.3)
+    m = v.state.motors
+    assert abs(m.rpm_cmd[0] - m.rpm_meas[0]) < 100.0  # command and measurement agree: the RPM check is blind
+    with pytest.raises(ValueError):
+        v.inject_fault(FaultKind.FC_OUTPUT_SATURATED, 7, 1.0)
+    v.inject_fault(FaultKind.CLEAR, 10)
+    assert v._fc_fault is None
