@@ -45,11 +45,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="skip report.html (faster)")
 
-    p = sub.add_parser("campaign", help="many lockstep runs with randomised faults; monitor coverage")
+    p = sub.add_parser("campaign", help="fault-injection campaign: the monitor's coverage with exact bounds",
+                       description="Fault-injection campaign (docs/campaign.md). --world harness (default): one agent "
+                       "per run, faults drawn from the fault model; resumable (rerun the same command); all cores, or "
+                       "a Dask cluster. --world swarm: the whole scenario per run (--scenario, --agents, --kinds).")
     _scenario_args(p)
-    p.add_argument("--runs", type=int, default=20, help="number of runs")
+    p.add_argument("--world", choices=("harness", "swarm"), default="harness",
+                   help="harness: one agent, a short window around each fault (default); swarm: the whole mission")
+    p.add_argument("--runs", type=int, default=20, help="number of runs (1..100000)")
+    p.add_argument("--faults", metavar="FILE", help="fault model (default scenarios/faults/default.toml)")
+    p.add_argument("--classes", metavar="A,B", help="harness: draw only these fault classes (by their rates)")
     p.add_argument("--kinds", default="motor_efficiency,gnss_degrade,battery_sag,radio_loss",
-                   help="comma-separated fault kinds to draw from")
+                   help="swarm: comma-separated fault kinds to draw from")
+    p.add_argument("--workers", type=int, help="local worker processes (default: every core; 1 = in this process)")
+    p.add_argument("--cluster", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:8786, or local[:N]")
+    p.add_argument("--replay", type=int, metavar="SEED", help="run the one harness run of this run seed and print it")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = sub.add_parser("analyze", help="CTMC reliability model and the coverage sensitivity table (paper §V-B)",
                        add_help=False)

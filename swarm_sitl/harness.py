@@ -33,6 +33,7 @@ import itertools
 import json
 import math
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -526,16 +527,26 @@ class Harness:
     def close(self) -> None:
         for part in (self.smi_node, self.fmu, self.scm_port):
             part.close()
+        # Free JSBSim here, in the thread that made it: the harness's parts reference each other, so the
+        # vehicle may be collected later in another thread (a Dask worker's), and a JSBSim instance
+        # destroyed off its own thread brings the process down.
+        self.vehicle.fdm = None  # type: ignore[assignment]
+
+
+_RUN_LOCK = threading.Lock()
 
 
 def run_spec(spec: RunSpec | dict[str, Any]) -> dict[str, Any]:
-    """One harness run (picklable entry point for process pools and Dask workers)."""
+    """One harness run (picklable entry point for process pools and Dask workers). Runs in one process
+    are serialised: two JSBSim instances stepping in two threads at once crash the interpreter (seen
+    here), and the GIL would give a second thread nothing anyway; run Dask workers with --nthreads 1."""
     if isinstance(spec, dict):
         spec = RunSpec.from_dict(spec)
-    return Harness(spec).run()
+    with _RUN_LOCK:
+        return Harness(spec).run()
 
 
 def result_digest(result: dict[str, Any]) -> str:
     """SHA-256 of a result without its wall time: equal digests mean bit-identical runs."""
-    body = {k: v for k, v in result.items() if k not in ("wall_s", "index")}
+    body = {k: v for k, v in result.items() if k not in ("wall_s", "index", "digest")}
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
