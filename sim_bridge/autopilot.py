@@ -3,9 +3,18 @@
 `Autopilot(vehicle, sysid, endpoints)` speaks MAVLink 2 on any number of `MavEndpoint`s (GCS, MAVSDK
 API link, the FMU gateway's internal link) and turns what it hears into `VehicleAPI` calls. The driver
 calls `poll(now)` every physics step (or at a lower rate: see `rate_hz`); `now` is simulated seconds.
-poll() receives and handles everything waiting, watches the vehicle (mission progress, crash, the
+poll() receives and handles what is waiting, watches the vehicle (mission progress, crash, the
 vehicle's own events as STATUSTEXT) and sends the streams due on each link. It never raises: a bad frame or field is
 answered (COMMAND_ACK result, MISSION_ACK, STATUSTEXT) or counted, and the vehicle keeps flying.
+
+Receiving is bounded per poll by frames, not datagrams: at most `rx_frames_per_poll` frames per link
+(one 64 KB datagram holds ~1,500 COMMAND_LONGs), and, when `rx_budget_s` is set (the real-time
+process sets it), by wall time too, checked every RX_CHUNK_FRAMES frames (the first chunk is always
+taken). A datagram is cut at frame boundaries before it is parsed; what is
+left over is dropped and counted: `stats["rx_dropped_frames"]` (exact without a time budget; with one,
+the rest of a cut datagram is estimated rather than walked), `stats["rx_dropped_datagrams"]` (whole
+datagrams left unread), per link `rejections["over_budget"]` (in the "dropped frames" STATUSTEXT).
+So a flood costs a poll a bounded time and the vehicle keeps real time.
 
 What is served, and how clients connect: docs/autopilot.md. Parameters: autopilot_params.py; missions:
 autopilot_mission.py; commands: autopilot_commands.py; telemetry: autopilot_streams.py.
@@ -15,6 +24,7 @@ from __future__ import annotations
 
 import math
 import struct
+import time
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -41,6 +51,8 @@ CAPABILITIES = (
 )
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL  # reads as PX4 v1.14.0
 PARAMS_PER_TICK = 20  # a full list is spread over tx ticks instead of one burst of datagrams
+RX_FRAMES_PER_POLL = 32  # per link: well above a GCS's or the gateway's traffic, a bound on a flood's
+RX_CHUNK_FRAMES = 8  # frames parsed at a time, so that a time budget is checked within a big datagram
 TEXT_BURST, TEXT_PER_S = 10.0, 5.0  # STATUSTEXT budget per link, so a flood of bad input cannot flood back
 WATCH_EVERY_TICKS = 5  # mission progress and vehicle events every 5th tx tick (10 Hz at 50 Hz)
 FTP_HEADER = struct.Struct("<HBBBBBBI")  # seq, session, opcode, size, req_opcode, burst_complete, pad, offset
@@ -65,6 +77,7 @@ class AutopilotLink:
     text_tokens: float = TEXT_BURST
     rejections: Counter[str] = field(default_factory=Counter)
     rejections_reported: int = 0
+    rx_last_poll: int = 0  # frames parsed from this link in the last poll (at most rx_frames_per_poll)
 
 
 class Autopilot:
@@ -75,7 +88,8 @@ class Autopilot:
     but wants the receive side slower; `tx_rate_hz` is the tick streams are sent on (the fastest a
     stream can be). `wall_speed` is simulated seconds per wall second (the process's --speed):
     timeouts that wait for a real client (mission item requests) are meant in wall time and scale
-    with it. `epoch_unix` is the Unix time of now=0 (SYSTEM_TIME).
+    with it. `epoch_unix` is the Unix time of now=0 (SYSTEM_TIME). `rx_frames_per_poll` and `rx_budget_s`
+    (wall seconds per poll for all links, None = no time bound: lockstep stays deterministic) bound receiving.
     """
 
     def __init__(
@@ -90,13 +104,19 @@ class Autopilot:
         tx_rate_hz: float = 50.0,
         wall_speed: float = 1.0,
         epoch_unix: float = 0.0,
+        rx_frames_per_poll: int = RX_FRAMES_PER_POLL,
+        rx_budget_s: float | None = None,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid {sysid} out of range 1..255")
         if profiles is not None and len(profiles) != len(endpoints):
             raise ValueError(f"{len(profiles)} profiles for {len(endpoints)} endpoints")
+        if rx_frames_per_poll < 1:
+            raise ValueError(f"rx_frames_per_poll must be >= 1, got {rx_frames_per_poll}")
         self.vehicle = vehicle
         self.sysid, self.compid = sysid, compid
+        self.rx_frames_per_poll = rx_frames_per_poll
+        self.rx_budget_s = rx_budget_s
         self.params = ParamTable(vehicle, sysid)
         self.telemetry = Telemetry(sysid)
         self.telemetry.epoch_unix = epoch_unix
@@ -139,14 +159,9 @@ class Autopilot:
         if now < self._next_poll:
             return
         self._next_poll = now + self._period if self._period else now
+        deadline = time.perf_counter() + self.rx_budget_s if self.rx_budget_s is not None else None
         for link in self.links:
-            try:
-                msgs = link.ep.recv()
-            except Exception:  # noqa: BLE001 - a link must not take the vehicle down
-                self.stats["rx_errors"] += 1
-                continue
-            for msg in msgs:
-                self._handle_safely(link, msg, now)
+            self._receive(link, now, deadline)
         if now < self._next_tx and self.mission.idle:
             return
         try:
@@ -165,6 +180,49 @@ class Autopilot:
         except Exception as exc:  # noqa: BLE001
             self.stats["internal_errors"] += 1
             self.broadcast_text(CRITICAL, f"shim error: {type(exc).__name__}")
+
+    def _receive(self, link: AutopilotLink, now: float, deadline: float | None) -> None:
+        """At most `rx_frames_per_poll` frames of this link, parsed and handled RX_CHUNK_FRAMES at a time;
+        after `deadline` no further chunk (the first is always taken). The rest is dropped and counted."""
+        try:
+            datagrams = link.ep.link.recv()
+        except Exception:  # noqa: BLE001 - a link must not take the vehicle down
+            self.stats["rx_errors"] += 1
+            return
+        budget = self.rx_frames_per_poll
+        dropped = unread = uncounted = 0
+        for datagram in datagrams:
+            pos, size = 0, len(datagram)
+            while pos < size and budget > 0:
+                if deadline is not None and budget < self.rx_frames_per_poll and time.perf_counter() > deadline:
+                    break
+                end, n = frame_prefix(datagram, min(RX_CHUNK_FRAMES, budget), pos)
+                budget -= n
+                chunk = datagram if pos == 0 and end == size else datagram[pos:end]
+                pos = end
+                try:
+                    msgs = link.ep.parse(chunk)
+                except Exception:  # noqa: BLE001
+                    self.stats["rx_errors"] += 1
+                    continue
+                for msg in msgs:
+                    self._handle_safely(link, msg, now)
+            if pos >= size:
+                continue
+            if pos == 0:
+                unread += 1
+            if deadline is None:
+                dropped += count_frames(datagram, pos)
+            elif pos == 0:
+                uncounted += 1  # real time: a whole datagram left unread is not walked (up to 64 KB)
+            else:  # ... and the rest of a cut one is estimated from the frames taken
+                taken = self.rx_frames_per_poll - budget
+                dropped += max(1, round((size - pos) * taken / pos))
+        link.rx_last_poll = self.rx_frames_per_poll - budget
+        if dropped or unread:
+            self.stats["rx_dropped_frames"] += dropped
+            self.stats["rx_dropped_datagrams"] += unread
+            link.rejections["over_budget"] += dropped + uncounted
 
     def _handle_safely(self, link: AutopilotLink, msg: Any, now: float) -> None:
         try:
@@ -465,6 +523,30 @@ class Autopilot:
     def broadcast_text(self, severity: int, text: str) -> None:
         for link in self.links:
             self.text(link, severity, text)
+
+
+def frame_prefix(buf: bytes, max_frames: int, start: int = 0) -> tuple[int, int]:
+    """(offset, frames): where buf[start:] ends after at most `max_frames` MAVLink frames, and how many
+    frames lie before it, from the frame headers alone (v2: 0xFD, v1: 0xFE; cheap next to parsing and
+    checking signatures). Bytes that start no frame are skipped as the parser skips them."""
+    i, n, size = start, 0, len(buf)
+    while i < size and n < max_frames:
+        b = buf[i]
+        if b == 0xFD and i + 2 < size:
+            i += 12 + buf[i + 1] + (13 if buf[i + 2] & 0x01 else 0)  # header 10, payload, crc 2, signature 13
+        elif b == 0xFE and i + 1 < size:
+            i += 8 + buf[i + 1]  # header 6, payload, crc 2
+        else:
+            hits = [j for j in (buf.find(b"\xfd", i + 1), buf.find(b"\xfe", i + 1)) if j >= 0]
+            i = min(hits) if hits else size
+            continue
+        n += 1
+    return min(i, size), n
+
+
+def count_frames(buf: bytes, start: int = 0) -> int:
+    """Frames in buf[start:] by their headers (what a cut datagram drops)."""
+    return frame_prefix(buf, len(buf), start)[1]
 
 
 def _param_name(raw: Any) -> str:

@@ -141,7 +141,7 @@ class VehicleProcess:
         self.stop_requested = False
         # A fresh pacer, so that the loop does not start behind by the setup time (and then race).
         self.pacer = Pacer(1.0 / self.vehicle.dt, a.speed)
-        self.autopilot.telemetry.epoch_unix = self.pacer.epoch_unix
+        self.autopilot.telemetry.epoch_unix = self.pacer.start()
 
     def _endpoint(self, url: str, key_file: str | None) -> MavEndpoint:
         try:

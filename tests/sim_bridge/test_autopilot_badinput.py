@@ -116,8 +116,89 @@ def test_bad_mission_traffic_does_not_disturb_the_flight(h: Harness) -> None:
 
 
 def test_statustext_replies_are_rate_limited(h: Harness) -> None:
-    for _ in range(200):
-        h.send(h.mav.param_set_encode(1, 1, b"NOPE", 1.0, M.MAV_PARAM_TYPE_REAL32))
+    for _ in range(10):  # 20 a tick: under the receive bound (RX_FRAMES_PER_POLL), so all 200 are handled
+        for _ in range(20):
+            h.send(h.mav.param_set_encode(1, 1, b"NOPE", 1.0, M.MAV_PARAM_TYPE_REAL32))
+        h.step()
     h.run(0.2)
     assert len(h.take("STATUSTEXT")) <= 12
     assert h.ap.stats["texts_suppressed"] > 100
+
+
+# ----------------------------------------------------------------- receive bounds (issue 12)
+UNKNOWN_CMD = 31999  # answered MAV_RESULT_UNSUPPORTED: one COMMAND_ACK per frame handled
+
+
+def _flood_datagram(h: Harness) -> tuple[bytes, int]:
+    """One maximal UDP datagram (65,507 bytes) of valid COMMAND_LONGs, as many as fit (1,488)."""
+    one = h.mav.command_long_encode(1, 1, UNKNOWN_CMD, 0, 0, 0, 0, 0, 0, 0, 0).pack(h.mav)
+    n = 65_507 // len(one)
+    return one * n, n
+
+
+def _acks(h: Harness) -> int:
+    return sum(1 for m in h.take("COMMAND_ACK") if m.command == UNKNOWN_CMD)
+
+
+def test_one_64kb_datagram_of_commands_is_cut_to_the_frame_budget(h: Harness) -> None:
+    from sim_bridge.autopilot import RX_FRAMES_PER_POLL
+
+    datagram, n = _flood_datagram(h)
+    assert n == 1488
+    dropped0, handled0 = h.ap.stats["rx_dropped_frames"], h.ap.stats["handled"]
+    h.inbox.clear()
+    h.wire.send(datagram)
+    h.step()  # one physics step, one poll
+    assert h.ap.links[0].rx_last_poll == RX_FRAMES_PER_POLL
+    assert h.ap.stats["handled"] - handled0 == RX_FRAMES_PER_POLL
+    assert h.ap.stats["rx_dropped_frames"] - dropped0 == n - RX_FRAMES_PER_POLL
+    h.step(3)
+    assert _acks(h) == RX_FRAMES_PER_POLL  # the rest was dropped, not queued for later polls
+    h.run(1.0)
+    assert any("over_budget" in t for t in h.texts())  # and the GCS is told, in the dropped-frames line
+
+
+def test_many_datagrams_in_one_poll_are_bounded_by_frames_not_datagrams(h: Harness) -> None:
+    from sim_bridge.autopilot import RX_FRAMES_PER_POLL
+
+    one = h.mav.command_long_encode(1, 1, UNKNOWN_CMD, 0, 0, 0, 0, 0, 0, 0, 0).pack(h.mav)
+    dropped0, unread0 = h.ap.stats["rx_dropped_frames"], h.ap.stats["rx_dropped_datagrams"]
+    h.inbox.clear()
+    for _ in range(100):
+        h.wire.send(one)
+    h.step(4)
+    assert _acks(h) == RX_FRAMES_PER_POLL
+    assert h.ap.stats["rx_dropped_datagrams"] - unread0 == 100 - RX_FRAMES_PER_POLL
+    assert h.ap.stats["rx_dropped_frames"] - dropped0 == 100 - RX_FRAMES_PER_POLL
+
+
+def test_a_spent_time_budget_still_takes_one_chunk_and_counts_the_rest(h: Harness) -> None:
+    from sim_bridge.autopilot import RX_CHUNK_FRAMES
+
+    datagram, n = _flood_datagram(h)
+    h.inbox.clear()
+    h.ap.rx_budget_s = -1.0  # already spent when the poll starts: only the first chunk is parsed
+    try:
+        before = h.ap.stats["rx_dropped_frames"]
+        h.wire.send(datagram)
+        h.step()
+        assert h.ap.links[0].rx_last_poll == RX_CHUNK_FRAMES
+        assert h.ap.stats["rx_dropped_frames"] - before == n - RX_CHUNK_FRAMES  # estimated: same-size frames
+    finally:
+        h.ap.rx_budget_s = None
+    h.step(3)
+    assert _acks(h) == RX_CHUNK_FRAMES
+
+
+def test_frame_prefix_walks_headers_and_skips_garbage() -> None:
+    from sim_bridge.autopilot import count_frames, frame_prefix
+
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    a = mav.heartbeat_encode(6, 8, 0, 0, 0).pack(mav)
+    b = mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav)
+    buf = a + b"\x00\x11junk" + b + a
+    assert count_frames(buf) == 3
+    end, k = frame_prefix(buf, 2)
+    assert k == 2 and buf[end:] == a
+    assert frame_prefix(buf, 5) == (len(buf), 3)
+    assert count_frames(b"\x00" * 50) == 0
