@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
 
     identity, peer_ids, fmu_keys = _identity_keys(args, agent, len(cfg.agents))
     scm = SwarmCoordinator(agent, cfg, mesh, fmu, smi, on_event=on_event, rng=np.random.default_rng(sc.seed * 1000 + agent),
-                           identity=identity, peer_ids=peer_ids, fmu_keys=fmu_keys, epoch_unix=pacer.epoch_unix)
+                           identity=identity, peer_ids=peer_ids, fmu_keys=fmu_keys, epoch_unix=pacer.start())
     if smi is None:
         print(f"companion {agent}: no --smi, health vector taken as NOMINAL", file=sys.stderr)
     if fmu is None:

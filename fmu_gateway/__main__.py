@@ -93,7 +93,7 @@ class FmuProcess:
         stack.callback(bus.close)
         self.pacer = Pacer(self.params.FMU_RATE_HZ, a.speed)
         self.monitor = SafetyMonitor(a.agent, bus, auth, self.params, on_event=self._event, attest_key=attest,
-                                     epoch_unix=self.pacer.epoch_unix)
+                                     epoch_unix=self.pacer.start())
         self.gateway: Any = None
         if a.scm_link or a.ap_link:
             self.gateway = self._gateway(a, stack)

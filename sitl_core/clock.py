@@ -85,11 +85,18 @@ class Pacer:
     def unix(self) -> float:
         return self.epoch_unix + self.now
 
-    def wait(self) -> float:
-        """Sleep until the next tick; return simulated `now`. A late tick is counted, not made up."""
+    def start(self) -> float:
+        """Pass the start barrier now (what the first `wait()` would do) and return `epoch_unix`. For a
+        component that hands the epoch to its parts: read before the barrier it is this process's own
+        start, which differs between processes by how long each waited there."""
         if self._barrier:
             barrier, self._barrier = self._barrier, None
             self._join_barrier(barrier)
+        return self.epoch_unix
+
+    def wait(self) -> float:
+        """Sleep until the next tick; return simulated `now`. A late tick is counted, not made up."""
+        self.start()
         self._next += self.period / self.speed
         delay = self._next - time.monotonic()
         if delay > 0:
