@@ -1,8 +1,11 @@
 """`swarm-sitl`: the user's interface. Each subcommand's --help says the rest.
 
 Imports are lazy so `swarm-sitl --help` and light commands start at once. Errors a user can fix
-(a broken scenario file, a missing key, a port in use) end with one line naming what was wrong and
-exit code 2; anything else is a bug and keeps its traceback.
+(a broken scenario file, an option out of range, a missing key, a port in use, a run folder that cannot
+be written) end with one line naming what was wrong and exit code 2; anything else is a bug and keeps
+its traceback. Option values go through the scenario's own checks (swarm_sitl.scenario), so `--agents`,
+`--seed` and `--duration` meet the same limits as the file's fields. What each bad input gets:
+docs/operations.md.
 """
 
 from __future__ import annotations
@@ -11,23 +14,33 @@ import argparse
 import os
 import sys
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
 
 class UserError(Exception):
     """Something the user can fix; printed as one line."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors on one line (no usage block): `swarm-sitl sim: error: argument --agents: ...`."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="conops-motor-fault", help="built-in name or path to a .toml file")
-    p.add_argument("--agents", type=int, help="number of agents (overrides the scenario)")
-    p.add_argument("--seed", type=int, help="random seed (overrides the scenario)")
-    p.add_argument("--duration", type=float, help="simulated seconds to run (overrides the scenario)")
-    p.add_argument("--out", help="run folder (default runs/<scenario>-<timestamp>/)")
+    p.add_argument("--agents", type=int, help="number of agents, 1..256 (overrides the scenario; the RTB corridors "
+                   "must fit under the geofence)")
+    p.add_argument("--seed", type=int, help="random seed, 0..2^32-1 (overrides the scenario)")
+    p.add_argument("--duration", type=float, help="simulated seconds to run, 1..86400 (overrides the scenario)")
+    p.add_argument("--out", help="run folder (default runs/<scenario>-<timestamp>/); one that exists and is not "
+                   "empty is never reused: DIR-2, DIR-3, ... instead")
     p.add_argument("--keys", default="keys", help="key directory; missing keys are generated there")
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="swarm-sitl",
         description="Software-in-the-loop stack for fail-operational drone swarms (JSBSim hexacopters, "
         "a CAN safety monitor per drone, a market-based swarm coordinator over a signed MAVLink mesh).",
@@ -167,6 +180,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("sitl_core.links", "LinkError"),
         ("swarm_sitl.campaign", "CampaignError"),
         ("fmu_gateway.errors", "SmiConfigError"),
+        ("swarm_sitl.runfolder", "RunFolderError"),
+        ("swarm_sitl.runner", "RunAborted"),
     ):
         try:
             mod = __import__(module, fromlist=[name])
@@ -195,7 +210,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keep the interpreter's final flush quiet
         return 0
     except _user_errors() as exc:
-        print(f"swarm-sitl {args.command}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(exc))
+        print(f"swarm-sitl {args.command}: {type(exc).__name__}: {text}", file=sys.stderr)
         return 2
 
 

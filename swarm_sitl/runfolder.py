@@ -2,21 +2,28 @@
 
 Public API:
 - `RunFolder.create(out_dir: str | Path | None, scenario_name: str, root="runs", now=None) -> RunFolder`
-  (default ``runs/<scenario>-<UTC timestamp>/``); `RunFolder.open(path)` for an existing one.
+  (default ``runs/<scenario>-<UTC timestamp>/``): always a fresh folder, never one an earlier run wrote
+  into: an `out_dir` (or default name) that exists and is not empty gets ``-2``, ``-3``, ... appended.
+  The scenario name is made safe (`scenario.safe_name`), so the default folder is always inside `root`.
+  `RunFolderError` (one line) when it cannot be made. `RunFolder.open(path)` for an existing one.
   `.save_scenario(scenario) -> Path` (scenario.toml as flown). Paths: `.summary`, `.events`, `.report`, `.trajectory`, `.coverage`, `.geometry`, `.scenario_copy`,
   `.tlog(agent_id)` -> agent_<id>.tlog, `.smi_log(agent_id, ext="log")` -> smi_<id>.log.
 - `EventLog(path)`: `.emit(t, agent, event, **fields)` writes one JSON object per line, flushed per line;
   `.close()`, context manager. `read_events(path) -> list[dict]` skips a torn last line.
 - `Summary` and its parts `FaultResult`, `CoverageResult`, `TaskResult`, `TargetResult`, `SafetyResult`,
   `SecurityResult` (dataclasses; `Summary.to_dict()`, `Summary.from_dict(d)`), exactly the §5 contract.
-- `validate_summary(d: dict) -> None` raises `SummaryError` naming the offending field.
+- `validate_summary(d: dict) -> None` raises `SummaryError` naming the offending field. `complete` is
+  true and `reason` null for a run that reached its end; false with the reason (signal, write error,
+  crash) otherwise. `incomplete_summary(scenario, mode, seed, agents, reason, ...)`: a valid one for a run
+  that stopped before it had anything to count.
 - `write_summary(path_or_folder, summary: Summary | dict) -> Path`, `read_summary(path_or_folder) -> dict`.
 - `Recorder(folder, min_interval_s=0.5)`: the world feeds it during a run:
   `.set_geometry(area, sectors=(), cell_m=10, geofence=(), alt_band=None, homes=None, targets=(), origin=None,
   sector_cells=(), **extra)`,
   `.geometry_from_scenario(scenario, sectors=(), sector_cells=(), cell_m=None)`, `.searched_cells(centres)`,
   `.sample(t, agent, north, east, alt, mode, health_vector, task, battery_soc)` (throttled per agent),
-  `.coverage(t, fraction)`, `.close()`. Files: trajectory.csv, coverage.csv, geometry.json.
+  `.coverage(t, fraction)`, `.flush()`, `.close()`. Files: trajectory.csv, coverage.csv, geometry.json
+  (written with allow_nan=False: a non-finite number is refused, never written as NaN).
 - `read_trajectory(path) -> dict[agent_id, list[row dict]]`, `read_coverage(path) -> list[(t, fraction)]`.
 
 Agents are named by their letter id ("A") in these files; summary.json's `faults[].agent` is the 0-based
@@ -25,8 +32,10 @@ index (A = 0) as the §5 contract says int.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import errno
 import json
 import math
 import os
@@ -42,6 +51,10 @@ if TYPE_CHECKING:
 MODES = ("lockstep", "realtime")
 SIGMA_VALUES = ("NOMINAL", "DEGRADED", "FAILED")
 TRAJECTORY_FIELDS = ("t", "agent", "north", "east", "alt", "mode", "sigma_nav", "sigma_prop", "sigma_comm", "task", "battery_soc")
+
+
+class RunFolderError(OSError):
+    """A run folder that cannot be made or written; one line naming the folder and the reason."""
 
 
 class SummaryError(ValueError):
@@ -66,19 +79,19 @@ class RunFolder:
         now: datetime | None = None,
     ) -> RunFolder:  # fmt: skip
         if out_dir is not None:
-            p = Path(out_dir)
-            p.mkdir(parents=True, exist_ok=True)
-            return cls(p)
-        stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
-        base = Path(root) / f"{scenario_name}-{stamp}"
-        p = base
-        for i in range(1, 1000):  # two runs in the same second get -1, -2, ...
-            try:
-                p.mkdir(parents=True, exist_ok=False)
-                return cls(p)
-            except FileExistsError:
-                p = base.with_name(f"{base.name}-{i}")
-        raise FileExistsError(f"cannot make a fresh run folder under {root}")
+            base = Path(out_dir)
+        else:
+            from swarm_sitl.scenario import safe_name
+
+            stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
+            base = Path(root) / f"{safe_name(scenario_name)}-{stamp}"
+        try:
+            return cls(_fresh_dir(base, reuse_empty=out_dir is not None))
+        except OSError as e:
+            why = e.strerror or str(e)
+            if isinstance(e, FileExistsError) and e.filename and not Path(e.filename).is_dir():
+                why = f"{e.filename} is a file, not a folder"
+            raise RunFolderError(f"{base}: cannot make a run folder: {why}") from None
 
     @classmethod
     def open(cls, path: str | os.PathLike[str]) -> RunFolder:
@@ -119,8 +132,12 @@ class RunFolder:
         """The scenario as flown (overrides applied), so the run can be repeated from the folder."""
         from swarm_sitl.scenario import scenario_to_toml
 
-        notes = "".join(f"# note: {n}\n" for n in sc.notes)
-        self.scenario_copy.write_text(f"# flown from {sc.source}\n{notes}" + scenario_to_toml(sc), encoding="utf-8")
+        def comment(text: str) -> str:
+            return "".join(c if c.isprintable() else "?" for c in text)
+
+        notes = "".join(f"# note: {comment(n)}\n" for n in sc.notes)
+        self.scenario_copy.write_text(f"# flown from {comment(sc.source)}\n{notes}" + scenario_to_toml(sc),
+                                      encoding="utf-8")
         return self.scenario_copy
 
     def tlog(self, agent: str) -> Path:
@@ -129,6 +146,22 @@ class RunFolder:
     def smi_log(self, agent: str, ext: str = "log") -> Path:
         """python-can log: ext "log" (can.CanutilsLogWriter, text) or "blf"/"asc" (can.Logger picks by suffix)."""
         return self.path / f"smi_{agent}.{ext}"
+
+
+def _fresh_dir(base: Path, reuse_empty: bool) -> Path:
+    """`base` if it can be made (or, with `reuse_empty`, exists and is empty), else the first of base-2,
+    base-3, ... that can be made."""
+    base.parent.mkdir(parents=True, exist_ok=True)
+    p = base
+    for i in range(2, 1000):
+        try:
+            p.mkdir(exist_ok=False)
+            return p
+        except FileExistsError:
+            if reuse_empty and p == base and p.is_dir() and not p.is_symlink() and not any(p.iterdir()):
+                return p  # an empty --out made for this run (mktemp -d, a test's tmp dir)
+        p = base.with_name(f"{base.name}-{i}")
+    raise FileExistsError(errno.EEXIST, f"{base}-2 .. -999 all exist")
 
 
 # ---------------------------------------------------------------- events
@@ -270,6 +303,8 @@ class Summary:
     targets: TargetResult = field(default_factory=TargetResult)
     safety: SafetyResult = field(default_factory=SafetyResult)
     security: SecurityResult = field(default_factory=SecurityResult)
+    complete: bool = True
+    reason: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -285,15 +320,15 @@ class Summary:
             wall_time_s=d["wall_time_s"], real_time_factor=d["real_time_factor"],
             faults=[FaultResult(**f) for f in d["faults"]], coverage=CoverageResult(**d["coverage"]),
             tasks=TaskResult(**d["tasks"]), targets=TargetResult(**d["targets"]), safety=SafetyResult(**d["safety"]),
-            security=SecurityResult.from_dict(d["security"]),
+            security=SecurityResult.from_dict(d["security"]), complete=d["complete"], reason=d["reason"],
         )  # fmt: skip
 
 
 OPEN_ENDED = ("security",)  # objects that may carry more integer counters than the minimum below
-# field -> (type tag); "f" float, "f?" float|null, "i" int, "s" str, "b" bool
+# field -> (type tag); "f" float, "f?" float|null, "i" int, "s" str, "s?" str|null, "b" bool
 _TOP = {"scenario": "s", "mode": "s", "seed": "i", "agents": "i", "sim_time_s": "f", "wall_time_s": "f",
         "real_time_factor": "f", "faults": "list", "coverage": "obj", "tasks": "obj", "targets": "obj",
-        "safety": "obj", "security": "obj"}  # fmt: skip
+        "safety": "obj", "security": "obj", "complete": "b", "reason": "s?"}  # fmt: skip
 _FAULT = {"agent": "i", "kind": "s", "onset_s": "f", "detected_s": "f?", "enforced_s": "f?", "propagated_s": "f?",
           "reallocated_s": "f?", "health_vector": "hv", "contained": "b", "max_tilt_deg": "f"}  # fmt: skip
 _OBJS = {
@@ -311,6 +346,8 @@ def _check(where: str, v: Any, tag: str) -> None:
         ok, want = isinstance(v, str), "a string"
     elif tag == "i":
         ok, want = isinstance(v, int) and not isinstance(v, bool), "an integer"
+    elif tag == "s?":
+        ok, want = v is None or isinstance(v, str), "a string or null"
     elif tag == "b":
         ok, want = isinstance(v, bool), "true or false"
     elif tag == "f":
@@ -360,6 +397,19 @@ def validate_summary(d: Any) -> None:
             _check(f"{name}.{k}", d[name][k], tag)
     if not 0.0 <= d["coverage"]["fraction"] <= 1.0:
         raise SummaryError("coverage.fraction", f"expected 0..1, got {d['coverage']['fraction']!r}")
+    if d["complete"] and d["reason"] is not None:
+        raise SummaryError("reason", f"a complete run has no reason, got {d['reason']!r}")
+    if not d["complete"] and not d["reason"]:
+        raise SummaryError("reason", "an incomplete run says why (signal, write error, crash)")
+
+
+def incomplete_summary(scenario: str, mode: str, seed: int, agents: int, reason: str, sim_time_s: float = 0.0,
+                       wall_time_s: float = 0.0) -> dict[str, Any]:
+    """A valid summary for a run that stopped before it had anything to count (every count zero)."""
+    s = Summary(scenario=scenario, mode=mode, seed=seed, agents=agents, sim_time_s=round(sim_time_s, 3),
+                wall_time_s=round(wall_time_s, 3), complete=False, reason=reason)
+    s.safety.min_separation_m = -1.0
+    return s.to_dict()
 
 
 def _summary_path(p: str | os.PathLike[str] | RunFolder) -> Path:
@@ -375,8 +425,13 @@ def write_summary(path: str | os.PathLike[str] | RunFolder, summary: Summary | d
     validate_summary(d)
     out = _summary_path(path)
     tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(d, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, out)
+    try:
+        tmp.write_text(json.dumps(d, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        os.replace(tmp, out)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     return out
 
 
@@ -407,6 +462,7 @@ class Recorder:
         self._cov_f = folder.coverage.open("w", newline="", encoding="utf-8")
         self._cov = csv.writer(self._cov_f)
         self._cov.writerow(("t", "fraction"))
+        self._cov_rows = 0
         self.samples = 0
         self._geo: dict[str, Any] = {}
 
@@ -441,7 +497,7 @@ class Recorder:
 
     def _write_geometry(self) -> None:
         tmp = self.folder.geometry.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self._geo, indent=1), encoding="utf-8")
+        tmp.write_text(json.dumps(self._geo, indent=1, allow_nan=False), encoding="utf-8")
         os.replace(tmp, self.folder.geometry)
 
     def geometry_from_scenario(
@@ -482,6 +538,9 @@ class Recorder:
             return False
         self._last_cov = t
         self._cov.writerow((f"{t:.3f}", f"{fraction:.4f}"))
+        self._cov_rows += 1
+        if self._cov_rows % 16 == 0:
+            self._cov_f.flush()
         return True
 
     def flush(self) -> None:
@@ -489,9 +548,13 @@ class Recorder:
         self._cov_f.flush()
 
     def close(self) -> None:
-        if not self._traj_f.closed:
-            self._traj_f.close()
-            self._cov_f.close()
+        """Close both files, the second even when the first cannot be flushed (a full disk)."""
+        try:
+            if not self._traj_f.closed:
+                self._traj_f.close()
+        finally:
+            if not self._cov_f.closed:
+                self._cov_f.close()
 
     def __enter__(self) -> Recorder:
         return self

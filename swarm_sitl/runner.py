@@ -2,26 +2,83 @@
 
 `run_lockstep(scenario, out=None, keys_dir="keys")` is the programmatic form used by tests,
 benchmarks and campaigns; `sim_main(args)` is the CLI around it.
+
+Every run that made a folder leaves a valid summary.json there: `"complete": true` when it reached its
+end; `"complete": false` with the reason when it was stopped (`stop()` said so: SIGINT/SIGTERM through
+`StopSignals`), could not write (`RunAborted`, one line: a full disk, `ulimit -f`) or crashed (the
+exception goes on, with its traceback). A stop is taken between ticks, at a simulated-second boundary,
+so every file is closed whole (tlogs end on a frame); a second signal stops at once. Streaming files
+(tlogs, SMI captures, trajectory, coverage) are flushed every simulated second.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 from companion.scm import coverage_audit
 from sitl_core import keys as keyfiles
-from swarm_sitl.runfolder import RunFolder, validate_summary, write_summary
+from swarm_sitl.runfolder import RunFolder, incomplete_summary, validate_summary, write_summary
 from swarm_sitl.scenario import Scenario, load_scenario, with_agents, with_overrides
 from swarm_sitl.summarize import fault_records, spurious_enforcements
 
 
+class RunAborted(Exception):
+    """A run that could not go on (a write error); one line. Its folder keeps an incomplete summary."""
+
+
+class _Stopped(Exception):
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class StopSignals:
+    """SIGINT and SIGTERM as a stop request (`stop()` returns the reason, else None) while in a `with`.
+    A second signal raises KeyboardInterrupt at once. Outside the main thread it installs nothing."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __call__(self) -> str | None:
+        return self.reason
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        if self.reason is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        self.reason = f"interrupted by {signal.Signals(signum).name}"
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._previous[s] = signal.signal(s, self._on_signal)
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+        self._previous.clear()
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal number, as a shell reports a process a signal ended (130 for SIGINT)."""
+        return 128 + (self.signum or signal.SIGINT)
+
+
 def scenario_from_args(a: argparse.Namespace) -> Scenario:
+    """The scenario and the CLI's overrides, through the scenario's own checks (the file's limits)."""
     sc = load_scenario(a.scenario)
-    if getattr(a, "agents", None):
+    if getattr(a, "agents", None) is not None:
         sc = with_agents(sc, a.agents)
     sc = with_overrides(sc, seed=getattr(a, "seed", None), duration_s=getattr(a, "duration", None))
     for note in sc.notes:
@@ -40,34 +97,144 @@ def vehicle_params(sc: Scenario, agent: int) -> dict[str, float]:
 
 
 def key_loader(keys_dir: str | Path, agents: int) -> Callable[[str, int | None], bytes]:
-    """Keys from `keys_dir`, generating missing ones there first (0600, never in the repo)."""
+    """Keys from `keys_dir`, generating missing ones there first (0600, never in the repo). Every key of
+    the run is read now, so a bad key file is refused (KeyMaterialError) before a run folder exists."""
     keyfiles.generate_keys(keys_dir, agents)
-    return lambda kind, agent: keyfiles.load(keys_dir, kind, agent)
+    loaded: dict[tuple[str, int | None], bytes] = {}
+    for name, kind in keyfiles.KINDS.items():
+        for agent in (range(agents) if kind.per_agent else (None,)):
+            loaded[(name, agent)] = keyfiles.load(keys_dir, name, agent)
+
+    def get(kind: str, agent: int | None) -> bytes:
+        key = loaded.get((kind, agent))
+        return key if key is not None else keyfiles.load(keys_dir, kind, agent)
+
+    return get
 
 
 def run_lockstep(scenario: Scenario, out: str | Path | None = None, keys_dir: str | Path = "keys",
                  progress: Callable[[float], None] | None = None, report: bool = True,
-                 capture: bool = True) -> dict[str, Any]:
-    """Fly `scenario` in lockstep; write the run folder; return summary.json's content."""
+                 capture: bool = True, stop: Callable[[], str | None] | None = None) -> dict[str, Any]:
+    """Fly `scenario` in lockstep; write the run folder; return summary.json's content (+ "_folder").
+
+    `stop()` is asked every simulated second: a reason ends the run there, with `"complete": false`.
+    A write error raises RunAborted after the incomplete summary is written; any other exception is
+    raised as it is, after the same."""
     from swarm_sitl.world import World
 
+    keys = key_loader(keys_dir, scenario.agents.count)  # before the folder: a bad key leaves nothing behind
     folder = RunFolder.create(out, scenario.name)
-    world = World(scenario, folder, key_loader(keys_dir, scenario.agents.count), capture=capture)
-    try:
-        wall = world.run(progress=progress)
-        summary = build_summary(world, wall)
-    finally:
-        world.close()
-    write_summary(folder, summary)
-    if report:
-        from swarm_sitl.report import write_report
+    world: Any = None
+    wall0 = time.perf_counter()
+    wall = 0.0
+    reason: str | None = None
+    pending: BaseException | None = None
 
-        write_report(folder.path)
+    def check_stop() -> None:
+        why = stop() if stop is not None else None
+        if why:
+            raise _Stopped(why)
+
+    def each_second(t: float) -> None:
+        if progress is not None:
+            progress(t)
+        _flush(world)
+        check_stop()
+
+    try:
+        world = World(scenario, folder, keys, capture=capture)
+        check_stop()
+        wall = world.run(progress=each_second)
+    except _Stopped as e:
+        reason = e.reason
+    except KeyboardInterrupt as e:
+        reason, pending = "interrupted (a second signal)", e
+    except OSError as e:
+        reason = f"write error: {_oserror(e)}"
+        pending = RunAborted(f"{folder.path}: {reason}")
+    except Exception as e:
+        reason, pending = f"stopped by {type(e).__name__}: {e}", e
+    if reason is not None:
+        wall = time.perf_counter() - wall0
+    summary: dict[str, Any] | None = None
+    if world is not None:
+        try:
+            summary = build_summary(world, wall, complete=reason is None, reason=reason)
+        except Exception as e:  # noqa: BLE001 - a summary there must be; an empty one if this one fails
+            reason = reason or f"summary failed: {type(e).__name__}: {e}"
+            pending = pending or e
+        close_error = close_world(world)
+        if close_error is not None and reason is None:
+            reason = f"write error: {_oserror(close_error)}"
+            pending = RunAborted(f"{folder.path}: {reason}")
+    if summary is not None and reason is not None:
+        summary.update(complete=False, reason=reason)
+    if summary is None:
+        summary = incomplete_summary(scenario.name, "lockstep", scenario.seed, scenario.agents.count,
+                                     reason or "unknown", world.clock.now if world is not None else 0.0, wall)
+    try:
+        write_summary(folder, summary)
+        if report and pending is None:  # complete, or stopped by a signal: the report shows what there was
+            from swarm_sitl.report import write_report
+
+            write_report(folder.path)
+    except OSError as e:
+        pending = pending or RunAborted(f"{folder.path}: write error: {_oserror(e)}")
+    if pending is not None:
+        raise pending
     summary["_folder"] = str(folder.path)
     return summary
 
 
-def build_summary(world: Any, wall_s: float) -> dict[str, Any]:
+def _oserror(e: OSError) -> str:
+    where = f": {e.filename}" if e.filename else ""
+    return f"{e.strerror or e}{where}"
+
+
+def _flush(world: Any) -> None:
+    """Push every streaming file of the run to the OS, so a killed run leaves what it had written."""
+    if world is None:
+        return
+    for f in world.tlogs:
+        f.flush()
+    world.recorder.flush()
+    for a in world.agents:
+        writer = getattr(getattr(a.smi_node.ep, "bus", None), "_writer", None)  # the SMI capture, if any
+        f = getattr(writer, "file", None)
+        if f is not None and not f.closed:
+            f.flush()
+
+
+def close_world(world: Any) -> OSError | None:
+    """world.close(); when that fails half-way (a full disk), close every part it did not reach: buses,
+    tlogs, event log, recorder. Returns the first error, never raises one."""
+    first: list[OSError] = []
+
+    def attempt(fn: Callable[[], object]) -> None:
+        try:
+            fn()
+        except OSError as e:
+            first.append(e)
+        except Exception:  # noqa: BLE001 - closing must go on
+            pass
+
+    attempt(world.close)
+    if not first:
+        return None
+    for a in world.agents:
+        for part in (a.smi_node, a.fmu, a.scm_port):
+            attempt(part.close)
+            raw = getattr(getattr(getattr(part, "ep", None), "bus", None), "bus", None)  # the python-can bus
+            if raw is not None:
+                attempt(raw.shutdown)
+    for f in world.tlogs:
+        attempt(f.close)
+    attempt(world.events.close)
+    attempt(world.recorder.close)
+    return first[0]
+
+
+def build_summary(world: Any, wall_s: float, complete: bool = True, reason: str | None = None) -> dict[str, Any]:
     from swarm_sitl.runfolder import read_events
 
     events = read_events(world.folder.events)
@@ -96,6 +263,7 @@ def build_summary(world: Any, wall_s: float) -> dict[str, Any]:
                    if world.watch.min_separation_m != float("inf") else -1.0,
                    "spurious_enforcements": spurious_enforcements(events)},
         "security": security_counters(world),
+        "complete": complete, "reason": None if complete else (reason or "unknown"),
     }
     validate_summary(summary)
     return summary
@@ -137,12 +305,17 @@ def sim_main(a: argparse.Namespace) -> int:
         task = prog.add_task(f"{sc.name} (lockstep)", total=sc.duration_s)
         prog.start()
         bar = lambda t: prog.update(task, completed=t)  # noqa: E731
-    try:
-        s = run_lockstep(sc, a.out, a.keys, progress=bar, report=not a.no_report)
-    finally:
-        if bar is not None:
-            prog.stop()
+    with StopSignals() as stop:
+        try:
+            s = run_lockstep(sc, a.out, a.keys, progress=bar, report=not a.no_report, stop=stop)
+        finally:
+            if bar is not None:
+                prog.stop()
     _print_result(s)
+    if not s["complete"]:
+        print(f"incomplete: {s['reason']} at {s['sim_time_s']:.1f} s (summary.json says complete = false)",
+              file=sys.stderr)
+        return stop.exit_code if stop.signum else 1
     return 0
 
 

@@ -14,7 +14,13 @@ Public API:
 - `agent_id(index) -> str` ("A", "B", ..., "Z", "AA", ...) and `agent_index(id) -> int` (0-based).
 - `local_to_geo(origin, north, east) -> (lat, lon)`, `geo_to_local(origin, lat, lon) -> (north, east)`.
 - `FAULT_KINDS`, `VEHICLE_FAULT_KINDS` (= `sim_bridge.api.FaultKind` values), `SWARM_FAULT_KINDS`.
-- `ScenarioError(path, field, reason)`: str() is "file: field: reason", one line.
+- `ScenarioError(path, field, reason)`: str() is "file: field: reason", one line (control characters escaped).
+- The one validation layer for scenario files and CLI values: `check_number`, `check_integer` (one field),
+  `validate_scenario(scenario, source)` (what needs several fields: the grid's size and memory, the RTB
+  corridors against the geofence and RTL_RETURN_ALT's range); `with_agents`/`with_overrides` run the same
+  checks as the file, so `--agents 1000000` meets the file's limit. `safe_name(text)`: a run-folder name.
+  Limits: `MAX_AGENTS`, `MAX_COORD_M`, `MAX_GRID_CELLS`, `MAX_GRID_BYTES`, `MAX_SEED`, `DURATION_RANGE`,
+  `MAX_FILE_BYTES`; `PLANNER_PARAMS`, `FMU_PARAM_RANGES` (name -> range).
 
 Built-ins live in the repository's ``scenarios/`` folder; `$SWARM_SITL_SCENARIOS` points elsewhere
 (the docker image sets it), so the same names work from an editable install and from the image.
@@ -25,6 +31,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -56,6 +63,20 @@ FAULT_KINDS: tuple[str, ...] = VEHICLE_FAULT_KINDS + SWARM_FAULT_KINDS
 HOME_LAYOUTS = ("line", "grid", "circle")
 EARTH_RADIUS_M = 6_378_137.0
 
+# ---- limits: the same for a value from a file and from the command line
+MAX_AGENTS = 256  # = sitl_core.keys.MAX_AGENTS; also capped by the RTB corridors (validate_scenario)
+DURATION_RANGE = (1.0, 86_400.0)  # simulated seconds
+MAX_SEED = 2**32 - 1
+MAX_COORD_M = 200_000.0  # |north|, |east| of any local point: the flat-earth frame is meant for a few km
+MAX_POINTS = 10_000  # vertices of a polygon, explicit targets
+MAX_GRID_CELLS = 65_535  # the mesh numbers coverage cells in 16 bits (SWARM_COVERAGE offset, cells_total)
+MAX_GRID_SCAN = 4 * MAX_GRID_CELLS  # bounding-box cells the grid builder visits (a thin polygon's box is big)
+GRID_BYTES_PER_CELL = 400  # per agent: every companion builds its own grid and coverage map (~340 B measured)
+MAX_GRID_BYTES = 1 << 30  # refuse a grid whose estimate is above this, before anything is allocated
+MAX_FILE_BYTES = 1 << 20  # a scenario file is a few kB
+MAX_NAME = 64
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
 Point = tuple[float, float]
 
 
@@ -63,10 +84,62 @@ class ScenarioError(ValueError):
     """A scenario that cannot be flown. `str()` names the file, the field and the reason on one line."""
 
     def __init__(self, path: str, field_name: str, reason: str) -> None:
+        path, field_name, reason = _one_line(str(path)), _one_line(str(field_name)), _one_line(str(reason))
         super().__init__(f"{path}: {field_name}: {reason}")
         self.path = path
         self.field = field_name
         self.reason = reason
+
+
+def _one_line(text: str) -> str:
+    """`text` with control and other unprintable characters escaped, so an error is always one line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
+def _show(v: Any, limit: int = 60) -> str:
+    r = repr(v)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
+def _fmt(x: float | None, missing: str) -> str:
+    return missing if x is None else f"{x:g}"
+
+
+def check_number(source: str, field_name: str, v: Any, lo: float | None = None, hi: float | None = None) -> float:
+    """A finite number in [lo, hi], else ScenarioError(source, field, reason). File values and CLI values alike."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ScenarioError(source, field_name, f"expected a number, got {_show(v)}")
+    if isinstance(v, int) and abs(v) > 1e300:
+        raise ScenarioError(source, field_name, f"{_show(v)} is out of range [{_fmt(lo, '-inf')}, {_fmt(hi, 'inf')}]")
+    f = float(v)
+    if not math.isfinite(f):
+        raise ScenarioError(source, field_name, f"{f} is not a finite number")
+    if (lo is not None and f < lo) or (hi is not None and f > hi):
+        raise ScenarioError(source, field_name, f"{f:g} is out of range [{_fmt(lo, '-inf')}, {_fmt(hi, 'inf')}]")
+    return f
+
+
+def check_integer(source: str, field_name: str, v: Any, lo: int | None = None, hi: int | None = None) -> int:
+    """An integer in [lo, hi], else ScenarioError(source, field, reason)."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ScenarioError(source, field_name, f"expected an integer, got {_show(v)}")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        shown = str(v) if abs(v) < 10**30 else _show(v)
+        raise ScenarioError(source, field_name, f"{shown} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+    return int(v)
+
+
+def safe_name(text: str, default: str = "scenario") -> str:
+    """`text` as a run-folder name: letters, digits, '.', '_', '-' (others become '-'), starting with a
+    letter or digit, at most MAX_NAME characters; never a path."""
+    out = re.sub(r"[^A-Za-z0-9._-]+", "-", text).lstrip(".-_")[:MAX_NAME].rstrip(".-_")
+    return out or default
+
+
+def is_safe_name(text: str) -> bool:
+    return len(text) <= MAX_NAME and _SAFE_NAME.fullmatch(text) is not None
 
 
 @dataclass(frozen=True)
@@ -333,10 +406,16 @@ def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
             raise ScenarioError(s, "scenario", f"no such file or built-in scenario (built-ins: {known})")
     shown = _display_path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        if not path.is_file():
+            raise ScenarioError(shown, "file", "not a regular file")
+        with path.open("rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+        if len(raw) > MAX_FILE_BYTES:
+            raise ScenarioError(shown, "file", f"larger than {MAX_FILE_BYTES // 1024} KiB: not a scenario")
+        text = raw.decode("utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise ScenarioError(shown, "file", f"cannot read: {e}") from None
-    return parse_scenario(text, source=shown, default_name=path.stem)
+    return parse_scenario(text, source=shown, default_name=safe_name(path.stem))
 
 
 def parse_scenario(text: str, source: str = "<string>", default_name: str = "scenario") -> Scenario:
@@ -344,7 +423,13 @@ def parse_scenario(text: str, source: str = "<string>", default_name: str = "sce
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(source, "toml", str(e)) from None
-    return _build(_Table(data, source, ""), default_name)
+    except RecursionError:
+        raise ScenarioError(source, "toml", "nested too deeply") from None
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise ScenarioError(source, "toml", str(e)) from None
+    sc = _build(_Table(data, source, ""), default_name)
+    validate_scenario(sc, source)
+    return sc
 
 
 class _Table:
@@ -372,48 +457,53 @@ class _Table:
         return self.data.get(key, default)
 
     def num(self, key: str, default: float, lo: float | None = None, hi: float | None = None) -> float:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            self.fail(key, f"expected a number, got {v!r}")
-        v = float(v)
-        if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
-            self.fail(key, f"{v:g} is out of range [{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]")
-        return v
+        return check_number(self.source, self.where(key), self.raw(key, default), lo, hi)
 
     def integer(self, key: str, default: int, lo: int | None = None, hi: int | None = None) -> int:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            self.fail(key, f"expected an integer, got {v!r}")
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            self.fail(key, f"{v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
-        return int(v)
+        return check_integer(self.source, self.where(key), self.raw(key, default), lo, hi)
 
     def flag(self, key: str, default: bool) -> bool:
         v = self.raw(key, default)
         if not isinstance(v, bool):
-            self.fail(key, f"expected true or false, got {v!r}")
+            self.fail(key, f"expected true or false, got {_show(v)}")
         return v
 
-    def text(self, key: str, default: str) -> str:
+    def text(self, key: str, default: str, max_len: int = 10_000) -> str:
         v = self.raw(key, default)
         if not isinstance(v, str):
-            self.fail(key, f"expected a string, got {v!r}")
+            self.fail(key, f"expected a string, got {_show(v)}")
+        if len(v) > max_len:
+            self.fail(key, f"longer than {max_len} characters")
         return str(v)
 
     def sub(self, key: str) -> _Table:
         return _Table(self.raw(key, {}), self.source, self.where(key))
 
-    def points(self, key: str, min_len: int = 0) -> tuple[Point, ...]:
+    def points(self, key: str, min_len: int = 0, bounds: tuple[float, float] = (MAX_COORD_M, MAX_COORD_M),
+               units: str = "m") -> tuple[Point, ...]:
+        """[a, b] pairs of finite numbers with |a| <= bounds[0], |b| <= bounds[1]."""
         v = self.raw(key, [])
         if not isinstance(v, list):
-            self.fail(key, f"expected a list of [a, b] pairs, got {v!r}")
+            self.fail(key, f"expected a list of [a, b] pairs, got {_show(v)}")
+        if len(v) > MAX_POINTS:
+            self.fail(key, f"{len(v)} points, more than {MAX_POINTS}")
         out: list[Point] = []
         for i, p in enumerate(v):
             ok = isinstance(p, list) and len(p) == 2
             ok = ok and all(isinstance(c, int | float) and not isinstance(c, bool) for c in p)
             if not ok:
-                self.fail(f"{key}[{i}]", f"expected a pair of numbers, got {p!r}")
-            out.append((float(p[0]), float(p[1])))
+                self.fail(f"{key}[{i}]", f"expected a pair of numbers, got {_show(p)}")
+            pair = []
+            for c, bound in zip(p, bounds, strict=True):
+                if isinstance(c, int) and abs(c) > 1e300:
+                    self.fail(f"{key}[{i}]", f"{_show(c)} is beyond ±{bound:g} {units}")
+                c = float(c)
+                if not math.isfinite(c):
+                    self.fail(f"{key}[{i}]", f"{p!r}: coordinates must be finite numbers")
+                if abs(c) > bound:
+                    self.fail(f"{key}[{i}]", f"{c:g} is beyond ±{bound:g} {units}")
+                pair.append(c)
+            out.append((pair[0], pair[1]))
         if v and len(out) < min_len:
             self.fail(key, f"needs at least {min_len} points, got {len(out)}")
         return tuple(out)
@@ -425,10 +515,13 @@ class _Table:
 
 
 def _build(root: _Table, default_name: str) -> Scenario:
-    name = root.text("name", default_name)
+    name = root.text("name", safe_name(default_name), max_len=1000)
+    if root.has("name") and not is_safe_name(name):
+        root.fail("name", f"{_show(name)} is not a safe run-folder name (letters, digits, '.', '_', '-', "
+                          f"starting with a letter or digit, at most {MAX_NAME}; e.g. {safe_name(name)!r})")
     description = root.text("description", "")
-    duration = root.num("duration_s", 180.0, lo=1.0, hi=86_400.0)
-    seed = root.integer("seed", 1, lo=0)
+    duration = root.num("duration_s", 180.0, *DURATION_RANGE)
+    seed = root.integer("seed", 1, lo=0, hi=MAX_SEED)
     origin = _origin(root.sub("origin"))
     agents = _agents(root.sub("agents"))
     area = _area(root.sub("area"), origin, agents.count)
@@ -459,7 +552,7 @@ def _origin(t: _Table) -> Origin:
 
 
 def _agents(t: _Table) -> Agents:
-    count = t.integer("count", 4, lo=1, hi=256)
+    count = t.integer("count", 4, lo=1, hi=MAX_AGENTS)
     layout = t.text("layout", "line")
     if layout not in HOME_LAYOUTS:
         t.fail("layout", f"unknown layout {layout!r} (expected one of {', '.join(HOME_LAYOUTS)})")
@@ -474,11 +567,15 @@ def _agents(t: _Table) -> Agents:
 def _polygon(t: _Table, origin: Origin, required: bool) -> tuple[Point, ...]:
     """`polygon` in local metres [north, east], or `polygon_latlon` in degrees [lat, lon]."""
     local = t.points("polygon", min_len=3)
-    geo = t.points("polygon_latlon", min_len=3)
+    geo = t.points("polygon_latlon", min_len=3, bounds=(90.0, 180.0), units="degrees")
     if local and geo:
         t.fail("polygon_latlon", "give either polygon (metres) or polygon_latlon (degrees), not both")
     if geo:
         local = tuple(geo_to_local(origin, lat, lon) for lat, lon in geo)
+        for i, (n, e) in enumerate(local):
+            if max(abs(n), abs(e)) > MAX_COORD_M:
+                t.fail(f"polygon_latlon[{i}]", f"{max(abs(n), abs(e)) / 1000:.0f} km from the origin, beyond "
+                                               f"{MAX_COORD_M / 1000:g} km")
     if local and polygon_area(local) < 1.0:
         t.fail("polygon", "polygon has no area")
     if required and not local:
@@ -567,22 +664,46 @@ def _targets(t: _Table) -> Targets:
     return Targets(count, positions)
 
 
-def _known_params(group: str) -> dict[str, tuple[float, float]] | None:
-    """Names (and ranges) of a parameter group from the part that owns it; None = not checkable here."""
+# [params.planner]: the names companion.config.SwarmConfig.from_scenario reads (any case), with the ranges
+# in which the swarm still makes sense (rates that the world's tick can keep, fractions 0..1, altitudes).
+PLANNER_PARAMS: dict[str, tuple[float, float]] = {
+    "W_D": (0.0, 1000.0), "LAMBDA_DEG": (0.0, 1e6), "W_WORK": (0.0, 1000.0),
+    "AGENT_TIMEOUT_S": (0.1, 600.0), "RATE_HZ": (1.0, 250.0), "STATE_RATE_HZ": (0.1, 50.0),
+    "RTB_BASE_ALT_M": (2.0, 500.0), "RTB_STEP_M": (1.0, 100.0), "RELAY_HOP_M": (10.0, 1e6),
+    "BATTERY_RETURN": (0.0, 1.0), "BATTERY_LAND": (0.0, 1.0), "CONTINGENCY_WAIT_S": (0.0, 3600.0),
+    "START_S": (0.0, DURATION_RANGE[1]), "ROSTER_GRACE_S": (0.0, 600.0),
+}  # fmt: skip
+# [params.fmu]: ranges of fmu_gateway.params.FmuParams (its own validate() only checks signs). A field not
+# listed here is only required to be finite.
+FMU_PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "FMU_RATE_HZ": (1.0, 1000.0), "TAU_MAX": (0.001, 10.0), "EPS_RPM": (1.0, 10_000.0),
+    "N_PERSIST_RPM": (1, 100_000), "MOTOR_TAU": (0.001, 10.0), "MOTOR_RPM_MAX": (100.0, 100_000.0),
+    "MOTOR_V_NOM": (1.0, 100.0), "V_CRIT": (0.0, 100.0), "N_PERSIST_BATT": (1, 100_000),
+    "HDOP_MAX": (0.1, 100.0), "GNSS_MIN_FIX": (0, 6), "N_PERSIST_GNSS": (1, 100_000),
+    "TAU_TIMEOUT": (0.01, 600.0), "SNR_MIN": (-50.0, 100.0), "N_PERSIST_SNR": (1, 100_000),
+    "STALE_PERIODS": (1.0, 10_000.0), "STALE_MIN_S": (0.0, 60.0), "STARTUP_GRACE_S": (0.0, 600.0),
+    "V_SAFE": (0.1, 30.0), "RTB_ALT": (0.0, 500.0), "SCM_GRACE_S": (0.0, 600.0), "FMU_HB_TIMEOUT": (0.01, 60.0),
+}  # fmt: skip
+
+
+def _known_params(group: str) -> tuple[dict[str, tuple[float, float]], set[str]] | None:
+    """Names, ranges and integer-valued names of a parameter group; None = the owner is not installed."""
     try:
         if group == "fmu":
             from dataclasses import fields
 
             from fmu_gateway.params import FmuParams
 
-            return {f.name: (-math.inf, math.inf) for f in fields(FmuParams)}
+            fs = fields(FmuParams)
+            ranges = {f.name: FMU_PARAM_RANGES.get(f.name, (-1e300, 1e300)) for f in fs}
+            return ranges, {f.name for f in fs if f.type in (int, "int")}
         if group == "vehicle":
             from sim_bridge.vehicle import PARAM_SPECS
 
-            return {k: (v.lo, v.hi) for k, v in PARAM_SPECS.items()}
+            return {k: (v.lo, v.hi) for k, v in PARAM_SPECS.items()}, set()
     except ImportError:
         return None
-    return None  # planner: the companion takes free-form tuning values
+    return dict(PLANNER_PARAMS), set()
 
 
 def _params(t: _Table) -> Params:
@@ -592,25 +713,122 @@ def _params(t: _Table) -> Params:
         known = _known_params(g) if sub.data else None
         vals: dict[str, float] = {}
         for k in list(sub.data):
-            if not k.replace("_", "").isalnum():
+            if not (k.replace("_", "").isalnum() and k.isascii()):
                 sub.fail(k, "parameter names are letters, digits and _")
-            if known is not None and k not in known:
-                sub.fail(k, f"unknown {g} parameter (expected one of {', '.join(sorted(known))})")
-            lo, hi = known[k] if known is not None else (None, None)
-            vals[k] = sub.num(k, 0.0, lo=None if lo == -math.inf else lo, hi=None if hi == math.inf else hi)
+            name = k.upper() if g == "planner" else k  # the companion reads its names in any case
+            if known is not None and name not in known[0]:
+                sub.fail(k, f"unknown {g} parameter (expected one of {', '.join(sorted(known[0]))})")
+            lo, hi = known[0][name] if known is not None else (-1e300, 1e300)
+            vals[k] = sub.num(k, 0.0, lo=lo, hi=hi)
+            if known is not None and name in known[1] and not vals[k].is_integer():
+                sub.fail(k, f"{vals[k]:g}: expected a whole number")
         sub.done()
         groups[g] = vals
+    if groups["fmu"]:
+        try:
+            from fmu_gateway.errors import SmiConfigError
+            from fmu_gateway.params import FmuParams
+        except ImportError:
+            pass
+        else:
+            try:
+                FmuParams().with_updates(**groups["fmu"])
+            except SmiConfigError as e:
+                t.fail("fmu", str(e))
     t.done()
     return Params(groups["fmu"], groups["vehicle"], groups["planner"])
+
+
+# ---------------------------------------------------------------- checks of the whole scenario
+
+
+def validate_scenario(sc: Scenario, source: str | None = None) -> None:
+    """What one field cannot say alone; the file's loader and the CLI overrides both end here.
+    Raises ScenarioError naming `source` (default the scenario's file), the field and the reason."""
+    src = source or sc.source
+    _check_grid(sc, src)
+    _check_corridors(sc, src)
+
+
+def grid_estimate(polygon: tuple[Point, ...] | list[Point], cell_m: float) -> tuple[float, float]:
+    """(cells the coverage grid will hold, at most; cells of the bounding box the builder visits),
+    from the geometry alone: nothing is allocated."""
+    ns, es = [p[0] for p in polygon], [p[1] for p in polygon]
+    rows = max(1.0, math.ceil((max(ns) - min(ns)) / cell_m))
+    cols = max(1.0, math.ceil((max(es) - min(es)) / cell_m))
+    perimeter = sum(math.dist(polygon[i], polygon[(i + 1) % len(polygon)]) for i in range(len(polygon)))
+    inside = polygon_area(polygon) / cell_m**2 + perimeter / cell_m + len(polygon)
+    return min(rows * cols, inside), rows * cols
+
+
+def _check_grid(sc: Scenario, src: str) -> None:
+    poly, cell, n = sc.area.polygon, sc.area.cell_m, sc.agents.count
+    cells, scan = grid_estimate(poly, cell)
+    ns, es = [p[0] for p in poly], [p[1] for p in poly]
+    size = f"a {max(ns) - min(ns):.0f} x {max(es) - min(es):.0f} m area in {cell:g} m cells"
+    need = cells * GRID_BYTES_PER_CELL * n
+    if cells > MAX_GRID_CELLS or scan > MAX_GRID_SCAN or need > MAX_GRID_BYTES:
+        # the smallest cell edge that passes all three bounds (area and scan scale with 1/cell^2)
+        k = max(cells / MAX_GRID_CELLS, scan / MAX_GRID_SCAN, need / MAX_GRID_BYTES)
+        hint = math.ceil(cell * math.sqrt(k) * 1.05 * 10) / 10
+        raise ScenarioError(src, "area.cell_m", f"{size} is a grid of ~{cells:.3g} cells ({scan:.3g} visited), needing "
+                            f"~{_bytes(need)} for {n} agents; the limits are {MAX_GRID_CELLS} cells (16-bit cell numbers "
+                            f"on the mesh) and {_bytes(MAX_GRID_BYTES)}: use cell_m >= {hint:g} or a smaller area")
+
+
+def _bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} TiB"
+
+
+def _check_corridors(sc: Scenario, src: str) -> None:
+    """Every agent's RTB corridor (paper §IV-B: an altitude per agent id, companion.config's rule) must lie
+    inside the geofence's altitude band and, as RTL_RETURN_ALT, inside that parameter's range."""
+    try:
+        from companion.config import SwarmConfig
+        from sim_bridge.vehicle import PARAM_SPECS
+    except ImportError:
+        return
+    fence_lo, fence_hi = sc.geofence.alt_min_m, sc.geofence.alt_max_m
+    rtl = PARAM_SPECS["RTL_RETURN_ALT"]
+    explicit_rtl = "RTL_RETURN_ALT" in sc.params.vehicle  # then vehicle_params keeps the scenario's value
+    limit = fence_hi if explicit_rtl else min(fence_hi, rtl.hi)
+
+    def span(count: int) -> tuple[float, float, float, float]:
+        fsm = SwarmConfig.from_scenario(replace(sc, agents=replace(sc.agents, count=count, homes=()))).fsm
+        return fsm.corridor_alt(0), fsm.corridor_alt(count - 1), fsm.rtb_base_alt_m, fsm.rtb_step_m
+
+    n = sc.agents.count
+    bottom, top, base, step = span(n)
+    if bottom < fence_lo:
+        raise ScenarioError(src, "params.planner.RTB_BASE_ALT_M", f"the lowest RTB corridor, {bottom:g} m, is below "
+                            f"geofence.alt_min_m = {fence_lo:g} m")
+    if top <= limit:
+        return
+    lo, hi = 1, n - 1  # the most agents whose corridors fit, by bisection (the step depends on the count)
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if span(mid)[1] <= limit:
+            lo = mid
+        else:
+            hi = mid - 1
+    fits = lo if span(lo)[1] <= limit else 0
+    what = f"geofence.alt_max_m = {fence_hi:g} m" if limit == fence_hi else f"RTL_RETURN_ALT's limit of {rtl.hi:g} m"
+    raise ScenarioError(src, "agents.count", f"{n} agents need RTB corridors up to {top:g} m ({base:g} m + {n - 1} x "
+                        f"{step:g} m), above {what}: at most {fits} agents fit; raise geofence.alt_max_m or lower "
+                        "[params.planner] RTB_BASE_ALT_M / RTB_STEP_M")
 
 
 # ---------------------------------------------------------------- overrides
 
 
-def with_agents(sc: Scenario, n: int) -> Scenario:
-    """The scenario flown by `n` agents: homes regenerated from the layout; faults on missing agents dropped."""
-    if n < 1:
-        raise ScenarioError(sc.source, "agents.count", f"--agents must be >= 1, got {n}")
+def with_agents(sc: Scenario, n: int, source: str = "--agents") -> Scenario:
+    """The scenario flown by `n` agents: homes regenerated from the layout; faults on missing agents dropped.
+    The same limits as `agents.count` in a file (ScenarioError naming `source`)."""
+    check_integer(source, "agents.count", n, 1, MAX_AGENTS)
     if n == sc.agents.count:
         return sc
     kept = tuple(f for f in sc.faults if f.agent < n)
@@ -619,17 +837,18 @@ def with_agents(sc: Scenario, n: int) -> Scenario:
     agents = replace(sc.agents, count=n, homes=())
     if sc.agents.homes:
         notes.append(f"explicit homes replaced by a {sc.agents.layout} layout for {n} agents")
-    return replace(sc, agents=agents, faults=kept, notes=tuple(notes))
+    out = replace(sc, agents=agents, faults=kept, notes=tuple(notes))
+    validate_scenario(out, source)
+    return out
 
 
 def with_overrides(sc: Scenario, seed: int | None = None, duration_s: float | None = None) -> Scenario:
-    """`--seed` and `--duration`; faults after the new end are dropped with a note."""
+    """`--seed` and `--duration`, within the file's limits; faults after the new end are dropped with a note."""
     out = sc
     if seed is not None:
-        out = replace(out, seed=seed)
+        out = replace(out, seed=check_integer("--seed", "seed", seed, 0, MAX_SEED))
     if duration_s is not None:
-        if duration_s <= 0:
-            raise ScenarioError(sc.source, "duration_s", f"--duration must be > 0, got {duration_s:g}")
+        duration_s = check_number("--duration", "duration_s", duration_s, *DURATION_RANGE)
         late = [f for f in out.faults if f.t_s > duration_s]
         notes = out.notes + tuple(f"fault {f.kind} at {f.t_s:g} s dropped: after --duration {duration_s:g}" for f in late)
         out = replace(out, duration_s=duration_s, faults=tuple(f for f in out.faults if f.t_s <= duration_s), notes=notes)
@@ -639,11 +858,15 @@ def with_overrides(sc: Scenario, seed: int | None = None, duration_s: float | No
 # ---------------------------------------------------------------- writing back
 
 
+_TOML_ESCAPES = {"\\": "\\\\", '"': '\\"', "\n": "\\n", "\t": "\\t", "\r": "\\r", "\b": "\\b", "\f": "\\f"}
+
+
 def _tv(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + "".join(_TOML_ESCAPES.get(c) or (f"\\u{ord(c):04x}" if ord(c) < 32 or ord(c) == 127 else c)
+                             for c in v) + '"'
     if isinstance(v, float):
         return repr(v)
     if isinstance(v, int):

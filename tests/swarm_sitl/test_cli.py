@@ -43,8 +43,11 @@ def test_unknown_scenario_name_is_refused(tmp_path):
 def test_keys_are_generated_private_and_kept(tmp_path, capsys):
     d = tmp_path / "keys"
     assert main(["keys", "--agents", "2", "--dir", str(d)]) == 0
+    from sitl_core.keys import KINDS, key_name
+
     files = sorted(p.name for p in d.iterdir())
-    assert files == ["agent0.link.key", "agent0.smi.key", "agent1.link.key", "agent1.smi.key", "swarm.key"]
+    assert files == sorted(key_name(k, i if kind.per_agent else None) for k, kind in KINDS.items()
+                           for i in (range(2) if kind.per_agent else (0,)))  # one key per trust boundary
     for p in d.iterdir():
         assert stat.S_IMODE(os.stat(p).st_mode) == 0o600
     before = (d / "swarm.key").read_text()

@@ -29,7 +29,7 @@ from swarm_sitl.scenario import load_scenario
 # The contract, written out independently of the code under test: field -> JSON type(s).
 CONTRACT_TOP = {"scenario": str, "mode": str, "seed": int, "agents": int, "sim_time_s": float, "wall_time_s": float,
                 "real_time_factor": float, "faults": list, "coverage": dict, "tasks": dict, "targets": dict,
-                "safety": dict, "security": dict}  # fmt: skip
+                "safety": dict, "security": dict, "complete": bool, "reason": type(None)}  # fmt: skip
 CONTRACT_FAULT = {"agent", "kind", "onset_s", "detected_s", "enforced_s", "propagated_s", "reallocated_s",
                   "health_vector", "contained", "max_tilt_deg"}  # fmt: skip
 CONTRACT_PARTS = {
@@ -94,6 +94,11 @@ def test_summary_round_trip_matches_the_contract(tmp_path: Path) -> None:
         (lambda d: d["security"].update(rejected_replay=None), "security.rejected_replay"),
         (lambda d: d["safety"].pop("crashes"), "safety.crashes"),
         (lambda d: d.update(tasks=[]), "tasks"),
+        (lambda d: d.pop("complete"), "complete"),
+        (lambda d: d.update(complete="yes"), "complete"),
+        (lambda d: d.update(reason=3), "reason"),
+        (lambda d: d.update(complete=False), "reason"),  # an incomplete run says why
+        (lambda d: d.update(reason="SIGINT"), "reason"),  # a complete one has no reason
     ],
 )
 def test_validate_summary_names_the_offending_field(mutate, field: str) -> None:  # type: ignore[no-untyped-def]
@@ -162,3 +167,52 @@ def test_recorder_throttles_and_saves_what_the_report_needs(tmp_path: Path) -> N
     assert geo["area"][0] == [20.0, -40.0] and len(geo["sectors"]) == 1 and set(geo["homes"]) == {"A", "B", "C", "D"}
     assert geo["sector_cells"] == [[[25, -35], [35, -35]], [[25, -25]]] and geo["searched_cells"] == [[25, -35]]
     assert geo["alt_band"] == [0.0, 60.0] and len(geo["targets"]) == 3 and geo["scenario"] == "conops-motor-fault"
+
+
+# ----------------------------------------------------------------- fresh folders, incomplete runs (issue 12)
+def test_the_same_out_twice_gets_a_fresh_folder_never_the_old_one(tmp_path: Path) -> None:
+    first = RunFolder.create(tmp_path / "run", "x")
+    first.events.write_text('{"t": 0, "agent": null, "event": "old"}\n')
+    second = RunFolder.create(tmp_path / "run", "x")
+    third = RunFolder.create(tmp_path / "run", "x")
+    assert second.path == tmp_path / "run-2" and third.path == tmp_path / "run-3"
+    assert not second.events.exists()  # nothing of the first run is appended to
+    empty = tmp_path / "made-for-it"
+    empty.mkdir()
+    assert RunFolder.create(empty, "x").path == empty  # an empty --out (mktemp -d) is used as it is
+
+
+@pytest.mark.parametrize("name", ["../../escaped-run", "/etc/abs", "a\nb\x07c", "..", ""])
+def test_a_default_folder_is_always_inside_the_root_with_a_safe_name(tmp_path: Path, name: str) -> None:
+    root = tmp_path / "runs"
+    f = RunFolder.create(None, name, root=root)
+    assert f.path.parent == root and f.path.is_dir()
+    assert all(c.isalnum() or c in "._-" for c in f.path.name) and not f.path.name.startswith(".")
+
+
+def test_a_folder_that_cannot_be_made_is_one_line(tmp_path: Path) -> None:
+    from swarm_sitl.runfolder import RunFolderError
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    with pytest.raises(RunFolderError) as ei:
+        RunFolder.create(blocker / "run", "x")
+    assert "a-file" in str(ei.value) and "\n" not in str(ei.value)
+
+
+def test_incomplete_summary_is_valid_and_says_why(tmp_path: Path) -> None:
+    from swarm_sitl.runfolder import incomplete_summary
+
+    d = incomplete_summary("x", "lockstep", 1, 4, "interrupted by SIGTERM", sim_time_s=3.25)
+    validate_summary(d)
+    assert d["complete"] is False and d["reason"] == "interrupted by SIGTERM" and d["sim_time_s"] == 3.25
+    write_summary(tmp_path, d)
+    assert read_summary(tmp_path) == d
+    assert Summary.from_dict(d).to_dict() == d
+
+
+def test_geometry_with_a_non_finite_number_is_refused_not_written(tmp_path: Path) -> None:
+    folder = RunFolder.create(tmp_path / "r", "x")
+    with Recorder(folder) as rec, pytest.raises(ValueError):
+        rec.set_geometry([(0.0, 0.0), (0.0, float("nan")), (1.0, 1.0)])
+    assert not folder.geometry.exists() or json.loads(folder.geometry.read_text())
