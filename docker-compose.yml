@@ -2,6 +2,7 @@
 # Keys: run `swarm-sitl keys --agents N` first (writes ./keys/, never committed).
 # QGroundControl: UDP link to 127.0.0.1:14550.  MAVSDK agent i: udpout://127.0.0.1:<14540+i>
 # (14700+i from the 11th agent on); the containers listen, the client sends first.
+# Run folder: ./runs/<scenario>-<time>/, written at the end of the scenario or on `down`.
 version: "3.8"
 
 services:
@@ -11,6 +12,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     hostname: agent-a-sim
     cap_add:
       - NET_ADMIN
@@ -40,7 +43,9 @@ services:
       - "--api-url"
       - "udpin://0.0.0.0:14540"
       - "--gcs-url"
-      - "udpout://gcs-relay:14560"
+      - "udpout://gcs-relay:15500"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent0_smi_core
         target: agent0.smi-core.key
@@ -53,6 +58,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-a-sim"
     depends_on:
       - agent-a-sim
@@ -70,6 +77,8 @@ services:
       - "conops-motor-fault"
       - "--keys"
       - "/run/secrets"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent0_smi_core
         target: agent0.smi-core.key
@@ -88,6 +97,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-a-sim"
     depends_on:
       - agent-a-fmu
@@ -111,6 +122,8 @@ services:
       - "/run/secrets"
       - "--mesh-bind"
       - "0.0.0.0:14600"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: swarm
         target: swarm.key
@@ -143,6 +156,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     hostname: agent-b-sim
     cap_add:
       - NET_ADMIN
@@ -172,7 +187,9 @@ services:
       - "--api-url"
       - "udpin://0.0.0.0:14541"
       - "--gcs-url"
-      - "udpout://gcs-relay:14560"
+      - "udpout://gcs-relay:15510"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent1_smi_core
         target: agent1.smi-core.key
@@ -185,6 +202,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-b-sim"
     depends_on:
       - agent-b-sim
@@ -202,6 +221,8 @@ services:
       - "conops-motor-fault"
       - "--keys"
       - "/run/secrets"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent1_smi_core
         target: agent1.smi-core.key
@@ -220,6 +241,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-b-sim"
     depends_on:
       - agent-b-fmu
@@ -243,6 +266,8 @@ services:
       - "/run/secrets"
       - "--mesh-bind"
       - "0.0.0.0:14600"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: swarm
         target: swarm.key
@@ -275,6 +300,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     hostname: agent-c-sim
     cap_add:
       - NET_ADMIN
@@ -304,7 +331,9 @@ services:
       - "--api-url"
       - "udpin://0.0.0.0:14542"
       - "--gcs-url"
-      - "udpout://gcs-relay:14560"
+      - "udpout://gcs-relay:15520"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent2_smi_core
         target: agent2.smi-core.key
@@ -317,6 +346,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-c-sim"
     depends_on:
       - agent-c-sim
@@ -334,6 +365,8 @@ services:
       - "conops-motor-fault"
       - "--keys"
       - "/run/secrets"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent2_smi_core
         target: agent2.smi-core.key
@@ -352,6 +385,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-c-sim"
     depends_on:
       - agent-c-fmu
@@ -375,6 +410,8 @@ services:
       - "/run/secrets"
       - "--mesh-bind"
       - "0.0.0.0:14600"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: swarm
         target: swarm.key
@@ -407,6 +444,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     hostname: agent-d-sim
     cap_add:
       - NET_ADMIN
@@ -436,7 +475,9 @@ services:
       - "--api-url"
       - "udpin://0.0.0.0:14543"
       - "--gcs-url"
-      - "udpout://gcs-relay:14560"
+      - "udpout://gcs-relay:15530"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent3_smi_core
         target: agent3.smi-core.key
@@ -449,6 +490,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-d-sim"
     depends_on:
       - agent-d-sim
@@ -466,6 +509,8 @@ services:
       - "conops-motor-fault"
       - "--keys"
       - "/run/secrets"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: agent3_smi_core
         target: agent3.smi-core.key
@@ -484,6 +529,8 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     network_mode: "service:agent-d-sim"
     depends_on:
       - agent-d-fmu
@@ -507,6 +554,8 @@ services:
       - "/run/secrets"
       - "--mesh-bind"
       - "0.0.0.0:14600"
+      - "--runs"
+      - "/runs"
     secrets:
       - source: swarm
         target: swarm.key
@@ -539,21 +588,25 @@ services:
       context: .
       dockerfile: docker/Dockerfile
     init: true
+    volumes:
+      - "./runs:/runs"
     networks:
       - swarm
     ports:
       - "127.0.0.1:14550:14550/udp"
     environment:
-      SWARM_SITL_COMPONENT: "relay"
+      SWARM_SITL_COMPONENT: "world"
     command:
-      - "python"
-      - "-m"
-      - "swarm_sitl.compose"
-      - "relay"
-      - "--gcs"
+      - "swarm-sitl"
+      - "node"
+      - "world"
+      - "--scenario"
+      - "conops-motor-fault"
+      - "--runs"
+      - "/runs"
+      - "--gcs-listen"
       - "0.0.0.0:14550"
-      - "--vehicles"
-      - "0.0.0.0:14560"
+    stop_grace_period: 90s
     restart: "no"
 
 networks:

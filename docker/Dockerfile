@@ -6,12 +6,12 @@
 # base with iproute2 and that environment: no pip cache, no build tools, no sources, no tests of the
 # dependencies, and no keys (the root .dockerignore is an allowlist; keys are docker secrets at run time).
 #
-# The containers run components and the GCS relay; they write no run folder, so the packages only the
-# report and `swarm-sitl analyze` import (matplotlib, scipy: about 200 MB) are left out. To have them:
+# The containers run the components and the world (relay, faults, run folder, report.html: matplotlib);
+# scipy, which only `swarm-sitl analyze` imports, is left out. To have it:
 #   docker build --build-arg SKIP_PACKAGES= -f docker/Dockerfile -t swarm-sitl:latest .
 
 FROM python:3.11-slim AS build
-ARG SKIP_PACKAGES="matplotlib scipy"
+ARG SKIP_PACKAGES="scipy"
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PATH=/opt/venv/bin:$PATH
@@ -60,7 +60,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     MPLBACKEND=Agg
 
 # Every component and the relay import in this image (fails the build, not the first `up`).
-RUN python -B -c "import sim_bridge.process, fmu_gateway.__main__, companion.__main__, swarm_sitl.node, swarm_sitl.compose"
+RUN python -B -c "import sim_bridge.process, fmu_gateway.__main__, companion.__main__, swarm_sitl.node, swarm_sitl.compose, swarm_sitl.compose_world, swarm_sitl.report"
 
 ENTRYPOINT ["/opt/venv/bin/swarm-sitl-entrypoint"]
 CMD ["swarm-sitl", "--help"]

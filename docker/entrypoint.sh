@@ -9,10 +9,15 @@
 # The fallback needs IPv6, which Docker disables in containers on a bridge without it: the compose file
 # sets net.ipv6.conf.{all,lo}.disable_ipv6=0 on the sim service; this script says so when it is still off.
 #
+# The world (SWARM_SITL_COMPONENT=world: relay, faults, run folder) needs no SMI and is exec'ed as is.
+# umask 022: what the containers write into the bind-mounted ./runs is readable by the host user (the
+# world also hands the run folder to the owner of ./runs when the run ends).
+#
 # Scenario: when SWARM_SITL_SCENARIO_TOML is set (compose embeds a scenario that is not a built-in of the
 # image), its text is written to $SWARM_SITL_SCENARIO_FILE (default /run/swarm-sitl/scenario.toml),
 # which the component's `--scenario` names.
 set -eu
+umask 022
 
 log() { echo "entrypoint[${SWARM_SITL_COMPONENT:-?}${SWARM_SITL_AGENT:+ agent $SWARM_SITL_AGENT}]: $*" >&2; }
 
@@ -53,7 +58,7 @@ choose_smi() {
   echo "udpmc://"
 }
 
-if [ "${SWARM_SITL_SMI:-auto}" = "auto" ] && [ -n "${SWARM_SITL_COMPONENT:-}" ] && [ "${SWARM_SITL_COMPONENT}" != "relay" ]; then
+if [ "${SWARM_SITL_SMI:-auto}" = "auto" ] && [ -n "${SWARM_SITL_COMPONENT:-}" ] && [ "${SWARM_SITL_COMPONENT}" != "world" ]; then
   SWARM_SITL_SMI="$(choose_smi)"
   export SWARM_SITL_SMI
   log "SMI: $SWARM_SITL_SMI"

@@ -1,4 +1,5 @@
-"""docker-compose for N agents, and the small GCS relay that lets one QGroundControl see them all.
+"""docker-compose for N agents and the world service that injects the scenario's faults, relays MAVLink
+between the vehicles and every ground station, and keeps the run folder.
 
 Per agent X (service names ``agent-x-sim``, ``agent-x-fmu``, ``agent-x-scm``) the three components run
 in three containers that share the sim container's network namespace (``network_mode: service:…``), as
@@ -11,6 +12,13 @@ overlay networks not at all). Docker disables IPv6 in containers on a bridge wit
 sysctls to 0 for its namespace. Keys are docker secrets from ``./keys/`` (``swarm-sitl keys``; never
 committed), each container getting only the keys it needs, under ``/run/secrets/``.
 
+The ``gcs-relay`` service runs ``swarm-sitl node world`` (swarm_sitl.compose_world): vehicle i's GCS link
+lands on its port 15500+10i, ground stations send to its 14550, faults are injected at their times, and
+the run folder is written to ``./runs/<scenario>-<time>/`` (bind-mounted at /runs in every container: the
+nodes write their events, tlogs and SMI captures there) when the scenario's duration is reached or on
+``docker-compose down``, which stops it last (every sim depends on it; ``stop_grace_period`` leaves it
+time to write the report).
+
 Ports published on the host's loopback: ``14540+i`` (MAVSDK, ``udpout://127.0.0.1:14540+i``) on agent
 i's sim, and 14550 on ``gcs-relay`` (QGroundControl: a UDP link to server 127.0.0.1:14550).
 
@@ -20,28 +28,26 @@ entrypoint to ``/run/swarm-sitl/scenario.toml`` in each container, so the contai
 
 Public API:
 - `render_compose(agents, image=IMAGE, scenario=DEFAULT_SCENARIO, keys_dir="./keys", publish_host="127.0.0.1",
-  scenario_toml=None) -> str` (deterministic; the committed docker-compose.yml is `render_compose(4)`).
+  scenario_toml=None, context=".", runs_dir="./runs", host_port_offset=0) -> str` (deterministic; the
+  committed docker-compose.yml is `render_compose(4)`).
 - `plan_compose(scenario=None, agents=None) -> ComposePlan`: what `swarm-sitl compose --scenario --agents`
   renders; a scenario whose ``agents.count`` differs from ``--agents`` is refused (ScenarioError).
-- `compose_main(args) -> int`: the `swarm-sitl compose` command (its options are in swarm_sitl/cli.py).
-- `component_command(component, agent, scenario) -> list[str]`, `api_port(agent) -> int`, `COMPONENTS`, `MESH_PORT`, `GCS_PORT`.
+- `compose_main(args) -> int`: the `swarm-sitl compose` command (its options are in swarm_sitl/cli.py); with
+  `--stack` or `--k8s` the swarm-mode stack or the Kubernetes manifests instead (swarm_sitl.deploy).
+- `component_command(component, agent, scenario) -> list[str]`, `world_command(scenario) -> list[str]`,
+  `api_port(agent) -> int`, `COMPONENTS`, `MESH_PORT`, `GCS_PORT`.
 - `secret_names(agent) -> dict[str, str]` (secret name -> file name inside /run/secrets).
-- `GcsRelay(vehicle_addr, gcs_addr, max_peers=64)`: `.poll(timeout)`, `.run(stop, max_s)`, `.close()`.
-- `relay_main(argv) -> int`; ``python -m swarm_sitl.compose relay --gcs HOST:PORT --vehicles HOST:PORT``.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import selectors
-import socket
 import sys
-import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from sitl_core.keys import HOLDERS, KINDS, PUBLIC_KINDS, key_name
+from swarm_sitl.realtime import Ports
 from swarm_sitl.scenario import (
     DEFAULT_SCENARIO,
     ScenarioError,
@@ -54,12 +60,13 @@ from swarm_sitl.scenario import (
 
 IMAGE = "swarm-sitl:latest"
 GCS_PORT = 14550  # QGroundControl
-GCS_RELAY_VEHICLE_PORT = 14560  # where every sim's GCS stream goes, inside the compose network
 API_PORT = 14540  # + i: MAVSDK / offboard API of agent i
 MESH_PORT = 14600  # companion <-> companion, unicast between agents' namespaces
 COMPONENTS = ("sim", "fmu", "scm")
 SECRETS_DIR = "/run/secrets"
 SCENARIO_FILE = "/run/swarm-sitl/scenario.toml"  # where the entrypoint writes an embedded scenario
+RUNS_MOUNT = "/runs"  # ./runs on the host: the run folder of every container
+WORLD_STOP_GRACE = "90s"  # down: the world merges the events and draws the report after the agents stopped
 MAX_AGENTS = 26 * 27
 # The ff11:: SMI fallback needs IPv6, which Docker turns off in containers on a bridge without it.
 IPV6_SYSCTLS = {"net.ipv6.conf.all.disable_ipv6": "0", "net.ipv6.conf.lo.disable_ipv6": "0"}
@@ -79,10 +86,16 @@ def component_command(component: str, agent: int, scenario: str) -> list[str]:
             "--keys", SECRETS_DIR]  # fmt: skip
     if component == "sim":
         base += ["--api-url", f"udpin://0.0.0.0:{api_port(agent)}",
-                 "--gcs-url", f"udpout://gcs-relay:{GCS_RELAY_VEHICLE_PORT}"]  # fmt: skip
+                 "--gcs-url", f"udpout://gcs-relay:{Ports().relay(agent)}"]  # fmt: skip
     if component == "scm":
         base += ["--mesh-bind", f"0.0.0.0:{MESH_PORT}"]
-    return base
+    return base + ["--runs", RUNS_MOUNT]
+
+
+def world_command(scenario: str) -> list[str]:
+    """The world (gcs-relay service): relay, fault injection, run folder (swarm_sitl.compose_world)."""
+    return ["swarm-sitl", "node", "world", "--scenario", scenario, "--runs", RUNS_MOUNT, "--gcs-listen",
+            f"0.0.0.0:{GCS_PORT}"]  # fmt: skip
 
 
 def _secret(kind: str, agent: int | None) -> tuple[str, str]:
@@ -114,32 +127,52 @@ def _q(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def _service(component: str, agent: int, agents: int, image: str, scenario: str, publish_host: str,
-             embedded: bool = False) -> list[str]:  # fmt: skip
-    a = agent_id(agent).lower()
+@dataclass(frozen=True)
+class _Render:
+    """What every service of one file shares."""
+
+    agents: int
+    image: str
+    scenario: str  # as the containers load it (a built-in's name or SCENARIO_FILE)
+    embedded: bool
+    publish_host: str
+    context: str
+    runs_dir: str
+    host_port_offset: int
+
+    def common(self) -> list[str]:
+        return [f"    image: {self.image}", "    build:", f"      context: {self.context}",
+                "      dockerfile: docker/Dockerfile", "    init: true", "    volumes:",
+                f"      - {_q(f'{self.runs_dir}:{RUNS_MOUNT}')}"]  # fmt: skip
+
+    def publish(self, port: int) -> str:
+        return f"      - {_q(f'{self.publish_host}:{port + self.host_port_offset}:{port}/udp')}"
+
+
+def _service(component: str, agent: int, r: _Render) -> list[str]:
+    a, agents = agent_id(agent).lower(), r.agents
     name = f"agent-{a}-{component}"
     peers = ",".join(f"agent-{agent_id(j).lower()}-sim:{MESH_PORT}" for j in range(agents) if j != agent)
     env = {"SWARM_SITL_AGENT": str(agent), "SWARM_SITL_COMPONENT": component, "SWARM_SITL_SMI": "auto"}
     if component == "scm":
         env["SWARM_SITL_MESH_PEERS"] = peers
     env_lines = [f"      {k}: {_q(v)}" for k, v in env.items()]
-    if embedded:
+    if r.embedded:
         env_lines.append("      SWARM_SITL_SCENARIO_TOML: *scenario")
-    out = [f"  {name}:", f"    image: {image}", "    build:", "      context: .", "      dockerfile: docker/Dockerfile",
-           "    init: true"]  # fmt: skip
+    out = [f"  {name}:", *r.common()]
     if component == "sim":
         # The namespace owner: the fmu/scm containers join it, so its sysctls are theirs too.
         out += ["    hostname: " + name, "    cap_add:", "      - NET_ADMIN", "    sysctls:"]
         out += [f"      {k}: {_q(v)}" for k, v in IPV6_SYSCTLS.items()]
         out += ["    networks:", "      - swarm", "    depends_on:", "      - gcs-relay",  # its GCS link resolves the name
-                "    ports:", f"      - {_q(f'{publish_host}:{api_port(agent)}:{api_port(agent)}/udp')}"]  # fmt: skip
+                "    ports:", r.publish(api_port(agent))]  # fmt: skip
     else:
         prev = "sim" if component == "fmu" else "fmu"
         out += [f"    network_mode: {_q('service:agent-' + a + '-sim')}", "    depends_on:", f"      - agent-{a}-{prev}"]
         if component == "scm":  # it resolves its mesh peers' names when it starts: they must exist by then
             out += [f"      - agent-{agent_id(j).lower()}-sim" for j in range(agents) if j != agent]
     out += ["    environment:"] + env_lines
-    out += ["    command:"] + [f"      - {_q(c)}" for c in component_command(component, agent, scenario)]
+    out += ["    command:"] + [f"      - {_q(c)}" for c in component_command(component, agent, r.scenario)]
     out += ["    secrets:"]
     targets = {}
     for j in range(agents):
@@ -150,6 +183,15 @@ def _service(component: str, agent: int, agents: int, image: str, scenario: str,
     return out
 
 
+def _world_service(r: _Render) -> list[str]:
+    out = ["  gcs-relay:", *r.common(), "    networks:", "      - swarm", "    ports:", r.publish(GCS_PORT),
+           "    environment:", '      SWARM_SITL_COMPONENT: "world"']  # fmt: skip
+    if r.embedded:
+        out.append("      SWARM_SITL_SCENARIO_TOML: *scenario")
+    out += ["    command:"] + [f"      - {_q(c)}" for c in world_command(r.scenario)]
+    return out + [f"    stop_grace_period: {WORLD_STOP_GRACE}", '    restart: "no"']
+
+
 def _yaml_block(text: str) -> list[str]:
     """A YAML literal block scalar (``|``) of `text`, indented for a top-level key."""
     body = text if text.endswith("\n") else text + "\n"
@@ -158,36 +200,38 @@ def _yaml_block(text: str) -> list[str]:
 
 def render_compose(
     agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENARIO, keys_dir: str = "./keys",
-    publish_host: str = "127.0.0.1", scenario_toml: str | None = None,
+    publish_host: str = "127.0.0.1", scenario_toml: str | None = None, context: str = ".",
+    runs_dir: str = "./runs", host_port_offset: int = 0,
 ) -> str:  # fmt: skip
     """The compose file for `agents` agents; same inputs give the same bytes.
 
     `scenario` is what the containers load by name (a built-in of the image). With `scenario_toml`
     the scenario's text is embedded instead and the containers load it from SCENARIO_FILE; `scenario`
-    then only names it in the header."""
+    then only names it in the header. `context` is the build context (the repository root), `runs_dir`
+    the host directory of the run folders, `host_port_offset` shifts the published host ports (a second
+    swarm or a test beside a live one)."""
     if not 1 <= agents <= MAX_AGENTS:
         raise ValueError(f"agents must be 1..{MAX_AGENTS}, got {agents}")
     embedded = scenario_toml is not None
+    gcs, api0 = GCS_PORT + host_port_offset, API_PORT + host_port_offset
     what = f"{agents} agents, scenario {scenario}" + (" (embedded below)" if embedded else "")
     lines = [f"# Generated by `swarm-sitl compose` (swarm_sitl/compose.py): {what}; do not edit by hand.",
              "# Keys: run `swarm-sitl keys --agents N` first (writes ./keys/, never committed).",
-             "# QGroundControl: UDP link to 127.0.0.1:14550.  MAVSDK agent i: udpout://127.0.0.1:<14540+i>",
+             f"# QGroundControl: UDP link to 127.0.0.1:{gcs}.  MAVSDK agent i: udpout://127.0.0.1:<{api0}+i>",
              "# (14700+i from the 11th agent on); the containers listen, the client sends first.",
+             f"# Run folder: {runs_dir}/<scenario>-<time>/, written at the end of the scenario or on `down`.",
              'version: "3.8"', ""]  # fmt: skip
     if scenario_toml is not None:
         lines += [f"# The scenario flown ({scenario}), written to {SCENARIO_FILE} by the entrypoint.",
                   "x-scenario: &scenario |"] + _yaml_block(scenario_toml) + [""]  # fmt: skip
     lines += ["services:"]
-    flown = SCENARIO_FILE if embedded else scenario
+    r = _Render(agents, image, SCENARIO_FILE if embedded else scenario, embedded, publish_host, context, runs_dir,
+                host_port_offset)  # fmt: skip
     for i in range(agents):
         for c in COMPONENTS:
-            lines += _service(c, i, agents, image, flown, publish_host, embedded)
-    lines += ["  gcs-relay:", f"    image: {image}", "    build:", "      context: .", "      dockerfile: docker/Dockerfile",
-              "    init: true", "    networks:", "      - swarm", "    ports:", f"      - {_q(f'{publish_host}:{GCS_PORT}:{GCS_PORT}/udp')}",
-              "    environment:", '      SWARM_SITL_COMPONENT: "relay"', "    command:"]  # fmt: skip
-    lines += [f"      - {_q(c)}" for c in ["python", "-m", "swarm_sitl.compose", "relay", "--gcs", f"0.0.0.0:{GCS_PORT}",
-                                             "--vehicles", f"0.0.0.0:{GCS_RELAY_VEHICLE_PORT}"]]  # fmt: skip
-    lines += ['    restart: "no"', "", "networks:", "  swarm:", "    driver: bridge", "", "secrets:"]
+            lines += _service(c, i, r)
+    lines += _world_service(r)
+    lines += ["", "networks:", "  swarm:", "    driver: bridge", "", "secrets:"]
     every = dict([_secret("swarm", None)])
     for i in range(agents):
         every.update(secret_names(i))
@@ -242,115 +286,47 @@ def compose_main(a: argparse.Namespace) -> int:
     plan = plan_compose(a.scenario, a.agents)
     for note in plan.notes:
         print(f"swarm-sitl compose: note: {note}", file=sys.stderr)
+    if getattr(a, "k8s", False) or getattr(a, "stack", False):
+        return _deploy_files(a, plan)
     text = render_compose(plan.agents, scenario=plan.scenario, scenario_toml=plan.scenario_toml)
-    if a.output == "-":
-        sys.stdout.write(text)
-    else:
-        with open(a.output, "w", encoding="utf-8") as f:
-            f.write(text)
+    if _write(a.output, text):
+        # Made here, by the user: docker would make a missing bind-mount source as root.
+        os.makedirs(os.path.join(os.path.dirname(os.path.abspath(a.output)), "runs"), exist_ok=True)
         how = "embedded in the file" if plan.scenario_toml is not None else "built-in of the image"
-        print(f"wrote {a.output} for {plan.agents} agents, scenario {plan.scenario} ({how})")
+        print(f"wrote {a.output} for {plan.agents} agents, scenario {plan.scenario} ({how}); run folders in ./runs/")
     return 0
 
 
-# ---------------------------------------------------------------- GCS relay
+def _write(output: str, text: str) -> bool:
+    """`text` to stdout for "-", else into the file `output`; True when a file was written."""
+    if output == "-":
+        sys.stdout.write(text)
+        return False
+    with open(output, "w", encoding="utf-8") as f:
+        f.write(text)
+    return True
 
 
-def _addr(s: str) -> tuple[str, int]:
-    host, _, port = s.rpartition(":")
-    return host.strip("[]") or "127.0.0.1", int(port)
+def _deploy_files(a: argparse.Namespace, plan: ComposePlan) -> int:
+    """--stack (one file, default stdout) or --k8s (a directory, default ./k8s): swarm_sitl.deploy."""
+    from swarm_sitl.deploy import render_k8s, render_stack
 
-
-@dataclass
-class GcsRelay:
-    """Fans MAVLink datagrams out: every vehicle's to every GCS, every GCS's to every vehicle.
-
-    Peers are learnt from the source address of what they send (vehicles send first; a GCS such as
-    QGroundControl with a UDP link to this port sends its heartbeat first). At most `max_peers` of each,
-    oldest forgotten first, so a flood of spoofed sources cannot grow memory. The vehicles filter on
-    target_system themselves (FACTS.md), so fanning out GCS commands is safe.
-    """
-
-    vehicle_addr: tuple[str, int]
-    gcs_addr: tuple[str, int]
-    max_peers: int = 64
-    vehicles: dict[tuple[str, int], float] = field(default_factory=dict)
-    gcs: dict[tuple[str, int], float] = field(default_factory=dict)
-    forwarded: int = 0
-
-    def __post_init__(self) -> None:
-        self._v = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        for s, a in ((self._v, self.vehicle_addr), (self._g, self.gcs_addr)):
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            s.bind(a)
-            s.setblocking(False)
-        self.vehicle_addr, self.gcs_addr = self._v.getsockname(), self._g.getsockname()
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(self._v, selectors.EVENT_READ, "vehicle")
-        self._sel.register(self._g, selectors.EVENT_READ, "gcs")
-
-    def _learn(self, peers: dict[tuple[str, int], float], addr: tuple[str, int]) -> None:
-        peers.pop(addr, None)
-        peers[addr] = time.monotonic()
-        while len(peers) > self.max_peers:
-            peers.pop(next(iter(peers)))
-
-    def poll(self, timeout: float = 0.1, max_datagrams: int = 256) -> int:
-        """Forward what has arrived (bounded per call). Returns datagrams handled."""
-        n = 0
-        for key, _ in self._sel.select(timeout):
-            src, dst_sock, learn, targets = (
-                (self._v, self._g, self.vehicles, self.gcs) if key.data == "vehicle" else (self._g, self._v, self.gcs, self.vehicles)
-            )
-            while n < max_datagrams:
-                try:
-                    data, addr = src.recvfrom(65535)
-                except BlockingIOError:
-                    break
-                n += 1
-                self._learn(learn, addr[:2])
-                for t in list(targets):
-                    try:
-                        dst_sock.sendto(data, t)
-                        self.forwarded += 1
-                    except OSError:
-                        targets.pop(t, None)  # gone (ICMP unreachable): learn it again when it speaks
-        return n
-
-    def run(self, stop: Callable[[], bool] = lambda: False, max_s: float | None = None) -> None:
-        t_end = None if max_s is None else time.monotonic() + max_s
-        while not stop() and (t_end is None or time.monotonic() < t_end):
-            self.poll(0.2)
-
-    def close(self) -> None:
-        self._sel.close()
-        self._v.close()
-        self._g.close()
-
-
-def relay_main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m swarm_sitl.compose relay", description=GcsRelay.__doc__.splitlines()[0] if GcsRelay.__doc__ else None)
-    ap.add_argument("--gcs", default=f"127.0.0.1:{GCS_PORT}", help="address the GCS sends to (HOST:PORT)")
-    ap.add_argument("--vehicles", default=f"127.0.0.1:{GCS_RELAY_VEHICLE_PORT}", help="address the vehicles send to")
-    ap.add_argument("--max-s", type=float, default=None, help="stop after this many seconds")
-    a = ap.parse_args(argv)
-    relay = GcsRelay(_addr(a.vehicles), _addr(a.gcs))
-    print(f"gcs-relay: vehicles -> {relay.vehicle_addr[0]}:{relay.vehicle_addr[1]}, GCS -> {relay.gcs_addr[0]}:{relay.gcs_addr[1]}", flush=True)
-    try:
-        relay.run(max_s=a.max_s)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        relay.close()
+    if getattr(a, "k8s", False):
+        out = "k8s" if a.output == "-" else a.output
+        os.makedirs(out, exist_ok=True)
+        for name, text in render_k8s(plan.agents, scenario=plan.scenario, scenario_toml=plan.scenario_toml).items():
+            _write(os.path.join(out, name), text)
+        print(f"wrote {out}/swarm-sitl.yaml and {out}/kustomization.yaml for {plan.agents} agents; "
+              f"cp -r keys {out}/keys, then kubectl apply -k {out}")
+        return 0
+    if _write(a.output, render_stack(plan.agents, scenario=plan.scenario, scenario_toml=plan.scenario_toml)):
+        print(f"wrote {a.output} for {plan.agents} agents (docker stack deploy -c {a.output} swarm-sitl)")
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m swarm_sitl.compose relay …`` (the relay container), else the same as `swarm-sitl compose`."""
+    """``python -m swarm_sitl.compose …``: the same as `swarm-sitl compose`."""
     args = sys.argv[1:] if argv is None else argv
-    if args[:1] == ["relay"]:
-        return relay_main(args[1:])
     from swarm_sitl.cli import main as cli_main
 
     return cli_main(["compose", *args])

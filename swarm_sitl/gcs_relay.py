@@ -13,6 +13,11 @@ socket for all vehicles, like mavlink-router: a GCS sees one peer carrying sysid
 sends is passed to every vehicle, which filters on target_system. So a GCS that answers only the last
 address it heard from (pymavlink, MAVProxy) still reaches every vehicle.
 
+Containers and network namespaces (swarm_sitl.compose_world): `bind_host` is where the vehicle-side
+sockets bind (0.0.0.0 when the vehicles are in other namespaces), and with `listen` the GCS side binds
+that address and learns its ground stations from what they send (a published container port: the GCS
+sends first), at most `MAX_GCS_PEERS`, the oldest forgotten first.
+
 Bounded: each `poll()` drains at most `MAX_DRAIN` datagrams per socket.
 """
 
@@ -31,6 +36,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim_bridge.api import FlightMode
 
 MAX_DRAIN = 256
+MAX_GCS_PEERS = 64  # listening GCS side: a flood of spoofed sources cannot grow memory
 LAUNCHER_SYSID = 250  # not 255 (QGC/MAVProxy) nor 245 (MAVSDK): replies to the launcher are told apart
 LAUNCHER_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER
 MODE_NAMES = {m.custom_mode: m.name for m in FlightMode}
@@ -61,16 +67,19 @@ def _int32_as_float(v: int) -> float:
 
 
 class GcsRelay:
-    def __init__(self, vehicle_ports: list[int], gcs_addr: tuple[str, int],
+    def __init__(self, vehicle_ports: list[int], gcs_addr: tuple[str, int] | None,
                  on_attitude: Callable[[int, Telemetry], None] | None = None,
-                 clock: Callable[[], float] | None = None) -> None:
+                 clock: Callable[[], float] | None = None, bind_host: str = "127.0.0.1",
+                 listen: tuple[str, int] | None = None) -> None:
         import time
 
         self.clock = clock or time.monotonic
         self.gcs_addr = gcs_addr
+        self.gcs_peers: dict[tuple[str, int], float] = {}  # learnt on a listening GCS side
+        self._listening = listen is not None
         self.down: list[socket.socket] = []  # vehicle side, bound where vehicle i sends its GCS link
-        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # GCS side, one ephemeral port for all
-        self.up.bind(("127.0.0.1", 0))
+        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # GCS side, one port for all
+        self.up.bind(listen or ("127.0.0.1", 0))  # default: an ephemeral port that sends to gcs_addr
         self.up.setblocking(False)
         self.vehicle_addr: list[tuple[str, int] | None] = [None] * len(vehicle_ports)
         self.telemetry = [Telemetry() for _ in vehicle_ports]
@@ -78,7 +87,7 @@ class GcsRelay:
         self._parsers: list[Any] = []
         for port in vehicle_ports:
             d = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            d.bind(("127.0.0.1", port))
+            d.bind((bind_host, port))
             d.setblocking(False)
             self.down.append(d)
             p = mavlink2.MAVLink(None)
@@ -103,11 +112,23 @@ class GcsRelay:
                     continue  # ICMP port unreachable from an earlier send: nobody on 14550 yet
                 if i is not None:
                     self.vehicle_addr[i] = (addr[0], addr[1])
-                    self._sendto(self.up, data, self.gcs_addr, "to_gcs")
+                    for g in self._gcs_targets():
+                        self._sendto(self.up, data, g, "to_gcs")
                     self._observe(i, data)
                 else:  # from the GCS: to every vehicle heard so far (they filter on target_system)
+                    if self._listening:
+                        self._learn_gcs((addr[0], addr[1]))
                     for k, va in enumerate(self.vehicle_addr):
                         self._sendto(self.down[k], data, va, "to_vehicle")
+
+    def _gcs_targets(self) -> list[tuple[str, int]]:
+        return [*([self.gcs_addr] if self.gcs_addr is not None else []), *self.gcs_peers]
+
+    def _learn_gcs(self, addr: tuple[str, int]) -> None:
+        self.gcs_peers.pop(addr, None)
+        self.gcs_peers[addr] = self.clock()
+        while len(self.gcs_peers) > MAX_GCS_PEERS:
+            self.gcs_peers.pop(next(iter(self.gcs_peers)))
 
     def _sendto(self, s: socket.socket, data: bytes, addr: tuple[str, int] | None, counter: str) -> None:
         if addr is None:

@@ -3,6 +3,8 @@
     swarm-sitl node sim_bridge  --agent I --scenario NAME --keys /run/secrets --api-url URL --gcs-url URL --smi URL
     swarm-sitl node fmu_gateway --agent I --scenario NAME --keys /run/secrets --smi URL
     swarm-sitl node companion   --agent I --scenario NAME --keys /run/secrets --mesh-bind HOST:PORT --smi URL
+    swarm-sitl node world       --scenario NAME --runs /runs --gcs-listen 0.0.0.0:14550   (swarm_sitl.compose_world)
+    swarm-sitl node agent       --agent I ... (all of the above)   the three as children (swarm mode, swarm_sitl.deploy)
 
 The three containers of an agent share one network namespace (compose `network_mode: service:…`),
 so the links inside an agent are loopback ports, the same layout as `swarm-sitl run` uses for agent I
@@ -10,21 +12,52 @@ so the links inside an agent are loopback ports, the same layout as `swarm-sitl 
 ($SWARM_SITL_MESH_PEERS, set by compose). Everything else (home, wind, geofence, parameters) comes
 from the scenario, so every container of a swarm flies the same mission. A container is where a user
 opts in to traffic beyond loopback, so this command allows non-loopback link hosts.
+
+With `--runs DIR` (the bind-mounted `./runs`) the node joins the run of the `world` node there
+(swarm_sitl.compose_world): it waits for the world's session, writes its events, tlog (vehicle) and SMI
+capture (FMU) into the run folder under the same names as `swarm-sitl run`, tees its output into
+`logs/<A>.<vehicle|fmu|companion>.log`, starts its clock at the world's start barrier, ends at the
+scenario's duration, and obeys the world's control file for the faults a process suffers (scm_crash,
+scm_freeze, agent_loss). Without it the component runs until stopped and nothing is kept.
+
+Either way the vehicle's and the FMU's notable events (detections, enforcements and their causes, health
+changes, supervisory actions applied or refused, FMU silence) are printed on stdout as JSON lines, so
+`docker-compose logs` says why an agent changed mode; the companion prints its own.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import os
-from collections.abc import Sequence
+import resource
+import signal
+import socket
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TextIO
 
+from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import key_name
 from swarm_sitl.cli import UserError
-from swarm_sitl.realtime import Ports, _fence_arg
+from swarm_sitl.realtime import EventTail, Ports, _fence_arg
 from swarm_sitl.runner import vehicle_params
-from swarm_sitl.scenario import Scenario, load_scenario
+from swarm_sitl.scenario import Scenario, agent_id, load_scenario
 
 COMPONENTS = ("sim_bridge", "fmu_gateway", "companion")
+# Component -> the name `swarm-sitl run` gives its process and event source (events/<A>.<source>.jsonl).
+PROCESS = {"sim_bridge": "vehicle", "fmu_gateway": "fmu", "companion": "companion"}
+SOURCE = {"sim_bridge": "vehicle", "fmu_gateway": "fmu", "companion": "scm"}
+# What the vehicle and the FMU say on stdout (the companion prints its own events).
+ECHOED = {"detection", "enforcement", "health_change", "supervisory_applied", "command_refused", "fmu_lost",
+          "rejection", "filter"}
+ECHO_PERIOD_S = 0.25
+CONTROL_PERIOD_S = 0.05
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -38,6 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-url", help="sim_bridge: GCS link URL")
     p.add_argument("--mesh-bind", help="companion: HOST:PORT the mesh socket binds")
     p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--runs", help="runs root shared with the world node (compose: the bind-mounted ./runs)")
     return p
 
 
@@ -69,17 +103,219 @@ def component_argv(component: str, sc: Scenario, i: int, keys: str, smi: str, a:
     return argv + (["--mesh-bind", a.mesh_bind] if a.mesh_bind else [])
 
 
+def run_files(component: str, run: Path, ident: str) -> list[str]:
+    """The options that put a component's files into run folder `run` (the names `swarm-sitl run` uses)."""
+    out = []
+    if component == "sim_bridge":
+        out += ["--tlog", str(run / f"agent_{ident}.tlog")]
+    elif component == "fmu_gateway":
+        out += ["--capture", str(run / f"smi_{ident}.log")]
+    return out
+
+
+# ---------------------------------------------------------------------------- the node's own helpers
+class Tee:
+    """A text stream that writes to the container's stdout (docker logs) and to the run folder's log."""
+
+    def __init__(self, *streams: TextIO) -> None:
+        self.streams = streams
+
+    def write(self, s: str) -> int:
+        for st in self.streams:
+            with contextlib.suppress(OSError, ValueError):
+                st.write(s)
+        return len(s)
+
+    def flush(self) -> None:
+        for st in self.streams:
+            with contextlib.suppress(OSError, ValueError):
+                st.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+
+def _every(period_s: float, stop: threading.Event, fn: Callable[[], None]) -> threading.Thread:
+    def loop() -> None:
+        while not stop.wait(period_s):
+            fn()
+
+    t = threading.Thread(target=loop, daemon=True)
+    t.start()
+    return t
+
+
+def echo_events(path: Path, source: str, out: Callable[[str], None]) -> Callable[[], None]:
+    """A reader of `path` that prints the ECHOED events appended since its last call."""
+    tail = EventTail(path, source)
+
+    def read() -> None:
+        for e in tail.read():
+            if e["event"] in ECHOED:
+                out(json.dumps(e, separators=(",", ":"), default=str))
+
+    return read
+
+
+def end_at_scenario_end(start_file: Path, wall_s: float) -> Callable[[], None]:
+    """A check that sends this process SIGTERM when the shared clock reaches the scenario's end, as the
+    launcher of `swarm-sitl run` stops its children then: a vehicle whose physics lags under load ends
+    with the others, and its last line says how far it got."""
+    end: dict[str, float] = {}
+
+    def check() -> None:
+        if "unix" not in end:
+            try:
+                end["unix"] = float(start_file.read_text(encoding="ascii")) + wall_s
+            except (OSError, ValueError):
+                return  # the world has not given the epoch yet
+        if time.time() >= end["unix"] and not end.get("sent"):
+            end["sent"] = 1.0
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return check
+
+
+def obey_control(path: Path) -> Callable[[], None]:
+    """A check of the world's control file: it names the signal this process is to suffer (a fault)."""
+
+    def check() -> None:
+        try:
+            name = path.read_text(encoding="ascii").strip()
+        except (OSError, UnicodeDecodeError):
+            return
+        sig = getattr(signal, name, None)
+        if isinstance(sig, signal.Signals) and sig in (signal.SIGKILL, signal.SIGSTOP):
+            path.unlink(missing_ok=True)
+            print(f"node: {name} by the scenario's fault (world control file)", flush=True)
+            os.kill(os.getpid(), sig)
+
+    return check
+
+
+def _load(component: str) -> Callable[[list[str]], int | None]:
+    if component == "sim_bridge":
+        from sim_bridge.process import main as run
+    elif component == "fmu_gateway":
+        from fmu_gateway.__main__ import main as run
+    else:
+        from companion.__main__ import main as run
+    return run
+
+
+def agent_children(a: argparse.Namespace) -> list[list[str]]:
+    """`swarm-sitl node agent`: the argv of its three component nodes (each then is a `node COMPONENT`)."""
+    base = ["--agent", str(a.agent), "--scenario", a.scenario, "--keys", a.keys, "--smi", a.smi, "--speed", f"{a.speed:g}"]
+    base += ["--runs", a.runs] if a.runs else []
+    extra = {"sim_bridge": [x for o, v in (("--api-url", a.api_url), ("--gcs-url", a.gcs_url)) if v for x in (o, v)],
+             "fmu_gateway": [], "companion": ["--mesh-bind", a.mesh_bind] if a.mesh_bind else []}  # fmt: skip
+    return [[sys.executable, "-m", "swarm_sitl", "node", c, *base, *extra[c]] for c in COMPONENTS]
+
+
+def agent_main(argv: list[str]) -> int:
+    """One container per agent (docker swarm mode, swarm_sitl.deploy): the three components as children,
+    their output on this process's stdout, stopped together by their pids on SIGTERM."""
+    from swarm_sitl.supervisor import ProcSpec, Supervisor
+
+    p = _parser()
+    p.prog = "swarm-sitl node agent"
+    a = p.parse_args(["sim_bridge", *argv])
+    sup = Supervisor()
+    stop = {"flag": False}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop["flag"] = True
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
+    for c, child in zip(COMPONENTS, agent_children(a), strict=True):
+        sup.start(ProcSpec(f"{agent_id(a.agent)}.{PROCESS[c]}", child, Path("/dev/stdout")))
+    try:
+        while not stop["flag"] and any(proc.exit_code is None for proc in sup.procs.values()):
+            sup.poll()
+            time.sleep(0.5)
+    finally:
+        sup.stop_all(timeout_s=10.0)
+    codes = [proc.exit_code or 0 for proc in sup.procs.values()]
+    return max(codes, default=0) if not stop["flag"] else 0
+
+
 def node_main(argv: Sequence[str]) -> int:
-    a = _parser().parse_args(list(argv))
+    argv = list(argv)
+    if argv[:1] == ["world"]:
+        from swarm_sitl.compose_world import world_main
+
+        return world_main(argv[1:])
+    if argv[:1] == ["agent"]:
+        return agent_main(argv[1:])
+    a = _parser().parse_args(argv)
     sc = load_scenario(a.scenario)
     if not 0 <= a.agent < sc.agents.count:
         raise UserError(f"--agent {a.agent}: scenario {sc.name} has agents 0..{sc.agents.count - 1}")
     os.environ.setdefault("SWARM_SITL_ALLOW_REMOTE", "1")
     args = component_argv(a.component, sc, a.agent, a.keys, a.smi, a)
-    if a.component == "sim_bridge":
-        from sim_bridge.process import main as run
-    elif a.component == "fmu_gateway":
-        from fmu_gateway.__main__ import main as run
+    ident = agent_id(a.agent)
+    name = f"{ident}.{PROCESS[a.component]}"
+    run_dir: Path | None = None
+    if a.runs:
+        from swarm_sitl.compose_world import join_run
+
+        run_dir = join_run(Path(a.runs), name)
+        events = run_dir / "events" / f"{ident}.{SOURCE[a.component]}.jsonl"
+        # The end comes from the shared clock (end_at_scenario_end); --duration only bounds a node whose
+        # world is gone, as `swarm-sitl run` bounds its children.
+        args += run_files(a.component, run_dir, ident) + ["--duration", f"{sc.duration_s + 30.0:g}"]
     else:
-        from companion.__main__ import main as run
-    return int(run(args) or 0)
+        fd, tmp = tempfile.mkstemp(prefix=f"{name}.", suffix=".jsonl")
+        os.close(fd)
+        events = Path(tmp)
+    args += ["--events", str(events)]
+    return _run_component(a.component, args, name, events, run_dir, sc.duration_s / a.speed)
+
+
+def _run_component(component: str, args: list[str], name: str, events: Path, run_dir: Path | None,
+                   wall_s: float) -> int:  # fmt: skip
+    stop = threading.Event()
+    real_out, real_err = sys.stdout, sys.stderr
+    log: TextIO | None = None
+    if run_dir is not None:
+        log = open(run_dir / "logs" / f"{name}.log", "a", encoding="utf-8", buffering=1)  # noqa: SIM115
+        sys.stdout, sys.stderr = Tee(real_out, log), Tee(real_err, log)
+        start_file = run_dir / "logs" / f"start.{name}"
+        os.environ[START_FILE_ENV] = str(start_file)
+        control, end = obey_control(run_dir / "control" / name), end_at_scenario_end(start_file, wall_s)
+
+        def checks() -> None:
+            control()
+            end()
+
+        _every(CONTROL_PERIOD_S, stop, checks)
+    echo = echo_events(events, SOURCE[component], lambda line: print(line, flush=True))
+    if component != "companion":
+        _every(ECHO_PERIOD_S, stop, echo)
+    code: int | None = None
+    try:
+        code = int(_load(component)(args) or 0)
+        return code
+    finally:
+        stop.set()
+        if component != "companion":
+            echo()  # what the last period did not print
+        if run_dir is not None:
+            _write_exit(run_dir, name, code)
+        sys.stdout, sys.stderr = real_out, real_err
+        if log is not None:
+            log.close()
+        if run_dir is None:
+            events.unlink(missing_ok=True)
+
+
+def _write_exit(run_dir: Path, name: str, code: int | None) -> None:
+    """logs/<name>.exit.json: how the process ended, for the world's processes.json."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    rec: dict[str, Any] = {"process": name, "pid": os.getpid(), "host": socket.gethostname(), "exit_code": code,
+                           "cpu_s": round(me.ru_utime + me.ru_stime, 2)}
+    tmp = run_dir / "logs" / f".{name}.exit.json.tmp"
+    with contextlib.suppress(OSError):
+        tmp.write_text(json.dumps(rec), encoding="utf-8")
+        os.replace(tmp, run_dir / "logs" / f"{name}.exit.json")

@@ -1,13 +1,16 @@
 """docker-compose.yml: generated, committed byte for byte, valid for docker-compose; `swarm-sitl compose`'s
---scenario/--agents; the entrypoint's SMI choice; the build context (.dockerignore); and the GCS relay that
-fans MAVLink out between vehicles and ground stations (on loopback). Tests that need a Docker engine skip,
-with the reason, where none answers."""
+--scenario/--agents; the entrypoint's SMI choice; the build context (.dockerignore); the GCS relay's
+listening side that fans MAVLink out between vehicles and ground stations (on loopback); and how the world
+and the nodes meet through the runs root (session, control file, hand-over of the files). Tests that need
+a Docker engine skip, with the reason, where none answers; the real launch is in test_compose_e2e.py."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -17,9 +20,14 @@ import uuid
 from pathlib import Path
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
 
 from swarm_sitl.cli import main as cli_main
-from swarm_sitl.compose import SCENARIO_FILE, GcsRelay, api_port, plan_compose, render_compose
+from swarm_sitl.compose import RUNS_MOUNT, SCENARIO_FILE, api_port, plan_compose, render_compose
+from swarm_sitl.compose_world import SESSION, SESSION_FRESH_S, WorldError, hand_over, join_run
+from swarm_sitl.gcs_relay import MAX_GCS_PEERS, GcsRelay
+from swarm_sitl.node import obey_control
+from swarm_sitl.runfolder import read_events, read_summary
 from swarm_sitl.scenario import load_scenario, parse_scenario, scenario_to_toml, with_agents
 
 REPO = Path(__file__).resolve().parents[2]
@@ -183,7 +191,7 @@ def test_docker_compose_reads_the_sysctls_and_the_embedded_scenario(tmp_path: Pa
     r = subprocess.run([str(DOCKER_COMPOSE), "config"], cwd=tmp_path, capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 0, r.stderr
     assert "net.ipv6.conf.lo.disable_ipv6: '0'" in r.stdout or 'net.ipv6.conf.lo.disable_ipv6: "0"' in r.stdout
-    assert r.stdout.count("SWARM_SITL_SCENARIO_TOML:") == 6 and "count = 2" in r.stdout
+    assert r.stdout.count("SWARM_SITL_SCENARIO_TOML:") == 7 and "count = 2" in r.stdout  # 6 nodes and the world
 
 
 @pytest.mark.skipif(DOCKER_COMPOSE is None, reason="docker-compose (Debian package, 1.29) not installed")
@@ -250,11 +258,11 @@ def test_entrypoint_says_when_ipv6_is_off_for_the_udpmc_smi(tmp_path: Path, disa
     assert ("IPv6 is disabled" in r.stderr) == (disabled == "1"), r.stderr
 
 
-def test_entrypoint_leaves_the_relay_alone(tmp_path: Path) -> None:
-    env = {**_fake_ip(tmp_path, False), "SWARM_SITL_COMPONENT": "relay"}
-    r = subprocess.run(["sh", str(REPO / "docker" / "entrypoint.sh"), "echo", "relay"], env=env, capture_output=True,
+def test_entrypoint_leaves_the_world_alone(tmp_path: Path) -> None:
+    env = {**_fake_ip(tmp_path, False), "SWARM_SITL_COMPONENT": "world"}
+    r = subprocess.run(["sh", str(REPO / "docker" / "entrypoint.sh"), "echo", "world"], env=env, capture_output=True,
                        text=True, timeout=30)  # fmt: skip
-    assert r.stdout.strip() == "relay"
+    assert r.stdout.strip() == "world"
 
 
 def _udp() -> socket.socket:
@@ -264,19 +272,33 @@ def _udp() -> socket.socket:
     return s
 
 
-def test_gcs_relay_fans_out_both_ways_on_loopback() -> None:
-    relay = GcsRelay(("127.0.0.1", 0), ("127.0.0.1", 0))
+def _heartbeat(sysid: int) -> bytes:
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    return bytes(mav.heartbeat_encode(13, 12, 0, 0, 4).pack(mav))
+
+
+def _listening_relay(vehicles: int) -> GcsRelay:
+    """The world's relay as compose runs it: a port per vehicle, ground stations learnt on a listening port."""
+    return GcsRelay([0] * vehicles, None, bind_host="127.0.0.1", listen=("127.0.0.1", 0))
+
+
+def test_gcs_relay_listening_side_fans_out_both_ways_on_loopback() -> None:
+    relay = _listening_relay(2)
     v1, v2, gcs = _udp(), _udp(), _udp()
     try:
-        gcs.sendto(b"gcs-heartbeat", relay.gcs_addr)  # QGC speaks first on a UDP link with a server address
-        v1.sendto(b"hb-1", relay.vehicle_addr)
-        v2.sendto(b"hb-2", relay.vehicle_addr)
+        gcs.sendto(b"gcs-heartbeat", relay.up.getsockname())  # QGC speaks first on a UDP link with a server address
         deadline = time.monotonic() + 2.0
-        while (len(relay.vehicles) < 2 or not relay.gcs) and time.monotonic() < deadline:
+        while not relay.gcs_peers and time.monotonic() < deadline:
             relay.poll(0.05)
-        got = {gcs.recvfrom(100)[0], gcs.recvfrom(100)[0]}
-        assert got == {b"hb-1", b"hb-2"}  # the GCS sees every vehicle
-        gcs.sendto(b"cmd", relay.gcs_addr)
+        v1.sendto(_heartbeat(1), relay.down[0].getsockname())
+        v2.sendto(_heartbeat(2), relay.down[1].getsockname())
+        got = set()
+        for _ in range(2):
+            relay.poll(0.5)
+            got.add(gcs.recvfrom(300)[0])
+        assert got == {_heartbeat(1), _heartbeat(2)}  # the GCS sees every vehicle, byte for byte
+        assert relay.telemetry[0].datagrams == 1 and relay.telemetry[1].mode != "—"  # and the world reads them
+        gcs.sendto(b"cmd", relay.up.getsockname())
         relay.poll(1.0)
         assert v1.recvfrom(100)[0] == b"cmd" and v2.recvfrom(100)[0] == b"cmd"  # and commands reach all of them
     finally:
@@ -285,18 +307,18 @@ def test_gcs_relay_fans_out_both_ways_on_loopback() -> None:
             s.close()
 
 
-def test_gcs_relay_bounds_its_peer_tables() -> None:
-    relay = GcsRelay(("127.0.0.1", 0), ("127.0.0.1", 0), max_peers=3)
-    socks = [_udp() for _ in range(6)]
+def test_gcs_relay_bounds_its_ground_station_table() -> None:
+    relay = _listening_relay(1)
+    socks = [_udp() for _ in range(MAX_GCS_PEERS + 6)]
     try:
         for s in socks:
-            s.sendto(b"x", relay.vehicle_addr)
-        deadline = time.monotonic() + 2.0
-        seen = 0
-        while seen < 6 and time.monotonic() < deadline:
-            seen += relay.poll(0.05)
-        assert seen == 6 and len(relay.vehicles) == 3
-        assert list(relay.vehicles) == [s.getsockname() for s in socks[-3:]]  # the oldest forgotten first
+            s.sendto(b"x", relay.up.getsockname())
+        deadline = time.monotonic() + 5.0
+        while len(relay.gcs_peers) < MAX_GCS_PEERS and time.monotonic() < deadline:
+            relay.poll(0.05)
+        relay.poll(0.2)
+        assert len(relay.gcs_peers) == MAX_GCS_PEERS
+        assert list(relay.gcs_peers) == [s.getsockname() for s in socks[-MAX_GCS_PEERS:]]  # the oldest forgotten first
     finally:
         relay.close()
         for s in socks:
@@ -314,13 +336,97 @@ def test_secret_files_are_the_names_swarm_sitl_keys_writes(tmp_path: Path) -> No
     assert all(f"file: {tmp_path}/{name}" in text for name in written)
 
 
-def test_relay_command_starts_and_stops_by_itself() -> None:
-    import sys
+def test_world_command_publishes_its_session_and_keeps_a_valid_run_folder_on_sigterm(tmp_path: Path) -> None:
+    """No node ever comes: SIGTERM at the start barrier (`docker-compose down` early) still leaves a folder."""
+    runs = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "swarm_sitl", "node", "world", "--scenario", "conops-motor-fault",
+                          "--runs", str(runs), "--gcs-listen", "127.0.0.1:0", "--bind-host", "127.0.0.1",
+                          "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env={**os.environ, "SWARM_SITL_PORT_OFFSET": "23170"})  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (runs / SESSION).exists() and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.1)
+        assert (runs / SESSION).exists(), p.communicate(timeout=30)[0] if p.poll() is not None else "no session"
+        run = join_run(runs, "test", timeout_s=5.0)
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=60)
+        assert p.returncode == 0, out
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert not (runs / SESSION).exists()  # a node that comes later does not join a finished run
+    summary = read_summary(run)  # validated against DESIGN §5
+    assert summary["mode"] == "realtime" and summary["agents"] == 4
+    ends = [e for e in read_events(run / "events.jsonl") if e["event"] == "run_end"]
+    assert len(ends) == 1 and ends[0]["reason"].startswith("SIGTERM")
+    procs = json.loads((run / "processes.json").read_text())
+    assert {r["process"] for r in procs} == {f"{a}.{c}" for a in "ABCD" for c in ("vehicle", "fmu", "companion")} | {"world"}
 
-    r = subprocess.run([sys.executable, "-m", "swarm_sitl.compose", "relay", "--gcs", "127.0.0.1:0", "--vehicles",
-                        "127.0.0.1:0", "--max-s", "0.3"], capture_output=True, text=True, timeout=30)  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.startswith("gcs-relay: vehicles -> 127.0.0.1:")
+
+def test_a_node_never_joins_the_session_of_a_world_that_is_gone(tmp_path: Path) -> None:
+    (tmp_path / "run-1").mkdir()
+    session = tmp_path / SESSION
+    session.write_text(json.dumps({"run": "run-1"}))
+    old = time.time() - 3 * SESSION_FRESH_S
+    os.utime(session, (old, old))  # a killed world stopped refreshing it
+    with pytest.raises(WorldError, match="not refreshed"):
+        join_run(tmp_path, "A.vehicle", timeout_s=0.5)
+    os.utime(session)  # a live world touches it every second
+    assert join_run(tmp_path, "A.vehicle", timeout_s=0.5) == tmp_path / "run-1"
+
+
+def test_a_node_suffers_the_signal_the_world_writes_into_its_control_file(tmp_path: Path) -> None:
+    control = tmp_path / "A.companion"
+    code = ("import sys, time; from pathlib import Path; from swarm_sitl.node import obey_control\n"
+            f"check = obey_control(Path({str(control)!r}))\n"
+            "for _ in range(600):\n    check(); time.sleep(0.05)\nsys.exit(3)\n")  # fmt: skip
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.5)
+        assert p.poll() is None
+        control.write_text("SIGKILL")
+        p.wait(20)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == -signal.SIGKILL and not control.exists()
+    control.write_text("SIGTERM")  # only the faults' signals: anything else is ignored
+    obey_control(control)()
+    assert control.exists()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="hand_over changes owners: needs root, as in the world container")
+def test_the_world_hands_the_run_folder_to_the_owner_of_the_runs_root(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    (run / "logs").mkdir(parents=True)
+    f = run / "logs" / "A.fmu.log"
+    f.write_text("x")
+    f.chmod(0o600)
+    assert hand_over(run, 12345, 23456) == 3
+    for p in (run, run / "logs", f):
+        st = p.stat()
+        assert (st.st_uid, st.st_gid) == (12345, 23456)
+    assert f.stat().st_mode & 0o444 == 0o444 and hand_over(run, 12345, 23456) == 0
+
+
+def test_every_container_mounts_the_runs_root_and_the_world_is_stopped_last() -> None:
+    text = render_compose(2)
+    svc = _services(text)
+    for name, body in svc.items():
+        assert f'      - "./runs:{RUNS_MOUNT}"' in body, name
+    for a, i in (("a", 0), ("b", 1)):
+        for c in ("sim", "fmu", "scm"):
+            assert '"--runs"\n      - "/runs"' in svc[f"agent-{a}-{c}"]
+        assert f'"udpout://gcs-relay:{15500 + 10 * i}"' in svc[f"agent-{a}-sim"]  # a port per vehicle: the world tells them apart
+        assert "      - gcs-relay" in svc[f"agent-{a}-sim"]  # down stops the world after every agent
+    world = svc["gcs-relay"]
+    assert '"node"\n      - "world"' in world and "stop_grace_period:" in world and "secrets:" not in world
+    shifted = _services(render_compose(2, host_port_offset=3000, runs_dir="/tmp/r", context="/src"))
+    assert '"127.0.0.1:17550:14550/udp"' in shifted["gcs-relay"] and '"127.0.0.1:17541:14541/udp"' in shifted["agent-b-sim"]
+    assert '"/tmp/r:/runs"' in shifted["agent-a-fmu"] and "context: /src" in shifted["agent-a-fmu"]
 
 
 # ---------------------------------------------------------------- build context (.dockerignore)
@@ -428,3 +534,115 @@ def test_python_m_compose_is_the_same_command() -> None:
     r = subprocess.run([sys.executable, "-m", "swarm_sitl.compose", "--agents", "3", "--scenario", "conops-motor-fault"],
                        capture_output=True, text=True, timeout=60, cwd=REPO)  # fmt: skip
     assert r.returncode == 2 and "agents.count" in r.stderr
+
+
+# ---------------------------------------------------------------- many hosts: swarm-mode stack, Kubernetes
+
+
+def _yaml() -> object:
+    return pytest.importorskip("yaml", reason="PyYAML not installed")
+
+
+def test_stack_file_runs_one_container_per_agent_on_an_overlay_network() -> None:
+    from swarm_sitl.deploy import agent_secrets, render_stack
+
+    yaml = _yaml()
+    text = render_stack(3)
+    doc = yaml.safe_load(text)  # type: ignore[attr-defined]
+    assert doc["version"] == "3.8" and doc["networks"]["swarm"]["driver"] == "overlay"
+    assert set(doc["services"]) == {"agent-a", "agent-b", "agent-c", "gcs-relay"}
+    for i, x in enumerate("abc"):
+        svc = doc["services"][f"agent-{x}"]
+        assert svc["command"][:3] == ["swarm-sitl", "node", "agent"] and "network_mode" not in svc
+        assert f"udpout://gcs-relay:{15500 + 10 * i}" in svc["command"]
+        assert svc["environment"]["SWARM_SITL_MESH_PEERS"] == ",".join(f"agent-{y}:14600" for y in "abc" if y != x)
+        targets = {s["target"] for s in svc["secrets"]}
+        assert targets == {f for fs in agent_secrets(i, 3).values() for f in fs}
+        assert all(s["mode"] == 0o400 and s["source"] in doc["secrets"] for s in svc["secrets"])
+        assert svc["deploy"]["replicas"] == 1 and svc["volumes"][0]["target"] == RUNS_MOUNT
+    assert doc["services"]["gcs-relay"]["command"][:3] == ["swarm-sitl", "node", "world"]
+    assert all(v["file"].startswith("./keys/") for v in doc["secrets"].values())
+    assert not re.search(r"[0-9a-f]{32}", text)
+
+
+@pytest.mark.skipif(DOCKER_COMPOSE is None, reason="docker-compose (Debian package, 1.29) not installed")
+def test_docker_compose_validates_the_stack_file(tmp_path: Path) -> None:
+    from swarm_sitl.deploy import render_stack
+
+    (tmp_path / "docker-compose.yml").write_text(render_stack(2))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COMPOSE_")}
+    r = subprocess.run([str(DOCKER_COMPOSE), "config", "--services"], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=60, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert set(r.stdout.split()) == {"agent-a", "agent-b", "gcs-relay"}
+
+
+def test_the_agent_node_starts_the_three_component_nodes() -> None:
+    from swarm_sitl.node import _parser, agent_children
+
+    a = _parser().parse_args(["sim_bridge", "--agent", "2", "--smi", "udpmc://", "--runs", "/runs", "--gcs-url",
+                              "udpout://gcs-relay:15520", "--mesh-bind", "0.0.0.0:14600"])  # fmt: skip
+    children = agent_children(a)
+    assert [c[4] for c in children] == ["sim_bridge", "fmu_gateway", "companion"]
+    for c in children:
+        ns = _parser().parse_args(c[4:])  # each is a `swarm-sitl node COMPONENT` the same parser accepts
+        assert (ns.agent, ns.runs, ns.smi) == (2, "/runs", "udpmc://")
+    assert "udpout://gcs-relay:15520" in children[0] and "0.0.0.0:14600" in children[2]
+
+
+def test_kubernetes_manifests_a_pod_per_agent_a_secret_per_trust_boundary() -> None:
+    from swarm_sitl.deploy import agent_secrets, render_k8s
+
+    yaml = _yaml()
+    sc = with_agents(load_scenario("conops-motor-fault"), 3)
+    files = render_k8s(3, scenario=sc.name, scenario_toml=scenario_to_toml(sc))
+    docs = [d for d in yaml.safe_load_all(files["swarm-sitl.yaml"]) if d]  # type: ignore[attr-defined]
+    for d in docs:
+        assert {"apiVersion", "kind", "metadata"} <= set(d) and d["metadata"]["name"], d
+    by = {(d["kind"], d["metadata"]["name"]): d for d in docs}
+    headless = by[("Service", "swarm")]["spec"]
+    assert headless["clusterIP"] == "None" and headless["selector"] == {"app": "swarm-sitl", "role": "agent"}
+    assert by[("PersistentVolumeClaim", "swarm-sitl-runs")]["spec"]["accessModes"] == ["ReadWriteMany"]
+    assert parse_scenario(by[("ConfigMap", "swarm-sitl-scenario")]["data"]["scenario.toml"]).agents.count == 3
+    kust = yaml.safe_load(files["kustomization.yaml"])  # type: ignore[attr-defined]
+    assert kust["resources"] == ["swarm-sitl.yaml"] and kust["generatorOptions"]["disableNameSuffixHash"] is True
+    generated = {g["name"]: [f.split("=", 1)[0] for f in g["files"]] for g in kust["secretGenerator"]}
+    for i, x in enumerate("abc"):
+        sts = by[("StatefulSet", f"agent-{x}")]["spec"]
+        assert sts["serviceName"] == "swarm" and sts["replicas"] == 1
+        assert sts["selector"]["matchLabels"] == sts["template"]["metadata"]["labels"]
+        pod = sts["template"]["spec"]
+        assert [c["name"] for c in pod["containers"]] == ["sim", "fmu", "scm"]
+        secret_of = {v["name"]: v["secret"]["secretName"] for v in pod["volumes"] if "secret" in v}
+        for c, part in (("sim", "vehicle"), ("fmu", "fmu"), ("scm", "companion")):
+            (cont,) = [k for k in pod["containers"] if k["name"] == c]
+            mounts = {m["mountPath"]: m["name"] for m in cont["volumeMounts"]}
+            assert set(mounts) == {"/run/secrets", RUNS_MOUNT}
+            # Only this container's trust boundaries, exactly sitl_core.keys.HOLDERS.
+            assert generated[secret_of[mounts["/run/secrets"]]] == agent_secrets(i, 3)[part]
+            assert cont["args"][:3] == ["swarm-sitl", "node", {"sim": "sim_bridge", "fmu": "fmu_gateway",
+                                                                "scm": "companion"}[c]]  # fmt: skip
+        scm_env = {e["name"]: e.get("value") for e in pod["containers"][2]["env"]}
+        assert scm_env["SWARM_SITL_MESH_PEERS"] == ",".join(f"agent-{y}-0.swarm:14600" for y in "abc" if y != x)
+        assert pod["containers"][0]["securityContext"]["capabilities"]["add"] == ["NET_ADMIN"]
+    relay = by[("Service", "gcs-relay")]["spec"]
+    assert {p["port"] for p in relay["ports"]} == {14550, 15500, 15510, 15520}
+    assert all(p["protocol"] == "UDP" for p in relay["ports"])
+    assert by[("StatefulSet", "gcs-relay")]["spec"]["template"]["spec"]["containers"][0]["args"][:3] == [
+        "swarm-sitl", "node", "world"]
+    # Each Secret key is the file name `swarm-sitl keys` writes, read from ./keys beside the kustomization.
+    assert all(f == "{0}=keys/{0}".format(f.split("=")[0]) for g in kust["secretGenerator"] for f in g["files"])
+    assert not re.search(r"[0-9a-f]{32}", files["swarm-sitl.yaml"] + files["kustomization.yaml"])
+
+
+def test_compose_k8s_and_stack_write_their_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from swarm_sitl.compose import compose_main
+
+    out = tmp_path / "k8s"
+    assert compose_main(argparse.Namespace(scenario=None, agents=2, output=str(out), k8s=True, stack=False)) == 0
+    assert {p.name for p in out.iterdir()} == {"swarm-sitl.yaml", "kustomization.yaml"}
+    stack = tmp_path / "stack.yml"
+    assert compose_main(argparse.Namespace(scenario=None, agents=2, output=str(stack), k8s=False, stack=True)) == 0
+    assert '"agent-b"' in stack.read_text() and "docker stack deploy" in capsys.readouterr().out

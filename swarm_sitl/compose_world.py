@@ -1,0 +1,308 @@
+"""The `world` of a run whose components are not this process's children: containers (docker-compose,
+swarm mode) or processes in other network namespaces. `swarm-sitl node world` (the `gcs-relay` service).
+
+It is `swarm-sitl run`'s launcher (swarm_sitl.realtime.RealtimeRun) without the supervisor: the same
+GCS relay (swarm_sitl.gcs_relay, here bound on every interface, a port per vehicle, listening for the
+ground stations on 14550), the same fault injection (MAV_CMD_INJECT_FAILURE over each vehicle's GCS
+link), the same ground truth, trajectory, coverage, event merge, summary.json and report.html. What
+differs is how it meets the components, through the runs root they share (compose: `./runs`
+bind-mounted at /runs):
+
+    <runs>/.swarm-sitl-session.json   the live world's run folder name; its mtime is refreshed every
+                                      second, so a node never joins the session a killed world left
+    <run>/logs/start.<A.vehicle>      the start barrier of each process (sitl_core.clock.Pacer touches
+                                      `<file>.ready.<pid>`; the world writes one epoch into every file
+                                      once all are ready), so all clocks share simulated time 0
+    <run>/control/<A.companion>       a signal the process is to suffer (scm_crash, agent_loss: SIGKILL;
+                                      scm_freeze: SIGSTOP), which the node reads and sends itself
+    <run>/logs/<A.vehicle>.log|.exit.json   each node's output and how it ended
+
+The world ends at the scenario's duration (the nodes end there too, by --duration) or on SIGTERM
+(`docker-compose down` stops it last: every agent's container depends on it), waits for the nodes'
+exit lines, writes the folder and hands every file to the owner of the runs root, so the host user
+who made `./runs` can read and delete what root in the containers wrote.
+
+Not here: the attacks of swarm_sitl.rt_attacks (they need the mesh hub's tap and each agent's SMI and
+loopback ports, which live in the agents' namespaces): each is logged as a fault_injection with via
+"none" and the reason; radio_loss is injected into the vehicle but not into a mesh (there is no hub).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import stat
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from swarm_sitl.cli import UserError
+from swarm_sitl.gcs_relay import GcsRelay
+from swarm_sitl.realtime import (
+    SIGNAL_FAULTS,
+    RealtimeRun,
+    finish,
+    launcher_record,
+    log_figures,
+    ports_from_env,
+)
+from swarm_sitl.rt_attacks import ATTACKS
+from swarm_sitl.runfolder import RunFolder
+from swarm_sitl.scenario import FaultSpec, Scenario, agent_id, load_scenario
+
+SESSION = ".swarm-sitl-session.json"
+SESSION_FRESH_S = 5.0  # a session file not refreshed for this long belongs to a world that is gone
+SESSION_REFRESH_S = 1.0
+SESSION_WAIT_S = 180.0  # how long a node waits for a world (the image may still be starting on a busy host)
+READY_TIMEOUT_S = 150.0  # how long the world waits at the start barrier for every process
+EXIT_WAIT_S = 30.0  # how long the world waits for the nodes' exit lines after the end
+PROCESSES = ("vehicle", "fmu", "companion")
+GCS_LISTEN = "0.0.0.0:14550"
+
+
+class WorldError(UserError):
+    """The world and a node could not meet; the message says where each looked."""
+
+
+def _addr(s: str) -> tuple[str, int]:
+    host, _, port = s.rpartition(":")
+    return host.strip("[]") or "0.0.0.0", int(port)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------- the node's side
+def join_run(runs: Path, name: str, timeout_s: float = SESSION_WAIT_S) -> Path:
+    """The run folder of the live world under `runs` (waits for it at most `timeout_s`)."""
+    session = runs / SESSION
+    deadline = time.monotonic() + timeout_s
+    said = False
+    while time.monotonic() < deadline:
+        try:
+            fresh = time.time() - session.stat().st_mtime <= SESSION_FRESH_S
+            run = runs / str(json.loads(session.read_text(encoding="utf-8"))["run"])
+        except (OSError, ValueError, KeyError, TypeError):
+            fresh, run = False, runs
+        if fresh and run.is_dir():
+            print(f"node {name}: joined run {run}", flush=True)
+            return run
+        if not said:
+            print(f"node {name}: waiting for the world's session {session}", flush=True)
+            said = True
+        time.sleep(0.2)
+    raise WorldError(f"no live world under {runs} after {timeout_s:g} s ({session} missing or not refreshed "
+                     f"within {SESSION_FRESH_S:g} s): start the world (compose service gcs-relay) with --runs on "
+                     "the same directory")
+
+
+# ---------------------------------------------------------------------------- the world
+class ComposeWorld(RealtimeRun):
+    """RealtimeRun whose processes run elsewhere and meet it through the runs root (module docstring)."""
+
+    def __init__(self, sc: Scenario, folder: RunFolder, runs: Path, listen: tuple[str, int],
+                 bind_host: str = "0.0.0.0", speed: float = 1.0) -> None:
+        self.listen, self.bind_host = listen, bind_host  # read by _make_relay, inside RealtimeRun.__init__
+        # $SWARM_SITL_PORT_OFFSET as for `swarm-sitl run` (tests beside a live swarm); compose sets none.
+        super().__init__(sc, folder, keys=Path("/nonexistent-keys"), ports=ports_from_env(), speed=speed)
+        self.session = runs / SESSION
+        self.names = [f"{agent_id(i)}.{p}" for i in range(self.n) for p in PROCESSES]
+        (folder.path / "control").mkdir(exist_ok=True)
+        self._refreshed = 0.0
+        self.end_reason = "running"
+
+    def _make_relay(self) -> GcsRelay:
+        return GcsRelay([self.ports.relay(i) for i in range(self.n)], None, on_attitude=self._attitude,
+                        bind_host=self.bind_host, listen=self.listen)
+
+    # ------------------------------------------------------------------ session and barrier
+    def publish(self) -> None:
+        _atomic_write(self.session, json.dumps({"run": self.folder.path.name, "scenario": self.sc.name,
+                                                "world_pid": os.getpid(), "started_unix": round(time.time(), 3)}))
+        self._refreshed = time.monotonic()
+
+    def refresh(self) -> None:
+        if time.monotonic() - self._refreshed >= SESSION_REFRESH_S:
+            try:
+                os.utime(self.session)
+            except OSError:
+                self.publish()  # someone removed it: say again where the run is
+            self._refreshed = time.monotonic()
+
+    def end_session(self) -> None:
+        try:
+            if json.loads(self.session.read_text(encoding="utf-8")).get("world_pid") == os.getpid():
+                self.session.unlink()
+        except (OSError, ValueError):
+            pass
+
+    def _logs(self) -> Path:
+        return self.folder.path / "logs"
+
+    def _arrived(self, name: str) -> bool:
+        """Ready at the barrier, or already ended (it will not come)."""
+        logs = self._logs()
+        return any(logs.glob(f"start.{name}.ready.*")) or (logs / f"{name}.exit.json").exists()
+
+    def start(self) -> None:
+        """Publish the session, wait until every process is at the barrier, then give them one epoch."""
+        self.publish()
+        t0 = time.monotonic()
+        deadline = t0 + READY_TIMEOUT_S
+        waiting = list(self.names)
+        while waiting and time.monotonic() < deadline and not self.stop_requested:
+            self.relay.poll(0.05)
+            self.refresh()
+            waiting = [n for n in waiting if not self._arrived(n)]
+        if waiting:
+            self.log(f"start barrier: {', '.join(waiting)} not ready after {time.monotonic() - t0:.0f} s; starting without")
+        self.epoch_unix = time.time() + 0.2
+        for n in self.names:
+            _atomic_write(self._logs() / f"start.{n}", f"{self.epoch_unix:.6f}")
+        self.started = True
+        self.log(f"{len(self.names) - len(waiting)} of {len(self.names)} processes ready in "
+                 f"{time.monotonic() - t0:.1f} s; simulated time 0 now (run folder {self.folder.path})")
+
+    def _housekeeping(self, now: float) -> None:
+        super()._housekeeping(now)
+        self.refresh()
+
+    def wait_for_exits(self, timeout_s: float = EXIT_WAIT_S) -> list[str]:
+        """Until every process not stopped by a fault has written its exit line; those still missing."""
+        deadline = time.monotonic() + timeout_s
+        missing = [n for n in self.names if n not in self.killed]
+        while missing and time.monotonic() < deadline and not self.stop_requested:
+            self.relay.poll(0.1)
+            self.refresh()
+            missing = [n for n in missing if not (self._logs() / f"{n}.exit.json").exists()]
+        return missing
+
+    # ------------------------------------------------------------------ faults
+    def _inject(self, f: FaultSpec, now: float) -> None:
+        if f.kind not in SIGNAL_FAULTS and f.kind not in ATTACKS:
+            super()._inject(f, now)  # MAV_CMD_INJECT_FAILURE over the vehicle's GCS link
+            return
+        self._emit(f.agent, "fault_onset", kind=f.kind, instance=f.instance, magnitude=f.magnitude)
+        if f.kind in ATTACKS:
+            self._emit(f.agent, "fault_injection", kind=f.kind, via="none",
+                       result="not supported under compose: the attack needs the mesh hub's tap and the agent's "
+                              "own namespace")  # fmt: skip
+            return
+        name, sig = f"{agent_id(f.agent)}.companion", SIGNAL_FAULTS[f.kind]
+        self.killed.add(name)
+        _atomic_write(self.folder.path / "control" / name, sig.name)
+        self._emit(f.agent, "fault_injection", kind=f.kind, via=f"{sig.name} to {name} (control file)")
+
+    # ------------------------------------------------------------------ outputs
+    def process_logs(self) -> dict[str, Path]:
+        return {n: self._logs() / f"{n}.log" for n in self.names}
+
+    def process_report(self, wall_s: float) -> list[dict[str, Any]]:
+        out = []
+        for n in self.names:
+            try:
+                ended = json.loads((self._logs() / f"{n}.exit.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                ended = {"exit_code": None}
+            cpu = float(ended.get("cpu_s") or 0.0)
+            out.append({"process": n, "pid": ended.get("pid"), "host": ended.get("host"), "exit_code": ended.get("exit_code"),
+                        "killed_by_fault": n in self.killed, "cpu_s": round(cpu, 2),
+                        "cpu_pct": round(100 * cpu / max(wall_s, 1e-9), 1), **log_figures(self._logs() / f"{n}.log")})  # fmt: skip
+        return [*out, launcher_record(wall_s, "world")]
+
+
+def hand_over(path: Path, uid: int, gid: int) -> int:
+    """Give every file under `path` to uid:gid and make it readable by all (root in a container writes the
+    host's bind mount); returns how many entries changed owner. Does nothing unless running as root."""
+    if os.geteuid() != 0:
+        return 0
+    changed = 0
+    for root, dirs, files in os.walk(path):
+        for p in [root, *(os.path.join(root, d) for d in dirs), *(os.path.join(root, f) for f in files)]:
+            st = os.lstat(p)
+            if stat.S_ISLNK(st.st_mode):
+                continue
+            os.chmod(p, stat.S_IMODE(st.st_mode) | (0o755 if stat.S_ISDIR(st.st_mode) else 0o644))
+            if (st.st_uid, st.st_gid) != (uid, gid):
+                os.lchown(p, uid, gid)
+                changed += 1
+    return changed
+
+
+# ---------------------------------------------------------------------------- the command
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-sitl node world", description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default="conops-motor-fault", help="built-in name or path (the same as the nodes')")
+    p.add_argument("--runs", required=True, help="runs root shared with the nodes; the run folder is made here")
+    p.add_argument("--gcs-listen", default=GCS_LISTEN, help=f"HOST:PORT the ground stations send to (default {GCS_LISTEN})")
+    p.add_argument("--bind-host", default="0.0.0.0", help="where the vehicles' GCS links land (ports 15500+10i)")
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--no-report", action="store_true", help="skip report.html")
+    return p
+
+
+def world_main(argv: list[str]) -> int:
+    a = _parser().parse_args(argv)
+    sc = load_scenario(a.scenario)
+    runs = Path(a.runs)
+    runs.mkdir(parents=True, exist_ok=True)
+    owner = runs.stat()
+    folder = RunFolder.create(None, sc.name, root=runs)
+    folder.save_scenario(sc)
+    world = ComposeWorld(sc, folder, runs, _addr(a.gcs_listen), a.bind_host, a.speed)
+    world.echo = True
+
+    def on_signal(signum: int, frame: Any) -> None:
+        world.stop_requested = True
+        world.end_reason = f"{signal.Signals(signum).name} (docker-compose down or stop)"
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    wall = 0.0
+    try:
+        world.start()
+        print(f"world: {sc.name}, {world.n} agents, {sc.duration_s:g} s; GCS on UDP {a.gcs_listen}; "
+              f"run folder {folder.path}", flush=True)
+        wall = world.run(sc.duration_s)
+        if not world.stop_requested:
+            world.end_reason = "duration reached"
+            missing = world.wait_for_exits()
+            if missing:
+                world.log(f"no exit line from {', '.join(missing)} after {EXIT_WAIT_S:g} s")
+        world._emit(None, "run_end", reason=world.end_reason)
+    finally:
+        world.end_session()
+        world.stop()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    try:
+        summary = finish(world, wall if world.started else 0.0, report=False)
+        if not a.no_report:
+            _report(folder)
+    finally:
+        n = hand_over(folder.path, owner.st_uid, owner.st_gid)
+        print(f"world: run folder {folder.path} handed to uid {owner.st_uid} ({n} entries)", flush=True)
+    for f in summary["faults"]:
+        print(f"world: fault {f['kind']} on {agent_id(f['agent'])} at {f['onset_s']:.2f} s: detected "
+              f"{f['detected_s']}, enforced {f['enforced_s']}, reallocated {f['reallocated_s']}, "
+              f"contained {f['contained']}", flush=True)
+    print(f"world: {world.end_reason}; summary {folder.summary}", flush=True)
+    return 0
+
+
+def _report(folder: RunFolder) -> None:
+    try:
+        from swarm_sitl.report import write_report
+    except ImportError as exc:  # an image built without matplotlib (SKIP_PACKAGES)
+        print(f"world: no report.html ({exc}); `python -m swarm_sitl.report DIR` makes it on the host", flush=True)
+        return
+    write_report(folder.path)
+
+
+if __name__ == "__main__":
+    sys.exit(world_main(sys.argv[1:]))

@@ -1,0 +1,221 @@
+"""Deployment files for many hosts: a docker swarm-mode stack and Kubernetes manifests (`swarm-sitl compose
+--stack`, `swarm-sitl compose --k8s`). docs/operations.md, "Many agents over several hosts", says why.
+
+Swarm mode (`docker stack deploy`) ignores `network_mode: service:…`, so an agent's three components cannot
+share a namespace as compose gives them, and an overlay network carries no multicast, so the SMI cannot
+span containers: one container per agent (`swarm-sitl node agent`, which starts the three components as
+its children), the SMI on ff11:: inside it, the mesh by unicast to the other agents' service names.
+
+Kubernetes: the containers of a pod share its network namespace, as compose's `network_mode` does, so a
+pod per agent keeps one container per component, each with only the keys of its trust boundaries: a
+StatefulSet per agent (a stable pod name `agent-x-0`, DNS `agent-x-0.swarm` through the headless Service
+`swarm`), a Secret per agent and trust boundary made by kustomize's secretGenerator from the key files
+(no key material in any generated file), the world (`gcs-relay`) as a StatefulSet behind a Service with
+its UDP ports, and the run folders on a ReadWriteMany volume that every pod mounts at /runs.
+
+Public API:
+- `render_stack(agents, image=IMAGE, scenario=DEFAULT_SCENARIO, scenario_toml=None, keys_dir="./keys",
+  runs_dir=STACK_RUNS) -> str`
+- `render_k8s(agents, image=IMAGE, scenario=DEFAULT_SCENARIO, scenario_toml=None) -> dict[str, str]`
+  (file name -> text: `swarm-sitl.yaml` and `kustomization.yaml`).
+- `agent_secrets(agent, agents) -> dict[str, list[str]]`: per part (vehicle, fmu, companion) the key files.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from sitl_core.keys import HOLDERS, PUBLIC_KINDS, key_name
+from swarm_sitl.compose import (
+    GCS_PORT,
+    IMAGE,
+    MESH_PORT,
+    RUNS_MOUNT,
+    SCENARIO_FILE,
+    SECRETS_DIR,
+    api_port,
+    component_command,
+    world_command,
+)
+from swarm_sitl.realtime import Ports
+from swarm_sitl.scenario import DEFAULT_SCENARIO, agent_id
+
+STACK_RUNS = "/srv/swarm-sitl/runs"  # the same shared directory (NFS) on every node that runs a task
+PARTS = {"sim": "vehicle", "fmu": "fmu", "scm": "companion"}  # compose component -> trust boundary (HOLDERS)
+RUNS_CLAIM = "swarm-sitl-runs"
+SCENARIO_MAP = "swarm-sitl-scenario"
+
+
+def agent_secrets(agent: int, agents: int) -> dict[str, list[str]]:
+    """The key files each part of `agent` holds (sitl_core.keys.HOLDERS; the companion every public key)."""
+    out = {}
+    for part in PARTS.values():
+        files = [key_name(k, None if k == "swarm" else agent) for k in HOLDERS[part]]
+        if part == "companion":
+            files += [key_name(k, j) for j in range(agents) for k in PUBLIC_KINDS]
+        out[part] = files
+    return out
+
+
+def _secret_id(file: str) -> str:
+    return file.removesuffix(".key").replace(".", "_").replace("-", "_")
+
+
+def _dump(doc: Any) -> str:
+    """YAML by JSON's rules (a JSON document is YAML 1.2): deterministic, every string quoted."""
+    return json.dumps(doc, indent=2) + "\n"
+
+
+def _peers(agent: int, agents: int, host: str) -> str:
+    return ",".join(host.format(x=agent_id(j).lower()) + f":{MESH_PORT}" for j in range(agents) if j != agent)
+
+
+def _flown(scenario: str, scenario_toml: str | None) -> str:
+    return SCENARIO_FILE if scenario_toml is not None else scenario
+
+
+# ---------------------------------------------------------------------------- docker swarm mode
+def agent_command(agent: int, scenario: str) -> list[str]:
+    """One container per agent: `swarm-sitl node agent` starts its sim_bridge, fmu_gateway and companion."""
+    return ["swarm-sitl", "node", "agent", "--agent", str(agent), "--scenario", scenario, "--keys", SECRETS_DIR,
+            "--runs", RUNS_MOUNT, "--api-url", f"udpin://0.0.0.0:{api_port(agent)}",
+            "--gcs-url", f"udpout://gcs-relay:{Ports().relay(agent)}", "--mesh-bind", f"0.0.0.0:{MESH_PORT}"]  # fmt: skip
+
+
+def render_stack(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENARIO, scenario_toml: str | None = None,
+                 keys_dir: str = "./keys", runs_dir: str = STACK_RUNS) -> str:  # fmt: skip
+    """`docker stack deploy -c FILE swarm-sitl`: a service per agent and the world, on an overlay network."""
+    flown = _flown(scenario, scenario_toml)
+    env_scenario = {"SWARM_SITL_SCENARIO_TOML": scenario_toml} if scenario_toml is not None else {}
+    runs = {"type": "bind", "source": runs_dir, "target": RUNS_MOUNT}
+    services: dict[str, Any] = {}
+    every: dict[str, dict[str, str]] = {}
+    for i in range(agents):
+        files = sorted({f for fs in agent_secrets(i, agents).values() for f in fs})
+        every.update({_secret_id(f): {"file": f"{keys_dir}/{f}"} for f in files})
+        services[f"agent-{agent_id(i).lower()}"] = {
+            "image": image, "init": True, "command": agent_command(i, flown),
+            "environment": {"SWARM_SITL_AGENT": str(i), "SWARM_SITL_COMPONENT": "agent", "SWARM_SITL_SMI": "auto",
+                            "SWARM_SITL_MESH_PEERS": _peers(i, agents, "agent-{x}"), **env_scenario},
+            "cap_add": ["NET_ADMIN"],
+            "sysctls": {"net.ipv6.conf.all.disable_ipv6": "0", "net.ipv6.conf.lo.disable_ipv6": "0"},
+            "networks": ["swarm"], "volumes": [runs],
+            "ports": [{"target": api_port(i), "published": api_port(i), "protocol": "udp", "mode": "host"}],
+            "secrets": [{"source": _secret_id(f), "target": f, "mode": 0o400} for f in files],
+            "deploy": {"replicas": 1, "restart_policy": {"condition": "none"}},
+            "stop_grace_period": "20s",
+        }  # fmt: skip
+    services["gcs-relay"] = {
+        "image": image, "init": True, "command": world_command(flown),
+        "environment": {"SWARM_SITL_COMPONENT": "world", **env_scenario},
+        "networks": ["swarm"], "volumes": [runs],
+        "ports": [{"target": GCS_PORT, "published": GCS_PORT, "protocol": "udp"}],
+        "deploy": {"replicas": 1, "restart_policy": {"condition": "none"}},
+        "stop_grace_period": "90s",
+    }  # fmt: skip
+    doc = {"version": "3.8", "services": services,
+           "networks": {"swarm": {"driver": "overlay", "attachable": True}}, "secrets": every}  # fmt: skip
+    head = (f"# Generated by `swarm-sitl compose --stack` (swarm_sitl/deploy.py): {agents} agents, scenario {scenario};\n"
+            "# do not edit by hand. `docker stack deploy -c swarm-stack.yml swarm-sitl` from the directory holding\n"
+            f"# ./keys (swarm-sitl keys); {runs_dir} must be one shared directory on every node (NFS).\n")  # fmt: skip
+    return head + _dump(doc)
+
+
+# ---------------------------------------------------------------------------- Kubernetes
+def _container(component: str, agent: int, agents: int, image: str, flown: str, embedded: bool) -> dict[str, Any]:
+    env: list[dict[str, Any]] = [{"name": "SWARM_SITL_AGENT", "value": str(agent)},
+           {"name": "SWARM_SITL_COMPONENT", "value": component},
+           {"name": "SWARM_SITL_SMI", "value": "auto"}]  # fmt: skip
+    if component == "scm":
+        env.append({"name": "SWARM_SITL_MESH_PEERS", "value": _peers(agent, agents, "agent-{x}-0.swarm")})
+    if embedded:
+        env.append({"name": "SWARM_SITL_SCENARIO_TOML",
+                    "valueFrom": {"configMapKeyRef": {"name": SCENARIO_MAP, "key": "scenario.toml"}}})
+    # The three containers share the pod's namespace, not their keys: a Secret volume each.
+    c: dict[str, Any] = {
+        "name": component, "image": image, "args": component_command(component, agent, flown), "env": env,
+        "volumeMounts": [{"name": f"keys-{PARTS[component]}", "mountPath": SECRETS_DIR, "readOnly": True},
+                         {"name": "runs", "mountPath": RUNS_MOUNT}],
+    }  # fmt: skip
+    if component == "sim":
+        c["securityContext"] = {"capabilities": {"add": ["NET_ADMIN"]}}  # vcan0, where the node has the module
+        c["ports"] = [{"containerPort": api_port(agent), "protocol": "UDP", "name": "api"}]
+    if component == "scm":
+        c["ports"] = [{"containerPort": MESH_PORT, "protocol": "UDP", "name": "mesh"}]
+    return c
+
+
+def _agent_set(agent: int, agents: int, image: str, flown: str, embedded: bool) -> dict[str, Any]:
+    x = agent_id(agent).lower()
+    labels = {"app": "swarm-sitl", "role": "agent", "agent": x}
+    volumes: list[dict[str, Any]] = [
+        {"name": f"keys-{part}", "secret": {"secretName": f"agent-{x}-{part}", "defaultMode": 0o400}}
+        for part in PARTS.values()
+    ]
+    volumes.append({"name": "runs", "persistentVolumeClaim": {"claimName": RUNS_CLAIM}})
+    return {
+        "apiVersion": "apps/v1", "kind": "StatefulSet", "metadata": {"name": f"agent-{x}", "labels": labels},
+        "spec": {
+            "serviceName": "swarm", "replicas": 1, "selector": {"matchLabels": labels},
+            "template": {"metadata": {"labels": labels}, "spec": {
+                "terminationGracePeriodSeconds": 20, "restartPolicy": "Always",
+                "containers": [_container(c, agent, agents, image, flown, embedded) for c in PARTS],
+                "volumes": volumes}},
+        },
+    }  # fmt: skip
+
+
+def _world(agents: int, image: str, flown: str, embedded: bool) -> list[dict[str, Any]]:
+    labels = {"app": "swarm-sitl", "role": "world"}
+    env: list[dict[str, Any]] = [{"name": "SWARM_SITL_COMPONENT", "value": "world"}]
+    if embedded:
+        env.append({"name": "SWARM_SITL_SCENARIO_TOML",
+                    "valueFrom": {"configMapKeyRef": {"name": SCENARIO_MAP, "key": "scenario.toml"}}})
+    ports = [{"name": "gcs", "port": GCS_PORT, "protocol": "UDP"}] + [
+        {"name": f"gcs-link-{agent_id(i).lower()}", "port": Ports().relay(i), "protocol": "UDP"} for i in range(agents)]
+    world = {
+        "apiVersion": "apps/v1", "kind": "StatefulSet", "metadata": {"name": "gcs-relay", "labels": labels},
+        "spec": {"serviceName": "gcs-relay", "replicas": 1, "selector": {"matchLabels": labels},
+                 "template": {"metadata": {"labels": labels}, "spec": {
+                     "terminationGracePeriodSeconds": 90,
+                     "containers": [{"name": "world", "image": image, "args": world_command(flown), "env": env,
+                                     "ports": [{"containerPort": p["port"], "protocol": "UDP", "name": p["name"]}
+                                               for p in ports],
+                                     "volumeMounts": [{"name": "runs", "mountPath": RUNS_MOUNT}]}],
+                     "volumes": [{"name": "runs", "persistentVolumeClaim": {"claimName": RUNS_CLAIM}}]}}},
+    }  # fmt: skip
+    service = {"apiVersion": "v1", "kind": "Service", "metadata": {"name": "gcs-relay", "labels": labels},
+               "spec": {"type": "NodePort", "selector": labels,
+                        "ports": [{**p, "targetPort": p["port"]} for p in ports]}}  # fmt: skip
+    return [world, service]
+
+
+def render_k8s(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENARIO,
+               scenario_toml: str | None = None) -> dict[str, str]:  # fmt: skip
+    """`kubectl apply -k DIR` after `cp -r keys DIR/keys`: file name -> text."""
+    embedded = scenario_toml is not None
+    flown = _flown(scenario, scenario_toml)
+    docs: list[dict[str, Any]] = [
+        {"apiVersion": "v1", "kind": "Service", "metadata": {"name": "swarm", "labels": {"app": "swarm-sitl"}},
+         "spec": {"clusterIP": "None", "selector": {"app": "swarm-sitl", "role": "agent"},
+                  "ports": [{"name": "mesh", "port": MESH_PORT, "protocol": "UDP"}]}},
+        {"apiVersion": "v1", "kind": "PersistentVolumeClaim", "metadata": {"name": RUNS_CLAIM},
+         "spec": {"accessModes": ["ReadWriteMany"], "resources": {"requests": {"storage": "2Gi"}}}},
+    ]  # fmt: skip
+    if embedded:
+        docs.append({"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": SCENARIO_MAP},
+                     "data": {"scenario.toml": scenario_toml}})
+    docs += [_agent_set(i, agents, image, flown, embedded) for i in range(agents)]
+    docs += _world(agents, image, flown, embedded)
+    head = (f"# Generated by `swarm-sitl compose --k8s` (swarm_sitl/deploy.py): {agents} agents, scenario {scenario};\n"
+            "# do not edit by hand. Applied with kustomization.yaml beside it (kubectl apply -k .).\n")  # fmt: skip
+    manifest = head + "---\n".join(_dump(d) for d in docs)
+    generators = [{"name": f"agent-{agent_id(i).lower()}-{part}", "files": [f"{f}=keys/{f}" for f in files]}
+                  for i in range(agents) for part, files in agent_secrets(i, agents).items()]  # fmt: skip
+    kustomization = {"apiVersion": "kustomize.config.k8s.io/v1beta1", "kind": "Kustomization",
+                     "resources": ["swarm-sitl.yaml"], "generatorOptions": {"disableNameSuffixHash": True},
+                     "secretGenerator": generators}  # fmt: skip
+    khead = ("# Generated by `swarm-sitl compose --k8s`: a Secret per agent and trust boundary, from the key files\n"
+             "# in ./keys beside this file (cp -r keys k8s/keys; never commit them).\n")
+    return {"swarm-sitl.yaml": manifest, "kustomization.yaml": khead + _dump(kustomization)}
