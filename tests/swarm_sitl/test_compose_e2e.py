@@ -1,0 +1,116 @@
+"""The compose launch for real: the image built from this tree, 2 agents in 7 containers (docker-compose),
+a pymavlink ground station on the host, the scenario's motor fault injected by the world service, and the
+run folder in a bind-mounted runs directory after `docker-compose down`.
+
+Skipped, with the reason, where no Docker engine answers or docker-compose is missing (CI without
+dockerd). Everything started here is removed in a finally (`down --volumes`); the project name and the
+published host ports are this test's own, so a live swarm on 14550 is not disturbed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from sitl_core.keys import generate_keys
+from swarm_sitl.compose import GCS_PORT, render_compose
+from swarm_sitl.runfolder import read_events, read_summary
+from swarm_sitl.scenario import load_scenario, parse_scenario, scenario_to_toml, with_agents, with_overrides
+from tests.swarm_sitl.test_compose import DOCKER, DOCKER_COMPOSE, NO_ENGINE, REPO
+
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(NO_ENGINE is not None or DOCKER_COMPOSE is None,
+                                                   reason=str(NO_ENGINE or "docker-compose not installed"))]
+
+HOST_PORT_OFFSET = 21000  # GCS on 127.0.0.1:35550, agent i's API on 35540+i
+IMAGE = "swarm-sitl:latest"
+FAULT_T_S = 35.0
+
+
+def _scenario() -> tuple[str, str]:
+    """The ConOps for 2 agents: motor 5 of agent B loses 40 % at 35 s, while both search."""
+    sc = with_overrides(with_agents(load_scenario("conops-motor-fault"), 2), duration_s=120.0)
+    text = scenario_to_toml(sc) + (f'\n[[faults]]\nt_s = {FAULT_T_S}\nagent = "B"\nkind = "motor_efficiency"\n'
+                                   "instance = 5\nmagnitude = 0.4\n")  # fmt: skip
+    return parse_scenario(text).name, text
+
+
+def _compose(project: str, workdir: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COMPOSE_")}
+    return subprocess.run([str(DOCKER_COMPOSE), "-p", project, *args], cwd=workdir, capture_output=True, text=True,
+                          timeout=timeout, env=env)  # fmt: skip
+
+
+def _fmu_detected(runs: Path) -> bool:
+    return any('"detection"' in f.read_text(errors="replace") for f in runs.glob("*/events/B.fmu.jsonl"))
+
+
+def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(tmp_path: Path) -> None:
+    build = subprocess.run([str(DOCKER), "build", "-q", "-f", "docker/Dockerfile", "-t", IMAGE, "."], cwd=REPO,
+                           capture_output=True, text=True, timeout=900, env={**os.environ, "DOCKER_BUILDKIT": "0"})  # fmt: skip
+    assert build.returncode == 0, build.stderr[-2000:]
+    name, toml = _scenario()
+    generate_keys(tmp_path / "keys", 2)
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (tmp_path / "docker-compose.yml").write_text(render_compose(
+        2, image=IMAGE, scenario=name, scenario_toml=toml, keys_dir=str(tmp_path / "keys"), context=str(REPO),
+        runs_dir=str(runs), host_port_offset=HOST_PORT_OFFSET))  # fmt: skip
+    project = f"swe2e{uuid.uuid4().hex[:8]}"
+    heard: dict[int, float] = {}
+    gcs = None
+    t_up = time.monotonic()
+    try:
+        up = _compose(project, tmp_path, "up", "-d", "--no-build")
+        assert up.returncode == 0, up.stderr[-3000:]
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{GCS_PORT + HOST_PORT_OFFSET}", source_system=255)
+        deadline = time.monotonic() + 240.0  # bounded: containers start, the barrier, then the fault and 10 s more
+        last_hb = 0.0
+        while time.monotonic() < deadline and not (len(heard) == 2 and _fmu_detected(runs)):
+            if time.monotonic() - last_hb > 1.0:  # the world learns a ground station from what it sends
+                gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                last_hb = time.monotonic()
+            m = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if m is not None and m.get_srcComponent() == 1:
+                heard.setdefault(m.get_srcSystem(), time.monotonic() - t_up)
+        print(f"first heartbeat per sysid, s after `up -d`: {json.dumps({k: round(v, 1) for k, v in heard.items()})}")
+        t_detect = time.monotonic()
+        while time.monotonic() - t_detect < 10.0:  # the reallocation after the fault, then down mid-run
+            gcs.recv_match(blocking=True, timeout=0.5)
+    finally:
+        if gcs is not None:
+            gcs.close()
+        logs = _compose(project, tmp_path, "logs", "--no-color", "gcs-relay", "agent-b-fmu", timeout=120).stdout
+        down = _compose(project, tmp_path, "down", "--volumes", "--remove-orphans", timeout=400)
+    assert down.returncode == 0, down.stderr[-2000:]
+    assert set(heard) == {1, 2}, logs[-4000:]
+    folders = [p for p in runs.iterdir() if p.is_dir()]
+    assert len(folders) == 1, logs[-4000:]
+    run = folders[0]
+    summary = read_summary(run)  # validated against DESIGN.md §5
+    assert summary["mode"] == "realtime" and summary["agents"] == 2
+    (fault,) = summary["faults"]
+    assert (fault["agent"], fault["kind"]) == (1, "motor_efficiency") and fault["onset_s"] >= FAULT_T_S
+    assert fault["detected_s"] is not None and fault["enforced_s"] is not None and fault["contained"], fault
+    events = read_events(run / "events.jsonl")
+    assert any(e["event"] == "detection" and e["agent"] == 1 and e.get("fault") == "RPM_MISMATCH" for e in events)
+    assert any(e["event"] == "supervisory_applied" and e["agent"] == 1 and e["action"] == "DEGRADED_ALLOCATION"
+               for e in events)  # fmt: skip
+    assert [e["reason"] for e in events if e["event"] == "run_end"] == ["SIGTERM (docker-compose down or stop)"]
+    # down stops the world last: every node had written how it ended.
+    procs = {p["process"]: p for p in json.loads((run / "processes.json").read_text())}
+    assert all(procs[f"{a}.{c}"]["exit_code"] == 0 for a in "AB" for c in ("vehicle", "fmu", "companion")), procs
+    for f in ("agent_A.tlog", "agent_B.tlog", "smi_A.log", "smi_B.log", "report.html", "trajectory.csv"):
+        assert (run / f).stat().st_size > 0, f
+    owner = runs.stat()
+    for p in [run, *run.rglob("*")]:
+        st = p.lstat()
+        assert (st.st_uid, st.st_gid) == (owner.st_uid, owner.st_gid) and st.st_mode & 0o444 == 0o444, p
+    # The enforcement's reasons are in the FMU container's own log (docker-compose logs).
+    assert '"event":"detection"' in logs and "RPM_MISMATCH" in logs
