@@ -80,10 +80,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of analyze (see swarm-sitl analyze --help)")
 
     p = sub.add_parser(
-        "compose", help="write a docker-compose file for N agents",
-        description="Write a docker-compose file: three containers per agent (sim, fmu, scm) and a GCS relay "
-        "(docs/operations.md). A built-in scenario flown as is goes by name; any other (a file, or a built-in "
-        "adapted to --agents) is embedded in the file.",
+        "compose", help="write a docker-compose file for N agents (or a swarm-mode stack, Kubernetes manifests)",
+        description="Write a docker-compose file: three containers per agent (sim, fmu, scm) and the world "
+        "service gcs-relay (GCS relay, the scenario's faults, the run folder in ./runs; docs/operations.md). A "
+        "built-in scenario flown as is goes by name; any other (a file, or a built-in adapted to --agents) is "
+        "embedded in the file.",
     )  # fmt: skip
     p.add_argument("--agents", type=int, metavar="N",
                    help="number of agents (default: the scenario's agents.count, 4 for the default scenario); "
@@ -91,7 +92,13 @@ def _parser() -> argparse.ArgumentParser:
                    "with a note); with --scenario it must equal the scenario's agents.count")  # fmt: skip
     p.add_argument("--scenario", metavar="NAME|PATH",
                    help="built-in scenario name or path to a .toml file (default: conops-motor-fault)")
-    p.add_argument("--output", "-o", default="-", metavar="FILE", help="file to write (default: - for stdout)")
+    p.add_argument("--output", "-o", default="-", metavar="FILE", help="file to write (default: - for stdout; "
+                   "with --k8s a directory, default k8s)")  # fmt: skip
+    kind = p.add_mutually_exclusive_group()
+    kind.add_argument("--stack", action="store_true",
+                      help="a docker swarm-mode stack instead (docker stack deploy): one container per agent")
+    kind.add_argument("--k8s", action="store_true", help="Kubernetes manifests instead (kubectl apply -k DIR): a "
+                      "StatefulSet per agent, a headless Service, a Secret per trust boundary")  # fmt: skip
 
     p = sub.add_parser("vehicle", help="one bare vehicle in real time on the PX4 ports of agent I (no FMU/SCM)")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of the vehicle process (see --help)")

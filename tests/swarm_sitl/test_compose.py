@@ -179,7 +179,7 @@ def test_compose_help_documents_every_option(capsys: pytest.CaptureFixture[str])
     with pytest.raises(SystemExit):
         cli_main(["compose", "--help"])
     text = capsys.readouterr().out
-    for opt in ("--agents N", "--scenario NAME|PATH", "--output FILE", "-o FILE", "agents.count"):
+    for opt in ("--agents N", "--scenario NAME|PATH", "--output FILE", "-o FILE", "agents.count", "--stack", "--k8s"):
         assert opt in text, opt
 
 
@@ -636,13 +636,12 @@ def test_kubernetes_manifests_a_pod_per_agent_a_secret_per_trust_boundary() -> N
 
 
 def test_compose_k8s_and_stack_write_their_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    import argparse
-
-    from swarm_sitl.compose import compose_main
-
     out = tmp_path / "k8s"
-    assert compose_main(argparse.Namespace(scenario=None, agents=2, output=str(out), k8s=True, stack=False)) == 0
+    rc, text, _ = _compose_cli(capsys, "--agents", "2", "--k8s", "-o", str(out))
+    assert rc == 0 and "kubectl apply -k" in text
     assert {p.name for p in out.iterdir()} == {"swarm-sitl.yaml", "kustomization.yaml"}
     stack = tmp_path / "stack.yml"
-    assert compose_main(argparse.Namespace(scenario=None, agents=2, output=str(stack), k8s=False, stack=True)) == 0
-    assert '"agent-b"' in stack.read_text() and "docker stack deploy" in capsys.readouterr().out
+    rc, text, _ = _compose_cli(capsys, "--agents", "2", "--stack", "-o", str(stack))
+    assert rc == 0 and '"agent-b"' in stack.read_text() and "docker stack deploy" in text
+    with pytest.raises(SystemExit):
+        cli_main(["compose", "--stack", "--k8s"])  # one kind of file at a time

@@ -31,6 +31,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(NO_ENGINE is not None or DOCK
 HOST_PORT_OFFSET = 21000  # GCS on 127.0.0.1:35550, agent i's API on 35540+i
 IMAGE = "swarm-sitl:latest"
 FAULT_T_S = 35.0
+HOST_USER = 4242  # owner of the runs directory when the test runs as root
 
 
 def _scenario() -> tuple[str, str]:
@@ -59,6 +60,8 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
     generate_keys(tmp_path / "keys", 2)
     runs = tmp_path / "runs"
     runs.mkdir()
+    if os.geteuid() == 0:  # stand in for a host user who is not root: the world hands the folder to them
+        os.chown(runs, HOST_USER, HOST_USER)
     (tmp_path / "docker-compose.yml").write_text(render_compose(
         2, image=IMAGE, scenario=name, scenario_toml=toml, keys_dir=str(tmp_path / "keys"), context=str(REPO),
         runs_dir=str(runs), host_port_offset=HOST_PORT_OFFSET))  # fmt: skip
