@@ -59,9 +59,9 @@ def part1(n: int) -> None:
 
     sk = Ed25519PrivateKey.generate()
     seq = iter(range(10**9))
-    att = attestation.make(sk, 0, (0, 1, 0), 0, 5, 80.0, 1, 1.8e9)
     sign_us = _per_call_us(lambda: attestation.make(sk, 0, (0, 1, 0), 0, 5, 80.0, next(seq), 1.8e9), n // 4)
-    verify_us = _per_call_us(lambda: attestation.verify(att, sk.public_key()), n // 4)
+    fresh_atts = iter([attestation.make(sk, 0, (0, 1, 0), 0, 5, 80.0, 10**6 + k, 1.8e9) for k in range(5 * (n // 4))])
+    verify_us = _per_call_us(lambda: attestation.verify(next(fresh_atts), sk.public_key()), n // 4)  # never cached
 
     d = load_dialect()
     mav = d.MAVLink(None, 1, 191)
