@@ -281,7 +281,8 @@ def world_main(argv: list[str]) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
     try:
-        summary = finish(world, wall if world.started else 0.0, report=False)
+        reason = world.end_reason if world.stop_requested else None  # summary.json "complete": false, why
+        summary = finish(world, wall if world.started else 0.0, report=False, reason=reason)
         if not a.no_report:
             _report(folder)
     finally:

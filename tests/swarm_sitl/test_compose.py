@@ -359,6 +359,7 @@ def test_world_command_publishes_its_session_and_keeps_a_valid_run_folder_on_sig
     assert not (runs / SESSION).exists()  # a node that comes later does not join a finished run
     summary = read_summary(run)  # validated against DESIGN §5
     assert summary["mode"] == "realtime" and summary["agents"] == 4
+    assert summary["complete"] is False and summary["reason"].startswith("SIGTERM")
     ends = [e for e in read_events(run / "events.jsonl") if e["event"] == "run_end"]
     assert len(ends) == 1 and ends[0]["reason"].startswith("SIGTERM")
     procs = json.loads((run / "processes.json").read_text())

@@ -98,6 +98,7 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
     run = folders[0]
     summary = read_summary(run)  # validated against DESIGN.md §5
     assert summary["mode"] == "realtime" and summary["agents"] == 2
+    assert summary["complete"] is False and summary["reason"] == "SIGTERM (docker-compose down or stop)"
     (fault,) = summary["faults"]
     assert (fault["agent"], fault["kind"]) == (1, "motor_efficiency") and fault["onset_s"] >= FAULT_T_S
     assert fault["detected_s"] is not None and fault["enforced_s"] is not None and fault["contained"], fault
