@@ -65,7 +65,7 @@ HOLDERS: dict[str, tuple[str, ...]] = {
 PUBLIC_KINDS = ("fmu-pub", "id-pub")
 
 
-class KeyMaterialError(Exception):
+class KeyMaterialError(ValueError):
     """A key that is missing or malformed; the message says which file and what to run."""
 
 

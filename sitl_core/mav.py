@@ -32,6 +32,7 @@ from typing import Any, BinaryIO
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sitl_core.keys import read_key_file
 from sitl_core.links import Link
 
 SIGNING_EPOCH_UNIX = 1420070400  # 2015-01-01T00:00:00Z
@@ -58,17 +59,9 @@ def signature_fields(buf: bytes) -> tuple[int, int]:
 
 
 def load_key(path: str) -> bytes:
-    """A 32-byte MAVLink signing key from a file (raw 32 bytes or 64 hex characters)."""
-    with open(path, "rb") as f:
-        raw = f.read().strip()
-    if len(raw) == 64:
-        try:
-            return bytes.fromhex(raw.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    if len(raw) != 32:
-        raise ValueError(f"signing key {path}: expected 32 raw bytes or 64 hex digits, got {len(raw)} bytes")
-    return raw
+    """A 32-byte MAVLink signing key from a file, through the one key loader (sitl_core.keys: raw or hex,
+    mode 0600, never through a symlink); a KeyMaterialError is a ValueError naming the file."""
+    return read_key_file(path, 32)
 
 
 @dataclass

@@ -62,6 +62,7 @@ def _wait_for(p: subprocess.Popen[str], event: str, timeout_s: float = 90.0) -> 
 def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
     key = tmp_path / "swarm.key"
     key.write_text(os.urandom(32).hex())
+    key.chmod(0o600)  # a key file must not be group/world-readable
     ports = free_udp_ports(2)
     procs = [_spawn(0, key, ports, 120.0, quiet=False), _spawn(1, key, ports, 120.0, quiet=False)]
     # start-up (imports) + roster grace (2 of the 4 agents never come) + one auction, however loaded

@@ -267,6 +267,7 @@ def test_malformed_authenticated_control_is_refused_never_raised() -> None:
 def test_cli_takes_the_swarm_key_from_either_option(tmp_path: Any, capsys: Any) -> None:
     key = tmp_path / "swarm.key"
     key.write_text(os.urandom(32).hex())
+    key.chmod(0o600)  # a key file must not be group/world-readable
     for opt in ("--swarm-key", "--control-key"):
         assert main(["--port", "0", "--duration", "0", opt, str(key)]) == 0
         assert "learning only from signed frames" in capsys.readouterr().out

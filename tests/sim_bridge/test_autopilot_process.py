@@ -58,6 +58,7 @@ def test_signed_gcs_link_unsigned_api_link_and_fmu_profile(tmp_path: Path) -> No
     key = os.urandom(32)
     keyfile = tmp_path / "gcs.key"
     keyfile.write_text(key.hex())
+    keyfile.chmod(0o600)  # a key file must not be group/world-readable
     gcs_port, api_port, fmu_port = free_udp_port(), free_udp_port(), free_udp_port()
     gcs, api = listen(gcs_port, key), listen(api_port)
     fmu_peer = MavEndpoint(UdpLink(f"udpout://127.0.0.1:{fmu_port}"), 1, 200)

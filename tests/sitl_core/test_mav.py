@@ -139,14 +139,19 @@ def test_non_loopback_hosts_are_refused():
         UdpLink("udpout://10.1.2.3:14550", allow_remote=False)
 
 
-def test_load_key_accepts_hex_and_rejects_wrong_length(tmp_path):
+def test_load_key_accepts_hex_and_rejects_wrong_length_and_open_files(tmp_path):
     good = tmp_path / "k"
     good.write_text(os.urandom(32).hex())
+    good.chmod(0o600)
     assert len(load_key(str(good))) == 32
     bad = tmp_path / "bad"
     bad.write_bytes(b"short")
-    with pytest.raises(ValueError, match="expected 32"):
+    bad.chmod(0o600)
+    with pytest.raises(ValueError, match="64 hex digits or 32 raw bytes"):
         load_key(str(bad))
+    good.chmod(0o644)  # the one rule for every key kind (issue 12): group/world-readable is refused
+    with pytest.raises(ValueError, match="chmod 600"):
+        load_key(str(good))
 
 
 # ------------------------------------------------------------ signing timestamps (issue #8, probes A1-A4)
