@@ -31,6 +31,7 @@ import os
 import random
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -128,6 +129,10 @@ def digest(docs: list[dict[str, Any]], rates: dict[str, float] | None = None,
 # ---------------------------------------------------------------- execution engines
 
 ResultFn = Callable[[int, dict[str, Any]], None]
+
+
+def _term_as_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _ignore_sigint() -> None:
@@ -356,6 +361,9 @@ def harness_campaign(root: Path, seed: int, runs: int, *, faults: str | None = N
             on_result(i, r)
 
     engine = "none"
+    previous_term = None
+    if threading.current_thread() is threading.main_thread():  # SIGTERM ends a campaign as Ctrl-C does
+        previous_term = signal.signal(signal.SIGTERM, _term_as_interrupt)
     try:
         if client is not None:
             engine = run_dask_client(client, run_spec, todo, store)
@@ -366,6 +374,8 @@ def harness_campaign(root: Path, seed: int, runs: int, *, faults: str | None = N
     finally:
         out.close()
         bar.close()
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
     wall = time.perf_counter() - wall0
     ordered = [results[i] for i in sorted(results)]
     doc = summarize_campaign(ordered, model, header, runs, faults)

@@ -81,6 +81,8 @@ ENV_ALT_M = 5.0  # ... or this far off the search altitude ...
 ENV_SPEED_MARGIN_MS = 3.0  # ... or this much faster than planned
 FENCE_MARGIN_M = 30.0  # geofence around the planned path, as the scenarios' margin_m
 TAKEOFF_SPEED_MS = 5.0  # MPC_TKO_SPEED (its upper limit) for the harness: the search altitude in ~5 s
+CLIMB_HANDOVER_M = 2.0  # offboard setpoints (at the search altitude) take over this far below it
+STREAM_BEFORE_OFFBOARD_S = 0.3  # setpoints streamed before asking for OFFBOARD (PX4 wants a stream first)
 TURN_ACCEL = 2.0  # m/s², centripetal acceleration of the carrot in a turn (about 11° of bank)
 MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_SET_MODE = 400, 22, 176
 MAV_MODE_BASE, POSITION_ONLY, MAV_FRAME_LOCAL_NED = 129, 0x0DF8, 1
@@ -292,10 +294,11 @@ class ScriptedCompanion:
             self._next_hb = now + 1.0
             self.ep.send(self.ep.mav.heartbeat_encode(18, 8, 0, 0, 4))
         s = self.spec
-        if self.stage == "arm" and now >= 0.5 and now >= self._next_cmd:
+        if self.stage == "arm" and now >= 0.5:
             if self.armed:
                 self.stage = "takeoff"
-            else:
+                self._next_cmd = now
+            elif now >= self._next_cmd:
                 self._next_cmd = now + 1.0
                 self._cmd(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         if self.stage == "takeoff" and now >= self._next_cmd:
@@ -303,7 +306,7 @@ class ScriptedCompanion:
             nan = math.nan
             self._cmd(MAV_CMD_NAV_TAKEOFF, nan, 0.0, 0.0, nan, nan, nan, self.home_amsl + s.altitude_m)
             self.stage = "climb"
-        if self.stage == "climb" and self.alt > s.altitude_m - 0.7:
+        if self.stage == "climb" and self.alt > s.altitude_m - CLIMB_HANDOVER_M:
             self.stage = "stream"
             self._streaming_since = now
         if self.stage in ("stream", "offboard", "leg") and now >= self._next_sp:
@@ -314,7 +317,7 @@ class ScriptedCompanion:
             else:
                 n, e = self.leg.carrot(0.0 if self.leg_t0 is None else now - self.leg_t0)
                 self._setpoint(now, n, e, s.altitude_m)
-        if self.stage == "stream" and self._streaming_since is not None and now - self._streaming_since >= 0.5:
+        if self.stage == "stream" and self._streaming_since is not None and now - self._streaming_since >= STREAM_BEFORE_OFFBOARD_S:
             self._cmd(MAV_CMD_DO_SET_MODE, float(MAV_MODE_BASE), 6.0)
             self.stage = "offboard"
             self._next_cmd = now + 1.0
