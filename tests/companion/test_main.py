@@ -79,9 +79,10 @@ def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
 def test_bad_key_file_is_refused_with_a_message(tmp_path: Path) -> None:
     key = tmp_path / "swarm.key"
     key.write_text("too short")
+    key.chmod(0o600)
     p = _spawn(0, key, free_udp_ports(2), 1.0)
     out, err = p.communicate(timeout=30)
-    assert p.returncode == 2 and "signing key" in err
+    assert p.returncode == 2 and f"key {key}: expected 64 hex digits or 32 raw bytes" in err, err
 
 
 def test_mesh_hub_relays_between_agents_and_applies_loss() -> None:

@@ -112,8 +112,15 @@ def test_garbage_on_the_wire_is_survived(tmp_path: Path) -> None:
         api.send(api.mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
         seen: list[Any] = []
         assert ack_for(api, M.MAV_CMD_COMPONENT_ARM_DISARM, seen=seen) is None  # for sysid 1, not us: silence
-        api.send(api.mav.command_long_encode(3, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
-        assert ack_for(api, M.MAV_CMD_COMPONENT_ARM_DISARM, seen=seen).result == M.MAV_RESULT_ACCEPTED
+        # A flood may use up a poll's receive budget (frames over it are dropped and counted), so the command
+        # is retried as a GCS does (MAVSDK: 3 tries); the vehicle must answer once the flood is over.
+        ack = None
+        for _ in range(3):
+            api.send(api.mav.command_long_encode(3, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+            ack = ack_for(api, M.MAV_CMD_COMPONENT_ARM_DISARM, seen=seen)
+            if ack is not None:
+                break
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
         later = seen + collect(api, 0.5)
         assert any(m.get_type() == "HEARTBEAT" for m in later)
         assert any(m.get_type() == "STATUSTEXT" and "dropped frames" in m.text for m in first + later)
