@@ -14,13 +14,16 @@ bind-mounted at /runs):
                                       `<file>.ready.<pid>`; the world writes one epoch into every file
                                       once all are ready), so all clocks share simulated time 0
     <run>/control/<A.companion>       a signal the process is to suffer (scm_crash, agent_loss: SIGKILL;
-                                      scm_freeze: SIGSTOP), which the node reads and sends itself
+                                      scm_freeze: SIGSTOP; SIGTERM: the run ends), which the node reads
+                                      and sends itself
+    <run>/control/stop                a node stopped from outside (down) asks the world to stop the rest
     <run>/logs/<A.vehicle>.log|.exit.json   each node's output and how it ended
 
-The world ends at the scenario's duration (the nodes end there too, by --duration) or on SIGTERM
-(`docker-compose down` stops it last: every agent's container depends on it), waits for the nodes'
-exit lines, writes the folder and hands every file to the owner of the runs root, so the host user
-who made `./runs` can read and delete what root in the containers wrote.
+The world ends at the scenario's duration (the nodes end there too, on the shared clock), when a node
+was stopped from outside (`docker-compose down` stops the containers one after another, the world
+last: it then stops all the other nodes at once), or on its own SIGTERM; it waits for the nodes' exit
+lines, writes the folder and hands every file to the owner of the runs root, so the host user who
+made `./runs` can read and delete what root in the containers wrote.
 
 Not here: the attacks of swarm_sitl.rt_attacks (they need the mesh hub's tap and each agent's SMI and
 loopback ports, which live in the agents' namespaces): each is logged as a fault_injection with via
@@ -172,12 +175,27 @@ class ComposeWorld(RealtimeRun):
     def _housekeeping(self, now: float) -> None:
         super()._housekeeping(now)
         self.refresh()
+        self._stop_all_if_asked()
+
+    def _stop_all_if_asked(self) -> None:
+        """A node stopped from outside (down stops containers one after another): stop every other node
+        now, through its control file, rather than let the FMUs outlive their companions (an SCM-lost
+        HOLD) and the vehicles their FMUs (a LAND) while compose works through the list."""
+        stop = self.folder.path / "control" / "stop"
+        if self.stop_requested or not stop.exists():
+            return
+        who = stop.read_text(encoding="utf-8", errors="replace").strip()
+        for n in self.names:
+            if n not in self.killed and not (self._logs() / f"{n}.exit.json").exists():
+                _atomic_write(self.folder.path / "control" / n, "SIGTERM")
+        self.end_reason = f"SIGTERM to {who} (docker-compose down or stop)"
+        self.stop_requested = True
 
     def wait_for_exits(self, timeout_s: float = EXIT_WAIT_S) -> list[str]:
         """Until every process not stopped by a fault has written its exit line; those still missing."""
         deadline = time.monotonic() + timeout_s
         missing = [n for n in self.names if n not in self.killed]
-        while missing and time.monotonic() < deadline and not self.stop_requested:
+        while missing and time.monotonic() < deadline:
             self.relay.poll(0.1)
             self.refresh()
             missing = [n for n in missing if not (self._logs() / f"{n}.exit.json").exists()]
@@ -259,35 +277,38 @@ def world_main(argv: list[str]) -> int:
     world.echo = True
 
     def on_signal(signum: int, frame: Any) -> None:
+        if not world.stop_requested:  # else a node's stop came first and is the reason
+            world.end_reason = f"{signal.Signals(signum).name} (docker-compose down or stop)"
         world.stop_requested = True
-        world.end_reason = f"{signal.Signals(signum).name} (docker-compose down or stop)"
 
+    # Kept to the very end: down's SIGTERM may come while the world is still drawing the report.
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     wall = 0.0
     try:
-        world.start()
-        print(f"world: {sc.name}, {world.n} agents, {sc.duration_s:g} s; GCS on UDP {a.gcs_listen}; "
-              f"run folder {folder.path}", flush=True)
-        wall = world.run(sc.duration_s)
-        if not world.stop_requested:
-            world.end_reason = "duration reached"
-            missing = world.wait_for_exits()
+        try:
+            world.start()
+            print(f"world: {sc.name}, {world.n} agents, {sc.duration_s:g} s; GCS on UDP {a.gcs_listen}; "
+                  f"run folder {folder.path}", flush=True)
+            wall = world.run(sc.duration_s)
+            if not world.stop_requested:
+                world.end_reason = "duration reached"
+            missing = world.wait_for_exits() if world.started else []
             if missing:
                 world.log(f"no exit line from {', '.join(missing)} after {EXIT_WAIT_S:g} s")
-        world._emit(None, "run_end", reason=world.end_reason)
-    finally:
-        world.end_session()
-        world.stop()
-        for s, h in previous.items():
-            signal.signal(s, h)
-    try:
+            world._emit(None, "run_end", reason=world.end_reason)
+        finally:
+            world.end_session()
+            world.stop()
         reason = world.end_reason if world.stop_requested else None  # summary.json "complete": false, why
         summary = finish(world, wall if world.started else 0.0, report=False, reason=reason)
+        hand_over(folder.path, owner.st_uid, owner.st_gid)  # before the slow part, in case it is cut short
         if not a.no_report:
             _report(folder)
     finally:
         n = hand_over(folder.path, owner.st_uid, owner.st_gid)
         print(f"world: run folder {folder.path} handed to uid {owner.st_uid} ({n} entries)", flush=True)
+        for s, h in previous.items():
+            signal.signal(s, h)
     for f in summary["faults"]:
         print(f"world: fault {f['kind']} on {agent_id(f['agent'])} at {f['onset_s']:.2f} s: detected "
               f"{f['detected_s']}, enforced {f['enforced_s']}, reallocated {f['reallocated_s']}, "

@@ -157,10 +157,10 @@ def echo_events(path: Path, source: str, out: Callable[[str], None]) -> Callable
     return read
 
 
-def end_at_scenario_end(start_file: Path, wall_s: float) -> Callable[[], None]:
+def end_at_scenario_end(start_file: Path, wall_s: float, ordered: set[int] | None = None) -> Callable[[], None]:
     """A check that sends this process SIGTERM when the shared clock reaches the scenario's end, as the
     launcher of `swarm-sitl run` stops its children then: a vehicle whose physics lags under load ends
-    with the others, and its last line says how far it got."""
+    with the others, and its last line says how far it got. Signals it sends go into `ordered`."""
     end: dict[str, float] = {}
 
     def check() -> None:
@@ -171,13 +171,16 @@ def end_at_scenario_end(start_file: Path, wall_s: float) -> Callable[[], None]:
                 return  # the world has not given the epoch yet
         if time.time() >= end["unix"] and not end.get("sent"):
             end["sent"] = 1.0
+            if ordered is not None:
+                ordered.add(signal.SIGTERM)
             os.kill(os.getpid(), signal.SIGTERM)
 
     return check
 
 
-def obey_control(path: Path) -> Callable[[], None]:
-    """A check of the world's control file: it names the signal this process is to suffer (a fault)."""
+def obey_control(path: Path, ordered: set[int] | None = None) -> Callable[[], None]:
+    """A check of the world's control file: it names the signal this process is to suffer, SIGKILL or
+    SIGSTOP for a fault, SIGTERM when the world ends the run (docker-compose down reached another node)."""
 
     def check() -> None:
         try:
@@ -185,12 +188,48 @@ def obey_control(path: Path) -> Callable[[], None]:
         except (OSError, UnicodeDecodeError):
             return
         sig = getattr(signal, name, None)
-        if isinstance(sig, signal.Signals) and sig in (signal.SIGKILL, signal.SIGSTOP):
+        if isinstance(sig, signal.Signals) and sig in (signal.SIGKILL, signal.SIGSTOP, signal.SIGTERM):
             path.unlink(missing_ok=True)
-            print(f"node: {name} by the scenario's fault (world control file)", flush=True)
+            why = "the world ends the run" if sig is signal.SIGTERM else "the scenario's fault"
+            print(f"node: {name} by {why} (world control file)", flush=True)
+            if ordered is not None:
+                ordered.add(sig)
             os.kill(os.getpid(), sig)
 
     return check
+
+
+class SignalWatch:
+    """Which signals reached this process while a component ran (its own handlers hide them from us):
+    Python writes each one's number to the wakeup fd whatever handler the component installed."""
+
+    def __init__(self) -> None:
+        self._r, w = os.pipe()
+        os.set_blocking(self._r, False)
+        os.set_blocking(w, False)
+        self._w = w
+        self._previous = signal.set_wakeup_fd(w)
+
+    def received(self) -> set[int]:
+        try:
+            data = os.read(self._r, 4096)
+        except BlockingIOError:
+            data = b""
+        return set(data)
+
+    def close(self) -> None:
+        signal.set_wakeup_fd(self._previous)
+        os.close(self._r)
+        os.close(self._w)
+
+
+def request_stop(run_dir: Path, name: str) -> None:
+    """control/stop: this node was stopped from outside (docker-compose down stops containers one after
+    the other); the world then stops every other node at once, as `swarm-sitl run` stops its children."""
+    tmp = run_dir / "control" / f".stop.{os.getpid()}.tmp"
+    with contextlib.suppress(OSError):
+        tmp.write_text(name, encoding="utf-8")
+        os.replace(tmp, run_dir / "control" / "stop")
 
 
 def _load(component: str) -> Callable[[list[str]], int | None]:
@@ -278,12 +317,15 @@ def _run_component(component: str, args: list[str], name: str, events: Path, run
     stop = threading.Event()
     real_out, real_err = sys.stdout, sys.stderr
     log: TextIO | None = None
+    ordered: set[int] = set()  # signals this node sent itself (the end, the world's control file)
+    watch = SignalWatch() if run_dir is not None else None
     if run_dir is not None:
         log = open(run_dir / "logs" / f"{name}.log", "a", encoding="utf-8", buffering=1)  # noqa: SIM115
         sys.stdout, sys.stderr = Tee(real_out, log), Tee(real_err, log)
         start_file = run_dir / "logs" / f"start.{name}"
         os.environ[START_FILE_ENV] = str(start_file)
-        control, end = obey_control(run_dir / "control" / name), end_at_scenario_end(start_file, wall_s)
+        control = obey_control(run_dir / "control" / name, ordered)
+        end = end_at_scenario_end(start_file, wall_s, ordered)
 
         def checks() -> None:
             control()
@@ -299,6 +341,10 @@ def _run_component(component: str, args: list[str], name: str, events: Path, run
         return code
     finally:
         stop.set()
+        if watch is not None and run_dir is not None:
+            if signal.SIGTERM in watch.received() - ordered:
+                request_stop(run_dir, name)  # first, before anything slower: the others stop now too
+            watch.close()
         if component != "companion":
             echo()  # what the last period did not print
         if run_dir is not None:

@@ -394,9 +394,41 @@ def test_a_node_suffers_the_signal_the_world_writes_into_its_control_file(tmp_pa
             p.kill()
             p.wait()
     assert p.returncode == -signal.SIGKILL and not control.exists()
-    control.write_text("SIGTERM")  # only the faults' signals: anything else is ignored
+    control.write_text("SIGHUP")  # only the faults' signals and SIGTERM (the run ends): anything else is ignored
     obey_control(control)()
     assert control.exists()
+
+
+def test_a_node_stopped_from_outside_makes_the_world_stop_every_other_node(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:  # fmt: skip
+    """down stops containers one by one: the first node's stop request ends the run for all at once."""
+    from swarm_sitl.compose_world import ComposeWorld
+    from swarm_sitl.node import SignalWatch, request_stop
+    from swarm_sitl.runfolder import RunFolder
+
+    monkeypatch.setenv("SWARM_SITL_PORT_OFFSET", "23270")
+    sc = with_agents(load_scenario("conops-motor-fault"), 2)
+    folder = RunFolder.create(None, sc.name, root=tmp_path)
+    world = ComposeWorld(sc, folder, tmp_path, ("127.0.0.1", 0), bind_host="127.0.0.1")
+    try:
+        # The node sees a signal whatever handler its component installed (as each installs its SIGTERM one).
+        previous = signal.signal(signal.SIGUSR1, lambda signum, frame: None)
+        watch = SignalWatch()
+        try:
+            os.kill(os.getpid(), signal.SIGUSR1)
+            assert signal.SIGUSR1 in watch.received()
+        finally:
+            watch.close()
+            signal.signal(signal.SIGUSR1, previous)
+        (folder.path / "logs" / "B.vehicle.exit.json").write_text("{}")  # B's vehicle has already ended
+        request_stop(folder.path, "A.companion")
+        world._stop_all_if_asked()
+        assert world.stop_requested and world.end_reason == "SIGTERM to A.companion (docker-compose down or stop)"
+        ordered = {p.name for p in (folder.path / "control").iterdir() if p.read_text() == "SIGTERM"}
+        assert ordered == {f"{a}.{c}" for a in "AB" for c in ("vehicle", "fmu", "companion")} - {"B.vehicle"}
+    finally:
+        world.stop()
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="hand_over changes owners: needs root, as in the world container")

@@ -98,7 +98,8 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
     run = folders[0]
     summary = read_summary(run)  # validated against DESIGN.md §5
     assert summary["mode"] == "realtime" and summary["agents"] == 2
-    assert summary["complete"] is False and summary["reason"] == "SIGTERM (docker-compose down or stop)"
+    # down stopped one node first; the world stopped the rest at once (not one after another).
+    assert summary["complete"] is False and summary["reason"].startswith("SIGTERM to "), summary["reason"]
     (fault,) = summary["faults"]
     assert (fault["agent"], fault["kind"]) == (1, "motor_efficiency") and fault["onset_s"] >= FAULT_T_S
     assert fault["detected_s"] is not None and fault["enforced_s"] is not None and fault["contained"], fault
@@ -106,7 +107,10 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
     assert any(e["event"] == "detection" and e["agent"] == 1 and e.get("fault") == "RPM_MISMATCH" for e in events)
     assert any(e["event"] == "supervisory_applied" and e["agent"] == 1 and e["action"] == "DEGRADED_ALLOCATION"
                for e in events)  # fmt: skip
-    assert [e["reason"] for e in events if e["event"] == "run_end"] == ["SIGTERM (docker-compose down or stop)"]
+    assert [e["reason"] for e in events if e["event"] == "run_end"] == [summary["reason"]]
+    # ... so no FMU outlived its companion (an SCM-lost HOLD) nor a vehicle its FMU (a LAND) during down.
+    assert not [e for e in events if e.get("cause") == "scm heartbeat timeout" or e["event"] == "fmu_lost"], [
+        e for e in events if e["t"] > FAULT_T_S + 5 and e["source"] in ("fmu", "vehicle")]
     # down stops the world last: every node had written how it ended.
     procs = {p["process"]: p for p in json.loads((run / "processes.json").read_text())}
     assert all(procs[f"{a}.{c}"]["exit_code"] == 0 for a in "AB" for c in ("vehicle", "fmu", "companion")), procs
