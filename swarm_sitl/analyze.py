@@ -544,7 +544,26 @@ def analyze_main(args: argparse.Namespace | list[str] | None = None) -> int:
     says = {"meets": "SUPPORTS", "does not meet": "does NOT support", "unachievable": "cannot support"}[a.ctmc_verdict or "does not meet"]
     out.write(f"In the CTMC, C_monitor = {a.cp_lower:.5f} (the lower bound) gives P_Haz = {a.ctmc_hazard_at_lower:.3e}/FH: "
               f"the evidence {says} {args.target:g}/FH (CTMC requirement {a.ctmc_required.text()}).\n")
+    fc = _lambda_fc_counts(args.campaign) if args.campaign else None
+    if fc is not None and fc[1] > 0:
+        f = assess_coverage(fc[0], fc[1], args.lambda_fc, args.target, args.lambda_monitor_hw, args.confidence, base, hours)
+        says = {"meets": "SUPPORTS", "does not meet": "does NOT support", "unachievable": "cannot support"}[f.ctmc_verdict or "does not meet"]
+        out.write(f"The flight-computer classes alone (what λ_FC stands for): {fc[0]}/{fc[1]} covered, lower bound "
+                  f"{f.cp_lower:.5f}: P_Haz = {f.ctmc_hazard_at_lower:.3e}/FH, the evidence {says} {args.target:g}/FH.\n")
     return 0
+
+
+def _lambda_fc_counts(paths: Iterable[str | Path] | str | Path) -> tuple[int, int] | None:
+    """(covered, trials) of a harness campaign's λ_FC classes (campaign.json `coverage_lambda_fc`), if any."""
+    k = n = 0
+    found = False
+    for doc in _load(paths):
+        row = doc.get("coverage_lambda_fc", {}).get("overall") if isinstance(doc, dict) else None
+        if isinstance(row, dict):
+            found = True
+            k += int(row.get("covered", 0))
+            n += int(row.get("trials", 0))
+    return (k, n) if found else None
 
 
 def _storm_rows(out: Any, rows: list[SensitivityRow], base: Rates, hours: float) -> None:

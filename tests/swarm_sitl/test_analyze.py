@@ -189,3 +189,13 @@ def test_main_with_monitor_hw_above_target_says_unachievable(tmp_path: Path, cap
     assert analyze_main(["--lambda-monitor-hw", "2e-7", "--prism", str(tmp_path / "m.prism")]) == 0
     out = capsys.readouterr().out
     assert "unachievable" in out and "1.0001" not in out and (tmp_path / "m.prism").is_file()
+
+
+def test_harness_campaign_reports_the_flight_computer_classes_too(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = {"kind": "fc_output_frozen", "class": "fc_output_frozen", "onset_s": 1.0, "detected_s": None,
+           "contained": False, "max_tilt_deg": 31.0}
+    doc = {"results": [{"fault": rec}], "coverage_lambda_fc": {"overall": {"covered": 7, "trials": 25}}}
+    (tmp_path / "campaign.json").write_text(json.dumps(doc))
+    assert analyze_main(["--campaign", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "1 hazardous" in out and "flight-computer classes alone" in out and "7/25 covered" in out
