@@ -118,9 +118,15 @@ def digest(docs: list[dict[str, Any]], rates: dict[str, float] | None = None,
         # Weight each class by its rate times the share of its injections that needed covering, so a
         # class whose faults are mostly benign weighs by the part that mattered.
         w = {k: rates.get(k, 0.0) * (r["trials"] / r["injected"]) for k, r in out.items() if r["injected"]}
-        total = sum(v for k, v in w.items() if out[k]["trials"])
+        live = [k for k in w if out[k]["trials"]]
+        total = sum(w[k] for k in live)
         if total > 0:
-            overall["rate_weighted"] = round(sum(w[k] * out[k]["coverage"] for k in w if out[k]["trials"]) / total, 6)
+            overall["rate_weighted"] = round(sum(w[k] * out[k]["coverage"] for k in live) / total, 6)
+            # A conservative bound on the weighted sum: every class's one-sided bound at 1 - (1-conf)/K
+            # (Bonferroni: all K hold together with probability >= conf), weighted the same way.
+            conf_k = 1.0 - (1.0 - confidence) / len(live)
+            overall["rate_weighted_lower"] = round(sum(
+                w[k] * clopper_pearson_lower(out[k]["covered"], out[k]["trials"], conf_k) for k in live) / total, 6)
     return {"classes": out, "overall": overall, "confidence": confidence}
 
 
@@ -568,4 +574,5 @@ def print_table(table: dict[str, Any]) -> None:
         print(f"{key:22} {row['covered']:>5}/{row['trials']:<5} {row['late']:>5} {row['hazardous']:>5} {row['benign']:>6} "
               f"{lo:>9} {cp:>20} {p50:>10} {p99:>8}")
     if "rate_weighted" in table["overall"]:
-        print(f"rate-weighted overall C_monitor (point): {table['overall']['rate_weighted']:.5f}")
+        print(f"rate-weighted overall C_monitor: {table['overall']['rate_weighted']:.5f} (point), "
+              f"{table['overall']['rate_weighted_lower']:.5f} (lower bound, per-class {conf:.0%} Bonferroni)")

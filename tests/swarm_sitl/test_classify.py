@@ -97,3 +97,13 @@ def test_rate_weighted_overall() -> None:
     table = digest(runs, rates={"a": 1.0, "b": 3.0})
     assert table["overall"]["coverage"] == pytest.approx(0.75)
     assert table["overall"]["rate_weighted"] == pytest.approx(0.25)  # b, three times as frequent, never covered
+
+
+def test_rate_weighted_lower_bound_is_conservative() -> None:
+    from swarm_sitl.analyze import clopper_pearson_lower
+
+    runs = [{"fault": rec(**{"class": "a"})}] * 50 + [{"fault": rec(**{"class": "b"})}] * 20
+    t = digest(runs, rates={"a": 1.0, "b": 1.0})["overall"]
+    assert t["rate_weighted"] == pytest.approx(1.0)
+    lo = (clopper_pearson_lower(50, 50, 0.975) + clopper_pearson_lower(20, 20, 0.975)) / 2
+    assert t["rate_weighted_lower"] == pytest.approx(lo, abs=1e-6) and lo < t["cp_lower"]
