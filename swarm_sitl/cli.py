@@ -60,8 +60,9 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("campaign", help="fault-injection campaign: the monitor's coverage with exact bounds",
                        description="Fault-injection campaign (docs/campaign.md). --world harness (default): one agent "
-                       "per run, faults drawn from the fault model; resumable (rerun the same command); all cores, or "
-                       "a Dask cluster. --world swarm: the whole scenario per run (--scenario, --agents, --kinds).")
+                       "per run, faults drawn from the fault model; all cores, or a Dask cluster; resumable: its --out "
+                       "folder (default runs/campaign-harness-seed<S>) is continued, not renamed, when the same command "
+                       "runs again. --world swarm: the whole scenario per run (--scenario, --agents, --kinds).")
     _scenario_args(p)
     p.add_argument("--world", choices=("harness", "swarm"), default="harness",
                    help="harness: one agent, a short window around each fault (default); swarm: the whole mission")
