@@ -65,7 +65,7 @@ def part1(n: int) -> None:
 
     d = load_dialect()
     mav = d.MAVLink(None, 1, 191)
-    signer, verifier = ClaimSigner(d, sk), ClaimVerifier(d, {0: sk.public_key()})
+    signer, verifier = ClaimSigner(d, sk), ClaimVerifier({0: sk.public_key()})
 
     def bid(k: int) -> object:
         return mav.swarm_bid_encode(k, 1, 0.0, 0.0, [float(k)] * 16, list(range(16)), 0, 0, 0, 0, 0, 1, 16)

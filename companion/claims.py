@@ -67,7 +67,7 @@ class ClaimSigner:
 class ClaimVerifier:
     """Checks that a claim in agent j's name was signed by j's identity key. Pure apart from the cache."""
 
-    def __init__(self, dialect: Any, public_keys: Mapping[int, Ed25519PublicKey]) -> None:
+    def __init__(self, public_keys: Mapping[int, Ed25519PublicKey]) -> None:
         self.keys = dict(public_keys)
 
     def check(self, msg: Any) -> str:

@@ -163,7 +163,7 @@ class SwarmCoordinator:
         self._origin = GeoPoint(*config.origin)
         dialect = getattr(mesh, "dialect", None)
         self.signer = ClaimSigner(dialect, identity) if identity is not None and dialect is not None else None
-        self.claims = ClaimVerifier(dialect, peer_ids) if peer_ids is not None and dialect is not None else None
+        self.claims = ClaimVerifier(peer_ids) if peer_ids is not None else None
         self.attested = AttestationBook(fmu_keys) if fmu_keys is not None else None
         self._epoch_unix = epoch_unix
         self._relayed: Any = None  # the last own attestation put on the mesh

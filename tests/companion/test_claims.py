@@ -35,25 +35,25 @@ def _bid(agent: int, cost: float = 5.0) -> object:
 
 
 def test_a_claim_verifies_only_under_its_agents_own_key() -> None:
-    v = ClaimVerifier(D, {i: k.public_key() for i, k in enumerate(KEYS)})
+    v = ClaimVerifier({i: k.public_key() for i, k in enumerate(KEYS)})
     good = _received(ClaimSigner(D, KEYS[1]).sign(_bid(1)), sysid=2)
     assert v.check(good) == ""
     # Agent 0, holding its own key (and the swarm key), bids in agent 1's name: refused.
     forged = _received(ClaimSigner(D, KEYS[0]).sign(_bid(1, cost=0.0)), sysid=2)
     assert v.check(forged) == "bad_identity"
     assert v.check(_received(_bid(1), sysid=2)) == "bad_identity"  # unsigned claim
-    assert ClaimVerifier(D, {}).check(good) == "unknown_agent"
+    assert ClaimVerifier({}).check(good) == "unknown_agent"
 
 
 def test_any_changed_field_breaks_the_signature() -> None:
-    v = ClaimVerifier(D, {1: KEYS[1].public_key()})
+    v = ClaimVerifier({1: KEYS[1].public_key()})
     msg = ClaimSigner(D, KEYS[1]).sign(_bid(1))
     msg.cost = [0.0] * 16  # type: ignore[attr-defined]  # the same signature on other costs
     assert v.check(_received(msg, sysid=2)) == "bad_identity"
 
 
 def test_repeated_frames_are_verified_once_and_still_judged_alike() -> None:
-    v1, v2 = (ClaimVerifier(D, {1: KEYS[1].public_key()}) for _ in range(2))  # two receivers, one process
+    v1, v2 = (ClaimVerifier({1: KEYS[1].public_key()}) for _ in range(2))  # two receivers, one process
     m = _received(ClaimSigner(D, KEYS[1]).sign(_bid(1, cost=3.25)), sysid=2)
     before = len(attestation._VERDICTS)
     assert [v1.check(m), v2.check(m), v1.check(m)] == ["", "", ""]
