@@ -105,6 +105,7 @@ class World:
         self.config = SwarmConfig.from_scenario(scenario)
         self.fmu_params = FmuParams().with_updates(**scenario.params.fmu)
         self.keys = keys
+        self._public_keys: dict[str, dict[int, Any]] = {}
         self.tlogs: list[Any] = []
         self.agents = [self._build_agent(i) for i in range(scenario.agents.count)]
         mission = self.agents[0].scm.mission
@@ -179,8 +180,11 @@ class World:
                                 "mesh": mesh_ep})
 
     def _public(self, kind: str) -> dict[int, Any]:
-        """Every agent's public key of `kind` (what each companion is given to check its peers)."""
-        return {j: keyfiles.verifier(self.keys(kind, j)) for j in range(self.sc.agents.count)}
+        """Every agent's public key of `kind` (what each companion is given to check its peers): read once
+        and shared by every companion (they are public)."""
+        if kind not in self._public_keys:
+            self._public_keys[kind] = {j: keyfiles.verifier(self.keys(kind, j)) for j in range(self.sc.agents.count)}
+        return self._public_keys[kind]
 
     def _geofence(self, home_ne: tuple[float, float]) -> Geofence:
         """The scenario's geofence in this agent's local frame (the gateway checks vehicle-local setpoints)."""
