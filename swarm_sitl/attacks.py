@@ -112,6 +112,9 @@ class Attacker:
         self.running: list[_Running] = []
         self.recorded: deque[bytes] = deque(maxlen=REPLAY_BUFFER)
         self._replaying = False
+        self._insider_swarm_key: bytes | None = None
+        self._signers: dict[int, ClaimSigner] = {}
+        self._sealed_air: dict[int, AeadLink] = {}
         world.mesh.tap(self._record)
 
     def _record(self, src: int, data: bytes) -> None:
@@ -198,7 +201,7 @@ class Attacker:
         """An insider holding the swarm key signs a day ahead and at the largest timestamp in X's name, and
         an intruder sends unsigned states claiming X's sysid."""
         a = self.world.agents[r.fault.agent]
-        key = self.world.keys("swarm", None)
+        key = self._swarm_key()
         for ahead in (86_400.0, MAX_SIGNING_UNIX - self.world.clock.unix()):
             ep = MavEndpoint(self._member_air(a.index), SwarmConfig.mesh_sysid(a.index), self.world.config.mesh_compid,
                              dialect=self.world.dialect, key=key, link_id=200 + r.sent % 50,
@@ -210,17 +213,29 @@ class Attacker:
 
     def _member_air(self, node: int) -> Any:
         """The air as a swarm member transmits on it: sealed when the mesh is encrypted (it holds the key)."""
-        air: Any = _InjectLink(self.world)
-        return AeadLink(air, self.world.keys("swarm", None), 1000 + node) if self.world.sc.mesh.aead else air
+        if not self.world.sc.mesh.aead:
+            return _InjectLink(self.world)
+        if node not in self._sealed_air:  # one sealing link per insider: its nonce counter must never restart
+            self._sealed_air[node] = AeadLink(_InjectLink(self.world), self._swarm_key(), 1000 + node)
+        return self._sealed_air[node]
 
     def _insider(self, speaker: int, claimed: int) -> MavEndpoint:
         """A mesh endpoint of agent `speaker`'s companion (swarm key) using `claimed`'s sysid."""
         return MavEndpoint(self._member_air(speaker), SwarmConfig.mesh_sysid(claimed), self.world.config.mesh_compid,
-                           dialect=self.world.dialect, key=self.world.keys("swarm", None), link_id=100 + speaker,
+                           dialect=self.world.dialect, key=self._swarm_key(), link_id=100 + speaker,
                            clock=self.world.clock.unix)
 
+    def _swarm_key(self) -> bytes:
+        """The swarm key the insiders hold, read once (the attacks run at 10 Hz)."""
+        if self._insider_swarm_key is None:
+            self._insider_swarm_key = self.world.keys("swarm", None)
+        return self._insider_swarm_key
+
     def _signer(self, agent: int) -> ClaimSigner:
-        return ClaimSigner(self.world.dialect, keyfiles.signer(self.world.keys("id-sign", agent)))
+        """Agent `agent`'s companion signing its claims with its own identity key (one per agent)."""
+        if agent not in self._signers:
+            self._signers[agent] = ClaimSigner(self.world.dialect, keyfiles.signer(self.world.keys("id-sign", agent)))
+        return self._signers[agent]
 
 
 def shifted_clock(clock: Any, ahead: float) -> Any:
