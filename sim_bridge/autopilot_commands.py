@@ -14,15 +14,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_bridge.api import CommandRefused, FaultKind, FlightMode, GeoPoint
+from sim_bridge.api import CommandRefused, FaultKind, FlightMode, GeoPoint, VehicleAPI
+from sim_bridge.autopilot_mission import MissionServer
+from sim_bridge.autopilot_params import ParamTable
+from sim_bridge.autopilot_streams import Telemetry
 from sim_bridge.geo import geo_to_ned
-
-if TYPE_CHECKING:
-    from sim_bridge.autopilot import Autopilot
 
 M = mavlink2
 ACCEPTED = M.MAV_RESULT_ACCEPTED
@@ -67,10 +67,27 @@ def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
 
-class Commands:
-    """Dispatch table from MAV_CMD to handler; `ap` is the owning Autopilot (vehicle, params, links)."""
+class CommandHost(Protocol):
+    """What a command handler may touch of its owner (`sim_bridge.autopilot.Autopilot` is one): the
+    vehicle, the parameters, the mission and telemetry tables, and the link's send queue."""
 
-    def __init__(self, ap: Autopilot) -> None:
+    vehicle: VehicleAPI
+    params: ParamTable
+    mission: MissionServer
+    telemetry: Telemetry
+    min_interval_s: float
+
+    def enter_mode(self, mode: FlightMode) -> Result: ...
+
+    def send(self, link: Any, msg: Any) -> None: ...
+
+    def defer(self, link: Any, msgid: int) -> None: ...
+
+
+class Commands:
+    """Dispatch table from MAV_CMD to handler; `ap` is the owning autopilot (vehicle, params, links)."""
+
+    def __init__(self, ap: CommandHost) -> None:
         self.ap = ap
         C = M  # noqa: N806 - reads like the MAVLink names
         self.table: dict[int, Callable[[Cmd, Any], Result]] = {

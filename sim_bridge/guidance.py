@@ -11,12 +11,11 @@ stops for COM_OF_LOSS_T.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Protocol
 
-from sim_bridge.api import CommandRefused, FlightMode, MissionItem
-
-if TYPE_CHECKING:
-    from sim_bridge.vehicle import Vehicle
+from sim_bridge.api import CommandRefused, FlightMode, MissionItem, VehicleState
+from sim_bridge.control import FlightController
+from sim_bridge.fdm import HexaFdm
 
 CMD_WAYPOINT = 16
 CMD_LOITER_UNLIM = 17
@@ -31,8 +30,46 @@ ALT_ACCEPT_M = 0.8  # vertical acceptance for waypoints and takeoff
 BRAKE_TIME_S = 0.6  # hold point = position + velocity * this (PX4 brakes to a stop, not back)
 
 
+class GuidedVehicle(Protocol):
+    """What guidance reads and drives of its vehicle (`sim_bridge.vehicle.Vehicle` is one)."""
+
+    ctrl: FlightController
+    fdm: HexaFdm
+    dt: float
+    guidance_div: int
+    _state: VehicleState | None  # cached state, dropped (None) when guidance changes it
+
+    @property
+    def t(self) -> float: ...
+
+    @property
+    def landed(self) -> bool: ...
+
+    @property
+    def armed(self) -> bool: ...
+
+    @property
+    def mode(self) -> FlightMode: ...
+
+    def param(self, name: str) -> float: ...
+
+    def est_position(self) -> tuple[float, float, float]: ...
+
+    def message(self, severity: int, text: str) -> None: ...
+
+    def _set_mode(self, mode: FlightMode) -> None: ...
+
+    def takeoff(self, alt_rel_m: float | None = None) -> None: ...
+
+    def land(self) -> None: ...
+
+    def return_to_launch(self, alt_rel_m: float | None = None) -> None: ...
+
+    def disarm(self, force: bool = False) -> None: ...
+
+
 class Guidance:
-    def __init__(self, vehicle: Vehicle) -> None:
+    def __init__(self, vehicle: GuidedVehicle) -> None:
         self.v = vehicle
         self.c = vehicle.ctrl
         self.dt = vehicle.dt * vehicle.guidance_div  # called every guidance_div physics steps
