@@ -44,8 +44,8 @@ from companion.health import NOMINAL_HEALTH, Health, as_health
 from companion.mission import RELAY, SEARCH, CoverageMap, Mission, build_mission, detect
 from companion.separation import deconflict
 from fmu_gateway.attestation import AttestationBook
-from sim_bridge.api import FlightMode, GeoPoint
-from sim_bridge.geo import geo_to_ned
+from swarm_proto.geo import GeoPoint, geo_to_ned
+from swarm_proto.vehicle import FlightMode
 
 Event = dict[str, Any]
 MAV_CMD_COMPONENT_ARM_DISARM = 400
@@ -283,7 +283,7 @@ class SwarmCoordinator:
                 tm.heartbeat_t = now
                 armed = bool(m.base_mode & 128)
                 cm = int(m.custom_mode)
-                fm = FlightMode.from_main_sub((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+                fm = FlightMode.from_custom_mode(cm)
                 mode = fm.name if fm else f"custom_{cm:#x}"
                 if mode != tm.mode or armed != tm.armed:
                     self._emit("mode_change", mode=mode, armed=armed, previous=tm.mode)

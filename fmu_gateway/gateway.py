@@ -51,11 +51,12 @@ from typing import Any, Protocol
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fmu_gateway.contracts import MODE_ACTIONS, Action, Supervision
-from fmu_gateway.geofence import Geofence, geo_to_ne
+from fmu_gateway.geofence import Geofence
 from fmu_gateway.health import HealthVector, Sigma
 from fmu_gateway.params import FmuParams
 from sitl_core.links import Link
 from sitl_core.mav import MavEndpoint, Rejection, SendClock
+from swarm_proto.geo import latlon_to_ne
 
 M = mavlink2
 FMU_COMPID = M.MAV_COMP_ID_USER1
@@ -228,7 +229,7 @@ def _rel_alt(alt: float, frame: int | None, home: tuple[float, float, float]) ->
 def _latlon_ne(lat: float, lon: float, home: tuple[float, float, float]) -> tuple[float, float] | None:
     if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
         return None
-    return geo_to_ne(home[0], home[1], lat, lon)
+    return latlon_to_ne(home[0], home[1], lat, lon)
 
 
 # ---------------------------------------------------------------- commands (COMMAND_LONG/_INT)

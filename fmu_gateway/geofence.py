@@ -3,8 +3,8 @@
 PURE. `Geofence.contains(north, east, alt_rel)`; a point on the edge counts as inside.
 `contains_segment_ne` asks the same of a straight path (a non-convex polygon can have both ends of a
 leg inside and the middle outside); anything non-finite is outside (fail closed). Global points
-are brought into the local frame with an equirectangular projection around home (error < 1 mm at the
-kilometre scale of a search area).
+are brought into the local frame with the vehicle's own WGS-84 tangent plane (`swarm_proto.geo`), so
+the fence and the vehicle agree on where its edge is.
 """
 
 from __future__ import annotations
@@ -13,8 +13,6 @@ import math
 from dataclasses import dataclass
 
 from fmu_gateway.errors import SmiConfigError
-
-EARTH_R = 6_378_137.0
 
 
 @dataclass(frozen=True)
@@ -95,10 +93,3 @@ def _on_segment(n: float, e: float, n1: float, e1: float, n2: float, e2: float) 
     if abs(cross) > 1e-9 * max(1.0, abs(n2 - n1) + abs(e2 - e1)):
         return False
     return min(n1, n2) - 1e-9 <= n <= max(n1, n2) + 1e-9 and min(e1, e2) - 1e-9 <= e <= max(e1, e2) + 1e-9
-
-
-def geo_to_ne(home_lat: float, home_lon: float, lat: float, lon: float) -> tuple[float, float]:
-    """North/east metres of (lat, lon) from home (degrees)."""
-    north = math.radians(lat - home_lat) * EARTH_R
-    east = math.radians(lon - home_lon) * EARTH_R * math.cos(math.radians(home_lat))
-    return north, east

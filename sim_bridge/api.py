@@ -14,32 +14,8 @@ import enum
 from dataclasses import dataclass, field
 from typing import Protocol
 
-
-class FlightMode(enum.Enum):
-    """PX4 flight modes the shim exposes. Value = (main_mode, sub_mode) of PX4's custom_mode."""
-
-    MANUAL = (1, 0)
-    POSCTL = (3, 0)
-    AUTO_READY = (4, 1)
-    AUTO_TAKEOFF = (4, 2)
-    AUTO_LOITER = (4, 3)
-    AUTO_MISSION = (4, 4)
-    AUTO_RTL = (4, 5)
-    AUTO_LAND = (4, 6)
-    OFFBOARD = (6, 0)
-
-    @property
-    def custom_mode(self) -> int:
-        main, sub = self.value
-        return (main << 16) | (sub << 24)
-
-    @classmethod
-    def from_main_sub(cls, main: int, sub: int) -> FlightMode | None:
-        for m in cls:
-            # Only AUTO (4) uses the sub mode; PX4 ignores it for the others.
-            if m.value == (main, sub) or (main != 4 and m.value[0] == main):
-                return m
-        return None
+from swarm_proto.geo import GeoPoint
+from swarm_proto.vehicle import FlightMode
 
 
 class Allocation(enum.Enum):
@@ -69,13 +45,6 @@ class FaultKind(enum.Enum):
     FC_ALLOC_WRONG = "fc_alloc_wrong"  # instance = motor 1..6: its allocation output is multiplied by magnitude (0..3)
     FC_OUTPUT_SATURATED = "fc_output_saturated"  # instance = motor 1..6: its output pinned at magnitude x max thrust
     FC_OUTPUT_INVERTED = "fc_output_inverted"  # the outputs' differential (roll, pitch, yaw torque) part inverted
-
-
-@dataclass(frozen=True)
-class GeoPoint:
-    lat_deg: float
-    lon_deg: float
-    alt_amsl_m: float
 
 
 @dataclass

@@ -37,8 +37,8 @@ from sim_bridge.autopilot_commands import ACCEPTED, Cmd, Commands, Result
 from sim_bridge.autopilot_mission import MissionServer
 from sim_bridge.autopilot_params import ParamTable, decode_value
 from sim_bridge.autopilot_streams import PROFILES, StreamSchedule, Telemetry
-from sim_bridge.geo import geo_to_ned
 from sitl_core.mav import MavEndpoint, Rejection
+from swarm_proto.geo import geo_to_ned
 
 M = mavlink2
 AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION

@@ -22,7 +22,7 @@ from sim_bridge.api import CommandRefused, FaultKind, FlightMode, GeoPoint, Vehi
 from sim_bridge.autopilot_mission import MissionServer
 from sim_bridge.autopilot_params import ParamTable
 from sim_bridge.autopilot_streams import Telemetry
-from sim_bridge.geo import geo_to_ned
+from swarm_proto.geo import geo_to_ned
 
 M = mavlink2
 ACCEPTED = M.MAV_RESULT_ACCEPTED

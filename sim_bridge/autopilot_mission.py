@@ -20,7 +20,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.api import GeoPoint, MissionItem
-from sim_bridge.geo import geo_to_ned
+from swarm_proto.geo import geo_to_ned
 
 M = mavlink2
 MAX_ITEMS = 1000

@@ -20,7 +20,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.api import FlightMode, VehicleState
-from sim_bridge.geo import ned_to_geo
+from swarm_proto.geo import ned_to_geo
 
 M = mavlink2
 

@@ -5,7 +5,7 @@ JSBSim does the 6-DOF integration, gravity, ground contact, drag and wind; the r
 their bound get/set methods are kept, because a name lookup per access costs more than the physics
 (FACTS.md: ~270k run()/s bare, ~120k/s with 20 reads + 6 writes through cached nodes).
 
-Local frame: NED metres about `home` (flat earth, sim_bridge.geo); d = 0 when the vehicle rests on
+Local frame: NED metres about `home` (flat earth, swarm_proto.geo); d = 0 when the vehicle rests on
 its skids at home, so "altitude above home" is -d as PX4 reports it.
 """
 
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import jsbsim
 
-from sim_bridge import geo
-from sim_bridge.api import GeoPoint
+from swarm_proto import geo
+from swarm_proto.geo import GeoPoint
 
 AIRCRAFT = "hexa10"
 ROOT_DIR = Path(__file__).resolve().parent  # holds aircraft/hexa10/hexa10.xml

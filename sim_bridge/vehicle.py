@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_bridge import geo
 from sim_bridge.api import (
     Allocation,
     BatteryState,
@@ -52,6 +51,7 @@ from sim_bridge.models import (
     RadioLink,
     RadioParams,
 )
+from swarm_proto import geo
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
 K_Q = 0.016  # rotor drag torque per newton of thrust, m (typical for 15-18" props)

@@ -39,6 +39,7 @@ from typing import Any
 
 from sim_bridge.api import FaultKind
 from sitl_core.geometry import point_in_polygon
+from swarm_proto.geo import latlon_to_ne, ne_to_latlon
 
 DEFAULT_SCENARIO = "conops-motor-fault"
 VEHICLE_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in FaultKind)
@@ -61,7 +62,6 @@ SWARM_FAULT_KINDS: tuple[str, ...] = (
 )
 FAULT_KINDS: tuple[str, ...] = VEHICLE_FAULT_KINDS + SWARM_FAULT_KINDS
 HOME_LAYOUTS = ("line", "grid", "circle")
-EARTH_RADIUS_M = 6_378_137.0
 
 # ---- limits: the same for a value from a file and from the command line
 MAX_AGENTS = 256  # = sitl_core.keys.MAX_AGENTS; also capped by the RTB corridors (validate_scenario)
@@ -344,16 +344,13 @@ def layout_homes(count: int, layout: str, spacing_m: float) -> list[Point]:
 
 
 def local_to_geo(origin: Origin, north: float, east: float) -> tuple[float, float]:
-    """Flat-earth conversion; good to centimetres over the few km a scenario spans."""
-    lat = origin.lat + math.degrees(north / EARTH_RADIUS_M)
-    lon = origin.lon + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(origin.lat))))
-    return lat, lon
+    """(lat, lon) of a point of the scenario's local frame: the vehicle's WGS-84 tangent plane (swarm_proto.geo)."""
+    return ne_to_latlon(origin.lat, origin.lon, north, east)
 
 
 def geo_to_local(origin: Origin, lat: float, lon: float) -> tuple[float, float]:
-    north = math.radians(lat - origin.lat) * EARTH_RADIUS_M
-    east = math.radians(lon - origin.lon) * EARTH_RADIUS_M * math.cos(math.radians(origin.lat))
-    return north, east
+    """(north, east) metres of (lat, lon) from the origin; inverse of `local_to_geo`."""
+    return latlon_to_ne(origin.lat, origin.lon, lat, lon)
 
 
 

@@ -12,9 +12,9 @@ import math
 from typing import Any
 
 from sim_bridge.api import FlightMode, GeoPoint
-from sim_bridge.geo import ned_to_geo
 from sitl_core.links import Link
 from sitl_core.mav import MavEndpoint
+from swarm_proto.geo import ned_to_geo
 
 
 class KinematicAutopilot:

@@ -9,7 +9,7 @@ from autopilot_harness import GCS_COMP, GCS_SYS, Harness
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.api import FlightMode, GeoPoint
-from sim_bridge.geo import ned_to_geo
+from swarm_proto.geo import ned_to_geo
 
 M = mavlink2
 SQUARE = [(0.0, 0.0, 8.0), (15.0, 0.0, 8.0), (15.0, 15.0, 10.0), (0.0, 15.0, 10.0)]

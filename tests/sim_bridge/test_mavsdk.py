@@ -29,8 +29,8 @@ from mavsdk.plugins.offboard import VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode, LandedState
 
 from sim_bridge.api import GeoPoint
-from sim_bridge.geo import geo_to_ned, ned_to_geo
 from sim_bridge.vehicle import DEFAULT_HOME
+from swarm_proto.geo import geo_to_ned, ned_to_geo
 
 SPEED = 4.0
 T = TypeVar("T")

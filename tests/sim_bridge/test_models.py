@@ -8,7 +8,6 @@ import statistics
 import numpy as np
 import pytest
 
-from sim_bridge import geo
 from sim_bridge.api import Allocation, GeoPoint
 from sim_bridge.control import FlightController, allocation_matrix, opposite_motor, rotor_geometry
 from sim_bridge.models import (
@@ -26,6 +25,7 @@ from sim_bridge.models import (
     cell_ocv,
     radio_link,
 )
+from swarm_proto import geo
 
 DT = 1.0 / 250.0
 
