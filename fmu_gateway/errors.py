@@ -1,13 +1,16 @@
-"""Errors of the fmu_gateway package: one root, a few kinds a caller may want to tell apart."""
+"""Errors of the fmu_gateway package: one root under the project's (`swarm_proto.errors`), a few kinds a
+caller may want to tell apart."""
 
 from __future__ import annotations
 
+from swarm_proto.errors import SwarmError, UserError
 
-class FmuGatewayError(Exception):
+
+class FmuGatewayError(SwarmError):
     """Root of every error raised on purpose by fmu_gateway."""
 
 
-class SmiConfigError(FmuGatewayError, ValueError):
+class SmiConfigError(FmuGatewayError, UserError, ValueError):
     """An SMI bus URL, key file or parameter is unusable; the message says what to change."""
 
 

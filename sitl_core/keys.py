@@ -34,6 +34,8 @@ from pathlib import Path
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from swarm_proto.errors import UserError
+
 MAX_AGENTS = 256
 
 
@@ -65,7 +67,7 @@ HOLDERS: dict[str, tuple[str, ...]] = {
 PUBLIC_KINDS = ("fmu-pub", "id-pub")
 
 
-class KeyMaterialError(ValueError):
+class KeyMaterialError(UserError, ValueError):
     """A key that is missing or malformed; the message says which file and what to run."""
 
 

@@ -30,10 +30,12 @@ from collections import deque
 from typing import Protocol
 from urllib.parse import urlsplit
 
+from swarm_proto.errors import UserError
+
 log = logging.getLogger(__name__)
 
 
-class LinkError(Exception):
+class LinkError(UserError):
     """A link URL that cannot be opened, with what to do about it."""
 
 

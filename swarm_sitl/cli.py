@@ -16,9 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import NoReturn
 
-
-class UserError(Exception):
-    """Something the user can fix; printed as one line."""
+from swarm_proto.errors import UserError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -57,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="skip report.html (faster)")
+    p.add_argument("--workers", type=int, help="processes the agents step in, 1..256 (default: every core); the "
+                   "events and summary are the same for any number")
 
     p = sub.add_parser("campaign", help="fault-injection campaign: the monitor's coverage with exact bounds",
                        description="Fault-injection campaign (docs/campaign.md). --world harness (default): one agent "
@@ -162,6 +162,10 @@ def _cmd_analyze(a: argparse.Namespace) -> int:
 
 
 def _cmd_compose(a: argparse.Namespace) -> int:
+    if a.stack or a.k8s:
+        from swarm_sitl.deploy import deploy_main
+
+        return deploy_main(a)
     from swarm_sitl.compose import compose_main
 
     return compose_main(a)
@@ -180,14 +184,11 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    """Error types that mean 'the input was wrong', collected from the parts that define them."""
+    """Error types that mean 'the input was wrong': `swarm_proto.errors.UserError` (ScenarioError,
+    KeyMaterialError, LinkError, SmiConfigError, WorldError are ones) and those not yet under it."""
     errors: list[type[BaseException]] = [UserError]
     for module, name in (
-        ("swarm_sitl.scenario", "ScenarioError"),
-        ("sitl_core.keys", "KeyMaterialError"),
-        ("sitl_core.links", "LinkError"),
         ("swarm_sitl.campaign", "CampaignError"),
-        ("fmu_gateway.errors", "SmiConfigError"),
         ("swarm_sitl.runfolder", "RunFolderError"),
         ("swarm_sitl.runner", "RunAborted"),
     ):

@@ -33,7 +33,7 @@ Public API:
 - `plan_compose(scenario=None, agents=None) -> ComposePlan`: what `swarm-sitl compose --scenario --agents`
   renders; a scenario whose ``agents.count`` differs from ``--agents`` is refused (ScenarioError).
 - `compose_main(args) -> int`: the `swarm-sitl compose` command (its options are in swarm_sitl/cli.py); with
-  `--stack` or `--k8s` the swarm-mode stack or the Kubernetes manifests instead (swarm_sitl.deploy).
+  `--stack` or `--k8s` the CLI runs `swarm_sitl.deploy.deploy_main` (swarm-mode stack, Kubernetes) instead.
 - `component_command(component, agent, scenario) -> list[str]`, `world_command(scenario) -> list[str]`,
   `api_port(agent) -> int`, `COMPONENTS`, `MESH_PORT`, `GCS_PORT`.
 - `secret_names(agent) -> dict[str, str]` (secret name -> file name inside /run/secrets).
@@ -282,14 +282,11 @@ def plan_compose(scenario: str | None = None, agents: int | None = None) -> Comp
 
 
 def compose_main(a: argparse.Namespace) -> int:
-    """`swarm-sitl compose` (options defined in swarm_sitl/cli.py): writes the file, says what it adapted."""
-    plan = plan_compose(a.scenario, a.agents)
-    for note in plan.notes:
-        print(f"swarm-sitl compose: note: {note}", file=sys.stderr)
-    if getattr(a, "k8s", False) or getattr(a, "stack", False):
-        return _deploy_files(a, plan)
+    """`swarm-sitl compose` (options defined in swarm_sitl/cli.py): writes the file, says what it adapted.
+    With --stack or --k8s the CLI calls `swarm_sitl.deploy.deploy_main` instead."""
+    plan = noted_plan(a)
     text = render_compose(plan.agents, scenario=plan.scenario, scenario_toml=plan.scenario_toml)
-    if _write(a.output, text):
+    if write_output(a.output, text):
         # Made here, by the user: docker would make a missing bind-mount source as root.
         os.makedirs(os.path.join(os.path.dirname(os.path.abspath(a.output)), "runs"), exist_ok=True)
         how = "embedded in the file" if plan.scenario_toml is not None else "built-in of the image"
@@ -297,7 +294,15 @@ def compose_main(a: argparse.Namespace) -> int:
     return 0
 
 
-def _write(output: str, text: str) -> bool:
+def noted_plan(a: argparse.Namespace) -> ComposePlan:
+    """The plan of `swarm-sitl compose`'s options; what it adapted printed on stderr."""
+    plan = plan_compose(a.scenario, a.agents)
+    for note in plan.notes:
+        print(f"swarm-sitl compose: note: {note}", file=sys.stderr)
+    return plan
+
+
+def write_output(output: str, text: str) -> bool:
     """`text` to stdout for "-", else into the file `output`; True when a file was written."""
     if output == "-":
         sys.stdout.write(text)
@@ -307,30 +312,7 @@ def _write(output: str, text: str) -> bool:
     return True
 
 
-def _deploy_files(a: argparse.Namespace, plan: ComposePlan) -> int:
-    """--stack (one file, default stdout) or --k8s (a directory, default ./k8s): swarm_sitl.deploy."""
-    from swarm_sitl.deploy import render_k8s, render_stack
+if __name__ == "__main__":  # ``python -m swarm_sitl.compose …``: the same as `swarm-sitl compose`
+    from swarm_sitl.cli import main  # a script's own entry, not an import of this module: no cycle
 
-    if getattr(a, "k8s", False):
-        out = "k8s" if a.output == "-" else a.output
-        os.makedirs(out, exist_ok=True)
-        for name, text in render_k8s(plan.agents, scenario=plan.scenario, scenario_toml=plan.scenario_toml).items():
-            _write(os.path.join(out, name), text)
-        print(f"wrote {out}/swarm-sitl.yaml and {out}/kustomization.yaml for {plan.agents} agents; "
-              f"cp -r keys {out}/keys, then kubectl apply -k {out}")
-        return 0
-    if _write(a.output, render_stack(plan.agents, scenario=plan.scenario, scenario_toml=plan.scenario_toml)):
-        print(f"wrote {a.output} for {plan.agents} agents (docker stack deploy -c {a.output} swarm-sitl)")
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m swarm_sitl.compose …``: the same as `swarm-sitl compose`."""
-    args = sys.argv[1:] if argv is None else argv
-    from swarm_sitl.cli import main as cli_main
-
-    return cli_main(["compose", *args])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(["compose", *sys.argv[1:]]))

@@ -3,8 +3,9 @@ swarm mode) or processes in other network namespaces. `swarm-sitl node world` (t
 
 It is `swarm-sitl run`'s launcher (swarm_sitl.realtime.RealtimeRun) without the supervisor: the same
 GCS relay (swarm_sitl.gcs_relay, here bound on every interface, a port per vehicle, listening for the
-ground stations on 14550), the same fault injection (MAV_CMD_INJECT_FAILURE over each vehicle's GCS
-link), the same ground truth, trajectory, coverage, event merge, summary.json and report.html. What
+ground stations on 14550), the same fault injection (swarm_sitl.executor's one executor, with this
+world as its port: MAV_CMD_INJECT_FAILURE over each vehicle's GCS link, control files for the companions'
+signals), the same ground truth, trajectory, coverage, event merge, summary.json and report.html. What
 differs is how it meets the components, through the runs root they share (compose: `./runs`
 bind-mounted at /runs):
 
@@ -42,7 +43,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from swarm_sitl.cli import UserError
+from swarm_proto.errors import UserError
 from swarm_sitl.gcs_relay import GcsRelay
 from swarm_sitl.realtime import (
     SIGNAL_FAULTS,
@@ -52,7 +53,6 @@ from swarm_sitl.realtime import (
     log_figures,
     ports_from_env,
 )
-from swarm_sitl.rt_attacks import ATTACKS
 from swarm_sitl.runfolder import RunFolder
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id, load_scenario
 
@@ -201,21 +201,22 @@ class ComposeWorld(RealtimeRun):
             missing = [n for n in missing if not (self._logs() / f"{n}.exit.json").exists()]
         return missing
 
-    # ------------------------------------------------------------------ faults
-    def _inject(self, f: FaultSpec, now: float) -> None:
-        if f.kind not in SIGNAL_FAULTS and f.kind not in ATTACKS:
-            super()._inject(f, now)  # MAV_CMD_INJECT_FAILURE over the vehicle's GCS link
-            return
-        self._emit(f.agent, "fault_onset", kind=f.kind, instance=f.instance, magnitude=f.magnitude)
-        if f.kind in ATTACKS:
-            self._emit(f.agent, "fault_injection", kind=f.kind, via="none",
-                       result="not supported under compose: the attack needs the mesh hub's tap and the agent's "
-                              "own namespace")  # fmt: skip
-            return
+    # ------------------------------------------------------------------ faults: the executor's port
+    # Vehicle faults as `swarm-sitl run` (MAV_CMD_INJECT_FAILURE over the GCS link, RealtimeRun's method).
+    def silence(self, f: FaultSpec) -> None:
+        """The node of the agent's companion reads its control file and sends itself the signal."""
         name, sig = f"{agent_id(f.agent)}.companion", SIGNAL_FAULTS[f.kind]
         self.killed.add(name)
         _atomic_write(self.folder.path / "control" / name, sig.name)
-        self._emit(f.agent, "fault_injection", kind=f.kind, via=f"{sig.name} to {name} (control file)")
+        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via=f"{sig.name} to {name} (control file)")
+
+    def start_attack(self, f: FaultSpec) -> None:
+        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none",
+                  result="not supported under compose: the attack needs the mesh hub's tap and the agent's own namespace")
+
+    def set_mesh_loss(self, f: FaultSpec) -> None:
+        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none",
+                  result="not on the mesh under compose (no hub): the vehicle's radio only")
 
     # ------------------------------------------------------------------ outputs
     def process_logs(self) -> dict[str, Path]:

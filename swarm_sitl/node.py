@@ -44,7 +44,7 @@ from typing import Any, TextIO
 
 from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import key_name
-from swarm_sitl.cli import UserError
+from swarm_proto.errors import UserError
 from swarm_sitl.realtime import EventTail, Ports, _fence_arg
 from swarm_sitl.runner import vehicle_params
 from swarm_sitl.scenario import Scenario, agent_id, load_scenario

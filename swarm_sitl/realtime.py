@@ -38,19 +38,21 @@ from fmu_gateway.bus import DEFAULT_GROUP
 from sim_bridge.api import VehicleState
 from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import KeyMaterialError, key_name
+from swarm_sitl.executor import (
+    AgentEnd,
+    ScenarioExecutor,
+    assemble_summary,
+    companion_security,
+    fmu_security,
+    security_block,
+    vehicle_security,
+)
 from swarm_sitl.gcs_relay import GcsRelay, Telemetry
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
-from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, validate_summary, write_summary
-from swarm_sitl.runner import (
-    SECURITY_LINK_COUNTERS,
-    SECURITY_SCM_COUNTERS,
-    key_loader,
-    scenario_from_args,
-    vehicle_params,
-)
+from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, write_summary
+from swarm_sitl.runner import key_loader, scenario_from_args, vehicle_params
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
-from swarm_sitl.summarize import fault_records, spurious_enforcements
 from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
 
 PORT_OFFSET_ENV = "SWARM_SITL_PORT_OFFSET"  # shifts EVERY port (also 14550/14540+i): runs beside a live swarm
@@ -244,7 +246,7 @@ class RealtimeRun:
         self.sup = Supervisor(on_event=self._process_event)
         self.relay = self._make_relay()
         self.mission = build_mission(SwarmConfig.from_scenario(sc).mission)
-        self.faults = sorted(sc.faults, key=lambda f: f.t_s)
+        self.executor = ScenarioExecutor(sc.faults, self)  # this run is the executor's port (the methods below)
         self.pending: list[tuple[FaultSpec, float, int]] = []  # vehicle faults awaiting an ACK: (f, t_sent, tries)
         self.killed: set[str] = set()  # processes stopped on purpose by a fault
         self.tails = [EventTail(f, f.name.split(".")[1]) for f in
@@ -257,7 +259,6 @@ class RealtimeRun:
         self.echo = False  # print notable events as lines (no dashboard)
         self.epoch_unix = math.inf  # set by start() once every process is ready
         self.started = False
-        self.coverage_complete_s: float | None = None
         self.attacker: RtAttacker | None = None  # set by start() when the scenario has attacks or radio_loss
 
     def _make_relay(self) -> GcsRelay:
@@ -278,9 +279,7 @@ class RealtimeRun:
         return (time.time() - self.epoch_unix) * self.speed
 
     def _emit(self, agent: int | None, event: str, **fields: Any) -> None:
-        t = max(0.0, self.now())
-        self.events.emit(t, agent, event, source="world", **fields)
-        self._remember({"t": t, "agent": agent, "event": event, "source": "world", **fields})
+        self.emit(self.now(), agent, event, **fields)
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
@@ -304,7 +303,7 @@ class RealtimeRun:
         tmp.write_text(f"{self.epoch_unix:.6f}")
         os.replace(tmp, start_file)
         self.started = True
-        if not self.vehicles_only and any(f.kind in ATTACKS | TAP_KINDS for f in self.faults):
+        if not self.vehicles_only and any(f.kind in ATTACKS | TAP_KINDS for f in self.executor.pending):
             try:
                 self.attacker = self._attacker()
             except (OSError, ValueError, KeyMaterialError) as exc:  # the run goes on; those faults say why
@@ -351,8 +350,7 @@ class RealtimeRun:
     def _housekeeping(self, now: float) -> None:
         if now < 0:
             return
-        while self.faults and self.faults[0].t_s <= now:
-            self._inject(self.faults.pop(0), now)
+        self.executor.step(now)
         self._retry_pending(now)
         for i, tm in enumerate(self.relay.telemetry):
             if tm.heard_wall is not None and not tm.failure_injection_enabled and self._enable_tries[i] < 50:
@@ -381,22 +379,41 @@ class RealtimeRun:
         for ev in self.watch.observe(now, i, pos, st):
             self._emit(i, ev.pop("event"), **ev)
 
-    # ------------------------------------------------------------------ faults
-    def _inject(self, f: FaultSpec, now: float) -> None:
-        ident = agent_id(f.agent)
-        self._emit(f.agent, "fault_onset", kind=f.kind, instance=f.instance, magnitude=f.magnitude)
-        if f.kind in INJECT:
-            self._send_failure(f)
-            self.pending.append((f, now, 1))
-            if f.kind == "radio_loss" and self.attacker is not None:  # and on the mesh, as lockstep's node loss
-                self._start_attack(f, now, p=f.magnitude)
-        elif f.kind in ATTACKS and self.attacker is not None:
-            self._start_attack(f, now, rate_hz=10, duration_s=f.duration_s)
-        elif f.kind in SIGNAL_FAULTS and not self.vehicles_only:
-            name = f"{ident}.companion"
-            self.killed.add(name)
-            self.sup.signal(name, SIGNAL_FAULTS[f.kind])
-            self._emit(f.agent, "fault_injection", kind=f.kind, via=f"signal {SIGNAL_FAULTS[f.kind].name} to {name}")
+    # ------------------------------------------------------------------ faults: the executor's port
+    def emit(self, t: float, agent: int | None, event: str, **fields: Any) -> None:
+        t = max(0.0, t)
+        self.events.emit(t, agent, event, source="world", **fields)
+        self._remember({"t": t, "agent": agent, "event": event, "source": "world", **fields})
+
+    def inject_vehicle_fault(self, f: FaultSpec) -> None:
+        """MAV_CMD_INJECT_FAILURE over the vehicle's GCS link, resent until a COMMAND_ACK (_retry_pending)."""
+        if f.kind not in INJECT:
+            self._emit(f.agent, "fault_injection", kind=f.kind, via="none",
+                       result="not supported in real time (no MAV_CMD_INJECT_FAILURE unit for it)")
+            return
+        self._send_failure(f)
+        self.pending.append((f, self.now(), 1))
+
+    def set_mesh_loss(self, f: FaultSpec) -> None:
+        """radio_loss on the mesh as lockstep's node loss: a hub control datagram for the agent's frames."""
+        if self.attacker is None:
+            self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result="no mesh hub tap")
+            return
+        self._start_attack(f, self.now(), p=f.magnitude)
+
+    def silence(self, f: FaultSpec) -> None:
+        """scm_crash, agent_loss: SIGKILL of the agent's companion; scm_freeze: SIGSTOP."""
+        if self.vehicles_only:
+            self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result="no companion (--vehicles-only)")
+            return
+        name, sig = f"{agent_id(f.agent)}.companion", SIGNAL_FAULTS[f.kind]
+        self.killed.add(name)
+        self.sup.signal(name, sig)
+        self._emit(f.agent, "fault_injection", kind=f.kind, via=f"signal {sig.name} to {name}")
+
+    def start_attack(self, f: FaultSpec) -> None:
+        if f.kind in ATTACKS and self.attacker is not None:
+            self._start_attack(f, self.now(), rate_hz=10, duration_s=f.duration_s)
         else:
             self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result="not supported in real time")
 
@@ -453,8 +470,6 @@ class RealtimeRun:
             self.view["cells"].setdefault(e.get("cell"), set()).add(a)
             frac = len(self.view["cells"]) / max(1, self.mission.cells_total)
             self.recorder.coverage(float(e["t"]), frac)
-            if frac >= 1.0 and self.coverage_complete_s is None:
-                self.coverage_complete_s = round(float(e["t"]), 3)
         if name in SHOWN_EVENTS:
             who = agent_id(a) if isinstance(a, int) else "-"
             extra = {k: v for k, v in e.items() if k not in ("t", "agent", "event", "source")}
@@ -557,52 +572,31 @@ def process_report(run: RealtimeRun, wall_s: float) -> list[dict[str, Any]]:
 def build_summary(run: RealtimeRun, events: list[dict[str, Any]], sim_s: float, wall_s: float,
                   procs: list[dict[str, Any]], reason: str | None = None) -> dict[str, Any]:
     """summary.json; `reason` (a signal, an error) marks the run incomplete (`"complete": false`)."""
-    n, sc = run.n, run.sc
     logs = {name: _last_json(log) for name, log in run.process_logs().items()}
-    scm = {i: logs.get(f"{agent_id(i)}.companion", {}).get("summary", {}) for i in range(n)}
-    fmu = {i: logs.get(f"{agent_id(i)}.fmu", {}).get("security", {}) for i in range(n)}
-    scm_smi = {i: logs.get(f"{agent_id(i)}.companion", {}).get("smi_security", {}) for i in range(n)}
-    searched: dict[Any, set[int]] = {}
-    found: dict[Any, float] = {}
-    for e in events:
-        if e["event"] == "cell_searched" and e.get("source") == "scm":
-            searched.setdefault(e.get("cell"), set()).add(e["agent"])
-        elif e["event"] == "target_found" and e.get("source") == "scm":
-            found[e.get("target")] = min(float(e["t"]), found.get(e.get("target"), math.inf))
-    live = [i for i in range(n) if f"{agent_id(i)}.companion" not in run.killed and i not in run.watch.crashed]
-    assigned = {c for i in live for t in scm[i].get("bundle", []) if t in run.mission.tasks
-                for c in run.mission.tasks[t].cells}
-    total = run.mission.cells_total
-    # The same counters as lockstep (runner.security_counters): FMU + gateway, companion, its SMI port.
-    security = dict.fromkeys(SECURITY_LINK_COUNTERS + ("rejected_smi_auth",) + SECURITY_SCM_COUNTERS, 0)
-    for i in range(n):
-        for src in (fmu[i], scm[i].get("security", {}), scm_smi[i]):
-            for k, v in src.items():
-                if isinstance(v, int) and not isinstance(v, bool):
-                    security[k] = security.get(k, 0) + v
+    ends = {i: agent_end(run, i, logs) for i in range(run.n)}
     # What "keeps up" means: the slowest vehicle's physics time at the end over the wall time since the
     # epoch (its own x-factor counts the wait for the epoch too). Without vehicle lines: the nominal speed.
     veh_rtf = [p["sim_s"] / max(wall_s, 1e-9) for p in procs if "sim_s" in p]
-    summary = {
-        "scenario": sc.name, "mode": "realtime", "seed": sc.seed, "agents": n,
-        "sim_time_s": round(sim_s, 3), "wall_time_s": round(wall_s, 3),
-        "real_time_factor": round(min(veh_rtf), 3) if veh_rtf else round(sim_s / max(wall_s, 1e-9), 3),
-        "faults": fault_records(events, list(range(n)), run.watch.tilt, sim_s),
-        "coverage": {"cells_total": total, "cells_searched": len(searched),
-                     "fraction": round(min(1.0, len(searched) / max(1, total)), 4), "complete_s": run.coverage_complete_s},
-        "tasks": {"auctions": max((int(s.get("auctions", 0)) for s in scm.values()), default=0),
-                  "orphaned": sum(1 for c in range(total) if c not in searched and c not in assigned) if any(scm.values()) else 0,
-                  "duplicated": sum(1 for v in searched.values() if len(v) > 1)},
-        "targets": {"total": len(sc.target_positions()), "found": len(found),
-                    "first_found_s": min(found.values()) if found else None},
-        "safety": {"crashes": len(run.watch.crashed), "geofence_breaches": run.watch.breaches,
-                   "min_separation_m": round(run.watch.min_separation_m, 2) if math.isfinite(run.watch.min_separation_m) else -1.0,
-                   "spurious_enforcements": spurious_enforcements(events)},
-        "security": security,
-        "complete": reason is None, "reason": reason,
-    }
-    validate_summary(summary)
-    return summary
+    return assemble_summary(run.sc, "realtime", events, run.watch, run.mission, ends, sim_s, wall_s,
+                            min(veh_rtf) if veh_rtf else sim_s / max(wall_s, 1e-9), reason=reason)
+
+
+def agent_end(run: RealtimeRun, i: int, logs: dict[str, dict[str, Any]]) -> AgentEnd:
+    """Agent i at the end, from its processes' exit lines: the companion's summary (bundle, auctions, its
+    links' and checks' refusals), the FMU's security and the vehicle's links and SMI node (the same parts
+    as lockstep's, swarm_sitl.executor)."""
+    ident = agent_id(i)
+    comp, fmu, veh = (logs.get(f"{ident}.{p}", {}) for p in ("companion", "fmu", "vehicle"))
+    scm = comp.get("summary", {})
+    links = comp.get("links") or {"mesh": scm.get("security", {})}  # an older companion: its mesh counters only
+    parts = [vehicle_security(veh.get("links", []), int(veh.get("smi_rejected", 0))),
+             fmu_security(fmu.get("security", {}), {}),
+             companion_security(scm.get("security", {}), links.values(),
+                                int(comp.get("smi_security", {}).get("rejected_smi_auth", 0)),
+                                int(comp.get("rejected_aead", 0)))]
+    live = f"{ident}.companion" not in run.killed and i not in run.watch.crashed
+    return AgentEnd(live=live, bundle=list(scm["bundle"]) if "bundle" in scm else None,
+                    auctions=int(scm.get("auctions", 0)), security=security_block(parts))
 
 
 def finish(run: RealtimeRun, wall_s: float, report: bool = True, reason: str | None = None) -> dict[str, Any]:
@@ -621,7 +615,7 @@ def finish(run: RealtimeRun, wall_s: float, report: bool = True, reason: str | N
 
 # ---------------------------------------------------------------------------- CLI
 def run_main(args: argparse.Namespace) -> int:
-    from swarm_sitl.cli import UserError
+    from swarm_proto.errors import UserError
 
     sc = scenario_from_args(args)
     if not 1 <= sc.agents.count <= MAX_AGENTS:

@@ -39,6 +39,7 @@ from typing import Any
 
 from sim_bridge.api import FaultKind
 from sitl_core.geometry import point_in_polygon
+from swarm_proto.errors import UserError
 from swarm_proto.geo import latlon_to_ne, ne_to_latlon
 
 DEFAULT_SCENARIO = "conops-motor-fault"
@@ -80,7 +81,7 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 Point = tuple[float, float]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """A scenario that cannot be flown. `str()` names the file, the field and the reason on one line."""
 
     def __init__(self, path: str, field_name: str, reason: str) -> None:

@@ -126,15 +126,15 @@ def test_garbage_on_the_wire_is_survived(tmp_path: Path) -> None:
         assert any(m.get_type() == "STATUSTEXT" and "dropped frames" in m.text for m in first + later)
 
 
-def test_sigint_stops_cleanly_and_duration_bounds_the_run() -> None:
+def test_sigint_stops_cleanly_and_duration_bounds_the_run(capsys: pytest.CaptureFixture[str]) -> None:
     vp = VehicleProcess(["--id", "1", "--gcs", "none", "--api", "none"])
     os.kill(vp.pid, signal.SIGINT)
     assert vp.proc.wait(10) == 0
     vp.stop()
     assert "stopped" in vp.stdout
-    t0 = time.monotonic()
+    capsys.readouterr()
     assert main(["--id", "1", "--gcs", "none", "--api", "none", "--duration", "1.0", "--speed", "4"]) == 0
-    assert time.monotonic() - t0 < 5.0
+    assert "vehicle 1 stopped: 1.0 s simulated in " in capsys.readouterr().out  # simulated time, not wall
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -93,7 +93,17 @@ def test_shared_start_epoch_holds_time_at_zero_until_the_epoch(monkeypatch: pyte
     assert p.now == 0.0 and p.epoch_unix == pytest.approx(start)
     p.wait()  # the barrier: the first tick comes after the epoch
     assert time.time() >= start
-    assert 0.0 < p.now < 0.2
+    _assert_now_is_speed_times_wall_since(p, start)
+
+
+def _assert_now_is_speed_times_wall_since(p: Pacer, epoch: float) -> None:
+    """`now` = speed x (wall - epoch), bracketed by wall readings on either side (no bound on how late the
+    tick came: a loaded machine only widens the bracket). Slack: the Pacer maps Unix to monotonic time with two reads."""
+    before = time.time()
+    now = p.now
+    after = time.time()
+    assert now > 0.0
+    assert p.speed * (before - epoch) - 0.05 <= now <= p.speed * (after - epoch) + 0.05
 
 
 def test_start_barrier_waits_for_the_launchers_epoch_after_the_process_says_ready(
@@ -118,7 +128,7 @@ def test_start_barrier_waits_for_the_launchers_epoch_after_the_process_says_read
     th.join()
     assert time.time() >= epoch[0] and p.epoch_unix == pytest.approx(epoch[0])
     assert (tmp_path / f"start_epoch.ready.{os.getpid()}").exists()
-    assert 0.0 < p.now < 0.1
+    _assert_now_is_speed_times_wall_since(p, epoch[0])
 
 
 # ------------------------------------------------------------------------------ slow: real processes

@@ -40,6 +40,9 @@ D = load_dialect()
 CFG = SwarmConfig.from_scenario(load_scenario("mesh-attacks"))
 
 
+TICK_S = 0.02
+
+
 class Rig:
     """A hub, agents 0 and 1 on it, agent 0's SMI with its companion's port, and the attacker."""
 
@@ -61,19 +64,25 @@ class Rig:
                                    on_end=lambda f, n: self.ended.append((f.kind, n)))
         self.ended: list[tuple[str, int]] = []
         self.got: list[list[Any]] = [[], []]
-        self.t0 = time.monotonic()
+        self.t = 0.0  # simulated seconds: the attacker's schedule runs on it, never on the wall clock
         self.pump(0.05)
         for ep in self.eps:  # both announce themselves so the hub learns their addresses
             ep.send(ep.mav.swarm_target_report_encode(0, 0.0, 0.0, 0.1, 1, 1))
         self.pump(0.05)
 
     def now(self) -> float:
-        return time.monotonic() - self.t0
+        return self.t
+
+    def advance(self) -> None:
+        """One tick of simulated time; the sockets get at least as long in wall time (a loaded machine only
+        makes a tick longer, never skips one), so counts depend on ticks, not on how busy the host is."""
+        time.sleep(TICK_S)
+        self.t = round(self.t + TICK_S, 9)
 
     def pump(self, seconds: float, talk: bool = False) -> None:
-        """Run hub, receivers and attacker for `seconds` (genuine agents send a report every 20 ms if `talk`)."""
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        """Run hub, receivers and attacker for `seconds` of simulated time, one tick per TICK_S (genuine
+        agents send a report every tick if `talk`)."""
+        for _ in range(max(1, round(seconds / TICK_S))):
             if talk:
                 for i, ep in enumerate(self.eps):
                     ep.send(ep.mav.swarm_target_report_encode(int(self.now() * 1000), 1.0, 2.0, 0.5, 9, i))
@@ -83,7 +92,7 @@ class Rig:
                 self.got[i] += ep.recv()
             self.port.poll(self.now())
             self.gw_ep.recv()
-            time.sleep(0.02)
+            self.advance()
         self.hub.poll()
 
     def close(self) -> None:
@@ -164,11 +173,10 @@ def test_radio_loss_cuts_that_agent_off_the_mesh_both_ways_and_nobody_else(rig: 
 def test_rogue_setpoints_are_signed_with_the_link_key_on_their_own_stream(rig: Rig) -> None:
     seen: list[Any] = []
     rig.attacker.start(FaultSpec(rig.now(), 0, "scm_rogue_setpoint", magnitude=30.0, duration_s=0.5), rig.now())
-    end = time.monotonic() + 0.8
-    while time.monotonic() < end:
+    for _ in range(round(0.8 / TICK_S)):
         rig.attacker.step(rig.now())
         seen += [m for m in rig.gw_ep.recv() if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-        time.sleep(0.02)
+        rig.advance()
     assert len(seen) >= 3 and rig.gw_ep.counters.accepted_signed == len(seen)  # the gateway's key verifies them
     assert {bytes(m.get_msgbuf())[-SIGNATURE_LEN] for m in seen} == {ROGUE_LINK_ID}  # not the companion's stream
     speeds = [math.hypot(m.vx, m.vy) for m in seen if not m.type_mask & 0b111000]
@@ -180,11 +188,10 @@ def test_rogue_setpoints_are_signed_with_the_link_key_on_their_own_stream(rig: R
 def test_companion_breakout_sends_every_probe_under_the_companions_own_key(rig: Rig) -> None:
     seen: list[Any] = []
     rig.attacker.start(FaultSpec(rig.now(), 0, "companion_breakout", duration_s=0.3), rig.now())
-    end = time.monotonic() + 0.6
-    while time.monotonic() < end:
+    for _ in range(round(0.6 / TICK_S)):
         rig.attacker.step(rig.now())
         seen += rig.gw_ep.recv()
-        time.sleep(0.02)
+        rig.advance()
     kinds = {m.get_type() for m in seen}
     assert {"COMMAND_INT", "COMMAND_LONG", "MISSION_ITEM_INT", "PARAM_SET"} <= kinds, kinds
     assert len(seen) >= 16 and rig.gw_ep.counters.accepted_signed == len(seen)  # it holds link-scm: they verify
