@@ -156,6 +156,73 @@ class LockstepMesh:
         return out
 
 
+class PeriodMesh:
+    """The lockstep world's medium when agents step in workers (swarm_sitl.world, docs/lockstep.md).
+
+    Same radio model as `LockstepMesh`, driven at the mesh-period boundary instead of at each send:
+    the world hands it, in one fixed order, what every agent put on the air during the period
+    (`broadcast`, `inject`, `set_node_loss`, `set_position`), then asks `deliver(cutoff)` for every frame
+    due by the first tick of the next period, in (delivery time, push order). Loss draws come from the
+    seeded Generator in that fixed order, so the result does not depend on which worker ran whom."""
+
+    def __init__(self, rng: np.random.Generator, nodes: int, link_model: LinkModel | None = None,
+                 extra_loss: float = 0.0) -> None:
+        if not 0.0 <= extra_loss <= 1.0:
+            raise ValueError(f"extra_loss {extra_loss} outside 0..1")
+        self.rng = rng
+        self.nodes = list(range(nodes))
+        self.link_model: LinkModel = link_model or ideal_link
+        self.extra_loss = extra_loss
+        self.stats = MeshStats()
+        self._pos: list[Vec3 | None] = [None] * nodes
+        self._node_loss = [0.0] * nodes
+        self._queue: list[tuple[float, int, int, bytes]] = []
+        self._seq = 0
+
+    def set_position(self, node: int, pos_ned: Vec3) -> None:
+        self._pos[node] = pos_ned
+
+    def set_node_loss(self, node: int, loss: float) -> None:
+        self._node_loss[node] = min(1.0, max(0.0, loss))
+
+    def _push(self, t: float, dst: int, data: bytes) -> None:
+        heapq.heappush(self._queue, (t, self._seq, dst, data))
+        self._seq += 1
+
+    def inject(self, t: float, data: bytes, to: Iterable[int] | None = None, delay_s: float = 0.0) -> None:
+        """A frame no companion sent (forged, replayed), put on the air at `t`, lossless."""
+        self.stats.injected += 1
+        for dst in sorted(self.nodes if to is None else to):
+            self._push(t + delay_s, dst, data)
+
+    def broadcast(self, t: float, src: int, data: bytes) -> None:
+        """A companion's frame sent at `t`: one loss draw per receiver whose link can lose it."""
+        self.stats.sent += 1
+        src_loss = self._node_loss[src]
+        ps = self._pos[src]
+        model, extra, rng = self.link_model, self.extra_loss, self.rng
+        for dst in self.nodes:
+            if dst == src:
+                continue
+            pd = self._pos[dst]
+            p_link, delay = model(math.dist(ps, pd) if ps is not None and pd is not None else 0.0)
+            keep = (1 - p_link) * (1 - extra) * (1 - src_loss) * (1 - self._node_loss[dst])
+            if keep < 1.0 and rng.random() >= keep:
+                self.stats.dropped += 1
+                continue
+            self._push(t + delay, dst, data)
+
+    def deliver(self, cutoff: float) -> list[tuple[int, float, bytes]]:
+        """Every (receiver, delivery time, frame) due at `cutoff`, in delivery order."""
+        out: list[tuple[int, float, bytes]] = []
+        q = self._queue
+        while q and q[0][0] <= cutoff:
+            t, _, dst, data = heapq.heappop(q)
+            out.append((dst, t, data))
+        self.stats.delivered += len(out)
+        return out
+
+
 class MeshLink:
     """One node's end of a LockstepMesh (a sitl_core `Link`)."""
 

@@ -36,7 +36,7 @@ from sitl_core.mav import SIGNING_EPOCH_UNIX, SIGNING_TICKS_PER_S, MavEndpoint
 from swarm_sitl.scenario import FaultSpec
 
 if TYPE_CHECKING:
-    from swarm_sitl.world import World
+    from swarm_sitl.world import AttackerView as World
 
 ATTACK_RATE_HZ = 10.0
 DEFAULT_ATTACK_S = 5.0

@@ -114,8 +114,11 @@ def key_loader(keys_dir: str | Path, agents: int) -> Callable[[str, int | None],
 
 def run_lockstep(scenario: Scenario, out: str | Path | None = None, keys_dir: str | Path = "keys",
                  progress: Callable[[float], None] | None = None, report: bool = True,
-                 capture: bool = True, stop: Callable[[], str | None] | None = None) -> dict[str, Any]:
+                 capture: bool = True, stop: Callable[[], str | None] | None = None,
+                 workers: int = 1) -> dict[str, Any]:
     """Fly `scenario` in lockstep; write the run folder; return summary.json's content (+ "_folder").
+
+    `workers`: processes the agents step in (1: this one; the result is the same for any number).
 
     `stop()` is asked every simulated second: a reason ends the run there, with `"complete": false`.
     A write error raises RunAborted after the incomplete summary is written; any other exception is
@@ -142,7 +145,7 @@ def run_lockstep(scenario: Scenario, out: str | Path | None = None, keys_dir: st
         check_stop()
 
     try:
-        world = World(scenario, folder, keys, capture=capture)
+        world = World(scenario, folder, keys, capture=capture, workers=workers)
         check_stop()
         wall = world.run(progress=each_second)
     except _Stopped as e:
@@ -193,21 +196,14 @@ def _oserror(e: OSError) -> str:
 
 def _flush(world: Any) -> None:
     """Push every streaming file of the run to the OS, so a killed run leaves what it had written."""
-    if world is None:
-        return
-    for f in world.tlogs:
-        f.flush()
-    world.recorder.flush()
-    for a in world.agents:
-        writer = getattr(getattr(a.smi_node.ep, "bus", None), "_writer", None)  # the SMI capture, if any
-        f = getattr(writer, "file", None)
-        if f is not None and not f.closed:
-            f.flush()
+    if world is not None:
+        world.flush()
 
 
 def close_world(world: Any) -> OSError | None:
-    """world.close(); when that fails half-way (a full disk), close every part it did not reach: buses,
-    tlogs, event log, recorder. Returns the first error, never raises one."""
+    """world.close(); when that fails half-way (a full disk), close every part it did not reach: the
+    agents' buses and tlogs (in whichever process they run), event log, recorder. Returns the first
+    error, never raises one."""
     first: list[OSError] = []
 
     def attempt(fn: Callable[[], object]) -> None:
@@ -221,30 +217,27 @@ def close_world(world: Any) -> OSError | None:
     attempt(world.close)
     if not first:
         return None
-    for a in world.agents:
-        for part in (a.smi_node, a.fmu, a.scm_port):
-            attempt(part.close)
-            raw = getattr(getattr(getattr(part, "ep", None), "bus", None), "bus", None)  # the python-can bus
-            if raw is not None:
-                attempt(raw.shutdown)
-    for f in world.tlogs:
-        attempt(f.close)
+    for g in getattr(world, "_groups", []):
+        attempt(g.close)
     attempt(world.events.close)
     attempt(world.recorder.close)
     return first[0]
 
 
 def build_summary(world: Any, wall_s: float, complete: bool = True, reason: str | None = None) -> dict[str, Any]:
+    """summary.json from the events, the world's observers and every agent's end-of-run report (the same
+    figures whether the agents ran in this process or in workers)."""
     from swarm_sitl.runfolder import read_events
 
     events = read_events(world.folder.events)
     sim_t = world.clock.now
-    agents = [a.index for a in world.agents]
+    reports = world.reports()
+    agents = [r["index"] for r in reports]
     live = world.live_agents()
-    audit = coverage_audit([a.scm for a in world.agents], live=live)
+    audit = coverage_audit(world.scm, live=live)
     found: dict[int, float] = {}
-    for a in world.agents:
-        for target, (t, _finder) in a.scm.targets_found.items():
+    for r in reports:
+        for target, (t, _finder) in r["targets_found"].items():
             found[target] = min(t, found.get(target, t))
     summary = {
         "scenario": world.sc.name, "mode": "lockstep", "seed": world.sc.seed, "agents": len(agents),
@@ -254,7 +247,7 @@ def build_summary(world: Any, wall_s: float, complete: bool = True, reason: str 
         "coverage": {"cells_total": audit["cells_total"], "cells_searched": audit["cells_searched"],
                      "fraction": round(audit["cells_searched"] / max(1, audit["cells_total"]), 4),
                      "complete_s": world.coverage_complete_s},
-        "tasks": {"auctions": max((a.scm.market.stats.clearings for a in world.agents), default=0),
+        "tasks": {"auctions": max((r["clearings"] for r in reports), default=0),
                   "orphaned": audit["orphaned"], "duplicated": audit["duplicated"]},
         "targets": {"total": len(world.sc.target_positions()), "found": len(found),
                     "first_found_s": round(min(found.values()), 3) if found else None},
@@ -275,21 +268,16 @@ SECURITY_SCM_COUNTERS = ("rejected_identity", "rejected_attestation", "attested_
 
 
 def security_counters(world: Any) -> dict[str, int]:
-    """summary.json `security`: every refusal of every layer, summed over the agents (DESIGN §5)."""
-    security = dict.fromkeys(SECURITY_LINK_COUNTERS + ("rejected_smi_auth", "rejected_aead") + SECURITY_SCM_COUNTERS, 0)
+    """summary.json `security`: every refusal of every layer, summed over the agents (DESIGN §5); the
+    common counters first, then the gateway's own in name order."""
+    common = SECURITY_LINK_COUNTERS + ("rejected_smi_auth", "rejected_aead") + SECURITY_SCM_COUNTERS
+    security = dict.fromkeys(common, 0)
     gateway: dict[str, int] = {}
-    for a in world.agents:
-        for ep in a.endpoints.values():
-            for k in SECURITY_LINK_COUNTERS:
-                security[k] += getattr(ep.counters, k, 0)
-        security["rejected_smi_auth"] += (a.fmu.counters.rejected_smi_auth + a.smi_node.ep.rejected_total
-                                          + a.scm_port.ep.rejected_total)
-        security["rejected_aead"] += getattr(a.endpoints["mesh"].link, "rejected_aead", 0)
-        scm = a.scm.security()
-        for k in SECURITY_SCM_COUNTERS:
-            security[k] += scm.get(k, 0)
-        for k, v in a.gateway.security().items():
-            if k not in security and isinstance(v, int):
+    for r in world.reports():
+        for k, v in r["security"].items():
+            if k in security:
+                security[k] += v
+            else:
                 gateway[k] = gateway.get(k, 0) + v
     security.update(sorted(gateway.items()))
     return security
@@ -307,7 +295,8 @@ def sim_main(a: argparse.Namespace) -> int:
         bar = lambda t: prog.update(task, completed=t)  # noqa: E731
     with StopSignals() as stop:
         try:
-            s = run_lockstep(sc, a.out, a.keys, progress=bar, report=not a.no_report, stop=stop)
+            s = run_lockstep(sc, a.out, a.keys, progress=bar, report=not a.no_report, stop=stop,
+                             workers=_workers(a))
         finally:
             if bar is not None:
                 prog.stop()
@@ -317,6 +306,19 @@ def sim_main(a: argparse.Namespace) -> int:
               file=sys.stderr)
         return stop.exit_code if stop.signum else 1
     return 0
+
+
+def _workers(a: argparse.Namespace) -> int:
+    from swarm_sitl.world import default_workers
+
+    n = getattr(a, "workers", None)
+    if n is None:
+        return default_workers()
+    if not 1 <= n <= 256:
+        from swarm_proto.errors import UserError
+
+        raise UserError(f"--workers {n}: must be 1..256")
+    return int(n)
 
 
 def _print_result(s: dict[str, Any]) -> None:
