@@ -57,8 +57,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="skip report.html (faster)")
     p.add_argument("--workers", type=int, help="processes the agents step in, 1..256 (default: every core); the "
                    "events and summary are the same for any number")
-    p.add_argument("--workers", type=int, help="processes the agents step in, 1..256 (default: every core); the "
-                   "events and summary are the same for any number")
 
     p = sub.add_parser("campaign", help="fault-injection campaign: the monitor's coverage with exact bounds",
                        description="Fault-injection campaign (docs/campaign.md). --world harness (default): one agent "
