@@ -16,6 +16,7 @@ from typing import Protocol
 from sim_bridge.api import CommandRefused, FlightMode, MissionItem, VehicleState
 from sim_bridge.control import FlightController
 from sim_bridge.fdm import HexaFdm
+from sim_bridge.flight_fence import action_of, breach, respond
 
 CMD_WAYPOINT = 16
 CMD_LOITER_UNLIM = 17
@@ -86,6 +87,7 @@ class Guidance:
         self._idle = True
         self._has_flown = False
         self._idle_time = 0.0
+        self._gf_breached = False  # the flight core's geofence verdict at the last step (GF_*)
         self._hold_here(on_ground=True)
 
     @property
@@ -287,8 +289,31 @@ class Guidance:
             self._enter(FlightMode.AUTO_LOITER)
             self._hold_here(on_ground=v.landed)
             v.message(4, "Offboard setpoints lost: holding position")
+        self._geofence()
         self._update_idle()
         self._auto_disarm()
+
+    def _geofence(self) -> None:
+        """PX4's GF_MAX_HOR_DIST / GF_MAX_VER_DIST / GF_ACTION on the own estimate (`sim_bridge.flight_fence`)."""
+        v = self.v
+        if not v.armed or v.landed:
+            self._gf_breached = False
+            return
+        n, e, d = v.est_position()
+        why = breach(n, e, -d, v.param("GF_MAX_HOR_DIST"), v.param("GF_MAX_VER_DIST"))
+        r = respond(why, self._gf_breached, action_of(v.param("GF_ACTION")), v.mode, v.param("CBRK_FLIGHTTERM"))
+        self._gf_breached = why is not None
+        for text in r.texts:
+            v.message(2, text)
+        if r.terminate:
+            v.disarm(force=True)
+        elif r.mode is FlightMode.AUTO_LOITER:
+            self.set_mode(FlightMode.AUTO_LOITER)
+        elif r.mode is FlightMode.AUTO_RTL:
+            ver = v.param("GF_MAX_VER_DIST")  # the return never climbs through the vertical fence
+            v.return_to_launch(min(v.param("RTL_RETURN_ALT"), ver) if ver > 0.0 else None)
+        elif r.mode is FlightMode.AUTO_LAND:
+            v.land()
 
     def _auto_disarm(self) -> None:
         v = self.v

@@ -69,6 +69,7 @@ class ParamSpec:
     lo: float
     hi: float
     doc: str
+    integer: bool = False  # an INT32 parameter in PX4: only whole values
 
 
 # PX4 names where PX4 has the parameter; SIM_* for the simulated airframe itself.
@@ -90,6 +91,13 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "COM_DISARM_PRFLT": ParamSpec(10.0, 0.0, 60.0, "auto-disarm if armed but not taken off, s (0: never)"),
     "COM_OF_LOSS_T": ParamSpec(0.5, 0.1, 10.0, "offboard setpoint timeout before hold, s"),
     "SYS_FAILURE_EN": ParamSpec(0.0, 0.0, 1.0, "allow MAV_CMD_INJECT_FAILURE (checked by the shim)"),
+    # The flight core's own geofence (sim_bridge.flight_fence), PX4 names, ranges and defaults.
+    "GF_ACTION": ParamSpec(1.0, 0.0, 5.0, "geofence breach: 0 none, 1 warn, 2 hold, 3 return, 4 terminate, 5 land",
+                           integer=True),
+    "GF_MAX_HOR_DIST": ParamSpec(0.0, 0.0, 10000.0, "geofence: max horizontal distance from home, m (0: off)"),
+    "GF_MAX_VER_DIST": ParamSpec(0.0, 0.0, 10000.0, "geofence: max height above home, m (0: off)"),
+    "CBRK_FLIGHTTERM": ParamSpec(121212.0, 0.0, 121212.0, "121212: flight termination disabled (PX4 breaker)",
+                                 integer=True),
     "SIM_MOTOR_TAU": ParamSpec(0.05, 0.005, 0.5, "motor rpm time constant, s"),
     "SIM_MOTOR_TMAX": ParamSpec(40.0, 20.0, 80.0, "thrust of one motor at full rpm, N"),
     "SIM_BAT_CAP": ParamSpec(16000.0, 1000.0, 50000.0, "battery capacity, mAh"),
@@ -724,6 +732,8 @@ class Vehicle:
             raise ValueError(f"unknown parameter {name!r}")
         if not isinstance(value, int | float) or not math.isfinite(value) or not spec.lo <= value <= spec.hi:
             raise ValueError(f"{name} must be {spec.lo:g}..{spec.hi:g} ({spec.doc}), got {value!r}")
+        if spec.integer and value != int(value):
+            raise ValueError(f"{name} must be a whole number ({spec.doc}), got {value!r}")
 
     def _require_alive(self) -> None:
         if self._crashed:
