@@ -18,6 +18,7 @@ Policy table (which row demands what):
 |--------------------------------------------|-------------------------------------------|
 | RPM_MISMATCH (one motor, or an opposite pair)| ENFORCE_SAFE_ENVELOPE + DEGRADED_ALLOCATION |
 | RPM_MISMATCH (two motors not opposite)     | ENFORCE_SAFE_ENVELOPE + LAND              |
+| ROTOR_DIVERGENCE (as RPM_MISMATCH, with the rotor its direction names; none named) | ... + LAND |
 | V_CRIT, STALE_BATTERY                      | ENFORCE_SAFE_ENVELOPE + RTB               |
 | STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
 | HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
@@ -150,9 +151,11 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
     demands: list[Demand] = []
     if f & PROP_ROWS:  # sigma_prop DEGRADED from a latched fault (not from a module still booting)
         demands.append(Demand(Action.ENFORCE_SAFE_ENVELOPE, _first(f, PROP_ROWS)))
-    if f & Fault.RPM_MISMATCH:
+    if f & (Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE):
         failed = sorted(report.failed_motors)
-        if len(failed) == 1 or (len(failed) == 2 and opposite_motor(failed[0]) == failed[1]):
+        if report.unisolated:
+            demands.append(Demand(Action.LAND, "rotor divergence fits no single rotor"))
+        elif len(failed) == 1 or (len(failed) == 2 and opposite_motor(failed[0]) == failed[1]):
             demands.append(Demand(Action.DEGRADED_ALLOCATION, f"motor:{failed[0]}"))
         else:
             demands.append(Demand(Action.LAND, f"motors {failed}: beyond hex-to-quad"))
@@ -226,7 +229,7 @@ def evaluate_contracts(
 
 
 PROP_ROWS = (
-    Fault.RPM_MISMATCH | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
+    Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
 )
 
 

@@ -34,6 +34,7 @@ import math
 from dataclasses import dataclass, field
 
 from fmu_gateway.params import FmuParams
+from swarm_proto import smi as smi_facts
 
 
 class Sigma(enum.IntEnum):
@@ -61,6 +62,7 @@ class Fault(enum.IntFlag):
     FCS_FAULT = 1 << 10
     GNSS_FIX = 1 << 11
     SCM_LOST = 1 << 12  # set by the SCM watchdog (contracts), shown in the same flags
+    ROTOR_DIVERGENCE = 1 << 13  # rotation the reported rotor speeds do not explain, with a current step
 
 
 NAV, PROP, COMM = "nav", "prop", "comm"
@@ -68,6 +70,7 @@ NAV, PROP, COMM = "nav", "prop", "comm"
 # The policy: which row degrades which component, and how far.
 FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
     Fault.RPM_MISMATCH: (PROP, Sigma.DEGRADED),
+    Fault.ROTOR_DIVERGENCE: (PROP, Sigma.DEGRADED),
     Fault.V_CRIT: (PROP, Sigma.DEGRADED),
     Fault.STALE_MOTORS: (PROP, Sigma.DEGRADED),
     Fault.STALE_BATTERY: (PROP, Sigma.DEGRADED),
@@ -125,6 +128,7 @@ class Signals:
     link_hb_age: float | None = None  # s at link_t; None = not reported
     fcs_t: float | None = None
     fcs_ok: bool = True
+    rates_t: float | None = None  # FCS_RATES
     scm_t: float | None = None
     mesh_hb_age: float | None = None  # s at scm_t; None = no mesh heartbeat yet
 
@@ -150,6 +154,7 @@ class HealthReport:
     new: Fault  # faults that tripped at this evaluation
     failed_motors: frozenset[int]  # 1-based
     missing: Fault = Fault.NONE  # modules never heard from (past the grace): in the vector, not latched
+    unisolated: bool = False  # ROTOR_DIVERGENCE whose direction fits no single rotor
 
     @property
     def failed_motor(self) -> int:
@@ -161,23 +166,95 @@ VBUS_WINDOW = 64  # motor samples (256 ms at 250 Hz): covers a flight core refre
 
 # The SMI frame whose cycle time (GenMsgCycleTime in smi.dbc, the only place it is written) sets each
 # group's staleness limit.
+FCS_RATES = "FCS_RATES"  # DBC message name (gyro, rate setpoints, ground contact)
 CYCLE_FRAME = {"motors": "MOTOR_RPM", "battery": "BATTERY", "gnss": "GNSS", "link": "LINK", "fcs": "FCS_STATUS",
-               "scm": "SCM_HEARTBEAT"}
+               "rates": FCS_RATES, "scm": "SCM_HEARTBEAT"}
 
 
 def dbc_cycles() -> dict[str, float]:
-    """Cycle time (s) of every group, read from the DBC."""
-    from fmu_gateway.endpoint import default_codec  # the codec imports the SMI stack; only needed here
-
-    codec = default_codec()
-    return {group: codec.layout(frame).cycle_s for group, frame in CYCLE_FRAME.items()}
+    """Cycle time (s) of every group, read from the DBC by its one reader (`swarm_proto.smi`)."""
+    return {group: smi_facts.cycle_s(frame) for group, frame in CYCLE_FRAME.items()}
 STALE_FAULT = {
     "motors": Fault.STALE_MOTORS,
     "battery": Fault.STALE_BATTERY,
     "gnss": Fault.STALE_GNSS,
     "link": Fault.STALE_LINK,
     "fcs": Fault.STALE_FCS,
+    "rates": Fault.STALE_FCS,  # the flight core's rate report is part of the FCS
 }
+
+
+class RotorTorque:
+    """Analytical redundancy between two sensors the FCS reports: the ESCs' rotor speeds and the gyro. PURE.
+
+    The thrust of rotor i is k rpm_i^2 (k = MOTOR_THRUST_MAX / MOTOR_RPM_MAX^2); with the rotor geometry
+    and the inertia this gives the angular acceleration the rotors cause. Over ALPHA_WINDOW samples the
+    gyro's change is compared with the integral of that prediction (thrust acts one sample after the
+    speed is measured). The residual, in rad/s^2, is what rotates the body that the reported speeds do not
+    explain: a rotor that lost lift while its ESC reports the commanded rpm (a damaged propeller; an ESC
+    whose telemetry lies or froze while its motor fails). It is meaningless with the skids loaded (contact
+    torques), so a ground contact restarts the window. Its direction names the rotor: losing lift on
+    rotor i leaves exactly -(its contribution), a direction 60 degrees from its neighbours'.
+    """
+
+    def __init__(self, p: FmuParams) -> None:
+        k = p.MOTOR_THRUST_MAX / (p.MOTOR_RPM_MAX * p.MOTOR_RPM_MAX)
+        self.coeff: list[tuple[float, float, float]] = []  # angular acceleration per rpm^2, per rotor
+        for i in range(6):
+            a = math.radians(30.0 + 60.0 * i)
+            x, y, spin = p.ROTOR_ARM_M * math.cos(a), p.ROTOR_ARM_M * math.sin(a), 1.0 if i % 2 == 0 else -1.0
+            self.coeff.append((-y * k / p.VEH_IXX, x * k / p.VEH_IYY, spin * p.ROTOR_K_Q * k / p.VEH_IZZ))
+        self.w = p.ALPHA_WINDOW
+        self.reset()
+
+    def reset(self) -> None:
+        self._om: list[tuple[float, float, float]] = []
+        self._al: list[tuple[float, float, float]] = []
+        self._dt = 0.0
+        self.residual = (0.0, 0.0, 0.0)
+
+    def update(self, gyro: tuple[float, float, float], rpm: list[float], dt: float | None) -> tuple[float, float, float] | None:
+        """One paired sample; returns the residual (rad/s^2 per axis) once the window is full, else None."""
+        if dt is None or dt <= 0.0 or abs(dt - self._dt) > 1e-6:  # a lost or odd sample: restart the window
+            self.reset()
+            self._dt = dt if dt is not None and dt > 0.0 else 0.0
+        lp = lq = lr = 0.0
+        for (cp, cq, cr), w in zip(self.coeff, rpm, strict=False):
+            w2 = w * w
+            lp += cp * w2
+            lq += cq * w2
+            lr += cr * w2
+        om, al, n = self._om, self._al, self.w
+        om.append(gyro)
+        al.append((lp, lq, lr))
+        if len(om) > n + 1:
+            del om[0]
+        if len(al) > n + 2:
+            del al[0]
+        if len(al) < n + 2 or self._dt == 0.0:
+            return None
+        sp = sq = sr = 0.0
+        for j in range(n):  # alpha of samples k-W-1 .. k-2 moved the body from sample k-W to k
+            a = al[j]
+            sp += a[0]
+            sq += a[1]
+            sr += a[2]
+        t = n * self._dt
+        o0, o1 = om[0], om[-1]
+        self.residual = ((o1[0] - o0[0]) / t - sp / n, (o1[1] - o0[1]) / t - sq / n, (o1[2] - o0[2]) / t - sr / n)
+        return self.residual
+
+    def isolate(self, r: tuple[float, float, float], min_cos: float = 0.9) -> int:
+        """The rotor (1..6) whose lost lift best explains residual `r` (roll/pitch direction), 0 if none fits."""
+        norm = math.hypot(r[0], r[1])
+        if not norm > 0.0:
+            return 0
+        best, best_cos = 0, min_cos
+        for i, (cp, cq, _) in enumerate(self.coeff):
+            c = -(r[0] * cp + r[1] * cq) / (norm * math.hypot(cp, cq))
+            if c > best_cos:
+                best, best_cos = i + 1, c
+        return best
 
 
 class HealthDeriver:
@@ -212,6 +289,18 @@ class HealthDeriver:
         self._fix_db = Debounce(p.N_PERSIST_GNSS)
         self._snr_db = Debounce(p.N_PERSIST_SNR)
         self._fcs_db = Debounce(3)
+        # correlated detection: rotor-torque residual (per FCS_RATES sample) and BMS current steps
+        self._rotor = RotorTorque(p)
+        self._alpha_count = 0
+        self._alpha_sum = [0.0, 0.0, 0.0]
+        self._alpha_start = 0.0
+        self._div_t: float | None = None  # onset of a confirmed (N_PERSIST_ALPHA) divergence
+        self._rotor_quiet_until = -math.inf
+        self._unisolated = False
+        self._i_t: float | None = None  # last BMS sample seen
+        self._i_ref = math.nan
+        self._i_steps: list[float] = []  # times of current steps in the last 0.2 s
+        self.max_residual_alpha = 0.0  # largest airborne rotor-torque residual seen while nothing tripped
         self._pending = 0
         self._report = HealthReport(HealthVector(), Fault.NONE, Fault.NONE, frozenset())
         self.max_residual_rpm = 0.0  # largest residual seen while no motor is declared failed
@@ -281,10 +370,88 @@ class HealthDeriver:
             if m > self.max_residual_rpm:
                 self.max_residual_rpm = m
 
+    # ------------------------------------------------------------------ body rates (per sample)
+    def on_rate_sample(
+        self, now: float, gyro: tuple[float, float, float], rpm_meas: list[float], sample_dt: float | None,
+        contact: bool,
+    ) -> None:
+        """One FCS_RATES sample paired with the MOTOR_RPM of the same step (`sample_dt` = spacing since the
+        previous pair; None if this one is not paired: the window restarts)."""
+        if contact:
+            self._rotor.reset()
+            self._alpha_count = 0
+            self._div_t = None
+            return
+        r = self._rotor.update(gyro, rpm_meas, sample_dt)
+        if r is None:
+            self._alpha_count = 0
+            return
+        eps = self.p.EPS_ALPHA
+        a0, a1, a2 = abs(r[0]), abs(r[1]), abs(r[2])
+        if a0 > eps or a1 > eps or a2 > eps:
+            if self._alpha_count == 0:
+                self._alpha_sum = [0.0, 0.0, 0.0]
+                self._alpha_start = now
+            self._alpha_count += 1
+            acc = self._alpha_sum
+            acc[0] += r[0]
+            acc[1] += r[1]
+            acc[2] += r[2]
+            if self._alpha_count >= self.p.N_PERSIST_ALPHA and self._div_t is None:
+                self._div_t = self._alpha_start
+        else:
+            self._alpha_count = 0
+            self._div_t = None
+            if not self.latched & Fault.ROTOR_DIVERGENCE:
+                m = a0 if a0 > a1 else a1
+                m = m if m > a2 else a2
+                if m > self.max_residual_alpha:
+                    self.max_residual_alpha = m
+
+    def _current_steps(self, s: Signals) -> None:
+        """Track BMS current steps: |I - I_ref| > I_STEP, I_ref the current's 0.2 s average."""
+        t = s.battery_t
+        if t is None or t == self._i_t:
+            return
+        i = s.i_batt
+        if not math.isfinite(i):  # a NaN current is no evidence either way
+            return
+        if self._i_t is None or not math.isfinite(self._i_ref):
+            self._i_ref = i
+        else:
+            if abs(i - self._i_ref) > self.p.I_STEP:
+                self._i_steps.append(t)
+            self._i_ref += (1.0 - math.exp(-(t - self._i_t) / I_REF_TAU_S)) * (i - self._i_ref)
+        self._i_t = t
+        while self._i_steps and self._i_steps[0] < t - I_STEP_MEMORY_S:
+            del self._i_steps[0]
+
+    def _rotor_check(self, now: float) -> None:
+        """ConOps step 2: the divergence and a current step within T_CORR of each other; or the divergence
+        alone once it has lasted N_ALPHA_ALONE samples (fail closed: a rotor with no current signature)."""
+        t_div = self._div_t
+        if t_div is None or now < self._rotor_quiet_until:
+            return
+        tc = self.p.T_CORR
+        correlated = any(abs(t - t_div) <= tc for t in self._i_steps)
+        if not correlated and self._alpha_count < self.p.N_ALPHA_ALONE:
+            return
+        motor = self._rotor.isolate((self._alpha_sum[0], self._alpha_sum[1], self._alpha_sum[2]))
+        if motor:
+            self.failed_motors.add(motor)
+        else:
+            self._unisolated = True
+        self._pending |= _ROTOR
+        self._rotor_quiet_until = now + ROTOR_SETTLE_S
+        self._div_t = None
+        self._alpha_count = 0
+
     # ------------------------------------------------------------------ every FMU tick
     def evaluate(self, now: float, s: Signals) -> HealthReport:
         # Plain ints inside: IntFlag arithmetic costs ~1 µs per operation, and this runs every tick.
         p = self.p
+        self._current_steps(s)
+        self._rotor_check(now)
         active = self._pending
         self._pending = 0
         if s.battery_t is not None and self._batt_db.update(s.v_batt <= p.V_CRIT):
@@ -305,14 +472,16 @@ class HealthDeriver:
         latched = int(self.latched)
         new = active & ~latched
         prev = self._report
-        if new == 0 and missing == int(prev.missing):
+        if new == 0 and missing == int(prev.missing) and len(self.failed_motors) == len(prev.failed_motors) \
+                and self._unisolated == prev.unisolated:
             if prev.new:  # the previous report announced new faults; this one does not
-                self._report = HealthReport(prev.vector, self.latched, Fault.NONE, prev.failed_motors, prev.missing)
+                self._report = HealthReport(prev.vector, self.latched, Fault.NONE, prev.failed_motors, prev.missing,
+                                            prev.unisolated)
             return self._report
         self.latched = Fault(latched | active)
         self._report = HealthReport(
             HealthVector.from_faults(self.latched | missing), self.latched, Fault(new), frozenset(self.failed_motors),
-            Fault(missing),
+            Fault(missing), self._unisolated,
         )
         return self._report
 
@@ -345,5 +514,9 @@ class HealthDeriver:
 
 
 _RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)
+_ROTOR = int(Fault.ROTOR_DIVERGENCE)
+I_REF_TAU_S = 0.2  # s, the current average a step is measured against
+I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)
+ROTOR_SETTLE_S = 0.25  # s after a rotor is named before another can be: the new allocation takes effect
 _SNR, _FCS_FAULT, _HB_TIMEOUT = int(Fault.SNR), int(Fault.FCS_FAULT), int(Fault.HB_TIMEOUT)
 _STALE_ROWS = tuple((f"{g}_t", g, int(f)) for g, f in STALE_FAULT.items())

@@ -28,7 +28,15 @@ from fmu_gateway import attestation, smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
 from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.health import Fault, HealthDeriver, HealthReport, HealthVector, Signals, dbc_cycles
+from fmu_gateway.health import (
+    FCS_RATES,
+    Fault,
+    HealthDeriver,
+    HealthReport,
+    HealthVector,
+    Signals,
+    dbc_cycles,
+)
 from fmu_gateway.params import FmuParams
 from fmu_gateway.secoc import SmiAuth
 
@@ -36,7 +44,7 @@ EventSink = Callable[[dict[str, Any]], None]
 REJECTION_EVENT_PERIOD_S = 1.0  # a flood is reported once a second per reason, counted exactly
 SAMPLE_TIME_UNIT_S = 1e-4
 FAST_REPEATS = 3  # a changed FMU_SUPERVISORY / FMU_HEALTH goes out in this many consecutive ticks
-MODULE_FRAMES = {smi.MOTOR_RPM, smi.BATTERY, smi.GNSS, smi.LINK, smi.SCM_HEARTBEAT, smi.FCS_STATUS}
+MODULE_FRAMES = {smi.MOTOR_RPM, FCS_RATES, smi.BATTERY, smi.GNSS, smi.LINK, smi.SCM_HEARTBEAT, smi.FCS_STATUS}
 _CMD_KEYS = tuple(f"RpmCmd{i}" for i in range(1, 7))
 _MEAS_KEYS = tuple(f"RpmMeas{i}" for i in range(1, 7))
 
@@ -126,6 +134,8 @@ class SafetyMonitor:
         self.counters = MonitorCounters()
         self._start_t = start_t
         self._last_sample_raw: int | None = None
+        self._last_sample_dt: float | None = None  # spacing of the last two MOTOR_RPM samples
+        self._last_rate_raw: int | None = None  # SampleTime of the last FCS_RATES paired with a motor sample
         self._revision = 0
         self._hb_counter = 0
         self._sent_sup: Supervision | None = None
@@ -198,9 +208,18 @@ class SafetyMonitor:
             meas = [v[k] for k in _MEAS_KEYS]
             raw = int(v["SampleTime"])
             dt = None if self._last_sample_raw is None else ((raw - self._last_sample_raw) % 65536) * SAMPLE_TIME_UNIT_S
-            self._last_sample_raw = raw
+            self._last_sample_raw, self._last_sample_dt = raw, dt
             self.health.on_motor_sample(cmd, meas, dt, v["VBus"])
             s.motors_t, s.rpm_cmd, s.rpm_meas = now, cmd, meas
+        elif name == FCS_RATES:
+            s.rates_t = now
+            raw = int(v["SampleTime"])
+            # Paired with the MOTOR_RPM of the same step, and the previous pair was the previous sample.
+            paired = raw == self._last_sample_raw
+            dt = self._last_sample_dt if paired and self._last_rate_raw is not None else None
+            self._last_rate_raw = raw if paired else None
+            self.health.on_rate_sample(now, (v["RateP"], v["RateQ"], v["RateR"]), s.rpm_meas, dt,
+                                       bool(v["GroundContact"]))
         elif name == smi.BATTERY:
             s.battery_t, s.v_batt, s.i_batt, s.soc = now, v["Voltage"], v["Current"], v["Soc"]
         elif name == smi.GNSS:
@@ -225,7 +244,7 @@ class SafetyMonitor:
         actions = [a.name for a in self.contracts.supervision.actions()]
         for row in Fault:
             if row and rep.new & row:
-                motor = rep.failed_motor if row is Fault.RPM_MISMATCH else None
+                motor = rep.failed_motor if row in (Fault.RPM_MISMATCH, Fault.ROTOR_DIVERGENCE) else None
                 det = Detection(str(row.name), now, rep.vector.as_list(), actions, motor)
                 self.detections.append(det)
                 self._emit(now, "detection", fault=det.fault, motor=motor, health_vector=det.health_vector,

@@ -23,6 +23,20 @@ class FmuParams:
     MOTOR_TAU: float = 0.05  # s, first-order rpm lag of the ESC/motor (vehicle's SIM_MOTOR_TAU)
     MOTOR_RPM_MAX: float = 6000.0  # rpm at MOTOR_V_NOM: commands above the voltage limit saturate
     MOTOR_V_NOM: float = 25.2  # V
+    # C_prop: correlated detection (ConOps step 2): the body's angular acceleration against the torque
+    # the reported rotor speeds make (FCS_RATES gyro vs MOTOR_RPM), and a BMS current step within T_CORR
+    MOTOR_THRUST_MAX: float = 40.0  # N per rotor at MOTOR_RPM_MAX (thrust = k rpm^2)
+    ROTOR_ARM_M: float = 0.5  # m, rotor i at 30 + 60 (i-1) deg from the nose
+    ROTOR_K_Q: float = 0.016  # m, drag torque per newton of thrust
+    VEH_IXX: float = 0.25  # kg m^2
+    VEH_IYY: float = 0.25
+    VEH_IZZ: float = 0.45
+    ALPHA_WINDOW: int = 5  # samples (20 ms) the residual is integrated over
+    EPS_ALPHA: float = 4.0  # rad/s^2; nominal airborne residual <= 1.4 (wind 6 m/s, gusts 3, manoeuvres)
+    N_PERSIST_ALPHA: int = 3  # consecutive samples over EPS_ALPHA: rotation the rotors do not explain
+    I_STEP: float = 2.0  # A: BMS current step against its 0.2 s average
+    T_CORR: float = 0.05  # s: divergence and current step within this of each other (ConOps: 50 ms)
+    N_ALPHA_ALONE: int = 25  # samples (100 ms): a divergence with no current step is declared anyway
     # C_prop: battery
     V_CRIT: float = 19.2  # V, 3.2 V/cell under load (6S)
     N_PERSIST_BATT: int = 125  # ticks (0.5 s): a thrust transient may dip below briefly
@@ -59,8 +73,12 @@ class FmuParams:
     def validate(self) -> None:
         if self.FMU_RATE_HZ <= 0 or self.MOTOR_TAU <= 0 or self.TAU_TIMEOUT <= 0:
             raise SmiConfigError("FMU_RATE_HZ, MOTOR_TAU and TAU_TIMEOUT must be positive")
-        if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR) < 1:
+        if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
+               self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW) < 1:
             raise SmiConfigError("persistence counts must be at least 1")
+        if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
+                                   self.I_STEP, self.T_CORR)):  # NaN fails too
+            raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, I_STEP and T_CORR must be positive")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")
 

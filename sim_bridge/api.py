@@ -45,6 +45,9 @@ class FaultKind(enum.Enum):
     FC_ALLOC_WRONG = "fc_alloc_wrong"  # instance = motor 1..6: its allocation output is multiplied by magnitude (0..3)
     FC_OUTPUT_SATURATED = "fc_output_saturated"  # instance = motor 1..6: its output pinned at magnitude x max thrust
     FC_OUTPUT_INVERTED = "fc_output_inverted"  # the outputs' differential (roll, pitch, yaw torque) part inverted
+    # --- added for correlated detection (issue 13) ---
+    PROP_DAMAGE = "prop_damage"  # instance = motor 1..6, magnitude = lift loss 0..1: the rotor fails while the
+    # motor turns at its commanded rpm, so the ESC reports the commanded rpm (RPM check blind)
 
 
 @dataclass

@@ -134,6 +134,7 @@ class FlightController:
         self.set_allocation(Allocation.HEXA, None)
         # last inner-loop values, for telemetry and tests
         self.roll_sp = self.pitch_sp = 0.0
+        self.rate_sp = (0.0, 0.0, 0.0)  # body-rate setpoints p, q, r of the last update (the SMI's FCS_RATES)
         self.collective_n = 0.0
 
     def reset(self, vn: float = 0.0, ve: float = 0.0) -> None:
@@ -282,6 +283,7 @@ class FlightController:
             r_sp = yrm
         elif r_sp < -yrm:
             r_sp = -yrm
+        self.rate_sp = (p_sp, q_sp, r_sp)
         ep = p_sp - p
         eq = q_sp - q
         er = r_sp - r

@@ -57,7 +57,8 @@ class MotorBank:
         self._sqrt_eff = [1.0] * n
         self._rpm_prev = [0.0] * n
         self.stuck: list[float | None] = [None] * n  # MOTOR_STUCK: the rpm a motor turns at whatever it is told
-        self._override = False  # any motor stuck: drive6's fast path is skipped
+        self.lift = [1.0] * n  # PROP_DAMAGE: thrust (and drag torque) per rpm^2 left of the rotor, 0..1
+        self._override = False  # any motor stuck or damaged: drive6's fast path is skipped
         self.total_current = 0.0
         self.total_thrust = 0.0
         self.set_params(params)
@@ -77,7 +78,14 @@ class MotorBank:
     def set_stuck(self, motor: int, rpm: float | None) -> None:
         """`motor` (0-based) turns at `rpm` from now on, whatever it is commanded (None: free again)."""
         self.stuck[motor] = None if rpm is None else max(0.0, float(rpm))
-        self._override = any(x is not None for x in self.stuck)
+        self._override = any(x is not None for x in self.stuck) or min(self.lift) < 1.0
+
+    def set_lift(self, motor: int, lift: float) -> None:
+        """PROP_DAMAGE: `motor` (0-based) keeps turning at its commanded rpm but its rotor makes only
+        `lift` (0..1) of the thrust and drag torque: the ESC's rpm telemetry stays truthful and healthy
+        looking, its current falls with the aerodynamic load."""
+        self.lift[motor] = min(1.0, max(0.0, float(lift)))
+        self._override = any(x is not None for x in self.stuck) or min(self.lift) < 1.0
 
     def set_supply_voltage(self, volts: float) -> None:
         # A sagging pack lowers the top speed the ESCs can reach.
@@ -166,6 +174,7 @@ class MotorBank:
         k = self.k_thrust
         top = self._rpm_max_now
         stuck = self.stuck if self._override else None
+        lift = self.lift
         for i in range(self.n):
             c = cmd[i]
             target = (c if c < top else top) * sq[i]
@@ -178,7 +187,7 @@ class MotorBank:
             if target == 0.0 and w < 1.0:
                 w = 0.0  # a stopped rotor stops (no endless exponential tail)
             rpm[i] = w
-            thrust[i] = k * w * w
+            thrust[i] = k * w * w * lift[i]
 
     def update_currents(self, elapsed_s: float) -> float:
         """Refresh per-motor currents (A) from the rpm change over the last `elapsed_s`; returns the total.

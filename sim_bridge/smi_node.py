@@ -2,8 +2,9 @@
 
 `SmiNode(vehicle, bus, auth, agent_id).step(now)` is called after every physics step. It
 
-- publishes from `vehicle.state` at the DBC cycle times: MOTOR_RPM every 4 ms (the FMU's own rate:
-  the RPM mismatch is the fastest fault to diverge, tau_max ≈ 93 ms), BATTERY and FCS_STATUS every
+- publishes from `vehicle.state` at the DBC cycle times: MOTOR_RPM and FCS_RATES (gyro, rate
+  setpoints, ground contact; same SampleTime) every 4 ms (the FMU's own rate: the RPM mismatch and the
+  rotor-torque residual are the fastest faults to diverge, tau_max ≈ 93 ms), BATTERY and FCS_STATUS every
   20 ms (FCS_STATUS also at once when mode, allocation or speed cap change, so the FMU sees an
   enforcement take effect one step after commanding it), GNSS and LINK every 100 ms (the receiver's
   and radio's native rates);
@@ -27,6 +28,7 @@ from fmu_gateway import smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action
 from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.health import FCS_RATES
 from fmu_gateway.params import FmuParams
 from fmu_gateway.secoc import SmiAuth
 from sim_bridge.api import Allocation, CommandRefused, FlightMode, VehicleAPI
@@ -77,7 +79,8 @@ class SmiNode:
         self.fmu_health: tuple[int, int, int] | None = None
         self.on_event = on_event
         codec = self.ep.codec
-        self._cycles = {n: _Cycle(codec.layout(n).cycle_s) for n in (smi.MOTOR_RPM, smi.BATTERY, smi.GNSS, smi.LINK, smi.FCS_STATUS)}
+        self._cycles = {n: _Cycle(codec.layout(n).cycle_s)
+                        for n in (smi.MOTOR_RPM, FCS_RATES, smi.BATTERY, smi.GNSS, smi.LINK, smi.FCS_STATUS)}
         self._mode_ids = codec.choices(smi.FCS_STATUS, "Mode")
         self.supervision: dict[str, float] | None = None  # last authentic FMU_SUPERVISORY
         self.fmu_hb_t: float | None = None
@@ -91,6 +94,8 @@ class SmiNode:
         self._telemetry: Callable[[], tuple[list[float], list[float], list[float], float]] | None = getattr(
             vehicle, "motor_telemetry", None)
         self._fcs_report: Callable[[], tuple[Any, ...]] | None = getattr(vehicle, "fcs_report", None)
+        self._rates: Callable[[], tuple[tuple[float, float, float], tuple[float, float, float], bool]] | None = getattr(
+            vehicle, "rate_telemetry", None)
 
     def set_link_heartbeat_age(self, age_s: float | None) -> None:
         """Age of the last heartbeat heard over the radio (None = not known); sent in LINK.HbAgeMs."""
@@ -167,6 +172,14 @@ class SmiNode:
                 st = self.vehicle.state
                 m = st.motors
                 self.ep.send_seq(smi.MOTOR_RPM, [*m.rpm_cmd, *m.rpm_meas, sample, st.battery.voltage_v], now)
+        if due[FCS_RATES].due(now):  # same SampleTime as the MOTOR_RPM of this step: the FMU pairs them
+            sample = int(round(now * 10_000)) % 65536
+            if self._rates is not None:
+                gyro, rate_sp, contact = self._rates()
+            else:
+                st = self.vehicle.state
+                gyro, rate_sp, contact = st.gyro_meas, st.gyro_meas, st.landed  # no setpoints: none diverge
+            self.ep.send_seq(FCS_RATES, [*gyro, *rate_sp, sample, int(contact)], now)
         bat = due[smi.BATTERY].due(now)
         gnss = due[smi.GNSS].due(now)
         link = due[smi.LINK].due(now)

@@ -178,6 +178,8 @@ class Vehicle:
         self._state: VehicleState | None = None
         self._esc: tuple[list[float], list[float]] | None = None
         self._esc_step = -1
+        self._imu: tuple[tuple[float, float, float], tuple[float, float, float]] = ((0.0,) * 3, (0.0,) * 3)
+        self._imu_step = -1
         self._gnss_state: GnssState | None = None
         self._battery_state: BatteryState | None = None
         self._radio_state: RadioState | None = None
@@ -409,7 +411,7 @@ class Vehicle:
         accel = f.specific_force_body() if f.ok else (0.0, 0.0, 0.0)
         rates = (f.p, f.q, f.r)
         vel = (f.vn, f.ve, f.vd)
-        gyro, acc_meas = self.imu.measure(rates, accel)
+        gyro, acc_meas = self._imu_sample()
         gd = self.guidance
         home = self.home
         if self._gnss_state is None:
@@ -464,6 +466,18 @@ class Vehicle:
             self._esc = self.esc.measure(self.motors.rpm, self.motors.current)
             self._esc_step = self._steps
         return self._esc
+
+    def _imu_sample(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """IMU (gyro, specific force) of this step: drawn once, shared by state and rate_telemetry."""
+        if self._imu_step != self._steps:
+            f = self.fdm
+            self._imu = self.imu.measure((f.p, f.q, f.r), f.specific_force_body() if f.ok else (0.0, 0.0, 0.0))
+            self._imu_step = self._steps
+        return self._imu
+
+    def rate_telemetry(self) -> tuple[tuple[float, float, float], tuple[float, float, float], bool]:
+        """(gyro p, q, r; the rate loop's setpoints p, q, r; skids loaded) for the 250 Hz FCS_RATES frame."""
+        return self._imu_sample()[0], self.ctrl.rate_sp, self.fdm.weight_on_wheels()
 
     def motor_telemetry(self) -> tuple[list[float], list[float], list[float], float]:
         """(rpm_cmd, rpm_meas, current_a, battery voltage) exactly as `state` reports them, without
@@ -630,6 +644,11 @@ class Vehicle:
                 raise ValueError(f"radio loss must be 0..1, got {mag}")
             self.radio.fault_loss = mag
             self._faults["radio"] = f"{kind.value}:{mag:.2f}"
+        elif kind is FaultKind.PROP_DAMAGE:
+            if not 1 <= instance <= 6 or not 0.0 <= mag <= 1.0:
+                raise ValueError(f"prop damage needs motor 1..6 and lift loss 0..1, got {instance}, {mag}")
+            self.motors.set_lift(instance - 1, 1.0 - mag)
+            self._faults[f"motor{instance}"] = f"{kind.value}:{instance}:{mag:.2f}"
         elif kind in (FaultKind.MOTOR_STUCK, FaultKind.ESC_STALE):
             if not 1 <= instance <= 6:
                 raise ValueError(f"motor instance must be 1..6, got {instance}")
@@ -679,6 +698,7 @@ class Vehicle:
         for i in motors:
             self.motors.set_efficiency(i - 1, 1.0)
             self.motors.set_stuck(i - 1, None)
+            self.motors.set_lift(i - 1, 1.0)
             self.esc.frozen.pop(i - 1, None)
             self._faults.pop(f"motor{i}", None)
         if instance in (0, 7):

@@ -76,6 +76,8 @@ class Story:
             s.battery_t, s.v_batt = self.t, self.v_batt
         if self.tick % 5 == 0 and "fcs" not in self.silent:
             s.fcs_t, s.fcs_ok = self.t, self.fcs_ok
+        if "fcs" not in self.silent:
+            s.rates_t = self.t  # FCS_RATES (no rotor-torque story here: tests/fmu_gateway/test_correlated.py)
         if self.tick % 25 == 0 and "gnss" not in self.silent:
             s.gnss_t, s.hdop, s.fix_type, s.satellites = self.t, self.hdop, self.fix, 14
         if self.tick % 25 == 0 and "link" not in self.silent:

@@ -143,7 +143,7 @@ def test_modules_never_heard_from_are_reported_but_not_latched() -> None:
     assert not late.missing & Fault.STALE_GNSS  # its timeout is 10 cycles of 100 ms
     assert late.faults == Fault.NONE and late.vector.prop == Sigma.DEGRADED  # shown, not latched
     assert h.evaluate(13.5, Signals()).missing & Fault.STALE_GNSS
-    s = Signals(motors_t=14.0, battery_t=14.0, gnss_t=14.0, link_t=14.0, fcs_t=14.0, v_batt=23.0, hdop=0.8,
+    s = Signals(motors_t=14.0, battery_t=14.0, gnss_t=14.0, link_t=14.0, fcs_t=14.0, rates_t=14.0, v_batt=23.0, hdop=0.8,
                 fix_type=3, snr_db=30.0)
     booted = h.evaluate(14.0, s)  # the vehicle process came up late: nothing remains
     assert booted.missing == Fault.NONE and booted.faults == Fault.NONE and booted.vector.nominal
