@@ -10,13 +10,7 @@ from __future__ import annotations
 import enum
 from typing import Any, NamedTuple
 
-
-class Sigma(enum.IntEnum):
-    """Functional state, ordered by severity (a later value wins when aggregating)."""
-
-    NOMINAL = 0
-    DEGRADED = 1
-    FAILED = 2
+from swarm_proto.smi import Sigma  # the DBC's SigmaNav/Prop/Comm table, ordered by severity
 
 
 class Health(NamedTuple):

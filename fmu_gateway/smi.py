@@ -16,15 +16,14 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import cantools
 from cantools.database.can import Database, Message
 
 from fmu_gateway.errors import SmiCodecError
 from fmu_gateway.secoc import TRAILER_LEN  # 6-byte freshness + 8-byte truncated CMAC
+from swarm_proto import smi as smi_facts
 
 SEC_SIGNALS = ("SecFreshness", "SecMac")
 
@@ -46,13 +45,12 @@ NOT_AVAILABLE_U16 = 65535  # raw value meaning "no data" for ages and the veloci
 
 
 def dbc_path() -> Path:
-    return Path(str(resources.files("fmu_gateway").joinpath("smi.dbc")))
+    return smi_facts.DBC_PATH
 
 
 def load_database(path: Path | None = None) -> Database:
-    db = cantools.database.load_file(str(path or dbc_path()))
-    assert isinstance(db, Database)
-    return db
+    """The DBC as its one reader (`swarm_proto.smi`) parsed it."""
+    return smi_facts.database(path)
 
 
 _STRUCT_CHAR = {(8, False): "B", (16, False): "H", (32, False): "I", (8, True): "b", (16, True): "h", (32, True): "i"}
