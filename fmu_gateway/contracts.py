@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 
 from fmu_gateway.health import Fault, HealthReport
 from fmu_gateway.params import FmuParams
+from swarm_proto.faults import Cause, motor_cause, motor_of, motors_beyond_quad_cause
 
 
 class Action(enum.IntEnum):
@@ -138,9 +139,8 @@ def _impose(state: ContractState, demands: list[Demand], params: FmuParams) -> t
 
 def _mask_from_cause(cause: str) -> int:
     # DEGRADED_ALLOCATION causes are "motor:<n>" so the mask travels with the demand.
-    if cause.startswith("motor:"):
-        return 1 << (int(cause.split(":", 1)[1]) - 1)
-    return 0
+    motor = motor_of(cause)
+    return 0 if motor is None else 1 << (motor - 1)
 
 
 def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
@@ -154,11 +154,11 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
     if f & (Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE):
         failed = sorted(report.failed_motors)
         if report.unisolated:
-            demands.append(Demand(Action.LAND, "rotor divergence fits no single rotor"))
+            demands.append(Demand(Action.LAND, Cause.ROTOR_UNISOLATED))
         elif len(failed) == 1 or (len(failed) == 2 and opposite_motor(failed[0]) == failed[1]):
-            demands.append(Demand(Action.DEGRADED_ALLOCATION, f"motor:{failed[0]}"))
+            demands.append(Demand(Action.DEGRADED_ALLOCATION, motor_cause(failed[0])))
         else:
-            demands.append(Demand(Action.LAND, f"motors {failed}: beyond hex-to-quad"))
+            demands.append(Demand(Action.LAND, motors_beyond_quad_cause(failed)))
     if f & (Fault.V_CRIT | Fault.STALE_BATTERY):
         demands.append(Demand(Action.RTB, _first(f, Fault.V_CRIT | Fault.STALE_BATTERY)))
     if f & (Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT):
@@ -199,19 +199,19 @@ def scm_watchdog(
     if not silent:
         if state.hold:  # came back within the grace: release the HOLD, keep anything latched
             state = replace(state, hold=False, scm_lost_at=None)
-            demands.append(Demand(Action.NONE, "scm heartbeat resumed"))
+            demands.append(Demand(Action.NONE, Cause.SCM_HEARTBEAT_RESUMED))
             state, _ = _impose(state, [], params)
         return state, demands
     lost_at = state.scm_lost_at if state.scm_lost_at is not None else t_last_scm_hb + params.TAU_TIMEOUT
     state = replace(state, scm_lost_at=lost_at)
     if now - lost_at >= params.SCM_GRACE_S:
         state = replace(state, hold=False)
-        return _impose(state, [Demand(Action.RTB, "scm lost")], params)
+        return _impose(state, [Demand(Action.RTB, Cause.SCM_LOST)], params)
     if not state.hold and state.latched_mode is Action.NONE:
         state = replace(state, hold=True)
-        demands.append(Demand(Action.HOLD, "scm heartbeat timeout"))
+        demands.append(Demand(Action.HOLD, Cause.SCM_HEARTBEAT_TIMEOUT))
         state, _ = _impose(state, [], params)
-        state = replace(state, causes={**state.causes, "HOLD": "scm heartbeat timeout"})
+        state = replace(state, causes={**state.causes, "HOLD": Cause.SCM_HEARTBEAT_TIMEOUT})
     return state, demands
 
 

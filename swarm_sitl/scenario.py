@@ -40,27 +40,13 @@ from typing import Any
 from sim_bridge.api import FaultKind
 from sitl_core.geometry import point_in_polygon
 from swarm_proto.errors import UserError
+from swarm_proto.faults import SwarmFaultKind
 from swarm_proto.geo import latlon_to_ne, ne_to_latlon
 
 DEFAULT_SCENARIO = "conops-motor-fault"
 VEHICLE_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in FaultKind)
-# Faults the swarm world injects itself (the vehicle model knows nothing of them).
-SWARM_FAULT_KINDS: tuple[str, ...] = (
-    "agent_loss",  # the whole agent goes silent (power loss): no mesh, no telemetry
-    "scm_crash",  # companion process killed (SIGKILL-like): its heartbeat stops
-    "scm_freeze",  # companion deadlocks: alive but sends nothing new
-    "scm_rogue_setpoint",  # companion sends setpoints at `magnitude` m/s toward outside the geofence
-    "forged_health",  # an attacker broadcasts a health vector for `agent` without the swarm key
-    "forged_bid",  # an attacker injects auction bids without the swarm key
-    "replay",  # an attacker replays captured signed mesh frames
-    # The companion itself hostile, holding its own keys (issue 8): it must not get past the FMU or the mesh.
-    "lying_companion",  # `agent`'s SCM claims NOMINAL and withholds its FMU's attestation; it also speaks
-    #                     in agent `instance`'s name (A = 1; 0: the next agent) with its own keys
-    "companion_breakout",  # `agent`'s SCM sends the commands Lock and Filter must deny (NaN reposition,
-    #                        400 m mission item, flight termination, parameter writes, failure injection)
-    "mesh_hijack",  # an insider with the swarm key: frames signed a day ahead and at the largest timestamp,
-    #                 and unsigned frames claiming `agent`'s sysid
-)
+# Faults the swarm world injects itself (the vehicle model knows nothing of them): swarm_proto.faults.
+SWARM_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in SwarmFaultKind)
 FAULT_KINDS: tuple[str, ...] = VEHICLE_FAULT_KINDS + SWARM_FAULT_KINDS
 HOME_LAYOUTS = ("line", "grid", "circle")
 

@@ -32,6 +32,7 @@ KNOWN_EXCEPTIONS: frozenset[tuple[str, str]] = frozenset({
     ("companion.scm", "fmu_gateway.attestation"),
     ("companion.mesh", "sim_bridge.models"),  # LockstepMesh's default radio model
     ("sim_bridge.process", "fmu_gateway.bus"),
+    ("sim_bridge.process", "fmu_gateway.params"),  # the vehicle's SMI node on the scenario's FMU parameters
     ("sim_bridge.process", "fmu_gateway.secoc"),
     ("sim_bridge.smi_node", "fmu_gateway.bus"),
     ("sim_bridge.smi_node", "fmu_gateway.contracts"),
