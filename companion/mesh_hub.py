@@ -24,7 +24,8 @@ is a command to the hub itself, never relayed. The real-time launcher plays the 
 - `{"op": "tap", "on": true, "n": N}`: the sender becomes a tap. It gets a copy of every datagram the
   agents send (an eavesdropper in radio range), and what it sends is put on the air to every agent
   without the hub learning an address or a position from it (an intruder's transmitter: a frame in
-  agent X's name does not divert X's traffic), except back to the sysid the frame claims;
+  agent X's name does not divert X's traffic), X included, lossless and at once (as lockstep's
+  `LockstepMesh.inject`, so both modes count the same refusals);
 - `{"op": "loss", "sysid": S, "p": P, "n": N}`: frames from and to mesh sysid S are also dropped with
   probability P (a radio_loss fault on that agent; P = 0 clears it).
 Control datagrams without a key, with a bad tag or an old `n` are dropped and counted (`control_refused`);
@@ -208,24 +209,17 @@ class MeshHub:
             else:
                 self._copy_to_taps(data)
             for dst, daddr in sorted(self.addr_of.items()):
-                if daddr == addr or dst == src:
-                    continue
-                d = math.dist(self.pos.get(src or -1, (0, 0, 0)), self.pos.get(dst, (0, 0, 0)))
-                p_link, delay = self.link_model(d)
-                keep = (1 - p_link) * (1 - self.extra_loss)
-                if self.node_loss:
-                    keep *= (1 - self.node_loss.get(src or -1, 0.0)) * (1 - self.node_loss.get(dst, 0.0))
-                if self.rng.random() >= keep:
-                    self.stats["dropped"] += 1
+                if daddr == addr or (dst == src and not injected):
                     continue
                 if len(self._queue) >= MAX_QUEUE:
                     self.stats["overflow"] += 1
                     continue
-                # A radio link is FIFO: the delay follows the distance, which changes between frames, but
-                # a frame never overtakes an earlier one of the same sender to the same receiver (MAVLink
-                # signing would refuse the overtaken one as a replay).
-                due = max(now + delay, self._last_due.get((src, dst), -math.inf))
-                self._last_due[(src, dst)] = due
+                # An intruder's frame reaches every agent, the one it names too, lossless and at once: the
+                # same air as lockstep's LockstepMesh.inject, so both count the same refusals.
+                due = now if injected else self._due(now, src, dst)
+                if due is None:
+                    self.stats["dropped"] += 1
+                    continue
                 heapq.heappush(self._queue, (due, self._seq, daddr, data))
                 self._seq += 1
         while self._queue and self._queue[0][0] <= now:
@@ -235,6 +229,22 @@ class MeshHub:
                 self.stats["forwarded"] += 1
             except OSError:
                 self.stats["dropped"] += 1
+
+    def _due(self, now: float, src: int | None, dst: int) -> float | None:
+        """When a genuine frame of `src` reaches `dst` (None: the radio lost it)."""
+        d = math.dist(self.pos.get(src or -1, (0, 0, 0)), self.pos.get(dst, (0, 0, 0)))
+        p_link, delay = self.link_model(d)
+        keep = (1 - p_link) * (1 - self.extra_loss)
+        if self.node_loss:
+            keep *= (1 - self.node_loss.get(src or -1, 0.0)) * (1 - self.node_loss.get(dst, 0.0))
+        if self.rng.random() >= keep:
+            return None
+        # A radio link is FIFO: the delay follows the distance, which changes between frames, but a frame
+        # never overtakes an earlier one of the same sender to the same receiver (MAVLink signing would
+        # refuse the overtaken one as a replay).
+        due = max(now + delay, self._last_due.get((src, dst), -math.inf))
+        self._last_due[(src, dst)] = due
+        return due
 
     def _copy_to_taps(self, data: bytes) -> None:
         for tap in self.taps:

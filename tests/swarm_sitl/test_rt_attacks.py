@@ -131,11 +131,12 @@ def test_forged_health_is_refused_on_the_smi_and_the_mesh_and_diverts_nothing(ri
     # The companion's SMI port refused every forged FMU_HEALTH (wrong CMAC) and holds no health vector.
     assert rig.port.ep.rejected["bad_mac"] >= 5, dict(rig.port.ep.rejected)
     assert rig.port.health is None
-    # Agent B refused the SWARM_AGENT_STATE in A's name; A's traffic still goes to A, A never got its own forgery.
+    # Agent B refused the SWARM_AGENT_STATE in A's name; A's traffic still goes to A. The air carries the
+    # forgery to A too (as lockstep's LockstepMesh.inject), and A refuses it the same way.
     assert rig.eps[1].counters.rejected_bad_signature - before >= 5
     assert not [m for m in rig.got[1] if m.get_type() == "SWARM_AGENT_STATE"]
     assert rig.hub.addr_of[1] == addr_a
-    assert rig.eps[0].counters.rejected_bad_signature == 0
+    assert rig.eps[0].counters.rejected_bad_signature == rig.eps[1].counters.rejected_bad_signature - before
     # Bounded: 10 Hz for 0.6 s, then nothing more.
     ((kind, sent),) = rig.ended
     assert kind == "forged_health" and 4 <= sent <= 7
@@ -155,7 +156,10 @@ def test_forged_bid_and_replay_are_refused(rig: Rig) -> None:
     assert c1.rejected_bad_signature >= 3  # the bids in A's name
     assert c0.rejected_replay + c1.rejected_replay >= 10  # recorded frames, re-sent
     assert not [m for g in rig.got for m in g if m.get_type() == "SWARM_BID"]
-    assert len([m for m in rig.got[1] if m.get_type() == "SWARM_TARGET_REPORT"]) == heard  # nothing re-accepted
+    # Nothing of A's re-accepted. B's own frames replayed back to it are a stream it never heard, so its
+    # endpoint passes them and its SCM refuses a frame in its own name (rejected_inconsistent), as in lockstep.
+    own = rig.eps[1].mav.srcSystem
+    assert len([m for m in rig.got[1] if m.get_type() == "SWARM_TARGET_REPORT" and m.get_srcSystem() != own]) == heard
 
 
 def test_radio_loss_cuts_that_agent_off_the_mesh_both_ways_and_nobody_else(rig: Rig) -> None:
