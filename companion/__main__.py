@@ -170,7 +170,9 @@ def run(args: argparse.Namespace) -> int:
         # The SMI frames this companion refused (a forged FMU_HEALTH: wrong CMAC) for summary.json.
         smi_sec = {} if smi is None else {"rejected_smi_auth": smi.ep.rejected_total,
                                           "rejected_by_reason": dict(smi.ep.rejected)}
-        print(json.dumps({"summary": scm.summary(), "overruns": pacer.overruns, "smi_security": smi_sec}), flush=True)
+        links = {"mesh": mesh.counters.as_dict(), "fmu": fmu.counters.as_dict() if fmu is not None else {}}
+        print(json.dumps({"summary": scm.summary(), "overruns": pacer.overruns, "smi_security": smi_sec, "links": links,
+                          "rejected_aead": getattr(mesh.link, "rejected_aead", 0)}), flush=True)
         mesh.close()
         if fmu is not None:
             fmu.close()

@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home", help="home as lat,lon,alt_amsl (default PX4's Zurich home)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the vehicle models (default 0)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a vehicle parameter at start")
+    p.add_argument("--fmu-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="an FMU parameter the SMI node runs on (the scenario's, as the fmu_gateway's --param)")
     p.add_argument("--wind", help="steady wind and gust as north,east,gust m/s (default calm)")
     p.add_argument("--events", help="append the SMI node's events (e.g. supervisory_applied) as JSON lines here")
     return p
@@ -189,7 +191,13 @@ class VehicleProcess:
             raise UsageError(f"SMI {a.smi}: {exc}") from None
         self.stack.callback(bus.close)
         self.urls["smi"] = a.smi
-        return SmiNode(self.vehicle, bus, auth, a.id, on_event=self._events_sink())
+        from fmu_gateway.params import FmuParams
+
+        try:
+            params = FmuParams().with_updates(**parse_params(a.fmu_param))
+        except ValueError as exc:
+            raise UsageError(f"--fmu-param: {exc}") from None
+        return SmiNode(self.vehicle, bus, auth, a.id, params, on_event=self._events_sink())
 
     def _events_sink(self) -> Any:
         if not self.args.events:
@@ -256,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{stats['handled']} messages handled, {stats['ignored_other_target']} for others",
             flush=True,
         )
+        import json  # the launcher's summary.json security: this vehicle's refusals (swarm_sitl.executor)
+
+        print(json.dumps({"links": [link.ep.counters.as_dict() for link in proc.autopilot.links],
+                          "smi_rejected": proc.smi.ep.rejected_total if proc.smi is not None else 0}), flush=True)
     return 0
 
 

@@ -62,6 +62,21 @@ def test_geofence_argument_is_the_scenario_fence_in_the_agents_local_frame() -> 
         assert he != 0.0  # agents A and D sit off the origin, so the shift is really applied
 
 
+def test_the_vehicles_smi_node_gets_the_scenarios_fmu_parameters_as_the_fmu_does(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from sim_bridge.process import build_parser
+    from swarm_sitl.realtime import agent_specs
+
+    sc = load_scenario("conops-motor-fault")
+    sc = replace(sc, params=replace(sc.params, fmu={"FMU_HB_TIMEOUT": 0.8}))
+    folder = RunFolder.create(tmp_path / "run", sc.name)
+    vehicle, fmu, _ = agent_specs(sc, 1, folder, tmp_path / "keys", Ports(0), 1.0, vehicles_only=False)
+    assert "--fmu-param=FMU_HB_TIMEOUT=0.8" in vehicle.argv and "--param=FMU_HB_TIMEOUT=0.8" in fmu.argv
+    i = vehicle.argv.index("sim_bridge") + 1
+    assert build_parser().parse_args(vehicle.argv[i:]).fmu_param == ["FMU_HB_TIMEOUT=0.8"]
+
+
 def test_event_tail_reads_only_complete_lines_and_tags_gateway_events(tmp_path: Path) -> None:
     f = tmp_path / "A.fmu.jsonl"
     f.write_text('{"t": 1.0, "agent": 0, "event": "detection"}\n{"t": 1.1, "agent": 0, "event": "filt')
