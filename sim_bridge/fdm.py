@@ -157,6 +157,23 @@ class HexaFdm:
         self.vd = self._vd() * FT
         return True
 
+    def reset_airborne(self, alt_rel_m: float, psi_rad: float = 0.0) -> None:
+        """Re-initialise JSBSim `alt_rel_m` above home, at rest, level, heading `psi_rad` (a warm start:
+        where a take-off ends, without flying it). Rotor forces keep their last values (zero before the
+        first step)."""
+        if not (math.isfinite(alt_rel_m) and 0.5 <= alt_rel_m <= 500.0 and math.isfinite(psi_rad)):
+            raise ValueError(f"warm start needs 0.5..500 m above home and a finite heading, got {alt_rel_m}, {psi_rad}")
+        ex = self.exec
+        ex["ic/h-agl-ft"] = (REST_HEIGHT_M + alt_rel_m) / FT
+        ex["ic/psi-true-deg"] = math.degrees(psi_rad)
+        for name in ("ic/vn-fps", "ic/ve-fps", "ic/vd-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec",
+                     "ic/phi-deg", "ic/theta-deg"):
+            ex[name] = 0.0
+        if not ex.run_ic():
+            raise FdmError("JSBSim run_ic() failed for hexa10 (warm start)")
+        self.ok = True
+        self.read()
+
     # --- slow-path accessors (not every step) ---
     def weight_on_wheels(self) -> bool:
         return self._wow() > 0.5

@@ -541,6 +541,23 @@ class Vehicle:
             raise CommandRefused("Takeoff denied: not armed")
         self.guidance.takeoff(alt)
 
+    def start_airborne(self, alt_rel_m: float) -> None:
+        """Warm start for fault-injection campaigns: put the vehicle where a take-off to `alt_rel_m` ends
+        (hovering over home, heading north, armed, airborne, OFFBOARD holding that point) without flying
+        the take-off. Only before the first step. The caller keeps the offboard stream alive (as the
+        companion does) and lets the rotors spin up and the controller settle before relying on it."""
+        if self._steps != 0:
+            raise RuntimeError("start_airborne() only before the first step")
+        alt = _finite("alt_rel_m", alt_rel_m)
+        self.fdm.reset_airborne(alt, 0.0)
+        self._landed = False
+        self._armed = True
+        self._state = None
+        self.guidance.on_arm()
+        self.guidance.on_takeoff()
+        self.set_position_setpoint(0.0, 0.0, -alt)
+        self.set_mode(FlightMode.OFFBOARD)
+
     def land(self) -> None:
         self._require_alive()
         if not self._armed:

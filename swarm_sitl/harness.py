@@ -75,6 +75,8 @@ NEIGHBOUR_HB_HZ = 10.0  # the neighbour's SWARM_AGENT_STATE rate (SwarmConfig.st
 SETTLE_S = 2.0  # contained: still within limits this long after the enforcement took effect
 POST_S = 20.0  # the window never runs longer than this after the onset
 TAKEOFF_TIMEOUT_S = 40.0
+WARM_SPINUP_S = 1.5  # warm start: the vehicle alone hovers this long (rotors spin up, wind tilt settles)
+STARTS = ("warm", "cold")
 LANE_M = 10.0  # the neighbour's lane: one camera footprint to the side
 ENV_XTRACK_M = 5.0  # envelope of an undetected fault: half a lane off the planned track ...
 ENV_ALT_M = 5.0  # ... or this far off the search altitude ...
@@ -111,6 +113,7 @@ class RunSpec:
     lane_side: int = 1  # the neighbour's lane: +1 right of the track, -1 left
     bound_s: float = 0.1  # the class's detection bound
     fmu: dict[str, float] = field(default_factory=dict)  # FMU parameter overrides
+    start: str = "warm"  # warm: airborne at the search altitude (no take-off flown); cold: from the ground
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -334,6 +337,8 @@ class Harness:
     """One agent and one fault; see the module docstring."""
 
     def __init__(self, spec: RunSpec, keys: Callable[[str, int | None], bytes] | None = None) -> None:
+        if spec.start not in STARTS:
+            raise ValueError(f"start must be one of {', '.join(STARTS)}, got {spec.start!r}")
         self.spec = spec
         self.leg = Leg(spec)
         self.sc = harness_scenario(spec, self.leg)
@@ -348,6 +353,8 @@ class Harness:
         self.home_amsl = alt
         params = {**vehicle_params(self.sc, 0), "MPC_TKO_SPEED": TAKEOFF_SPEED_MS}
         self.vehicle = Vehicle(sysid=1, home=GeoPoint(lat, lon, alt), seed=veh_seed % (2**31), dt=self.dt, params=params)
+        if spec.start == "warm":
+            self.vehicle.start_airborne(spec.altitude_m)
         self.vehicle.set_wind(spec.wind_n, spec.wind_e, spec.gust)
         bat = self.vehicle.battery
         bat.soc = spec.soc0
@@ -443,6 +450,8 @@ class Harness:
         end_t = math.inf
         k = 0
         error = None
+        if s.start == "warm":
+            self._spin_up(watch_every)
         while True:
             now = self.clock.advance(self.dt)
             if self.onset_t is None and comp.leg_t0 is not None and now >= comp.leg_t0 + s.onset_s:
@@ -470,6 +479,28 @@ class Harness:
                 error = f"never reached the leg (stage {comp.stage}, mode {comp.mode}, alt {comp.alt:.1f} m)"
                 break
         return self._result(now, k, time.perf_counter() - wall0, error)
+
+    def _spin_up(self, watch_every: int) -> None:
+        """Warm start: the vehicle alone, hovering where the take-off would have ended, its offboard stream
+        fed directly (the companion's setpoint, at its rate) while the rotors spin up and the controller
+        settles. Then the whole stack starts, the companion as it is right after asking for OFFBOARD: it
+        streams the hover setpoint and starts the leg once the autopilot's HEARTBEAT reports OFFBOARD, so
+        SMI, FMU, gateway and autopilot see fault-free flight from their first frame until the onset."""
+        v, alt = self.vehicle, self.spec.altitude_m
+        sp_every = max(1, round(PHYSICS_HZ / SETPOINT_HZ))
+        j = 0
+        now = self.clock.now
+        while now < WARM_SPINUP_S - 1e-9:
+            now = self.clock.advance(self.dt)
+            if j % sp_every == 0:
+                v.set_position_setpoint(0.0, 0.0, -alt)
+            v.step()
+            self.radio.step(now, v.radio.loss)
+            if j % watch_every == 0:
+                self._watch(now)
+            j += 1
+        c = self.companion
+        c.stage, c._next_cmd, c._next_sp, c._next_hb = "offboard", now + 1.0, now, now
 
     def _watch(self, now: float) -> bool:
         """Ground truth at WATCH_HZ; True when the run can end."""

@@ -95,6 +95,25 @@ def test_takeoff_to_10m_and_hold() -> None:
     assert worst < 0.5
 
 
+def test_start_airborne_hovers_in_offboard_without_a_take_off() -> None:
+    v = Vehicle(seed=3)
+    v.start_airborne(20.0)
+    s = v.state
+    assert s.armed and not s.landed and s.mode is FlightMode.OFFBOARD and -s.pos_ned[2] == pytest.approx(20.0, abs=0.01)
+    worst = 0.0
+    for k in range(int(3.0 / v.dt)):
+        if k % 12 == 0:  # the offboard stream, ~20 Hz
+            v.set_position_setpoint(0.0, 0.0, -20.0)
+        v.step()
+        if k * v.dt > 1.5:  # rotors spun up, settled
+            worst = max(worst, abs(-v.state.pos_ned[2] - 20.0))
+    s = v.state
+    assert s.mode is FlightMode.OFFBOARD and s.armed and not s.landed and not s.crashed
+    assert worst < 0.5 and math.hypot(s.pos_ned[0], s.pos_ned[1]) < 0.5 and max(map(abs, s.euler[:2])) < 0.05
+    with pytest.raises(RuntimeError, match="before the first step"):
+        v.start_airborne(20.0)
+
+
 def test_reposition_50m_reaches_and_holds_within_1m() -> None:
     v = hovering()
     v.reposition(50.0, 0.0, 10.0)

@@ -11,7 +11,7 @@ import pytest
 from sim_bridge.api import FaultKind
 from sim_bridge.vehicle import Vehicle
 from swarm_sitl.classify import Outcome, classify
-from swarm_sitl.harness import POST_S, SETTLE_S, Harness, Leg, RunSpec, result_digest, run_spec
+from swarm_sitl.harness import POST_S, SETTLE_S, WARM_SPINUP_S, Harness, Leg, RunSpec, result_digest, run_spec
 
 
 def spec(kind: str, instance: int = 0, magnitude: float = 1.0, **kw: object) -> RunSpec:
@@ -50,6 +50,31 @@ def test_no_fault_flies_the_whole_window_inside_its_envelope() -> None:
     assert classify(f).outcome is Outcome.BENIGN and f["min_separation_m"] > 5.0
 
 
+def test_warm_start_skips_the_take_off_and_the_stack_sees_only_fault_free_flight_before_the_onset() -> None:
+    warm, cold = Harness(spec("motor_efficiency", 2, 0.5)), Harness(spec("motor_efficiency", 2, 0.5, start="cold"))
+    st = warm.vehicle.state
+    assert st.armed and not st.landed and st.mode.name == "OFFBOARD" and -st.pos_ned[2] == pytest.approx(15.0, abs=0.01)
+    rw, rc = warm.run(), cold.run()
+    # the leg starts once the whole stack runs (the companion saw OFFBOARD in the autopilot's HEARTBEAT) ...
+    assert warm.companion.leg_t0 is not None and WARM_SPINUP_S <= warm.companion.leg_t0 < WARM_SPINUP_S + 1.0
+    assert cold.companion.leg_t0 is not None and cold.companion.leg_t0 > WARM_SPINUP_S + 3.0  # the take-off flown
+    for h, r in ((warm, rw), (cold, rc)):
+        f = r["fault"]
+        before = [e for e in h.events if e["t"] < f["onset_s"] and e["event"] in ("detection", "enforcement")]
+        assert r["spurious"] == 0 and before == []
+        assert classify(f).outcome is Outcome.COVERED and r["end"] == "contained"
+    # ... and the onset comes the same time into the leg, the fault is caught the same way
+    assert rw["fault"]["onset_s"] - warm.companion.leg_t0 == pytest.approx(2.0, abs=0.02)
+    assert rc["fault"]["onset_s"] - cold.companion.leg_t0 == pytest.approx(2.0, abs=0.02)
+    lw, lc = (r["fault"]["detected_s"] - r["fault"]["onset_s"] for r in (rw, rc))
+    assert abs(lw - lc) < 0.05 and rw["sim_s"] < rc["sim_s"] - 3.0
+
+
+def test_an_unknown_start_is_refused() -> None:
+    with pytest.raises(ValueError, match="start must be one of warm, cold"):
+        Harness(spec("motor_efficiency", start="tepid"))
+
+
 def test_motor_loss_is_covered_and_the_run_ends_once_contained() -> None:
     r = run_spec(spec("motor_efficiency", 5, 0.6, bound_s=0.25))
     f = r["fault"]
@@ -65,12 +90,15 @@ def test_scm_crash_is_caught_by_the_watchdog() -> None:
     assert v.outcome is Outcome.COVERED and 1.9 < (v.latency_s or 0) < 2.1
 
 
-def test_flight_computer_output_fault_goes_undetected_and_is_hazardous() -> None:
-    # Finding (docs/campaign.md): the RPM check compares the ESCs with the flight computer's own command,
-    # so a wrong command from the flight computer itself is invisible to it.
+def test_flight_computer_output_fault_is_never_benign_and_the_run_ends_as_classified() -> None:
+    # docs/campaign.md's first finding was that the RPM check cannot see these (it compares the ESCs with
+    # the flight computer's own command); the correlated rotor-torque check (issue 13) now can, late or
+    # not. Whatever the monitor does, an inverted output is not harmless: detected, or it tilts the hexa.
     r = run_spec(spec("fc_output_inverted"))
     v = classify(r["fault"])
-    assert v.outcome is Outcome.HAZARDOUS and not v.detected and r["end"] == "hazardous"
+    assert r["fault"]["kind"] == "fc_output_inverted" and v.outcome is not Outcome.BENIGN
+    if not v.detected:
+        assert v.outcome is Outcome.HAZARDOUS and r["end"] == "hazardous"
 
 
 def test_gnss_drift_leaves_the_envelope_undetected() -> None:
