@@ -87,10 +87,34 @@ class FrameLayout:
         object.__setattr__(
             self, "_scaled", tuple((i, f.scale, f.offset) for i, f in enumerate(self.fields) if not f.integral)
         )
+        enc, dec = _specialise(self)
+        object.__setattr__(self, "_enc", enc)
+        object.__setattr__(self, "_dec", dec)
 
     @property
     def auth_len(self) -> int:
         return self.length - TRAILER_LEN
+
+
+def _specialise(lay: FrameLayout) -> tuple[Any, Any]:
+    """Per-layout encode/decode functions with the signal names and scalings written in (as namedtuple
+    and dataclasses generate code): the same expressions as the generic loops — round(v) unscaled,
+    round((v - offset) / scale) scaled, raw * scale + offset on decode — in one call, no per-signal loop.
+    Encoding unpacks `seq` into exactly as many values as signals (ValueError otherwise, as a short or
+    long `seq` was refused before); NaN, ±inf and out-of-range values raise for the caller's fallback."""
+    n = len(lay.fields)
+    args = [f"a{i}" for i in range(n)]
+    enc_terms = [f"_r({a})" if f.integral else f"_r(({a} - {f.offset!r}) / {f.scale!r})" for a, f in zip(args, lay.fields, strict=True)]
+    dec_terms = [f"{f.name!r}: {a}" if f.integral else f"{f.name!r}: {a} * {f.scale!r} + {f.offset!r}"
+                 for a, f in zip(args, lay.fields, strict=True)]
+    unpack = ", ".join(args) + ("," if n == 1 else "")
+    src = (f"def enc(seq):\n    {unpack} = seq\n    return _pack({', '.join(enc_terms)})\n"
+           f"def dec(auth):\n    {unpack} = _unpack(auth)\n    return {{{', '.join(dec_terms)}}}\n") if n else (
+           "def enc(seq):\n    () = seq\n    return _pack()\n"
+           "def dec(auth):\n    _unpack(auth)\n    return {}\n")
+    ns: dict[str, Any] = {"_r": round, "_pack": lay.packer.pack, "_unpack": lay.packer.unpack}
+    exec(compile(src, f"<smi codec {lay.name}>", "exec"), ns)  # noqa: S102  (names and numbers come from the DBC, quoted by repr)
+    return ns["enc"], ns["dec"]
 
 
 def _boundary(msg: Message, db: Database) -> str:
@@ -168,12 +192,8 @@ class SmiCodec:
         """Hot-path encode: `seq` holds the physical values in the layout's signal order."""
         try:  # fast path: finite, in-range values (NaN/inf raise in round, out-of-range in pack)
             # round(v) is round((v - 0.0) / 1.0) exactly, so unscaled signals skip the arithmetic.
-            raws = list(map(round, seq))
-            if lay._scaled:  # type: ignore[attr-defined]
-                for i, s, o in lay._scaled:  # type: ignore[attr-defined]
-                    raws[i] = round((seq[i] - o) / s)
-            return lay.packer.pack(*raws)
-        except (ValueError, OverflowError, IndexError, struct.error):  # IndexError: seq too short
+            return lay._enc(seq)  # type: ignore[attr-defined]
+        except (ValueError, OverflowError, IndexError, struct.error):  # ValueError too: seq of the wrong length
             raws = [_raw(float(v), *c) for v, c in zip(seq, lay._conv, strict=True)]  # type: ignore[attr-defined]
             return lay.packer.pack(*raws)
 
@@ -184,11 +204,7 @@ class SmiCodec:
             raise SmiCodecError(f"unknown SMI frame id 0x{frame_id:03x}")
         if len(auth) != lay.auth_len:
             raise SmiCodecError(f"{lay.name}: {len(auth)} authentic bytes, expected {lay.auth_len}")
-        out = dict(zip(lay.names, lay.packer.unpack(auth), strict=True))  # type: ignore[attr-defined]
-        names = lay.names  # type: ignore[attr-defined]
-        for i, sc, off in lay._scaled:  # type: ignore[attr-defined]
-            out[names[i]] = out[names[i]] * sc + off
-        return lay.name, out
+        return lay.name, lay._dec(auth)  # type: ignore[attr-defined]
 
 
 class CantoolsCodec:

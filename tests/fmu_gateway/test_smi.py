@@ -80,3 +80,12 @@ def test_bad_frames_raise_codec_errors() -> None:
         CODEC.decode(CODEC.layout(smi.BATTERY).frame_id, b"\x00" * 3)
     with pytest.raises(SmiCodecError):
         CODEC.layout("NO_SUCH_FRAME")
+
+
+def test_hot_path_encode_refuses_a_sequence_of_the_wrong_length() -> None:
+    lay = CODEC.layout(smi.MOTOR_RPM)
+    seq = [100.0] * len(lay.fields)
+    assert CODEC.encode_seq(lay, seq) == CODEC.encode(smi.MOTOR_RPM, dict(zip(lay.names, seq, strict=True)))  # type: ignore[attr-defined]
+    for bad in (seq[:-1], [*seq, 1.0]):
+        with pytest.raises(ValueError):
+            CODEC.encode_seq(lay, bad)
