@@ -19,6 +19,7 @@ Policy table (which row demands what):
 | RPM_MISMATCH (one motor, or an opposite pair)| ENFORCE_SAFE_ENVELOPE + DEGRADED_ALLOCATION |
 | RPM_MISMATCH (two motors not opposite)     | ENFORCE_SAFE_ENVELOPE + LAND              |
 | ROTOR_DIVERGENCE (as RPM_MISMATCH, with the rotor its direction names; none named) | ... + LAND |
+| FC_OUTPUT (CMD/MON)                        | ENFORCE_SAFE_ENVELOPE + SWITCH_FC + LAND  |
 | V_CRIT, STALE_BATTERY                      | ENFORCE_SAFE_ENVELOPE + RTB               |
 | STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
 | HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
@@ -45,6 +46,7 @@ class Action(enum.IntEnum):
     HOLD = 3
     RTB = 4
     LAND = 5
+    SWITCH_FC = 6  # a constraint like the allocation (not a flight mode): the standby flight computer flies
 
 
 MODE_ACTIONS = (Action.HOLD, Action.RTB, Action.LAND)
@@ -69,6 +71,7 @@ class Supervision:
     allocation: bool = False
     motor_mask: int = 0
     rtb_alt: float = 0.0
+    fc_backup: bool = False  # the standby flight computer drives the motors (FC_OUTPUT)
 
     @property
     def failed_motor(self) -> int | None:
@@ -81,6 +84,8 @@ class Supervision:
     def actions(self) -> list[Action]:
         """Active actions, most severe first."""
         out: list[Action] = [self.mode] if self.mode is not Action.NONE else []
+        if self.fc_backup:
+            out.append(Action.SWITCH_FC)
         if self.allocation:
             out.append(Action.DEGRADED_ALLOCATION)
         if self.envelope:
@@ -112,6 +117,8 @@ def _satisfied(sup: Supervision, latched: Action, d: Demand, params: FmuParams) 
         return sup.allocation and sup.motor_mask & m == m
     if d.action in (Action.RTB, Action.LAND):
         return latched >= d.action
+    if d.action is Action.SWITCH_FC:
+        return sup.fc_backup
     return True
 
 
@@ -131,6 +138,8 @@ def _impose(state: ContractState, demands: list[Demand], params: FmuParams) -> t
             sup = replace(sup, allocation=True, motor_mask=sup.motor_mask | _mask_from_cause(d.cause))
         elif d.action in (Action.RTB, Action.LAND):
             latched = max(latched, d.action)
+        elif d.action is Action.SWITCH_FC:
+            sup = replace(sup, fc_backup=True)
         causes.setdefault(d.action.name, d.cause)
     mode = max(latched, Action.HOLD if hold else Action.NONE)
     sup = replace(sup, mode=mode, rtb_alt=params.RTB_ALT)
@@ -161,6 +170,9 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
             demands.append(Demand(Action.LAND, motors_beyond_quad_cause(failed)))
     if f & (Fault.V_CRIT | Fault.STALE_BATTERY):
         demands.append(Demand(Action.RTB, _first(f, Fault.V_CRIT | Fault.STALE_BATTERY)))
+    if f & Fault.FC_OUTPUT:  # RTB or LAND through the failed computer would be flown by its failed output
+        demands.append(Demand(Action.SWITCH_FC, "FC_OUTPUT"))
+        demands.append(Demand(Action.LAND, "FC_OUTPUT: flight core down to one computer"))
     if f & (Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT):
         demands.append(Demand(Action.LAND, _first(f, Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT)))
     return _impose(state, demands, params)
@@ -229,7 +241,7 @@ def evaluate_contracts(
 
 
 PROP_ROWS = (
-    Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
+    Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.FC_OUTPUT | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
 )
 
 

@@ -63,6 +63,7 @@ class Fault(enum.IntFlag):
     GNSS_FIX = 1 << 11
     SCM_LOST = 1 << 12  # set by the SCM watchdog (contracts), shown in the same flags
     ROTOR_DIVERGENCE = 1 << 13  # rotation the reported rotor speeds do not explain, with a current step
+    FC_OUTPUT = 1 << 14  # the flight computer's motor outputs disagree with its own rate law (CMD/MON)
 
 
 NAV, PROP, COMM = "nav", "prop", "comm"
@@ -71,6 +72,7 @@ NAV, PROP, COMM = "nav", "prop", "comm"
 FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
     Fault.RPM_MISMATCH: (PROP, Sigma.DEGRADED),
     Fault.ROTOR_DIVERGENCE: (PROP, Sigma.DEGRADED),
+    Fault.FC_OUTPUT: (PROP, Sigma.DEGRADED),
     Fault.V_CRIT: (PROP, Sigma.DEGRADED),
     Fault.STALE_MOTORS: (PROP, Sigma.DEGRADED),
     Fault.STALE_BATTERY: (PROP, Sigma.DEGRADED),
@@ -184,6 +186,45 @@ STALE_FAULT = {
 }
 
 
+class CmdMon:
+    """The MON channel of the flight computer's output (paper §V: the FCS in CMD/MON). PURE.
+
+    The CMD channel turns rate setpoints into torques (PI on the rate error) and the mixer turns those
+    into motor commands. The MON replica runs the same rate law on the same setpoints and the gyro, and
+    compares the angular acceleration it wants (MON_RATE_P e + its own integral, clamped at MON_I_LIM)
+    with the one the commanded rotor speeds make (RotorTorque.coeff x rpm_cmd^2): a frozen, saturated,
+    inverted or mis-allocated output disagrees, while the ESCs obey it and the RPM check sees nothing.
+    Roll and pitch only: yaw authority is the first the mixer gives up, and hex-to-quad has none.
+    """
+
+    def __init__(self, p: FmuParams, coeff: list[tuple[float, float, float]]) -> None:
+        self.p = p
+        self.coeff = coeff
+        self.reset()
+
+    def reset(self) -> None:
+        self.i_p = self.i_q = 0.0
+        self.disagreement = (0.0, 0.0)
+
+    def update(self, gyro: tuple[float, float, float], rate_sp: tuple[float, float, float], rpm_cmd: list[float],
+               dt: float) -> tuple[float, float]:
+        p = self.p
+        lim = p.MON_I_LIM
+        ep, eq = rate_sp[0] - gyro[0], rate_sp[1] - gyro[1]
+        ki = p.MON_RATE_I * dt
+        i_p = self.i_p + ki * ep
+        i_q = self.i_q + ki * eq
+        self.i_p = i_p = lim if i_p > lim else (-lim if i_p < -lim else i_p)
+        self.i_q = i_q = lim if i_q > lim else (-lim if i_q < -lim else i_q)
+        out_p = out_q = 0.0
+        for (cp, cq, _), c in zip(self.coeff, rpm_cmd, strict=False):
+            c2 = c * c
+            out_p += cp * c2
+            out_q += cq * c2
+        self.disagreement = (out_p - (p.MON_RATE_P * ep + i_p), out_q - (p.MON_RATE_P * eq + i_q))
+        return self.disagreement
+
+
 class RotorTorque:
     """Analytical redundancy between two sensors the FCS reports: the ESCs' rotor speeds and the gyro. PURE.
 
@@ -291,6 +332,9 @@ class HealthDeriver:
         self._fcs_db = Debounce(3)
         # correlated detection: rotor-torque residual (per FCS_RATES sample) and BMS current steps
         self._rotor = RotorTorque(p)
+        self._mon = CmdMon(p, self._rotor.coeff)
+        self._mon_count = 0
+        self.max_cmdmon = 0.0  # largest airborne CMD/MON disagreement seen while it had not tripped
         self._alpha_count = 0
         self._alpha_sum = [0.0, 0.0, 0.0]
         self._alpha_start = 0.0
@@ -373,15 +417,20 @@ class HealthDeriver:
     # ------------------------------------------------------------------ body rates (per sample)
     def on_rate_sample(
         self, now: float, gyro: tuple[float, float, float], rpm_meas: list[float], sample_dt: float | None,
-        contact: bool,
+        contact: bool, rate_sp: tuple[float, float, float] | None = None, rpm_cmd: list[float] | None = None,
     ) -> None:
         """One FCS_RATES sample paired with the MOTOR_RPM of the same step (`sample_dt` = spacing since the
-        previous pair; None if this one is not paired: the window restarts)."""
+        previous pair; None if this one is not paired: the window restarts). With `rate_sp` and `rpm_cmd`
+        the CMD/MON check of the flight computer's output runs too."""
         if contact:
             self._rotor.reset()
+            self._mon.reset()
             self._alpha_count = 0
+            self._mon_count = 0
             self._div_t = None
             return
+        if rate_sp is not None and rpm_cmd is not None and sample_dt is not None and sample_dt > 0.0:
+            self._cmd_mon(gyro, rate_sp, rpm_cmd, sample_dt)
         r = self._rotor.update(gyro, rpm_meas, sample_dt)
         if r is None:
             self._alpha_count = 0
@@ -407,6 +456,19 @@ class HealthDeriver:
                 m = m if m > a2 else a2
                 if m > self.max_residual_alpha:
                     self.max_residual_alpha = m
+
+    def _cmd_mon(self, gyro: tuple[float, float, float], rate_sp: tuple[float, float, float], rpm_cmd: list[float],
+                 dt: float) -> None:
+        dp, dq = self._mon.update(gyro, rate_sp, rpm_cmd, dt)
+        d = abs(dp) if abs(dp) > abs(dq) else abs(dq)
+        if not d <= self.p.EPS_CMDMON:  # NaN setpoints disagree too
+            self._mon_count += 1
+            if self._mon_count >= self.p.N_PERSIST_CMDMON and not self.latched & Fault.FC_OUTPUT:
+                self._pending |= _FC_OUTPUT
+        else:
+            self._mon_count = 0
+            if d > self.max_cmdmon and not self.latched & Fault.FC_OUTPUT:
+                self.max_cmdmon = d
 
     def _current_steps(self, s: Signals) -> None:
         """Track BMS current steps: |I - I_ref| > I_STEP, I_ref the current's 0.2 s average."""
@@ -514,7 +576,7 @@ class HealthDeriver:
 
 
 _RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)
-_ROTOR = int(Fault.ROTOR_DIVERGENCE)
+_ROTOR, _FC_OUTPUT = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT)
 I_REF_TAU_S = 0.2  # s, the current average a step is measured against
 I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)
 ROTOR_SETTLE_S = 0.25  # s after a rotor is named before another can be: the new allocation takes effect

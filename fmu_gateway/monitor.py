@@ -74,6 +74,7 @@ class FcsView:
     vel_limit: float | None = None
     armed: bool = False
     landed: bool = True
+    fc_channel: int = 0  # 1: the standby flight computer drives the motors
 
 
 @dataclass
@@ -219,7 +220,8 @@ class SafetyMonitor:
             dt = self._last_sample_dt if paired and self._last_rate_raw is not None else None
             self._last_rate_raw = raw if paired else None
             self.health.on_rate_sample(now, (v["RateP"], v["RateQ"], v["RateR"]), s.rpm_meas, dt,
-                                       bool(v["GroundContact"]))
+                                       bool(v["GroundContact"]), (v["RateSpP"], v["RateSpQ"], v["RateSpR"]),
+                                       s.rpm_cmd if paired else None)
         elif name == smi.BATTERY:
             s.battery_t, s.v_batt, s.i_batt, s.soc = now, v["Voltage"], v["Current"], v["Soc"]
         elif name == smi.GNSS:
@@ -237,6 +239,7 @@ class SafetyMonitor:
             f.mode = self._mode_names.get(int(v["Mode"]), "")
             f.allocation = self._alloc_names.get(int(v["Allocation"]), "HEXA")
             f.vel_limit = None if v["VelLimit"] >= 655.0 else v["VelLimit"]
+            f.fc_channel = int(v["FcChannel"])
         # FMU_* frames from another FMU on our bus would be ignored here by design.
 
     # ------------------------------------------------------------------ detections
@@ -256,6 +259,8 @@ class SafetyMonitor:
         if f.t is None:
             return False
         if sup.allocation and f.allocation != "HEX_TO_QUAD":
+            return False
+        if sup.fc_backup and f.fc_channel != 1:
             return False
         if sup.envelope and (f.vel_limit is None or f.vel_limit > sup.v_safe + 0.01):
             return False
@@ -286,7 +291,7 @@ class SafetyMonitor:
             self._repeat_sup = max(0, self._repeat_sup - 1)
             self.ep.send_seq(smi.FMU_SUPERVISORY, [  # layout order, see smi.dbc
                 int(sup.mode), int(sup.envelope), int(sup.allocation), sup.motor_mask, sup.v_safe, sup.rtb_alt,
-                self._revision,
+                self._revision, int(sup.fc_backup),
             ], now)
         rep = self.report
         scm_lost = self.contracts.scm_lost_at is not None
@@ -365,4 +370,4 @@ def _names(f: Fault) -> list[str]:
 
 def _sup_dict(s: Supervision) -> dict[str, Any]:
     return {"mode": s.mode.name, "envelope": s.envelope, "v_safe": s.v_safe, "allocation": s.allocation,
-            "motor_mask": s.motor_mask}
+            "motor_mask": s.motor_mask, "fc_backup": s.fc_backup}

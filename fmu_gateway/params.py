@@ -37,6 +37,12 @@ class FmuParams:
     I_STEP: float = 2.0  # A: BMS current step against its 0.2 s average
     T_CORR: float = 0.05  # s: divergence and current step within this of each other (ConOps: 50 ms)
     N_ALPHA_ALONE: int = 25  # samples (100 ms): a divergence with no current step is declared anyway
+    # C_prop: the flight computer's output against an independent MON replica of its rate law (CMD/MON)
+    MON_RATE_P: float = 14.0  # 1/s, the FCS rate loop's P gain (angular acceleration per rad/s of error)
+    MON_RATE_I: float = 6.0  # 1/s^2, its I gain
+    MON_I_LIM: float = 3.0  # rad/s^2, its integrator clamp
+    EPS_CMDMON: float = 3.0  # rad/s^2 roll/pitch; nominal disagreement <= 0.94 (wind, gusts, manoeuvres, landing)
+    N_PERSIST_CMDMON: int = 3  # consecutive samples over EPS_CMDMON
     # C_prop: battery
     V_CRIT: float = 19.2  # V, 3.2 V/cell under load (6S)
     N_PERSIST_BATT: int = 125  # ticks (0.5 s): a thrust transient may dip below briefly
@@ -74,11 +80,11 @@ class FmuParams:
         if self.FMU_RATE_HZ <= 0 or self.MOTOR_TAU <= 0 or self.TAU_TIMEOUT <= 0:
             raise SmiConfigError("FMU_RATE_HZ, MOTOR_TAU and TAU_TIMEOUT must be positive")
         if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
-               self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW) < 1:
+               self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON) < 1:
             raise SmiConfigError("persistence counts must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
-                                   self.I_STEP, self.T_CORR)):  # NaN fails too
-            raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, I_STEP and T_CORR must be positive")
+                                   self.I_STEP, self.T_CORR, self.EPS_CMDMON)):  # NaN fails too
+            raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, I_STEP, T_CORR and EPS_CMDMON must be positive")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")
 

@@ -9,7 +9,8 @@
   enforcement take effect one step after commanding it), GNSS and LINK every 100 ms (the receiver's
   and radio's native rates);
 - applies authenticated FMU_SUPERVISORY frames: ENFORCE_SAFE_ENVELOPE → set_velocity_limit(v_safe),
-  DEGRADED_ALLOCATION → set_allocation(HEX_TO_QUAD, failed motor), LAND → land(),
+  DEGRADED_ALLOCATION → set_allocation(HEX_TO_QUAD, failed motor), FcBackup → switch_flight_computer()
+  (before the mode, which the standby then flies), LAND → land(),
   RTB → return_to_launch(alt), HOLD → AUTO_LOITER; and re-applies them if anything else (a GCS,
   the SCM through a path that bypasses the gateway) moves the vehicle out of the enforced mode;
 - lands the vehicle by itself when the FMU heartbeat has been silent for FMU_HB_TIMEOUT (armed by
@@ -129,6 +130,9 @@ class SmiNode:
         if v["AllocActive"] and mask and st.allocation is not Allocation.HEX_TO_QUAD:
             failed = next(i + 1 for i in range(6) if mask & (1 << i))
             self._do(now, "DEGRADED_ALLOCATION", lambda: veh.set_allocation(Allocation.HEX_TO_QUAD, failed))
+        if v.get("FcBackup") and getattr(veh, "fc_channel", 1) == 0:  # first: the modes below go to the standby
+            switch: Callable[[], None] = veh.switch_flight_computer  # type: ignore[attr-defined]
+            self._do(now, "SWITCH_FC", switch)
         mode = Action(int(v["ModeCmd"])) if int(v["ModeCmd"]) in Action._value2member_map_ else Action.NONE
         if mode in COMPATIBLE and st.mode not in COMPATIBLE[mode] and st.armed and not st.landed:
             if mode is Action.LAND:
@@ -189,6 +193,7 @@ class SmiNode:
         else:
             st = self.vehicle.state
             fcs = (st.fcs_ok and not st.crashed, st.mode, st.allocation, st.armed, st.landed, st.velocity_limit)
+        fcs = (*fcs, getattr(self.vehicle, "fc_channel", 0))
         if not (bat or gnss or link or fcs_due or fcs != self._last_fcs):
             return  # the 4 ms in 5 that carry only MOTOR_RPM need no vehicle snapshot
         st = self.vehicle.state
@@ -208,7 +213,7 @@ class SmiNode:
                 "FcsOk": int(fcs[0]), "Mode": self._mode_ids.get(st.mode.name, 0),
                 "Allocation": 1 if st.allocation is Allocation.HEX_TO_QUAD else 0,
                 "Armed": int(st.armed), "Landed": int(st.landed),
-                "VelLimit": math.nan if st.velocity_limit is None else st.velocity_limit,
+                "VelLimit": math.nan if st.velocity_limit is None else st.velocity_limit, "FcChannel": fcs[-1],
             }, now)
 
     def _emit(self, now: float, event: str, **fields: Any) -> None:

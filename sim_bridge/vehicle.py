@@ -180,6 +180,7 @@ class Vehicle:
         self._esc_step = -1
         self._imu: tuple[tuple[float, float, float], tuple[float, float, float]] = ((0.0,) * 3, (0.0,) * 3)
         self._imu_step = -1
+        self.fc_channel = 0  # 0 primary, 1 standby flight computer (switch_flight_computer)
         self._gnss_state: GnssState | None = None
         self._battery_state: BatteryState | None = None
         self._radio_state: RadioState | None = None
@@ -474,6 +475,14 @@ class Vehicle:
             self._imu = self.imu.measure((f.p, f.q, f.r), f.specific_force_body() if f.ok else (0.0, 0.0, 0.0))
             self._imu_step = self._steps
         return self._imu
+
+    def switch_flight_computer(self) -> None:
+        """Hand the motors to the standby computer of the dual-redundant flight core (paper Fig. 3): it
+        runs its own controller, so an output fault of the active one (FC_*) stays behind. One way only."""
+        self.fc_channel = 1
+        self._fc_fault = None
+        self._faults.pop("fc", None)
+        self.message(2, "Flight computer: standby channel active")
 
     def rate_telemetry(self) -> tuple[tuple[float, float, float], tuple[float, float, float], bool]:
         """(gyro p, q, r; the rate loop's setpoints p, q, r; skids loaded) for the 250 Hz FCS_RATES frame."""

@@ -1,0 +1,79 @@
+"""Flight-computer output faults (docs/campaign.md finding 1): the FMU's CMD/MON check and its containment.
+
+A frozen, saturated, inverted or mis-allocated output is obeyed by the ESCs, so the RPM check matches it
+and the rotor-torque check finds the rotation explained. On main all four go undetected (18 of 25 trials
+hazardous). The MON replica of the rate law disagrees with the torque the output commands; the FMU then
+hands the motors to the standby flight computer of the dual-redundant flight core and lands: an RTB or
+LAND flown by the failed computer would be flown by its failed output.
+"""
+
+from __future__ import annotations
+
+import pytest
+from fmu_rig import Rig
+
+from fmu_gateway.contracts import Action, ContractState, evaluate_contracts
+from fmu_gateway.health import CmdMon, Fault, HealthReport, HealthVector, RotorTorque, Sigma
+from fmu_gateway.params import FmuParams
+from sim_bridge.api import FaultKind, FlightMode
+
+P = FmuParams()
+
+
+@pytest.mark.parametrize(
+    ("kind", "instance", "magnitude", "bound_s"),
+    [
+        (FaultKind.FC_OUTPUT_SATURATED, 2, 1.0, 0.05),
+        (FaultKind.FC_ALLOC_WRONG, 4, 0.5, 0.05),
+        (FaultKind.FC_ALLOC_WRONG, 4, 2.0, 0.05),
+        (FaultKind.FC_OUTPUT_INVERTED, 0, 0.0, 0.25),  # the differential is small at hover: it grows first
+        (FaultKind.FC_OUTPUT_FROZEN, 0, 0.0, 0.8),  # frozen at the hover output: only the drift shows it
+    ],
+)
+def test_flight_computer_output_fault_is_detected_switched_and_landed(
+    kind: FaultKind, instance: int, magnitude: float, bound_s: float
+) -> None:
+    rig = Rig().fly()
+    onset = rig.t
+    rig.v.inject_fault(kind, instance, magnitude)
+    rig.run(2.0)
+    det = next(d for d in rig.fmu.detections if d.fault == "FC_OUTPUT")
+    assert det.detected_s - onset <= bound_s
+    assert det.enforced_s is not None and det.enforced_s - det.detected_s <= 0.02
+    assert "SWITCH_FC" in det.actions and "LAND" in det.actions
+    assert rig.v.fc_channel == 1 and rig.v.state.mode is FlightMode.AUTO_LAND
+    assert rig.fmu.vector == HealthVector(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)
+    rig.run(20.0)
+    st = rig.v.state
+    assert st.landed and not st.crashed and rig.max_tilt_deg < 10.0
+    rig.close()
+
+
+def test_a_motor_fault_is_no_flight_computer_fault() -> None:
+    rig = Rig().fly()
+    rig.v.inject_fault(FaultKind.MOTOR_EFFICIENCY, 5, 0.4)
+    rig.run(2.0)
+    assert [d.fault for d in rig.fmu.detections] == ["RPM_MISMATCH"]
+    assert rig.v.fc_channel == 0
+    rig.close()
+
+
+def test_mon_agrees_with_an_output_that_realises_the_rate_law() -> None:
+    rt = RotorTorque(P)
+    mon = CmdMon(P, rt.coeff)
+    hover = [3840.0] * 6
+    assert mon.update((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), hover, 0.004) == pytest.approx((0.0, 0.0), abs=1e-9)
+    # an output whose roll torque is the opposite of what the rate error asks for
+    rpm = [3840.0 * (1.0 + 0.05 * (1 if c[0] < 0 else -1)) for c in rt.coeff]
+    dp, _ = mon.update((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), rpm, 0.004)
+    assert abs(dp) > P.EPS_CMDMON
+
+
+def test_contract_switches_before_it_lands_and_nothing_undoes_it() -> None:
+    rep = HealthReport(HealthVector(prop=Sigma.DEGRADED), Fault.FC_OUTPUT, Fault.FC_OUTPUT, frozenset())
+    state, changed = evaluate_contracts(1.0, rep, None, ContractState(), P)
+    sup = state.supervision
+    assert sup.fc_backup and sup.mode is Action.LAND and sup.envelope
+    assert {d.action for d in changed} == {Action.SWITCH_FC, Action.LAND, Action.ENFORCE_SAFE_ENVELOPE}
+    again, changed = evaluate_contracts(1.1, rep, None, state, P)
+    assert again.supervision == sup and changed == []
