@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -35,8 +35,19 @@ from sitl_core import keys as keyfiles
 from sitl_core.mav import SIGNING_EPOCH_UNIX, SIGNING_TICKS_PER_S, MavEndpoint
 from swarm_sitl.scenario import FaultSpec
 
-if TYPE_CHECKING:
-    from swarm_sitl.world import AttackerView as World
+
+class World(Protocol):
+    """What an attacker uses of the lockstep world (`swarm_sitl.world.AttackerView` is one): the air
+    (`mesh.tap`, `mesh.inject`), the clock, the swarm config, dialect and keys, the scenario, and
+    `agents[i]` (its own agent whole, the others' public state)."""
+
+    mesh: Any
+    clock: Any
+    config: Any
+    dialect: Any
+    keys: Any
+    sc: Any
+    agents: Any
 
 ATTACK_RATE_HZ = 10.0
 DEFAULT_ATTACK_S = 5.0

@@ -33,7 +33,6 @@ from swarm_sitl.summarize import SILENT_KINDS, fault_records, spurious_enforceme
 
 if TYPE_CHECKING:
     from swarm_sitl.metrics import SafetyWatch
-    from swarm_sitl.world import World
 
 Event = dict[str, Any]
 SECURITY_LINK_COUNTERS = ("rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_timestamp",
@@ -88,10 +87,19 @@ class ScenarioExecutor:
             self.port.start_attack(f)
 
 
+class LockstepWorld(Protocol):
+    """What the lockstep port drives (`swarm_sitl.world.World` is one)."""
+
+    events: Any
+    agents: Any
+    mesh: Any
+    attacks: Any
+
+
 class LockstepPort:
     """The executor's port into the lockstep world (one process, one clock)."""
 
-    def __init__(self, world: World) -> None:
+    def __init__(self, world: LockstepWorld) -> None:
         self.world = world
 
     def emit(self, t: float, agent: int | None, event: str, **fields: Any) -> None:

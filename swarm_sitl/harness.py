@@ -60,8 +60,7 @@ from sitl_core.mav import MavEndpoint
 from swarm_sitl import attacks
 from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.metrics import SafetyWatch, tilt_deg
-from swarm_sitl.runner import vehicle_params
-from swarm_sitl.scenario import Agents, Area, Camera, Scenario, Wind
+from swarm_sitl.scenario import Agents, Area, Camera, Scenario, Wind, vehicle_params
 from swarm_sitl.scenario import Geofence as FenceSpec
 from swarm_sitl.summarize import fault_records, spurious_enforcements
 from swarm_sitl.world import LINK_HZ, PHYSICS_HZ, WATCH_HZ

@@ -46,8 +46,7 @@ from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import key_name
 from swarm_proto.errors import UserError
 from swarm_sitl.realtime import EventTail, Ports, _fence_arg
-from swarm_sitl.runner import vehicle_params
-from swarm_sitl.scenario import Scenario, agent_id, load_scenario
+from swarm_sitl.scenario import Scenario, agent_id, load_scenario, vehicle_params
 
 COMPONENTS = ("sim_bridge", "fmu_gateway", "companion")
 # Component -> the name `swarm-sitl run` gives its process and event source (events/<A>.<source>.jsonl).

@@ -51,8 +51,8 @@ from swarm_sitl.gcs_relay import GcsRelay, Telemetry
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, write_summary
-from swarm_sitl.runner import key_loader, scenario_from_args, vehicle_params
-from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
+from swarm_sitl.runner import key_loader, scenario_from_args
+from swarm_sitl.scenario import FaultSpec, Scenario, agent_id, vehicle_params
 from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
 
 PORT_OFFSET_ENV = "SWARM_SITL_PORT_OFFSET"  # shifts EVERY port (also 14550/14540+i): runs beside a live swarm

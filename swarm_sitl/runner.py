@@ -86,16 +86,6 @@ def scenario_from_args(a: argparse.Namespace) -> Scenario:
     return sc
 
 
-def vehicle_params(sc: Scenario, agent: int) -> dict[str, float]:
-    """Agent `agent`'s vehicle parameters: the scenario's, plus its RTB altitude corridor (paper §IV-B:
-    pre-allocated altitudes by agent id) as RTL_RETURN_ALT, so an RTB the FMU enforces flies in the same
-    corridor as one the companion chooses. A scenario that sets RTL_RETURN_ALT keeps its value."""
-    from companion.config import SwarmConfig
-
-    corridor = SwarmConfig.from_scenario(sc).fsm.corridor_alt(agent)
-    return {"RTL_RETURN_ALT": round(corridor, 2), **sc.params.vehicle}
-
-
 def key_loader(keys_dir: str | Path, agents: int) -> Callable[[str, int | None], bytes]:
     """Keys from `keys_dir`, generating missing ones there first (0600, never in the repo). Every key of
     the run is read now, so a bad key file is refused (KeyMaterialError) before a run folder exists."""

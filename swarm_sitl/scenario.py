@@ -330,6 +330,16 @@ def layout_homes(count: int, layout: str, spacing_m: float) -> list[Point]:
     raise ValueError(f"unknown layout {layout!r} (expected one of {', '.join(HOME_LAYOUTS)})")
 
 
+def vehicle_params(sc: Scenario, agent: int) -> dict[str, float]:
+    """Agent `agent`'s vehicle parameters: the scenario's, plus its RTB altitude corridor (paper §IV-B:
+    pre-allocated altitudes by agent id) as RTL_RETURN_ALT, so an RTB the FMU enforces flies in the same
+    corridor as one the companion chooses. A scenario that sets RTL_RETURN_ALT keeps its value."""
+    from companion.config import SwarmConfig  # the companion's corridor rule; only needed here
+
+    corridor = SwarmConfig.from_scenario(sc).fsm.corridor_alt(agent)
+    return {"RTL_RETURN_ALT": round(corridor, 2), **sc.params.vehicle}
+
+
 def local_to_geo(origin: Origin, north: float, east: float) -> tuple[float, float]:
     """(lat, lon) of a point of the scenario's local frame: the vehicle's WGS-84 tangent plane (swarm_proto.geo)."""
     return ne_to_latlon(origin.lat, origin.lon, north, east)

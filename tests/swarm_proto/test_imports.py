@@ -145,14 +145,8 @@ def test_the_cycle_finder_finds_a_cycle() -> None:
     assert _cycles({"a": {"b"}, "b": set()}) == []
 
 
-# The lockstep world and its parts (world, runner, attacks, executor) are being restructured for parallel
-# workers (issue 9, "Agents in parallel"); their cycle is left to that work. It may only shrink.
-KNOWN_CYCLE = {"swarm_sitl.world", "swarm_sitl.runner", "swarm_sitl.attacks", "swarm_sitl.executor"}
-
-
 def test_no_first_party_import_cycle() -> None:
-    cycles = _cycles(GRAPH)
-    assert [c for c in cycles if not set(c) <= KNOWN_CYCLE] == []
+    assert _cycles(GRAPH) == []
 
 
 def _crossings() -> set[tuple[str, str]]:

@@ -103,7 +103,7 @@ def test_a_huge_grid_is_refused_before_anything_is_allocated() -> None:
 
 def test_the_largest_swarm_that_is_accepted_flies_its_corridors_inside_the_limits() -> None:
     from sim_bridge.vehicle import PARAM_SPECS, Vehicle
-    from swarm_sitl.runner import vehicle_params
+    from swarm_sitl.scenario import vehicle_params
 
     sc = parse_scenario("[agents]\ncount = 18\n")
     alts = [vehicle_params(sc, i)["RTL_RETURN_ALT"] for i in range(18)]
@@ -328,7 +328,7 @@ def _check_flyable(sc: Scenario) -> None:
 
     from fmu_gateway.params import FmuParams
     from sim_bridge.vehicle import PARAM_SPECS
-    from swarm_sitl.runner import vehicle_params
+    from swarm_sitl.scenario import vehicle_params
 
     assert 1 <= sc.agents.count <= MAX_AGENTS and math.isfinite(sc.duration_s)
     json.dumps([sc.homes(), sc.geofence_polygon(), sc.target_positions(), list(sc.area.polygon)], allow_nan=False)
