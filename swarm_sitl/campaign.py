@@ -293,9 +293,10 @@ RESULTS = "results.jsonl"
 PLAN = "plan.json"
 
 
-def _plan_header(seed: int, model: Any, classes: list[str] | None) -> dict[str, Any]:
+def _plan_header(seed: int, model: Any, classes: list[str] | None, start: str) -> dict[str, Any]:
+    # `start`: how each run begins (harness.RunSpec.start); a folder of cold-start runs is not continued warm
     return {"world": "harness", "seed": seed, "fault_model": {"source": model.source, "sha256": model.digest},
-            "classes": classes}
+            "classes": classes, "start": start}
 
 
 def read_results(root: Path) -> dict[int, dict[str, Any]]:
@@ -336,11 +337,12 @@ def harness_campaign(root: Path, seed: int, runs: int, *, faults: str | None = N
     except FaultModelError as exc:
         raise CampaignError(str(exc)) from None
     root.mkdir(parents=True, exist_ok=True)
-    header = _plan_header(seed, model, classes)
+    header = _plan_header(seed, model, classes, specs[0].start)
     plan_file = root / PLAN
     if plan_file.is_file():
         old = json.loads(plan_file.read_text(encoding="utf-8"))
-        mismatch = [k for k in ("world", "seed", "classes") if old.get(k) != header[k]]
+        old.setdefault("start", "cold")  # plans written before the warm start
+        mismatch = [k for k in ("world", "seed", "classes", "start") if old.get(k) != header[k]]
         if old.get("fault_model", {}).get("sha256") != model.digest:
             mismatch.append("fault model")
         if mismatch:

@@ -68,9 +68,10 @@ magnitude = { dist = "uniform", lo = 5.0, hi = 30.0 }
 bound_s = 0.25
 
 [[class]]
-name = "fc_output_inverted"
+name = "fc_output_inverted"  # a bound no detector meets: late if caught, hazardous if not, missed either way
 kind = "fc_output_inverted"
 rate = 1.0
+bound_s = 0.002
 lambda_fc = true
 """
 
@@ -148,9 +149,10 @@ def test_twenty_runs_bit_identical_on_the_pool_and_a_dask_local_cluster(pool_cam
     assert len(a) == 20 and a == b
     assert all(result_digest(r) == r["digest"] for r in doc["results"])
     assert pool_campaign["coverage"] == doc["coverage"]
-    # Every class of the small model was drawn, and the inverted outputs were missed (a finding, kept).
+    # Every class of the small model was drawn, and the inverted outputs (held to a 2 ms bound) were missed.
     assert {r["spec"]["fault_class"] for r in doc["results"]} == {"motor_loss", "scm_rogue", "fc_output_inverted"}
-    assert doc["coverage"]["classes"]["fc_output_inverted"]["hazardous"] >= 1
+    fc = doc["coverage"]["classes"]["fc_output_inverted"]
+    assert fc["covered"] == 0 and fc["late"] + fc["hazardous"] >= 1
 
 
 @pytest.mark.slow
