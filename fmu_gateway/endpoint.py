@@ -65,21 +65,22 @@ class SmiEndpoint:
         if not frames:
             return []
         out: list[tuple[str, dict[str, float]]] = []
+        by_id, accept, check, decode = self.codec.by_id.get, self._accept, self.auth.check, self.codec.decode
         for msg in frames:
             frame_id = msg.arbitration_id
-            lay = self.codec.by_id.get(frame_id)
+            lay = by_id(frame_id)
             if lay is None or msg.is_extended_id:
                 self._reject("unknown_id", frame_id)
                 continue
-            if self._accept is not None and frame_id not in self._accept:
+            if accept is not None and frame_id not in accept:
                 self.ignored += 1
                 continue
-            auth, reason = self.auth.check(frame_id, bytes(msg.data), lay.auth_len)
+            auth, reason = check(frame_id, bytes(msg.data), lay.auth_len)
             if auth is None:
                 self._reject(reason, frame_id)
                 continue
             try:
-                out.append(self.codec.decode(frame_id, auth))
+                out.append(decode(frame_id, auth))
             except SmiCodecError:  # cannot happen for a verified frame of a known id, but never crash
                 self._reject("malformed", frame_id)
         return out

@@ -158,7 +158,7 @@ class SmiAuth:
         prefix, base = entry
         c = base.copy()
         c.update(prefix + auth + fv.to_bytes(8, "big"))
-        return bytes(c.finalize()[:MAC_LEN])
+        return c.finalize()[:MAC_LEN]
 
     def protect(self, can_id: int, auth: bytes) -> bytes:
         """Authentic payload → full payload with trailer, using the next freshness value."""
@@ -183,10 +183,11 @@ class SmiAuth:
         entry = self._entry(can_id)
         if entry is None:
             return self._refuse("no_key")
-        auth = bytes(data[:auth_len])
+        if type(data) is not bytes:
+            data = bytes(data)
+        auth = data[:auth_len]
         fv = int.from_bytes(data[auth_len : auth_len + FV_LEN], "little")
-        tag = bytes(data[auth_len + FV_LEN : auth_len + TRAILER_LEN])
-        if not hmac.compare_digest(tag, self._tag(entry, auth, fv)):
+        if not hmac.compare_digest(data[auth_len + FV_LEN :], self._tag(entry, auth, fv)):  # length checked above
             return self._refuse("bad_mac")
         last = self._rx_fv.get(can_id)
         if last is not None and fv <= last:
