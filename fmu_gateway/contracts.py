@@ -20,6 +20,7 @@ Policy table (which row demands what):
 | RPM_MISMATCH (two motors not opposite)     | ENFORCE_SAFE_ENVELOPE + LAND              |
 | ROTOR_DIVERGENCE (as RPM_MISMATCH, with the rotor its direction names; none named) | ... + LAND |
 | FC_OUTPUT (CMD/MON)                        | ENFORCE_SAFE_ENVELOPE + SWITCH_FC + LAND  |
+| MOTOR_STUCK_ON (masked motor still turns)  | ENFORCE_SAFE_ENVELOPE + CUT_ESC + LAND    |
 | V_CRIT, STALE_BATTERY                      | ENFORCE_SAFE_ENVELOPE + RTB               |
 | STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
 | HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
@@ -47,6 +48,7 @@ class Action(enum.IntEnum):
     RTB = 4
     LAND = 5
     SWITCH_FC = 6  # a constraint like the allocation (not a flight mode): the standby flight computer flies
+    CUT_ESC = 7  # a constraint: the supply of a motor's ESC is cut (cause "motor:<n>")
 
 
 MODE_ACTIONS = (Action.HOLD, Action.RTB, Action.LAND)
@@ -72,6 +74,7 @@ class Supervision:
     motor_mask: int = 0
     rtb_alt: float = 0.0
     fc_backup: bool = False  # the standby flight computer drives the motors (FC_OUTPUT)
+    esc_cut: int = 0  # bit i: ESC i+1 without supply (MOTOR_STUCK_ON)
 
     @property
     def failed_motor(self) -> int | None:
@@ -86,6 +89,8 @@ class Supervision:
         out: list[Action] = [self.mode] if self.mode is not Action.NONE else []
         if self.fc_backup:
             out.append(Action.SWITCH_FC)
+        if self.esc_cut:
+            out.append(Action.CUT_ESC)
         if self.allocation:
             out.append(Action.DEGRADED_ALLOCATION)
         if self.envelope:
@@ -119,6 +124,9 @@ def _satisfied(sup: Supervision, latched: Action, d: Demand, params: FmuParams) 
         return latched >= d.action
     if d.action is Action.SWITCH_FC:
         return sup.fc_backup
+    if d.action is Action.CUT_ESC:
+        m = _mask_from_cause(d.cause)
+        return sup.esc_cut & m == m
     return True
 
 
@@ -140,6 +148,8 @@ def _impose(state: ContractState, demands: list[Demand], params: FmuParams) -> t
             latched = max(latched, d.action)
         elif d.action is Action.SWITCH_FC:
             sup = replace(sup, fc_backup=True)
+        elif d.action is Action.CUT_ESC:
+            sup = replace(sup, esc_cut=sup.esc_cut | _mask_from_cause(d.cause))
         causes.setdefault(d.action.name, d.cause)
     mode = max(latched, Action.HOLD if hold else Action.NONE)
     sup = replace(sup, mode=mode, rtb_alt=params.RTB_ALT)
@@ -173,6 +183,10 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
     if f & Fault.FC_OUTPUT:  # RTB or LAND through the failed computer would be flown by its failed output
         demands.append(Demand(Action.SWITCH_FC, "FC_OUTPUT"))
         demands.append(Demand(Action.LAND, "FC_OUTPUT: flight core down to one computer"))
+    if f & Fault.MOTOR_STUCK_ON:  # the masked rotor keeps turning: without its supply it is a motor-off
+        for m in sorted(report.stuck_motors):
+            demands.append(Demand(Action.CUT_ESC, f"motor:{m}"))
+        demands.append(Demand(Action.LAND, "MOTOR_STUCK_ON: second fault on the propulsion"))
     if f & (Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT):
         demands.append(Demand(Action.LAND, _first(f, Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT)))
     return _impose(state, demands, params)
@@ -241,7 +255,7 @@ def evaluate_contracts(
 
 
 PROP_ROWS = (
-    Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.FC_OUTPUT | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
+    Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.FC_OUTPUT | Fault.MOTOR_STUCK_ON | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
 )
 
 

@@ -64,6 +64,7 @@ class Fault(enum.IntFlag):
     SCM_LOST = 1 << 12  # set by the SCM watchdog (contracts), shown in the same flags
     ROTOR_DIVERGENCE = 1 << 13  # rotation the reported rotor speeds do not explain, with a current step
     FC_OUTPUT = 1 << 14  # the flight computer's motor outputs disagree with its own rate law (CMD/MON)
+    MOTOR_STUCK_ON = 1 << 15  # a motor commanded off (masked) keeps turning: hex-to-quad cannot balance it
 
 
 NAV, PROP, COMM = "nav", "prop", "comm"
@@ -73,6 +74,7 @@ FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
     Fault.RPM_MISMATCH: (PROP, Sigma.DEGRADED),
     Fault.ROTOR_DIVERGENCE: (PROP, Sigma.DEGRADED),
     Fault.FC_OUTPUT: (PROP, Sigma.DEGRADED),
+    Fault.MOTOR_STUCK_ON: (PROP, Sigma.DEGRADED),
     Fault.V_CRIT: (PROP, Sigma.DEGRADED),
     Fault.STALE_MOTORS: (PROP, Sigma.DEGRADED),
     Fault.STALE_BATTERY: (PROP, Sigma.DEGRADED),
@@ -157,6 +159,7 @@ class HealthReport:
     failed_motors: frozenset[int]  # 1-based
     missing: Fault = Fault.NONE  # modules never heard from (past the grace): in the vector, not latched
     unisolated: bool = False  # ROTOR_DIVERGENCE whose direction fits no single rotor
+    stuck_motors: frozenset[int] = frozenset()  # MOTOR_STUCK_ON: commanded off, still turning (1-based)
 
     @property
     def failed_motor(self) -> int:
@@ -246,6 +249,9 @@ class RotorTorque:
             x, y, spin = p.ROTOR_ARM_M * math.cos(a), p.ROTOR_ARM_M * math.sin(a), 1.0 if i % 2 == 0 else -1.0
             self.coeff.append((-y * k / p.VEH_IXX, x * k / p.VEH_IYY, spin * p.ROTOR_K_Q * k / p.VEH_IZZ))
         self.w = p.ALPHA_WINDOW
+        # Euler's equations: the body's own gyroscopic coupling (I_yy - I_zz) q r / I_xx etc.
+        self._gyro_k = ((p.VEH_IYY - p.VEH_IZZ) / p.VEH_IXX, (p.VEH_IZZ - p.VEH_IXX) / p.VEH_IYY,
+                        (p.VEH_IXX - p.VEH_IYY) / p.VEH_IZZ)
         self.reset()
 
     def reset(self) -> None:
@@ -265,9 +271,11 @@ class RotorTorque:
             lp += cp * w2
             lq += cq * w2
             lr += cr * w2
+        gp, gq, gr = gyro
+        kp, kq, kr = self._gyro_k
         om, al, n = self._om, self._al, self.w
         om.append(gyro)
-        al.append((lp, lq, lr))
+        al.append((lp + kp * gq * gr, lq + kq * gp * gr, lr + kr * gp * gq))
         if len(om) > n + 1:
             del om[0]
         if len(al) > n + 2:
@@ -325,6 +333,8 @@ class HealthDeriver:
         self._scm_fresh = max(p.STALE_MIN_S, p.STALE_PERIODS * self.cycles["scm"])
         self._residual = [0.0] * 6
         self._rpm_counts = [0] * 6  # consecutive samples over EPS_RPM, per motor
+        self._stuck_counts = [0] * 6  # consecutive samples commanded 0 and above STUCK_RPM, per motor
+        self.stuck_motors: set[int] = set()
         self._batt_db = Debounce(p.N_PERSIST_BATT)
         self._hdop_db = Debounce(p.N_PERSIST_GNSS)
         self._fix_db = Debounce(p.N_PERSIST_GNSS)
@@ -409,6 +419,15 @@ class HealthDeriver:
                     self._pending |= _RPM
             else:
                 counts[i] = 0
+        stuck_rpm, sc = p.STUCK_RPM, self._stuck_counts
+        for i in range(6):
+            if rpm_cmd[i] <= 0.0 and rpm_meas[i] > stuck_rpm:
+                sc[i] += 1
+                if sc[i] >= p.N_PERSIST_STUCK and (i + 1) not in self.stuck_motors:
+                    self.stuck_motors.add(i + 1)
+                    self._pending |= _STUCK
+            else:
+                sc[i] = 0
         if not self.failed_motors:
             m = max(res)
             if m > self.max_residual_rpm:
@@ -429,7 +448,10 @@ class HealthDeriver:
             self._mon_count = 0
             self._div_t = None
             return
-        if rate_sp is not None and rpm_cmd is not None and sample_dt is not None and sample_dt > 0.0:
+        # CMD/MON compares the output with the rate law, which a saturated mixer cannot follow: once a
+        # propulsion fault is latched that saturation is explained, and the vehicle is degraded already.
+        if rate_sp is not None and rpm_cmd is not None and sample_dt is not None and sample_dt > 0.0 \
+                and not self.latched & _PROP_PHYSICAL and not self._pending & _PROP_PHYSICAL:
             self._cmd_mon(gyro, rate_sp, rpm_cmd, sample_dt)
         r = self._rotor.update(gyro, rpm_meas, sample_dt)
         if r is None:
@@ -535,15 +557,15 @@ class HealthDeriver:
         new = active & ~latched
         prev = self._report
         if new == 0 and missing == int(prev.missing) and len(self.failed_motors) == len(prev.failed_motors) \
-                and self._unisolated == prev.unisolated:
+                and self._unisolated == prev.unisolated and len(self.stuck_motors) == len(prev.stuck_motors):
             if prev.new:  # the previous report announced new faults; this one does not
                 self._report = HealthReport(prev.vector, self.latched, Fault.NONE, prev.failed_motors, prev.missing,
-                                            prev.unisolated)
+                                            prev.unisolated, prev.stuck_motors)
             return self._report
         self.latched = Fault(latched | active)
         self._report = HealthReport(
             HealthVector.from_faults(self.latched | missing), self.latched, Fault(new), frozenset(self.failed_motors),
-            Fault(missing), self._unisolated,
+            Fault(missing), self._unisolated, frozenset(self.stuck_motors),
         )
         return self._report
 
@@ -576,7 +598,8 @@ class HealthDeriver:
 
 
 _RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)
-_ROTOR, _FC_OUTPUT = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT)
+_ROTOR, _FC_OUTPUT, _STUCK = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT), int(Fault.MOTOR_STUCK_ON)
+_PROP_PHYSICAL = _RPM | _ROTOR | _STUCK  # rotor faults: the control saturation they cause is no FC fault
 I_REF_TAU_S = 0.2  # s, the current average a step is measured against
 I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)
 ROTOR_SETTLE_S = 0.25  # s after a rotor is named before another can be: the new allocation takes effect

@@ -75,6 +75,7 @@ class FcsView:
     armed: bool = False
     landed: bool = True
     fc_channel: int = 0  # 1: the standby flight computer drives the motors
+    esc_cut: int = 0  # bit i: ESC i+1 without supply
 
 
 @dataclass
@@ -239,7 +240,7 @@ class SafetyMonitor:
             f.mode = self._mode_names.get(int(v["Mode"]), "")
             f.allocation = self._alloc_names.get(int(v["Allocation"]), "HEXA")
             f.vel_limit = None if v["VelLimit"] >= 655.0 else v["VelLimit"]
-            f.fc_channel = int(v["FcChannel"])
+            f.fc_channel, f.esc_cut = int(v["FcChannel"]), int(v["EscCut"])
         # FMU_* frames from another FMU on our bus would be ignored here by design.
 
     # ------------------------------------------------------------------ detections
@@ -248,6 +249,8 @@ class SafetyMonitor:
         for row in Fault:
             if row and rep.new & row:
                 motor = rep.failed_motor if row in (Fault.RPM_MISMATCH, Fault.ROTOR_DIVERGENCE) else None
+                if row is Fault.MOTOR_STUCK_ON and rep.stuck_motors:
+                    motor = min(rep.stuck_motors)
                 det = Detection(str(row.name), now, rep.vector.as_list(), actions, motor)
                 self.detections.append(det)
                 self._emit(now, "detection", fault=det.fault, motor=motor, health_vector=det.health_vector,
@@ -261,6 +264,8 @@ class SafetyMonitor:
         if sup.allocation and f.allocation != "HEX_TO_QUAD":
             return False
         if sup.fc_backup and f.fc_channel != 1:
+            return False
+        if sup.esc_cut & ~f.esc_cut:
             return False
         if sup.envelope and (f.vel_limit is None or f.vel_limit > sup.v_safe + 0.01):
             return False
@@ -291,7 +296,7 @@ class SafetyMonitor:
             self._repeat_sup = max(0, self._repeat_sup - 1)
             self.ep.send_seq(smi.FMU_SUPERVISORY, [  # layout order, see smi.dbc
                 int(sup.mode), int(sup.envelope), int(sup.allocation), sup.motor_mask, sup.v_safe, sup.rtb_alt,
-                self._revision, int(sup.fc_backup),
+                self._revision, int(sup.fc_backup), sup.esc_cut,
             ], now)
         rep = self.report
         scm_lost = self.contracts.scm_lost_at is not None
@@ -370,4 +375,4 @@ def _names(f: Fault) -> list[str]:
 
 def _sup_dict(s: Supervision) -> dict[str, Any]:
     return {"mode": s.mode.name, "envelope": s.envelope, "v_safe": s.v_safe, "allocation": s.allocation,
-            "motor_mask": s.motor_mask, "fc_backup": s.fc_backup}
+            "motor_mask": s.motor_mask, "fc_backup": s.fc_backup, "esc_cut": s.esc_cut}

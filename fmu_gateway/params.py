@@ -43,6 +43,9 @@ class FmuParams:
     MON_I_LIM: float = 3.0  # rad/s^2, its integrator clamp
     EPS_CMDMON: float = 3.0  # rad/s^2 roll/pitch; nominal disagreement <= 0.94 (wind, gusts, manoeuvres, landing)
     N_PERSIST_CMDMON: int = 3  # consecutive samples over EPS_CMDMON
+    # C_prop: a motor commanded off (masked by hex-to-quad) that keeps turning
+    STUCK_RPM: float = 500.0  # rpm; a released rotor is below it ~100 ms after its command went to 0
+    N_PERSIST_STUCK: int = 50  # motor samples (200 ms) commanded 0 and still above STUCK_RPM
     # C_prop: battery
     V_CRIT: float = 19.2  # V, 3.2 V/cell under load (6S)
     N_PERSIST_BATT: int = 125  # ticks (0.5 s): a thrust transient may dip below briefly
@@ -80,7 +83,8 @@ class FmuParams:
         if self.FMU_RATE_HZ <= 0 or self.MOTOR_TAU <= 0 or self.TAU_TIMEOUT <= 0:
             raise SmiConfigError("FMU_RATE_HZ, MOTOR_TAU and TAU_TIMEOUT must be positive")
         if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
-               self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON) < 1:
+               self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON,
+               self.N_PERSIST_STUCK) < 1:
             raise SmiConfigError("persistence counts must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
                                    self.I_STEP, self.T_CORR, self.EPS_CMDMON)):  # NaN fails too

@@ -80,6 +80,12 @@ class MotorBank:
         self.stuck[motor] = None if rpm is None else max(0.0, float(rpm))
         self._override = any(x is not None for x in self.stuck) or min(self.lift) < 1.0
 
+    def cut_power(self, motor: int) -> None:
+        """The supply of `motor`'s ESC (0-based) is cut: whatever it was told or stuck at, it stops."""
+        self.stuck[motor] = None
+        self.set_efficiency(motor, 0.0)
+        self._override = any(x is not None for x in self.stuck) or min(self.lift) < 1.0
+
     def set_lift(self, motor: int, lift: float) -> None:
         """PROP_DAMAGE: `motor` (0-based) keeps turning at its commanded rpm but its rotor makes only
         `lift` (0..1) of the thrust and drag torque: the ESC's rpm telemetry stays truthful and healthy

@@ -10,7 +10,7 @@
   and radio's native rates);
 - applies authenticated FMU_SUPERVISORY frames: ENFORCE_SAFE_ENVELOPE → set_velocity_limit(v_safe),
   DEGRADED_ALLOCATION → set_allocation(HEX_TO_QUAD, failed motor), FcBackup → switch_flight_computer()
-  (before the mode, which the standby then flies), LAND → land(),
+  (before the mode, which the standby then flies), EscCut → cut_motor_power(i), LAND → land(),
   RTB → return_to_launch(alt), HOLD → AUTO_LOITER; and re-applies them if anything else (a GCS,
   the SCM through a path that bypasses the gateway) moves the vehicle out of the enforced mode;
 - lands the vehicle by itself when the FMU heartbeat has been silent for FMU_HB_TIMEOUT (armed by
@@ -21,6 +21,7 @@ Only authentic frames count: forged, replayed or tampered ones are refused by th
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -133,6 +134,11 @@ class SmiNode:
         if v.get("FcBackup") and getattr(veh, "fc_channel", 1) == 0:  # first: the modes below go to the standby
             switch: Callable[[], None] = veh.switch_flight_computer  # type: ignore[attr-defined]
             self._do(now, "SWITCH_FC", switch)
+        cut = int(v.get("EscCut", 0)) & ~int(getattr(veh, "esc_cut", 0))
+        if cut:
+            cut_power: Callable[[int], None] = veh.cut_motor_power  # type: ignore[attr-defined]
+            for m in (i + 1 for i in range(6) if cut & (1 << i)):
+                self._do(now, f"CUT_ESC {m}", functools.partial(cut_power, m))
         mode = Action(int(v["ModeCmd"])) if int(v["ModeCmd"]) in Action._value2member_map_ else Action.NONE
         if mode in COMPATIBLE and st.mode not in COMPATIBLE[mode] and st.armed and not st.landed:
             if mode is Action.LAND:
@@ -193,7 +199,7 @@ class SmiNode:
         else:
             st = self.vehicle.state
             fcs = (st.fcs_ok and not st.crashed, st.mode, st.allocation, st.armed, st.landed, st.velocity_limit)
-        fcs = (*fcs, getattr(self.vehicle, "fc_channel", 0))
+        fcs = (*fcs, getattr(self.vehicle, "esc_cut", 0), getattr(self.vehicle, "fc_channel", 0))
         if not (bat or gnss or link or fcs_due or fcs != self._last_fcs):
             return  # the 4 ms in 5 that carry only MOTOR_RPM need no vehicle snapshot
         st = self.vehicle.state
@@ -214,6 +220,7 @@ class SmiNode:
                 "Allocation": 1 if st.allocation is Allocation.HEX_TO_QUAD else 0,
                 "Armed": int(st.armed), "Landed": int(st.landed),
                 "VelLimit": math.nan if st.velocity_limit is None else st.velocity_limit, "FcChannel": fcs[-1],
+                "EscCut": fcs[-2],
             }, now)
 
     def _emit(self, now: float, event: str, **fields: Any) -> None:

@@ -181,6 +181,7 @@ class Vehicle:
         self._imu: tuple[tuple[float, float, float], tuple[float, float, float]] = ((0.0,) * 3, (0.0,) * 3)
         self._imu_step = -1
         self.fc_channel = 0  # 0 primary, 1 standby flight computer (switch_flight_computer)
+        self.esc_cut = 0  # bit i: the FMU cut the supply of ESC i+1 (cut_motor_power)
         self._gnss_state: GnssState | None = None
         self._battery_state: BatteryState | None = None
         self._radio_state: RadioState | None = None
@@ -483,6 +484,14 @@ class Vehicle:
         self._fc_fault = None
         self._faults.pop("fc", None)
         self.message(2, "Flight computer: standby channel active")
+
+    def cut_motor_power(self, motor: int) -> None:
+        """The FMU cuts the supply of motor `motor`'s (1..6) ESC: it stops, whatever it was stuck at."""
+        if not 1 <= motor <= 6:
+            raise ValueError(f"motor must be 1..6, got {motor}")
+        self.motors.cut_power(motor - 1)
+        self.esc_cut |= 1 << (motor - 1)
+        self.message(2, f"ESC {motor} supply cut")
 
     def rate_telemetry(self) -> tuple[tuple[float, float, float], tuple[float, float, float], bool]:
         """(gyro p, q, r; the rate loop's setpoints p, q, r; skids loaded) for the 250 Hz FCS_RATES frame."""

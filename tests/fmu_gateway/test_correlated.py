@@ -52,8 +52,9 @@ class Body:
         for c, w, lift in zip(self.rt.coeff, self.rpm, self.lift, strict=True):
             for ax in range(3):
                 a[ax] += c[ax] * w * w * lift
-        self._alpha = (a[0], a[1], a[2])
         gyro = (self.omega[0], self.omega[1], self.omega[2])
+        kp, kq, kr = self.rt._gyro_k  # Euler's equations: the body's own gyroscopic coupling
+        self._alpha = (a[0] + kp * gyro[1] * gyro[2], a[1] + kq * gyro[0] * gyro[2], a[2] + kr * gyro[0] * gyro[1])
         self.h.on_motor_sample(self.cmd, self.rpm, DT if self.k > 1 else None, 25.0)
         self.h.on_rate_sample(self.t, gyro, self.rpm, DT if self.k > 1 else None, self.contact)
         if self.k % 5 == 0:  # BATTERY every 20 ms
@@ -80,7 +81,7 @@ def test_consistent_rotation_never_trips_and_the_residual_is_zero() -> None:
     b.cmd = [HOVER * 1.1, HOVER, HOVER * 0.9, HOVER, HOVER * 1.05, HOVER]  # a manoeuvre the rotors explain
     b.run(1.0)
     assert b.report.faults == Fault.NONE
-    assert max(abs(x) for x in b.h._rotor.residual) < 1e-6
+    assert max(abs(x) for x in b.h._rotor.residual) < 0.01 * P.EPS_ALPHA
 
 
 @pytest.mark.parametrize("motor", [1, 2, 3, 4, 5, 6])

@@ -77,3 +77,35 @@ def test_contract_switches_before_it_lands_and_nothing_undoes_it() -> None:
     assert {d.action for d in changed} == {Action.SWITCH_FC, Action.LAND, Action.ENFORCE_SAFE_ENVELOPE}
     again, changed = evaluate_contracts(1.1, rep, None, state, P)
     assert again.supervision == sup and changed == []
+
+
+# ------------------------------------------------------------ a masked motor that keeps turning (finding 2)
+
+
+@pytest.mark.parametrize(("motor", "stuck"), [(3, 0.7), (2, 0.3)])
+def test_stuck_motor_after_hex_to_quad_gets_its_esc_cut_and_lands(motor: int, stuck: float) -> None:
+    rig = Rig().fly()
+    onset = rig.t
+    rig.v.inject_fault(FaultKind.MOTOR_STUCK, motor, stuck)  # turns at stuck x rpm_max, even commanded off
+    rig.run(1.0)
+    faults = [d.fault for d in rig.fmu.detections]
+    assert faults[:2] == ["RPM_MISMATCH", "MOTOR_STUCK_ON"]  # on main: only the first, then a flip
+    det = rig.fmu.detections[1]
+    assert det.motor == motor and det.detected_s - onset <= 0.3
+    assert det.enforced_s is not None and det.enforced_s - det.detected_s <= 0.02
+    sup = rig.fmu.supervision
+    assert sup.esc_cut == 1 << (motor - 1) and sup.mode is Action.LAND
+    assert rig.v.esc_cut == 1 << (motor - 1) and rig.v.state.motors.rpm_meas[motor - 1] < 100.0
+    rig.run(20.0)
+    st = rig.v.state
+    assert st.landed and not st.crashed and rig.max_tilt_deg < 30.0
+    rig.close()
+
+
+def test_a_released_masked_motor_is_no_stuck_motor() -> None:
+    rig = Rig().fly()
+    rig.v.inject_fault(FaultKind.MOTOR_OFF, 4, 1.0)
+    rig.run(2.0)
+    assert [d.fault for d in rig.fmu.detections] == ["RPM_MISMATCH"]  # its opposite spun down in time
+    assert rig.fmu.supervision.esc_cut == 0
+    rig.close()
