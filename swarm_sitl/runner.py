@@ -23,11 +23,12 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from companion.scm import coverage_audit
 from sitl_core import keys as keyfiles
-from swarm_sitl.runfolder import RunFolder, incomplete_summary, validate_summary, write_summary
+from swarm_sitl.executor import SECURITY_LINK_COUNTERS as SECURITY_LINK_COUNTERS
+from swarm_sitl.executor import SECURITY_SCM_COUNTERS as SECURITY_SCM_COUNTERS
+from swarm_sitl.executor import AgentEnd, assemble_summary
+from swarm_sitl.runfolder import RunFolder, incomplete_summary, write_summary
 from swarm_sitl.scenario import Scenario, load_scenario, with_agents, with_overrides
-from swarm_sitl.summarize import fault_records, spurious_enforcements
 
 
 class RunAborted(Exception):
@@ -216,61 +217,15 @@ def close_world(world: Any) -> OSError | None:
 
 def build_summary(world: Any, wall_s: float, complete: bool = True, reason: str | None = None) -> dict[str, Any]:
     """summary.json from the events, the world's observers and every agent's end-of-run report (the same
-    figures whether the agents ran in this process or in workers)."""
+    figures whether the agents ran in this process or in workers), through the one assembly every mode
+    shares (swarm_sitl.executor.assemble_summary)."""
     from swarm_sitl.runfolder import read_events
 
-    events = read_events(world.folder.events)
+    ends = {r["index"]: AgentEnd.from_report(r) for r in world.reports()}
     sim_t = world.clock.now
-    reports = world.reports()
-    agents = [r["index"] for r in reports]
-    live = world.live_agents()
-    audit = coverage_audit(world.scm, live=live)
-    found: dict[int, float] = {}
-    for r in reports:
-        for target, (t, _finder) in r["targets_found"].items():
-            found[target] = min(t, found.get(target, t))
-    summary = {
-        "scenario": world.sc.name, "mode": "lockstep", "seed": world.sc.seed, "agents": len(agents),
-        "sim_time_s": round(sim_t, 3), "wall_time_s": round(wall_s, 3),
-        "real_time_factor": round(sim_t / wall_s, 3) if wall_s > 0 else 0.0,
-        "faults": fault_records(events, agents, world.watch.tilt, sim_t),
-        "coverage": {"cells_total": audit["cells_total"], "cells_searched": audit["cells_searched"],
-                     "fraction": round(audit["cells_searched"] / max(1, audit["cells_total"]), 4),
-                     "complete_s": world.coverage_complete_s},
-        "tasks": {"auctions": max((r["clearings"] for r in reports), default=0),
-                  "orphaned": audit["orphaned"], "duplicated": audit["duplicated"]},
-        "targets": {"total": len(world.sc.target_positions()), "found": len(found),
-                    "first_found_s": round(min(found.values()), 3) if found else None},
-        "safety": {"crashes": len(world.watch.crashed), "geofence_breaches": world.watch.breaches,
-                   "min_separation_m": round(world.watch.min_separation_m, 2)
-                   if world.watch.min_separation_m != float("inf") else -1.0,
-                   "spurious_enforcements": spurious_enforcements(events)},
-        "security": security_counters(world),
-        "complete": complete, "reason": None if complete else (reason or "unknown"),
-    }
-    validate_summary(summary)
-    return summary
-
-
-SECURITY_LINK_COUNTERS = ("rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_timestamp",
-                          "rejected_malformed")
-SECURITY_SCM_COUNTERS = ("rejected_identity", "rejected_attestation", "attested_overrides", "rejected_inconsistent")
-
-
-def security_counters(world: Any) -> dict[str, int]:
-    """summary.json `security`: every refusal of every layer, summed over the agents (DESIGN §5); the
-    common counters first, then the gateway's own in name order."""
-    common = SECURITY_LINK_COUNTERS + ("rejected_smi_auth", "rejected_aead") + SECURITY_SCM_COUNTERS
-    security = dict.fromkeys(common, 0)
-    gateway: dict[str, int] = {}
-    for r in world.reports():
-        for k, v in r["security"].items():
-            if k in security:
-                security[k] += v
-            else:
-                gateway[k] = gateway.get(k, 0) + v
-    security.update(sorted(gateway.items()))
-    return security
+    return assemble_summary(world.sc, "lockstep", read_events(world.folder.events), world.watch, world.mission, ends,
+                            sim_t, wall_s, sim_t / wall_s if wall_s > 0 else 0.0,
+                            reason=None if complete else (reason or "unknown"))
 
 
 def sim_main(a: argparse.Namespace) -> int:
