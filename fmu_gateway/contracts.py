@@ -185,7 +185,7 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
         demands.append(Demand(Action.LAND, "FC_OUTPUT: flight core down to one computer"))
     if f & Fault.MOTOR_STUCK_ON:  # the masked rotor keeps turning: without its supply it is a motor-off
         for m in sorted(report.stuck_motors):
-            demands.append(Demand(Action.CUT_ESC, f"motor:{m}"))
+            demands.append(Demand(Action.CUT_ESC, motor_cause(m)))
         demands.append(Demand(Action.LAND, "MOTOR_STUCK_ON: second fault on the propulsion"))
     if f & (Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT):
         demands.append(Demand(Action.LAND, _first(f, Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT)))
