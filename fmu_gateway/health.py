@@ -325,6 +325,7 @@ class HealthDeriver:
         self._v_window = [p.MOTOR_V_NOM] * VBUS_WINDOW  # until measured: no limit below rpm_max
         self._v_idx = 0
         self._v_hi = self._v_lo = p.MOTOR_V_NOM  # max/min of _v_window, kept as samples come in
+        self._v_last = (p.MOTOR_V_NOM, p.MOTOR_V_NOM)  # the two VBus samples before this one (median of 3)
         self._alpha_dt, self._alpha = -1.0, 0.0
         # Staleness timeouts per group, fixed for the parameters (evaluated every tick).
         self._stale_rows = tuple(
@@ -372,6 +373,11 @@ class HealthDeriver:
         `v_bus` = the ESC supply voltage carried in the same frame."""
         p = self.p
         if v_bus == v_bus and v_bus > 0.0:  # not NaN
+            # Median of the last three samples: one sample far off (a near-0 V reading, a one-step sag) must
+            # not set the interval's lower edge for the whole window and blind the check (campaign finding 4).
+            a, b = self._v_last
+            self._v_last = (b, v_bus)
+            v_bus = max(min(a, b), min(max(a, b), v_bus))
             vb = self._v_window
             i = self._v_idx
             old, vb[i] = vb[i], v_bus

@@ -33,6 +33,9 @@ class MotorParams:
     # Extra current while accelerating the rotor: A per (rpm/s).
     current_accel_k: float = 2.0e-4
     v_nominal: float = 25.2  # pack voltage at which rpm_max holds
+    # ESC current limit per motor: full thrust draws ~43 A, a healthy spin-up ~20 A more. Without it a 96 %
+    # efficiency loss at full thrust drew ~1.3 kA for a step and pulled the pack to ~0 V (campaign run 90).
+    current_max_a: float = 70.0
 
 
 class MotorBank:
@@ -204,6 +207,7 @@ class MotorBank:
         p = self.params
         i0 = p.current_idle_a
         ki = p.current_k
+        i_max = p.current_max_a
         kacc = p.current_accel_k / elapsed_s
         prev = self._rpm_prev
         tot = 0.0
@@ -216,6 +220,8 @@ class MotorBank:
                 dw = w - prev[i]
                 effort = self.thrust[i] / e
                 amps = i0 + ki * effort * sqrt(effort) + (kacc * dw if dw > 0.0 else 0.0)
+                if amps > i_max:
+                    amps = i_max
             prev[i] = w
             self.current[i] = amps
             tot += amps

@@ -173,3 +173,23 @@ def test_severity_is_ordered() -> None:
     v = HealthVector.from_faults(Fault.V_CRIT | Fault.HDOP)
     assert v.as_list() == ["FAILED", "DEGRADED", "NOMINAL"]
     assert HOVER_RPM > FmuParams().EPS_RPM * 10
+
+
+def test_one_near_zero_vbus_sample_does_not_blind_the_rpm_check() -> None:
+    # campaign finding 4: the lower edge of the expected rpm followed one 0.3 V sample for 256 ms
+    p = FmuParams()
+    h = HealthDeriver(p, 0.0)
+    cmd = [3840.0] * 6
+    h.on_motor_sample(cmd, cmd, None, 23.0)
+    t = 0.0
+    for _ in range(250):
+        h.on_motor_sample(cmd, cmd, p.dt, 23.0)
+        t += p.dt
+    h.on_motor_sample(cmd, cmd, p.dt, 0.3)  # one sample of a bus dip
+    onset = t
+    k = 0
+    while 5 not in h.failed_motors and k < 250:
+        k += 1
+        meas = [3840.0] * 4 + [3840.0 * 0.775, 3840.0]  # motor 5 loses 40 % thrust
+        h.on_motor_sample(cmd, meas, p.dt, 23.0)
+    assert 5 in h.failed_motors and k * p.dt <= 0.05, f"detected after {k * p.dt:.3f} s (onset {onset:.2f})"

@@ -78,6 +78,43 @@ def test_motor_off_stops() -> None:
     assert m.rpm[0] == 0.0 and m.thrust[0] == 0.0 and m.current[0] == 0.0
 
 
+def test_prop_damage_keeps_the_rpm_and_loses_lift_and_load() -> None:
+    m = MotorBank(MotorParams(), DT)
+    spin(m, [4000.0] * 6, 250)
+    healthy_current = m.current[2]
+    m.set_lift(2, 0.6)
+    spin(m, [4000.0] * 6, 250)
+    assert m.rpm[2] == pytest.approx(m.rpm[0], rel=1e-6)  # the ESC reports a healthy rotor
+    assert m.thrust[2] == pytest.approx(0.6 * m.thrust[0], rel=1e-3)
+    assert m.current[2] < 0.7 * healthy_current  # less aerodynamic load
+    m.set_lift(2, 1.0)
+    spin(m, [4000.0] * 6, 10)
+    assert m.thrust[2] == pytest.approx(m.thrust[0], rel=1e-3)
+
+
+def test_cut_power_stops_a_stuck_motor() -> None:
+    m = MotorBank(MotorParams(), DT)
+    m.set_stuck(1, 4500.0)
+    spin(m, [0.0] * 6, 250)
+    assert m.rpm[1] == pytest.approx(4500.0, rel=1e-3)  # commanded off, still turning
+    m.cut_power(1)
+    spin(m, [0.0] * 6, 250)
+    assert m.rpm[1] == 0.0 and m.thrust[1] == 0.0 and m.current[1] == 0.0
+
+
+def test_esc_current_limit_bounds_a_nearly_dead_motor_at_full_thrust() -> None:
+    # campaign run 90: a 96 % efficiency loss at full command drew ~1.3 kA and the pack fell to ~0 V
+    p = MotorParams()
+    m = MotorBank(p, DT)
+    spin(m, [p.rpm_max] * 6, 250)
+    m.set_efficiency(0, 0.04)  # the rotor still turns at full speed: the model's effort T / e is 25 x
+    spin(m, [p.rpm_max] * 6, 1)
+    assert m.current[0] == pytest.approx(p.current_max_a)
+    assert m.current[1] < p.current_max_a  # a healthy motor at full thrust is below the limit
+    b = Battery(BatteryParams(), DT)
+    assert b.update(m.total_current) > 3.0 * b.params.cells  # the pack stays above 3 V per cell
+
+
 def test_cell_ocv_monotonic_full_and_empty() -> None:
     socs = [i / 100 for i in range(101)]
     v = [cell_ocv(s) for s in socs]
