@@ -188,7 +188,9 @@ class RtAttacker:
             self._learn(data)
         for r in self.running:
             if r.next_t <= now < r.until:
-                r.next_t = now + 1.0 / ATTACK_RATE_HZ
+                # On the rate's own grid (as lockstep's ticks), not 0.1 s after a late loop pass: the launcher's
+                # loop jitter made 41 ticks of 50 in 5 s. A stalled loop loses ticks rather than bursting them.
+                r.next_t = max(r.next_t + 1.0 / ATTACK_RATE_HZ, now)
                 r.sent += 1
                 self.sent[r.fault.kind] = self.sent.get(r.fault.kind, 0) + 1
                 getattr(self, "_" + r.fault.kind)(now, r)
