@@ -22,6 +22,7 @@ Policy table (which row demands what):
 | FC_OUTPUT (CMD/MON)                        | ENFORCE_SAFE_ENVELOPE + SWITCH_FC + LAND  |
 | MOTOR_STUCK_ON (masked motor still turns)  | ENFORCE_SAFE_ENVELOPE + CUT_ESC + LAND    |
 | V_CRIT, STALE_BATTERY                      | ENFORCE_SAFE_ENVELOPE + RTB               |
+| V_CRIT tripping during an RTB (§IV-C)      | ENFORCE_SAFE_ENVELOPE + LAND              |
 | STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
 | HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
 | HB_TIMEOUT, SNR, STALE_LINK (C_comm)       | RTB                                       |
@@ -162,8 +163,14 @@ def _mask_from_cause(cause: str) -> int:
     return 0 if motor is None else 1 << (motor - 1)
 
 
-def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
-    """Propulsion: sigma_prop DEGRADED ⇒ ||v_cmd|| ≤ v_safe (+ allocation / RTB / LAND by cause)."""
+def C_prop(  # noqa: N802
+    now: float, report: HealthReport, state: ContractState, params: FmuParams, returning: bool = False
+) -> tuple[ContractState, list[Demand]]:
+    """Propulsion: sigma_prop DEGRADED ⇒ ||v_cmd|| ≤ v_safe (+ allocation / RTB / LAND by cause).
+
+    `returning`: the flight core reports AUTO_RTL (an RTB of the swarm or the SCM, or one this FMU latched).
+    A low battery found during an RTB ends it in a landing (paper §IV-C): V_CRIT demands LAND instead of
+    RTB when it trips while the agent is already returning for another reason."""
     f = report.faults
     if not f:
         return _impose(state, [], params)
@@ -179,7 +186,12 @@ def C_prop(now: float, report: HealthReport, state: ContractState, params: FmuPa
         else:
             demands.append(Demand(Action.LAND, motors_beyond_quad_cause(failed)))
     if f & (Fault.V_CRIT | Fault.STALE_BATTERY):
-        demands.append(Demand(Action.RTB, _first(f, Fault.V_CRIT | Fault.STALE_BATTERY)))
+        cause = _first(f, Fault.V_CRIT | Fault.STALE_BATTERY)
+        rtb_before = (returning or state.latched_mode is Action.RTB) and state.causes.get("RTB") not in BATTERY_CAUSES
+        if report.new & Fault.V_CRIT and rtb_before:
+            demands.append(Demand(Action.LAND, "V_CRIT during RTB"))
+        else:
+            demands.append(Demand(Action.RTB, cause))
     if f & Fault.FC_OUTPUT:  # RTB or LAND through the failed computer would be flown by its failed output
         demands.append(Demand(Action.SWITCH_FC, "FC_OUTPUT"))
         demands.append(Demand(Action.LAND, "FC_OUTPUT: flight core down to one computer"))
@@ -242,18 +254,23 @@ def scm_watchdog(
 
 
 def evaluate_contracts(
-    now: float, report: HealthReport, t_last_scm_hb: float | None, state: ContractState, params: FmuParams
+    now: float, report: HealthReport, t_last_scm_hb: float | None, state: ContractState, params: FmuParams,
+    returning: bool = False,
 ) -> tuple[ContractState, list[Demand]]:
-    """All contracts in a fixed order; returns the new state and every demand that changed it."""
+    """All contracts in a fixed order; returns the new state and every demand that changed it.
+    `returning`: the flight core reports AUTO_RTL (see C_prop)."""
     changed: list[Demand] = []
     if report.faults:  # with no fault the three contracts demand nothing (their own first line)
-        for contract in (C_prop, C_nav, C_comm):
+        state, c = C_prop(now, report, state, params, returning)
+        changed += c
+        for contract in (C_nav, C_comm):
             state, c = contract(now, report, state, params)
             changed += c
     state, c = scm_watchdog(now, t_last_scm_hb, state, params)
     return state, changed + c
 
 
+BATTERY_CAUSES = ("V_CRIT", "STALE_BATTERY")
 PROP_ROWS = (
     Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.FC_OUTPUT | Fault.MOTOR_STUCK_ON | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
 )

@@ -178,7 +178,8 @@ class SafetyMonitor:
             self._ingest(now, name, values)
         before = self.report
         self.report = self.health.evaluate(now, self.signals)
-        self.contracts, changed = evaluate_contracts(now, self.report, self.signals.scm_t, self.contracts, self.params)
+        self.contracts, changed = evaluate_contracts(now, self.report, self.signals.scm_t, self.contracts, self.params,
+                                                     self.fcs.mode == "AUTO_RTL")
         if self.report.new:
             self._record_detections(now, self.report, changed)
         if any(d.action is Action.HOLD for d in changed):  # the SCM watchdog fired: a fault of its own

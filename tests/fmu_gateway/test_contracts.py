@@ -156,3 +156,21 @@ def test_a_module_still_booting_demands_nothing() -> None:
     st.silent = set()
     st.run(1.0)
     assert st.report.vector == HealthVector() and st.state.supervision == Supervision()
+
+
+def test_v_crit_demands_rtb_but_during_an_rtb_a_landing() -> None:
+    # paper §IV-C: "a low-battery condition detected during RTB triggers a controlled transition to
+    # mission termination" (on main V_CRIT demanded RTB in every state)
+    state, _ = C_prop(0.0, _report(Fault.V_CRIT), ContractState(), P)
+    assert state.supervision.mode is Action.RTB  # hovering on the mission: return
+    state, _ = C_prop(0.0, _report(Fault.V_CRIT), ContractState(), P, returning=True)
+    assert state.supervision.mode is Action.LAND and state.causes["LAND"] == "V_CRIT during RTB"
+    comm, _ = C_comm(0.0, _report(Fault.HB_TIMEOUT), ContractState(), P)  # an RTB the FMU latched for C_comm
+    both = Fault.HB_TIMEOUT | Fault.V_CRIT
+    state, _ = C_prop(1.0, HealthReport(HealthVector.from_faults(both), both, Fault.V_CRIT, frozenset()), comm, P)
+    assert state.supervision.mode is Action.LAND
+    # its own RTB (V_CRIT first) stays an RTB on the next evaluations, whatever the flight core reports
+    own, _ = C_prop(0.0, _report(Fault.V_CRIT), ContractState(), P)
+    later = HealthReport(HealthVector.from_faults(Fault.V_CRIT), Fault.V_CRIT, Fault.NONE, frozenset())
+    own, _ = C_prop(0.5, later, own, P, returning=True)
+    assert own.supervision.mode is Action.RTB

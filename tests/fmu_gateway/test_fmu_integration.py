@@ -183,3 +183,18 @@ def test_smi_flood_does_not_delay_detection() -> None:
     flooded, sent = detect_latency(True)
     assert sent >= 3900
     assert flooded == pytest.approx(base, abs=0.0041)  # at most one tick later
+
+
+def test_low_battery_during_a_swarm_rtb_lands() -> None:
+    rig = Rig().fly()
+    rig.v.reposition(30.0, 0.0, 10.0)
+    rig.run(8.0)
+    rig.v.return_to_launch()  # the swarm's RTB, not the FMU's
+    rig.run(1.0)
+    assert rig.v.state.mode is FlightMode.AUTO_RTL
+    rig.v.inject_fault(FaultKind.BATTERY_SAG, 0, 1.0)
+    rig.run(1.5)
+    assert "V_CRIT" in {d.fault for d in rig.fmu.detections}
+    assert rig.fmu.supervision.mode is Action.LAND and rig.fmu.contracts.causes["LAND"] == "V_CRIT during RTB"
+    assert rig.v.state.mode is FlightMode.AUTO_LAND
+    rig.close()
