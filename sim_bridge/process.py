@@ -264,9 +264,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{stats['handled']} messages handled, {stats['ignored_other_target']} for others",
             flush=True,
         )
-        import json  # the launcher's summary.json security: this vehicle's refusals (swarm_sitl.executor)
+        import json  # the launcher's record of this process (processes.json, summary.json security)
 
-        print(json.dumps({"links": [link.ep.counters.as_dict() for link in proc.autopilot.links],
+        print(json.dumps({"sim_s": round(r["sim_s"], 3), "late_ticks": int(r["overruns"]),
+                          "links": [link.ep.counters.as_dict() for link in proc.autopilot.links],
                           "smi_rejected": proc.smi.ep.rejected_total if proc.smi is not None else 0}), flush=True)
     return 0
 

@@ -21,7 +21,6 @@ import argparse
 import json
 import math
 import os
-import re
 import signal
 import sys
 import threading
@@ -534,20 +533,11 @@ def _last_json(log: Path) -> dict[str, Any]:
     return {}
 
 
-VEHICLE_END = re.compile(r"stopped: ([\d.]+) s simulated in ([\d.]+) s \(x([\d.]+), (\d+) late ticks\)")
-
-
 def log_figures(log: Path) -> dict[str, Any]:
-    """What a process's log says at its end: the vehicle's physics time and late ticks, loop overruns."""
-    rec: dict[str, Any] = {}
-    text = log.read_text(errors="replace") if log.exists() else ""
-    m = VEHICLE_END.search(text)
-    if m:
-        rec.update(sim_s=float(m[1]), late_ticks=int(m[4]))  # the vehicle physics time reached at the end
+    """What a process's exit record (its last JSON line) says: the vehicle's physics time and late ticks,
+    a loop's overruns."""
     js = _last_json(log)
-    if "overruns" in js:
-        rec["overruns"] = js["overruns"]
-    return rec
+    return {k: js[k] for k in ("sim_s", "late_ticks", "overruns") if k in js}
 
 
 def launcher_record(wall_s: float, name: str = "launcher") -> dict[str, Any]:

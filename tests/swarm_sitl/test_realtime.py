@@ -77,6 +77,18 @@ def test_the_vehicles_smi_node_gets_the_scenarios_fmu_parameters_as_the_fmu_does
     assert build_parser().parse_args(vehicle.argv[i:]).fmu_param == ["FMU_HB_TIMEOUT=0.8"]
 
 
+def test_a_process_reports_to_the_launcher_by_its_exit_record_not_its_text(tmp_path: Path) -> None:
+    from swarm_sitl.realtime import log_figures
+
+    log = tmp_path / "A.vehicle.log"
+    log.write_text('vehicle 0 stopped: 9.0 s simulated in 9.1 s (x0.99, 7 late ticks)\n'
+                   '{"sim_s": 36.004, "late_ticks": 812, "links": [], "smi_rejected": 3}\n')
+    assert log_figures(log) == {"sim_s": 36.004, "late_ticks": 812}
+    log.write_text('{"summary": {}, "overruns": 4}\nnot json\n')
+    assert log_figures(log) == {"overruns": 4}
+    assert log_figures(tmp_path / "missing.log") == {}
+
+
 def test_event_tail_reads_only_complete_lines_and_tags_gateway_events(tmp_path: Path) -> None:
     f = tmp_path / "A.fmu.jsonl"
     f.write_text('{"t": 1.0, "agent": 0, "event": "detection"}\n{"t": 1.1, "agent": 0, "event": "filt')
