@@ -15,6 +15,7 @@ from typing import Any
 from companion.auction import AuctionParams
 from companion.fsm import FsmParams
 from companion.mission import MissionSpec, Point, Target
+from companion.odcas import OdcasParams
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,7 @@ class SwarmConfig:
     targets: tuple[Target, ...] = ()  # simulated ground truth the camera model looks for
     auction: AuctionParams = field(default_factory=AuctionParams)
     fsm: FsmParams = field(default_factory=FsmParams)
+    odcas: OdcasParams = field(default_factory=OdcasParams)  # reactive / strategic avoidance layers ([odcas])
     rate_hz: float = 50.0  # step() rate the driver should keep (the market re-sends on this tick)
     state_rate_hz: float = 10.0  # SWARM_AGENT_STATE (mesh heartbeat)
     setpoint_rate_hz: float = 20.0  # SET_POSITION_TARGET_LOCAL_NED stream (PX4 needs >= 2 Hz, we send 20)
@@ -81,6 +83,8 @@ class SwarmConfig:
             w_d=p.get("W_D", 1.0), lambda_deg=p.get("LAMBDA_DEG", AuctionParams.lambda_deg), w_work=p.get("W_WORK", 1.0)
         )
         targets = tuple(Target(i, float(n), float(e)) for i, (n, e) in enumerate(sc.target_positions()))
+        od = getattr(sc, "odcas", None)
+        odcas = OdcasParams(reactive=bool(od.reactive), strategic=bool(od.strategic)) if od is not None else OdcasParams()
         cfg = cls(
             agents=tuple(range(int(sc.agents.count))),
             mission=mission,
@@ -89,6 +93,7 @@ class SwarmConfig:
             targets=targets,
             auction=auction,
             fsm=fsm,
+            odcas=odcas,
             rate_hz=p.get("RATE_HZ", 50.0),
             state_rate_hz=p.get("STATE_RATE_HZ", 10.0),
             agent_timeout_s=p.get("AGENT_TIMEOUT_S", 1.5),

@@ -42,6 +42,7 @@ from companion.fsm import FsmInput, FsmState, Role, State
 from companion.fsm import step as fsm_step
 from companion.health import NOMINAL_HEALTH, Health, as_health
 from companion.mission import RELAY, SEARCH, CoverageMap, Mission, build_mission, detect
+from companion.odcas import Contact, ReactiveLayer
 from companion.separation import deconflict
 from fmu_gateway.attestation import AttestationBook
 from swarm_proto.geo import GeoPoint, geo_to_ned
@@ -54,6 +55,7 @@ MAV_CMD_NAV_LAND = 21
 MAV_CMD_DO_SET_MODE = 176
 MAV_MODE_BASE = 129  # custom mode enabled | safety armed, as MAVSDK sends it
 POSITION_ONLY = 0x0DF8  # SET_POSITION_TARGET type_mask: ignore velocity, acceleration, yaw, yaw rate
+VELOCITY_ONLY = 0x0DC7  # ignore position, acceleration, yaw, yaw rate (the reactive layer's setpoints)
 MAV_FRAME_LOCAL_NED = 1
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
@@ -154,6 +156,7 @@ class SwarmCoordinator:
                       "hb": -math.inf}
         self._streaming_since: float | None = None
         self._yielding: int | None = None
+        self.odcas = ReactiveLayer(config.odcas)  # reactive OD&CAS: fed by the proximity sensor, never the mesh
         self._first_trigger_done = False
         self._done_epoch = -1
         self._last_fsm_state = self.fsm.state
@@ -580,12 +583,39 @@ class SwarmCoordinator:
         else:
             if self._streaming_since is None:
                 self._streaming_since = now
-            if now >= self._next["setpoint"]:
+            if self.config.odcas.reactive and self.telemetry.pos is not None:
+                self._setpoint_with_odcas(now, out.setpoint)
+            elif now >= self._next["setpoint"]:
                 self._next["setpoint"] = now + 1.0 / self.config.setpoint_rate_hz
-                self._send_setpoint(now, self._separated(now, out.setpoint))
+                self._send_setpoint(now, self._strategic(now, out.setpoint))
         if self.fsm.state != self._last_fsm_state:
             self._last_fsm_state = self.fsm.state
             self._send_state(now)
+
+    def sense(self, scan_t: float, contacts: list[Contact]) -> None:
+        """The proximity sensor's newest picture (taken at `scan_t`): the reactive layer's only input."""
+        self.odcas.sense(scan_t, contacts)
+
+    def _setpoint_with_odcas(self, now: float, planned: tuple[float, float, float]) -> None:
+        """Every step: the reactive layer looks at the picture; an avoiding velocity goes out at once
+        when it starts acting (τ_OD), then at the setpoint rate like the planner's setpoints."""
+        sp = self._strategic(now, planned)
+        pos = self.telemetry.pos
+        assert pos is not None
+        was = self.odcas.threat
+        vel, events = self.odcas.step(now, pos, self.telemetry.vel, sp)
+        for name, fields in events:
+            self._emit(name, **fields)
+        onset = vel is not None and was is None
+        if now >= self._next["setpoint"] or onset:
+            self._next["setpoint"] = now + 1.0 / self.config.setpoint_rate_hz
+            if vel is None:
+                self._send_setpoint(now, sp)
+            else:
+                self._send_velocity(now, vel)
+
+    def _strategic(self, now: float, sp: tuple[float, float, float]) -> tuple[float, float, float]:
+        return self._separated(now, sp) if self.config.odcas.strategic else sp
 
     def _separated(self, now: float, sp: tuple[float, float, float]) -> tuple[float, float, float]:
         if self.telemetry.pos is None:
@@ -629,6 +659,15 @@ class SwarmCoordinator:
         self.fmu.send(self.fmu.mav.set_position_target_local_ned_encode(
             int(now * 1000) & 0xFFFFFFFF, self._ap, self.config.autopilot_compid, MAV_FRAME_LOCAL_NED, POSITION_ONLY,
             sp[0] - hn, sp[1] - he, -sp[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ))
+        self.stats.setpoints_sent += 1
+
+    def _send_velocity(self, now: float, v: tuple[float, float, float]) -> None:
+        if self.fmu is None:
+            return
+        self.fmu.send(self.fmu.mav.set_position_target_local_ned_encode(
+            int(now * 1000) & 0xFFFFFFFF, self._ap, self.config.autopilot_compid, MAV_FRAME_LOCAL_NED, VELOCITY_ONLY,
+            0.0, 0.0, 0.0, v[0], v[1], v[2], 0.0, 0.0, 0.0, 0.0, 0.0,
         ))
         self.stats.setpoints_sent += 1
 

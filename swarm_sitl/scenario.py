@@ -178,6 +178,21 @@ class Mesh:
 
 
 @dataclass(frozen=True)
+class Odcas:
+    """The avoidance layers (`companion.odcas`, `swarm_sitl.proximity`): which are on, and the proximity sensor."""
+
+    reactive: bool = False  # the reactive OD&CAS layer (sensor-fed); off by default in this release
+    strategic: bool = True  # the planner's deconfliction (companion.separation, mesh-fed)
+    range_m: float = 40.0
+    fov_deg: float = 360.0
+    sigma_m: float = 0.3
+    sigma_v: float = 0.3
+    dropout: float = 0.05
+    latency_s: float = 0.1
+    rate_hz: float = 20.0
+
+
+@dataclass(frozen=True)
 class Geofence:
     polygon: tuple[Point, ...] = ()  # empty = area and homes with `margin_m` around them
     alt_min_m: float = 0.0
@@ -232,6 +247,7 @@ class Scenario:
     camera: Camera = Camera()
     wind: Wind = Wind()
     mesh: Mesh = Mesh()
+    odcas: Odcas = Odcas()
     geofence: Geofence = Geofence()
     faults: tuple[FaultSpec, ...] = ()
     targets: Targets = Targets()
@@ -527,6 +543,11 @@ def _build(root: _Table, default_name: str) -> Scenario:
     mesh = Mesh(mesh_t.num("loss", 0.0, 0, 1), mesh_t.num("delay_s", 0.01, 0, 10), mesh_t.num("range_m", 1000.0, 1),
                 mesh_t.flag("aead", False))
     mesh_t.done()
+    od_t = root.sub("odcas")
+    odcas = Odcas(od_t.flag("reactive", False), od_t.flag("strategic", True), od_t.num("range_m", 40.0, 1, 500),
+                  od_t.num("fov_deg", 360.0, 1, 360), od_t.num("sigma_m", 0.3, 0, 10), od_t.num("sigma_v", 0.3, 0, 10),
+                  od_t.num("dropout", 0.05, 0, 1), od_t.num("latency_s", 0.1, 0, 2), od_t.num("rate_hz", 20.0, 1, 100))
+    od_t.done()
     geofence = _geofence(root.sub("geofence"), origin)
     faults = _faults(root, agents.count, duration)
     targets = _targets(root.sub("targets"))
@@ -534,8 +555,8 @@ def _build(root: _Table, default_name: str) -> Scenario:
     root.done()
     return Scenario(
         name=name, description=description, duration_s=duration, seed=seed, origin=origin, agents=agents,
-        area=area, camera=camera, wind=wind, mesh=mesh, geofence=geofence, faults=faults, targets=targets,
-        params=params, source=root.source,
+        area=area, camera=camera, wind=wind, mesh=mesh, odcas=odcas, geofence=geofence, faults=faults,
+        targets=targets, params=params, source=root.source,
     )  # fmt: skip
 
 
@@ -886,6 +907,7 @@ def scenario_to_toml(sc: Scenario) -> str:
     table("camera", {"altitude_m": sc.camera.altitude_m, "footprint_m": sc.camera.footprint_m, "speed_ms": sc.camera.speed_ms})
     table("wind", {"n": sc.wind.n, "e": sc.wind.e, "gust": sc.wind.gust})
     table("mesh", {"loss": sc.mesh.loss, "delay_s": sc.mesh.delay_s, "range_m": sc.mesh.range_m, "aead": sc.mesh.aead})
+    table("odcas", dict(vars(sc.odcas)))
     table("geofence", {"polygon": sc.geofence.polygon, "alt_min_m": sc.geofence.alt_min_m, "alt_max_m": sc.geofence.alt_max_m,
                        "margin_m": sc.geofence.margin_m})  # fmt: skip
     table("targets", {"count": sc.targets.count, "positions": sc.targets.positions})

@@ -59,6 +59,7 @@ from sitl_core.mav import MavEndpoint
 from swarm_sitl import attacks
 from swarm_sitl.executor import SECURITY_LINK_COUNTERS, SECURITY_SCM_COUNTERS, LockstepPort, ScenarioExecutor
 from swarm_sitl.metrics import SafetyWatch
+from swarm_sitl.proximity import ProximityParams, ProximitySensor
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id, vehicle_params
 from swarm_sitl.summarize import SILENT_KINDS
@@ -76,6 +77,7 @@ NOT_AN_AGENT = -1
 EventSink = Callable[[dict[str, Any]], None]
 Key = tuple[int, int, int, int]
 Keys = Callable[[str, int | None], bytes]
+Truth = tuple[int, tuple[float, float, float], tuple[float, float, float]]  # agent, (n, e, up), (vn, ve, vup)
 
 
 def tick_rates(fmu_params: FmuParams, config: SwarmConfig) -> dict[str, int]:
@@ -138,6 +140,7 @@ class Snap(NamedTuple):
     digest: int
     new_cells: tuple[int, ...]  # cells this agent searched since its last snap
     bundle: tuple[int, ...]
+    vel: tuple[float, float, float]  # NED m/s
 
 
 @dataclass
@@ -150,6 +153,7 @@ class PeriodIn:
     taps: list[tuple[int, bytes]] = field(default_factory=list)  # every companion frame of the last period
     epochs: list[int] = field(default_factory=list)  # every agent's market epoch at its last snap
     flush: bool = False
+    truth: list[Truth] = field(default_factory=list)  # airborne agents at the last mesh tick (proximity sensors)
 
 
 @dataclass
@@ -347,6 +351,13 @@ class AgentGroup:
         self.executor = ScenarioExecutor(scenario.faults, LockstepPort(cast("World", _PortView(self))), agents=members)
         self._cells_sent = dict.fromkeys(self._by_index, 0)
         self._snaps: list[tuple[int, list[Snap]]] = []
+        # Reactive OD&CAS: each agent's proximity sensor sees the others' ground truth as of the last mesh
+        # tick (at most one mesh period old, part of its latency), whichever worker they run in.
+        od = scenario.odcas
+        sensor = ProximityParams(od.range_m, od.fov_deg, od.sigma_m, od.sigma_v, od.dropout, od.latency_s, od.rate_hz)
+        self.sensors = {i: ProximitySensor(sensor, np.random.default_rng([scenario.seed, 7727, i]))
+                        for i in members} if od.reactive else {}
+        self.truth: list[Truth] = []
 
     def agent(self, index: int) -> Agent:
         return self._by_index[index]
@@ -436,6 +447,8 @@ class AgentGroup:
             self.flush()
         if pin.epochs:
             self.peer_epochs = pin.epochs
+        if self.sensors:
+            self.truth = pin.truth
         self.mesh.take(pin.deliveries, pin.taps)
         for k in range(pin.k0, pin.k1):
             self._tick(k)
@@ -463,11 +476,21 @@ class AgentGroup:
                 a.gateway.poll(now)
                 a.autopilot.poll(now)
             if run_scm and a.scm_running:
+                if self.sensors:
+                    self._sense(a, now)
                 a.scm.step(now)
         if run_scm or k % every["watch"] == 0 or k % every["digest"] == 0:
             self._snaps.append((k, [self._snap(a) for a in self.agents]))
         self.phase = ATTACKS
         self.attacks.step(now)
+
+    def _sense(self, a: Agent, now: float) -> None:
+        """Agent a's proximity sensor scans (its own state live, the others' from the boundary's truth)
+        and its companion gets the newest picture that has come through the sensor's latency."""
+        sensor = self.sensors[a.index]
+        n, e, d = a.pos_swarm()
+        sensor.scan(now, (n, e, -d), a.vehicle.fdm.psi, [t for t in self.truth if t[0] != a.index])
+        a.scm.sense(sensor.delivered_t, sensor.contacts(now))
 
     def _snap(self, a: Agent) -> Snap:
         st, scm = a.vehicle.state, a.scm
@@ -479,7 +502,7 @@ class AgentGroup:
             self._cells_sent[a.index] = len(searched)
         return Snap(a.index, a.pos_swarm(), st.euler[0], st.euler[1], st.crashed, st.crash_reason, st.landed,
                     st.mode.name, st.battery.soc, a.fmu.vector.as_list(), scm.role.name if a.scm_running else "LOST",
-                    a.scm_running, scm.epoch, scm.cleared_epoch, scm.digest, new, scm.bundle)
+                    a.scm_running, scm.epoch, scm.cleared_epoch, scm.digest, new, scm.bundle, st.vel_ned)
 
     def _apply_faults(self, now: float) -> None:
         """The scenario's due faults, through the executor every mode shares (swarm_sitl/executor.py)."""
@@ -491,7 +514,7 @@ class AgentGroup:
         return [{"index": a.index, "security": agent_security(a), "targets_found": dict(a.scm.targets_found),
                  "clearings": a.scm.market.stats.clearings, "scm_running": a.scm_running,
                  "crashed": a.vehicle.state.crashed, "searched": list(a.scm.searched_by_me),
-                 "bundle": a.scm.bundle} for a in self.agents]
+                 "bundle": a.scm.bundle, "odcas": odcas_report(a, self.sensors.get(a.index))} for a in self.agents]
 
     def flush(self) -> None:
         """Push the group's streaming files (tlogs, SMI captures) to the OS."""
@@ -524,6 +547,15 @@ class AgentGroup:
         for f in self.tlogs:
             attempt(f.close)
         return first[0] if first else None
+
+
+def odcas_report(a: Agent, sensor: ProximitySensor | None) -> dict[str, Any]:
+    """The reactive layer's figures: its proximity sensor's scans and detections, the layer's activations,
+    τ_OD per activation, avoiding setpoints, refused contacts."""
+    od = a.scm.odcas
+    return {"scans": sensor.scans if sensor else 0, "detections": sensor.detections if sensor else 0,
+            "activations": od.activations, "setpoints": od.setpoints, "bad_contacts": od.bad_contacts,
+            "tau_od_s": list(od.tau_od_s)}
 
 
 def agent_security(a: Agent) -> dict[str, int]:
@@ -743,6 +775,7 @@ class World:
         self._reports: list[dict[str, Any]] | None = None
         self._attacked = [bool(attacks_of(scenario, p)) for p in parts]
         self._seq = 0
+        self._truth: list[Truth] = []  # airborne agents at the last mesh tick, for the proximity sensors
 
     # ------------------------------------------------------------------------ running
     def run(self, duration_s: float | None = None, progress: Callable[[float], None] | None = None) -> float:
@@ -784,21 +817,28 @@ class World:
     def _send(self, k0: int, k1: int) -> None:
         epochs = [s.epoch if s is not None else 0 for s in self.snaps]
         flush, self._flush_due = self._flush_due, False
+        truth = self._truth if self.sc.odcas.reactive else []
         for g, members, attacked in zip(self._groups, self._members, self._attacked, strict=True):
             lo, hi = members[0], members[-1]
             mine = self._deliveries if len(self._groups) == 1 else [d for d in self._deliveries if lo <= d[0] <= hi]
-            g.send(PeriodIn(k0, k1, mine, self._taps if attacked else [], epochs if attacked else [], flush))
+            g.send(PeriodIn(k0, k1, mine, self._taps if attacked else [], epochs if attacked else [], flush, truth))
         self._deliveries, self._taps = [], []
 
     def _air(self, outs: list[PeriodOut], k0: int, times: list[float]) -> None:
         """Put the period's frames on the air in (tick, phase, agent, order); take what is due next tick."""
         items: list[tuple[Any, ...]] = [it for o in outs for it in o.air]
         scm_every = self.every["scm"]
+        truth: dict[int, Truth | None] = {}  # each agent's state at its last mesh tick of the period
         for o in outs:
             for k, snaps in o.snaps:
                 if k % scm_every == 0:
                     for s in snaps:
                         items.append(((k, POSITIONS, s.agent, 0), "pos", s.pos))
+                        airborne = not s.landed and not s.crashed
+                        truth[s.agent] = (s.agent, (s.pos[0], s.pos[1], -s.pos[2]),
+                                          (s.vel[0], s.vel[1], -s.vel[2])) if airborne else None
+        if truth:
+            self._truth = [t for i in sorted(truth) if (t := truth[i]) is not None]
         items.sort(key=lambda it: it[0])
         mesh, taps = self.mesh, self._taps
         for it in items:
