@@ -27,7 +27,6 @@ NOMINAL_H = ["NOMINAL", "NOMINAL", "NOMINAL"]
 LOST_H = ["FAILED", "FAILED", "FAILED"]
 MAX_TILT_DEG = 30.0
 SILENT_KINDS = ("agent_loss", "scm_crash", "scm_freeze")
-ATTACK_KINDS = ("forged_health", "forged_bid", "replay")
 
 Event = dict[str, Any]
 
