@@ -20,6 +20,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.api import GeoPoint, MissionItem
+from swarm_proto.errors import SwarmError
 from swarm_proto.geo import geo_to_ned
 
 M = mavlink2
@@ -36,7 +37,7 @@ _GLOBAL_REL = frozenset({M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_REL
 _LOCAL = frozenset({M.MAV_FRAME_LOCAL_NED})
 
 
-class MissionError(ValueError):
+class MissionError(SwarmError, ValueError):
     """An item the vehicle cannot fly; `result` is the MAV_MISSION_RESULT to answer with."""
 
     def __init__(self, text: str, result: int = M.MAV_MISSION_ERROR) -> None:
