@@ -3,7 +3,8 @@
     python bench/bench_lockstep_scale.py [--agents 4,8,16,32] [--warmup 20] [--measure 10]
                                          [--workers N] [--baseline REV] [--after REV] [--rounds 1]
 
-Flies `conops-motor-fault` widened to each swarm size (`with_agents`) for `--warmup` simulated seconds
+Flies `conops-motor-fault` widened to each swarm size (`with_agents`; the geofence ceiling raised so the
+RTB corridors of 32 agents fit) for `--warmup` simulated seconds
 (take-off, until the swarm searches), then times `--measure` simulated seconds, each measurement in a
 fresh process. Per size it runs, one after the other so the machine's load falls on all alike:
 
@@ -20,6 +21,7 @@ each component in CPU time (process_time, this process only) before and after, w
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import statistics
@@ -50,7 +52,11 @@ def child(agents: int, warmup: float, measure: float, workers: int, split: bool)
     from swarm_sitl.scenario import load_scenario, with_agents, with_overrides
     from swarm_sitl.world import PHYSICS_HZ, World
 
-    sc = with_overrides(with_agents(load_scenario("conops-motor-fault"), agents), duration_s=warmup + measure)
+    sc = load_scenario("conops-motor-fault")
+    top = 25.0 + 2.0 * (agents - 1) + 10.0  # the RTB corridors of a large swarm (25 m + 2 m per agent) under the fence
+    if sc.geofence.alt_max_m < top:
+        sc = dataclasses.replace(sc, geofence=dataclasses.replace(sc.geofence, alt_max_m=top))
+    sc = with_overrides(with_agents(sc, agents), duration_s=warmup + measure)
     kwargs: dict[str, Any] = {}
     if "workers" in inspect.signature(World.__init__).parameters:
         kwargs["workers"] = workers
@@ -94,7 +100,10 @@ def measure_in(tree: Path, agents: int, a: argparse.Namespace, workers: int, spl
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", str(agents), "--warmup", f"{a.warmup:g}",
            "--measure", f"{a.measure:g}", "--workers", str(workers)] + (["--split"] if split else [])
     env = {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"}
-    res = subprocess.run(cmd, cwd=tree, env=env, check=True, capture_output=True, text=True)
+    res = subprocess.run(cmd, cwd=tree, env=env, check=False, capture_output=True, text=True)
+    if res.returncode != 0:
+        last = (res.stderr.strip().splitlines() or ["no output"])[-1]
+        raise SystemExit(f"{tree} with {agents} agents, {workers} workers: {last}")
     return dict(json.loads(res.stdout.strip().splitlines()[-1]))
 
 
@@ -139,7 +148,7 @@ def main() -> None:
                 cells["after1"].append(measure_in(after, n, a, 1, True))
                 cells["afterN"].append(measure_in(after, n, a, workers, False))
             rows.append((n, cells))
-            print(f"{n} agents done", file=sys.stderr)
+            print(f"{n} agents: " + json.dumps(cells), file=sys.stderr, flush=True)  # a long run keeps what it has
     finally:
         for path in trees:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], check=False,
