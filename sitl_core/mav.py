@@ -230,7 +230,8 @@ class MavEndpoint:
             self.counters.received += 1
             if self._admit(m):
                 accepted.append(m)
-                self._log(bytes(m.get_msgbuf()))
+                if self.tlog is not None:
+                    self._log(bytes(m.get_msgbuf()))
         if self._parser.buf_len() > 0 and not msgs:
             # A truncated frame with nothing after it; datagrams carry whole frames, so drop it.
             self._reset_parser()

@@ -75,6 +75,7 @@ SETTLE_S = 2.0  # contained: still within limits this long after the enforcement
 POST_S = 20.0  # the window never runs longer than this after the onset
 TAKEOFF_TIMEOUT_S = 40.0
 WARM_SPINUP_S = 1.5  # warm start: the vehicle alone hovers this long (rotors spin up, wind tilt settles)
+PRIME_S = 2.5  # warm start: the whole stack runs at least this long before the onset (> STARTUP_GRACE_S = 2 s)
 STARTS = ("warm", "cold")
 LANE_M = 10.0  # the neighbour's lane: one camera footprint to the side
 ENV_XTRACK_M = 5.0  # envelope of an undetected fault: half a lane off the planned track ...
@@ -88,6 +89,7 @@ TURN_ACCEL = 2.0  # m/s², centripetal acceleration of the carrot in a turn (abo
 MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_SET_MODE = 400, 22, 176
 MAV_MODE_BASE, POSITION_ONLY, MAV_FRAME_LOCAL_NED = 129, 0x0DF8, 1
 SCM_COMPID = 191
+_COMPANION_READS = frozenset({0, 33})  # HEARTBEAT, GLOBAL_POSITION_INT
 _ids = itertools.count()
 
 
@@ -273,7 +275,15 @@ class ScriptedCompanion:
             n, e, -alt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
     def _read(self) -> None:
-        for m in self.ep.recv():
+        for dg in self.ep.link.recv():
+            # One MAVLink 2 frame per datagram: skip (unparsed) the telemetry this script never reads.
+            if len(dg) > 9 and dg[0] == 0xFD and len(dg) == 12 + dg[1] + (13 if dg[2] & 1 else 0) \
+                    and (dg[7] | dg[8] << 8 | dg[9] << 16) not in _COMPANION_READS:
+                continue
+            self._handle(self.ep.parse(dg))
+
+    def _handle(self, msgs: list[Any]) -> None:
+        for m in msgs:
             if m.get_srcSystem() != self.sysid:
                 continue
             kind = m.get_type()
@@ -388,6 +398,7 @@ class Harness:
         self.envelope: str | None = None
         self.end_reason = "window"
         self._fcs_silent = False
+        self.stack_t0 = 0.0  # when the whole stack started (the warm start's vehicle-only part ends)
 
     # ------------------------------------------------------------------ plumbing
     def _emit(self, source: str) -> Callable[[dict[str, Any]], None]:
@@ -480,26 +491,30 @@ class Harness:
         return self._result(now, k, time.perf_counter() - wall0, error)
 
     def _spin_up(self, watch_every: int) -> None:
-        """Warm start: the vehicle alone, hovering where the take-off would have ended, its offboard stream
-        fed directly (the companion's setpoint, at its rate) while the rotors spin up and the controller
-        settles. Then the whole stack starts, the companion as it is right after asking for OFFBOARD: it
-        streams the hover setpoint and starts the leg once the autopilot's HEARTBEAT reports OFFBOARD, so
-        SMI, FMU, gateway and autopilot see fault-free flight from their first frame until the onset."""
-        v, alt = self.vehicle, self.spec.altitude_m
+        """Warm start: the vehicle alone, its offboard stream fed directly (the companion's own setpoints,
+        at its rate): WARM_SPINUP_S hovering where the take-off would have ended while the rotors spin up
+        and the controller settles, then the leg from its start, until PRIME_S before the onset. Then
+        the whole stack starts (SMI node, FMU, gateway, autopilot, and the companion on its leg, streaming
+        the same carrot on), so it sees min(onset_s, PRIME_S) of fault-free flight before the fault."""
+        v, s, leg = self.vehicle, self.spec, self.leg
         sp_every = max(1, round(PHYSICS_HZ / SETPOINT_HZ))
+        leg_t0 = WARM_SPINUP_S
+        join = leg_t0 + max(0.0, s.onset_s - PRIME_S)
         j = 0
         now = self.clock.now
-        while now < WARM_SPINUP_S - 1e-9:
+        while now < join - 1e-9:
             now = self.clock.advance(self.dt)
             if j % sp_every == 0:
-                v.set_position_setpoint(0.0, 0.0, -alt)
+                n, e = leg.carrot(now - leg_t0)  # the hover point (the leg's start) until leg_t0
+                v.set_position_setpoint(n, e, -s.altitude_m)
             v.step()
             self.radio.step(now, v.radio.loss)
             if j % watch_every == 0:
                 self._watch(now)
             j += 1
         c = self.companion
-        c.stage, c._next_cmd, c._next_sp, c._next_hb = "offboard", now + 1.0, now, now
+        c.stage, c.leg_t0, c._next_sp, c._next_hb = "leg", leg_t0, now, now
+        self.stack_t0 = now
 
     def _watch(self, now: float) -> bool:
         """Ground truth at WATCH_HZ; True when the run can end."""
@@ -539,7 +554,7 @@ class Harness:
         s = self.spec
         out: dict[str, Any] = {"seed": s.seed, "spec": s.to_dict(), "sim_s": round(now, 3), "ticks": ticks,
                                "end": self.end_reason if error is None else "error", "error": error,
-                               "spurious": spurious_enforcements(self.events)}
+                               "spurious": spurious_enforcements(self.events), "stack_s": round(self.stack_t0, 3)}
         if self.onset_t is None:
             out["fault"] = None
         else:

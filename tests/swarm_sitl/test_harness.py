@@ -11,7 +11,17 @@ import pytest
 from sim_bridge.api import FaultKind
 from sim_bridge.vehicle import Vehicle
 from swarm_sitl.classify import Outcome, classify
-from swarm_sitl.harness import POST_S, SETTLE_S, WARM_SPINUP_S, Harness, Leg, RunSpec, result_digest, run_spec
+from swarm_sitl.harness import (
+    POST_S,
+    PRIME_S,
+    SETTLE_S,
+    WARM_SPINUP_S,
+    Harness,
+    Leg,
+    RunSpec,
+    result_digest,
+    run_spec,
+)
 
 
 def spec(kind: str, instance: int = 0, magnitude: float = 1.0, **kw: object) -> RunSpec:
@@ -55,8 +65,8 @@ def test_warm_start_skips_the_take_off_and_the_stack_sees_only_fault_free_flight
     st = warm.vehicle.state
     assert st.armed and not st.landed and st.mode.name == "OFFBOARD" and -st.pos_ned[2] == pytest.approx(15.0, abs=0.01)
     rw, rc = warm.run(), cold.run()
-    # the leg starts once the whole stack runs (the companion saw OFFBOARD in the autopilot's HEARTBEAT) ...
-    assert warm.companion.leg_t0 is not None and WARM_SPINUP_S <= warm.companion.leg_t0 < WARM_SPINUP_S + 1.0
+    # the leg starts after the spin-up (the cold start's once the companion saw OFFBOARD after its take-off) ...
+    assert warm.companion.leg_t0 == pytest.approx(WARM_SPINUP_S)
     assert cold.companion.leg_t0 is not None and cold.companion.leg_t0 > WARM_SPINUP_S + 3.0  # the take-off flown
     for h, r in ((warm, rw), (cold, rc)):
         f = r["fault"]
@@ -68,6 +78,19 @@ def test_warm_start_skips_the_take_off_and_the_stack_sees_only_fault_free_flight
     assert rc["fault"]["onset_s"] - cold.companion.leg_t0 == pytest.approx(2.0, abs=0.02)
     lw, lc = (r["fault"]["detected_s"] - r["fault"]["onset_s"] for r in (rw, rc))
     assert abs(lw - lc) < 0.05 and rw["sim_s"] < rc["sim_s"] - 3.0
+    assert rw["stack_s"] == pytest.approx(WARM_SPINUP_S, abs=0.01) and rc["stack_s"] == 0.0
+
+
+def test_a_late_onset_is_flown_by_the_vehicle_alone_until_the_stack_joins_prime_s_before_it() -> None:
+    h = Harness(spec("motor_efficiency", 4, 0.5, onset_s=4.6, phase="turn"))
+    r = h.run()
+    f = r["fault"]
+    assert h.companion.leg_t0 == pytest.approx(WARM_SPINUP_S)
+    assert f["onset_s"] - r["stack_s"] == pytest.approx(PRIME_S, abs=0.01)  # the stack's fault-free flight
+    assert f["onset_s"] - h.companion.leg_t0 == pytest.approx(4.6, abs=0.01)  # the fault as far into the leg
+    assert r["spurious"] == 0 and not [e for e in h.events if e["t"] < f["onset_s"] and e["source"] == "fmu"
+                                       and e["event"] in ("detection", "enforcement")]
+    assert classify(f).outcome is Outcome.COVERED and f["envelope_ok"]
 
 
 def test_an_unknown_start_is_refused() -> None:
