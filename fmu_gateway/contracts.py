@@ -23,6 +23,7 @@ Policy table (which row demands what):
 | MOTOR_STUCK_ON (masked motor still turns)  | ENFORCE_SAFE_ENVELOPE + CUT_ESC + LAND    |
 | V_CRIT, STALE_BATTERY                      | ENFORCE_SAFE_ENVELOPE + RTB               |
 | V_CRIT tripping during an RTB (§IV-C)      | ENFORCE_SAFE_ENVELOPE + LAND              |
+| SOC_MISMATCH (FHA F5)                      | ENFORCE_SAFE_ENVELOPE + RTB (V_CRIT later: LAND) |
 | STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
 | HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
 | HB_TIMEOUT, SNR, STALE_LINK (C_comm)       | RTB                                       |
@@ -185,6 +186,8 @@ def C_prop(  # noqa: N802
             demands.append(Demand(Action.DEGRADED_ALLOCATION, motor_cause(failed[0])))
         else:
             demands.append(Demand(Action.LAND, motors_beyond_quad_cause(failed)))
+    if f & Fault.SOC_MISMATCH and not f & (Fault.V_CRIT | Fault.STALE_BATTERY):
+        demands.append(Demand(Action.RTB, "SOC_MISMATCH"))  # the endurance the mission was planned on is unknown
     if f & (Fault.V_CRIT | Fault.STALE_BATTERY):
         cause = _first(f, Fault.V_CRIT | Fault.STALE_BATTERY)
         rtb_before = (returning or state.latched_mode is Action.RTB) and state.causes.get("RTB") not in BATTERY_CAUSES
@@ -270,9 +273,9 @@ def evaluate_contracts(
     return state, changed + c
 
 
-BATTERY_CAUSES = ("V_CRIT", "STALE_BATTERY")
+BATTERY_CAUSES = ("V_CRIT", "STALE_BATTERY")  # an RTB the low pack itself demanded
 PROP_ROWS = (
-    Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.FC_OUTPUT | Fault.MOTOR_STUCK_ON | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
+    Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE | Fault.FC_OUTPUT | Fault.MOTOR_STUCK_ON | Fault.SOC_MISMATCH | Fault.V_CRIT | Fault.STALE_MOTORS | Fault.STALE_BATTERY | Fault.STALE_FCS | Fault.FCS_FAULT
 )
 
 

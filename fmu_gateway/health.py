@@ -65,6 +65,7 @@ class Fault(enum.IntFlag):
     ROTOR_DIVERGENCE = 1 << 13  # rotation the reported rotor speeds do not explain, with a current step
     FC_OUTPUT = 1 << 14  # the flight computer's motor outputs disagree with its own rate law (CMD/MON)
     MOTOR_STUCK_ON = 1 << 15  # a motor commanded off (masked) keeps turning: hex-to-quad cannot balance it
+    SOC_MISMATCH = 1 << 16  # FHA F5: the gauge's SoC disagrees with the charge drawn since the first report
 
 
 NAV, PROP, COMM = "nav", "prop", "comm"
@@ -75,6 +76,7 @@ FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
     Fault.ROTOR_DIVERGENCE: (PROP, Sigma.DEGRADED),
     Fault.FC_OUTPUT: (PROP, Sigma.DEGRADED),
     Fault.MOTOR_STUCK_ON: (PROP, Sigma.DEGRADED),
+    Fault.SOC_MISMATCH: (PROP, Sigma.DEGRADED),
     Fault.V_CRIT: (PROP, Sigma.DEGRADED),
     Fault.STALE_MOTORS: (PROP, Sigma.DEGRADED),
     Fault.STALE_BATTERY: (PROP, Sigma.DEGRADED),
@@ -355,6 +357,11 @@ class HealthDeriver:
         self._i_t: float | None = None  # last BMS sample seen
         self._i_ref = math.nan
         self._i_steps: list[float] = []  # times of current steps in the last 0.2 s
+        self._soc0 = math.nan  # the gauge's first report (%), and the charge drawn since (Ah)
+        self._ah = 0.0
+        self._i_prev = math.nan
+        self._soc_db = Debounce(p.N_PERSIST_SOC)
+        self.soc_estimate = math.nan  # %: soc0 - drawn / capacity
         self.max_residual_alpha = 0.0  # largest airborne rotor-torque residual seen while nothing tripped
         self._pending = 0
         self._report = HealthReport(HealthVector(), Fault.NONE, Fault.NONE, frozenset())
@@ -506,6 +513,13 @@ class HealthDeriver:
         i = s.i_batt
         if not math.isfinite(i):  # a NaN current is no evidence either way
             return
+        if math.isfinite(s.soc) and not math.isfinite(self._soc0):
+            self._soc0 = s.soc
+        elif self._i_t is not None and math.isfinite(self._i_prev):
+            self._ah += 0.5 * (i + self._i_prev) * (t - self._i_t) / 3600.0  # trapezoid
+        self._i_prev = i
+        if math.isfinite(self._soc0):
+            self.soc_estimate = self._soc0 - 100.0 * self._ah / self.p.BAT_CAPACITY_AH
         if self._i_t is None or not math.isfinite(self._i_ref):
             self._i_ref = i
         else:
@@ -546,6 +560,9 @@ class HealthDeriver:
         self._pending = 0
         if s.battery_t is not None and self._batt_db.update(s.v_batt <= p.V_CRIT):
             active |= _V_CRIT
+        if s.battery_t is not None and math.isfinite(self.soc_estimate) and self._soc_db.update(
+                not abs(s.soc - self.soc_estimate) <= p.SOC_DIFF_MAX):  # a NaN report disagrees
+            active |= _SOC
         if s.gnss_t is not None:
             if self._hdop_db.update(not s.hdop <= p.HDOP_MAX):  # NaN HDOP counts as bad
                 active |= _HDOP
@@ -605,6 +622,7 @@ class HealthDeriver:
 
 _RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)
 _ROTOR, _FC_OUTPUT, _STUCK = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT), int(Fault.MOTOR_STUCK_ON)
+_SOC = int(Fault.SOC_MISMATCH)
 _PROP_PHYSICAL = _RPM | _ROTOR | _STUCK  # rotor faults: the control saturation they cause is no FC fault
 I_REF_TAU_S = 0.2  # s, the current average a step is measured against
 I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)

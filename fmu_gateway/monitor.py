@@ -332,8 +332,9 @@ class SafetyMonitor:
         self._repeat_scm = max(0, self._repeat_scm - 1)
         if repeat or self._due[smi.FMU_SCM_STATUS].due(now):
             self.ep.send_seq(smi.FMU_SCM_STATUS, [
-                int(vec.nav), int(vec.prop), int(vec.comm), rep.failed_motor, faults, int(sup.mode), int(sup.envelope),
-                int(sup.allocation), sup.motor_mask, sup.v_safe, sup.rtb_alt, self._revision,
+                int(vec.nav), int(vec.prop), int(vec.comm), rep.failed_motor, faults & 0xFFFF, int(sup.mode),
+                int(sup.envelope), int(sup.allocation), sup.motor_mask, sup.v_safe, sup.rtb_alt, self._revision,
+                faults >> 16,
             ], now)
         if self._attest_key is None:
             return

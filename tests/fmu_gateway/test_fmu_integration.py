@@ -198,3 +198,12 @@ def test_low_battery_during_a_swarm_rtb_lands() -> None:
     assert rig.fmu.supervision.mode is Action.LAND and rig.fmu.contracts.causes["LAND"] == "V_CRIT during RTB"
     assert rig.v.state.mode is FlightMode.AUTO_LAND
     rig.close()
+
+
+def test_a_state_of_charge_report_that_disagrees_with_the_charge_drawn_returns() -> None:
+    rig = Rig().fly()
+    rig.v.inject_fault(FaultKind.SOC_WRONG, 0, 0.6)  # the gauge jumps to 60 % of a nearly full pack (F5)
+    rig.run(2.0)
+    assert "SOC_MISMATCH" in {d.fault for d in rig.fmu.detections}
+    assert rig.fmu.supervision.mode is Action.RTB and rig.v.state.mode is FlightMode.AUTO_RTL
+    rig.close()

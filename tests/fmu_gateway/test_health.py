@@ -193,3 +193,24 @@ def test_one_near_zero_vbus_sample_does_not_blind_the_rpm_check() -> None:
         meas = [3840.0] * 4 + [3840.0 * 0.775, 3840.0]  # motor 5 loses 40 % thrust
         h.on_motor_sample(cmd, meas, p.dt, 23.0)
     assert 5 in h.failed_motors and k * p.dt <= 0.05, f"detected after {k * p.dt:.3f} s (onset {onset:.2f})"
+
+
+def test_a_gauge_that_keeps_reporting_full_while_the_pack_depletes_is_caught() -> None:
+    # FHA F5 (incorrect state-of-charge reporting -> unexpected depletion): on main the FMU read no SoC
+    p = FmuParams()
+    h = HealthDeriver(p, 0.0)
+    s = Signals(v_batt=23.0, i_batt=70.0, soc=98.0)
+    t, first = 0.0, None
+    while t < 150.0 and first is None:
+        t = round(t + p.dt, 6)
+        if round(t / p.dt) % 5 == 0:
+            s.battery_t = t  # 50 Hz BATTERY, the gauge stuck at 98 %
+        for name in ("motors_t", "gnss_t", "link_t", "fcs_t", "rates_t"):
+            setattr(s, name, t)
+        s.hdop, s.fix_type, s.snr_db = 0.8, 3, 30.0
+        if h.evaluate(t, s).faults & Fault.SOC_MISMATCH:
+            first = t
+    drawn_pct = 100.0 * 70.0 * p.N_PERSIST_SOC * p.dt / 3600.0 / p.BAT_CAPACITY_AH
+    want = p.SOC_DIFF_MAX / (100.0 * 70.0 / 3600.0 / p.BAT_CAPACITY_AH)  # s until the gap is SOC_DIFF_MAX
+    assert first is not None and want <= first <= want + p.N_PERSIST_SOC * p.dt + 0.1 + drawn_pct
+    assert h.evaluate(t, s).vector.prop == Sigma.DEGRADED
