@@ -1,12 +1,14 @@
 """FMU latency benchmark: detect and detect+enforce latency over injected faults, in lockstep.
 
-    python bench/bench_fmu_latency.py [--faults 200] [--nominal-s 600] [--seed 1] [--scheme local]
+    python bench/bench_fmu_latency.py [--faults 200] [--paths 5] [--nominal-s 600] [--seed 1] [--scheme local]
 
 One agent — JSBSim Vehicle + SmiNode + SafetyMonitor + ScmPort on one in-process python-can bus —
 stepped together at 250 Hz (the order the lockstep world uses). For each injected motor fault:
   detect          = detected_s - onset  (the FMU declared it)
   detect+enforce  = enforced_s - onset  (FCS_STATUS shows the commanded action in effect)
 beside the paper's budgets (50 ms / 100 ms) and tau_max computed from the vehicle's own parameters.
+Then every detection path (issue 13: rotor-torque residual + current step, CMD/MON of the flight
+computer's output, stuck masked motor) with the faults it is for, latency per path against 50 ms.
 Then nominal flight (repositions, wind, gusts, sensor noise) counting spurious enforcements, and the
 SMI's CPU cost per simulated second for the local:// and virtual:// buses side by side.
 Timings printed here are measurements on this machine, not assertions.
@@ -138,6 +140,45 @@ def campaign(n: int, seed: int, scheme: str) -> tuple[list[Sample], Agent]:
         agent.restore()
         agent.run(3.0)  # back to the hexa allocation and the hold point before the next fault
     return out, agent
+
+
+# Detection paths (issue 13): fault kind, instance, magnitude range, the health row that must catch it.
+# (label, kind, instance (0 = random motor), (lo, hi) magnitude, expected row, ESC telemetry frozen first)
+PATHS: tuple[tuple[str, FaultKind, int, tuple[float, float], str, bool], ...] = (
+    ("motor -30..60 %", FaultKind.MOTOR_EFFICIENCY, 0, (0.3, 0.6), "RPM_MISMATCH", False),
+    ("prop damage 30..60 %", FaultKind.PROP_DAMAGE, 0, (0.3, 0.6), "ROTOR_DIVERGENCE", False),
+    ("ESC frozen + motor off", FaultKind.MOTOR_EFFICIENCY, 0, (1.0, 1.0), "ROTOR_DIVERGENCE", True),
+    ("FC output saturated", FaultKind.FC_OUTPUT_SATURATED, 0, (0.2, 1.0), "FC_OUTPUT", False),
+    ("FC alloc x0..0.5", FaultKind.FC_ALLOC_WRONG, 0, (0.0, 0.5), "FC_OUTPUT", False),
+    ("FC alloc x1.5..3", FaultKind.FC_ALLOC_WRONG, 0, (1.5, 3.0), "FC_OUTPUT", False),
+    ("FC output inverted", FaultKind.FC_OUTPUT_INVERTED, 1, (0.0, 0.0), "FC_OUTPUT", False),
+    ("FC output frozen", FaultKind.FC_OUTPUT_FROZEN, 1, (0.0, 0.0), "FC_OUTPUT", False),
+    ("motor stuck 30..80 %", FaultKind.MOTOR_STUCK, 0, (0.3, 0.8), "MOTOR_STUCK_ON", False),
+)
+
+
+def paths(n: int, seed: int, scheme: str) -> list[tuple[str, str, float | None, float | None, bool]]:
+    """n faults of every path, each on a fresh agent (their containments are one way: standby flight
+    computer, cut ESC, landing). Returns (label, row, detect, detect+enforce, crashed within 20 s)."""
+    rng = np.random.default_rng(seed + 7)
+    out: list[tuple[str, str, float | None, float | None, bool]] = []
+    for label, kind, inst, (lo, hi), row, freeze in PATHS:
+        for k in range(n):
+            a = Agent(f"{scheme}://bench-path-{label}-{k}", seed + 300 + k, PARAMS)
+            a.fly()
+            a.run(float(rng.uniform(0.3, 0.7)))
+            motor = inst or int(rng.integers(1, 7))
+            if freeze:
+                a.v.inject_fault(FaultKind.ESC_STALE, motor, 0.0)
+                a.run(0.02)
+            onset = a.v.state.t
+            a.v.inject_fault(kind, motor, float(rng.uniform(lo, hi)))
+            a.run(1.0)
+            det = next((d for d in a.fmu.detections if d.fault == row), None)
+            a.run(19.0)
+            out.append((label, row, None if det is None else det.detected_s - onset,
+                        None if det is None or det.enforced_s is None else det.enforced_s - onset, a.v.state.crashed))
+    return out
 
 
 def nominal(seconds: float, seed: int, scheme: str) -> dict[str, float]:
@@ -334,6 +375,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scheme", default="local", choices=["local", "virtual"])
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="FMU parameter override")
+    ap.add_argument("--paths", type=int, default=5, help="faults per detection path (issue 13), fresh agent each")
     ap.add_argument("--realtime", type=int, default=0, help="also N real-time faults (separate processes, ~12 s each)")
     a = ap.parse_args()
     global PARAMS
@@ -367,6 +409,20 @@ def main() -> int:
         print(f"detect+enforce p99 / TAU_MAX = {pct(enf_all, 99) / p.TAU_MAX:.2f};  "
               f"within 100 ms: {sum(e <= 0.1 for e in enf_all)}/{len(samples)}")
 
+    if a.paths:
+        w0 = time.perf_counter()
+        rows = paths(a.paths, a.seed, a.scheme)
+        print(f"\ndetection latency per path and fault, {a.paths} of each on a fresh agent "
+              f"({a.scheme}://, {time.perf_counter() - w0:.0f} s wall); paper: detect <= 50 ms, detect+enforce <= 100 ms")
+        hdr = f"{'fault':<24}{'caught by':<18}{'n':>3}{'missed':>7}{'det p50':>9}{'det max':>9}{'d+e max':>9}{'crash':>6}"
+        print(hdr + "\n" + "-" * len(hdr))
+        for label, *_rest in PATHS:
+            rs = [r for r in rows if r[0] == label]
+            det = [r[2] * 1000 for r in rs if r[2] is not None]
+            enf = [r[3] * 1000 for r in rs if r[3] is not None]
+            print(f"{label:<24}{rs[0][1]:<18}{len(rs):>3}{len(rs) - len(det):>7}{pct(det, 50):>8.1f}m"
+                  f"{max(det, default=math.nan):>8.1f}m{max(enf, default=math.nan):>8.1f}m{sum(r[4] for r in rs):>6}")
+
     w0 = time.perf_counter()
     nom = nominal(a.nominal_s, a.seed, a.scheme) if a.nominal_s > 0 else None
     if nom is not None:
@@ -386,7 +442,8 @@ def main() -> int:
     print("\nSMI cost per simulated second of one agent (CPU, node + FMU + SCM port), beside the vehicle:")
     for scheme in ("local", "virtual"):
         smi_ms, veh_ms = smi_cost(scheme)
-        print(f"  {scheme+'://':<11} SMI {smi_ms:6.1f} ms   vehicle {veh_ms:6.1f} ms   ratio SMI/vehicle {smi_ms / veh_ms:4.2f}")
+        print(f"  {scheme+'://':<11} SMI {smi_ms:6.1f} ms   vehicle {veh_ms:6.1f} ms   ratio SMI/vehicle {smi_ms / veh_ms:4.2f}"
+              f"   = {smi_ms * 1000 / PARAMS.FMU_RATE_HZ:5.0f} us per 250 Hz tick")
     return 0
 
 

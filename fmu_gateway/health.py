@@ -202,9 +202,9 @@ class CmdMon:
     Roll and pitch only: yaw authority is the first the mixer gives up, and hex-to-quad has none.
     """
 
-    def __init__(self, p: FmuParams, coeff: list[tuple[float, float, float]]) -> None:
+    def __init__(self, p: FmuParams, rotors: RotorTorque) -> None:
         self.p = p
-        self.coeff = coeff
+        self.rotors = rotors
         self.reset()
 
     def reset(self) -> None:
@@ -221,11 +221,7 @@ class CmdMon:
         i_q = self.i_q + ki * eq
         self.i_p = i_p = lim if i_p > lim else (-lim if i_p < -lim else i_p)
         self.i_q = i_q = lim if i_q > lim else (-lim if i_q < -lim else i_q)
-        out_p = out_q = 0.0
-        for (cp, cq, _), c in zip(self.coeff, rpm_cmd, strict=False):
-            c2 = c * c
-            out_p += cp * c2
-            out_q += cq * c2
+        out_p, out_q, _ = self.rotors.alpha_of(rpm_cmd)
         self.disagreement = (out_p - (p.MON_RATE_P * ep + i_p), out_q - (p.MON_RATE_P * eq + i_q))
         return self.disagreement
 
@@ -250,6 +246,7 @@ class RotorTorque:
             a = math.radians(30.0 + 60.0 * i)
             x, y, spin = p.ROTOR_ARM_M * math.cos(a), p.ROTOR_ARM_M * math.sin(a), 1.0 if i % 2 == 0 else -1.0
             self.coeff.append((-y * k / p.VEH_IXX, x * k / p.VEH_IYY, spin * p.ROTOR_K_Q * k / p.VEH_IZZ))
+        self._flat = tuple(x for c in self.coeff for x in c)
         self.w = p.ALPHA_WINDOW
         # Euler's equations: the body's own gyroscopic coupling (I_yy - I_zz) q r / I_xx etc.
         self._gyro_k = ((p.VEH_IYY - p.VEH_IZZ) / p.VEH_IXX, (p.VEH_IZZ - p.VEH_IXX) / p.VEH_IYY,
@@ -267,12 +264,7 @@ class RotorTorque:
         if dt is None or dt <= 0.0 or abs(dt - self._dt) > 1e-6:  # a lost or odd sample: restart the window
             self.reset()
             self._dt = dt if dt is not None and dt > 0.0 else 0.0
-        lp = lq = lr = 0.0
-        for (cp, cq, cr), w in zip(self.coeff, rpm, strict=False):
-            w2 = w * w
-            lp += cp * w2
-            lq += cq * w2
-            lr += cr * w2
+        lp, lq, lr = self.alpha_of(rpm)
         gp, gq, gr = gyro
         kp, kq, kr = self._gyro_k
         om, al, n = self._om, self._al, self.w
@@ -294,6 +286,15 @@ class RotorTorque:
         o0, o1 = om[0], om[-1]
         self.residual = ((o1[0] - o0[0]) / t - sp / n, (o1[1] - o0[1]) / t - sq / n, (o1[2] - o0[2]) / t - sr / n)
         return self.residual
+
+    def alpha_of(self, rpm: list[float]) -> tuple[float, float, float]:
+        """Angular acceleration (rad/s^2 per axis) six rotors at `rpm` make: unrolled, it runs at 250 Hz."""
+        c = self._flat
+        w0, w1, w2, w3, w4, w5 = rpm
+        s0, s1, s2, s3, s4, s5 = w0 * w0, w1 * w1, w2 * w2, w3 * w3, w4 * w4, w5 * w5
+        return (c[0] * s0 + c[3] * s1 + c[6] * s2 + c[9] * s3 + c[12] * s4 + c[15] * s5,
+                c[1] * s0 + c[4] * s1 + c[7] * s2 + c[10] * s3 + c[13] * s4 + c[16] * s5,
+                c[2] * s0 + c[5] * s1 + c[8] * s2 + c[11] * s3 + c[14] * s4 + c[17] * s5)
 
     def isolate(self, r: tuple[float, float, float], min_cos: float = 0.9) -> int:
         """The rotor (1..6) whose lost lift best explains residual `r` (roll/pitch direction), 0 if none fits."""
@@ -345,7 +346,7 @@ class HealthDeriver:
         self._fcs_db = Debounce(3)
         # correlated detection: rotor-torque residual (per FCS_RATES sample) and BMS current steps
         self._rotor = RotorTorque(p)
-        self._mon = CmdMon(p, self._rotor.coeff)
+        self._mon = CmdMon(p, self._rotor)
         self._mon_count = 0
         self.max_cmdmon = 0.0  # largest airborne CMD/MON disagreement seen while it had not tripped
         self._alpha_count = 0

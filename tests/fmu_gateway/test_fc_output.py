@@ -60,7 +60,7 @@ def test_a_motor_fault_is_no_flight_computer_fault() -> None:
 
 def test_mon_agrees_with_an_output_that_realises_the_rate_law() -> None:
     rt = RotorTorque(P)
-    mon = CmdMon(P, rt.coeff)
+    mon = CmdMon(P, rt)
     hover = [3840.0] * 6
     assert mon.update((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), hover, 0.004) == pytest.approx((0.0, 0.0), abs=1e-9)
     # an output whose roll torque is the opposite of what the rate error asks for
