@@ -27,6 +27,7 @@ Policy table (which row demands what):
 | STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
 | HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
 | HB_TIMEOUT, SNR, STALE_LINK (C_comm)       | RTB                                       |
+| GEOFENCE within FMU_GF_MARGIN / outside (C_fence) | RTB / LAND                         |
 | SCM heartbeat > TAU_TIMEOUT (watchdog)     | HOLD, then RTB after SCM_GRACE_S          |
 """
 
@@ -225,6 +226,17 @@ def C_comm(now: float, report: HealthReport, state: ContractState, params: FmuPa
     return _impose(state, demands, params)
 
 
+def C_fence(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
+    """Geofence containment (H-01, Table VII "Flight Core enforces geofencing limits"): the NAV solution
+    within FMU_GF_MARGIN of the edge ⇒ Mode ← RTB; already beyond the edge ⇒ Mode ← LAND (the way home
+    from outside is not known to be clear)."""
+    if not report.faults & Fault.GEOFENCE:
+        return _impose(state, [], params)
+    if report.fence_outside:
+        return _impose(state, [Demand(Action.LAND, "GEOFENCE: outside the fence")], params)
+    return _impose(state, [Demand(Action.RTB, "GEOFENCE: within the margin of the edge")], params)
+
+
 def scm_watchdog(
     now: float, t_last_scm_hb: float | None, state: ContractState, params: FmuParams
 ) -> tuple[ContractState, list[Demand]]:
@@ -266,7 +278,7 @@ def evaluate_contracts(
     if report.faults:  # with no fault the three contracts demand nothing (their own first line)
         state, c = C_prop(now, report, state, params, returning)
         changed += c
-        for contract in (C_nav, C_comm):
+        for contract in (C_nav, C_comm, C_fence):
             state, c = contract(now, report, state, params)
             changed += c
     state, c = scm_watchdog(now, t_last_scm_hb, state, params)

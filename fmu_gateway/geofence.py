@@ -53,6 +53,23 @@ class Geofence:
             return False
         return self.alt_min <= alt_rel <= self.alt_max and self.contains_ne(north, east)
 
+    def margin(self, north: float, east: float, alt_rel: float) -> float:
+        """Signed distance (m) to the nearest limit: positive inside (to the nearest edge or the
+        ceiling), negative outside; -inf for a non-finite point (fail closed). For the FMU's run-time
+        containment: a vehicle drifting towards the edge is seen before it crosses."""
+        if not all(math.isfinite(v) for v in (north, east, alt_rel)):
+            return -math.inf
+        d = math.inf
+        pts = self.polygon
+        for i in range(len(pts)):
+            (an, ae), (bn, be) = pts[i - 1], pts[i]
+            en, ee = bn - an, be - ae
+            length2 = en * en + ee * ee
+            t = 0.0 if length2 == 0.0 else max(0.0, min(1.0, ((north - an) * en + (east - ae) * ee) / length2))
+            d = min(d, math.hypot(north - an - t * en, east - ae - t * ee))
+        horizontal = d if self.contains_ne(north, east) else -d
+        return min(horizontal, self.alt_max - alt_rel)  # the floor is where it lands: no limit here
+
     def contains_segment_ne(self, n1: float, e1: float, n2: float, e2: float) -> bool:
         """The whole straight segment (n1, e1) -> (n2, e2) inside the polygon (boundary inclusive).
 

@@ -33,6 +33,7 @@ import enum
 import math
 from dataclasses import dataclass, field
 
+from fmu_gateway.geofence import Geofence
 from fmu_gateway.params import FmuParams
 from swarm_proto import smi as smi_facts
 
@@ -66,6 +67,7 @@ class Fault(enum.IntFlag):
     FC_OUTPUT = 1 << 14  # the flight computer's motor outputs disagree with its own rate law (CMD/MON)
     MOTOR_STUCK_ON = 1 << 15  # a motor commanded off (masked) keeps turning: hex-to-quad cannot balance it
     SOC_MISMATCH = 1 << 16  # FHA F5: the gauge's SoC disagrees with the charge drawn since the first report
+    GEOFENCE = 1 << 17  # H-01: the NAV solution within FMU_GF_MARGIN of the fence's edge or beyond it
 
 
 NAV, PROP, COMM = "nav", "prop", "comm"
@@ -77,6 +79,7 @@ FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
     Fault.FC_OUTPUT: (PROP, Sigma.DEGRADED),
     Fault.MOTOR_STUCK_ON: (PROP, Sigma.DEGRADED),
     Fault.SOC_MISMATCH: (PROP, Sigma.DEGRADED),
+    Fault.GEOFENCE: (NAV, Sigma.DEGRADED),  # where it is, it cannot fly the mission
     Fault.V_CRIT: (PROP, Sigma.DEGRADED),
     Fault.STALE_MOTORS: (PROP, Sigma.DEGRADED),
     Fault.STALE_BATTERY: (PROP, Sigma.DEGRADED),
@@ -135,6 +138,10 @@ class Signals:
     fcs_t: float | None = None
     fcs_ok: bool = True
     rates_t: float | None = None  # FCS_RATES
+    nav_t: float | None = None  # NAV: north, east (m from home), height above home
+    pos_n: float = math.nan
+    pos_e: float = math.nan
+    alt_rel: float = math.nan
     scm_t: float | None = None
     mesh_hb_age: float | None = None  # s at scm_t; None = no mesh heartbeat yet
 
@@ -162,6 +169,7 @@ class HealthReport:
     missing: Fault = Fault.NONE  # modules never heard from (past the grace): in the vector, not latched
     unisolated: bool = False  # ROTOR_DIVERGENCE whose direction fits no single rotor
     stuck_motors: frozenset[int] = frozenset()  # MOTOR_STUCK_ON: commanded off, still turning (1-based)
+    fence_outside: bool = False  # GEOFENCE tripped with the vehicle already beyond the edge
 
     @property
     def failed_motor(self) -> int:
@@ -174,6 +182,7 @@ VBUS_WINDOW = 64  # motor samples (256 ms at 250 Hz): covers a flight core refre
 # The SMI frame whose cycle time (GenMsgCycleTime in smi.dbc, the only place it is written) sets each
 # group's staleness limit.
 FCS_RATES = "FCS_RATES"  # DBC message name (gyro, rate setpoints, ground contact)
+NAV_FRAME = "NAV"  # DBC message name: the navigation solution (geofence containment)
 CYCLE_FRAME = {"motors": "MOTOR_RPM", "battery": "BATTERY", "gnss": "GNSS", "link": "LINK", "fcs": "FCS_STATUS",
                "rates": FCS_RATES, "scm": "SCM_HEARTBEAT"}
 
@@ -312,8 +321,11 @@ class RotorTorque:
 class HealthDeriver:
     """Derives H_i from signals. Call `on_motor_sample` for every motor frame, `evaluate` every tick."""
 
-    def __init__(self, params: FmuParams, start_t: float, cycles: dict[str, float] | None = None) -> None:
+    def __init__(
+        self, params: FmuParams, start_t: float, cycles: dict[str, float] | None = None, fence: Geofence | None = None
+    ) -> None:
         self.p = params
+        self.fence = fence  # None: no run-time containment (no fence configured)
         self.start_t = start_t
         self.cycles = dbc_cycles() if cycles is None else dict(cycles)
         self.reset(start_t)
@@ -362,6 +374,9 @@ class HealthDeriver:
         self._ah = 0.0
         self._i_prev = math.nan
         self._soc_db = Debounce(p.N_PERSIST_SOC)
+        self._gf_db = Debounce(p.N_PERSIST_GF)
+        self._fence_outside = False
+        self.fence_margin = math.inf  # m, at the last NAV sample
         self.soc_estimate = math.nan  # %: soc0 - drawn / capacity
         self.max_residual_alpha = 0.0  # largest airborne rotor-torque residual seen while nothing tripped
         self._pending = 0
@@ -561,6 +576,12 @@ class HealthDeriver:
         self._pending = 0
         if s.battery_t is not None and self._batt_db.update(s.v_batt <= p.V_CRIT):
             active |= _V_CRIT
+        if self.fence is not None and s.nav_t is not None:
+            m = self.fence.margin(s.pos_n, s.pos_e, s.alt_rel)
+            self.fence_margin = m
+            if self._gf_db.update(not m >= p.FMU_GF_MARGIN) and not self.latched & Fault.GEOFENCE:
+                active |= _GEOFENCE
+                self._fence_outside = not m >= 0.0
         if s.battery_t is not None and math.isfinite(self.soc_estimate) and self._soc_db.update(
                 not abs(s.soc - self.soc_estimate) <= p.SOC_DIFF_MAX):  # a NaN report disagrees
             active |= _SOC
@@ -581,15 +602,16 @@ class HealthDeriver:
         new = active & ~latched
         prev = self._report
         if new == 0 and missing == int(prev.missing) and len(self.failed_motors) == len(prev.failed_motors) \
-                and self._unisolated == prev.unisolated and len(self.stuck_motors) == len(prev.stuck_motors):
+                and self._unisolated == prev.unisolated and len(self.stuck_motors) == len(prev.stuck_motors) \
+                and self._fence_outside == prev.fence_outside:
             if prev.new:  # the previous report announced new faults; this one does not
                 self._report = HealthReport(prev.vector, self.latched, Fault.NONE, prev.failed_motors, prev.missing,
-                                            prev.unisolated, prev.stuck_motors)
+                                            prev.unisolated, prev.stuck_motors, prev.fence_outside)
             return self._report
         self.latched = Fault(latched | active)
         self._report = HealthReport(
             HealthVector.from_faults(self.latched | missing), self.latched, Fault(new), frozenset(self.failed_motors),
-            Fault(missing), self._unisolated, frozenset(self.stuck_motors),
+            Fault(missing), self._unisolated, frozenset(self.stuck_motors), self._fence_outside,
         )
         return self._report
 
@@ -623,7 +645,7 @@ class HealthDeriver:
 
 _RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)
 _ROTOR, _FC_OUTPUT, _STUCK = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT), int(Fault.MOTOR_STUCK_ON)
-_SOC = int(Fault.SOC_MISMATCH)
+_SOC, _GEOFENCE = int(Fault.SOC_MISMATCH), int(Fault.GEOFENCE)
 _PROP_PHYSICAL = _RPM | _ROTOR | _STUCK  # rotor faults: the control saturation they cause is no FC fault
 I_REF_TAU_S = 0.2  # s, the current average a step is measured against
 I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)

@@ -28,8 +28,10 @@ from fmu_gateway import attestation, smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
 from fmu_gateway.endpoint import SmiEndpoint
+from fmu_gateway.geofence import Geofence
 from fmu_gateway.health import (
     FCS_RATES,
+    NAV_FRAME,
     Fault,
     HealthDeriver,
     HealthReport,
@@ -44,7 +46,7 @@ EventSink = Callable[[dict[str, Any]], None]
 REJECTION_EVENT_PERIOD_S = 1.0  # a flood is reported once a second per reason, counted exactly
 SAMPLE_TIME_UNIT_S = 1e-4
 FAST_REPEATS = 3  # a changed FMU_SUPERVISORY / FMU_HEALTH goes out in this many consecutive ticks
-MODULE_FRAMES = {smi.MOTOR_RPM, FCS_RATES, smi.BATTERY, smi.GNSS, smi.LINK, smi.SCM_HEARTBEAT, smi.FCS_STATUS}
+MODULE_FRAMES = {smi.MOTOR_RPM, FCS_RATES, NAV_FRAME, smi.BATTERY, smi.GNSS, smi.LINK, smi.SCM_HEARTBEAT, smi.FCS_STATUS}
 _CMD_KEYS = tuple(f"RpmCmd{i}" for i in range(1, 7))
 _MEAS_KEYS = tuple(f"RpmMeas{i}" for i in range(1, 7))
 
@@ -116,6 +118,7 @@ class SafetyMonitor:
         start_t: float = 0.0,
         attest_key: Ed25519PrivateKey | None = None,
         epoch_unix: float = 0.0,
+        fence: Geofence | None = None,
     ) -> None:
         """`attest_key`: the FMU's own Ed25519 key (agent<i>.fmu-sign.key); with it the monitor signs its
         health vector for the mesh (fmu_gateway.attestation). `epoch_unix`: unix time of `now` = 0."""
@@ -127,7 +130,7 @@ class SafetyMonitor:
         self.events: list[dict[str, Any]] = []  # kept only when no on_event sink is given
         self._keep_events = on_event is None
         self._tick_now = start_t
-        self.health = HealthDeriver(self.params, start_t, dbc_cycles())
+        self.health = HealthDeriver(self.params, start_t, dbc_cycles(), fence)  # fence: run-time containment
         self.signals = Signals()
         self.contracts = ContractState()
         self.report = HealthReport(HealthVector(), Fault.NONE, Fault.NONE, frozenset())
@@ -224,6 +227,8 @@ class SafetyMonitor:
             self.health.on_rate_sample(now, (v["RateP"], v["RateQ"], v["RateR"]), s.rpm_meas, dt,
                                        bool(v["GroundContact"]), (v["RateSpP"], v["RateSpQ"], v["RateSpR"]),
                                        s.rpm_cmd if paired else None)
+        elif name == NAV_FRAME:
+            s.nav_t, s.pos_n, s.pos_e, s.alt_rel = now, v["PosN"], v["PosE"], v["AltRel"]
         elif name == smi.BATTERY:
             s.battery_t, s.v_batt, s.i_batt, s.soc = now, v["Voltage"], v["Current"], v["Soc"]
         elif name == smi.GNSS:

@@ -57,6 +57,9 @@ class FmuParams:
     HDOP_MAX: float = 5.0  # EPH = 3 m with the receiver's 0.6 m/HDOP (PX4 fails position at 5 m)
     GNSS_MIN_FIX: int = 3  # 3D fix required
     N_PERSIST_GNSS: int = 75  # ticks (0.3 s): at least 3 consecutive 10 Hz samples
+    # geofence containment at run time (H-01): the NAV solution against the fence
+    FMU_GF_MARGIN: float = 5.0  # m inside the edge (or below the ceiling) that counts as a breach: RTB
+    N_PERSIST_GF: int = 75  # ticks (0.3 s): three 10 Hz NAV samples
     # C_comm
     TAU_TIMEOUT: float = 2.0  # s, mesh heartbeat and SCM heartbeat timeout
     SNR_MIN: float = 6.0  # dB; the radio loses ~20 % of packets there, 50 % at 4 dB
@@ -88,13 +91,13 @@ class FmuParams:
             raise SmiConfigError("FMU_RATE_HZ, MOTOR_TAU and TAU_TIMEOUT must be positive")
         if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
                self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON,
-               self.N_PERSIST_STUCK, self.N_PERSIST_SOC) < 1:
+               self.N_PERSIST_STUCK, self.N_PERSIST_SOC, self.N_PERSIST_GF) < 1:
             raise SmiConfigError("persistence counts must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
                                    self.I_STEP, self.T_CORR, self.EPS_CMDMON, self.BAT_CAPACITY_AH,
-                                   self.SOC_DIFF_MAX)):  # NaN fails too
+                                   self.SOC_DIFF_MAX)) or not self.FMU_GF_MARGIN >= 0.0:  # NaN fails too
             raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, I_STEP, T_CORR, EPS_CMDMON, BAT_CAPACITY_AH and "
-                                 "SOC_DIFF_MAX must be positive")
+                                 "SOC_DIFF_MAX must be positive, FMU_GF_MARGIN not negative")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")
 

@@ -30,7 +30,7 @@ from fmu_gateway import smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action
 from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.health import FCS_RATES
+from fmu_gateway.health import FCS_RATES, NAV_FRAME
 from fmu_gateway.params import FmuParams
 from fmu_gateway.secoc import SmiAuth
 from sim_bridge.api import Allocation, CommandRefused, FlightMode, VehicleAPI
@@ -82,7 +82,7 @@ class SmiNode:
         self.on_event = on_event
         codec = self.ep.codec
         self._cycles = {n: _Cycle(codec.layout(n).cycle_s)
-                        for n in (smi.MOTOR_RPM, FCS_RATES, smi.BATTERY, smi.GNSS, smi.LINK, smi.FCS_STATUS)}
+                        for n in (smi.MOTOR_RPM, FCS_RATES, smi.BATTERY, smi.GNSS, NAV_FRAME, smi.LINK, smi.FCS_STATUS)}
         self._mode_ids = codec.choices(smi.FCS_STATUS, "Mode")
         self.supervision: dict[str, float] | None = None  # last authentic FMU_SUPERVISORY
         self.fmu_hb_t: float | None = None
@@ -192,6 +192,7 @@ class SmiNode:
             self.ep.send_seq(FCS_RATES, [*gyro, *rate_sp, sample, int(contact)], now)
         bat = due[smi.BATTERY].due(now)
         gnss = due[smi.GNSS].due(now)
+        nav = due[NAV_FRAME].due(now)
         link = due[smi.LINK].due(now)
         fcs_due = due[smi.FCS_STATUS].due(now)
         if self._fcs_report is not None:
@@ -200,7 +201,7 @@ class SmiNode:
             st = self.vehicle.state
             fcs = (st.fcs_ok and not st.crashed, st.mode, st.allocation, st.armed, st.landed, st.velocity_limit)
         fcs = (*fcs, getattr(self.vehicle, "esc_cut", 0), getattr(self.vehicle, "fc_channel", 0))
-        if not (bat or gnss or link or fcs_due or fcs != self._last_fcs):
+        if not (bat or gnss or nav or link or fcs_due or fcs != self._last_fcs):
             return  # the 4 ms in 5 that carry only MOTOR_RPM need no vehicle snapshot
         st = self.vehicle.state
         if bat:
@@ -209,6 +210,9 @@ class SmiNode:
         if gnss:
             g = st.gnss
             send(smi.GNSS, {"Hdop": g.hdop, "Satellites": g.satellites, "FixType": g.fix_type, "Eph": g.eph_m}, now)
+        if nav:  # the solution the flight core flies on (GNSS-aided estimate)
+            n, e, d = st.pos_est_ned
+            send(NAV_FRAME, {"PosN": n, "PosE": e, "AltRel": -d}, now)
         if link:
             age = self._link_hb_age
             hb = smi.NOT_AVAILABLE_U16 if age is None else min(age * 1000.0, smi.NOT_AVAILABLE_U16 - 1)

@@ -12,6 +12,7 @@ import math
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from fmu_gateway.bus import open_smi_bus
+from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
 from fmu_gateway.scm_port import ScmPort
@@ -26,7 +27,8 @@ _ids = itertools.count()
 
 
 class Rig:
-    def __init__(self, scheme: str = "local", seed: int = 1, params: FmuParams | None = None, agent: int = 0) -> None:
+    def __init__(self, scheme: str = "local", seed: int = 1, params: FmuParams | None = None, agent: int = 0,
+                 fence: Geofence | None = None) -> None:
         url = f"{scheme}://rig{next(_ids)}"
         self.url = url
         self.params = params or FmuParams()
@@ -34,7 +36,7 @@ class Rig:
         # Each node holds only the keys of its own trust boundaries, as in a run.
         self.node = SmiNode(self.v, open_smi_bus(url), SmiAuth({"smi-core": KEY}, agent), agent, self.params)
         self.fmu = SafetyMonitor(agent, open_smi_bus(url), SmiAuth({"smi-core": KEY, "smi-scm": SCM_KEY}, agent),
-                                 self.params, attest_key=ATTEST_KEY, epoch_unix=1.8e9)
+                                 self.params, attest_key=ATTEST_KEY, epoch_unix=1.8e9, fence=fence)
         self.scm = ScmPort(open_smi_bus(url), SmiAuth({"smi-scm": SCM_KEY}, agent), agent, self.params)
         self.scm_alive = True
         self.mesh_age: float | None = None
