@@ -26,6 +26,13 @@ from companion.odcas import Contact
 Vec3 = tuple[float, float, float]
 
 
+# Each parameter's accepted range: the one table the scenario loader and the sensor both check against.
+RANGES: dict[str, tuple[float, float]] = {
+    "range_m": (1.0, 500.0), "fov_deg": (1.0, 360.0), "sigma_m": (0.0, 10.0), "sigma_v": (0.0, 10.0),
+    "dropout": (0.0, 1.0), "latency_s": (0.0, 2.0), "rate_hz": (1.0, 100.0),
+}
+
+
 @dataclass(frozen=True)
 class ProximityParams:
     range_m: float = 40.0
@@ -37,9 +44,7 @@ class ProximityParams:
     rate_hz: float = 20.0
 
     def __post_init__(self) -> None:
-        checks = {"range_m": (1.0, 500.0), "fov_deg": (1.0, 360.0), "sigma_m": (0.0, 10.0), "sigma_v": (0.0, 10.0),
-                  "dropout": (0.0, 1.0), "latency_s": (0.0, 2.0), "rate_hz": (1.0, 100.0)}
-        for name, (lo, hi) in checks.items():
+        for name, (lo, hi) in RANGES.items():
             x = getattr(self, name)
             if not isinstance(x, int | float) or not math.isfinite(x) or not lo <= x <= hi:
                 raise ValueError(f"odcas.{name} must be {lo:g}..{hi:g}, got {x!r}")

@@ -42,6 +42,7 @@ from sitl_core.geometry import point_in_polygon
 from swarm_proto.errors import UserError
 from swarm_proto.faults import SwarmFaultKind
 from swarm_proto.geo import latlon_to_ne, ne_to_latlon
+from swarm_sitl.proximity import RANGES, ProximityParams
 
 DEFAULT_SCENARIO = "conops-motor-fault"
 VEHICLE_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in FaultKind)
@@ -179,17 +180,11 @@ class Mesh:
 
 @dataclass(frozen=True)
 class Odcas:
-    """The avoidance layers (`companion.odcas`, `swarm_sitl.proximity`): which are on, and the proximity sensor."""
+    """The avoidance layers (`companion.odcas`): which are on, and the proximity sensor (`swarm_sitl.proximity`)."""
 
     reactive: bool = False  # the reactive OD&CAS layer (sensor-fed); off by default in this release
     strategic: bool = True  # the planner's deconfliction (companion.separation, mesh-fed)
-    range_m: float = 40.0
-    fov_deg: float = 360.0
-    sigma_m: float = 0.3
-    sigma_v: float = 0.3
-    dropout: float = 0.05
-    latency_s: float = 0.1
-    rate_hz: float = 20.0
+    sensor: ProximityParams = ProximityParams()
 
 
 @dataclass(frozen=True)
@@ -544,9 +539,8 @@ def _build(root: _Table, default_name: str) -> Scenario:
                 mesh_t.flag("aead", False))
     mesh_t.done()
     od_t = root.sub("odcas")
-    odcas = Odcas(od_t.flag("reactive", False), od_t.flag("strategic", True), od_t.num("range_m", 40.0, 1, 500),
-                  od_t.num("fov_deg", 360.0, 1, 360), od_t.num("sigma_m", 0.3, 0, 10), od_t.num("sigma_v", 0.3, 0, 10),
-                  od_t.num("dropout", 0.05, 0, 1), od_t.num("latency_s", 0.1, 0, 2), od_t.num("rate_hz", 20.0, 1, 100))
+    sensor = ProximityParams(**{k: od_t.num(k, getattr(ProximityParams(), k), lo, hi) for k, (lo, hi) in RANGES.items()})
+    odcas = Odcas(od_t.flag("reactive", False), od_t.flag("strategic", True), sensor)
     od_t.done()
     geofence = _geofence(root.sub("geofence"), origin)
     faults = _faults(root, agents.count, duration)
@@ -907,7 +901,7 @@ def scenario_to_toml(sc: Scenario) -> str:
     table("camera", {"altitude_m": sc.camera.altitude_m, "footprint_m": sc.camera.footprint_m, "speed_ms": sc.camera.speed_ms})
     table("wind", {"n": sc.wind.n, "e": sc.wind.e, "gust": sc.wind.gust})
     table("mesh", {"loss": sc.mesh.loss, "delay_s": sc.mesh.delay_s, "range_m": sc.mesh.range_m, "aead": sc.mesh.aead})
-    table("odcas", dict(vars(sc.odcas)))
+    table("odcas", {"reactive": sc.odcas.reactive, "strategic": sc.odcas.strategic, **vars(sc.odcas.sensor)})
     table("geofence", {"polygon": sc.geofence.polygon, "alt_min_m": sc.geofence.alt_min_m, "alt_max_m": sc.geofence.alt_max_m,
                        "margin_m": sc.geofence.margin_m})  # fmt: skip
     table("targets", {"count": sc.targets.count, "positions": sc.targets.positions})

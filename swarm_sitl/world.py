@@ -59,7 +59,7 @@ from sitl_core.mav import MavEndpoint
 from swarm_sitl import attacks
 from swarm_sitl.executor import SECURITY_LINK_COUNTERS, SECURITY_SCM_COUNTERS, LockstepPort, ScenarioExecutor
 from swarm_sitl.metrics import SafetyWatch
-from swarm_sitl.proximity import ProximityParams, ProximitySensor
+from swarm_sitl.proximity import ProximitySensor
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id, vehicle_params
 from swarm_sitl.summarize import SILENT_KINDS
@@ -354,8 +354,7 @@ class AgentGroup:
         # Reactive OD&CAS: each agent's proximity sensor sees the others' ground truth as of the last mesh
         # tick (at most one mesh period old, part of its latency), whichever worker they run in.
         od = scenario.odcas
-        sensor = ProximityParams(od.range_m, od.fov_deg, od.sigma_m, od.sigma_v, od.dropout, od.latency_s, od.rate_hz)
-        self.sensors = {i: ProximitySensor(sensor, np.random.default_rng([scenario.seed, 7727, i]))
+        self.sensors = {i: ProximitySensor(od.sensor, np.random.default_rng([scenario.seed, 7727, i]))
                         for i in members} if od.reactive else {}
         self.truth: list[Truth] = []
 

@@ -7,11 +7,20 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import pytest
 from test_lockstep_workers import assert_same_run, fly
 
 from swarm_sitl.runfolder import RunFolder
 from swarm_sitl.runner import key_loader
-from swarm_sitl.scenario import Odcas, Scenario, load_scenario, with_overrides
+from swarm_sitl.scenario import (
+    Odcas,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+    scenario_to_toml,
+    with_overrides,
+)
 from swarm_sitl.world import World
 
 
@@ -44,3 +53,14 @@ def test_reactive_runs_are_the_same_with_one_and_two_workers(tmp_path: Path) -> 
     one = fly(sc, 1, tmp_path / "one", tmp_path / "keys")
     many = fly(sc, 2, tmp_path / "many", tmp_path / "keys")
     assert_same_run(one, many)
+
+
+def test_the_odcas_table_is_checked_field_by_field_and_round_trips() -> None:
+    with pytest.raises(ScenarioError, match=r"odcas\.dropout"):
+        parse_scenario("[odcas]\ndropout = 2.0\n", "bad.toml")
+    with pytest.raises(ScenarioError, match=r"odcas\.rnage_m"):
+        parse_scenario("[odcas]\nrnage_m = 30.0\n", "typo.toml")
+    sc = parse_scenario("[odcas]\nreactive = true\nstrategic = false\nrange_m = 25.0\nlatency_s = 0.2\n", "ok.toml")
+    assert sc.odcas.reactive and not sc.odcas.strategic and sc.odcas.sensor.range_m == 25.0
+    again = parse_scenario(scenario_to_toml(sc), "again.toml")
+    assert again.odcas == sc.odcas
