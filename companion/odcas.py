@@ -174,6 +174,7 @@ class ReactiveLayer:
         self.setpoints = 0  # avoiding setpoints sent
         self.bad_contacts = 0  # non-finite contacts refused
         self.tau_od_s: list[float] = []  # per activation: first conflicting scan -> first avoiding setpoint
+        self._holding = False  # holding on an undecidable picture (said once, not every step)
 
     def sense(self, scan_t: float, contacts: Sequence[Contact]) -> None:
         self.scan_t, self.contacts = scan_t, list(contacts)
@@ -196,8 +197,11 @@ class ReactiveLayer:
         v_pref = (dn * f, de * f)
         vd = max(-2.0, min(2.0, -(sp[2] - pos[2]) * self.p.k_pos))
         if len(good) < len(picture):  # an undecidable picture: stop and hold, do not guess
-            events.append(("odcas_bad_contact", {"refused": len(picture) - len(good)}))
+            if not self._holding:
+                events.append(("odcas_bad_contact", {"refused": len(picture) - len(good)}))
+            self._holding = True
             return (0.0, 0.0, vd), events
+        self._holding = False
         a = avoid(vel, v_pref, good, self.p.v_max, self.p.r_prot_m, self.p.tau_h_s)
         if a.velocity is None:
             if self.threat is not None:

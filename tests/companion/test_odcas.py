@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.odcas import R_PROT_M, Contact, avoid, time_to_collision
+from companion.odcas import R_PROT_M, Contact, OdcasParams, ReactiveLayer, avoid, time_to_collision
 from swarm_sitl.proximity import ProximityParams, ProximitySensor
 
 D_MIN_M = 3.0  # the minimum separation the world's safety watch holds agents to
@@ -140,3 +140,29 @@ def test_a_poor_sensor_still_holds_d_min_head_on() -> None:
     poor = ProximityParams(sigma_m=1.0, sigma_v=1.0, dropout=0.3, latency_s=0.3, rate_hz=10.0)
     worst = min(_fly(*HEAD_ON, seed=s, reactive=True, params=poor) for s in range(12))
     assert worst >= D_MIN_M
+
+
+# ------------------------------------------------------------------------ the layer's state
+def test_reactive_layer_activation_tau_od_release_and_a_stale_picture() -> None:
+    layer = ReactiveLayer(OdcasParams(reactive=True))
+    pos, vel, sp = (0.0, 0.0, 20.0), (5.0, 0.0, 0.0), (100.0, 0.0, 20.0)
+    assert layer.step(1.0, pos, vel, sp) == (None, [])  # no picture yet: the planner's setpoint passes
+    layer.sense(0.9, [Contact(4, (20.0, 0.0, 0.0), (-5.0, 0.0, 0.0))])  # head-on, scanned at 0.9 s
+    v, events = layer.step(1.0, pos, vel, sp)
+    assert v is not None and abs(v[1]) > 1.0 and v[2] == 0.0  # sidesteps, holds its altitude
+    assert [e for e, _ in events] == ["odcas"] and events[0][1]["threat"] == 4
+    assert events[0][1]["tau_od_s"] == pytest.approx(0.1)  # from the scan that showed it
+    v2, events2 = layer.step(1.05, pos, vel, sp)
+    assert v2 is not None and events2 == [] and layer.activations == 1 and layer.setpoints == 2
+    assert layer.step(1.6, pos, vel, sp) == (None, [("odcas_end", {"threat": 4})])  # the picture is 0.7 s old
+    assert layer.tau_od_s == [pytest.approx(0.1)]
+
+
+def test_reactive_layer_holds_once_on_an_undecidable_picture() -> None:
+    layer = ReactiveLayer(OdcasParams(reactive=True))
+    layer.sense(0.0, [Contact(1, (math.nan, 0.0, 0.0), (0.0, 0.0, 0.0)), Contact(2, (30.0, 30.0, 0.0), (0.0, 0.0, 0.0))])
+    v, events = layer.step(0.05, (0.0, 0.0, 20.0), (5.0, 0.0, 0.0), (100.0, 0.0, 22.0))
+    assert v is not None and v[:2] == (0.0, 0.0) and v[2] < 0.0  # holds position, keeps climbing to 22 m
+    assert events == [("odcas_bad_contact", {"refused": 1})]
+    assert layer.step(0.1, (0.0, 0.0, 20.0), (0.0, 0.0, 0.0), (100.0, 0.0, 22.0))[1] == []  # said once
+    assert layer.bad_contacts == 2
