@@ -36,14 +36,7 @@ from dataclasses import dataclass, field
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.params import FmuParams
 from swarm_proto import smi as smi_facts
-
-
-class Sigma(enum.IntEnum):
-    """Functional state; ordered so that max() is the more severe."""
-
-    NOMINAL = 0
-    DEGRADED = 1
-    FAILED = 2
+from swarm_proto.smi import Sigma  # the DBC's SigmaNav/Prop/Comm table, read once (re-exported here)
 
 
 class Fault(enum.IntFlag):

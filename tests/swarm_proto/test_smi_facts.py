@@ -44,7 +44,8 @@ def test_every_cycle_time_of_the_dbc_is_what_the_package_and_the_codec_use() -> 
 
 def test_the_codes_enums_are_the_dbc_tables() -> None:
     sigma = {e.name: e.value for e in smi.Sigma}
-    assert {e.name: e.value for e in FmuSigma} == sigma  # the FMU's copy (fmu_gateway/health.py)
+    assert {e.name: e.value for e in FmuSigma} == sigma
+    assert FmuSigma is smi.Sigma  # the FMU reads the package's too (no copy in fmu_gateway/health.py)
     assert CompanionSigma is smi.Sigma  # the companion reads the package's
     mode_cmd = {a.name: a.value for a in Action if a.name in smi.ModeCmd.__members__}
     assert mode_cmd == {e.name: e.value for e in smi.ModeCmd}  # the flight-mode actions ModeCmd carries
