@@ -1,4 +1,4 @@
-"""Vehicle component models: motors, battery/BMS, GNSS, IMU and radio.
+"""Vehicle component models: motors, battery/BMS, two GNSS receivers and the NAV that excludes one, IMU and radio.
 
 The rotor dynamics run every physics step, so they use plain floats and lists (per-step numpy on a
 handful of numbers costs more than the arithmetic; FACTS.md); motor currents and the battery update
@@ -412,6 +412,108 @@ class Gnss:
             self._off_e += self.drift_ne[1] * self.dt
             self.err_n += self._off_n
             self.err_e += self._off_e
+
+
+class InertialVelocity:
+    """The flight core's inertial velocity (IMU strapdown, short-term): the true velocity plus a first-order
+    Gauss-Markov error (sigma sigma_ms per axis, tau tau_s) - about 1 mg of accelerometer bias over the
+    NAV's reference window. It never sees a GNSS fault: it is the third reference that tells which of two
+    disagreeing receivers is the one that moved."""
+
+    def __init__(self, rng: np.random.Generator, dt: float, sigma_ms: float = 0.02, tau_s: float = 20.0) -> None:
+        self.rng = rng
+        self._a = math.exp(-dt / tau_s)
+        self._b = sigma_ms * math.sqrt(1.0 - self._a * self._a)
+        self.err_n = self.err_e = 0.0
+
+    def measure(self, vn: float, ve: float) -> tuple[float, float]:
+        z = self.rng.standard_normal(2)
+        self.err_n = self._a * self.err_n + self._b * float(z[0])
+        self.err_e = self._a * self.err_e + self._b * float(z[1])
+        return vn + self.err_n, ve + self.err_e
+
+
+@dataclass
+class NavParams:
+    """The flight core's NAV (paper F2, footnote a: DAL C, fuses the redundant GNSS, excludes a faulty one)."""
+
+    k_consistency: float = 4.0  # pair inconsistent: |p1 - p2| > k * sqrt(eph1^2 + eph2^2) (nominal: 2.7 m)
+    n_persist: int = 3  # consecutive epochs over it (0.3 s at 10 Hz)
+    window_s: float = 10.0  # inertial reference: each receiver's displacement over this window ...
+    attribution_margin_m: float = 1.0  # ... minus the inertial one; the wrong receiver's exceeds the other's by this
+
+
+class GnssNav:
+    """The NAV of the flight core: which receiver the navigation solution is aided by. PURE (no clock, no I/O).
+
+    Every GNSS epoch: a receiver without a 3D fix is not used; two usable receivers are compared (the
+    consistency check, scaled by their own EPH); an inconsistency that persists n_persist epochs is
+    attributed with the third reference - each receiver's displacement over window_s against the inertial
+    displacement - and the receiver that moved away from the inertial track by attribution_margin_m more than
+    the other is excluded (latched: a receiver found wrong is not readmitted in flight). Undecided (both, or
+    neither, moved away), the solution stays on the channel it was on and `inconsistent` says so: the FMU
+    lands on it. The channel flown is receiver 1 while it is usable and not excluded, else receiver 2, else
+    none (dead reckoning): selection, not blending, so a nominal flight is the single-receiver one.
+    """
+
+    def __init__(self, params: NavParams, dt: float) -> None:
+        self.p = params
+        self.dt = dt
+        self.excluded = 0  # bit 0: receiver 1, bit 1: receiver 2
+        self.inconsistent = False  # the pair disagrees and the NAV could not tell which is wrong
+        self.channel = 1  # 1, 2, or 0 = none usable
+        self.ratio = 0.0  # |p1 - p2| / (k * sqrt(eph1^2 + eph2^2)) at the last epoch: > 1 is inconsistent
+        self.residual = (0.0, 0.0)  # m, each receiver's displacement minus the inertial one over window_s
+        self._count = 0
+        self._x = (0.0, 0.0)  # integrated inertial displacement
+        n = max(1, round(params.window_s / dt))
+        self._hist: list[tuple[float, float, float, float, float, float]] = []
+        self._n = n
+
+    def update(self, p1: tuple[float, float], p2: tuple[float, float], ok1: bool, ok2: bool, eph1: float,
+               eph2: float, v_ins: tuple[float, float]) -> int:
+        """One epoch: receiver fixes (north, east m), whether each has a 3D fix, their EPH, the inertial
+        velocity. Returns the channel the solution is aided by (1, 2, 0 = none)."""
+        p = self.p
+        x = (self._x[0] + v_ins[0] * self.dt, self._x[1] + v_ins[1] * self.dt)
+        self._x = x
+        h = self._hist
+        h.append((p1[0], p1[1], p2[0], p2[1], x[0], x[1]))
+        if len(h) > self._n + 1:
+            del h[0]
+        if len(h) == self._n + 1:
+            a, b = h[0], h[-1]
+            dx, dy = b[4] - a[4], b[5] - a[5]
+            self.residual = (math.hypot(b[0] - a[0] - dx, b[1] - a[1] - dy),
+                             math.hypot(b[2] - a[2] - dx, b[3] - a[3] - dy))  # NaN if a receiver had no fix
+        use1, use2 = ok1 and not self.excluded & 1, ok2 and not self.excluded & 2
+        if use1 and use2:
+            tol = p.k_consistency * math.hypot(eph1, eph2)
+            d = math.hypot(p1[0] - p2[0], p1[1] - p2[1])
+            self.ratio = d / tol if tol > 0.0 else math.inf
+            self._count = self._count + 1 if not self.ratio <= 1.0 else 0  # NaN counts as inconsistent
+            if self._count >= p.n_persist:
+                r1, r2 = self.residual
+                if r1 - r2 > p.attribution_margin_m:
+                    self.excluded |= 1
+                elif r2 - r1 > p.attribution_margin_m:
+                    self.excluded |= 2
+            self.inconsistent = self._count >= p.n_persist and not self.excluded
+        else:
+            self._count = 0
+            self.inconsistent = False
+        use1, use2 = ok1 and not self.excluded & 1, ok2 and not self.excluded & 2
+        if self.inconsistent:  # undecided: stay where the solution was
+            self.channel = self.channel if self.channel in (1, 2) else 1
+        else:
+            self.channel = 1 if use1 else (2 if use2 else 0)
+        return self.channel
+
+    def reset(self) -> None:
+        """On the ground (a receiver repaired): readmit both."""
+        self.excluded = 0
+        self.inconsistent = False
+        self._count = 0
 
 
 # -------------------------------------------------------------------------------------------- IMU

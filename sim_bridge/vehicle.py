@@ -43,11 +43,14 @@ from sim_bridge.models import (
     BatteryParams,
     EscTelemetry,
     Gnss,
+    GnssNav,
     GnssParams,
     Imu,
     ImuParams,
+    InertialVelocity,
     MotorBank,
     MotorParams,
+    NavParams,
     RadioLink,
     RadioParams,
 )
@@ -133,16 +136,22 @@ class Vehicle:
             self._check_param(k, v)
             self._params[k] = float(v)
         # Independent streams so that reading the IMU (only on demand) never shifts the GNSS noise.
-        streams = np.random.SeedSequence([seed, sysid]).spawn(5)
-        self._rng_gnss, self._rng_imu, self._rng_radio, self._rng_wind, rng_esc = (
+        # spawn(7)'s first five are spawn(5)'s: the second receiver and the inertial reference change no
+        # other stream, so a nominal flight is the one it was with a single receiver.
+        streams = np.random.SeedSequence([seed, sysid]).spawn(7)
+        self._rng_gnss, self._rng_imu, self._rng_radio, self._rng_wind, rng_esc, rng_gnss2, rng_ins = (
             np.random.default_rng(s) for s in streams
         )
         self.fdm = HexaFdm(home, dt)
         self.motors = MotorBank(self._motor_params(), dt)
         self.battery = Battery(BatteryParams(capacity_mah=self._params["SIM_BAT_CAP"]), dt)
-        self.gnss = Gnss(
-            GnssParams(rate_hz=1.0 / (self.sensor_div * dt), uere_m=self._params["SIM_GPS_UERE"]), self._rng_gnss
-        )
+        gnss_hz = 1.0 / (self.sensor_div * dt)
+        self.gnss = Gnss(GnssParams(rate_hz=gnss_hz, uere_m=self._params["SIM_GPS_UERE"]), self._rng_gnss)  # receiver 1
+        self.gnss2 = Gnss(GnssParams(rate_hz=gnss_hz, uere_m=self._params["SIM_GPS_UERE"]), rng_gnss2)  # receiver 2
+        self.ins = InertialVelocity(rng_ins, 1.0 / gnss_hz)
+        self.nav = GnssNav(NavParams(), 1.0 / gnss_hz)  # the flight core's NAV: which receiver aids the solution
+        # (n1, e1, n2, e2, eph1, eph2, fix1, fix2) as measured at the last epoch: the GNSS_CHANNELS frame
+        self._gnss_fixes: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, self.gnss.eph_m, self.gnss2.eph_m, 3, 3)
         self.imu = Imu(ImuParams(), self._rng_imu)
         self.esc = EscTelemetry(rng_esc)
         self.radio = RadioLink(RadioParams(), self._rng_radio)
@@ -332,10 +341,16 @@ class Vehicle:
         self._battery_warnings()
         self.ctrl.thrust_max = m.max_thrust_now()  # so the mixer desaturates against the real limit
         self._gnss_state = self._radio_state = None
-        g = self.gnss
-        g.update()
+        g1, g2 = self.gnss, self.gnss2
+        g1.update()
+        g2.update()
+        f = self.fdm
+        p1, p2 = (f.n + g1.err_n, f.e + g1.err_e), (f.n + g2.err_n, f.e + g2.err_e)
+        self._gnss_fixes = (*p1, *p2, g1.eph_m, g2.eph_m, g1.fix_type, g2.fix_type)
+        ch = self.nav.update(p1, p2, g1.fix_type >= 3, g2.fix_type >= 3, g1.eph_m, g2.eph_m, self.ins.measure(f.vn, f.ve))
+        g = g1 if ch == 1 else g2
         a = self._nav_a
-        if g.fix_type >= 3:
+        if ch:
             self._nav_n += a * (g.err_n - self._nav_n)
             self._nav_e += a * (g.err_e - self._nav_e)
             self._nav_d += a * (0.3 * g.err_d - self._nav_d)  # baro carries the altitude
@@ -345,7 +360,6 @@ class Vehicle:
             k = 0.3 * math.sqrt(self.sensor_div * self.dt)
             self._nav_n += k * float(z[0])
             self._nav_e += k * float(z[1])
-        f = self.fdm
         self.radio.update(math.sqrt(f.n * f.n + f.e * f.e + f.d * f.d))
         if self._gust_sigma > 0.0:
             dtw = self.sensor_div * self.dt
@@ -510,9 +524,19 @@ class Vehicle:
         return (self.fdm.ok and not self._crashed, self._mode, self.ctrl.allocation, self._armed, self._landed,
                 self._vlimit)
 
+    def gnss_used(self) -> Gnss:
+        """The receiver the NAV flies on (receiver 1 when it cannot use either): what GNSS and GPS_RAW_INT report."""
+        return self.gnss2 if self.nav.channel == 2 else self.gnss
+
+    def gnss_channels(self) -> tuple[float, ...]:
+        """Both receivers and the NAV's verdict for the GNSS_CHANNELS frame: (north1, east1, north2, east2 m,
+        eph1, eph2 m, fix1, fix2, excluded bits, channel flown 0/1/2, inconsistent 0/1)."""
+        n = self.nav
+        return (*self._gnss_fixes, n.excluded, n.channel, int(n.inconsistent))
+
     def _build_gnss_state(self) -> GnssState:
         f = self.fdm
-        g = self.gnss
+        g = self.gnss_used()
         if not g.fix_type:
             return GnssState(0, g.satellites, g.hdop, g.vdop, 0.0, 0.0, 0.0, 99.0)
         gn = geo.ned_to_geo(self.home, f.n + g.err_n, f.e + g.err_e, f.d + g.err_d)
@@ -526,7 +550,7 @@ class Vehicle:
             return
         if not self._landed:
             raise CommandRefused("Arming denied: not landed")
-        if self.gnss.fix_type < 3:
+        if self.gnss_used().fix_type < 3:
             raise CommandRefused("Arming denied: no 3D GNSS fix")
         if self.battery.soc < 0.1:
             raise CommandRefused(f"Arming denied: battery low ({self.battery.soc:.0%})")
@@ -666,14 +690,16 @@ class Vehicle:
                 raise ValueError(f"battery sag must be 0..1, got {mag}")
             self.battery.set_sag(mag)
             self._faults["battery"] = f"{kind.value}:{mag:.2f}"
-        elif kind is FaultKind.GNSS_DEGRADE:
+        elif kind is FaultKind.GNSS_DEGRADE:  # instance 0: both receivers (the sky's geometry), 1 or 2: that one
             if not self.gnss.params.hdop_nominal <= mag <= 50.0:
                 raise ValueError(f"GNSS_DEGRADE target HDOP must be {self.gnss.params.hdop_nominal}..50, got {mag}")
-            self.gnss.degrade(mag)
-            self._faults["gnss"] = f"{kind.value}:{mag:.1f}"
-        elif kind is FaultKind.GNSS_OFF:
-            self.gnss.enabled = False
-            self._faults["gnss"] = kind.value
+            for i, g in self._receivers(instance, kind):
+                g.degrade(mag)
+                self._faults[f"gnss{i}"] = f"{kind.value}:{i}:{mag:.1f}"
+        elif kind is FaultKind.GNSS_OFF:  # instance 0: both (jamming), 1 or 2: that receiver
+            for i, g in self._receivers(instance, kind):
+                g.enabled = False
+                self._faults[f"gnss{i}"] = f"{kind.value}:{i}"
         elif kind is FaultKind.RADIO_LOSS:
             if not 0.0 <= mag <= 1.0:
                 raise ValueError(f"radio loss must be 0..1, got {mag}")
@@ -704,12 +730,14 @@ class Vehicle:
                 raise ValueError(f"reported state of charge must be 0..1, got {mag}")
             self.battery.soc_report = mag
             self._faults["soc"] = f"{kind.value}:{mag:.2f}"
-        elif kind is FaultKind.GNSS_BIAS:
-            if not 0 <= instance <= 35 or not 0.0 <= mag <= 20.0:
-                raise ValueError(f"GNSS drift needs direction 0..35 (x 10 deg) and 0..20 m/s, got {instance}, {mag}")
-            a = math.radians(10.0 * instance)
-            self.gnss.drift_ne = (mag * math.cos(a), mag * math.sin(a))
-            self._faults["gnss"] = f"{kind.value}:{instance}:{mag:.2f}"
+        elif kind is FaultKind.GNSS_BIAS:  # instance = direction (0..35 x 10 deg) + 36 x (0 receiver 1, 1 receiver 2, 2 both)
+            if not 0 <= instance <= 107 or not 0.0 <= mag <= 20.0:
+                raise ValueError(f"GNSS drift needs instance 0..107 (direction 0..35 x 10 deg + 36 x receiver 0..2) "
+                                 f"and 0..20 m/s, got {instance}, {mag}")
+            a = math.radians(10.0 * (instance % 36))
+            for i, g in self._receivers((1, 2, 0)[instance // 36], kind):
+                g.drift_ne = (mag * math.cos(a), mag * math.sin(a))
+                self._faults[f"gnss{i}"] = f"{kind.value}:{instance}:{mag:.2f}"
         elif kind in (FaultKind.FC_OUTPUT_FROZEN, FaultKind.FC_ALLOC_WRONG, FaultKind.FC_OUTPUT_SATURATED,
                       FaultKind.FC_OUTPUT_INVERTED):
             if kind in (FaultKind.FC_ALLOC_WRONG, FaultKind.FC_OUTPUT_SATURATED) and not 1 <= instance <= 6:
@@ -725,6 +753,12 @@ class Vehicle:
             raise ValueError(f"unknown fault kind {kind!r}")
         self._state = self._gnss_state = self._battery_state = self._radio_state = None
         self.message(4, f"Fault {kind.value} instance {instance} magnitude {mag:g}")
+
+    def _receivers(self, which: int, kind: FaultKind) -> list[tuple[int, Gnss]]:
+        """The receivers a GNSS fault's `which` names: 0 both, 1 or 2 that one."""
+        if not 0 <= which <= 2:
+            raise ValueError(f"{kind.value} instance must be 0 (both receivers), 1 or 2, got {which}")
+        return [(i, g) for i, g in ((1, self.gnss), (2, self.gnss2)) if which in (0, i)]
 
     def _clear_fault(self, instance: int) -> None:
         if not 0 <= instance <= 10:
@@ -747,7 +781,10 @@ class Vehicle:
             self._faults.pop("fc", None)
         if instance in (0, 8):
             self.gnss.clear()
-            self._faults.pop("gnss", None)
+            self.gnss2.clear()
+            self.nav.reset()
+            self._faults.pop("gnss1", None)
+            self._faults.pop("gnss2", None)
         if instance in (0, 9):
             self.radio.fault_loss = 0.0
             self._faults.pop("radio", None)
@@ -774,7 +811,7 @@ class Vehicle:
         elif name == "SIM_BAT_CAP":
             self.battery.params.capacity_mah = float(value)
         elif name == "SIM_GPS_UERE":
-            self.gnss.params.uere_m = float(value)
+            self.gnss.params.uere_m = self.gnss2.params.uere_m = float(value)
         self._apply_limits()
 
     def get_params(self) -> dict[str, float]:

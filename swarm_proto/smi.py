@@ -117,4 +117,6 @@ VALUE_ENUMS: dict[tuple[str, str], type[enum.IntEnum]] = {
     ("FCS_STATUS", "Mode"): FcsMode,
     ("FCS_STATUS", "Allocation"): AllocationCode,
     ("GNSS", "FixType"): FixType,
+    ("GNSS_CHANNELS", "Fix1"): FixType,
+    ("GNSS_CHANNELS", "Fix2"): FixType,
 }
