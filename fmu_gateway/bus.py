@@ -82,9 +82,9 @@ class SmiBus:
         self._closed = False
 
     def send(self, frame_id: int, data: bytes, now: float = 0.0) -> bool:
-        msg = can.Message(
-            timestamp=now, arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=True, is_rx=False
-        )
+        # can.Message(timestamp=now, arbitration_id=frame_id, is_extended_id=False, data=data, is_fd=True,
+        # is_rx=False), positionally (keywords cost a third of the call); dlc None = len(data)
+        msg = can.Message(now, frame_id, False, False, False, None, None, data, True, False)
         self.own_ids.add(frame_id)
         try:
             self.bus.send(msg)

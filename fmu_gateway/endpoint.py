@@ -7,6 +7,7 @@ else is counted in `rejected` by reason (and reported to `on_reject`) and change
 
 from __future__ import annotations
 
+import struct
 from collections import Counter
 from collections.abc import Callable
 from functools import lru_cache
@@ -44,28 +45,29 @@ class SmiEndpoint:
         # acceptance filter); ids outside the DBC are still refused and counted.
         self._accept = None if accept is None else {self.codec.layout(n).frame_id for n in accept}
         self.ignored = 0
+        self._layouts = self.codec.layouts
 
     @property
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
     def send(self, name: str, values: dict[str, float], now: float) -> bool:
-        lay = self.codec.layout(name)
-        data = self.auth.protect(lay.frame_id, self.codec.encode(name, values))
-        return self.bus.send(lay.frame_id, data, now)
+        lay = self._layouts.get(name) or self.codec.layout(name)
+        frame_id = lay.frame_id
+        return self.bus.send(frame_id, self.auth.protect(frame_id, self.codec.encode(name, values)), now)
 
     def send_seq(self, name: str, seq: list[float], now: float) -> bool:
         """Hot-path send: physical values in the DBC layout's signal order (see SmiCodec.encode_seq)."""
-        lay = self.codec.layout(name)
-        data = self.auth.protect(lay.frame_id, self.codec.encode_seq(lay, seq))
-        return self.bus.send(lay.frame_id, data, now)
+        lay = self._layouts.get(name) or self.codec.layout(name)
+        frame_id = lay.frame_id
+        return self.bus.send(frame_id, self.auth.protect(frame_id, self.codec.encode_seq(lay, seq)), now)
 
     def poll(self, now: float, max_frames: int = MAX_DRAIN) -> list[tuple[str, dict[str, float]]]:
         frames = self.bus.drain(max_frames)
         if not frames:
             return []
         out: list[tuple[str, dict[str, float]]] = []
-        by_id, accept, check, decode = self.codec.by_id.get, self._accept, self.auth.check, self.codec.decode
+        by_id, accept, check = self.codec.by_id.get, self._accept, self.auth.check
         for msg in frames:
             frame_id = msg.arbitration_id
             lay = by_id(frame_id)
@@ -79,9 +81,9 @@ class SmiEndpoint:
             if auth is None:
                 self._reject(reason, frame_id)
                 continue
-            try:
-                out.append(decode(frame_id, auth))
-            except SmiCodecError:  # cannot happen for a verified frame of a known id, but never crash
+            try:  # SmiCodec.decode without its two checks, both done above (known id, auth_len bytes)
+                out.append((lay.name, lay._dec(auth)))  # type: ignore[attr-defined]
+            except (SmiCodecError, struct.error):  # cannot happen for a verified frame of a known id, but never crash
                 self._reject("malformed", frame_id)
         return out
 

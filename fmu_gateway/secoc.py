@@ -153,16 +153,9 @@ class SmiAuth:
         self._per_id[can_id] = entry
         return entry
 
-    @staticmethod
-    def _tag(entry: tuple[bytes, Any], auth: bytes, fv: int) -> bytes:
-        prefix, base = entry
-        c = base.copy()
-        c.update(prefix + auth + fv.to_bytes(8, "big"))
-        return c.finalize()[:MAC_LEN]
-
     def protect(self, can_id: int, auth: bytes) -> bytes:
         """Authentic payload → full payload with trailer, using the next freshness value."""
-        entry = self._entry(can_id)
+        entry = self._per_id.get(can_id) or self._entry(can_id)
         if entry is None:
             raise SmiConfigError(f"this SMI node holds no key for frame 0x{can_id:03x}'s trust boundary")
         self._tx_fv += 1
@@ -170,7 +163,10 @@ class SmiAuth:
             raise SmiConfigError("SMI freshness exhausted; re-key the agent")
         self.sent += 1
         fv = self._tx_fv
-        return auth + fv.to_bytes(FV_LEN, "little") + self._tag(entry, auth, fv)
+        prefix, base = entry  # MAC = CMAC(data_id ‖ auth ‖ FV as 8 bytes big-endian)[:8], inline (hot path)
+        c = base.copy()
+        c.update(prefix + auth + fv.to_bytes(8, "big"))
+        return auth + fv.to_bytes(FV_LEN, "little") + c.finalize()[:MAC_LEN]
 
     def verify(self, can_id: int, data: bytes, auth_len: int) -> bytes | None:
         """Return the authentic bytes if the frame is authentic and fresh, else None (counted)."""
@@ -180,14 +176,18 @@ class SmiAuth:
         """Like `verify`, also saying why a frame was refused ("" when accepted)."""
         if len(data) != auth_len + TRAILER_LEN:  # exactly the DBC length: no junk after the tag
             return self._refuse("length")
-        entry = self._entry(can_id)
+        entry = self._per_id.get(can_id) or self._entry(can_id)
         if entry is None:
             return self._refuse("no_key")
         if type(data) is not bytes:
             data = bytes(data)
         auth = data[:auth_len]
-        fv = int.from_bytes(data[auth_len : auth_len + FV_LEN], "little")
-        if not hmac.compare_digest(data[auth_len + FV_LEN :], self._tag(entry, auth, fv)):  # length checked above
+        fv_end = auth_len + FV_LEN
+        fv = int.from_bytes(data[auth_len:fv_end], "little")
+        prefix, base = entry  # the MAC as protect() computes it
+        c = base.copy()
+        c.update(prefix + auth + fv.to_bytes(8, "big"))
+        if not hmac.compare_digest(data[fv_end:], c.finalize()[:MAC_LEN]):  # length checked above
             return self._refuse("bad_mac")
         last = self._rx_fv.get(can_id)
         if last is not None and fv <= last:

@@ -41,6 +41,7 @@ MAX_LAG_S = 60.0  # MAVLink 2 signing: a frame may lag our clock by at most one 
 MAX_AHEAD_S = 5.0  # and may not be further ahead of it than this (clock skew between processes)
 MAX_TIMESTAMP = 2**48 - 1
 SIGNATURE_LEN = 13  # link id (1) + timestamp (6) + tag (6)
+FRAME_MIN_V2 = mavlink2.HEADER_LEN_V2 + 2  # an unsigned MAVLink 2 frame's bytes besides its payload
 
 
 def signing_timestamp(unix_s: float) -> int:
@@ -216,6 +217,16 @@ class MavEndpoint:
 
     def parse(self, datagram: bytes) -> list[Any]:
         """Decode one datagram; return the accepted messages, count and report the rest."""
+        n = len(datagram)
+        if n >= FRAME_MIN_V2 and datagram[0] == 0xFD and not self._parser.buf_len():
+            flags = datagram[2]
+            if not flags & ~mavlink2.MAVLINK_IFLAG_SIGNED and n == FRAME_MIN_V2 + datagram[1] + (
+                    SIGNATURE_LEN if flags else 0):
+                return self._parse_one(datagram)
+        return self._parse_stream(datagram)
+
+    def _parse_stream(self, datagram: bytes) -> list[Any]:
+        """`parse` through pymavlink's parser (any datagram: several frames, junk, a part of a frame)."""
         try:
             msgs = self._parser.parse_buffer(datagram) or []
         except Exception as exc:  # pymavlink raises bare MAVError/struct errors on odd input
@@ -237,6 +248,30 @@ class MavEndpoint:
             self._reset_parser()
             self._reject(Rejection("malformed", None, None, "truncated frame"))
         return accepted
+
+    def _parse_one(self, datagram: bytes) -> list[Any]:
+        """`parse` of a datagram that is exactly one MAVLink 2 frame (the usual case): what
+        `parse_buffer` does with it (its state machine finds this one frame and hands it to `decode`;
+        a MAVError there makes a BAD_DATA), without feeding the parser byte-wise."""
+        p = self._parser
+        p.total_bytes_received += len(datagram)
+        frame = bytearray(datagram)
+        try:
+            m = p.decode(frame)
+        except self.dialect.MAVError as reason:
+            p.total_receive_errors += 1
+            self._reject(Rejection("malformed", None, None, str(reason.message)[:120]))
+            return []
+        except Exception as exc:  # as parse(): pymavlink raises bare struct errors on odd input
+            self._reject(Rejection("malformed", None, None, str(exc)[:120]))
+            return []
+        p.total_packets_received += 1
+        self.counters.received += 1
+        if not self._admit(m):
+            return []
+        if self.tlog is not None:
+            self._log(bytes(m.get_msgbuf()))
+        return [m]
 
     def _admit(self, m: Any) -> bool:
         buf = bytes(m.get_msgbuf())

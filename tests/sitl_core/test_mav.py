@@ -277,3 +277,55 @@ def test_a_given_clock_is_the_only_time_read(pair, monkeypatch):
     monkeypatch.setattr(time, "time", no_wall_clock)
     tx.send(heartbeat(tx))
     assert len(rx.recv()) == 1
+
+
+def test_a_datagram_of_one_frame_parses_as_pymavlinks_stream_parser_does():
+    """`parse` hands a datagram that is exactly one MAVLink 2 frame straight to pymavlink's `decode`;
+    the same datagrams through the byte-wise parser (`_parse_stream`) give the same messages, the same
+    counters and the same rejections: genuine, tampered, bad-CRC, unknown-id, unsigned, replayed and
+    reserved-flag frames, signed and not."""
+    import random
+
+    rng = random.Random(7)
+    key = os.urandom(32)
+    clock = Clock()
+    a, wire = memory_pair()
+    tx = MavEndpoint(a, 1, 1, key=key, clock=clock)
+    plain = MavEndpoint(a, 1, 2)
+    datagrams: list[bytes] = []
+    for i in range(400):
+        clock.t += 0.01
+        ep = tx if i % 5 else plain
+        msg = rng.choice([
+            heartbeat(ep),
+            ep.mav.global_position_int_encode(i, 1, 2, 3, 4, 5, 6, 7, 8),
+            ep.mav.statustext_encode(3, b"x" * rng.randrange(1, 50)),
+            ep.mav.set_position_target_local_ned_encode(i, 1, 1, 1, 0x0DF8, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0),
+        ])
+        ep.send(msg)
+        (sent,) = wire.recv()
+        buf = bytearray(sent)
+        kind = rng.randrange(8)
+        if kind == 1:
+            buf[rng.randrange(10, len(buf))] ^= 1 << rng.randrange(8)  # payload, CRC or signature
+        elif kind == 2:
+            buf[7] = 0xEE  # an id this dialect does not know (CRC then wrong as well)
+        elif kind == 3:
+            buf[2] |= 0x02  # a reserved incompatibility flag
+        elif kind == 4 and datagrams:
+            datagrams.append(datagrams[-1])  # a replay
+        datagrams.append(bytes(buf))
+
+    def run(fast: bool) -> tuple[list[tuple[str, bytes]], dict[str, int], list[tuple[str, int | None]]]:
+        _, b = memory_pair()
+        seen: list[tuple[str, int | None]] = []
+        rx = MavEndpoint(b, 2, 1, key=key, clock=clock, allow_unsigned={0},
+                         on_reject=lambda r: seen.append((r.reason, r.msgid)))
+        if not fast:
+            rx._parse_one = rx._parse_stream  # type: ignore[method-assign]
+        got = [(m.get_type(), bytes(m.get_msgbuf())) for dg in datagrams for m in rx.parse(dg)]
+        return got, rx.counters.as_dict(), seen
+
+    fast, slow = run(True), run(False)
+    assert fast == slow
+    assert fast[1]["accepted_signed"] > 100 and fast[1]["rejected_malformed"] > 20 and fast[1]["rejected_replay"] > 10
