@@ -9,11 +9,12 @@ from typing import Any
 
 from companion.auction import AwardChunk, BidChunk, PeerView
 from companion.health import Health, Sigma
+from swarm_proto.errors import SwarmError
 
 NO_TASK = 65535
 
 
-class WireError(ValueError):
+class WireError(SwarmError, ValueError):
     """A mesh frame whose content contradicts itself or its sender."""
 
 

@@ -14,6 +14,7 @@ import enum
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from swarm_proto.errors import SwarmError
 from swarm_proto.geo import GeoPoint
 from swarm_proto.vehicle import FlightMode
 
@@ -138,7 +139,7 @@ class VehicleState:
     wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)  # current wind incl. gust, m/s
 
 
-class CommandRefused(Exception):
+class CommandRefused(SwarmError):
     """A vehicle command that cannot be carried out now. `reason` is shown to the user (STATUSTEXT)."""
 
     def __init__(self, reason: str, temporarily: bool = True) -> None:

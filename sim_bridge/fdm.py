@@ -19,6 +19,7 @@ from pathlib import Path
 import jsbsim
 
 from swarm_proto import geo
+from swarm_proto.errors import SwarmError
 from swarm_proto.geo import GeoPoint
 
 AIRCRAFT = "hexa10"
@@ -43,7 +44,7 @@ N_ROTORS = 6
 ROTOR_ANGLES_RAD = tuple(math.radians(30.0 + 60.0 * i) for i in range(N_ROTORS))
 
 
-class FdmError(RuntimeError):
+class FdmError(SwarmError, RuntimeError):
     """The JSBSim model could not be loaded or initialised."""
 
 

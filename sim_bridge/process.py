@@ -30,13 +30,14 @@ from sitl_core.cliargs import parse_name_values
 from sitl_core.clock import Pacer
 from sitl_core.links import LinkError, open_link
 from sitl_core.mav import MavEndpoint, load_key
+from swarm_proto.errors import UserError
 
 GCS_PORT = 14550
 API_PORT_BASE = 14540
 RX_TICK_SHARE = 0.25  # of a wall tick, the most one autopilot poll spends receiving
 
 
-class UsageError(Exception):
+class UsageError(UserError):
     """A command-line value that cannot be used; the message says what to give instead."""
 
 

@@ -48,6 +48,8 @@ import numpy as np
 from scipy import optimize, stats
 from scipy.linalg import expm
 
+from swarm_proto.errors import SwarmError
+
 HAZARDOUS_TARGET = 1e-7  # per flight hour, H-02 (paper §V-B)
 LAMBDA_FC = 1e-4
 LAMBDA_MONITOR_HW = 1e-8
@@ -233,7 +235,7 @@ def sensitivity_table(
 # ---------------------------------------------------------------- PRISM / Storm cross-check
 
 
-class StormUnavailable(RuntimeError):
+class StormUnavailable(SwarmError, RuntimeError):
     """stormpy cannot be imported (pip install stormpy; a wheel exists for CPython 3.11-3.13 on x86-64 Linux)."""
 
 

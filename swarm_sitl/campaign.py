@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from swarm_proto.errors import UserError
 from swarm_sitl.runfolder import RunFolder
 from swarm_sitl.runner import StopSignals, run_lockstep, scenario_from_args
 from swarm_sitl.scenario import FaultSpec, Scenario
@@ -56,7 +57,7 @@ SEARCH_START_S = 30.0  # agents are searching by then in the built-in scenarios
 AFTER_FAULT_S = 20.0  # each run ends this long after its fault
 
 
-class CampaignError(ValueError):
+class CampaignError(UserError, ValueError):
     pass
 
 

@@ -183,23 +183,6 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 }
 
 
-def _user_errors() -> tuple[type[BaseException], ...]:
-    """Error types that mean 'the input was wrong': `swarm_proto.errors.UserError` (ScenarioError,
-    KeyMaterialError, LinkError, SmiConfigError, WorldError are ones) and those not yet under it."""
-    errors: list[type[BaseException]] = [UserError]
-    for module, name in (
-        ("swarm_sitl.campaign", "CampaignError"),
-        ("swarm_sitl.runfolder", "RunFolderError"),
-        ("swarm_sitl.runner", "RunAborted"),
-    ):
-        try:
-            mod = __import__(module, fromlist=[name])
-            errors.append(getattr(mod, name))
-        except (ImportError, AttributeError):
-            continue
-    return tuple(errors)
-
-
 # Commands whose options belong to another part's own parser: everything after the name is theirs.
 PASSTHROUGH = ("analyze", "vehicle", "node")
 
@@ -218,7 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # `swarm-sitl analyze | head`: the reader left, nothing is wrong
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keep the interpreter's final flush quiet
         return 0
-    except _user_errors() as exc:
+    except UserError as exc:  # ScenarioError, CampaignError, RunFolderError, RunAborted, ... (swarm_proto.errors)
         text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(exc))
         print(f"swarm-sitl {args.command}: {type(exc).__name__}: {text}", file=sys.stderr)
         return 2

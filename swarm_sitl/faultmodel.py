@@ -26,6 +26,7 @@ import numpy as np
 
 from fmu_gateway.params import FmuParams
 from sim_bridge.fdm import ARM_M, IXX, MASS_KG
+from swarm_proto.errors import UserError
 from swarm_sitl.harness import HARNESS_KINDS, VEHICLE_KINDS, RunSpec
 from swarm_sitl.scenario import scenarios_dir
 
@@ -36,7 +37,7 @@ STATE_KEYS = ("onset_s", "phase", "speed_ms", "heading_deg", "altitude_m", "wind
               "soc0", "lane_side")
 
 
-class FaultModelError(ValueError):
+class FaultModelError(UserError, ValueError):
     """A fault model file that cannot be used; the message names the file and the field."""
 
 

@@ -45,6 +45,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from swarm_proto.errors import SwarmError, UserError
+
 if TYPE_CHECKING:
     from swarm_sitl.scenario import Scenario
 
@@ -53,11 +55,11 @@ SIGMA_VALUES = ("NOMINAL", "DEGRADED", "FAILED")
 TRAJECTORY_FIELDS = ("t", "agent", "north", "east", "alt", "mode", "sigma_nav", "sigma_prop", "sigma_comm", "task", "battery_soc")
 
 
-class RunFolderError(OSError):
+class RunFolderError(UserError, OSError):
     """A run folder that cannot be made or written; one line naming the folder and the reason."""
 
 
-class SummaryError(ValueError):
+class SummaryError(SwarmError, ValueError):
     """summary.json does not match the contract; `field` is the dotted path of the first wrong field."""
 
     def __init__(self, field_name: str, reason: str) -> None:

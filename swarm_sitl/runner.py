@@ -24,6 +24,7 @@ from types import TracebackType
 from typing import Any
 
 from sitl_core import keys as keyfiles
+from swarm_proto.errors import SwarmError, UserError
 from swarm_sitl.executor import SECURITY_LINK_COUNTERS as SECURITY_LINK_COUNTERS
 from swarm_sitl.executor import SECURITY_SCM_COUNTERS as SECURITY_SCM_COUNTERS
 from swarm_sitl.executor import AgentEnd, assemble_summary
@@ -31,11 +32,11 @@ from swarm_sitl.runfolder import RunFolder, incomplete_summary, write_summary
 from swarm_sitl.scenario import Scenario, load_scenario, with_agents, with_overrides
 
 
-class RunAborted(Exception):
+class RunAborted(UserError):
     """A run that could not go on (a write error); one line. Its folder keeps an incomplete summary."""
 
 
-class _Stopped(Exception):
+class _Stopped(SwarmError):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
@@ -260,8 +261,6 @@ def _workers(a: argparse.Namespace) -> int:
     if n is None:
         return default_workers()
     if not 1 <= n <= 256:
-        from swarm_proto.errors import UserError
-
         raise UserError(f"--workers {n}: must be 1..256")
     return int(n)
 

@@ -18,6 +18,8 @@ import tempfile
 from pathlib import Path
 from types import ModuleType
 
+from swarm_proto.errors import SwarmError
+
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink picks the wire protocol at import time
 
 XML_PATH = Path(__file__).with_name("swarm_mesh.xml")
@@ -36,7 +38,7 @@ MSG_HEALTH_ATTESTATION = 60116
 _cached: ModuleType | None = None
 
 
-class DialectError(Exception):
+class DialectError(SwarmError):
     """The mesh dialect could not be generated or imported."""
 
 
