@@ -1,7 +1,7 @@
 """Campaign speed: harness runs per second per core, and a whole campaign's wall time on every core.
 
     python bench/bench_campaign.py [--runs 24] [--campaign 48] [--seed 1] [--workers N] [--faults FILE]
-                                   [--project 3400] [--baseline GIT_REV]
+                                   [--project 3400] [--baseline GIT_REV [--after GIT_REV]] [--profile N]
 
 1. `--runs` harness runs of the default fault model (seed + 1000, not the campaign's), CPU time
    (process_time) per run, simulated seconds per run, real-time factor. Without --baseline one after
@@ -10,11 +10,15 @@
    alternating chunks at the same time (the same load for both), so the before/after ratio is fair on a
    shared machine. Each worker warms up with one uncounted run. The outcome of every run (the one
    classification rule) is compared too: a speed-up must not change what the campaign concludes.
+   `--after REV` compares with a second revision instead of this working tree (when others are
+   editing it meanwhile).
 2. A `--campaign`-run campaign through `swarm_sitl.campaign.harness_campaign` on the process pool
    (every core unless --workers): its wall time.
 3. The projection for `--project` injections (issue 10 asks for >= 3,400 within 30 minutes on this
    2-core machine): from the pool's measured throughput, and from the CPU time per run if every core
    were free (the load average is printed: on a shared machine the first is pessimistic).
+
+`--profile N`: cProfile of N warm harness runs (nothing else is run).
 
 Timings printed here are measurements on this machine, not assertions.
 """
@@ -75,20 +79,27 @@ def worker_main() -> int:
     return 0
 
 
-def side_by_side(rev: str, seed: int, runs: int, faults: str | None, workers: int, chunk: int = 4) -> dict[str, list[dict[str, Any]]]:
-    """The same runs on REV (a temporary worktree) and on this tree, in alternating chunks on `workers`
-    worker processes at once."""
+def side_by_side(rev: str, seed: int, runs: int, faults: str | None, workers: int, chunk: int = 4,
+                 after: str | None = None) -> dict[str, list[dict[str, Any]]]:
+    """The same runs on REV (a temporary worktree) and on this tree (or on revision `after`, also a
+    temporary worktree: what was committed, without what is being edited in this tree meanwhile), in
+    alternating chunks on `workers` worker processes at once."""
     out: dict[str, list[dict[str, Any]]] = {"before": [], "after": []}
     with tempfile.TemporaryDirectory(prefix="bench_campaign_") as tmp:
         base = Path(tmp) / "base"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), rev], check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        trees = [(base, rev)]
+        if after is not None:
+            trees.append((Path(tmp) / "after", after))
+        for path, r in trees:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), r], check=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        new = ROOT if after is None else Path(tmp) / "after"
         try:
             jobs = []
             for k in range(0, runs, chunk):
                 idx = [str(i) for i in range(k, min(runs, k + chunk))]
-                jobs += [("before", base, idx), ("after", ROOT, idx)] if (k // chunk) % 2 == 0 else \
-                        [("after", ROOT, idx), ("before", base, idx)]
+                jobs += [("before", base, idx), ("after", new, idx)] if (k // chunk) % 2 == 0 else \
+                        [("after", new, idx), ("before", base, idx)]
 
             def go(job: tuple[str, Path, list[str]]) -> tuple[str, list[dict[str, Any]]]:
                 name, tree, idx = job
@@ -101,8 +112,9 @@ def side_by_side(rev: str, seed: int, runs: int, faults: str | None, workers: in
                 for name, rows in ex.map(go, jobs):
                     out[name] += rows
         finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for path, _ in trees:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], check=False,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     for rows in out.values():
         rows.sort(key=lambda r: r["index"])
     return out
@@ -118,6 +130,27 @@ def describe(name: str, rows: list[dict[str, Any]]) -> float:
     return cpu
 
 
+def profile(model: Any, seed: int, runs: int) -> int:
+    """cProfile of `runs` warm harness runs of the plan (after one uncounted run: imports, DBC,
+    dialects), sorted by cumulative and by own time. Profiling inflates pure-Python calls against C
+    ones: a sampling profiler (py-spy record) shows the split without that bias."""
+    import cProfile
+    import pstats
+
+    specs = plan(model, seed, runs + 1)
+    run_spec(specs[0])
+    prof = cProfile.Profile()
+    prof.enable()
+    for s in specs[1:]:
+        run_spec(s)
+    prof.disable()
+    st = pstats.Stats(prof)
+    print(f"\n{runs} warm harness runs (plan seed {seed}), {st.total_tt:.1f} s under cProfile")  # type: ignore[attr-defined]
+    st.sort_stats("cumulative").print_stats(40)
+    st.sort_stats("tottime").print_stats(40)
+    return 0
+
+
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == WORKER_FLAG:
         return worker_main()
@@ -129,16 +162,22 @@ def main() -> int:
     ap.add_argument("--faults", default=None)
     ap.add_argument("--project", type=int, default=3400)
     ap.add_argument("--baseline", default=None, help="git revision to run the same runs on, side by side")
+    ap.add_argument("--after", default=None, help="with --baseline: compare with this revision instead of this tree")
+    ap.add_argument("--profile", type=int, default=0, metavar="N",
+                    help="cProfile N warm harness runs of the plan (one warm-up run first) and print the top 40")
     a = ap.parse_args()
     print(f"machine: {load()}")
     workers = a.workers or default_workers()
     model = load_fault_model(a.faults)
+    if a.profile:
+        return profile(model, a.seed + 1000, a.profile)
     if a.baseline:
-        print(f"\n1. {a.runs} harness runs (plan seed {a.seed + 1000}) on {a.baseline} and on this tree, side by side "
+        this = "this tree" if a.after is None else a.after
+        print(f"\n1. {a.runs} harness runs (plan seed {a.seed + 1000}) on {a.baseline} and on {this}, side by side "
               f"on {workers} worker processes:")
-        res = side_by_side(a.baseline, a.seed + 1000, a.runs, a.faults, workers)
+        res = side_by_side(a.baseline, a.seed + 1000, a.runs, a.faults, workers, after=a.after)
         before = describe(f"before ({a.baseline})", res["before"])
-        cpu_per_run = describe("after (this tree)", res["after"])
+        cpu_per_run = describe(f"after ({this})", res["after"])
         same = sum(b["outcome"] == c["outcome"] for b, c in zip(res["before"], res["after"], strict=True))
         print(f"   x{before / cpu_per_run:.2f} less CPU per run; same outcome in {same}/{a.runs} runs")
         for b, c in zip(res["before"], res["after"], strict=True):
