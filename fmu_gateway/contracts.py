@@ -26,6 +26,8 @@ Policy table (which row demands what):
 | SOC_MISMATCH (FHA F5)                      | ENFORCE_SAFE_ENVELOPE + RTB (V_CRIT later: LAND) |
 | STALE_MOTORS, STALE_FCS, FCS_FAULT         | ENFORCE_SAFE_ENVELOPE + LAND              |
 | HDOP, GNSS_FIX, STALE_GNSS  (C_nav)        | LAND                                      |
+| NAV_INCONSISTENT: no consistent GNSS channel (C_nav) | LAND                            |
+| GNSS_CHANNEL: one channel lost (sigma_nav DEGRADED) | none: flies on the other receiver  |
 | HB_TIMEOUT, SNR, STALE_LINK (C_comm)       | RTB                                       |
 | GEOFENCE within FMU_GF_MARGIN / outside (C_fence) | RTB / LAND                         |
 | SCM heartbeat > TAU_TIMEOUT (watchdog)     | HOLD, then RTB after SCM_GRACE_S          |
@@ -209,10 +211,12 @@ def C_prop(  # noqa: N802
 
 
 def C_nav(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
-    """Navigation: HDOP > HDOP_MAX (or no 3D fix, or GNSS silent) ⇒ sigma_nav FAILED ∧ Mode ← LAND."""
+    """Navigation: HDOP > HDOP_MAX (or no 3D fix, or GNSS silent), or no consistent GNSS channel left
+    (NAV_INCONSISTENT) ⇒ sigma_nav FAILED ∧ Mode ← LAND. One channel lost (GNSS_CHANNEL) degrades sigma_nav
+    and demands nothing: the vehicle keeps flying on the other receiver."""
     if not report.faults:
         return _impose(state, [], params)
-    rows = Fault.HDOP | Fault.GNSS_FIX | Fault.STALE_GNSS
+    rows = Fault.HDOP | Fault.GNSS_FIX | Fault.STALE_GNSS | Fault.NAV_INCONSISTENT
     demands = [Demand(Action.LAND, _first(report.faults, rows))] if report.faults & rows else []
     return _impose(state, demands, params)
 

@@ -12,6 +12,8 @@ Table IV rows, each behind a persistence filter (N consecutive evaluations) so n
 | GNSS HDOP               | HDOP > HDOP_MAX                             | nav FAILED     |
 | heartbeat timeout       | t - t_last_hb > TAU_TIMEOUT                 | comm FAILED    |
 | SNR                     | SNR < SNR_MIN                               | comm FAILED    |
+| GNSS channel lost       | one receiver excluded / no fix (nav_consistency) | nav DEGRADED |
+| no consistent channel   | both lost, or inconsistent and unresolved   | nav FAILED     |
 
 plus: GNSS fix below 3D → nav FAILED; FCS self-check false → prop DEGRADED; and a module whose frames
 stop (no authentic frame for max(STALE_MIN_S, STALE_PERIODS × its DBC cycle)) is itself a fault of its
@@ -34,6 +36,12 @@ import math
 from dataclasses import dataclass, field
 
 from fmu_gateway.geofence import Geofence
+from fmu_gateway.nav_consistency import (
+    ChannelSample,
+    NavConsistencyParams,
+    NavConsistencyState,
+    nav_consistency,
+)
 from fmu_gateway.params import FmuParams
 from swarm_proto import smi as smi_facts
 from swarm_proto.smi import Sigma  # the DBC's SigmaNav/Prop/Comm table, read once (re-exported here)
@@ -61,6 +69,8 @@ class Fault(enum.IntFlag):
     MOTOR_STUCK_ON = 1 << 15  # a motor commanded off (masked) keeps turning: hex-to-quad cannot balance it
     SOC_MISMATCH = 1 << 16  # FHA F5: the gauge's SoC disagrees with the charge drawn since the first report
     GEOFENCE = 1 << 17  # H-01: the NAV solution within FMU_GF_MARGIN of the fence's edge or beyond it
+    GNSS_CHANNEL = 1 << 18  # F2: one GNSS channel lost (excluded or no fix), flying on the other (nav_consistency)
+    NAV_INCONSISTENT = 1 << 19  # F2: no consistent GNSS channel left (both lost, or a disagreement not resolved)
 
 
 NAV, PROP, COMM = "nav", "prop", "comm"
@@ -79,6 +89,8 @@ FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
     Fault.STALE_FCS: (PROP, Sigma.DEGRADED),
     Fault.FCS_FAULT: (PROP, Sigma.DEGRADED),
     Fault.HDOP: (NAV, Sigma.FAILED),
+    Fault.GNSS_CHANNEL: (NAV, Sigma.DEGRADED),
+    Fault.NAV_INCONSISTENT: (NAV, Sigma.FAILED),
     Fault.GNSS_FIX: (NAV, Sigma.FAILED),
     Fault.STALE_GNSS: (NAV, Sigma.FAILED),
     Fault.HB_TIMEOUT: (COMM, Sigma.FAILED),
@@ -135,6 +147,8 @@ class Signals:
     pos_n: float = math.nan
     pos_e: float = math.nan
     alt_rel: float = math.nan
+    chan_t: float | None = None  # GNSS_CHANNELS: both receivers and the NAV's exclusion
+    chan: ChannelSample | None = None
     scm_t: float | None = None
     mesh_hb_age: float | None = None  # s at scm_t; None = no mesh heartbeat yet
 
@@ -321,12 +335,14 @@ class HealthDeriver:
         self.fence = fence  # None: no run-time containment (no fence configured)
         self.start_t = start_t
         self.cycles = dbc_cycles() if cycles is None else dict(cycles)
+        self.nav_params = NavConsistencyParams()
         self.reset(start_t)
 
     def reset(self, now: float) -> None:
         p = self.p
         self.start_t = now
         self.latched = Fault.NONE
+        self.nav_consistency = NavConsistencyState()
         self.failed_motors: set[int] = set()
         self._expected: list[float] | None = None
         self._expected_lo: list[float] = [0.0] * 6
@@ -575,6 +591,11 @@ class HealthDeriver:
             if self._gf_db.update(not m >= p.FMU_GF_MARGIN) and not self.latched & Fault.GEOFENCE:
                 active |= _GEOFENCE
                 self._fence_outside = not m >= 0.0
+        if s.chan_t is not None:  # C_nav: the dual GNSS channel, checked by the FMU itself
+            nc = self.nav_consistency = nav_consistency(now, s.chan_t, s.chan, None if s.nav_t is None else (
+                s.pos_n, s.pos_e), self.nav_consistency, self.nav_params)
+            if nc.sigma:
+                active |= _NAV_INCONSISTENT if nc.sigma == Sigma.FAILED else _GNSS_CHANNEL
         if s.battery_t is not None and math.isfinite(self.soc_estimate) and self._soc_db.update(
                 not abs(s.soc - self.soc_estimate) <= p.SOC_DIFF_MAX):  # a NaN report disagrees
             active |= _SOC
@@ -639,6 +660,7 @@ class HealthDeriver:
 _RPM, _V_CRIT, _HDOP, _GNSS_FIX = int(Fault.RPM_MISMATCH), int(Fault.V_CRIT), int(Fault.HDOP), int(Fault.GNSS_FIX)
 _ROTOR, _FC_OUTPUT, _STUCK = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT), int(Fault.MOTOR_STUCK_ON)
 _SOC, _GEOFENCE = int(Fault.SOC_MISMATCH), int(Fault.GEOFENCE)
+_GNSS_CHANNEL, _NAV_INCONSISTENT = int(Fault.GNSS_CHANNEL), int(Fault.NAV_INCONSISTENT)
 _PROP_PHYSICAL = _RPM | _ROTOR | _STUCK  # rotor faults: the control saturation they cause is no FC fault
 I_REF_TAU_S = 0.2  # s, the current average a step is measured against
 I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)

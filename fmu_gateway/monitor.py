@@ -24,7 +24,7 @@ from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from fmu_gateway import attestation, smi
+from fmu_gateway import attestation, nav_consistency, smi
 from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
 from fmu_gateway.endpoint import SmiEndpoint
@@ -46,7 +46,8 @@ EventSink = Callable[[dict[str, Any]], None]
 REJECTION_EVENT_PERIOD_S = 1.0  # a flood is reported once a second per reason, counted exactly
 SAMPLE_TIME_UNIT_S = 1e-4
 FAST_REPEATS = 3  # a changed FMU_SUPERVISORY / FMU_HEALTH goes out in this many consecutive ticks
-MODULE_FRAMES = {smi.MOTOR_RPM, FCS_RATES, NAV_FRAME, smi.BATTERY, smi.GNSS, smi.LINK, smi.SCM_HEARTBEAT, smi.FCS_STATUS}
+MODULE_FRAMES = {smi.MOTOR_RPM, FCS_RATES, NAV_FRAME, smi.BATTERY, smi.GNSS, smi.GNSS_CHANNELS, smi.LINK, smi.SCM_HEARTBEAT,
+                 smi.FCS_STATUS}
 _CMD_KEYS = tuple(f"RpmCmd{i}" for i in range(1, 7))
 _MEAS_KEYS = tuple(f"RpmMeas{i}" for i in range(1, 7))
 
@@ -233,6 +234,8 @@ class SafetyMonitor:
             s.battery_t, s.v_batt, s.i_batt, s.soc = now, v["Voltage"], v["Current"], v["Soc"]
         elif name == smi.GNSS:
             s.gnss_t, s.hdop, s.satellites, s.fix_type = now, v["Hdop"], int(v["Satellites"]), int(v["FixType"])
+        elif name == smi.GNSS_CHANNELS:
+            s.chan_t, s.chan = now, nav_consistency.sample_of(v)
         elif name == smi.LINK:
             s.link_t, s.snr_db = now, v["Snr"]
             s.link_hb_age = None if v["HbAgeMs"] >= smi.NOT_AVAILABLE_U16 else v["HbAgeMs"] / 1000.0

@@ -39,6 +39,7 @@ FCS_STATUS = "FCS_STATUS"
 MOTOR_RPM = "MOTOR_RPM"
 BATTERY = "BATTERY"
 GNSS = "GNSS"
+GNSS_CHANNELS = "GNSS_CHANNELS"  # both receivers and the NAV's exclusion (dual-channel navigation)
 LINK = "LINK"
 
 NOT_AVAILABLE_U16 = 65535  # raw value meaning "no data" for ages and the velocity limit

@@ -443,6 +443,9 @@ class NavParams:
     attribution_margin_m: float = 1.0  # ... minus the inertial one; the wrong receiver's exceeds the other's by this
 
 
+MIN_WINDOW_S = 1.0  # the attribution needs at least this much history
+
+
 class GnssNav:
     """The NAV of the flight core: which receiver the navigation solution is aided by. PURE (no clock, no I/O).
 
@@ -465,23 +468,25 @@ class GnssNav:
         self.ratio = 0.0  # |p1 - p2| / (k * sqrt(eph1^2 + eph2^2)) at the last epoch: > 1 is inconsistent
         self.residual = (0.0, 0.0)  # m, each receiver's displacement minus the inertial one over window_s
         self._count = 0
-        self._x = (0.0, 0.0)  # integrated inertial displacement
-        n = max(1, round(params.window_s / dt))
+        self._x = (0.0, 0.0)  # integrated inertial displacement (trapezoid)
+        self._v: tuple[float, float] | None = None
         self._hist: list[tuple[float, float, float, float, float, float]] = []
-        self._n = n
+        self._n = max(1, round(params.window_s / dt))
+        self._n_min = max(1, round(MIN_WINDOW_S / dt))
 
     def update(self, p1: tuple[float, float], p2: tuple[float, float], ok1: bool, ok2: bool, eph1: float,
                eph2: float, v_ins: tuple[float, float]) -> int:
         """One epoch: receiver fixes (north, east m), whether each has a 3D fix, their EPH, the inertial
         velocity. Returns the channel the solution is aided by (1, 2, 0 = none)."""
         p = self.p
-        x = (self._x[0] + v_ins[0] * self.dt, self._x[1] + v_ins[1] * self.dt)
-        self._x = x
+        v0 = self._v if self._v is not None else v_ins
+        x = (self._x[0] + 0.5 * (v0[0] + v_ins[0]) * self.dt, self._x[1] + 0.5 * (v0[1] + v_ins[1]) * self.dt)
+        self._x, self._v = x, v_ins
         h = self._hist
         h.append((p1[0], p1[1], p2[0], p2[1], x[0], x[1]))
         if len(h) > self._n + 1:
             del h[0]
-        if len(h) == self._n + 1:
+        if len(h) > self._n_min:  # the window, or what has been flown of it (MIN_WINDOW_S at least)
             a, b = h[0], h[-1]
             dx, dy = b[4] - a[4], b[5] - a[5]
             self.residual = (math.hypot(b[0] - a[0] - dx, b[1] - a[1] - dy),

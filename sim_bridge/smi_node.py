@@ -82,7 +82,8 @@ class SmiNode:
         self.on_event = on_event
         codec = self.ep.codec
         self._cycles = {n: _Cycle(codec.layout(n).cycle_s)
-                        for n in (smi.MOTOR_RPM, FCS_RATES, smi.BATTERY, smi.GNSS, NAV_FRAME, smi.LINK, smi.FCS_STATUS)}
+                        for n in (smi.MOTOR_RPM, FCS_RATES, smi.BATTERY, smi.GNSS, smi.GNSS_CHANNELS, NAV_FRAME, smi.LINK,
+                                  smi.FCS_STATUS)}
         self._mode_ids = codec.choices(smi.FCS_STATUS, "Mode")
         self.supervision: dict[str, float] | None = None  # last authentic FMU_SUPERVISORY
         self.fmu_hb_t: float | None = None
@@ -96,6 +97,9 @@ class SmiNode:
         self._telemetry: Callable[[], tuple[list[float], list[float], list[float], float]] | None = getattr(
             vehicle, "motor_telemetry", None)
         self._fcs_report: Callable[[], tuple[Any, ...]] | None = getattr(vehicle, "fcs_report", None)
+        # Both GNSS receivers and the NAV's verdict (sim_bridge.vehicle.Vehicle.gnss_channels); a vehicle
+        # with one receiver has none and sends no GNSS_CHANNELS frame.
+        self._channels: Callable[[], tuple[float, ...]] | None = getattr(vehicle, "gnss_channels", None)
         self._rates: Callable[[], tuple[tuple[float, float, float], tuple[float, float, float], bool]] | None = getattr(
             vehicle, "rate_telemetry", None)
 
@@ -192,6 +196,7 @@ class SmiNode:
             self.ep.send_seq(FCS_RATES, [*gyro, *rate_sp, sample, int(contact)], now)
         bat = due[smi.BATTERY].due(now)
         gnss = due[smi.GNSS].due(now)
+        chans = self._channels is not None and due[smi.GNSS_CHANNELS].due(now)
         nav = due[NAV_FRAME].due(now)
         link = due[smi.LINK].due(now)
         fcs_due = due[smi.FCS_STATUS].due(now)
@@ -201,7 +206,7 @@ class SmiNode:
             st = self.vehicle.state
             fcs = (st.fcs_ok and not st.crashed, st.mode, st.allocation, st.armed, st.landed, st.velocity_limit)
         fcs = (*fcs, getattr(self.vehicle, "esc_cut", 0), getattr(self.vehicle, "fc_channel", 0))
-        if not (bat or gnss or nav or link or fcs_due or fcs != self._last_fcs):
+        if not (bat or gnss or chans or nav or link or fcs_due or fcs != self._last_fcs):
             return  # the 4 ms in 5 that carry only MOTOR_RPM need no vehicle snapshot
         st = self.vehicle.state
         if bat:
@@ -210,6 +215,8 @@ class SmiNode:
         if gnss:
             g = st.gnss
             send(smi.GNSS, {"Hdop": g.hdop, "Satellites": g.satellites, "FixType": g.fix_type, "Eph": g.eph_m}, now)
+        if chans:  # layout order, see the DBC
+            self.ep.send_seq(smi.GNSS_CHANNELS, list(self._channels()), now)  # type: ignore[misc]
         if nav:  # the solution the flight core flies on (GNSS-aided estimate)
             n, e, d = st.pos_est_ned
             send(NAV_FRAME, {"PosN": n, "PosE": e, "AltRel": -d}, now)
