@@ -39,9 +39,10 @@ from swarm_sitl.scenario import FaultSpec
 class World(Protocol):
     """What an attacker uses of the lockstep world (`swarm_sitl.world.AttackerView` is one): the air
     (`mesh.tap`, `mesh.inject`), the clock, the swarm config, dialect and keys, the scenario, and
-    `agents[i]` (its own agent whole, the others' public state)."""
+    `agents[i]` (its own agent whole, the others' public state), and the event sink (`events.emit`)."""
 
     mesh: Any
+    events: Any
     clock: Any
     config: Any
     dialect: Any
@@ -51,6 +52,17 @@ class World(Protocol):
 
 ATTACK_RATE_HZ = 10.0
 DEFAULT_ATTACK_S = 5.0
+TICK_EPS_S = 1e-6  # a tick of the attack's grid is due at t0 + k / rate, whatever float rounding the clock has
+
+
+def attack_ticks(duration_s: float) -> int:
+    """How many frames an attack of `duration_s` sends: duration x rate, in lockstep and in real time alike."""
+    return round(duration_s * ATTACK_RATE_HZ)
+
+
+def tick_due(t0: float, k: int, now: float) -> bool:
+    """Is the attack's k-th tick (on its own grid from t0) due at `now`?"""
+    return now >= t0 + k / ATTACK_RATE_HZ - TICK_EPS_S
 REPLAY_BUFFER = 400
 # SET_POSITION_TARGET type_mask bits: ignore position (0x7), velocity (0x38), accel (0x1C0), yaw rate 0x800
 USE_VELOCITY = 0x7 | 0x1C0 | 0x400 | 0x800
@@ -112,7 +124,8 @@ class _InjectLink:
 class _Running:
     fault: FaultSpec
     until: float
-    next_t: float
+    t0: float
+    ticks: int  # attack_ticks(duration)
     sent: int = 0
 
 
@@ -134,16 +147,20 @@ class Attacker:
 
     def start(self, f: FaultSpec) -> None:
         now = self.world.clock.now
-        self.running.append(_Running(f, now + (f.duration_s or DEFAULT_ATTACK_S), now))
+        duration = f.duration_s or DEFAULT_ATTACK_S
+        self.running.append(_Running(f, now + duration, now, attack_ticks(duration)))
 
     def step(self, now: float) -> None:
         if not self.running:
             return
         for r in self.running:
-            if now >= r.next_t and now < r.until:
-                r.next_t = now + 1.0 / ATTACK_RATE_HZ
+            if r.sent < r.ticks and tick_due(r.t0, r.sent, now):
                 r.sent += 1
                 getattr(self, "_" + r.fault.kind)(now, r)
+        for r in self.running:
+            if now >= r.until:  # as the real-time attacker: how many ticks the attack sent
+                self.world.events.emit(now, r.fault.agent, "attack_end", source="world", kind=r.fault.kind,
+                                       sent=r.sent)
         self.running = [r for r in self.running if now < r.until]
 
     # --------------------------------------------------------------------- attacks

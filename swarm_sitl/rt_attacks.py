@@ -41,16 +41,17 @@ from sitl_core import keys as keystore
 from sitl_core.links import UdpLink
 from sitl_core.mav import MavEndpoint
 from swarm_sitl.attacks import (
-    ATTACK_RATE_HZ,
     DEFAULT_ATTACK_S,
     FORGED_FMU_HEALTH,
     MAX_SIGNING_UNIX,
     REPLAY_BUFFER,
+    attack_ticks,
     breakout_frames,
     forged_bid,
     forged_state,
     rogue_setpoint,
     shifted_clock,
+    tick_due,
 )
 from swarm_sitl.scenario import FaultSpec
 
@@ -60,6 +61,7 @@ TAP_KINDS = MESH_ATTACKS | {"radio_loss"}  # faults that need the hub's control 
 ROGUE_LINK_ID = 1  # the rogue module signs its own stream (the companion's own is link id 0)
 REPLAY_MIN_AGE_S = 1.0  # replay frames at least this old (wall): the receivers have seen newer ones
 REPLAY_PER_TICK = 8
+MAX_CATCH_UP = 10  # ticks one late pass of the launcher loop may send (1 s of a 10 Hz attack)
 
 
 class HubTap:
@@ -116,7 +118,9 @@ class HubTap:
 class _Running:
     fault: FaultSpec
     until: float
-    next_t: float
+    t0: float
+    ticks: int  # attack_ticks(duration): the frames lockstep sends
+    k: int = 0  # ticks of the grid passed (sent or lost to a stalled loop)
     sent: int = 0
     closers: list[Callable[[], None]] = field(default_factory=list)
     parts: dict[str, Any] = field(default_factory=dict)
@@ -148,7 +152,8 @@ class RtAttacker:
         if f.kind == "radio_loss":
             self.tap.control(op="loss", sysid=SwarmConfig.mesh_sysid(f.agent), p=f.magnitude)
             return "mesh hub control loss"
-        r = _Running(f, now + (f.duration_s or DEFAULT_ATTACK_S), now)
+        duration = f.duration_s or DEFAULT_ATTACK_S
+        r = _Running(f, now + duration, now, attack_ticks(duration))
         if f.kind == "forged_health":
             try:
                 bus = open_smi_bus(self.smi_url(f.agent), f.agent)
@@ -187,10 +192,16 @@ class RtAttacker:
         for data in self.tap.drain():
             self._learn(data)
         for r in self.running:
-            if r.next_t <= now < r.until:
-                # On the rate's own grid (as lockstep's ticks), not 0.1 s after a late loop pass: the launcher's
-                # loop jitter made 41 ticks of 50 in 5 s. A stalled loop loses ticks rather than bursting them.
-                r.next_t = max(r.next_t + 1.0 / ATTACK_RATE_HZ, now)
+            # On the rate's own grid (as lockstep's ticks), not 0.1 s after a late loop pass: the launcher's loop
+            # jitter made 41 ticks of 50 in 5 s, and a loaded machine 39. A late pass sends the ticks it missed
+            # (the attack's frame count is the scenario's, duration x rate, as in lockstep), at most
+            # MAX_CATCH_UP of them: a loop stalled longer than that loses the rest rather than bursting them.
+            burst = 0
+            while r.k < r.ticks and tick_due(r.t0, r.k, now):
+                r.k += 1
+                if burst == MAX_CATCH_UP:
+                    continue
+                burst += 1
                 r.sent += 1
                 self.sent[r.fault.kind] = self.sent.get(r.fault.kind, 0) + 1
                 getattr(self, "_" + r.fault.kind)(now, r)

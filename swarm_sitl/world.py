@@ -259,6 +259,7 @@ class AttackerView:
         self.dialect = group.dialect
         self.keys = group.keys
         self.sc = group.sc
+        self.events = group.events
         self.agents = _PeerList(group, me)
 
 

@@ -9,6 +9,7 @@ happens), every port shifted by $SWARM_SITL_PORT_OFFSET.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -144,4 +145,9 @@ def test_lockstep_and_real_time_at_speed_1_give_the_same_summary(tmp_path: Path)
     assert rt["mode"] == "realtime" and ls["mode"] == "lockstep"
     # The attack and the fault really happened in both (not two empty summaries agreeing).
     assert ls["security"]["rejected_smi_auth"] > 50 and ls["faults"][1]["detected_s"] is not None
+    # The attack's frame count is the scenario's (5 s at 10 Hz) in both: the real-time attacker sends the ticks a
+    # late launcher pass missed, so a loaded machine does not thin the attack (it did: 39 ticks, 78 refusals).
+    sent = [[e["sent"] for e in map(json.loads, (d / "events.jsonl").read_text().splitlines())
+             if e["event"] == "attack_end"] for d in (tmp_path / "lockstep", tmp_path / "realtime")]
+    assert sent[0] == sent[1] == [50], sent
     assert compare(ls, rt) == [], (ls, rt)

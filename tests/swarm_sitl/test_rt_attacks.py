@@ -281,12 +281,12 @@ def _check_attack_run(folder: Path, scenario: Path) -> None:
         via.setdefault(e["kind"], set()).add(e["via"])
     assert set(via) == {"scm_rogue_setpoint", "forged_health", "forged_bid", "replay", "radio_loss"}, via
     assert via["radio_loss"] == {"MAV_CMD_INJECT_FAILURE", "mesh hub control loss"}  # the vehicle and the mesh
-    # Each attack ticks on its 10 Hz grid for 5 s: at most 50 (+1 at the edge). A stalled launcher loop (a
-    # loaded machine) loses ticks rather than bursting them, so how many were sent is wall-clock business;
-    # the refusals are checked against what was sent.
+    # Each attack ticks on its 10 Hz grid for 5 s: 50 frames. A late launcher pass sends the ticks it missed, up
+    # to rt_attacks.MAX_CATCH_UP (1 s); only a longer stall (a loaded machine) loses ticks, so the refusals are
+    # checked against what was sent.
     sent = {e["kind"]: e["sent"] for e in sel("attack_end")}
     assert set(sent) == {"forged_health", "forged_bid", "scm_rogue_setpoint", "replay"}, sent
-    assert all(1 <= n <= 51 for n in sent.values()), sent
+    assert all(1 <= n <= 50 for n in sent.values()), sent
     sec = s["security"]
     assert sec["rejected_smi_auth"] >= sent["forged_health"] // 2, (sec, sent)  # the forged FMU_HEALTH on B's SMI
     # forged state for B and bids for C, refused at every receiver
