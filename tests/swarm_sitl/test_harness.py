@@ -124,8 +124,10 @@ def test_flight_computer_output_fault_is_never_benign_and_the_run_ends_as_classi
         assert v.outcome is Outcome.HAZARDOUS and r["end"] == "hazardous"
 
 
-def test_gnss_drift_leaves_the_envelope_undetected() -> None:
-    r = run_spec(spec("gnss_bias", 9, 1.5, bound_s=1.0))
+def test_gnss_drift_common_to_both_receivers_leaves_the_envelope_undetected() -> None:
+    # Instance 72 + 9: both receivers drift alike (the antenna site spoofed), so the pair stays consistent;
+    # one receiver drifting is excluded (tests/swarm_sitl/test_gnss_dual.py).
+    r = run_spec(spec("gnss_bias", 72 + 9, 1.5, bound_s=1.0))
     f = r["fault"]
     assert r["end"] == "left envelope undetected" and not f["envelope_ok"] and "cross-track" in f["envelope"]
     assert classify(f).outcome is Outcome.HAZARDOUS
@@ -178,7 +180,7 @@ def test_esc_stale_and_battery_and_gnss_faults() -> None:
     v.advance(0.1)
     assert v.state.battery.soc == pytest.approx(0.05) and v.battery.soc > 0.5
     n0 = v.state.pos_est_ned[0] - v.state.pos_ned[0]
-    v.inject_fault(FaultKind.GNSS_BIAS, 0, 1.0)  # 1 m/s north
+    v.inject_fault(FaultKind.GNSS_BIAS, 72, 1.0)  # 1 m/s north, both receivers (one alone is excluded)
     v.advance(5.0)
     assert v.state.gnss.hdop < 1.0  # nothing in the receiver's own figures
     assert abs((v.state.pos_est_ned[0] - v.state.pos_ned[0]) - n0) > 2.0
