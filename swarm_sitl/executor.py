@@ -27,8 +27,9 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
+from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.runfolder import validate_summary
-from swarm_sitl.scenario import FaultSpec, Scenario
+from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
 from swarm_sitl.summarize import SILENT_KINDS, fault_records, spurious_enforcements
 
 if TYPE_CHECKING:
@@ -180,13 +181,14 @@ class AgentEnd:
     bundle: list[int] | None = None  # its companion's final tasks (None: it never said)
     auctions: int = 0  # auctions its companion cleared
     security: dict[str, int] = field(default_factory=dict)  # its refusals: the sum of its parts (security_block)
+    odcas: Mapping[str, Any] | None = None  # its reactive layer's figures (world.odcas_report; None: not reported)
 
     @classmethod
     def from_report(cls, r: Mapping[str, Any]) -> AgentEnd:
         """From a lockstep agent's end-of-run report (swarm_sitl.world: index, scm_running, crashed, bundle,
         clearings, security)."""
         return cls(live=bool(r["scm_running"]) and not r["crashed"], bundle=list(r["bundle"]),
-                   auctions=int(r["clearings"]), security=dict(r["security"]))
+                   auctions=int(r["clearings"]), security=dict(r["security"]), odcas=r.get("odcas"))
 
 
 def coverage_from_events(events: Sequence[Event], cells_total: int) -> tuple[dict[Any, set[int]], float | None]:
@@ -199,6 +201,30 @@ def coverage_from_events(events: Sequence[Event], cells_total: int) -> tuple[dic
             if complete is None and cells_total > 0 and len(searched) >= cells_total:
                 complete = round(float(e["t"]), 3)
     return searched, complete
+
+
+def odcas_block(sc: Scenario, watch: SafetyWatch, ends: Mapping[int, AgentEnd]) -> dict[str, Any]:
+    """summary.json `odcas`: the avoidance layers and the paper's requirement τ_OD ≪ d_min / v_rel_max (§V-D)
+    with both sides measured: τ_OD from the reactive layers' activations (scan to the first avoiding
+    setpoint), v_rel_max the fastest closing of any pair within PairWatch.CLOSE_RANGE_M of each other, d_min
+    the hazardous separation (classify.MIN_SEPARATION_M); and each pair's closest approach."""
+    tau = sorted(float(t) for e in ends.values() if e.odcas for t in e.odcas.get("tau_od_s", ()))
+    v_rel = max((w.closing_max_mps for w in watch.pairs.values()), default=0.0)
+    budget = MIN_SEPARATION_M / v_rel if v_rel > 0.0 else None
+    return {
+        "reactive": sc.odcas.reactive, "strategic": sc.odcas.strategic,
+        "reported": sum(1 for e in ends.values() if e.odcas is not None),
+        "activations": sum(int(e.odcas.get("activations", 0)) for e in ends.values() if e.odcas),
+        "setpoints": sum(int(e.odcas.get("setpoints", 0)) for e in ends.values() if e.odcas),
+        "tau_od_p50_s": round(tau[len(tau) // 2], 4) if tau else None,
+        "tau_od_max_s": round(tau[-1], 4) if tau else None,
+        "d_min_m": MIN_SEPARATION_M, "v_rel_max_mps": round(v_rel, 3),
+        "d_min_over_v_rel_s": round(budget, 4) if budget is not None else None,
+        "pairs": [{"a": agent_id(i), "b": agent_id(j), "min_separation_m": round(w.min_m, 2),
+                   "at_s": round(w.min_t, 3) if w.min_t is not None else None,
+                   "closing_max_mps": round(w.closing_max_mps, 3)}
+                  for (i, j), w in sorted(watch.pairs.items())],
+    }
 
 
 def assemble_summary(sc: Scenario, mode: str, events: Sequence[Event], watch: SafetyWatch, mission: Any,
@@ -231,6 +257,7 @@ def assemble_summary(sc: Scenario, mode: str, events: Sequence[Event], watch: Sa
                    if watch.min_separation_m != float("inf") else -1.0,
                    "spurious_enforcements": spurious_enforcements(events)},
         "security": security_block(x.security for x in ends.values()),
+        "odcas": odcas_block(sc, watch, ends),
         "complete": reason is None, "reason": reason,
     }
     validate_summary(summary)

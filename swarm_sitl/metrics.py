@@ -33,6 +33,7 @@ class SafetyWatch:
         self.breaches = 0
         self._outside: set[int] = set()
         self.min_separation_m = math.inf
+        self.pairs: dict[tuple[int, int], PairWatch] = {}  # (i, j), i < j: each pair's closest approach
 
     def observe(self, now: float, agent: int, pos: Vec3, st: VehicleState) -> list[dict[str, Any]]:
         """Record one agent's state; return events for what just went wrong."""
@@ -56,10 +57,37 @@ class SafetyWatch:
         return out
 
     def separation(self, now: float, agents: Sequence[tuple[int, Vec3, bool]]) -> None:
-        """Closest approach between airborne agents (on the ground, neighbours at home are not a risk)."""
-        flying = [p for (_, p, landed) in agents if not landed]
-        for i in range(len(flying)):
-            for j in range(i + 1, len(flying)):
-                d = math.dist(flying[i], flying[j])
+        """Closest approach between airborne agents (on the ground, neighbours at home are not a risk), per
+        pair too, with the pair's closing speed (the range rate between two samples)."""
+        flying = sorted((i, p) for (i, p, landed) in agents if not landed)
+        for n, (i, pi) in enumerate(flying):
+            for j, pj in flying[n + 1:]:
+                d = math.dist(pi, pj)
                 if d < self.min_separation_m:
                     self.min_separation_m = d
+                w = self.pairs.get((i, j))
+                if w is None:
+                    w = self.pairs[(i, j)] = PairWatch()
+                w.sample(now, d)
+
+
+class PairWatch:
+    """One pair of agents: the closest approach (and when), and the fastest closing while they were within
+    `CLOSE_RANGE_M` of each other (an encounter: the v_rel of the paper's τ_OD ≪ d_min / v_rel_max)."""
+
+    CLOSE_RANGE_M = 30.0
+
+    def __init__(self) -> None:
+        self.min_m = math.inf
+        self.min_t: float | None = None
+        self.closing_max_mps = 0.0
+        self._last: tuple[float, float] | None = None
+
+    def sample(self, now: float, d: float) -> None:
+        if d < self.min_m:
+            self.min_m, self.min_t = d, now
+        if self._last is not None and now > self._last[0] and min(d, self._last[1]) <= self.CLOSE_RANGE_M:
+            closing = (self._last[1] - d) / (now - self._last[0])
+            if closing > self.closing_max_mps:
+                self.closing_max_mps = closing
+        self._last = (now, d)

@@ -307,9 +307,12 @@ class Summary:
     security: SecurityResult = field(default_factory=SecurityResult)
     complete: bool = True
     reason: str | None = None
+    odcas: dict[str, Any] | None = None  # the optional `odcas` block, as written (None: the run had none)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        if d["odcas"] is None:
+            del d["odcas"]
         d["security"].update(d["security"].pop("more"))
         d["faults"] = [{**f, "health_vector": list(f["health_vector"])} for f in d["faults"]]
         return d
@@ -323,6 +326,7 @@ class Summary:
             faults=[FaultResult(**f) for f in d["faults"]], coverage=CoverageResult(**d["coverage"]),
             tasks=TaskResult(**d["tasks"]), targets=TargetResult(**d["targets"]), safety=SafetyResult(**d["safety"]),
             security=SecurityResult.from_dict(d["security"]), complete=d["complete"], reason=d["reason"],
+            odcas=d.get("odcas"),
         )  # fmt: skip
 
 
@@ -340,6 +344,13 @@ _OBJS = {
     "safety": {"crashes": "i", "geofence_breaches": "i", "min_separation_m": "f", "spurious_enforcements": "i"},
     "security": {"rejected_unsigned": "i", "rejected_bad_signature": "i", "rejected_replay": "i", "rejected_smi_auth": "i"},
 }
+# Blocks a summary may carry (every run since issue 13 writes them; older run folders stay readable).
+_OPTIONAL_OBJS = {
+    "odcas": {"reactive": "b", "strategic": "b", "reported": "i", "activations": "i", "setpoints": "i",
+              "tau_od_p50_s": "f?", "tau_od_max_s": "f?", "d_min_m": "f", "v_rel_max_mps": "f",
+              "d_min_over_v_rel_s": "f?", "pairs": "list"},
+}
+_PAIR = {"a": "s", "b": "s", "min_separation_m": "f", "at_s": "f?", "closing_max_mps": "f"}
 
 
 def _check(where: str, v: Any, tag: str) -> None:
@@ -381,7 +392,8 @@ def _check_keys(where: str, d: Any, spec: dict[str, str], open_ended: bool = Fal
 
 def validate_summary(d: Any) -> None:
     """Raise SummaryError at the first field that breaks the DESIGN.md §5 contract (names and types)."""
-    _check_keys("", d, _TOP)
+    extra = {k: "obj" for k in _OPTIONAL_OBJS if isinstance(d, dict) and k in d}
+    _check_keys("", d, {**_TOP, **extra})
     for k, tag in _TOP.items():
         if tag not in ("list", "obj"):
             _check(k, d[k], tag)
@@ -397,6 +409,18 @@ def validate_summary(d: Any) -> None:
         _check_keys(name, d[name], spec, open_ended=name in OPEN_ENDED)
         for k, tag in spec.items():
             _check(f"{name}.{k}", d[name][k], tag)
+    for name in extra:
+        _check_keys(name, d[name], _OPTIONAL_OBJS[name])
+        for k, tag in _OPTIONAL_OBJS[name].items():
+            if tag != "list":
+                _check(f"{name}.{k}", d[name][k], tag)
+    if "odcas" in d:
+        if not isinstance(d["odcas"]["pairs"], list):
+            raise SummaryError("odcas.pairs", f"expected a list, got {type(d['odcas']['pairs']).__name__}")
+        for i, pr in enumerate(d["odcas"]["pairs"]):
+            _check_keys(f"odcas.pairs[{i}]", pr, _PAIR)
+            for k, tag in _PAIR.items():
+                _check(f"odcas.pairs[{i}].{k}", pr[k], tag)
     if not 0.0 <= d["coverage"]["fraction"] <= 1.0:
         raise SummaryError("coverage.fraction", f"expected 0..1, got {d['coverage']['fraction']!r}")
     if d["complete"] and d["reason"] is not None:
