@@ -32,6 +32,7 @@ from swarm_sitl.scenario import scenarios_dir
 
 G = 9.80665
 HOVER_THRUST_N = MASS_KG * G / 6.0  # per motor
+NEVER_S = 60.0  # a bound longer than any harness window (POST_S = 20 s): a fault that does not grow
 DISTS = ("const", "uniform", "loguniform", "int", "choice", "mixture")
 STATE_KEYS = ("onset_s", "phase", "speed_ms", "heading_deg", "altitude_m", "wind_ms", "wind_dir_deg", "gust_ms",
               "soc0", "lane_side")
@@ -51,8 +52,8 @@ def tau_max_s(loss: float, phi_max_deg: float = 30.0) -> float:
     tau = FmuParams().TAU_MAX
     df = max(0.0, loss) * HOVER_THRUST_N
     if df <= 0.0:
-        return 60.0
-    return max(tau, min(60.0, math.sqrt(2.0 * math.radians(phi_max_deg) / (df * ARM_M / IXX))))
+        return NEVER_S
+    return max(tau, min(NEVER_S, math.sqrt(2.0 * math.radians(phi_max_deg) / (df * ARM_M / IXX))))
 
 
 def _check_dist(where: str, d: Any) -> dict[str, Any]:
@@ -100,6 +101,18 @@ def draw(rng: np.random.Generator, d: Mapping[str, Any]) -> Any:
     return draw(rng, parts[int(rng.choice(len(parts), p=w / w.sum()))])
 
 
+def _check_bound(where: str, b: Any) -> float | str | dict[str, float]:
+    def positive(x: Any) -> bool:
+        return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+    if b == "tau_max" or positive(b):
+        return b
+    if isinstance(b, dict) and set(b) == {"crossing_m", "then_s"} and all(positive(v) for v in b.values()):
+        return {k: float(v) for k, v in b.items()}
+    raise FaultModelError(f"{where} must be seconds > 0, \"tau_max\", or {{crossing_m = m > 0, then_s = s > 0}} "
+                          f"(a drift), got {b!r}")
+
+
 @dataclass(frozen=True)
 class FaultClass:
     name: str
@@ -107,12 +120,20 @@ class FaultClass:
     rate: float
     instance: dict[str, Any] = field(default_factory=lambda: {"dist": "const", "value": 0})
     magnitude: dict[str, Any] = field(default_factory=lambda: {"dist": "const", "value": 1.0})
-    bound: float | str = 0.1  # seconds, or "tau_max"
+    bound: float | str | Mapping[str, float] = 0.1  # seconds, "tau_max", or {crossing_m, then_s} (a drift)
     lambda_fc: bool = False  # one of the flight-computer classes the CTMC's λ_FC stands for
     state: dict[str, dict[str, Any]] = field(default_factory=dict)  # per-class overrides of the state
 
     def bound_for(self, magnitude: float) -> float:
-        return tau_max_s(magnitude) if self.bound == "tau_max" else float(self.bound)
+        """The detection bound of one injection: a fixed time; TAU_MAX or the time the lost thrust needs to tilt
+        the hexa 30° ("tau_max"); or, for a fault whose error grows at `magnitude` m/s from nothing (a drift),
+        the time it needs to grow to `crossing_m` (the least error the sensors can tell from their own noise)
+        plus `then_s` to detect it (at most NEVER_S)."""
+        if self.bound == "tau_max":
+            return tau_max_s(magnitude)
+        if isinstance(self.bound, Mapping):
+            return min(NEVER_S, self.bound["crossing_m"] / magnitude + self.bound["then_s"]) if magnitude > 0 else NEVER_S
+        return float(self.bound)
 
 
 @dataclass(frozen=True)
@@ -152,9 +173,7 @@ def parse_fault_model(text: str, source: str = "<string>") -> FaultModel:
         rate = c.get("rate")
         if not isinstance(rate, int | float) or isinstance(rate, bool) or not rate >= 0:
             raise FaultModelError(f"{where} ({name}): rate must be a number >= 0")
-        bound = c.get("bound_s", 0.1)
-        if not (bound == "tau_max" or (isinstance(bound, int | float) and bound > 0)):
-            raise FaultModelError(f"{where} ({name}): bound_s must be seconds > 0 or \"tau_max\"")
+        bound = _check_bound(f"{where} ({name}): bound_s", c.get("bound_s", 0.1))
         over = {k: _check_dist(f"{where}.state.{k}", v) for k, v in c.get("state", {}).items()}
         classes.append(FaultClass(
             name, c["kind"], float(rate), _check_dist(f"{where}.instance", c.get("instance", 0)),

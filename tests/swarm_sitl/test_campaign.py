@@ -221,3 +221,15 @@ def test_one_run_swarm_campaign_writes_campaign_json(tmp_path: Path, capsys: pyt
     assert fault["kind"] == "motor_efficiency" and fault["detected_s"] is not None
     assert data["coverage"]["classes"]["motor_efficiency"]["injected"] == 1
     assert "CP lower" in capsys.readouterr().out
+
+
+def test_a_drift_is_held_to_the_time_its_error_needs_to_be_seen_plus_the_detection() -> None:
+    drift = FAST_MODEL.replace('name = "motor_loss"', 'name = "drift"').replace(
+        'bound_s = "tau_max"', 'bound_s = { crossing_m = 2.7, then_s = 0.6 }', 1)
+    fc = parse_fault_model(drift, "m.toml").by_name()["drift"]
+    assert fc.bound_for(2.0) == pytest.approx(2.7 / 2.0 + 0.6) and fc.bound_for(0.05) == pytest.approx(54.6)
+    assert fc.bound_for(0.0) == 60.0 and fc.bound_for(1e-9) == 60.0  # no error, no detection due
+    for bad in ("{ crossing_m = 2.7 }", "{ crossing_m = -1.0, then_s = 0.6 }", "{ crossing_m = nan, then_s = 0.6 }",
+                "{ crossing_m = 2.7, then_s = 0.6, slack = 1.0 }", '"soon"', "0"):
+        with pytest.raises(FaultModelError, match=r"m.toml: class\[0\] \(drift\): bound_s must be"):
+            parse_fault_model(drift.replace("{ crossing_m = 2.7, then_s = 0.6 }", bad, 1), "m.toml")
