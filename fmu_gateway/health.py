@@ -216,6 +216,13 @@ class CmdMon:
     with the one the commanded rotor speeds make (RotorTorque.coeff x rpm_cmd^2): a frozen, saturated,
     inverted or mis-allocated output disagrees, while the ESCs obey it and the RPM check sees nothing.
     Roll and pitch only: yaw authority is the first the mixer gives up, and hex-to-quad has none.
+
+    The flight computer's own integrator is not on the SMI, so the MON's starts elsewhere: the difference
+    is a constant offset, which `bias` learns (average of the disagreement over MON_BIAS_TAU). Against it
+    two faults that a 3 rad/s^2 disagreement sees only once the vehicle has drifted show at once:
+    an inverted torque points against the command (`out . (demand + bias) < 0`: the sign test of the
+    hypotheses out = command and out = -command), and a frozen output holds bit-identical while the
+    demand it should follow moves on.
     """
 
     def __init__(self, p: FmuParams, rotors: RotorTorque) -> None:
@@ -226,6 +233,9 @@ class CmdMon:
     def reset(self) -> None:
         self.i_p = self.i_q = 0.0
         self.disagreement = (0.0, 0.0)
+        self.bias: tuple[float, float] | None = None  # learned FC-integrator offset of the disagreement
+        self.inner = 0.0  # out . (demand + bias) at the last sample: the output against the FC's own command
+        self.d_s: tuple[float, float] | None = None  # the disagreement smoothed over ~4 samples (gyro noise)
 
     def update(self, gyro: tuple[float, float, float], rate_sp: tuple[float, float, float], rpm_cmd: list[float],
                dt: float) -> tuple[float, float]:
@@ -238,8 +248,26 @@ class CmdMon:
         self.i_p = i_p = lim if i_p > lim else (-lim if i_p < -lim else i_p)
         self.i_q = i_q = lim if i_q > lim else (-lim if i_q < -lim else i_q)
         out_p, out_q, _ = self.rotors.alpha_of(rpm_cmd)
-        self.disagreement = (out_p - (p.MON_RATE_P * ep + i_p), out_q - (p.MON_RATE_P * eq + i_q))
-        return self.disagreement
+        dem_p, dem_q = p.MON_RATE_P * ep + i_p, p.MON_RATE_P * eq + i_q
+        dp, dq = out_p - dem_p, out_q - dem_q
+        self.disagreement = (dp, dq)
+        b = self.bias
+        if b is None:
+            b = self.bias = (dp, dq) if math.isfinite(dp) and math.isfinite(dq) else (0.0, 0.0)
+        self.inner = out_p * (dem_p + b[0]) + out_q * (dem_q + b[1])  # output . the FC's command (demand + offset)
+        sm = self.d_s
+        self.d_s = (dp, dq) if sm is None or not (math.isfinite(sm[0]) and math.isfinite(sm[1])) else \
+            (sm[0] + DEMAND_SMOOTH * (dp - sm[0]), sm[1] + DEMAND_SMOOTH * (dq - sm[1]))
+        return dp, dq
+
+    def learn_bias(self, dt: float) -> None:
+        """Move the offset toward the last disagreement (only while no fault is being confirmed)."""
+        b, (dp, dq) = self.bias, self.disagreement
+        if b is None or not (math.isfinite(dp) and math.isfinite(dq)):
+            return
+        a = dt / self.p.MON_BIAS_TAU
+        a = a if a < 1.0 else 1.0
+        self.bias = (b[0] + a * (dp - b[0]), b[1] + a * (dq - b[1]))
 
 
 class RotorTorque:
@@ -369,7 +397,12 @@ class HealthDeriver:
         self._rotor = RotorTorque(p)
         self._mon = CmdMon(p, self._rotor)
         self._mon_count = 0
+        self._inv_cusum = 0.0  # CUSUM of -(out . command) - EPS_INV
+        self._held = 0  # consecutive samples of a bit-identical output
+        self._mon_prev_cmd: list[float] | None = None
         self.max_cmdmon = 0.0  # largest airborne CMD/MON disagreement seen while it had not tripped
+        self.max_inv_cusum = 0.0  # largest airborne inverted-torque CUSUM that did not trip
+        self.max_held = 0  # longest airborne run of a bit-identical output that did not trip
         self._alpha_count = 0
         self._alpha_sum = [0.0, 0.0, 0.0]
         self._alpha_start = 0.0
@@ -483,7 +516,9 @@ class HealthDeriver:
             self._rotor.reset()
             self._mon.reset()
             self._alpha_count = 0
-            self._mon_count = 0
+            self._mon_count = self._held = 0
+            self._inv_cusum = 0.0
+            self._mon_prev_cmd = None
             self._div_t = None
             return
         # CMD/MON compares the output with the rate law, which a saturated mixer cannot follow: once a
@@ -519,16 +554,47 @@ class HealthDeriver:
 
     def _cmd_mon(self, gyro: tuple[float, float, float], rate_sp: tuple[float, float, float], rpm_cmd: list[float],
                  dt: float) -> None:
-        dp, dq = self._mon.update(gyro, rate_sp, rpm_cmd, dt)
+        p, mon = self.p, self._mon
+        dp, dq = mon.update(gyro, rate_sp, rpm_cmd, dt)
         d = abs(dp) if abs(dp) > abs(dq) else abs(dq)
-        if not d <= self.p.EPS_CMDMON:  # NaN setpoints disagree too
+        tripped = self.latched & _FC_OUTPUT
+        if not d <= p.EPS_CMDMON:  # NaN setpoints disagree too
             self._mon_count += 1
-            if self._mon_count >= self.p.N_PERSIST_CMDMON and not self.latched & Fault.FC_OUTPUT:
+            if self._mon_count >= p.N_PERSIST_CMDMON and not tripped:
                 self._pending |= _FC_OUTPUT
         else:
             self._mon_count = 0
-            if d > self.max_cmdmon and not self.latched & Fault.FC_OUTPUT:
+            if d > self.max_cmdmon and not tripped:
                 self.max_cmdmon = d
+        # Inverted torque: the output points against the command; a CUSUM of the sign test's evidence.
+        g = self._inv_cusum - mon.inner - p.EPS_INV
+        g = g if g > 0.0 else 0.0
+        if not g < p.H_INV:  # NaN: fail closed
+            if not tripped:
+                self._pending |= _FC_OUTPUT
+        elif g > self.max_inv_cusum and not tripped:
+            self.max_inv_cusum = g
+        self._inv_cusum = g
+        # Frozen output: bit-identical commands (1 rpm on the SMI) while the demand moves on: for
+        # N_PERSIST_CMDMON samples with the demand EPS_FROZEN from what the held output makes, or for
+        # N_PERSIST_FROZEN with the smoothed demand EPS_FROZEN_DRIFT from it. (A live rate loop in calm air
+        # holds its quantised output up to ~21 samples, but then its demand holds with it.)
+        if rpm_cmd == self._mon_prev_cmd:
+            self._held += 1
+            b = mon.bias or (0.0, 0.0)
+            sm = mon.d_s or (0.0, 0.0)
+            moved = max(abs(dp - b[0]), abs(dq - b[1]))
+            drift = max(abs(sm[0] - b[0]), abs(sm[1] - b[1]))
+            if not tripped and ((self._held >= p.N_PERSIST_CMDMON and not moved <= p.EPS_FROZEN)
+                                or (self._held >= p.N_PERSIST_FROZEN and not drift <= p.EPS_FROZEN_DRIFT)):
+                self._pending |= _FC_OUTPUT
+        else:
+            if self._held > self.max_held and not tripped:
+                self.max_held = self._held
+            self._held = 0
+            self._mon_prev_cmd = list(rpm_cmd)  # a copy: a caller may refill its list in place
+        if self._mon_count == 0 and self._inv_cusum == 0.0 and self._held == 0:
+            mon.learn_bias(dt)
 
     def _current_steps(self, s: Signals) -> None:
         """Track BMS current steps: |I - I_ref| > I_STEP, I_ref the current's 0.2 s average."""
@@ -662,6 +728,7 @@ _ROTOR, _FC_OUTPUT, _STUCK = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT), 
 _SOC, _GEOFENCE = int(Fault.SOC_MISMATCH), int(Fault.GEOFENCE)
 _GNSS_CHANNEL, _NAV_INCONSISTENT = int(Fault.GNSS_CHANNEL), int(Fault.NAV_INCONSISTENT)
 _PROP_PHYSICAL = _RPM | _ROTOR | _STUCK  # rotor faults: the control saturation they cause is no FC fault
+DEMAND_SMOOTH = 0.25  # per-sample weight of the MON's disagreement average (gyro noise is ~0.04 rad/s^2 a sample)
 I_REF_TAU_S = 0.2  # s, the current average a step is measured against
 I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)
 ROTOR_SETTLE_S = 0.25  # s after a rotor is named before another can be: the new allocation takes effect

@@ -43,6 +43,12 @@ class FmuParams:
     MON_I_LIM: float = 3.0  # rad/s^2, its integrator clamp
     EPS_CMDMON: float = 3.0  # rad/s^2 roll/pitch; nominal disagreement <= 0.94 (wind, gusts, manoeuvres, landing)
     N_PERSIST_CMDMON: int = 3  # consecutive samples over EPS_CMDMON
+    MON_BIAS_TAU: float = 1.0  # s: the MON learns the FC's integrator offset it cannot see (slow average of the disagreement)
+    EPS_FROZEN: float = 0.5  # rad/s^2: the demand moved this far from an output held bit-identical (N_PERSIST_CMDMON samples)
+    N_PERSIST_FROZEN: int = 13  # samples (52 ms) of a bit-identical output while the demand drifted EPS_FROZEN_DRIFT
+    EPS_FROZEN_DRIFT: float = 0.08  # rad/s^2: the smoothed demand this far from what the held output makes
+    EPS_INV: float = 0.005  # (rad/s^2)^2: per-sample slack of the sign test (noise: out . command >= -0.006)
+    H_INV: float = 0.1  # (rad/s^2)^2: CUSUM of -(out . command) - EPS_INV that declares an inverted torque
     # C_prop: a motor commanded off (masked by hex-to-quad) that keeps turning
     STUCK_RPM: float = 500.0  # rpm; a released rotor is below it ~100 ms after its command went to 0
     N_PERSIST_STUCK: int = 50  # motor samples (200 ms) commanded 0 and still above STUCK_RPM
@@ -91,13 +97,14 @@ class FmuParams:
             raise SmiConfigError("FMU_RATE_HZ, MOTOR_TAU and TAU_TIMEOUT must be positive")
         if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
                self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON,
-               self.N_PERSIST_STUCK, self.N_PERSIST_SOC, self.N_PERSIST_GF) < 1:
+               self.N_PERSIST_FROZEN, self.N_PERSIST_STUCK, self.N_PERSIST_SOC, self.N_PERSIST_GF) < 1:
             raise SmiConfigError("persistence counts must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
                                    self.I_STEP, self.T_CORR, self.EPS_CMDMON, self.BAT_CAPACITY_AH,
-                                   self.SOC_DIFF_MAX)) or not self.FMU_GF_MARGIN >= 0.0:  # NaN fails too
+                                   self.SOC_DIFF_MAX, self.MON_BIAS_TAU, self.EPS_FROZEN, self.EPS_FROZEN_DRIFT,
+                                   self.EPS_INV, self.H_INV)) or not self.FMU_GF_MARGIN >= 0.0:  # NaN fails too
             raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, I_STEP, T_CORR, EPS_CMDMON, BAT_CAPACITY_AH and "
-                                 "SOC_DIFF_MAX must be positive, FMU_GF_MARGIN not negative")
+                                 "SOC_DIFF_MAX, MON_BIAS_TAU, EPS_FROZEN*, EPS_INV and H_INV must be positive, FMU_GF_MARGIN not negative")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")
 

@@ -199,4 +199,14 @@ def test_manoeuvres_in_gusty_wind_and_the_landing_raise_nothing() -> None:
     rig.run(25.0)
     assert rig.v.state.landed and rig.fmu.detections == []
     assert rig.fmu.health.max_residual_alpha < P.EPS_ALPHA / 2  # the margin the threshold keeps
+    assert rig.fmu.health.max_inv_cusum < P.H_INV / 10  # CMD/MON's sign test: a live output follows its command
+    rig.close()
+
+
+def test_a_calm_hover_holds_its_quantised_output_and_raises_nothing() -> None:
+    rig = Rig(seed=3)  # no wind: the rate loop's output stays bit-identical for many samples
+    rig.fly()
+    rig.run(20.0)
+    assert rig.fmu.detections == []
+    assert rig.fmu.health.max_held > P.N_PERSIST_CMDMON  # held outputs are nominal: the demand holds with them
     rig.close()

@@ -26,8 +26,8 @@ P = FmuParams()
         (FaultKind.FC_OUTPUT_SATURATED, 2, 1.0, 0.05),
         (FaultKind.FC_ALLOC_WRONG, 4, 0.5, 0.05),
         (FaultKind.FC_ALLOC_WRONG, 4, 2.0, 0.05),
-        (FaultKind.FC_OUTPUT_INVERTED, 0, 0.0, 0.25),  # the differential is small at hover: it grows first
-        (FaultKind.FC_OUTPUT_FROZEN, 0, 0.0, 0.8),  # frozen at the hover output: only the drift shows it
+        (FaultKind.FC_OUTPUT_INVERTED, 0, 0.0, P.TAU_MAX),  # small at hover, but against the command at once
+        (FaultKind.FC_OUTPUT_FROZEN, 0, 0.0, P.TAU_MAX),  # at the hover output: held while the demand moves on
     ],
 )
 def test_flight_computer_output_fault_is_detected_switched_and_landed(
@@ -109,3 +109,53 @@ def test_a_released_masked_motor_is_no_stuck_motor() -> None:
     assert [d.fault for d in rig.fmu.detections] == ["RPM_MISMATCH"]  # its opposite spun down in time
     assert rig.fmu.supervision.esc_cut == 0
     rig.close()
+
+
+def _mon_on(rpm: list[float], rate_sp: tuple[float, float, float], n: int, mon: CmdMon) -> None:
+    for _ in range(n):
+        mon.update((0.0, 0.0, 0.0), rate_sp, rpm, 0.004)
+
+
+def test_mon_sign_test_tells_an_inverted_command_from_a_live_one() -> None:
+    rt = RotorTorque(P)
+    mon = CmdMon(P, rt)
+    # a roll torque of ~0.2 rad/s^2 the rate error (0.2/14 rad/s) asks for: the output follows it
+    along = [3840.0 * (1.0 - 0.0005 * (1 if c[0] < 0 else -1)) for c in rt.coeff]
+    against = [3840.0 * (1.0 + 0.0005 * (1 if c[0] < 0 else -1)) for c in rt.coeff]
+    sp = (0.2 / P.MON_RATE_P, 0.0, 0.0)
+    _mon_on(along, sp, 1, mon)
+    assert mon.bias is not None and mon.inner > 0.0
+    mon.reset()
+    _mon_on([3840.0] * 6, (0.0, 0.0, 0.0), 1, mon)  # offset learnt at a level hover: 0
+    mon.update((0.0, 0.0, 0.0), sp, against, 0.004)
+    assert mon.inner < -P.EPS_INV  # a small torque, but against the command
+    assert abs(mon.disagreement[0]) < P.EPS_CMDMON  # which the 3 rad/s^2 disagreement does not see
+
+
+def _deriver_on(h: object, rpm: list[float], rate_sp: tuple[float, float, float], n: int, t0: float) -> float:
+    from fmu_gateway.health import HealthDeriver
+    assert isinstance(h, HealthDeriver)
+    t = t0
+    for _ in range(n):
+        t += 0.004
+        h.on_rate_sample(t, (0.0, 0.0, 0.0), rpm, 0.004, False, rate_sp, list(rpm))
+    return t
+
+
+def test_a_held_output_trips_only_while_the_demand_moves_away_from_it() -> None:
+    from fmu_gateway.health import HealthDeriver, Signals
+    hover = [3840.0] * 6
+    h = HealthDeriver(P, 0.0)
+    t = _deriver_on(h, hover, (0.0, 0.0, 0.0), 3 * P.N_PERSIST_FROZEN, 0.0)  # held, and so is the demand
+    assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT and h.max_held == 0
+    # the same held output while the demand drifts 0.1 rad/s^2 (a gust the frozen output does not answer):
+    # the smoothed disagreement passes EPS_FROZEN_DRIFT within a few samples
+    t = _deriver_on(h, hover, (0.1 / P.MON_RATE_P, 0.0, 0.0), 8, t)
+    assert h.evaluate(t, Signals()).new & Fault.FC_OUTPUT
+    # a short hold with the demand far from the output trips after N_PERSIST_CMDMON samples
+    h = HealthDeriver(P, 0.0)
+    t = _deriver_on(h, hover, (0.0, 0.0, 0.0), 1, 0.0)
+    t = _deriver_on(h, hover, (0.6 / P.MON_RATE_P, 0.0, 0.0), P.N_PERSIST_CMDMON - 1, t)
+    assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
+    t = _deriver_on(h, hover, (0.6 / P.MON_RATE_P, 0.0, 0.0), 1, t)
+    assert h.evaluate(t, Signals()).new & Fault.FC_OUTPUT
