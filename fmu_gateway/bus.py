@@ -110,6 +110,19 @@ class SmiBus:
         rx = " R\n" if msg.is_rx else " T\n"
         self._log_line(f"({ts:f}) {self._log_channel} {msg.arbitration_id:03X}##0{msg.data.hex().upper()}{rx}")
 
+    def accept_only(self, drop: frozenset[int]) -> bool:
+        """Set an acceptance filter dropping these frame ids before they are queued, where the bus has
+        one (local://) and nothing is captured here (a capture records every frame received); True if set."""
+        if isinstance(self.bus, LocalBus) and self._writer is None:
+            self.bus.set_acceptance(drop)
+            return True
+        return False
+
+    @property
+    def filtered(self) -> int:
+        """Frames the acceptance filter kept from this node (see accept_only)."""
+        return self.bus.filtered if isinstance(self.bus, LocalBus) else 0
+
     def drain(self, max_frames: int = MAX_DRAIN) -> list[can.Message]:
         """Every frame waiting (at most `max_frames`), oldest first; never blocks."""
         if isinstance(self.bus, LocalBus) and not self.bus.filters:

@@ -42,10 +42,18 @@ class SmiEndpoint:
         self.on_reject = on_reject
         self.rejected: Counter[str] = Counter()
         # Frames of the DBC meant for other nodes are skipped before any crypto (a CAN controller's
-        # acceptance filter); ids outside the DBC are still refused and counted.
+        # acceptance filter: on a local:// bus not even queued here); ids outside the DBC are still
+        # refused and counted.
         self._accept = None if accept is None else {self.codec.layout(n).frame_id for n in accept}
-        self.ignored = 0
+        if self._accept is not None:
+            bus.accept_only(frozenset(self.codec.by_id) - self._accept)
+        self._ignored = 0
         self._layouts = self.codec.layouts
+
+    @property
+    def ignored(self) -> int:
+        """Frames of the DBC meant for other nodes, skipped here or by the bus's acceptance filter."""
+        return self._ignored + self.bus.filtered
 
     @property
     def rejected_total(self) -> int:
@@ -75,7 +83,7 @@ class SmiEndpoint:
                 self._reject("unknown_id", frame_id)
                 continue
             if accept is not None and frame_id not in accept:
-                self.ignored += 1
+                self._ignored += 1
                 continue
             auth, reason = check(frame_id, bytes(msg.data), lay.auth_len)
             if auth is None:

@@ -11,6 +11,7 @@ mutate a received frame (they copy `msg.data` into bytes before verifying it).
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -26,16 +27,35 @@ class LocalBus(can.BusABC):
         self.channel_info = f"local in-process bus {channel}"
         self._can_protocol = CanProtocol.CAN_FD
         self._queue: deque[can.Message] = deque(maxlen=rx_queue_size)  # a full queue drops the oldest
+        # Per other peer: (its queue's append, the ids its acceptance filter drops, the peer).
+        self._sinks: tuple[tuple[Callable[[can.Message], None], frozenset[int], LocalBus], ...] = ()
+        self._drop: frozenset[int] = frozenset()
+        self.filtered = 0  # frames not queued here because of the acceptance filter
         self._peers = _CHANNELS.setdefault(channel, [])
         self._peers.append(self)
+        self._rewire()
         self._open = True
+
+    def _rewire(self) -> None:
+        """Recompute every peer's sinks after one joined or left (sending is then one loop of appends)."""
+        for bus in self._peers:
+            bus._sinks = tuple((p._queue.append, p._drop, p) for p in self._peers if p is not bus)
+
+    def set_acceptance(self, drop: frozenset[int]) -> None:
+        """A CAN controller's acceptance filter: frames with these ids are not queued for this bus (only
+        counted in `filtered`), so its node never spends a drain on them."""
+        self._drop = frozenset(drop)
+        self._rewire()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open:
             raise can.CanOperationError("local bus is shut down")
-        for peer in self._peers:
-            if peer is not self:
-                peer._queue.append(msg)
+        frame_id = msg.arbitration_id
+        for append, drop, peer in self._sinks:
+            if frame_id in drop:
+                peer.filtered += 1
+            else:
+                append(msg)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._queue:
@@ -58,6 +78,8 @@ class LocalBus(can.BusABC):
         if self._open:
             self._open = False
             self._peers.remove(self)
+            self._sinks = ()
+            self._rewire()
             if not self._peers:
                 _CHANNELS.pop(self.channel_id, None)
         super().shutdown()

@@ -158,3 +158,22 @@ def test_local_bus_delivers_to_peers_only_and_cleans_up() -> None:
     for bus in (a, b, c):
         bus.close()
     assert "t_local" not in _CHANNELS
+
+
+def test_local_acceptance_filter_keeps_other_nodes_frames_out_of_the_queue(tmp_path: Path) -> None:
+    """An endpoint with `accept` on local:// sets the bus's acceptance filter: DBC frames meant for
+    other nodes are never queued for it (counted in `ignored` as before), its own frames and ids outside
+    the DBC still arrive (the latter refused and counted); a capturing node keeps receiving everything."""
+    tx = SmiEndpoint(open_smi_bus("local://t_accept"), SmiAuth(KEY, 0))
+    rx = SmiEndpoint(open_smi_bus("local://t_accept"), SmiAuth(KEY, 0), accept={smi.BATTERY})
+    cap = SmiEndpoint(open_smi_bus("local://t_accept", capture=str(tmp_path / "c.log")), SmiAuth(KEY, 0),
+                      accept={smi.BATTERY})
+    tx.send(smi.GNSS, {"Hdop": 1.0, "Satellites": 9, "FixType": 3, "Eph": 1.0}, 1.0)
+    tx.send(smi.BATTERY, {"Voltage": 22.5, "Current": 14.2, "Soc": 80.0}, 1.0)
+    tx.bus.send(0x7FF, bytes(24), 1.0)  # not in the DBC
+    assert len(rx.bus.bus._queue) == 2  # type: ignore[attr-defined]  # BATTERY and the unknown id
+    assert [name for name, _ in rx.poll(1.0)] == [smi.BATTERY]
+    assert rx.ignored == 1 and rx.rejected["unknown_id"] == 1
+    assert [name for name, _ in cap.poll(1.0)] == [smi.BATTERY] and cap.ignored == 1 and cap.bus.received == 3
+    for ep in (tx, rx, cap):
+        ep.close()
