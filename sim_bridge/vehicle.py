@@ -693,13 +693,13 @@ class Vehicle:
         elif kind is FaultKind.GNSS_DEGRADE:  # instance 0: both receivers (the sky's geometry), 1 or 2: that one
             if not self.gnss.params.hdop_nominal <= mag <= 50.0:
                 raise ValueError(f"GNSS_DEGRADE target HDOP must be {self.gnss.params.hdop_nominal}..50, got {mag}")
-            for i, g in self._receivers(instance, kind):
+            for g in self._receivers(instance, kind):
                 g.degrade(mag)
-                self._faults[f"gnss{i}"] = f"{kind.value}:{i}:{mag:.1f}"
+            self._faults[_gnss_key(instance)] = f"{kind.value}:{mag:.1f}" if instance == 0 else f"{kind.value}:{instance}:{mag:.1f}"
         elif kind is FaultKind.GNSS_OFF:  # instance 0: both (jamming), 1 or 2: that receiver
-            for i, g in self._receivers(instance, kind):
+            for g in self._receivers(instance, kind):
                 g.enabled = False
-                self._faults[f"gnss{i}"] = f"{kind.value}:{i}"
+            self._faults[_gnss_key(instance)] = kind.value if instance == 0 else f"{kind.value}:{instance}"
         elif kind is FaultKind.RADIO_LOSS:
             if not 0.0 <= mag <= 1.0:
                 raise ValueError(f"radio loss must be 0..1, got {mag}")
@@ -735,9 +735,10 @@ class Vehicle:
                 raise ValueError(f"GNSS drift needs instance 0..107 (direction 0..35 x 10 deg + 36 x receiver 0..2) "
                                  f"and 0..20 m/s, got {instance}, {mag}")
             a = math.radians(10.0 * (instance % 36))
-            for i, g in self._receivers((1, 2, 0)[instance // 36], kind):
+            which = (1, 2, 0)[instance // 36]
+            for g in self._receivers(which, kind):
                 g.drift_ne = (mag * math.cos(a), mag * math.sin(a))
-                self._faults[f"gnss{i}"] = f"{kind.value}:{instance}:{mag:.2f}"
+            self._faults[_gnss_key(which)] = f"{kind.value}:{instance}:{mag:.2f}"
         elif kind in (FaultKind.FC_OUTPUT_FROZEN, FaultKind.FC_ALLOC_WRONG, FaultKind.FC_OUTPUT_SATURATED,
                       FaultKind.FC_OUTPUT_INVERTED):
             if kind in (FaultKind.FC_ALLOC_WRONG, FaultKind.FC_OUTPUT_SATURATED) and not 1 <= instance <= 6:
@@ -754,11 +755,11 @@ class Vehicle:
         self._state = self._gnss_state = self._battery_state = self._radio_state = None
         self.message(4, f"Fault {kind.value} instance {instance} magnitude {mag:g}")
 
-    def _receivers(self, which: int, kind: FaultKind) -> list[tuple[int, Gnss]]:
+    def _receivers(self, which: int, kind: FaultKind) -> list[Gnss]:
         """The receivers a GNSS fault's `which` names: 0 both, 1 or 2 that one."""
         if not 0 <= which <= 2:
             raise ValueError(f"{kind.value} instance must be 0 (both receivers), 1 or 2, got {which}")
-        return [(i, g) for i, g in ((1, self.gnss), (2, self.gnss2)) if which in (0, i)]
+        return [g for i, g in ((1, self.gnss), (2, self.gnss2)) if which in (0, i)]
 
     def _clear_fault(self, instance: int) -> None:
         if not 0 <= instance <= 10:
@@ -783,8 +784,8 @@ class Vehicle:
             self.gnss.clear()
             self.gnss2.clear()
             self.nav.reset()
-            self._faults.pop("gnss1", None)
-            self._faults.pop("gnss2", None)
+            for which in (0, 1, 2):
+                self._faults.pop(_gnss_key(which), None)
         if instance in (0, 9):
             self.radio.fault_loss = 0.0
             self._faults.pop("radio", None)
@@ -857,3 +858,8 @@ def _euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, 
         cr * sp * cy + sr * cp * sy,
         cr * cp * sy - sr * sp * cy,
     )
+
+
+def _gnss_key(which: int) -> str:
+    """The state.faults slot of a GNSS fault on `which` (0 both receivers, 1 or 2)."""
+    return "gnss" if which == 0 else f"gnss{which}"
