@@ -102,6 +102,10 @@ class SmiNode:
         self._channels: Callable[[], tuple[float, ...]] | None = getattr(vehicle, "gnss_channels", None)
         self._rates: Callable[[], tuple[tuple[float, float, float], tuple[float, float, float], bool]] | None = getattr(
             vehicle, "rate_telemetry", None)
+        # The cycles checked after the 4 ms frames, and the earliest time one of them is due next.
+        self._slow = [self._cycles[n] for n in (smi.BATTERY, smi.GNSS, smi.GNSS_CHANNELS, NAV_FRAME, smi.LINK,
+                                                smi.FCS_STATUS) if n != smi.GNSS_CHANNELS or self._channels is not None]
+        self._slow_next = -math.inf
 
     def set_link_heartbeat_age(self, age_s: float | None) -> None:
         """Age of the last heartbeat heard over the radio (None = not known); sent in LINK.HbAgeMs."""
@@ -194,12 +198,16 @@ class SmiNode:
                 st = self.vehicle.state
                 gyro, rate_sp, contact = st.gyro_meas, st.gyro_meas, st.landed  # no setpoints: none diverge
             self.ep.send_seq(FCS_RATES, [*gyro, *rate_sp, sample, int(contact)], now)
-        bat = due[smi.BATTERY].due(now)
-        gnss = due[smi.GNSS].due(now)
-        chans = self._channels is not None and due[smi.GNSS_CHANNELS].due(now)
-        nav = due[NAV_FRAME].due(now)
-        link = due[smi.LINK].due(now)
-        fcs_due = due[smi.FCS_STATUS].due(now)
+        if now + 1e-9 < self._slow_next:  # no 20/100 ms frame due (none of their due() would say so)
+            bat = gnss = chans = nav = link = fcs_due = False
+        else:
+            bat = due[smi.BATTERY].due(now)
+            gnss = due[smi.GNSS].due(now)
+            chans = self._channels is not None and due[smi.GNSS_CHANNELS].due(now)
+            nav = due[NAV_FRAME].due(now)
+            link = due[smi.LINK].due(now)
+            fcs_due = due[smi.FCS_STATUS].due(now)
+            self._slow_next = min(c.next_t for c in self._slow)
         if self._fcs_report is not None:
             fcs = self._fcs_report()
         else:
