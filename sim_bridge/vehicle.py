@@ -347,7 +347,11 @@ class Vehicle:
         f = self.fdm
         p1, p2 = (f.n + g1.err_n, f.e + g1.err_e), (f.n + g2.err_n, f.e + g2.err_e)
         self._gnss_fixes = (*p1, *p2, g1.eph_m, g2.eph_m, g1.fix_type, g2.fix_type)
+        was = self.nav.excluded
         ch = self.nav.update(p1, p2, g1.fix_type >= 3, g2.fix_type >= 3, g1.eph_m, g2.eph_m, self.ins.measure(f.vn, f.ve))
+        for i in (1, 2):
+            if self.nav.excluded & ~was & (1 << (i - 1)):
+                self.message(3, f"GNSS receiver {i} excluded: inconsistent, off the inertial track")
         g = g1 if ch == 1 else g2
         a = self._nav_a
         if ch:

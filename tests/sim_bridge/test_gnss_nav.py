@@ -87,6 +87,7 @@ def test_vehicle_keeps_flying_on_receiver_2_when_receiver_1_drifts() -> None:
     ch = v.gnss_channels()
     assert ch[8:] == (1, 2, 0) and math.hypot(ch[0] - ch[2], ch[1] - ch[3]) > 5.0
     assert "gnss_bias:9:1.00" in v.state.faults
+    assert any(t.startswith("GNSS receiver 1 excluded") for _, t in v.drain_messages())  # STATUSTEXT to a GCS
 
 
 def test_instance_selects_the_receiver() -> None:
