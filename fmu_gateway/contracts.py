@@ -20,7 +20,7 @@ Policy table (which row demands what):
 | RPM_MISMATCH (two motors not opposite)     | ENFORCE_SAFE_ENVELOPE + LAND              |
 | ROTOR_DIVERGENCE (as RPM_MISMATCH, with the rotor its direction names; none named) | ... + LAND |
 | FC_OUTPUT (CMD/MON)                        | ENFORCE_SAFE_ENVELOPE + SWITCH_FC + LAND  |
-| MOTOR_STUCK_ON (masked motor still turns)  | ENFORCE_SAFE_ENVELOPE + CUT_ESC + LAND    |
+| MOTOR_STUCK_ON (above its command, or masked and still turning) | ENFORCE_SAFE_ENVELOPE + CUT_ESC + LAND |
 | V_CRIT, STALE_BATTERY                      | ENFORCE_SAFE_ENVELOPE + RTB               |
 | V_CRIT tripping during an RTB (§IV-C)      | ENFORCE_SAFE_ENVELOPE + LAND              |
 | SOC_MISMATCH (FHA F5)                      | ENFORCE_SAFE_ENVELOPE + RTB (V_CRIT later: LAND) |

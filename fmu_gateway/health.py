@@ -66,7 +66,7 @@ class Fault(enum.IntFlag):
     SCM_LOST = 1 << 12  # set by the SCM watchdog (contracts), shown in the same flags
     ROTOR_DIVERGENCE = 1 << 13  # rotation the reported rotor speeds do not explain, with a current step
     FC_OUTPUT = 1 << 14  # the flight computer's motor outputs disagree with its own rate law (CMD/MON)
-    MOTOR_STUCK_ON = 1 << 15  # a motor commanded off (masked) keeps turning: hex-to-quad cannot balance it
+    MOTOR_STUCK_ON = 1 << 15  # a motor above its command (runaway), or commanded off (masked) and still turning
     SOC_MISMATCH = 1 << 16  # FHA F5: the gauge's SoC disagrees with the charge drawn since the first report
     GEOFENCE = 1 << 17  # H-01: the NAV solution within FMU_GF_MARGIN of the fence's edge or beyond it
     GNSS_CHANNEL = 1 << 18  # F2: one GNSS channel lost (excluded or no fix), flying on the other (nav_consistency)
@@ -175,7 +175,7 @@ class HealthReport:
     failed_motors: frozenset[int]  # 1-based
     missing: Fault = Fault.NONE  # modules never heard from (past the grace): in the vector, not latched
     unisolated: bool = False  # ROTOR_DIVERGENCE whose direction fits no single rotor
-    stuck_motors: frozenset[int] = frozenset()  # MOTOR_STUCK_ON: commanded off, still turning (1-based)
+    stuck_motors: frozenset[int] = frozenset()  # MOTOR_STUCK_ON: above its command, or off and turning (1-based)
     fence_outside: bool = False  # GEOFENCE tripped with the vehicle already beyond the edge
 
     @property
@@ -488,6 +488,11 @@ class HealthDeriver:
                 if counts[i] >= n_trip and (i + 1) not in self.failed_motors:
                     self.failed_motors.add(i + 1)
                     self._pending |= _RPM
+                    # Faster than the fastest its command allows: a runaway or stuck-high motor. Masking it
+                    # leaves it turning (hex-to-quad cannot balance it): it is MOTOR_STUCK_ON at once.
+                    if m > e and (i + 1) not in self.stuck_motors:
+                        self.stuck_motors.add(i + 1)
+                        self._pending |= _STUCK
             else:
                 counts[i] = 0
         stuck_rpm, sc = p.STUCK_RPM, self._stuck_counts

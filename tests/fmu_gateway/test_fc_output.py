@@ -82,16 +82,20 @@ def test_contract_switches_before_it_lands_and_nothing_undoes_it() -> None:
 # ------------------------------------------------------------ a masked motor that keeps turning (finding 2)
 
 
-@pytest.mark.parametrize(("motor", "stuck"), [(3, 0.7), (2, 0.3)])
-def test_stuck_motor_after_hex_to_quad_gets_its_esc_cut_and_lands(motor: int, stuck: float) -> None:
+@pytest.mark.parametrize(("motor", "stuck", "bound_s"), [
+    (3, 0.7, 0.03),  # above its command (hover ~0.64): a runaway, cut with the RPM check's own 12 ms
+    (5, 0.82, 0.03),  # the campaign's 41 hazardous ones: 73-85 % tilted past 30 deg in the 200 ms before the cut
+    (2, 0.3, 0.3),  # below: masked, commanded 0, and still turning after N_PERSIST_STUCK
+])
+def test_stuck_motor_gets_its_esc_cut_and_lands(motor: int, stuck: float, bound_s: float) -> None:
     rig = Rig().fly()
     onset = rig.t
     rig.v.inject_fault(FaultKind.MOTOR_STUCK, motor, stuck)  # turns at stuck x rpm_max, even commanded off
     rig.run(1.0)
     faults = [d.fault for d in rig.fmu.detections]
-    assert faults[:2] == ["RPM_MISMATCH", "MOTOR_STUCK_ON"]  # on main: only the first, then a flip
+    assert faults[:2] == ["RPM_MISMATCH", "MOTOR_STUCK_ON"]
     det = rig.fmu.detections[1]
-    assert det.motor == motor and det.detected_s - onset <= 0.3
+    assert det.motor == motor and det.detected_s - onset <= bound_s
     assert det.enforced_s is not None and det.enforced_s - det.detected_s <= 0.02
     sup = rig.fmu.supervision
     assert sup.esc_cut == 1 << (motor - 1) and sup.mode is Action.LAND
