@@ -21,6 +21,7 @@ read); an endpoint without one signs and checks against `time.time`.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 import struct
@@ -63,6 +64,39 @@ def load_key(path: str) -> bytes:
     """A 32-byte MAVLink signing key from a file, through the one key loader (sitl_core.keys: raw or hex,
     mode 0600, never through a symlink); a KeyMaterialError is a ValueError naming the file."""
     return read_key_file(path, 32)
+
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_SIGN_LINK_TS = struct.Struct("<BQ")
+
+
+def _pack_v2(msg: Any, dialect: ModuleType, mav: Any, crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
+    """pymavlink's `MAVLink_message._pack` for MAVLink 2, statement for statement (trailing zero bytes
+    of the payload cut, one kept; header; CRC-16/MCRF4XX with the message's CRC extra; the signature
+    SHA-256(key ‖ frame ‖ link id ‖ 48-bit timestamp)[:6], the timestamp then + 1), and the same
+    attributes left on the message. tests/sitl_core/test_mav.py compares it with pymavlink's."""
+    if force_mavlink1:
+        return dialect.MAVLink_message._pack(msg, mav, crc_extra, payload, force_mavlink1=True)
+    body = payload.rstrip(b"\x00") or payload[:1]
+    signing = mav.signing
+    flags = dialect.MAVLINK_IFLAG_SIGNED if signing.sign_outgoing else 0
+    msg_id = msg._header.msgId
+    mlen, seq, sysid, compid = len(body), mav.seq, mav.srcSystem, mav.srcComponent
+    msg._payload = body
+    msg._header = dialect.MAVLink_header(msg_id, incompat_flags=flags, compat_flags=0, mlen=mlen, seq=seq,
+                                         srcSystem=sysid, srcComponent=compid)
+    frame = _HEADER_V2.pack(253, mlen, flags, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16) + body
+    crc = dialect.x25crc(frame[1:])
+    crc.accumulate(bytes((crc_extra,)))
+    msg._crc = crc.crc
+    frame += _CRC.pack(crc.crc)
+    if flags:
+        frame += _SIGN_LINK_TS.pack(signing.link_id, signing.timestamp)[:7]
+        frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+        signing.timestamp += 1
+    msg._msgbuf = bytearray(frame)
+    return frame
 
 
 @dataclass
@@ -195,7 +229,13 @@ class MavEndpoint:
     def send(self, msg: Any) -> bytes:
         if self._verifier is not None:
             self.mav.signing.timestamp = self._send_clock.next()
-        buf: bytes = msg.pack(self.mav)
+        # The message's own pack() (its fields, in its order) hands the payload to _pack_v2 instead
+        # of pymavlink's MAVLink_message._pack: the same frame, made with a third of the Python calls.
+        msg._pack = functools.partial(_pack_v2, msg, self.dialect)
+        try:
+            buf: bytes = msg.pack(self.mav)
+        finally:
+            del msg._pack
         self.mav.seq = (self.mav.seq + 1) % 256
         self.link.send(buf)
         self.counters.sent += 1

@@ -329,3 +329,44 @@ def test_a_datagram_of_one_frame_parses_as_pymavlinks_stream_parser_does():
     fast, slow = run(True), run(False)
     assert fast == slow
     assert fast[1]["accepted_signed"] > 100 and fast[1]["rejected_malformed"] > 20 and fast[1]["rejected_replay"] > 10
+
+
+@pytest.mark.parametrize("signed", [True, False])
+def test_frames_sent_are_pymavlinks_own_bytes(signed: bool) -> None:
+    """MavEndpoint.send packs through `_pack_v2`; pymavlink's own pack of the same message, from the
+    same sequence number and signing state, gives the same frame and leaves the same attributes (common
+    and the swarm mesh dialect; payloads with trailing zeros, all zeros, strings)."""
+    import random
+
+    from companion.dialect import load_dialect
+
+    rng = random.Random(3)
+    for dialect in (mavlink2, load_dialect()):
+        a, wire = memory_pair()
+        clock = Clock()
+        ep = MavEndpoint(a, 7, 191, dialect=dialect, key=os.urandom(32) if signed else None, clock=clock, link_id=3)
+        ref = dialect.MAVLink(None, srcSystem=7, srcComponent=191)
+        if signed:
+            ref.signing.secret_key, ref.signing.sign_outgoing, ref.signing.link_id = ep.mav.signing.secret_key, True, 3
+        for i in range(300):
+            clock.t += rng.choice([0.0, 1e-6, 0.02])
+            name, args = rng.choice([
+                ("heartbeat", (18, 8, 0, 0, 4)),
+                ("heartbeat", (0, 0, 0, 0, 0)),
+                ("set_position_target_local_ned", (i, 1, 1, 1, 0x0DF8, rng.uniform(-9, 9), 0.0, -20.0, *[0] * 8)),
+                ("command_long", (1, 1, 400, 0, 1.0, 0, 0, 0, 0, 0, 0)),
+                ("statustext", (rng.randrange(8), b"y" * rng.randrange(1, 50))),
+                ("global_position_int", (i, rng.randrange(-2**31, 2**31), *[0] * 7)),
+            ])
+            msg, twin = (getattr(m, f"{name}_encode")(*args) for m in (ep.mav, ref))
+            seq0 = ep.mav.seq
+            ref.seq = seq0
+            buf = ep.send(msg)
+            if signed:
+                ref.signing.timestamp = signature_fields(buf)[1]
+            assert buf == twin.pack(ref) == wire.recv()[0]
+            assert msg.get_msgbuf() == twin.get_msgbuf() and msg._payload == twin._payload and msg._crc == twin._crc
+            assert vars(msg._header) == vars(twin._header)
+            assert "_pack" not in vars(msg)
+            if signed:
+                assert ep.mav.signing.timestamp == ref.signing.timestamp
