@@ -25,8 +25,6 @@ from typing import Any
 
 from sitl_core import keys as keyfiles
 from swarm_proto.errors import SwarmError, UserError
-from swarm_sitl.executor import SECURITY_LINK_COUNTERS as SECURITY_LINK_COUNTERS
-from swarm_sitl.executor import SECURITY_SCM_COUNTERS as SECURITY_SCM_COUNTERS
 from swarm_sitl.executor import AgentEnd, assemble_summary
 from swarm_sitl.runfolder import RunFolder, incomplete_summary, write_summary
 from swarm_sitl.scenario import Scenario, load_scenario, with_agents, with_overrides
@@ -193,27 +191,20 @@ def _flush(world: Any) -> None:
 
 
 def close_world(world: Any) -> OSError | None:
-    """world.close(); when that fails half-way (a full disk), close every part it did not reach: the
-    agents' buses and tlogs (in whichever process they run), event log, recorder. Returns the first
+    """world.close(); when that fails (a full disk), close every part again in case it did not reach them:
+    the agents' buses and tlogs (in whichever process they run), event log, recorder. Returns the first
     error, never raises one."""
-    first: list[OSError] = []
+    from swarm_sitl.world import Closer
 
-    def attempt(fn: Callable[[], object]) -> None:
-        try:
-            fn()
-        except OSError as e:
-            first.append(e)
-        except Exception:  # noqa: BLE001 - closing must go on
-            pass
-
+    attempt = Closer()
     attempt(world.close)
-    if not first:
+    if attempt.first is None:
         return None
     for g in getattr(world, "_groups", []):
         attempt(g.close)
-    attempt(world.events.close)
-    attempt(world.recorder.close)
-    return first[0]
+    attempt(lambda: world.events.close())
+    attempt(lambda: world.recorder.close())
+    return attempt.first
 
 
 def build_summary(world: Any, wall_s: float, complete: bool = True, reason: str | None = None) -> dict[str, Any]:

@@ -57,7 +57,14 @@ from sitl_core.clock import SimClock
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
 from swarm_sitl import attacks
-from swarm_sitl.executor import SECURITY_LINK_COUNTERS, SECURITY_SCM_COUNTERS, LockstepPort, ScenarioExecutor
+from swarm_sitl.executor import (
+    LockstepPort,
+    ScenarioExecutor,
+    companion_security,
+    fmu_security,
+    security_block,
+    vehicle_security,
+)
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.proximity import ProximitySensor
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder
@@ -528,16 +535,7 @@ class AgentGroup:
 
     def close(self) -> OSError | None:
         """Close every bus and tlog, going on past a failure; return the first OSError."""
-        first: list[OSError] = []
-
-        def attempt(fn: Callable[[], object]) -> None:
-            try:
-                fn()
-            except OSError as e:
-                first.append(e)
-            except Exception:  # noqa: BLE001 - closing must go on
-                pass
-
+        attempt = Closer()
         for a in self.agents:
             for part in (a.smi_node, a.fmu, a.scm_port):
                 attempt(part.close)
@@ -546,7 +544,7 @@ class AgentGroup:
                     attempt(raw.shutdown)
         for f in self.tlogs:
             attempt(f.close)
-        return first[0] if first else None
+        return attempt.first
 
 
 def odcas_report(a: Agent, sensor: ProximitySensor | None) -> dict[str, Any]:
@@ -559,22 +557,32 @@ def odcas_report(a: Agent, sensor: ProximitySensor | None) -> dict[str, Any]:
 
 
 def agent_security(a: Agent) -> dict[str, int]:
-    """One agent's refusals, every layer (summed over the agents for summary.json `security`, DESIGN §5);
-    the gateway's own counters after the common ones."""
-    sec = dict.fromkeys(SECURITY_LINK_COUNTERS + ("rejected_smi_auth", "rejected_aead") + SECURITY_SCM_COUNTERS, 0)
-    for ep in a.endpoints.values():
-        for k in SECURITY_LINK_COUNTERS:
-            sec[k] += getattr(ep.counters, k, 0)
-    sec["rejected_smi_auth"] += (a.fmu.counters.rejected_smi_auth + a.smi_node.ep.rejected_total
-                                 + a.scm_port.ep.rejected_total)
-    sec["rejected_aead"] += getattr(a.endpoints["mesh"].link, "rejected_aead", 0)
-    scm = a.scm.security()
-    for k in SECURITY_SCM_COUNTERS:
-        sec[k] += scm.get(k, 0)
-    for k, v in a.gateway.security().items():
-        if k not in sec and isinstance(v, int):
-            sec[k] = v
-    return sec
+    """One agent's refusals, every layer, from the same per-component parts as real time's
+    (swarm_sitl.executor; summed over the agents for summary.json `security`, DESIGN §5)."""
+    ep = a.endpoints
+    return security_block([
+        vehicle_security([ep["autopilot"].counters], a.smi_node.ep.rejected_total),
+        fmu_security(a.fmu.summary_security(), a.gateway.security()),  # the gateway's links gw_scm, gw_ap
+        companion_security(a.scm.security(), [ep["scm"].counters, ep["mesh"].counters], a.scm_port.ep.rejected_total,
+                           getattr(ep["mesh"].link, "rejected_aead", 0))])
+
+
+class Closer:
+    """Calls close functions, going on past a failure (closing must go on); `first` is the first OSError
+    one raised or returned."""
+
+    def __init__(self) -> None:
+        self.first: OSError | None = None
+
+    def __call__(self, fn: Callable[[], object]) -> None:
+        try:
+            result = fn()
+        except OSError as e:
+            result = e
+        except Exception:  # noqa: BLE001 - closing must go on
+            return
+        if isinstance(result, OSError) and self.first is None:
+            self.first = result
 
 
 # ------------------------------------------------------------------------ where a group runs
@@ -767,7 +775,6 @@ class World:
             SimpleNamespace(index=i, ident=self.idents[i], home_ne=self.homes[i]) for i in range(count)]
         self.tlogs: list[Any] = local.tlogs if local is not None else []
         self.ticks = 0
-        self.coverage_complete_s: float | None = None
         self._last_digest: list[tuple[int, int] | None] = [None] * count
         self._deliveries: list[tuple[int, float, bytes]] = []
         self._taps: list[tuple[int, bytes]] = []
@@ -897,8 +904,6 @@ class World:
         total = max(1, audit["cells_total"])
         fraction = audit["cells_searched"] / total
         self.recorder.coverage(now, fraction)
-        if fraction >= 1.0 and self.coverage_complete_s is None:
-            self.coverage_complete_s = round(now, 3)
 
     def _track_assignments(self, now: float, k: int, snaps: list[Snap], events: list[Any]) -> None:
         for s in snaps:
@@ -934,15 +939,19 @@ class World:
             self._flush_due = True
 
     def close(self) -> None:
+        """Close every part (the agents' buses and tlogs in whichever process they run, the event log, the
+        recorder), going on past a failure (a full disk); raise the first OSError at the end."""
         with contextlib.suppress(Exception):  # a broken worker: the searched cells are what the snaps said
             self.reports()
         searched = {c for v in self.scm for c in v.searched_by_me}
-        self.recorder.searched_cells([self.mission.grid.centres[c] for c in sorted(searched)])
-        errors = [e for e in (g.close() for g in self._groups) if e is not None]
-        self.events.close()
-        self.recorder.close()
-        if errors:
-            raise errors[0]
+        attempt = Closer()
+        attempt(lambda: self.recorder.searched_cells([self.mission.grid.centres[c] for c in sorted(searched)]))
+        for g in self._groups:
+            attempt(g.close)
+        attempt(self.events.close)
+        attempt(self.recorder.close)
+        if attempt.first is not None:
+            raise attempt.first
 
 
 def attacks_of(sc: Scenario, members: Sequence[int]) -> list[FaultSpec]:
