@@ -389,6 +389,7 @@ class HealthDeriver:
         self._stuck_counts = [0] * 6  # consecutive samples commanded 0 and above STUCK_RPM, per motor
         self.stuck_motors: set[int] = set()
         self._batt_db = Debounce(p.N_PERSIST_BATT)
+        self._batt_hard_db = Debounce(p.N_PERSIST_BATT_HARD)
         self._hdop_db = Debounce(p.N_PERSIST_GNSS)
         self._fix_db = Debounce(p.N_PERSIST_GNSS)
         self._snr_db = Debounce(p.N_PERSIST_SNR)
@@ -416,6 +417,7 @@ class HealthDeriver:
         self._ah = 0.0
         self._i_prev = math.nan
         self._soc_db = Debounce(p.N_PERSIST_SOC)
+        self._soc_jump_db = Debounce(p.N_PERSIST_SOC_JUMP)
         self._gf_db = Debounce(p.N_PERSIST_GF)
         self._fence_outside = False
         self.fence_margin = math.inf  # m, at the last NAV sample
@@ -654,7 +656,8 @@ class HealthDeriver:
         self._rotor_check(now)
         active = self._pending
         self._pending = 0
-        if s.battery_t is not None and self._batt_db.update(s.v_batt <= p.V_CRIT):
+        if s.battery_t is not None and (self._batt_db.update(s.v_batt <= p.V_CRIT)
+                                        | self._batt_hard_db.update(s.v_batt <= p.V_CRIT - p.V_CRIT_HARD)):
             active |= _V_CRIT
         if self.fence is not None and s.nav_t is not None:
             m = self.fence.margin(s.pos_n, s.pos_e, s.alt_rel)
@@ -667,9 +670,10 @@ class HealthDeriver:
                 s.pos_n, s.pos_e), self.nav_consistency, self.nav_params)
             if nc.sigma:
                 active |= _NAV_INCONSISTENT if nc.sigma == Sigma.FAILED else _GNSS_CHANNEL
-        if s.battery_t is not None and math.isfinite(self.soc_estimate) and self._soc_db.update(
-                not abs(s.soc - self.soc_estimate) <= p.SOC_DIFF_MAX):  # a NaN report disagrees
-            active |= _SOC
+        if s.battery_t is not None and math.isfinite(self.soc_estimate):
+            diff = abs(s.soc - self.soc_estimate)  # a NaN report disagrees
+            if self._soc_db.update(not diff <= p.SOC_DIFF_MAX) | self._soc_jump_db.update(not diff <= p.SOC_JUMP):
+                active |= _SOC
         if s.gnss_t is not None:
             if self._hdop_db.update(not s.hdop <= p.HDOP_MAX):  # NaN HDOP counts as bad
                 active |= _HDOP

@@ -55,10 +55,14 @@ class FmuParams:
     # C_prop: battery
     V_CRIT: float = 19.2  # V, 3.2 V/cell under load (6S)
     N_PERSIST_BATT: int = 125  # ticks (0.5 s): a thrust transient may dip below briefly
+    V_CRIT_HARD: float = 1.0  # V below V_CRIT (3.03 V/cell): no transient of a healthy pack reaches it ...
+    N_PERSIST_BATT_HARD: int = 50  # ticks (0.2 s): ... so two 10 Hz BATTERY samples there confirm the sag
     # FHA F5: the gauge's state of charge against the charge the FMU integrates from BATTERY.Current
     BAT_CAPACITY_AH: float = 16.0  # the pack (sim_bridge.models.BatteryParams)
     SOC_DIFF_MAX: float = 10.0  # % of capacity; the integration drifts by the current's error only
-    N_PERSIST_SOC: int = 250  # ticks (1 s)
+    N_PERSIST_SOC: int = 100  # ticks (0.4 s, four 10 Hz BATTERY samples): the difference is integrated, not noisy
+    SOC_JUMP: float = 25.0  # % of capacity: a gauge this far from the integrated charge jumped (no drift does) ...
+    N_PERSIST_SOC_JUMP: int = 50  # ticks (0.2 s): ... two 10 Hz BATTERY samples confirm it
     # C_nav
     HDOP_MAX: float = 5.0  # EPH = 3 m with the receiver's 0.6 m/HDOP (PX4 fails position at 5 m)
     GNSS_MIN_FIX: int = 3  # 3D fix required
@@ -97,14 +101,15 @@ class FmuParams:
             raise SmiConfigError("FMU_RATE_HZ, MOTOR_TAU and TAU_TIMEOUT must be positive")
         if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
                self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON,
-               self.N_PERSIST_FROZEN, self.N_PERSIST_STUCK, self.N_PERSIST_SOC, self.N_PERSIST_GF) < 1:
+               self.N_PERSIST_FROZEN, self.N_PERSIST_STUCK, self.N_PERSIST_SOC, self.N_PERSIST_GF,
+               self.N_PERSIST_BATT_HARD, self.N_PERSIST_SOC_JUMP) < 1:
             raise SmiConfigError("persistence counts must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
                                    self.I_STEP, self.T_CORR, self.EPS_CMDMON, self.BAT_CAPACITY_AH,
                                    self.SOC_DIFF_MAX, self.MON_BIAS_TAU, self.EPS_FROZEN, self.EPS_FROZEN_DRIFT,
-                                   self.EPS_INV, self.H_INV)) or not self.FMU_GF_MARGIN >= 0.0:  # NaN fails too
+                                   self.EPS_INV, self.H_INV, self.SOC_JUMP, self.V_CRIT_HARD)) or not self.FMU_GF_MARGIN >= 0.0:  # NaN fails too
             raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, I_STEP, T_CORR, EPS_CMDMON, BAT_CAPACITY_AH and "
-                                 "SOC_DIFF_MAX, MON_BIAS_TAU, EPS_FROZEN*, EPS_INV and H_INV must be positive, FMU_GF_MARGIN not negative")
+                                 "SOC_DIFF_MAX, MON_BIAS_TAU, EPS_FROZEN*, EPS_INV, H_INV, SOC_JUMP and V_CRIT_HARD must be positive, FMU_GF_MARGIN not negative")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")
 

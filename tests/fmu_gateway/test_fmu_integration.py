@@ -69,7 +69,7 @@ def test_battery_sag_degrades_prop_and_returns() -> None:
     rig.v.inject_fault(FaultKind.BATTERY_SAG, 0, 1.0)  # R x5: ~16.5 V at hover
     rig.run(1.5)
     detected, enforced = _detection(rig, "V_CRIT")
-    assert 0.4 <= detected - onset <= 0.7  # persistence of 0.5 s, by design
+    assert detected - onset <= P.N_PERSIST_BATT_HARD * P.dt + 0.1  # 16.5 V: past V_CRIT - V_CRIT_HARD, 0.2 s
     assert enforced is not None
     assert rig.fmu.vector.prop == Sigma.DEGRADED
     assert rig.v.state.mode is FlightMode.AUTO_RTL and rig.v.state.velocity_limit == pytest.approx(P.V_SAFE)

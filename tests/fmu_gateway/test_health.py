@@ -214,3 +214,43 @@ def test_a_gauge_that_keeps_reporting_full_while_the_pack_depletes_is_caught() -
     want = p.SOC_DIFF_MAX / (100.0 * 70.0 / 3600.0 / p.BAT_CAPACITY_AH)  # s until the gap is SOC_DIFF_MAX
     assert first is not None and want <= first <= want + p.N_PERSIST_SOC * p.dt + 0.1 + drawn_pct
     assert h.evaluate(t, s).vector.prop == Sigma.DEGRADED
+
+
+def _battery_story(p: FmuParams, soc: float, v: float, until: float, s: Signals | None = None,
+                   h: HealthDeriver | None = None, t0: float = 0.0) -> tuple[HealthDeriver, Signals, float | None, float]:
+    """10 Hz BATTERY (as the SMI sends it) with every other module fresh; returns when SOC/V_CRIT first tripped."""
+    h = HealthDeriver(p, 0.0) if h is None else h
+    s = Signals(v_batt=v, i_batt=40.0, soc=soc) if s is None else s
+    s.soc, s.v_batt = soc, v
+    t, first = t0, None
+    while t < until and first is None:
+        t = round(t + p.dt, 6)
+        if round(t / p.dt) % 25 == 0:
+            s.battery_t = t
+        for name in ("motors_t", "gnss_t", "link_t", "fcs_t", "rates_t"):
+            setattr(s, name, t)
+        s.hdop, s.fix_type, s.snr_db = 0.8, 3, 30.0
+        if h.evaluate(t, s).faults & (Fault.SOC_MISMATCH | Fault.V_CRIT):
+            first = t
+    return h, s, first, t
+
+
+def test_a_gauge_that_jumps_is_caught_within_the_class_bound() -> None:
+    # issue 10 finding 3: detected at 1.0 s against the 0.6 s bound; a jump needs no long persistence
+    p = FmuParams()
+    for jump, bound in ((30.0, p.N_PERSIST_SOC_JUMP * p.dt + 0.1), (15.0, p.N_PERSIST_SOC * p.dt + 0.1)):
+        h, s, first, t = _battery_story(p, 80.0, 23.0, 5.0)  # the integrated charge starts at the gauge's 80 %
+        assert first is None
+        _, _, first, _ = _battery_story(p, 80.0 - jump, 23.0, t + 2.0, s=s, h=h, t0=t)
+        assert first is not None and first - t <= bound <= 0.6
+
+
+def test_a_hard_sag_is_caught_within_the_class_bound_a_transient_is_not() -> None:
+    p = FmuParams()
+    h, s, first, t = _battery_story(p, 80.0, 23.0, 3.0)
+    _, _, first, t2 = _battery_story(p, 80.0, p.V_CRIT - 0.5, t + 0.4, s=s, h=h, t0=t)  # a thrust transient
+    assert first is None
+    _, _, first, t3 = _battery_story(p, 80.0, 23.0, t2 + 1.0, s=s, h=h, t0=t2)
+    assert first is None
+    _, _, first, _ = _battery_story(p, 80.0, p.V_CRIT - p.V_CRIT_HARD - 0.5, t3 + 2.0, s=s, h=h, t0=t3)
+    assert first is not None and first - t3 <= p.N_PERSIST_BATT_HARD * p.dt + 0.1 <= 0.6
