@@ -29,7 +29,7 @@ KNOWN_EXCEPTIONS: frozenset[tuple[str, str]] = frozenset({
     ("companion.__main__", "fmu_gateway.secoc"),
     ("companion.__main__", "swarm_sitl.scenario"),  # the launcher's scenario file, read by the process main
     ("companion.claims", "fmu_gateway.attestation"),
-    ("companion.scm", "fmu_gateway.attestation"),
+    ("companion.scm_base", "fmu_gateway.attestation"),  # the SCM's AttestationBook (companion/scm_base.py)
     ("companion.mesh", "sim_bridge.models"),  # LockstepMesh's default radio model
     ("sim_bridge.process", "fmu_gateway.bus"),
     ("sim_bridge.process", "fmu_gateway.params"),  # the vehicle's SMI node on the scenario's FMU parameters
@@ -168,7 +168,8 @@ def test_each_package_imports_only_what_it_may() -> None:
 
 def test_the_companion_never_imports_the_vehicle_model() -> None:
     """The SCM knows its vehicle through MAVLink only (its types from swarm_proto)."""
-    scm = {d for d in GRAPH["companion.scm"] if d.split(".")[0] == "sim_bridge"}
+    scm = {d for m, deps in GRAPH.items() if m == "companion.scm" or m.startswith("companion.scm_") for d in deps
+           if d.split(".")[0] == "sim_bridge"}
     assert scm == set()
     assert {m for m, d in KNOWN_EXCEPTIONS if m.startswith("companion") and d.startswith("sim_bridge")} == {"companion.mesh"}
 

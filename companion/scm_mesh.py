@@ -1,0 +1,173 @@
+"""The SwarmCoordinator's mesh side: the swarm dialect in and out, with the claim checks.
+
+In: every SWARM_* frame, its identity signature checked (companion.claims), its content checked against
+its sender (companion.wire), health claims taken only as far as the sender's FMU attestation goes; the
+roster (heard, lost, rejoined). Out: own state, coverage and claims, signed with the agent's identity
+key, and the FMU's attestation relayed unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from companion import wire
+from companion.auction import AwardChunk, BidChunk, PeerView
+from companion.claims import (
+    SIGNED_CLAIMS,
+    attestation_from_msg,
+    attestation_msg,
+    effective_health,
+)
+from companion.config import SwarmConfig
+from companion.health import Health
+from companion.scm_base import Peer, ScmBase
+
+
+class ScmMesh(ScmBase):
+    """Mesh input (roster, claims, attestations) and output (state, coverage, signed claims)."""
+
+    # ------------------------------------------------------------------ input
+    def _mesh_hb_age(self, now: float) -> float | None:
+        heard = [p.last_heard for p in self.peers.values()]
+        return now - max(heard) if heard else None
+
+    def _read_mesh(self, now: float) -> list[BidChunk | AwardChunk | PeerView]:
+        inbox: list[BidChunk | AwardChunk | PeerView] = []
+        sysid_of = SwarmConfig.mesh_sysid
+        for m in self.mesh.recv():
+            kind = m.get_type()
+            if not kind.startswith("SWARM_"):
+                continue
+            if kind == "SWARM_HEALTH_ATTESTATION":
+                self._on_attestation(now, m)
+                continue
+            if self.claims is not None and kind in SIGNED_CLAIMS:
+                reason = self.claims.check(m)
+                if reason:
+                    self.stats.rejected_identity += 1
+                    self._emit("rejection", link="mesh", reason=reason, msgid=m.get_msgId(),
+                               claimed=int(m.agent_id), src=[m.get_srcSystem(), m.get_srcComponent()])
+                    continue
+            try:
+                a = int(m.agent_id)
+                if sysid_of(a) != m.get_srcSystem() or a == self.agent_id:
+                    raise wire.WireError(f"agent {a} from sysid {m.get_srcSystem()}")
+                if kind == "SWARM_AGENT_STATE":
+                    self._on_state(now, m)
+                    if a not in self.distrusted:
+                        inbox.append(wire.peer_view(m))
+                elif kind == "SWARM_BID":
+                    b = wire.decode_bid(m, sysid_of)
+                    eff = self._peer_health(now, a, b.health)
+                    self.stats.attested_overrides += eff != b.health
+                    self._heard(now, a, health=eff)
+                    if a not in self.distrusted:
+                        inbox.append(b)
+                elif kind == "SWARM_AWARD":
+                    award = wire.decode_award(m, sysid_of)
+                    if a not in self.distrusted:
+                        inbox.append(award)
+                    self._heard(now, a)
+                elif kind == "SWARM_COVERAGE":
+                    self.coverage.merge(int(m.offset), m.bitmap)
+                    self._heard(now, a)
+                elif kind == "SWARM_TARGET_REPORT":
+                    self._heard(now, a)
+                    if int(m.target_id) not in self.targets_found:
+                        self.targets_found[int(m.target_id)] = (now, a)
+            except (wire.WireError, ValueError) as exc:
+                self.stats.inconsistent += 1
+                self._emit("rejection", link="mesh", reason="inconsistent", detail=str(exc)[:80])
+        return inbox
+
+    def _heard(self, now: float, agent: int, health: Health | None = None) -> Peer:
+        p = self.peers.get(agent)
+        if p is None:
+            p = self.peers[agent] = Peer(agent, now, health_t=now)
+            self._emit("agent_heard", peer=agent)
+        if p.lost:
+            p.lost = False
+            self._emit("agent_rejoined", peer=agent)
+        p.last_heard = now
+        if health is not None and health != p.health:
+            p.health, p.health_t = health, now
+            self._emit("health_seen", peer=agent, health=health.names())
+        return p
+
+    def _peer_health(self, now: float, agent: int, claimed: Health) -> Health:
+        if self.attested is None:
+            return claimed
+        eff = effective_health(claimed, self.attested.current(agent, self._epoch_unix + now))
+        if eff != claimed and agent not in self.distrusted:
+            # A lie, or an attestation withheld or lost: the peer leaves the market (see _run_market), which
+            # reopens without it, as for a lost agent.
+            self.distrusted.add(agent)
+            self._emit("claim_contradicted", peer=agent, claimed=claimed.names(), attested=eff.names())
+        elif eff == claimed and agent in self.distrusted:
+            self.distrusted.discard(agent)
+            self._emit("claim_consistent", peer=agent, health=eff.names())
+        return eff
+
+    def _on_attestation(self, now: float, m: Any) -> None:
+        if self.attested is None:
+            return
+        try:
+            att = attestation_from_msg(m)
+        except (TypeError, ValueError):
+            att = None
+        reason = "malformed" if att is None else self.attested.offer(att, self._epoch_unix + now)
+        if reason and reason != "old":
+            self.stats.rejected_attestation += 1
+            self._emit("rejection", link="mesh", reason=f"attestation_{reason}", claimed=int(m.agent),
+                       src=[m.get_srcSystem(), m.get_srcComponent()])
+
+    def _relay_attestation(self, now: float, fresh_only: bool) -> None:
+        """Put our FMU's attestation on the mesh unchanged: at once when it is new, and with each state."""
+        att = getattr(self.smi, "attestation", None)
+        if att is None or (fresh_only and att is self._relayed):
+            return
+        self._relayed = att
+        if self.attested is not None:
+            self.attested.offer(att, self._epoch_unix + now)  # our own, as the peers will judge it
+        self.mesh.send(attestation_msg(self.mesh.mav, att))
+        self.stats.attestations_relayed += 1
+
+    def _on_state(self, now: float, m: Any) -> None:
+        claimed = wire.state_health(m)
+        eff = self._peer_health(now, int(m.agent_id), claimed)
+        self.stats.attested_overrides += eff != claimed
+        p = self._heard(now, int(m.agent_id), health=eff)
+        p.pos = (float(m.x), float(m.y), float(m.z))
+        p.vel = (float(m.vx), float(m.vy), float(m.vz))
+        p.state = int(m.fsm_state)
+
+    def _update_roster(self, now: float) -> None:
+        for p in self.peers.values():
+            if not p.lost and now - p.last_heard > self.config.agent_timeout_s:
+                p.lost = True
+                self._emit("agent_lost", peer=p.agent, last_heard=round(p.last_heard, 4))
+
+    # ------------------------------------------------------------------ output
+    def _send_claim(self, msg: Any) -> None:
+        self.mesh.send(self.signer.sign(msg) if self.signer is not None else msg)
+
+    def _send_coverage_chunk(self, k: int) -> None:
+        off, bits = self.coverage.chunk(k)
+        self._send_claim(self.mesh.mav.swarm_coverage_encode(off, self.mission.cells_total, self.agent_id, bits))
+        self.stats.coverage_frames += 1
+
+    def _send_state(self, now: float) -> None:
+        tm = self.telemetry
+        pos = self._position()
+        task = next(iter(self.bundle), wire.NO_TASK)
+        lat, lon = tm.geo if tm.geo is not None else (self._origin.lat_deg, self._origin.lon_deg)
+        batt = -1 if tm.battery is None else int(round(100 * tm.battery))
+        h = self.health
+        self._relay_attestation(now, fresh_only=False)
+        self._send_claim(self.mesh.mav.swarm_agent_state_encode(
+            int(now * 1000) & 0xFFFFFFFF, self.market.epoch, self.market.digest, self.market.cleared_epoch,
+            int(lat * 1e7), int(lon * 1e7), pos[0], pos[1], -pos[2], tm.vel[0], tm.vel[1], tm.vel[2],
+            task, self.health_seq, min(self.coverage.count, 65535), self.agent_id,
+            int(h.nav), int(h.prop), int(h.comm), int(self.fsm.state), int(self.role), batt,
+        ))
+        self._next["state"] = now + 1.0 / self.config.state_rate_hz

@@ -1,0 +1,101 @@
+"""The SwarmCoordinator's tasking: the market-based auction's glue and the search itself.
+
+When the market (companion.auction, pure) opens, joins or re-opens an epoch, and with what snapshot of
+this agent (position, health, completed cells, sector entries, able to fly); what it sends goes out as
+signed claims. The search: the goal of the current role, the cells this agent marks searched and the
+targets its camera model detects.
+"""
+
+from __future__ import annotations
+
+import math
+
+from companion import wire
+from companion.auction import AwardChunk, BidChunk, PeerView, Snapshot
+from companion.fsm import Role, State
+from companion.mission import RELAY, detect
+from companion.scm_mesh import ScmMesh
+
+
+class ScmTasking(ScmMesh):
+    """The auction's triggers and traffic, the role's goal, cell marking and target detection."""
+
+    # ------------------------------------------------------------------ market
+    def _bundle_done_with_work_left(self) -> bool:
+        if not (self.market.cleared and self.bundle and self.health.nominal) or self._done_epoch == self.market.epoch:
+            return False
+        if self.role != Role.NONE or self.coverage.complete():
+            return False
+        return any(not self.coverage.sector_done(self.mission, t) for t in self.mission.search_task_ids())
+
+    def _run_market(self, now: float, inbox: list[BidChunk | AwardChunk | PeerView]) -> None:
+        if not self.started or not self.health_known:
+            return
+        if not self._first_trigger_done:
+            everyone = set(self.config.agents) <= self.alive()
+            if not everyone and now - (self._t0 or 0.0) < self.config.roster_grace_s:
+                return
+            self._first_trigger_done = True
+            if self.market.epoch == 0:
+                self.market.trigger("mission start")
+        def snap() -> Snapshot:  # built only when the market opens or joins an epoch
+            pos = self._position()
+            return Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission),
+                            self._entries(), self._able())
+
+        if self._bundle_done_with_work_left():
+            # Our bundle is done while sectors remain: re-auction so that idle hands take them.
+            self._done_epoch = self.market.epoch
+            self.market.trigger("bundle done")
+        # A peer whose claims contradict its FMU's attestation is out of the market until they agree again:
+        # its bids are not used (nor waited for), and its epochs and views cannot make us churn.
+        out = self.market.step(now, self.alive() - self.distrusted, snap, inbox)
+        for ev in self.market.events:
+            name = str(ev.pop("event"))
+            self._emit(name, **ev)
+        self.market.events.clear()
+        for msg in out:
+            if isinstance(msg, BidChunk):
+                self._send_claim(wire.encode_bid(self.mesh.mav, msg))
+            else:
+                self._send_claim(wire.encode_award(self.mesh.mav, msg))
+
+    # ------------------------------------------------------------------ mission
+    def _entries(self) -> dict[int, tuple[float, float]]:
+        out = {}
+        for t in self.mission.search_task_ids():
+            nxt = next((c for c in self.mission.tasks[t].cells if not self.coverage.bits[c]), None)
+            if nxt is not None:
+                out[t] = self.mission.grid.centres[nxt]
+        return out
+
+    def _goal(self, role: Role) -> tuple[float, float] | None:
+        if role == Role.RELAY:
+            relay = next(t for t in self.bundle if self.mission.tasks[t].kind == RELAY)
+            return self.mission.tasks[relay].entry
+        if role == Role.SEARCH:
+            c = self._next_cell()
+            return self.mission.grid.centres[c] if c is not None else None
+        return None
+
+    def _mark_and_detect(self, now: float) -> None:
+        if self.fsm.state != State.SEARCH or self.telemetry.pos is None:
+            return
+        n, e, alt = self.telemetry.pos
+        if abs(alt - self.config.fsm.search_alt_m) > 2.0 * self.config.fsm.alt_tol_m:
+            return
+        mine = {c for t in self.bundle for c in self.mission.tasks[t].cells}
+        c = self.mission.grid.index_at(n, e)
+        near = c is not None and c in mine and math.dist((n, e), self.mission.grid.centres[c]) <= self._mark_r
+        if near and c is not None and self.coverage.mark(c):
+            self.searched_by_me[c] = now
+            self._emit("cell_searched", cell=c)
+            self._send_coverage_chunk(c // self.coverage.CHUNK_CELLS)
+        if now >= self._next["camera"] and self.config.targets:
+            self._next["camera"] = now + 1.0 / self.config.camera_hz
+            reach = self.mission.grid.size * math.sqrt(0.5)  # footprint corner
+            for t, p in detect((n, e), self.config.targets, set(self.targets_found), reach, self.rng):
+                self.targets_found[t.target_id] = (now, self.agent_id)
+                self._emit("target_found", target=t.target_id, p=round(p, 3), pos=[round(n, 2), round(e, 2)])
+                self._send_claim(self.mesh.mav.swarm_target_report_encode(
+                    int(now * 1000) & 0xFFFFFFFF, t.north, t.east, p, t.target_id, self.agent_id))
