@@ -99,6 +99,68 @@ def _pack_v2(msg: Any, dialect: ModuleType, mav: Any, crc_extra: int, payload: b
     return frame
 
 
+_MSG_SHAPE: dict[Any, tuple[bytes, Any, int, bool]] = {}  # message class -> (CRC extra, unpacker, size, no arrays)
+
+
+def _decode_v2(parser: Any, dialect: ModuleType, frame: bytearray) -> Any:
+    """pymavlink's `MAVLink.decode` of one MAVLink 2 frame whose magic, incompatibility flags (at most
+    SIGNED) and length the caller has checked, by a parser without a signing key (this module checks
+    signatures itself): the same checks in the same order, the same MAVErrors, the same message and
+    attributes, with what depends only on the message class looked up once."""
+    if parser.signing.secret_key is not None:
+        return parser.decode(frame)
+    mlen, incompat_flags, compat_flags, seq, src_system, src_component = frame[1:7]
+    msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+    signature_len = SIGNATURE_LEN if incompat_flags & dialect.MAVLINK_IFLAG_SIGNED else 0
+    msgtype = dialect.mavlink_map.get(msg_id)
+    if msgtype is None:
+        return dialect.MAVLink_unknown(msg_id, frame)
+    shape = _MSG_SHAPE.get(msgtype)
+    if shape is None:
+        shape = _MSG_SHAPE[msgtype] = (bytes((msgtype.crc_extra,)), msgtype.unpacker, msgtype.unpacker.size,
+                                       sum(msgtype.lengths) == len(msgtype.lengths))
+    crc_extra, unpacker, csize, no_arrays = shape
+    end = len(frame) - 2 - signature_len
+    crc = frame[end] | frame[end + 1] << 8
+    crc2 = dialect.x25crc(frame[1:end] + crc_extra)
+    if crc != crc2.crc and not dialect.MAVLINK_IGNORE_CRC:
+        raise dialect.MAVError(f"invalid MAVLink CRC in msgID {msg_id} 0x{crc:04x} should be 0x{crc2.crc:04x}")
+    if signature_len:
+        parser.signing.sig_count += 1
+    mbuf = frame[10:end]
+    if len(mbuf) < csize:
+        mbuf.extend(bytes(csize - len(mbuf)))
+    mbuf = mbuf[:csize]
+    try:
+        t = unpacker.unpack(mbuf)
+    except struct.error as emsg:
+        raise dialect.MAVError(f"Unable to unpack MAVLink payload type={msgtype} payloadLength={len(mbuf)}: {emsg}") from None
+    order_map = msgtype.orders
+    if no_arrays:
+        tlist = [t[order_map[i]] for i in range(len(t))]
+    else:
+        len_map = msgtype.lengths
+        tlist = []
+        for order in order_map:
+            L = len_map[order]
+            tip = sum(len_map[:order])
+            field = t[tip]
+            tlist.append(field if L == 1 or isinstance(field, bytes) else list(t[tip : tip + L]))
+    for i, elem in enumerate(tlist):
+        if isinstance(elem, bytes):
+            tlist[i] = elem.rstrip(b"\x00")
+    try:
+        m = msgtype(*tlist)
+    except Exception as emsg:
+        raise dialect.MAVError(f"Unable to instantiate MAVLink message of type {msgtype} : {emsg}") from None
+    m._signed = False
+    m._msgbuf = frame
+    m._payload = frame[6:end]
+    m._crc = crc
+    m._header = dialect.MAVLink_header(msg_id, incompat_flags, compat_flags, mlen, seq, src_system, src_component)
+    return m
+
+
 @dataclass
 class LinkCounters:
     """What an endpoint accepted and refused. Names match summary.json's `security` block."""
@@ -297,7 +359,7 @@ class MavEndpoint:
         p.total_bytes_received += len(datagram)
         frame = bytearray(datagram)
         try:
-            m = p.decode(frame)
+            m = _decode_v2(p, self.dialect, frame)
         except self.dialect.MAVError as reason:
             p.total_receive_errors += 1
             self._reject(Rejection("malformed", None, None, str(reason.message)[:120]))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
@@ -301,6 +302,10 @@ def test_a_datagram_of_one_frame_parses_as_pymavlinks_stream_parser_does():
             ep.mav.global_position_int_encode(i, 1, 2, 3, 4, 5, 6, 7, 8),
             ep.mav.statustext_encode(3, b"x" * rng.randrange(1, 50)),
             ep.mav.set_position_target_local_ned_encode(i, 1, 1, 1, 0x0DF8, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0),
+            ep.mav.param_value_encode(b"FMU_V_SAFE", rng.uniform(0, 9), 9, 40, i),  # a string
+            ep.mav.gps_status_encode(3, bytes(range(20)), bytes(20), bytes(20), bytes(20), bytes(20)),  # arrays
+            ep.mav.attitude_quaternion_cov_encode(i, [1.0, 0.0, 0.0, 0.0], 0.1, 0.2, 0.3, [0.0] * 9),
+            ep.mav.heartbeat_encode(13, 12, 0, 0, 0),
         ])
         ep.send(msg)
         (sent,) = wire.recv()
@@ -316,14 +321,15 @@ def test_a_datagram_of_one_frame_parses_as_pymavlinks_stream_parser_does():
             datagrams.append(datagrams[-1])  # a replay
         datagrams.append(bytes(buf))
 
-    def run(fast: bool) -> tuple[list[tuple[str, bytes]], dict[str, int], list[tuple[str, int | None]]]:
+    def run(fast: bool) -> tuple[list[tuple[Any, ...]], dict[str, int], list[tuple[str, int | None]]]:
         _, b = memory_pair()
         seen: list[tuple[str, int | None]] = []
         rx = MavEndpoint(b, 2, 1, key=key, clock=clock, allow_unsigned={0},
                          on_reject=lambda r: seen.append((r.reason, r.msgid)))
         if not fast:
             rx._parse_one = rx._parse_stream  # type: ignore[method-assign]
-        got = [(m.get_type(), bytes(m.get_msgbuf())) for dg in datagrams for m in rx.parse(dg)]
+        got = [(m.get_type(), bytes(m.get_msgbuf()), m.to_dict(), vars(m._header), bytes(m._payload), m._crc,
+                m._signed) for dg in datagrams for m in rx.parse(dg)]
         return got, rx.counters.as_dict(), seen
 
     fast, slow = run(True), run(False)
