@@ -175,13 +175,13 @@ def C_prop(  # noqa: N802
     `returning`: the flight core reports AUTO_RTL (an RTB of the swarm or the SCM, or one this FMU latched).
     A low battery found during an RTB ends it in a landing (paper §IV-C): V_CRIT demands LAND instead of
     RTB when it trips while the agent is already returning for another reason."""
-    f = report.faults
+    f = int(report.faults)  # plain ints: IntFlag arithmetic costs ~1 us an operation, every tick after a fault
     if not f:
         return _impose(state, [], params)
     demands: list[Demand] = []
-    if f & PROP_ROWS:  # sigma_prop DEGRADED from a latched fault (not from a module still booting)
-        demands.append(Demand(Action.ENFORCE_SAFE_ENVELOPE, _first(f, PROP_ROWS)))
-    if f & (Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE):
+    if f & _PROP_ROWS:  # sigma_prop DEGRADED from a latched fault (not from a module still booting)
+        demands.append(Demand(Action.ENFORCE_SAFE_ENVELOPE, _first(f, _PROP_ROWS)))
+    if f & _ROTOR_ROWS:
         failed = sorted(report.failed_motors)
         if report.unisolated:
             demands.append(Demand(Action.LAND, Cause.ROTOR_UNISOLATED))
@@ -189,24 +189,24 @@ def C_prop(  # noqa: N802
             demands.append(Demand(Action.DEGRADED_ALLOCATION, motor_cause(failed[0])))
         else:
             demands.append(Demand(Action.LAND, motors_beyond_quad_cause(failed)))
-    if f & Fault.SOC_MISMATCH and not f & (Fault.V_CRIT | Fault.STALE_BATTERY):
+    if f & _SOC and not f & _BATTERY_ROWS:
         demands.append(Demand(Action.RTB, "SOC_MISMATCH"))  # the endurance the mission was planned on is unknown
-    if f & (Fault.V_CRIT | Fault.STALE_BATTERY):
-        cause = _first(f, Fault.V_CRIT | Fault.STALE_BATTERY)
+    if f & _BATTERY_ROWS:
+        cause = _first(f, _BATTERY_ROWS)
         rtb_before = (returning or state.latched_mode is Action.RTB) and state.causes.get("RTB") not in BATTERY_CAUSES
-        if report.new & Fault.V_CRIT and rtb_before:
+        if int(report.new) & _V_CRIT and rtb_before:
             demands.append(Demand(Action.LAND, "V_CRIT during RTB"))
         else:
             demands.append(Demand(Action.RTB, cause))
-    if f & Fault.FC_OUTPUT:  # RTB or LAND through the failed computer would be flown by its failed output
+    if f & _FC_OUTPUT:  # RTB or LAND through the failed computer would be flown by its failed output
         demands.append(Demand(Action.SWITCH_FC, "FC_OUTPUT"))
         demands.append(Demand(Action.LAND, "FC_OUTPUT: flight core down to one computer"))
-    if f & Fault.MOTOR_STUCK_ON:  # the masked rotor keeps turning: without its supply it is a motor-off
+    if f & _STUCK:  # the rotor keeps turning: without its supply it is a motor-off
         for m in sorted(report.stuck_motors):
             demands.append(Demand(Action.CUT_ESC, motor_cause(m)))
         demands.append(Demand(Action.LAND, "MOTOR_STUCK_ON: second fault on the propulsion"))
-    if f & (Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT):
-        demands.append(Demand(Action.LAND, _first(f, Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT)))
+    if f & _LAND_ROWS:
+        demands.append(Demand(Action.LAND, _first(f, _LAND_ROWS)))
     return _impose(state, demands, params)
 
 
@@ -214,19 +214,19 @@ def C_nav(now: float, report: HealthReport, state: ContractState, params: FmuPar
     """Navigation: HDOP > HDOP_MAX (or no 3D fix, or GNSS silent), or no consistent GNSS channel left
     (NAV_INCONSISTENT) ⇒ sigma_nav FAILED ∧ Mode ← LAND. One channel lost (GNSS_CHANNEL) degrades sigma_nav
     and demands nothing: the vehicle keeps flying on the other receiver."""
-    if not report.faults:
+    f = int(report.faults)
+    if not f:
         return _impose(state, [], params)
-    rows = Fault.HDOP | Fault.GNSS_FIX | Fault.STALE_GNSS | Fault.NAV_INCONSISTENT
-    demands = [Demand(Action.LAND, _first(report.faults, rows))] if report.faults & rows else []
+    demands = [Demand(Action.LAND, _first(f, _NAV_ROWS))] if f & _NAV_ROWS else []
     return _impose(state, demands, params)
 
 
 def C_comm(now: float, report: HealthReport, state: ContractState, params: FmuParams) -> tuple[ContractState, list[Demand]]:  # noqa: N802
     """Communication: heartbeat timeout ∨ SNR < SNR_MIN ⇒ sigma_comm FAILED ∧ Mode ← RTB."""
-    if not report.faults:
+    f = int(report.faults)
+    if not f:
         return _impose(state, [], params)
-    rows = Fault.HB_TIMEOUT | Fault.SNR | Fault.STALE_LINK
-    demands = [Demand(Action.RTB, _first(report.faults, rows))] if report.faults & rows else []
+    demands = [Demand(Action.RTB, _first(f, _COMM_ROWS))] if f & _COMM_ROWS else []
     return _impose(state, demands, params)
 
 
@@ -234,7 +234,7 @@ def C_fence(now: float, report: HealthReport, state: ContractState, params: FmuP
     """Geofence containment (H-01, Table VII "Flight Core enforces geofencing limits"): the NAV solution
     within FMU_GF_MARGIN of the edge ⇒ Mode ← RTB; already beyond the edge ⇒ Mode ← LAND (the way home
     from outside is not known to be clear)."""
-    if not report.faults & Fault.GEOFENCE:
+    if not int(report.faults) & _GEOFENCE:
         return _impose(state, [], params)
     if report.fence_outside:
         return _impose(state, [Demand(Action.LAND, "GEOFENCE: outside the fence")], params)
@@ -295,10 +295,23 @@ PROP_ROWS = (
 )
 
 
-def _first(faults: Fault, rows: Fault) -> str:
+# The rows as plain ints for the every-tick path; the Fault names stay at the API edge (`_first`).
+_PROP_ROWS = int(PROP_ROWS)
+_ROTOR_ROWS = int(Fault.RPM_MISMATCH | Fault.ROTOR_DIVERGENCE)
+_BATTERY_ROWS = int(Fault.V_CRIT | Fault.STALE_BATTERY)
+_LAND_ROWS = int(Fault.STALE_MOTORS | Fault.STALE_FCS | Fault.FCS_FAULT)
+_NAV_ROWS = int(Fault.HDOP | Fault.GNSS_FIX | Fault.STALE_GNSS | Fault.NAV_INCONSISTENT)
+_COMM_ROWS = int(Fault.HB_TIMEOUT | Fault.SNR | Fault.STALE_LINK)
+_SOC, _V_CRIT, _FC_OUTPUT = int(Fault.SOC_MISMATCH), int(Fault.V_CRIT), int(Fault.FC_OUTPUT)
+_STUCK, _GEOFENCE = int(Fault.MOTOR_STUCK_ON), int(Fault.GEOFENCE)
+_ROW_NAMES = tuple((int(row), str(row.name)) for row in Fault if row)  # in bit order
+
+
+def _first(faults: Fault | int, rows: Fault | int) -> str:
     """Name of the lowest set bit of faults ∩ rows (a stable cause label)."""
-    hit = faults & rows
-    for row in Fault:
-        if row and hit & row:
-            return str(row.name)
+    hit = int(faults) & int(rows)
+    if hit:
+        for bit, name in _ROW_NAMES:
+            if hit & bit:
+                return name
     return ""

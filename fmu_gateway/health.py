@@ -370,6 +370,7 @@ class HealthDeriver:
         p = self.p
         self.start_t = now
         self.latched = Fault.NONE
+        self._latched_i = 0  # int(self.latched): IntFlag arithmetic costs ~1 us an operation on the 250 Hz path
         self.nav_consistency = NavConsistencyState()
         self.failed_motors: set[int] = set()
         self._expected: list[float] | None = None
@@ -531,7 +532,7 @@ class HealthDeriver:
         # CMD/MON compares the output with the rate law, which a saturated mixer cannot follow: once a
         # propulsion fault is latched that saturation is explained, and the vehicle is degraded already.
         if rate_sp is not None and rpm_cmd is not None and sample_dt is not None and sample_dt > 0.0 \
-                and not self.latched & _PROP_PHYSICAL and not self._pending & _PROP_PHYSICAL:
+                and not (self._latched_i | self._pending) & _PROP_PHYSICAL:
             self._cmd_mon(gyro, rate_sp, rpm_cmd, sample_dt)
         r = self._rotor.update(gyro, rpm_meas, sample_dt)
         if r is None:
@@ -553,7 +554,7 @@ class HealthDeriver:
         else:
             self._alpha_count = 0
             self._div_t = None
-            if not self.latched & Fault.ROTOR_DIVERGENCE:
+            if not self._latched_i & _ROTOR:
                 m = a0 if a0 > a1 else a1
                 m = m if m > a2 else a2
                 if m > self.max_residual_alpha:
@@ -564,7 +565,7 @@ class HealthDeriver:
         p, mon = self.p, self._mon
         dp, dq = mon.update(gyro, rate_sp, rpm_cmd, dt)
         d = abs(dp) if abs(dp) > abs(dq) else abs(dq)
-        tripped = self.latched & _FC_OUTPUT
+        tripped = self._latched_i & _FC_OUTPUT
         if not d <= p.EPS_CMDMON:  # NaN setpoints disagree too
             self._mon_count += 1
             if self._mon_count >= p.N_PERSIST_CMDMON and not tripped:
@@ -662,7 +663,7 @@ class HealthDeriver:
         if self.fence is not None and s.nav_t is not None:
             m = self.fence.margin(s.pos_n, s.pos_e, s.alt_rel)
             self.fence_margin = m
-            if self._gf_db.update(not m >= p.FMU_GF_MARGIN) and not self.latched & Fault.GEOFENCE:
+            if self._gf_db.update(not m >= p.FMU_GF_MARGIN) and not self._latched_i & _GEOFENCE:
                 active |= _GEOFENCE
                 self._fence_outside = not m >= 0.0
         if s.chan_t is not None:  # C_nav: the dual GNSS channel, checked by the FMU itself
@@ -687,7 +688,7 @@ class HealthDeriver:
             active |= _HB_TIMEOUT
         stale, missing = self._stale(now, s)
         active |= stale
-        latched = int(self.latched)
+        latched = self._latched_i
         new = active & ~latched
         prev = self._report
         if new == 0 and missing == int(prev.missing) and len(self.failed_motors) == len(prev.failed_motors) \
@@ -697,7 +698,8 @@ class HealthDeriver:
                 self._report = HealthReport(prev.vector, self.latched, Fault.NONE, prev.failed_motors, prev.missing,
                                             prev.unisolated, prev.stuck_motors, prev.fence_outside)
             return self._report
-        self.latched = Fault(latched | active)
+        self._latched_i = latched | active
+        self.latched = Fault(self._latched_i)
         self._report = HealthReport(
             HealthVector.from_faults(self.latched | missing), self.latched, Fault(new), frozenset(self.failed_motors),
             Fault(missing), self._unisolated, frozenset(self.stuck_motors), self._fence_outside,
