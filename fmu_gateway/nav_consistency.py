@@ -15,12 +15,19 @@ solution flown) it decides itself, every new frame:
   T_TRACK (the NAV is not flying on what it reports);
 - sigma_nav is DEGRADED when one channel is lost and the other is usable and consistent with the
   solution: the vehicle keeps flying on one receiver, with no redundancy left;
+- the inertial reference (the frame's InsN/InsE: the flight core's inertial-only velocity integrated, no GNSS
+  in it): a receiver is *off the inertial track* when, over any of the lags INS_LAGS_S, its displacement
+  minus the inertial displacement exceeds K_INS * sqrt(2 EPH^2 + sigma_ins(lag)^2), where sigma_ins(lag)
+  is the horizontal 1-sigma of the inertial error integrated over the lag (the vehicle's model:
+  INS_SIGMA_V, INS_TAU_S; `sim_bridge.models.InertialVelocity`). sigma_nav is FAILED when every receiver
+  left is off the inertial track (a drift common to both: spoofing of the antenna site), or when the one
+  the NAV flies on has been off it for T_EXCL while the NAV did not switch (a wrong attribution);
 - each verdict must hold N_PERSIST_NAV consecutive frames before it counts; a frame that stopped
   (after it was first heard) for STALE_S shows no redundancy: DEGRADED.
 
-What it cannot see: a drift common to both receivers (spoofing of the whole antenna site) keeps the pair
-consistent, and a wrong attribution by the NAV that is self-consistent (the healthy receiver excluded, the
-solution on the drifting one) looks like a correct one: the FMU has no inertial reference of its own.
+What it cannot see: a drift common to both receivers slower than the inertial error lets through
+(K_INS * sigma over the longest lag: about 4.0 m in 30 s, i.e. below ~0.13 m/s; see docs/safety_monitor.md
+for the measured slowest drift caught), and an inertial reference that itself lies in step with the GNSS.
 
 Public API: `NavConsistencyParams`, `ChannelSample`, `NavConsistencyState`, `nav_consistency()`,
 `sample_of(values)`.
@@ -29,6 +36,7 @@ Public API: `NavConsistencyParams`, `ChannelSample`, `NavConsistencyState`, `nav
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from dataclasses import dataclass, replace
 
 from swarm_proto.smi import Sigma
@@ -43,6 +51,17 @@ class NavConsistencyParams:
     T_TRACK: float = 3.0  # s ... for this long (an exclusion moves the solution over with the NAV's 1 s lag)
     STALE_S: float = 1.0  # s without a GNSS_CHANNELS frame (10 cycles)
     GNSS_MIN_FIX: int = 3  # 3D fix
+    K_INS: float = 4.0  # inertial bound in units of the residual's 1-sigma (nominal max seen: see INS_* below)
+    INS_LAGS_S: tuple[float, ...] = (3.0, 10.0, 30.0)  # windows the displacements are compared over
+    INS_SIGMA_V: float = 0.02  # m/s per axis: the inertial velocity's error (Gauss-Markov) ...
+    INS_TAU_S: float = 20.0  # ... and its correlation time (sim_bridge.models.InertialVelocity)
+
+
+def sigma_ins(lag_s: float, prm: NavConsistencyParams) -> float:
+    """Horizontal 1-sigma (m) of the inertial reference's displacement error over `lag_s`: per axis
+    2 sigma^2 tau^2 (lag/tau - 1 + exp(-lag/tau)), both axes."""
+    x = lag_s / prm.INS_TAU_S
+    return math.sqrt(4.0 * prm.INS_SIGMA_V ** 2 * prm.INS_TAU_S ** 2 * (x - 1.0 + math.exp(-x)))
 
 
 @dataclass(frozen=True)
@@ -58,12 +77,14 @@ class ChannelSample:
     excluded: int  # bit 0 receiver 1, bit 1 receiver 2 (the NAV's exclusion)
     channel: int  # 1, 2, 0 = none: what the NAV says it flies on
     inconsistent: bool  # the NAV's own "could not tell"
+    ins: tuple[float, float] = (0.0, 0.0)  # the inertial displacement since power-on: north, east (m)
 
 
 def sample_of(v: dict[str, float]) -> ChannelSample:
     """The decoded GNSS_CHANNELS frame as a ChannelSample."""
     return ChannelSample((v["PosN1"], v["PosE1"]), (v["PosN2"], v["PosE2"]), v["Eph1"], v["Eph2"], int(v["Fix1"]),
-                         int(v["Fix2"]), int(v["Excluded"]), int(v["NavChannel"]), bool(v["Inconsistent"]))
+                         int(v["Fix2"]), int(v["Excluded"]), int(v["NavChannel"]), bool(v["Inconsistent"]),
+                       (v["InsN"], v["InsE"]))
 
 
 @dataclass(frozen=True)
@@ -77,6 +98,10 @@ class NavConsistencyState:
     inconsistent_since: float | None = None
     off_track_since: float | None = None
     ratio: float = 0.0  # |p1 - p2| / (K_NAV * combined EPH) at the last frame: > 1 inconsistent
+    # The inertial check: (t, n1, e1, n2, e2, ins_n, ins_e) per frame over the longest lag (NaN: not usable)
+    hist: tuple[tuple[float, float, float, float, float, float, float], ...] = ()
+    ins_off_since: float | None = None  # the channel flown off the inertial track since
+    ins_ratio: float = 0.0  # the largest residual / bound over the lags and the receivers left, last frame
 
 
 def _usable(p: tuple[float, float], eph: float, fix: int, prm: NavConsistencyParams) -> bool:
@@ -110,6 +135,10 @@ def nav_consistency(now: float, sample_t: float | None, sample: ChannelSample | 
         pc = s.p1 if s.channel == 1 else s.p2
         far = not math.hypot(nav[0] - pc[0], nav[1] - pc[1]) <= prm.EPS_TRACK
         off = (state.off_track_since if state.off_track_since is not None else sample_t) if far else None
+    hist, off_ins, ins_ratio = _inertial(sample_t, s, ok1, ok2, left, state.hist, prm)
+    all_off = bool(left) and all(off_ins)
+    flown_off = s.channel in left and off_ins[left.index(s.channel)]
+    ins_since = (state.ins_off_since if state.ins_off_since is not None else sample_t) if flown_off else None
     failed = ""
     if not left or s.channel == 0:
         failed = "no GNSS channel left"
@@ -119,6 +148,10 @@ def nav_consistency(now: float, sample_t: float | None, sample: ChannelSample | 
         failed = "receivers inconsistent, none excluded"
     elif off is not None and sample_t - off >= prm.T_TRACK:
         failed = f"NAV solution off channel {s.channel}"
+    elif all_off:
+        failed = "GNSS off the inertial track" + (" (both receivers)" if len(left) == 2 else "")
+    elif ins_since is not None and sample_t - ins_since >= prm.T_EXCL:
+        failed = f"NAV flies on channel {s.channel}, off the inertial track"
     degraded = "one GNSS channel lost" if len(left) == 1 else ""
     n_f = state.n_failed + 1 if failed else 0
     n_d = state.n_degraded + 1 if failed or degraded else 0
@@ -127,4 +160,42 @@ def nav_consistency(now: float, sample_t: float | None, sample: ChannelSample | 
         sigma, reason = Sigma.FAILED, failed
     elif n_d >= prm.N_PERSIST_NAV and sigma < Sigma.DEGRADED:
         sigma, reason = Sigma.DEGRADED, degraded or failed
-    return NavConsistencyState(sigma, reason, sample_t, n_d, n_f, n_pair, since, off, ratio)
+    return NavConsistencyState(sigma, reason, sample_t, n_d, n_f, n_pair, since, off, ratio, hist, ins_since,
+                               ins_ratio)
+
+
+def _inertial(t: float, s: ChannelSample, ok1: bool, ok2: bool, left: list[int],
+              hist: tuple[tuple[float, float, float, float, float, float, float], ...], prm: NavConsistencyParams
+              ) -> tuple[tuple[tuple[float, float, float, float, float, float, float], ...], list[bool], float]:
+    """The history with this frame, whether each receiver in `left` is off the inertial track over any lag,
+    and the largest residual / bound. A receiver without a usable fix at a lag's start has no reference over
+    that lag (skipped); a non-finite inertial displacement is off the track (fail closed)."""
+    nan = math.nan
+    q1 = s.p1 if ok1 else (nan, nan)
+    q2 = s.p2 if ok2 else (nan, nan)
+    entry = (t, q1[0], q1[1], q2[0], q2[1], s.ins[0], s.ins[1])
+    k0 = bisect_left(hist, t - max(prm.INS_LAGS_S) - prm.STALE_S, key=lambda h: h[0])
+    hist = (*hist[k0:], entry)
+    off = [False] * len(left)
+    worst = 0.0
+    for lag in prm.INS_LAGS_S:
+        j = bisect_left(hist, t - lag, key=lambda h: h[0])  # the oldest frame at most `lag` old
+        a = hist[j]
+        age = t - a[0]
+        if age < 0.9 * lag:  # not flown that long yet (or frames lost): no verdict over this lag
+            continue
+        sig2 = sigma_ins(age, prm) ** 2
+        dn, de = entry[5] - a[5], entry[6] - a[6]
+        for k, c in enumerate(left):
+            i = 1 if c == 1 else 3
+            if not (math.isfinite(a[i]) and math.isfinite(a[i + 1])):
+                continue
+            eph = s.eph1 if c == 1 else s.eph2
+            tol = prm.K_INS * math.sqrt(2.0 * eph * eph + sig2)
+            r = math.hypot(entry[i] - a[i] - dn, entry[i + 1] - a[i + 1] - de)
+            ratio = r / tol if tol > 0.0 else math.inf
+            if not ratio <= 1.0:  # NaN (the inertial reference) is off
+                off[k] = True
+                ratio = ratio if math.isfinite(ratio) else math.inf
+            worst = max(worst, ratio)
+    return hist, off, worst

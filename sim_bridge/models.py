@@ -418,7 +418,14 @@ class InertialVelocity:
     """The flight core's inertial velocity (IMU strapdown, short-term): the true velocity plus a first-order
     Gauss-Markov error (sigma sigma_ms per axis, tau tau_s) - about 1 mg of accelerometer bias over the
     NAV's reference window. It never sees a GNSS fault: it is the third reference that tells which of two
-    disagreeing receivers is the one that moved."""
+    disagreeing receivers is the one that moved, and (integrated, on the SMI) the FMU's own reference.
+
+    What the numbers mean: integrated over a window W the error's displacement has, per axis, the variance
+    2 sigma^2 tau^2 (W/tau - 1 + exp(-W/tau)): 0.19 m at 10 s, 0.48 m at 30 s, 0.81 m at 60 s (1-sigma).
+    The velocity error is bounded (0.02 m/s rms), i.e. a velocity reference that is held, not a free MEMS
+    strapdown (whose velocity error grows as bias x t without an aid): read it as an inertial velocity
+    aided by something other than GNSS (air data, flow), the optimistic end of what a flight core has.
+    """
 
     def __init__(self, rng: np.random.Generator, dt: float, sigma_ms: float = 0.02, tau_s: float = 20.0) -> None:
         self.rng = rng
@@ -513,6 +520,12 @@ class GnssNav:
         else:
             self.channel = 1 if use1 else (2 if use2 else 0)
         return self.channel
+
+    @property
+    def inertial_ne(self) -> tuple[float, float]:
+        """The inertial displacement integrated since power-on (north, east m): the GNSS_CHANNELS frame's
+        InsN/InsE, the FMU's inertial reference (`fmu_gateway.nav_consistency`)."""
+        return self._x
 
     def reset(self) -> None:
         """On the ground (a receiver repaired): readmit both."""

@@ -534,9 +534,9 @@ class Vehicle:
 
     def gnss_channels(self) -> tuple[float, ...]:
         """Both receivers and the NAV's verdict for the GNSS_CHANNELS frame: (north1, east1, north2, east2 m,
-        eph1, eph2 m, fix1, fix2, excluded bits, channel flown 0/1/2, inconsistent 0/1)."""
+        eph1, eph2 m, fix1, fix2, excluded bits, channel flown 0/1/2, inconsistent 0/1, inertial north, east m)."""
         n = self.nav
-        return (*self._gnss_fixes, n.excluded, n.channel, int(n.inconsistent))
+        return (*self._gnss_fixes, n.excluded, n.channel, int(n.inconsistent), *n.inertial_ne)
 
     def _build_gnss_state(self) -> GnssState:
         f = self.fdm

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from fmu_gateway import smi
 from fmu_gateway.contracts import Action, C_nav, ContractState
@@ -14,6 +15,7 @@ from fmu_gateway.nav_consistency import (
     NavConsistencyState,
     nav_consistency,
     sample_of,
+    sigma_ins,
 )
 from fmu_gateway.params import FmuParams
 
@@ -141,7 +143,113 @@ def test_the_frame_is_a_core_frame_the_monitor_reads() -> None:
     assert lay.boundary == "smi-core" and lay.cycle_s == 0.1  # authenticated like every vehicle frame
     assert smi.GNSS_CHANNELS in MODULE_FRAMES
     v = {"PosN1": 1.5, "PosE1": -2.25, "PosN2": 3.0, "PosE2": 4.0, "Eph1": 0.48, "Eph2": 0.5, "Fix1": 3, "Fix2": 1,
-         "Excluded": 1, "NavChannel": 2, "Inconsistent": 0}
+         "Excluded": 1, "NavChannel": 2, "Inconsistent": 0, "InsN": -1234.56, "InsE": 7.5}
     _, back = codec.decode(lay.frame_id, codec.encode(smi.GNSS_CHANNELS, v))
-    assert sample_of(back) == ChannelSample((1.5, -2.25), (3.0, 4.0), 0.48, 0.5, 3, 1, 1, 2, False)
+    assert sample_of(back) == ChannelSample((1.5, -2.25), (3.0, 4.0), 0.48, 0.5, 3, 1, 1, 2, False, (-1234.56, 7.5))
     assert back == smi.CantoolsCodec().decode(lay.frame_id, codec.encode(smi.GNSS_CHANNELS, v))[1]
+
+
+# ------------------------------------------------------------------ the inertial reference (common-mode drift)
+
+
+def _track(seconds: float, v: tuple[float, float] = (4.0, 3.0), drift: tuple[float, float] = (0.0, 0.0),
+           drift_from: float = 0.0, *, excluded: int = 0, channel: int = 1, drift1_only: bool = False,
+           ins_nan_at: float | None = None) -> list[NavConsistencyState]:
+    """A vehicle at `v` m/s; both receivers (or receiver 1 only) walk off at `drift` m/s from `drift_from` s;
+    the inertial displacement is the true one."""
+    st = NavConsistencyState()
+    out = []
+    for k in range(round(seconds / 0.1)):
+        t = 0.1 * k
+        n, e = v[0] * t, v[1] * t
+        dt = max(0.0, t - drift_from)
+        p1 = (n + drift[0] * dt, e + drift[1] * dt)
+        p2 = (n + 0.3, e - 0.2) if drift1_only else (p1[0] + 0.3, p1[1] - 0.2)
+        ins = (math.nan, e) if ins_nan_at is not None and t >= ins_nan_at else (n, e)
+        s = ChannelSample(p1, p2, EPH, EPH, 3, 3, excluded, channel, False, ins)
+        st = nav_consistency(t, t, s, p1 if channel == 1 else p2, st, PRM)
+        out.append(st)
+    return out
+
+
+def test_sigma_ins_is_the_models_integrated_gauss_markov_error() -> None:
+    # Per axis 0.185 m over 10 s, 0.481 m over 30 s (sim_bridge.models.InertialVelocity): both axes x sqrt 2.
+    assert math.isclose(sigma_ins(10.0, PRM), 0.1846 * math.sqrt(2.0), rel_tol=1e-3)
+    assert math.isclose(sigma_ins(30.0, PRM), 0.4810 * math.sqrt(2.0), rel_tol=1e-3)
+
+
+def test_a_vehicle_manoeuvring_on_a_true_inertial_track_is_nominal() -> None:
+    states = _track(90.0)
+    assert all(s.sigma is Sigma.NOMINAL for s in states) and states[-1].ins_ratio < 0.2
+    assert len(states[-1].hist) <= round((max(PRM.INS_LAGS_S) + PRM.STALE_S) / 0.1) + 2  # the window, not the flight
+
+
+def test_a_drift_common_to_both_receivers_fails_on_the_inertial_track() -> None:
+    # Both receivers walk at 0.5 m/s from t = 40 s: the pair stays consistent, the inertial displacement does not.
+    states = _track(80.0, drift=(0.3, 0.4), drift_from=40.0)
+    assert all(s.ratio < 0.2 for s in states)  # the dual-channel check alone sees nothing
+    k = next(k for k, s in enumerate(states) if s.sigma is Sigma.FAILED)
+    assert states[k].reason == "GNSS off the inertial track (both receivers)"
+    # The residual over 10 s crosses K_INS x sqrt(2 EPH^2 + sigma_ins^2) at 0.5 m/s, plus the persistence.
+    cross = PRM.K_INS * math.sqrt(2 * EPH ** 2 + sigma_ins(10.0, PRM) ** 2) / 0.5
+    assert cross <= 0.1 * k - 40.0 <= cross + 0.1 * (PRM.N_PERSIST_NAV + 1)
+
+
+def test_a_drift_slower_than_the_inertial_error_allows_is_not_seen() -> None:
+    assert _track(120.0, drift=(0.05, 0.0), drift_from=30.0)[-1].sigma is Sigma.NOMINAL  # 0.05 m/s: 4.5 m in 90 s
+
+
+def test_the_nav_flying_on_the_drifting_receiver_after_excluding_the_healthy_one_fails() -> None:
+    # A wrong but self-consistent attribution: receiver 2 excluded, the solution on receiver 1, which drifts.
+    states = _track(60.0, drift=(1.0, 0.0), drift_from=30.0, excluded=2, channel=1, drift1_only=True)
+    assert states[290].sigma is Sigma.DEGRADED  # one channel lost, before the drift
+    assert states[-1].sigma is Sigma.FAILED and states[-1].reason == "GNSS off the inertial track"
+
+
+def test_one_drifting_receiver_the_nav_keeps_flying_fails_after_t_excl() -> None:
+    # Receiver 1 drifts, receiver 2 follows the inertial track, and the NAV neither excludes nor switches.
+    # (The pair check would also trip: the inertial one names what is wrong.)
+    prm = replace(PRM, K_NAV=100.0)
+    st = NavConsistencyState()
+    for k in range(500):
+        t = 0.1 * k
+        d = max(0.0, t - 30.0)
+        s = ChannelSample((t + 1.0 * d, 0.0), (t, 0.0), EPH, EPH, 3, 3, 0, 1, False, (t, 0.0))
+        st = nav_consistency(t, t, s, s.p1, st, prm)
+    assert st.sigma is Sigma.FAILED and st.reason == "NAV flies on channel 1, off the inertial track"
+
+
+def test_a_non_finite_inertial_reference_fails_closed() -> None:
+    states = _track(40.0, ins_nan_at=35.0)
+    assert states[340].sigma is Sigma.NOMINAL and states[-1].sigma is Sigma.FAILED
+    assert math.isinf(states[-1].ins_ratio)
+
+
+def test_a_receiver_without_a_fix_at_the_lags_start_is_not_judged_over_it() -> None:
+    st = NavConsistencyState()
+    for k in range(400):  # receiver 2 regains its fix at 20 s 50 m from where it was lost: no reference across
+        t = 0.1 * k
+        p2 = (50.0, 0.0) if t >= 20.0 else (0.0, 0.0)
+        s = ChannelSample((0.0, 0.0), p2 if t >= 20.0 else (0.0, 0.0), EPH, EPH, 3, 3 if t >= 20.0 else 1, 0, 1,
+                          False, (0.0, 0.0))
+        st = nav_consistency(t, t, s, (0.0, 0.0), st, replace(PRM, K_NAV=1000.0))
+    assert st.sigma is Sigma.DEGRADED and st.reason == "one GNSS channel lost" and st.ins_ratio < 0.2  # not FAILED
+
+
+def test_health_and_c_nav_land_on_a_common_mode_drift() -> None:
+    p = FmuParams()
+    h = HealthDeriver(p, 0.0)
+    s = Signals()
+    state = ContractState()
+    r = None
+    for k in range(700):  # hover; both receivers walk 1 m/s north from 40 s
+        t = 0.1 * k
+        d = max(0.0, t - 40.0)
+        s.chan_t, s.chan = t, ChannelSample((d, 0.0), (d + 0.3, -0.2), EPH, EPH, 3, 3, 0, 1, False, (0.0, 0.0))
+        s.nav_t, s.pos_n, s.pos_e = t, d, 0.0
+        r = h.evaluate(t, s)
+        state, _ = C_nav(t, r, state, p)
+        if state.supervision.mode is Action.LAND:
+            break
+    assert r is not None and r.faults & Fault.NAV_INCONSISTENT and r.vector.nav is Sigma.FAILED
+    assert state.supervision.mode is Action.LAND and 40.0 + 2.5 < t < 40.0 + 5.0

@@ -85,7 +85,10 @@ def test_vehicle_keeps_flying_on_receiver_2_when_receiver_1_drifts() -> None:
     assert v.nav.excluded == 1 and v.nav.channel == 2 and v.gnss_used() is v.gnss2
     assert worst < 3.5 and _nav_error(v) < 1.0  # the solution followed receiver 1 until the exclusion, then 2
     ch = v.gnss_channels()
-    assert ch[8:] == (1, 2, 0) and math.hypot(ch[0] - ch[2], ch[1] - ch[3]) > 5.0
+    assert ch[8:11] == (1, 2, 0) and math.hypot(ch[0] - ch[2], ch[1] - ch[3]) > 5.0
+    # The inertial reference: the true displacement from the take-off point, within the inertial error.
+    st = v.state
+    assert math.hypot(ch[11] - st.pos_ned[0], ch[12] - st.pos_ned[1]) < 1.0
     assert "gnss_bias:9:1.00" in v.state.faults
     assert any(t.startswith("GNSS receiver 1 excluded") for _, t in v.drain_messages())  # STATUSTEXT to a GCS
 
