@@ -68,10 +68,10 @@ magnitude = { dist = "uniform", lo = 5.0, hi = 30.0 }
 bound_s = 0.25
 
 [[class]]
-name = "fc_output_inverted"  # a bound no detector meets: late if caught, hazardous if not, missed either way
-kind = "fc_output_inverted"
+name = "fcs_silent_tight"  # FCS_STATUS stops: its staleness timer (~1 s) cannot meet 0.1 s, missed either way
+kind = "fcs_silent"
 rate = 1.0
-bound_s = 0.002
+bound_s = 0.1
 lambda_fc = true
 """
 
@@ -149,9 +149,10 @@ def test_twenty_runs_bit_identical_on_the_pool_and_a_dask_local_cluster(pool_cam
     assert len(a) == 20 and a == b
     assert all(result_digest(r) == r["digest"] for r in doc["results"])
     assert pool_campaign["coverage"] == doc["coverage"]
-    # Every class of the small model was drawn, and the inverted outputs (held to a 2 ms bound) were missed.
-    assert {r["spec"]["fault_class"] for r in doc["results"]} == {"motor_loss", "scm_rogue", "fc_output_inverted"}
-    fc = doc["coverage"]["classes"]["fc_output_inverted"]
+    # Every class of the small model was drawn, and the silent flight core (held to a bound shorter than its
+    # staleness timer) was missed. (The inverted outputs were that class once; CMD/MON now sees them at the onset.)
+    assert {r["spec"]["fault_class"] for r in doc["results"]} == {"motor_loss", "scm_rogue", "fcs_silent_tight"}
+    fc = doc["coverage"]["classes"]["fcs_silent_tight"]
     assert fc["covered"] == 0 and fc["late"] + fc["hazardous"] >= 1
 
 
