@@ -53,8 +53,9 @@ hijack = flight_fixture("hijack")
 
 
 def test_every_builtin_scenario_has_an_end_to_end_run():
-    # double-loss is flown (to the end of the search) by test_missions.py
-    assert set(list_scenarios()) - set(BUILTINS.values()) <= {"double-loss"}
+    # double-loss is flown (to the end of the search) by test_missions.py, the geofence ones by
+    # test_geofence_scenarios.py
+    assert set(list_scenarios()) - set(BUILTINS.values()) <= {"double-loss", "geofence-gnss-drift", "geofence-wind"}
     assert set(BUILTINS.values()) <= set(list_scenarios())
 
 
