@@ -28,6 +28,8 @@ class SwarmConfig:
     auction: AuctionParams = field(default_factory=AuctionParams)
     fsm: FsmParams = field(default_factory=FsmParams)
     odcas: OdcasParams = field(default_factory=OdcasParams)  # reactive / strategic avoidance layers ([odcas])
+    # An operator's re-taskings ([[retasks]]): (agent, from t_s, north, east, altitude above home), by time.
+    retasks: tuple[tuple[int, float, float, float, float], ...] = ()
     rate_hz: float = 50.0  # step() rate the driver should keep (the market re-sends on this tick)
     state_rate_hz: float = 10.0  # SWARM_AGENT_STATE (mesh heartbeat)
     setpoint_rate_hz: float = 20.0  # SET_POSITION_TARGET_LOCAL_NED stream (PX4 needs >= 2 Hz, we send 20)
@@ -71,6 +73,9 @@ class SwarmConfig:
             # Keep every corridor 5 m under the geofence ceiling (the gateway refuses setpoints above
             # it); the step shrinks for big swarms, but never below 2 m of vertical separation.
             step = max(2.0, min(step, (float(fence) - 5.0 - base) / (n - 1)))
+        od = getattr(sc, "odcas", None)
+        if od is not None and getattr(od, "one_corridor", False):
+            step = 0.0  # [odcas] one_corridor: every agent transits and returns at one altitude (no corridors)
         fsm = FsmParams(
             search_alt_m=float(sc.camera.altitude_m),
             rtb_base_alt_m=base,
@@ -83,7 +88,6 @@ class SwarmConfig:
             w_d=p.get("W_D", 1.0), lambda_deg=p.get("LAMBDA_DEG", AuctionParams.lambda_deg), w_work=p.get("W_WORK", 1.0)
         )
         targets = tuple(Target(i, float(n), float(e)) for i, (n, e) in enumerate(sc.target_positions()))
-        od = getattr(sc, "odcas", None)
         odcas = OdcasParams(reactive=bool(od.reactive), strategic=bool(od.strategic)) if od is not None else OdcasParams()
         cfg = cls(
             agents=tuple(range(int(sc.agents.count))),
@@ -94,6 +98,7 @@ class SwarmConfig:
             auction=auction,
             fsm=fsm,
             odcas=odcas,
+            retasks=tuple((r.agent, r.t_s, r.to[0], r.to[1], r.alt_m) for r in getattr(sc, "retasks", ())),
             rate_hz=p.get("RATE_HZ", 50.0),
             state_rate_hz=p.get("STATE_RATE_HZ", 10.0),
             agent_timeout_s=p.get("AGENT_TIMEOUT_S", 1.5),

@@ -133,6 +133,7 @@ class ScmBase:
                       "hb": -math.inf}
         self._streaming_since: float | None = None
         self._yielding: int | None = None
+        self._retask_t: float | None = None  # the operator re-tasking being flown ([[retasks]]), by its time
         self.odcas = ReactiveLayer(config.odcas)  # reactive OD&CAS: fed by the proximity sensor, never the mesh
         self._first_trigger_done = False
         self._done_epoch = -1

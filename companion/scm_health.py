@@ -57,6 +57,17 @@ class ScmHealth(ScmTasking, ScmVehicle):
             self.imposed = imposed
 
     # ------------------------------------------------------------------ FSM
+    def _retasked(self, now: float, sp: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The newest operator re-tasking of this agent that is due ([[retasks]]) replaces the task's setpoint."""
+        due = [r for r in self.config.retasks if r[0] == self.agent_id and r[1] <= now]
+        if not due:
+            return sp
+        _, t_s, n, e, alt = due[-1]
+        if t_s != self._retask_t:
+            self._retask_t = t_s
+            self._emit("retask", to=[n, e], alt_m=alt)
+        return (n, e, alt)
+
     def _run_fsm(self, now: float) -> None:
         tm = self.telemetry
         role = self.role
@@ -70,6 +81,8 @@ class ScmHealth(ScmTasking, ScmVehicle):
         )
         out = fsm_step(self.fsm, inp, self.config.fsm)
         self.fsm = out.state
+        if out.setpoint is not None and self.fsm.state in (State.TRANSIT, State.SEARCH, State.RELAY):
+            out.setpoint = self._retasked(now, out.setpoint)
         leaving = (State.RETURN, State.LAND, State.EMERGENCY_LAND, State.LANDED)
         for old, new, why in out.transitions:
             self._emit("fsm", previous=old.name, state=new.name, reason=why)

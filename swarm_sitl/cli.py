@@ -101,6 +101,17 @@ def _parser() -> argparse.ArgumentParser:
     kind.add_argument("--k8s", action="store_true", help="Kubernetes manifests instead (kubectl apply -k DIR): a "
                       "StatefulSet per agent, a headless Service, a Secret per trust boundary")  # fmt: skip
 
+    p = sub.add_parser("separation", help="the strategic / reactive / both separation study over N seeded "
+                       "encounter runs (issue 13): table, plot, report.html")
+    p.add_argument("--seeds", type=int, default=5, help="seeds per scenario and mode (the lead's study: 100)")
+    p.add_argument("--first-seed", type=int, default=1)
+    p.add_argument("--scenario", action="append", help="encounter scenario (repeatable; default odcas-head-on, "
+                   "odcas-crossing)")
+    p.add_argument("--modes", nargs="+", default=["none", "strategic", "reactive", "both"],
+                   help="layers: none, strategic, reactive, both")
+    p.add_argument("--workers", type=int, help="runs in parallel (default: every core)")
+    p.add_argument("--out", default="runs/separation", help="study folder: runs/, separation.csv/png, report.html")
+
     p = sub.add_parser("vehicle", help="one bare vehicle in real time on the PX4 ports of agent I (no FMU/SCM)")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of the vehicle process (see --help)")
 
@@ -161,6 +172,12 @@ def _cmd_analyze(a: argparse.Namespace) -> int:
     return analyze_main(list(a.args))
 
 
+def _cmd_separation(a: argparse.Namespace) -> int:
+    from swarm_sitl.separation_study import main as separation_main
+
+    return separation_main(a)
+
+
 def _cmd_compose(a: argparse.Namespace) -> int:
     if a.stack or a.k8s:
         from swarm_sitl.deploy import deploy_main
@@ -177,6 +194,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "campaign": _cmd_campaign,
     "analyze": _cmd_analyze,
     "compose": _cmd_compose,
+    "separation": _cmd_separation,
     "vehicle": _cmd_vehicle,
     "keys": _cmd_keys,
     "node": _cmd_node,

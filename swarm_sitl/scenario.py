@@ -185,6 +185,18 @@ class Odcas:
     reactive: bool = False  # the reactive OD&CAS layer (sensor-fed); off by default in this release
     strategic: bool = True  # the planner's deconfliction (companion.separation, mesh-fed)
     sensor: ProximityParams = ProximityParams()
+    one_corridor: bool = False  # every agent's transit/return corridor at one altitude (encounter scenarios)
+
+
+@dataclass(frozen=True)
+class Retask:
+    """An operator's re-tasking (`[[retasks]]`): from `t_s` on, agent `agent`'s companion flies to `to`
+    (north, east, swarm frame) at `alt_m` above home while it is on its mission, instead of its task."""
+
+    t_s: float
+    agent: int
+    to: Point
+    alt_m: float
 
 
 @dataclass(frozen=True)
@@ -245,6 +257,7 @@ class Scenario:
     odcas: Odcas = Odcas()
     geofence: Geofence = Geofence()
     faults: tuple[FaultSpec, ...] = ()
+    retasks: tuple[Retask, ...] = ()
     targets: Targets = Targets()
     params: Params = field(default_factory=Params)
     source: str = "<string>"
@@ -540,17 +553,18 @@ def _build(root: _Table, default_name: str) -> Scenario:
     mesh_t.done()
     od_t = root.sub("odcas")
     sensor = ProximityParams(**{k: od_t.num(k, getattr(ProximityParams(), k), lo, hi) for k, (lo, hi) in RANGES.items()})
-    odcas = Odcas(od_t.flag("reactive", False), od_t.flag("strategic", True), sensor)
+    odcas = Odcas(od_t.flag("reactive", False), od_t.flag("strategic", True), sensor, od_t.flag("one_corridor", False))
     od_t.done()
     geofence = _geofence(root.sub("geofence"), origin)
     faults = _faults(root, agents.count, duration)
+    retasks = _retasks(root, agents.count, duration)
     targets = _targets(root.sub("targets"))
     params = _params(root.sub("params"))
     root.done()
     return Scenario(
         name=name, description=description, duration_s=duration, seed=seed, origin=origin, agents=agents,
         area=area, camera=camera, wind=wind, mesh=mesh, odcas=odcas, geofence=geofence, faults=faults,
-        targets=targets, params=params, source=root.source,
+        retasks=retasks, targets=targets, params=params, source=root.source,
     )  # fmt: skip
 
 
@@ -635,8 +649,7 @@ def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
         kind = t.text("kind", "")
         if kind not in FAULT_KINDS:
             t.fail("kind", f"unknown kind {kind!r} (expected one of {', '.join(FAULT_KINDS)})")
-        # gnss_bias: direction 0..35 + 36 x (receiver 1, receiver 2, both) = 0..107 (sim_bridge.vehicle)
-        instance = t.integer("instance", 0, lo=0, hi=107 if kind == FaultKind.GNSS_BIAS.value else 64)
+        instance = t.integer("instance", 0, lo=0, hi=64)
         if kind in (FaultKind.MOTOR_EFFICIENCY.value, FaultKind.MOTOR_OFF.value) and not 1 <= instance <= 6:
             t.fail("instance", f"motor faults need instance = motor 1..6, got {instance}")
         magnitude = t.num("magnitude", 1.0, lo=0.0, hi=1000.0)
@@ -648,6 +661,27 @@ def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
         t.done()
         out.append(FaultSpec(t_s, agent, kind, instance, magnitude, dur))
     return tuple(sorted(out, key=lambda f: f.t_s))
+
+
+def _retasks(root: _Table, count: int, duration: float) -> tuple[Retask, ...]:
+    raw = root.raw("retasks", [])
+    if not isinstance(raw, list):
+        root.fail("retasks", "expected an array of tables ([[retasks]])")
+    out = []
+    for i, item in enumerate(raw):
+        t = _Table(item, root.source, f"retasks[{i}]")
+        if not t.has("t_s"):
+            t.fail("t_s", "missing (seconds after the start)")
+        t_s = t.num("t_s", 0.0, lo=0.0, hi=duration)
+        agent = _fault_agent(t, count)
+        v = t.raw("to", None)
+        if not isinstance(v, list) or len(v) != 2:
+            t.fail("to", f"expected a [north, east] point in metres, got {_show(v)}")
+        n, e = (check_number(root.source, t.where("to"), c, -MAX_COORD_M, MAX_COORD_M) for c in v)
+        alt = t.num("alt_m", 25.0, lo=2.0, hi=500.0)
+        t.done()
+        out.append(Retask(t_s, agent, (n, e), alt))
+    return tuple(sorted(out, key=lambda r: (r.t_s, r.agent)))
 
 
 def _fault_agent(t: _Table, count: int) -> int:
@@ -902,7 +936,8 @@ def scenario_to_toml(sc: Scenario) -> str:
     table("camera", {"altitude_m": sc.camera.altitude_m, "footprint_m": sc.camera.footprint_m, "speed_ms": sc.camera.speed_ms})
     table("wind", {"n": sc.wind.n, "e": sc.wind.e, "gust": sc.wind.gust})
     table("mesh", {"loss": sc.mesh.loss, "delay_s": sc.mesh.delay_s, "range_m": sc.mesh.range_m, "aead": sc.mesh.aead})
-    table("odcas", {"reactive": sc.odcas.reactive, "strategic": sc.odcas.strategic, **vars(sc.odcas.sensor)})
+    table("odcas", {"reactive": sc.odcas.reactive, "strategic": sc.odcas.strategic, **vars(sc.odcas.sensor),
+                    "one_corridor": sc.odcas.one_corridor})  # fmt: skip
     table("geofence", {"polygon": sc.geofence.polygon, "alt_min_m": sc.geofence.alt_min_m, "alt_max_m": sc.geofence.alt_max_m,
                        "margin_m": sc.geofence.margin_m})  # fmt: skip
     table("targets", {"count": sc.targets.count, "positions": sc.targets.positions})
@@ -914,4 +949,7 @@ def scenario_to_toml(sc: Scenario) -> str:
                 f"magnitude = {_tv(f.magnitude)}"]  # fmt: skip
         if f.duration_s is not None:
             out.append(f"duration_s = {_tv(f.duration_s)}")
+    for r in sc.retasks:
+        out.append("\n[[retasks]]")
+        out += [f"t_s = {_tv(r.t_s)}", f"agent = {_tv(agent_id(r.agent))}", f"to = {_tv(r.to)}", f"alt_m = {_tv(r.alt_m)}"]
     return "\n".join(out) + "\n"

@@ -1,0 +1,228 @@
+"""The FTA's AND gate made visible (issue 13, paper Fig. 5 / Table VII H-01): over N seeds per encounter
+scenario, the minimum separation with the strategic layer only, the reactive OD&CAS only, both, and
+neither (the baseline that shows the encounter really happens).
+
+`swarm-sitl separation --seeds N --out DIR [--scenario NAME ...] [--modes ...] [--workers W]`: every
+(scenario, mode, seed) is one lockstep run (`runner.run_lockstep`, the real stack: JSBSim vehicles, FMU,
+gateway, companions, mesh) in a process pool; each leaves its run folder under DIR/runs/, and the table is
+computed from those summary.json files only (`table_from_runs`), so it can be recomputed from the folders.
+Outputs: the printed table, DIR/separation.csv (one row per run), DIR/separation.png and DIR/report.html.
+
+A seed varies, besides the scenario's own seed (sensor noise, mesh draws): each re-tasking's point
+(±`JITTER_M`), its time after the start (±`JITTER_T_S`) and altitude (±`JITTER_ALT_M`), the wind
+(±`WIND_MS` per axis, which changes ground speeds) and the proximity sensor's noise, dropout and latency
+(`SENSOR_SPREAD`). Collisions: a run whose closest approach is below `classify.MIN_SEPARATION_M`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import html
+import json
+import math
+import os
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm_sitl.classify import MIN_SEPARATION_M
+from swarm_sitl.scenario import Odcas, Retask, Scenario, Wind, load_scenario
+
+SCENARIOS = ("odcas-head-on", "odcas-crossing")
+MODES: dict[str, tuple[bool, bool]] = {  # name -> (strategic, reactive)
+    "none": (False, False), "strategic": (True, False), "reactive": (False, True), "both": (True, True),
+}  # fmt: skip
+JITTER_M = 2.0  # sd of each re-tasking point's north/east, clipped at 2.5 sd
+JITTER_T_S = 0.3  # re-tasking times after the start: uniform ±
+JITTER_ALT_M = 0.5  # re-tasking altitudes: uniform ±
+WIND_MS = 2.0  # wind north/east: uniform ±
+SENSOR_SPREAD = {"sigma_m": (0.1, 0.6), "sigma_v": (0.1, 0.6), "dropout": (0.0, 0.15), "latency_s": (0.05, 0.2)}
+
+
+def variant(sc: Scenario, mode: str, seed: int) -> Scenario:
+    """Scenario `sc` flown with the layers of `mode` and the seeded variation of `seed` (module docstring)."""
+    strategic, reactive = MODES[mode]
+    rng = np.random.default_rng([seed, 0x5E9])  # the same geometry for every mode of a seed
+    retasks = []
+    for r in sc.retasks:
+        dn, de = np.clip(rng.normal(0.0, JITTER_M, 2), -2.5 * JITTER_M, 2.5 * JITTER_M)
+        dt = rng.uniform(-JITTER_T_S, JITTER_T_S) if r.t_s > 0.0 else 0.0
+        da = rng.uniform(-JITTER_ALT_M, JITTER_ALT_M)
+        retasks.append(Retask(max(0.0, r.t_s + float(dt)), r.agent, (r.to[0] + float(dn), r.to[1] + float(de)),
+                              r.alt_m + float(da)))
+    wn, we = rng.uniform(-WIND_MS, WIND_MS, 2)
+    sensor = dataclasses.replace(sc.odcas.sensor, **{k: float(rng.uniform(lo, hi)) for k, (lo, hi) in SENSOR_SPREAD.items()})
+    odcas = Odcas(reactive=reactive, strategic=strategic, sensor=sensor, one_corridor=sc.odcas.one_corridor)
+    return dataclasses.replace(
+        sc, name=f"{sc.name}-{mode}-{seed}", seed=seed, odcas=odcas, retasks=tuple(sorted(retasks, key=lambda r: (r.t_s, r.agent))),
+        wind=Wind(sc.wind.n + float(wn), sc.wind.e + float(we), sc.wind.gust),
+    )  # fmt: skip
+
+
+def _one(job: tuple[Scenario, str, str]) -> tuple[str, float]:
+    """One run in a pool worker: its folder and the CPU seconds it took (this process's)."""
+    from swarm_sitl.runner import run_lockstep
+
+    sc, out, keys = job
+    t0 = time.process_time()
+    s = run_lockstep(sc, out=out, keys_dir=keys, report=False, capture=False, workers=1)
+    return str(s["_folder"]), time.process_time() - t0
+
+
+def run_study(scenarios: Sequence[str], modes: Sequence[str], seeds: Iterable[int], out: Path, workers: int,
+              keys: Path | None = None) -> list[dict[str, Any]]:
+    """Fly every (scenario, mode, seed); return the table's rows (`table_from_runs` over the folders)."""
+    out.mkdir(parents=True, exist_ok=True)
+    keys = keys or out / "keys"
+    base = {name: load_scenario(name) for name in scenarios}
+    jobs = [(variant(base[s], m, k), str(out / "runs" / s / m / f"seed-{k}"), str(keys))
+            for s in scenarios for m in modes for k in seeds]
+    from swarm_sitl.runner import key_loader
+
+    key_loader(keys, max(sc.agents.count for sc in base.values()))  # generate the keys once, here, not in each worker
+    cpu: dict[str, float] = {}
+    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+        for folder, s in pool.map(_one, jobs):
+            cpu[folder] = s
+    runs = read_runs(out / "runs", cpu)
+    rows = table_from_runs(runs)
+    write_outputs(out, runs, rows)
+    return rows
+
+
+def read_runs(root: Path, cpu: dict[str, float] | None = None) -> list[dict[str, Any]]:
+    """One record per run folder under root/<scenario>/<mode>/seed-<k>/, from its summary.json."""
+    runs = []
+    for f in sorted(root.glob("*/*/seed-*/summary.json")):
+        s = json.loads(f.read_text())
+        od = s.get("odcas") or {}
+        runs.append({
+            "scenario": f.parents[2].name, "mode": f.parents[1].name, "seed": int(s["seed"]),
+            "min_separation_m": s["safety"]["min_separation_m"], "tau_od_max_s": od.get("tau_od_max_s"),
+            "tau_od_p50_s": od.get("tau_od_p50_s"), "v_rel_max_mps": od.get("v_rel_max_mps"),
+            "d_min_over_v_rel_s": od.get("d_min_over_v_rel_s"), "activations": od.get("activations", 0),
+            "complete": bool(s["complete"]), "cpu_s": (cpu or {}).get(str(f.parent)),
+        })  # fmt: skip
+    return runs
+
+
+def _pct(xs: Sequence[float], q: float) -> float | None:
+    return float(np.percentile(xs, q)) if xs else None
+
+
+def table_from_runs(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (scenario, mode): N, closest approach (min / p5 / p50), collisions (< MIN_SEPARATION_M), τ_OD
+    (p50 of the runs' p50, max of their max), the smallest d_min / v_rel_max, and CPU per run."""
+    rows = []
+    keys = sorted({(r["scenario"], r["mode"]) for r in runs}, key=lambda k: (k[0], list(MODES).index(k[1])))
+    for scenario, mode in keys:
+        rs = [r for r in runs if r["scenario"] == scenario and r["mode"] == mode]
+        seps = [float(r["min_separation_m"]) for r in rs if r["min_separation_m"] is not None]
+        tau50 = [float(r["tau_od_p50_s"]) for r in rs if r["tau_od_p50_s"] is not None]
+        taumax = [float(r["tau_od_max_s"]) for r in rs if r["tau_od_max_s"] is not None]
+        ratio = [float(r["d_min_over_v_rel_s"]) for r in rs if r["d_min_over_v_rel_s"] is not None]
+        cpu = [float(r["cpu_s"]) for r in rs if r["cpu_s"] is not None]
+        rows.append({
+            "scenario": scenario, "mode": mode, "n": len(rs), "incomplete": sum(not r["complete"] for r in rs),
+            "sep_min_m": min(seps) if seps else None, "sep_p5_m": _pct(seps, 5), "sep_p50_m": _pct(seps, 50),
+            "collisions": sum(1 for s in seps if s < MIN_SEPARATION_M),
+            "tau_od_p50_s": _pct(tau50, 50), "tau_od_max_s": max(taumax) if taumax else None,
+            "d_min_over_v_rel_min_s": min(ratio) if ratio else None,
+            "cpu_per_run_s": sum(cpu) / len(cpu) if cpu else None,
+        })  # fmt: skip
+    return rows
+
+
+COLUMNS = (("scenario", "scenario"), ("mode", "layers"), ("n", "N"), ("sep_min_m", "sep min m"),
+           ("sep_p5_m", "p5 m"), ("sep_p50_m", "p50 m"), ("collisions", "< 3 m"), ("tau_od_p50_s", "τ_OD p50 s"),
+           ("tau_od_max_s", "τ_OD max s"), ("d_min_over_v_rel_min_s", "d_min/v_rel_max s"),
+           ("cpu_per_run_s", "CPU/run s"))  # fmt: skip
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.2f}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def format_table(rows: Sequence[dict[str, Any]], markdown: bool = False) -> str:
+    head = [h for _, h in COLUMNS]
+    body = [[_cell(r[k]) for k, _ in COLUMNS] for r in rows]
+    if markdown:
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        return "\n".join(lines + ["| " + " | ".join(b) + " |" for b in body])
+    w = [max(len(x) for x in col) for col in zip(head, *body, strict=True)]
+    return "\n".join("  ".join(x.rjust(n) for x, n in zip(line, w, strict=True)) for line in [head, *body])
+
+
+def plot(runs: Sequence[dict[str, Any]], path: Path) -> None:
+    """Closest approach per run, one panel per scenario, one column of dots per mode; the 3 m line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = sorted({r["scenario"] for r in runs})
+    fig, axes = plt.subplots(1, max(1, len(scenarios)), figsize=(4.5 * max(1, len(scenarios)), 4), squeeze=False)
+    for ax, sc in zip(axes[0], scenarios, strict=False):
+        modes = [m for m in MODES if any(r["scenario"] == sc and r["mode"] == m for r in runs)]
+        for x, m in enumerate(modes):
+            ys = [r["min_separation_m"] for r in runs if r["scenario"] == sc and r["mode"] == m
+                  and r["min_separation_m"] is not None]  # fmt: skip
+            jit = np.random.default_rng(x).uniform(-0.15, 0.15, len(ys))
+            ax.scatter(x + jit, ys, s=12, alpha=0.7)
+        ax.axhline(MIN_SEPARATION_M, color="red", lw=1, ls="--", label=f"collision ({MIN_SEPARATION_M:g} m)")
+        ax.set_xticks(range(len(modes)), modes)
+        ax.set_title(sc)
+        ax.set_ylabel("closest approach (m)")
+        ax.set_ylim(bottom=0)
+        ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_outputs(out: Path, runs: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]]) -> None:
+    with (out / "separation.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(runs[0]) if runs else ["scenario"])
+        w.writeheader()
+        w.writerows(runs)
+    (out / "table.json").write_text(json.dumps(list(rows), indent=1) + "\n")
+    plot(runs, out / "separation.png")
+    n = sorted({r["n"] for r in rows})
+    cells = "".join("<tr>" + "".join(f"<td>{html.escape(_cell(r[k]))}</td>" for k, _ in COLUMNS) + "</tr>" for r in rows)
+    head = "".join(f"<th>{html.escape(h)}</th>" for _, h in COLUMNS)
+    (out / "report.html").write_text(
+        "<!doctype html><meta charset='utf-8'><title>separation study</title>"
+        f"<h1>Separation: strategic / reactive / both (N = {', '.join(map(str, n))} seeds)</h1>"
+        f"<p>Closest approach of the pair per run; a collision is below {MIN_SEPARATION_M:g} m.</p>"
+        f"<table border='1' cellpadding='3'><tr>{head}</tr>{cells}</table>"
+        "<p><img src='separation.png' alt='closest approach per run'></p>\n"
+    )
+
+
+def main(a: Any) -> int:
+    from swarm_sitl.scenario import check_integer
+
+    n = check_integer("--seeds", "seeds", a.seeds, 1, 100_000)
+    first = check_integer("--first-seed", "first_seed", a.first_seed, 0, 2**31)
+    for m in a.modes:
+        if m not in MODES:
+            from swarm_sitl.scenario import ScenarioError
+
+            raise ScenarioError("--modes", "modes", f"unknown mode {m!r} (expected one of {', '.join(MODES)})")
+    workers = a.workers or os.cpu_count() or 1
+    out = Path(a.out)
+    t0 = time.monotonic()
+    rows = run_study(a.scenario or list(SCENARIOS), a.modes, range(first, first + n), out, workers)
+    print(format_table(rows))
+    print(f"{sum(r['n'] for r in rows)} runs on {workers} workers in {time.monotonic() - t0:.0f} s; "
+          f"{out / 'report.html'}, {out / 'separation.png'}, {out / 'separation.csv'}")
+    return 0
