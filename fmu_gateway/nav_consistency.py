@@ -51,7 +51,7 @@ class NavConsistencyParams:
     T_TRACK: float = 3.0  # s ... for this long (an exclusion moves the solution over with the NAV's 1 s lag)
     STALE_S: float = 1.0  # s without a GNSS_CHANNELS frame (10 cycles)
     GNSS_MIN_FIX: int = 3  # 3D fix
-    K_INS: float = 4.0  # inertial bound in units of the residual's 1-sigma (nominal max seen: see INS_* below)
+    K_INS: float = 5.0  # inertial bound in units of the residual's rms (nominal max seen: 3.76 in 40 h, K 4 -> 0.94)
     INS_LAGS_S: tuple[float, ...] = (3.0, 10.0, 30.0)  # windows the displacements are compared over
     INS_SIGMA_V: float = 0.02  # m/s per axis: the inertial velocity's error (Gauss-Markov) ...
     INS_TAU_S: float = 20.0  # ... and its correlation time (sim_bridge.models.InertialVelocity)

@@ -4,13 +4,15 @@
   stays consistent, the NAV holds its track, the vehicle walks east toward the fence 15 m away; the FMU's
   inertial check (fmu_gateway.nav_consistency) finds the NAV off the inertial track, sigma_nav FAILED, C_nav
   lands A, and A touches down inside the fence.
-- geofence-wind: see docs/scenarios.md (the flight core's fence, GF_*, in a wind near what A can hold).
+- geofence-wind: a 23 m/s wind gusting 4 m/s (beyond what the 28 deg tilt limit holds) blows A past the flight
+  core's fence (GF_MAX_HOR_DIST 26 m); GF_ACTION 3 returns it (docs/scenarios.md: it makes no headway).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -62,3 +64,18 @@ def test_common_mode_drift_is_caught_by_the_inertial_check_and_lands_inside_the_
     east = [float(r["east"]) for r in traj if float(r["t"]) >= f["onset_s"]]
     landed = [float(r["east"]) for r in traj if float(r["t"]) >= s["sim_time_s"] - 1.0 and float(r["alt"]) < 0.2]
     assert landed and 8.0 < max(east) < 15.0
+
+
+@pytest.mark.slow
+def test_wind_beyond_what_the_vehicle_holds_trips_the_flight_fence_which_returns_it(tmp_path: Path) -> None:
+    s, events, traj = _fly("geofence-wind", tmp_path)
+    trip = [e for e in events if e["event"] == "statustext" and "Geofence: max distance 26 m exceeded" in e["text"]]
+    assert trip, "the flight core's fence (GF_MAX_HOR_DIST) never tripped"
+    t0 = trip[0]["t"]
+    # The true position was past the cylinder (within the navigation error) when it tripped, and not before 20 s.
+    at = min(traj, key=lambda r: abs(float(r["t"]) - t0))
+    assert t0 > 20.0 and math.hypot(float(at["north"]), float(at["east"])) > 25.0
+    # GF_ACTION 3: return, held while outside (the companion's OFFBOARD does not take it back).
+    after = [r["mode"] for r in traj if float(r["t"]) > t0 + 0.5]
+    assert after and set(after) == {"AUTO_RTL"}
+    assert s["safety"]["crashes"] == 0
