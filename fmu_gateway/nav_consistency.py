@@ -26,8 +26,8 @@ solution flown) it decides itself, every new frame:
   (after it was first heard) for STALE_S shows no redundancy: DEGRADED.
 
 What it cannot see: a drift common to both receivers slower than the inertial error lets through
-(K_INS * sigma over the longest lag: about 4.0 m in 30 s, i.e. below ~0.13 m/s; see docs/safety_monitor.md
-for the measured slowest drift caught), and an inertial reference that itself lies in step with the GNSS.
+(K_INS x the bound over the longest lag: 4.8 m in 30 s, i.e. below ~0.15 m/s; docs/safety_monitor.md has
+the measured sweep), and an inertial reference that itself lies in step with the GNSS.
 
 Public API: `NavConsistencyParams`, `ChannelSample`, `NavConsistencyState`, `nav_consistency()`,
 `sample_of(values)`.
@@ -51,7 +51,7 @@ class NavConsistencyParams:
     T_TRACK: float = 3.0  # s ... for this long (an exclusion moves the solution over with the NAV's 1 s lag)
     STALE_S: float = 1.0  # s without a GNSS_CHANNELS frame (10 cycles)
     GNSS_MIN_FIX: int = 3  # 3D fix
-    K_INS: float = 5.0  # inertial bound in units of the residual's rms (nominal max seen: 3.76 in 40 h, K 4 -> 0.94)
+    K_INS: float = 5.0  # inertial bound in units of the residual's rms (nominal peak 3.76 in 40 h: 0.75 of it)
     INS_LAGS_S: tuple[float, ...] = (3.0, 10.0, 30.0)  # windows the displacements are compared over
     INS_SIGMA_V: float = 0.02  # m/s per axis: the inertial velocity's error (Gauss-Markov) ...
     INS_TAU_S: float = 20.0  # ... and its correlation time (sim_bridge.models.InertialVelocity)
