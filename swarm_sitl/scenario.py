@@ -649,7 +649,8 @@ def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
         kind = t.text("kind", "")
         if kind not in FAULT_KINDS:
             t.fail("kind", f"unknown kind {kind!r} (expected one of {', '.join(FAULT_KINDS)})")
-        instance = t.integer("instance", 0, lo=0, hi=64)
+        # gnss_bias: direction 0..35 + 36 x (receiver 1, receiver 2, both) = 0..107 (sim_bridge.vehicle)
+        instance = t.integer("instance", 0, lo=0, hi=107 if kind == FaultKind.GNSS_BIAS.value else 64)
         if kind in (FaultKind.MOTOR_EFFICIENCY.value, FaultKind.MOTOR_OFF.value) and not 1 <= instance <= 6:
             t.fail("instance", f"motor faults need instance = motor 1..6, got {instance}")
         magnitude = t.num("magnitude", 1.0, lo=0.0, hi=1000.0)
