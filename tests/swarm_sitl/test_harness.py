@@ -124,13 +124,16 @@ def test_flight_computer_output_fault_is_never_benign_and_the_run_ends_as_classi
         assert v.outcome is Outcome.HAZARDOUS and r["end"] == "hazardous"
 
 
-def test_gnss_drift_common_to_both_receivers_leaves_the_envelope_undetected() -> None:
-    # Instance 72 + 9: both receivers drift alike (the antenna site spoofed), so the pair stays consistent;
-    # one receiver drifting is excluded (tests/swarm_sitl/test_gnss_dual.py).
+def test_gnss_drift_common_to_both_receivers_is_caught_by_the_inertial_check_and_lands() -> None:
+    # Instance 72 + 9: both receivers drift alike (the antenna site spoofed), so the pair stays consistent
+    # (one receiver drifting is excluded: tests/swarm_sitl/test_gnss_dual.py); the FMU's inertial reference
+    # (GNSS_CHANNELS InsN/InsE) sees the solution walk off the inertial track: NAV_INCONSISTENT, LAND. Before
+    # it, this run left its envelope undetected (cross-track > 5 m: hazardous).
     r = run_spec(spec("gnss_bias", 72 + 9, 1.5, bound_s=1.0))
     f = r["fault"]
-    assert r["end"] == "left envelope undetected" and not f["envelope_ok"] and "cross-track" in f["envelope"]
-    assert classify(f).outcome is Outcome.HAZARDOUS
+    assert f["detected_s"] is not None and f["contained"] and f["envelope_ok"], f
+    assert f["health_vector"][0] == "FAILED"
+    assert r["end"] != "left envelope undetected" and classify(f).outcome is not Outcome.HAZARDOUS
 
 
 def test_leg_geometry() -> None:
