@@ -657,7 +657,8 @@ class HealthDeriver:
         self._rotor_check(now)
         active = self._pending
         self._pending = 0
-        if s.battery_t is not None and (self._batt_db.update(s.v_batt <= p.V_CRIT)
+        low = s.v_batt <= p.V_CRIT
+        if s.battery_t is not None and (self._batt_db.update(low)
                                         | self._batt_hard_db.update(s.v_batt <= p.V_CRIT - p.V_CRIT_HARD)):
             active |= _V_CRIT
         if self.fence is not None and s.nav_t is not None:
@@ -672,7 +673,10 @@ class HealthDeriver:
             if nc.sigma:
                 active |= _NAV_INCONSISTENT if nc.sigma == Sigma.FAILED else _GNSS_CHANNEL
         if s.battery_t is not None and math.isfinite(self.soc_estimate):
-            diff = abs(s.soc - self.soc_estimate)  # a NaN report disagrees
+            # A NaN report disagrees. While the pack is below V_CRIT the V_CRIT row speaks for it (a sag
+            # drops charge and voltage together: one battery event, RTB, not an SoC-return that V_CRIT
+            # then turns into a landing); it trips within its own 0.5 s.
+            diff = abs(s.soc - self.soc_estimate) if not low else 0.0
             if self._soc_db.update(not diff <= p.SOC_DIFF_MAX) | self._soc_jump_db.update(not diff <= p.SOC_JUMP):
                 active |= _SOC
         if s.gnss_t is not None:

@@ -254,3 +254,14 @@ def test_a_hard_sag_is_caught_within_the_class_bound_a_transient_is_not() -> Non
     assert first is None
     _, _, first, _ = _battery_story(p, 80.0, p.V_CRIT - p.V_CRIT_HARD - 0.5, t3 + 2.0, s=s, h=h, t0=t3)
     assert first is not None and first - t3 <= p.N_PERSIST_BATT_HARD * p.dt + 0.1 <= 0.6
+
+
+def test_a_sag_that_takes_charge_and_voltage_together_is_v_crit_not_an_soc_mismatch() -> None:
+    # BATTERY_SAG drops the pack's charge with its voltage: one battery event (RTB), not an SoC-return that
+    # the V_CRIT following it would turn into a landing (C_prop's V_CRIT-during-RTB rule)
+    p = FmuParams()
+    h, s, first, t = _battery_story(p, 80.0, 23.0, 3.0)
+    h, s, first, t2 = _battery_story(p, 50.0, p.V_CRIT - 0.5, t + 2.0, s=s, h=h, t0=t)
+    rep = h.evaluate(t2, s)
+    assert first is not None and rep.faults & Fault.V_CRIT and not rep.faults & Fault.SOC_MISMATCH
+    assert first - t <= p.N_PERSIST_BATT * p.dt + 0.1
