@@ -195,6 +195,12 @@ class ReactiveLayer:
         dist = math.hypot(dn, de)
         f = min(self.p.v_pref_max, self.p.k_pos * dist) / dist if dist > 1e-6 else 0.0
         v_pref = (dn * f, de * f)
+        # Under a position setpoint the autopilot flies at its own cruise speed, not at v_pref_max: the
+        # conflict is judged at the speed the vehicle really flies when that is faster (else the layer lets
+        # go too early, and the position setpoint takes the vehicle back into the conflict at cruise speed).
+        sp_v, own_v = math.hypot(*v_pref), math.hypot(vel[0], vel[1])
+        if sp_v > 1e-6 and own_v > sp_v:
+            v_pref = (v_pref[0] * own_v / sp_v, v_pref[1] * own_v / sp_v)
         vd = max(-2.0, min(2.0, -(sp[2] - pos[2]) * self.p.k_pos))
         if len(good) < len(picture):  # an undecidable picture: stop and hold, do not guess
             if not self._holding:
