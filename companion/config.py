@@ -17,6 +17,12 @@ from companion.fsm import FsmParams
 from companion.mission import MissionSpec, Point, Target
 from companion.odcas import OdcasParams
 
+# The FMU's C_fence breach margin below the ceiling (fmu_gateway.params.FmuParams.FMU_GF_MARGIN, which the
+# companion does not import: a scenario's [params.fmu] value is read instead when it sets one), and the
+# altitude-hold clearance kept under it by the highest corridor.
+FMU_GF_MARGIN_M = 5.0
+CORRIDOR_CLEARANCE_M = 3.0
+
 
 @dataclass(frozen=True)
 class SwarmConfig:
@@ -70,9 +76,12 @@ class SwarmConfig:
         step = p.get("RTB_STEP_M", 5.0)
         fence = getattr(getattr(sc, "geofence", None), "alt_max_m", None)
         if fence is not None and n > 1 and "RTB_STEP_M" not in p:
-            # Keep every corridor 5 m under the geofence ceiling (the gateway refuses setpoints above
-            # it); the step shrinks for big swarms, but never below 2 m of vertical separation.
-            step = max(2.0, min(step, (float(fence) - 5.0 - base) / (n - 1)))
+            # Keep every corridor under the geofence ceiling by the FMU's breach margin (its C_fence row
+            # sends a vehicle within FMU_GF_MARGIN of the ceiling home) plus CORRIDOR_CLEARANCE_M of
+            # altitude hold; the step shrinks for big swarms, but never below 2 m of vertical separation.
+            fmu = dict(getattr(sc.params, "fmu", {}) or {})
+            top = float(fence) - float(fmu.get("FMU_GF_MARGIN", FMU_GF_MARGIN_M)) - CORRIDOR_CLEARANCE_M
+            step = max(2.0, min(step, (top - base) / (n - 1)))
         od = getattr(sc, "odcas", None)
         if od is not None and getattr(od, "one_corridor", False):
             step = 0.0  # [odcas] one_corridor: every agent transits and returns at one altitude (no corridors)

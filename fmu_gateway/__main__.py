@@ -92,8 +92,14 @@ class FmuProcess:
         bus = open_smi_bus(a.smi, a.agent, allow_wider_scope=a.allow_wider_scope, capture=a.capture)
         stack.callback(bus.close)
         self.pacer = Pacer(self.params.FMU_RATE_HZ, a.speed)
+        try:
+            lo, hi = (float(x) for x in a.fence_alt.split(","))
+        except ValueError:
+            raise FmuGatewayError(f"--fence-alt {a.fence_alt!r}: expected 'min,max' in metres") from None
+        # One fence for the monitor's run-time containment (C_fence on the NAV frames) and the gateway's filter.
+        self.fence = _fence(a, lo, hi)
         self.monitor = SafetyMonitor(a.agent, bus, auth, self.params, on_event=self._event, attest_key=attest,
-                                     epoch_unix=self.pacer.start())
+                                     epoch_unix=self.pacer.start(), fence=self.fence)
         self.gateway: Any = None
         if a.scm_link or a.ap_link:
             self.gateway = self._gateway(a, stack)
@@ -105,7 +111,6 @@ class FmuProcess:
 
         if not (a.scm_link and a.ap_link):
             raise FmuGatewayError("the gateway needs both --scm-link and --ap-link")
-        lo, hi = (float(x) for x in a.fence_alt.split(","))
         if bool(a.scm_link_key) != bool(a.ap_link_key):
             raise FmuGatewayError("sign both hops or neither: give --scm-link-key and --ap-link-key")
         key = load_link_key(a.scm_link_key) if a.scm_link_key else None
@@ -114,7 +119,7 @@ class FmuProcess:
         stack.callback(scm.close)
         stack.callback(ap.close)
         return LockFilterGateway(
-            a.agent, scm, ap, self.monitor, params=self.params, fence=_fence(a, lo, hi),
+            a.agent, scm, ap, self.monitor, params=self.params, fence=self.fence,
             key=key, ap_key=ap_key, clock=self.pacer.unix, on_event=self._event,
         )
 

@@ -374,18 +374,20 @@ class Harness:
         url = f"local://harness{os.getpid()}-{next(_ids)}"
         self.smi_node = SmiNode(self.vehicle, open_smi_bus(url, 0), SmiAuth({"smi-core": core}, 0), 0, self.fmu_params,
                                 on_event=self._emit("vehicle"))
+        # One fence, vehicle-local (the agent's home is the origin): the gateway's setpoint filter and the FMU's run-time
+        # containment row (C_fence on the NAV frames) hold the vehicle to the same polygon and band.
+        fence = Geofence(tuple(self.sc.geofence_polygon()), self.sc.geofence.alt_min_m, self.sc.geofence.alt_max_m)
         self.fmu = SafetyMonitor(0, open_smi_bus(url, 0), SmiAuth({"smi-core": core, "smi-scm": scm_key}, 0),
                                  self.fmu_params, on_event=self._emit("fmu"),
-                                 attest_key=keyfiles.signer(keys("fmu-sign", 0)), epoch_unix=self.clock.epoch_unix)
+                                 attest_key=keyfiles.signer(keys("fmu-sign", 0)), epoch_unix=self.clock.epoch_unix,
+                                 fence=fence)
         self.scm_port = ScmPort(open_smi_bus(url, 0), SmiAuth({"smi-scm": scm_key}, 0), 0)
         scm_end, gw_up = memory_pair()
         gw_down, ap_end = memory_pair()
         ap_ep = MavEndpoint(ap_end, 1, 1, key=link_ap, clock=self.clock.unix)
         self.autopilot = Autopilot(self.vehicle, 1, [ap_ep], profiles=["fmu"], epoch_unix=self.clock.epoch_unix)
         self.autopilot.telemetry.fmu_health = lambda: self.smi_node.fmu_health
-        poly = tuple(self.sc.geofence_polygon())
-        self.gateway = LockFilterGateway(0, gw_up, gw_down, self.fmu, params=self.fmu_params,
-                                         fence=Geofence(poly, self.sc.geofence.alt_min_m, self.sc.geofence.alt_max_m),
+        self.gateway = LockFilterGateway(0, gw_up, gw_down, self.fmu, params=self.fmu_params, fence=fence,
                                          key=link_scm, ap_key=link_ap, clock=self.clock.unix, on_event=self._emit("gateway"))
         scm_ep = MavEndpoint(scm_end, 1, SCM_COMPID, key=link_scm, clock=self.clock.unix)
         self.companion = ScriptedCompanion(scm_ep, self.scm_port, 1, alt, spec, self.leg)

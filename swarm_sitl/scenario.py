@@ -833,11 +833,14 @@ def _check_corridors(sc: Scenario, src: str) -> None:
     """Every agent's RTB corridor (paper §IV-B: an altitude per agent id, companion.config's rule) must lie
     inside the geofence's altitude band and, as RTL_RETURN_ALT, inside that parameter's range."""
     try:
-        from companion.config import SwarmConfig
+        from companion.config import FMU_GF_MARGIN_M, SwarmConfig
         from sim_bridge.vehicle import PARAM_SPECS
     except ImportError:
         return
-    fence_lo, fence_hi = sc.geofence.alt_min_m, sc.geofence.alt_max_m
+    fence_lo = sc.geofence.alt_min_m
+    # A corridor within the FMU's breach margin of the ceiling would trip its C_fence row on every return.
+    margin = float(sc.params.fmu.get("FMU_GF_MARGIN", FMU_GF_MARGIN_M))
+    fence_hi = sc.geofence.alt_max_m - margin
     rtl = PARAM_SPECS["RTL_RETURN_ALT"]
     explicit_rtl = "RTL_RETURN_ALT" in sc.params.vehicle  # then vehicle_params keeps the scenario's value
     limit = fence_hi if explicit_rtl else min(fence_hi, rtl.hi)
@@ -861,7 +864,8 @@ def _check_corridors(sc: Scenario, src: str) -> None:
         else:
             hi = mid - 1
     fits = lo if span(lo)[1] <= limit else 0
-    what = f"geofence.alt_max_m = {fence_hi:g} m" if limit == fence_hi else f"RTL_RETURN_ALT's limit of {rtl.hi:g} m"
+    what = (f"geofence.alt_max_m = {sc.geofence.alt_max_m:g} m less the FMU's breach margin {margin:g} m"
+            if limit == fence_hi else f"RTL_RETURN_ALT's limit of {rtl.hi:g} m")
     raise ScenarioError(src, "agents.count", f"{n} agents need RTB corridors up to {top:g} m ({base:g} m + {n - 1} x "
                         f"{step:g} m), above {what}: at most {fits} agents fit; raise geofence.alt_max_m or lower "
                         "[params.planner] RTB_BASE_ALT_M / RTB_STEP_M")

@@ -408,9 +408,10 @@ class AgentGroup:
         bus_c = open_smi_bus(f"local://run{id(self)}-agent{i}", i)
         smi_node = SmiNode(vehicle, bus_v, SmiAuth({"smi-core": core}, i), i, self.fmu_params,
                            on_event=self._emit("vehicle"))
+        fence = self._geofence(home_ne)  # one fence: the FMU's run-time containment (C_fence) and the gateway's filter
         fmu = SafetyMonitor(i, bus_f, SmiAuth({"smi-core": core, "smi-scm": scm_key}, i), self.fmu_params,
                             on_event=self._emit("fmu"), attest_key=keyfiles.signer(self.keys("fmu-sign", i)),
-                            epoch_unix=self.clock.epoch_unix)
+                            epoch_unix=self.clock.epoch_unix, fence=fence)
         scm_port = ScmPort(bus_c, SmiAuth({"smi-scm": scm_key}, i), i)
         # companion <-> gateway <-> autopilot, each hop signed with its own key: the autopilot takes only the gateway's.
         scm_end, gw_up = memory_pair()
@@ -418,7 +419,7 @@ class AgentGroup:
         ap_ep = self._endpoint(ap_end, i + 1, 1, link_ap, "autopilot", i)
         autopilot = Autopilot(vehicle, i + 1, [ap_ep], profiles=["fmu"], epoch_unix=self.clock.epoch_unix)
         autopilot.telemetry.fmu_health = lambda: smi_node.fmu_health
-        gateway = LockFilterGateway(i, gw_up, gw_down, fmu, params=self.fmu_params, fence=self._geofence(home_ne),
+        gateway = LockFilterGateway(i, gw_up, gw_down, fmu, params=self.fmu_params, fence=fence,
                                     key=link_scm, ap_key=link_ap, clock=self.clock.unix, on_event=self._emit("gateway"))
         scm_fmu_ep = self._endpoint(scm_end, i + 1, self.config.mesh_compid, link_scm, "scm", i)
         air: Any = self.mesh.attach(i)

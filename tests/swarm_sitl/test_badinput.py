@@ -18,6 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fmu_gateway.params import FmuParams
 from swarm_sitl.scenario import (
     MAX_AGENTS,
     Scenario,
@@ -47,9 +48,10 @@ SQUARE_100KM = "[[0, 0], [0, 100000], [100000, 100000], [100000, 0]]"
     ("text", "field", "reason"),
     [
         # RTB corridors: 239..256 agents used to end in "RTL_RETURN_ALT 501 > 500" (a traceback)
-        ("[agents]\ncount = 239", "agents.count", "above geofence.alt_max_m = 60 m: at most 18 agents fit"),
+        ("[agents]\ncount = 239", "agents.count",
+         "above geofence.alt_max_m = 60 m less the FMU's breach margin 5 m: at most 16 agents fit"),
         ("[agents]\ncount = 256", "agents.count", "RTB corridors up to"),
-        ("[agents]\ncount = 19", "agents.count", "at most 18 agents fit"),
+        ("[agents]\ncount = 17", "agents.count", "at most 16 agents fit"),
         ("[agents]\ncount = 239\n[geofence]\nalt_max_m = 2000\n[params.planner]\nRTB_STEP_M = 2",
          "agents.count", "above RTL_RETURN_ALT's limit of 500 m: at most 238 agents fit"),
         ("[agents]\ncount = 1000000", "agents.count", "out of range [1, 256]"),
@@ -105,9 +107,9 @@ def test_the_largest_swarm_that_is_accepted_flies_its_corridors_inside_the_limit
     from sim_bridge.vehicle import PARAM_SPECS, Vehicle
     from swarm_sitl.scenario import vehicle_params
 
-    sc = parse_scenario("[agents]\ncount = 18\n")
-    alts = [vehicle_params(sc, i)["RTL_RETURN_ALT"] for i in range(18)]
-    assert max(alts) <= sc.geofence.alt_max_m and len(set(alts)) == 18
+    sc = parse_scenario("[agents]\ncount = 16\n")
+    alts = [vehicle_params(sc, i)["RTL_RETURN_ALT"] for i in range(16)]
+    assert max(alts) <= sc.geofence.alt_max_m - FmuParams().FMU_GF_MARGIN and len(set(alts)) == 16
     big = parse_scenario("[agents]\ncount = 238\n[geofence]\nalt_max_m = 2000\n[params.planner]\nRTB_STEP_M = 2\n")
     top = vehicle_params(big, 237)
     assert top["RTL_RETURN_ALT"] <= PARAM_SPECS["RTL_RETURN_ALT"].hi
@@ -116,7 +118,7 @@ def test_the_largest_swarm_that_is_accepted_flies_its_corridors_inside_the_limit
 
 def test_cli_overrides_meet_the_same_limits_as_the_file() -> None:
     sc = load_scenario("conops-motor-fault")
-    for n, reason in ((1_000_000, "out of range [1, 256]"), (0, "out of range"), (239, "at most 18 agents fit")):
+    for n, reason in ((1_000_000, "out of range [1, 256]"), (0, "out of range"), (239, "at most 16 agents fit")):
         with pytest.raises(ScenarioError) as ei:
             with_agents(sc, n)
         assert ei.value.path == "--agents" and ei.value.field == "agents.count" and reason in ei.value.reason
