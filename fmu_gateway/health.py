@@ -234,6 +234,7 @@ class CmdMon:
         self.i_p = self.i_q = 0.0
         self.disagreement = (0.0, 0.0)
         self.bias: tuple[float, float] | None = None  # learned FC-integrator offset of the disagreement
+        self.bias_n = 0  # samples it has learnt from: a plain mean until MON_BIAS_TAU's worth
         self.inner = 0.0  # out . (demand + bias) at the last sample: the output against the FC's own command
         self.d_s: tuple[float, float] | None = None  # the disagreement smoothed over ~4 samples (gyro noise)
 
@@ -254,6 +255,7 @@ class CmdMon:
         b = self.bias
         if b is None:
             b = self.bias = (dp, dq) if math.isfinite(dp) and math.isfinite(dq) else (0.0, 0.0)
+            self.bias_n = 1
         self.inner = out_p * (dem_p + b[0]) + out_q * (dem_q + b[1])  # output . the FC's command (demand + offset)
         sm = self.d_s
         self.d_s = (dp, dq) if sm is None or not (math.isfinite(sm[0]) and math.isfinite(sm[1])) else \
@@ -265,8 +267,9 @@ class CmdMon:
         b, (dp, dq) = self.bias, self.disagreement
         if b is None or not (math.isfinite(dp) and math.isfinite(dq)):
             return
+        self.bias_n += 1
         a = dt / self.p.MON_BIAS_TAU
-        a = a if a < 1.0 else 1.0
+        a = a if a * self.bias_n > 1.0 else 1.0 / self.bias_n  # the first samples' mean: one is gyro noise
         self.bias = (b[0] + a * (dp - b[0]), b[1] + a * (dq - b[1]))
 
 

@@ -163,3 +163,16 @@ def test_a_held_output_trips_only_while_the_demand_moves_away_from_it() -> None:
     assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
     t = _deriver_on(h, hover, (0.6 / P.MON_RATE_P, 0.0, 0.0), 1, t)
     assert h.evaluate(t, Signals()).new & Fault.FC_OUTPUT
+
+
+def test_the_offset_is_learnt_as_a_mean_first_so_a_noisy_first_sample_is_no_frozen_output() -> None:
+    # the 120-run campaign (seed 5, run 18): an FMU that joined in flight took one noisy sample as the offset
+    # and, learning it at 1/MON_BIAS_TAU, called a calm hover's held output frozen 0.3 s later
+    from fmu_gateway.health import HealthDeriver, Signals
+    h = HealthDeriver(P, 0.0)
+    hover, up = [3840.0] * 6, [3841.0] * 6  # a collective step: no roll or pitch torque
+    t = _deriver_on(h, hover, (-0.1 / P.MON_RATE_P, 0.0, 0.0), 1, 0.0)  # gyro noise: 0.1 rad/s^2 off
+    for k in range(20):  # a live output (it moves every sample), the demand where the output is
+        t = _deriver_on(h, up if k % 2 == 0 else hover, (0.0, 0.0, 0.0), 1, t)
+    t = _deriver_on(h, hover, (0.0, 0.0, 0.0), 3 * P.N_PERSIST_FROZEN, t)  # then held, with its demand
+    assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
