@@ -886,7 +886,8 @@ def with_agents(sc: Scenario, n: int, source: str = "--agents") -> Scenario:
     agents = replace(sc.agents, count=n, homes=())
     if sc.agents.homes:
         notes.append(f"explicit homes replaced by a {sc.agents.layout} layout for {n} agents")
-    out = replace(sc, agents=agents, faults=kept, notes=tuple(notes))
+    retasks = tuple(r for r in sc.retasks if r.agent < n)
+    out = replace(sc, agents=agents, faults=kept, retasks=retasks, notes=tuple(notes))
     validate_scenario(out, source)
     return out
 
