@@ -89,3 +89,12 @@ def test_a_seed_varies_the_geometry_the_same_way_for_every_mode() -> None:
     assert (a.odcas.strategic, a.odcas.reactive, b.odcas.strategic, b.odcas.reactive) == (False, False, True, True)
     assert variant(base, "none", 4).retasks != a.retasks
     assert all(abs(r.to[0] - q.to[0]) <= 5.0 for r, q in zip(a.retasks, base.retasks, strict=True))
+
+
+def test_an_encounter_is_the_same_run_with_one_and_two_workers(tmp_path: Path) -> None:
+    from test_lockstep_workers import assert_same_run, fly
+
+    sc = variant(load_scenario("odcas-head-on"), "both", 1)
+    one = fly(sc, 1, tmp_path / "one", tmp_path / "keys")
+    assert json.loads((one / "summary.json").read_text())["odcas"]["activations"] > 0  # the layers acted in it
+    assert_same_run(one, fly(sc, 2, tmp_path / "many", tmp_path / "keys"))
