@@ -718,8 +718,9 @@ PLANNER_PARAMS: dict[str, tuple[float, float]] = {
     "BATTERY_RETURN": (0.0, 1.0), "BATTERY_LAND": (0.0, 1.0), "CONTINGENCY_WAIT_S": (0.0, 3600.0),
     "START_S": (0.0, DURATION_RANGE[1]), "ROSTER_GRACE_S": (0.0, 600.0),
 }  # fmt: skip
-# [params.fmu]: ranges of fmu_gateway.params.FmuParams (its own validate() only checks signs). A field not
-# listed here is only required to be finite.
+# [params.fmu]: ranges of fmu_gateway.params.FmuParams (its own validate() only checks signs). Every field has
+# one (tests/swarm_sitl/test_scenario.py fails on a new FMU parameter without): a detector cannot be switched off
+# from a scenario file by a persistence of a day or a threshold of 1e300. The bounds are wide enough to explore.
 FMU_PARAM_RANGES: dict[str, tuple[float, float]] = {
     "FMU_RATE_HZ": (1.0, 1000.0), "TAU_MAX": (0.001, 10.0), "EPS_RPM": (1.0, 10_000.0),
     "N_PERSIST_RPM": (1, 100_000), "MOTOR_TAU": (0.001, 10.0), "MOTOR_RPM_MAX": (100.0, 100_000.0),
@@ -728,6 +729,21 @@ FMU_PARAM_RANGES: dict[str, tuple[float, float]] = {
     "TAU_TIMEOUT": (0.01, 600.0), "SNR_MIN": (-50.0, 100.0), "N_PERSIST_SNR": (1, 100_000),
     "STALE_PERIODS": (1.0, 10_000.0), "STALE_MIN_S": (0.0, 60.0), "STARTUP_GRACE_S": (0.0, 600.0),
     "V_SAFE": (0.1, 30.0), "RTB_ALT": (0.0, 500.0), "SCM_GRACE_S": (0.0, 600.0), "FMU_HB_TIMEOUT": (0.01, 60.0),
+    # the vehicle model the correlated detector and CMD/MON replicate
+    "MOTOR_THRUST_MAX": (1.0, 1000.0), "ROTOR_ARM_M": (0.05, 5.0), "ROTOR_K_Q": (0.001, 0.5),
+    "VEH_IXX": (0.001, 100.0), "VEH_IYY": (0.001, 100.0), "VEH_IZZ": (0.001, 100.0),
+    # correlated detection (rotor divergence, current step)
+    "ALPHA_WINDOW": (1, 250), "EPS_ALPHA": (0.1, 1000.0), "N_PERSIST_ALPHA": (1, 2500), "I_STEP": (0.1, 500.0),
+    "T_CORR": (0.004, 5.0), "N_ALPHA_ALONE": (1, 2500),
+    # CMD/MON
+    "MON_RATE_P": (0.0, 1000.0), "MON_RATE_I": (0.0, 1000.0), "MON_I_LIM": (0.0, 1000.0), "EPS_CMDMON": (0.1, 1000.0),
+    "N_PERSIST_CMDMON": (1, 2500), "MON_BIAS_TAU": (0.01, 600.0), "EPS_FROZEN": (0.01, 1000.0),
+    "N_PERSIST_FROZEN": (1, 2500), "EPS_FROZEN_DRIFT": (0.001, 1000.0), "EPS_INV": (1e-6, 1000.0), "H_INV": (1e-6, 1e6),
+    # stuck motor, battery, state of charge, run-time fence
+    "STUCK_RPM": (1.0, 100_000.0), "N_PERSIST_STUCK": (1, 25_000), "V_CRIT_HARD": (0.01, 100.0),
+    "N_PERSIST_BATT_HARD": (1, 25_000), "BAT_CAPACITY_AH": (0.1, 1000.0), "SOC_DIFF_MAX": (0.1, 100.0),
+    "N_PERSIST_SOC": (1, 25_000), "SOC_JUMP": (0.1, 100.0), "N_PERSIST_SOC_JUMP": (1, 25_000),
+    "FMU_GF_MARGIN": (0.0, 1000.0), "N_PERSIST_GF": (1, 25_000),
 }  # fmt: skip
 
 
@@ -740,7 +756,7 @@ def _known_params(group: str) -> tuple[dict[str, tuple[float, float]], set[str]]
             from fmu_gateway.params import FmuParams
 
             fs = fields(FmuParams)
-            ranges = {f.name: FMU_PARAM_RANGES.get(f.name, (-1e300, 1e300)) for f in fs}
+            ranges = {f.name: FMU_PARAM_RANGES.get(f.name, (-1e300, 1e300)) for f in fs}  # all listed: a test checks
             return ranges, {f.name for f in fs if f.type in (int, "int")}
         if group == "vehicle":
             from sim_bridge.vehicle import PARAM_SPECS

@@ -205,3 +205,18 @@ def test_run_folder_keeps_the_scenario_as_flown(tmp_path: Path) -> None:
     assert "# note: fault motor_efficiency" in text
     again = load_scenario(p)
     assert again.agents.count == 2 and again.faults == ()
+
+
+def test_every_fmu_parameter_has_a_range_and_a_detector_cannot_be_switched_off_from_a_file() -> None:
+    from dataclasses import fields
+
+    from fmu_gateway.params import FmuParams
+    from swarm_sitl.scenario import FMU_PARAM_RANGES
+
+    p = FmuParams()
+    assert {f.name for f in fields(FmuParams)} == set(FMU_PARAM_RANGES)
+    assert all(lo <= getattr(p, k) <= hi for k, (lo, hi) in FMU_PARAM_RANGES.items())
+    for field_, value in (("N_PERSIST_CMDMON", "1e6"), ("EPS_INV", "1e300"), ("N_PERSIST_FROZEN", "0"),
+                          ("SOC_JUMP", "nan"), ("FMU_GF_MARGIN", "-1.0")):
+        with pytest.raises(ScenarioError, match=rf"params\.fmu\.{field_}"):
+            parse_scenario(f"[params.fmu]\n{field_} = {value}\n", "x.toml")
