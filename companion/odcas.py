@@ -18,7 +18,12 @@ plus W_RIGHT per m/s of turning left of v_pref: the rules of the air (SERA.3210:
 head-on each alter heading to the right), so two agents pick complementary sides and keep them from one
 setpoint to the next instead of flipping on sensor noise. The cheapest candidate wins (ties to the
 first, in a fixed order: deterministic). The layer is ACTIVE only while v_pref itself would bring a
-contact inside R_PROT within TAU_H (or closes on one already inside); otherwise the planner's setpoint passes.
+contact inside R_PROT within TAU_H (or closes on one already inside); otherwise v_pref itself is flown.
+
+Speed envelope: with the layer on, the planner's position setpoint is flown as the velocity v_pref, at
+most V_CRUISE_MS, and at most V_ENC_MS while some contact's straight-line track comes within R_PROT in
+TAU_ENC_S (a speed change on the layer's own sensor, before any conflict is within TAU_H): the layer keeps
+the closing speed, v_rel_max, within what its reaction time τ_OD allows (τ_OD ≪ d_min / v_rel_max).
 
 Why sampled RVO and not ORCA's linear program (RVO2 / `pyrvo`): with one to three contacts in range
 and 73 candidates, the sampled form costs tens of µs at the 10 Hz setpoint rate, is a dozen lines a
@@ -46,6 +51,20 @@ W_TIME = 30.0  # m/s·s: a conflict at the horizon costs as much as a 7.5 m/s de
 W_IN = 10.0  # per m/s of closing speed on a contact already inside R_PROT
 W_RIGHT = 1.0  # per m/s of turning left of v_pref (rules of the air: alter to the right)
 CLOSING_MIN_MS = 0.5  # inside R_PROT, closing slower than this is sensor noise (agents hovering side by side)
+# The speed envelope (docs/swarm.md, "Reactive OD&CAS: the speed envelope"). With the layer on, the companion
+# flies every planner setpoint as a velocity of at most V_CRUISE_MS (PX4's MPC_XY_CRUISE, the search speed):
+# two agents then close at <= 10 m/s, so the 40 m sensor range shows every conflict >= TAU_H_S ahead. While
+# a contact's straight-line track comes within R_PROT_M in TAU_ENC_S, the layer slows to V_ENC_MS: closing
+# at <= 4 m/s, d_min / v_rel_max = 3 / 4 = 0.75 s against tau_OD <= 0.27 s (sensor latency <= 0.2 s + one
+# 20 Hz scan + one 50 Hz SCM step), ~3x at the worst sensor and ~4x at the median.
+V_CRUISE_MS = 5.0
+V_ENC_MS = 2.0
+TAU_ENC_S = 10.0
+# A contact missing from one scan (dropout) or a conflict flickering at the horizon must not make the layer
+# let go and take it again every other setpoint: it keeps its last avoiding velocity HOLD_S after the last
+# conflicting picture, and its encounter speed SLOW_HOLD_S after the last encounter.
+HOLD_S = 0.3
+SLOW_HOLD_S = 1.0
 SPEEDS = (1.0 / 3.0, 2.0 / 3.0, 1.0)  # fractions of v_max in the candidate rings
 HEADINGS = 24  # candidate directions per ring (15°)
 
@@ -155,15 +174,17 @@ class OdcasParams:
     strategic: bool = True
     r_prot_m: float = R_PROT_M
     tau_h_s: float = TAU_H_S
-    v_max: float = 8.0  # m/s, the fastest the layer commands (under the gateway's GW_V_MAX)
+    v_max: float = V_CRUISE_MS  # m/s, the fastest avoiding velocity the layer commands (its candidates' outer ring)
     k_pos: float = 1.0  # 1/s: the planner's position setpoint read as a velocity, k_pos per metre off
-    v_pref_max: float = 5.0  # m/s, cap of that preferred velocity
+    v_pref_max: float = V_CRUISE_MS  # m/s, the speed envelope: the layer flies the planner's setpoints at most this fast
+    v_enc: float = V_ENC_MS  # m/s, the speed while a contact's track is predicted to come within r_prot
+    tau_enc_s: float = TAU_ENC_S  # that prediction's horizon
     max_scan_age_s: float = 0.5  # a picture older than this is no picture (the sensor stopped)
 
 
 class ReactiveLayer:
     """The layer's state between setpoints: the last picture, whether it is acting, on what. Pure: the
-    caller passes `now` and the inputs, and gets the velocity setpoint (or None) and events back."""
+    caller passes `now` and the inputs, and gets the velocity setpoint and events back."""
 
     def __init__(self, params: OdcasParams) -> None:
         self.p = params
@@ -175,13 +196,33 @@ class ReactiveLayer:
         self.bad_contacts = 0  # non-finite contacts refused
         self.tau_od_s: list[float] = []  # per activation: first conflicting scan -> first avoiding setpoint
         self._holding = False  # holding on an undecidable picture (said once, not every step)
+        self.slowed: int | None = None  # the contact the layer is slowed for (V_ENC_MS), if any
+        self.encounters = 0  # slow-downs to V_ENC_MS
+        self._slow_t = -math.inf  # when the last picture showed an encounter
+        self._act_t = -math.inf  # when the last picture showed a conflict
+        self._act_v: Vec2 = (0.0, 0.0)  # the avoiding velocity then
+
+    def _encounter(self, v_pref: Vec2, contacts: Sequence[Contact]) -> int | None:
+        """The nearest contact in the vertical band whose straight-line track (against v_pref at the full
+        envelope speed, so slowing down does not switch the test off) comes within r_prot in tau_enc_s."""
+        best, best_d = None, math.inf
+        for c in contacts:
+            if abs(c.rel_pos[2]) > V_BAND_M:
+                continue
+            p, u = (c.rel_pos[0], c.rel_pos[1]), (v_pref[0] - c.vel[0], v_pref[1] - c.vel[1])
+            d = math.hypot(*p)
+            inside = d <= self.p.r_prot_m and (p[0] * u[0] + p[1] * u[1]) / max(d, 1e-6) > CLOSING_MIN_MS
+            if (inside or time_to_collision(p, u, self.p.r_prot_m) <= self.p.tau_enc_s) and d < best_d:
+                best, best_d = c.track, d
+        return best
 
     def sense(self, scan_t: float, contacts: Sequence[Contact]) -> None:
         self.scan_t, self.contacts = scan_t, list(contacts)
 
-    def step(self, now: float, pos: Vec3, vel: Vec3, sp: Vec3) -> tuple[Vec3 | None, list[tuple[str, dict]]]:
+    def step(self, now: float, pos: Vec3, vel: Vec3, sp: Vec3) -> tuple[Vec3, list[tuple[str, dict]]]:
         """`pos`, `sp`: own position and the planner's setpoint (n, e, altitude up); `vel` own velocity
-        (n, e, down). Returns (velocity setpoint n, e, down or None to fly `sp`, events)."""
+        (n, e, down). Returns (velocity setpoint n, e, down, events): the planner's setpoint flown within the
+        speed envelope, slowed in an encounter, or the avoiding velocity while the layer acts."""
         events: list[tuple[str, dict]] = []
         picture = self.contacts if now - self.scan_t <= self.p.max_scan_age_s else []
         good = []
@@ -193,14 +234,21 @@ class ReactiveLayer:
                 self.bad_contacts += 1
         dn, de = sp[0] - pos[0], sp[1] - pos[1]
         dist = math.hypot(dn, de)
-        f = min(self.p.v_pref_max, self.p.k_pos * dist) / dist if dist > 1e-6 else 0.0
+        speed = min(self.p.v_pref_max, self.p.k_pos * dist)  # the speed envelope (V_CRUISE_MS)
+        f = speed / dist if dist > 1e-6 else 0.0
+        slow = self._encounter((dn * f, de * f), good) if len(good) == len(picture) else None
+        if slow is not None:
+            self._slow_t = now
+        elif now - self._slow_t < SLOW_HOLD_S:
+            slow = self.slowed
+        if slow is not None and speed > self.p.v_enc:
+            f = self.p.v_enc / dist  # a contact's track comes within r_prot: close at encounter speed
+        if slow != self.slowed:
+            if slow is not None and self.slowed is None:
+                self.encounters += 1
+                events.append(("odcas_slow", {"track": slow, "v_mps": self.p.v_enc}))
+            self.slowed = slow
         v_pref = (dn * f, de * f)
-        # Under a position setpoint the autopilot flies at its own cruise speed, not at v_pref_max: the
-        # conflict is judged at the speed the vehicle really flies when that is faster (else the layer lets
-        # go too early, and the position setpoint takes the vehicle back into the conflict at cruise speed).
-        sp_v, own_v = math.hypot(*v_pref), math.hypot(vel[0], vel[1])
-        if sp_v > 1e-6 and own_v > sp_v:
-            v_pref = (v_pref[0] * own_v / sp_v, v_pref[1] * own_v / sp_v)
         vd = max(-2.0, min(2.0, -(sp[2] - pos[2]) * self.p.k_pos))
         if len(good) < len(picture):  # an undecidable picture: stop and hold, do not guess
             if not self._holding:
@@ -209,16 +257,19 @@ class ReactiveLayer:
             return (0.0, 0.0, vd), events
         self._holding = False
         a = avoid(vel, v_pref, good, self.p.v_max, self.p.r_prot_m, self.p.tau_h_s)
+        if a.velocity is None and self.threat is not None and now - self._act_t < HOLD_S:
+            self.setpoints += 1
+            return (self._act_v[0], self._act_v[1], vd), events
         if a.velocity is None:
             if self.threat is not None:
                 events.append(("odcas_end", {"threat": self.threat}))
                 self.threat = None
-            return None, events
+            return (v_pref[0], v_pref[1], vd), events
         if self.threat is None:
             self.activations += 1
             tau = now - self.scan_t
             self.tau_od_s.append(tau)
             events.append(("odcas", {"threat": a.threat, "t_c_s": round(a.t_c, 3), "tau_od_s": round(tau, 3)}))
-        self.threat = a.threat
+        self.threat, self._act_t, self._act_v = a.threat, now, a.velocity
         self.setpoints += 1
         return (a.velocity[0], a.velocity[1], vd), events

@@ -79,22 +79,20 @@ class ScmVehicle(ScmBase):
         self.odcas.sense(scan_t, contacts)
 
     def _setpoint_with_odcas(self, now: float, planned: tuple[float, float, float]) -> None:
-        """Every step: the reactive layer looks at the picture; an avoiding velocity goes out at once
-        when it starts acting (τ_OD), then at the setpoint rate like the planner's setpoints."""
+        """Every step: the reactive layer looks at the picture and turns the (strategically separated)
+        setpoint into a velocity within its speed envelope; a slow-down or an avoiding velocity goes out at
+        once when it starts (τ_OD), then at the setpoint rate like the planner's setpoints."""
         sp = self._strategic(now, planned)
         pos = self.telemetry.pos
         assert pos is not None
-        was = self.odcas.threat
+        was = self.odcas.threat, self.odcas.slowed
         vel, events = self.odcas.step(now, pos, self.telemetry.vel, sp)
         for name, fields in events:
             self._emit(name, **fields)
-        onset = vel is not None and was is None
+        onset = (self.odcas.threat is not None and was[0] is None) or (self.odcas.slowed is not None and was[1] is None)
         if now >= self._next["setpoint"] or onset:
             self._next["setpoint"] = now + 1.0 / self.config.setpoint_rate_hz
-            if vel is None:
-                self._send_setpoint(now, sp)
-            else:
-                self._send_velocity(now, vel)
+            self._send_velocity(now, vel)
 
     def _strategic(self, now: float, sp: tuple[float, float, float]) -> tuple[float, float, float]:
         return self._separated(now, sp) if self.config.odcas.strategic else sp

@@ -9,7 +9,16 @@ widened by V_SEP), the agent with the HIGHER id yields: from a moving peer it st
 where it is (and backs away when the peer is also within V_SEP of its altitude); from a peer that stays
 (a relay, a hovering agent) it steps aside, since waiting would never end. Backing away goes to the side
 that stays clearest of every peer's predicted track. The lower id carries on. One agent of every pair yields, so a pair cannot
-deadlock. (The paper's reactive OD&CAS layer is the vehicle's; this is the coordination layer's share.)
+deadlock.
+
+Level encounters (one corridor, re-taskings: both agents at one altitude, neither changing it): against a
+lower-id peer moving within V_SEP of our altitude, the straight-line tracks of both (ours towards the
+setpoint at V_NOMINAL_MS, the speed the autopilot flies a position setpoint, whatever we fly now; the
+peer's from its reported velocity) are projected LEVEL_LOOKAHEAD_S ahead; if they close to within H_SEP at
+their closest point of approach, the higher id yields: it leaves the peer's track line to LEVEL_OFFSET_M
+abeam of it (perpendicular, on the side it already is) and holds there, or holds where it is when it
+already is that far off the line, until the predicted approach no longer comes within H_SEP (the peer has
+passed). The reactive OD&CAS (`companion.odcas`) is the other, independent layer: it never reads the mesh.
 """
 
 from __future__ import annotations
@@ -26,6 +35,40 @@ H_SEP_STILL_M = 5.5  # both only hovering or moving vertically (descents above h
 V_SEP_M = 4.0
 LOOKAHEAD_S = 2.0
 MOVING_MS = 1.0
+V_NOMINAL_MS = 12.0  # our own speed in the prediction: the autopilot's MPC_XY_VEL_MAX under a position setpoint
+LEVEL_LOOKAHEAD_S = 6.0  # level encounters: 22 m/s closing -> the conflict is seen 130 m out
+LEVEL_OFFSET_M = 15.0  # how far abeam of a lower id's track line the higher id waits (1.5 H_SEP)
+
+
+def _level_conflict(pos: Vec3, setpoint: Vec3, p: Vec3, v: Vel2, h_sep: float, lookahead_s: float) -> float | None:
+    """Predicted closest approach (m) of our track towards `setpoint` at V_NOMINAL_MS and a peer's at `v`, if
+    the two are closing and it comes within h_sep in lookahead_s; else None."""
+    dn, de = setpoint[0] - pos[0], setpoint[1] - pos[1]
+    d = math.hypot(dn, de)
+    mine = (dn / d * V_NOMINAL_MS, de / d * V_NOMINAL_MS) if d > 1.0 else (0.0, 0.0)
+    r = (p[0] - pos[0], p[1] - pos[1])
+    u = (v[0] - mine[0], v[1] - mine[1])
+    ru, uu = r[0] * u[0] + r[1] * u[1], u[0] * u[0] + u[1] * u[1]
+    if ru >= 0.0 or uu < 1e-9:
+        return None  # not closing
+    t = min(-ru / uu, lookahead_s)
+    cpa = math.hypot(r[0] + u[0] * t, r[1] + u[1] * t)
+    return cpa if cpa < h_sep else None
+
+
+def _abeam(pos: Vec3, p: Vec3, v: Vel2, offset: float) -> Vec3:
+    """Where to wait for a peer at `p` flying `v` to pass: LEVEL_OFFSET_M abeam of its track line on our side
+    (its right when we are on the line), or here if we already are that far off it."""
+    sp = math.hypot(*v)
+    ux, uy = v[0] / sp, v[1] / sp
+    rx, ry = pos[0] - p[0], pos[1] - p[1]
+    side = ux * ry - uy * rx  # > 0: we are right of its track (NED: east of a northbound peer)
+    off = abs(side)
+    if off >= offset:
+        return (pos[0], pos[1], pos[2])
+    sign = 1.0 if side >= 0.0 else -1.0
+    nx, ny = -uy * sign, ux * sign  # the unit normal from its line towards our side
+    return (pos[0] + nx * (offset - off), pos[1] + ny * (offset - off), pos[2])
 
 
 def _track(p: Vec3, v: Vel2, horizon: float) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -54,6 +97,19 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
         v: Vel2 = peer[2] if len(peer) > 2 else (0.0, 0.0)
         moving = len(peer) < 3 or math.hypot(*v) > MOVING_MS
         tracks.append((pid, p, moving, _track(p, v, lookahead_s)))
+    level: tuple[float, int, Vec3, Vel2] | None = None
+    if abs(setpoint[2] - pos[2]) < v_sep:
+        for peer in peers:
+            if peer[0] >= me or len(peer) < 3 or abs(peer[1][2] - pos[2]) >= v_sep:
+                continue
+            pv: Vel2 = peer[2]
+            if math.hypot(*pv) <= MOVING_MS:
+                continue
+            cpa = _level_conflict(pos, setpoint, peer[1], pv, h_sep, LEVEL_LOOKAHEAD_S)
+            if cpa is not None and (level is None or cpa < level[0]):
+                level = (cpa, peer[0], peer[1], pv)
+    if level is not None:
+        return _abeam(pos, level[2], level[3], LEVEL_OFFSET_M), level[1]
     worst: tuple[float, int, Vec3, bool] | None = None
     for pid, p, moving, (a, b) in tracks:
         if pid >= me:

@@ -37,7 +37,7 @@ SCENARIOS = ("odcas-head-on", "odcas-crossing")
 MODES: dict[str, tuple[bool, bool]] = {  # name -> (strategic, reactive)
     "none": (False, False), "strategic": (True, False), "reactive": (False, True), "both": (True, True),
 }  # fmt: skip
-STUDY_DURATION_S = 30.0  # simulated seconds flown per run (the scenarios' encounters are over by ~22 s)
+STUDY_DURATION_S = 40.0  # simulated seconds flown per run (with the speed envelope the encounters are over by ~32 s)
 JITTER_M = 2.0  # sd of each re-tasking point's north/east, clipped at 2.5 sd
 JITTER_T_S = 0.3  # re-tasking times after the start: uniform ±
 JITTER_ALT_M = 0.5  # re-tasking altitudes: uniform ±

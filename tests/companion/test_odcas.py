@@ -9,7 +9,16 @@ import math
 import numpy as np
 import pytest
 
-from companion.odcas import R_PROT_M, Contact, OdcasParams, ReactiveLayer, avoid, time_to_collision
+from companion.odcas import (
+    R_PROT_M,
+    V_CRUISE_MS,
+    V_ENC_MS,
+    Contact,
+    OdcasParams,
+    ReactiveLayer,
+    avoid,
+    time_to_collision,
+)
 from swarm_sitl.proximity import ProximityParams, ProximitySensor
 
 D_MIN_M = 3.0  # the minimum separation the world's safety watch holds agents to
@@ -146,16 +155,38 @@ def test_a_poor_sensor_still_holds_d_min_head_on() -> None:
 def test_reactive_layer_activation_tau_od_release_and_a_stale_picture() -> None:
     layer = ReactiveLayer(OdcasParams(reactive=True))
     pos, vel, sp = (0.0, 0.0, 20.0), (5.0, 0.0, 0.0), (100.0, 0.0, 20.0)
-    assert layer.step(1.0, pos, vel, sp) == (None, [])  # no picture yet: the planner's setpoint passes
+    assert layer.step(1.0, pos, vel, sp) == ((V_CRUISE_MS, 0.0, 0.0), [])  # no picture: the setpoint, at cruise
     layer.sense(0.9, [Contact(4, (20.0, 0.0, 0.0), (-5.0, 0.0, 0.0))])  # head-on, scanned at 0.9 s
     v, events = layer.step(1.0, pos, vel, sp)
-    assert v is not None and abs(v[1]) > 1.0 and v[2] == 0.0  # sidesteps, holds its altitude
-    assert [e for e, _ in events] == ["odcas"] and events[0][1]["threat"] == 4
-    assert events[0][1]["tau_od_s"] == pytest.approx(0.1)  # from the scan that showed it
+    u = (2.0 * v[0] - 5.0 + 5.0, 2.0 * v[1])  # RVO's relative velocity: it no longer reaches R_PROT in TAU_H
+    assert v[:2] != (V_ENC_MS, 0.0) and time_to_collision((20.0, 0.0), u, R_PROT_M) > 4.0 and v[2] == 0.0
+    assert [e for e, _ in events] == ["odcas_slow", "odcas"] and events[1][1]["threat"] == 4
+    assert events[1][1]["tau_od_s"] == pytest.approx(0.1)  # from the scan that showed it
     v2, events2 = layer.step(1.05, pos, vel, sp)
-    assert v2 is not None and events2 == [] and layer.activations == 1 and layer.setpoints == 2
-    assert layer.step(1.6, pos, vel, sp) == (None, [("odcas_end", {"threat": 4})])  # the picture is 0.7 s old
-    assert layer.tau_od_s == [pytest.approx(0.1)]
+    assert events2 == [] and layer.activations == 1 and layer.setpoints == 2
+    # The picture is 0.7 s old at 1.6 s: no conflict any more (it lets go), but the encounter speed holds
+    # SLOW_HOLD_S after the last encounter; after that, cruise again.
+    assert layer.step(1.6, pos, vel, sp) == ((V_ENC_MS, 0.0, 0.0), [("odcas_end", {"threat": 4})])
+    assert layer.step(2.1, pos, vel, sp) == ((V_CRUISE_MS, 0.0, 0.0), [])
+    assert layer.tau_od_s == [pytest.approx(0.1)] and layer.encounters == 1
+
+
+def test_speed_envelope_slows_for_a_conflicting_track_beyond_the_horizon_and_rides_out_a_dropout() -> None:
+    """A contact 38 m ahead that we close on at cruise: a conflict 6.4 s away, beyond TAU_H (no avoidance
+    yet) but within TAU_ENC: the layer closes at V_ENC instead; one scan without it (dropout) does not
+    make it speed up again; a contact whose track passes abeam of R_PROT does not slow it."""
+    layer = ReactiveLayer(OdcasParams(reactive=True))
+    pos, vel, sp = (0.0, 0.0, 10.0), (5.0, 0.0, 0.0), (100.0, 0.0, 10.0)
+    layer.sense(0.0, [Contact(1, (38.0, 0.0, 0.0), (0.0, 0.0, 0.0))])
+    v, events = layer.step(0.05, pos, vel, sp)
+    assert v == (V_ENC_MS, 0.0, 0.0) and [e for e, _ in events] == ["odcas_slow"] and layer.activations == 0
+    layer.sense(0.05, [])  # dropout
+    assert layer.step(0.1, pos, vel, sp) == ((V_ENC_MS, 0.0, 0.0), [])
+    layer = ReactiveLayer(OdcasParams(reactive=True))
+    layer.sense(0.0, [Contact(1, (38.0, 10.0, 0.0), (0.0, 0.0, 0.0))])  # 10 m abeam of our track
+    assert layer.step(0.05, pos, vel, sp) == ((V_CRUISE_MS, 0.0, 0.0), [])
+    near = ReactiveLayer(OdcasParams(reactive=True))  # close to the setpoint it slows down as P control does
+    assert near.step(0.0, pos, vel, (2.0, 0.0, 10.0)) == ((2.0 * near.p.k_pos, 0.0, 0.0), [])
 
 
 def test_reactive_layer_holds_once_on_an_undecidable_picture() -> None:

@@ -5,7 +5,7 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.separation import H_SEP_M, deconflict
+from companion.separation import H_SEP_M, LEVEL_OFFSET_M, deconflict
 
 
 def test_higher_id_holds_altitude_and_backs_away() -> None:
@@ -51,6 +51,25 @@ def test_step_aside_from_a_relay_far_above_in_the_band() -> None:
     # climbing from 20 to 40 under a relay hovering at 30, 3 m away (10 m above: not "near" in altitude)
     sp, who = deconflict(3, (0.0, 0.0, 20.0), (0.0, 0.0, 40.0), [(1, (3.0, 0.0, 30.0), (0.0, 0.0))])
     assert who == 1 and sp[2] == 20.0 and sp[0] < 0.0
+
+
+def test_level_head_on_the_higher_id_waits_abeam_of_the_lower_ids_track() -> None:
+    # one altitude, reciprocal tracks 60 m apart, agent 0 flying east at 10 m/s: agent 1 leaves the line
+    # (to agent 0's right: south) and waits LEVEL_OFFSET_M abeam of it; agent 0 carries on
+    peer = (0, (0.0, -30.0, 10.0), (0.0, 10.0))
+    sp, who = deconflict(1, (0.0, 30.0, 10.0), (0.0, -30.0, 10.0), [peer])
+    assert who == 0 and sp == (-LEVEL_OFFSET_M, 30.0, 10.0)
+    sp, who = deconflict(1, (3.0, 30.0, 10.0), (0.0, -30.0, 10.0), [peer])  # already 3 m north: stays north
+    assert who == 0 and sp == (LEVEL_OFFSET_M, 30.0, 10.0)
+    assert deconflict(0, (0.0, -30.0, 10.0), (0.0, 30.0, 10.0), [(1, (0.0, 30.0, 10.0), (0.0, -10.0))])[1] is None
+
+
+def test_level_crossing_the_higher_id_holds_until_the_lower_id_has_passed() -> None:
+    me, sp = (10.0, 0.0, 10.0), (70.0, 0.0, 10.0)  # flying north through (40, 0)
+    out, who = deconflict(1, me, sp, [(0, (40.0, -30.0, 10.0), (0.0, 10.0))])  # agent 0 flying east through it
+    assert who == 0 and out == me  # 30 m south of agent 0's line: wait here
+    assert deconflict(1, me, sp, [(0, (40.0, 20.0, 10.0), (0.0, 10.0))]) == (sp, None)  # it has passed
+    assert deconflict(1, me, sp, [(0, (40.0, -30.0, 16.0), (0.0, 10.0))])[1] is None  # 6 m above: not level
 
 
 coord = st.floats(-50, 50)
