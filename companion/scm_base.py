@@ -135,6 +135,9 @@ class ScmBase:
         self._yielding: int | None = None
         self._retask_t: float | None = None  # the operator re-tasking being flown ([[retasks]]), by its time
         self.odcas = ReactiveLayer(config.odcas)  # reactive OD&CAS: fed by the proximity sensor, never the mesh
+        # A lying (faulty or hostile) companion: metres (north, east) added to the position it reports in its
+        # SWARM_AGENT_STATE (fault kind lying_position, swarm_sitl.attacks); (0, 0) in every honest run.
+        self.report_offset: tuple[float, float] = (0.0, 0.0)
         self._first_trigger_done = False
         self._done_epoch = -1
         self._last_fsm_state = self.fsm.state

@@ -21,6 +21,7 @@ from companion.claims import (
 from companion.config import SwarmConfig
 from companion.health import Health
 from companion.scm_base import Peer, ScmBase
+from swarm_proto.geo import ne_to_latlon
 
 
 class ScmMesh(ScmBase):
@@ -161,6 +162,10 @@ class ScmMesh(ScmBase):
         pos = self._position()
         task = next(iter(self.bundle), wire.NO_TASK)
         lat, lon = tm.geo if tm.geo is not None else (self._origin.lat_deg, self._origin.lon_deg)
+        if self.report_offset != (0.0, 0.0):  # lying_position: the position it reports is not where it is
+            on, oe = self.report_offset
+            pos = (pos[0] + on, pos[1] + oe, pos[2])
+            lat, lon = ne_to_latlon(lat, lon, on, oe)
         batt = -1 if tm.battery is None else int(round(100 * tm.battery))
         h = self.health
         self._relay_attestation(now, fresh_only=False)

@@ -33,6 +33,11 @@ class SwarmFaultKind(enum.StrEnum):
     #                    reposition, 400 m mission item, flight termination, parameter writes, failure injection)
     MESH_HIJACK = "mesh_hijack"  # an insider with the swarm key: frames signed a day ahead and at the largest
     #                              timestamp, and unsigned frames claiming `agent`'s sysid
+    # OD&CAS encounters (issue 13): what the strategic layer (mesh-fed) cannot see through, the reactive must.
+    LYING_POSITION = "lying_position"  # `agent`'s SCM reports its position `magnitude` m off towards instance x
+    #                                    10 deg (0..35) in its SWARM_AGENT_STATE; it flies where it really is
+    MESH_LOSS = "mesh_loss"  # `agent`'s mesh radio loses `magnitude` (0..1) of its frames both ways for
+    #                          `duration_s` (then restored); the vehicle's radio, and so sigma_comm, untouched
 
 
 class Cause(enum.StrEnum):

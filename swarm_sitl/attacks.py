@@ -11,12 +11,16 @@
 - companion_breakout: X's companion sends the commands Lock and Filter must deny (`breakout_frames`);
 - mesh_hijack: an insider signs frames in X's name a day ahead and at the largest signing timestamp;
   an intruder sends unsigned states claiming X's sysid.
+- lying_position: X's companion reports its position `magnitude` m off (towards `instance` x 10 deg) in
+  its SWARM_AGENT_STATE for `duration_s`; what its peers' strategic separation plans against is not where
+  it flies (their reactive OD&CAS senses where it is).
 Every attack runs for `duration_s` (default 5 s) at 10 Hz: bounded in count and time. The defences are
 the components' own; the world only counts what they reject.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -159,6 +163,8 @@ class Attacker:
                 getattr(self, "_" + r.fault.kind)(now, r)
         for r in self.running:
             if now >= r.until:  # as the real-time attacker: how many ticks the attack sent
+                if r.fault.kind == "lying_position":
+                    self.world.agents[r.fault.agent].scm.report_offset = (0.0, 0.0)
                 self.world.events.emit(now, r.fault.agent, "attack_end", source="world", kind=r.fault.kind,
                                        sent=r.sent)
         self.running = [r for r in self.running if now < r.until]
@@ -217,6 +223,12 @@ class Attacker:
         ep.send(self._signer(a.index).sign(forged_bid(ep.mav, victim, self.world.agents[victim].scm.epoch)))
         ep.send(self._signer(a.index).sign(forged_state(ep.mav, now, victim, a.pos_swarm(), a.scm.epoch,
                                                         a.scm.cleared_epoch, 60000 + r.sent)))
+
+    def _lying_position(self, now: float, r: _Running) -> None:
+        """X's SCM adds the lie to the position of every SWARM_AGENT_STATE it sends (re-set every tick)."""
+        a = self.world.agents[r.fault.agent]
+        bearing = math.radians(10.0 * r.fault.instance)
+        a.scm.report_offset = (r.fault.magnitude * math.cos(bearing), r.fault.magnitude * math.sin(bearing))
 
     def _companion_breakout(self, now: float, r: _Running) -> None:
         """X's own SCM, with its own link key, sends what Lock and Filter must deny (one of each per call)."""

@@ -6,6 +6,8 @@ the fault to the one port method its kind calls for:
 
     vehicle fault kinds (sim_bridge.api.FaultKind)  -> port.inject_vehicle_fault(f)
         radio_loss also                             -> port.set_mesh_loss(f)   (the mesh side, both ways)
+    mesh_loss (the mesh only, the vehicle's radio up) -> port.set_mesh_loss(f), and at t_s + duration_s
+                                                       port.set_mesh_loss(f with magnitude 0) (restored)
     agent_loss, scm_crash, scm_freeze               -> port.silence(f)
     every other kind (attacks, rogue companions)    -> port.start_attack(f)
 
@@ -24,9 +26,10 @@ alone; `security` is `security_block` over the same per-component parts in every
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
+from swarm_proto.faults import SwarmFaultKind
 from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.runfolder import validate_summary
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
@@ -65,9 +68,14 @@ class ScenarioExecutor:
         self.pending = sorted((f for f in faults if only is None or f.agent in only), key=lambda f: f.t_s)
         self.port = port
         self.fired: list[FaultSpec] = []
+        self.restores: list[tuple[float, FaultSpec]] = []  # (when, fault): mesh_loss ends
 
     def step(self, now: float) -> list[FaultSpec]:
         """Fire every fault due at simulated `now`; returns them (in time order)."""
+        while self.restores and self.restores[0][0] <= now:
+            f = self.restores.pop(0)[1]
+            self.port.emit(now, f.agent, "fault_end", kind=f.kind)
+            self.port.set_mesh_loss(replace(f, magnitude=0.0))
         due: list[FaultSpec] = []
         while self.pending and self.pending[0].t_s <= now:
             f = self.pending.pop(0)
@@ -82,6 +90,10 @@ class ScenarioExecutor:
             self.port.inject_vehicle_fault(f)
             if f.kind == "radio_loss":
                 self.port.set_mesh_loss(f)
+        elif f.kind == SwarmFaultKind.MESH_LOSS:
+            self.port.set_mesh_loss(f)
+            if f.duration_s is not None:
+                self.restores = sorted([*self.restores, (f.t_s + f.duration_s, f)], key=lambda r: r[0])
         elif f.kind in SILENT_KINDS:
             self.port.silence(f)
         else:

@@ -33,11 +33,12 @@ import numpy as np
 from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.scenario import Odcas, Retask, Scenario, Wind, load_scenario
 
-SCENARIOS = ("odcas-head-on", "odcas-crossing")
+SCENARIOS = ("odcas-head-on", "odcas-crossing", "odcas-lying-peer", "odcas-mass-rtb", "odcas-mesh-blackout")
 MODES: dict[str, tuple[bool, bool]] = {  # name -> (strategic, reactive)
     "none": (False, False), "strategic": (True, False), "reactive": (False, True), "both": (True, True),
 }  # fmt: skip
 STUDY_DURATION_S = 40.0  # simulated seconds flown per run (with the speed envelope the encounters are over by ~32 s)
+STUDY_DURATION_BY_SCENARIO = {"odcas-mass-rtb": 60.0}  # the return starts at 30 s: the whole run
 JITTER_M = 2.0  # sd of each re-tasking point's north/east, clipped at 2.5 sd
 JITTER_T_S = 0.3  # re-tasking times after the start: uniform ±
 JITTER_ALT_M = 0.5  # re-tasking altitudes: uniform ±
@@ -60,7 +61,7 @@ def variant(sc: Scenario, mode: str, seed: int) -> Scenario:
     sensor = dataclasses.replace(sc.odcas.sensor, **{k: float(rng.uniform(lo, hi)) for k, (lo, hi) in SENSOR_SPREAD.items()})
     odcas = Odcas(reactive=reactive, strategic=strategic, sensor=sensor, one_corridor=sc.odcas.one_corridor)
     return dataclasses.replace(
-        sc, name=f"{sc.name}-{mode}-{seed}", seed=seed, duration_s=min(sc.duration_s, STUDY_DURATION_S), odcas=odcas, retasks=tuple(sorted(retasks, key=lambda r: (r.t_s, r.agent))),
+        sc, name=f"{sc.name}-{mode}-{seed}", seed=seed, duration_s=min(sc.duration_s, STUDY_DURATION_BY_SCENARIO.get(sc.name, STUDY_DURATION_S)), odcas=odcas, retasks=tuple(sorted(retasks, key=lambda r: (r.t_s, r.agent))),
         wind=Wind(sc.wind.n + float(wn), sc.wind.e + float(we), sc.wind.gust),
     )  # fmt: skip
 

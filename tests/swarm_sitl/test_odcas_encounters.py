@@ -17,6 +17,12 @@ from swarm_sitl.separation_study import format_table, read_runs, run_study, tabl
 RETASK = '[agents]\ncount = 2\n[[retasks]]\nt_s = 3.0\nagent = "B"\nto = [40.0, -30.0]\nalt_m = 10.0\n'
 
 
+def _acted(root: Path) -> bool:
+    """Whether a layer acted in the run(s) under root: a strategic yield, a reactive slow-down or activation."""
+    return any(json.loads(line)["event"] in ("yield", "odcas_slow", "odcas")
+               for f in root.rglob("events.jsonl") for line in f.read_text().splitlines())
+
+
 def test_retasks_and_one_corridor_are_checked_by_name_and_round_trip() -> None:
     sc = parse_scenario(RETASK + "[odcas]\none_corridor = true\n", "ok.toml")
     assert [(r.t_s, r.agent, r.to, r.alt_m) for r in sc.retasks] == [(3.0, 1, (40.0, -30.0), 10.0)]
@@ -51,10 +57,10 @@ def test_head_on_collides_without_the_layers_and_not_with_both_and_the_table_is_
     assert set(summaries) == {"none", "both"} and all(s["complete"] for s in summaries.values())
     none, both = summaries["none"], summaries["both"]
     # The encounter is real: with neither layer the pair flies into each other; with both it stays apart,
-    # and the reactive layer is what acted (its τ_OD measured).
+    # and a layer is what acted (the strategic one first: B waits abeam of A's track, `yield`).
     assert none["safety"]["min_separation_m"] < MIN_SEPARATION_M
     assert both["safety"]["min_separation_m"] >= MIN_SEPARATION_M
-    assert none["odcas"]["activations"] == 0 and both["odcas"]["activations"] > 0
+    assert none["odcas"]["activations"] == 0 and _acted(tmp_path / "sep" / "runs" / "odcas-head-on" / "both")
     # The table is computed from those files.
     by_mode = {r["mode"]: r for r in rows}
     for mode, s in summaries.items():
@@ -96,5 +102,5 @@ def test_an_encounter_is_the_same_run_with_one_and_two_workers(tmp_path: Path) -
 
     sc = variant(load_scenario("odcas-head-on"), "both", 1)
     one = fly(sc, 1, tmp_path / "one", tmp_path / "keys")
-    assert json.loads((one / "summary.json").read_text())["odcas"]["activations"] > 0  # the layers acted in it
+    assert _acted(one)  # the layers acted in it
     assert_same_run(one, fly(sc, 2, tmp_path / "many", tmp_path / "keys"))

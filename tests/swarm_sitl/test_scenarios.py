@@ -54,9 +54,10 @@ hijack = flight_fixture("hijack")
 
 def test_every_builtin_scenario_has_an_end_to_end_run():
     # double-loss is flown (to the end of the search) by test_missions.py, the geofence ones by
-    # test_geofence_scenarios.py, the OD&CAS encounters by test_odcas_encounters.py
+    # test_geofence_scenarios.py, the OD&CAS encounters by test_odcas_encounters.py and test_odcas_scenarios.py
     assert set(list_scenarios()) - set(BUILTINS.values()) <= {"double-loss", "geofence-gnss-drift", "geofence-wind",
-                                                              "odcas-head-on", "odcas-crossing"}
+                                                              "odcas-head-on", "odcas-crossing", "odcas-lying-peer",
+                                                              "odcas-mass-rtb", "odcas-mesh-blackout"}
     assert set(BUILTINS.values()) <= set(list_scenarios())
 
 
