@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from test_vehicle import hovering
 
 from sim_bridge.api import FaultKind
 from sim_bridge.models import Gnss, GnssNav, GnssParams, InertialVelocity, NavParams
@@ -61,22 +62,13 @@ def test_two_receivers_drifting_apart_cannot_be_told_apart() -> None:
     assert nav.inconsistent and nav.excluded == 0 and ch == 1  # undecided: stays where it was
 
 
-def _hover() -> Vehicle:
-    v = Vehicle(seed=3)
-    v.advance(0.5)
-    v.arm()
-    v.takeoff(8.0)
-    v.advance(8.0)
-    return v
-
-
 def _nav_error(v: Vehicle) -> float:
     st = v.state
     return math.hypot(st.pos_est_ned[0] - st.pos_ned[0], st.pos_est_ned[1] - st.pos_ned[1])
 
 
 def test_vehicle_keeps_flying_on_receiver_2_when_receiver_1_drifts() -> None:
-    v = _hover()
+    v = hovering(seed=3, alt=8.0)
     v.inject_fault(FaultKind.GNSS_BIAS, 9, 1.0)  # receiver 1, 1 m/s east
     worst = 0.0
     for _ in range(100):
@@ -94,7 +86,7 @@ def test_vehicle_keeps_flying_on_receiver_2_when_receiver_1_drifts() -> None:
 
 
 def test_instance_selects_the_receiver() -> None:
-    v = _hover()
+    v = hovering(seed=3, alt=8.0)
     v.inject_fault(FaultKind.GNSS_BIAS, 36 + 18, 2.0)  # receiver 2, 2 m/s south
     assert v.gnss2.drift_ne == pytest.approx((-2.0, 0.0), abs=1e-9) and v.gnss.drift_ne == (0.0, 0.0)
     v.inject_fault(FaultKind.GNSS_BIAS, 72, 0.5)  # both, north: the pair stays consistent
@@ -114,7 +106,7 @@ def test_instance_selects_the_receiver() -> None:
 
 
 def test_the_old_meaning_of_instance_0_is_both_receivers() -> None:
-    v = _hover()
+    v = hovering(seed=3, alt=8.0)
     v.inject_fault(FaultKind.GNSS_DEGRADE, 0, 8.0)
     v.inject_fault(FaultKind.GNSS_OFF, 0)
     assert v.gnss.hdop_target == v.gnss2.hdop_target == 8.0 and not v.gnss.enabled and not v.gnss2.enabled
