@@ -33,6 +33,7 @@ import os
 import random
 import re
 import tomllib
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -633,13 +634,18 @@ def _geofence(t: _Table, origin: Origin) -> Geofence:
     return Geofence(poly, lo, hi, margin)
 
 
-def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
-    raw = root.raw("faults", [])
+def _array_of_tables(root: _Table, key: str) -> Iterator[_Table]:
+    """The `[[key]]` entries of the scenario in order, each a table named `key[i]` in error messages."""
+    raw = root.raw(key, [])
     if not isinstance(raw, list):
-        root.fail("faults", "expected an array of tables ([[faults]])")
-    out = []
+        root.fail(key, f"expected an array of tables ([[{key}]])")
     for i, item in enumerate(raw):
-        t = _Table(item, root.source, f"faults[{i}]")
+        yield _Table(item, root.source, f"{key}[{i}]")
+
+
+def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
+    out = []
+    for t in _array_of_tables(root, "faults"):
         t_s = t.num("t_s", 0.0, lo=0.0)
         if not t.has("t_s"):
             t.fail("t_s", "missing (seconds after the start)")
@@ -667,12 +673,8 @@ def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
 
 
 def _retasks(root: _Table, count: int, duration: float) -> tuple[Retask, ...]:
-    raw = root.raw("retasks", [])
-    if not isinstance(raw, list):
-        root.fail("retasks", "expected an array of tables ([[retasks]])")
     out = []
-    for i, item in enumerate(raw):
-        t = _Table(item, root.source, f"retasks[{i}]")
+    for t in _array_of_tables(root, "retasks"):
         if not t.has("t_s"):
             t.fail("t_s", "missing (seconds after the start)")
         t_s = t.num("t_s", 0.0, lo=0.0, hi=duration)
