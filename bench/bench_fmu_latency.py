@@ -32,11 +32,12 @@ from fmu_gateway.monitor import SafetyMonitor  # noqa: E402
 from fmu_gateway.params import FmuParams  # noqa: E402
 from fmu_gateway.scm_port import ScmPort  # noqa: E402
 from fmu_gateway.secoc import SmiAuth  # noqa: E402
-from sim_bridge.api import Allocation, FaultKind  # noqa: E402
+from sim_bridge.api import Allocation  # noqa: E402
 from sim_bridge.fdm import ARM_M, IXX, MASS_KG  # noqa: E402
 from sim_bridge.models import MotorParams  # noqa: E402
 from sim_bridge.smi_node import SmiNode  # noqa: E402
 from sim_bridge.vehicle import Vehicle  # noqa: E402
+from swarm_proto.faults import FaultKind  # noqa: E402
 
 KEY = bytes(range(16))
 DETECT_BUDGET_S, ENFORCE_BUDGET_S = 0.050, 0.100  # paper §V-D

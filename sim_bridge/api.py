@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from swarm_proto.errors import SwarmError
 from swarm_proto.geo import GeoPoint
 from swarm_proto.vehicle import FlightMode
+
+if TYPE_CHECKING:  # the vocabulary lives in swarm_proto.faults; import it from there, not from here
+    from swarm_proto.faults import FaultKind
 
 
 class Allocation(enum.Enum):
@@ -24,31 +27,6 @@ class Allocation(enum.Enum):
 
     HEXA = "hexa"
     HEX_TO_QUAD = "hex_to_quad"
-
-
-class FaultKind(enum.Enum):
-    """Faults the vehicle models can be told to suffer (scenario files and MAV_CMD_INJECT_FAILURE)."""
-
-    MOTOR_EFFICIENCY = "motor_efficiency"  # instance = motor 1..6, magnitude = thrust loss 0..1
-    MOTOR_OFF = "motor_off"  # instance = motor 1..6
-    BATTERY_SAG = "battery_sag"  # magnitude = extra internal resistance factor / capacity loss 0..1
-    GNSS_DEGRADE = "gnss_degrade"  # magnitude = HDOP to reach
-    GNSS_OFF = "gnss_off"
-    RADIO_LOSS = "radio_loss"  # magnitude = packet loss 0..1 (1 = link dead)
-    CLEAR = "clear"  # instance selects which (0 = all)
-    # --- added for the fault-injection campaign (issue 10) ---
-    MOTOR_STUCK = "motor_stuck"  # instance = motor 1..6 turns at magnitude x rpm_max whatever it is told (even off)
-    ESC_STALE = "esc_stale"  # instance = motor 1..6: its ESC telemetry (rpm, current) freezes; the motor is fine
-    BATTERY_CELL_LOSS = "battery_cell_loss"  # instance = cells shorted 1..2: the pack voltage drops by their share
-    SOC_WRONG = "soc_wrong"  # the gauge reports magnitude (0..1) as state of charge from now on (FHA F5)
-    GNSS_BIAS = "gnss_bias"  # the fix drifts at magnitude m/s toward instance x 10 deg (0..35), HDOP unchanged
-    FC_OUTPUT_FROZEN = "fc_output_frozen"  # the flight computer's six motor outputs freeze where they are
-    FC_ALLOC_WRONG = "fc_alloc_wrong"  # instance = motor 1..6: its allocation output is multiplied by magnitude (0..3)
-    FC_OUTPUT_SATURATED = "fc_output_saturated"  # instance = motor 1..6: its output pinned at magnitude x max thrust
-    FC_OUTPUT_INVERTED = "fc_output_inverted"  # the outputs' differential (roll, pitch, yaw torque) part inverted
-    # --- added for correlated detection (issue 13) ---
-    PROP_DAMAGE = "prop_damage"  # instance = motor 1..6, magnitude = lift loss 0..1: the rotor fails while the
-    # motor turns at its commanded rpm, so the ESC reports the commanded rpm (RPM check blind)
 
 
 @dataclass

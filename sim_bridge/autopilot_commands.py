@@ -18,10 +18,11 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_bridge.api import CommandRefused, FaultKind, FlightMode, GeoPoint, VehicleAPI
+from sim_bridge.api import CommandRefused, FlightMode, GeoPoint, VehicleAPI
 from sim_bridge.autopilot_mission import MissionServer
 from sim_bridge.autopilot_params import ParamTable
 from sim_bridge.autopilot_streams import Telemetry
+from swarm_proto.faults import CLEAR_BATTERY, CLEAR_GNSS, CLEAR_RADIO, FaultKind
 from swarm_proto.geo import geo_to_ned
 
 M = mavlink2
@@ -35,8 +36,6 @@ Result = tuple[int, str]
 FORCE_MAGIC = 21196  # PX4/ArduPilot: param2 of COMPONENT_ARM_DISARM forcing a disarm in the air
 INT32_UNSET = 2**31 - 1  # COMMAND_INT x/y "not set"
 DEFAULT_MOTOR_LOSS = 0.4  # thrust loss of an injected WRONG/SLOW motor failure (paper §V-D: 40 %)
-# Vehicle.inject_fault(CLEAR, instance): 1..6 one motor, 7 battery, 8 GNSS, 9 radio (0 would clear all).
-CLEAR_BATTERY, CLEAR_GNSS, CLEAR_RADIO = 7, 8, 9
 DEGRADED_HDOP = 8.0  # HDOP of an injected WRONG GPS failure: above any sane HDOP_MAX
 
 

@@ -26,7 +26,6 @@ from sim_bridge.api import (
     Allocation,
     BatteryState,
     CommandRefused,
-    FaultKind,
     FlightMode,
     GeoPoint,
     GnssState,
@@ -55,6 +54,7 @@ from sim_bridge.models import (
     RadioParams,
 )
 from swarm_proto import geo
+from swarm_proto.faults import FaultKind
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
 K_Q = 0.016  # rotor drag torque per newton of thrust, m (typical for 15-18" props)

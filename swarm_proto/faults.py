@@ -1,12 +1,16 @@
-"""The fault and cause vocabulary shared by the scenario, the world and the FMU.
+"""The fault and cause vocabulary shared by the scenario, the world, the vehicle and the FMU.
 
-- `SwarmFaultKind`: faults the world injects itself (the vehicle's own are `sim_bridge.api.FaultKind`);
-  a scenario file's `kind` is one of the two.
+- `FaultKind`: faults the vehicle's models suffer (`sim_bridge` `Vehicle.inject_fault`, scenario files,
+  MAV_CMD_INJECT_FAILURE); `CLEAR`'s instance names what it clears (`CLEAR_ALL`, a motor 1..6,
+  `CLEAR_BATTERY`, `CLEAR_GNSS`, `CLEAR_RADIO`, `CLEAR_FC`).
+- `SwarmFaultKind`: faults the world injects itself; a scenario file's `kind` is one of the two.
 - `Cause`: why the FMU imposed an action, as written in the `cause` field of an `enforcement` event.
   A cause is one of: a `Cause` member, a fault row name of `fmu_gateway.health.Fault` ("V_CRIT",
   "HB_TIMEOUT", ...), or a motor cause "motor:<n>" (`motor_cause`, parsed by `motor_of`).
 
-Members are `StrEnum`s, so the text on disk (events.jsonl, summaries) is unchanged.
+`SwarmFaultKind` and `Cause` are `StrEnum`s, so the text on disk (events.jsonl, summaries) is unchanged.
+`FaultKind` is a plain `Enum`: the vehicle takes only its members (a bare string is refused, fail closed),
+and what goes on disk is its `.value`.
 """
 
 from __future__ import annotations
@@ -16,6 +20,35 @@ import numbers
 
 MOTORS = 6  # the hexacopter's rotors, numbered 1..6
 MOTOR_PREFIX = "motor:"
+
+
+class FaultKind(enum.Enum):
+    """Faults the vehicle models can be told to suffer (scenario files and MAV_CMD_INJECT_FAILURE)."""
+
+    MOTOR_EFFICIENCY = "motor_efficiency"  # instance = motor 1..6, magnitude = thrust loss 0..1
+    MOTOR_OFF = "motor_off"  # instance = motor 1..6
+    BATTERY_SAG = "battery_sag"  # magnitude = extra internal resistance factor / capacity loss 0..1
+    GNSS_DEGRADE = "gnss_degrade"  # magnitude = HDOP to reach
+    GNSS_OFF = "gnss_off"
+    RADIO_LOSS = "radio_loss"  # magnitude = packet loss 0..1 (1 = link dead)
+    CLEAR = "clear"  # instance selects which (CLEAR_ALL = 0: all)
+    # --- added for the fault-injection campaign (issue 10) ---
+    MOTOR_STUCK = "motor_stuck"  # instance = motor 1..6 turns at magnitude x rpm_max whatever it is told (even off)
+    ESC_STALE = "esc_stale"  # instance = motor 1..6: its ESC telemetry (rpm, current) freezes; the motor is fine
+    BATTERY_CELL_LOSS = "battery_cell_loss"  # instance = cells shorted 1..2: the pack voltage drops by their share
+    SOC_WRONG = "soc_wrong"  # the gauge reports magnitude (0..1) as state of charge from now on (FHA F5)
+    GNSS_BIAS = "gnss_bias"  # the fix drifts at magnitude m/s toward instance x 10 deg (0..35), HDOP unchanged
+    FC_OUTPUT_FROZEN = "fc_output_frozen"  # the flight computer's six motor outputs freeze where they are
+    FC_ALLOC_WRONG = "fc_alloc_wrong"  # instance = motor 1..6: its allocation output is multiplied by magnitude (0..3)
+    FC_OUTPUT_SATURATED = "fc_output_saturated"  # instance = motor 1..6: its output pinned at magnitude x max thrust
+    FC_OUTPUT_INVERTED = "fc_output_inverted"  # the outputs' differential (roll, pitch, yaw torque) part inverted
+    # --- added for correlated detection (issue 13) ---
+    PROP_DAMAGE = "prop_damage"  # instance = motor 1..6, magnitude = lift loss 0..1: the rotor fails while the
+    # motor turns at its commanded rpm, so the ESC reports the commanded rpm (RPM check blind)
+
+
+# FaultKind.CLEAR's instance: what it clears (1..MOTORS: that motor's faults).
+CLEAR_ALL, CLEAR_BATTERY, CLEAR_GNSS, CLEAR_RADIO, CLEAR_FC = 0, 7, 8, 9, 10
 
 
 class SwarmFaultKind(enum.StrEnum):

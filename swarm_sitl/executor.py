@@ -4,7 +4,7 @@ A run's driver implements `ScenarioPort`: how to put a scenario element into ITS
 decides *what* happens *when*: at each fault's `t_s` (simulated) it logs `world/fault_onset` and hands
 the fault to the one port method its kind calls for:
 
-    vehicle fault kinds (sim_bridge.api.FaultKind)  -> port.inject_vehicle_fault(f)
+    vehicle fault kinds (swarm_proto FaultKind)     -> port.inject_vehicle_fault(f)
         radio_loss also                             -> port.set_mesh_loss(f)   (the mesh side, both ways)
     mesh_loss (the mesh only, the vehicle's radio up) -> port.set_mesh_loss(f), and at t_s + duration_s
                                                        port.set_mesh_loss(f with magnitude 0) (restored)

@@ -49,7 +49,7 @@ from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
 from fmu_gateway.scm_port import ScmPort
 from fmu_gateway.secoc import SmiAuth
-from sim_bridge.api import FaultKind, GeoPoint
+from sim_bridge.api import GeoPoint
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.smi_node import SmiNode
 from sim_bridge.vehicle import Vehicle
@@ -57,6 +57,7 @@ from sitl_core import keys as keyfiles
 from sitl_core.clock import SimClock
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
+from swarm_proto.faults import FaultKind
 from swarm_sitl import attacks
 from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.metrics import SafetyWatch, tilt_deg

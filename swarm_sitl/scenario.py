@@ -13,7 +13,7 @@ Public API:
   folder keeps it as scenario.toml.
 - `agent_id(index) -> str` ("A", "B", ..., "Z", "AA", ...) and `agent_index(id) -> int` (0-based).
 - `local_to_geo(origin, north, east) -> (lat, lon)`, `geo_to_local(origin, lat, lon) -> (north, east)`.
-- `FAULT_KINDS`, `VEHICLE_FAULT_KINDS` (= `sim_bridge.api.FaultKind` values), `SWARM_FAULT_KINDS`.
+- `FAULT_KINDS`, `VEHICLE_FAULT_KINDS` (= `swarm_proto.faults.FaultKind` values), `SWARM_FAULT_KINDS`.
 - `ScenarioError(path, field, reason)`: str() is "file: field: reason", one line (control characters escaped).
 - The one validation layer for scenario files and CLI values: `check_number`, `check_integer` (one field),
   `validate_scenario(scenario, source)` (what needs several fields: the grid's size and memory, the RTB
@@ -38,10 +38,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from sim_bridge.api import FaultKind
 from sitl_core.geometry import point_in_polygon
 from swarm_proto.errors import UserError
-from swarm_proto.faults import SwarmFaultKind
+from swarm_proto.faults import FaultKind, SwarmFaultKind
 from swarm_proto.geo import latlon_to_ne, ne_to_latlon
 from swarm_sitl.proximity import RANGES, ProximityParams
 

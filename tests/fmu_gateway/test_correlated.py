@@ -17,7 +17,8 @@ from fmu_rig import Rig
 from fmu_gateway.contracts import Action, ContractState, evaluate_contracts
 from fmu_gateway.health import Fault, HealthDeriver, RotorTorque, Signals
 from fmu_gateway.params import FmuParams
-from sim_bridge.api import Allocation, FaultKind
+from sim_bridge.api import Allocation
+from swarm_proto.faults import FaultKind
 
 P = FmuParams()
 DT = 1.0 / 250.0

@@ -15,7 +15,8 @@ from fmu_rig import Rig
 from fmu_gateway.contracts import Action, ContractState, evaluate_contracts
 from fmu_gateway.health import CmdMon, Fault, HealthReport, HealthVector, RotorTorque, Sigma
 from fmu_gateway.params import FmuParams
-from sim_bridge.api import FaultKind, FlightMode
+from sim_bridge.api import FlightMode
+from swarm_proto.faults import FaultKind
 
 P = FmuParams()
 

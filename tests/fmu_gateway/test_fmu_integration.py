@@ -19,7 +19,8 @@ from fmu_gateway.endpoint import SmiEndpoint
 from fmu_gateway.health import HealthVector, Sigma
 from fmu_gateway.params import FmuParams
 from fmu_gateway.secoc import SmiAuth
-from sim_bridge.api import Allocation, FaultKind, FlightMode
+from sim_bridge.api import Allocation, FlightMode
+from swarm_proto.faults import FaultKind
 
 P = FmuParams()
 

@@ -20,8 +20,8 @@ from fmu_gateway.endpoint import SmiEndpoint
 from fmu_gateway.errors import SmiConfigError
 from fmu_gateway.health import Sigma
 from fmu_gateway.secoc import FV_MAX, SmiAuth, receiver_floor, wallclock_freshness
-from sim_bridge.api import FaultKind
 from sitl_core.mav import MavEndpoint
+from swarm_proto.faults import FaultKind
 
 FMU_PUB = ATTEST_KEY.public_key()
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from test_vehicle import hovering
 
-from sim_bridge.api import FaultKind
 from sim_bridge.models import Gnss, GnssNav, GnssParams, InertialVelocity, NavParams
 from sim_bridge.vehicle import Vehicle
+from swarm_proto.faults import FaultKind
 
 
 def _pair(seed: int) -> tuple[Gnss, Gnss, InertialVelocity, GnssNav]:

@@ -6,10 +6,11 @@ import math
 
 import pytest
 
-from sim_bridge.api import Allocation, FaultKind, FlightMode, GeoPoint
+from sim_bridge.api import Allocation, FlightMode, GeoPoint
 from sim_bridge.control import G
 from sim_bridge.fdm import MASS_KG, HexaFdm
 from sim_bridge.vehicle import Vehicle
+from swarm_proto.faults import FaultKind
 
 HOME = GeoPoint(47.397742, 8.545594, 488.0)
 

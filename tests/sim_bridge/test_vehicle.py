@@ -9,7 +9,6 @@ import pytest
 from sim_bridge.api import (
     Allocation,
     CommandRefused,
-    FaultKind,
     FlightMode,
     GeoPoint,
     MissionItem,
@@ -17,6 +16,7 @@ from sim_bridge.api import (
     VehicleState,
 )
 from sim_bridge.vehicle import DEFAULT_HOME, PARAM_SPECS, Vehicle
+from swarm_proto.faults import FaultKind
 
 
 def hovering(seed: int = 0, alt: float = 10.0) -> Vehicle:

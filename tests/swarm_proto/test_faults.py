@@ -8,9 +8,22 @@ from pathlib import Path
 
 import pytest
 
+import sim_bridge.api
 from fmu_gateway.contracts import _mask_from_cause
-from sim_bridge.api import FaultKind
-from swarm_proto.faults import MOTOR_PREFIX, MOTORS, Cause, SwarmFaultKind, motor_cause, motor_of
+from swarm_proto.faults import (
+    CLEAR_ALL,
+    CLEAR_BATTERY,
+    CLEAR_FC,
+    CLEAR_GNSS,
+    CLEAR_RADIO,
+    MOTOR_PREFIX,
+    MOTORS,
+    Cause,
+    FaultKind,
+    SwarmFaultKind,
+    motor_cause,
+    motor_of,
+)
 from swarm_sitl.scenario import FAULT_KINDS, SWARM_FAULT_KINDS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -37,6 +50,14 @@ def test_scenario_kinds_are_the_vocabulary() -> None:
     assert tuple(k.value for k in SwarmFaultKind) == SWARM_FAULT_KINDS
     assert tuple(k.value for k in FaultKind) + SWARM_FAULT_KINDS == FAULT_KINDS
     assert not {k.value for k in FaultKind} & set(SWARM_FAULT_KINDS)
+
+
+def test_the_vehicle_kinds_have_one_home() -> None:
+    """FaultKind is defined in swarm_proto.faults and nowhere else: the vehicle's surface does not re-export it."""
+    assert FaultKind.__module__ == "swarm_proto.faults"
+    assert not hasattr(sim_bridge.api, "FaultKind")
+    clears = (CLEAR_BATTERY, CLEAR_GNSS, CLEAR_RADIO, CLEAR_FC)
+    assert CLEAR_ALL == 0 and len(set(clears)) == len(clears) and not set(clears) & set(range(1, MOTORS + 1))
 
 
 def test_the_contracts_copy_no_cause_of_the_vocabulary() -> None:

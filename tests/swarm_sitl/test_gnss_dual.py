@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from sim_bridge.api import FaultKind
+from swarm_proto.faults import FaultKind
 from swarm_sitl.classify import Outcome, classify
 from swarm_sitl.harness import ENV_XTRACK_M, Harness, RunSpec
 

@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from sim_bridge.api import FaultKind
 from sim_bridge.vehicle import Vehicle
+from swarm_proto.faults import FaultKind
 from swarm_sitl.classify import Outcome, classify
 from swarm_sitl.harness import (
     POST_S,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.api import FaultKind
+from swarm_proto.faults import FaultKind
 from swarm_sitl.scenario import (
     DEFAULT_SCENARIO,
     FAULT_KINDS,
