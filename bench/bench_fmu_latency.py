@@ -27,16 +27,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fmu_gateway.bus import open_smi_bus  # noqa: E402
 from fmu_gateway.monitor import SafetyMonitor  # noqa: E402
 from fmu_gateway.params import FmuParams  # noqa: E402
 from fmu_gateway.scm_port import ScmPort  # noqa: E402
-from fmu_gateway.secoc import SmiAuth  # noqa: E402
 from sim_bridge.api import Allocation  # noqa: E402
 from sim_bridge.fdm import ARM_M, IXX, MASS_KG  # noqa: E402
 from sim_bridge.models import MotorParams  # noqa: E402
 from sim_bridge.smi_node import SmiNode  # noqa: E402
 from sim_bridge.vehicle import Vehicle  # noqa: E402
+from sitl_core.secoc import SmiAuth  # noqa: E402
+from sitl_core.smi_bus import open_smi_bus  # noqa: E402
 from swarm_proto.faults import FaultKind  # noqa: E402
 
 KEY = bytes(range(16))
@@ -244,12 +244,12 @@ def realtime(n: int, seed: int) -> list[tuple[float, float]]:
 
     from pymavlink.dialects.v20 import common as M
 
-    from fmu_gateway import smi
-    from fmu_gateway.bus import DEFAULT_GROUP
-    from fmu_gateway.endpoint import SmiEndpoint
-    from fmu_gateway.secoc import generate_key_file, load_key, wallclock_freshness
     from sitl_core.links import UdpLink
     from sitl_core.mav import MavEndpoint
+    from sitl_core.secoc import generate_key_file, load_key, wallclock_freshness
+    from sitl_core.smi_bus import DEFAULT_GROUP
+    from sitl_core.smi_endpoint import SmiEndpoint
+    from swarm_proto import smi
 
     out: list[tuple[float, float]] = []
     tmp = Path(tempfile.mkdtemp(prefix="fmu-rt-"))

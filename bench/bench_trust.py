@@ -46,10 +46,10 @@ def part1(n: int) -> None:
 
     from companion.claims import ClaimSigner, ClaimVerifier
     from companion.dialect import load_dialect
-    from fmu_gateway import attestation
-    from fmu_gateway.secoc import SmiAuth
     from sitl_core.links import memory_pair
     from sitl_core.mav import MavEndpoint
+    from sitl_core.secoc import SmiAuth
+    from swarm_proto import attestation
 
     tx, rx = SmiAuth({"smi-core": bytes(16)}, 0), SmiAuth({"smi-core": bytes(16)}, 0)
     tx.bind({0x10: "smi-core"})

@@ -67,7 +67,7 @@ def _agent_index(text: str) -> int:
 def _key(args: argparse.Namespace, kind: str, agent: int, explicit: str | None) -> bytes | None:
     if explicit:
         if kind == "smi-scm":
-            from fmu_gateway.secoc import load_key as load_smi_key
+            from sitl_core.secoc import load_key as load_smi_key
 
             return load_smi_key(explicit)
         return load_key(explicit)
@@ -102,9 +102,9 @@ def _mesh_link(args: argparse.Namespace) -> Any:
 def _smi_port(args: argparse.Namespace, agent: int) -> Any:
     if not args.smi:
         return None
-    from fmu_gateway.bus import open_smi_bus
     from fmu_gateway.scm_port import ScmPort
-    from fmu_gateway.secoc import SmiAuth, receiver_floor, wallclock_freshness
+    from sitl_core.secoc import SmiAuth, receiver_floor, wallclock_freshness
+    from sitl_core.smi_bus import open_smi_bus
 
     key = _key(args, "smi-scm", agent, args.smi_key)
     if key is None:

@@ -10,7 +10,7 @@ agent makes (SWARM_AGENT_STATE, SWARM_BID, SWARM_AWARD, SWARM_COVERAGE, SWARM_TA
 and a receiver takes a claim in agent j's name only if it verifies under j's public key.
 
 Health in J_ij and clearing is never the claim's own σ alone: it is checked against the agent's FMU
-attestation (fmu_gateway.attestation), relayed in SWARM_HEALTH_ATTESTATION. `effective_health` is the
+attestation (swarm_proto.attestation), relayed in SWARM_HEALTH_ATTESTATION. `effective_health` is the
 rule, one place: the worse, component by component, of what the agent claims and what its FMU attested;
 with no fresh attestation the agent is taken as DEGRADED in propulsion. A peer whose claim is better
 than its effective health is out of the market (SwarmCoordinator.distrusted) until the two agree again:
@@ -19,7 +19,7 @@ its bids are neither used nor waited for, so the others reallocate its work as f
 Repeated identical frames (the market re-sends its chunks every step until agreement) are verified
 once, and so is one frame heard by many receivers in one process (lockstep): the verdict of a
 (public key, signed bytes, signature) triple is the same for every receiver, so one cache serves them
-all (`fmu_gateway.attestation.verified`).
+all (`swarm_proto.attestation.verified`).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from typing import Any
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from companion.health import Health, Sigma
-from fmu_gateway.attestation import Attestation, verified
+from swarm_proto.attestation import Attestation, verified
 
 DOMAIN = b"swarm-sitl/mesh-claim/v1\x00"
 SIGNED_CLAIMS = frozenset({"SWARM_AGENT_STATE", "SWARM_BID", "SWARM_AWARD", "SWARM_COVERAGE", "SWARM_TARGET_REPORT"})

@@ -27,7 +27,7 @@ from companion.fsm import FsmState, Role, State
 from companion.health import NOMINAL_HEALTH, Health
 from companion.mission import RELAY, SEARCH, CoverageMap, Mission, build_mission
 from companion.odcas import ReactiveLayer
-from fmu_gateway.attestation import AttestationBook
+from swarm_proto.attestation import AttestationBook
 from swarm_proto.geo import GeoPoint
 
 Event = dict[str, Any]

@@ -19,16 +19,16 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, TextIO
 
-from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.errors import FmuGatewayError
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
-from fmu_gateway.secoc import SmiAuth, load_key, receiver_floor, wallclock_freshness
 from sitl_core import keys
 from sitl_core.cliargs import parse_name_values
 from sitl_core.clock import Pacer
 from sitl_core.links import LinkError
+from sitl_core.secoc import SmiAuth, load_key, receiver_floor, wallclock_freshness
+from sitl_core.smi_bus import open_smi_bus
 
 
 def build_parser() -> argparse.ArgumentParser:

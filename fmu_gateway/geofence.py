@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from fmu_gateway.errors import SmiConfigError
+from swarm_proto.errors import SmiConfigError
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from fmu_gateway.nav_consistency import (
 )
 from fmu_gateway.params import FmuParams
 from swarm_proto import smi as smi_facts
-from swarm_proto.smi import Sigma  # the DBC's SigmaNav/Prop/Comm table, read once (re-exported here)
+from swarm_proto.smi import FCS_RATES, Sigma  # Sigma: the DBC's SigmaNav/Prop/Comm table (re-exported)
 
 
 class Fault(enum.IntFlag):
@@ -188,8 +188,6 @@ VBUS_WINDOW = 64  # motor samples (256 ms at 250 Hz): covers a flight core refre
 
 # The SMI frame whose cycle time (GenMsgCycleTime in smi.dbc, the only place it is written) sets each
 # group's staleness limit.
-FCS_RATES = "FCS_RATES"  # DBC message name (gyro, rate setpoints, ground contact)
-NAV_FRAME = "NAV"  # DBC message name: the navigation solution (geofence containment)
 CYCLE_FRAME = {"motors": "MOTOR_RPM", "battery": "BATTERY", "gnss": "GNSS", "link": "LINK", "fcs": "FCS_STATUS",
                "rates": FCS_RATES, "scm": "SCM_HEARTBEAT"}
 

@@ -24,14 +24,10 @@ from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from fmu_gateway import attestation, nav_consistency, smi
-from fmu_gateway.bus import SmiBus
+from fmu_gateway import nav_consistency
 from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
-from fmu_gateway.endpoint import SmiEndpoint
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.health import (
-    FCS_RATES,
-    NAV_FRAME,
     Fault,
     HealthDeriver,
     HealthReport,
@@ -40,7 +36,12 @@ from fmu_gateway.health import (
     dbc_cycles,
 )
 from fmu_gateway.params import FmuParams
-from fmu_gateway.secoc import SmiAuth
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import SmiBus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import attestation, smi
+from swarm_proto.smi import FCS_RATES
+from swarm_proto.smi import NAV as NAV_FRAME
 
 EventSink = Callable[[dict[str, Any]], None]
 REJECTION_EVENT_PERIOD_S = 1.0  # a flood is reported once a second per reason, counted exactly
@@ -122,7 +123,7 @@ class SafetyMonitor:
         fence: Geofence | None = None,
     ) -> None:
         """`attest_key`: the FMU's own Ed25519 key (agent<i>.fmu-sign.key); with it the monitor signs its
-        health vector for the mesh (fmu_gateway.attestation). `epoch_unix`: unix time of `now` = 0."""
+        health vector for the mesh (swarm_proto.attestation). `epoch_unix`: unix time of `now` = 0."""
         self.agent_id = agent_id
         self.params = params or FmuParams()
         self.params.validate()

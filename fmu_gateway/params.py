@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, fields
 
-from fmu_gateway.errors import SmiConfigError
+from swarm_proto.errors import SmiConfigError
 
 
 @dataclass(frozen=True)

@@ -27,13 +27,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from fmu_gateway import attestation, smi
-from fmu_gateway.bus import SmiBus
 from fmu_gateway.contracts import Action, Supervision
-from fmu_gateway.endpoint import SmiEndpoint
 from fmu_gateway.health import Fault, HealthVector, Sigma
 from fmu_gateway.params import FmuParams
-from fmu_gateway.secoc import SmiAuth
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import SmiBus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import attestation, smi
 
 
 class ScmPort:

@@ -176,10 +176,10 @@ class VehicleProcess:
 
     def _smi_node(self) -> Any:
         # Imported here: the SMI (python-can, SecOC) is only needed when a bus is asked for.
-        from fmu_gateway.bus import open_smi_bus
-        from fmu_gateway.secoc import SmiAuth, receiver_floor, wallclock_freshness
-        from fmu_gateway.secoc import load_key as load_smi_key
         from sim_bridge.smi_node import SmiNode
+        from sitl_core.secoc import SmiAuth, receiver_floor, wallclock_freshness
+        from sitl_core.secoc import load_key as load_smi_key
+        from sitl_core.smi_bus import open_smi_bus
 
         a = self.args
         if not a.smi_key:

@@ -26,14 +26,15 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from fmu_gateway import smi
-from fmu_gateway.bus import SmiBus
-from fmu_gateway.contracts import Action
-from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.health import FCS_RATES, NAV_FRAME
 from fmu_gateway.params import FmuParams
-from fmu_gateway.secoc import SmiAuth
 from sim_bridge.api import Allocation, CommandRefused, FlightMode, VehicleAPI
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import SmiBus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import smi
+from swarm_proto.smi import FCS_RATES
+from swarm_proto.smi import NAV as NAV_FRAME
+from swarm_proto.smi import ModeCmd as Action  # the DBC's ModeCmd (contracts.Action's mode subset)
 
 EventSink = Callable[[dict[str, Any]], None]
 REASSERT_PERIOD_S = 0.25

@@ -41,14 +41,11 @@ from typing import Any
 
 import numpy as np
 
-from fmu_gateway import smi
-from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.gateway import LockFilterGateway
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
 from fmu_gateway.scm_port import ScmPort
-from fmu_gateway.secoc import SmiAuth
 from sim_bridge.api import GeoPoint
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.smi_node import SmiNode
@@ -57,6 +54,9 @@ from sitl_core import keys as keyfiles
 from sitl_core.clock import SimClock
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import open_smi_bus
+from swarm_proto import smi
 from swarm_proto.faults import FaultKind
 from swarm_sitl import attacks
 from swarm_sitl.classify import MIN_SEPARATION_M

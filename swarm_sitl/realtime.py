@@ -33,10 +33,10 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import SwarmConfig
 from companion.mission import build_mission
-from fmu_gateway.bus import DEFAULT_GROUP
 from sim_bridge.api import VehicleState
 from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import KeyMaterialError, key_name
+from sitl_core.smi_bus import DEFAULT_GROUP
 from swarm_sitl.executor import (
     AgentEnd,
     ScenarioExecutor,

@@ -367,7 +367,7 @@ def events_html(events: list[dict[str, Any]], limit: int = 400) -> str:
 
 _HINTS = (
     (".tlog", "MAVLink telemetry: <code>mavlogdump.py FILE</code> or MAVExplorer"),
-    ("smi_", "SMI capture (candump -L format): <code>python -m cantools decode fmu_gateway/smi.dbc &lt; FILE</code>"),
+    ("smi_", "SMI capture (candump -L format): <code>python -m cantools decode swarm_proto/smi.dbc &lt; FILE</code>"),
     ("events.jsonl", "one JSON event per line"),
     ("summary.json", "the machine-readable result (DESIGN.md §5)"),
 )

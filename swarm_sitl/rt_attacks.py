@@ -33,13 +33,13 @@ import numpy as np
 from companion.config import SwarmConfig
 from companion.dialect import load_dialect
 from companion.mesh_hub import control_datagram
-from fmu_gateway import smi
-from fmu_gateway.bus import open_smi_bus
-from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.secoc import SmiAuth, wallclock_freshness
 from sitl_core import keys as keystore
 from sitl_core.links import UdpLink
 from sitl_core.mav import MavEndpoint
+from sitl_core.secoc import SmiAuth, wallclock_freshness
+from sitl_core.smi_bus import open_smi_bus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import smi
 from swarm_sitl.attacks import (
     DEFAULT_ATTACK_S,
     FORGED_FMU_HEALTH,

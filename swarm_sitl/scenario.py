@@ -790,8 +790,8 @@ def _params(t: _Table) -> Params:
         groups[g] = vals
     if groups["fmu"]:
         try:
-            from fmu_gateway.errors import SmiConfigError
             from fmu_gateway.params import FmuParams
+            from swarm_proto.errors import SmiConfigError
         except ImportError:
             pass
         else:

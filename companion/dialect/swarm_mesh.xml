@@ -111,7 +111,7 @@
       <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
     </message>
     <message id="60116" name="SWARM_HEALTH_ATTESTATION">
-      <description>An FMU's signed health vector (fmu_gateway/attestation.py), relayed unchanged by its companion: receivers verify it with that agent's FMU public key and use only attested health in J_ij and clearing.</description>
+      <description>An FMU's signed health vector (swarm_proto/attestation.py), relayed unchanged by its companion: receivers verify it with that agent's FMU public key and use only attested health in J_ij and clearing.</description>
       <field type="uint32_t" name="health_seq">FMU attestation sequence number.</field>
       <field type="uint32_t" name="time_s" units="s">FMU time, seconds since 2015-01-01.</field>
       <field type="uint16_t" name="agent">Agent the FMU belongs to.</field>

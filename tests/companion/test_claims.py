@@ -14,7 +14,7 @@ from companion.claims import (
 )
 from companion.dialect import load_dialect
 from companion.health import Health, Sigma
-from fmu_gateway import attestation
+from swarm_proto import attestation
 
 D = load_dialect()
 KEYS = [Ed25519PrivateKey.from_private_bytes(bytes([i]) * 32) for i in range(3)]

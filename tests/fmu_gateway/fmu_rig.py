@@ -11,14 +11,14 @@ import math
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
 from fmu_gateway.scm_port import ScmPort
-from fmu_gateway.secoc import SmiAuth
 from sim_bridge.smi_node import SmiNode
 from sim_bridge.vehicle import Vehicle
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import open_smi_bus
 
 KEY = bytes(range(16))  # the FMU <-> vehicle boundary (smi-core)
 SCM_KEY = bytes(range(16, 32))  # the FMU <-> SCM boundary (smi-scm)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import can
 
-from fmu_gateway.bus import SmiBus
-from fmu_gateway.localbus import LocalBus
+from sitl_core.localbus import LocalBus
+from sitl_core.smi_bus import SmiBus
 
 
 def _frames() -> list[can.Message]:

@@ -12,14 +12,14 @@ import can
 import pytest
 from fmu_rig import KEY, Rig
 
-from fmu_gateway import smi
-from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.contracts import Action
-from fmu_gateway.endpoint import SmiEndpoint
 from fmu_gateway.health import HealthVector, Sigma
 from fmu_gateway.params import FmuParams
-from fmu_gateway.secoc import SmiAuth
 from sim_bridge.api import Allocation, FlightMode
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import open_smi_bus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import smi
 from swarm_proto.faults import FaultKind
 
 P = FmuParams()

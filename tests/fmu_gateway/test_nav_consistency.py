@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-from fmu_gateway import smi
 from fmu_gateway.contracts import Action, C_nav, ContractState
 from fmu_gateway.health import Fault, HealthDeriver, HealthReport, HealthVector, Sigma, Signals
 from fmu_gateway.monitor import MODULE_FRAMES
@@ -18,6 +17,7 @@ from fmu_gateway.nav_consistency import (
     sigma_ins,
 )
 from fmu_gateway.params import FmuParams
+from swarm_proto import smi
 
 PRM = NavConsistencyParams()
 EPH = 0.48  # HDOP 0.8 x 0.6 m

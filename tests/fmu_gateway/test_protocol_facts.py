@@ -5,12 +5,12 @@ from __future__ import annotations
 import cantools
 
 from companion.health import Sigma as CompanionSigma
-from fmu_gateway import smi
 from fmu_gateway.contracts import Action
 from fmu_gateway.health import CYCLE_FRAME, HealthDeriver, Sigma, dbc_cycles
 from fmu_gateway.params import FmuParams
+from swarm_proto import smi
 
-DB = cantools.database.load_file(str(smi.dbc_path()))
+DB = cantools.database.load_file(str(smi.DBC_PATH))
 
 
 def test_staleness_limits_are_the_dbc_cycle_times() -> None:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from fmu_gateway import secoc
-from fmu_gateway.errors import SmiConfigError
+from sitl_core import secoc
+from swarm_proto.errors import SmiConfigError
 
 KEY = bytes(range(16))
 AUTH_LEN = 10

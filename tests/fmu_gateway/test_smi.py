@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fmu_gateway import smi
-from fmu_gateway.errors import SmiCodecError
+from swarm_proto import smi
+from swarm_proto.errors import SmiCodecError
 
 CODEC = smi.SmiCodec()
 REF = smi.CantoolsCodec(CODEC.db)

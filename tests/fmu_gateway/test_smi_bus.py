@@ -12,11 +12,11 @@ import can
 import cantools
 import pytest
 
-from fmu_gateway import smi
-from fmu_gateway.bus import DEFAULT_GROUP, check_multicast_group, open_smi_bus
-from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.errors import SmiBackendUnavailable, SmiConfigError
-from fmu_gateway.secoc import SmiAuth
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import DEFAULT_GROUP, check_multicast_group, open_smi_bus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import smi
+from swarm_proto.errors import SmiBackendUnavailable, SmiConfigError
 
 KEY = bytes(range(16))
 
@@ -65,7 +65,7 @@ def test_virtual_bus_carries_authenticated_frames_and_capture_decodes(tmp_path: 
     assert fcs.poll(now=1.004)[0][1]["SigmaProp"] == 1
     fmu.close()
     fcs.close()
-    db = cantools.database.load_file(str(smi.dbc_path()))
+    db = cantools.database.load_file(str(smi.DBC_PATH))
     frames = list(can.LogReader(str(cap)))
     assert [f.arbitration_id for f in frames] == [0x110, 0x018]
     assert all(f.is_fd for f in frames)
@@ -102,10 +102,10 @@ def test_udp_multicast_drops_own_frames_in_process() -> None:
 
 SENDER = r"""
 import sys, time
-from fmu_gateway import smi
-from fmu_gateway.bus import open_smi_bus
-from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.secoc import SmiAuth
+from swarm_proto import smi
+from sitl_core.smi_bus import open_smi_bus
+from sitl_core.smi_endpoint import SmiEndpoint
+from sitl_core.secoc import SmiAuth
 url, n = sys.argv[1], int(sys.argv[2])
 ep = SmiEndpoint(open_smi_bus(url), SmiAuth(bytes(range(16)), 0))
 sys.stdin.readline()  # the receiver is listening
@@ -153,7 +153,7 @@ def test_local_bus_delivers_to_peers_only_and_cleans_up() -> None:
     for _ in range(5):
         b.send(0x120, bytes(24), 2.0)
     assert len(c.drain(max_frames=3)) == 3 and len(c.drain()) == 2  # bounded drain keeps the rest
-    from fmu_gateway.localbus import _CHANNELS
+    from sitl_core.localbus import _CHANNELS
 
     for bus in (a, b, c):
         bus.close()

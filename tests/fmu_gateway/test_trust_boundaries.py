@@ -13,14 +13,14 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from fmu_rig import ATTEST_KEY, KEY, SCM_KEY, Rig
 
-from fmu_gateway import attestation, smi
-from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.contracts import Action
-from fmu_gateway.endpoint import SmiEndpoint
-from fmu_gateway.errors import SmiConfigError
 from fmu_gateway.health import Sigma
-from fmu_gateway.secoc import FV_MAX, SmiAuth, receiver_floor, wallclock_freshness
 from sitl_core.mav import MavEndpoint
+from sitl_core.secoc import FV_MAX, SmiAuth, receiver_floor, wallclock_freshness
+from sitl_core.smi_bus import open_smi_bus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import attestation, smi
+from swarm_proto.errors import SmiConfigError
 from swarm_proto.faults import FaultKind
 
 FMU_PUB = ATTEST_KEY.public_key()

@@ -151,7 +151,7 @@ def test_bad_arguments_say_what_is_wrong(argv: list[str], needle: str, capsys: p
 
 
 def test_runs_with_an_smi_bus(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from fmu_gateway.secoc import generate_key_file
+    from sitl_core.secoc import generate_key_file
 
     key = generate_key_file(tmp_path / "smi.key")
     argv = ["--gcs", "none", "--api", "none", "--smi", "virtual://shim-test", "--smi-key", str(key),

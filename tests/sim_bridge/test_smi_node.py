@@ -7,15 +7,15 @@ from collections import Counter
 
 import pytest
 
-from fmu_gateway import smi
-from fmu_gateway.bus import open_smi_bus
 from fmu_gateway.contracts import Action
-from fmu_gateway.endpoint import SmiEndpoint
 from fmu_gateway.params import FmuParams
-from fmu_gateway.secoc import SmiAuth
 from sim_bridge.api import Allocation, FlightMode
 from sim_bridge.smi_node import SmiNode
 from sim_bridge.vehicle import Vehicle
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import open_smi_bus
+from sitl_core.smi_endpoint import SmiEndpoint
+from swarm_proto import smi
 
 KEY = bytes(range(16))
 _ids = itertools.count()

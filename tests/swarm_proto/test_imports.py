@@ -19,28 +19,16 @@ ALLOWED: dict[str, frozenset[str]] = {
     "companion": frozenset({"swarm_proto", "sitl_core"}),  # knows the vehicle through MAVLink only
     "swarm_sitl": frozenset(PACKAGES),  # the launcher wires everything
 }
-# Imports across the rule that are known and due to move (docs/architecture.md "Known exceptions"): the SMI
-# stack (bus, SecOC, SCM port, attestation) is still in fmu_gateway, though the vehicle's SMI node and the
-# SCM speak it too; it moves into swarm_proto together with smi.dbc. A new crossing fails this test, and so
-# does an exception that is no longer needed (delete it here and in the doc).
+# Imports across the rule that are known and due to go (docs/architecture.md "Known exceptions"). The SMI
+# stack itself is below the parts now (swarm_proto.smi + smi.dbc + attestation; sitl_core.smi_bus, localbus,
+# secoc, smi_endpoint). A new crossing fails this test, and so does an exception that is no longer needed
+# (delete it here and in the doc).
 KNOWN_EXCEPTIONS: frozenset[tuple[str, str]] = frozenset({
-    ("companion.__main__", "fmu_gateway.bus"),
-    ("companion.__main__", "fmu_gateway.scm_port"),
-    ("companion.__main__", "fmu_gateway.secoc"),
+    ("companion.__main__", "fmu_gateway.scm_port"),  # the SCM's SMI port decodes into the FMU's HealthVector/Supervision
     ("companion.__main__", "swarm_sitl.scenario"),  # the launcher's scenario file, read by the process main
-    ("companion.claims", "fmu_gateway.attestation"),
-    ("companion.scm_base", "fmu_gateway.attestation"),  # the SCM's AttestationBook (companion/scm_base.py)
     ("companion.mesh", "sim_bridge.models"),  # LockstepMesh's default radio model
-    ("sim_bridge.process", "fmu_gateway.bus"),
     ("sim_bridge.process", "fmu_gateway.params"),  # the vehicle's SMI node on the scenario's FMU parameters
-    ("sim_bridge.process", "fmu_gateway.secoc"),
-    ("sim_bridge.smi_node", "fmu_gateway.bus"),
-    ("sim_bridge.smi_node", "fmu_gateway.contracts"),
-    ("sim_bridge.smi_node", "fmu_gateway.endpoint"),
-    ("sim_bridge.smi_node", "fmu_gateway.health"),
-    ("sim_bridge.smi_node", "fmu_gateway.params"),
-    ("sim_bridge.smi_node", "fmu_gateway.secoc"),
-    ("sim_bridge.smi_node", "fmu_gateway.smi"),
+    ("sim_bridge.smi_node", "fmu_gateway.params"),  # FMU_HB_TIMEOUT: the autopilot's own FMU-silence failsafe
 })
 
 

@@ -1,4 +1,4 @@
-"""The SMI facts have one reader (swarm_proto.smi) and one source (fmu_gateway/smi.dbc): every cycle time
+"""The SMI facts have one reader (swarm_proto.smi) and one source (swarm_proto/smi.dbc): every cycle time
 and VAL_ table is read independently from the DBC here (cantools, straight from the file) and compared
 with what the package hands out and what the code uses (issue 9)."""
 
@@ -8,11 +8,10 @@ import cantools
 from cantools.database.can import Database
 
 from companion.health import Sigma as CompanionSigma
-from fmu_gateway import smi as codec_module
 from fmu_gateway.contracts import Action
-from fmu_gateway.endpoint import default_codec
 from fmu_gateway.health import Sigma as FmuSigma
 from sim_bridge.api import Allocation
+from sitl_core.smi_endpoint import default_codec
 from swarm_proto import smi
 from swarm_proto.vehicle import FlightMode
 
@@ -53,6 +52,6 @@ def test_the_codes_enums_are_the_dbc_tables() -> None:
     assert [a.name.upper() for a in Allocation] == [a.name for a in smi.AllocationCode]
 
 
-def test_the_codec_reads_the_dbc_through_the_package() -> None:
-    assert codec_module.dbc_path() == smi.DBC_PATH
-    assert codec_module.load_database() is smi.database()
+def test_the_codec_reads_the_one_database_of_the_package() -> None:
+    assert smi.SmiCodec().db is smi.database()
+    assert smi.DBC_PATH.parent.name == "swarm_proto"  # shipped with the package (pyproject package-data)

@@ -498,7 +498,7 @@ NEVER_IN_CONTEXT = ["keys/swarm.key", "keys/agent0.link.key", ".venv/bin/python"
                     "companion/_generated/swarm_mesh.py", "swarm_sitl.egg-info/PKG-INFO", "sitl_core/keys/a.key",
                     "swarm_sitl/agent0.smi.key", ".hypothesis/examples/x", "my-notes.txt"]  # fmt: skip
 ALWAYS_IN_CONTEXT = ["pyproject.toml", "sitl_core/links.py", "swarm_sitl/compose.py", "companion/dialect/swarm_mesh.xml",
-                     "fmu_gateway/smi.dbc", "sim_bridge/__init__.py", "scenarios/conops-motor-fault.toml",
+                     "swarm_proto/smi.dbc", "sim_bridge/__init__.py", "scenarios/conops-motor-fault.toml",
                      "docker/entrypoint.sh"]  # fmt: skip
 
 

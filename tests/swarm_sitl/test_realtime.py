@@ -318,7 +318,7 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
 def _link_hb_ages(capture: Path) -> list[float]:
     import can
 
-    from fmu_gateway.smi import SmiCodec
+    from swarm_proto.smi import SmiCodec
 
     codec = SmiCodec()
     lay = codec.layout("LINK")

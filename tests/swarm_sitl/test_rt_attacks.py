@@ -23,13 +23,13 @@ from companion.config import SwarmConfig
 from companion.dialect import load_dialect
 from companion.mesh import open_mesh_link
 from companion.mesh_hub import CONTROL_MAGIC, MeshHub, control_datagram
-from fmu_gateway.bus import DEFAULT_GROUP, open_smi_bus
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.scm_port import ScmPort
-from fmu_gateway.secoc import SmiAuth, wallclock_freshness
 from sitl_core import keys as keystore
 from sitl_core.links import UdpLink
 from sitl_core.mav import SIGNATURE_LEN, MavEndpoint
+from sitl_core.secoc import SmiAuth, wallclock_freshness
+from sitl_core.smi_bus import DEFAULT_GROUP, open_smi_bus
 from swarm_sitl.attacks import FAR_M
 from swarm_sitl.rt_attacks import ROGUE_LINK_ID, RtAttacker
 from swarm_sitl.runfolder import read_summary, validate_summary

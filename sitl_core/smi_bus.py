@@ -3,7 +3,7 @@
 URLs (python-can interface in brackets):
 - ``virtual://<channel>`` [virtual]: in-process, for lockstep; every node of an agent opens the same
   channel (e.g. ``virtual://agent0``).
-- ``local://<channel>`` [fmu_gateway.localbus.LocalBus]: the same in one thread, without virtual's
+- ``local://<channel>`` [sitl_core.localbus.LocalBus]: the same in one thread, without virtual's
   per-receiver deep copies (5-10x cheaper per frame); the lockstep world's choice.
 - ``udpmc://[ff11:…]:PORT`` [udp_multicast]: between processes on one host. The group must be IPv6
   *interface-local* (scope nibble 1, ff11::/16): the kernel loops it back and never transmits it.
@@ -27,8 +27,8 @@ from urllib.parse import parse_qs, urlsplit
 
 import can
 
-from fmu_gateway.errors import SmiBackendUnavailable, SmiConfigError
-from fmu_gateway.localbus import LocalBus
+from sitl_core.localbus import LocalBus
+from swarm_proto.errors import SmiBackendUnavailable, SmiConfigError
 
 DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"  # python-can's group, interface-local scope
 DEFAULT_PORT = 43200

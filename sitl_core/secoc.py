@@ -32,12 +32,10 @@ from typing import Any
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
-from fmu_gateway.errors import SmiConfigError
 from sitl_core.keys import KeyMaterialError, read_key_file, write_secret
+from swarm_proto.errors import SmiConfigError
+from swarm_proto.smi import FV_LEN, MAC_LEN, TRAILER_LEN  # the DBC's SecFreshness and SecMac
 
-FV_LEN = 6
-MAC_LEN = 8
-TRAILER_LEN = FV_LEN + MAC_LEN
 FV_MAX = (1 << (8 * FV_LEN)) - 1
 KEY_LEN = 16
 FRESHNESS_EPOCH_UNIX = 1420070400  # 2015-01-01, the MAVLink signing epoch

@@ -12,10 +12,10 @@ from collections import Counter
 from collections.abc import Callable
 from functools import lru_cache
 
-from fmu_gateway.bus import MAX_DRAIN, SmiBus
-from fmu_gateway.errors import SmiCodecError
-from fmu_gateway.secoc import SmiAuth
-from fmu_gateway.smi import SmiCodec
+from sitl_core.secoc import SmiAuth
+from sitl_core.smi_bus import MAX_DRAIN, SmiBus
+from swarm_proto.errors import SmiCodecError
+from swarm_proto.smi import SmiCodec
 
 RejectCallback = Callable[[str, int], None]  # (reason, can id)
 
