@@ -110,7 +110,7 @@ class MeshHub:
         self._last_due: dict[tuple[int | None, int], float] = {}  # (src, dst) -> last delivery time
         self._seq = 0
         self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0, "unverified": 0,
-                      "control_rejected": 0}
+                      "control_rejected": 0, "node_loss_dropped": 0}  # node_loss_dropped: part of dropped
         self.verifier = SigningVerifier(swarm_key, signing_clock) if swarm_key is not None else None
         self._newest: dict[int, int] = {}  # mesh sysid -> newest verified signing timestamp
         self.control_key = control_key
@@ -234,10 +234,14 @@ class MeshHub:
         """When a genuine frame of `src` reaches `dst` (None: the radio lost it)."""
         d = math.dist(self.pos.get(src or -1, (0, 0, 0)), self.pos.get(dst, (0, 0, 0)))
         p_link, delay = self.link_model(d)
-        keep = (1 - p_link) * (1 - self.extra_loss)
+        radio = (1 - p_link) * (1 - self.extra_loss)
+        keep = radio
         if self.node_loss:
             keep *= (1 - self.node_loss.get(src or -1, 0.0)) * (1 - self.node_loss.get(dst, 0.0))
-        if self.rng.random() >= keep:
+        r = self.rng.random()
+        if r >= keep:
+            if r < radio:  # the radio alone would have carried it: the scenario's node loss took it
+                self.stats["node_loss_dropped"] += 1
             return None
         # A radio link is FIFO: the delay follows the distance, which changes between frames, but a frame
         # never overtakes an earlier one of the same sender to the same receiver (MAVLink signing would

@@ -29,6 +29,7 @@ COPY sitl_core ./sitl_core
 COPY sim_bridge ./sim_bridge
 COPY fmu_gateway ./fmu_gateway
 COPY companion ./companion
+COPY swarm_proto ./swarm_proto
 COPY swarm_sitl ./swarm_sitl
 COPY docker/entrypoint.sh /opt/venv/bin/swarm-sitl-entrypoint
 # Outside /src, so that the dialect is generated into the installed package, not into the sources.

@@ -66,6 +66,26 @@ def _int32_as_float(v: int) -> float:
     return float(struct.unpack("<f", struct.pack("<i", v))[0])
 
 
+def failure_enable_msg(mav: Any, sysid: int) -> Any:
+    """PARAM_SET SYS_FAILURE_EN = 1 (INT32), which gates MAV_CMD_INJECT_FAILURE as in PX4."""
+    return mav.param_set_encode(sysid, 1, b"SYS_FAILURE_EN", _int32_as_float(1), mavlink2.MAV_PARAM_TYPE_INT32)
+
+
+def inject_failure_msg(mav: Any, sysid: int, unit: int, ftype: int, instance: int, extra: float) -> Any:
+    """MAV_CMD_INJECT_FAILURE (420): unit, type, instance; param4 the magnitude (the shim's extension)."""
+    return mav.command_long_encode(sysid, 1, mavlink2.MAV_CMD_INJECT_FAILURE, 0, unit, ftype, instance, extra, 0, 0, 0)
+
+
+def note_reply(tm: Telemetry, m: Any) -> None:
+    """What a vehicle answers the launcher's commands: SYS_FAILURE_EN's value and COMMAND_ACKs to sysid 250."""
+    t = m.get_type()
+    if t == "PARAM_VALUE" and str(m.param_id).rstrip("\x00") == "SYS_FAILURE_EN":
+        tm.failure_injection_enabled = math.isclose(float(m.param_value), _int32_as_float(1)) or \
+            float(m.param_value) == 1.0
+    elif t == "COMMAND_ACK" and getattr(m, "target_system", LAUNCHER_SYSID) == LAUNCHER_SYSID:
+        tm.acks[int(m.command)] = int(m.result)
+
+
 class GcsRelay:
     def __init__(self, vehicle_ports: list[int], gcs_addr: tuple[str, int] | None,
                  on_attitude: Callable[[int, Telemetry], None] | None = None,
@@ -169,11 +189,8 @@ class GcsRelay:
             tm.battery_soc = int(m.battery_remaining) / 100.0
         elif t == "STATUSTEXT":
             tm.texts = (tm.texts + [str(m.text).rstrip("\x00")])[-5:]
-        elif t == "PARAM_VALUE" and str(m.param_id).rstrip("\x00") == "SYS_FAILURE_EN":
-            tm.failure_injection_enabled = math.isclose(float(m.param_value), _int32_as_float(1)) or \
-                float(m.param_value) == 1.0
-        elif t == "COMMAND_ACK" and getattr(m, "target_system", LAUNCHER_SYSID) == LAUNCHER_SYSID:
-            tm.acks[int(m.command)] = int(m.result)
+        else:
+            note_reply(tm, m)
 
     # ------------------------------------------------------------------ the launcher's own commands
     def send(self, i: int, msg: Any) -> bool:
@@ -185,13 +202,11 @@ class GcsRelay:
         return True
 
     def enable_failure_injection(self, i: int, sysid: int) -> bool:
-        return self.send(i, self._mav.param_set_encode(sysid, 1, b"SYS_FAILURE_EN", _int32_as_float(1),
-                                                       mavlink2.MAV_PARAM_TYPE_INT32))
+        return self.send(i, failure_enable_msg(self._mav, sysid))
 
     def inject_failure(self, i: int, sysid: int, unit: int, ftype: int, instance: int, extra: float) -> bool:
         self.telemetry[i].acks.pop(mavlink2.MAV_CMD_INJECT_FAILURE, None)
-        return self.send(i, self._mav.command_long_encode(sysid, 1, mavlink2.MAV_CMD_INJECT_FAILURE, 0, unit, ftype,
-                                                          instance, extra, 0, 0, 0))
+        return self.send(i, inject_failure_msg(self._mav, sysid, unit, ftype, instance, extra))
 
     def close(self) -> None:
         for s in [*self.down, self.up]:

@@ -70,6 +70,13 @@ INJECT = {
     "radio_loss": (M.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL, M.FAILURE_TYPE_OFF),
 }
 SIGNAL_FAULTS = {"scm_crash": signal.SIGKILL, "scm_freeze": signal.SIGSTOP, "agent_loss": signal.SIGKILL}
+# Kinds that change what a companion process itself does; the companion has no such mode, so a run across
+# processes (real time, compose) refuses them rather than fly the scenario without them.
+LOCKSTEP_ONLY = {
+    "lying_companion": "the liar is the companion process itself, which has no lying mode",
+    "lying_position": "the offset is added by the companion process itself, which has no lying mode",
+}
+INJECT_RETRY_WALL_S, INJECT_MAX_TRIES = 0.3, 10  # MAV_CMD_INJECT_FAILURE: resent until a COMMAND_ACK
 SHOWN_EVENTS = {"fault_onset", "detection", "supervisory_applied", "health_change", "agent_lost", "award",
                 "target_found", "process_exit", "crash", "geofence_breach", "fault_injection", "attack_end"}
 
@@ -122,6 +129,52 @@ def ports_from_env() -> Ports:
     if not 0 <= off <= 40000:
         raise ValueError(f"${PORT_OFFSET_ENV}={off}: expected 0..40000")
     return Ports(off)
+
+
+def refuse_lockstep_only(sc: Scenario, source: str, mode: str = "real time") -> None:
+    """ScenarioError (file, field, reason) for the first fault a run across processes cannot play."""
+    from swarm_sitl.scenario import ScenarioError
+
+    for k, f in enumerate(sc.faults):
+        if f.kind in LOCKSTEP_ONLY:
+            raise ScenarioError(source, f"faults[{k}].kind",
+                                f"{f.kind} is lockstep-only (swarm-sitl sim): not in {mode}, {LOCKSTEP_ONLY[f.kind]}")
+
+
+def failure_args(f: FaultSpec) -> tuple[int, int, int, float]:
+    """MAV_CMD_INJECT_FAILURE's (unit, type, instance, param4) for a vehicle fault in INJECT."""
+    unit, ftype = INJECT[f.kind]
+    if f.kind == "radio_loss" and f.magnitude < 1.0:
+        ftype = M.FAILURE_TYPE_WRONG  # the shim's partial loss (50 %)
+    return unit, ftype, f.instance if unit == M.FAILURE_UNIT_SYSTEM_MOTOR else 0, f.magnitude
+
+
+class InjectionRetry:
+    """Vehicle faults as MAV_CMD_INJECT_FAILURE: `send(f)` once, then again every INJECT_RETRY_WALL_S (wall)
+    until `ack(f)` gives the vehicle's result, at most INJECT_MAX_TRIES; each ends in one
+    `world/fault_injection` (result None: never acknowledged). Shared by the launcher and a compose node."""
+
+    def __init__(self, send: Any, ack: Any, emit: Any, speed: float) -> None:
+        self.send, self.ack, self.emit, self.speed = send, ack, emit, speed
+        self.pending: list[tuple[FaultSpec, float, int]] = []  # (f, t_sent, tries)
+
+    def start(self, f: FaultSpec, now: float) -> None:
+        self.send(f)
+        self.pending.append((f, now, 1))
+
+    def step(self, now: float) -> None:
+        keep = []
+        for f, t_sent, tries in self.pending:
+            result = self.ack(f)
+            if result is not None or tries >= INJECT_MAX_TRIES:
+                self.emit(now, f.agent, "fault_injection", kind=f.kind, via="MAV_CMD_INJECT_FAILURE", result=result,
+                          tries=tries)
+            elif now - t_sent >= INJECT_RETRY_WALL_S * self.speed:
+                self.send(f)
+                keep.append((f, now, tries + 1))
+            else:
+                keep.append((f, t_sent, tries))
+        self.pending = keep
 
 
 # ---------------------------------------------------------------------------- process specs
@@ -247,7 +300,7 @@ class RealtimeRun:
         self.relay = self._make_relay()
         self.mission = build_mission(SwarmConfig.from_scenario(sc).mission)
         self.executor = ScenarioExecutor(sc.faults, self)  # this run is the executor's port (the methods below)
-        self.pending: list[tuple[FaultSpec, float, int]] = []  # vehicle faults awaiting an ACK: (f, t_sent, tries)
+        self.injections = InjectionRetry(self._send_failure, self._inject_ack, self.emit, speed)
         self.killed: set[str] = set()  # processes stopped on purpose by a fault
         self.tails = [EventTail(f, f.name.split(".")[1]) for f in
                       (folder.path / "events" / f"{agent_id(i)}.{s}.jsonl" for i in range(self.n)
@@ -255,6 +308,7 @@ class RealtimeRun:
         self.view: dict[str, Any] = {"health": {}, "task": {}, "cells": {}, "recent": []}
         self.cpu: dict[str, float] = {}
         self._enable_tries = [0] * self.n
+        self.failure_enable_tries = 50  # SYS_FAILURE_EN over each GCS link, once per 0.1 s until confirmed
         self.stop_requested = False
         self.echo = False  # print notable events as lines (no dashboard)
         self.epoch_unix = math.inf  # set by start() once every process is ready
@@ -351,10 +405,11 @@ class RealtimeRun:
         if now < 0:
             return
         self.executor.step(now)
-        self._retry_pending(now)
+        self.injections.step(now)
         for i, tm in enumerate(self.relay.telemetry):
-            if tm.heard_wall is not None and not tm.failure_injection_enabled and self._enable_tries[i] < 50:
-                self._enable_tries[i] += 1  # bounded: once per 0.1 s until confirmed, at most 50 times
+            enable = tm.heard_wall is not None and not tm.failure_injection_enabled
+            if enable and self._enable_tries[i] < self.failure_enable_tries:
+                self._enable_tries[i] += 1  # bounded: once per 0.1 s until confirmed
                 self.relay.enable_failure_injection(i, i + 1)
             pos = self._pos(i, tm)
             if pos is not None:
@@ -386,16 +441,16 @@ class RealtimeRun:
         self._remember({"t": t, "agent": agent, "event": event, "source": "world", **fields})
 
     def inject_vehicle_fault(self, f: FaultSpec) -> None:
-        """MAV_CMD_INJECT_FAILURE over the vehicle's GCS link, resent until a COMMAND_ACK (_retry_pending)."""
+        """MAV_CMD_INJECT_FAILURE over the vehicle's GCS link, resent until a COMMAND_ACK (InjectionRetry)."""
         if f.kind not in INJECT:
             self._emit(f.agent, "fault_injection", kind=f.kind, via="none",
                        result="not supported in real time (no MAV_CMD_INJECT_FAILURE unit for it)")
             return
-        self._send_failure(f)
-        self.pending.append((f, self.now(), 1))
+        self.injections.start(f, self.now())
 
     def set_mesh_loss(self, f: FaultSpec) -> None:
-        """radio_loss on the mesh as lockstep's node loss: a hub control datagram for the agent's frames."""
+        """radio_loss's mesh side and mesh_loss (its onset, and its end with magnitude 0) as lockstep's node
+        loss: a hub control datagram for the agent's frames."""
         if self.attacker is None:
             self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result="no mesh hub tap")
             return
@@ -425,26 +480,10 @@ class RealtimeRun:
             self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result=f"error: {exc}")
 
     def _send_failure(self, f: FaultSpec) -> None:
-        unit, ftype = INJECT[f.kind]
-        if f.kind == "radio_loss" and f.magnitude < 1.0:
-            ftype = M.FAILURE_TYPE_WRONG  # the shim's partial loss (50 %)
-        instance = f.instance if unit == M.FAILURE_UNIT_SYSTEM_MOTOR else 0
-        self.relay.inject_failure(f.agent, f.agent + 1, unit, ftype, instance, f.magnitude)
+        self.relay.inject_failure(f.agent, f.agent + 1, *failure_args(f))
 
-    def _retry_pending(self, now: float) -> None:
-        keep = []
-        for f, t_sent, tries in self.pending:
-            result = self.relay.telemetry[f.agent].acks.get(M.MAV_CMD_INJECT_FAILURE)
-            if result is not None:
-                self._emit(f.agent, "fault_injection", kind=f.kind, via="MAV_CMD_INJECT_FAILURE", result=result, tries=tries)
-            elif tries >= 10:
-                self._emit(f.agent, "fault_injection", kind=f.kind, via="MAV_CMD_INJECT_FAILURE", result=None, tries=tries)
-            elif now - t_sent >= 0.3 * self.speed:
-                self._send_failure(f)
-                keep.append((f, now, tries + 1))
-            else:
-                keep.append((f, t_sent, tries))
-        self.pending = keep
+    def _inject_ack(self, f: FaultSpec) -> int | None:
+        return self.relay.telemetry[f.agent].acks.get(M.MAV_CMD_INJECT_FAILURE)
 
     # ------------------------------------------------------------------ processes and events
     def _process_event(self, ev: dict[str, Any]) -> None:
@@ -609,6 +648,7 @@ def run_main(args: argparse.Namespace) -> int:
     from swarm_proto.errors import UserError
 
     sc = scenario_from_args(args)
+    refuse_lockstep_only(sc, args.scenario)
     if not 1 <= sc.agents.count <= MAX_AGENTS:
         raise UserError(f"--agents {sc.agents.count}: real time supports 1..{MAX_AGENTS} (API ports 14540+i stop at 14549)")
     if not 0.05 <= args.speed <= 20:

@@ -8,7 +8,8 @@
 - scm_rogue_setpoint: X's own companion software gone rogue (it holds X's LINK key) streams
   SET_POSITION_TARGET_LOCAL_NED at `magnitude` m/s (30 if not above 1) and to a point 10 km north
   of home, to X's gateway SCM port;
-- radio_loss on the mesh: a hub control datagram ("loss" for X's mesh sysid, the fault's magnitude).
+- radio_loss on the mesh, mesh_loss: a hub control datagram ("loss" for X's mesh sysid, the fault's
+  magnitude; mesh_loss's end is the same with magnitude 0).
 
 "On the mesh" means through the hub's tap (companion.mesh_hub control "tap"): the hub relays what a
 tap sends to every agent without learning an address or position from it, as a radio carries an
@@ -57,7 +58,8 @@ from swarm_sitl.scenario import FaultSpec
 
 MESH_ATTACKS = {"forged_health", "forged_bid", "replay", "mesh_hijack"}
 ATTACKS = MESH_ATTACKS | {"scm_rogue_setpoint", "companion_breakout"}
-TAP_KINDS = MESH_ATTACKS | {"radio_loss"}  # faults that need the hub's control channel
+MESH_LOSS_KINDS = {"radio_loss", "mesh_loss"}  # a hub control "loss" for the agent's mesh sysid
+TAP_KINDS = MESH_ATTACKS | MESH_LOSS_KINDS  # faults that need the hub's control channel
 ROGUE_LINK_ID = 1  # the rogue module signs its own stream (the companion's own is link id 0)
 REPLAY_MIN_AGE_S = 1.0  # replay frames at least this old (wall): the receivers have seen newer ones
 REPLAY_PER_TICK = 8
@@ -127,7 +129,7 @@ class _Running:
 
 
 class RtAttacker:
-    """Plays ATTACKS and the mesh side of radio_loss; `step(now)` from the launcher's loop."""
+    """Plays ATTACKS, mesh_loss and the mesh side of radio_loss; `step(now)` from the launcher's loop."""
 
     def __init__(self, keys_dir: Path, hub_port: int, gw_scm_port: Callable[[int], int],
                  smi_url: Callable[[int], str], pos: Callable[[int], tuple[float, float, float] | None],
@@ -149,7 +151,7 @@ class RtAttacker:
     # ------------------------------------------------------------------ the launcher's side
     def start(self, f: FaultSpec, now: float) -> str:
         """Begin fault `f` at simulated `now`; returns how it is delivered (for world/fault_injection)."""
-        if f.kind == "radio_loss":
+        if f.kind in MESH_LOSS_KINDS:
             self.tap.control(op="loss", sysid=SwarmConfig.mesh_sysid(f.agent), p=f.magnitude)
             return "mesh hub control loss"
         duration = f.duration_s or DEFAULT_ATTACK_S

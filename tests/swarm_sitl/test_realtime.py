@@ -113,6 +113,23 @@ def test_merge_sorts_every_file_by_time_and_names_the_source(tmp_path: Path) -> 
     assert len(folder.events.read_text().splitlines()) == 4
 
 
+@pytest.mark.parametrize(("scenario", "kind"), [("lying-companion", "lying_companion"),
+                                              ("odcas-lying-peer", "lying_position")])
+def test_run_refuses_a_lockstep_only_fault_in_one_line_naming_the_field(scenario: str, kind: str, tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """The companion process has no lying mode: `run` refuses the scenario before anything starts."""
+    from swarm_sitl.cli import main as cli_main
+
+    sc = load_scenario(scenario)
+    k = next(k for k, f in enumerate(sc.faults) if f.kind == kind)
+    rc = cli_main(["run", "--scenario", scenario, "--no-dashboard", "--out", str(tmp_path / "run"),
+                   "--keys", str(tmp_path / "keys")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and len(err) == 1, err
+    assert f"{scenario}: faults[{k}].kind: {kind} is lockstep-only" in err[0], err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "keys").exists()  # nothing started, nothing written
+
+
 def test_shared_start_epoch_holds_time_at_zero_until_the_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
     start = time.time() + 0.4
     monkeypatch.setenv(START_ENV, f"{start:.6f}")

@@ -174,6 +174,24 @@ def test_radio_loss_cuts_that_agent_off_the_mesh_both_ways_and_nobody_else(rig: 
     assert rig.got[0] and rig.got[1]
 
 
+def test_mesh_loss_cuts_that_agent_off_the_mesh_and_its_end_restores_it(rig: Rig) -> None:
+    """mesh_loss in real time: the executor's onset and its end (magnitude 0) as two hub controls."""
+    assert rig.attacker.start(FaultSpec(rig.now(), 1, "mesh_loss", magnitude=1.0, duration_s=1.0), rig.now()) \
+        == "mesh hub control loss"
+    rig.pump(0.3)
+    rig.got = [[], []]
+    dropped = rig.hub.stats["node_loss_dropped"]
+    rig.pump(0.4, talk=True)
+    assert rig.hub.node_loss == {2: 1.0}
+    assert rig.got == [[], []], "frames still crossed agent B's mesh"
+    assert rig.hub.stats["node_loss_dropped"] - dropped >= 2 * 15  # both ways, every tick (20 of 0.4 s)
+    rig.attacker.start(FaultSpec(rig.now(), 1, "mesh_loss", magnitude=0.0, duration_s=1.0), rig.now())
+    rig.pump(0.4, talk=True)
+    assert rig.hub.node_loss == {}
+    assert rig.got[0] and rig.got[1]
+    assert not rig.ended  # a loss is no attack: nothing ticks, nothing to end
+
+
 def test_rogue_setpoints_are_signed_with_the_link_key_on_their_own_stream(rig: Rig) -> None:
     seen: list[Any] = []
     rig.attacker.start(FaultSpec(rig.now(), 0, "scm_rogue_setpoint", magnitude=30.0, duration_s=0.5), rig.now())
