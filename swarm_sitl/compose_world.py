@@ -1,13 +1,14 @@
 """The `world` of a run whose components are not this process's children: containers (docker-compose,
 swarm mode) or processes in other network namespaces. `swarm-sitl node world` (the `gcs-relay` service).
 
-It is `swarm-sitl run`'s launcher (swarm_sitl.realtime.RealtimeRun) without the supervisor: the same
-GCS relay (swarm_sitl.gcs_relay, here bound on every interface, a port per vehicle, listening for the
-ground stations on 14550), the same fault injection (swarm_sitl.executor's one executor, with this
-world as its port: MAV_CMD_INJECT_FAILURE over each vehicle's GCS link, control files for the companions'
-signals), the same ground truth, trajectory, coverage, event merge, summary.json and report.html. What
-differs is how it meets the components, through the runs root they share (compose: `./runs`
-bind-mounted at /runs):
+It is `swarm-sitl run`'s launcher (swarm_sitl.realtime.RealtimeRun) without the supervisor and without
+the faults: the same GCS relay (swarm_sitl.gcs_relay, here bound on every interface, a port per vehicle,
+listening for the ground stations on 14550), the same ground truth, trajectory, coverage, event merge,
+summary.json and report.html. The scenario's faults are not fired from here: each agent's vehicle node
+plays its own agent's through the same executor on the run's clock (swarm_sitl.node_faults) and writes
+its world events to `<run>/events/<A>.world.jsonl`, which this world reads (a silenced companion is not
+waited for) and merges. What differs is how it meets the components, through the runs root they share
+(compose: `./runs` bind-mounted at /runs):
 
     <runs>/.swarm-sitl-session.json   the live world's run folder name; its mtime is refreshed every
                                       second, so a node never joins the session a killed world left
@@ -15,8 +16,8 @@ bind-mounted at /runs):
                                       `<file>.ready.<pid>`; the world writes one epoch into every file
                                       once all are ready), so all clocks share simulated time 0
     <run>/control/<A.companion>       a signal the process is to suffer (scm_crash, agent_loss: SIGKILL;
-                                      scm_freeze: SIGSTOP; SIGTERM: the run ends), which the node reads
-                                      and sends itself
+                                      scm_freeze: SIGSTOP, written by A's vehicle node; SIGTERM: the world
+                                      ends the run), which the node reads and sends itself
     <run>/control/stop                a node stopped from outside (down) asks the world to stop the rest
     <run>/logs/<A.vehicle>.log|.exit.json   each node's output and how it ended
 
@@ -26,9 +27,10 @@ last: it then stops all the other nodes at once), or on its own SIGTERM; it wait
 lines, writes the folder and hands every file to the owner of the runs root, so the host user who
 made `./runs` can read and delete what root in the containers wrote.
 
-Not here: the attacks of swarm_sitl.rt_attacks (they need the mesh hub's tap and each agent's SMI and
-loopback ports, which live in the agents' namespaces): each is logged as a fault_injection with via
-"none" and the reason; radio_loss is injected into the vehicle but not into a mesh (there is no hub).
+Not under compose: the attacks of swarm_sitl.rt_attacks (they need the mesh hub's tap and the launcher's
+sockets) and mesh_loss (no hub): the node logs each as a fault_injection with via "none" and the reason;
+radio_loss is injected into the vehicle but not into a mesh. The lockstep-only kinds (lying_companion,
+lying_position) are refused when the world starts, as by `swarm-sitl run`.
 """
 
 from __future__ import annotations
@@ -44,17 +46,19 @@ from pathlib import Path
 from typing import Any
 
 from swarm_proto.errors import UserError
+from swarm_sitl.executor import ScenarioExecutor
 from swarm_sitl.gcs_relay import GcsRelay
 from swarm_sitl.realtime import (
-    SIGNAL_FAULTS,
+    EventTail,
     RealtimeRun,
     finish,
     launcher_record,
     log_figures,
     ports_from_env,
+    refuse_lockstep_only,
 )
 from swarm_sitl.runfolder import RunFolder
-from swarm_sitl.scenario import FaultSpec, Scenario, agent_id, load_scenario
+from swarm_sitl.scenario import Scenario, agent_id, load_scenario
 
 SESSION = ".swarm-sitl-session.json"
 SESSION_FRESH_S = 5.0  # a session file not refreshed for this long belongs to a world that is gone
@@ -114,6 +118,10 @@ class ComposeWorld(RealtimeRun):
         self.listen, self.bind_host = listen, bind_host  # read by _make_relay, inside RealtimeRun.__init__
         # $SWARM_SITL_PORT_OFFSET as for `swarm-sitl run` (tests beside a live swarm); compose sets none.
         super().__init__(sc, folder, keys=Path("/nonexistent-keys"), ports=ports_from_env(), speed=speed)
+        # The nodes play their own agents' faults (swarm_sitl.node_faults) and enable failure injection.
+        self.executor = ScenarioExecutor((), self)
+        self.failure_enable_tries = 0
+        self.tails += [EventTail(folder.path / "events" / f"{agent_id(i)}.world.jsonl", "world") for i in range(self.n)]
         self.session = runs / SESSION
         self.names = [f"{agent_id(i)}.{p}" for i in range(self.n) for p in PROCESSES]
         (folder.path / "control").mkdir(exist_ok=True)
@@ -201,22 +209,10 @@ class ComposeWorld(RealtimeRun):
             missing = [n for n in missing if not (self._logs() / f"{n}.exit.json").exists()]
         return missing
 
-    # ------------------------------------------------------------------ faults: the executor's port
-    # Vehicle faults as `swarm-sitl run` (MAV_CMD_INJECT_FAILURE over the GCS link, RealtimeRun's method).
-    def silence(self, f: FaultSpec) -> None:
-        """The node of the agent's companion reads its control file and sends itself the signal."""
-        name, sig = f"{agent_id(f.agent)}.companion", SIGNAL_FAULTS[f.kind]
-        self.killed.add(name)
-        _atomic_write(self.folder.path / "control" / name, sig.name)
-        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via=f"{sig.name} to {name} (control file)")
-
-    def start_attack(self, f: FaultSpec) -> None:
-        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none",
-                  result="not supported under compose: the attack needs the mesh hub's tap and the agent's own namespace")
-
-    def set_mesh_loss(self, f: FaultSpec) -> None:
-        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none",
-                  result="not on the mesh under compose (no hub): the vehicle's radio only")
+    def _remember(self, e: dict[str, Any]) -> None:
+        if e["event"] == "fault_injection" and isinstance(e.get("process"), str):
+            self.killed.add(e["process"])  # a node silenced its agent's companion: not an unexpected exit
+        super()._remember(e)
 
     # ------------------------------------------------------------------ outputs
     def process_logs(self) -> dict[str, Path]:
@@ -269,6 +265,7 @@ def _parser() -> argparse.ArgumentParser:
 def world_main(argv: list[str]) -> int:
     a = _parser().parse_args(argv)
     sc = load_scenario(a.scenario)
+    refuse_lockstep_only(sc, a.scenario, "compose")
     runs = Path(a.runs)
     runs.mkdir(parents=True, exist_ok=True)
     owner = runs.stat()

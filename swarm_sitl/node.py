@@ -17,8 +17,10 @@ With `--runs DIR` (the bind-mounted `./runs`) the node joins the run of the `wor
 (swarm_sitl.compose_world): it waits for the world's session, writes its events, tlog (vehicle) and SMI
 capture (FMU) into the run folder under the same names as `swarm-sitl run`, tees its output into
 `logs/<A>.<vehicle|fmu|companion>.log`, starts its clock at the world's start barrier, ends at the
-scenario's duration, and obeys the world's control file for the faults a process suffers (scm_crash,
-scm_freeze, agent_loss). Without it the component runs until stopped and nothing is kept.
+scenario's duration, and obeys the control file for the faults a process suffers (scm_crash,
+scm_freeze, agent_loss). The vehicle node of agent X also plays X's own `[[faults]]` through the one
+scenario executor, on the run's clock (swarm_sitl.node_faults): vehicle faults over its API link, the
+companion's through that control file. Without `--runs` the component runs until stopped and nothing is kept.
 
 Either way the vehicle's and the FMU's notable events (detections, enforcements and their causes, health
 changes, supervisory actions applied or refused, FMU silence) are printed on stdout as JSON lines, so
@@ -57,6 +59,7 @@ ECHOED = {"detection", "enforcement", "health_change", "supervisory_applied", "c
           "rejection", "filter"}
 ECHO_PERIOD_S = 0.25
 CONTROL_PERIOD_S = 0.05
+FAULT_PERIOD_S = 0.02  # the vehicle node's executor of its agent's faults (swarm_sitl.node_faults)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -309,11 +312,17 @@ def node_main(argv: Sequence[str]) -> int:
         os.close(fd)
         events = Path(tmp)
     args += ["--events", str(events)]
-    return _run_component(a.component, args, name, events, run_dir, sc.duration_s / a.speed)
+    faults = None
+    if run_dir is not None and a.component == "sim_bridge":
+        from swarm_sitl.node_faults import NodeFaults
+
+        if NodeFaults.wanted(sc, a.agent):  # this agent's [[faults]], played here on the run's clock
+            faults = NodeFaults(sc, a.agent, run_dir, run_dir / "logs" / f"start.{name}", a.speed, a.api_url)
+    return _run_component(a.component, args, name, events, run_dir, sc.duration_s / a.speed, faults)
 
 
 def _run_component(component: str, args: list[str], name: str, events: Path, run_dir: Path | None,
-                   wall_s: float) -> int:  # fmt: skip
+                   wall_s: float, faults: Any = None) -> int:  # fmt: skip
     stop = threading.Event()
     real_out, real_err = sys.stdout, sys.stderr
     log: TextIO | None = None
@@ -332,6 +341,8 @@ def _run_component(component: str, args: list[str], name: str, events: Path, run
             end()
 
         _every(CONTROL_PERIOD_S, stop, checks)
+        if faults is not None:
+            _every(FAULT_PERIOD_S, stop, faults.step)
     echo = echo_events(events, SOURCE[component], lambda line: print(line, flush=True))
     if component != "companion":
         _every(ECHO_PERIOD_S, stop, echo)
@@ -341,6 +352,8 @@ def _run_component(component: str, args: list[str], name: str, events: Path, run
         return code
     finally:
         stop.set()
+        if faults is not None:
+            faults.close()
         if watch is not None and run_dir is not None:
             if signal.SIGTERM in watch.received() - ordered:
                 request_stop(run_dir, name)  # first, before anything slower: the others stop now too

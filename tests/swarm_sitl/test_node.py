@@ -69,3 +69,95 @@ def test_fmu_node_starts_and_stops_on_sigterm(tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+NODE_FAULTS = """
+[[faults]]
+t_s = 2.0
+agent = "B"
+kind = "motor_efficiency"
+instance = 5
+magnitude = 0.4
+
+[[faults]]
+t_s = 2.5
+agent = "B"
+kind = "scm_crash"
+
+[[faults]]
+t_s = 2.5
+agent = "B"
+kind = "forged_bid"
+
+[[faults]]
+t_s = 1.0
+agent = "A"
+kind = "motor_off"
+instance = 2
+"""
+
+
+def test_the_vehicle_node_plays_its_own_agents_faults_on_a_real_vehicle(tmp_path):
+    """swarm_sitl.node_faults against a real vehicle process: B's motor fault as MAV_CMD_INJECT_FAILURE on
+    its API link (after SYS_FAILURE_EN), its companion's crash through the control file, an attack logged
+    as not played, and A's fault left to A's node. Asserted on the events and the vehicle's answer."""
+    import time
+
+    from swarm_sitl.node_faults import NodeFaults
+    from swarm_sitl.runfolder import read_events
+    from swarm_sitl.scenario import parse_scenario, scenario_to_toml, with_agents
+
+    base = scenario_to_toml(with_agents(load_scenario("conops-motor-fault"), 2)).split("[[faults]]")[0]
+    sc = parse_scenario(base + NODE_FAULTS)
+    port = _free_udp_port()
+    vehicle = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--id", "1", "--api", f"udpin://127.0.0.1:{port}",
+                                "--gcs", "none", "--duration", "120"], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    run = tmp_path / "run"
+    for d in ("events", "control", "logs"):
+        (run / d).mkdir(parents=True)
+    faults = None
+    try:
+        assert vehicle.stdout is not None
+        line = vehicle.stdout.readline()  # "vehicle 1 sysid 2 ready ...": its loop polls the API link now
+        assert "ready" in line, line
+        start = run / "logs" / "start.B.vehicle"
+        start.write_text(f"{time.time():.6f}")
+        faults = NodeFaults(sc, 1, run, start, 1.0, f"udpin://0.0.0.0:{port}")
+        deadline = time.monotonic() + 60.0  # bounded; the end is decided by the events, not a time
+        while time.monotonic() < deadline and (faults.executor.pending or faults.injections.pending):
+            faults.step()
+            time.sleep(0.02)
+    finally:
+        if faults is not None:
+            faults.close()
+        vehicle.terminate()
+        vehicle.wait(30)
+    events = read_events(run / "events" / "B.world.jsonl")
+    assert {e["agent"] for e in events} == {1} and {e["source"] for e in events} == {"world"}
+    onsets = [(e["kind"], e["instance"], e["magnitude"]) for e in events if e["event"] == "fault_onset"]
+    assert onsets == [("motor_efficiency", 5, 0.4), ("scm_crash", 0, 1.0), ("forged_bid", 0, 1.0)]
+    inj = {e["kind"]: e for e in events if e["event"] == "fault_injection"}
+    assert inj["motor_efficiency"]["via"] == "MAV_CMD_INJECT_FAILURE"
+    assert inj["motor_efficiency"]["result"] == 0, inj  # MAV_RESULT_ACCEPTED: the vehicle took it
+    assert inj["scm_crash"]["process"] == "B.companion" and (run / "control" / "B.companion").read_text() == "SIGKILL"
+    assert inj["forged_bid"]["via"] == "none" and "not supported under compose" in inj["forged_bid"]["result"]
+    assert not (run / "events" / "A.world.jsonl").exists()
+
+
+def test_a_vehicle_node_without_a_udpin_api_link_cannot_inject_and_says_so(tmp_path):
+    from swarm_proto.errors import UserError
+    from swarm_sitl.node_faults import VehicleCommand
+
+    with pytest.raises(UserError, match="udpin://HOST:PORT"):
+        VehicleCommand("udpout://127.0.0.1:14541", 2)
+    with pytest.raises(UserError, match="udpin://HOST:PORT"):
+        VehicleCommand(None, 2)
