@@ -61,7 +61,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     MPLBACKEND=Agg
 
 # Every component and the relay import in this image (fails the build, not the first `up`).
-RUN python -B -c "import sim_bridge.process, fmu_gateway.__main__, companion.__main__, swarm_sitl.node, swarm_sitl.compose, swarm_sitl.compose_world, swarm_sitl.report"
+RUN python -B -c "import sim_bridge.process, fmu_gateway.__main__, companion.__main__, swarm_sitl.node, swarm_sitl.node_faults, swarm_sitl.compose, swarm_sitl.compose_world, swarm_sitl.report"
 
 ENTRYPOINT ["/opt/venv/bin/swarm-sitl-entrypoint"]
 CMD ["swarm-sitl", "--help"]

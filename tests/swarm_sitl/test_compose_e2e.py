@@ -1,6 +1,7 @@
 """The compose launch for real: the image built from this tree, 2 agents in 7 containers (docker-compose),
-a pymavlink ground station on the host, the scenario's motor fault injected by the world service, and the
-run folder in a bind-mounted runs directory after `docker-compose down`.
+a pymavlink ground station on the host, the scenario's motor fault on B played by B's own vehicle node
+(the scenario executor inside B's container, on the run's clock), and the run folder in a bind-mounted
+runs directory after `docker-compose down`.
 
 Skipped, with the reason, where no Docker engine answers or docker-compose is missing (CI without
 dockerd). Everything started here is removed in a finally (`down --volumes`); the project name and the
@@ -103,6 +104,13 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
     (fault,) = summary["faults"]
     assert (fault["agent"], fault["kind"]) == (1, "motor_efficiency") and fault["onset_s"] >= FAULT_T_S
     assert fault["detected_s"] is not None and fault["enforced_s"] is not None and fault["contained"], fault
+    # B's own node fired it (its world events), not the world service; the vehicle accepted the command.
+    mine = read_events(run / "events" / "B.world.jsonl")
+    assert [(e["event"], e["kind"]) for e in mine] == [("fault_onset", "motor_efficiency"),
+                                                       ("fault_injection", "motor_efficiency")], mine
+    assert mine[1]["via"] == "MAV_CMD_INJECT_FAILURE" and mine[1]["result"] == 0, mine
+    assert not (run / "events" / "A.world.jsonl").exists()
+    assert not [e for e in read_events(run / "events" / "launcher.world.jsonl") if e["event"].startswith("fault")]
     events = read_events(run / "events.jsonl")
     assert any(e["event"] == "detection" and e["agent"] == 1 and e.get("fault") == "RPM_MISMATCH" for e in events)
     assert any(e["event"] == "supervisory_applied" and e["agent"] == 1 and e["action"] == "DEGRADED_ALLOCATION"
