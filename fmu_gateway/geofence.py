@@ -10,7 +10,7 @@ the fence and the vehicle agree on where its edge is.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from swarm_proto.errors import SmiConfigError
 
@@ -20,6 +20,10 @@ class Geofence:
     polygon: tuple[tuple[float, float], ...]  # (north, east) vertices, any orientation
     alt_min: float = 0.0  # m above home; below it only landing is allowed (the caller's rule)
     alt_max: float = 120.0  # EU open category ceiling
+    # margin()'s last (north, east, alt_rel) and answer: the FMU asks it every tick, about a NAV fix
+    # that changes every 25th. Exact memo (same arguments, same answer), not part of the fence's value.
+    _last_margin: tuple[float, float, float, float] = field(
+        default=(math.nan, math.nan, math.nan, math.nan), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if len(self.polygon) < 3:
@@ -57,6 +61,9 @@ class Geofence:
         """Signed distance (m) to the nearest limit: positive inside (to the nearest edge or the
         ceiling), negative outside; -inf for a non-finite point (fail closed). For the FMU's run-time
         containment: a vehicle drifting towards the edge is seen before it crosses."""
+        last = self._last_margin
+        if north == last[0] and east == last[1] and alt_rel == last[2]:  # never true for a NaN
+            return last[3]
         if not all(math.isfinite(v) for v in (north, east, alt_rel)):
             return -math.inf
         d = math.inf
@@ -68,7 +75,9 @@ class Geofence:
             t = 0.0 if length2 == 0.0 else max(0.0, min(1.0, ((north - an) * en + (east - ae) * ee) / length2))
             d = min(d, math.hypot(north - an - t * en, east - ae - t * ee))
         horizontal = d if self.contains_ne(north, east) else -d
-        return min(horizontal, self.alt_max - alt_rel)  # the floor is where it lands: no limit here
+        m = min(horizontal, self.alt_max - alt_rel)  # the floor is where it lands: no limit here
+        object.__setattr__(self, "_last_margin", (north, east, alt_rel, m))
+        return m
 
     def contains_segment_ne(self, n1: float, e1: float, n2: float, e2: float) -> bool:
         """The whole straight segment (n1, e1) -> (n2, e2) inside the polygon (boundary inclusive).
