@@ -99,7 +99,37 @@ def _pack_v2(msg: Any, dialect: ModuleType, mav: Any, crc_extra: int, payload: b
     return frame
 
 
-_MSG_SHAPE: dict[Any, tuple[bytes, Any, int, bool]] = {}  # message class -> (CRC extra, unpacker, size, no arrays)
+# message class -> (CRC extra, unpacker, size, field plan, positions of char[] fields in the field list); the
+# plan is the unpacked tuple's index of each field in message order, or (start, end) of an array's items
+_MSG_SHAPE: dict[Any, tuple[bytes, Any, int, tuple[Any, ...] | None, tuple[int, ...]]] = {}
+
+
+def _msg_shape(msgtype: Any) -> tuple[bytes, Any, int, tuple[Any, ...] | None, tuple[int, ...]]:
+    """What `_decode_v2` needs of a message class, worked out once: pymavlink's per-frame loops over
+    `orders`/`lengths` (`tip = sum(len_map[:order])`, `isinstance(field, bytes)`) depend on the class only
+    (a char[] field is one struct item 's', always bytes; no other struct code gives bytes)."""
+    unpacker = msgtype.unpacker
+    len_map, order_map = msgtype.lengths, msgtype.orders
+    zero = unpacker.unpack(bytes(unpacker.size))
+    if sum(len_map) == len(len_map):
+        plan = None  # no arrays: field i is item order_map[i]
+        items = [zero[order_map[i]] for i in range(len(zero))]
+    else:
+        steps: list[Any] = []
+        items = []
+        for order in order_map:
+            n = len_map[order]
+            tip = sum(len_map[:order])
+            field = zero[tip]
+            if n == 1 or isinstance(field, bytes):
+                steps.append(tip)
+                items.append(field)
+            else:
+                steps.append((tip, tip + n))
+                items.append(None)
+        plan = tuple(steps)
+    chars = tuple(i for i, v in enumerate(items) if isinstance(v, bytes))
+    return bytes((msgtype.crc_extra,)), unpacker, unpacker.size, plan, chars
 
 
 def _decode_v2(parser: Any, dialect: ModuleType, frame: bytearray) -> Any:
@@ -117,9 +147,8 @@ def _decode_v2(parser: Any, dialect: ModuleType, frame: bytearray) -> Any:
         return dialect.MAVLink_unknown(msg_id, frame)
     shape = _MSG_SHAPE.get(msgtype)
     if shape is None:
-        shape = _MSG_SHAPE[msgtype] = (bytes((msgtype.crc_extra,)), msgtype.unpacker, msgtype.unpacker.size,
-                                       sum(msgtype.lengths) == len(msgtype.lengths))
-    crc_extra, unpacker, csize, no_arrays = shape
+        shape = _MSG_SHAPE[msgtype] = _msg_shape(msgtype)
+    crc_extra, unpacker, csize, plan, chars = shape
     end = len(frame) - 2 - signature_len
     crc = frame[end] | frame[end + 1] << 8
     crc2 = dialect.x25crc(frame[1:end] + crc_extra)
@@ -135,20 +164,13 @@ def _decode_v2(parser: Any, dialect: ModuleType, frame: bytearray) -> Any:
         t = unpacker.unpack(mbuf)
     except struct.error as emsg:
         raise dialect.MAVError(f"Unable to unpack MAVLink payload type={msgtype} payloadLength={len(mbuf)}: {emsg}") from None
-    order_map = msgtype.orders
-    if no_arrays:
+    if plan is None:
+        order_map = msgtype.orders
         tlist = [t[order_map[i]] for i in range(len(t))]
     else:
-        len_map = msgtype.lengths
-        tlist = []
-        for order in order_map:
-            L = len_map[order]
-            tip = sum(len_map[:order])
-            field = t[tip]
-            tlist.append(field if L == 1 or isinstance(field, bytes) else list(t[tip : tip + L]))
-    for i, elem in enumerate(tlist):
-        if isinstance(elem, bytes):
-            tlist[i] = elem.rstrip(b"\x00")
+        tlist = [t[p] if p.__class__ is int else list(t[p[0]:p[1]]) for p in plan]
+    for i in chars:
+        tlist[i] = tlist[i].rstrip(b"\x00")
     try:
         m = msgtype(*tlist)
     except Exception as emsg:
