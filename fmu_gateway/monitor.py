@@ -20,6 +20,7 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from operator import itemgetter
 from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -49,8 +50,8 @@ SAMPLE_TIME_UNIT_S = 1e-4
 FAST_REPEATS = 3  # a changed FMU_SUPERVISORY / FMU_HEALTH goes out in this many consecutive ticks
 MODULE_FRAMES = {smi.MOTOR_RPM, FCS_RATES, NAV_FRAME, smi.BATTERY, smi.GNSS, smi.GNSS_CHANNELS, smi.LINK, smi.SCM_HEARTBEAT,
                  smi.FCS_STATUS}
-_CMD_KEYS = tuple(f"RpmCmd{i}" for i in range(1, 7))
-_MEAS_KEYS = tuple(f"RpmMeas{i}" for i in range(1, 7))
+_CMD_OF = itemgetter(*(f"RpmCmd{i}" for i in range(1, 7)))  # MOTOR_RPM's six commands, in motor order
+_MEAS_OF = itemgetter(*(f"RpmMeas{i}" for i in range(1, 7)))
 
 
 @dataclass
@@ -82,7 +83,7 @@ class FcsView:
     esc_cut: int = 0  # bit i: ESC i+1 without supply
 
 
-@dataclass
+@dataclass(slots=True)
 class _Due:
     cycle: float
     next_t: float = -math.inf
@@ -187,7 +188,7 @@ class SafetyMonitor:
                                                      self.fcs.mode == "AUTO_RTL")
         if self.report.new:
             self._record_detections(now, self.report, changed)
-        if any(d.action is Action.HOLD for d in changed):  # the SCM watchdog fired: a fault of its own
+        if changed and any(d.action is Action.HOLD for d in changed):  # the SCM watchdog fired: a fault of its own
             det = Detection("SCM_LOST", now, self.report.vector.as_list(), [Action.HOLD.name])
             self.detections.append(det)
             self._emit(now, "detection", fault=det.fault, motor=None, health_vector=det.health_vector,
@@ -199,7 +200,8 @@ class SafetyMonitor:
         for d in changed:
             self._emit(now, "enforcement", action=d.action.name, cause=d.cause, phase="commanded",
                        supervision=_sup_dict(self.contracts.supervision))
-        self._confirm_enforcement(now)
+        if self.detections:
+            self._confirm_enforcement(now)
         self._publish(now)
 
     def summary_security(self) -> dict[str, int]:
@@ -212,8 +214,8 @@ class SafetyMonitor:
     def _ingest(self, now: float, name: str, v: dict[str, float]) -> None:
         s = self.signals
         if name == smi.MOTOR_RPM:
-            cmd = [v[k] for k in _CMD_KEYS]
-            meas = [v[k] for k in _MEAS_KEYS]
+            cmd = list(_CMD_OF(v))
+            meas = list(_MEAS_OF(v))
             raw = int(v["SampleTime"])
             dt = None if self._last_sample_raw is None else ((raw - self._last_sample_raw) % 65536) * SAMPLE_TIME_UNIT_S
             self._last_sample_raw, self._last_sample_dt = raw, dt

@@ -601,8 +601,17 @@ class EscTelemetry:
         self._k = k + 2 * n
         z = self._noise
         sr, sc = self.rpm_rel, self.current_rel
-        rpm_m = [w * (1.0 + sr * z[k + i]) for i, w in enumerate(rpm)]
-        cur_m = [c * (1.0 + sc * z[k + n + i]) for i, c in enumerate(current)]
+        if n == 6 and len(current) == 6:  # the hexa, every physics step: the same products, unrolled
+            z0, z1, z2, z3, z4, z5, y0, y1, y2, y3, y4, y5 = z[k:k + 12]
+            w0, w1, w2, w3, w4, w5 = rpm
+            c0, c1, c2, c3, c4, c5 = current
+            rpm_m = [w0 * (1.0 + sr * z0), w1 * (1.0 + sr * z1), w2 * (1.0 + sr * z2), w3 * (1.0 + sr * z3),
+                     w4 * (1.0 + sr * z4), w5 * (1.0 + sr * z5)]
+            cur_m = [c0 * (1.0 + sc * y0), c1 * (1.0 + sc * y1), c2 * (1.0 + sc * y2), c3 * (1.0 + sc * y3),
+                     c4 * (1.0 + sc * y4), c5 * (1.0 + sc * y5)]
+        else:
+            rpm_m = [w * (1.0 + sr * z[k + i]) for i, w in enumerate(rpm)]
+            cur_m = [c * (1.0 + sc * z[k + n + i]) for i, c in enumerate(current)]
         if self.frozen:
             for i, held in self.frozen.items():
                 if held is None:

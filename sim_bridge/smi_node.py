@@ -107,6 +107,8 @@ class SmiNode:
         self._slow = [self._cycles[n] for n in (smi.BATTERY, smi.GNSS, smi.GNSS_CHANNELS, NAV_FRAME, smi.LINK,
                                                 smi.FCS_STATUS) if n != smi.GNSS_CHANNELS or self._channels is not None]
         self._slow_next = -math.inf
+        self._rpm_due = self._cycles[smi.MOTOR_RPM].due  # the two 4 ms frames, checked every step
+        self._rates_due = self._cycles[FCS_RATES].due
 
     def set_link_heartbeat_age(self, age_s: float | None) -> None:
         """Age of the last heartbeat heard over the radio (None = not known); sent in LINK.HbAgeMs."""
@@ -126,7 +128,8 @@ class SmiNode:
                     self._apply(now, values, reassert=False)
         if self.supervision is not None and now - self._last_reassert >= REASSERT_PERIOD_S:
             self._apply(now, self.supervision, reassert=True)
-        self._fmu_watchdog(now)
+        if self.fmu_hb_t is not None and not self.fmu_lost:
+            self._fmu_watchdog(now)
         self._publish(now)
 
     # ------------------------------------------------------------------ supervision
@@ -182,8 +185,11 @@ class SmiNode:
     # ---------------------------------------------------------------------- publish
     def _publish(self, now: float) -> None:
         send, due = self.ep.send, self._cycles
-        if due[smi.MOTOR_RPM].due(now):
-            sample = int(round(now * 10_000)) % 65536
+        rpm_due = self._rpm_due(now)
+        rates_due = self._rates_due(now)
+        if rpm_due or rates_due:
+            sample = int(round(now * 10_000)) % 65536  # both frames' SampleTime: the FMU pairs them
+        if rpm_due:
             if self._telemetry is not None:  # layout order: RpmCmd1..6, RpmMeas1..6, SampleTime, VBus
                 cmd, meas, _, vbus = self._telemetry()
                 self.ep.send_seq(smi.MOTOR_RPM, [*cmd, *meas, sample, vbus], now)
@@ -191,8 +197,7 @@ class SmiNode:
                 st = self.vehicle.state
                 m = st.motors
                 self.ep.send_seq(smi.MOTOR_RPM, [*m.rpm_cmd, *m.rpm_meas, sample, st.battery.voltage_v], now)
-        if due[FCS_RATES].due(now):  # same SampleTime as the MOTOR_RPM of this step: the FMU pairs them
-            sample = int(round(now * 10_000)) % 65536
+        if rates_due:  # same SampleTime as the MOTOR_RPM of this step: the FMU pairs them
             if self._rates is not None:
                 gyro, rate_sp, contact = self._rates()
             else:
