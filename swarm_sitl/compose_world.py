@@ -265,7 +265,7 @@ def _parser() -> argparse.ArgumentParser:
 def world_main(argv: list[str]) -> int:
     a = _parser().parse_args(argv)
     sc = load_scenario(a.scenario)
-    refuse_lockstep_only(sc, a.scenario, "compose")
+    refuse_lockstep_only(sc, "compose")
     runs = Path(a.runs)
     runs.mkdir(parents=True, exist_ok=True)
     owner = runs.stat()

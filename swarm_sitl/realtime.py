@@ -131,13 +131,13 @@ def ports_from_env() -> Ports:
     return Ports(off)
 
 
-def refuse_lockstep_only(sc: Scenario, source: str, mode: str = "real time") -> None:
+def refuse_lockstep_only(sc: Scenario, mode: str = "real time") -> None:
     """ScenarioError (file, field, reason) for the first fault a run across processes cannot play."""
     from swarm_sitl.scenario import ScenarioError
 
     for k, f in enumerate(sc.faults):
         if f.kind in LOCKSTEP_ONLY:
-            raise ScenarioError(source, f"faults[{k}].kind",
+            raise ScenarioError(sc.source, f"faults[{k}].kind",
                                 f"{f.kind} is lockstep-only (swarm-sitl sim): not in {mode}, {LOCKSTEP_ONLY[f.kind]}")
 
 
@@ -648,7 +648,7 @@ def run_main(args: argparse.Namespace) -> int:
     from swarm_proto.errors import UserError
 
     sc = scenario_from_args(args)
-    refuse_lockstep_only(sc, args.scenario)
+    refuse_lockstep_only(sc)
     if not 1 <= sc.agents.count <= MAX_AGENTS:
         raise UserError(f"--agents {sc.agents.count}: real time supports 1..{MAX_AGENTS} (API ports 14540+i stop at 14549)")
     if not 0.05 <= args.speed <= 20:

@@ -126,7 +126,7 @@ def test_run_refuses_a_lockstep_only_fault_in_one_line_naming_the_field(scenario
                    "--keys", str(tmp_path / "keys")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1, err
-    assert f"{scenario}: faults[{k}].kind: {kind} is lockstep-only" in err[0], err
+    assert f"{sc.source}: faults[{k}].kind: {kind} is lockstep-only" in err[0], err
     assert not (tmp_path / "run").exists() and not (tmp_path / "keys").exists()  # nothing started, nothing written
 
 
@@ -370,3 +370,37 @@ def test_sigint_mid_run_stops_every_process_and_still_writes_the_run_folder(tmp_
             os.kill(p["pid"], 0)  # gone, not left behind
     assert (folder / "events.jsonl").stat().st_size > 0 and (folder / "report.html").exists()
     assert (folder / "agent_A.tlog").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_mesh_loss_in_real_time_cuts_the_agents_off_the_hub_and_its_end_restores_them(tmp_path: Path) -> None:
+    """odcas-mesh-blackout (A and B: mesh_loss 1.0 from 14 s for 20 s; C: agent_loss at 15 s) at speed 1,
+    cut at 38 s: the hub's loss set at the onset and cleared at the end, frames dropped for it, and the
+    FMUs see the radio's silence (HB_TIMEOUT, as in lockstep)."""
+    import ast
+
+    off = _offset() + 70
+    proc = _launch(tmp_path, off, "--scenario", "odcas-mesh-blackout", "--duration", "38", "--speed", "1")
+    try:
+        rc = proc.wait(200)
+    finally:
+        _stop(proc)
+    folder = tmp_path / "run"
+    assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
+    events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
+    world = [e for e in events if e["source"] == "world" and e.get("kind") == "mesh_loss"]
+    for agent in (0, 1):
+        mine = [(e["event"], e.get("via"), e.get("p")) for e in world if e["agent"] == agent]
+        assert mine == [("fault_onset", None, None), ("fault_injection", "mesh hub control loss", 1.0),
+                        ("fault_end", None, None), ("fault_injection", "mesh hub control loss", 0.0)], mine
+        onset, end = (next(e["t"] for e in world if e["agent"] == agent and e["event"] == x)
+                      for x in ("fault_onset", "fault_end"))  # fmt: skip
+        assert 14.0 <= onset < end and end >= 34.0
+        assert any(e["event"] == "detection" and e["agent"] == agent and e["source"] == "fmu"
+                   and e.get("fault") == "HB_TIMEOUT" and onset < e["t"] < end for e in events), agent
+    hub = (folder / "logs" / "mesh_hub.log").read_text().splitlines()
+    stats = ast.literal_eval(next(x for x in reversed(hub) if x.startswith("mesh hub stopped:"))
+                             .split(":", 1)[1].split(" control ")[0].strip())  # fmt: skip
+    assert stats["node_loss_dropped"] > 0, stats
+    summary = read_summary(folder)
+    assert {(f["agent"], f["kind"]) for f in summary["faults"]} >= {(0, "mesh_loss"), (1, "mesh_loss"), (2, "agent_loss")}
