@@ -354,7 +354,8 @@ class SafetyMonitor:
             self._attest_seq += 1
             self.attestation = attestation.make(
                 self._attest_key, self.agent_id, (int(vec.nav), int(vec.prop), int(vec.comm)), int(sup.mode),
-                rep.failed_motor, self.signals.soc, self._attest_seq, self._epoch_unix + now)
+                rep.failed_motor, attestation.lower_soc(self.signals.soc, self.health.soc_estimate), self._attest_seq,
+                self._epoch_unix + now)
         att = self.attestation
         if att is not None and (fresh or repeat):
             words = attestation.sig_words(att.signature)

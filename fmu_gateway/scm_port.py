@@ -79,7 +79,8 @@ class ScmPort:
 
     def _status(self, now: float, v: dict[str, float]) -> None:
         vec = HealthVector(Sigma(int(v["SigmaNav"])), Sigma(int(v["SigmaProp"])), Sigma(int(v["SigmaComm"])))
-        self.faults = Fault(int(v["FaultFlags"]) & sum(int(f) for f in Fault))
+        flags = int(v["FaultFlags"]) | int(v["FaultFlagsHi"]) << 16  # rows 0..15 and 16..31
+        self.faults = Fault(flags & sum(int(f) for f in Fault))
         self.failed_motor = int(v["FailedMotor"])
         if vec != self.health:
             self.health_changed_t = now

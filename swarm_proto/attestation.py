@@ -11,6 +11,10 @@ over the mesh (SWARM_HEALTH_ATTESTATION). Every receiver verifies it with that a
 (`agent<i>.fmu-pub.key`); a companion can relay an attestation or withhold it, but cannot make one up,
 change one, or pass one off as another agent's (the agent id is inside the signed body).
 
+SocPct is the FMU's state of charge (FHA F5): the lower of the gauge's report and the FMU's own estimate
+(the charge drawn since the gauge's first report, `lower_soc`), so a gauge stuck high cannot raise it;
+SOC_NOT_AVAILABLE (255) while the FMU has neither. The SCM bids only within it (companion.auction).
+
 Time is the FMU's clock in seconds since the MAVLink signing epoch (2015-01-01); receivers treat an
 attestation older than their `max_age_s` as stale (see `AttestationBook`).
 """
@@ -32,6 +36,7 @@ BODY = struct.Struct("<HBBBBBBIIH")
 SIG_LEN = 64
 EPOCH_UNIX = 1420070400  # 2015-01-01, as MAVLink signing and SMI freshness
 SIG_WORDS = 16  # the signature as 16 little-endian u32 signals (Sig00..Sig15) on the SMI
+SOC_NOT_AVAILABLE = 255  # SocPct when the FMU knows no state of charge (no BATTERY frame yet)
 
 
 @dataclass(frozen=True)
@@ -65,10 +70,16 @@ def make(signer: Ed25519PrivateKey, agent: int, sigmas: tuple[int, int, int], mo
          soc_pct: float | None, seq: int, unix: float) -> Attestation:
     """Sign a health vector at FMU time `unix` (fields saturated into their wire ranges)."""
     t = max(0.0, unix - EPOCH_UNIX)
-    soc = 0 if soc_pct is None or not math.isfinite(soc_pct) else int(min(100, max(0, round(soc_pct))))
+    soc = SOC_NOT_AVAILABLE if soc_pct is None or not math.isfinite(soc_pct) else int(min(100, max(0, round(soc_pct))))
     att = Attestation(agent & 0xFFFF, *sigmas, mode & 0xFF, failed_motor & 0xFF, soc, seq & 0xFFFFFFFF,
                       int(t) & 0xFFFFFFFF, int((t - int(t)) * 1000) % 1000)
     return Attestation(**{**att.__dict__, "signature": signer.sign(DOMAIN + att.body())})
+
+
+def lower_soc(gauge_pct: float, estimate_pct: float) -> float | None:
+    """What the FMU attests as its state of charge: the lower of the finite ones, None when neither is."""
+    known = [x for x in (gauge_pct, estimate_pct) if math.isfinite(x)]
+    return min(known) if known else None
 
 
 def verify(att: Attestation, public: Ed25519PublicKey) -> bool:
