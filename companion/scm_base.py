@@ -31,6 +31,7 @@ from swarm_proto.attestation import AttestationBook
 from swarm_proto.geo import GeoPoint
 
 Event = dict[str, Any]
+ATTEST_MAX_AGE_S = 1.0  # own attestation taken as current this long (as AttestationBook's default)
 
 
 @dataclass
@@ -151,6 +152,11 @@ class ScmBase:
         self.attested = AttestationBook(fmu_keys) if fmu_keys is not None else None
         self._epoch_unix = epoch_unix
         self._relayed: Any = None  # the last own attestation put on the mesh
+        # FHA F5: with an FMU (an SMI port) the bids go only as far as the charge it attests (never the
+        # vehicle's gauge); `_soc_bid` is the attested SoC this epoch's bids were made with.
+        self.soc_required = smi is not None
+        self._soc_bid: float | None = None
+        self._soc_short_epoch = -1  # the epoch re-opened because the bundle outgrew the attested charge
         self.distrusted: set[int] = set()  # peers whose claimed health contradicts their FMU's attestation
         self._chain_reject()
 
@@ -258,6 +264,20 @@ class ScmBase:
         if self.telemetry.home is not None:
             return self.telemetry.home
         return self.config.homes.get(self.agent_id, (0.0, 0.0))
+
+    def attested_soc(self, now: float) -> float | None:
+        """Own state of charge (%) as this agent's FMU attests it: from the verified book when the FMU keys
+        are known (the one the peers judge), else as the SMI port holds it; None when there is none within
+        the book's max age (ATTEST_MAX_AGE_S without one) or it carries no charge (SocPct over 100)."""
+        if self.smi is None:
+            return None
+        t = self._epoch_unix + now
+        att = (self.attested.current(self.agent_id, t) if self.attested is not None
+               else getattr(self.smi, "attestation", None))
+        if att is None or not t - att.unix <= ATTEST_MAX_AGE_S:
+            return None
+        soc = int(att.soc_pct)
+        return float(soc) if 0 <= soc <= 100 else None
 
     def _able(self) -> bool:
         """Can this agent fly tasks? Not when the FMU (or a GCS) has taken it home or down."""

@@ -9,12 +9,16 @@ targets its camera model detects.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+from dataclasses import replace
 
 from companion import wire
-from companion.auction import AwardChunk, BidChunk, PeerView, Snapshot
+from companion.auction import AwardChunk, BidChunk, PeerView, Snapshot, charge_allows
 from companion.fsm import Role, State
-from companion.mission import RELAY, detect
+from companion.mission import RELAY, SEARCH, detect
 from companion.scm_mesh import ScmMesh
+
+SOC_REBID_RISE = 5.0  # % : an attested charge this much above the one bid on re-opens the market
 
 
 class ScmTasking(ScmMesh):
@@ -33,16 +37,23 @@ class ScmTasking(ScmMesh):
             return
         if not self._first_trigger_done:
             everyone = set(self.config.agents) <= self.alive()
-            if not everyone and now - (self._t0 or 0.0) < self.config.roster_grace_s:
+            charged = not self.soc_required or self.attested_soc(now) is not None  # bids need the charge
+            if not (everyone and charged) and now - (self._t0 or 0.0) < self.config.roster_grace_s:
                 return
             self._first_trigger_done = True
             if self.market.epoch == 0:
                 self.market.trigger("mission start")
+        soc = self.attested_soc(now) if self.soc_required else None
+
         def snap() -> Snapshot:  # built only when the market opens or joins an epoch
             pos = self._position()
+            entries, work = self._resume()
+            self._soc_bid = soc
             return Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission),
-                            self._entries(), self._able())
+                            entries, self._able(), soc, self.soc_required, work)
 
+        if self.soc_required:
+            self._charge_triggers(soc)
         if self._bundle_done_with_work_left():
             # Our bundle is done while sectors remain: re-auction so that idle hands take them.
             self._done_epoch = self.market.epoch
@@ -60,14 +71,41 @@ class ScmTasking(ScmMesh):
             else:
                 self._send_claim(wire.encode_award(self.mesh.mav, msg))
 
+    def _charge_triggers(self, soc: float | None) -> None:
+        """Re-open the market when the attested charge changes what this agent may bid: it arrived after
+        bids made without one, or the bundle it holds no longer fits in it (its work goes to others)."""
+        if self.market.epoch == 0:
+            return
+        if soc is not None and (self._soc_bid is None or soc >= self._soc_bid + SOC_REBID_RISE):
+            self.market.trigger("attested SoC")  # bids made without it, or on a charge since corrected up
+            return
+        if soc is None or self._soc_short_epoch == self.market.epoch or not self._able():
+            return
+        pos = self._position()
+        entries, work = self._resume(self.bundle)
+        p = self.market.params
+        for t in self.bundle:
+            task = self.mission.tasks[t]
+            task = replace(task, entry=entries.get(t, task.entry), work_m=work.get(t, task.work_m))
+            if not charge_allows(p, (pos[0], pos[1]), soc, task):
+                self._soc_short_epoch = self.market.epoch
+                self.market.trigger(f"attested SoC {soc:.0f} % short for task {t}")
+                return
+
     # ------------------------------------------------------------------ mission
-    def _entries(self) -> dict[int, tuple[float, float]]:
-        out = {}
-        for t in self.mission.search_task_ids():
-            nxt = next((c for c in self.mission.tasks[t].cells if not self.coverage.bits[c]), None)
-            if nxt is not None:
-                out[t] = self.mission.grid.centres[nxt]
-        return out
+    def _resume(self, tasks: Iterable[int] | None = None) -> tuple[dict[int, tuple[float, float]], dict[int, float]]:
+        """Per search task with cells left (of `tasks`, default all): where its work resumes (the next
+        unsearched cell) and the sweep left from there (its length pro rata of the cells left)."""
+        entries, work = {}, {}
+        for t in self.mission.search_task_ids() if tasks is None else tasks:
+            task = self.mission.tasks[t]
+            if task.kind != SEARCH:
+                continue
+            left = [c for c in task.cells if not self.coverage.bits[c]]
+            if left:
+                entries[t] = self.mission.grid.centres[left[0]]
+                work[t] = task.work_m * len(left) / len(task.cells)
+        return entries, work
 
     def _goal(self, role: Role) -> tuple[float, float] | None:
         if role == Role.RELAY:

@@ -9,14 +9,18 @@ from companion.auction import (
     INF,
     AuctionParams,
     Bid,
+    BidChunk,
     Market,
     PeerView,
     Snapshot,
     bids_for,
+    charge_allows,
     clear_market,
     cost,
     penalty,
+    soc_needed,
 )
+from companion.fsm import FsmParams
 from companion.health import Health, Sigma
 from companion.mission import RELAY, SEARCH, MissionSpec, Task, build_mission
 
@@ -34,6 +38,44 @@ def test_cost_function_eq_9_10() -> None:
     assert cost(P, (3.0, 4.0), DEG, RELAY_T) == pytest.approx(5.0 + 50.0)  # finite relay penalty
     assert penalty(NOM, RELAY, 50.0) == 0.0
     assert bids_for(3, 1, {0: SEARCH_T, 1000: RELAY_T}, (0, 0), FAIL, 0, P)[0].costs == ()  # FAILED abstains
+
+
+def _bid_tasks(chunks: list[BidChunk]) -> list[int]:
+    return [t for ch in chunks for t, _ in ch.costs]
+
+
+def test_bids_go_only_as_far_as_the_attested_charge() -> None:
+    near, far = Task(0, SEARCH, (50.0, 0.0), 100.0), Task(1, SEARCH, (600.0, 0.0), 100.0)
+    tasks = {0: near, 1: far, 1000: RELAY_T}
+    assert soc_needed(P, (0.0, 0.0), far) == pytest.approx(P.soc_per_m * 700.0)  # 21 %
+    # 40 % attested: 15 % above the reserve carries 500 m, the near sector (150 m) and the relay, not the far one
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=40.0, soc_required=True)) == [0, 1000]
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=96.0, soc_required=True)) == [0, 1, 1000]
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=24.0, soc_required=True)) == []
+    # the costs themselves stay Eq. 9-10: the charge decides what is bid, not what it costs
+    with_soc = bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=96.0, soc_required=True)
+    assert with_soc[0].costs == bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P)[0].costs
+    # the sweep left counts, not the whole sector: 40 % carries the far sector's last 50 m from nearby
+    assert _bid_tasks(bids_for(0, 1, {1: far}, (560.0, 0.0), NOM, 0, P, soc_pct=40.0, soc_required=True,
+                               work_left={1: 50.0})) == [1]
+    assert _bid_tasks(bids_for(0, 1, {1: far}, (560.0, 0.0), NOM, 0, P, soc_pct=26.0, soc_required=True,
+                               work_left={1: 50.0})) == []
+
+
+def test_without_an_attested_charge_no_new_work_only_what_it_holds() -> None:
+    tasks = {0: Task(0, SEARCH, (50.0, 0.0), 100.0), 1: Task(1, SEARCH, (60.0, 0.0), 100.0), 1000: RELAY_T}
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_required=True)) == []
+    held = {0: 0, 1: 2, 1000: 3}
+    assert _bid_tasks(bids_for(0, 2, tasks, (0.0, 0.0), NOM, 0, P, held=held, soc_required=True)) == [0]
+    for bad in (math.nan, math.inf, -1.0, 101.0):  # an impossible charge allows nothing, held or not
+        assert not charge_allows(P, (0.0, 0.0), bad, tasks[0])
+        assert _bid_tasks(bids_for(0, 2, tasks, (0.0, 0.0), NOM, 0, P, held=held, soc_pct=bad, soc_required=True)) == []
+    # coordination-only rigs (no FMU, no attestation) bid as before
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P)) == [0, 1, 1000]
+
+
+def test_the_bid_reserve_is_the_charge_the_fsm_turns_home_at() -> None:
+    assert AuctionParams().soc_reserve_pct == pytest.approx(100.0 * FsmParams().battery_return)
 
 
 def _bid(agent: int, tasks: dict[int, Task], pos: tuple[float, float], health: Health = NOM) -> Bid:
@@ -128,7 +170,7 @@ def test_markets_converge_to_one_assignment_under_loss(loss: float) -> None:
         markets, agreed = _run_markets(8, loss, seed)
         assert agreed < 2.0, f"no agreement (loss {loss}, seed {seed})"
         a = markets[0].assignment
-        assert all(mk.assignment == a for mk in markets)
+        assert a is not None and all(mk.assignment == a for mk in markets)
         w = a.winners()
         assert len(w) == len(set(w))  # conflict-free
         assert 7 not in [ag for t, ag in w.items() if t < 1000]  # degraded agent holds no search sector
