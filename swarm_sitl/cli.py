@@ -104,6 +104,7 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("separation", help="the strategic / reactive / both separation study over N seeded "
                        "encounter runs (issue 13): table, plot, report.html")
     p.add_argument("--seeds", type=int, default=5, help="seeds per scenario and mode (the lead's study: 100)")
+    p.add_argument("--seeds-none", type=int, help="seeds for the `none` baseline (default: --seeds; at most that)")
     p.add_argument("--first-seed", type=int, default=1)
     p.add_argument("--scenario", action="append", help="encounter scenario (repeatable; default odcas-head-on, "
                    "odcas-crossing)")

@@ -105,12 +105,13 @@ def key_loader(keys_dir: str | Path, agents: int) -> Callable[[str, int | None],
 def run_lockstep(scenario: Scenario, out: str | Path | None = None, keys_dir: str | Path = "keys",
                  progress: Callable[[float], None] | None = None, report: bool = True,
                  capture: bool = True, stop: Callable[[], str | None] | None = None,
-                 workers: int = 1) -> dict[str, Any]:
+                 workers: int = 1, until: Callable[[float, Any], bool] | None = None) -> dict[str, Any]:
     """Fly `scenario` in lockstep; write the run folder; return summary.json's content (+ "_folder").
 
     `workers`: processes the agents step in (1: this one; the result is the same for any number).
 
-    `stop()` is asked every simulated second: a reason ends the run there, with `"complete": false`.
+    `stop()` is asked every simulated second: a reason ends the run there, with `"complete": false`;
+    `until(now, snaps)` too (`World.run`): True ends it there, complete (an end condition on simulated state).
     A write error raises RunAborted after the incomplete summary is written; any other exception is
     raised as it is, after the same."""
     from swarm_sitl.world import World
@@ -137,7 +138,7 @@ def run_lockstep(scenario: Scenario, out: str | Path | None = None, keys_dir: st
     try:
         world = World(scenario, folder, keys, capture=capture, workers=workers)
         check_stop()
-        wall = world.run(progress=each_second)
+        wall = world.run(progress=each_second, until=until)
     except _Stopped as e:
         reason = e.reason
     except KeyboardInterrupt as e:

@@ -12,6 +12,12 @@ A seed varies, besides the scenario's own seed (sensor noise, mesh draws): each 
 (±`JITTER_M`), its time after the start (±`JITTER_T_S`) and altitude (±`JITTER_ALT_M`), the wind
 (±`WIND_MS` per axis, which changes ground speeds) and the proximity sensor's noise, dropout and latency
 (`SENSOR_SPREAD`). Collisions: a run whose closest approach is below `classify.MIN_SEPARATION_M`.
+
+Cost (issue 13: the table over >= 100 seeds must fit in ~2 h on two cores): a run ends at the first
+simulated second its encounters are over (`EncounterOver`, on the agents' ground truth: every agent has
+settled), at most `STUDY_DURATION_S` in; `none` (the baseline that only shows the encounter happens) may
+fly fewer seeds (`--seeds-none`); and the study resumes: a (scenario, mode, seed) whose folder holds a
+complete summary.json is not flown again (the CPU it took is kept beside it, in study.json).
 """
 
 from __future__ import annotations
@@ -22,8 +28,9 @@ import html
 import json
 import math
 import os
+import shutil
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -37,8 +44,10 @@ SCENARIOS = ("odcas-head-on", "odcas-crossing", "odcas-lying-peer", "odcas-mass-
 MODES: dict[str, tuple[bool, bool]] = {  # name -> (strategic, reactive)
     "none": (False, False), "strategic": (True, False), "reactive": (False, True), "both": (True, True),
 }  # fmt: skip
-STUDY_DURATION_S = 40.0  # simulated seconds flown per run (with the speed envelope the encounters are over by ~32 s)
-STUDY_DURATION_BY_SCENARIO = {"odcas-mass-rtb": 60.0}  # the return starts at 30 s: the whole run
+STUDY_DURATION_S = 40.0  # at most this many simulated seconds per run (EncounterOver ends most runs earlier)
+STUDY_DURATION_BY_SCENARIO = {"odcas-mass-rtb": 60.0}  # the whole file: the return, the descents, the landings
+SETTLED_MS = 0.5  # ground speed under which a flying agent has settled (hovering: wind and noise stay below it)
+ARRIVED_M = 3.0  # a re-tasked agent has arrived within this of its last re-tasking point (horizontally)
 JITTER_M = 2.0  # sd of each re-tasking point's north/east, clipped at 2.5 sd
 JITTER_T_S = 0.3  # re-tasking times after the start: uniform ±
 JITTER_ALT_M = 0.5  # re-tasking altitudes: uniform ±
@@ -66,24 +75,88 @@ def variant(sc: Scenario, mode: str, seed: int) -> Scenario:
     )  # fmt: skip
 
 
+class EncounterOver:
+    """The study's end condition, `until(now, snaps)` of `World.run` (simulated state only: the agents'
+    ground-truth snaps). True once the scenario's last re-tasking is behind and every agent has settled:
+    crashed, landed after it flew, or, its ground speed under SETTLED_MS, a companion that stopped (agent
+    loss) or a re-tasked agent within ARRIVED_M of its last re-tasking point. An agent still waiting
+    abeam, flying or searching keeps the run going; from there on nothing in these scenarios moves again,
+    so the closest approach, τ_OD and the activations are those of the whole file."""
+
+    def __init__(self, sc: Scenario) -> None:
+        self.after = max((r.t_s for r in sc.retasks), default=0.0)
+        self.point = {r.agent: r.to for r in sorted(sc.retasks, key=lambda r: r.t_s)}  # the last one wins
+        self.flown: set[int] = set()
+
+    def __call__(self, now: float, snaps: Sequence[Any]) -> bool:
+        for s in snaps:
+            if s is not None and not s.landed:
+                self.flown.add(s.agent)
+        if now <= self.after or any(s is None for s in snaps):
+            return False
+        return all(self._settled(s) for s in snaps)
+
+    def _settled(self, s: Any) -> bool:
+        if s.crashed or (s.landed and s.agent in self.flown):
+            return True
+        if not math.hypot(s.vel[0], s.vel[1]) < SETTLED_MS or s.landed:
+            return False
+        if not s.scm_running:
+            return True
+        to = self.point.get(s.agent)
+        return to is not None and math.hypot(s.pos[0] - to[0], s.pos[1] - to[1]) < ARRIVED_M
+
+
+def done(folder: Path) -> bool:
+    """A run of the study that need not be flown again: its folder holds a complete summary.json."""
+    try:
+        return bool(json.loads((folder / "summary.json").read_text()).get("complete"))
+    except (OSError, ValueError):
+        return False
+
+
 def _one(job: tuple[Scenario, str, str]) -> tuple[str, float]:
-    """One run in a pool worker: its folder and the CPU seconds it took (this process's)."""
+    """One run in a pool worker: its folder and the CPU seconds it took (this process's), also written to
+    the folder's study.json (a resumed study keeps it)."""
     from swarm_sitl.runner import run_lockstep
 
     sc, out, keys = job
+    shutil.rmtree(out, ignore_errors=True)  # an interrupted run's leftovers
     t0 = time.process_time()
-    s = run_lockstep(sc, out=out, keys_dir=keys, report=False, capture=False, workers=1)
-    return str(s["_folder"]), time.process_time() - t0
+    s = run_lockstep(sc, out=out, keys_dir=keys, report=False, capture=False, workers=1, until=EncounterOver(sc))
+    cpu = time.process_time() - t0
+    (Path(s["_folder"]) / "study.json").write_text(json.dumps({"cpu_s": round(cpu, 3)}) + "\n")
+    return str(s["_folder"]), cpu
 
 
-def run_study(scenarios: Sequence[str], modes: Sequence[str], seeds: Iterable[int], out: Path, workers: int,
-              keys: Path | None = None) -> list[dict[str, Any]]:
-    """Fly every (scenario, mode, seed); return the table's rows (`table_from_runs` over the folders)."""
+def plan(scenarios: Sequence[str], modes: Sequence[str], seeds: Sequence[int], out: Path,
+         seeds_none: Sequence[int] | None = None) -> tuple[list[tuple[str, str, int, Path]], int]:
+    """The (scenario, mode, seed, folder) still to fly, the longest first (mass RTB: 4 agents), and how
+    many are already done (`done`). `none` flies `seeds_none` (default: `seeds`)."""
+    todo, skipped = [], 0
+    for s in scenarios:
+        for m in modes:
+            for k in (seeds_none if m == "none" and seeds_none is not None else seeds):
+                folder = out / "runs" / s / m / f"seed-{k}"
+                if done(folder):
+                    skipped += 1
+                else:
+                    todo.append((s, m, k, folder))
+    todo.sort(key=lambda j: j[0] != "odcas-mass-rtb")  # stable: the pool's last runs are the short ones
+    return todo, skipped
+
+
+def run_study(scenarios: Sequence[str], modes: Sequence[str], seeds: Sequence[int], out: Path, workers: int,
+              keys: Path | None = None, seeds_none: Sequence[int] | None = None) -> list[dict[str, Any]]:
+    """Fly every (scenario, mode, seed) not yet done (`plan`); return the table's rows (`table_from_runs`
+    over every folder under out/runs, the ones of an earlier, interrupted study included)."""
     out.mkdir(parents=True, exist_ok=True)
     keys = keys or out / "keys"
     base = {name: load_scenario(name) for name in scenarios}
-    jobs = [(variant(base[s], m, k), str(out / "runs" / s / m / f"seed-{k}"), str(keys))
-            for s in scenarios for m in modes for k in seeds]
+    todo, skipped = plan(scenarios, modes, seeds, out, seeds_none)
+    if skipped:
+        print(f"{skipped} runs already complete under {out / 'runs'}: not flown again; {len(todo)} to fly")
+    jobs = [(variant(base[s], m, k), str(folder), str(keys)) for s, m, k, folder in todo]
     from swarm_sitl.runner import key_loader
 
     key_loader(keys, max(sc.agents.count for sc in base.values()))  # generate the keys once, here, not in each worker
@@ -102,6 +175,8 @@ def read_runs(root: Path, cpu: dict[str, float] | None = None) -> list[dict[str,
     runs = []
     for f in sorted(root.glob("*/*/seed-*/summary.json")):
         s = json.loads(f.read_text())
+        if str(f.parent) not in (cpu or {}) and (f.parent / "study.json").is_file():
+            cpu = {**(cpu or {}), str(f.parent): float(json.loads((f.parent / "study.json").read_text())["cpu_s"])}
         od = s.get("odcas") or {}
         runs.append({
             "scenario": f.parents[2].name, "mode": f.parents[1].name, "seed": int(s["seed"]),
@@ -109,6 +184,7 @@ def read_runs(root: Path, cpu: dict[str, float] | None = None) -> list[dict[str,
             "tau_od_p50_s": od.get("tau_od_p50_s"), "v_rel_max_mps": od.get("v_rel_max_mps"),
             "d_min_over_v_rel_s": od.get("d_min_over_v_rel_s"), "activations": od.get("activations", 0),
             "complete": bool(s["complete"]), "cpu_s": (cpu or {}).get(str(f.parent)),
+            "sim_s": s.get("sim_time_s"),
         })  # fmt: skip
     return runs
 
@@ -129,13 +205,14 @@ def table_from_runs(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         taumax = [float(r["tau_od_max_s"]) for r in rs if r["tau_od_max_s"] is not None]
         ratio = [float(r["d_min_over_v_rel_s"]) for r in rs if r["d_min_over_v_rel_s"] is not None]
         cpu = [float(r["cpu_s"]) for r in rs if r["cpu_s"] is not None]
+        sim = [float(r["sim_s"]) for r in rs if r.get("sim_s") is not None]
         rows.append({
             "scenario": scenario, "mode": mode, "n": len(rs), "incomplete": sum(not r["complete"] for r in rs),
             "sep_min_m": min(seps) if seps else None, "sep_p5_m": _pct(seps, 5), "sep_p50_m": _pct(seps, 50),
             "collisions": sum(1 for s in seps if s < MIN_SEPARATION_M),
             "tau_od_p50_s": _pct(tau50, 50), "tau_od_max_s": max(taumax) if taumax else None,
             "d_min_over_v_rel_min_s": min(ratio) if ratio else None,
-            "cpu_per_run_s": sum(cpu) / len(cpu) if cpu else None,
+            "sim_per_run_s": sum(sim) / len(sim) if sim else None, "cpu_per_run_s": sum(cpu) / len(cpu) if cpu else None,
         })  # fmt: skip
     return rows
 
@@ -143,7 +220,7 @@ def table_from_runs(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 COLUMNS = (("scenario", "scenario"), ("mode", "layers"), ("n", "N"), ("sep_min_m", "sep min m"),
            ("sep_p5_m", "p5 m"), ("sep_p50_m", "p50 m"), ("collisions", "< 3 m"), ("tau_od_p50_s", "τ_OD p50 s"),
            ("tau_od_max_s", "τ_OD max s"), ("d_min_over_v_rel_min_s", "d_min/v_rel_max s"),
-           ("cpu_per_run_s", "CPU/run s"))  # fmt: skip
+           ("sim_per_run_s", "sim/run s"), ("cpu_per_run_s", "CPU/run s"))  # fmt: skip
 
 
 def _cell(v: Any) -> str:
@@ -220,11 +297,27 @@ def main(a: Any) -> int:
             from swarm_sitl.scenario import ScenarioError
 
             raise ScenarioError("--modes", "modes", f"unknown mode {m!r} (expected one of {', '.join(MODES)})")
+    n_none = n if a.seeds_none is None else check_integer("--seeds-none", "seeds_none", a.seeds_none, 0, n)
     workers = a.workers or os.cpu_count() or 1
     out = Path(a.out)
     t0 = time.monotonic()
-    rows = run_study(a.scenario or list(SCENARIOS), a.modes, range(first, first + n), out, workers)
+    seeds = range(first, first + n)
+    rows = run_study(a.scenario or list(SCENARIOS), a.modes, seeds, out, workers, seeds_none=seeds[:n_none])
     print(format_table(rows))
     print(f"{sum(r['n'] for r in rows)} runs on {workers} workers in {time.monotonic() - t0:.0f} s; "
           f"{out / 'report.html'}, {out / 'separation.png'}, {out / 'separation.csv'}")
+    for line in projection(rows, os.cpu_count() or 1):
+        print(line)
     return 0
+
+
+def projection(rows: Sequence[dict[str, Any]], workers: int, seeds: int = 100, seeds_none: int = 20) -> list[str]:
+    """What the lead's study would cost from this one's CPU per run: `seeds` per layer set, `seeds_none`
+    for the baseline, on `workers` cores (CPU / workers: a pool of one worker per core keeps every core busy)."""
+    per = {(r["scenario"], r["mode"]): r["cpu_per_run_s"] for r in rows if r["cpu_per_run_s"] is not None}
+    if not per:
+        return []
+    cpu = sum(c * (seeds_none if m == "none" else seeds) for (_, m), c in per.items())
+    n = sum(seeds_none if m == "none" else seeds for _, m in per)
+    return [f"projected for --seeds {seeds} --seeds-none {seeds_none} over these {len(per)} (scenario, layers): "
+            f"{n} runs, {cpu / 3600:.2f} CPU h, {cpu / 3600 / max(1, workers):.2f} h wall on {workers} workers"]

@@ -786,9 +786,11 @@ class World:
         self._truth: list[Truth] = []  # airborne agents at the last mesh tick, for the proximity sensors
 
     # ------------------------------------------------------------------------ running
-    def run(self, duration_s: float | None = None, progress: Callable[[float], None] | None = None) -> float:
+    def run(self, duration_s: float | None = None, progress: Callable[[float], None] | None = None,
+            until: Callable[[float, Sequence[Snap | None]], bool] | None = None) -> float:
         """Run `duration_s` more simulated seconds (default: the scenario's); return wall seconds taken.
-        `progress(now)` is called after the first tick of every simulated second (it may raise to stop)."""
+        `progress(now)` is called after the first tick of every simulated second (it may raise to stop);
+        `until(now, snaps)` there too, on the agents' last snaps: True ends the run (complete) at that second."""
         end = self.ticks + int(round((self.sc.duration_s if duration_s is None else duration_s) * PHYSICS_HZ))
         wall0 = time.perf_counter()
         if self.ticks < end:
@@ -800,7 +802,7 @@ class World:
             times = [self.clock.advance(self.dt) for _ in range(k0, k1)]
             self.ticks = k1
             self._air(outs, k0, times)
-            second = progress is not None and (k1 - 1) % PHYSICS_HZ == 0
+            second = (progress is not None or until is not None) and (k1 - 1) % PHYSICS_HZ == 0
             sent = False
             if k1 < end and not second:  # the workers go on while this process writes what they did
                 self._send(k1, self._period_end(k1, end))
@@ -808,6 +810,8 @@ class World:
             self._observe(outs, k0, times)
             if second and progress is not None:
                 progress(self.clock.now)
+            if second and until is not None and until(self.clock.now, self.snaps):
+                break  # nothing of the next period was sent: the groups stop at this boundary
             if k1 < end and not sent:
                 self._send(k1, self._period_end(k1, end))
         return time.perf_counter() - wall0
