@@ -4,10 +4,11 @@ swarm mode) or processes in other network namespaces. `swarm-sitl node world` (t
 It is `swarm-sitl run`'s launcher (swarm_sitl.realtime.RealtimeRun) without the supervisor and without
 the faults: the same GCS relay (swarm_sitl.gcs_relay, here bound on every interface, a port per vehicle,
 listening for the ground stations on 14550), the same ground truth, trajectory, coverage, event merge,
-summary.json and report.html. The scenario's faults are not fired from here: each agent's vehicle node
-plays its own agent's through the same executor on the run's clock (swarm_sitl.node_faults) and writes
-its world events to `<run>/events/<A>.world.jsonl`, which this world reads (a silenced companion is not
-waited for) and merges. What differs is how it meets the components, through the runs root they share
+summary.json and report.html. The scenario's faults are not fired from here: each agent's own nodes
+play its faults through the same executor on the run's clock (swarm_sitl.node_faults: the vehicle node
+all but the companion's own attacks, the companion node those) and write their world events to
+`<run>/events/<A>.world.jsonl` and `<A>-scm.world.jsonl`, which this world reads (a silenced companion is
+not waited for) and merges. What differs is how it meets the components, through the runs root they share
 (compose: `./runs` bind-mounted at /runs):
 
     <runs>/.swarm-sitl-session.json   the live world's run folder name; its mtime is refreshed every
@@ -27,8 +28,8 @@ last: it then stops all the other nodes at once), or on its own SIGTERM; it wait
 lines, writes the folder and hands every file to the owner of the runs root, so the host user who
 made `./runs` can read and delete what root in the containers wrote.
 
-Not under compose: the attacks of swarm_sitl.rt_attacks (they need the mesh hub's tap and the launcher's
-sockets) and mesh_loss (no hub): the node logs each as a fault_injection with via "none" and the reason;
+Not under compose: the mesh attacks of swarm_sitl.rt_attacks (they need the mesh hub's tap) and
+mesh_loss (no hub): the node logs each as a fault_injection with via "none" and the reason;
 radio_loss is injected into the vehicle but not into a mesh. The lockstep-only kinds (lying_companion,
 lying_position) are refused when the world starts, as by `swarm-sitl run`.
 """

@@ -18,9 +18,11 @@ With `--runs DIR` (the bind-mounted `./runs`) the node joins the run of the `wor
 capture (FMU) into the run folder under the same names as `swarm-sitl run`, tees its output into
 `logs/<A>.<vehicle|fmu|companion>.log`, starts its clock at the world's start barrier, ends at the
 scenario's duration, and obeys the control file for the faults a process suffers (scm_crash,
-scm_freeze, agent_loss). The vehicle node of agent X also plays X's own `[[faults]]` through the one
-scenario executor, on the run's clock (swarm_sitl.node_faults): vehicle faults over its API link, the
-companion's through that control file. Without `--runs` the component runs until stopped and nothing is kept.
+scm_freeze, agent_loss). Agent X's nodes also play X's own `[[faults]]` through the one scenario
+executor, on the run's clock (swarm_sitl.node_faults): the vehicle node every kind but the companion's
+own attacks (vehicle faults over its API link, the companion's signals through that control file), the
+companion node scm_rogue_setpoint and companion_breakout (to the gateway's SCM port, with its own key).
+Without `--runs` the component runs until stopped and nothing is kept.
 
 Either way the vehicle's and the FMU's notable events (detections, enforcements and their causes, health
 changes, supervisory actions applied or refused, FMU silence) are printed on stdout as JSON lines, so
@@ -312,12 +314,15 @@ def node_main(argv: Sequence[str]) -> int:
         os.close(fd)
         events = Path(tmp)
     args += ["--events", str(events)]
-    faults = None
-    if run_dir is not None and a.component == "sim_bridge":
-        from swarm_sitl.node_faults import NodeFaults
+    faults: Any = None  # this agent's [[faults]] this node plays, on the run's clock (swarm_sitl.node_faults)
+    if run_dir is not None and a.component in ("sim_bridge", "companion"):
+        from swarm_sitl.node_faults import CompanionNodeFaults, VehicleNodeFaults
 
-        if NodeFaults.wanted(sc, a.agent):  # this agent's [[faults]], played here on the run's clock
-            faults = NodeFaults(sc, a.agent, run_dir, run_dir / "logs" / f"start.{name}", a.speed, a.api_url)
+        start = run_dir / "logs" / f"start.{name}"
+        if a.component == "sim_bridge" and VehicleNodeFaults.wanted(sc, a.agent):
+            faults = VehicleNodeFaults(sc, a.agent, run_dir, start, a.speed, a.api_url)
+        elif a.component == "companion" and CompanionNodeFaults.wanted(sc, a.agent):
+            faults = CompanionNodeFaults(sc, a.agent, run_dir, start, a.speed, a.keys)
     return _run_component(a.component, args, name, events, run_dir, sc.duration_s / a.speed, faults)
 
 

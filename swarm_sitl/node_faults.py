@@ -1,9 +1,12 @@
-"""Agent X's own scenario faults under compose, played by X's vehicle node (issue 9).
+"""Agent X's own scenario faults under compose, played by X's own nodes (issue 9).
 
-`swarm-sitl node sim_bridge --agent X --runs R` runs X's vehicle in its process; when the scenario has
-faults for X, a thread of that node also runs swarm_sitl.executor's ScenarioExecutor for X's
-`[[faults]]` alone, on the run's shared clock (simulated = speed x wall seconds since the epoch the
-world wrote into the node's start file), with this module's `NodeFaults` as its port:
+`swarm-sitl node sim_bridge|companion --agent X --runs R` runs one of X's components in its process; when
+the scenario has faults for X, a thread of the node also runs swarm_sitl.executor's ScenarioExecutor for
+X's `[[faults]]` alone, on the run's shared clock (simulated = speed x wall seconds since the epoch the
+world wrote into the node's start file). Two ports split X's faults by who can play them:
+
+`VehicleNodeFaults`, in X's vehicle node (it lives the whole run, so X's later faults fire after a
+silenced companion), every kind but the companion's own attacks:
 
     inject_vehicle_fault   MAV_CMD_INJECT_FAILURE from sysid 250 to the vehicle's own API link (udpin),
                            from inside the agent's namespace (127.0.0.1), after SYS_FAILURE_EN = 1; resent
@@ -12,13 +15,17 @@ world wrote into the node's start file), with this module's `NodeFaults` as its 
                            (swarm_sitl.node.obey_control)
     set_mesh_loss, start_attack
                            not played: the mesh is unicast between the companions (no hub to drop or tap
-                           frames) and the attacks need the launcher's sockets; each says so in a
+                           frames), the mesh attacks need the hub's tap; each says so in a
                            world/fault_injection with via "none"
+    events                 <run>/events/<X>.world.jsonl
 
-Its events (world/fault_onset, fault_injection, fault_end) go to <run>/events/<X>.world.jsonl, which the
-world merges with every other file: the summary derives the faults from them as in lockstep. The vehicle
-node outlives a silenced companion, so X's later faults still fire. The node's socket is one more peer of
-the API link (which answers its 8 latest senders): a MAVSDK client on that port keeps its stream.
+`CompanionNodeFaults`, in X's companion node (it holds X's link-scm key, as the rogue software would),
+rt_attacks.GATEWAY_ATTACKS only (scm_rogue_setpoint, companion_breakout): the launcher's RtAttacker
+without a hub, sending to the gateway's SCM port on 127.0.0.1; events in <run>/events/<X>-scm.world.jsonl.
+
+The world merges those files with every other: the summary derives the faults from them as in lockstep.
+The vehicle node's socket is one more peer of the API link (which answers its 8 latest senders): a MAVSDK
+client on that port keeps its stream.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ from urllib.parse import urlsplit
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sitl_core.keys import KeyMaterialError
 from swarm_proto.errors import UserError
 from swarm_sitl.executor import ScenarioExecutor
 from swarm_sitl.gcs_relay import (
@@ -44,7 +52,8 @@ from swarm_sitl.gcs_relay import (
     inject_failure_msg,
     note_reply,
 )
-from swarm_sitl.realtime import INJECT, SIGNAL_FAULTS, InjectionRetry, failure_args
+from swarm_sitl.realtime import INJECT, SIGNAL_FAULTS, InjectionRetry, Ports, failure_args
+from swarm_sitl.rt_attacks import GATEWAY_ATTACKS
 from swarm_sitl.runfolder import EventLog
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
 
@@ -52,7 +61,7 @@ ENABLE_PERIOD_S = 0.1  # wall: PARAM_SET SYS_FAILURE_EN until the vehicle says i
 ENABLE_MAX_TRIES = 50  # ... at most this many times (as the launcher)
 REPLY_MSGIDS = {22, 77}  # PARAM_VALUE, COMMAND_ACK: the only replies parsed (the API stream is not)
 NO_MESH = "not on the mesh under compose: the mesh is unicast between the companions (no hub to drop frames)"
-NO_ATTACK = "not supported under compose: the attack needs the mesh hub's tap and the launcher's sockets"
+NO_ATTACK = "not supported under compose: the attack needs the mesh hub's tap"
 
 
 def _msgid(data: bytes) -> int | None:
@@ -117,23 +126,15 @@ class VehicleCommand:
 
 
 class NodeFaults:
-    """The executor's port inside agent `agent`'s vehicle node; `step()` from a node thread."""
+    """What both ports share: the executor over `faults` (agent `agent`'s), the run's clock, the event file.
+    `step()` from a node thread; a port method the subclass does not play says so."""
 
-    def __init__(self, sc: Scenario, agent: int, run_dir: Path, start_file: Path, speed: float,
-                 api_url: str | None) -> None:
+    def __init__(self, faults: list[FaultSpec], agent: int, run_dir: Path, start_file: Path, speed: float,
+                 events_name: str) -> None:
         self.agent, self.run_dir, self.start_file, self.speed = agent, run_dir, start_file, speed
-        self.executor = ScenarioExecutor(sc.faults, self, agents=[agent])
-        vehicle_faults = any(f.is_vehicle_fault for f in self.executor.pending)
-        self.vehicle = VehicleCommand(api_url, agent + 1) if vehicle_faults else None
-        self.events = EventLog(run_dir / "events" / f"{agent_id(agent)}.world.jsonl")
-        self.injections = InjectionRetry(self._inject, self._ack, self.emit, speed)
+        self.executor = ScenarioExecutor(faults, self, agents=[agent])
+        self.events = EventLog(run_dir / "events" / events_name)
         self.epoch_unix = math.inf
-        self._enable_tries = 0
-        self._enable_sent = -math.inf
-
-    @staticmethod
-    def wanted(sc: Scenario, agent: int) -> bool:
-        return any(f.agent == agent for f in sc.faults)
 
     def now(self) -> float:
         return (time.time() - self.epoch_unix) * self.speed
@@ -145,8 +146,52 @@ class NodeFaults:
             except (OSError, ValueError):
                 return  # the world has not given the epoch yet
         now = self.now()
-        if now < 0:
-            return
+        if now >= 0:
+            self._tick(now)
+
+    def _tick(self, now: float) -> None:
+        self.executor.step(now)
+
+    def close(self) -> None:
+        self.events.close()
+
+    def emit(self, t: float, agent: int | None, event: str, **fields: Any) -> None:
+        self.events.emit(max(0.0, t), agent, event, source="world", **fields)
+
+    def _not_here(self, f: FaultSpec, why: str) -> None:
+        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none", result=why)
+
+    def inject_vehicle_fault(self, f: FaultSpec) -> None:
+        self._not_here(f, "not played by this node")
+
+    def set_mesh_loss(self, f: FaultSpec) -> None:
+        self._not_here(f, NO_MESH)
+
+    def silence(self, f: FaultSpec) -> None:
+        self._not_here(f, "not played by this node")
+
+    def start_attack(self, f: FaultSpec) -> None:
+        self._not_here(f, NO_ATTACK)
+
+
+class VehicleNodeFaults(NodeFaults):
+    """Agent `agent`'s faults but GATEWAY_ATTACKS, from its vehicle node (module docstring)."""
+
+    def __init__(self, sc: Scenario, agent: int, run_dir: Path, start_file: Path, speed: float,
+                 api_url: str | None) -> None:
+        super().__init__([f for f in sc.faults if f.kind not in GATEWAY_ATTACKS], agent, run_dir, start_file, speed,
+                         f"{agent_id(agent)}.world.jsonl")
+        vehicle_faults = any(f.is_vehicle_fault for f in self.executor.pending)
+        self.vehicle = VehicleCommand(api_url, agent + 1) if vehicle_faults else None
+        self.injections = InjectionRetry(self._inject, self._ack, self.emit, speed)
+        self._enable_tries = 0
+        self._enable_sent = -math.inf
+
+    @staticmethod
+    def wanted(sc: Scenario, agent: int) -> bool:
+        return any(f.agent == agent and f.kind not in GATEWAY_ATTACKS for f in sc.faults)
+
+    def _tick(self, now: float) -> None:
         if self.vehicle is not None:
             self.vehicle.poll()
             mono = time.monotonic()
@@ -161,21 +206,13 @@ class NodeFaults:
     def close(self) -> None:
         if self.vehicle is not None:
             self.vehicle.close()
-        self.events.close()
-
-    # ------------------------------------------------------------------ the port
-    def emit(self, t: float, agent: int | None, event: str, **fields: Any) -> None:
-        self.events.emit(max(0.0, t), agent, event, source="world", **fields)
+        super().close()
 
     def inject_vehicle_fault(self, f: FaultSpec) -> None:
         if f.kind not in INJECT or self.vehicle is None:
-            self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none",
-                      result="not supported in real time (no MAV_CMD_INJECT_FAILURE unit for it)")
+            self._not_here(f, "not supported in real time (no MAV_CMD_INJECT_FAILURE unit for it)")
             return
         self.injections.start(f, self.now())
-
-    def set_mesh_loss(self, f: FaultSpec) -> None:
-        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none", result=NO_MESH)
 
     def silence(self, f: FaultSpec) -> None:
         name, sig = f"{agent_id(f.agent)}.companion", SIGNAL_FAULTS[f.kind]
@@ -186,9 +223,6 @@ class NodeFaults:
         self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via=f"{sig.name} to {name} (control file)",
                   process=name)
 
-    def start_attack(self, f: FaultSpec) -> None:
-        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via="none", result=NO_ATTACK)
-
     def _inject(self, f: FaultSpec) -> None:
         assert self.vehicle is not None
         self.vehicle.inject(f)
@@ -196,3 +230,42 @@ class NodeFaults:
     def _ack(self, f: FaultSpec) -> int | None:
         assert self.vehicle is not None
         return self.vehicle.replies.acks.get(mavlink2.MAV_CMD_INJECT_FAILURE)
+
+
+class CompanionNodeFaults(NodeFaults):
+    """Agent `agent`'s GATEWAY_ATTACKS, from its companion node with its own keys (module docstring)."""
+
+    def __init__(self, sc: Scenario, agent: int, run_dir: Path, start_file: Path, speed: float,
+                 keys_dir: str, ports: Ports | None = None) -> None:
+        import numpy as np
+
+        from companion.config import SwarmConfig
+        from swarm_sitl.rt_attacks import RtAttacker
+
+        super().__init__([f for f in sc.faults if f.kind in GATEWAY_ATTACKS], agent, run_dir, start_file, speed,
+                         f"{agent_id(agent)}-scm.world.jsonl")
+        ports = ports or Ports()  # the layout of `swarm-sitl run`, which the agent's namespace uses (swarm_sitl.node)
+        self.attacker = RtAttacker(Path(keys_dir), None, ports.gw_scm, ports.smi_url, lambda i: None,
+                                   lambda: self.epoch_unix + self.now(),
+                                   np.random.default_rng(sc.seed + 104729 + agent), SwarmConfig.from_scenario(sc),
+                                   on_end=lambda f, n: self.emit(self.now(), f.agent, "attack_end", kind=f.kind, sent=n))
+
+    @staticmethod
+    def wanted(sc: Scenario, agent: int) -> bool:
+        return any(f.agent == agent and f.kind in GATEWAY_ATTACKS for f in sc.faults)
+
+    def _tick(self, now: float) -> None:
+        self.executor.step(now)
+        self.attacker.step(now)
+
+    def close(self) -> None:
+        self.attacker.close()  # an attack still running ends here: its attack_end says how many ticks it sent
+        super().close()
+
+    def start_attack(self, f: FaultSpec) -> None:
+        try:
+            via = self.attacker.start(f, self.now())
+        except (OSError, ValueError, KeyMaterialError) as exc:
+            self._not_here(f, f"error: {exc}")
+            return
+        self.emit(self.now(), f.agent, "fault_injection", kind=f.kind, via=via, rate_hz=10, duration_s=f.duration_s)

@@ -57,7 +57,8 @@ from swarm_sitl.attacks import (
 from swarm_sitl.scenario import FaultSpec
 
 MESH_ATTACKS = {"forged_health", "forged_bid", "replay", "mesh_hijack"}
-ATTACKS = MESH_ATTACKS | {"scm_rogue_setpoint", "companion_breakout"}
+GATEWAY_ATTACKS = {"scm_rogue_setpoint", "companion_breakout"}  # the agent's own companion: its gateway port only
+ATTACKS = MESH_ATTACKS | GATEWAY_ATTACKS
 MESH_LOSS_KINDS = {"radio_loss", "mesh_loss"}  # a hub control "loss" for the agent's mesh sysid
 TAP_KINDS = MESH_ATTACKS | MESH_LOSS_KINDS  # faults that need the hub's control channel
 ROGUE_LINK_ID = 1  # the rogue module signs its own stream (the companion's own is link id 0)
@@ -129,9 +130,10 @@ class _Running:
 
 
 class RtAttacker:
-    """Plays ATTACKS, mesh_loss and the mesh side of radio_loss; `step(now)` from the launcher's loop."""
+    """Plays ATTACKS, mesh_loss and the mesh side of radio_loss; `step(now)` from the launcher's loop.
+    With `hub_port` None (a compose node: no hub) only GATEWAY_ATTACKS can start; the others raise ValueError."""
 
-    def __init__(self, keys_dir: Path, hub_port: int, gw_scm_port: Callable[[int], int],
+    def __init__(self, keys_dir: Path, hub_port: int | None, gw_scm_port: Callable[[int], int],
                  smi_url: Callable[[int], str], pos: Callable[[int], tuple[float, float, float] | None],
                  unix: Callable[[], float], rng: np.random.Generator, cfg: SwarmConfig,
                  on_end: Callable[[FaultSpec, int], None] | None = None) -> None:
@@ -142,8 +144,10 @@ class RtAttacker:
         self.dialect = load_dialect()
         self._parser: Any = self.dialect.MAVLink(None)
         self._parser.robust_parsing = True
-        self.tap = HubTap(hub_port, keystore.load(keys_dir, "swarm"))
-        self.tap.control(op="tap", on=True)
+        self.tap: HubTap | None = None
+        if hub_port is not None:
+            self.tap = HubTap(hub_port, keystore.load(keys_dir, "swarm"))
+            self.tap.control(op="tap", on=True)
         self.states: dict[int, Any] = {}  # mesh sysid -> its latest genuine SWARM_AGENT_STATE (from the tap)
         self.running: list[_Running] = []
         self.sent: dict[str, int] = {}
@@ -152,7 +156,7 @@ class RtAttacker:
     def start(self, f: FaultSpec, now: float) -> str:
         """Begin fault `f` at simulated `now`; returns how it is delivered (for world/fault_injection)."""
         if f.kind in MESH_LOSS_KINDS:
-            self.tap.control(op="loss", sysid=SwarmConfig.mesh_sysid(f.agent), p=f.magnitude)
+            self._hub().control(op="loss", sysid=SwarmConfig.mesh_sysid(f.agent), p=f.magnitude)
             return "mesh hub control loss"
         duration = f.duration_s or DEFAULT_ATTACK_S
         r = _Running(f, now + duration, now, attack_ticks(duration))
@@ -165,14 +169,16 @@ class RtAttacker:
             r.parts["smi"] = (bus, SmiEndpoint(bus, SmiAuth(self.rng.bytes(16), f.agent,
                                                            freshness_start=wallclock_freshness())))
         if f.kind in ("forged_health", "forged_bid"):
-            r.parts["mesh"] = MavEndpoint(self.tap, SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid,
+            r.parts["mesh"] = MavEndpoint(self._hub(), SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid,
                                           dialect=self.dialect, key=self.rng.bytes(32), clock=self.unix)
+        if f.kind == "replay":
+            self._hub()
         if f.kind == "mesh_hijack":
             # An insider's endpoints (swarm key) a day ahead and at the largest timestamp, sent through the tap,
             # and an outsider's keyless socket sending straight to the hub (it must not steal X's route).
             for ahead in (86_400.0, None):
                 r.parts[f"insider{ahead}"] = MavEndpoint(
-                    self.tap, SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid, dialect=self.dialect,
+                    self._hub(), SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid, dialect=self.dialect,
                     key=keystore.load(self.keys_dir, "swarm"), link_id=200 if ahead else 201,
                     clock=shifted_clock(self.unix, ahead) if ahead else shifted_clock(lambda: 0.0, MAX_SIGNING_UNIX))
             bare = UdpLink(f"udpout://127.0.0.1:{self.hub_port}")
@@ -190,8 +196,13 @@ class RtAttacker:
                 "replay": "mesh hub tap", "scm_rogue_setpoint": "gateway SCM port",
                 "companion_breakout": "gateway SCM port", "mesh_hijack": "mesh hub tap + keyless socket"}[f.kind]
 
+    def _hub(self) -> HubTap:
+        if self.tap is None:
+            raise ValueError("no mesh hub here: the attack needs its tap")
+        return self.tap
+
     def step(self, now: float) -> None:
-        for data in self.tap.drain():
+        for data in self.tap.drain() if self.tap is not None else ():
             self._learn(data)
         for r in self.running:
             # On the rate's own grid (as lockstep's ticks), not 0.1 s after a late loop pass: the launcher's loop
@@ -218,7 +229,8 @@ class RtAttacker:
     def close(self) -> None:
         for r in list(self.running):
             self._end(r)
-        self.tap.close()
+        if self.tap is not None:
+            self.tap.close()
 
     def _end(self, r: _Running) -> None:
         for c in r.closers:
@@ -259,11 +271,12 @@ class RtAttacker:
 
     def _replay(self, now: float, r: _Running) -> None:
         old = time.monotonic() - REPLAY_MIN_AGE_S
-        frames = [d for t, d in self.tap.recorded if t <= old]
+        tap = self._hub()
+        frames = [d for t, d in tap.recorded if t <= old]
         if not frames:
             return
         for k in self.rng.integers(0, len(frames), size=min(REPLAY_PER_TICK, len(frames))):
-            self.tap.send(frames[int(k)])
+            tap.send(frames[int(k)])
 
     def _scm_rogue_setpoint(self, now: float, r: _Running) -> None:
         ep: MavEndpoint = r.parts["scm"]

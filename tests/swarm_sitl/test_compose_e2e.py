@@ -1,7 +1,7 @@
 """The compose launch for real: the image built from this tree, 2 agents in 7 containers (docker-compose),
 a pymavlink ground station on the host, the scenario's motor fault on B played by B's own vehicle node
-(the scenario executor inside B's container, on the run's clock), and the run folder in a bind-mounted
-runs directory after `docker-compose down`.
+(the scenario executor inside B's container, on the run's clock), rogue setpoints from A's own companion
+node to A's gateway, and the run folder in a bind-mounted runs directory after `docker-compose down`.
 
 Skipped, with the reason, where no Docker engine answers or docker-compose is missing (CI without
 dockerd). Everything started here is removed in a finally (`down --volumes`); the project name and the
@@ -32,14 +32,18 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(NO_ENGINE is not None or DOCK
 HOST_PORT_OFFSET = 21000  # GCS on 127.0.0.1:35550, agent i's API on 35540+i
 IMAGE = "swarm-sitl:latest"
 FAULT_T_S = 35.0
+ROGUE_T_S = 30.0  # A's companion software goes rogue for 3 s (scm_rogue_setpoint at 30 m/s)
 HOST_USER = 4242  # owner of the runs directory when the test runs as root
 
 
 def _scenario() -> tuple[str, str]:
-    """The ConOps for 2 agents: motor 5 of agent B loses 40 % at 35 s, while both search."""
+    """The ConOps for 2 agents: motor 5 of agent B loses 40 % at 35 s, while both search; A's companion sends
+    rogue setpoints from 30 s to 33 s."""
     sc = with_overrides(with_agents(load_scenario("conops-motor-fault"), 2), duration_s=120.0)
     text = scenario_to_toml(sc) + (f'\n[[faults]]\nt_s = {FAULT_T_S}\nagent = "B"\nkind = "motor_efficiency"\n'
-                                   "instance = 5\nmagnitude = 0.4\n")  # fmt: skip
+                                   "instance = 5\nmagnitude = 0.4\n"
+                                   f'\n[[faults]]\nt_s = {ROGUE_T_S}\nagent = "A"\nkind = "scm_rogue_setpoint"\n'
+                                   "magnitude = 30.0\nduration_s = 3.0\n")  # fmt: skip
     return parse_scenario(text).name, text
 
 
@@ -101,21 +105,31 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
     assert summary["mode"] == "realtime" and summary["agents"] == 2
     # down stopped one node first; the world stopped the rest at once (not one after another).
     assert summary["complete"] is False and summary["reason"].startswith("SIGTERM to "), summary["reason"]
-    (fault,) = summary["faults"]
-    assert (fault["agent"], fault["kind"]) == (1, "motor_efficiency") and fault["onset_s"] >= FAULT_T_S
+    faults = {(f["agent"], f["kind"]): f for f in summary["faults"]}
+    assert set(faults) == {(1, "motor_efficiency"), (0, "scm_rogue_setpoint")}, summary["faults"]
+    fault = faults[(1, "motor_efficiency")]
+    assert fault["onset_s"] >= FAULT_T_S
     assert fault["detected_s"] is not None and fault["enforced_s"] is not None and fault["contained"], fault
     # B's own node fired it (its world events), not the world service; the vehicle accepted the command.
     mine = read_events(run / "events" / "B.world.jsonl")
     assert [(e["event"], e["kind"]) for e in mine] == [("fault_onset", "motor_efficiency"),
                                                        ("fault_injection", "motor_efficiency")], mine
     assert mine[1]["via"] == "MAV_CMD_INJECT_FAILURE" and mine[1]["result"] == 0, mine
-    assert not (run / "events" / "A.world.jsonl").exists()
+    assert not (run / "events" / "A.world.jsonl").exists() and not (run / "events" / "B-scm.world.jsonl").exists()
+    # A's rogue setpoints came from A's own companion node (its link key) and A's gateway filtered them.
+    rogue = read_events(run / "events" / "A-scm.world.jsonl")
+    assert [e["event"] for e in rogue] == ["fault_onset", "fault_injection", "attack_end"], rogue
+    assert rogue[1]["via"] == "gateway SCM port" and 1 <= rogue[2]["sent"] <= 30, rogue
     assert not [e for e in read_events(run / "events" / "launcher.world.jsonl") if e["event"].startswith("fault")]
     events = read_events(run / "events.jsonl")
     assert any(e["event"] == "detection" and e["agent"] == 1 and e.get("fault") == "RPM_MISMATCH" for e in events)
     assert any(e["event"] == "supervisory_applied" and e["agent"] == 1 and e["action"] == "DEGRADED_ALLOCATION"
                for e in events)  # fmt: skip
     assert [e["reason"] for e in events if e["event"] == "run_end"] == [summary["reason"]]
+    verdicts = {e["verdict"] for e in events if e["event"] == "filter" and e["source"] == "gateway"
+                and e["agent"] == 0 and ROGUE_T_S <= e["t"] <= ROGUE_T_S + 4.0}  # fmt: skip
+    assert verdicts and verdicts <= {"clamped", "rejected"}, verdicts
+    assert summary["safety"]["geofence_breaches"] == 0 and summary["safety"]["crashes"] == 0
     # ... so no FMU outlived its companion (an SCM-lost HOLD) nor a vehicle its FMU (a LAND) during down.
     assert not [e for e in events if e.get("cause") == "scm heartbeat timeout" or e["event"] == "fmu_lost"], [
         e for e in events if e["t"] > FAULT_T_S + 5 and e["source"] in ("fmu", "vehicle")]

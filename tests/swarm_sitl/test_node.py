@@ -111,7 +111,7 @@ def test_the_vehicle_node_plays_its_own_agents_faults_on_a_real_vehicle(tmp_path
     as not played, and A's fault left to A's node. Asserted on the events and the vehicle's answer."""
     import time
 
-    from swarm_sitl.node_faults import NodeFaults
+    from swarm_sitl.node_faults import VehicleNodeFaults
     from swarm_sitl.runfolder import read_events
     from swarm_sitl.scenario import parse_scenario, scenario_to_toml, with_agents
 
@@ -131,7 +131,7 @@ def test_the_vehicle_node_plays_its_own_agents_faults_on_a_real_vehicle(tmp_path
         assert "ready" in line, line
         start = run / "logs" / "start.B.vehicle"
         start.write_text(f"{time.time():.6f}")
-        faults = NodeFaults(sc, 1, run, start, 1.0, f"udpin://0.0.0.0:{port}")
+        faults = VehicleNodeFaults(sc, 1, run, start, 1.0, f"udpin://0.0.0.0:{port}")
         deadline = time.monotonic() + 60.0  # bounded; the end is decided by the events, not a time
         while time.monotonic() < deadline and (faults.executor.pending or faults.injections.pending):
             faults.step()
@@ -161,3 +161,52 @@ def test_a_vehicle_node_without_a_udpin_api_link_cannot_inject_and_says_so(tmp_p
         VehicleCommand("udpout://127.0.0.1:14541", 2)
     with pytest.raises(UserError, match="udpin://HOST:PORT"):
         VehicleCommand(None, 2)
+
+
+def test_the_companion_node_plays_its_own_agents_rogue_setpoints_to_its_gateway_port(tmp_path):
+    """swarm_sitl.node_faults.CompanionNodeFaults: B's scm_rogue_setpoint from B's companion node, signed with
+    B's link-scm key on the rogue's own stream, at 10 Hz for its 1 s (10 ticks), to B's gateway SCM port
+    (a verifying endpoint with the gateway's key); the vehicle node leaves it alone."""
+    import os
+    import time
+
+    from sitl_core import keys as keystore
+    from sitl_core.links import UdpLink
+    from sitl_core.mav import MavEndpoint
+    from swarm_sitl.node_faults import CompanionNodeFaults, VehicleNodeFaults
+    from swarm_sitl.realtime import Ports
+    from swarm_sitl.runfolder import read_events
+    from swarm_sitl.scenario import parse_scenario, scenario_to_toml, with_agents
+
+    base = scenario_to_toml(with_agents(load_scenario("conops-motor-fault"), 2)).split("[[faults]]")[0]
+    sc = parse_scenario(base + '[[faults]]\nt_s = 0.3\nagent = "B"\nkind = "scm_rogue_setpoint"\nmagnitude = 30.0\n'
+                        "duration_s = 1.0\n")  # fmt: skip
+    assert not VehicleNodeFaults.wanted(sc, 1) and CompanionNodeFaults.wanted(sc, 1)
+    generate_keys(tmp_path / "keys", 2)
+    ports = Ports(20000 + 100 * (os.getpid() % 80) + 90)
+    gw = UdpLink(f"udpin://127.0.0.1:{ports.gw_scm(1)}")
+    gw_ep = MavEndpoint(gw, 2, 1, key=keystore.load(tmp_path / "keys", "link-scm", 1), clock=time.time)
+    run = tmp_path / "run"
+    for d in ("events", "control", "logs"):
+        (run / d).mkdir(parents=True)
+    start = run / "logs" / "start.B.companion"
+    start.write_text(f"{time.time():.6f}")
+    faults = CompanionNodeFaults(sc, 1, run, start, 1.0, str(tmp_path / "keys"), ports)
+    seen = []
+    try:
+        deadline = time.monotonic() + 30.0  # bounded; the end is the attack's own (its ticks), not a time
+        while time.monotonic() < deadline and (faults.executor.pending or faults.attacker.running):
+            faults.step()
+            seen += [m for m in gw_ep.recv() if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+            time.sleep(0.02)
+        time.sleep(0.1)
+        seen += [m for m in gw_ep.recv() if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    finally:
+        faults.close()
+        gw.close()
+    events = read_events(run / "events" / "B-scm.world.jsonl")
+    assert [(e["event"], e["kind"]) for e in events] == [("fault_onset", "scm_rogue_setpoint"),
+                                                         ("fault_injection", "scm_rogue_setpoint"),
+                                                         ("attack_end", "scm_rogue_setpoint")], events
+    assert events[1]["via"] == "gateway SCM port" and events[2]["sent"] == 10
+    assert len(seen) == 10 and gw_ep.counters.accepted_signed == 10  # B's link key verifies every one
