@@ -221,11 +221,18 @@ class CmdMon:
     an inverted torque points against the command (`out . (demand + bias) < 0`: the sign test of the
     hypotheses out = command and out = -command), and a frozen output holds bit-identical while the
     demand it should follow moves on.
+
+    RpmCmd is sent in 1 rpm, so a live loop's output holds bit-identical while its own command moves
+    inside the rounding: `quant_bound` is how far (per axis) that command can be from the torque the
+    held rpm make. Against it the frozen test compares the disagreement's mean over the hold's last
+    `window` samples (gyro noise, ~0.04 rad/s^2 a sample, averages down by sqrt(window)).
     """
 
     def __init__(self, p: FmuParams, rotors: RotorTorque) -> None:
         self.p = p
         self.rotors = rotors
+        self.window = p.N_PERSIST_FROZEN
+        self._abs_coeff = tuple((abs(c[0]), abs(c[1])) for c in rotors.coeff)
         self.reset()
 
     def reset(self) -> None:
@@ -234,7 +241,9 @@ class CmdMon:
         self.bias: tuple[float, float] | None = None  # learned FC-integrator offset of the disagreement
         self.bias_n = 0  # samples it has learnt from: a plain mean until MON_BIAS_TAU's worth
         self.inner = 0.0  # out . (demand + bias) at the last sample: the output against the FC's own command
-        self.d_s: tuple[float, float] | None = None  # the disagreement smoothed over ~4 samples (gyro noise)
+        self._win_p = [0.0] * self.window  # the last `window` disagreements (a ring), for the frozen test
+        self._win_q = [0.0] * self.window
+        self._win_i = 0
 
     def update(self, gyro: tuple[float, float, float], rate_sp: tuple[float, float, float], rpm_cmd: list[float],
                dt: float) -> tuple[float, float]:
@@ -255,10 +264,25 @@ class CmdMon:
             b = self.bias = (dp, dq) if math.isfinite(dp) and math.isfinite(dq) else (0.0, 0.0)
             self.bias_n = 1
         self.inner = out_p * (dem_p + b[0]) + out_q * (dem_q + b[1])  # output . the FC's command (demand + offset)
-        sm = self.d_s
-        self.d_s = (dp, dq) if sm is None or not (math.isfinite(sm[0]) and math.isfinite(sm[1])) else \
-            (sm[0] + DEMAND_SMOOTH * (dp - sm[0]), sm[1] + DEMAND_SMOOTH * (dq - sm[1]))
+        i = self._win_i
+        self._win_p[i], self._win_q[i] = dp, dq
+        self._win_i = (i + 1) % self.window
         return dp, dq
+
+    def window_mean(self) -> tuple[float, float]:
+        """Mean disagreement (roll, pitch) over the last `window` samples (NaN if any was NaN)."""
+        n = self.window
+        return sum(self._win_p) / n, sum(self._win_q) / n
+
+    def quant_bound(self, rpm_cmd: list[float]) -> tuple[float, float]:
+        """How far (rad/s^2, roll and pitch) the torque of commands that round to `rpm_cmd` can be from
+        the torque `rpm_cmd` makes: each within 0.5 rpm, so each rpm^2 within |rpm| + 0.25."""
+        qp = qq = 0.0
+        for (cp, cq), r in zip(self._abs_coeff, rpm_cmd, strict=True):
+            w = abs(r) + 0.25
+            qp += cp * w
+            qq += cq * w
+        return qp, qq
 
     def learn_bias(self, dt: float) -> None:
         """Move the offset toward the last disagreement (only while no fault is being confirmed)."""
@@ -586,17 +610,21 @@ class HealthDeriver:
         self._inv_cusum = g
         # Frozen output: bit-identical commands (1 rpm on the SMI) while the demand moves on: for
         # N_PERSIST_CMDMON samples with the demand EPS_FROZEN from what the held output makes, or for
-        # N_PERSIST_FROZEN with the smoothed demand EPS_FROZEN_DRIFT from it. (A live rate loop in calm air
-        # holds its quantised output up to ~21 samples, but then its demand holds with it.)
+        # N_PERSIST_FROZEN with the demand's mean over those samples EPS_FROZEN_DRIFT beyond what the
+        # rounding of the held output can hide (a live loop in a calm hover holds its output 100 samples
+        # and more while its own command wanders inside the rounding: odcas-mass-rtb's yields, issue 13).
         if rpm_cmd == self._mon_prev_cmd:
             self._held += 1
             b = mon.bias or (0.0, 0.0)
-            sm = mon.d_s or (0.0, 0.0)
             moved = max(abs(dp - b[0]), abs(dq - b[1]))
-            drift = max(abs(sm[0] - b[0]), abs(sm[1] - b[1]))
-            if not tripped and ((self._held >= p.N_PERSIST_CMDMON and not moved <= p.EPS_FROZEN)
-                                or (self._held >= p.N_PERSIST_FROZEN and not drift <= p.EPS_FROZEN_DRIFT)):
+            if not tripped and self._held >= p.N_PERSIST_CMDMON and not moved <= p.EPS_FROZEN:
                 self._pending |= _FC_OUTPUT
+            elif not tripped and self._held >= p.N_PERSIST_FROZEN:
+                mp, mq = mon.window_mean()
+                qp, qq = mon.quant_bound(rpm_cmd)
+                drift = max(abs(mp - b[0]) - qp, abs(mq - b[1]) - qq)
+                if not drift <= p.EPS_FROZEN_DRIFT:  # NaN: fail closed
+                    self._pending |= _FC_OUTPUT
         else:
             if self._held > self.max_held and not tripped:
                 self.max_held = self._held
@@ -744,7 +772,6 @@ _ROTOR, _FC_OUTPUT, _STUCK = int(Fault.ROTOR_DIVERGENCE), int(Fault.FC_OUTPUT), 
 _SOC, _GEOFENCE = int(Fault.SOC_MISMATCH), int(Fault.GEOFENCE)
 _GNSS_CHANNEL, _NAV_INCONSISTENT = int(Fault.GNSS_CHANNEL), int(Fault.NAV_INCONSISTENT)
 _PROP_PHYSICAL = _RPM | _ROTOR | _STUCK  # rotor faults: the control saturation they cause is no FC fault
-DEMAND_SMOOTH = 0.25  # per-sample weight of the MON's disagreement average (gyro noise is ~0.04 rad/s^2 a sample)
 I_REF_TAU_S = 0.2  # s, the current average a step is measured against
 I_STEP_MEMORY_S = 0.2  # s of current steps kept for the correlation (> 2 T_CORR)
 ROTOR_SETTLE_S = 0.25  # s after a rotor is named before another can be: the new allocation takes effect

@@ -153,9 +153,14 @@ def test_a_held_output_trips_only_while_the_demand_moves_away_from_it() -> None:
     h = HealthDeriver(P, 0.0)
     t = _deriver_on(h, hover, (0.0, 0.0, 0.0), 3 * P.N_PERSIST_FROZEN, 0.0)  # held, and so is the demand
     assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT and h.max_held == 0
-    # the same held output while the demand drifts 0.1 rad/s^2 (a gust the frozen output does not answer):
-    # the smoothed disagreement passes EPS_FROZEN_DRIFT within a few samples
-    t = _deriver_on(h, hover, (0.1 / P.MON_RATE_P, 0.0, 0.0), 8, t)
+    # the demand 0.03 rad/s^2 off: inside what the 1-rpm rounding of the held output hides (a live loop
+    # whose own command wanders below half an rpm), however long it lasts
+    t = _deriver_on(h, hover, (0.03 / P.MON_RATE_P, 0.0, 0.0), 10 * P.N_PERSIST_FROZEN, t)
+    assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
+    # the same held output while the demand drifts 0.2 rad/s^2 (a gust the frozen output does not answer):
+    # the disagreement's mean over the last N_PERSIST_FROZEN samples passes the rounding + EPS_FROZEN_DRIFT
+    # within a few samples
+    t = _deriver_on(h, hover, (0.2 / P.MON_RATE_P, 0.0, 0.0), 8, t)
     assert h.evaluate(t, Signals()).new & Fault.FC_OUTPUT
     # a short hold with the demand far from the output trips after N_PERSIST_CMDMON samples
     h = HealthDeriver(P, 0.0)
