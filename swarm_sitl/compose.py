@@ -1,5 +1,5 @@
-"""docker-compose for N agents and the world service that injects the scenario's faults, relays MAVLink
-between the vehicles and every ground station, and keeps the run folder.
+"""docker-compose for N agents, whose own nodes play their agents' scenario faults, and the world service
+that relays MAVLink between the vehicles and every ground station and keeps the run folder.
 
 Per agent X (service names ``agent-x-sim``, ``agent-x-fmu``, ``agent-x-scm``) the three components run
 in three containers that share the sim container's network namespace (``network_mode: service:…``), as
@@ -13,8 +13,8 @@ sysctls to 0 for its namespace. Keys are docker secrets from ``./keys/`` (``swar
 committed), each container getting only the keys it needs, under ``/run/secrets/``.
 
 The ``gcs-relay`` service runs ``swarm-sitl node world`` (swarm_sitl.compose_world): vehicle i's GCS link
-lands on its port 15500+10i, ground stations send to its 14550, faults are injected at their times, and
-the run folder is written to ``./runs/<scenario>-<time>/`` (bind-mounted at /runs in every container: the
+lands on its port 15500+10i, ground stations send to its 14550 (each agent's faults are played at their
+times by that agent's own nodes, swarm_sitl.node_faults), and the run folder is written to ``./runs/<scenario>-<time>/`` (bind-mounted at /runs in every container: the
 nodes write their events, tlogs and SMI captures there) when the scenario's duration is reached or on
 ``docker-compose down``, which stops it last (every sim depends on it; ``stop_grace_period`` leaves it
 time to write the report).
