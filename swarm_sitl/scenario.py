@@ -762,7 +762,7 @@ def _known_params(group: str) -> tuple[dict[str, tuple[float, float]], set[str]]
             ranges = {f.name: FMU_PARAM_RANGES.get(f.name, (-1e300, 1e300)) for f in fs}  # all listed: a test checks
             return ranges, {f.name for f in fs if f.type in (int, "int")}
         if group == "vehicle":
-            from sim_bridge.vehicle import PARAM_SPECS
+            from sim_bridge.vehicle_params import PARAM_SPECS
 
             return {k: (v.lo, v.hi) for k, v in PARAM_SPECS.items()}, set()
     except ImportError:
@@ -853,7 +853,7 @@ def _check_corridors(sc: Scenario, src: str) -> None:
     inside the geofence's altitude band and, as RTL_RETURN_ALT, inside that parameter's range."""
     try:
         from companion.config import FMU_GF_MARGIN_M, SwarmConfig
-        from sim_bridge.vehicle import PARAM_SPECS
+        from sim_bridge.vehicle_params import PARAM_SPECS
     except ImportError:
         return
     fence_lo = sc.geofence.alt_min_m

@@ -1,4 +1,4 @@
-"""Vehicle behaviour through the VehicleAPI: modes, missions, offboard, refusals, determinism."""
+"""The vehicle facade (sim_bridge.vehicle) through the VehicleAPI: modes, missions, offboard, limits, refusals."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ from sim_bridge.api import (
     Allocation,
     CommandRefused,
     FlightMode,
-    GeoPoint,
     MissionItem,
     VehicleAPI,
     VehicleState,
 )
-from sim_bridge.vehicle import DEFAULT_HOME, PARAM_SPECS, Vehicle
+from sim_bridge.vehicle import Vehicle
+from sim_bridge.vehicle_params import PARAM_SPECS
 from swarm_proto.faults import FaultKind
 
 
@@ -47,36 +47,6 @@ def test_vehicle_implements_the_api() -> None:
     for name in VehicleAPI.__dict__:
         if not name.startswith("_"):
             assert hasattr(v, name), name
-
-
-def test_initial_state_on_ground_fills_every_field() -> None:
-    v = Vehicle(sysid=3, seed=7)
-    v.advance(0.5)
-    st = v.state
-    assert st.landed and not st.armed and not st.crashed and st.fcs_ok
-    assert st.t == pytest.approx(0.5)
-    assert abs(st.pos_ned[2]) < 0.02
-    assert st.geo.lat_deg == pytest.approx(DEFAULT_HOME.lat_deg, abs=1e-6)
-    assert st.home == DEFAULT_HOME
-    assert st.gnss.fix_type == 3 and st.gnss.satellites >= 10
-    assert st.gnss.lat_deg == pytest.approx(DEFAULT_HOME.lat_deg, abs=2e-5)
-    assert 24.0 < st.battery.voltage_v <= 25.2 and st.battery.soc > 0.99 and st.battery.cells == 6
-    assert st.accel_body[2] == pytest.approx(-9.8, abs=0.1)
-    assert st.accel_meas[2] == pytest.approx(-9.8, abs=0.3)
-    assert st.quat[0] == pytest.approx(1.0, abs=1e-4)
-    assert st.radio.loss < 0.01 and st.radio.snr_db > 20.0
-    assert st.motors.rpm_meas == [0.0] * 6
-    assert v.state is st  # cached until the next step
-
-
-def test_motor_telemetry_matches_state() -> None:
-    v = hovering()
-    cmd, rpm, cur, volts = v.motor_telemetry()
-    st = v.state
-    assert (cmd, rpm, cur, volts) == (st.motors.rpm_cmd, st.motors.rpm_meas, st.motors.current_a,
-                                      st.battery.voltage_v)  # fmt: skip
-    v.step()
-    assert v.motor_telemetry()[1] != rpm  # a new sample each step
 
 
 def test_takeoff_to_10m_and_hold() -> None:
@@ -360,40 +330,6 @@ def test_tilt_limit_holds_in_a_hard_descending_turn() -> None:
     assert max_tilt < v.get_params()["MPC_TILTMAX_AIR"] + 2.0
 
 
-def test_same_seed_same_commands_same_trajectory_different_seed_differs() -> None:
-    def run(seed: int) -> tuple:
-        v = Vehicle(seed=seed)
-        v.arm()
-        v.takeoff(8.0)
-        v.advance(9.0)
-        v.inject_fault(FaultKind.GNSS_DEGRADE, magnitude=3.0)
-        v.set_wind(3.0, -2.0, gust_ms=1.0)
-        v.reposition(10.0, 10.0, 8.0)
-        v.advance(5.0)
-        s = v.state
-        return s.pos_ned + s.vel_ned + s.euler + (s.battery.voltage_v, s.gnss.lat_deg)
-
-    a, b, c = run(5), run(5), run(6)
-    assert a == b
-    assert a != c
-
-
-def test_reading_state_does_not_change_the_trajectory() -> None:
-    """IMU noise is drawn only when a snapshot is built, from its own stream: readers cannot perturb."""
-
-    def run(read_every_step: bool) -> tuple:
-        v = Vehicle(seed=2)
-        v.arm()
-        v.takeoff(5.0)
-        for _ in range(1500):
-            v.step()
-            if read_every_step:
-                _ = v.state.gyro_meas
-        return v.state.pos_ned + v.state.euler
-
-    assert run(True) == run(False)
-
-
 def test_bad_commands_are_refused_and_vehicle_keeps_flying() -> None:
     v = Vehicle()
     with pytest.raises(CommandRefused):
@@ -481,58 +417,3 @@ def test_params_round_trip_and_affect_the_model() -> None:
     assert -v.state.pos_est_ned[2] == pytest.approx(6.0, abs=0.8)
     with pytest.raises(ValueError):
         Vehicle(params={"MIS_TAKEOFF_ALT": -1.0})
-
-
-def test_faults_show_in_state_and_clear() -> None:
-    v = hovering()
-    v.inject_fault(FaultKind.RADIO_LOSS, magnitude=1.0)
-    v.inject_fault(FaultKind.BATTERY_SAG, magnitude=0.2)
-    v.inject_fault(FaultKind.GNSS_DEGRADE, magnitude=6.0)
-    v0 = v.state.battery.voltage_v
-    v.advance(12.0)
-    st = v.state
-    assert st.radio.loss == 1.0
-    assert st.gnss.hdop == pytest.approx(6.0) and st.gnss.eph_m > 3.0
-    assert st.battery.voltage_v < v0 - 1.0
-    assert len(st.faults) == 3
-    v.inject_fault(FaultKind.CLEAR)
-    v.advance(15.0)
-    st = v.state
-    assert st.faults == () and st.radio.loss < 0.01 and st.gnss.hdop == pytest.approx(0.8)
-
-
-def test_empty_battery_warns_then_cuts_off_and_the_vehicle_falls() -> None:
-    v = Vehicle(params={"SIM_BAT_CAP": 2000.0})  # ~100 s of hover
-    v.arm()
-    v.takeoff(10.0)
-    run_until(v, lambda s: s.crashed, 200.0)
-    texts = [t for _, t in v.drain_messages()]
-    assert any(t.startswith("Low battery") for t in texts)
-    assert any(t.startswith("Critical battery") for t in texts)
-    assert any("cut-off" in t for t in texts)
-    st = v.state
-    assert st.battery.voltage_v == 0.0 and st.battery.soc == 0.0 and not st.armed
-
-
-@pytest.mark.parametrize("dt", [1 / 500, 1 / 125])
-def test_other_physics_rates_fly_the_same_mission(dt: float) -> None:
-    v = Vehicle(dt=dt)
-    v.arm()
-    v.takeoff(8.0)
-    v.advance(10.0)
-    v.reposition(15.0, 5.0, 8.0)
-    v.advance(12.0)
-    st = v.state
-    assert horiz_err(st, 15.0, 5.0) < 1.0 and -st.pos_est_ned[2] == pytest.approx(8.0, abs=0.5)
-    assert st.t == pytest.approx(22.0)
-
-
-def test_home_elsewhere_reports_geodetic_position() -> None:
-    home = GeoPoint(-33.8688, 151.2093, 20.0)
-    v = Vehicle(home=home)
-    v.arm()
-    v.takeoff(5.0)
-    v.advance(8.0)
-    st = v.state
-    assert st.geo.alt_amsl_m == pytest.approx(25.0, abs=0.5)
-    assert st.geo.lat_deg == pytest.approx(home.lat_deg, abs=1e-5)

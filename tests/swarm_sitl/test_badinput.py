@@ -104,7 +104,8 @@ def test_a_huge_grid_is_refused_before_anything_is_allocated() -> None:
 
 
 def test_the_largest_swarm_that_is_accepted_flies_its_corridors_inside_the_limits() -> None:
-    from sim_bridge.vehicle import PARAM_SPECS, Vehicle
+    from sim_bridge.vehicle import Vehicle
+    from sim_bridge.vehicle_params import PARAM_SPECS
     from swarm_sitl.scenario import vehicle_params
 
     sc = parse_scenario("[agents]\ncount = 16\n")
@@ -329,7 +330,7 @@ def _check_flyable(sc: Scenario) -> None:
     import json
 
     from fmu_gateway.params import FmuParams
-    from sim_bridge.vehicle import PARAM_SPECS
+    from sim_bridge.vehicle_params import PARAM_SPECS
     from swarm_sitl.scenario import vehicle_params
 
     assert 1 <= sc.agents.count <= MAX_AGENTS and math.isfinite(sc.duration_s)
