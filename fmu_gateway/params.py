@@ -46,7 +46,7 @@ class FmuParams:
     MON_BIAS_TAU: float = 1.0  # s: the MON learns the FC's integrator offset it cannot see (slow average of the disagreement)
     EPS_FROZEN: float = 0.5  # rad/s^2: the demand moved this far from an output held bit-identical (N_PERSIST_CMDMON samples)
     N_PERSIST_FROZEN: int = 13  # samples (52 ms) of a bit-identical output while the demand drifted EPS_FROZEN_DRIFT
-    EPS_FROZEN_DRIFT: float = 0.08  # rad/s^2: the smoothed demand this far from what the held output makes
+    EPS_FROZEN_DRIFT: float = 0.08  # rad/s^2: the demand's mean over the hold's last N_PERSIST_FROZEN samples this far beyond the rounding (CmdMon.quant_bound)
     EPS_INV: float = 0.005  # (rad/s^2)^2: per-sample slack of the sign test (noise: out . command >= -0.006)
     H_INV: float = 0.1  # (rad/s^2)^2: CUSUM of -(out . command) - EPS_INV that declares an inverted torque
     # C_prop: a motor commanded off (masked by hex-to-quad) that keeps turning
