@@ -14,8 +14,8 @@ A seed varies, besides the scenario's own seed (sensor noise, mesh draws): each 
 (`SENSOR_SPREAD`). Collisions: a run whose closest approach is below `classify.MIN_SEPARATION_M`.
 
 Cost (issue 13: the table over >= 100 seeds must fit in ~2 h on two cores): a run ends at the first
-simulated second its encounters are over (`EncounterOver`, on the agents' ground truth: every agent has
-settled), at most `STUDY_DURATION_S` in; `none` (the baseline that only shows the encounter happens) may
+simulated second its encounters are over (`EncounterOver`, on the agents' ground truth: every pair has
+passed or is down or still for good), at most `STUDY_DURATION_S` in; `none` (the baseline that only shows the encounter happens) may
 fly fewer seeds (`--seeds-none`); and the study resumes: a (scenario, mode, seed) whose folder holds a
 complete summary.json is not flown again (the CPU it took is kept beside it, in study.json).
 """
@@ -48,6 +48,8 @@ STUDY_DURATION_S = 40.0  # at most this many simulated seconds per run (Encounte
 STUDY_DURATION_BY_SCENARIO = {"odcas-mass-rtb": 60.0}  # the whole file: the return, the descents, the landings
 SETTLED_MS = 0.5  # ground speed under which a flying agent has settled (hovering: wind and noise stay below it)
 ARRIVED_M = 3.0  # a re-tasked agent has arrived within this of its last re-tasking point (horizontally)
+PASS_M = 5.0  # a pair has met once it closed by this much since the last re-tasking ...
+CLEAR_M = 20.0  # ... and passed once it is this far apart again and opening (2 H_SEP, 3 R_PROT)
 JITTER_M = 2.0  # sd of each re-tasking point's north/east, clipped at 2.5 sd
 JITTER_T_S = 0.3  # re-tasking times after the start: uniform ±
 JITTER_ALT_M = 0.5  # re-tasking altitudes: uniform ±
@@ -76,35 +78,72 @@ def variant(sc: Scenario, mode: str, seed: int) -> Scenario:
 
 
 class EncounterOver:
-    """The study's end condition, `until(now, snaps)` of `World.run` (simulated state only: the agents'
-    ground-truth snaps). True once the scenario's last re-tasking is behind and every agent has settled:
-    crashed, landed after it flew, or, its ground speed under SETTLED_MS, a companion that stopped (agent
-    loss) or a re-tasked agent within ARRIVED_M of its last re-tasking point. An agent still waiting
-    abeam, flying or searching keeps the run going; from there on nothing in these scenarios moves again,
-    so the closest approach, τ_OD and the activations are those of the whole file."""
+    """The study's end condition, `until(now, snaps)` of `World.run`, on simulated state only (the agents'
+    ground-truth snaps, once per simulated second). True once the scenario's last re-tasking is behind and
+    every pair of agents is done, i.e. can no longer come closer than the run has already seen:
+
+    - one of the two has crashed, or landed after it flew (the separation watch counts airborne pairs);
+    - they have passed (re-tasking scenarios): closed by PASS_M or more since the last re-tasking, and now
+      at least CLEAR_M apart and opening (the two fly on to their far ends, away from each other);
+    - both are still for good: hovering within ARRIVED_M of their last re-tasking point, or descending in
+      AUTO_LAND, each under SETTLED_MS; a pair with a descent in it only when its horizontal distance,
+      which bounds every later 3D distance from below, is no less than the closest approach seen so far.
+
+    An agent waiting abeam, flying, searching, or lost but not down keeps the run going."""
 
     def __init__(self, sc: Scenario) -> None:
+        self.retasked = bool(sc.retasks)
         self.after = max((r.t_s for r in sc.retasks), default=0.0)
         self.point = {r.agent: r.to for r in sorted(sc.retasks, key=lambda r: r.t_s)}  # the last one wins
         self.flown: set[int] = set()
+        self.closest = math.inf  # over the snaps seen here: >= the watch's, which samples far more often
+        self.armed: dict[tuple[int, int], float] = {}  # pair -> range at the first look after the last re-tasking
+        self.least: dict[tuple[int, int], float] = {}
+        self.last: dict[tuple[int, int], float] = {}
 
     def __call__(self, now: float, snaps: Sequence[Any]) -> bool:
-        for s in snaps:
-            if s is not None and not s.landed:
-                self.flown.add(s.agent)
-        if now <= self.after or any(s is None for s in snaps):
+        if any(s is None for s in snaps):
             return False
-        return all(self._settled(s) for s in snaps)
+        over = now > self.after
+        for s in snaps:
+            if not s.landed:
+                self.flown.add(s.agent)
+        verdicts = []
+        for n, a in enumerate(snaps):
+            for b in snaps[n + 1:]:
+                key, d = (a.agent, b.agent), math.dist(a.pos, b.pos)
+                if not (a.landed or b.landed):
+                    self.closest = min(self.closest, d)
+                prev = self.last.get(key)
+                self.last[key] = d
+                if over:
+                    self.armed.setdefault(key, d)
+                    self.least[key] = min(self.least.get(key, d), d)
+                    verdicts.append(self._done(key, a, b, d, prev))
+        return over and all(verdicts)
 
-    def _settled(self, s: Any) -> bool:
-        if s.crashed or (s.landed and s.agent in self.flown):
-            return True
+    def _down(self, s: Any) -> bool:
+        return bool(s.crashed or (s.landed and s.agent in self.flown))
+
+    def _still(self, s: Any) -> bool:
         if not math.hypot(s.vel[0], s.vel[1]) < SETTLED_MS or s.landed:
             return False
-        if not s.scm_running:
+        if s.mode == "AUTO_LAND":
             return True
         to = self.point.get(s.agent)
-        return to is not None and math.hypot(s.pos[0] - to[0], s.pos[1] - to[1]) < ARRIVED_M
+        return s.scm_running and to is not None and math.hypot(s.pos[0] - to[0], s.pos[1] - to[1]) < ARRIVED_M
+
+    def _done(self, key: tuple[int, int], a: Any, b: Any, d: float, prev: float | None) -> bool:
+        if self._down(a) or self._down(b):
+            return True
+        if (self.retasked and prev is not None and self.least[key] <= self.armed[key] - PASS_M
+                and d >= CLEAR_M and d > prev):
+            return True
+        if not (self._still(a) and self._still(b)):
+            return False
+        if "AUTO_LAND" not in (a.mode, b.mode):
+            return True
+        return math.hypot(a.pos[0] - b.pos[0], a.pos[1] - b.pos[1]) >= self.closest
 
 
 def done(folder: Path) -> bool:
@@ -125,7 +164,7 @@ def _one(job: tuple[Scenario, str, str]) -> tuple[str, float]:
     t0 = time.process_time()
     s = run_lockstep(sc, out=out, keys_dir=keys, report=False, capture=False, workers=1, until=EncounterOver(sc))
     cpu = time.process_time() - t0
-    (Path(s["_folder"]) / "study.json").write_text(json.dumps({"cpu_s": round(cpu, 3)}) + "\n")
+    (Path(s["_folder"]) / "study.json").write_text(json.dumps({"cpu_s": cpu}) + "\n")
     return str(s["_folder"]), cpu
 
 

@@ -6,13 +6,22 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.runner import run_lockstep
 from swarm_sitl.scenario import ScenarioError, load_scenario, parse_scenario, scenario_to_toml
-from swarm_sitl.separation_study import format_table, read_runs, run_study, table_from_runs, variant
+from swarm_sitl.separation_study import (
+    STUDY_DURATION_S,
+    EncounterOver,
+    format_table,
+    read_runs,
+    run_study,
+    table_from_runs,
+    variant,
+)
 
 RETASK = '[agents]\ncount = 2\n[[retasks]]\nt_s = 3.0\nagent = "B"\nto = [40.0, -30.0]\nalt_m = 10.0\n'
 
@@ -69,11 +78,26 @@ def test_head_on_collides_without_the_layers_and_not_with_both_and_the_table_is_
         assert r["collisions"] == (s["safety"]["min_separation_m"] < MIN_SEPARATION_M)
         assert r["tau_od_max_s"] == s["odcas"]["tau_od_max_s"]
         assert r["d_min_over_v_rel_min_s"] == s["odcas"]["d_min_over_v_rel_s"]
-    assert table_from_runs(read_runs(tmp_path / "sep" / "runs")) == [dict(r, cpu_per_run_s=None) for r in rows]
+    assert table_from_runs(read_runs(tmp_path / "sep" / "runs")) == rows  # the CPU too: each run's study.json
     assert "odcas-head-on" in format_table(rows, markdown=True)
     for name in ("separation.png", "separation.csv", "report.html", "table.json"):
         assert (tmp_path / "sep" / name).stat().st_size > 0
     assert "separation.png" in (tmp_path / "sep" / "report.html").read_text()
+
+
+def test_a_run_ends_once_its_encounter_is_over_and_measures_what_the_whole_run_does(tmp_path: Path) -> None:
+    """The study's end condition (EncounterOver, on simulated state): the head-on with both layers ends once
+    both agents hover at their far ends, seconds before STUDY_DURATION_S, with the closest approach and every
+    OD&CAS figure of the run flown to the end (the same seed: the same run up to there)."""
+    sc = variant(load_scenario("odcas-head-on"), "both", 1)
+    kw: dict[str, Any] = {"keys_dir": tmp_path / "keys", "report": False, "capture": False}
+    whole = run_lockstep(sc, out=tmp_path / "whole", **kw)
+    short = run_lockstep(sc, out=tmp_path / "short", until=EncounterOver(sc), **kw)
+    assert whole["complete"] and short["complete"]
+    assert max(r.t_s for r in sc.retasks) < short["sim_time_s"] < whole["sim_time_s"] == STUDY_DURATION_S
+    assert short["safety"]["min_separation_m"] == whole["safety"]["min_separation_m"]
+    measured = ("activations", "tau_od_p50_s", "tau_od_max_s", "v_rel_max_mps", "d_min_over_v_rel_s")
+    assert {k: short["odcas"].get(k) for k in measured} == {k: whole["odcas"].get(k) for k in measured}
 
 
 def test_crossing_tracks_meet_without_the_layers_and_keep_3m_with_both(tmp_path: Path) -> None:

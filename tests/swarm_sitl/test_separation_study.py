@@ -28,12 +28,13 @@ from swarm_sitl.world import Snap
 
 
 def snap(agent: int, pos: tuple[float, float], vel: tuple[float, float] = (0.0, 0.0), landed: bool = False,
-         crashed: bool = False, scm: bool = True) -> Snap:
-    return Snap(agent, (pos[0], pos[1], -10.0), 0.0, 0.0, crashed, "", landed, "OFFBOARD", 0.9, [], "SEARCH", scm,
+         crashed: bool = False, scm: bool = True, mode: str = "OFFBOARD", alt: float = 10.0) -> Snap:
+    return Snap(agent, (pos[0], pos[1], -alt), 0.0, 0.0, crashed, "", landed, mode, 0.9, [], "SEARCH", scm,
                 0, 0, 0, (), (), (vel[0], vel[1], 0.0))  # fmt: skip
 
 
 def test_a_head_on_is_over_once_both_hover_at_their_last_points_not_before() -> None:
+    """(The pair never closed here: only the hover rule can end it.)"""
     sc = variant(load_scenario("odcas-head-on"), "both", 1)
     last = {r.agent: r.to for r in sorted(sc.retasks, key=lambda r: r.t_s)}
     a_to, b_to = last[0], last[1]
@@ -50,26 +51,47 @@ def test_a_head_on_is_over_once_both_hover_at_their_last_points_not_before() -> 
     assert end(t_last + 5.0, [snap(0, a_to), snap(1, near, vel=(0.2, 0.2))])
 
 
-def test_the_mass_rtb_is_over_once_every_agent_has_landed_after_flying() -> None:
+def test_a_pair_that_has_met_and_flies_apart_is_done_while_still_flying() -> None:
+    sc = variant(load_scenario("odcas-head-on"), "none", 1)
+    t = max(r.t_s for r in sc.retasks) + 1.0
+    end = EncounterOver(sc)
+    v = (0.0, 5.0)
+    assert not end(t, [snap(0, (40.0, -30.0), v), snap(1, (40.0, 30.0), (0.0, -5.0))])  # 60 m: armed
+    assert not end(t + 1, [snap(0, (40.0, -5.0), v), snap(1, (40.0, 5.0), (0.0, -5.0))])  # closing
+    assert not end(t + 2, [snap(0, (40.0, 0.0), v), snap(1, (40.0, 1.0), (0.0, -5.0))])  # met: 1 m
+    assert not end(t + 3, [snap(0, (40.0, 9.0), v), snap(1, (40.0, -9.0), (0.0, -5.0))])  # opening, 18 m
+    assert end(t + 4, [snap(0, (40.0, 12.0), v), snap(1, (40.0, -12.0), (0.0, -5.0))])  # 24 m and opening
+    wait = EncounterOver(sc)  # a pair that has not closed since the re-tasking has not met, however far apart
+    assert not wait(t, [snap(0, (40.0, -30.0), v), snap(1, (40.0, 30.0), (0.0, -5.0))])
+    assert not wait(t + 1, [snap(0, (40.0, -31.0), v), snap(1, (40.0, 31.0), (0.0, -5.0))])
+
+
+def test_the_mass_rtb_is_over_once_every_descent_is_down_or_can_come_no_closer() -> None:
     sc = variant(load_scenario("odcas-mass-rtb"), "both", 1)
     assert not sc.retasks
     end = EncounterOver(sc)
     homes = sc.homes()
-    grounded = [snap(i, homes[i], landed=True) for i in range(4)]
-    assert not end(1.0, grounded)  # on the ground before take-off: not over
-    assert not end(20.0, [snap(i, (40.0, 10.0 * i)) for i in range(4)])  # searching, or hovering mid-search
-    assert not end(50.0, [*grounded[:3], snap(3, homes[3], vel=(0.0, 0.1))])  # D still hovers above home
-    assert end(55.0, [*grounded[:3], snap(3, (30.0, 0.0), crashed=True)])  # landed after flying, or crashed
+    assert not end(1.0, [snap(i, homes[i], landed=True) for i in range(4)])  # on the ground before take-off
+    assert not end(20.0, [snap(i, (40.0, 10.0 * i), (3.0, 0.0)) for i in range(4)])  # searching: 10 m apart
+    down = [snap(i, homes[i], landed=True) for i in range(2)]
+    hover = snap(2, homes[2], mode="OFFBOARD")  # waiting above home (no re-tasking point to be at)
+    assert not end(40.0, [*down, hover, snap(3, homes[3], mode="AUTO_LAND", alt=4.0)])
+    c, d = snap(2, homes[2], mode="AUTO_LAND"), snap(3, homes[3], mode="AUTO_LAND", alt=4.0)  # 6 m apart
+    assert not end(41.0, [*down, c, d])  # 8.5 m apart now, but the descents may come to 6 m: closer than seen
+    assert end(50.0, [*down, c, snap(3, homes[3], landed=True)])  # landed after flying
+    crashed = EncounterOver(sc)
+    crashed(20.0, [snap(i, (40.0, 10.0 * i), (3.0, 0.0)) for i in range(4)])
+    assert crashed(30.0, [*down, snap(2, (30.0, 0.0), crashed=True), snap(3, homes[3], mode="AUTO_LAND")])
 
 
-def test_a_lost_agent_counts_once_it_hovers_or_has_landed() -> None:
+def test_a_lost_agent_keeps_the_run_going_until_it_is_down_or_has_passed() -> None:
     sc = variant(load_scenario("odcas-mesh-blackout"), "both", 1)
     last = {r.agent: r.to for r in sorted(sc.retasks, key=lambda r: r.t_s)}
     end = EncounterOver(sc)
     pair = [snap(0, last[0]), snap(1, last[1])]
-    assert not end(30.0, [*pair, snap(2, (30.0, 0.0), scm=True)])  # C hovering with its companion up: searching
-    assert not end(30.0, [*pair, snap(2, (30.0, 0.0), vel=(1.0, 0.0), scm=False)])  # lost, drifting
-    assert end(30.0, [*pair, snap(2, (30.0, 0.0), scm=False)])
+    assert not end(30.0, [*pair, snap(2, (60.0, 0.0), scm=False)])  # C lost and hovering: its FMU may move it
+    assert not end(31.0, [*pair, snap(2, (60.0, 0.0), scm=False)])
+    assert end(40.0, [*pair, snap(2, (0.0, 0.0), scm=False, landed=True)])
 
 
 def _summary(folder: Path, complete: bool) -> None:
