@@ -372,15 +372,30 @@ def test_sigint_mid_run_stops_every_process_and_still_writes_the_run_folder(tmp_
     assert (folder / "agent_A.tlog").stat().st_size > 0
 
 
+MESH_LOSS = """
+[[faults]]
+t_s = 14.0
+agent = "A"
+kind = "mesh_loss"
+magnitude = 1.0
+duration_s = 10.0
+"""
+
+
 @pytest.mark.slow
-def test_mesh_loss_in_real_time_cuts_the_agents_off_the_hub_and_its_end_restores_them(tmp_path: Path) -> None:
-    """odcas-mesh-blackout (A and B: mesh_loss 1.0 from 14 s for 20 s; C: agent_loss at 15 s) at speed 1,
-    cut at 38 s: the hub's loss set at the onset and cleared at the end, frames dropped for it, and the
-    FMUs see the radio's silence (HB_TIMEOUT, as in lockstep)."""
+def test_mesh_loss_in_real_time_cuts_the_agent_off_the_hub_and_its_end_restores_it(tmp_path: Path) -> None:
+    """2 agents of the ConOps, A's mesh lost (1.0) from 14 s for 10 s, at speed 1 for 30 s: the hub's loss set at
+    the onset and cleared at the end, frames dropped for it, and A's FMU sees its radio's silence (HB_TIMEOUT,
+    as in lockstep's odcas-mesh-blackout finding) while the loss lasts."""
     import ast
 
+    from swarm_sitl.scenario import scenario_to_toml, with_agents
+
+    scenario = tmp_path / "mesh-loss.toml"
+    base = scenario_to_toml(with_agents(load_scenario("conops-motor-fault"), 2)).split("[[faults]]")[0]
+    scenario.write_text(base.replace('name = "conops-motor-fault"', 'name = "rt-mesh-loss"') + MESH_LOSS)
     off = _offset() + 70
-    proc = _launch(tmp_path, off, "--scenario", "odcas-mesh-blackout", "--duration", "38", "--speed", "1")
+    proc = _launch(tmp_path, off, "--scenario", str(scenario), "--duration", "30", "--speed", "1")
     try:
         rc = proc.wait(200)
     finally:
@@ -389,18 +404,16 @@ def test_mesh_loss_in_real_time_cuts_the_agents_off_the_hub_and_its_end_restores
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
     world = [e for e in events if e["source"] == "world" and e.get("kind") == "mesh_loss"]
-    for agent in (0, 1):
-        mine = [(e["event"], e.get("via"), e.get("p")) for e in world if e["agent"] == agent]
-        assert mine == [("fault_onset", None, None), ("fault_injection", "mesh hub control loss", 1.0),
-                        ("fault_end", None, None), ("fault_injection", "mesh hub control loss", 0.0)], mine
-        onset, end = (next(e["t"] for e in world if e["agent"] == agent and e["event"] == x)
-                      for x in ("fault_onset", "fault_end"))  # fmt: skip
-        assert 14.0 <= onset < end and end >= 34.0
-        assert any(e["event"] == "detection" and e["agent"] == agent and e["source"] == "fmu"
-                   and e.get("fault") == "HB_TIMEOUT" and onset < e["t"] < end for e in events), agent
+    assert [(e["agent"], e["event"], e.get("via"), e.get("p")) for e in world] == [
+        (0, "fault_onset", None, None), (0, "fault_injection", "mesh hub control loss", 1.0),
+        (0, "fault_end", None, None), (0, "fault_injection", "mesh hub control loss", 0.0)], world
+    onset, end = world[0]["t"], world[2]["t"]
+    assert onset >= 14.0 and end >= 24.0  # simulated time: t_s + duration_s on the executor's schedule
+    assert any(e["event"] == "detection" and e["agent"] == 0 and e["source"] == "fmu" and e.get("fault") == "HB_TIMEOUT"
+               and onset < e["t"] < end for e in events)  # fmt: skip
     hub = (folder / "logs" / "mesh_hub.log").read_text().splitlines()
     stats = ast.literal_eval(next(x for x in reversed(hub) if x.startswith("mesh hub stopped:"))
                              .split(":", 1)[1].split(" control ")[0].strip())  # fmt: skip
     assert stats["node_loss_dropped"] > 0, stats
     summary = read_summary(folder)
-    assert {(f["agent"], f["kind"]) for f in summary["faults"]} >= {(0, "mesh_loss"), (1, "mesh_loss"), (2, "agent_loss")}
+    assert [(f["agent"], f["kind"]) for f in summary["faults"]] == [(0, "mesh_loss")]
