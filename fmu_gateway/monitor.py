@@ -154,8 +154,9 @@ class SafetyMonitor:
         self._sent_scm_lost = False
         self._health_faults = 0
         lay = self.ep.codec.layout
-        self._due = {n: _Due(lay(n).cycle_s) for n in (smi.FMU_SUPERVISORY, smi.FMU_HEALTH, smi.FMU_HEARTBEAT,
-                                                         smi.FMU_SCM_STATUS, smi.FMU_ATTEST_A)}
+        self._due_sup, self._due_health, self._due_hb, self._due_scm, self._due_attest = (
+            _Due(lay(n).cycle_s) for n in (smi.FMU_SUPERVISORY, smi.FMU_HEALTH, smi.FMU_HEARTBEAT, smi.FMU_SCM_STATUS,
+                                           smi.FMU_ATTEST_A))
         self._scm_side = self.ep.auth.holds(lay(smi.FMU_SCM_STATUS).frame_id)  # holds the FMU-SCM key
         self._attest_key = attest_key if self._scm_side else None
         self._epoch_unix = epoch_unix
@@ -303,7 +304,7 @@ class SafetyMonitor:
             self._revision = (self._revision + 1) % 256
             self._repeat_sup = FAST_REPEATS
             self._sent_sup = sup
-        cyclic = self._due[smi.FMU_SUPERVISORY].due(now)
+        cyclic = self._due_sup.due(now)
         if self._repeat_sup or cyclic:
             self._repeat_sup = max(0, self._repeat_sup - 1)
             self.ep.send_seq(smi.FMU_SUPERVISORY, [  # layout order, see smi.dbc
@@ -321,14 +322,14 @@ class SafetyMonitor:
                 self._sent_health = key
                 self._repeat_health = FAST_REPEATS
         faults = self._health_faults
-        cyclic = self._due[smi.FMU_HEALTH].due(now)
+        cyclic = self._due_health.due(now)
         if self._repeat_health or cyclic:
             self._repeat_health = max(0, self._repeat_health - 1)
             vec = rep.vector
             self.ep.send_seq(smi.FMU_HEALTH, [int(vec.nav), int(vec.prop), int(vec.comm), rep.failed_motor, faults], now)
         if self._scm_side:
             self._publish_scm(now, sup, rep, faults, changed_sup or changed_health)
-        if self._due[smi.FMU_HEARTBEAT].due(now):
+        if self._due_hb.due(now):
             self._hb_counter = (self._hb_counter + 1) % 256
             state = 2 if sup.actions() else 1
             uptime_ms = int(max(0.0, now - self._start_t) * 1000) & 0xFFFFFFFF
@@ -341,7 +342,7 @@ class SafetyMonitor:
         vec = rep.vector
         repeat = self._repeat_scm > 0
         self._repeat_scm = max(0, self._repeat_scm - 1)
-        if repeat or self._due[smi.FMU_SCM_STATUS].due(now):
+        if repeat or self._due_scm.due(now):
             self.ep.send_seq(smi.FMU_SCM_STATUS, [
                 int(vec.nav), int(vec.prop), int(vec.comm), rep.failed_motor, faults & 0xFFFF, int(sup.mode),
                 int(sup.envelope), int(sup.allocation), sup.motor_mask, sup.v_safe, sup.rtb_alt, self._revision,
@@ -349,7 +350,7 @@ class SafetyMonitor:
             ], now)
         if self._attest_key is None:
             return
-        fresh = changed or self.attestation is None or self._due[smi.FMU_ATTEST_A].due(now)
+        fresh = changed or self.attestation is None or self._due_attest.due(now)
         if fresh:
             self._attest_seq += 1
             self.attestation = attestation.make(
