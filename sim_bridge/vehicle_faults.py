@@ -15,7 +15,17 @@ import math
 from sim_bridge.models import Gnss
 from sim_bridge.vehicle_params import finite
 from sim_bridge.vehicle_plant import VehiclePlant
-from swarm_proto.faults import CLEAR_ALL, CLEAR_BATTERY, CLEAR_FC, CLEAR_GNSS, CLEAR_RADIO, MOTORS, FaultKind
+from swarm_proto.faults import (
+    CLEAR_ALL,
+    CLEAR_BATTERY,
+    CLEAR_FC,
+    CLEAR_GNSS,
+    CLEAR_RADIO,
+    GNSS_BIAS_INSTANCE_MAX,
+    MOTORS,
+    FaultKind,
+    gnss_bias_of,
+)
 
 
 class VehicleFaults(VehiclePlant):
@@ -77,12 +87,12 @@ class VehicleFaults(VehiclePlant):
                 raise ValueError(f"reported state of charge must be 0..1, got {mag}")
             self.battery.soc_report = mag
             self._faults["soc"] = f"{kind.value}:{mag:.2f}"
-        elif kind is FaultKind.GNSS_BIAS:  # instance = direction (0..35 x 10 deg) + 36 x (0 receiver 1, 1 receiver 2, 2 both)
-            if not 0 <= instance <= 107 or not 0.0 <= mag <= 20.0:
-                raise ValueError(f"GNSS drift needs instance 0..107 (direction 0..35 x 10 deg + 36 x receiver 0..2) "
-                                 f"and 0..20 m/s, got {instance}, {mag}")
-            a = math.radians(10.0 * (instance % 36))
-            which = (1, 2, 0)[instance // 36]
+        elif kind is FaultKind.GNSS_BIAS:  # instance = direction + receivers (swarm_proto.faults.gnss_bias_instance)
+            if not 0 <= instance <= GNSS_BIAS_INSTANCE_MAX or not 0.0 <= mag <= 20.0:
+                raise ValueError(f"GNSS drift needs instance 0..{GNSS_BIAS_INSTANCE_MAX} (direction 0..35 x 10 deg "
+                                 f"+ 36 x receiver 0..2) and 0..20 m/s, got {instance}, {mag}")
+            bearing_deg, which = gnss_bias_of(instance)
+            a = math.radians(bearing_deg)
             for g in self._receivers(which, kind):
                 g.drift_ne = (mag * math.cos(a), mag * math.sin(a))
             self._faults[gnss_key(which)] = f"{kind.value}:{instance}:{mag:.2f}"

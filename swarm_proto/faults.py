@@ -2,7 +2,8 @@
 
 - `FaultKind`: faults the vehicle's models suffer (`sim_bridge` `Vehicle.inject_fault`, scenario files,
   MAV_CMD_INJECT_FAILURE); `CLEAR`'s instance names what it clears (`CLEAR_ALL`, a motor 1..6,
-  `CLEAR_BATTERY`, `CLEAR_GNSS`, `CLEAR_RADIO`, `CLEAR_FC`).
+  `CLEAR_BATTERY`, `CLEAR_GNSS`, `CLEAR_RADIO`, `CLEAR_FC`); `GNSS_BIAS`'s instance encodes a direction and the
+  receivers (`gnss_bias_instance`, `gnss_bias_of`).
 - `SwarmFaultKind`: faults the world injects itself; a scenario file's `kind` is one of the two.
 - `Cause`: why the FMU imposed an action, as written in the `cause` field of an `enforcement` event.
   A cause is one of: a `Cause` member, a fault row name of `fmu_gateway.health.Fault` ("V_CRIT",
@@ -49,6 +50,27 @@ class FaultKind(enum.Enum):
 
 # FaultKind.CLEAR's instance: what it clears (1..MOTORS: that motor's faults).
 CLEAR_ALL, CLEAR_BATTERY, CLEAR_GNSS, CLEAR_RADIO, CLEAR_FC = 0, 7, 8, 9, 10
+
+# FaultKind.GNSS_BIAS's instance: the direction of the drift (0..35, x 10 deg from north) + 36 x the receivers
+# it reaches (0: receiver 1, 1: receiver 2, 2: both), so 0..107.
+GNSS_BIAS_DIRECTIONS = 36
+GNSS_BIAS_RECEIVERS = (1, 2, 0)  # by instance // GNSS_BIAS_DIRECTIONS; 0 = both
+GNSS_BIAS_INSTANCE_MAX = GNSS_BIAS_DIRECTIONS * len(GNSS_BIAS_RECEIVERS) - 1
+
+
+def gnss_bias_instance(direction: int, receivers: int) -> int:
+    """The GNSS_BIAS instance of a drift towards `direction` x 10 deg (0..35) on `receivers` (1, 2 or 0: both)."""
+    if not (0 <= direction < GNSS_BIAS_DIRECTIONS and receivers in GNSS_BIAS_RECEIVERS):
+        raise ValueError(f"gnss_bias needs direction 0..{GNSS_BIAS_DIRECTIONS - 1} and receivers 1, 2 or 0 (both), "
+                         f"got {direction!r}, {receivers!r}")
+    return direction + GNSS_BIAS_DIRECTIONS * GNSS_BIAS_RECEIVERS.index(receivers)
+
+
+def gnss_bias_of(instance: int) -> tuple[float, int]:
+    """(bearing of the drift in degrees from north, receivers: 1, 2 or 0 for both) of a GNSS_BIAS instance."""
+    if not 0 <= instance <= GNSS_BIAS_INSTANCE_MAX:
+        raise ValueError(f"gnss_bias instance must be 0..{GNSS_BIAS_INSTANCE_MAX}, got {instance!r}")
+    return 10.0 * (instance % GNSS_BIAS_DIRECTIONS), GNSS_BIAS_RECEIVERS[instance // GNSS_BIAS_DIRECTIONS]
 
 
 class SwarmFaultKind(enum.StrEnum):

@@ -40,7 +40,7 @@ from typing import Any
 
 from sitl_core.geometry import point_in_polygon
 from swarm_proto.errors import UserError
-from swarm_proto.faults import FaultKind, SwarmFaultKind
+from swarm_proto.faults import GNSS_BIAS_INSTANCE_MAX, FaultKind, SwarmFaultKind
 from swarm_proto.geo import latlon_to_ne, ne_to_latlon
 from swarm_sitl.proximity import RANGES, ProximityParams
 
@@ -654,8 +654,8 @@ def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
         kind = t.text("kind", "")
         if kind not in FAULT_KINDS:
             t.fail("kind", f"unknown kind {kind!r} (expected one of {', '.join(FAULT_KINDS)})")
-        # gnss_bias: direction 0..35 + 36 x (receiver 1, receiver 2, both) = 0..107 (sim_bridge.vehicle)
-        instance = t.integer("instance", 0, lo=0, hi=107 if kind == FaultKind.GNSS_BIAS.value else 64)
+        # gnss_bias: direction 0..35 + 36 x (receiver 1, receiver 2, both) = 0..107 (swarm_proto.faults)
+        instance = t.integer("instance", 0, lo=0, hi=GNSS_BIAS_INSTANCE_MAX if kind == FaultKind.GNSS_BIAS.value else 64)
         if kind in (FaultKind.MOTOR_EFFICIENCY.value, FaultKind.MOTOR_OFF.value) and not 1 <= instance <= 6:
             t.fail("instance", f"motor faults need instance = motor 1..6, got {instance}")
         magnitude = t.num("magnitude", 1.0, lo=0.0, hi=1000.0)

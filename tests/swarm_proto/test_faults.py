@@ -16,11 +16,14 @@ from swarm_proto.faults import (
     CLEAR_FC,
     CLEAR_GNSS,
     CLEAR_RADIO,
+    GNSS_BIAS_INSTANCE_MAX,
     MOTOR_PREFIX,
     MOTORS,
     Cause,
     FaultKind,
     SwarmFaultKind,
+    gnss_bias_instance,
+    gnss_bias_of,
     motor_cause,
     motor_of,
 )
@@ -58,6 +61,23 @@ def test_the_vehicle_kinds_have_one_home() -> None:
     assert not hasattr(sim_bridge.api, "FaultKind")
     clears = (CLEAR_BATTERY, CLEAR_GNSS, CLEAR_RADIO, CLEAR_FC)
     assert CLEAR_ALL == 0 and len(set(clears)) == len(clears) and not set(clears) & set(range(1, MOTORS + 1))
+
+
+def test_gnss_bias_instances_round_trip_and_the_rest_is_refused() -> None:
+    seen = set()
+    for receivers in (1, 2, 0):
+        for direction in range(36):
+            i = gnss_bias_instance(direction, receivers)
+            assert gnss_bias_of(i) == (10.0 * direction, receivers)
+            seen.add(i)
+    assert seen == set(range(GNSS_BIAS_INSTANCE_MAX + 1)) and GNSS_BIAS_INSTANCE_MAX == 107
+    assert gnss_bias_instance(9, 1) == 9 and gnss_bias_instance(18, 2) == 36 + 18 and gnss_bias_instance(0, 0) == 72
+    for bad in ((36, 1), (-1, 1), (0, 3)):
+        with pytest.raises(ValueError):
+            gnss_bias_instance(*bad)
+    for bad_i in (-1, GNSS_BIAS_INSTANCE_MAX + 1):
+        with pytest.raises(ValueError):
+            gnss_bias_of(bad_i)
 
 
 def test_the_contracts_copy_no_cause_of_the_vocabulary() -> None:
