@@ -1,21 +1,23 @@
 """The three OD&CAS scenarios the study lacked (issue 13), on the real stack (lockstep world: JSBSim vehicles,
 FMU, gateway, companions, mesh): a peer whose mesh reports lie about its position, a mass RTB with the
-corridors off, and a mesh blackout during a reallocation. Each test shows that the encounter really happens
+corridors off, and a mesh blackout (shorter than tau_timeout) during a reallocation and a head-on. Each test shows that the encounter really happens
 (the fault does what it says, the tracks meet) and that both layers keep the pair >= 3 m; and the two fault
 kinds they add (lying_position, mesh_loss) are checked by name and dispatched to the right port method."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from fmu_gateway.params import FmuParams
 from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.executor import ScenarioExecutor
 from swarm_sitl.runner import run_lockstep
-from swarm_sitl.scenario import FaultSpec, ScenarioError, load_scenario, parse_scenario
+from swarm_sitl.scenario import FaultSpec, Scenario, ScenarioError, load_scenario, parse_scenario
 from swarm_sitl.separation_study import SCENARIOS, variant
 
 FAULT = '[agents]\ncount = 2\n[[faults]]\nt_s = 1.0\nagent = "A"\nkind = "{kind}"\nmagnitude = {mag}\ninstance = {inst}\n'
@@ -85,13 +87,13 @@ def test_a_peer_lying_about_its_position_blinds_the_strategic_layer_not_the_reac
 
 
 def test_mass_rtb_with_one_corridor_every_companion_flies_home_at_once(tmp_path: Path) -> None:
-    """Every companion returns at 96 % battery: all four RETURN within a second (in offboard, flying it
+    """Every companion returns at 97 % battery: all four RETURN within a second (in offboard, flying it
     themselves: no AUTO_RTL) at one return altitude, the layers act on the way home, and the four keep >= 3 m."""
     s, events = _fly("odcas-mass-rtb", "both", 1, tmp_path)
     returns = {e["agent"]: e["t"] for e in events if e["event"] == "fsm" and e["state"] == "RETURN"}
     assert set(returns) == {0, 1, 2, 3} and max(returns.values()) - min(returns.values()) < 1.0
     t0 = min(returns.values())
-    assert t0 > 20.0  # mid-search, after the climb
+    assert t0 > 15.0  # after the climb, on the way out
     rtl = [e for e in events if e["event"] == "mode_change" and e.get("mode") == "AUTO_RTL"]
     assert not rtl  # the companion flies the return: the layers apply
     acted = [e for e in events if e["event"] in ("yield", "odcas_slow", "odcas") and e["t"] > t0]
@@ -99,18 +101,60 @@ def test_mass_rtb_with_one_corridor_every_companion_flies_home_at_once(tmp_path:
     assert s["safety"]["min_separation_m"] >= MIN_SEPARATION_M
 
 
-def test_mesh_blackout_during_a_reallocation_is_a_comm_loss_the_fmu_answers(tmp_path: Path) -> None:
-    """A and B hear nobody from 14 s (mesh_loss, the vehicle's radio model untouched) while C is lost and its
-    sector re-auctioned: each clears the market alone, and ~2 s in, each FMU imposes RTB on HB_TIMEOUT (the
-    COM module's heartbeat age is the mesh's, world.py): the autopilot flies AUTO_RTL and the companion,
-    with both of its layers, is out of the loop: the head-on is never flown. What this scenario shows is
-    that a mesh blackout longer than the heartbeat timeout is a C_comm RTB, not a reactive-layer encounter."""
-    s, events = _fly("odcas-mesh-blackout", "both", 1, tmp_path)
-    lost = {(e["agent"], e["peer"]) for e in events if e["event"] == "agent_lost" and 14.0 < e["t"] < 34.0}
-    assert {(0, 1), (1, 0)} <= lost  # the blackout is real: A and B drop each other
-    alone = {e["agent"] for e in events if e["event"] == "award" and 14.0 < e["t"] < 34.0 and len(e["participants"]) == 1}
-    assert {0, 1} <= alone  # the reallocation during it: each clears its own market
+def _blackout(sc: Scenario) -> tuple[float, float]:
+    loss = [f for f in sc.faults if f.kind == "mesh_loss"]
+    assert {f.agent for f in loss} == {0, 1} and len({(f.t_s, f.duration_s) for f in loss}) == 1
+    assert loss[0].duration_s is not None
+    return loss[0].t_s, loss[0].t_s + loss[0].duration_s
+
+
+def test_mesh_blackout_shorter_than_tau_timeout_across_the_encounter_is_the_reactive_layers(tmp_path: Path) -> None:
+    """A and B hear nobody for 1.6 s (mesh_loss, the vehicles' radios up), under the FMU's tau_timeout, and
+    are re-tasked head-on inside it while C's sector is re-auctioned: each drops the other and awards C's
+    sector alone; the strategic layer, which only plans on peer states younger than 1 s, starts no yield
+    while it holds none; the reactive layer (own sensor) slows both to V_ENC; no FMU imposes RTB on A or B
+    (the C_comm timeout is not reached). Strategic alone flies into the pair's protected radius; both keep >= 3 m."""
+    sc = variant(load_scenario("odcas-mesh-blackout"), "both", 1)
+    t0, t1 = _blackout(sc)
+    tau = FmuParams().with_updates(**sc.params.fmu).TAU_TIMEOUT
+    assert t1 - t0 <= tau - 0.3  # the heartbeat age stays under tau_timeout: the last frame before, the first after
+    assert all(t0 < r.t_s < t1 for r in sc.retasks if r.t_s > 0.0)  # the head-on begins in the blackout
+    both, ev = _fly("odcas-mesh-blackout", "both", 1, tmp_path)
+    lost = {(e["agent"], e["peer"]) for e in ev if e["event"] == "agent_lost" and t0 < e["t"] <= t1}
+    assert {(0, 1), (1, 0), (0, 2), (1, 2)} <= lost  # the blackout is real, and C is lost in it
+    alone = {e["agent"] for e in ev if e["event"] == "award" and t0 < e["t"] <= t1 and len(e["participants"]) == 1}
+    assert alone == {0, 1}  # the reallocation during it: each clears its own market
+    rejoined = {e["agent"] for e in ev if e["event"] == "agent_rejoined" and t1 <= e["t"] < t1 + 0.5}
+    assert rejoined == {0, 1}
+    assert not [e for e in ev if e["event"] == "yield" and e["agent"] in (0, 1) and t0 + 1.0 < e["t"] < t1]
+    slowed = {e["agent"] for e in ev if e["event"] in ("odcas_slow", "odcas") and t0 < e["t"] <= t1}
+    assert {0, 1} <= slowed  # the reactive layer acts while the strategic one is blind
+    comm = ("HB_TIMEOUT", "SNR", "STALE_LINK")  # C_comm's rows
+    enforced = [e for e in ev if e["event"] == "enforcement" and e["agent"] in (0, 1)
+                and (e.get("cause") in comm or e.get("fault") in comm)]  # fmt: skip
+    assert not enforced and not [e for e in ev if e["event"] == "mode_change" and e["agent"] in (0, 1)
+                                 and e.get("mode") == "AUTO_RTL"]  # fmt: skip
+    assert [e["t"] for e in ev if e["event"] == "fault_end" and e["kind"] == "mesh_loss"] == pytest.approx([t1, t1], abs=0.01)
+    assert both["safety"]["min_separation_m"] >= MIN_SEPARATION_M
+    alone_s, _ = _fly("odcas-mesh-blackout", "strategic", 1, tmp_path)
+    assert alone_s["safety"]["min_separation_m"] < 6.0  # without the reactive layer: inside R_PROT
+
+
+def test_a_blackout_longer_than_tau_timeout_is_the_c_comm_rtb(tmp_path: Path) -> None:
+    """The documented long variant (the same file, the blackout 20 s): the paper's C_comm, "loss of mesh
+    triggers independent return-to-base": ~2 s in, each FMU imposes RTB on HB_TIMEOUT (the COM module's
+    heartbeat age is the mesh's, world.py) and the autopilot flies AUTO_RTL, both layers out of the loop."""
+    base = load_scenario("odcas-mesh-blackout")
+    long = dataclasses.replace(base, faults=tuple(dataclasses.replace(f, duration_s=20.0) if f.kind == "mesh_loss"
+                                                  else f for f in base.faults))  # fmt: skip
+    t0, _ = _blackout(long)
+    s = run_lockstep(variant(long, "both", 1), out=tmp_path / "long", keys_dir=tmp_path / "keys", report=False,
+                     capture=False)  # fmt: skip
+    assert s["complete"], s["reason"]
+    events = [json.loads(line) for line in (Path(s["_folder"]) / "events.jsonl").read_text().splitlines()]
+    tau = FmuParams().with_updates(**long.params.fmu).TAU_TIMEOUT
     rtb = {e["agent"]: e["t"] for e in events if e["event"] == "enforcement" and e.get("cause") == "HB_TIMEOUT"}
-    assert {0, 1} <= set(rtb) and all(14.0 < rtb[i] < 17.0 for i in (0, 1))
-    assert [e for e in events if e["event"] == "fault_end" and e["kind"] == "mesh_loss"]  # restored at 34 s
+    assert {0, 1} <= set(rtb) and all(t0 + tau - 0.2 < rtb[i] < t0 + tau + 0.2 for i in (0, 1))
+    rtl = {e["agent"] for e in events if e["event"] == "mode_change" and e.get("mode") == "AUTO_RTL"}
+    assert {0, 1} <= rtl
     assert s["safety"]["min_separation_m"] >= MIN_SEPARATION_M
