@@ -11,7 +11,7 @@ time (process_time) so a shared machine's load shows as the gap between the two.
 `--baseline REV`: the same measurement on REV (checked out in a temporary git worktree) and on this
 tree (or on `--after REV`), one process each, `--rounds` times alternating which goes first, both at
 the same time (one per core, the same load for both); prints the medians side by side, per component
-too, and the ratio. On a shared machine trust only the ratio.
+(on CPU time) too, and the ratio. On a shared machine trust only the ratio.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -49,9 +50,8 @@ PARTS = (  # (label, Agent attribute, method) timed by wrapping the bound method
 )
 
 
-def _time_calls(obj: object, method: str, acc: dict[str, float], label: str) -> None:
+def _time_calls(obj: object, method: str, acc: dict[str, float], label: str, pc: Callable[[], float]) -> None:
     inner = getattr(obj, method)
-    pc = time.perf_counter
 
     def timed(*args: object) -> None:
         t0 = pc()
@@ -61,18 +61,19 @@ def _time_calls(obj: object, method: str, acc: dict[str, float], label: str) -> 
     setattr(obj, method, timed)
 
 
-def measure(scenario: str, agents: int, warmup: float, span: float) -> dict[str, float]:
+def measure(scenario: str, agents: int, warmup: float, span: float, cpu_split: bool = False) -> dict[str, float]:
     """One measurement in this process: wall and CPU seconds of `span` simulated seconds, and µs per
-    agent-tick of each component (wall)."""
+    agent-tick of each component (wall; CPU time with `cpu_split`)."""
     sc = with_agents(load_scenario(scenario), agents)
     sc = with_overrides(sc, duration_s=warmup + span)
     with tempfile.TemporaryDirectory() as tmp:
         world = World(sc, RunFolder.create(Path(tmp) / "run", sc.name), key_loader(Path(tmp) / "keys", agents))
         world.run(duration_s=warmup)
         acc: dict[str, float] = defaultdict(float)
+        split = time.process_time if cpu_split else time.perf_counter
         for ag in world.agents:
             for label, obj, method in PARTS:
-                _time_calls(getattr(ag, obj), method, acc, label)
+                _time_calls(getattr(ag, obj), method, acc, label, split)
         pc = time.perf_counter
         wall0, cpu0 = pc(), time.process_time()
         world.run(duration_s=span)
@@ -81,7 +82,7 @@ def measure(scenario: str, agents: int, warmup: float, span: float) -> dict[str,
     per_tick = 1e6 / (span * PHYSICS_HZ * agents)
     out = {"wall": wall, "cpu": cpu, "rtf": span / wall, "rtf_cpu": span / cpu}
     out.update({name: v * per_tick for name, v in acc.items()})
-    out[WORLD] = (wall - sum(acc.values())) * per_tick
+    out[WORLD] = ((cpu if cpu_split else wall) - sum(acc.values())) * per_tick
     return out
 
 
@@ -107,7 +108,7 @@ def side_by_side(a: argparse.Namespace) -> None:
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             trees.append((name, path))
         args = ["--scenario", a.scenario, "--agents", str(a.agents), "--warmup", str(a.warmup),
-                "--measure", str(a.measure), "--json"]
+                "--measure", str(a.measure), "--json", "--cpu-split"]
 
         def go(job: tuple[str, Path]) -> tuple[str, dict[str, float]]:
             name, tree = job
@@ -137,15 +138,16 @@ def side_by_side(a: argparse.Namespace) -> None:
     print(f"\n{a.scenario}, {a.agents} agents, {a.measure:.0f} s after {a.warmup:.0f} s; medians of {a.rounds} rounds: "
           f"before = {a.baseline}, after = {this}")
     print(f"{'':42} {'before':>9} {'after':>9} {'change':>8}")
+    print("(components: CPU µs per agent-tick)")
     for key, label in (("rtf", "real-time factor, wall"), ("rtf_cpu", "real-time factor, CPU")):
         u, v = med["before"][key], med["after"][key]
         print(f"{label:42} {u:8.2f}x {v:8.2f}x {100 * (v / u - 1):+7.1f}%")
     names = [n for n, *_ in PARTS] + [WORLD]
     for n in sorted(names, key=lambda n: -med["before"][n]):
         u, v = med["before"][n], med["after"][n]
-        print(f"{n + ', µs/agent-tick':42} {u:9.1f} {v:9.1f} {100 * (v / u - 1):+7.1f}%")
+        print(f"{n:42} {u:9.1f} {v:9.1f} {100 * (v / u - 1):+7.1f}%")
     u, v = (sum(med[x][n] for n in names) for x in ("before", "after"))
-    print(f"{'total, µs/agent-tick (wall)':42} {u:9.1f} {v:9.1f} {100 * (v / u - 1):+7.1f}%")
+    print(f"{'total':42} {u:9.1f} {v:9.1f} {100 * (v / u - 1):+7.1f}%")
     print(f"CPU real-time factor after/before per round: {', '.join(f'x{r:.3f}' for r in ratios)} "
           f"(median x{statistics.median(ratios):.3f})")
 
@@ -160,11 +162,12 @@ def main() -> None:
     ap.add_argument("--after", default=None, help="with --baseline: this revision instead of this tree")
     ap.add_argument("--rounds", type=int, default=3, help="with --baseline: pairs of runs")
     ap.add_argument("--json", action="store_true", help="print one JSON line (what --baseline reads)")
+    ap.add_argument("--cpu-split", action="store_true", help="time the components on CPU time (process_time)")
     a = ap.parse_args()
     if a.baseline:
         side_by_side(a)
         return
-    m = measure(a.scenario, a.agents, a.warmup, a.measure)
+    m = measure(a.scenario, a.agents, a.warmup, a.measure, a.cpu_split)
     if a.json:
         print(json.dumps(m))
         return
