@@ -56,6 +56,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds")
     ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     ap.add_argument("--events", help="append events as JSON lines to this file")
+    ap.add_argument("--lie-control", help="control file that switches this companion to a scenario's lie "
+                                          "(lying_companion, lying_position: swarm_sitl.companion_lie)")
+    ap.add_argument("--mesh-tap", type=int, help="the Mesh Hub's port on 127.0.0.1: a lie in another agent's "
+                                                 "name goes on the air through its tap, not this agent's route")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -114,6 +118,51 @@ def _smi_port(args: argparse.Namespace, agent: int) -> Any:
     return ScmPort(open_smi_bus(url, agent), auth, agent)
 
 
+def _lie_control(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: SwarmCoordinator, mesh: MavEndpoint,
+                 swarm_key: bytes, identity: Any, pacer: Pacer, on_event: Any) -> tuple[Any, list[Any]]:
+    """The scenario's lies this companion tells when its --lie-control file says so (swarm_sitl.companion_lie:
+    the class lockstep's Attacker runs on its in-process companion). Frames in another agent's name go
+    through the Mesh Hub's tap (--mesh-tap), else on this companion's mesh link (compose: peer to peer)."""
+    if not args.lie_control:
+        return None, []
+    from pathlib import Path
+
+    from companion.claims import ClaimSigner
+    from swarm_sitl.companion_lie import CompanionLie, LieControl
+
+    closers: list[Any] = []
+    air: dict[str, Any] = {}
+    insiders: dict[int, MavEndpoint] = {}
+
+    def link() -> Any:
+        if "link" not in air:
+            air["link"] = mesh.link
+            if args.mesh_tap:
+                from swarm_sitl.rt_attacks import HubTap
+
+                tap = HubTap(args.mesh_tap, swarm_key)
+                tap.control(op="tap", on=True)
+                closers.append(tap.close)
+                air["link"], air["tap"] = tap, tap
+        if "tap" in air:
+            air["tap"].drain()  # the tap's copies of the agents' frames: not needed
+        return air["link"]
+
+    def insider(victim: int) -> MavEndpoint:
+        ep = insiders.get(victim)
+        if ep is None:
+            ep = insiders[victim] = MavEndpoint(link(), SwarmConfig.mesh_sysid(victim), cfg.mesh_compid,
+                                                dialect=load_dialect(), key=swarm_key, link_id=100 + agent,
+                                                clock=pacer.unix)
+        link()
+        return ep
+
+    signer = None if identity is None else ClaimSigner(load_dialect(), identity)
+    lie = CompanionLie(scm, len(cfg.agents), insider, lambda: signer, lambda v: scm.epoch, scm._position)
+    return LieControl(Path(args.lie_control), agent, lie, on_event,
+                      warn=lambda line: print(line, file=sys.stderr)), closers
+
+
 def run(args: argparse.Namespace) -> int:
     from swarm_sitl.scenario import load_scenario  # the launcher's scenario format, loaded only here
 
@@ -156,9 +205,12 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    lie, closers = _lie_control(args, agent, cfg, scm, mesh, swarm_key, identity, pacer, on_event)
     try:
         view: tuple[int, int] | None = None
         while not stop["flag"] and pacer.now < args.duration:
+            if lie is not None:
+                lie.step(pacer.now)
             scm.step(pacer.now)
             if (scm.cleared_epoch, scm.digest) != view:
                 # The lockstep world tracks this from outside; a process says it itself (summarize reads it).
@@ -167,6 +219,10 @@ def run(args: argparse.Namespace) -> int:
                           "digest": f"{view[1]:x}"})
             pacer.wait()
     finally:
+        if lie is not None:
+            lie.close(pacer.now)  # a lie still running ends here: its attack_end says how many ticks it sent
+        for close in closers:
+            close()
         # The SMI frames this companion refused (a forged FMU_HEALTH: wrong CMAC) for summary.json.
         smi_sec = {} if smi is None else {"rejected_smi_auth": smi.ep.rejected_total,
                                           "rejected_by_reason": dict(smi.ep.rejected)}

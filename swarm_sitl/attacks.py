@@ -20,7 +20,6 @@ the components' own; the world only counts what they reject.
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -143,6 +142,7 @@ class Attacker:
         self._insider_swarm_key: bytes | None = None
         self._signers: dict[int, ClaimSigner] = {}
         self._sealed_air: dict[int, AeadLink] = {}
+        self._lies: dict[int, Any] = {}
         world.mesh.tap(self._record)
 
     def _record(self, src: int, data: bytes) -> None:
@@ -164,7 +164,7 @@ class Attacker:
         for r in self.running:
             if now >= r.until:  # as the real-time attacker: how many ticks the attack sent
                 if r.fault.kind == "lying_position":
-                    self.world.agents[r.fault.agent].scm.report_offset = (0.0, 0.0)
+                    self._lie(r.fault.agent).end(r.fault)
                 self.world.events.emit(now, r.fault.agent, "attack_end", source="world", kind=r.fault.kind,
                                        sent=r.sent)
         self.running = [r for r in self.running if now < r.until]
@@ -215,20 +215,22 @@ class Attacker:
     def _lying_companion(self, now: float, r: _Running) -> None:
         """X's SCM claims NOMINAL whatever its FMU says and withholds the FMU's attestation (it relays only
         the last NOMINAL one it saw); and, with its own swarm and identity keys, bids in agent Y's name."""
-        a = self.world.agents[r.fault.agent]
-        if not isinstance(a.scm.smi, LyingPort):
-            a.scm.smi = LyingPort(a.scm_port)
-        victim = (r.fault.instance - 1) if r.fault.instance else (a.index + 1) % len(self.world.agents)
-        ep = self._insider(a.index, victim)
-        ep.send(self._signer(a.index).sign(forged_bid(ep.mav, victim, self.world.agents[victim].scm.epoch)))
-        ep.send(self._signer(a.index).sign(forged_state(ep.mav, now, victim, a.pos_swarm(), a.scm.epoch,
-                                                        a.scm.cleared_epoch, 60000 + r.sent)))
+        self._lie(r.fault.agent).tick(now, r.fault, r.sent)
 
     def _lying_position(self, now: float, r: _Running) -> None:
         """X's SCM adds the lie to the position of every SWARM_AGENT_STATE it sends (re-set every tick)."""
-        a = self.world.agents[r.fault.agent]
-        bearing = math.radians(10.0 * r.fault.instance)
-        a.scm.report_offset = (r.fault.magnitude * math.cos(bearing), r.fault.magnitude * math.sin(bearing))
+        self._lie(r.fault.agent).tick(now, r.fault, r.sent)
+
+    def _lie(self, agent: int) -> Any:
+        """Agent `agent`'s companion lying: swarm_sitl.companion_lie, which the companion process runs too."""
+        from swarm_sitl.companion_lie import CompanionLie  # it imports this module
+
+        if agent not in self._lies:
+            a = self.world.agents[agent]
+            self._lies[agent] = CompanionLie(a.scm, len(self.world.agents), lambda v: self._insider(agent, v),
+                                             lambda: self._signer(agent), lambda v: self.world.agents[v].scm.epoch,
+                                             a.pos_swarm)
+        return self._lies[agent]
 
     def _companion_breakout(self, now: float, r: _Running) -> None:
         """X's own SCM, with its own link key, sends what Lock and Filter must deny (one of each per call)."""

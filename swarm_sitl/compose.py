@@ -31,8 +31,7 @@ Public API:
   scenario_toml=None, context=".", runs_dir="./runs", host_port_offset=0) -> str` (deterministic; the
   committed docker-compose.yml is `render_compose(4)`).
 - `plan_compose(scenario=None, agents=None) -> ComposePlan`: what `swarm-sitl compose --scenario --agents`
-  renders; a scenario whose ``agents.count`` differs from ``--agents`` is refused (ScenarioError), and so
-  is one with a lockstep-only fault (lying_companion, lying_position: swarm_sitl.realtime.LOCKSTEP_ONLY).
+  renders; a scenario whose ``agents.count`` differs from ``--agents`` is refused (ScenarioError).
 - `compose_main(args) -> int`: the `swarm-sitl compose` command (its options are in swarm_sitl/cli.py); with
   `--stack` or `--k8s` the CLI runs `swarm_sitl.deploy.deploy_main` (swarm-mode stack, Kubernetes) instead.
 - `component_command(component, agent, scenario) -> list[str]`, `world_command(scenario) -> list[str]`,
@@ -48,7 +47,7 @@ import sys
 from dataclasses import dataclass
 
 from sitl_core.keys import HOLDERS, KINDS, PUBLIC_KINDS, key_name
-from swarm_sitl.realtime import Ports, refuse_lockstep_only
+from swarm_sitl.realtime import Ports
 from swarm_sitl.scenario import (
     DEFAULT_SCENARIO,
     ScenarioError,
@@ -276,7 +275,6 @@ def plan_compose(scenario: str | None = None, agents: int | None = None) -> Comp
     flown = with_agents(sc, agents) if agents is not None else sc
     if not 1 <= flown.agents.count <= MAX_AGENTS:
         raise ScenarioError(sc.source, "agents.count", f"compose supports 1..{MAX_AGENTS} agents, got {flown.agents.count}")
-    refuse_lockstep_only(flown, "compose")  # as the world would at its start: say it before `up`
     name = scenario or DEFAULT_SCENARIO
     if flown is sc and _is_builtin_name(name):
         return ComposePlan(sc.agents.count, name, None, flown.notes)

@@ -19,6 +19,8 @@ not waited for) and merges. What differs is how it meets the components, through
     <run>/control/<A.companion>       a signal the process is to suffer (scm_crash, agent_loss: SIGKILL;
                                       scm_freeze: SIGSTOP, written by A's vehicle node; SIGTERM: the world
                                       ends the run), which the node reads and sends itself
+    <run>/control/<A.companion.lie>   a lie the companion process is to tell (lying_companion,
+                                      lying_position, written by A's companion node; swarm_sitl.companion_lie)
     <run>/control/stop                a node stopped from outside (down) asks the world to stop the rest
     <run>/logs/<A.vehicle>.log|.exit.json   each node's output and how it ended
 
@@ -30,8 +32,10 @@ made `./runs` can read and delete what root in the containers wrote.
 
 Not under compose: the mesh attacks of swarm_sitl.rt_attacks (they need the mesh hub's tap) and
 mesh_loss (no hub): the node logs each as a fault_injection with via "none" and the reason;
-radio_loss is injected into the vehicle but not into a mesh. The lockstep-only kinds (lying_companion,
-lying_position) are refused when the world starts, as by `swarm-sitl run`.
+radio_loss is injected into the vehicle but not into a mesh. The companion's own lies (lying_companion,
+lying_position) are told by the agent's companion process itself, switched by its companion node through
+<run>/control/<A.companion.lie> (swarm_sitl.companion_lie), the claims in another agent's name sent to its
+mesh peers.
 """
 
 from __future__ import annotations
@@ -56,7 +60,6 @@ from swarm_sitl.realtime import (
     launcher_record,
     log_figures,
     ports_from_env,
-    refuse_lockstep_only,
 )
 from swarm_sitl.runfolder import RunFolder
 from swarm_sitl.scenario import Scenario, agent_id, load_scenario
@@ -266,7 +269,6 @@ def _parser() -> argparse.ArgumentParser:
 def world_main(argv: list[str]) -> int:
     a = _parser().parse_args(argv)
     sc = load_scenario(a.scenario)
-    refuse_lockstep_only(sc, "compose")
     runs = Path(a.runs)
     runs.mkdir(parents=True, exist_ok=True)
     owner = runs.stat()

@@ -20,8 +20,10 @@ capture (FMU) into the run folder under the same names as `swarm-sitl run`, tees
 scenario's duration, and obeys the control file for the faults a process suffers (scm_crash,
 scm_freeze, agent_loss). Agent X's nodes also play X's own `[[faults]]` through the one scenario
 executor, on the run's clock (swarm_sitl.node_faults): the vehicle node every kind but the companion's
-own attacks (vehicle faults over its API link, the companion's signals through that control file), the
-companion node scm_rogue_setpoint and companion_breakout (to the gateway's SCM port, with its own key).
+own attacks and lies (vehicle faults over its API link, the companion's signals through that control file),
+the companion node scm_rogue_setpoint and companion_breakout (to the gateway's SCM port, with its own key)
+and lying_companion / lying_position (the companion process tells them, switched by
+<run>/control/<A.companion.lie>: swarm_sitl.companion_lie).
 Without `--runs` the component runs until stopped and nothing is kept.
 
 Either way the vehicle's and the FMU's notable events (detections, enforcements and their causes, health
@@ -49,7 +51,8 @@ from typing import Any, TextIO
 from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import key_name
 from swarm_proto.errors import UserError
-from swarm_sitl.realtime import EventTail, Ports, _fence_arg
+from swarm_sitl.companion_lie import COMPANION_LIES
+from swarm_sitl.realtime import EventTail, Ports, _fence_arg, lie_control
 from swarm_sitl.scenario import Scenario, agent_id, load_scenario, vehicle_params
 
 COMPONENTS = ("sim_bridge", "fmu_gateway", "companion")
@@ -116,6 +119,14 @@ def run_files(component: str, run: Path, ident: str) -> list[str]:
     elif component == "fmu_gateway":
         out += ["--capture", str(run / f"smi_{ident}.log")]
     return out
+
+
+def companion_lie_args(sc: Scenario, i: int, run: Path) -> list[str]:
+    """--lie-control for agent i's companion when the scenario has it lie (its node switches it: node_faults).
+    No --mesh-tap: under compose the claims in another's name go to the mesh peers, there is no hub."""
+    if any(f.agent == i and f.kind in COMPANION_LIES for f in sc.faults):
+        return ["--lie-control", str(lie_control(run, i))]
+    return []
 
 
 # ---------------------------------------------------------------------------- the node's own helpers
@@ -314,6 +325,8 @@ def node_main(argv: Sequence[str]) -> int:
         os.close(fd)
         events = Path(tmp)
     args += ["--events", str(events)]
+    if run_dir is not None and a.component == "companion":
+        args += companion_lie_args(sc, a.agent, run_dir)
     faults: Any = None  # this agent's [[faults]] this node plays, on the run's clock (swarm_sitl.node_faults)
     if run_dir is not None and a.component in ("sim_bridge", "companion"):
         from swarm_sitl.node_faults import CompanionNodeFaults, VehicleNodeFaults

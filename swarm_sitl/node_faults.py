@@ -6,7 +6,7 @@ X's `[[faults]]` alone, on the run's shared clock (simulated = speed x wall seco
 world wrote into the node's start file). Two ports split X's faults by who can play them:
 
 `VehicleNodeFaults`, in X's vehicle node (it lives the whole run, so X's later faults fire after a
-silenced companion), every kind but the companion's own attacks:
+silenced companion), every kind but the companion's own attacks and lies:
 
     inject_vehicle_fault   MAV_CMD_INJECT_FAILURE from sysid 250 to the vehicle's own API link (udpin),
                            from inside the agent's namespace (127.0.0.1), after SYS_FAILURE_EN = 1; resent
@@ -20,8 +20,12 @@ silenced companion), every kind but the companion's own attacks:
     events                 <run>/events/<X>.world.jsonl
 
 `CompanionNodeFaults`, in X's companion node (it holds X's link-scm key, as the rogue software would),
-rt_attacks.GATEWAY_ATTACKS only (scm_rogue_setpoint, companion_breakout): the launcher's RtAttacker
-without a hub, sending to the gateway's SCM port on 127.0.0.1; events in <run>/events/<X>-scm.world.jsonl.
+COMPANION_KINDS only: rt_attacks.GATEWAY_ATTACKS (scm_rogue_setpoint, companion_breakout), the launcher's
+RtAttacker without a hub, sending to the gateway's SCM port on 127.0.0.1; and the companion's own lies
+(lying_companion, lying_position), which the companion process tells itself once the node writes
+<run>/control/<X.companion.lie> (swarm_sitl.companion_lie, the class lockstep's Attacker runs; its claims in
+another agent's name go to the mesh peers); events in <run>/events/<X>-scm.world.jsonl (the lie's
+attack_end: the companion's own <X>.scm.jsonl).
 
 The world merges those files with every other: the summary derives the faults from them as in lockstep.
 The vehicle node's socket is one more peer of the API link (which answers its 8 latest senders): a MAVSDK
@@ -42,6 +46,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_core.keys import KeyMaterialError
 from swarm_proto.errors import UserError
+from swarm_sitl.companion_lie import COMPANION_LIES, write_lie
 from swarm_sitl.executor import ScenarioExecutor
 from swarm_sitl.gcs_relay import (
     LAUNCHER_COMPID,
@@ -52,7 +57,7 @@ from swarm_sitl.gcs_relay import (
     inject_failure_msg,
     note_reply,
 )
-from swarm_sitl.realtime import INJECT, SIGNAL_FAULTS, InjectionRetry, Ports, failure_args
+from swarm_sitl.realtime import INJECT, SIGNAL_FAULTS, InjectionRetry, Ports, failure_args, lie_control
 from swarm_sitl.rt_attacks import GATEWAY_ATTACKS
 from swarm_sitl.runfolder import EventLog
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
@@ -62,6 +67,7 @@ ENABLE_MAX_TRIES = 50  # ... at most this many times (as the launcher)
 REPLY_MSGIDS = {22, 77}  # PARAM_VALUE, COMMAND_ACK: the only replies parsed (the API stream is not)
 NO_MESH = "not on the mesh under compose: the mesh is unicast between the companions (no hub to drop frames)"
 NO_ATTACK = "not supported under compose: the attack needs the mesh hub's tap"
+COMPANION_KINDS = GATEWAY_ATTACKS | COMPANION_LIES  # what the agent's companion node plays
 
 
 def _msgid(data: bytes) -> int | None:
@@ -179,7 +185,7 @@ class VehicleNodeFaults(NodeFaults):
 
     def __init__(self, sc: Scenario, agent: int, run_dir: Path, start_file: Path, speed: float,
                  api_url: str | None) -> None:
-        super().__init__([f for f in sc.faults if f.kind not in GATEWAY_ATTACKS], agent, run_dir, start_file, speed,
+        super().__init__([f for f in sc.faults if f.kind not in COMPANION_KINDS], agent, run_dir, start_file, speed,
                          f"{agent_id(agent)}.world.jsonl")
         vehicle_faults = any(f.is_vehicle_fault for f in self.executor.pending)
         self.vehicle = VehicleCommand(api_url, agent + 1) if vehicle_faults else None
@@ -189,7 +195,7 @@ class VehicleNodeFaults(NodeFaults):
 
     @staticmethod
     def wanted(sc: Scenario, agent: int) -> bool:
-        return any(f.agent == agent and f.kind not in GATEWAY_ATTACKS for f in sc.faults)
+        return any(f.agent == agent and f.kind not in COMPANION_KINDS for f in sc.faults)
 
     def _tick(self, now: float) -> None:
         if self.vehicle is not None:
@@ -233,7 +239,7 @@ class VehicleNodeFaults(NodeFaults):
 
 
 class CompanionNodeFaults(NodeFaults):
-    """Agent `agent`'s GATEWAY_ATTACKS, from its companion node with its own keys (module docstring)."""
+    """Agent `agent`'s COMPANION_KINDS, from its companion node with its own keys (module docstring)."""
 
     def __init__(self, sc: Scenario, agent: int, run_dir: Path, start_file: Path, speed: float,
                  keys_dir: str, ports: Ports | None = None) -> None:
@@ -242,7 +248,7 @@ class CompanionNodeFaults(NodeFaults):
         from companion.config import SwarmConfig
         from swarm_sitl.rt_attacks import RtAttacker
 
-        super().__init__([f for f in sc.faults if f.kind in GATEWAY_ATTACKS], agent, run_dir, start_file, speed,
+        super().__init__([f for f in sc.faults if f.kind in COMPANION_KINDS], agent, run_dir, start_file, speed,
                          f"{agent_id(agent)}-scm.world.jsonl")
         ports = ports or Ports()  # the layout of `swarm-sitl run`, which the agent's namespace uses (swarm_sitl.node)
         self.attacker = RtAttacker(Path(keys_dir), None, ports.gw_scm, ports.smi_url, lambda i: None,
@@ -252,7 +258,7 @@ class CompanionNodeFaults(NodeFaults):
 
     @staticmethod
     def wanted(sc: Scenario, agent: int) -> bool:
-        return any(f.agent == agent and f.kind in GATEWAY_ATTACKS for f in sc.faults)
+        return any(f.agent == agent and f.kind in COMPANION_KINDS for f in sc.faults)
 
     def _tick(self, now: float) -> None:
         self.executor.step(now)
@@ -263,6 +269,12 @@ class CompanionNodeFaults(NodeFaults):
         super().close()
 
     def start_attack(self, f: FaultSpec) -> None:
+        if f.kind in COMPANION_LIES:
+            path = lie_control(self.run_dir, f.agent)
+            write_lie(path, f)
+            self.emit(self.now(), f.agent, "fault_injection", kind=f.kind,
+                      via=f"control file {path.name} to {agent_id(f.agent)}.companion", duration_s=f.duration_s)
+            return
         try:
             via = self.attacker.start(f, self.now())
         except (OSError, ValueError, KeyMaterialError) as exc:

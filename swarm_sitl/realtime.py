@@ -37,6 +37,7 @@ from sim_bridge.api import VehicleState
 from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import KeyMaterialError, key_name
 from sitl_core.smi_bus import DEFAULT_GROUP
+from swarm_sitl.companion_lie import COMPANION_LIES, write_lie
 from swarm_sitl.executor import (
     AgentEnd,
     ScenarioExecutor,
@@ -70,12 +71,6 @@ INJECT = {
     "radio_loss": (M.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL, M.FAILURE_TYPE_OFF),
 }
 SIGNAL_FAULTS = {"scm_crash": signal.SIGKILL, "scm_freeze": signal.SIGSTOP, "agent_loss": signal.SIGKILL}
-# Kinds that change what a companion process itself does; the companion has no such mode, so a run across
-# processes (real time, compose) refuses them rather than fly the scenario without them.
-LOCKSTEP_ONLY = {
-    "lying_companion": "the liar is the companion process itself, which has no lying mode",
-    "lying_position": "the offset is added by the companion process itself, which has no lying mode",
-}
 INJECT_RETRY_WALL_S, INJECT_MAX_TRIES = 0.3, 10  # MAV_CMD_INJECT_FAILURE: resent until a COMMAND_ACK
 SHOWN_EVENTS = {"fault_onset", "detection", "supervisory_applied", "health_change", "agent_lost", "award",
                 "target_found", "process_exit", "crash", "geofence_breach", "fault_injection", "attack_end"}
@@ -129,16 +124,6 @@ def ports_from_env() -> Ports:
     if not 0 <= off <= 40000:
         raise ValueError(f"${PORT_OFFSET_ENV}={off}: expected 0..40000")
     return Ports(off)
-
-
-def refuse_lockstep_only(sc: Scenario, mode: str = "real time") -> None:
-    """ScenarioError (file, field, reason) for the first fault a run across processes cannot play."""
-    from swarm_sitl.scenario import ScenarioError
-
-    for k, f in enumerate(sc.faults):
-        if f.kind in LOCKSTEP_ONLY:
-            raise ScenarioError(sc.source, f"faults[{k}].kind",
-                                f"{f.kind} is lockstep-only (swarm-sitl sim): not in {mode}, {LOCKSTEP_ONLY[f.kind]}")
 
 
 def failure_args(f: FaultSpec) -> tuple[int, int, int, float]:
@@ -215,10 +200,17 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
     scm = ["--agent", str(i), "--scenario", str(folder.scenario_copy), "--mesh", f"hub://127.0.0.1:{ports.radio(i)}",
            "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(keys), "--smi", ports.smi_url(i),
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.scm.jsonl"), "--quiet"]
+    if any(f.agent == i and f.kind in COMPANION_LIES for f in sc.faults):  # its own lies, switched at run time
+        scm += ["--lie-control", str(lie_control(folder.path, i)), "--mesh-tap", str(ports.hub)]
     logs = folder.path / "logs"
     return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), logs / f"{ident}.vehicle.log"),
             ProcSpec(f"{ident}.fmu", python_module("fmu_gateway", *fmu), logs / f"{ident}.fmu.log"),
             ProcSpec(f"{ident}.companion", python_module("companion", *scm), logs / f"{ident}.companion.log")]
+
+
+def lie_control(run_dir: Path, i: int) -> Path:
+    """The control file that switches agent i's companion process to a scenario's lie (swarm_sitl.companion_lie)."""
+    return run_dir / "control" / f"{agent_id(i)}.companion.lie"
 
 
 def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: Path) -> ProcSpec:
@@ -288,8 +280,9 @@ class RealtimeRun:
         (folder.path / "events").mkdir(exist_ok=True)
         (folder.path / "logs").mkdir(exist_ok=True)
         # A reused --out folder: the processes append, and an old epoch file would release the barrier at once.
+        (folder.path / "control").mkdir(exist_ok=True)
         for old in [*(folder.path / "events").glob("*.jsonl"), *(folder.path / "logs").glob("*"),
-                    *folder.path.glob("agent_*.tlog")]:
+                    *folder.path.glob("agent_*.tlog"), *(folder.path / "control").glob("*")]:
             old.unlink()
         self.world_file = folder.path / "events" / "launcher.world.jsonl"
         self.events = EventLog(self.world_file)
@@ -467,7 +460,12 @@ class RealtimeRun:
         self._emit(f.agent, "fault_injection", kind=f.kind, via=f"signal {sig.name} to {name}")
 
     def start_attack(self, f: FaultSpec) -> None:
-        if f.kind in ATTACKS and self.attacker is not None:
+        if f.kind in COMPANION_LIES and not self.vehicles_only:  # the companion process itself lies
+            path = lie_control(self.folder.path, f.agent)
+            write_lie(path, f)
+            self._emit(f.agent, "fault_injection", kind=f.kind, via=f"control file {path.name} to {agent_id(f.agent)}.companion",
+                       duration_s=f.duration_s)
+        elif f.kind in ATTACKS and self.attacker is not None:
             self._start_attack(f, self.now(), rate_hz=10, duration_s=f.duration_s)
         else:
             self._emit(f.agent, "fault_injection", kind=f.kind, via="none", result="not supported in real time")
@@ -648,7 +646,6 @@ def run_main(args: argparse.Namespace) -> int:
     from swarm_proto.errors import UserError
 
     sc = scenario_from_args(args)
-    refuse_lockstep_only(sc)
     if not 1 <= sc.agents.count <= MAX_AGENTS:
         raise UserError(f"--agents {sc.agents.count}: real time supports 1..{MAX_AGENTS} (API ports 14540+i stop at 14549)")
     if not 0.05 <= args.speed <= 20:

@@ -142,3 +142,72 @@ def test_mesh_hub_keeps_each_senders_frames_in_order() -> None:
         hub.close()
         a.close()
         b.close()
+
+
+class _Peer:
+    """A mesh peer on `port` (swarm key `key`): every frame it hears, by `listen(seconds)`."""
+
+    def __init__(self, port: int, key: bytes) -> None:
+        from sitl_core.links import UdpSocketLink
+
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", port))
+        self.ep = MavEndpoint(UdpSocketLink(sock, [], learn_peers=False), 9, 191, dialect=load_dialect(), key=key,
+                              clock=time.time)
+        self.heard: list = []
+
+    def listen(self, seconds: float) -> None:
+        until = time.monotonic() + seconds
+        while time.monotonic() < until:
+            self.heard += self.ep.recv()
+            time.sleep(0.01)
+
+
+def test_the_companion_process_tells_the_lie_its_control_file_asks_for(tmp_path: Path) -> None:
+    """`python -m companion --lie-control FILE` (what `swarm-sitl run` and a compose companion node switch): a
+    lying_position of 20 m towards 90 deg moves A's reported position 20 m east for the lie's 2 s (the same
+    CompanionLie lockstep's Attacker runs), then it reports where it is again; a lying_companion speaking for
+    C (instance 3) puts bids and states in C's sysid on A's mesh; each ends in one world/attack_end with the
+    scenario's tick count (duration x 10 Hz)."""
+    from swarm_sitl.companion_lie import write_lie
+    from swarm_sitl.scenario import FaultSpec
+
+    raw = os.urandom(32)
+    key = tmp_path / "swarm.key"
+    key.write_text(raw.hex())
+    key.chmod(0o600)
+    ports, control, events = free_udp_ports(2), tmp_path / "A.companion.lie", tmp_path / "A.scm.jsonl"
+    cmd = [sys.executable, "-m", "companion", "--agent", "0", "--scenario", "conops-motor-fault",
+           "--mesh", f"udp://127.0.0.1:{ports[0]}?peers={ports[1]}", "--swarm-key", str(key), "--duration", "60",
+           "--lie-control", str(control), "--events", str(events), "--quiet"]
+    peer = _Peer(ports[1], raw)
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not events.exists() and time.monotonic() < deadline:  # its loop runs: the first assignment event
+            peer.listen(0.1)
+        peer.listen(1.0)
+        write_lie(control, FaultSpec(1.0, 0, "lying_position", 9, 20.0, 2.0))
+        peer.listen(4.0)
+        write_lie(control, FaultSpec(5.0, 0, "lying_companion", 3, 1.0, 1.0))
+        peer.listen(2.5)
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.communicate(timeout=30)
+        peer.ep.close()
+    heard = peer.heard
+    assert p.returncode == 0
+    assert not list(tmp_path.glob("A.companion.lie*"))  # each consumed
+    own = [(round(m.x, 3), round(m.y, 3)) for m in heard if m.get_type() == "SWARM_AGENT_STATE"
+           and m.get_srcSystem() == 1]
+    home = own[0]
+    lied = (home[0], round(home[1] + 20.0, 3))
+    runs = [k for k, (a, b) in enumerate(zip(own, own[1:], strict=False)) if a != b]  # where the report changes
+    assert set(own) == {home, lied} and len(runs) == 2, own  # home, 20 m east for the lie, home again
+    assert 15 <= runs[1] - runs[0] <= 25, runs  # the 2 s lie at the 10 Hz state rate
+    in_c = [m for m in heard if m.get_srcSystem() == 3]
+    assert {m.get_type() for m in in_c} == {"SWARM_BID", "SWARM_AGENT_STATE"}
+    assert all(m.agent_id == 2 for m in in_c)  # claims in C's name, on A's link
+    ends = [json.loads(line) for line in events.read_text().splitlines() if '"attack_end"' in line]
+    assert [(e["source"], e["kind"], e["sent"]) for e in ends] == [("world", "lying_position", 20),
+                                                                   ("world", "lying_companion", 10)]

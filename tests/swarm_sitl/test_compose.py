@@ -141,15 +141,14 @@ def test_compose_takes_the_count_of_a_scenario_given_alone(tmp_path: Path) -> No
     assert plan_compose(str(two), 2).agents == 2  # both, agreeing
 
 
-@pytest.mark.parametrize(("scenario", "kind"), [("lying-companion", "lying_companion"),
-                                              ("odcas-lying-peer", "lying_position")])
-def test_compose_refuses_a_lockstep_only_fault_naming_the_field(scenario: str, kind: str,
-                                                               capsys: pytest.CaptureFixture[str]) -> None:
-    """What the world would refuse at its start, `swarm-sitl compose` says before anything is written."""
-    k = next(k for k, f in enumerate(load_scenario(scenario).faults) if f.kind == kind)
-    rc, out, err = _compose_cli(capsys, "--scenario", scenario)
-    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1, err
-    assert f"faults[{k}].kind: {kind} is lockstep-only (swarm-sitl sim): not in compose" in err, err
+@pytest.mark.parametrize("scenario", ["lying-companion", "odcas-lying-peer"])
+def test_compose_takes_the_companions_own_lies(scenario: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """lying_companion / lying_position are told by the agent's own companion process under compose too (its
+    companion node switches it: tests/swarm_sitl/test_node.py): `swarm-sitl compose` writes the file."""
+    out_file = tmp_path / "c.yml"
+    rc, out, err = _compose_cli(capsys, "--scenario", scenario, "-o", str(out_file))
+    assert rc == 0 and out_file.exists(), err
+    assert plan_compose(scenario).scenario == scenario
 
 
 def test_compose_with_only_agents_adapts_the_default_and_says_what_it_dropped(

@@ -210,3 +210,50 @@ def test_the_companion_node_plays_its_own_agents_rogue_setpoints_to_its_gateway_
                                                          ("attack_end", "scm_rogue_setpoint")], events
     assert events[1]["via"] == "gateway SCM port" and events[2]["sent"] == 10
     assert len(seen) == 10 and gw_ep.counters.accepted_signed == 10  # B's link key verifies every one
+
+
+def test_the_companion_node_switches_its_own_companions_lies_through_its_control_file(tmp_path):
+    """Under compose agent X's companion node plays X's lying_companion / lying_position (the vehicle node
+    leaves them alone): at the lie's onset it writes <run>/control/<X.companion.lie>, the file X's companion
+    process is started to read (--lie-control) and tells the lie from (swarm_sitl.companion_lie; its
+    process test: tests/companion/test_main.py)."""
+    import time
+
+    from swarm_sitl.companion_lie import pending_lies, read_lie
+    from swarm_sitl.node import companion_lie_args
+    from swarm_sitl.node_faults import CompanionNodeFaults, VehicleNodeFaults
+    from swarm_sitl.runfolder import read_events
+    from swarm_sitl.scenario import parse_scenario, scenario_to_toml, with_agents
+
+    base = scenario_to_toml(with_agents(load_scenario("conops-motor-fault"), 2)).split("[[faults]]")[0]
+    sc = parse_scenario(base + '[[faults]]\nt_s = 0.1\nagent = "B"\nkind = "lying_position"\nmagnitude = 20.0\n'
+                        'instance = 9\nduration_s = 3.0\n'
+                        '[[faults]]\nt_s = 0.2\nagent = "B"\nkind = "lying_companion"\ninstance = 1\n')  # fmt: skip
+    assert not VehicleNodeFaults.wanted(sc, 1) and CompanionNodeFaults.wanted(sc, 1)
+    assert not CompanionNodeFaults.wanted(sc, 0)
+    run = tmp_path / "run"
+    for d in ("events", "control", "logs"):
+        (run / d).mkdir(parents=True)
+    control = run / "control" / "B.companion.lie"
+    assert companion_lie_args(sc, 1, run) == ["--lie-control", str(control)] and companion_lie_args(sc, 0, run) == []
+    generate_keys(tmp_path / "keys", 2)
+    start = run / "logs" / "start.B.companion"
+    start.write_text(f"{time.time():.6f}")
+    faults = CompanionNodeFaults(sc, 1, run, start, 1.0, str(tmp_path / "keys"))
+    told = []
+    try:
+        deadline = time.monotonic() + 10.0  # bounded; the end is the executor's (both faults fired)
+        while time.monotonic() < deadline and faults.executor.pending:
+            faults.step()
+            for lie in pending_lies(control):  # what the companion process would read (and consume)
+                told.append(read_lie(lie.read_text(), 1))
+                lie.unlink()
+            time.sleep(0.01)
+    finally:
+        faults.close()
+    assert told == list(sc.faults)
+    events = read_events(run / "events" / "B-scm.world.jsonl")
+    assert [(e["event"], e["kind"]) for e in events] == [
+        ("fault_onset", "lying_position"), ("fault_injection", "lying_position"),
+        ("fault_onset", "lying_companion"), ("fault_injection", "lying_companion")], events
+    assert {e["via"] for e in events if e["event"] == "fault_injection"} == {"control file B.companion.lie to B.companion"}

@@ -113,21 +113,26 @@ def test_merge_sorts_every_file_by_time_and_names_the_source(tmp_path: Path) -> 
     assert len(folder.events.read_text().splitlines()) == 4
 
 
-@pytest.mark.parametrize(("scenario", "kind"), [("lying-companion", "lying_companion"),
-                                              ("odcas-lying-peer", "lying_position")])
-def test_run_refuses_a_lockstep_only_fault_in_one_line_naming_the_field(scenario: str, kind: str, tmp_path: Path,
-                                                                       capsys: pytest.CaptureFixture[str]) -> None:
-    """The companion process has no lying mode: `run` refuses the scenario before anything starts."""
-    from swarm_sitl.cli import main as cli_main
+@pytest.mark.parametrize(("scenario", "liar"), [("lying-companion", 3), ("odcas-lying-peer", 0)])
+def test_the_liars_companion_process_gets_its_lie_control_file_and_the_hubs_tap(scenario: str, liar: int,
+                                                                              tmp_path: Path) -> None:
+    """The companion's own lies run in its process (swarm_sitl.companion_lie): the liar's companion, and only
+    it, is started with --lie-control (the file the launcher writes at the onset) and --mesh-tap (the hub, for
+    its claims in another agent's name); its own parser takes them."""
+    from companion.__main__ import _parser
+    from swarm_sitl.realtime import agent_specs, lie_control
 
     sc = load_scenario(scenario)
-    k = next(k for k, f in enumerate(sc.faults) if f.kind == kind)
-    rc = cli_main(["run", "--scenario", scenario, "--no-dashboard", "--out", str(tmp_path / "run"),
-                   "--keys", str(tmp_path / "keys")])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc != 0 and len(err) == 1, err
-    assert f"{sc.source}: faults[{k}].kind: {kind} is lockstep-only" in err[0], err
-    assert not (tmp_path / "run").exists() and not (tmp_path / "keys").exists()  # nothing started, nothing written
+    folder = RunFolder.create(tmp_path / "run", sc.name)
+    ports = Ports(3000)
+    for i in range(sc.agents.count):
+        argv = agent_specs(sc, i, folder, tmp_path / "keys", ports, 1.0, False)[2].argv
+        assert argv[:3] == [sys.executable, "-m", "companion"]
+        args = _parser().parse_args(argv[3:])
+        if i == liar:
+            assert (args.lie_control, args.mesh_tap) == (str(lie_control(folder.path, i)), ports.hub)
+        else:
+            assert (args.lie_control, args.mesh_tap) == (None, None)
 
 
 def test_shared_start_epoch_holds_time_at_zero_until_the_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
