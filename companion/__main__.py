@@ -130,9 +130,16 @@ def _lie_control(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: Sw
     from companion.claims import ClaimSigner
     from swarm_sitl.companion_lie import CompanionLie, LieControl
 
-    closers: list[Any] = []
     air: dict[str, Any] = {}
     insiders: dict[int, MavEndpoint] = {}
+
+    def idle() -> None:  # no lie runs: leave the hub's tap (it copies every agent's frame to a tap)
+        tap = air.pop("tap", None)
+        if tap is not None:
+            tap.control(op="tap", on=False)
+            tap.close()
+        air.clear()
+        insiders.clear()
 
     def link() -> Any:
         if "link" not in air:
@@ -142,7 +149,6 @@ def _lie_control(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: Sw
 
                 tap = HubTap(args.mesh_tap, swarm_key)
                 tap.control(op="tap", on=True)
-                closers.append(tap.close)
                 air["link"], air["tap"] = tap, tap
         if "tap" in air:
             air["tap"].drain()  # the tap's copies of the agents' frames: not needed
@@ -160,7 +166,7 @@ def _lie_control(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: Sw
     signer = None if identity is None else ClaimSigner(load_dialect(), identity)
     lie = CompanionLie(scm, len(cfg.agents), insider, lambda: signer, lambda v: scm.epoch, scm._position)
     return LieControl(Path(args.lie_control), agent, lie, on_event,
-                      warn=lambda line: print(line, file=sys.stderr)), closers
+                      warn=lambda line: print(line, file=sys.stderr), on_idle=idle), [idle]
 
 
 def run(args: argparse.Namespace) -> int:

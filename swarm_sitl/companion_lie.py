@@ -133,11 +133,13 @@ class _Lying:
 class LieControl:
     """The companion process's end of the control file: `step(now)` on every loop pass reads a new lie
     (the file is consumed), plays its ticks on the attack's grid from the pass that read it, and at its end
-    emits world/attack_end as lockstep's Attacker does. `close(now)` ends what still runs."""
+    emits world/attack_end as lockstep's Attacker does, then `on_idle()` once none runs. `close(now)` ends
+    what still runs."""
 
     def __init__(self, path: Path, agent: int, lie: CompanionLie, emit: Callable[[dict[str, Any]], None],
-                 warn: Callable[[str], None] = print) -> None:
+                 warn: Callable[[str], None] = print, on_idle: Callable[[], None] | None = None) -> None:
         self.path, self.agent, self.lie, self.emit, self.warn = path, agent, lie, emit, warn
+        self.on_idle = on_idle  # called when the last running lie ended (the host frees what it opened for it)
         self.running: list[_Lying] = []
 
     def step(self, now: float) -> None:
@@ -178,3 +180,5 @@ class LieControl:
         self.lie.end(r.fault)
         self.emit({"t": round(now, 4), "agent": self.agent, "event": "attack_end", "source": "world",
                    "kind": r.fault.kind, "sent": r.sent})
+        if not self.running and self.on_idle is not None:
+            self.on_idle()

@@ -44,6 +44,25 @@ kind = "motor_efficiency"
 instance = 5
 magnitude = 0.4
 """
+# Three agents, 32 s: C's companion turns hostile at 12 s for 14 s (it claims NOMINAL, withholds its FMU's
+# attestation and speaks in B's name, the lying-companion scenario's lie), then motor 5 of C at -40 % at 18 s.
+LYING = (ROOT / "scenarios" / "conops-motor-fault.toml").read_text().split("[[faults]]")[0] \
+    .replace('name = "conops-motor-fault"', 'name = "parity-lying"').replace("duration_s = 180.0", "duration_s = 32.0") \
+    .replace("count = 4\n", "count = 3\n", 1) + """
+[[faults]]
+t_s = 12.0
+agent = "C"
+kind = "lying_companion"
+instance = 2
+duration_s = 14.0
+
+[[faults]]
+t_s = 18.0
+agent = "C"
+kind = "motor_efficiency"
+instance = 5
+magnitude = 0.4
+"""
 EXACT = ("scenario", "seed", "agents", "complete", "reason")
 EXACT_NESTED = {"coverage": ("cells_total",), "targets": ("total",),
                 "safety": ("crashes", "geofence_breaches", "spurious_enforcements")}
@@ -118,14 +137,14 @@ def test_compare_holds_a_summary_to_itself_and_names_each_disagreement() -> None
                                  "security.rejected_smi_auth: 98 vs 40"]
 
 
-@pytest.mark.slow
-def test_lockstep_and_real_time_at_speed_1_give_the_same_summary(tmp_path: Path) -> None:
+def _both(tmp_path: Path, text: str, offset: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The lockstep and the real-time (speed 1) summaries of scenario `text`."""
     path = tmp_path / "parity.toml"
-    path.write_text(SCENARIO)
+    path.write_text(text)
     keys = tmp_path / "keys"
     ls = run_lockstep(load_scenario(path), tmp_path / "lockstep", keys_dir=keys, report=False, capture=False,
                       workers=1)
-    env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(31000 + 100 * (os.getpid() % 40)), PYTHONUNBUFFERED="1")
+    env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(offset + 100 * (os.getpid() % 40)), PYTHONUNBUFFERED="1")
     with open(tmp_path / "launcher.out", "wb") as out:
         proc = subprocess.Popen([sys.executable, "-m", "swarm_sitl", "run", "--no-dashboard", "--scenario", str(path),
                                  "--speed", "1", "--out", str(tmp_path / "realtime"), "--keys", str(keys)],
@@ -141,7 +160,16 @@ def test_lockstep_and_real_time_at_speed_1_give_the_same_summary(tmp_path: Path)
                     os.kill(proc.pid, signal.SIGKILL)
                     proc.wait()
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
-    rt = read_summary(tmp_path / "realtime")
+    return ls, read_summary(tmp_path / "realtime")
+
+
+def _events(folder: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+def test_lockstep_and_real_time_at_speed_1_give_the_same_summary(tmp_path: Path) -> None:
+    ls, rt = _both(tmp_path, SCENARIO, 31000)
     assert rt["mode"] == "realtime" and ls["mode"] == "lockstep"
     # The attack and the fault really happened in both (not two empty summaries agreeing).
     assert ls["security"]["rejected_smi_auth"] > 50 and ls["faults"][1]["detected_s"] is not None
@@ -150,4 +178,35 @@ def test_lockstep_and_real_time_at_speed_1_give_the_same_summary(tmp_path: Path)
     sent = [[e["sent"] for e in map(json.loads, (d / "events.jsonl").read_text().splitlines())
              if e["event"] == "attack_end"] for d in (tmp_path / "lockstep", tmp_path / "realtime")]
     assert sent[0] == sent[1] == [50], sent
+    assert compare(ls, rt) == [], (ls, rt)
+
+
+@pytest.mark.slow
+def test_the_lying_companion_in_lockstep_and_in_real_time(tmp_path: Path) -> None:
+    """C's companion process tells the lie itself (swarm_sitl.companion_lie, switched by its control file):
+    in both modes C's peers refuse its claims in B's name (bad_identity), take C for what its FMU attests once
+    the last NOMINAL attestation expires after the motor fault, C's own SCM never reports the fault, the lie
+    sends its 140 ticks, and the summaries agree (security counters included) as the scenario above."""
+    ls, rt = _both(tmp_path, LYING, 33000)
+    for mode, folder in (("lockstep", tmp_path / "lockstep"), ("realtime", tmp_path / "realtime")):
+        ev = _events(folder)
+        world = [(e["agent"], e["event"]) for e in ev if e["source"] == "world" and e.get("kind") == "lying_companion"]
+        assert world[0] == (2, "fault_onset") and world[-1] == (2, "attack_end"), (mode, world)
+        lie = next(e["t"] for e in ev if e["event"] == "fault_onset" and e.get("kind") == "lying_companion")
+        motor = next(e["t"] for e in ev if e["event"] == "fault_onset" and e.get("kind") == "motor_efficiency")
+        assert [e["sent"] for e in ev if e["event"] == "attack_end"] == [140], mode
+        assert any(e["event"] == "detection" and e["agent"] == 2 and e["source"] == "fmu" and e["t"] > motor
+                   for e in ev), mode  # fmt: skip
+        assert not [e for e in ev if e["event"] == "health_change" and e["agent"] == 2 and e["source"] == "scm"
+                    and e["t"] > lie], mode  # fmt: skip
+        found = {e["agent"] for e in ev if e["event"] == "claim_contradicted" and e.get("peer") == 2 and e["t"] > motor}
+        assert found == {0, 1}, (mode, found)
+        bad = {e["agent"] for e in ev if e["event"] == "rejection" and e.get("reason") == "bad_identity"
+               and e.get("claimed") == 1 and e["t"] > lie}  # fmt: skip
+        assert 0 in bad, (mode, bad)
+        assert not [e for e in ev if e["event"] == "agent_lost" and e["t"] > lie], mode
+    if mode == "realtime":
+        assert any(e["event"] == "fault_injection" and e.get("via") == "control file C.companion.lie to C.companion"
+                   for e in ev)  # fmt: skip
+    assert ls["security"]["rejected_identity"] > 0 and rt["security"]["rejected_identity"] > 0
     assert compare(ls, rt) == [], (ls, rt)
