@@ -422,3 +422,97 @@ def test_mesh_loss_in_real_time_cuts_the_agent_off_the_hub_and_its_end_restores_
     assert stats["node_loss_dropped"] > 0, stats
     summary = read_summary(folder)
     assert [(f["agent"], f["kind"]) for f in summary["faults"]] == [(0, "mesh_loss")]
+
+
+class _AirTap(threading.Thread):
+    """The test's own tap at the run's Mesh Hub (its control key is the swarm key): every SWARM_AGENT_STATE
+    agent A puts on the air, as its peers receive it: (time_ms / 1000, x, y). Bounded by `until`."""
+
+    def __init__(self, keys: Path, hub_port: int, until: float) -> None:
+        super().__init__(daemon=True)
+        self.keys, self.hub_port, self.until = keys, hub_port, until
+        self.states: list[tuple[float, float, float]] = []
+
+    def run(self) -> None:
+        from companion.dialect import load_dialect
+        from sitl_core import keys as keystore
+        from swarm_sitl.rt_attacks import HubTap
+
+        while not (self.keys / "swarm.key").exists() and time.monotonic() < self.until:
+            time.sleep(0.2)
+        time.sleep(0.5)  # the file is written whole before the hub starts; let it come up
+        tap = HubTap(self.hub_port, keystore.load(self.keys, "swarm"))
+        parser = load_dialect().MAVLink(None)
+        parser.robust_parsing = True
+        asked = -1e9
+        try:
+            while time.monotonic() < self.until:
+                if not self.states and time.monotonic() - asked > 1.0:  # until the hub has it as a tap
+                    asked = time.monotonic()
+                    tap.control(op="tap", on=True)
+                for data in tap.drain():
+                    for m in parser.parse_buffer(data) or []:
+                        if m.get_type() == "SWARM_AGENT_STATE" and m.get_srcSystem() == 1:
+                            self.states.append((m.time_ms / 1000.0, float(m.x), float(m.y)))
+                time.sleep(0.01)
+        finally:
+            tap.close()
+
+
+def _true_ne(rows: list[dict[str, str]], t: float) -> tuple[float, float] | None:
+    """Agent A's ground-truth (north, east) at `t`, linear between the trajectory's samples."""
+    for a, b in zip(rows, rows[1:], strict=False):
+        ta, tb = float(a["t"]), float(b["t"])
+        if ta <= t <= tb and tb > ta:
+            w = (t - ta) / (tb - ta)
+            return (float(a["north"]) + w * (float(b["north"]) - float(a["north"])),
+                    float(a["east"]) + w * (float(b["east"]) - float(a["east"])))
+    return None
+
+
+@pytest.mark.slow
+def test_lying_position_in_real_time_is_what_the_peers_receive_from_the_companion_process(tmp_path: Path) -> None:
+    """odcas-lying-peer's lie, 10 s from 5 s, at speed 1 for 24 s: A's companion process (switched by its
+    control file) reports itself 20 m north of where it flies in what reaches its peers through the hub
+    (the test's own tap on the air), where it is before and after; the lie's 100 ticks in world/attack_end."""
+    import csv
+    import statistics
+
+    text = (ROOT / "scenarios" / "odcas-lying-peer.toml").read_text()
+    text = text.replace("duration_s = 60.0", "duration_s = 24.0", 1).replace("duration_s = 55.0", "duration_s = 10.0")
+    scenario = tmp_path / "rt-lying-position.toml"
+    scenario.write_text(text.replace('name = "odcas-lying-peer"', 'name = "rt-lying-position"'))
+    off = _offset() + 80
+    tap = _AirTap(tmp_path / "keys", Ports(off).hub, time.monotonic() + 200)
+    tap.start()
+    proc = _launch(tmp_path, off, "--scenario", str(scenario), "--speed", "1")
+    try:
+        rc = proc.wait(200)
+    finally:
+        _stop(proc)
+        tap.until = 0.0
+        tap.join(5)
+    folder = tmp_path / "run"
+    assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
+    events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
+    world = [e for e in events if e["source"] == "world" and e.get("kind") == "lying_position"]
+    assert [(e["agent"], e["event"]) for e in world] == [(0, "fault_onset"), (0, "fault_injection"), (0, "attack_end")]
+    assert world[1]["via"] == "control file A.companion.lie to A.companion" and world[2]["sent"] == 100
+    onset, end = world[0]["t"], world[2]["t"]
+    assert onset >= 5.0 and end >= onset + 10.0  # simulated time
+    with (folder / "trajectory.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["agent"] == "A"]
+    lie, honest = [], []
+    for t, x, y in tap.states:
+        truth = _true_ne(rows, t)
+        if truth is None or t < 1.0:
+            continue
+        d = (x - truth[0], y - truth[1])
+        if onset + 0.5 <= t <= end - 0.5:
+            lie.append(d)
+        elif t < onset - 0.3 or t > end + 0.5:
+            honest.append(d)
+    assert len(lie) > 50 and len(honest) > 30, (len(lie), len(honest), len(tap.states))
+    for ds, want in ((lie, (20.0, 0.0)), (honest, (0.0, 0.0))):
+        got = (statistics.median(d[0] for d in ds), statistics.median(d[1] for d in ds))
+        assert abs(got[0] - want[0]) < 3.0 and abs(got[1] - want[1]) < 3.0, (got, want)
