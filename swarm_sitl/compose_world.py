@@ -19,7 +19,7 @@ not waited for) and merges. What differs is how it meets the components, through
     <run>/control/<A.companion>       a signal the process is to suffer (scm_crash, agent_loss: SIGKILL;
                                       scm_freeze: SIGSTOP, written by A's vehicle node; SIGTERM: the world
                                       ends the run), which the node reads and sends itself
-    <run>/control/<A.companion.lie>   a lie the companion process is to tell (lying_companion,
+    <run>/control/<A.companion.lie>.<ns>  a lie the companion process is to tell (lying_companion,
                                       lying_position, written by A's companion node; swarm_sitl.companion_lie)
     <run>/control/stop                a node stopped from outside (down) asks the world to stop the rest
     <run>/logs/<A.vehicle>.log|.exit.json   each node's output and how it ended
@@ -34,7 +34,7 @@ Not under compose: the mesh attacks of swarm_sitl.rt_attacks (they need the mesh
 mesh_loss (no hub): the node logs each as a fault_injection with via "none" and the reason;
 radio_loss is injected into the vehicle but not into a mesh. The companion's own lies (lying_companion,
 lying_position) are told by the agent's companion process itself, switched by its companion node through
-<run>/control/<A.companion.lie> (swarm_sitl.companion_lie), the claims in another agent's name sent to its
+<run>/control/<A.companion.lie>.<ns> (one file per lie: swarm_sitl.companion_lie), the claims in another agent's name sent to its
 mesh peers.
 """
 

@@ -23,7 +23,7 @@ executor, on the run's clock (swarm_sitl.node_faults): the vehicle node every ki
 own attacks and lies (vehicle faults over its API link, the companion's signals through that control file),
 the companion node scm_rogue_setpoint and companion_breakout (to the gateway's SCM port, with its own key)
 and lying_companion / lying_position (the companion process tells them, switched by
-<run>/control/<A.companion.lie>: swarm_sitl.companion_lie).
+<run>/control/<A.companion.lie>.<ns>: swarm_sitl.companion_lie).
 Without `--runs` the component runs until stopped and nothing is kept.
 
 Either way the vehicle's and the FMU's notable events (detections, enforcements and their causes, health

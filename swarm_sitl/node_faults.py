@@ -23,7 +23,7 @@ silenced companion), every kind but the companion's own attacks and lies:
 COMPANION_KINDS only: rt_attacks.GATEWAY_ATTACKS (scm_rogue_setpoint, companion_breakout), the launcher's
 RtAttacker without a hub, sending to the gateway's SCM port on 127.0.0.1; and the companion's own lies
 (lying_companion, lying_position), which the companion process tells itself once the node writes
-<run>/control/<X.companion.lie> (swarm_sitl.companion_lie, the class lockstep's Attacker runs; its claims in
+<run>/control/<X.companion.lie>.<ns>, one file per lie (swarm_sitl.companion_lie, the class lockstep's Attacker runs; its claims in
 another agent's name go to the mesh peers); events in <run>/events/<X>-scm.world.jsonl (the lie's
 attack_end: the companion's own <X>.scm.jsonl).
 

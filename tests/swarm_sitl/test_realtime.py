@@ -515,4 +515,5 @@ def test_lying_position_in_real_time_is_what_the_peers_receive_from_the_companio
     assert len(lie) > 50 and len(honest) > 30, (len(lie), len(honest), len(tap.states))
     for ds, want in ((lie, (20.0, 0.0)), (honest, (0.0, 0.0))):
         got = (statistics.median(d[0] for d in ds), statistics.median(d[1] for d in ds))
+        print(f"reported - true (median of {len(ds)} states): north {got[0]:+.2f} m, east {got[1]:+.2f} m")
         assert abs(got[0] - want[0]) < 3.0 and abs(got[1] - want[1]) < 3.0, (got, want)
