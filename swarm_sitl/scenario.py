@@ -34,7 +34,7 @@ import random
 import re
 import tomllib
 from collections.abc import Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -750,23 +750,18 @@ FMU_PARAM_RANGES: dict[str, tuple[float, float]] = {
 }  # fmt: skip
 
 
-def _known_params(group: str) -> tuple[dict[str, tuple[float, float]], set[str]] | None:
-    """Names, ranges and integer-valued names of a parameter group; None = the owner is not installed."""
-    try:
-        if group == "fmu":
-            from dataclasses import fields
+def _known_params(group: str) -> tuple[dict[str, tuple[float, float]], set[str]]:
+    """Names, ranges and integer-valued names of a parameter group (its owner's own list)."""
+    if group == "fmu":
+        from fmu_gateway.params import FmuParams
 
-            from fmu_gateway.params import FmuParams
+        fs = fields(FmuParams)
+        ranges = {f.name: FMU_PARAM_RANGES.get(f.name, (-1e300, 1e300)) for f in fs}  # all listed: a test checks
+        return ranges, {f.name for f in fs if f.type in (int, "int")}
+    if group == "vehicle":
+        from sim_bridge.vehicle_params import PARAM_SPECS
 
-            fs = fields(FmuParams)
-            ranges = {f.name: FMU_PARAM_RANGES.get(f.name, (-1e300, 1e300)) for f in fs}  # all listed: a test checks
-            return ranges, {f.name for f in fs if f.type in (int, "int")}
-        if group == "vehicle":
-            from sim_bridge.vehicle_params import PARAM_SPECS
-
-            return {k: (v.lo, v.hi) for k, v in PARAM_SPECS.items()}, set()
-    except ImportError:
-        return None
+        return {k: (v.lo, v.hi) for k, v in PARAM_SPECS.items()}, set()
     return dict(PLANNER_PARAMS), set()
 
 
@@ -774,31 +769,28 @@ def _params(t: _Table) -> Params:
     groups: dict[str, dict[str, float]] = {}
     for g in ("fmu", "vehicle", "planner"):
         sub = t.sub(g)
-        known = _known_params(g) if sub.data else None
+        ranges, integral = _known_params(g) if sub.data else ({}, set())
         vals: dict[str, float] = {}
         for k in list(sub.data):
             if not (k.replace("_", "").isalnum() and k.isascii()):
                 sub.fail(k, "parameter names are letters, digits and _")
             name = k.upper() if g == "planner" else k  # the companion reads its names in any case
-            if known is not None and name not in known[0]:
-                sub.fail(k, f"unknown {g} parameter (expected one of {', '.join(sorted(known[0]))})")
-            lo, hi = known[0][name] if known is not None else (-1e300, 1e300)
+            if name not in ranges:
+                sub.fail(k, f"unknown {g} parameter (expected one of {', '.join(sorted(ranges))})")
+            lo, hi = ranges[name]
             vals[k] = sub.num(k, 0.0, lo=lo, hi=hi)
-            if known is not None and name in known[1] and not vals[k].is_integer():
+            if name in integral and not vals[k].is_integer():
                 sub.fail(k, f"{vals[k]:g}: expected a whole number")
         sub.done()
         groups[g] = vals
     if groups["fmu"]:
+        from fmu_gateway.params import FmuParams
+        from swarm_proto.errors import SmiConfigError
+
         try:
-            from fmu_gateway.params import FmuParams
-            from swarm_proto.errors import SmiConfigError
-        except ImportError:
-            pass
-        else:
-            try:
-                FmuParams().with_updates(**groups["fmu"])
-            except SmiConfigError as e:
-                t.fail("fmu", str(e))
+            FmuParams().with_updates(**groups["fmu"])
+        except SmiConfigError as e:
+            t.fail("fmu", str(e))
     t.done()
     return Params(groups["fmu"], groups["vehicle"], groups["planner"])
 
@@ -851,11 +843,9 @@ def _bytes(n: float) -> str:
 def _check_corridors(sc: Scenario, src: str) -> None:
     """Every agent's RTB corridor (paper §IV-B: an altitude per agent id, companion.config's rule) must lie
     inside the geofence's altitude band and, as RTL_RETURN_ALT, inside that parameter's range."""
-    try:
-        from companion.config import FMU_GF_MARGIN_M, SwarmConfig
-        from sim_bridge.vehicle_params import PARAM_SPECS
-    except ImportError:
-        return
+    from companion.config import FMU_GF_MARGIN_M, SwarmConfig
+    from sim_bridge.vehicle_params import PARAM_SPECS
+
     fence_lo = sc.geofence.alt_min_m
     # A corridor within the FMU's breach margin of the ceiling would trip its C_fence row on every return.
     margin = float(sc.params.fmu.get("FMU_GF_MARGIN", FMU_GF_MARGIN_M))
