@@ -241,8 +241,9 @@ class CmdMon:
         self.bias: tuple[float, float] | None = None  # learned FC-integrator offset of the disagreement
         self.bias_n = 0  # samples it has learnt from: a plain mean until MON_BIAS_TAU's worth
         self.inner = 0.0  # out . (demand + bias) at the last sample: the output against the FC's own command
-        self._win_p = [0.0] * self.window  # the last `window` disagreements (a ring), for the frozen test
+        self._win_p = [0.0] * self.window  # the last `window` disagreements (a ring), for the frozen test,
         self._win_q = [0.0] * self.window
+        self._win_b: list[tuple[float, float]] = [(0.0, 0.0)] * self.window  # and the offset each came with
         self._win_i = 0
 
     def update(self, gyro: tuple[float, float, float], rate_sp: tuple[float, float, float], rpm_cmd: list[float],
@@ -265,7 +266,7 @@ class CmdMon:
             self.bias_n = 1
         self.inner = out_p * (dem_p + b[0]) + out_q * (dem_q + b[1])  # output . the FC's command (demand + offset)
         i = self._win_i
-        self._win_p[i], self._win_q[i] = dp, dq
+        self._win_p[i], self._win_q[i], self._win_b[i] = dp, dq, b
         self._win_i = (i + 1) % self.window
         return dp, dq
 
@@ -273,6 +274,11 @@ class CmdMon:
         """Mean disagreement (roll, pitch) over the last `window` samples (NaN if any was NaN)."""
         n = self.window
         return sum(self._win_p) / n, sum(self._win_q) / n
+
+    @property
+    def window_bias(self) -> tuple[float, float]:
+        """The offset as it was when the oldest sample of the window came: one the window has not moved."""
+        return self._win_b[self._win_i]
 
     def quant_bound(self, rpm_cmd: list[float]) -> tuple[float, float]:
         """How far (rad/s^2, roll and pitch) the torque of commands that round to `rpm_cmd` can be from
@@ -284,13 +290,14 @@ class CmdMon:
             qq += cq * w
         return qp, qq
 
-    def learn_bias(self, dt: float) -> None:
-        """Move the offset toward the last disagreement (only while no fault is being confirmed)."""
+    def learn_bias(self, dt: float, held: bool = False) -> None:
+        """Move the offset toward the last disagreement (only while no fault is being confirmed). During a
+        held output only at 1/MON_BIAS_TAU: never while it is still the first samples' plain mean."""
         b, (dp, dq) = self.bias, self.disagreement
-        if b is None or not (math.isfinite(dp) and math.isfinite(dq)):
+        a = dt / self.p.MON_BIAS_TAU
+        if b is None or not (math.isfinite(dp) and math.isfinite(dq)) or (held and a * (self.bias_n + 1) <= 1.0):
             return
         self.bias_n += 1
-        a = dt / self.p.MON_BIAS_TAU
         a = a if a * self.bias_n > 1.0 else 1.0 / self.bias_n  # the first samples' mean: one is gyro noise
         self.bias = (b[0] + a * (dp - b[0]), b[1] + a * (dq - b[1]))
 
@@ -588,6 +595,7 @@ class HealthDeriver:
     def _cmd_mon(self, gyro: tuple[float, float, float], rate_sp: tuple[float, float, float], rpm_cmd: list[float],
                  dt: float) -> None:
         p, mon = self.p, self._mon
+        same = rpm_cmd == self._mon_prev_cmd
         dp, dq = mon.update(gyro, rate_sp, rpm_cmd, dt)
         d = abs(dp) if abs(dp) > abs(dq) else abs(dq)
         tripped = self._latched_i & _FC_OUTPUT
@@ -613,7 +621,7 @@ class HealthDeriver:
         # N_PERSIST_FROZEN with the demand's mean over those samples EPS_FROZEN_DRIFT beyond what the
         # rounding of the held output can hide (a live loop in a calm hover holds its output 100 samples
         # and more while its own command wanders inside the rounding: odcas-mass-rtb's yields, issue 13).
-        if rpm_cmd == self._mon_prev_cmd:
+        if same:
             self._held += 1
             b = mon.bias or (0.0, 0.0)
             moved = max(abs(dp - b[0]), abs(dq - b[1]))
@@ -622,7 +630,8 @@ class HealthDeriver:
             elif not tripped and self._held >= p.N_PERSIST_FROZEN:
                 mp, mq = mon.window_mean()
                 qp, qq = mon.quant_bound(rpm_cmd)
-                drift = max(abs(mp - b[0]) - qp, abs(mq - b[1]) - qq)
+                b0 = mon.window_bias
+                drift = max(abs(mp - b0[0]) - qp, abs(mq - b0[1]) - qq)
                 if not drift <= p.EPS_FROZEN_DRIFT:  # NaN: fail closed
                     self._pending |= _FC_OUTPUT
         else:
@@ -630,8 +639,11 @@ class HealthDeriver:
                 self.max_held = self._held
             self._held = 0
             self._mon_prev_cmd = list(rpm_cmd)  # a copy: a caller may refill its list in place
-        if self._mon_count == 0 and self._inv_cusum == 0.0 and self._held == 0:
-            mon.learn_bias(dt)
+        # The offset is learnt during a hold too (the MON's integrator takes in its gyro's bias, ~1 mrad/s,
+        # at MON_RATE_I: 0.07 rad/s^2 over a 5 s hold in a calm hover, odcas-mass-rtb seed 2); the frozen
+        # test compares with the offset from before its window, so the window's own drift is not learnt.
+        if self._mon_count == 0 and self._inv_cusum == 0.0:
+            mon.learn_bias(dt, self._held > 0)
 
     def _current_steps(self, s: Signals) -> None:
         """Track BMS current steps: |I - I_ref| > I_STEP, I_ref the current's 0.2 s average."""

@@ -2,7 +2,10 @@
 
 `data/cmdmon_mass_rtb_yield_{C,D}.csv.gz` are the paired MOTOR_RPM + FCS_RATES samples of agents C and D
 (`swarm-sitl sim --scenario odcas-mass-rtb --seed 1` on 286a840, SMI captures smi_C.log 31.0-36.064 s and
-smi_D.log 28.0-32.712 s): each agent flies its RTB leg, slows to yield to a peer and hovers in calm air. The live rate loop
+smi_D.log 28.0-32.712 s): each agent flies its RTB leg, slows to yield to a peer and hovers in calm air.
+`data/cmdmon_mass_rtb_seed2_C.csv.gz`: agent C of seed 2 (20.0-41.156 s, flown with the first version of
+this fix, e180a79): a hover of ~5 s with its output held up to 1251 samples, over which the MON's
+integrator took in the gyro's bias while the offset was not learnt; e180a79 LANDed C at 41.156 s. The live rate loop
 then holds its 1-rpm output bit-identical for 20 and 46 samples while its own command wanders inside the
 rounding; the frozen test compared the MON's smoothed demand (gyro noise included) with the held output
 to 0.08 rad/s^2 and called it frozen at 36.060 and 32.708 s: both LANDed. Decoded as the FMU decodes them,
@@ -40,7 +43,8 @@ def _replay(name: str) -> tuple[HealthDeriver, int, float]:
     return h, held_max, t
 
 
-@pytest.mark.parametrize(("name", "long_hold"), [("cmdmon_mass_rtb_yield_C.csv.gz", 20), ("cmdmon_mass_rtb_yield_D.csv.gz", 46)])
+@pytest.mark.parametrize(("name", "long_hold"), [("cmdmon_mass_rtb_yield_C.csv.gz", 20), ("cmdmon_mass_rtb_yield_D.csv.gz", 46),
+                                                  ("cmdmon_mass_rtb_seed2_C.csv.gz", 1000)])
 def test_a_live_loop_holding_its_rounded_output_in_a_calm_hover_is_no_frozen_output(name: str, long_hold: int) -> None:
     h, held_max, t = _replay(name)
     assert held_max >= long_hold  # the recording does contain the long hold that was called frozen
