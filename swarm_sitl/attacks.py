@@ -55,6 +55,7 @@ class World(Protocol):
 
 ATTACK_RATE_HZ = 10.0
 DEFAULT_ATTACK_S = 5.0
+MAX_CATCH_UP = 10  # ticks one late pass of a real-time loop may send (1 s of a 10 Hz attack)
 TICK_EPS_S = 1e-6  # a tick of the attack's grid is due at t0 + k / rate, whatever float rounding the clock has
 
 
@@ -66,6 +67,19 @@ def attack_ticks(duration_s: float) -> int:
 def tick_due(t0: float, k: int, now: float) -> bool:
     """Is the attack's k-th tick (on its own grid from t0) due at `now`?"""
     return now >= t0 + k / ATTACK_RATE_HZ - TICK_EPS_S
+
+
+def catch_up(t0: float, k: int, ticks: int, now: float) -> tuple[int, int]:
+    """A real-time loop's pass over an attack's grid: from its k-th tick of `ticks`, those due at `now` are
+    passed -> (the new k, how many to send now). On the grid, not 0.1 s after a late pass (loop jitter made 41
+    ticks of 50 in 5 s, a loaded machine 39): a late pass sends the ticks it missed, so the frame count is the
+    scenario's (duration x rate, as lockstep's), but at most MAX_CATCH_UP; a loop stalled longer than that
+    loses the rest rather than bursting them."""
+    send = 0
+    while k < ticks and tick_due(t0, k, now):
+        k += 1
+        send += send < MAX_CATCH_UP
+    return k, send
 REPLAY_BUFFER = 400
 # SET_POSITION_TARGET type_mask bits: ignore position (0x7), velocity (0x38), accel (0x1C0), yaw rate 0x800
 USE_VELOCITY = 0x7 | 0x1C0 | 0x400 | 0x800

@@ -33,11 +33,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from swarm_sitl.attacks import DEFAULT_ATTACK_S, LyingPort, attack_ticks, forged_bid, forged_state, tick_due
+from swarm_sitl.attacks import DEFAULT_ATTACK_S, LyingPort, attack_ticks, catch_up, forged_bid, forged_state
 from swarm_sitl.scenario import FaultSpec
 
 COMPANION_LIES = {"lying_companion", "lying_position"}
-MAX_CATCH_UP = 10  # ticks one late pass of the companion's loop may send (as rt_attacks.MAX_CATCH_UP)
 BEARING_STEPS = 36  # lying_position's instance: 0..35 x 10 deg
 
 
@@ -145,12 +144,8 @@ class LieControl:
     def step(self, now: float) -> None:
         self._read(now)
         for r in self.running:
-            burst = 0
-            while r.k < r.ticks and tick_due(r.t0, r.k, now):
-                r.k += 1
-                if burst == MAX_CATCH_UP:
-                    continue
-                burst += 1
+            r.k, send = catch_up(r.t0, r.k, r.ticks, now)
+            for _ in range(send):
                 r.sent += 1
                 self.lie.tick(now, r.fault, r.sent)
         for r in [r for r in self.running if now >= r.until]:

@@ -48,11 +48,11 @@ from swarm_sitl.attacks import (
     REPLAY_BUFFER,
     attack_ticks,
     breakout_frames,
+    catch_up,
     forged_bid,
     forged_state,
     rogue_setpoint,
     shifted_clock,
-    tick_due,
 )
 from swarm_sitl.scenario import FaultSpec
 
@@ -64,7 +64,6 @@ TAP_KINDS = MESH_ATTACKS | MESH_LOSS_KINDS  # faults that need the hub's control
 ROGUE_LINK_ID = 1  # the rogue module signs its own stream (the companion's own is link id 0)
 REPLAY_MIN_AGE_S = 1.0  # replay frames at least this old (wall): the receivers have seen newer ones
 REPLAY_PER_TICK = 8
-MAX_CATCH_UP = 10  # ticks one late pass of the launcher loop may send (1 s of a 10 Hz attack)
 
 
 class HubTap:
@@ -205,16 +204,8 @@ class RtAttacker:
         for data in self.tap.drain() if self.tap is not None else ():
             self._learn(data)
         for r in self.running:
-            # On the rate's own grid (as lockstep's ticks), not 0.1 s after a late loop pass: the launcher's loop
-            # jitter made 41 ticks of 50 in 5 s, and a loaded machine 39. A late pass sends the ticks it missed
-            # (the attack's frame count is the scenario's, duration x rate, as in lockstep), at most
-            # MAX_CATCH_UP of them: a loop stalled longer than that loses the rest rather than bursting them.
-            burst = 0
-            while r.k < r.ticks and tick_due(r.t0, r.k, now):
-                r.k += 1
-                if burst == MAX_CATCH_UP:
-                    continue
-                burst += 1
+            r.k, send = catch_up(r.t0, r.k, r.ticks, now)  # on the attack's own grid, as lockstep's ticks
+            for _ in range(send):
                 r.sent += 1
                 self.sent[r.fault.kind] = self.sent.get(r.fault.kind, 0) + 1
                 getattr(self, "_" + r.fault.kind)(now, r)

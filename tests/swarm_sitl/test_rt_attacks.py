@@ -300,7 +300,7 @@ def _check_attack_run(folder: Path, scenario: Path) -> None:
     assert set(via) == {"scm_rogue_setpoint", "forged_health", "forged_bid", "replay", "radio_loss"}, via
     assert via["radio_loss"] == {"MAV_CMD_INJECT_FAILURE", "mesh hub control loss"}  # the vehicle and the mesh
     # Each attack ticks on its 10 Hz grid for 5 s: 50 frames. A late launcher pass sends the ticks it missed, up
-    # to rt_attacks.MAX_CATCH_UP (1 s); only a longer stall (a loaded machine) loses ticks, so the refusals are
+    # to attacks.MAX_CATCH_UP (1 s); only a longer stall (a loaded machine) loses ticks, so the refusals are
     # checked against what was sent.
     sent = {e["kind"]: e["sent"] for e in sel("attack_end")}
     assert set(sent) == {"forged_health", "forged_bid", "scm_rogue_setpoint", "replay"}, sent
@@ -333,3 +333,17 @@ def _check_attack_run(folder: Path, scenario: Path) -> None:
     assert mine and all(fence.contains(n, e, alt) for _, n, e, alt in mine)
     fast = [math.dist(a[1:3], b[1:3]) / (b[0] - a[0]) for a, b in zip(mine, mine[1:], strict=False) if b[0] - a[0] > 0.3]
     assert max(fast) < 12.0 + 1.5, max(fast)
+
+
+def test_catch_up_sends_missed_ticks_up_to_the_bound_and_loses_the_rest() -> None:
+    """A real-time pass on the attack's 10 Hz grid (attacks.catch_up): on time one tick, late the ticks it
+    missed, after a stall longer than MAX_CATCH_UP ticks only MAX_CATCH_UP of them, never past the attack's end."""
+    from swarm_sitl.attacks import MAX_CATCH_UP, catch_up
+
+    assert catch_up(10.0, 0, 50, 9.9) == (0, 0)  # before the first tick
+    assert catch_up(10.0, 0, 50, 10.0) == (1, 1)
+    assert catch_up(10.0, 1, 50, 10.35) == (4, 3)  # 0.1, 0.2, 0.3 s were due
+    k, send = catch_up(10.0, 4, 50, 12.5)  # a 2.15 s stall: 22 ticks due
+    assert (k, send) == (26, MAX_CATCH_UP)
+    assert catch_up(10.0, 26, 50, 100.0) == (50, MAX_CATCH_UP)  # the grid ends at `ticks`
+    assert catch_up(10.0, 50, 50, 101.0) == (50, 0)
