@@ -316,8 +316,10 @@ def read_results(root: Path) -> dict[int, dict[str, Any]]:
     return out
 
 
-def replay_command(result: dict[str, Any], faults_path: str | None) -> str:
+def replay_command(result: dict[str, Any], faults_path: str | None, classes: Sequence[str] | None = None) -> str:
+    """The command that flies this run again: its seed draws the run from the same model and class pool."""
     extra = f" --faults {faults_path}" if faults_path else ""
+    extra += f" --classes {','.join(classes)}" if classes else ""
     return f"swarm-sitl campaign --replay {result['seed']}{extra}"
 
 
@@ -408,14 +410,14 @@ def summarize_campaign(results: list[dict[str, Any]], model: Any, header: dict[s
     for r in results:
         if r.get("fault") is None:
             errors.append({"index": r["index"], "seed": r["seed"], "error": r.get("error"),
-                           "replay": replay_command(r, faults)})
+                           "replay": replay_command(r, faults, header["classes"])})
             continue
         v = classify(r["fault"])
         if v.missed:
             missed.append({"index": r["index"], "seed": r["seed"], "class": r["fault"].get("class"),
                            "outcome": v.outcome.value, "reasons": list(v.reasons), "instance": r["fault"].get("instance"),
                            "magnitude": r["fault"].get("magnitude"), "phase": r["fault"].get("phase"),
-                           "digest": r.get("digest"), "replay": replay_command(r, faults)})
+                           "digest": r.get("digest"), "replay": replay_command(r, faults, header["classes"])})
     sim = sum(float(r.get("sim_s", 0.0)) for r in results)
     cpu = sum(float(r.get("wall_s", 0.0)) for r in results)
     return {
@@ -450,14 +452,15 @@ def print_harness(doc: dict[str, Any], root: Path) -> None:
     print(f"\ncampaign.json: {root / 'campaign.json'}  (check it: swarm-sitl analyze --campaign {root})")
 
 
-def replay_main(seed: int, faults: str | None, out: str | None) -> int:
-    """Run one harness run from its seed and print it (the same record, digest included, as the campaign's)."""
+def replay_main(seed: int, faults: str | None, out: str | None, classes: Sequence[str] | None = None) -> int:
+    """Run one harness run from its seed and print it (the same record, digest included, as the campaign's).
+    A campaign over some classes only (`--classes`) draws its runs from those: its replay needs them too."""
     from swarm_sitl.classify import classify
     from swarm_sitl.faultmodel import FaultModelError, load_fault_model, sample
     from swarm_sitl.harness import Harness, result_digest
 
     try:
-        spec = sample(load_fault_model(faults), seed)
+        spec = sample(load_fault_model(faults), seed, classes)
     except FaultModelError as exc:
         raise CampaignError(str(exc)) from None
     h = Harness(spec)
@@ -548,11 +551,11 @@ def campaign_main(a: argparse.Namespace) -> int:
     if workers is not None and workers < 1:
         raise CampaignError(f"--workers {workers}: expected at least 1")
     faults = getattr(a, "faults", None)
+    classes = [c.strip() for c in (getattr(a, "classes", None) or "").split(",") if c.strip()] or None
     if getattr(a, "replay", None) is not None:
-        return replay_main(a.replay, faults, a.out)
+        return replay_main(a.replay, faults, a.out, classes)
     if getattr(a, "world", "harness") == "swarm":
         return swarm_campaign(a, workers, cluster)
-    classes = [c.strip() for c in (getattr(a, "classes", None) or "").split(",") if c.strip()] or None
     seed = 1 if a.seed is None else a.seed
     root = Path(a.out or f"runs/campaign-harness-seed{seed}")
     try:

@@ -234,3 +234,22 @@ def test_a_drift_is_held_to_the_time_its_error_needs_to_be_seen_plus_the_detecti
                 "{ crossing_m = 2.7, then_s = 0.6, slack = 1.0 }", '"soon"', "0"):
         with pytest.raises(FaultModelError, match=r"m.toml: class\[0\] \(drift\): bound_s must be"):
             parse_fault_model(drift.replace("{ crossing_m = 2.7, then_s = 0.6 }", bad, 1), "m.toml")
+
+
+@pytest.mark.slow
+def test_a_class_subset_campaign_replays_its_own_runs(fast_model: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """A campaign over some classes draws each run from those: its printed replay carries --classes, and that
+    command (through the CLI) flies the same run bit for bit, not the run the whole model draws from the seed."""
+    import shlex
+
+    from swarm_sitl.cli import main as cli_main
+
+    doc = harness_campaign(tmp_path / "sub", 7, 2, faults=str(fast_model), classes=["fcs_silent_tight"],
+                           workers=1, progress=False, quiet=True)
+    m = doc["missed"][0]  # the tight bound is missed whenever it is drawn, and it is all that is drawn
+    assert m["class"] == "fcs_silent_tight" and m["replay"].endswith(" --classes fcs_silent_tight")
+    capsys.readouterr()
+    assert cli_main(shlex.split(m["replay"])[1:]) == 0
+    out = capsys.readouterr().out
+    assert f"digest {m['digest']}" in out and out.splitlines()[1].startswith("fcs_silent_tight ")
