@@ -27,9 +27,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from companion.smi_port import ScmPort  # noqa: E402
 from fmu_gateway.monitor import SafetyMonitor  # noqa: E402
 from fmu_gateway.params import FmuParams  # noqa: E402
-from fmu_gateway.scm_port import ScmPort  # noqa: E402
 from sim_bridge.api import Allocation  # noqa: E402
 from sim_bridge.fdm import ARM_M, IXX, MASS_KG  # noqa: E402
 from sim_bridge.models import MotorParams  # noqa: E402
@@ -54,10 +54,10 @@ class Agent:
         self.params = params
         self.v = Vehicle(sysid=1, seed=seed, params=vparams)
         self.node_auth, self.fmu_auth = SmiAuth(KEY, 0), SmiAuth(KEY, 0)
-        self.node = SmiNode(self.v, open_smi_bus(url), self.node_auth, 0, params)
+        self.node = SmiNode(self.v, open_smi_bus(url), self.node_auth, 0, params.FMU_HB_TIMEOUT)
         self.fmu_bus = open_smi_bus(url)
         self.fmu = SafetyMonitor(0, self.fmu_bus, self.fmu_auth, params)
-        self.scm = ScmPort(open_smi_bus(url), SmiAuth(KEY, 0), 0, params)
+        self.scm = ScmPort(open_smi_bus(url), SmiAuth(KEY, 0), 0)
         self.cpu_smi = 0.0
         self.cpu_vehicle = 0.0
 

@@ -106,7 +106,7 @@ def _mesh_link(args: argparse.Namespace) -> Any:
 def _smi_port(args: argparse.Namespace, agent: int) -> Any:
     if not args.smi:
         return None
-    from fmu_gateway.scm_port import ScmPort
+    from companion.smi_port import ScmPort
     from sitl_core.secoc import SmiAuth, receiver_floor, wallclock_freshness
     from sitl_core.smi_bus import open_smi_bus
 

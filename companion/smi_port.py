@@ -6,9 +6,8 @@
     port.health_t          -> float | None          (arrival time of the latest FMU_HEALTH)
     port.health_changed_t  -> float | None          (when the vector last changed: propagation stamp)
     port.failed_motor      -> int                   (1..6, 0 = none)
-    port.faults            -> health.Fault flags
-    port.supervision       -> contracts.Supervision | None (what the FMU currently imposes)
-    port.fmu_alive(now)    -> bool                  (an FMU frame within FMU_HB_TIMEOUT)
+    port.faults            -> swarm_proto.health.Fault flags
+    port.supervision       -> swarm_proto.supervision.Supervision | None (what the FMU currently imposes)
     port.attestation       -> attestation.Attestation | None (the FMU's latest signed health, to relay)
     port.on_health         = callback(now, HealthVector) on every change (optional)
 
@@ -27,19 +26,18 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from fmu_gateway.contracts import Action, Supervision
-from fmu_gateway.health import Fault, HealthVector, Sigma
-from fmu_gateway.params import FmuParams
 from sitl_core.secoc import SmiAuth
 from sitl_core.smi_bus import SmiBus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import attestation, smi
+from swarm_proto.health import Fault, HealthVector
+from swarm_proto.smi import Sigma
+from swarm_proto.supervision import Action, Supervision
 
 
 class ScmPort:
-    def __init__(self, bus: SmiBus, auth: SmiAuth, agent_id: int, params: FmuParams | None = None) -> None:
+    def __init__(self, bus: SmiBus, auth: SmiAuth, agent_id: int) -> None:
         self.agent_id = agent_id
-        self.params = params or FmuParams()
         self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_SCM_STATUS, smi.FMU_ATTEST_A, smi.FMU_ATTEST_B})
         self.attestation: attestation.Attestation | None = None
         self._attest_a: dict[str, float] | None = None
@@ -49,7 +47,6 @@ class ScmPort:
         self.faults = Fault.NONE
         self.failed_motor = 0
         self.supervision: Supervision | None = None
-        self.fmu_t: float | None = None
         self.on_health: Callable[[float, HealthVector], None] | None = None
         self._counter = 0
         self._cycle = self.ep.codec.layout(smi.SCM_HEARTBEAT).cycle_s
@@ -63,7 +60,6 @@ class ScmPort:
 
     def poll(self, now: float) -> None:
         for name, v in self.ep.poll(now):
-            self.fmu_t = now
             if name == smi.FMU_SCM_STATUS:
                 self._status(now, v)
             elif name == smi.FMU_ATTEST_A:
@@ -98,9 +94,6 @@ class ScmPort:
         self._counter = (self._counter + 1) % 256
         age = smi.NOT_AVAILABLE_U16 if mesh_hb_age is None else min(mesh_hb_age * 1000.0, smi.NOT_AVAILABLE_U16 - 1)
         self.ep.send(smi.SCM_HEARTBEAT, {"Counter": self._counter, "State": state & 0xFF, "MeshHbAgeMs": age}, now)
-
-    def fmu_alive(self, now: float) -> bool:
-        return self.fmu_t is not None and now - self.fmu_t <= self.params.FMU_HB_TIMEOUT
 
     def close(self) -> None:
         self.ep.close()

@@ -50,13 +50,14 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from fmu_gateway.contracts import MODE_ACTIONS, Action, Supervision
 from fmu_gateway.geofence import Geofence
-from fmu_gateway.health import HealthVector, Sigma
+from fmu_gateway.health import Sigma
 from fmu_gateway.params import FmuParams
 from sitl_core.links import Link
 from sitl_core.mav import MavEndpoint, Rejection, SendClock
 from swarm_proto.geo import latlon_to_ne
+from swarm_proto.health import HealthVector
+from swarm_proto.supervision import MODE_ACTIONS, Action, Supervision
 
 M = mavlink2
 FMU_COMPID = M.MAV_COMP_ID_USER1

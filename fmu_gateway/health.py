@@ -31,7 +31,6 @@ let the SCM undo the contract's action. `reset()` is for the ground (after disar
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass, field
 
@@ -44,34 +43,8 @@ from fmu_gateway.nav_consistency import (
 )
 from fmu_gateway.params import FmuParams
 from swarm_proto import smi as smi_facts
+from swarm_proto.health import Fault, HealthVector
 from swarm_proto.smi import FCS_RATES, Sigma  # Sigma: the DBC's SigmaNav/Prop/Comm table (re-exported)
-
-
-class Fault(enum.IntFlag):
-    """Atomic fault rows; the value is the bit in FMU_HEALTH.FaultFlags."""
-
-    NONE = 0
-    RPM_MISMATCH = 1 << 0
-    V_CRIT = 1 << 1
-    HDOP = 1 << 2
-    HB_TIMEOUT = 1 << 3
-    SNR = 1 << 4
-    STALE_MOTORS = 1 << 5
-    STALE_BATTERY = 1 << 6
-    STALE_GNSS = 1 << 7
-    STALE_LINK = 1 << 8
-    STALE_FCS = 1 << 9
-    FCS_FAULT = 1 << 10
-    GNSS_FIX = 1 << 11
-    SCM_LOST = 1 << 12  # set by the SCM watchdog (contracts), shown in the same flags
-    ROTOR_DIVERGENCE = 1 << 13  # rotation the reported rotor speeds do not explain, with a current step
-    FC_OUTPUT = 1 << 14  # the flight computer's motor outputs disagree with its own rate law (CMD/MON)
-    MOTOR_STUCK_ON = 1 << 15  # a motor above its command (runaway), or commanded off (masked) and still turning
-    SOC_MISMATCH = 1 << 16  # FHA F5: the gauge's SoC disagrees with the charge drawn since the first report
-    GEOFENCE = 1 << 17  # H-01: the NAV solution within FMU_GF_MARGIN of the fence's edge or beyond it
-    GNSS_CHANNEL = 1 << 18  # F2: one GNSS channel lost (excluded or no fix), flying on the other (nav_consistency)
-    NAV_INCONSISTENT = 1 << 19  # F2: no consistent GNSS channel left (both lost, or a disagreement not resolved)
-
 
 NAV, PROP, COMM = "nav", "prop", "comm"
 
@@ -99,27 +72,13 @@ FAULT_EFFECT: dict[Fault, tuple[str, Sigma]] = {
 }
 
 
-@dataclass(frozen=True)
-class HealthVector:
-    nav: Sigma = Sigma.NOMINAL
-    prop: Sigma = Sigma.NOMINAL
-    comm: Sigma = Sigma.NOMINAL
-
-    def as_list(self) -> list[str]:
-        """The summary.json form: ["NOMINAL", "DEGRADED", "NOMINAL"]."""
-        return [self.nav.name, self.prop.name, self.comm.name]
-
-    @property
-    def nominal(self) -> bool:
-        return self.nav == self.prop == self.comm == Sigma.NOMINAL
-
-    @classmethod
-    def from_faults(cls, faults: Fault) -> HealthVector:
-        worst = {NAV: Sigma.NOMINAL, PROP: Sigma.NOMINAL, COMM: Sigma.NOMINAL}
-        for row, (comp, sigma) in FAULT_EFFECT.items():
-            if faults & row and sigma > worst[comp]:
-                worst[comp] = sigma
-        return cls(worst[NAV], worst[PROP], worst[COMM])
+def health_vector(faults: Fault) -> HealthVector:
+    """H_i of a set of fault rows under FAULT_EFFECT: each component at the worst sigma a row gives it."""
+    worst = {NAV: Sigma.NOMINAL, PROP: Sigma.NOMINAL, COMM: Sigma.NOMINAL}
+    for row, (comp, sigma) in FAULT_EFFECT.items():
+        if faults & row and sigma > worst[comp]:
+            worst[comp] = sigma
+    return HealthVector(worst[NAV], worst[PROP], worst[COMM])
 
 
 @dataclass
@@ -746,7 +705,7 @@ class HealthDeriver:
         self._latched_i = latched | active
         self.latched = Fault(self._latched_i)
         self._report = HealthReport(
-            HealthVector.from_faults(self.latched | missing), self.latched, Fault(new), frozenset(self.failed_motors),
+            health_vector(self.latched | missing), self.latched, Fault(new), frozenset(self.failed_motors),
             Fault(missing), self._unisolated, frozenset(self.stuck_motors), self._fence_outside,
         )
         return self._report

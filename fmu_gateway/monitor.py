@@ -26,23 +26,18 @@ from typing import Any
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from fmu_gateway import nav_consistency
-from fmu_gateway.contracts import Action, ContractState, Demand, Supervision, evaluate_contracts
+from fmu_gateway.contracts import ContractState, Demand, evaluate_contracts
 from fmu_gateway.geofence import Geofence
-from fmu_gateway.health import (
-    Fault,
-    HealthDeriver,
-    HealthReport,
-    HealthVector,
-    Signals,
-    dbc_cycles,
-)
+from fmu_gateway.health import HealthDeriver, HealthReport, Signals, dbc_cycles
 from fmu_gateway.params import FmuParams
 from sitl_core.secoc import SmiAuth
 from sitl_core.smi_bus import SmiBus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import attestation, smi
+from swarm_proto.health import Fault, HealthVector
 from swarm_proto.smi import FCS_RATES
 from swarm_proto.smi import NAV as NAV_FRAME
+from swarm_proto.supervision import Action, Supervision
 
 EventSink = Callable[[dict[str, Any]], None]
 REJECTION_EVENT_PERIOD_S = 1.0  # a flood is reported once a second per reason, counted exactly

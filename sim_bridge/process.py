@@ -30,7 +30,7 @@ from sitl_core.cliargs import parse_name_values
 from sitl_core.clock import Pacer
 from sitl_core.links import LinkError, open_link
 from sitl_core.mav import MavEndpoint, load_key
-from swarm_proto.errors import UserError
+from swarm_proto.errors import SmiConfigError, UserError
 
 GCS_PORT = 14550
 API_PORT_BASE = 14540
@@ -67,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed of the vehicle models (default 0)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a vehicle parameter at start")
     p.add_argument("--fmu-param", action="append", default=[], metavar="NAME=VALUE",
-                   help="an FMU parameter the SMI node runs on (the scenario's, as the fmu_gateway's --param)")
+                   help="an FMU parameter (the scenario's, as the fmu_gateway's --param); the SMI node "
+                   "runs on FMU_HB_TIMEOUT (its FMU-silence failsafe), the FMU on all of them")
     p.add_argument("--wind", help="steady wind and gust as north,east,gust m/s (default calm)")
     p.add_argument("--events", help="append the SMI node's events (e.g. supervisory_applied) as JSON lines here")
     return p
@@ -176,7 +177,7 @@ class VehicleProcess:
 
     def _smi_node(self) -> Any:
         # Imported here: the SMI (python-can, SecOC) is only needed when a bus is asked for.
-        from sim_bridge.smi_node import SmiNode
+        from sim_bridge.smi_node import FMU_HB_TIMEOUT, SmiNode
         from sitl_core.secoc import SmiAuth, receiver_floor, wallclock_freshness
         from sitl_core.secoc import load_key as load_smi_key
         from sitl_core.smi_bus import open_smi_bus
@@ -192,13 +193,11 @@ class VehicleProcess:
             raise UsageError(f"SMI {a.smi}: {exc}") from None
         self.stack.callback(bus.close)
         self.urls["smi"] = a.smi
-        from fmu_gateway.params import FmuParams
-
+        timeout = parse_params(a.fmu_param).get("FMU_HB_TIMEOUT", FMU_HB_TIMEOUT)  # the rest is the FMU's
         try:
-            params = FmuParams().with_updates(**parse_params(a.fmu_param))
-        except ValueError as exc:
+            return SmiNode(self.vehicle, bus, auth, a.id, timeout, on_event=self._events_sink())
+        except SmiConfigError as exc:
             raise UsageError(f"--fmu-param: {exc}") from None
-        return SmiNode(self.vehicle, bus, auth, a.id, params, on_event=self._events_sink())
 
     def _events_sink(self) -> Any:
         if not self.args.events:

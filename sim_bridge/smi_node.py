@@ -26,18 +26,19 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from fmu_gateway.params import FmuParams
 from sim_bridge.api import Allocation, CommandRefused, FlightMode, VehicleAPI
 from sitl_core.secoc import SmiAuth
 from sitl_core.smi_bus import SmiBus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import smi
+from swarm_proto.errors import SmiConfigError
 from swarm_proto.smi import FCS_RATES
 from swarm_proto.smi import NAV as NAV_FRAME
-from swarm_proto.smi import ModeCmd as Action  # the DBC's ModeCmd (contracts.Action's mode subset)
+from swarm_proto.smi import ModeCmd as Action  # the DBC's ModeCmd (supervision.Action's mode subset)
 
 EventSink = Callable[[dict[str, Any]], None]
 REASSERT_PERIOD_S = 0.25
+FMU_HB_TIMEOUT = 0.5  # s, the default FMU-silence failsafe (the scenario's FMU parameter of that name)
 # Modes compatible with each enforced flight-mode action (an RTL ends in a landing, for instance).
 COMPATIBLE = {
     Action.LAND: (FlightMode.AUTO_LAND,),
@@ -69,13 +70,15 @@ class SmiNode:
         bus: SmiBus,
         auth: SmiAuth,
         agent_id: int,
-        params: FmuParams | None = None,
+        fmu_hb_timeout: float = FMU_HB_TIMEOUT,
         *,
         on_event: EventSink | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.agent_id = agent_id
-        self.params = params or FmuParams()
+        if not (math.isfinite(fmu_hb_timeout) and fmu_hb_timeout > 0.0):
+            raise SmiConfigError(f"FMU_HB_TIMEOUT {fmu_hb_timeout}: expected a positive number of seconds")
+        self.fmu_hb_timeout = fmu_hb_timeout
         self.ep = SmiEndpoint(bus, auth, accept={smi.FMU_SUPERVISORY, smi.FMU_HEARTBEAT, smi.FMU_HEALTH})
         # The FMU's last authentic health vector (sigma_nav, sigma_prop, sigma_comm as 0/1/2), for the
         # autopilot's SYS_STATUS health bits: how a GCS sees the monitor's verdict.
@@ -174,7 +177,7 @@ class SmiNode:
     def _fmu_watchdog(self, now: float) -> None:
         if self.fmu_hb_t is None or self.fmu_lost:
             return
-        if now - self.fmu_hb_t > self.params.FMU_HB_TIMEOUT:
+        if now - self.fmu_hb_t > self.fmu_hb_timeout:
             self.fmu_lost = True
             st = self.vehicle.state
             self._emit(now, "fmu_lost", silent_s=round(now - self.fmu_hb_t, 3))

@@ -45,7 +45,7 @@ class Attestation:
     sigma_nav: int
     sigma_prop: int
     sigma_comm: int
-    mode: int  # contracts.Action value the FMU imposes
+    mode: int  # supervision.Action value the FMU imposes
     failed_motor: int
     soc_pct: int
     seq: int

@@ -6,7 +6,7 @@
   receivers (`gnss_bias_instance`, `gnss_bias_of`).
 - `SwarmFaultKind`: faults the world injects itself; a scenario file's `kind` is one of the two.
 - `Cause`: why the FMU imposed an action, as written in the `cause` field of an `enforcement` event.
-  A cause is one of: a `Cause` member, a fault row name of `fmu_gateway.health.Fault` ("V_CRIT",
+  A cause is one of: a `Cause` member, a fault row name of `swarm_proto.health.Fault` ("V_CRIT",
   "HB_TIMEOUT", ...), or a motor cause "motor:<n>" (`motor_cause`, parsed by `motor_of`).
 
 `SwarmFaultKind` and `Cause` are `StrEnum`s, so the text on disk (events.jsonl, summaries) is unchanged.

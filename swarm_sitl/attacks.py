@@ -30,12 +30,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companion.aead import AeadLink
 from companion.claims import ClaimSigner
 from companion.config import SwarmConfig
-from fmu_gateway.health import HealthVector
 from sitl_core import keys as keyfiles
 from sitl_core.mav import SIGNING_EPOCH_UNIX, SIGNING_TICKS_PER_S, MavEndpoint
 from sitl_core.secoc import SmiAuth
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import smi
+from swarm_proto.health import HealthVector
 from swarm_sitl.scenario import FaultSpec
 
 

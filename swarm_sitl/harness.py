@@ -41,11 +41,11 @@ from typing import Any
 
 import numpy as np
 
+from companion.smi_port import ScmPort
 from fmu_gateway.gateway import LockFilterGateway
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
-from fmu_gateway.scm_port import ScmPort
 from sim_bridge.api import GeoPoint
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.smi_node import SmiNode
@@ -373,8 +373,8 @@ class Harness:
         core, scm_key = keys("smi-core", 0), keys("smi-scm", 0)
         link_scm, link_ap = keys("link-scm", 0), keys("link-ap", 0)
         url = f"local://harness{os.getpid()}-{next(_ids)}"
-        self.smi_node = SmiNode(self.vehicle, open_smi_bus(url, 0), SmiAuth({"smi-core": core}, 0), 0, self.fmu_params,
-                                on_event=self._emit("vehicle"))
+        self.smi_node = SmiNode(self.vehicle, open_smi_bus(url, 0), SmiAuth({"smi-core": core}, 0), 0,
+                                self.fmu_params.FMU_HB_TIMEOUT, on_event=self._emit("vehicle"))
         # One fence, vehicle-local (the agent's home is the origin): the gateway's setpoint filter and the FMU's run-time
         # containment row (C_fence on the NAV frames) hold the vehicle to the same polygon and band.
         fence = Geofence(tuple(self.sc.geofence_polygon()), self.sc.geofence.alt_min_m, self.sc.geofence.alt_max_m)

@@ -41,11 +41,11 @@ from companion.dialect import load_dialect
 from companion.mesh import PeriodMesh, radio_link_model
 from companion.mission import Mission, build_mission
 from companion.scm import SwarmCoordinator, coverage_audit
+from companion.smi_port import ScmPort
 from fmu_gateway.gateway import LockFilterGateway
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
-from fmu_gateway.scm_port import ScmPort
 from sim_bridge.api import GeoPoint
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.smi_node import SmiNode
@@ -406,7 +406,7 @@ class AgentGroup:
         bus_v = open_smi_bus(f"local://run{id(self)}-agent{i}", i, capture=capture)
         bus_f = open_smi_bus(f"local://run{id(self)}-agent{i}", i)
         bus_c = open_smi_bus(f"local://run{id(self)}-agent{i}", i)
-        smi_node = SmiNode(vehicle, bus_v, SmiAuth({"smi-core": core}, i), i, self.fmu_params,
+        smi_node = SmiNode(vehicle, bus_v, SmiAuth({"smi-core": core}, i), i, self.fmu_params.FMU_HB_TIMEOUT,
                            on_event=self._emit("vehicle"))
         fence = self._geofence(home_ne)  # one fence: the FMU's run-time containment (C_fence) and the gateway's filter
         fmu = SafetyMonitor(i, bus_f, SmiAuth({"smi-core": core, "smi-scm": scm_key}, i), self.fmu_params,

@@ -20,8 +20,8 @@ def test_config_from_builtin_scenario() -> None:
 
 
 def test_as_health_accepts_fmu_health_vector_names_and_ints() -> None:
-    from fmu_gateway.health import HealthVector
     from fmu_gateway.health import Sigma as FmuSigma
+    from swarm_proto.health import HealthVector
 
     v = HealthVector(FmuSigma.NOMINAL, FmuSigma.DEGRADED, FmuSigma.NOMINAL)
     assert as_health(v) == Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)

@@ -161,7 +161,7 @@ def test_fmu_imposed_rtb_is_followed_and_not_fought() -> None:
     c = r.coords[1]
     ap = r.aps[1]
 
-    class Sup:  # what ScmPort.supervision carries (fmu_gateway.contracts.Supervision has mode.name)
+    class Sup:  # what ScmPort.supervision carries (swarm_proto.supervision.Supervision has mode.name)
         class mode:  # noqa: N801
             name = "RTB"
 

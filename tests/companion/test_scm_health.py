@@ -13,7 +13,7 @@ DEG_NAV = Health(Sigma.DEGRADED, Sigma.NOMINAL, Sigma.NOMINAL)
 
 
 class Sup:
-    """What ScmPort.supervision carries: `mode.name` (fmu_gateway.contracts.Supervision)."""
+    """What ScmPort.supervision carries: `mode.name` (swarm_proto.supervision.Supervision)."""
 
     def __init__(self, name: str) -> None:
         self.mode = type("Mode", (), {"name": name})()

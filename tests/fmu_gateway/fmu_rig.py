@@ -11,10 +11,10 @@ import math
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from companion.smi_port import ScmPort
 from fmu_gateway.geofence import Geofence
 from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
-from fmu_gateway.scm_port import ScmPort
 from sim_bridge.smi_node import SmiNode
 from sim_bridge.vehicle import Vehicle
 from sitl_core.secoc import SmiAuth
@@ -34,10 +34,10 @@ class Rig:
         self.params = params or FmuParams()
         self.v = Vehicle(sysid=agent + 1, seed=seed)
         # Each node holds only the keys of its own trust boundaries, as in a run.
-        self.node = SmiNode(self.v, open_smi_bus(url), SmiAuth({"smi-core": KEY}, agent), agent, self.params)
+        self.node = SmiNode(self.v, open_smi_bus(url), SmiAuth({"smi-core": KEY}, agent), agent, self.params.FMU_HB_TIMEOUT)
         self.fmu = SafetyMonitor(agent, open_smi_bus(url), SmiAuth({"smi-core": KEY, "smi-scm": SCM_KEY}, agent),
                                  self.params, attest_key=ATTEST_KEY, epoch_unix=1.8e9, fence=fence)
-        self.scm = ScmPort(open_smi_bus(url), SmiAuth({"smi-scm": SCM_KEY}, agent), agent, self.params)
+        self.scm = ScmPort(open_smi_bus(url), SmiAuth({"smi-scm": SCM_KEY}, agent), agent)
         self.scm_alive = True
         self.mesh_age: float | None = None
         self.max_tilt_deg = 0.0

@@ -21,9 +21,9 @@ from companion.health import NOMINAL_HEALTH
 from companion.mesh import LockstepMesh
 from companion.mission import SEARCH, MissionSpec
 from companion.scm import SwarmCoordinator
-from fmu_gateway.contracts import Action
 from sitl_core.mav import MavEndpoint
 from swarm_proto.faults import FaultKind
+from swarm_proto.supervision import Action
 
 EPOCH_UNIX = 1.8e9  # fmu_rig's FMU clock
 # One 20 x 100 m sector 20 m north of home: ~25 m to its entry plus ~200 m of sweep is ~7 % of the pack.

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from fmu_gateway.health import CmdMon, Fault, HealthDeriver, RotorTorque, Signals
+from fmu_gateway.health import CmdMon, HealthDeriver, RotorTorque, Signals
 from fmu_gateway.params import FmuParams
+from swarm_proto.health import Fault
 
 DATA = Path(__file__).parent / "data"
 P = FmuParams()

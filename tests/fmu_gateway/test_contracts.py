@@ -4,24 +4,17 @@ from __future__ import annotations
 
 from fmu_story import Story
 
-from fmu_gateway.contracts import (
-    Action,
-    C_comm,
-    C_nav,
-    C_prop,
-    ContractState,
-    Supervision,
-    opposite_motor,
-    scm_watchdog,
-)
-from fmu_gateway.health import Fault, HealthReport, HealthVector
+from fmu_gateway.contracts import C_comm, C_nav, C_prop, ContractState, opposite_motor, scm_watchdog
+from fmu_gateway.health import HealthReport, health_vector
 from fmu_gateway.params import FmuParams
+from swarm_proto.health import Fault, HealthVector
+from swarm_proto.supervision import Action, Supervision
 
 P = FmuParams()
 
 
 def _report(faults: Fault, failed: frozenset[int] = frozenset()) -> HealthReport:
-    return HealthReport(HealthVector.from_faults(faults), faults, faults, failed)
+    return HealthReport(health_vector(faults), faults, faults, failed)
 
 
 def test_nominal_flight_demands_nothing() -> None:
@@ -167,10 +160,10 @@ def test_v_crit_demands_rtb_but_during_an_rtb_a_landing() -> None:
     assert state.supervision.mode is Action.LAND and state.causes["LAND"] == "V_CRIT during RTB"
     comm, _ = C_comm(0.0, _report(Fault.HB_TIMEOUT), ContractState(), P)  # an RTB the FMU latched for C_comm
     both = Fault.HB_TIMEOUT | Fault.V_CRIT
-    state, _ = C_prop(1.0, HealthReport(HealthVector.from_faults(both), both, Fault.V_CRIT, frozenset()), comm, P)
+    state, _ = C_prop(1.0, HealthReport(health_vector(both), both, Fault.V_CRIT, frozenset()), comm, P)
     assert state.supervision.mode is Action.LAND
     # its own RTB (V_CRIT first) stays an RTB on the next evaluations, whatever the flight core reports
     own, _ = C_prop(0.0, _report(Fault.V_CRIT), ContractState(), P)
-    later = HealthReport(HealthVector.from_faults(Fault.V_CRIT), Fault.V_CRIT, Fault.NONE, frozenset())
+    later = HealthReport(health_vector(Fault.V_CRIT), Fault.V_CRIT, Fault.NONE, frozenset())
     own, _ = C_prop(0.5, later, own, P, returning=True)
     assert own.supervision.mode is Action.RTB

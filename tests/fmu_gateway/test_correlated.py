@@ -14,11 +14,13 @@ import math
 import pytest
 from fmu_rig import Rig
 
-from fmu_gateway.contracts import Action, ContractState, evaluate_contracts
-from fmu_gateway.health import Fault, HealthDeriver, RotorTorque, Signals
+from fmu_gateway.contracts import ContractState, evaluate_contracts
+from fmu_gateway.health import HealthDeriver, RotorTorque, Signals
 from fmu_gateway.params import FmuParams
 from sim_bridge.api import Allocation
 from swarm_proto.faults import FaultKind
+from swarm_proto.health import Fault
+from swarm_proto.supervision import Action
 
 P = FmuParams()
 DT = 1.0 / 250.0

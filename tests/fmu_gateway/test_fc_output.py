@@ -12,11 +12,13 @@ from __future__ import annotations
 import pytest
 from fmu_rig import Rig
 
-from fmu_gateway.contracts import Action, ContractState, evaluate_contracts
-from fmu_gateway.health import CmdMon, Fault, HealthReport, HealthVector, RotorTorque, Sigma
+from fmu_gateway.contracts import ContractState, evaluate_contracts
+from fmu_gateway.health import CmdMon, HealthReport, RotorTorque, Sigma
 from fmu_gateway.params import FmuParams
 from sim_bridge.api import FlightMode
 from swarm_proto.faults import FaultKind
+from swarm_proto.health import Fault, HealthVector
+from swarm_proto.supervision import Action
 
 P = FmuParams()
 

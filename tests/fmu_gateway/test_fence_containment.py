@@ -12,11 +12,13 @@ import math
 import pytest
 from fmu_rig import Rig
 
-from fmu_gateway.contracts import Action, ContractState, evaluate_contracts
+from fmu_gateway.contracts import ContractState, evaluate_contracts
 from fmu_gateway.geofence import Geofence
-from fmu_gateway.health import Fault, HealthDeriver, Signals
+from fmu_gateway.health import HealthDeriver, Signals
 from fmu_gateway.params import FmuParams
 from sim_bridge.api import FlightMode
+from swarm_proto.health import Fault
+from swarm_proto.supervision import Action
 
 P = FmuParams()
 

@@ -12,8 +12,7 @@ import can
 import pytest
 from fmu_rig import KEY, Rig
 
-from fmu_gateway.contracts import Action
-from fmu_gateway.health import HealthVector, Sigma
+from fmu_gateway.health import Sigma
 from fmu_gateway.params import FmuParams
 from sim_bridge.api import Allocation, FlightMode
 from sitl_core.secoc import SmiAuth
@@ -21,6 +20,8 @@ from sitl_core.smi_bus import open_smi_bus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import smi
 from swarm_proto.faults import FaultKind
+from swarm_proto.health import HealthVector
+from swarm_proto.supervision import Action
 
 P = FmuParams()
 

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import can
 
-from fmu_gateway.contracts import Action
 from sitl_core.secoc import SmiAuth, generate_key_file, load_key, wallclock_freshness
 from sitl_core.smi_bus import DEFAULT_GROUP, open_smi_bus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import smi
+from swarm_proto.supervision import Action
 
 
 def _vehicle_frames(ep: SmiEndpoint, t: float, k: int, hdop: float) -> None:
@@ -89,7 +89,7 @@ def test_fmu_process_detects_hdop_and_commands_land_over_udp_multicast(tmp_path:
 SCM = r"""
 import sys, time
 from sitl_core.smi_bus import open_smi_bus
-from fmu_gateway.scm_port import ScmPort
+from companion.smi_port import ScmPort
 from sitl_core.secoc import SmiAuth, load_key, wallclock_freshness
 url, key = sys.argv[1], sys.argv[2]
 port = ScmPort(open_smi_bus(url), SmiAuth({"smi-scm": load_key(key)}, 0, freshness_start=wallclock_freshness()), 0)

@@ -9,13 +9,14 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from fmu_gateway.contracts import Action, Supervision
 from fmu_gateway.gateway import FMU_COMPID, GW_V_MAX, LockFilterGateway
 from fmu_gateway.geofence import Geofence
-from fmu_gateway.health import HealthVector, Sigma
+from fmu_gateway.health import Sigma
 from fmu_gateway.params import FmuParams
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
+from swarm_proto.health import HealthVector
+from swarm_proto.supervision import Action, Supervision
 
 KEY = bytes(range(32))  # SCM <-> gateway
 AP_KEY = bytes(range(100, 132))  # gateway <-> autopilot: another trust boundary, another key (DESIGN §2)

@@ -18,14 +18,14 @@ import pytest
 from fmu_rig import Rig
 from pymavlink.dialects.v20 import common as M
 
-from fmu_gateway.contracts import Action, Supervision
 from fmu_gateway.gateway import FMU_COMPID, INT32_UNSET, LockFilterGateway
 from fmu_gateway.geofence import Geofence
-from fmu_gateway.health import HealthVector
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.vehicle import Vehicle
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
+from swarm_proto.health import HealthVector
+from swarm_proto.supervision import Action, Supervision
 
 SCM_KEY = bytes(range(32))
 AP_KEY = bytes(range(64, 96))

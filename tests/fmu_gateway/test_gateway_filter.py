@@ -13,7 +13,6 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 from test_gateway import AP_KEY, HOME, KEY, SCM_COMP, SYS, Setup, _pos_sp, _vel_sp
 
-from fmu_gateway.contracts import Action, Supervision
 from fmu_gateway.gateway import (
     DENY_RULES,
     FMU_COMPID,
@@ -28,6 +27,7 @@ from fmu_gateway.gateway import (
 from fmu_gateway.geofence import Geofence
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint, signing_timestamp
+from swarm_proto.supervision import Action, Supervision
 
 NAN = math.nan
 

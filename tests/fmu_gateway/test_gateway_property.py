@@ -22,16 +22,17 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as M
 
-from fmu_gateway.contracts import Action, Supervision
 from fmu_gateway.gateway import GW_V_MAX, INT32_UNSET, LockFilterGateway, speed_limit
 from fmu_gateway.geofence import Geofence
-from fmu_gateway.health import HealthVector, Sigma
+from fmu_gateway.health import Sigma
 from fmu_gateway.params import FmuParams
 from sim_bridge.api import FlightMode
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.vehicle import DEFAULT_HOME, Vehicle
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
+from swarm_proto.health import HealthVector
+from swarm_proto.supervision import Action, Supervision
 
 SCM_KEY = bytes(range(32))
 AP_KEY = bytes(range(128, 160))

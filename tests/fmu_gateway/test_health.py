@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from fmu_story import HOVER_RPM, Story
 
-from fmu_gateway.health import Fault, HealthDeriver, HealthVector, Sigma, Signals
+from fmu_gateway.health import HealthDeriver, Sigma, Signals, health_vector
 from fmu_gateway.params import FmuParams
+from swarm_proto.health import Fault, HealthVector
 
 
 def _warm(**kw: object) -> Story:
@@ -170,7 +171,7 @@ def test_faults_latch_until_reset() -> None:
 
 def test_severity_is_ordered() -> None:
     assert Sigma.NOMINAL < Sigma.DEGRADED < Sigma.FAILED
-    v = HealthVector.from_faults(Fault.V_CRIT | Fault.HDOP)
+    v = health_vector(Fault.V_CRIT | Fault.HDOP)
     assert v.as_list() == ["FAILED", "DEGRADED", "NOMINAL"]
     assert HOVER_RPM > FmuParams().EPS_RPM * 10
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-from fmu_gateway.contracts import Action, C_nav, ContractState
-from fmu_gateway.health import Fault, HealthDeriver, HealthReport, HealthVector, Sigma, Signals
+from fmu_gateway.contracts import C_nav, ContractState
+from fmu_gateway.health import HealthDeriver, HealthReport, Sigma, Signals, health_vector
 from fmu_gateway.monitor import MODULE_FRAMES
 from fmu_gateway.nav_consistency import (
     ChannelSample,
@@ -18,6 +18,8 @@ from fmu_gateway.nav_consistency import (
 )
 from fmu_gateway.params import FmuParams
 from swarm_proto import smi
+from swarm_proto.health import Fault
+from swarm_proto.supervision import Action
 
 PRM = NavConsistencyParams()
 EPH = 0.48  # HDOP 0.8 x 0.6 m
@@ -132,7 +134,7 @@ def test_health_latches_the_rows_and_c_nav_lands_only_when_no_channel_is_left() 
     assert r.faults & Fault.NAV_INCONSISTENT and r.vector.nav is Sigma.FAILED
     state, demands = C_nav(t, r, state, p)
     assert state.supervision.mode is Action.LAND and demands[0].cause == "NAV_INCONSISTENT"
-    only = HealthReport(HealthVector.from_faults(Fault.NAV_INCONSISTENT), Fault.NAV_INCONSISTENT, Fault.NONE,
+    only = HealthReport(health_vector(Fault.NAV_INCONSISTENT), Fault.NAV_INCONSISTENT, Fault.NONE,
                         frozenset())
     assert C_nav(0.0, only, ContractState(), p)[0].supervision.mode is Action.LAND
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import cantools
 
 from companion.health import Sigma as CompanionSigma
-from fmu_gateway.contracts import Action
 from fmu_gateway.health import CYCLE_FRAME, HealthDeriver, Sigma, dbc_cycles
 from fmu_gateway.params import FmuParams
 from swarm_proto import smi
+from swarm_proto.supervision import Action
 
 DB = cantools.database.load_file(str(smi.DBC_PATH))
 

@@ -13,7 +13,6 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from fmu_rig import ATTEST_KEY, KEY, SCM_KEY, Rig
 
-from fmu_gateway.contracts import Action
 from fmu_gateway.health import Sigma
 from sitl_core.mav import MavEndpoint
 from sitl_core.secoc import FV_MAX, SmiAuth, receiver_floor, wallclock_freshness
@@ -22,6 +21,7 @@ from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import attestation, smi
 from swarm_proto.errors import SmiConfigError
 from swarm_proto.faults import FaultKind
+from swarm_proto.supervision import Action
 
 FMU_PUB = ATTEST_KEY.public_key()
 

@@ -7,15 +7,16 @@ from collections import Counter
 
 import pytest
 
-from fmu_gateway.contracts import Action
 from fmu_gateway.params import FmuParams
 from sim_bridge.api import Allocation, FlightMode
-from sim_bridge.smi_node import SmiNode
+from sim_bridge.smi_node import FMU_HB_TIMEOUT, SmiNode
 from sim_bridge.vehicle import Vehicle
 from sitl_core.secoc import SmiAuth
 from sitl_core.smi_bus import open_smi_bus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import smi
+from swarm_proto.errors import SmiConfigError
+from swarm_proto.supervision import Action
 
 KEY = bytes(range(16))
 _ids = itertools.count()
@@ -24,10 +25,10 @@ _ids = itertools.count()
 class Bench:
     """A vehicle with its SmiNode, and a test FMU endpoint on the same bus (local://)."""
 
-    def __init__(self) -> None:
+    def __init__(self, fmu_hb_timeout: float = FMU_HB_TIMEOUT) -> None:
         url = f"local://node{next(_ids)}"
         self.v = Vehicle(sysid=1, seed=3)
-        self.node = SmiNode(self.v, open_smi_bus(url), SmiAuth(KEY, 0), 0)
+        self.node = SmiNode(self.v, open_smi_bus(url), SmiAuth(KEY, 0), 0, fmu_hb_timeout)
         self.fmu = SmiEndpoint(open_smi_bus(url), SmiAuth(KEY, 0))
         self.seen: Counter[str] = Counter()
         self.last: dict[str, dict[str, float]] = {}
@@ -115,11 +116,32 @@ def test_forged_supervisory_frames_are_ignored() -> None:
 def test_silent_fmu_makes_the_autopilot_land_by_itself() -> None:
     b = Bench().fly()
     b.heartbeat = False
-    b.run(FmuParams().FMU_HB_TIMEOUT - 0.15)
+    b.run(FMU_HB_TIMEOUT - 0.15)
     assert b.v.state.mode is FlightMode.AUTO_LOITER
     b.run(0.3)
     assert b.node.fmu_lost and b.v.state.mode is FlightMode.AUTO_LAND
     b.close()
+
+
+def test_the_fmu_silence_limit_is_the_one_handed_in() -> None:
+    """FMU_HB_TIMEOUT is the scenario's FMU parameter: the node runs on the value it is given, by default
+    the FMU's own default."""
+    assert FMU_HB_TIMEOUT == FmuParams().FMU_HB_TIMEOUT
+    b = Bench(fmu_hb_timeout=1.0).fly()
+    b.heartbeat = False
+    b.run(0.85)
+    assert not b.node.fmu_lost and b.v.state.mode is FlightMode.AUTO_LOITER
+    b.run(0.3)
+    assert b.node.fmu_lost and b.v.state.mode is FlightMode.AUTO_LAND
+    b.close()
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.5, float("nan"), float("inf")])
+def test_an_unusable_fmu_silence_limit_is_refused(bad: float) -> None:
+    bus = open_smi_bus(f"local://node{next(_ids)}")
+    with pytest.raises(SmiConfigError, match="FMU_HB_TIMEOUT"):
+        SmiNode(Vehicle(sysid=1, seed=3), bus, SmiAuth(KEY, 0), 0, bad)
+    bus.close()
 
 
 def test_no_fmu_ever_seen_is_not_an_fmu_loss() -> None:

@@ -20,15 +20,12 @@ ALLOWED: dict[str, frozenset[str]] = {
     "swarm_sitl": frozenset(PACKAGES),  # the launcher wires everything
 }
 # Imports across the rule that are known and due to go (docs/architecture.md "Known exceptions"). The SMI
-# stack itself is below the parts now (swarm_proto.smi + smi.dbc + attestation; sitl_core.smi_bus, localbus,
-# secoc, smi_endpoint). A new crossing fails this test, and so does an exception that is no longer needed
+# stack itself is below the parts now (swarm_proto.smi + smi.dbc + attestation + health + supervision;
+# sitl_core.smi_bus, localbus, secoc, smi_endpoint), and the SCM's port on it is the companion's. A new crossing fails this test, and so does an exception that is no longer needed
 # (delete it here and in the doc).
 KNOWN_EXCEPTIONS: frozenset[tuple[str, str]] = frozenset({
-    ("companion.__main__", "fmu_gateway.scm_port"),  # the SCM's SMI port decodes into the FMU's HealthVector/Supervision
     ("companion.__main__", "swarm_sitl.scenario"),  # the launcher's scenario file, read by the process main
     ("companion.mesh", "sim_bridge.models"),  # LockstepMesh's default radio model
-    ("sim_bridge.process", "fmu_gateway.params"),  # the vehicle's SMI node on the scenario's FMU parameters
-    ("sim_bridge.smi_node", "fmu_gateway.params"),  # FMU_HB_TIMEOUT: the autopilot's own FMU-silence failsafe
 })
 
 

@@ -8,11 +8,11 @@ import cantools
 from cantools.database.can import Database
 
 from companion.health import Sigma as CompanionSigma
-from fmu_gateway.contracts import Action
 from fmu_gateway.health import Sigma as FmuSigma
 from sim_bridge.api import Allocation
 from sitl_core.smi_endpoint import default_codec
 from swarm_proto import smi
+from swarm_proto.supervision import Action
 from swarm_proto.vehicle import FlightMode
 
 DB = cantools.database.load_file(str(smi.DBC_PATH))

@@ -23,8 +23,8 @@ from companion.config import SwarmConfig
 from companion.dialect import load_dialect
 from companion.mesh import open_mesh_link
 from companion.mesh_hub import CONTROL_MAGIC, MeshHub, control_datagram
+from companion.smi_port import ScmPort
 from fmu_gateway.geofence import Geofence
-from fmu_gateway.scm_port import ScmPort
 from sitl_core import keys as keystore
 from sitl_core.links import UdpLink
 from sitl_core.mav import SIGNATURE_LEN, MavEndpoint

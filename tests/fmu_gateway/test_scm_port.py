@@ -1,4 +1,4 @@
-"""fmu_gateway.scm_port: the SCM's SMI port reads every fault row the FMU sends it (FaultFlags + FaultFlagsHi).
+"""companion.smi_port: the SCM's SMI port reads every fault row the FMU sends it (FaultFlags + FaultFlagsHi).
 
 FMU_SCM_STATUS carries the rows in two 16-bit signals (rows 0..15 in FaultFlags, 16..31 in FaultFlagsHi);
 the port must put both together, or the SCM never learns of SOC_MISMATCH, GEOFENCE, GNSS_CHANNEL or
@@ -9,13 +9,13 @@ from __future__ import annotations
 
 from fmu_rig import SCM_KEY, Rig
 
-from fmu_gateway.health import Fault
-from fmu_gateway.scm_port import ScmPort
+from companion.smi_port import ScmPort
 from sitl_core.secoc import SmiAuth
 from sitl_core.smi_bus import open_smi_bus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import smi
 from swarm_proto.faults import FaultKind
+from swarm_proto.health import Fault
 
 ALL_ROWS = sum(int(f) for f in Fault)
 
