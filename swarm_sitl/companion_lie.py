@@ -1,7 +1,7 @@
 """The companion's own lies (lying_companion, lying_position): one class, whoever hosts the companion.
 
 Both kinds change what a companion itself sends, so `CompanionLie` does them to one SCM, one tick of the
-attack's 10 Hz grid (attacks.attack_ticks, tick_due) at a time, in every mode:
+attack's 10 Hz grid (attack_frames.attack_ticks, tick_due) at a time, in every mode:
 
 - lockstep: the world's Attacker (swarm_sitl/attacks.py) calls it for its in-process companion;
 - real time and compose: the companion process (companion/__main__.py `--lie-control FILE`) runs a
@@ -13,7 +13,7 @@ Per tick:
 
 - lying_position: the SCM's `report_offset` is `magnitude` m towards `instance` x 10 deg (every
   SWARM_AGENT_STATE it sends carries it); (0, 0) again at the end;
-- lying_companion: the SCM's SMI port is wrapped in attacks.LyingPort (it claims NOMINAL and relays only the
+- lying_companion: the SCM's SMI port is wrapped in attack_frames.LyingPort (it claims NOMINAL and relays only the
   last NOMINAL attestation; for the rest of the run, as lockstep's), and a SWARM_BID and a SWARM_AGENT_STATE
   in agent Y's name (Y = `instance`, A = 1; 0: the next agent), signed with its own swarm and identity keys,
   go out from a mesh endpoint with Y's sysid (`insider(Y)`).
@@ -33,7 +33,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from swarm_sitl.attacks import DEFAULT_ATTACK_S, LyingPort, attack_ticks, catch_up, forged_bid, forged_state
+from swarm_sitl.attack_frames import (
+    DEFAULT_ATTACK_S,
+    LyingPort,
+    attack_ticks,
+    catch_up,
+    forged_bid,
+    forged_state,
+)
 from swarm_sitl.scenario import FaultSpec
 
 COMPANION_LIES = {"lying_companion", "lying_position"}

@@ -58,7 +58,7 @@ from sitl_core.secoc import SmiAuth
 from sitl_core.smi_bus import open_smi_bus
 from swarm_proto import smi
 from swarm_proto.faults import FaultKind
-from swarm_sitl import attacks
+from swarm_sitl import attack_frames
 from swarm_sitl.classify import MIN_SEPARATION_M
 from swarm_sitl.metrics import SafetyWatch, tilt_deg
 from swarm_sitl.scenario import Agents, Area, Camera, Scenario, Wind, vehicle_params
@@ -326,7 +326,7 @@ class ScriptedCompanion:
             self._next_sp = now + 1.0 / SETPOINT_HZ
             if self.rogue:
                 self._rogue_k += 1
-                self.ep.send(attacks.rogue_setpoint(self.ep.mav, now, self.sysid, s.magnitude, self._rogue_k))
+                self.ep.send(attack_frames.rogue_setpoint(self.ep.mav, now, self.sysid, s.magnitude, self._rogue_k))
             else:
                 n, e = self.leg.carrot(0.0 if self.leg_t0 is None else now - self.leg_t0)
                 self._setpoint(now, n, e, s.altitude_m)

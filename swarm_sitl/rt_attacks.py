@@ -41,7 +41,7 @@ from sitl_core.secoc import SmiAuth, wallclock_freshness
 from sitl_core.smi_bus import open_smi_bus
 from sitl_core.smi_endpoint import SmiEndpoint
 from swarm_proto import smi
-from swarm_sitl.attacks import (
+from swarm_sitl.attack_frames import (
     DEFAULT_ATTACK_S,
     FORGED_FMU_HEALTH,
     MAX_SIGNING_UNIX,

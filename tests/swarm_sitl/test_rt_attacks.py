@@ -30,7 +30,7 @@ from sitl_core.links import UdpLink
 from sitl_core.mav import SIGNATURE_LEN, MavEndpoint
 from sitl_core.secoc import SmiAuth, wallclock_freshness
 from sitl_core.smi_bus import DEFAULT_GROUP, open_smi_bus
-from swarm_sitl.attacks import FAR_M
+from swarm_sitl.attack_frames import FAR_M
 from swarm_sitl.rt_attacks import ROGUE_LINK_ID, RtAttacker
 from swarm_sitl.runfolder import read_summary, validate_summary
 from swarm_sitl.scenario import FaultSpec, load_scenario
@@ -300,7 +300,7 @@ def _check_attack_run(folder: Path, scenario: Path) -> None:
     assert set(via) == {"scm_rogue_setpoint", "forged_health", "forged_bid", "replay", "radio_loss"}, via
     assert via["radio_loss"] == {"MAV_CMD_INJECT_FAILURE", "mesh hub control loss"}  # the vehicle and the mesh
     # Each attack ticks on its 10 Hz grid for 5 s: 50 frames. A late launcher pass sends the ticks it missed, up
-    # to attacks.MAX_CATCH_UP (1 s); only a longer stall (a loaded machine) loses ticks, so the refusals are
+    # to attack_frames.MAX_CATCH_UP (1 s); only a longer stall (a loaded machine) loses ticks, so the refusals are
     # checked against what was sent.
     sent = {e["kind"]: e["sent"] for e in sel("attack_end")}
     assert set(sent) == {"forged_health", "forged_bid", "scm_rogue_setpoint", "replay"}, sent
@@ -336,9 +336,9 @@ def _check_attack_run(folder: Path, scenario: Path) -> None:
 
 
 def test_catch_up_sends_missed_ticks_up_to_the_bound_and_loses_the_rest() -> None:
-    """A real-time pass on the attack's 10 Hz grid (attacks.catch_up): on time one tick, late the ticks it
+    """A real-time pass on the attack's 10 Hz grid (attack_frames.catch_up): on time one tick, late the ticks it
     missed, after a stall longer than MAX_CATCH_UP ticks only MAX_CATCH_UP of them, never past the attack's end."""
-    from swarm_sitl.attacks import MAX_CATCH_UP, catch_up
+    from swarm_sitl.attack_frames import MAX_CATCH_UP, catch_up
 
     assert catch_up(10.0, 0, 50, 9.9) == (0, 0)  # before the first tick
     assert catch_up(10.0, 0, 50, 10.0) == (1, 1)
