@@ -66,9 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home", help="home as lat,lon,alt_amsl (default PX4's Zurich home)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the vehicle models (default 0)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a vehicle parameter at start")
-    p.add_argument("--fmu-param", action="append", default=[], metavar="NAME=VALUE",
-                   help="an FMU parameter (the scenario's, as the fmu_gateway's --param); the SMI node "
-                   "runs on FMU_HB_TIMEOUT (its FMU-silence failsafe), the FMU on all of them")
+    p.add_argument("--fmu-hb-timeout", type=float, metavar="S",
+                   help="the SMI node's FMU-silence failsafe: land when no FMU heartbeat came for S seconds "
+                   "(the scenario's FMU_HB_TIMEOUT, as the fmu_gateway's; default the FMU's default)")
     p.add_argument("--wind", help="steady wind and gust as north,east,gust m/s (default calm)")
     p.add_argument("--events", help="append the SMI node's events (e.g. supervisory_applied) as JSON lines here")
     return p
@@ -193,11 +193,11 @@ class VehicleProcess:
             raise UsageError(f"SMI {a.smi}: {exc}") from None
         self.stack.callback(bus.close)
         self.urls["smi"] = a.smi
-        timeout = parse_params(a.fmu_param).get("FMU_HB_TIMEOUT", FMU_HB_TIMEOUT)  # the rest is the FMU's
+        timeout = FMU_HB_TIMEOUT if a.fmu_hb_timeout is None else a.fmu_hb_timeout
         try:
             return SmiNode(self.vehicle, bus, auth, a.id, timeout, on_event=self._events_sink())
         except SmiConfigError as exc:
-            raise UsageError(f"--fmu-param: {exc}") from None
+            raise UsageError(f"--fmu-hb-timeout: {exc}") from None
 
     def _events_sink(self) -> Any:
         if not self.args.events:

@@ -94,7 +94,7 @@ def component_argv(component: str, sc: Scenario, i: int, keys: str, smi: str, a:
                 "--seed", str(sc.seed * 1000 + i), f"--wind={w.n:g},{w.e:g},{w.gust:g}",
                 "--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", k["link-ap"],
                 "--smi", smi, "--smi-key", k["smi-core"]]
-        argv += [f"--fmu-param={k}={v:g}" for k, v in sc.params.fmu.items()]  # the SMI node's (as lockstep's)
+        argv += [f"--fmu-hb-timeout={v:g}" for k, v in sc.params.fmu.items() if k == "FMU_HB_TIMEOUT"]  # as lockstep's
         argv += ["--api", a.api_url] if a.api_url else []
         argv += ["--gcs", a.gcs_url] if a.gcs_url else []
         return argv + [f"--param={k}={v:g}" for k, v in vehicle_params(sc, i).items()]

@@ -186,7 +186,7 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
         return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder.path / "logs" / f"{ident}.vehicle.log")]
     vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", k["link-ap"],
                 "--smi", ports.smi_url(i), "--smi-key", k["smi-core"],
-                *(f"--fmu-param={k}={v:g}" for k, v in sc.params.fmu.items()),  # the SMI node's, as lockstep's
+                *(f"--fmu-hb-timeout={v:g}" for k, v in sc.params.fmu.items() if k == "FMU_HB_TIMEOUT"),  # as lockstep's
                 # The companion's mesh goes through the vehicle's radio, which reports when it last heard the air.
                 "--radio", f"127.0.0.1:{ports.radio(i)}", "--radio-air", f"127.0.0.1:{ports.hub}"]
     g = sc.geofence

@@ -163,11 +163,11 @@ def test_runs_with_an_smi_bus(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 @pytest.mark.parametrize("value", ["0", "-1", "nan"])
 def test_an_unusable_fmu_silence_limit_is_a_usage_error(value: str, tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
-    """The SMI node runs on the scenario's FMU_HB_TIMEOUT (--fmu-param), and refuses one it cannot use."""
+    """The SMI node runs on the scenario's FMU_HB_TIMEOUT (--fmu-hb-timeout), and refuses one it cannot use."""
     from sitl_core.secoc import generate_key_file
 
     key = generate_key_file(tmp_path / "smi.key")
     argv = ["--gcs", "none", "--api", "none", "--smi", f"virtual://hb-{value}", "--smi-key", str(key),
-            "--fmu-param", f"FMU_HB_TIMEOUT={value}", "--duration", "0.1"]
+            "--fmu-hb-timeout", value, "--duration", "0.1"]
     assert main(argv) == 2
-    assert "FMU_HB_TIMEOUT" in capsys.readouterr().err
+    assert "--fmu-hb-timeout" in capsys.readouterr().err

@@ -72,9 +72,9 @@ def test_the_vehicles_smi_node_gets_the_scenarios_fmu_parameters_as_the_fmu_does
     sc = replace(sc, params=replace(sc.params, fmu={"FMU_HB_TIMEOUT": 0.8}))
     folder = RunFolder.create(tmp_path / "run", sc.name)
     vehicle, fmu, _ = agent_specs(sc, 1, folder, tmp_path / "keys", Ports(0), 1.0, vehicles_only=False)
-    assert "--fmu-param=FMU_HB_TIMEOUT=0.8" in vehicle.argv and "--param=FMU_HB_TIMEOUT=0.8" in fmu.argv
+    assert "--fmu-hb-timeout=0.8" in vehicle.argv and "--param=FMU_HB_TIMEOUT=0.8" in fmu.argv
     i = vehicle.argv.index("sim_bridge") + 1
-    assert build_parser().parse_args(vehicle.argv[i:]).fmu_param == ["FMU_HB_TIMEOUT=0.8"]
+    assert build_parser().parse_args(vehicle.argv[i:]).fmu_hb_timeout == 0.8
 
 
 def test_a_process_reports_to_the_launcher_by_its_exit_record_not_its_text(tmp_path: Path) -> None:
