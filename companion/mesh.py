@@ -29,16 +29,15 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 
 from sitl_core.links import LinkError, UdpLink, UdpSocketLink, _is_loopback
+from sitl_core.radio import radio_link
 
 LinkModel = Callable[[float], tuple[float, float]]  # distance_m -> (loss probability, delay s)
 Vec3 = tuple[float, float, float]
 
 
 def radio_link_model(base_delay_s: float = 0.002, range_m: float | None = None) -> LinkModel:
-    """The vehicles' radio model (sim_bridge.models.radio_link) as a mesh link model; optionally a hard
+    """The vehicles' radio model (sitl_core.radio.radio_link) as a mesh link model; optionally a hard
     range beyond which nothing arrives. Delay = base + time of flight (negligible) + 1 ms per 300 m."""
-    from sim_bridge.models import radio_link
-
     def model(d: float) -> tuple[float, float]:
         if range_m is not None and d > range_m:
             return 1.0, base_delay_s

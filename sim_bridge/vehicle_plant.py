@@ -34,9 +34,9 @@ from sim_bridge.models import (
     MotorParams,
     NavParams,
     RadioLink,
-    RadioParams,
 )
 from sim_bridge.vehicle_params import PARAM_SPECS, check_param, finite
+from sitl_core.radio import RadioParams
 from swarm_proto import geo
 from swarm_proto.faults import FaultKind
 

@@ -21,10 +21,9 @@ from sim_bridge.models import (
     MotorBank,
     MotorParams,
     RadioLink,
-    RadioParams,
     cell_ocv,
-    radio_link,
 )
+from sitl_core.radio import RadioParams, radio_link
 from swarm_proto import geo
 
 DT = 1.0 / 250.0

@@ -27,7 +27,6 @@ KNOWN_EXCEPTIONS: frozenset[tuple[str, str]] = frozenset({
     ("companion.__main__", "swarm_sitl.scenario"),  # the launcher's scenario file, read by the process main
     ("companion.__main__", "swarm_sitl.companion_lie"),  # --lie-control: the process plays a compromised companion
     ("companion.__main__", "swarm_sitl.rt_attacks"),  # ... and its claims in another's name go through a hub tap
-    ("companion.mesh", "sim_bridge.models"),  # LockstepMesh's default radio model
 })
 
 
@@ -154,11 +153,11 @@ def test_each_package_imports_only_what_it_may() -> None:
 
 
 def test_the_companion_never_imports_the_vehicle_model() -> None:
-    """The SCM knows its vehicle through MAVLink only (its types from swarm_proto)."""
-    scm = {d for m, deps in GRAPH.items() if m == "companion.scm" or m.startswith("companion.scm_") for d in deps
-           if d.split(".")[0] == "sim_bridge"}
-    assert scm == set()
-    assert {m for m, d in KNOWN_EXCEPTIONS if m.startswith("companion") and d.startswith("sim_bridge")} == {"companion.mesh"}
+    """The companion knows its vehicle through MAVLink only (its types from swarm_proto): no module of it
+    imports sim_bridge, and no exception says otherwise."""
+    assert {(m, d) for m, deps in GRAPH.items() if m.split(".")[0] == "companion" for d in deps
+            if d.split(".")[0] == "sim_bridge"} == set()
+    assert {m for m, d in KNOWN_EXCEPTIONS if m.startswith("companion") and d.startswith("sim_bridge")} == set()
 
 
 def test_swarm_proto_imports_no_first_party_package() -> None:
