@@ -41,20 +41,14 @@ ROOT = Path(__file__).resolve().parents[1]
 TREE = Path(os.environ.get("BENCH_CAMPAIGN_TREE", ROOT))  # a --baseline worker imports its own tree
 sys.path.insert(0, str(TREE))
 
+from benchutil import load  # noqa: E402
+
 from swarm_sitl.campaign import default_workers, harness_campaign  # noqa: E402
 from swarm_sitl.classify import classify  # noqa: E402
 from swarm_sitl.faultmodel import load_fault_model, plan  # noqa: E402
 from swarm_sitl.harness import run_spec  # noqa: E402
 
 WORKER_FLAG = "--_worker"
-
-
-def load() -> str:
-    try:
-        a, b, c = os.getloadavg()
-        return f"load average {a:.1f} / {b:.1f} / {c:.1f} on {os.cpu_count()} cores"
-    except OSError:
-        return "load average unknown"
 
 
 def timed_run(spec: Any) -> dict[str, Any]:

@@ -33,6 +33,8 @@ ROOT = Path(__file__).resolve().parent.parent
 TREE = Path(os.environ.get("BENCH_LOCKSTEP_TREE", ROOT))  # a --baseline run imports its own tree
 sys.path.insert(0, str(TREE))
 
+from benchutil import load  # noqa: E402
+
 from swarm_sitl.runfolder import RunFolder  # noqa: E402
 from swarm_sitl.runner import key_loader  # noqa: E402
 from swarm_sitl.scenario import load_scenario, with_agents, with_overrides  # noqa: E402
@@ -84,14 +86,6 @@ def measure(scenario: str, agents: int, warmup: float, span: float, cpu_split: b
     out.update({name: v * per_tick for name, v in acc.items()})
     out[WORLD] = ((cpu if cpu_split else wall) - sum(acc.values())) * per_tick
     return out
-
-
-def load() -> str:
-    try:
-        a, b, c = os.getloadavg()
-        return f"load average {a:.1f} / {b:.1f} / {c:.1f} on {os.cpu_count()} cores"
-    except OSError:
-        return "load average unknown"
 
 
 def side_by_side(a: argparse.Namespace) -> None:
