@@ -74,9 +74,13 @@ class Vehicle(VehicleFaults, VehicleTelemetry):
             m.drive(ZERO6, self.ctrl._active)  # zero thrust demand = idle rpm on the active rotors
         else:
             c = self.ctrl
+            # The rate loop flies the gyro it reports on FCS_RATES (noise and bias included), as a real
+            # flight core does: with JSBSim's true rates its output held bit-identical through calm
+            # hovers, and CMD/MON's frozen-output test could not tell a healthy hold from a frozen loop.
+            gp, gq, gr = self._imu_sample()[0]
             thrust = c.update(
                 f.n + self._nav_n, f.e + self._nav_e, f.d + self._nav_d,
-                f.vn, f.ve, f.vd, f.phi, f.theta, f.psi, f.p, f.q, f.r,
+                f.vn, f.ve, f.vd, f.phi, f.theta, f.psi, gp, gq, gr,
             )  # fmt: skip
             if self._fc_fault is not None:
                 thrust = self._fc_output(thrust)

@@ -206,10 +206,13 @@ def test_manoeuvres_in_gusty_wind_and_the_landing_raise_nothing() -> None:
     rig.close()
 
 
-def test_a_calm_hover_holds_its_quantised_output_and_raises_nothing() -> None:
-    rig = Rig(seed=3)  # no wind: the rate loop's output stays bit-identical for many samples
+def test_a_calm_hover_raises_nothing_and_a_loop_on_its_gyro_holds_no_output() -> None:
+    rig = Rig(seed=3)  # no wind: the calmest hover there is
     rig.fly()
     rig.run(20.0)
     assert rig.fmu.detections == []
-    assert rig.fmu.health.max_held > P.N_PERSIST_CMDMON  # held outputs are nominal: the demand holds with them
+    # The rate loop flies the noisy gyro, so a live output moves every sample or two: a hold as long as
+    # the frozen test's persistence is a frozen loop, not a calm one. (Long nominal holds, as a loop on
+    # noise-free rates gave, are kept as recorded inputs in test_cmdmon_recorded.py.)
+    assert rig.fmu.health.max_held < P.N_PERSIST_CMDMON
     rig.close()
