@@ -586,6 +586,12 @@ class HealthDeriver:
             moved = max(abs(dp - b[0]), abs(dq - b[1]))
             if not tripped and self._held >= p.N_PERSIST_CMDMON and not moved <= p.EPS_FROZEN:
                 self._pending |= _FC_OUTPUT
+            elif not tripped and self._held >= p.N_PERSIST_HOLD and self._inside_limits(rpm_cmd):
+                # Frozen value: a live rate loop flies a noisy gyro, so its output moves every sample or
+                # two in flight (the longest airborne hold over 24 nominal flights: 1 sample). A hold of
+                # N_PERSIST_HOLD with no rotor at its idle floor or its maximum (where a live command holds
+                # too) is an output that stopped, whether or not the demand has moved from it yet.
+                self._pending |= _FC_OUTPUT
             elif not tripped and self._held >= p.N_PERSIST_FROZEN:
                 mp, mq = mon.window_mean()
                 qp, qq = mon.quant_bound(rpm_cmd)
@@ -603,6 +609,11 @@ class HealthDeriver:
         # test compares with the offset from before its window, so the window's own drift is not learnt.
         if self._mon_count == 0 and self._inv_cusum == 0.0:
             mon.learn_bias(dt, self._held > 0)
+
+    def _inside_limits(self, rpm_cmd: list[float]) -> bool:
+        """Every rotor commanded on (> 0) is strictly between MOTOR_RPM_IDLE and MOTOR_RPM_MAX; NaN is not."""
+        lo, hi = self.p.MOTOR_RPM_IDLE, self.p.MOTOR_RPM_MAX
+        return all(c == 0.0 or lo < c < hi for c in rpm_cmd)
 
     def _current_steps(self, s: Signals) -> None:
         """Track BMS current steps: |I - I_ref| > I_STEP, I_ref the current's 0.2 s average."""

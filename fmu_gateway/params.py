@@ -47,6 +47,8 @@ class FmuParams:
     EPS_FROZEN: float = 0.5  # rad/s^2: the demand moved this far from an output held bit-identical (N_PERSIST_CMDMON samples)
     N_PERSIST_FROZEN: int = 13  # samples (52 ms) of a bit-identical output while the demand drifted EPS_FROZEN_DRIFT
     EPS_FROZEN_DRIFT: float = 0.08  # rad/s^2: the demand's mean over the hold's last N_PERSIST_FROZEN samples this far beyond the rounding (CmdMon.quant_bound)
+    N_PERSIST_HOLD: int = 8  # samples (32 ms) of a bit-identical airborne output, no rotor at a limit: frozen (a live loop on its gyro holds <= 1)
+    MOTOR_RPM_IDLE: float = 1000.0  # rpm: the ESC's armed floor (sim_bridge.models MotorParams.rpm_idle); a command there is at a limit
     EPS_INV: float = 0.005  # (rad/s^2)^2: per-sample slack of the sign test (noise: out . command >= -0.006)
     H_INV: float = 0.1  # (rad/s^2)^2: CUSUM of -(out . command) - EPS_INV that declares an inverted torque
     # C_prop: a motor commanded off (masked by hex-to-quad) that keeps turning
@@ -102,7 +104,7 @@ class FmuParams:
         if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
                self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON,
                self.N_PERSIST_FROZEN, self.N_PERSIST_STUCK, self.N_PERSIST_SOC, self.N_PERSIST_GF,
-               self.N_PERSIST_BATT_HARD, self.N_PERSIST_SOC_JUMP) < 1:
+               self.N_PERSIST_BATT_HARD, self.N_PERSIST_SOC_JUMP, self.N_PERSIST_HOLD) < 1:
             raise SmiConfigError("persistence counts must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
                                    self.I_STEP, self.T_CORR, self.EPS_CMDMON, self.BAT_CAPACITY_AH,
@@ -112,6 +114,8 @@ class FmuParams:
                                  "SOC_DIFF_MAX, MON_BIAS_TAU, EPS_FROZEN*, EPS_INV, H_INV, SOC_JUMP and V_CRIT_HARD must be positive, FMU_GF_MARGIN not negative")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")
+        if not 0.0 <= self.MOTOR_RPM_IDLE < self.MOTOR_RPM_MAX:  # NaN fails too
+            raise SmiConfigError("MOTOR_RPM_IDLE must be at least 0 and below MOTOR_RPM_MAX")
 
     def as_dict(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}

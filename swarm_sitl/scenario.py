@@ -742,6 +742,7 @@ FMU_PARAM_RANGES: dict[str, tuple[float, float]] = {
     "MON_RATE_P": (0.0, 1000.0), "MON_RATE_I": (0.0, 1000.0), "MON_I_LIM": (0.0, 1000.0), "EPS_CMDMON": (0.1, 1000.0),
     "N_PERSIST_CMDMON": (1, 2500), "MON_BIAS_TAU": (0.01, 600.0), "EPS_FROZEN": (0.01, 1000.0),
     "N_PERSIST_FROZEN": (1, 2500), "EPS_FROZEN_DRIFT": (0.001, 1000.0), "EPS_INV": (1e-6, 1000.0), "H_INV": (1e-6, 1e6),
+    "N_PERSIST_HOLD": (1, 2500), "MOTOR_RPM_IDLE": (0.0, 6000.0),
     # stuck motor, battery, state of charge, run-time fence
     "STUCK_RPM": (1.0, 100_000.0), "N_PERSIST_STUCK": (1, 25_000), "V_CRIT_HARD": (0.01, 100.0),
     "N_PERSIST_BATT_HARD": (1, 25_000), "BAT_CAPACITY_AH": (0.1, 1000.0), "SOC_DIFF_MAX": (0.1, 100.0),

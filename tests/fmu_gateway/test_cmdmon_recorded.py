@@ -10,6 +10,11 @@ then holds its 1-rpm output bit-identical for 20 and 46 samples while its own co
 rounding; the frozen test compared the MON's smoothed demand (gyro noise included) with the held output
 to 0.08 rad/s^2 and called it frozen at 36.060 and 32.708 s: both LANDed. Decoded as the FMU decodes them,
 fed as `SafetyMonitor._ingest` feeds them.
+
+Those loops flew JSBSim's true body rates; the flight computer now flies its gyro and holds no output
+for more than a sample or two, and a hold of N_PERSIST_HOLD is called frozen (`test_fc_output.py`). The
+recordings stay as the evidence for the drift rule on its own: replayed with the hold rule out of reach
+(`P_DRIFT`), a long nominal hold is still no frozen output, and with it they trip, as they should.
 """
 
 from __future__ import annotations
@@ -26,10 +31,11 @@ from swarm_proto.health import Fault
 
 DATA = Path(__file__).parent / "data"
 P = FmuParams()
+P_DRIFT = P.with_updates(N_PERSIST_HOLD=10**6)  # the drift rule alone, as on the tree that recorded these
 
 
-def _replay(name: str) -> tuple[HealthDeriver, int, float]:
-    h = HealthDeriver(P, 0.0)
+def _replay(name: str, params: FmuParams = P_DRIFT) -> tuple[HealthDeriver, int, float]:
+    h = HealthDeriver(params, 0.0)
     held_max, t = 0, 0.0
     with gzip.open(DATA / name, "rt", encoding="utf-8") as f:
         for k, row in enumerate(csv.DictReader(f)):
@@ -50,6 +56,11 @@ def test_a_live_loop_holding_its_rounded_output_in_a_calm_hover_is_no_frozen_out
     h, held_max, t = _replay(name)
     assert held_max >= long_hold  # the recording does contain the long hold that was called frozen
     assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
+
+
+def test_the_same_recordings_trip_the_hold_rule_a_loop_on_noise_free_rates_could_not_pass() -> None:
+    h, _, t = _replay("cmdmon_mass_rtb_yield_D.csv.gz", P)
+    assert h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
 
 
 def test_the_rounding_bound_is_what_half_an_rpm_on_every_rotor_can_hide() -> None:

@@ -21,6 +21,7 @@ from swarm_proto.health import Fault, HealthVector
 from swarm_proto.supervision import Action
 
 P = FmuParams()
+P_DRIFT = P.with_updates(N_PERSIST_HOLD=10**6)  # the frozen test's drift rules alone
 
 
 @pytest.mark.parametrize(
@@ -149,10 +150,35 @@ def _deriver_on(h: object, rpm: list[float], rate_sp: tuple[float, float, float]
     return t
 
 
+def test_a_held_output_airborne_is_frozen_after_n_persist_hold_unless_a_rotor_is_at_a_limit() -> None:
+    from fmu_gateway.health import HealthDeriver, Signals
+    hover, up = [3840.0] * 6, [3841.0] * 6
+    h = HealthDeriver(P, 0.0)
+    t = 0.0
+    for k in range(500):  # a live output moves every sample or two (2 s): never frozen
+        t = _deriver_on(h, up if k % 3 == 0 else hover, (0.0, 0.0, 0.0), 1, t)
+    assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT and h.max_held == 1
+    t = _deriver_on(h, up, (0.0, 0.0, 0.0), P.N_PERSIST_HOLD, t)  # the first of these is a change
+    assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
+    t = _deriver_on(h, up, (0.0, 0.0, 0.0), 1, t)  # held N_PERSIST_HOLD samples, the demand where it is
+    assert h.evaluate(t, Signals()).new & Fault.FC_OUTPUT
+    # at a limit a live command holds too (idle floor in a fast descent, the maximum in a hard climb; a
+    # rotor commanded off counts for neither): the other rules judge it
+    for held in ([P.MOTOR_RPM_IDLE] * 6, [P.MOTOR_RPM_MAX] * 6):  # level: no torque for the other rules to see
+        h = HealthDeriver(P, 0.0)
+        t = _deriver_on(h, held, (0.0, 0.0, 0.0), 10 * P.N_PERSIST_HOLD, 0.0)
+        assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
+    h = HealthDeriver(P, 0.0)
+    assert h._inside_limits([0.0] + [3900.0] * 5)  # a rotor the allocation switched off
+    assert not h._inside_limits([P.MOTOR_RPM_MAX] + [3900.0] * 5)
+    assert not h._inside_limits([float("nan")] * 6)
+
+
 def test_a_held_output_trips_only_while_the_demand_moves_away_from_it() -> None:
+    # the drift rules on their own, as before a live loop flew its gyro (the hold rule out of reach)
     from fmu_gateway.health import HealthDeriver, Signals
     hover = [3840.0] * 6
-    h = HealthDeriver(P, 0.0)
+    h = HealthDeriver(P_DRIFT, 0.0)
     t = _deriver_on(h, hover, (0.0, 0.0, 0.0), 3 * P.N_PERSIST_FROZEN, 0.0)  # held, and so is the demand
     assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT and h.max_held == 0
     # the demand 0.03 rad/s^2 off: inside what the 1-rpm rounding of the held output hides (a live loop
@@ -165,7 +191,7 @@ def test_a_held_output_trips_only_while_the_demand_moves_away_from_it() -> None:
     t = _deriver_on(h, hover, (0.2 / P.MON_RATE_P, 0.0, 0.0), 8, t)
     assert h.evaluate(t, Signals()).new & Fault.FC_OUTPUT
     # a short hold with the demand far from the output trips after N_PERSIST_CMDMON samples
-    h = HealthDeriver(P, 0.0)
+    h = HealthDeriver(P_DRIFT, 0.0)
     t = _deriver_on(h, hover, (0.0, 0.0, 0.0), 1, 0.0)
     t = _deriver_on(h, hover, (0.6 / P.MON_RATE_P, 0.0, 0.0), P.N_PERSIST_CMDMON - 1, t)
     assert not h.evaluate(t, Signals()).faults & Fault.FC_OUTPUT
@@ -177,7 +203,7 @@ def test_the_offset_is_learnt_as_a_mean_first_so_a_noisy_first_sample_is_no_froz
     # the 120-run campaign (seed 5, run 18): an FMU that joined in flight took one noisy sample as the offset
     # and, learning it at 1/MON_BIAS_TAU, called a calm hover's held output frozen 0.3 s later
     from fmu_gateway.health import HealthDeriver, Signals
-    h = HealthDeriver(P, 0.0)
+    h = HealthDeriver(P_DRIFT, 0.0)
     hover, up = [3840.0] * 6, [3841.0] * 6  # a collective step: no roll or pitch torque
     t = _deriver_on(h, hover, (-0.1 / P.MON_RATE_P, 0.0, 0.0), 1, 0.0)  # gyro noise: 0.1 rad/s^2 off
     for k in range(20):  # a live output (it moves every sample), the demand where the output is
