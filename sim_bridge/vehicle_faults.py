@@ -174,6 +174,7 @@ class VehicleFaults(VehiclePlant):
         self.fc_channel = 1
         self._fc_fault = None
         self._faults.pop("fc", None)
+        self._state = None  # the snapshot lists the faults: a reader later in this step sees the switch
         self.message(2, "Flight computer: standby channel active")
 
     def cut_motor_power(self, motor: int) -> None:

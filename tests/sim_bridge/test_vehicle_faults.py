@@ -134,6 +134,7 @@ def test_the_standby_flight_computer_leaves_an_fc_fault_behind() -> None:
     v.inject_fault(FaultKind.RADIO_LOSS, 0, 0.3)
     assert v.fc_channel == 0 and len(v.state.faults) == 2
     v.switch_flight_computer()
+    assert v.state.faults == ("radio_loss:0.30",)  # the snapshot of this step already says so
     v.step()
     assert v.fc_channel == 1 and v._fc_fault is None and v.state.faults == ("radio_loss:0.30",)
     v.advance(3.0)
