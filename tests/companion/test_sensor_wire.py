@@ -1,0 +1,105 @@
+"""The proximity sensor's wire (companion.sensor_wire): what decodes, what is refused whole, and the
+companion's end of it on a real loopback socket (refused and counted, never raised, the next good scan
+still taken, its time on the receiver's clock)."""
+
+from __future__ import annotations
+
+import math
+import socket
+
+import pytest
+
+from companion.odcas import Contact
+from companion.sensor_wire import (
+    CONTACT,
+    HEADER,
+    MAGIC,
+    MAX_CONTACTS,
+    Scan,
+    SensorInput,
+    SensorPort,
+    SensorWireError,
+    decode,
+    encode,
+)
+from tests.conftest import free_udp_port
+
+C1 = Contact(1, (12.5, -3.0, 0.4), (-4.9, 0.2, 0.0))
+C2 = Contact(7, (-30.0, 20.0, -1.5), (0.0, 5.0, 0.1))
+
+
+def test_a_scan_round_trips_exactly() -> None:
+    assert decode(encode(3, 0.1, [C1, C2])) == Scan(3, 0.1, (C1, C2))
+    assert decode(encode(4, 0.0, [])) == Scan(4, 0.0, ())
+    assert len(encode(1, 0.1, [C1])) == HEADER.size + CONTACT.size
+
+
+def _raw(age: float = 0.1, n: int | None = None, contacts: list[tuple[float, ...]] | None = None,
+         magic: bytes = MAGIC) -> bytes:
+    rows = contacts if contacts is not None else [(1, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0)]
+    body = b"".join(CONTACT.pack(int(r[0]), *r[1:]) for r in rows)
+    return HEADER.pack(magic, 1, age, len(rows) if n is None else n) + body
+
+
+@pytest.mark.parametrize(("data", "kind"), [
+    (b"", "short"),
+    (b"PXS1\x00", "short"),
+    (_raw(magic=b"PXS0"), "magic"),
+    (_raw(n=MAX_CONTACTS + 1), "count"),
+    (_raw(n=2), "length"),  # says two, carries one
+    (_raw() + b"\x00", "length"),  # one byte too many
+    (_raw(age=math.nan), "age"),
+    (_raw(age=-0.01), "age"),
+    (_raw(age=math.inf), "age"),
+    (_raw(age=60.0), "age"),
+    (_raw(contacts=[(0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0)]), "track"),
+    (_raw(contacts=[(1, math.nan, 2.0, 0.0, 0.0, 0.0, 0.0)]), "not_finite"),
+    (_raw(contacts=[(1, 1.0, 2.0, 0.0, 0.0, -math.inf, 0.0)]), "not_finite"),
+    (_raw(contacts=[(1, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0), (2, 5e3, 0.0, 0.0, 0.0, 0.0, 0.0)]), "range"),
+    (_raw(contacts=[(1, 1.0, 2.0, 0.0, 400.0, 0.0, 0.0)]), "range"),
+])
+def test_a_datagram_that_is_not_a_scan_is_refused_whole_naming_the_check(data: bytes, kind: str) -> None:
+    with pytest.raises(SensorWireError) as e:
+        decode(data)
+    assert e.value.kind == kind, str(e.value)
+    assert isinstance(e.value, ValueError)
+
+
+def test_encode_refuses_more_contacts_than_a_datagram_may_carry() -> None:
+    with pytest.raises(SensorWireError):
+        encode(1, 0.1, [C1] * (MAX_CONTACTS + 1))
+
+
+def test_the_port_refuses_and_counts_garbage_and_still_takes_the_next_scan_on_its_own_clock() -> None:
+    port_no = free_udp_port()
+    port = SensorPort(port_no)
+    sensed: list[tuple[float, list[Contact]]] = []
+    said: list[tuple[float, str, dict]] = []
+    feed = SensorInput(port, lambda t, cs: sensed.append((t, cs)), lambda t, ev, f: said.append((t, ev, f)))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for junk in (b"\xff" * 7, _raw(contacts=[(1, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)]), b"PXS1" + b"\x00" * 400):
+            tx.sendto(junk, ("127.0.0.1", port_no))
+        tx.sendto(encode(9, 0.25, [C1]), ("127.0.0.1", port_no))
+        for _ in range(200):  # loopback delivery is immediate; poll until all four are in
+            feed.step(100.0)
+            if port.stats.received == 4:
+                break
+        assert port.stats.refused == 3 and port.stats.scans == 1
+        assert port.stats.reasons == {"short": 1, "not_finite": 1, "length": 1}
+        [(scan_t, contacts)] = sensed
+        assert contacts == [C1]
+        assert 100.0 - 0.25 - 1.0 < scan_t <= 100.0 - 0.25  # its age, and the time it waited in the socket
+        assert [(ev, f["refused"]) for _, ev, f in said] == [("odcas_sensor_refused", 3)]
+        # An older scan than the one the layer has (a replay, a reordering) is not taken.
+        tx.sendto(encode(10, 2.0, [C2]), ("127.0.0.1", port_no))
+        for _ in range(200):
+            feed.step(100.01)
+            if port.stats.received == 5:
+                break
+        assert port.stats.stale == 1 and len(sensed) == 1
+        assert feed.report()["refused"] == 3
+    finally:
+        tx.close()
+        feed.close()
+
