@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--key", help="this agent's companion <-> gateway signing key file (agent<i>.link-scm.key)")
     ap.add_argument("--smi", default=os.environ.get("SWARM_SITL_SMI"), help="SMI bus URL (udpmc://, socketcan://vcan0)")
     ap.add_argument("--smi-key", help="this agent's FMU <-> SCM SMI key file (agent<i>.smi-scm.key, 16 bytes)")
+    ap.add_argument("--sensor-port", type=int, help="UDP port on 127.0.0.1 its proximity sensor's scans arrive on "
+                                                    "(companion.sensor_wire; the reactive OD&CAS layer's only input)")
     ap.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds")
     ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     ap.add_argument("--events", help="append events as JSON lines to this file")
@@ -101,6 +103,30 @@ def _mesh_link(args: argparse.Namespace) -> Any:
         host, _, port = args.mesh_bind.rpartition(":")
         return UdpMeshLink(int(port), parse_peers(args.mesh_peers), host or "127.0.0.1")
     raise LinkError("no mesh: give --mesh URL or --mesh-bind HOST:PORT with --mesh-peers")
+
+
+def _sensor(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: SwarmCoordinator, on_event: Any) -> Any:
+    """--sensor-port: the proximity sensor's wire (companion.sensor_wire), into scm.sense. Without it a
+    reactive layer has no sensor (compose: nothing feeds one): said on start and as the event odcas_no_sensor."""
+    if args.sensor_port is None:
+        if cfg.odcas.reactive:
+            print(f"companion {agent}: no --sensor-port, the reactive layer has no proximity sensor", file=sys.stderr)
+            on_event({"t": 0.0, "agent": agent, "event": "odcas_no_sensor",
+                      "reason": "no --sensor-port: nothing feeds this companion's proximity sensor"})
+        return None
+    from companion.sensor_wire import SensorInput, SensorPort
+
+    return SensorInput(SensorPort(args.sensor_port), scm.sense,
+                       lambda t, event, fields: on_event({"t": round(t, 4), "agent": agent, "event": event, **fields}),
+                       args.speed)
+
+
+def _odcas_report(scm: SwarmCoordinator, sensor: Any) -> dict[str, Any]:
+    """The reactive layer's end figures (the keys of lockstep's world.odcas_report the layer owns; the
+    launcher adds its sensor's scans and detections) and the sensor wire's counters."""
+    od = scm.odcas
+    return {"activations": od.activations, "setpoints": od.setpoints, "bad_contacts": od.bad_contacts,
+            "tau_od_s": list(od.tau_od_s), "feed": None if sensor is None else sensor.report()}
 
 
 def _smi_port(args: argparse.Namespace, agent: int) -> Any:
@@ -204,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion {agent}: no --smi, health vector taken as NOMINAL", file=sys.stderr)
     if fmu is None:
         print(f"companion {agent}: no --fmu-link, coordination only (nothing is flown)", file=sys.stderr)
+    sensor = _sensor(args, agent, cfg, scm, on_event)
     stop = {"flag": False}
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -217,6 +244,8 @@ def run(args: argparse.Namespace) -> int:
         while not stop["flag"] and pacer.now < args.duration:
             if lie is not None:
                 lie.step(pacer.now)
+            if sensor is not None:
+                sensor.step(pacer.now)
             scm.step(pacer.now)
             if (scm.cleared_epoch, scm.digest) != view:
                 # The lockstep world tracks this from outside; a process says it itself (summarize reads it).
@@ -234,7 +263,10 @@ def run(args: argparse.Namespace) -> int:
                                           "rejected_by_reason": dict(smi.ep.rejected)}
         links = {"mesh": mesh.counters.as_dict(), "fmu": fmu.counters.as_dict() if fmu is not None else {}}
         print(json.dumps({"summary": scm.summary(), "overruns": pacer.overruns, "smi_security": smi_sec, "links": links,
-                          "rejected_aead": getattr(mesh.link, "rejected_aead", 0)}), flush=True)
+                          "rejected_aead": getattr(mesh.link, "rejected_aead", 0),
+                          "odcas": _odcas_report(scm, sensor)}), flush=True)
+        if sensor is not None:
+            sensor.close()
         mesh.close()
         if fmu is not None:
             fmu.close()

@@ -53,6 +53,9 @@ class Telemetry:
     roll: float = 0.0
     pitch: float = 0.0
     ned: tuple[float, float, float] | None = None  # local frame of the vehicle (from its home)
+    vel_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m/s, with `ned` (LOCAL_POSITION_NED)
+    ned_t: float | None = None  # the vehicle's time of `ned` (time_boot_ms, simulated s): its age
+    yaw: float = 0.0
     landed: bool = True
     battery_soc: float = 1.0
     texts: list[str] = field(default_factory=list)  # last STATUSTEXTs
@@ -174,11 +177,12 @@ class GcsRelay:
     def _apply(self, i: int, tm: Telemetry, m: Any) -> None:
         t = m.get_type()
         if t == "ATTITUDE":
-            tm.roll, tm.pitch = float(m.roll), float(m.pitch)
+            tm.roll, tm.pitch, tm.yaw = float(m.roll), float(m.pitch), float(m.yaw)
             if self.on_attitude is not None:
                 self.on_attitude(i, tm)
         elif t == "LOCAL_POSITION_NED":
             tm.ned = (float(m.x), float(m.y), float(m.z))
+            tm.vel_ned, tm.ned_t = (float(m.vx), float(m.vy), float(m.vz)), m.time_boot_ms / 1000.0
         elif t == "HEARTBEAT" and m.get_srcComponent() == 1:
             tm.mode = MODE_NAMES.get(int(m.custom_mode), f"0x{int(m.custom_mode):x}")
             tm.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)

@@ -53,6 +53,7 @@ from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, write_summary
 from swarm_sitl.runner import key_loader, scenario_from_args
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id, vehicle_params
+from swarm_sitl.sensor_feed import SensorFeed, Truth, agent_odcas
 from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
 
 PORT_OFFSET_ENV = "SWARM_SITL_PORT_OFFSET"  # shifts EVERY port (also 14550/14540+i): runs beside a live swarm
@@ -110,6 +111,9 @@ class Ports:
 
     def smi(self, i: int) -> int:  # udp_multicast port of agent i's SMI on the ff11:: group
         return self._agent(i, 4)
+
+    def sensor(self, i: int) -> int:  # companion --sensor-port: its proximity sensor's scans (swarm_sitl.sensor_feed)
+        return self._agent(i, 5)
 
     def smi_url(self, i: int) -> str:
         return f"udpmc://[{DEFAULT_GROUP}]:{self.smi(i)}"
@@ -200,6 +204,8 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
     scm = ["--agent", str(i), "--scenario", str(folder.scenario_copy), "--mesh", f"hub://127.0.0.1:{ports.radio(i)}",
            "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(keys), "--smi", ports.smi_url(i),
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.scm.jsonl"), "--quiet"]
+    if sc.odcas.reactive:  # the launcher plays its proximity sensor (swarm_sitl.sensor_feed)
+        scm += ["--sensor-port", str(ports.sensor(i))]
     if any(f.agent == i and f.kind in COMPANION_LIES for f in sc.faults):  # its own lies, switched at run time
         scm += ["--lie-control", str(lie_control(folder.path, i)), "--mesh-tap", str(ports.hub)]
     logs = folder.path / "logs"
@@ -307,6 +313,7 @@ class RealtimeRun:
         self.epoch_unix = math.inf  # set by start() once every process is ready
         self.started = False
         self.attacker: RtAttacker | None = None  # set by start() when the scenario has attacks or radio_loss
+        self.feed: SensorFeed | None = None  # set by start() when the scenario flies the reactive layer
 
     def _make_relay(self) -> GcsRelay:
         """The vehicles' GCS links land here (127.0.0.1, a port each); the GCS listens on ports.gcs."""
@@ -350,6 +357,8 @@ class RealtimeRun:
         tmp.write_text(f"{self.epoch_unix:.6f}")
         os.replace(tmp, start_file)
         self.started = True
+        if self.sc.odcas.reactive and not self.vehicles_only:
+            self.feed = SensorFeed(self.sc, {i: ("127.0.0.1", self.ports.sensor(i)) for i in range(self.n)})
         if not self.vehicles_only and any(f.kind in ATTACKS | TAP_KINDS for f in self.executor.pending):
             try:
                 self.attacker = self._attacker()
@@ -383,6 +392,8 @@ class RealtimeRun:
             self.relay.poll(0.01)
             if self.attacker is not None:
                 self.attacker.step(self.now())
+            if self.feed is not None:
+                self.feed.step(self.now(), self._truth())
             mono = time.monotonic()
             if mono - last_house >= 0.1:
                 last_house = mono
@@ -411,6 +422,15 @@ class RealtimeRun:
                                      self.view["health"].get(i, ["NOMINAL"] * 3), self.view["task"].get(i), tm.battery_soc)
         self.watch.separation(now, [(i, p, tm.landed) for i, tm in enumerate(self.relay.telemetry)
                                     if (p := self._pos(i, tm)) is not None])
+
+    def _truth(self) -> list[Truth | None]:
+        """Every vehicle as last heard (swarm frame), for the proximity sensors (None: not heard yet)."""
+        out: list[Truth | None] = []
+        for i, tm in enumerate(self.relay.telemetry):
+            pos = self._pos(i, tm)
+            out.append(None if pos is None else
+                       Truth(pos, tm.vel_ned, tm.yaw, not tm.landed and not tm.emergency, tm.ned_t))
+        return out
 
     def _pos(self, i: int, tm: Telemetry) -> tuple[float, float, float] | None:
         if tm.ned is None:
@@ -548,6 +568,11 @@ class RealtimeRun:
             self.attacker.close()
         self.sup.stop_all(timeout_s=8.0)
         self._tail_events()
+        if self.feed is not None:  # what each sensor did, with the age of the truth it scanned (docs/swarm.md)
+            for i in self.feed.sensors:
+                r = self.feed.report(i)
+                self._emit(i, "odcas_sensor", scans=r["scans"], detections=r["detections"], **r["feed"])
+            self.feed.close()
         self.relay.close()
         self.events.close()
         self.recorder.close()
@@ -624,7 +649,8 @@ def agent_end(run: RealtimeRun, i: int, logs: dict[str, dict[str, Any]]) -> Agen
                                 int(comp.get("rejected_aead", 0)))]
     live = f"{ident}.companion" not in run.killed and i not in run.watch.crashed
     return AgentEnd(live=live, bundle=list(scm["bundle"]) if "bundle" in scm else None,
-                    auctions=int(scm.get("auctions", 0)), security=security_block(parts))
+                    auctions=int(scm.get("auctions", 0)), security=security_block(parts),
+                    odcas=agent_odcas(comp.get("odcas"), run.feed, i))
 
 
 def finish(run: RealtimeRun, wall_s: float, report: bool = True, reason: str | None = None) -> dict[str, Any]:
