@@ -60,8 +60,6 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--events", help="append events as JSON lines to this file")
     ap.add_argument("--lie-control", help="control file that switches this companion to a scenario's lie "
                                           "(lying_companion, lying_position: swarm_sitl.companion_lie)")
-    ap.add_argument("--mesh-tap", type=int, help="the Mesh Hub's port on 127.0.0.1: a lie in another agent's "
-                                                 "name goes on the air through its tap, not this agent's route")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -144,55 +142,43 @@ def _smi_port(args: argparse.Namespace, agent: int) -> Any:
     return ScmPort(open_smi_bus(url, agent), auth, agent)
 
 
-def _lie_control(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: SwarmCoordinator, mesh: MavEndpoint,
-                 swarm_key: bytes, identity: Any, pacer: Pacer, on_event: Any) -> tuple[Any, list[Any]]:
+def _lie_control(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: SwarmCoordinator, air: Any,
+                 swarm_key: bytes, identity: Any, pacer: Pacer, on_event: Any) -> Any:
     """The scenario's lies this companion tells when its --lie-control file says so (swarm_sitl.companion_lie:
-    the class lockstep's Attacker runs on its in-process companion). Frames in another agent's name go
-    through the Mesh Hub's tap (--mesh-tap), else on this companion's mesh link (compose: peer to peer)."""
-    if not args.lie_control:
-        return None, []
+    the class lockstep's Attacker runs on its in-process companion), with what a hostile companion holds: its
+    own keys and its radio. Frames in another agent's name go out on this companion's own mesh link (`air`, the
+    companion_lie.LieAir its SCM's endpoint runs on: through its vehicle's radio to the hub in real time, to its
+    peers under compose)."""
+    if air is None:
+        return None
     from pathlib import Path
 
     from companion.claims import ClaimSigner
     from swarm_sitl.companion_lie import CompanionLie, LieControl
 
-    air: dict[str, Any] = {}
     insiders: dict[int, MavEndpoint] = {}
-
-    def idle() -> None:  # no lie runs: leave the hub's tap (it copies every agent's frame to a tap)
-        tap = air.pop("tap", None)
-        if tap is not None:
-            tap.control(op="tap", on=False)
-            tap.close()
-        air.clear()
-        insiders.clear()
-
-    def link() -> Any:
-        if "link" not in air:
-            air["link"] = mesh.link
-            if args.mesh_tap:
-                from swarm_sitl.rt_attacks import HubTap
-
-                tap = HubTap(args.mesh_tap, swarm_key)
-                tap.control(op="tap", on=True)
-                air["link"], air["tap"] = tap, tap
-        if "tap" in air:
-            air["tap"].drain()  # the tap's copies of the agents' frames: not needed
-        return air["link"]
 
     def insider(victim: int) -> MavEndpoint:
         ep = insiders.get(victim)
         if ep is None:
-            ep = insiders[victim] = MavEndpoint(link(), SwarmConfig.mesh_sysid(victim), cfg.mesh_compid,
+            ep = insiders[victim] = MavEndpoint(air.speak(), SwarmConfig.mesh_sysid(victim), cfg.mesh_compid,
                                                 dialect=load_dialect(), key=swarm_key, link_id=100 + agent,
                                                 clock=pacer.unix)
-        link()
         return ep
 
     signer = None if identity is None else ClaimSigner(load_dialect(), identity)
     lie = CompanionLie(scm, len(cfg.agents), insider, lambda: signer, lambda v: scm.epoch, scm._position)
-    return LieControl(Path(args.lie_control), agent, lie, on_event,
-                      warn=lambda line: print(line, file=sys.stderr), on_idle=idle), [idle]
+    return LieControl(Path(args.lie_control), agent, lie, on_event, warn=lambda line: print(line, file=sys.stderr))
+
+
+def _lie_air(args: argparse.Namespace, link: Any) -> Any:
+    """With --lie-control, the mesh link wrapped in a companion_lie.LieAir (it carries the lies in another's name
+    too); else None."""
+    if not args.lie_control:
+        return None
+    from swarm_sitl.companion_lie import LieAir
+
+    return LieAir(link)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -207,7 +193,9 @@ def run(args: argparse.Namespace) -> int:
     if swarm_key is None:
         raise LinkError("the mesh is signed: give --swarm-key FILE or --keys DIR")
     pacer = Pacer(cfg.rate_hz, speed=args.speed)
-    mesh = MavEndpoint(_mesh_link(args), SwarmConfig.mesh_sysid(agent), cfg.mesh_compid, dialect=load_dialect(),
+    link = _mesh_link(args)
+    air = _lie_air(args, link)
+    mesh = MavEndpoint(air if air is not None else link, SwarmConfig.mesh_sysid(agent), cfg.mesh_compid, dialect=load_dialect(),
                        key=swarm_key, clock=pacer.unix)
     fmu = None
     if args.fmu_link:
@@ -238,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    lie, closers = _lie_control(args, agent, cfg, scm, mesh, swarm_key, identity, pacer, on_event)
+    lie = _lie_control(args, agent, cfg, scm, air, swarm_key, identity, pacer, on_event)
     try:
         view: tuple[int, int] | None = None
         while not stop["flag"] and pacer.now < args.duration:
@@ -256,8 +244,6 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if lie is not None:
             lie.close(pacer.now)  # a lie still running ends here: its attack_end says how many ticks it sent
-        for close in closers:
-            close()
         # The SMI frames this companion refused (a forged FMU_HEALTH: wrong CMAC) for summary.json.
         smi_sec = {} if smi is None else {"rejected_smi_auth": smi.ep.rejected_total,
                                           "rejected_by_reason": dict(smi.ep.rejected)}

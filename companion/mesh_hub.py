@@ -6,21 +6,27 @@ lockstep mesh (`link_model(distance)` from the senders' and receivers' positions
 SWARM_AGENT_STATE, plus an extra scenario loss) and delaying it by the model's delay. Like a radio it
 carries every frame unchanged, the receivers' MavEndpoints judge them; but it learns an agent's address
 and position only from frames whose MAVLink 2 signature verifies under the swarm key (`--swarm-key
-FILE`; without it `--control-key FILE` is taken as the swarm key, as the launcher's is), checked by
-`sitl_core.mav.SigningVerifier` (tag, then each stream's timestamp must rise). A frame that does not
-verify is relayed but changes no route and no position (`unverified` in the stats); a sysid already
-bound to one address moves to another only with a verified frame newer than the last seen from that
-sysid, so a replayed genuine frame from a new address cannot steal a route. A hub without a swarm key
-learns from every frame (no protection: tests and hand-run experiments only).
+FILE`), checked by `sitl_core.mav.SigningVerifier` (tag, then each stream's timestamp must rise). A frame
+that does not verify is relayed but changes no route and no position (`unverified` in the stats); a
+sysid already bound to one address moves to another only with a verified frame newer than the last seen
+from that sysid, so a replayed genuine frame from a new address cannot steal a route. An address speaks
+for one sysid, the first it sent verified frames of: a frame it sends in another agent's name (a
+companion holding the swarm key lying as agent Y) is that address's transmission, relayed from its
+radio (its position, its node loss) to every other agent, Y included, and teaches nothing (`foreign` in
+the stats; Y's route and position stay Y's). Every frame goes to every agent but the address that sent
+it. A hub without a swarm key learns from every frame (no protection: tests and hand-run experiments only).
 
-    python -m companion.mesh_hub --port 14650 --swarm-key keys/swarm.key [--loss 0.1] [--range 1000]
+    python -m companion.mesh_hub --port 14650 --swarm-key keys/swarm.key [--control-key keys/hub-control.key]
+        [--loss 0.1] [--range 1000]
 
 Bounded: at most `MAX_QUEUE` frames wait for delivery (older ones are dropped and counted) and the
 loop ends after --duration seconds or on SIGTERM/SIGINT.
 
-Control (only with `--control-key FILE`, the swarm key): a datagram `CONTROL_MAGIC ‖ HMAC-SHA256(key,
-body) ‖ body` (JSON, built by `control_datagram`; `n` must rise, so a recorded one cannot be replayed)
-is a command to the hub itself, never relayed. The real-time launcher plays the scenario's world with it:
+Control (only with `--control-key FILE`: the launcher's own hub-control key, sitl_core.keys LAUNCHER_KINDS,
+which no companion holds; never the swarm key, which every companion holds): a datagram `CONTROL_MAGIC ‖
+HMAC-SHA256(key, body) ‖ body` (JSON, built by `control_datagram`; `n` must rise, so a recorded one cannot
+be replayed) is a command to the hub itself, never relayed. The real-time launcher plays the scenario's
+world with it:
 - `{"op": "tap", "on": true, "n": N}`: the sender becomes a tap. It gets a copy of every datagram the
   agents send (an eavesdropper in radio range), and what it sends is put on the air to every agent
   without the hub learning an address or a position from it (an intruder's transmitter: a frame in
@@ -62,7 +68,7 @@ CONTROL_FIELDS = {"tap": {"op", "n", "on"}, "loss": {"op", "n", "sysid", "p"}}  
 
 
 def control_datagram(key: bytes, body: dict[str, Any]) -> bytes:
-    """A hub command authenticated with the swarm key (see the module doc)."""
+    """A hub command authenticated with the hub's control key (see the module doc)."""
     payload = json.dumps(body, separators=(",", ":"), sort_keys=True).encode()
     return CONTROL_MAGIC + hmac.new(key, payload, hashlib.sha256).digest() + payload
 
@@ -105,11 +111,12 @@ class MeshHub:
         self._parser: Any = self.dialect.MAVLink(None)
         self._parser.robust_parsing = True
         self.addr_of: dict[int, tuple[str, int]] = {}  # mesh sysid -> address
+        self.sysid_at: dict[tuple[str, int], int] = {}  # address -> the one sysid it speaks for (its radio's)
         self.pos: dict[int, tuple[float, float, float]] = {}
         self._queue: list[tuple[float, int, tuple[str, int], bytes]] = []
         self._last_due: dict[tuple[int | None, int], float] = {}  # (src, dst) -> last delivery time
         self._seq = 0
-        self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0, "unverified": 0,
+        self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0, "unverified": 0, "foreign": 0,
                       "control_rejected": 0, "node_loss_dropped": 0}  # node_loss_dropped: part of dropped
         self.verifier = SigningVerifier(swarm_key, signing_clock) if swarm_key is not None else None
         self._newest: dict[int, int] = {}  # mesh sysid -> newest verified signing timestamp
@@ -136,7 +143,11 @@ class MeshHub:
             sysid = m.get_srcSystem()
             if not learn or not self._trusted(m, addr):
                 continue
+            old = self.addr_of.get(sysid)
+            if old is not None and old != addr:
+                self.sysid_at.pop(old, None)  # the agent moved (a restart): its old address speaks for nobody
             self.addr_of[sysid] = addr
+            self.sysid_at[addr] = sysid
             xyz = (float(m.x), float(m.y), float(m.z)) if m.get_type() == "SWARM_AGENT_STATE" else None
             if xyz is not None and all(map(math.isfinite, xyz)):
                 self.pos[sysid] = xyz
@@ -144,9 +155,13 @@ class MeshHub:
 
     def _trusted(self, m: Any, addr: tuple[str, int]) -> bool:
         """May frame `m`, heard from `addr`, teach the hub its sender's address and position?"""
+        sysid = m.get_srcSystem()
+        if self.sysid_at.get(addr, sysid) != sysid:
+            self.stats["foreign"] += 1  # an agent's radio in another's name: relayed, teaches nothing
+            return False
         if self.verifier is None:
             return True
-        buf, sysid = bytes(m.get_msgbuf()), m.get_srcSystem()
+        buf = bytes(m.get_msgbuf())
         if not is_signed(buf) or self.verifier.verify(buf, m.get_msgId(), (sysid, m.get_srcComponent())):
             self.stats["unverified"] += 1
             return False
@@ -203,13 +218,14 @@ class MeshHub:
                 continue
             self.stats["received"] += 1
             injected = addr in self.taps
-            src = self._learn(data, addr, learn=not injected)
+            claimed = self._learn(data, addr, learn=not injected)
+            src = self.sysid_at.get(addr, claimed)  # the radio that sent it (an unknown one: whom it names)
             if injected:
                 self.control_stats["injected"] += 1
             else:
                 self._copy_to_taps(data)
             for dst, daddr in sorted(self.addr_of.items()):
-                if daddr == addr or (dst == src and not injected):
+                if daddr == addr:  # every agent hears it but the one transmitting
                     continue
                 if len(self._queue) >= MAX_QUEUE:
                     self.stats["overflow"] += 1
@@ -231,7 +247,7 @@ class MeshHub:
                 self.stats["dropped"] += 1
 
     def _due(self, now: float, src: int | None, dst: int) -> float | None:
-        """When a genuine frame of `src` reaches `dst` (None: the radio lost it)."""
+        """When a frame sent by `src`'s radio reaches `dst` (None: the radio lost it)."""
         d = math.dist(self.pos.get(src or -1, (0, 0, 0)), self.pos.get(dst, (0, 0, 0)))
         p_link, delay = self.link_model(d)
         radio = (1 - p_link) * (1 - self.extra_loss)
@@ -284,15 +300,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delay", type=float, default=0.002, help="base delay, s")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=600.0)
-    ap.add_argument("--control-key", help="swarm key file (hex): accept authenticated control datagrams")
-    ap.add_argument("--swarm-key", help="swarm key file: learn routes only from frames signed with it "
-                    "(default: the --control-key file)")
+    ap.add_argument("--control-key", help="the launcher's hub-control key file (keys/hub-control.key): accept "
+                    "control datagrams authenticated with it; without it every control datagram is refused")
+    ap.add_argument("--swarm-key", help="swarm key file: learn routes only from frames signed with it")
     a = ap.parse_args(argv)
-    key = None
-    if a.control_key:
-        with open(a.control_key) as f:
-            key = bytes.fromhex(f.read().strip())
-    swarm_key = load_key(a.swarm_key) if a.swarm_key else key
+    key = load_key(a.control_key) if a.control_key else None
+    swarm_key = load_key(a.swarm_key) if a.swarm_key else None
+    if key is not None and key == swarm_key:  # fail closed: every companion holds the swarm key
+        raise SystemExit("mesh hub: --control-key is the swarm key; every companion holds it (use keys/hub-control.key)")
     hub = MeshHub(a.port, radio_link_model(a.delay, a.range), a.loss, a.seed, control_key=key, swarm_key=swarm_key)
     print(f"mesh hub on 127.0.0.1:{hub.port}, loss {a.loss:.0%}, range {a.range:g} m, "
           + ("learning only from signed frames" if swarm_key else "no swarm key: learning from every frame"),

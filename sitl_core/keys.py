@@ -6,6 +6,7 @@ forge, so where a less trusted party must check a more trusted one the key is a 
 
   kind            file                     bytes  held by                    authenticates
   swarm           swarm.key                32     every companion, hub       mesh membership (MAVLink 2 signing)
+  hub-control     hub-control.key          32     launcher, hub only         the Mesh Hub's control datagrams
   smi-core        agent<i>.smi-core.key    16     FMU, vehicle modules       SMI frames FMU <-> FCS/BMS/GNSS/COM
   smi-scm         agent<i>.smi-scm.key     16     FMU, companion             SMI frames FMU <-> SCM
   link-scm        agent<i>.link-scm.key    32     companion, FMU gateway     MAVLink companion <-> gateway
@@ -17,7 +18,9 @@ forge, so where a less trusted party must check a more trusted one the key is a 
 
 So the companion cannot forge an FMU or vehicle frame (it holds neither smi-core nor link-ap), one
 companion cannot speak for another (it holds only its own id-sign), and no companion can forge a health
-attestation (only FMUs hold fmu-sign).
+attestation (only FMUs hold fmu-sign). The Mesh Hub plays the air, which carries every companion's
+transmissions (routes, per-node loss, the launcher's tap): its control key is the launcher's and the
+hub's alone (LAUNCHER_KINDS), in no agent part's key set (HOLDERS), so no companion can command the air.
 
 Files hold hex (one line) or the raw bytes; mode 0600, and a file that group or others can read is
 refused (as ssh does with private keys). A variable SWARM_SITL_KEY_<FILE> (file name upper-cased, dots
@@ -49,6 +52,7 @@ class KeyKind:
 
 KINDS: dict[str, KeyKind] = {k.name: k for k in (
     KeyKind("swarm", 32, False, True),
+    KeyKind("hub-control", 32, False, True),
     KeyKind("smi-core", 16, True, True),
     KeyKind("smi-scm", 16, True, True),
     KeyKind("link-scm", 32, True, True),
@@ -65,6 +69,7 @@ HOLDERS: dict[str, tuple[str, ...]] = {
     "companion": ("swarm", "smi-scm", "link-scm", "id-sign"),  # + every agent's fmu-pub and id-pub
 }
 PUBLIC_KINDS = ("fmu-pub", "id-pub")
+LAUNCHER_KINDS = ("hub-control",)  # the launcher's and the hub's only: in no agent part's key set
 
 
 class KeyMaterialError(UserError, ValueError):
@@ -175,8 +180,9 @@ def generate_keys(directory: str | Path, agents: int, overwrite: bool = False) -
     if not d.exists():
         d.mkdir(mode=0o700, parents=True)
     written = []
-    if write_secret(d / key_name("swarm"), os.urandom(32), overwrite):
-        written.append(d / key_name("swarm"))
+    for kind in ("swarm", *LAUNCHER_KINDS):
+        if write_secret(d / key_name(kind), os.urandom(KINDS[kind].size), overwrite):
+            written.append(d / key_name(kind))
     for i in range(agents):
         for kind in ("smi-core", "smi-scm", "link-scm", "link-ap"):
             p = d / key_name(kind, i)

@@ -20,6 +20,13 @@ Per tick:
 
 The world's events are the same in every mode: `fault_onset` from the executor, `attack_end` (source
 "world", the ticks sent) when the lie ends, by the Attacker in lockstep and by the companion process here.
+
+A lying companion process holds what a hostile companion holds, nothing more: its own keys and its radio.
+Its claims in Y's name go out on its own mesh link (`LieAir`): through its vehicle's radio to the Mesh Hub
+in real time, which relays them from the liar's radio to every other agent, Y included, and learns no
+route or position from them (companion.mesh_hub); to its mesh peers under compose. Lockstep puts the lie
+on the air for every node, the liar's own too (`LockstepMesh.inject`), so the process hands its own SCM the
+same copy (`LieAir.recv`): both modes count the same refusals.
 """
 
 from __future__ import annotations
@@ -45,6 +52,51 @@ from swarm_sitl.scenario import FaultSpec
 
 COMPANION_LIES = {"lying_companion", "lying_position"}
 BEARING_STEPS = 36  # lying_position's instance: 0..35 x 10 deg
+
+
+class LieAir:
+    """The lying companion's mesh link (wraps its own: the SCM's endpoint sends and receives on it). `speak()`
+    is a link for frames in another agent's name: sent on the same radio, and heard back by the liar's own
+    SCM on its next receive, as lockstep's injected lie reaches the liar too (module docstring)."""
+
+    def __init__(self, link: Any) -> None:
+        self.link = link
+        self._own: list[bytes] = []
+
+    def send(self, data: bytes) -> None:
+        self.link.send(data)
+
+    def recv(self) -> list[bytes]:
+        out = self.link.recv()
+        if self._own:
+            out, self._own = [*out, *self._own], []
+        return out
+
+    def close(self) -> None:
+        self.link.close()
+
+    def __getattr__(self, name: str) -> Any:  # the wrapped link's counters (rejected_aead) and ports
+        return getattr(self.link, name)
+
+    def speak(self) -> _Speaker:
+        return _Speaker(self)
+
+
+class _Speaker:
+    """A Link (sitl_core.links) for an endpoint in another agent's name on a LieAir: it hears nothing itself."""
+
+    def __init__(self, air: LieAir) -> None:
+        self.air = air
+
+    def send(self, data: bytes) -> None:
+        self.air.link.send(data)
+        self.air._own.append(bytes(data))
+
+    def recv(self) -> list[bytes]:
+        return []
+
+    def close(self) -> None:
+        pass
 
 
 def lie_offset(f: FaultSpec) -> tuple[float, float]:

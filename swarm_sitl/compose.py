@@ -46,7 +46,7 @@ import os
 import sys
 from dataclasses import dataclass
 
-from sitl_core.keys import HOLDERS, KINDS, PUBLIC_KINDS, key_name
+from sitl_core.keys import HOLDERS, KINDS, LAUNCHER_KINDS, PUBLIC_KINDS, key_name
 from swarm_sitl.realtime import Ports
 from swarm_sitl.scenario import (
     DEFAULT_SCENARIO,
@@ -105,9 +105,10 @@ def _secret(kind: str, agent: int | None) -> tuple[str, str]:
 
 
 def secret_names(agent: int) -> dict[str, str]:
-    """Every secret of agent `agent` (and the swarm key), name -> file name."""
+    """Every secret of agent `agent` (and the swarm key), name -> file name. Never the launcher's own keys
+    (LAUNCHER_KINDS: the Mesh Hub's control key; compose has no hub), so no container can be given one."""
     out = dict([_secret("swarm", None)])
-    out.update(_secret(k, agent) for k in KINDS if k != "swarm")
+    out.update(_secret(k, agent) for k in KINDS if k != "swarm" and k not in LAUNCHER_KINDS)
     return out
 
 

@@ -207,7 +207,7 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
     if sc.odcas.reactive:  # the launcher plays its proximity sensor (swarm_sitl.sensor_feed)
         scm += ["--sensor-port", str(ports.sensor(i))]
     if any(f.agent == i and f.kind in COMPANION_LIES for f in sc.faults):  # its own lies, switched at run time
-        scm += ["--lie-control", str(lie_control(folder.path, i)), "--mesh-tap", str(ports.hub)]
+        scm += ["--lie-control", str(lie_control(folder.path, i))]  # told with its own keys and radio
     logs = folder.path / "logs"
     return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), logs / f"{ident}.vehicle.log"),
             ProcSpec(f"{ident}.fmu", python_module("fmu_gateway", *fmu), logs / f"{ident}.fmu.log"),
@@ -220,12 +220,13 @@ def lie_control(run_dir: Path, i: int) -> Path:
 
 
 def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: Path) -> ProcSpec:
-    # --control-key: the launcher taps the hub and sets per-node loss for the scenario's attacks and radio_loss;
-    # --swarm-key: the hub learns routes and positions only from frames that verify under it.
+    # --control-key: the launcher's own hub-control key (no companion holds it): the launcher taps the hub and
+    # sets per-node loss for the scenario's attacks and radio_loss; --swarm-key: the hub learns routes and
+    # positions only from frames that verify under it (every companion holds it: it commands nothing).
     argv = python_module("companion.mesh_hub", "--port", str(ports.hub), "--loss", f"{sc.mesh.loss:g}",
                          "--range", f"{sc.mesh.range_m:g}", "--delay", f"{sc.mesh.delay_s / speed:g}",
                          "--seed", str(sc.seed + 7919), "--duration", str(sc.duration_s / speed + 60.0),
-                         "--control-key", str(keys / key_name("swarm")), "--swarm-key", str(keys / key_name("swarm")))
+                         "--control-key", str(keys / key_name("hub-control")), "--swarm-key", str(keys / key_name("swarm")))
     return ProcSpec("mesh_hub", argv, folder.path / "logs" / "mesh_hub.log")
 
 

@@ -11,6 +11,10 @@
 - radio_loss on the mesh, mesh_loss: a hub control datagram ("loss" for X's mesh sysid, the fault's
   magnitude; mesh_loss's end is the same with magnitude 0).
 
+The hub's control channel is the launcher's alone: its datagrams are authenticated with the hub-control
+key (sitl_core.keys LAUNCHER_KINDS), which no companion holds. The attacks that play an insider (mesh_hijack's
+swarm-key endpoints) hold the swarm key, as a companion does, and nothing more.
+
 "On the mesh" means through the hub's tap (companion.mesh_hub control "tap"): the hub relays what a
 tap sends to every agent without learning an address or position from it, as a radio carries an
 intruder's transmission, and copies every agent datagram to the tap (the eavesdropper's recording).
@@ -67,11 +71,12 @@ REPLAY_PER_TICK = 8
 
 
 class HubTap:
-    """The launcher's socket at the Mesh Hub: control datagrams, the tap's copies, injected frames."""
+    """The launcher's socket at the Mesh Hub: control datagrams (under the launcher's hub-control key, the
+    hub's --control-key), the tap's copies, injected frames."""
 
-    def __init__(self, hub_port: int, swarm_key: bytes) -> None:
+    def __init__(self, hub_port: int, control_key: bytes) -> None:
         self.hub = ("127.0.0.1", hub_port)
-        self.key = swarm_key
+        self.key = control_key
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
@@ -145,7 +150,7 @@ class RtAttacker:
         self._parser.robust_parsing = True
         self.tap: HubTap | None = None
         if hub_port is not None:
-            self.tap = HubTap(hub_port, keystore.load(keys_dir, "swarm"))
+            self.tap = HubTap(hub_port, keystore.load(keys_dir, "hub-control"))
             self.tap.control(op="tap", on=True)
         self.states: dict[int, Any] = {}  # mesh sysid -> its latest genuine SWARM_AGENT_STATE (from the tap)
         self.running: list[_Running] = []

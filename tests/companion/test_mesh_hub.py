@@ -1,5 +1,6 @@
-"""The Mesh Hub learns routes and positions only from frames signed with the swarm key, and survives
-any authenticated control body (issue #8, probes B1-B3). Real UDP sockets on 127.0.0.1, free ports."""
+"""The Mesh Hub learns routes and positions only from frames signed with the swarm key, an agent's radio
+speaks for that agent only, and the hub survives any authenticated control body (issue #8, probes B1-B3),
+which only its own control key authenticates. Real UDP sockets on 127.0.0.1, free ports."""
 
 from __future__ import annotations
 
@@ -47,10 +48,11 @@ class Net:
 
     def __init__(self, link_model: Callable[[float], tuple[float, float]] = in_range, agents: int = 2,
                  control: bool = False, **hub_kwargs: Any) -> None:
-        self.key = os.urandom(32)
+        self.key = os.urandom(32)  # the swarm key every agent holds
+        self.control_key = os.urandom(32)  # the launcher's, not an agent's
         hub_kwargs.setdefault("swarm_key", self.key)
         if control:
-            hub_kwargs["control_key"] = self.key
+            hub_kwargs["control_key"] = self.control_key
         self.hub = MeshHub(0, link_model, **hub_kwargs)
         self.links = [open_mesh_link(f"hub://127.0.0.1:{self.hub.port}") for _ in range(agents)]
         self.eps = [MavEndpoint(lk, i + 1, COMP, dialect=D, key=self.key, clock=time.time)
@@ -199,6 +201,38 @@ def test_an_agent_that_comes_back_on_a_new_address_is_followed() -> None:
         net.close()
 
 
+def test_an_agent_lying_in_anothers_name_is_heard_from_its_own_radio_and_steals_nothing() -> None:
+    """Agent 3 holds the swarm key and speaks as agent 2 on its own link (a newer stream of 2's sysid): the
+    hub relays it from 3's radio to 1 and to 2, never back to 3; 2's route and position stay 2's. A loss on
+    3's radio takes the lie too (it is 3's transmission), while 2's own frames still get through."""
+    net = Net(agents=3, control=True)
+    try:
+        net.announce((0.0, 100.0, 200.0))
+        liar = MavEndpoint(net.links[2], 2, COMP, dialect=D, key=net.key, link_id=102, clock=lambda: time.time() + 1)
+
+        def lies_heard(i: int) -> int:
+            return len([m for m in net.got[i] if m.get_type() == "SWARM_TARGET_REPORT" and m.time_ms >= 1000])
+
+        liar.send(state(liar, FAR))
+        for k in range(10):
+            liar.send(liar.mav.swarm_target_report_encode(1000 + k, 1.0, 2.0, 0.5, 9, 1))
+        assert net.pump(lambda: lies_heard(0) == lies_heard(1) == 10)
+        net.pump(lambda: False, rounds=10)
+        assert (lies_heard(0), lies_heard(1), lies_heard(2)) == (10, 10, 0)
+        assert net.hub.addr_of == {i + 1: net.addr(i) for i in range(3)}
+        assert net.hub.pos[2] == (100.0, 0.0, -20.0) and net.hub.stats["foreign"] == 11
+        net.attack(control_datagram(net.control_key, {"op": "loss", "sysid": 3, "p": 1.0, "n": 1}))
+        assert net.pump(lambda: net.hub.node_loss == {3: 1.0})
+        for k in range(10):
+            liar.send(liar.mav.swarm_target_report_encode(2000 + k, 1.0, 2.0, 0.5, 9, 1))
+        assert net.pump(lambda: net.hub.stats["foreign"] == 21)
+        net.pump(lambda: False, rounds=10)
+        assert (lies_heard(0), lies_heard(1)) == (10, 10) and net.hub.stats["node_loss_dropped"] == 20
+        assert send_ten(net, frm=1, to=0) == 10
+    finally:
+        net.close()
+
+
 def test_with_the_agents_clock_a_frame_far_ahead_teaches_nothing() -> None:
     net = Net(signing_clock=time.time)
     try:
@@ -249,14 +283,14 @@ def test_malformed_authenticated_control_is_refused_never_raised() -> None:
     net = Net(control=True)
     try:
         for payload in MALFORMED:
-            net.attack(raw_control(net.key, payload))
+            net.attack(raw_control(net.control_key, payload))
             assert net.pump(lambda: False, rounds=2) is False  # polled, did not raise
         assert net.pump(lambda: net.hub.stats["control_rejected"] == len(MALFORMED))
         assert net.hub.node_loss == {} and net.hub.taps == []
         assert net.hub.control_stats["control"] == 0 and net.hub.stats["forwarded"] == 0
         # The channel still works, and `n` was not advanced by what was refused.
-        net.attack(control_datagram(net.key, {"op": "loss", "sysid": 2, "p": 0.25, "n": 1}))
-        net.attack(control_datagram(net.key, {"op": "tap", "n": 2}))
+        net.attack(control_datagram(net.control_key, {"op": "loss", "sysid": 2, "p": 0.25, "n": 1}))
+        net.attack(control_datagram(net.control_key, {"op": "tap", "n": 2}))
         assert net.pump(lambda: net.hub.control_stats["control"] == 2)
         assert net.hub.node_loss == {2: 0.25} and len(net.hub.taps) == 1
         assert math.isclose(net.hub.node_loss[2], 0.25)
@@ -264,12 +298,16 @@ def test_malformed_authenticated_control_is_refused_never_raised() -> None:
         net.close()
 
 
-def test_cli_takes_the_swarm_key_from_either_option(tmp_path: Any, capsys: Any) -> None:
-    key = tmp_path / "swarm.key"
-    key.write_text(os.urandom(32).hex())
-    key.chmod(0o600)  # a key file must not be group/world-readable
-    for opt in ("--swarm-key", "--control-key"):
-        assert main(["--port", "0", "--duration", "0", opt, str(key)]) == 0
-        assert "learning only from signed frames" in capsys.readouterr().out
-    assert main(["--port", "0", "--duration", "0"]) == 0
+def test_cli_swarm_key_and_control_key_are_two_keys(tmp_path: Any, capsys: Any) -> None:
+    """--swarm-key verifies mesh frames; --control-key is the launcher's own key and is never taken for
+    the swarm key (nor may it be the swarm key: every companion holds that one)."""
+    swarm, control = tmp_path / "swarm.key", tmp_path / "hub-control.key"
+    for f in (swarm, control):
+        f.write_text(os.urandom(32).hex())
+        f.chmod(0o600)  # a key file must not be group/world-readable
+    assert main(["--port", "0", "--duration", "0", "--swarm-key", str(swarm), "--control-key", str(control)]) == 0
+    assert "learning only from signed frames" in capsys.readouterr().out
+    assert main(["--port", "0", "--duration", "0", "--control-key", str(control)]) == 0
     assert "no swarm key" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="is the swarm key"):
+        main(["--port", "0", "--duration", "0", "--swarm-key", str(swarm), "--control-key", str(swarm)])

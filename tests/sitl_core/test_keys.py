@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from sitl_core import keys
-from sitl_core.keys import HOLDERS, KINDS, KeyMaterialError, generate_keys, key_name, load
+from sitl_core.keys import HOLDERS, KINDS, LAUNCHER_KINDS, KeyMaterialError, generate_keys, key_name, load
 
 
 def test_the_companion_holds_no_key_of_a_layer_that_polices_it() -> None:
@@ -22,11 +22,17 @@ def test_the_companion_holds_no_key_of_a_layer_that_polices_it() -> None:
         assert sum(kind in held for held in HOLDERS.values()) == 2, kind
 
 
+def test_the_hubs_control_key_is_the_launchers_alone() -> None:
+    """The Mesh Hub polices every companion's transmissions: its control key is in no agent part's key set."""
+    assert LAUNCHER_KINDS == ("hub-control",) and not KINDS["hub-control"].per_agent
+    assert not any(set(held) & set(LAUNCHER_KINDS) for held in HOLDERS.values())
+
+
 def test_generate_writes_every_kind_0600_and_pairs_that_match(tmp_path: Path) -> None:
     d = tmp_path / "keys"
     written = generate_keys(d, 2)
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
-    assert len(written) == 1 + 2 * (len(KINDS) - 1)
+    assert len(written) == 2 + 2 * (len(KINDS) - 2)  # swarm and hub-control once, the rest per agent
     for p in written:
         assert stat.S_IMODE(p.stat().st_mode) == 0o600
     for kind, k in KINDS.items():

@@ -26,7 +26,6 @@ ALLOWED: dict[str, frozenset[str]] = {
 KNOWN_EXCEPTIONS: frozenset[tuple[str, str]] = frozenset({
     ("companion.__main__", "swarm_sitl.scenario"),  # the launcher's scenario file, read by the process main
     ("companion.__main__", "swarm_sitl.companion_lie"),  # --lie-control: the process plays a compromised companion
-    ("companion.__main__", "swarm_sitl.rt_attacks"),  # ... and its claims in another's name go through a hub tap
 })
 
 

@@ -341,9 +341,10 @@ def test_secret_files_are_the_names_swarm_sitl_keys_writes(tmp_path: Path) -> No
 
     written = {p.name for p in generate_keys(tmp_path, 3)}
     wanted = {f for i in range(3) for f in secret_names(i).values()}
-    assert wanted == written
+    assert wanted == written - {"hub-control.key"}  # the launcher's own: no container is ever given it
     text = render_compose(3, keys_dir=str(tmp_path))
-    assert all(f"file: {tmp_path}/{name}" in text for name in written)
+    assert all(f"file: {tmp_path}/{name}" in text for name in wanted) and "hub-control" not in text
+    assert "hub_control" not in text
 
 
 def test_world_command_publishes_its_session_and_keeps_a_valid_run_folder_on_sigterm(tmp_path: Path) -> None:

@@ -114,13 +114,14 @@ def test_merge_sorts_every_file_by_time_and_names_the_source(tmp_path: Path) -> 
 
 
 @pytest.mark.parametrize(("scenario", "liar"), [("lying-companion", 3), ("odcas-lying-peer", 0)])
-def test_the_liars_companion_process_gets_its_lie_control_file_and_the_hubs_tap(scenario: str, liar: int,
-                                                                              tmp_path: Path) -> None:
+def test_the_liars_companion_process_gets_its_lie_control_file_and_no_hub_key(scenario: str, liar: int,
+                                                                           tmp_path: Path) -> None:
     """The companion's own lies run in its process (swarm_sitl.companion_lie): the liar's companion, and only
-    it, is started with --lie-control (the file the launcher writes at the onset) and --mesh-tap (the hub, for
-    its claims in another agent's name); its own parser takes them."""
+    it, is started with --lie-control (the file the launcher writes at the onset); its claims in another
+    agent's name go out on its own mesh link. No companion is given the hub's port or its control key, and the
+    hub's control key is the launcher's hub-control key, not the swarm key every companion holds."""
     from companion.__main__ import _parser
-    from swarm_sitl.realtime import agent_specs, lie_control
+    from swarm_sitl.realtime import agent_specs, hub_spec, lie_control
 
     sc = load_scenario(scenario)
     folder = RunFolder.create(tmp_path / "run", sc.name)
@@ -129,10 +130,11 @@ def test_the_liars_companion_process_gets_its_lie_control_file_and_the_hubs_tap(
         argv = agent_specs(sc, i, folder, tmp_path / "keys", ports, 1.0, False)[2].argv
         assert argv[:3] == [sys.executable, "-m", "companion"]
         args = _parser().parse_args(argv[3:])
-        if i == liar:
-            assert (args.lie_control, args.mesh_tap) == (str(lie_control(folder.path, i)), ports.hub)
-        else:
-            assert (args.lie_control, args.mesh_tap) == (None, None)
+        assert args.lie_control == (str(lie_control(folder.path, i)) if i == liar else None)
+        assert str(ports.hub) not in argv and not any("hub-control" in a for a in argv), argv
+    hub = hub_spec(sc, folder, ports, 1.0, tmp_path / "keys").argv
+    assert hub[hub.index("--control-key") + 1] == str(tmp_path / "keys" / "hub-control.key")
+    assert hub[hub.index("--swarm-key") + 1] == str(tmp_path / "keys" / "swarm.key")
 
 
 def test_shared_start_epoch_holds_time_at_zero_until_the_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -425,7 +427,7 @@ def test_mesh_loss_in_real_time_cuts_the_agent_off_the_hub_and_its_end_restores_
 
 
 class _AirTap(threading.Thread):
-    """The test's own tap at the run's Mesh Hub (its control key is the swarm key): every SWARM_AGENT_STATE
+    """The test's own tap at the run's Mesh Hub (with the launcher's hub-control key): every SWARM_AGENT_STATE
     agent A puts on the air, as its peers receive it: (time_ms / 1000, x, y). Bounded by `until`."""
 
     def __init__(self, keys: Path, hub_port: int, until: float) -> None:
@@ -441,7 +443,7 @@ class _AirTap(threading.Thread):
         while not (self.keys / "swarm.key").exists() and time.monotonic() < self.until:
             time.sleep(0.2)
         time.sleep(0.5)  # the file is written whole before the hub starts; let it come up
-        tap = HubTap(self.hub_port, keystore.load(self.keys, "swarm"))
+        tap = HubTap(self.hub_port, keystore.load(self.keys, "hub-control"))
         parser = load_dialect().MAVLink(None)
         parser.robust_parsing = True
         asked = -1e9

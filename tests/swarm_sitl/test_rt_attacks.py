@@ -50,7 +50,8 @@ class Rig:
         keystore.generate_keys(tmp_path / "keys", 2)
         self.keys = tmp_path / "keys"
         self.swarm_key = keystore.load(self.keys, "swarm")
-        self.hub = MeshHub(0, lambda dist: (0.0, 0.0), control_key=self.swarm_key, swarm_key=self.swarm_key)
+        self.control_key = keystore.load(self.keys, "hub-control")
+        self.hub = MeshHub(0, lambda dist: (0.0, 0.0), control_key=self.control_key, swarm_key=self.swarm_key)
         self.links = [open_mesh_link(f"hub://127.0.0.1:{self.hub.port}") for _ in range(2)]
         self.eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=self.swarm_key, clock=time.time)
                     for i, lk in enumerate(self.links)]
@@ -110,17 +111,94 @@ def rig(tmp_path: Path) -> Any:
     r.close()
 
 
-def test_hub_control_needs_the_swarm_key_and_a_fresh_counter(rig: Rig) -> None:
+def test_hub_control_needs_the_launchers_key_and_a_fresh_counter(rig: Rig) -> None:
     assert rig.hub.taps, "the attacker's tap was accepted"
     refused, forwarded = rig.hub.control_stats["control_refused"], rig.hub.stats["forwarded"]
     bad = control_datagram(os.urandom(32), {"op": "loss", "sysid": 2, "p": 1.0, "n": time.time_ns()})
-    old = control_datagram(rig.swarm_key, {"op": "loss", "sysid": 2, "p": 1.0, "n": 1})  # n below the last one
-    for data in (bad, old, CONTROL_MAGIC + b"garbage"):
+    swarm = control_datagram(rig.swarm_key, {"op": "loss", "sysid": 2, "p": 1.0, "n": time.time_ns()})  # a companion's
+    old = control_datagram(rig.control_key, {"op": "loss", "sysid": 2, "p": 1.0, "n": 1})  # n below the last one
+    for data in (bad, swarm, old, CONTROL_MAGIC + b"garbage"):
         rig.attacker.tap.send(data)
     rig.pump(0.05)
-    assert rig.hub.control_stats["control_refused"] == refused + 3
+    assert rig.hub.control_stats["control_refused"] == refused + 4
     assert rig.hub.node_loss == {}
     assert rig.hub.stats["forwarded"] == forwarded  # control datagrams are never relayed
+
+
+def test_no_key_a_companion_holds_commands_the_launchers_hub(tmp_path: Path) -> None:
+    """The hub process exactly as `swarm-sitl run` starts it (realtime.hub_spec, on a free port): a control
+    datagram signed with any key but the launcher's hub-control key (the swarm key every companion holds,
+    each part's own keys, the public keys) is refused and counted (`control_refused`); the hub keeps
+    relaying, the loss is unchanged and no tap is opened. The launcher's key still commands it."""
+    import signal
+    import socket
+    import subprocess
+
+    from swarm_sitl.realtime import Ports, hub_spec
+    from swarm_sitl.runfolder import RunFolder
+
+    keys = tmp_path / "keys"
+    keystore.generate_keys(keys, 2)
+    sc = load_scenario("mesh-attacks")  # no extra mesh loss
+    argv = hub_spec(sc, RunFolder.create(tmp_path / "run", sc.name), Ports(0), 1.0, keys).argv
+    argv[argv.index("--port") + 1], argv[argv.index("--duration") + 1] = "0", "120"
+    hub = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    links: list[Any] = []
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # any process on the host can send to the hub
+    attacker.bind(("127.0.0.1", 0))
+    attacker.setblocking(False)
+    try:
+        first = hub.stdout.readline() if hub.stdout is not None else ""
+        assert first.startswith("mesh hub on 127.0.0.1:"), first
+        port = int(first.split(":")[1].split(",")[0])
+        swarm = keystore.load(keys, "swarm")
+        links = [open_mesh_link(f"hub://127.0.0.1:{port}") for _ in range(2)]
+        eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=swarm, clock=time.time) for i, lk in enumerate(links)]
+        got: list[Any] = []
+
+        def a_to_b(base: int) -> int:
+            """A sends 10 reports; how many B hears (bounded wait, then a quiet spell for stragglers)."""
+            for k in range(10):
+                eps[0].send(eps[0].mav.swarm_target_report_encode(base + k, 1.0, 2.0, 0.5, 9, 0))
+            for quiet in range(400):
+                time.sleep(0.005)
+                got.extend(m for m in eps[1].recv() if m.get_type() == "SWARM_TARGET_REPORT" and m.time_ms >= base)
+                eps[0].recv()
+                if len([m for m in got if base <= m.time_ms < base + 10]) == 10 and quiet > 40:
+                    break
+            return len([m for m in got if base <= m.time_ms < base + 10])
+
+        for _ in range(20):  # both announce themselves until the hub relays between them
+            eps[1].send(eps[1].mav.swarm_target_report_encode(0, 0.0, 0.0, 0.1, 1, 1))
+            if a_to_b(100) == 10:
+                break
+        assert a_to_b(1000) == 10
+        held = [(kind, agent) for kind, k in keystore.KINDS.items() if kind not in keystore.LAUNCHER_KINDS
+                for agent in ((None,) if not k.per_agent else (0, 1))]
+        assert ("swarm", None) in held and ("hub-control", None) not in held
+        for kind, agent in held:
+            key = keystore.load(keys, kind, agent)
+            for body in ({"op": "loss", "sysid": 2, "p": 1.0}, {"op": "tap", "on": True}):
+                attacker.sendto(control_datagram(key, {**body, "n": time.time_ns()}), ("127.0.0.1", port))
+        assert a_to_b(2000) == 10  # the loss is unchanged
+        with pytest.raises(BlockingIOError):  # and the attacker is no tap: it got no copy of A's frames
+            attacker.recvfrom(65535)
+        assert hub.poll() is None  # the hub is still running
+        control = keystore.load(keys, "hub-control")
+        attacker.sendto(control_datagram(control, {"op": "loss", "sysid": 2, "p": 1.0, "n": time.time_ns()}),
+                             ("127.0.0.1", port))
+        assert a_to_b(3000) == 0  # the launcher's key commands it
+    finally:
+        if hub.poll() is None:
+            os.kill(hub.pid, signal.SIGTERM)
+        out, _ = hub.communicate(timeout=20)
+        attacker.close()
+        for lk in links:
+            lk.close()
+    last = next(line for line in reversed(out.splitlines()) if line.startswith("mesh hub stopped:"))
+    stats = eval(last.split(" control ", 1)[1])  # noqa: S307 - the hub's own dict repr
+    assert stats["control_refused"] == 2 * len(held) and stats["control"] == 1 and stats["tapped"] == 0, last
+    assert hub.returncode == 0
 
 
 def test_forged_health_is_refused_on_the_smi_and_the_mesh_and_diverts_nothing(rig: Rig) -> None:
