@@ -151,4 +151,8 @@ def test_head_on_in_real_time_with_the_reactive_layer_alone_keeps_d_min_and_refu
     wire = exit_line["odcas"]["feed"]
     assert wire["refused"] == len(garbage) and wire["scans"] > 0, wire
     assert not any(e["event"] == "odcas_no_sensor" for e in events)
-    print("rt odcas:", json.dumps(od), "A wire:", json.dumps(wire))
+    # The launcher's sensors say what they did, with the age of the telemetry their scans were taken on.
+    sensors = {e["agent"]: e for e in events if e["event"] == "odcas_sensor" and e["source"] == "world"}
+    assert sorted(sensors) == [0, 1] and all(e["scans"] > 0 and e["sent"] > 0 for e in sensors.values()), sensors
+    assert all(e["truth_age_max_s"] is not None for e in sensors.values())
+    print("rt odcas:", json.dumps(od), "A wire:", json.dumps(wire), "sensors:", json.dumps(sensors))

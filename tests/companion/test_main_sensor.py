@@ -1,0 +1,93 @@
+"""The companion process's sensor input (`python -m companion --sensor-port`): a real process on real
+loopback sockets takes good scans, refuses and counts garbage without stopping, and reports its layer's
+odcas figures in its exit record; a reactive companion without a sensor port says it has no sensor."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from companion.odcas import Contact
+from companion.sensor_wire import encode
+from tests.companion.test_main import free_udp_ports
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _companion(tmp_path: Path, ports: list[int], *extra: str) -> subprocess.Popen[str]:
+    key = tmp_path / "swarm.key"
+    key.write_text(os.urandom(32).hex())
+    key.chmod(0o600)
+    cmd = [sys.executable, "-m", "companion", "--agent", "0", "--scenario", "odcas-head-on",
+           "--mesh", f"udp://127.0.0.1:{ports[0]}?peers={ports[0]},{ports[1]}", "--swarm-key", str(key),
+           "--duration", "60", "--events", str(tmp_path / "events.jsonl"), "--quiet", *extra]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _events(tmp_path: Path) -> list[dict]:
+    try:
+        return [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines() if x.strip()]
+    except FileNotFoundError:
+        return []
+
+
+def _exit_record(p: subprocess.Popen[str]) -> dict:
+    os.kill(p.pid, signal.SIGTERM)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    return json.loads([x for x in out.splitlines() if x.startswith('{"summary"')][-1])
+
+
+def test_the_process_takes_scans_refuses_garbage_and_keeps_running(tmp_path: Path) -> None:
+    mesh = free_udp_ports(2)
+    sensor = free_udp_ports(1)[0]
+    p = _companion(tmp_path, mesh, "--sensor-port", str(sensor))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not _events(tmp_path):  # its loop runs: it wrote its first event
+            assert p.poll() is None, p.communicate()[1]
+            time.sleep(0.1)
+        scan = encode(1, 0.1, [Contact(1, (30.0, 0.0, 0.0), (-5.0, 0.0, 0.0))])
+        for k in range(10):
+            tx.sendto(b"\x00" * 3 if k == 4 else scan, ("127.0.0.1", sensor))
+            time.sleep(0.05)
+        tx.sendto(b"PXS1" + b"\x00" * 13, ("127.0.0.1", sensor))
+        time.sleep(1.5)  # past the 1 s between two odcas_sensor_refused events
+        tx.sendto(encode(2, 0.1, []), ("127.0.0.1", sensor))
+        time.sleep(0.5)
+        assert p.poll() is None, "garbage on the sensor port stopped the companion"
+        record = _exit_record(p)
+    finally:
+        tx.close()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    wire = record["odcas"]["feed"]
+    assert (wire["refused"], wire["refused_by_kind"]) == (2, {"short": 2}), wire
+    assert wire["received"] == 12 and wire["scans"] >= 2 and wire["stale"] == 0, wire
+    assert set(record["odcas"]) == {"activations", "setpoints", "bad_contacts", "tau_od_s", "feed"}
+    said = [e for e in _events(tmp_path) if e["event"] == "odcas_sensor_refused"]
+    assert [(e["refused"], e["total"]) for e in said] == [(1, 1), (1, 2)], said
+
+
+def test_a_reactive_companion_without_a_sensor_port_says_it_has_no_sensor(tmp_path: Path) -> None:
+    p = _companion(tmp_path, free_udp_ports(2))
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not any(e["event"] == "odcas_no_sensor" for e in _events(tmp_path)):
+            assert p.poll() is None, p.communicate()[1]
+            time.sleep(0.1)
+        record = _exit_record(p)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert record["odcas"]["feed"] is None
+    assert [e["event"] for e in _events(tmp_path)].count("odcas_no_sensor") == 1
