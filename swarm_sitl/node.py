@@ -123,7 +123,7 @@ def run_files(component: str, run: Path, ident: str) -> list[str]:
 
 def companion_lie_args(sc: Scenario, i: int, run: Path) -> list[str]:
     """--lie-control for agent i's companion when the scenario has it lie (its node switches it: node_faults).
-    No --mesh-tap: under compose the claims in another's name go to the mesh peers, there is no hub."""
+    Its claims in another's name go out on its own mesh link, to its mesh peers (compose has no hub)."""
     if any(f.agent == i and f.kind in COMPANION_LIES for f in sc.faults):
         return ["--lie-control", str(lie_control(run, i))]
     return []
