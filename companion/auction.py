@@ -20,8 +20,9 @@ P of Eq. 10. How the market runs (argued in docs/swarm.md):
 
 - Charge (FHA F5): an agent with an FMU bids on a task only when the state of charge its FMU attests
   (the lower of the gauge and the FMU's own count of the charge drawn; never the vehicle's gauge alone)
-  covers the flight to the task and the work left there at SOC_PER_M and still leaves SOC_RESERVE_PCT,
-  the charge at which its FSM turns home. No attested charge: no new work, only what it already holds.
+  covers the flight to the task and the work left there at SOC_PER_M and still leaves the reserve: the
+  FSM's BAT_CRIT_THR, the charge at which it turns home (one parameter, given with the bidder's
+  Snapshot). No attested charge: no new work, only what it already holds.
   The charge decides what is bid, not J_ij (Eq. 9-10 stay as the paper has them).
 
 `Market.step(now, alive, snapshot, inbox) -> outgoing` is pure: no clock, no I/O, no randomness.
@@ -58,10 +59,9 @@ class AuctionParams:
     reassign_penalty: float = 30.0
     rebroadcast_s: float = 0.02  # re-send bids/award while some live peer has not agreed
     # Energy (FHA F5, "Charge" in the module doc): an agent bids on a task only when its *attested* state of
-    # charge (the FMU's, never the vehicle's gauge) carries it to the task and through the work left with
-    # SOC_RESERVE_PCT to spare, the charge at which the FSM turns home (FsmParams.battery_return).
+    # charge (the FMU's, never the vehicle's gauge) carries it to the task and through the work left with the
+    # reserve to spare: the charge at which the FSM turns home (FsmParams.bat_crit_thr, in the Snapshot).
     soc_per_m: float = 0.03  # % of the pack per metre flown: ~72 A at 5 m/s from 16 Ah is 0.025 %/m, +20 %
-    soc_reserve_pct: float = 25.0
     mismatch_backoff_s: float = 0.25  # at most one mismatch-triggered epoch per this interval
 
 
@@ -96,12 +96,13 @@ def soc_needed(params: AuctionParams, pos: Point, task: Task) -> float:
     return params.soc_per_m * (math.dist(pos, task.entry) + task.work_m)
 
 
-def charge_allows(params: AuctionParams, pos: Point, soc_pct: float | None, task: Task) -> bool:
-    """True when `soc_pct` (the attested state of charge, %) covers `soc_needed` and leaves the reserve.
-    An unknown or impossible charge (None, non-finite, outside 0..100) allows nothing: fail closed."""
-    if soc_pct is None or not 0.0 <= soc_pct <= 100.0:  # NaN fails both comparisons
+def charge_allows(params: AuctionParams, pos: Point, soc_pct: float | None, task: Task, reserve_pct: float) -> bool:
+    """True when `soc_pct` (the attested state of charge, %) covers `soc_needed` and leaves `reserve_pct`
+    (the FSM's BAT_CRIT_THR, %). An unknown or impossible charge or reserve (None, non-finite, outside
+    0..100) allows nothing: fail closed."""
+    if soc_pct is None or not 0.0 <= soc_pct <= 100.0 or not 0.0 <= reserve_pct <= 100.0:  # NaN fails too
         return False
-    return soc_pct - soc_needed(params, pos, task) >= params.soc_reserve_pct
+    return soc_pct - soc_needed(params, pos, task) >= reserve_pct
 
 
 # ------------------------------------------------------------------------------------ messages
@@ -284,7 +285,7 @@ def clear_market(tasks: Mapping[int, Task], bids: Mapping[int, Bid], params: Auc
 def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, health: Health, completed: int,
              params: AuctionParams, entries: Mapping[int, Point] | None = None, able: bool = True,
              held: Mapping[int, int] | None = None, soc_pct: float | None = None, soc_required: bool = False,
-             work_left: Mapping[int, float] | None = None) -> list[BidChunk]:
+             work_left: Mapping[int, float] | None = None, soc_reserve_pct: float = math.nan) -> list[BidChunk]:
     """This agent's sealed bids for an epoch, chunked as they go on the wire (float32 rounded).
 
     `entries` moves a task's p_task_j to where its work resumes as this agent knows it (the next
@@ -292,8 +293,9 @@ def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, heal
     is the sweep left there (m), for the charge it takes.
     `able=False` abstains whatever the health says (the FMU imposes RTB or LAND: no task can be flown).
     `held` (task -> agent of the last assignment) adds `reassign_penalty` to tasks someone else held.
-    `soc_required` (the agent has an FMU): only tasks `charge_allows` on the attested `soc_pct`; with no
-    attested charge (None) no new work, only the tasks this agent held in the last assignment."""
+    `soc_required` (the agent has an FMU): only tasks `charge_allows` on the attested `soc_pct` with
+    `soc_reserve_pct` (its BAT_CRIT_THR, %; NaN, the default, allows none) to spare; with no attested
+    charge (None) no new work, only the tasks this agent held in the last assignment."""
     pos32 = (f32(pos[0]), f32(pos[1]))
     costs: list[tuple[int, float]] = []
     if able and can_bid(health):
@@ -303,7 +305,7 @@ def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, heal
                 task = replace(task, entry=entries[t])
             if work_left is not None and t in work_left:
                 task = replace(task, work_m=work_left[t])
-            if soc_required and not (charge_allows(params, pos32, soc_pct, task) if soc_pct is not None
+            if soc_required and not (charge_allows(params, pos32, soc_pct, task, soc_reserve_pct) if soc_pct is not None
                                      else held is not None and held.get(t) == agent):
                 continue
             c = cost(params, pos32, health, task)
@@ -335,6 +337,7 @@ class Snapshot:
     soc_pct: float | None = None  # the FMU-attested state of charge, %; None: none attested (see bids_for)
     soc_required: bool = False  # True: bid only within the attested charge (every agent with an FMU)
     work_left: Mapping[int, float] | None = None  # sweep left per task from its entry, m (see bids_for)
+    soc_reserve_pct: float = math.nan  # the charge its FSM turns home at (BAT_CRIT_THR, %): kept by every bid
 
 
 @dataclass
@@ -472,7 +475,8 @@ class Market:
                     self._store(m)
         held = self.assignment.winners() if self.assignment is not None else None
         self._mine = bids_for(self.agent, epoch, self.tasks, snap.pos, snap.health, snap.completed, self.params,
-                              snap.entries, snap.able, held, snap.soc_pct, snap.soc_required, snap.work_left)
+                              snap.entries, snap.able, held, snap.soc_pct, snap.soc_required, snap.work_left,
+                              snap.soc_reserve_pct)
         for m in self._mine:
             self._store_own(m)
         self._last_send = now

@@ -3,8 +3,9 @@
 `SwarmConfig.from_scenario(scenario)` reads a `swarm_sitl.scenario.Scenario` (duck-typed: only its
 attributes are used, so this module does not import the launcher). Planner parameters from the
 scenario's `[params.planner]` table override the defaults by name (W_D, LAMBDA_DEG, W_WORK,
-AGENT_TIMEOUT_S, RATE_HZ, STATE_RATE_HZ, RTB_BASE_ALT_M, RTB_STEP_M, RELAY_HOP_M, BATTERY_RETURN,
-BATTERY_LAND, CONTINGENCY_WAIT_S, START_S, ROSTER_GRACE_S).
+AGENT_TIMEOUT_S, RATE_HZ, STATE_RATE_HZ, RTB_BASE_ALT_M, RTB_STEP_M, RELAY_HOP_M, BAT_CRIT_THR,
+BAT_EMERGEN_THR, CONTINGENCY_WAIT_S, START_S, ROSTER_GRACE_S). BAT_CRIT_THR, as PX4 names the level at which
+it returns, is both the FSM's return threshold and the bids' reserve.
 """
 
 from __future__ import annotations
@@ -89,8 +90,8 @@ class SwarmConfig:
             search_alt_m=float(sc.camera.altitude_m),
             rtb_base_alt_m=base,
             rtb_step_m=step,
-            battery_return=p.get("BATTERY_RETURN", FsmParams.battery_return),
-            battery_land=p.get("BATTERY_LAND", FsmParams.battery_land),
+            bat_crit_thr=p.get("BAT_CRIT_THR", FsmParams.bat_crit_thr),
+            bat_emergen_thr=p.get("BAT_EMERGEN_THR", FsmParams.bat_emergen_thr),
             contingency_wait_s=p.get("CONTINGENCY_WAIT_S", FsmParams.contingency_wait_s),
         )
         auction = AuctionParams(

@@ -11,12 +11,16 @@ the corridor altitude) -> RETURN (corridor altitude to above home) -> LAND -> LA
 Fault handling (driven by the health vector the FMU publishes, paper §IV-B): any change that matters in
 a flying state goes through EXECUTE_CONTINGENCY, which picks the path:
 - sigma_nav FAILED or sigma_prop FAILED: RTB impossible -> EMERGENCY_LAND where it is;
-- sigma_comm FAILED, sigma_nav DEGRADED, battery low: RTB possible -> RETURN;
+- sigma_comm FAILED, sigma_nav DEGRADED, the charge at BAT_CRIT_THR: RTB possible -> RETURN;
 - the FMU imposes LAND (its C_prop/C_nav) -> EMERGENCY_LAND; it imposes RTB (C_comm, V_crit) -> RETURN,
   where the companion stops streaming setpoints while the autopilot is in AUTO_RTL/AUTO_LAND;
 - sigma_prop DEGRADED: fail-operational -> hold, wait for the re-auction; a relay award -> TRANSIT to
   the relay point, anything else (or no award within `contingency_wait_s`) -> RETURN.
-A low battery during RETURN ends the mission with a controlled LAND where the agent is.
+The charge at BAT_EMERGEN_THR during RETURN ends the mission with a controlled LAND where the agent is.
+
+The charge these decisions take (FHA F5) is the state of charge the agent's FMU attests, never the vehicle's
+gauge alone: `decision_charge` picks it from what the SCM knows (the attested SoC while current, then, past
+SOC_GRACE_S, the lower of the last attested and the gauge; nothing known past it: return).
 
 RTB deconfliction: every agent flies transit and return in its own altitude corridor
 `rtb_base_alt_m + rtb_step_m * agent_id`, so two returning agents never share an altitude.
@@ -59,6 +63,9 @@ MISSION = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RELAY}
 # Autopilot modes as the FSM sees them (names of sim_bridge.api.FlightMode).
 MODE_OFFBOARD = "OFFBOARD"
 MODES_HANDLED_ELSEWHERE = {"AUTO_RTL", "AUTO_LAND"}  # the FMU or a GCS is already bringing it down
+# How long past its last current attestation (or, before a first one, past the SCM's start) the charge
+# decisions keep the last attested charge before they fall back on the lower of it and the gauge.
+SOC_GRACE_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -71,8 +78,11 @@ class FsmParams:
     transit_m: float = 25.0  # a search goal farther than this is reached at corridor altitude
     cmd_retry_s: float = 1.0
     offboard_stream_s: float = 0.5  # setpoints streamed before OFFBOARD is requested
-    battery_return: float = 0.25  # fraction left: return
-    battery_land: float = 0.10  # fraction left during RETURN: land where it is
+    # PX4's names (COM_LOW_BAT_ACT "return at critical level, land at emergency level"), fractions of the pack.
+    # BAT_CRIT_THR is also the bid reserve (companion.auction.charge_allows): no task is taken that would
+    # bring the charge under the level at which the agent turns home.
+    bat_crit_thr: float = 0.25  # the charge left at which the agent returns
+    bat_emergen_thr: float = 0.10  # the charge left during RETURN at which it lands where it is
     contingency_wait_s: float = 3.0  # how long a degraded agent waits for a relay award
     land_handover_alt_m: float = 4.0  # RETURN descends in offboard to here, then commands LAND
 
@@ -89,7 +99,8 @@ class FsmInput:
     armed: bool = False
     landed: bool = True
     mode: str | None = None  # FlightMode name
-    battery: float | None = None  # 0..1
+    battery: float | None = None  # the charge decided on (0..1, `decision_charge`); None: none known yet
+    battery_unknown: bool = False  # no charge known past SOC_GRACE_S: return (fail closed), never land on it
     start: bool = False
     role: Role = Role.NONE
     goal: Point | None = None  # next cell centre (SEARCH) or relay point (RELAY)
@@ -157,14 +168,49 @@ def _contingency(out: FsmOutput, inp: FsmInput, p: FsmParams) -> None:
         rtb_reason = "comm FAILED"
     elif h.nav == Sigma.DEGRADED:
         rtb_reason = "nav DEGRADED"
-    elif inp.battery is not None and inp.battery <= p.battery_return and s.state in FLYING:
-        rtb_reason = f"battery {inp.battery:.0%}"
+    elif s.state in FLYING and (low := _low_charge(inp, p.bat_crit_thr)):
+        rtb_reason = low
     if rtb_reason:
         _go(out, State.EXECUTE_CONTINGENCY, now, rtb_reason)
         _go(out, State.RETURN, now, f"{rtb_reason}: RTB possible", hold=here)
         return
     if h.prop == Sigma.DEGRADED and s.fault_epoch < 0 and s.state != State.EXECUTE_CONTINGENCY:
         _go(out, State.EXECUTE_CONTINGENCY, now, "prop DEGRADED", fault_epoch=inp.cleared_epoch, hold=here)
+
+
+def _low_charge(inp: FsmInput, threshold: float) -> str:
+    """Why the charge is at or under `threshold` ("" when it is not): a charge known to be there, one that
+    cannot be a charge (non-finite, outside 0..1: fail closed), or none known past the grace."""
+    b = inp.battery
+    if b is None:
+        return "charge unknown" if inp.battery_unknown else ""
+    if not 0.0 <= b <= 1.0:  # NaN fails too
+        return "charge unusable"
+    return f"battery {b:.0%}" if b <= threshold else ""
+
+
+def decision_charge(now: float, attested: float | None, last: tuple[float, float] | None, gauge: float | None,
+                    since: float, grace_s: float = SOC_GRACE_S) -> tuple[float | None, bool]:
+    """The charge (0..1) the FSM's battery decisions and the agent's reported battery take, and whether
+    none is known past the grace: `(charge, unknown)`.
+
+    `attested`: the FMU's attested state of charge, current (verified, within its max age) or None;
+    `last`: (when, charge) of the last current one, None if there never was one; `gauge`: the vehicle's own
+    gauge (SYS_STATUS), None if not heard; `since`: when the SCM started (the grace runs from it until a
+    first attestation). Fail closed: the attested charge while current; within `grace_s` of the last
+    current one, that one (a charge falls ~0.1 %/s in hover); past it, the lower of the last attested and
+    the gauge (a stuck gauge then cannot raise it); nothing usable past it: unknown. A value outside 0..1
+    (or NaN) is not a charge."""
+    def ok(x: float | None) -> bool:
+        return x is not None and 0.0 <= x <= 1.0
+
+    if ok(attested):
+        return attested, False
+    last_soc = last[1] if last is not None and ok(last[1]) else None
+    if now - (last[0] if last is not None else since) <= grace_s:
+        return last_soc, False
+    known = [x for x in (last_soc, gauge) if x is not None and ok(x)]
+    return (min(known), False) if known else (None, True)
 
 
 def _nominal(out: FsmOutput, inp: FsmInput, p: FsmParams) -> None:
@@ -258,8 +304,9 @@ def _degraded_flow(out: FsmOutput, inp: FsmInput, p: FsmParams) -> None:
 def _return_flow(out: FsmOutput, inp: FsmInput, p: FsmParams, corridor: float) -> None:
     s, now = out.state, inp.now
     n, e, alt = inp.pos
-    if inp.battery is not None and inp.battery <= p.battery_land:
-        _go(out, State.LAND, now, f"battery {inp.battery:.0%} during RTB: land")
+    b = inp.battery
+    if b is not None and 0.0 <= b <= p.bat_emergen_thr:  # only a charge known to be that low lands it here
+        _go(out, State.LAND, now, f"battery {b:.0%} during RTB: land")
         return
     if inp.mode in MODES_HANDLED_ELSEWHERE:
         if inp.landed and not inp.armed:

@@ -23,7 +23,7 @@ from companion.claims import (
     ClaimVerifier,
 )
 from companion.config import SwarmConfig
-from companion.fsm import FsmState, Role, State
+from companion.fsm import FsmState, Role, State, decision_charge
 from companion.health import NOMINAL_HEALTH, Health
 from companion.mission import RELAY, SEARCH, CoverageMap, Mission, build_mission
 from companion.odcas import ReactiveLayer
@@ -156,6 +156,10 @@ class ScmBase:
         # vehicle's gauge); `_soc_bid` is the attested SoC this epoch's bids were made with.
         self.soc_required = smi is not None
         self._soc_bid: float | None = None
+        # The FSM's charge (FHA F5, companion.fsm.decision_charge): the last current attested SoC (when, 0..1)
+        # and this step's decision, computed once per `now`.
+        self._soc_last: tuple[float, float] | None = None
+        self._charge_at: tuple[float, float | None, bool] | None = None
         self._soc_short_epoch = -1  # the epoch re-opened because the bundle outgrew the attested charge
         self.distrusted: set[int] = set()  # peers whose claimed health contradicts their FMU's attestation
         self._chain_reject()
@@ -278,6 +282,26 @@ class ScmBase:
             return None
         soc = int(att.soc_pct)
         return float(soc) if 0 <= soc <= 100 else None
+
+    def charge(self, now: float) -> tuple[float | None, bool]:
+        """The charge (0..1) this agent's FSM decides on and reports on the mesh, and whether none is known
+        past the grace (`companion.fsm.decision_charge`). With an FMU (an SMI port): the attested SoC, falling
+        back past SOC_GRACE_S on the lower of the last attested and the gauge; without (coordination-only
+        rigs): the vehicle's gauge as it reports it."""
+        if self._charge_at is not None and self._charge_at[0] == now:
+            return self._charge_at[1], self._charge_at[2]
+        gauge = self.telemetry.battery
+        if not self.soc_required:
+            out: tuple[float | None, bool] = (gauge, False)
+        else:
+            soc = self.attested_soc(now)
+            attested = None if soc is None else soc / 100.0
+            if attested is not None:
+                self._soc_last = (now, attested)
+            t0 = self._t0 if self._t0 is not None else now
+            out = decision_charge(now, attested, self._soc_last, gauge, t0)
+        self._charge_at = (now, *out)
+        return out
 
     def _able(self) -> bool:
         """Can this agent fly tasks? Not when the FMU (or a GCS) has taken it home or down."""

@@ -73,9 +73,11 @@ class ScmHealth(ScmTasking, ScmVehicle):
         role = self.role
         pos = self._position()
         landed = tm.landed_state == 1 if tm.landed_state is not None else (not tm.armed and pos[2] < 0.5)
+        charge, unknown = self.charge(now)  # the attested SoC (FHA F5), never the gauge alone
         inp = FsmInput(
             now=now, health=self.health, pos=pos, home=self._home(), armed=tm.armed, landed=landed, mode=tm.mode,
-            battery=tm.battery, start=self.started and self.health_known and self.market.cleared_epoch > 0,
+            battery=charge, battery_unknown=unknown,
+            start=self.started and self.health_known and self.market.cleared_epoch > 0,
             role=role, goal=self._goal(role), mission_complete=self.coverage.complete(),
             cleared_epoch=self.market.cleared_epoch, streaming_since=self._streaming_since, imposed=self.imposed,
         )

@@ -166,7 +166,8 @@ class ScmMesh(ScmBase):
             on, oe = self.report_offset
             pos = (pos[0] + on, pos[1] + oe, pos[2])
             lat, lon = ne_to_latlon(lat, lon, on, oe)
-        batt = -1 if tm.battery is None else int(round(100 * tm.battery))
+        charge, _ = self.charge(now)  # what its FSM decides on: the attested SoC, not the gauge (FHA F5)
+        batt = -1 if charge is None or not 0.0 <= charge <= 1.0 else int(round(100 * charge))
         h = self.health
         self._relay_attestation(now, fresh_only=False)
         self._send_claim(self.mesh.mav.swarm_agent_state_encode(

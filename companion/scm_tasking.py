@@ -50,7 +50,7 @@ class ScmTasking(ScmMesh):
             entries, work = self._resume()
             self._soc_bid = soc
             return Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission),
-                            entries, self._able(), soc, self.soc_required, work)
+                            entries, self._able(), soc, self.soc_required, work, self._soc_reserve_pct())
 
         if self.soc_required:
             self._charge_triggers(soc)
@@ -87,10 +87,14 @@ class ScmTasking(ScmMesh):
         for t in self.bundle:
             task = self.mission.tasks[t]
             task = replace(task, entry=entries.get(t, task.entry), work_m=work.get(t, task.work_m))
-            if not charge_allows(p, (pos[0], pos[1]), soc, task):
+            if not charge_allows(p, (pos[0], pos[1]), soc, task, self._soc_reserve_pct()):
                 self._soc_short_epoch = self.market.epoch
                 self.market.trigger(f"attested SoC {soc:.0f} % short for task {t}")
                 return
+
+    def _soc_reserve_pct(self) -> float:
+        """The bids' reserve: the charge at which the FSM turns home (BAT_CRIT_THR), one parameter for both."""
+        return 100.0 * self.config.fsm.bat_crit_thr
 
     # ------------------------------------------------------------------ mission
     def _resume(self, tasks: Iterable[int] | None = None) -> tuple[dict[int, tuple[float, float]], dict[int, float]]:

@@ -718,7 +718,7 @@ PLANNER_PARAMS: dict[str, tuple[float, float]] = {
     "W_D": (0.0, 1000.0), "LAMBDA_DEG": (0.0, 1e6), "W_WORK": (0.0, 1000.0),
     "AGENT_TIMEOUT_S": (0.1, 600.0), "RATE_HZ": (1.0, 250.0), "STATE_RATE_HZ": (0.1, 50.0),
     "RTB_BASE_ALT_M": (2.0, 500.0), "RTB_STEP_M": (1.0, 100.0), "RELAY_HOP_M": (10.0, 1e6),
-    "BATTERY_RETURN": (0.0, 1.0), "BATTERY_LAND": (0.0, 1.0), "CONTINGENCY_WAIT_S": (0.0, 3600.0),
+    "BAT_CRIT_THR": (0.0, 1.0), "BAT_EMERGEN_THR": (0.0, 1.0), "CONTINGENCY_WAIT_S": (0.0, 3600.0),
     "START_S": (0.0, DURATION_RANGE[1]), "ROSTER_GRACE_S": (0.0, 600.0),
 }  # fmt: skip
 # [params.fmu]: ranges of fmu_gateway.params.FmuParams (its own validate() only checks signs). Every field has

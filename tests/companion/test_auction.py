@@ -25,6 +25,7 @@ from companion.health import Health, Sigma
 from companion.mission import RELAY, SEARCH, MissionSpec, Task, build_mission
 
 P = AuctionParams(w_d=1.0, lambda_deg=50.0)
+R = 100.0 * FsmParams().bat_crit_thr  # the bid reserve: the charge the FSM turns home at (25 %)
 NOM = Health()
 DEG = Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)
 FAIL = Health(Sigma.FAILED, Sigma.NOMINAL, Sigma.NOMINAL)
@@ -49,33 +50,38 @@ def test_bids_go_only_as_far_as_the_attested_charge() -> None:
     tasks = {0: near, 1: far, 1000: RELAY_T}
     assert soc_needed(P, (0.0, 0.0), far) == pytest.approx(P.soc_per_m * 700.0)  # 21 %
     # 40 % attested: 15 % above the reserve carries 500 m, the near sector (150 m) and the relay, not the far one
-    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=40.0, soc_required=True)) == [0, 1000]
-    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=96.0, soc_required=True)) == [0, 1, 1000]
-    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=24.0, soc_required=True)) == []
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=40.0, soc_required=True, soc_reserve_pct=R)) == [0, 1000]
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=96.0, soc_required=True, soc_reserve_pct=R)) == [0, 1, 1000]
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=24.0, soc_required=True, soc_reserve_pct=R)) == []
     # the costs themselves stay Eq. 9-10: the charge decides what is bid, not what it costs
-    with_soc = bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=96.0, soc_required=True)
+    with_soc = bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_pct=96.0, soc_required=True, soc_reserve_pct=R)
     assert with_soc[0].costs == bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P)[0].costs
     # the sweep left counts, not the whole sector: 40 % carries the far sector's last 50 m from nearby
-    assert _bid_tasks(bids_for(0, 1, {1: far}, (560.0, 0.0), NOM, 0, P, soc_pct=40.0, soc_required=True,
+    assert _bid_tasks(bids_for(0, 1, {1: far}, (560.0, 0.0), NOM, 0, P, soc_pct=40.0, soc_required=True, soc_reserve_pct=R,
                                work_left={1: 50.0})) == [1]
-    assert _bid_tasks(bids_for(0, 1, {1: far}, (560.0, 0.0), NOM, 0, P, soc_pct=26.0, soc_required=True,
+    assert _bid_tasks(bids_for(0, 1, {1: far}, (560.0, 0.0), NOM, 0, P, soc_pct=26.0, soc_required=True, soc_reserve_pct=R,
                                work_left={1: 50.0})) == []
 
 
 def test_without_an_attested_charge_no_new_work_only_what_it_holds() -> None:
     tasks = {0: Task(0, SEARCH, (50.0, 0.0), 100.0), 1: Task(1, SEARCH, (60.0, 0.0), 100.0), 1000: RELAY_T}
-    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_required=True)) == []
+    assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P, soc_required=True, soc_reserve_pct=R)) == []
     held = {0: 0, 1: 2, 1000: 3}
-    assert _bid_tasks(bids_for(0, 2, tasks, (0.0, 0.0), NOM, 0, P, held=held, soc_required=True)) == [0]
+    assert _bid_tasks(bids_for(0, 2, tasks, (0.0, 0.0), NOM, 0, P, held=held, soc_required=True, soc_reserve_pct=R)) == [0]
     for bad in (math.nan, math.inf, -1.0, 101.0):  # an impossible charge allows nothing, held or not
-        assert not charge_allows(P, (0.0, 0.0), bad, tasks[0])
-        assert _bid_tasks(bids_for(0, 2, tasks, (0.0, 0.0), NOM, 0, P, held=held, soc_pct=bad, soc_required=True)) == []
+        assert not charge_allows(P, (0.0, 0.0), bad, tasks[0], R)
+        assert _bid_tasks(bids_for(0, 2, tasks, (0.0, 0.0), NOM, 0, P, held=held, soc_pct=bad, soc_required=True, soc_reserve_pct=R)) == []
     # coordination-only rigs (no FMU, no attestation) bid as before
     assert _bid_tasks(bids_for(0, 1, tasks, (0.0, 0.0), NOM, 0, P)) == [0, 1, 1000]
 
 
-def test_the_bid_reserve_is_the_charge_the_fsm_turns_home_at() -> None:
-    assert AuctionParams().soc_reserve_pct == pytest.approx(100.0 * FsmParams().battery_return)
+def test_the_bid_reserve_is_the_charge_the_fsm_turns_home_at_and_fails_closed_without_one() -> None:
+    task = Task(0, SEARCH, (50.0, 0.0), 100.0)  # 4.5 % of the pack
+    assert charge_allows(P, (0.0, 0.0), 30.0, task, 25.0) and not charge_allows(P, (0.0, 0.0), 30.0, task, 26.0)
+    for bad in (math.nan, -1.0, 101.0, math.inf):  # no usable reserve: nothing is allowed
+        assert not charge_allows(P, (0.0, 0.0), 90.0, task, bad)
+    # bids_for's default reserve (none given) allows no task to an agent that must keep one
+    assert _bid_tasks(bids_for(0, 1, {0: task}, (0.0, 0.0), NOM, 0, P, soc_pct=90.0, soc_required=True)) == []
 
 
 def _bid(agent: int, tasks: dict[int, Task], pos: tuple[float, float], health: Health = NOM) -> Bid:

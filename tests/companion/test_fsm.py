@@ -1,8 +1,9 @@
 """Agent FSM fault stories on a stepped clock (pure: inputs in, state + commands + setpoint out)."""
 
+import math
 from dataclasses import replace
 
-from companion.fsm import FsmInput, FsmParams, FsmState, Role, State, step
+from companion.fsm import SOC_GRACE_S, FsmInput, FsmParams, FsmState, Role, State, decision_charge, step
 from companion.health import Health, Sigma
 
 P = FsmParams(search_alt_m=20.0, rtb_base_alt_m=20.0, rtb_step_m=5.0)
@@ -114,6 +115,48 @@ def test_low_battery_returns_then_lands_during_rtb() -> None:
     st = flying_search()
     assert st.run(0.1, battery=0.2) == State.RETURN
     assert st.run(0.1, battery=0.05) == State.LAND
+
+
+def test_the_return_threshold_is_bat_crit_thr_and_the_landing_one_bat_emergen_thr() -> None:
+    p = FsmParams()
+    assert (p.bat_crit_thr, p.bat_emergen_thr) == (0.25, 0.10)
+    st = flying_search()
+    assert st.run(0.5, battery=0.26) == State.SEARCH
+    assert st.run(0.1, battery=0.25) == State.RETURN and st.s.reason == "battery 25%: RTB possible"
+    assert st.run(0.5, battery=0.11) == State.RETURN
+    assert st.run(0.1, battery=0.10) == State.LAND
+
+
+def test_an_unknown_or_unusable_charge_returns_and_never_lands_on_it() -> None:
+    for bad in (math.nan, -0.1, 1.5):
+        st = flying_search()
+        assert st.run(0.1, battery=bad) == State.RETURN and st.s.reason == "charge unusable: RTB possible"
+        assert st.run(0.5) == State.RETURN  # not a charge known to be low: it flies home
+    st = flying_search()
+    assert st.run(0.5, battery=None) == State.SEARCH  # none yet, within the grace: no decision
+    assert st.run(0.1, battery_unknown=True) == State.RETURN and st.s.reason == "charge unknown: RTB possible"
+    assert st.run(0.5) == State.RETURN
+
+
+def test_the_charge_decided_on_is_the_attested_one_then_the_lower_of_what_is_known() -> None:
+    g = SOC_GRACE_S
+    # a current attestation is the charge, whatever the gauge says (an F5 gauge stuck high or a low glitch)
+    assert decision_charge(10.0, 0.25, (10.0, 0.25), 0.38, 0.0) == (0.25, False)
+    assert decision_charge(10.0, 0.25, (10.0, 0.25), 0.05, 0.0) == (0.25, False)
+    # stale or unauthenticated (None): the last attested within the grace, then the lower of it and the gauge
+    assert decision_charge(10.0 + g, None, (10.0, 0.25), 0.38, 0.0) == (0.25, False)
+    assert decision_charge(10.0 + g, None, (10.0, 0.25), 0.20, 0.0) == (0.25, False)
+    assert decision_charge(10.1 + g, None, (10.0, 0.25), 0.38, 0.0) == (0.25, False)
+    assert decision_charge(10.1 + g, None, (10.0, 0.25), 0.20, 0.0) == (0.20, False)
+    assert decision_charge(10.1 + g, None, (10.0, 0.25), None, 0.0) == (0.25, False)
+    # never attested: nothing within the grace of the start, then the gauge, then unknown without one
+    assert decision_charge(g, None, None, 0.38, 0.0) == (None, False)
+    assert decision_charge(g + 0.1, None, None, 0.38, 0.0) == (0.38, False)
+    assert decision_charge(g + 0.1, None, None, None, 0.0) == (None, True)
+    # what is not a charge (NaN, outside 0..1) is not taken, attested or not
+    assert decision_charge(1.0, math.nan, None, 0.4, 0.0) == (None, False)
+    assert decision_charge(g + 0.1, 1.01, None, math.nan, 0.0) == (None, True)
+    assert decision_charge(g + 0.1, None, (0.0, math.nan), 0.3, 0.0) == (0.3, False)
 
 
 def test_prop_failed_during_return_lands_immediately() -> None:

@@ -50,7 +50,7 @@ def test_all_required_builtins_exist_and_load() -> None:
         assert sc.name == n
         assert 60 <= sc.duration_s <= 300  # modest, so lockstep runs finish quickly
         # geofence-wind: the wind is the hazard; the OD&CAS encounters: the re-taskings that set them up;
-        # odcas-mass-rtb: the companions' own return threshold ([params.planner] BATTERY_RETURN)
+        # odcas-mass-rtb: the companions' own return threshold ([params.planner] BAT_CRIT_THR)
         assert sc.faults or sc.retasks or n in ("geofence-wind", "odcas-mass-rtb"), f"{n} injects nothing"
         for f in sc.faults:
             assert f.kind in FAULT_KINDS and 0 <= f.agent < sc.agents.count and f.t_s < sc.duration_s
