@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from swarm_sitl.companion_lie import lie_offset, lie_victim, pending_lies, read_lie, write_lie
+from sitl_core.links import memory_pair
+from swarm_sitl.companion_lie import LieAir, lie_offset, lie_victim, pending_lies, read_lie, write_lie
 from swarm_sitl.scenario import FaultSpec
 
 
@@ -43,3 +44,19 @@ def test_offset_and_victim_as_the_scenario_format_says() -> None:
     assert lie_offset(FaultSpec(0.0, 0, "lying_position", 0, 20.0)) == (20.0, 0.0)  # north
     assert lie_victim(FaultSpec(0.0, 3, "lying_companion", 3), 4) == 2  # instance: A = 1
     assert lie_victim(FaultSpec(0.0, 3, "lying_companion", 0), 4) == 0  # 0: the next agent, around
+
+
+def test_the_lie_in_anothers_name_goes_out_on_the_liars_own_link_and_its_own_scm_hears_it_once() -> None:
+    """LieAir: what the SCM sends and what `speak()` sends both leave on the one link (the liar's radio; no
+    hub key, no second socket); the lie in another's name comes back once to the liar's own receive, as
+    lockstep's injected lie reaches the liar's node too; what the air brings in is passed through."""
+    radio, air_side = memory_pair()
+    air = LieAir(radio)
+    air.send(b"own")
+    speaker = air.speak()
+    speaker.send(b"as-Y")
+    assert air_side.recv() == [b"own", b"as-Y"] and speaker.recv() == []
+    air_side.send(b"from-peer")
+    assert air.recv() == [b"from-peer", b"as-Y"]
+    assert air.recv() == []
+    assert air.peer is air_side  # the wrapped link's own attributes
