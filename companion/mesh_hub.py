@@ -16,8 +16,19 @@ radio (its position, its node loss) to every other agent, Y included, and teache
 the stats; Y's route and position stay Y's). Every frame goes to every agent but the address that sent
 it. A hub without a swarm key learns from every frame (no protection: tests and hand-run experiments only).
 
+Route binding (trust boundary: every companion holds the swarm key, so a signature cannot tell agent Y's
+frames from a forger's that signs in Y's name with newer timestamps from a second socket on the host):
+the launcher, which starts every agent's vehicle, tells the hub over the control channel which
+addresses are agent S's radio (control "bind" below; swarm_sitl.realtime binds each vehicle's sockets
+before the companions speak, and again when a vehicle restarts or exits). Once any binding exists, or
+from the start with `--bound-routes` (as the launcher starts it: fail closed), the hub learns sysid S
+only from S's bound addresses; a frame in S's name from another agent's radio is `foreign` (above); a
+datagram from an address bound to nobody is no agent's radio and is dropped (`unbound` in the stats);
+an unbound sysid has no route. Without any binding and without `--bound-routes` the rules above alone
+hold (tests and hand-run hubs), and a restarted companion's newer signed frames take its route back.
+
     python -m companion.mesh_hub --port 14650 --swarm-key keys/swarm.key [--control-key keys/hub-control.key]
-        [--loss 0.1] [--range 1000]
+        [--bound-routes] [--loss 0.1] [--range 1000]
 
 Bounded: at most `MAX_QUEUE` frames wait for delivery (older ones are dropped and counted) and the
 loop ends after --duration seconds or on SIGTERM/SIGINT.
@@ -33,19 +44,26 @@ world with it:
   agent X's name does not divert X's traffic), X included, lossless and at once (as lockstep's
   `LockstepMesh.inject`, so both modes count the same refusals);
 - `{"op": "loss", "sysid": S, "p": P, "n": N}`: frames from and to mesh sysid S are also dropped with
-  probability P (a radio_loss fault on that agent; P = 0 clears it).
+  probability P (a radio_loss fault on that agent; P = 0 clears it);
+- `{"op": "bind", "sysid": S, "addrs": [[HOST, PORT], ...], "n": N}`: agent S's radio is at these
+  addresses (at most MAX_BIND_ADDRS; none: S has no radio), replacing S's last binding; an address
+  bound to S speaks for S only. The hub answers the sender `{"op": "bound", "sysid": S, "n": N}` under
+  the control key, so the launcher knows the binding holds before the companion speaks.
 Control datagrams without a key, with a bad tag or an old `n` are dropped and counted (`control_refused`);
-authentic ones whose body is not one of these two objects (an unknown op or field, a wrong type, `p`
-not a finite number in [0, 1], `sysid` not an integer 1..255, `n` not an integer) are dropped and counted
-as `control_rejected` in the stats. Nothing a datagram holds makes `poll` raise.
+authentic ones whose body is not one of these objects (an unknown op or field, a wrong type, `p`
+not a finite number in [0, 1], `sysid` not an integer 1..255, `n` not an integer, an address not
+[IPv4, 1..65535]) are dropped and counted as `control_rejected` in the stats. Nothing a datagram holds
+makes `poll` raise.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import heapq
 import hmac
+import ipaddress
 import json
 import math
 import signal
@@ -64,7 +82,10 @@ MAX_QUEUE = 20_000
 MAX_TAPS = 4
 CONTROL_MAGIC = b"SWHC1"  # a MAVLink frame starts with 0xFD or 0xFE, so this never is one
 TAG_LEN = 32
-CONTROL_FIELDS = {"tap": {"op", "n", "on"}, "loss": {"op", "n", "sysid", "p"}}  # allowed keys per op
+CONTROL_FIELDS = {"tap": {"op", "n", "on"}, "loss": {"op", "n", "sysid", "p"},
+                  "bind": {"op", "n", "sysid", "addrs"}}  # allowed keys per op
+MAX_BIND_ADDRS = 16  # one agent's radio: its vehicle process's few sockets
+Addr = tuple[str, int]
 
 
 def control_datagram(key: bytes, body: dict[str, Any]) -> bytes:
@@ -73,20 +94,42 @@ def control_datagram(key: bytes, body: dict[str, Any]) -> bytes:
     return CONTROL_MAGIC + hmac.new(key, payload, hashlib.sha256).digest() + payload
 
 
+def valid_control_tag(key: bytes, data: bytes) -> bool:
+    """Is `data` (CONTROL_MAGIC ‖ tag ‖ body) authenticated with `key`?"""
+    tag, payload = data[len(CONTROL_MAGIC):len(CONTROL_MAGIC) + TAG_LEN], data[len(CONTROL_MAGIC) + TAG_LEN:]
+    return hmac.compare_digest(tag, hmac.new(key, payload, hashlib.sha256).digest())
+
+
 def _is_int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+def _is_addr(v: Any) -> bool:
+    """[host, port]: an IPv4 address in dotted form and a port 1..65535."""
+    if not isinstance(v, list) or len(v) != 2 or not isinstance(v[0], str) or not _is_int(v[1]):
+        return False
+    try:
+        return isinstance(ipaddress.ip_address(v[0]), ipaddress.IPv4Address) and 1 <= v[1] <= 65535
+    except ValueError:
+        return False
+
+
 def valid_control_body(body: Any) -> bool:
-    """An authenticated control body is one of the two commands of the module doc, with sane values."""
+    """An authenticated control body is one of the three commands of the module doc, with sane values."""
     if not isinstance(body, dict) or not isinstance(body.get("op"), str) or body["op"] not in CONTROL_FIELDS:
         return False
     if not set(body) <= CONTROL_FIELDS[body["op"]] or not _is_int(body.get("n")) or body["n"] < 0:
         return False
     if body["op"] == "tap":
         return isinstance(body.get("on", True), bool)
-    p, sysid = body.get("p", 0.0), body.get("sysid")
-    if not _is_int(sysid) or not 1 <= sysid <= 255 or isinstance(p, bool) or not isinstance(p, int | float):
+    sysid = body.get("sysid")
+    if not _is_int(sysid) or not 1 <= sysid <= 255:
+        return False
+    if body["op"] == "bind":
+        addrs = body.get("addrs")
+        return isinstance(addrs, list) and len(addrs) <= MAX_BIND_ADDRS and all(map(_is_addr, addrs))
+    p = body.get("p", 0.0)
+    if isinstance(p, bool) or not isinstance(p, int | float):
         return False
     return math.isfinite(p) and 0.0 <= p <= 1.0
 
@@ -95,12 +138,13 @@ class MeshHub:
     def __init__(self, port: int, link_model: LinkModel, extra_loss: float = 0.0, seed: int = 1,
                  host: str = "127.0.0.1", clock: Callable[[], float] = time.monotonic,
                  control_key: bytes | None = None, swarm_key: bytes | None = None,
-                 signing_clock: Callable[[], float] | None = None) -> None:
+                 signing_clock: Callable[[], float] | None = None, bound_routes: bool = False) -> None:
         """`swarm_key`: learn routes and positions only from frames signed with it (module doc).
         `signing_clock`: the agents' signing time (Unix seconds) if the caller has it; the hub then also
-        refuses to learn from frames too far ahead of it or a minute behind (MavEndpoint's checks)."""
+        refuses to learn from frames too far ahead of it or a minute behind (MavEndpoint's checks).
+        `bound_routes`: routes come from the launcher's bindings only, from the start (fail closed)."""
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # No SO_REUSEADDR: with it, any local process could bind this port too and take every frame sent here.
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.link_model = link_model
@@ -110,25 +154,32 @@ class MeshHub:
         self.dialect = load_dialect()
         self._parser: Any = self.dialect.MAVLink(None)
         self._parser.robust_parsing = True
-        self.addr_of: dict[int, tuple[str, int]] = {}  # mesh sysid -> address
-        self.sysid_at: dict[tuple[str, int], int] = {}  # address -> the one sysid it speaks for (its radio's)
+        self.addr_of: dict[int, Addr] = {}  # mesh sysid -> address
+        self.sysid_at: dict[Addr, int] = {}  # address -> the one sysid it speaks for (its radio's)
+        self.bound: dict[int, frozenset[Addr]] = {}  # mesh sysid -> its radio's addresses (control "bind")
+        self.bound_routes = bound_routes
         self.pos: dict[int, tuple[float, float, float]] = {}
         self._queue: list[tuple[float, int, tuple[str, int], bytes]] = []
         self._last_due: dict[tuple[int | None, int], float] = {}  # (src, dst) -> last delivery time
         self._seq = 0
         self.stats = {"received": 0, "forwarded": 0, "dropped": 0, "overflow": 0, "unverified": 0, "foreign": 0,
-                      "control_rejected": 0, "node_loss_dropped": 0}  # node_loss_dropped: part of dropped
+                      "unbound": 0, "control_rejected": 0, "node_loss_dropped": 0}  # node_loss_dropped: part of dropped
         self.verifier = SigningVerifier(swarm_key, signing_clock) if swarm_key is not None else None
         self._newest: dict[int, int] = {}  # mesh sysid -> newest verified signing timestamp
         self.control_key = control_key
         self.taps: list[tuple[str, int]] = []
         self.node_loss: dict[int, float] = {}  # mesh sysid -> extra loss both ways (control "loss")
         self._control_n = -1
-        self.control_stats = {"control": 0, "control_refused": 0, "injected": 0, "tapped": 0}
+        self.control_stats = {"control": 0, "control_refused": 0, "injected": 0, "tapped": 0, "bind": 0}
 
     @property
     def port(self) -> int:
         return int(self.sock.getsockname()[1])
+
+    @property
+    def binding(self) -> bool:
+        """Routes only from the launcher's bindings: asked for at start, or once any binding exists."""
+        return self.bound_routes or bool(self.bound)
 
     def _learn(self, data: bytes, addr: tuple[str, int], learn: bool = True) -> int | None:
         try:
@@ -144,10 +195,11 @@ class MeshHub:
             if not learn or not self._trusted(m, addr):
                 continue
             old = self.addr_of.get(sysid)
-            if old is not None and old != addr:
-                self.sysid_at.pop(old, None)  # the agent moved (a restart): its old address speaks for nobody
+            if not self.binding:  # no launcher bindings: the address a sysid last spoke from is its radio
+                if old is not None and old != addr:
+                    self.sysid_at.pop(old, None)  # the agent moved (a restart): its old address speaks for nobody
+                self.sysid_at[addr] = sysid
             self.addr_of[sysid] = addr
-            self.sysid_at[addr] = sysid
             xyz = (float(m.x), float(m.y), float(m.z)) if m.get_type() == "SWARM_AGENT_STATE" else None
             if xyz is not None and all(map(math.isfinite, xyz)):
                 self.pos[sysid] = xyz
@@ -156,7 +208,7 @@ class MeshHub:
     def _trusted(self, m: Any, addr: tuple[str, int]) -> bool:
         """May frame `m`, heard from `addr`, teach the hub its sender's address and position?"""
         sysid = m.get_srcSystem()
-        if self.sysid_at.get(addr, sysid) != sysid:
+        if self.sysid_at.get(addr, sysid) != sysid or (self.binding and addr not in self.bound.get(sysid, ())):
             self.stats["foreign"] += 1  # an agent's radio in another's name: relayed, teaches nothing
             return False
         if self.verifier is None:
@@ -174,13 +226,11 @@ class MeshHub:
         return True
 
     def _control(self, data: bytes, addr: tuple[str, int]) -> None:
-        tag, payload = data[len(CONTROL_MAGIC):len(CONTROL_MAGIC) + TAG_LEN], data[len(CONTROL_MAGIC) + TAG_LEN:]
-        if self.control_key is None or not hmac.compare_digest(
-                tag, hmac.new(self.control_key, payload, hashlib.sha256).digest()):
+        if self.control_key is None or not valid_control_tag(self.control_key, data):
             self.control_stats["control_refused"] += 1
             return
         try:
-            body = json.loads(payload)
+            body = json.loads(data[len(CONTROL_MAGIC) + TAG_LEN:])
         except (ValueError, RecursionError):  # not JSON (or not UTF-8, a ValueError too), or absurdly nested
             body = None
         if not valid_control_body(body):
@@ -191,7 +241,12 @@ class MeshHub:
             return
         self._control_n = body["n"]
         self.control_stats["control"] += 1
-        if body["op"] == "tap":
+        if body["op"] == "bind":
+            self._bind(int(body["sysid"]), frozenset((str(h), int(p)) for h, p in body["addrs"]))
+            with contextlib.suppress(OSError):  # the launcher waits for this before its companion speaks
+                self.sock.sendto(control_datagram(self.control_key, {"op": "bound", "sysid": body["sysid"],
+                                                                     "n": body["n"]}), addr)
+        elif body["op"] == "tap":
             if addr in self.taps:
                 self.taps.remove(addr)
             if body.get("on", True):
@@ -202,6 +257,23 @@ class MeshHub:
                 self.node_loss[int(body["sysid"])] = p
             else:
                 self.node_loss.pop(int(body["sysid"]), None)
+
+    def _bind(self, sysid: int, addrs: frozenset[Addr]) -> None:
+        """Agent `sysid`'s radio is at `addrs` from now on (none: it has no radio, e.g. its vehicle exited):
+        the hub learns `sysid` from nothing else, and those addresses speak for `sysid` only."""
+        self.control_stats["bind"] += 1
+        for a in self.bound.pop(sysid, frozenset()):
+            self.sysid_at.pop(a, None)
+        if self.addr_of.get(sysid) not in addrs:  # the route waits for the first verified frame from the new radio
+            self.addr_of.pop(sysid, None)
+        for a in addrs:
+            other = self.sysid_at.get(a)
+            if other is not None and other != sysid:  # the address was another agent's (a port reused): no longer
+                self.bound[other] = self.bound.get(other, frozenset()) - {a}
+                if self.addr_of.get(other) == a:
+                    self.addr_of.pop(other)
+            self.sysid_at[a] = sysid
+        self.bound[sysid] = addrs
 
     def poll(self) -> None:
         now = self.clock()
@@ -218,6 +290,9 @@ class MeshHub:
                 continue
             self.stats["received"] += 1
             injected = addr in self.taps
+            if not injected and self.binding and addr not in self.sysid_at:
+                self.stats["unbound"] += 1  # no agent's radio is there (a second socket on the host): dropped
+                continue
             claimed = self._learn(data, addr, learn=not injected)
             src = self.sysid_at.get(addr, claimed)  # the radio that sent it (an unknown one: whom it names)
             if injected:
@@ -303,15 +378,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--control-key", help="the launcher's hub-control key file (keys/hub-control.key): accept "
                     "control datagrams authenticated with it; without it every control datagram is refused")
     ap.add_argument("--swarm-key", help="swarm key file: learn routes only from frames signed with it")
+    ap.add_argument("--bound-routes", action="store_true", help="learn each sysid only from the addresses the "
+                    "launcher binds it to (control \"bind\"); before its binding a sysid has no route (fail closed)")
     a = ap.parse_args(argv)
     key = load_key(a.control_key) if a.control_key else None
     swarm_key = load_key(a.swarm_key) if a.swarm_key else None
     if key is not None and key == swarm_key:  # fail closed: every companion holds the swarm key
         raise SystemExit("mesh hub: --control-key is the swarm key; every companion holds it (use keys/hub-control.key)")
-    hub = MeshHub(a.port, radio_link_model(a.delay, a.range), a.loss, a.seed, control_key=key, swarm_key=swarm_key)
+    if a.bound_routes and key is None:  # nobody could ever bind a route: a hub that relays nothing
+        raise SystemExit("mesh hub: --bound-routes needs --control-key (the launcher binds the routes over it)")
+    hub = MeshHub(a.port, radio_link_model(a.delay, a.range), a.loss, a.seed, control_key=key, swarm_key=swarm_key,
+                  bound_routes=a.bound_routes)
     print(f"mesh hub on 127.0.0.1:{hub.port}, loss {a.loss:.0%}, range {a.range:g} m, "
-          + ("learning only from signed frames" if swarm_key else "no swarm key: learning from every frame"),
-          flush=True)
+          + ("learning only from signed frames" if swarm_key else "no swarm key: learning from every frame")
+          + (", routes only as the launcher binds them" if a.bound_routes else ""), flush=True)
     try:
         hub.run(a.duration)
     finally:

@@ -4,6 +4,7 @@ which only its own control key authenticates. Real UDP sockets on 127.0.0.1, fre
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -18,7 +19,7 @@ import pytest
 
 from companion.dialect import load_dialect
 from companion.mesh import open_mesh_link
-from companion.mesh_hub import CONTROL_MAGIC, MeshHub, control_datagram, main
+from companion.mesh_hub import CONTROL_MAGIC, MeshHub, control_datagram, main, valid_control_tag
 from sitl_core.links import memory_pair
 from sitl_core.mav import MavEndpoint
 
@@ -233,6 +234,131 @@ def test_an_agent_lying_in_anothers_name_is_heard_from_its_own_radio_and_steals_
         net.close()
 
 
+class Launcher:
+    """The launcher's control socket at the hub: binds agent i's radio and waits for the hub's answer."""
+
+    def __init__(self, net: Net) -> None:
+        self.net = net
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.n = 0
+
+    def bind(self, sysid: int, addrs: list[tuple[str, int]]) -> None:
+        self.n += 1
+        self.sock.sendto(control_datagram(self.net.control_key, {"op": "bind", "sysid": sysid, "n": self.n,
+                                                                 "addrs": [list(a) for a in addrs]}),
+                         ("127.0.0.1", self.net.hub.port))
+        answers: list[bytes] = []
+
+        def answered() -> bool:
+            with contextlib.suppress(BlockingIOError):
+                answers.append(self.sock.recvfrom(65535)[0])
+            return bool(answers)
+
+        assert self.net.pump(answered)
+        body = json.loads(answers[0][len(CONTROL_MAGIC) + 32:])
+        assert valid_control_tag(self.net.control_key, answers[0])
+        assert body == {"op": "bound", "sysid": sysid, "n": self.n}
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_bound_routes_a_forger_signed_with_the_swarm_key_moves_no_route_and_hears_nothing() -> None:
+    """The launcher binds agents 1 and 2 to their radios; a third socket holding the swarm key sends frames
+    in 2's name with newer timestamps (today's rule would let it take 2's route as a restarted companion).
+    The hub drops them (`unbound`), 2 still hears what 1 sends, the forger nothing; a rebind (2 restarted
+    on a new address) moves the route, and only then."""
+    net = Net(control=True, bound_routes=True)
+    launcher = Launcher(net)
+    try:
+        for i in range(2):
+            launcher.bind(i + 1, [net.addr(i)])
+        net.announce()
+        forger = MavEndpoint(_SocketLink(net.attacker, net.hub.port), 2, COMP, dialect=D, key=net.key, link_id=77,
+                             clock=lambda: time.time() + 1)
+        received, forwarded = net.hub.stats["received"], net.hub.stats["forwarded"]
+        forger.send(state(forger, FAR))
+        for k in range(10):
+            forger.send(report(forger, 500 + k))
+        assert net.received(received + 11)
+        assert net.hub.stats["unbound"] == 11 and net.hub.stats["forwarded"] == forwarded
+        assert net.hub.addr_of[2] == net.addr(1) and net.hub.pos[2] == (100.0, 0.0, -20.0)
+        assert send_ten(net) == 10
+        assert net.attacker_heard() == 0
+        assert not [m for m in net.got[0] if m.get_type() == "SWARM_TARGET_REPORT" and m.time_ms >= 500]
+        # Agent 2 restarts on a new address: its newer frames alone do not move the route ...
+        net.links[1].close()
+        net.links[1] = open_mesh_link(f"hub://127.0.0.1:{net.hub.port}")
+        net.eps[1] = MavEndpoint(net.links[1], 2, COMP, dialect=D, key=net.key, clock=time.time)
+        net.eps[1].send(state(net.eps[1], 200.0))
+        assert net.pump(lambda: net.hub.stats["unbound"] == 12)
+        assert net.hub.addr_of[2] != net.addr(1) and net.hub.pos[2] == (100.0, 0.0, -20.0)
+        # ... the launcher's rebind does: the old address speaks for nobody, the new one is 2's.
+        launcher.bind(2, [net.addr(1)])
+        assert 2 not in net.hub.addr_of  # until 2's new radio speaks
+        net.eps[1].send(state(net.eps[1], 200.0))
+        assert net.pump(lambda: net.hub.addr_of.get(2) == net.addr(1))
+        assert net.hub.pos[2] == (200.0, 0.0, -20.0)
+        assert send_ten(net) == 10
+        assert net.hub.control_stats["bind"] == 3
+    finally:
+        launcher.close()
+        net.close()
+
+
+def test_bound_routes_an_agents_radio_in_anothers_name_is_foreign_and_an_unbound_sysid_has_no_route() -> None:
+    """With bindings, agent 1's own radio speaking as 2 is 1's transmission (`foreign`, as without them);
+    an agent bound to nothing (its vehicle exited) has no route and its old address no voice."""
+    net = Net(control=True, bound_routes=True)
+    launcher = Launcher(net)
+    try:
+        for i in range(2):
+            launcher.bind(i + 1, [net.addr(i)])
+        net.announce()
+        liar = MavEndpoint(net.links[0], 2, COMP, dialect=D, key=net.key, link_id=101, clock=lambda: time.time() + 1)
+        liar.send(state(liar, FAR))
+        assert net.pump(lambda: net.hub.stats["foreign"] == 1)
+        assert net.hub.addr_of[2] == net.addr(1) and net.hub.pos[2] == (100.0, 0.0, -20.0)
+        launcher.bind(2, [])
+        assert net.hub.addr_of == {1: net.addr(0)} and net.hub.bound[2] == frozenset()
+        net.eps[1].send(state(net.eps[1], 300.0))
+        assert net.pump(lambda: net.hub.stats["unbound"] == 1)
+        assert send_ten(net, frm=1, to=0) == 0 and 2 not in net.hub.addr_of
+    finally:
+        launcher.close()
+        net.close()
+
+
+def test_before_its_binding_a_bound_routes_hub_learns_nothing() -> None:
+    """Fail closed: a hub started with --bound-routes learns no route before the launcher binds one."""
+    net = Net(control=True, bound_routes=True)
+    try:
+        for ep in net.eps:
+            ep.send(state(ep, 0.0))
+        assert net.pump(lambda: net.hub.stats["unbound"] == 2)
+        assert net.hub.addr_of == {} and net.hub.stats["forwarded"] == 0
+    finally:
+        net.close()
+
+
+class _SocketLink:
+    """A Link sending from a plain socket straight to the hub (a second socket on the host)."""
+
+    def __init__(self, sock: socket.socket, hub_port: int) -> None:
+        self.sock, self.hub = sock, ("127.0.0.1", hub_port)
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, self.hub)
+
+    def recv(self) -> list[bytes]:
+        return []
+
+    def close(self) -> None:
+        pass
+
+
 def test_with_the_agents_clock_a_frame_far_ahead_teaches_nothing() -> None:
     net = Net(signing_clock=time.time)
     try:
@@ -271,6 +397,16 @@ MALFORMED = [
         {"op": "loss", "sysid": 2, "p": 0.5, "n": -1},
         {"op": "loss", "sysid": 2, "p": 0.5, "n": 5, "extra": 1},
         {"op": "tap", "on": "yes", "n": 5},
+        {"op": "bind", "sysid": 2, "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": "127.0.0.1:9", "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": [["127.0.0.1", 0]], "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": [["127.0.0.1", 70000]], "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": [["localhost", 9]], "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": [["::1", 9]], "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": [["127.0.0.1", 9, 1]], "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": [["127.0.0.1", True]], "n": 5},
+        {"op": "bind", "sysid": 2, "addrs": [["127.0.0.1", p] for p in range(1, 18)], "n": 5},
+        {"op": "bind", "sysid": 0, "addrs": [], "n": 5},
         {"op": "reboot", "n": 5},
         {"op": ["tap"], "n": 5},
         {"n": 5},
