@@ -34,6 +34,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import SwarmConfig
 from companion.mission import build_mission
 from sim_bridge.api import VehicleState
+from sitl_core import keys as keystore
 from sitl_core.clock import START_FILE_ENV
 from sitl_core.keys import KeyMaterialError, key_name
 from sitl_core.smi_bus import DEFAULT_GROUP
@@ -48,6 +49,7 @@ from swarm_sitl.executor import (
     vehicle_security,
 )
 from swarm_sitl.gcs_relay import GcsRelay, Telemetry
+from swarm_sitl.hub_routes import RouteBinder
 from swarm_sitl.metrics import SafetyWatch
 from swarm_sitl.rt_attacks import ATTACKS, TAP_KINDS, RtAttacker
 from swarm_sitl.runfolder import EventLog, Recorder, RunFolder, write_summary
@@ -58,6 +60,7 @@ from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
 
 PORT_OFFSET_ENV = "SWARM_SITL_PORT_OFFSET"  # shifts EVERY port (also 14550/14540+i): runs beside a live swarm
 READY_TIMEOUT_S = 90.0  # how long the start barrier waits for every process to finish setting up
+ROUTE_BIND_TIMEOUT_S = 5.0  # then how long for the hub to confirm every vehicle's radio (swarm_sitl.hub_routes)
 GCS_PORT, API_PORT_BASE = 14550, 14540  # PX4 SITL conventions
 INTERNAL_BASE, PORTS_PER_AGENT, HUB_PORT = 15500, 10, 15490  # clear of 14540-14559, 14560+, 18570, 4560
 MAX_AGENTS = 10  # API port 14540+10 would be the GCS port
@@ -222,11 +225,13 @@ def lie_control(run_dir: Path, i: int) -> Path:
 def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: Path) -> ProcSpec:
     # --control-key: the launcher's own hub-control key (no companion holds it): the launcher taps the hub and
     # sets per-node loss for the scenario's attacks and radio_loss; --swarm-key: the hub learns routes and
-    # positions only from frames that verify under it (every companion holds it: it commands nothing).
+    # positions only from frames that verify under it (every companion holds it: it commands nothing);
+    # --bound-routes: and each agent's only from its vehicle's radio, as the launcher binds it (swarm_sitl.hub_routes).
     argv = python_module("companion.mesh_hub", "--port", str(ports.hub), "--loss", f"{sc.mesh.loss:g}",
                          "--range", f"{sc.mesh.range_m:g}", "--delay", f"{sc.mesh.delay_s / speed:g}",
                          "--seed", str(sc.seed + 7919), "--duration", str(sc.duration_s / speed + 60.0),
-                         "--control-key", str(keys / key_name("hub-control")), "--swarm-key", str(keys / key_name("swarm")))
+                         "--control-key", str(keys / key_name("hub-control")), "--swarm-key", str(keys / key_name("swarm")),
+                         "--bound-routes")
     return ProcSpec("mesh_hub", argv, folder.path / "logs" / "mesh_hub.log")
 
 
@@ -315,6 +320,7 @@ class RealtimeRun:
         self.started = False
         self.attacker: RtAttacker | None = None  # set by start() when the scenario has attacks or radio_loss
         self.feed: SensorFeed | None = None  # set by start() when the scenario flies the reactive layer
+        self.routes: RouteBinder | None = None  # set by start(): each agent's radio bound at the hub
 
     def _make_relay(self) -> GcsRelay:
         """The vehicles' GCS links land here (127.0.0.1, a port each); the GCS listens on ports.gcs."""
@@ -353,6 +359,12 @@ class RealtimeRun:
             if all(p.popen.pid in ready or p.popen.poll() is not None for p in paced):
                 break
             self.relay.poll(0.05)
+        if not self.vehicles_only:  # every vehicle's radio bound at the hub before its companion speaks
+            self.routes = self._route_binder()
+            bind_deadline = time.monotonic() + ROUTE_BIND_TIMEOUT_S
+            while not self.routes.all_bound() and time.monotonic() < bind_deadline and not self.stop_requested:
+                self.routes.step()
+                self.relay.poll(0.02)
         self.epoch_unix = time.time() + 0.2
         tmp = start_file.with_suffix(".tmp")
         tmp.write_text(f"{self.epoch_unix:.6f}")
@@ -375,6 +387,22 @@ class RealtimeRun:
                           lambda: self.epoch_unix + self.now(), np.random.default_rng(self.sc.seed + 104729),
                           SwarmConfig.from_scenario(self.sc),
                           on_end=lambda f, n: self._emit(f.agent, "attack_end", kind=f.kind, sent=n))
+
+    def _route_binder(self) -> RouteBinder:
+        p = self.ports
+
+        def vehicle_pid(i: int) -> int | None:
+            proc = self.sup.procs.get(f"{agent_id(i)}.vehicle")
+            return proc.popen.pid if proc is not None and proc.popen.poll() is None else None
+
+        def fixed(i: int) -> list[int]:
+            return [p.gcs, p.hub, p.api(i), p.relay(i), p.fmu_ap(i), p.gw_scm(i), p.radio(i), p.smi(i), p.sensor(i)]
+
+        def bound(i: int, addrs: list[tuple[str, int]], acked: bool) -> None:
+            self._emit(i, "hub_route", addrs=[f"{h}:{port}" for h, port in addrs], acked=acked)
+
+        return RouteBinder(p.hub, keystore.load(self.keys, "hub-control"), self.n, vehicle_pid, fixed,
+                           SwarmConfig.mesh_sysid, bound)
 
     def endpoints_text(self) -> str:
         p = self.ports
@@ -411,6 +439,8 @@ class RealtimeRun:
             return
         self.executor.step(now)
         self.injections.step(now)
+        if self.routes is not None:  # a vehicle that exits is bound to nothing, one started again anew
+            self.routes.step()
         for i, tm in enumerate(self.relay.telemetry):
             enable = tm.heard_wall is not None and not tm.failure_injection_enabled
             if enable and self._enable_tries[i] < self.failure_enable_tries:
@@ -567,6 +597,8 @@ class RealtimeRun:
     def stop(self) -> None:
         if self.attacker is not None:
             self.attacker.close()
+        if self.routes is not None:
+            self.routes.close()
         self.sup.stop_all(timeout_s=8.0)
         self._tail_events()
         if self.feed is not None:  # what each sensor did, with the age of the truth it scanned (docs/swarm.md)

@@ -125,80 +125,184 @@ def test_hub_control_needs_the_launchers_key_and_a_fresh_counter(rig: Rig) -> No
     assert rig.hub.stats["forwarded"] == forwarded  # control datagrams are never relayed
 
 
-def test_no_key_a_companion_holds_commands_the_launchers_hub(tmp_path: Path) -> None:
-    """The hub process exactly as `swarm-sitl run` starts it (realtime.hub_spec, on a free port): a control
-    datagram signed with any key but the launcher's hub-control key (the swarm key every companion holds,
-    each part's own keys, the public keys) is refused and counted (`control_refused`); the hub keeps
-    relaying, the loss is unchanged and no tap is opened. The launcher's key still commands it."""
-    import signal
-    import socket
-    import subprocess
+class HubProcess:
+    """The hub process exactly as `swarm-sitl run` starts it (realtime.hub_spec, on a free port, with
+    --bound-routes), agents A and B on hub links bound by the launcher's control socket as the launcher
+    binds its vehicles' radios (swarm_sitl.hub_routes), and a second socket on the host (the attacker)."""
 
-    from swarm_sitl.realtime import Ports, hub_spec
-    from swarm_sitl.runfolder import RunFolder
+    def __init__(self, tmp_path: Path) -> None:
+        import socket
+        import subprocess
 
-    keys = tmp_path / "keys"
-    keystore.generate_keys(keys, 2)
-    sc = load_scenario("mesh-attacks")  # no extra mesh loss
-    argv = hub_spec(sc, RunFolder.create(tmp_path / "run", sc.name), Ports(0), 1.0, keys).argv
-    argv[argv.index("--port") + 1], argv[argv.index("--duration") + 1] = "0", "120"
-    hub = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    links: list[Any] = []
-    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # any process on the host can send to the hub
-    attacker.bind(("127.0.0.1", 0))
-    attacker.setblocking(False)
-    try:
-        first = hub.stdout.readline() if hub.stdout is not None else ""
+        from swarm_sitl.realtime import Ports, hub_spec
+        from swarm_sitl.runfolder import RunFolder
+
+        self.keys = tmp_path / "keys"
+        keystore.generate_keys(self.keys, 2)
+        sc = load_scenario("mesh-attacks")  # no extra mesh loss
+        argv = hub_spec(sc, RunFolder.create(tmp_path / "run", sc.name), Ports(0), 1.0, self.keys).argv
+        assert "--bound-routes" in argv
+        argv[argv.index("--port") + 1], argv[argv.index("--duration") + 1] = "0", "120"
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     start_new_session=True)
+        self.links: list[Any] = []
+        self.sockets = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+        self.attacker, self.launcher = self.sockets  # any process on the host can send to the hub
+        for sk in self.sockets:
+            sk.bind(("127.0.0.1", 0))
+            sk.setblocking(False)
+        self.out = ""
+        first = self.proc.stdout.readline() if self.proc.stdout is not None else ""
         assert first.startswith("mesh hub on 127.0.0.1:"), first
-        port = int(first.split(":")[1].split(",")[0])
-        swarm = keystore.load(keys, "swarm")
-        links = [open_mesh_link(f"hub://127.0.0.1:{port}") for _ in range(2)]
-        eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=swarm, clock=time.time) for i, lk in enumerate(links)]
-        got: list[Any] = []
+        assert "routes only as the launcher binds them" in first
+        self.port = int(first.split(":")[1].split(",")[0])
+        self.swarm = keystore.load(self.keys, "swarm")
+        self.control = keystore.load(self.keys, "hub-control")
+        self.links = [open_mesh_link(f"hub://127.0.0.1:{self.port}") for _ in range(2)]
+        self.eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=self.swarm, clock=time.time)
+                    for i, lk in enumerate(self.links)]
+        self.got: list[list[Any]] = [[], []]
 
-        def a_to_b(base: int) -> int:
-            """A sends 10 reports; how many B hears (bounded wait, then a quiet spell for stragglers)."""
-            for k in range(10):
-                eps[0].send(eps[0].mav.swarm_target_report_encode(base + k, 1.0, 2.0, 0.5, 9, 0))
-            for quiet in range(400):
-                time.sleep(0.005)
-                got.extend(m for m in eps[1].recv() if m.get_type() == "SWARM_TARGET_REPORT" and m.time_ms >= base)
-                eps[0].recv()
-                if len([m for m in got if base <= m.time_ms < base + 10]) == 10 and quiet > 40:
-                    break
-            return len([m for m in got if base <= m.time_ms < base + 10])
+    def send_to_hub(self, sock: Any, data: bytes) -> None:
+        sock.sendto(data, ("127.0.0.1", self.port))
 
-        for _ in range(20):  # both announce themselves until the hub relays between them
-            eps[1].send(eps[1].mav.swarm_target_report_encode(0, 0.0, 0.0, 0.1, 1, 1))
-            if a_to_b(100) == 10:
+    def bind(self, sysid: int, lk: Any) -> None:
+        """The launcher binds `sysid` to link `lk`'s address and waits for the hub's answer."""
+        n = time.time_ns()
+        body = {"op": "bind", "sysid": sysid, "addrs": [["127.0.0.1", lk.local_port]], "n": n}
+        for _ in range(200):
+            self.send_to_hub(self.launcher, control_datagram(self.control, body))
+            time.sleep(0.01)
+            try:
+                answer = self.launcher.recvfrom(65535)[0]
+            except BlockingIOError:
+                continue
+            assert json.loads(answer[len(CONTROL_MAGIC) + 32:]) == {"op": "bound", "sysid": sysid, "n": n}
+            return
+        raise AssertionError("the hub never answered the binding")
+
+    def a_to_b(self, base: int) -> int:
+        """A sends 10 reports; how many B hears (bounded wait, then a quiet spell for stragglers)."""
+        for k in range(10):
+            self.eps[0].send(self.eps[0].mav.swarm_target_report_encode(base + k, 1.0, 2.0, 0.5, 9, 0))
+        for quiet in range(400):
+            time.sleep(0.005)
+            self.got[1].extend(m for m in self.eps[1].recv() if m.get_type() == "SWARM_TARGET_REPORT")
+            self.eps[0].recv()
+            if self.heard(base) == 10 and quiet > 40:
                 break
-        assert a_to_b(1000) == 10
-        held = [(kind, agent) for kind, k in keystore.KINDS.items() if kind not in keystore.LAUNCHER_KINDS
-                for agent in ((None,) if not k.per_agent else (0, 1))]
-        assert ("swarm", None) in held and ("hub-control", None) not in held
-        for kind, agent in held:
-            key = keystore.load(keys, kind, agent)
-            for body in ({"op": "loss", "sysid": 2, "p": 1.0}, {"op": "tap", "on": True}):
-                attacker.sendto(control_datagram(key, {**body, "n": time.time_ns()}), ("127.0.0.1", port))
-        assert a_to_b(2000) == 10  # the loss is unchanged
-        with pytest.raises(BlockingIOError):  # and the attacker is no tap: it got no copy of A's frames
-            attacker.recvfrom(65535)
-        assert hub.poll() is None  # the hub is still running
-        control = keystore.load(keys, "hub-control")
-        attacker.sendto(control_datagram(control, {"op": "loss", "sysid": 2, "p": 1.0, "n": time.time_ns()}),
-                             ("127.0.0.1", port))
-        assert a_to_b(3000) == 0  # the launcher's key commands it
-    finally:
-        if hub.poll() is None:
-            os.kill(hub.pid, signal.SIGTERM)
-        out, _ = hub.communicate(timeout=20)
-        attacker.close()
-        for lk in links:
-            lk.close()
-    last = next(line for line in reversed(out.splitlines()) if line.startswith("mesh hub stopped:"))
-    stats = eval(last.split(" control ", 1)[1])  # noqa: S307 - the hub's own dict repr
-    assert stats["control_refused"] == 2 * len(held) and stats["control"] == 1 and stats["tapped"] == 0, last
-    assert hub.returncode == 0
+        return self.heard(base)
+
+    def heard(self, base: int) -> int:
+        return len([m for m in self.got[1] if base <= m.time_ms < base + 10])
+
+    def announce(self, base: int = 100) -> None:
+        for k in range(20):  # B announces itself until the hub relays A's frames to it
+            self.eps[1].send(self.eps[1].mav.swarm_target_report_encode(0, 0.0, 0.0, 0.1, 1, 1))
+            if self.a_to_b(base + 10 * k) == 10:
+                return
+        raise AssertionError("A's frames never reached B")
+
+    def stop(self) -> tuple[dict[str, int], dict[str, int]]:
+        """Stop the hub; its final (stats, control stats)."""
+        import signal
+
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGTERM)
+        self.out, _ = self.proc.communicate(timeout=20)
+        last = next(line for line in reversed(self.out.splitlines()) if line.startswith("mesh hub stopped:"))
+        stats, control = last.removeprefix("mesh hub stopped: ").split(" control ", 1)
+        return eval(stats), eval(control)  # noqa: S307 - the hub's own dict reprs
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.stop()
+        for x in (*self.sockets, *self.links):
+            x.close()
+
+
+@pytest.fixture
+def hub_process(tmp_path: Path) -> Any:
+    h = HubProcess(tmp_path)
+    yield h
+    h.close()
+
+
+def test_no_key_a_companion_holds_commands_the_launchers_hub(hub_process: HubProcess) -> None:
+    """A control datagram signed with any key but the launcher's hub-control key (the swarm key every
+    companion holds, each part's own keys, the public keys) is refused and counted (`control_refused`);
+    the hub keeps relaying, the loss is unchanged, no tap is opened and no route bound. The launcher's
+    key still commands it."""
+    h = hub_process
+    for i in range(2):
+        h.bind(i + 1, h.links[i])
+    h.announce()
+    assert h.a_to_b(1000) == 10
+    held = [(kind, agent) for kind, k in keystore.KINDS.items() if kind not in keystore.LAUNCHER_KINDS
+            for agent in ((None,) if not k.per_agent else (0, 1))]
+    assert ("swarm", None) in held and ("hub-control", None) not in held
+    for kind, agent in held:
+        key = keystore.load(h.keys, kind, agent)
+        for body in ({"op": "loss", "sysid": 2, "p": 1.0}, {"op": "tap", "on": True},
+                     {"op": "bind", "sysid": 2, "addrs": [["127.0.0.1", h.attacker.getsockname()[1]]]}):
+            h.send_to_hub(h.attacker, control_datagram(key, {**body, "n": time.time_ns()}))
+    assert h.a_to_b(2000) == 10  # the loss and B's route are unchanged
+    with pytest.raises(BlockingIOError):  # and the attacker is no tap: it got no copy of A's frames
+        h.attacker.recvfrom(65535)
+    assert h.proc.poll() is None  # the hub is still running
+    h.send_to_hub(h.attacker, control_datagram(h.control, {"op": "loss", "sysid": 2, "p": 1.0, "n": time.time_ns()}))
+    assert h.a_to_b(3000) == 0  # the launcher's key commands it
+    stats, control = h.stop()
+    assert control["control_refused"] == 3 * len(held) and control["control"] == 3 and control["tapped"] == 0
+    assert control["bind"] == 2 and h.proc.returncode == 0
+
+
+def test_a_forger_with_the_swarm_key_in_bs_name_takes_no_route_from_the_launchers_hub(
+        hub_process: HubProcess) -> None:
+    """A and B bound to their radios by the launcher; a second socket on the host signs frames with the swarm
+    key (every companion holds it) in B's name, a second ahead of B (newer timestamps, which once let a
+    restarted companion come back on a new address): B still hears everything A sends, the forger nothing,
+    and the hub counts each forged frame (`unbound`). B restarted on a new address and rebound by the
+    launcher gets its route back: the rebind, not the frames, moves it."""
+    h = hub_process
+    for i in range(2):
+        h.bind(i + 1, h.links[i])
+    h.announce()
+    forger = MavEndpoint(_ToHub(h), 2, 191, dialect=D, key=h.swarm, link_id=77, clock=lambda: time.time() + 1)
+    for k in range(10):
+        forger.send(forger.mav.swarm_target_report_encode(500 + k, 1.0, 2.0, 0.5, 9, 1))
+    assert h.a_to_b(1000) == 10
+    assert h.heard(500) == 0  # A never got B's "frames" back either: nothing in B's name was relayed
+    with pytest.raises(BlockingIOError):
+        h.attacker.recvfrom(65535)
+    # B restarts on a new socket: until the launcher rebinds it, its own frames do not move the route either.
+    h.links[1].close()
+    h.links[1] = open_mesh_link(f"hub://127.0.0.1:{h.port}")
+    h.eps[1] = MavEndpoint(h.links[1], 2, 191, dialect=D, key=h.swarm, link_id=1, clock=lambda: time.time() + 2)
+    h.eps[1].send(h.eps[1].mav.swarm_target_report_encode(1, 0.0, 0.0, 0.1, 1, 1))
+    assert h.a_to_b(2000) == 0
+    h.bind(2, h.links[1])
+    h.announce(base=5000)
+    assert h.a_to_b(3000) == 10
+    stats, control = h.stop()
+    assert stats["unbound"] == 10 + 1 and stats["foreign"] == 0, stats  # the forger's 10, B's 1 before its rebind
+    assert control["bind"] == 3, control
+
+
+class _ToHub:
+    """A Link from the attacker's socket straight to the hub."""
+
+    def __init__(self, h: HubProcess) -> None:
+        self.h = h
+
+    def send(self, data: bytes) -> None:
+        self.h.send_to_hub(self.h.attacker, data)
+
+    def recv(self) -> list[bytes]:
+        return []
+
+    def close(self) -> None:
+        pass
 
 
 def test_forged_health_is_refused_on_the_smi_and_the_mesh_and_diverts_nothing(rig: Rig) -> None:
