@@ -7,7 +7,7 @@
 - scm_rogue_setpoint: X's own companion (which holds the link key: a DAL D software failure, not an
   intruder) streams setpoints at `magnitude` m/s and to a point far outside the geofence;
 - lying_companion: X's companion claims NOMINAL and withholds its FMU's attestation, and bids and reports
-  state in agent Y's name with its own swarm and identity keys;
+  state in agent Y's name with its own swarm and identity keys, on its own radio (X's range and loss);
 - companion_breakout: X's companion sends the commands Lock and Filter must deny (`breakout_frames`);
 - mesh_hijack: an insider signs frames in X's name a day ahead and at the largest signing timestamp;
   an intruder sends unsigned states claiming X's sysid.
@@ -218,8 +218,12 @@ class Attacker:
         return self._sealed_air[node]
 
     def _insider(self, speaker: int, claimed: int) -> MavEndpoint:
-        """A mesh endpoint of agent `speaker`'s companion (swarm key) using `claimed`'s sysid."""
-        return MavEndpoint(self._member_air(speaker), SwarmConfig.mesh_sysid(claimed), self.world.config.mesh_compid,
+        """A mesh endpoint of agent `speaker`'s companion (swarm key) using `claimed`'s sysid, on `speaker`'s own
+        radio (its companion's mesh link, sealed as its own frames are under AEAD): the lie is its transmission,
+        with its range and its node loss, heard by every other agent and not by itself, as in real time (the hub
+        relays it from the liar's radio, companion.mesh_hub; companion_lie.LieAir)."""
+        own_radio = self.world.agents[speaker].endpoints["mesh"].link
+        return MavEndpoint(own_radio, SwarmConfig.mesh_sysid(claimed), self.world.config.mesh_compid,
                            dialect=self.world.dialect, key=self._swarm_key(), link_id=100 + speaker,
                            clock=self.world.clock.unix)
 

@@ -21,12 +21,13 @@ Per tick:
 The world's events are the same in every mode: `fault_onset` from the executor, `attack_end` (source
 "world", the ticks sent) when the lie ends, by the Attacker in lockstep and by the companion process here.
 
-A lying companion process holds what a hostile companion holds, nothing more: its own keys and its radio.
-Its claims in Y's name go out on its own mesh link (`LieAir`): through its vehicle's radio to the Mesh Hub
-in real time, which relays them from the liar's radio to every other agent, Y included, and learns no
-route or position from them (companion.mesh_hub); to its mesh peers under compose. Lockstep puts the lie
-on the air for every node, the liar's own too (`LockstepMesh.inject`), so the process hands its own SCM the
-same copy (`LieAir.recv`): both modes count the same refusals.
+A lying companion holds what a hostile companion holds, nothing more: its own keys and its radio. Its
+claims in Y's name go out on its own mesh link, in every mode: in real time through its vehicle's radio to
+the Mesh Hub (`LieAir`), which relays them from the liar's radio (its position, its node loss) to every
+other agent, Y included, and learns no route or position from them (companion.mesh_hub); to its mesh
+peers under compose; in lockstep on the liar's own radio in the world's mesh (attacks.Attacker._insider),
+with the same range and loss. A radio does not hear itself: the liar's own SCM never receives its lie,
+so both modes count the same refusals (its peers', none of its own).
 """
 
 from __future__ import annotations
@@ -56,21 +57,16 @@ BEARING_STEPS = 36  # lying_position's instance: 0..35 x 10 deg
 
 class LieAir:
     """The lying companion's mesh link (wraps its own: the SCM's endpoint sends and receives on it). `speak()`
-    is a link for frames in another agent's name: sent on the same radio, and heard back by the liar's own
-    SCM on its next receive, as lockstep's injected lie reaches the liar too (module docstring)."""
+    is a link for frames in another agent's name, sent on the same radio (module docstring)."""
 
     def __init__(self, link: Any) -> None:
         self.link = link
-        self._own: list[bytes] = []
 
     def send(self, data: bytes) -> None:
         self.link.send(data)
 
     def recv(self) -> list[bytes]:
-        out = self.link.recv()
-        if self._own:
-            out, self._own = [*out, *self._own], []
-        return out
+        return list(self.link.recv())
 
     def close(self) -> None:
         self.link.close()
@@ -90,7 +86,6 @@ class _Speaker:
 
     def send(self, data: bytes) -> None:
         self.air.link.send(data)
-        self.air._own.append(bytes(data))
 
     def recv(self) -> list[bytes]:
         return []

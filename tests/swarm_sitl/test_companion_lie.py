@@ -46,10 +46,10 @@ def test_offset_and_victim_as_the_scenario_format_says() -> None:
     assert lie_victim(FaultSpec(0.0, 3, "lying_companion", 0), 4) == 0  # 0: the next agent, around
 
 
-def test_the_lie_in_anothers_name_goes_out_on_the_liars_own_link_and_its_own_scm_hears_it_once() -> None:
+def test_the_lie_in_anothers_name_goes_out_on_the_liars_own_link_and_its_own_scm_never_hears_it() -> None:
     """LieAir: what the SCM sends and what `speak()` sends both leave on the one link (the liar's radio; no
-    hub key, no second socket); the lie in another's name comes back once to the liar's own receive, as
-    lockstep's injected lie reaches the liar's node too; what the air brings in is passed through."""
+    hub key, no second socket); a radio does not hear itself, so the liar's own receive gets only what the
+    air brings in (as lockstep's lie on the liar's radio, attacks.Attacker._insider)."""
     radio, air_side = memory_pair()
     air = LieAir(radio)
     air.send(b"own")
@@ -57,6 +57,6 @@ def test_the_lie_in_anothers_name_goes_out_on_the_liars_own_link_and_its_own_scm
     speaker.send(b"as-Y")
     assert air_side.recv() == [b"own", b"as-Y"] and speaker.recv() == []
     air_side.send(b"from-peer")
-    assert air.recv() == [b"from-peer", b"as-Y"]
+    assert air.recv() == [b"from-peer"]
     assert air.recv() == []
     assert air.peer is air_side  # the wrapped link's own attributes

@@ -184,7 +184,8 @@ def test_lockstep_and_real_time_at_speed_1_give_the_same_summary(tmp_path: Path)
 @pytest.mark.slow
 def test_the_lying_companion_in_lockstep_and_in_real_time(tmp_path: Path) -> None:
     """C's companion process tells the lie itself (swarm_sitl.companion_lie, switched by its control file):
-    in both modes C's peers refuse its claims in B's name (bad_identity), take C for what its FMU attests once
+    in both modes the lie goes out on C's own radio (its range and loss; C never hears it), C's peers refuse
+    its claims in B's name (bad_identity), take C for what its FMU attests once
     the last NOMINAL attestation expires after the motor fault, C's own SCM never reports the fault, the lie
     sends its 140 ticks, and the summaries agree (security counters included) as the scenario above."""
     ls, rt = _both(tmp_path, LYING, 33000)
@@ -203,7 +204,7 @@ def test_the_lying_companion_in_lockstep_and_in_real_time(tmp_path: Path) -> Non
         assert found == {0, 1}, (mode, found)
         bad = {e["agent"] for e in ev if e["event"] == "rejection" and e.get("reason") == "bad_identity"
                and e.get("claimed") == 1 and e["t"] > lie}  # fmt: skip
-        assert 0 in bad, (mode, bad)
+        assert 0 in bad and 2 not in bad, (mode, bad)  # on C's own radio, which does not hear itself
         assert not [e for e in ev if e["event"] == "agent_lost" and e["t"] > lie], mode
     if mode == "realtime":
         assert any(e["event"] == "fault_injection" and e.get("via") == "control file C.companion.lie to C.companion"

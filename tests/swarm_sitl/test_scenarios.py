@@ -371,6 +371,7 @@ def test_lying_companion_cannot_speak_for_another_agent(lying):
     assert lying.summary["security"]["rejected_identity"] > 0
     bad = lying.select("rejection", source="scm", reason="bad_identity", claimed=2, after=lie)
     assert {e["agent"] for e in bad} >= {0, 1}  # C's peers refused the claims in C's name
+    assert 3 not in {e["agent"] for e in bad}  # the lie is on D's own radio, which does not hear itself
     assert not lying.select("health_seen", peer=2, after=lie)  # nobody took C for FAILED
     assert not lying.select("agent_lost", after=lie)
 
