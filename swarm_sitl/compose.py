@@ -7,7 +7,9 @@ the three processes of one vehicle share its internal network. The SMI there is 
 when the entrypoint could create vcan (host has the module, the sim container has NET_ADMIN), else
 ``udpmc://`` on an interface-local (ff11::) group, which stays inside that namespace. The swarm mesh goes
 between agents by unicast to the peers' service names (container networks carry multicast poorly and
-overlay networks not at all). Docker disables IPv6 in containers on a bridge without IPv6
+overlay networks not at all): there is no Mesh Hub, so no route is learned from frames and none can be
+stolen by a container signing in another agent's name (the real-time launcher binds its hub's routes
+instead, swarm_sitl.hub_routes). Docker disables IPv6 in containers on a bridge without IPv6
 (``net.ipv6.conf.{all,lo}.disable_ipv6=1``), which the ff11:: SMI needs: each sim service sets both
 sysctls to 0 for its namespace. Keys are docker secrets from ``./keys/`` (``swarm-sitl keys``; never
 committed), each container getting only the keys it needs, under ``/run/secrets/``.

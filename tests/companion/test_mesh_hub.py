@@ -447,3 +447,8 @@ def test_cli_swarm_key_and_control_key_are_two_keys(tmp_path: Any, capsys: Any) 
     assert "no swarm key" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="is the swarm key"):
         main(["--port", "0", "--duration", "0", "--swarm-key", str(swarm), "--control-key", str(swarm)])
+    with pytest.raises(SystemExit, match="--bound-routes needs --control-key"):  # nobody could bind a route
+        main(["--port", "0", "--duration", "0", "--swarm-key", str(swarm), "--bound-routes"])
+    assert main(["--port", "0", "--duration", "0", "--swarm-key", str(swarm), "--control-key", str(control),
+                 "--bound-routes"]) == 0
+    assert "routes only as the launcher binds them" in capsys.readouterr().out

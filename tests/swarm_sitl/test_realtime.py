@@ -323,6 +323,13 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
     assert {e["source"] for e in events} >= SOURCES
     assert [e["t"] for e in events] == sorted(e["t"] for e in events)
+    # Every vehicle's radio was bound at the hub before the epoch (swarm_sitl.hub_routes), and the hub, which
+    # learns routes from nothing else, never saw a datagram from an address bound to nobody.
+    routes = [e for e in events if e["event"] == "hub_route"]
+    assert sorted(e["agent"] for e in routes) == [0, 1, 2, 3], routes
+    assert all(e["acked"] and e["addrs"] and e["t"] == 0.0 for e in routes), routes
+    hub = (folder / "logs" / "mesh_hub.log").read_text().splitlines()[-1]
+    assert "'unbound': 0," in hub and "'foreign': 0," in hub and "'bind': 4" in hub, hub
     # The motor fault at 50 s reached agent D in real time and the FMU caught it.
     (fault,) = summary["faults"]
     assert fault["agent"] == 3 and fault["kind"] == "motor_efficiency"
