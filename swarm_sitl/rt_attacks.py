@@ -143,7 +143,6 @@ class RtAttacker:
                  on_end: Callable[[FaultSpec, int], None] | None = None) -> None:
         self.on_end = on_end
         self.keys_dir, self.gw_scm_port, self.smi_url, self.pos, self.unix = keys_dir, gw_scm_port, smi_url, pos, unix
-        self.hub_port = hub_port
         self.rng, self.cfg = rng, cfg
         self.dialect = load_dialect()
         self._parser: Any = self.dialect.MAVLink(None)
@@ -178,16 +177,15 @@ class RtAttacker:
         if f.kind == "replay":
             self._hub()
         if f.kind == "mesh_hijack":
-            # An insider's endpoints (swarm key) a day ahead and at the largest timestamp, sent through the tap,
-            # and an outsider's keyless socket sending straight to the hub (it must not steal X's route).
+            # An insider's endpoints (swarm key) a day ahead and at the largest timestamp, and an outsider's keyless
+            # transmitter, all on the air through the tap (as lockstep's inject: every agent hears them). A socket
+            # sending straight to the hub is no radio: the launcher's hub binds routes and drops it (`unbound`).
             for ahead in (86_400.0, None):
                 r.parts[f"insider{ahead}"] = MavEndpoint(
                     self._hub(), SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid, dialect=self.dialect,
                     key=keystore.load(self.keys_dir, "swarm"), link_id=200 if ahead else 201,
                     clock=shifted_clock(self.unix, ahead) if ahead else shifted_clock(lambda: 0.0, MAX_SIGNING_UNIX))
-            bare = UdpLink(f"udpout://127.0.0.1:{self.hub_port}")
-            r.closers.append(bare.close)
-            r.parts["outsider"] = MavEndpoint(bare, SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid,
+            r.parts["outsider"] = MavEndpoint(self._hub(), SwarmConfig.mesh_sysid(f.agent), self.cfg.mesh_compid,
                                               dialect=self.dialect)
         if f.kind in ("scm_rogue_setpoint", "companion_breakout"):
             link = UdpLink(f"udpout://127.0.0.1:{self.gw_scm_port(f.agent)}")

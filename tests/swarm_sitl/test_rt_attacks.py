@@ -411,7 +411,7 @@ def test_mesh_hijack_is_refused_by_every_receiver_and_steals_no_route(rig: Rig) 
     rig.pump(0.8)
     c1 = rig.eps[1].counters
     assert c1.rejected_timestamp >= 6  # a day ahead and at 2**48-1, both signed with the swarm key
-    assert c1.rejected_unsigned >= 3  # the keyless socket's states in A's name
+    assert c1.rejected_unsigned >= 3  # the keyless transmitter's states in A's name (through the tap)
     assert rig.hub.addr_of[SwarmConfig.mesh_sysid(0)] == route  # the unsigned frames moved no route
     assert not [m for m in rig.got[1] if m.get_type() == "SWARM_AGENT_STATE"]
     rig.pump(0.3, talk=True)  # A's genuine stream still gets through: nothing was blocked
