@@ -259,8 +259,7 @@ class UdpMeshLink(UdpSocketLink):
             if not allow_remote and not _is_loopback(h):
                 raise LinkError(f"mesh host {h}: not loopback; set SWARM_SITL_ALLOW_REMOTE=1 to use a network")
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind((host, port))
+        sock.bind((host, port))  # no SO_REUSEADDR: no second process may share this agent's mesh port
         me = sock.getsockname()[1]
         peer_addrs = [(socket.gethostbyname(h), p) for h, p in plist if not (p == me and _is_loopback(h))]
         super().__init__(sock, peer_addrs, learn_peers=False)

@@ -10,7 +10,8 @@ It forwards datagrams both ways unchanged (it holds no key and judges nothing, l
 the time the last datagram arrived from the air, which the SMI node sends as LINK.HbAgeMs so that
 C_comm's heartbeat timeout rests on the radio and not on the SCM's own report (issue 8). Bounded: at
 most `max_frames` datagrams each way per poll; a burst beyond that is dropped and counted (`dropped`),
-as a modem's buffer would.
+as a modem's buffer would. The first local writer is the companion for good: datagrams from any other
+address are dropped and counted (`foreign`), as nothing but its own companion is wired to a modem.
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ MAX_FRAMES_PER_POLL = 256
 
 class RadioPort:
     def __init__(self, listen: str, air: str, max_frames: int = MAX_FRAMES_PER_POLL) -> None:
-        self.local = UdpLink(f"udpin://{listen}")  # the companion writes here; answers go back to it
+        # The companion writes here; the first writer is its companion for good (the modem's wire), so
+        # another local process can neither speak through this radio nor take its downlink (`foreign`).
+        self.local = UdpLink(f"udpin://{listen}", pin_first=True)
         self.air = UdpLink(f"udpout://{air}")
         self.max_frames = max_frames
         self.last_rx: float | None = None
@@ -43,6 +46,11 @@ class RadioPort:
         if heard:
             self.last_rx = now
             self.down += len(heard)
+
+    @property
+    def foreign(self) -> int:
+        """Datagrams from a local address other than its companion's, dropped."""
+        return self.local.foreign
 
     def heartbeat_age(self, now: float) -> float | None:
         """Seconds since the radio last heard the air (None: never)."""

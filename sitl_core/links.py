@@ -113,6 +113,8 @@ class UdpSocketLink:
         self.send_errors = 0
         self._last_send_error: str | None = None
         self._only_from: set[tuple[str, int]] | None = None  # drop datagrams from anyone else
+        self._pin_first = False  # udpin: the first sender becomes the only peer (a wired port)
+        self.foreign = 0  # datagrams dropped because they came from anyone but the peer(s) allowed
         self.name = "udp link"  # shown in the send-failure warning; UdpLink uses its URL
 
     @property
@@ -168,9 +170,12 @@ class UdpSocketLink:
             except OSError:
                 continue  # ICMP error from an earlier send; the next datagram may be fine
             if self._only_from is not None and (addr[0], addr[1]) not in self._only_from:
+                self.foreign += 1
                 continue
             if self._learn:
                 peer = (addr[0], addr[1])
+                if self._pin_first:
+                    self._only_from = {peer}
                 if peer not in self.peers:
                     self.peers.append(peer)
                     del self.peers[:-8]  # answer at most the 8 most recent clients
@@ -187,7 +192,9 @@ class UdpSocketLink:
 class UdpLink(UdpSocketLink):
     """A UDP link from a URL: udpin binds and answers whoever wrote last, udpout sends to a fixed peer."""
 
-    def __init__(self, url: str, allow_remote: bool | None = None, local_port: int = 0) -> None:
+    def __init__(self, url: str, allow_remote: bool | None = None, local_port: int = 0, pin_first: bool = False) -> None:
+        """`pin_first` (udpin only): the first sender is the one peer for good, as on a wire; datagrams
+        from any other address are dropped and counted (`foreign`)."""
         parts = urlsplit(url)
         if parts.scheme not in ("udpin", "udpout") or parts.hostname is None or parts.port is None:
             raise LinkError(f"link URL {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
@@ -207,7 +214,8 @@ class UdpLink(UdpSocketLink):
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             if parts.scheme == "udpin":
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                # No SO_REUSEADDR: with it a second local process could bind the same port and be handed
+                # the datagrams meant for this one (a UDP port has no TIME_WAIT to wait out anyway).
                 sock.bind(addr)
             else:
                 sock.bind((udpout_bind_host(dest[0], family), local_port))
@@ -215,6 +223,7 @@ class UdpLink(UdpSocketLink):
             sock.close()
             raise
         super().__init__(sock, [] if parts.scheme == "udpin" else [dest], learn_peers=parts.scheme == "udpin")
+        self._pin_first = pin_first and parts.scheme == "udpin"
         self.name = url
         if parts.scheme == "udpout" and not _is_loopback(dest[0]):
             # Bound to the wildcard: reachable from the network, so listen only to the peer we send to.

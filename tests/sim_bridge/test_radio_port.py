@@ -55,3 +55,40 @@ def test_a_burst_beyond_the_bound_is_dropped_and_counted() -> None:
     finally:
         for x in (radio, companion, hub):
             x.close()
+
+
+def test_only_its_own_companion_speaks_through_the_radio_or_hears_it() -> None:
+    # Another local process (a hostile companion writing to B's radio port) neither gets its frames on
+    # the air as B nor takes B's downlink: the first writer is the radio's companion, as on its wire.
+    hub = UdpLink("udpin://127.0.0.1:0")
+    probe = UdpLink("udpin://127.0.0.1:0")
+    listen = f"127.0.0.1:{probe.local_port}"
+    probe.close()
+    radio = RadioPort(listen, f"127.0.0.1:{hub.local_port}")
+    companion, intruder = UdpLink(f"udpout://{listen}"), UdpLink(f"udpout://{listen}")
+    try:
+        companion.send(b"\xfdmine")
+        _pump(radio, 1.0)
+        intruder.send(b"\xfdforged")
+        _pump(radio, 1.1)
+        assert hub.recv() == [b"\xfdmine"] and radio.up == 1 and radio.foreign == 1
+        hub.send(b"\xfddown")
+        _pump(radio, 1.2)
+        assert companion.recv() == [b"\xfddown"] and intruder.recv() == []
+    finally:
+        for x in (radio, companion, intruder, hub):
+            x.close()
+
+
+def test_a_second_process_cannot_bind_the_radios_port() -> None:
+    import pytest
+
+    probe = UdpLink("udpin://127.0.0.1:0")
+    listen = f"127.0.0.1:{probe.local_port}"
+    probe.close()
+    radio = RadioPort(listen, "127.0.0.1:9")
+    try:
+        with pytest.raises(OSError):
+            UdpLink(f"udpin://{listen}")  # with SO_REUSEADDR it bound, and shared the companion's frames
+    finally:
+        radio.close()
