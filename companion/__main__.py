@@ -55,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--smi-key", help="this agent's FMU <-> SCM SMI key file (agent<i>.smi-scm.key, 16 bytes)")
     ap.add_argument("--sensor-port", type=int, help="UDP port on 127.0.0.1 its proximity sensor's scans arrive on "
                                                     "(companion.sensor_wire; the reactive OD&CAS layer's only input)")
+    ap.add_argument("--sensor-from", type=_host_port, metavar="HOST:PORT",
+                    help="the sensor's own address: scans from any other address are refused (reason foreign)")
     ap.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds")
     ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     ap.add_argument("--events", help="append events as JSON lines to this file")
@@ -62,6 +64,13 @@ def _parser() -> argparse.ArgumentParser:
                                           "(lying_companion, lying_position: swarm_sitl.companion_lie)")
     ap.add_argument("--quiet", action="store_true")
     return ap
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HOST:PORT")
+    return host, int(port)
 
 
 def _agent_index(text: str) -> int:
@@ -114,7 +123,7 @@ def _sensor(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: SwarmCo
         return None
     from companion.sensor_wire import SensorInput, SensorPort
 
-    return SensorInput(SensorPort(args.sensor_port), scm.sense,
+    return SensorInput(SensorPort(args.sensor_port, only_from=args.sensor_from), scm.sense,
                        lambda t, event, fields: on_event({"t": round(t, 4), "agent": agent, "event": event, **fields}),
                        args.speed)
 

@@ -107,7 +107,11 @@ class SensorPort:
     caller's clock, or None. The kernel's receive timestamp (SO_TIMESTAMP) says how long a datagram
     waited in the socket for the companion's step, which `scan_t` counts, so τ_OD is not shortened by it."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
+    def __init__(self, port: int, host: str = "127.0.0.1", only_from: tuple[str, int] | None = None) -> None:
+        """`only_from`: the sensor's own address (the launcher's feed socket); a datagram from any other
+        address is refused whole and counted (reason `foreign`): another local process (a hostile peer's
+        companion) can neither blind this layer nor feed it a false picture."""
+        self.only_from = only_from
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
@@ -122,12 +126,17 @@ class SensorPort:
         best: tuple[float, tuple[Contact, ...]] | None = None
         for _ in range(MAX_DRAIN):
             try:
-                data, anc, _, _ = self.sock.recvmsg(MAX_DATAGRAM + 1, socket.CMSG_SPACE(16) if self._stamped else 0)
+                data, anc, _, src = self.sock.recvmsg(MAX_DATAGRAM + 1, socket.CMSG_SPACE(16) if self._stamped else 0)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 continue  # e.g. a stray ICMP error: nothing to read from it
             self.stats.received += 1
+            if self.only_from is not None and (src[0], src[1]) != self.only_from:
+                self.stats.refused += 1
+                self.last_refusal = f"from {src[0]}:{src[1]}, not the sensor's {self.only_from[0]}:{self.only_from[1]}"
+                self.stats.reasons["foreign"] = self.stats.reasons.get("foreign", 0) + 1
+                continue
             try:
                 scan = decode(data)
             except SensorWireError as exc:

@@ -94,6 +94,10 @@ class Ports:
     def hub(self) -> int:
         return HUB_PORT + self.offset
 
+    @property
+    def feed(self) -> int:  # the launcher's proximity-sensor feed sends from here (companion --sensor-from)
+        return HUB_PORT + 1 + self.offset
+
     def api(self, i: int) -> int:
         return API_PORT_BASE + self.offset + i
 
@@ -208,7 +212,7 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Port
            "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(keys), "--smi", ports.smi_url(i),
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.scm.jsonl"), "--quiet"]
     if sc.odcas.reactive:  # the launcher plays its proximity sensor (swarm_sitl.sensor_feed)
-        scm += ["--sensor-port", str(ports.sensor(i))]
+        scm += ["--sensor-port", str(ports.sensor(i)), "--sensor-from", f"127.0.0.1:{ports.feed}"]
     if any(f.agent == i and f.kind in COMPANION_LIES for f in sc.faults):  # its own lies, switched at run time
         scm += ["--lie-control", str(lie_control(folder.path, i))]  # told with its own keys and radio
     logs = folder.path / "logs"
@@ -371,7 +375,8 @@ class RealtimeRun:
         os.replace(tmp, start_file)
         self.started = True
         if self.sc.odcas.reactive and not self.vehicles_only:
-            self.feed = SensorFeed(self.sc, {i: ("127.0.0.1", self.ports.sensor(i)) for i in range(self.n)})
+            self.feed = SensorFeed(self.sc, {i: ("127.0.0.1", self.ports.sensor(i)) for i in range(self.n)},
+                                   self.ports.feed)
         if not self.vehicles_only and any(f.kind in ATTACKS | TAP_KINDS for f in self.executor.pending):
             try:
                 self.attacker = self._attacker()
@@ -396,7 +401,8 @@ class RealtimeRun:
             return proc.popen.pid if proc is not None and proc.popen.poll() is None else None
 
         def fixed(i: int) -> list[int]:
-            return [p.gcs, p.hub, p.api(i), p.relay(i), p.fmu_ap(i), p.gw_scm(i), p.radio(i), p.smi(i), p.sensor(i)]
+            return [p.gcs, p.hub, p.feed, p.api(i), p.relay(i), p.fmu_ap(i), p.gw_scm(i), p.radio(i), p.smi(i),
+                    p.sensor(i)]
 
         def bound(i: int, addrs: list[tuple[str, int]], acked: bool) -> None:
             self._emit(i, "hub_route", addrs=[f"{h}:{port}" for h, port in addrs], acked=acked)

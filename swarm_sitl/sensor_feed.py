@@ -51,12 +51,14 @@ class Truth:
 class SensorFeed:
     """Agent i's ProximitySensor for every i in `targets`, each scan sent to targets[i] once delivered."""
 
-    def __init__(self, sc: Scenario, targets: Mapping[int, tuple[str, int]]) -> None:
+    def __init__(self, sc: Scenario, targets: Mapping[int, tuple[str, int]], source_port: int = 0) -> None:
+        """`source_port`: the port the feed sends from (the companions accept scans from it alone;
+        bound without SO_REUSEADDR, so no other process can send from it while the feed holds it)."""
         self.targets = dict(targets)
         self.sensors = {i: ProximitySensor(sc.odcas.sensor, np.random.default_rng([sc.seed, SENSOR_SEED, i]))
                         for i in self.targets}
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind(("127.0.0.1", source_port))
         self.sock.setblocking(False)
         self._seq = dict.fromkeys(self.targets, 0)
         self._sent_t = dict.fromkeys(self.targets, -math.inf)

@@ -103,3 +103,26 @@ def test_the_port_refuses_and_counts_garbage_and_still_takes_the_next_scan_on_it
         tx.close()
         feed.close()
 
+
+
+def test_a_port_pinned_to_its_sensor_refuses_scans_from_any_other_address() -> None:
+    # In real time every companion runs on the same host: without the pin, a hostile peer's companion
+    # could send B a picture with no contact in it (or a false one) and B's layer would take it.
+    feed_tx, intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    feed_tx.bind(("127.0.0.1", 0))
+    port_no = free_udp_port()
+    port = SensorPort(port_no, only_from=("127.0.0.1", feed_tx.getsockname()[1]))
+    try:
+        intruder.sendto(encode(50, 0.1, []), ("127.0.0.1", port_no))  # newer and empty: "nobody near"
+        feed_tx.sendto(encode(9, 0.2, [C1]), ("127.0.0.1", port_no))
+        got = None
+        for _ in range(200):
+            got = port.poll(100.0) or got
+            if port.stats.received == 2:
+                break
+        assert got is not None and list(got[1]) == [C1]
+        assert port.stats.refused == 1 and port.stats.reasons == {"foreign": 1} and port.stats.scans == 1
+    finally:
+        for s in (feed_tx, intruder):
+            s.close()
+        port.close()

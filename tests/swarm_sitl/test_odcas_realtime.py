@@ -38,7 +38,7 @@ def _reactive_only(tmp_path: Path) -> Path:
 # ------------------------------------------------------------------------------ fast: the wiring
 def test_the_sensor_ports_are_clear_of_every_other_port_of_the_run() -> None:
     p = Ports(0)
-    others = [p.gcs, p.hub] + [f(i) for i in range(MAX_AGENTS) for f in (p.api, p.relay, p.fmu_ap, p.gw_scm, p.radio, p.smi)]
+    others = [p.gcs, p.hub, p.feed] + [f(i) for i in range(MAX_AGENTS) for f in (p.api, p.relay, p.fmu_ap, p.gw_scm, p.radio, p.smi)]
     sensors = [p.sensor(i) for i in range(MAX_AGENTS)]
     assert len(set(sensors)) == MAX_AGENTS and not set(sensors) & set(others)
 
@@ -52,6 +52,7 @@ def test_a_companion_gets_a_sensor_port_exactly_when_its_scenario_flies_the_reac
             assert ("--sensor-port" in scm) is want
             if want:
                 assert scm[scm.index("--sensor-port") + 1] == str(Ports(0).sensor(i))
+                assert scm[scm.index("--sensor-from") + 1] == f"127.0.0.1:{Ports(0).feed}"  # the feed's address only
 
 
 def test_the_launchers_sensor_is_lockstep_s_sensor_and_each_scan_reaches_the_companion_once() -> None:
