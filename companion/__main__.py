@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import sys
 from typing import Any
 
@@ -31,7 +32,7 @@ from companion.mesh import UdpMeshLink, open_mesh_link, parse_peers
 from companion.scm import SwarmCoordinator
 from sitl_core.clock import Pacer
 from sitl_core.keys import KeyMaterialError
-from sitl_core.links import LinkError, open_link
+from sitl_core.links import LinkError, _is_loopback, open_link
 from sitl_core.mav import MavEndpoint, load_key
 
 PRINTED_EVENTS = {"auction", "award", "fsm", "health_change", "agent_lost", "agent_rejoined", "target_found",
@@ -53,10 +54,14 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--key", help="this agent's companion <-> gateway signing key file (agent<i>.link-scm.key)")
     ap.add_argument("--smi", default=os.environ.get("SWARM_SITL_SMI"), help="SMI bus URL (udpmc://, socketcan://vcan0)")
     ap.add_argument("--smi-key", help="this agent's FMU <-> SCM SMI key file (agent<i>.smi-scm.key, 16 bytes)")
-    ap.add_argument("--sensor-port", type=int, help="UDP port on 127.0.0.1 its proximity sensor's scans arrive on "
+    ap.add_argument("--sensor-port", type=int, help="UDP port its proximity sensor's scans arrive on "
                                                     "(companion.sensor_wire; the reactive OD&CAS layer's only input)")
+    ap.add_argument("--sensor-host", default="127.0.0.1",
+                    help="where --sensor-port binds (default 127.0.0.1; off loopback only with SWARM_SITL_ALLOW_REMOTE=1 "
+                         "and --sensor-from, as under compose: 0.0.0.0)")
     ap.add_argument("--sensor-from", type=_host_port, metavar="HOST:PORT",
-                    help="the sensor's own address: scans from any other address are refused (reason foreign)")
+                    help="the sensor's own address (a name is resolved once, at start; one that does not resolve "
+                         "leaves the layer without a sensor, said): scans from any other address are refused (foreign)")
     ap.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds")
     ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     ap.add_argument("--events", help="append events as JSON lines to this file")
@@ -113,17 +118,34 @@ def _mesh_link(args: argparse.Namespace) -> Any:
 
 
 def _sensor(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: SwarmCoordinator, on_event: Any) -> Any:
-    """--sensor-port: the proximity sensor's wire (companion.sensor_wire), into scm.sense. Without it a
-    reactive layer has no sensor (compose: nothing feeds one): said on start and as the event odcas_no_sensor."""
-    if args.sensor_port is None:
+    """--sensor-port: the proximity sensor's wire (companion.sensor_wire), into scm.sense. Without it, or when
+    --sensor-from names a host that does not resolve (compose: the world service is not there), a reactive
+    layer has no sensor: said on start and as the event odcas_no_sensor. A port off loopback (--sensor-host)
+    needs SWARM_SITL_ALLOW_REMOTE=1 and --sensor-from, else refused: no port open to a network unpinned."""
+    def no_sensor(reason: str) -> None:
         if cfg.odcas.reactive:
-            print(f"companion {agent}: no --sensor-port, the reactive layer has no proximity sensor", file=sys.stderr)
-            on_event({"t": 0.0, "agent": agent, "event": "odcas_no_sensor",
-                      "reason": "no --sensor-port: nothing feeds this companion's proximity sensor"})
+            print(f"companion {agent}: {reason}; the reactive layer has no proximity sensor", file=sys.stderr)
+            on_event({"t": 0.0, "agent": agent, "event": "odcas_no_sensor", "reason": reason})
+
+    if args.sensor_port is None:
+        no_sensor("no --sensor-port: nothing feeds this companion's proximity sensor")
         return None
+    if not _is_loopback(args.sensor_host):
+        if os.environ.get("SWARM_SITL_ALLOW_REMOTE", "") != "1":
+            raise LinkError(f"--sensor-host {args.sensor_host}: not loopback; set SWARM_SITL_ALLOW_REMOTE=1 to use a network")
+        if args.sensor_from is None:
+            raise LinkError(f"--sensor-host {args.sensor_host}: a sensor port off loopback needs --sensor-from")
+    only_from = None
+    if args.sensor_from is not None:
+        host, port = args.sensor_from
+        try:
+            only_from = (socket.gethostbyname(host), port)
+        except OSError as exc:  # fail closed: no address to pin to, so no scan is taken from anyone
+            no_sensor(f"--sensor-from {host}:{port} does not resolve ({exc})")
+            return None
     from companion.sensor_wire import SensorInput, SensorPort
 
-    return SensorInput(SensorPort(args.sensor_port, only_from=args.sensor_from), scm.sense,
+    return SensorInput(SensorPort(args.sensor_port, args.sensor_host, only_from=only_from), scm.sense,
                        lambda t, event, fields: on_event({"t": round(t, 4), "agent": agent, "event": event, **fields}),
                        args.speed)
 

@@ -3,7 +3,8 @@
 On a real drone the radar / camera ring is wired to the companion computer; in real time the launcher
 plays the sensor (`swarm_sitl.sensor_feed`: the same `ProximitySensor` as lockstep, on the vehicles'
 telemetry as ground truth) and sends each scan, once it has come through the sensor's latency, to the
-companion's `--sensor-port` on 127.0.0.1. The reactive layer (`companion.odcas`) takes only this.
+companion's `--sensor-port` on 127.0.0.1 (under compose the world service does, over the compose bridge
+network to the port on the agent's container interface). The reactive layer (`companion.odcas`) takes only this.
 
 A datagram, little-endian, nothing else in it:
 
@@ -102,7 +103,7 @@ class FeedStats:
 
 
 class SensorPort:
-    """The companion's end of the wire: a UDP socket on 127.0.0.1:`port`. `poll(now, speed)` reads what
+    """The companion's end of the wire: a UDP socket on `host`:`port` (127.0.0.1 unless under compose). `poll(now, speed)` reads what
     arrived (at most MAX_DRAIN datagrams) and returns the newest good scan as (scan_t, contacts) on the
     caller's clock, or None. The kernel's receive timestamp (SO_TIMESTAMP) says how long a datagram
     waited in the socket for the companion's step, which `scan_t` counts, so τ_OD is not shortened by it."""

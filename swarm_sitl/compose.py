@@ -21,6 +21,13 @@ nodes write their events, tlogs and SMI captures there) when the scenario's dura
 ``docker-compose down``, which stops it last (every sim depends on it; ``stop_grace_period`` leaves it
 time to write the report).
 
+When the scenario flies the reactive OD&CAS layer (``[odcas] reactive``), the world plays every agent's
+proximity sensor on the vehicles' telemetry (swarm_sitl.sensor_feed, as ``swarm-sitl run``'s launcher) and
+sends each scan over the ``swarm`` bridge network (it stays on the host) from its fixed feed port
+(``gcs-relay:15491``, Ports.feed) to agent i's namespace, ``agent-x-sim:15505+10i`` (Ports.sensor, the world's
+``--sensor-to``); the companion binds that port on the namespace's interface (``--sensor-host 0.0.0.0``) and
+takes scans from the world's address alone (``--sensor-from gcs-relay:15491``, resolved when it starts).
+
 Ports published on the host's loopback: ``14540+i`` (MAVSDK, ``udpout://127.0.0.1:14540+i``) on agent
 i's sim, and 14550 on ``gcs-relay`` (QGroundControl: a UDP link to server 127.0.0.1:14550).
 
@@ -36,8 +43,9 @@ Public API:
   renders; a scenario whose ``agents.count`` differs from ``--agents`` is refused (ScenarioError).
 - `compose_main(args) -> int`: the `swarm-sitl compose` command (its options are in swarm_sitl/cli.py); with
   `--stack` or `--k8s` the CLI runs `swarm_sitl.deploy.deploy_main` (swarm-mode stack, Kubernetes) instead.
-- `component_command(component, agent, scenario) -> list[str]`, `world_command(scenario) -> list[str]`,
-  `api_port(agent) -> int`, `COMPONENTS`, `MESH_PORT`, `GCS_PORT`.
+- `component_command(component, agent, scenario, reactive=False) -> list[str]`,
+  `world_command(scenario, sensor_to=()) -> list[str]`, `sensor_targets(agents) -> list[str]`,
+  `api_port(agent) -> int`, `sim_service(agent) -> str`, `COMPONENTS`, `MESH_PORT`, `GCS_PORT`, `WORLD_SERVICE`.
 - `secret_names(agent) -> dict[str, str]` (secret name -> file name inside /run/secrets).
 """
 
@@ -46,6 +54,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from sitl_core.keys import HOLDERS, KINDS, LAUNCHER_KINDS, PUBLIC_KINDS, key_name
@@ -55,6 +64,7 @@ from swarm_sitl.scenario import (
     ScenarioError,
     agent_id,
     load_scenario,
+    parse_scenario,
     scenario_to_toml,
     scenarios_dir,
     with_agents,
@@ -65,6 +75,7 @@ GCS_PORT = 14550  # QGroundControl
 API_PORT = 14540  # + i: MAVSDK / offboard API of agent i
 MESH_PORT = 14600  # companion <-> companion, unicast between agents' namespaces
 COMPONENTS = ("sim", "fmu", "scm")
+WORLD_SERVICE = "gcs-relay"  # the world (swarm_sitl.compose_world): relay, faults, proximity sensors, run folder
 SECRETS_DIR = "/run/secrets"
 SCENARIO_FILE = "/run/swarm-sitl/scenario.toml"  # where the entrypoint writes an embedded scenario
 RUNS_MOUNT = "/runs"  # ./runs on the host: the run folder of every container
@@ -82,8 +93,19 @@ def api_port(agent: int) -> int:
     return API_PORT + agent if API_PORT + agent < GCS_PORT else 14700 + agent
 
 
-def component_command(component: str, agent: int, scenario: str) -> list[str]:
-    """The process of one component of agent `agent` (0-based), as the entrypoint execs it."""
+def sim_service(agent: int) -> str:
+    """Agent `agent`'s sim service: the owner of its network namespace, so the name its fmu and scm are reached by."""
+    return f"agent-{agent_id(agent).lower()}-sim"
+
+
+def sensor_targets(agents: int) -> list[str]:
+    """Where the world sends each agent's proximity scans: HOST:PORT of agent i's companion, by index."""
+    return [f"{sim_service(i)}:{Ports().sensor(i)}" for i in range(agents)]
+
+
+def component_command(component: str, agent: int, scenario: str, reactive: bool = False) -> list[str]:
+    """The process of one component of agent `agent` (0-based), as the entrypoint execs it; `reactive`: the
+    scenario flies the reactive OD&CAS layer, so the companion takes the world's proximity scans."""
     base = ["swarm-sitl", "node", _COMPONENT_SUBCOMMAND[component], "--agent", str(agent), "--scenario", scenario,
             "--keys", SECRETS_DIR]  # fmt: skip
     if component == "sim":
@@ -91,13 +113,18 @@ def component_command(component: str, agent: int, scenario: str) -> list[str]:
                  "--gcs-url", f"udpout://gcs-relay:{Ports().relay(agent)}"]  # fmt: skip
     if component == "scm":
         base += ["--mesh-bind", f"0.0.0.0:{MESH_PORT}"]
+        if reactive:
+            base += ["--sensor-port", str(Ports().sensor(agent)), "--sensor-host", "0.0.0.0",
+                     "--sensor-from", f"{WORLD_SERVICE}:{Ports().feed}"]  # fmt: skip
     return base + ["--runs", RUNS_MOUNT]
 
 
-def world_command(scenario: str) -> list[str]:
-    """The world (gcs-relay service): relay, fault injection, run folder (swarm_sitl.compose_world)."""
-    return ["swarm-sitl", "node", "world", "--scenario", scenario, "--runs", RUNS_MOUNT, "--gcs-listen",
-            f"0.0.0.0:{GCS_PORT}"]  # fmt: skip
+def world_command(scenario: str, sensor_to: Sequence[str] = ()) -> list[str]:
+    """The world (gcs-relay service): relay, fault injection, run folder (swarm_sitl.compose_world), and with
+    `sensor_to` (sensor_targets) every agent's proximity sensor, each scan sent to its companion."""
+    out = ["swarm-sitl", "node", "world", "--scenario", scenario, "--runs", RUNS_MOUNT, "--gcs-listen",
+           f"0.0.0.0:{GCS_PORT}"]  # fmt: skip
+    return out + (["--sensor-to", ",".join(sensor_to)] if sensor_to else [])
 
 
 def _secret(kind: str, agent: int | None) -> tuple[str, str]:
@@ -142,6 +169,7 @@ class _Render:
     context: str
     runs_dir: str
     host_port_offset: int
+    reactive: bool  # the scenario flies the reactive OD&CAS layer: the world feeds the companions' sensors
 
     def common(self) -> list[str]:
         return [f"    image: {self.image}", "    build:", f"      context: {self.context}",
@@ -155,7 +183,7 @@ class _Render:
 def _service(component: str, agent: int, r: _Render) -> list[str]:
     a, agents = agent_id(agent).lower(), r.agents
     name = f"agent-{a}-{component}"
-    peers = ",".join(f"agent-{agent_id(j).lower()}-sim:{MESH_PORT}" for j in range(agents) if j != agent)
+    peers = ",".join(f"{sim_service(j)}:{MESH_PORT}" for j in range(agents) if j != agent)
     env = {"SWARM_SITL_AGENT": str(agent), "SWARM_SITL_COMPONENT": component, "SWARM_SITL_SMI": "auto"}
     if component == "scm":
         env["SWARM_SITL_MESH_PEERS"] = peers
@@ -175,7 +203,7 @@ def _service(component: str, agent: int, r: _Render) -> list[str]:
         if component == "scm":  # it resolves its mesh peers' names when it starts: they must exist by then
             out += [f"      - agent-{agent_id(j).lower()}-sim" for j in range(agents) if j != agent]
     out += ["    environment:"] + env_lines
-    out += ["    command:"] + [f"      - {_q(c)}" for c in component_command(component, agent, r.scenario)]
+    out += ["    command:"] + [f"      - {_q(c)}" for c in component_command(component, agent, r.scenario, r.reactive)]
     out += ["    secrets:"]
     targets = {}
     for j in range(agents):
@@ -187,11 +215,11 @@ def _service(component: str, agent: int, r: _Render) -> list[str]:
 
 
 def _world_service(r: _Render) -> list[str]:
-    out = ["  gcs-relay:", *r.common(), "    networks:", "      - swarm", "    ports:", r.publish(GCS_PORT),
+    out = [f"  {WORLD_SERVICE}:", *r.common(), "    networks:", "      - swarm", "    ports:", r.publish(GCS_PORT),
            "    environment:", '      SWARM_SITL_COMPONENT: "world"']  # fmt: skip
     if r.embedded:
         out.append("      SWARM_SITL_SCENARIO_TOML: *scenario")
-    out += ["    command:"] + [f"      - {_q(c)}" for c in world_command(r.scenario)]
+    out += ["    command:"] + [f"      - {_q(c)}" for c in world_command(r.scenario, sensor_targets(r.agents) if r.reactive else ())]
     return out + [f"    stop_grace_period: {WORLD_STOP_GRACE}", '    restart: "no"']
 
 
@@ -228,8 +256,9 @@ def render_compose(
         lines += [f"# The scenario flown ({scenario}), written to {SCENARIO_FILE} by the entrypoint.",
                   "x-scenario: &scenario |"] + _yaml_block(scenario_toml) + [""]  # fmt: skip
     lines += ["services:"]
+    sc = parse_scenario(scenario_toml) if scenario_toml is not None else load_scenario(scenario)
     r = _Render(agents, image, SCENARIO_FILE if embedded else scenario, embedded, publish_host, context, runs_dir,
-                host_port_offset)  # fmt: skip
+                host_port_offset, sc.odcas.reactive)  # fmt: skip
     for i in range(agents):
         for c in COMPONENTS:
             lines += _service(c, i, r)

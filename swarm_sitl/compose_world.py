@@ -24,6 +24,13 @@ not waited for) and merges. What differs is how it meets the components, through
     <run>/control/stop                a node stopped from outside (down) asks the world to stop the rest
     <run>/logs/<A.vehicle>.log|.exit.json   each node's output and how it ended
 
+When the scenario flies the reactive OD&CAS layer, the world also plays every agent's proximity sensor
+(swarm_sitl.sensor_feed, as the launcher of `swarm-sitl run`) on the vehicles' telemetry it relays, and
+sends each scan to `--sensor-to`'s HOST:PORT of that agent (compose: its sim service, whose namespace the
+companion shares, swarm_sitl.compose.sensor_targets), from its fixed feed port (Ports.feed) on
+`--bind-host`, the one source the companions take scans from. Each name is resolved once, after the start
+barrier; one that does not resolve leaves that agent without scans (said).
+
 The world ends at the scenario's duration (the nodes end there too, on the shared clock), when a node
 was stopped from outside (`docker-compose down` stops the containers one after another, the world
 last: it then stops all the other nodes at once), or on its own SIGTERM; it waits for the nodes' exit
@@ -44,9 +51,11 @@ import argparse
 import json
 import os
 import signal
+import socket
 import stat
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +72,7 @@ from swarm_sitl.realtime import (
 )
 from swarm_sitl.runfolder import RunFolder
 from swarm_sitl.scenario import Scenario, agent_id, load_scenario
+from swarm_sitl.sensor_feed import SensorFeed
 
 SESSION = ".swarm-sitl-session.json"
 SESSION_FRESH_S = 5.0  # a session file not refreshed for this long belongs to a world that is gone
@@ -81,6 +91,16 @@ class WorldError(UserError):
 def _addr(s: str) -> tuple[str, int]:
     host, _, port = s.rpartition(":")
     return host.strip("[]") or "0.0.0.0", int(port)
+
+
+def _targets(text: str) -> list[tuple[str, int]]:
+    out = []
+    for item in (x.strip() for x in text.split(",") if x.strip()):
+        host, _, port = item.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise argparse.ArgumentTypeError(f"{item!r}: expected HOST:PORT")
+        out.append((host, int(port)))
+    return out
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -118,8 +138,9 @@ class ComposeWorld(RealtimeRun):
     """RealtimeRun whose processes run elsewhere and meet it through the runs root (module docstring)."""
 
     def __init__(self, sc: Scenario, folder: RunFolder, runs: Path, listen: tuple[str, int],
-                 bind_host: str = "0.0.0.0", speed: float = 1.0) -> None:
+                 bind_host: str = "0.0.0.0", speed: float = 1.0, sensor_to: Sequence[tuple[str, int]] = ()) -> None:
         self.listen, self.bind_host = listen, bind_host  # read by _make_relay, inside RealtimeRun.__init__
+        self.sensor_to = list(sensor_to)  # agent i's companion's sensor port, by index (--sensor-to)
         # $SWARM_SITL_PORT_OFFSET as for `swarm-sitl run` (tests beside a live swarm); compose sets none.
         super().__init__(sc, folder, keys=Path("/nonexistent-keys"), ports=ports_from_env(), speed=speed)
         # The nodes play their own agents' faults (swarm_sitl.node_faults) and enable failure injection.
@@ -183,6 +204,28 @@ class ComposeWorld(RealtimeRun):
         self.started = True
         self.log(f"{len(self.names) - len(waiting)} of {len(self.names)} processes ready in "
                  f"{time.monotonic() - t0:.1f} s; simulated time 0 now (run folder {self.folder.path})")
+        if self.sc.odcas.reactive:
+            self.feed = self._sensor_feed()
+
+    def _sensor_feed(self) -> SensorFeed | None:
+        """The proximity sensors of every agent whose companion's address resolves (by address: no lookup
+        per scan); an agent without one gets no scan, and says so (its companion: odcas_sensor events)."""
+        targets: dict[int, tuple[str, int]] = {}
+        for i in range(self.n):
+            if i >= len(self.sensor_to):
+                self.log(f"proximity sensor of {agent_id(i)}: no --sensor-to, its companion gets no scans")
+                continue
+            host, port = self.sensor_to[i]
+            try:
+                targets[i] = (socket.gethostbyname(host), port)
+            except OSError as exc:
+                self.log(f"proximity sensor of {agent_id(i)}: {host} does not resolve ({exc}), its companion gets no scans")
+        if not targets:
+            return None
+        feed = SensorFeed(self.sc, targets, self.ports.feed, self.bind_host)
+        self.log("proximity sensors: " + ", ".join(f"{agent_id(i)} -> {h}:{p}" for i, (h, p) in targets.items())
+                 + f" from port {self.ports.feed}")
+        return feed
 
     def _housekeeping(self, now: float) -> None:
         super()._housekeeping(now)
@@ -261,6 +304,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", required=True, help="runs root shared with the nodes; the run folder is made here")
     p.add_argument("--gcs-listen", default=GCS_LISTEN, help=f"HOST:PORT the ground stations send to (default {GCS_LISTEN})")
     p.add_argument("--bind-host", default="0.0.0.0", help="where the vehicles' GCS links land (ports 15500+10i)")
+    p.add_argument("--sensor-to", type=_targets, default=[], metavar="HOST:PORT,...",
+                   help="agent i's companion's proximity-sensor port, by index (the reactive OD&CAS layer)")
     p.add_argument("--speed", type=float, default=1.0)
     p.add_argument("--no-report", action="store_true", help="skip report.html")
     return p
@@ -274,7 +319,7 @@ def world_main(argv: list[str]) -> int:
     owner = runs.stat()
     folder = RunFolder.create(None, sc.name, root=runs)
     folder.save_scenario(sc)
-    world = ComposeWorld(sc, folder, runs, _addr(a.gcs_listen), a.bind_host, a.speed)
+    world = ComposeWorld(sc, folder, runs, _addr(a.gcs_listen), a.bind_host, a.speed, a.sensor_to)
     world.echo = True
 
     def on_signal(signum: int, frame: Any) -> None:

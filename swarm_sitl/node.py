@@ -3,6 +3,7 @@
     swarm-sitl node sim_bridge  --agent I --scenario NAME --keys /run/secrets --api-url URL --gcs-url URL --smi URL
     swarm-sitl node fmu_gateway --agent I --scenario NAME --keys /run/secrets --smi URL
     swarm-sitl node companion   --agent I --scenario NAME --keys /run/secrets --mesh-bind HOST:PORT --smi URL
+                                [--sensor-port P --sensor-host 0.0.0.0 --sensor-from gcs-relay:15491]
     swarm-sitl node world       --scenario NAME --runs /runs --gcs-listen 0.0.0.0:14550   (swarm_sitl.compose_world)
     swarm-sitl node agent       --agent I ... (all of the above)   the three as children (swarm mode, swarm_sitl.deploy)
 
@@ -77,6 +78,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--api-url", help="sim_bridge: MAVSDK/API link URL")
     p.add_argument("--gcs-url", help="sim_bridge: GCS link URL")
     p.add_argument("--mesh-bind", help="companion: HOST:PORT the mesh socket binds")
+    p.add_argument("--sensor-port", type=int, help="companion: the port its proximity sensor's scans arrive on")
+    p.add_argument("--sensor-host", help="companion: where --sensor-port binds (compose: 0.0.0.0)")
+    p.add_argument("--sensor-from", help="companion: HOST:PORT of the sensor feed (compose: the world service's)")
     p.add_argument("--speed", type=float, default=1.0)
     p.add_argument("--runs", help="runs root shared with the world node (compose: the bind-mounted ./runs)")
     return p
@@ -108,7 +112,13 @@ def component_argv(component: str, sc: Scenario, i: int, keys: str, smi: str, a:
         return argv + [f"--param={k}={v:g}" for k, v in sc.params.fmu.items()]
     argv = ["--agent", str(i), "--scenario", a.scenario, "--keys", keys, "--smi", smi,
             "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--speed", speed]
-    return argv + (["--mesh-bind", a.mesh_bind] if a.mesh_bind else [])
+    return argv + (["--mesh-bind", a.mesh_bind] if a.mesh_bind else []) + sensor_args(a)
+
+
+def sensor_args(a: argparse.Namespace) -> list[str]:
+    """The companion's proximity-sensor wire as given to its node (compose: from the world's feed)."""
+    pairs = [(f"--sensor-{k}", getattr(a, f"sensor_{k}", None)) for k in ("port", "host", "from")]
+    return [x for o, v in pairs if v is not None for x in (o, str(v))]
 
 
 def run_files(component: str, run: Path, ident: str) -> list[str]:
@@ -263,7 +273,7 @@ def agent_children(a: argparse.Namespace) -> list[list[str]]:
     base = ["--agent", str(a.agent), "--scenario", a.scenario, "--keys", a.keys, "--smi", a.smi, "--speed", f"{a.speed:g}"]
     base += ["--runs", a.runs] if a.runs else []
     extra = {"sim_bridge": [x for o, v in (("--api-url", a.api_url), ("--gcs-url", a.gcs_url)) if v for x in (o, v)],
-             "fmu_gateway": [], "companion": ["--mesh-bind", a.mesh_bind] if a.mesh_bind else []}  # fmt: skip
+             "fmu_gateway": [], "companion": (["--mesh-bind", a.mesh_bind] if a.mesh_bind else []) + sensor_args(a)}  # fmt: skip
     return [[sys.executable, "-m", "swarm_sitl", "node", c, *base, *extra[c]] for c in COMPONENTS]
 
 

@@ -7,7 +7,9 @@ parameters and the same seeding rule (`default_rng([seed, 7727, i])`), on what i
 every vehicle through the GCS relay (`swarm_sitl.gcs_relay`: LOCAL_POSITION_NED position and velocity,
 ATTITUDE yaw, EXTENDED_SYS_STATE landed), never on the mesh. Each scan, once it has come through the
 sensor's latency, goes to the agent's companion as one datagram on 127.0.0.1 (`companion.sensor_wire`),
-carrying its age, so the companion puts it on its own clock.
+carrying its age, so the companion puts it on its own clock. Under compose the world service
+(swarm_sitl.compose_world) runs the same feed and sends over the compose bridge network to each agent's
+container (its sim service, whose namespace the companion shares), from its fixed feed port.
 
 What the feed adds to what lockstep's sensor sees: the truth a scan is taken on is the vehicles'
 telemetry as last received, up to one LOCAL_POSITION_NED period old (25 Hz on the GCS link: <= 40 ms,
@@ -51,14 +53,17 @@ class Truth:
 class SensorFeed:
     """Agent i's ProximitySensor for every i in `targets`, each scan sent to targets[i] once delivered."""
 
-    def __init__(self, sc: Scenario, targets: Mapping[int, tuple[str, int]], source_port: int = 0) -> None:
+    def __init__(self, sc: Scenario, targets: Mapping[int, tuple[str, int]], source_port: int = 0,
+                 bind_host: str = "127.0.0.1") -> None:
         """`source_port`: the port the feed sends from (the companions accept scans from it alone;
-        bound without SO_REUSEADDR, so no other process can send from it while the feed holds it)."""
+        bound without SO_REUSEADDR, so no other process can send from it while the feed holds it).
+        `bind_host`: loopback in `swarm-sitl run`; under compose the world's interface on the swarm
+        network (targets are then the agents' containers, by address: resolve names before, not per send)."""
         self.targets = dict(targets)
         self.sensors = {i: ProximitySensor(sc.odcas.sensor, np.random.default_rng([sc.seed, SENSOR_SEED, i]))
                         for i in self.targets}
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", source_port))
+        self.sock.bind((bind_host, source_port))
         self.sock.setblocking(False)
         self._seq = dict.fromkeys(self.targets, 0)
         self._sent_t = dict.fromkeys(self.targets, -math.inf)

@@ -91,3 +91,68 @@ def test_a_reactive_companion_without_a_sensor_port_says_it_has_no_sensor(tmp_pa
             p.wait()
     assert record["odcas"]["feed"] is None
     assert [e["event"] for e in _events(tmp_path)].count("odcas_no_sensor") == 1
+
+
+def test_a_sensor_from_name_is_resolved_at_start_and_scans_from_elsewhere_are_refused(tmp_path: Path) -> None:
+    """As under compose (`--sensor-from gcs-relay:15491`), by a name: localhost resolves to the feed's address."""
+    sensor = free_udp_ports(1)[0]
+    feed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    feed.bind(("127.0.0.1", 0))
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    p = _companion(tmp_path, free_udp_ports(2), "--sensor-port", str(sensor),
+                   "--sensor-from", f"localhost:{feed.getsockname()[1]}")
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not _events(tmp_path):
+            assert p.poll() is None, p.communicate()[1]
+            time.sleep(0.1)
+        for k in range(5):
+            feed.sendto(encode(k + 1, 0.1, []), ("127.0.0.1", sensor))
+            time.sleep(0.05)
+        other.sendto(encode(9, 0.1, []), ("127.0.0.1", sensor))
+        time.sleep(0.3)
+        record = _exit_record(p)
+    finally:
+        feed.close()
+        other.close()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    wire = record["odcas"]["feed"]
+    assert wire["scans"] == 5 and wire["refused_by_kind"] == {"foreign": 1}, wire
+    assert not any(e["event"] == "odcas_no_sensor" for e in _events(tmp_path))
+
+
+def test_a_sensor_from_that_does_not_resolve_leaves_the_layer_without_a_sensor_and_says_so(tmp_path: Path) -> None:
+    p = _companion(tmp_path, free_udp_ports(2), "--sensor-port", str(free_udp_ports(1)[0]),
+                   "--sensor-from", "no-such-world.invalid:15491")
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not any(e["event"] == "odcas_no_sensor" for e in _events(tmp_path)):
+            assert p.poll() is None, p.communicate()[1]
+            time.sleep(0.1)
+        record = _exit_record(p)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert record["odcas"]["feed"] is None  # no port opened: no scan taken from anyone
+    [said] = [e for e in _events(tmp_path) if e["event"] == "odcas_no_sensor"]
+    assert "no-such-world.invalid:15491 does not resolve" in said["reason"], said
+
+
+def test_a_sensor_port_off_loopback_needs_allow_remote_and_a_pinned_source(tmp_path: Path) -> None:
+    key = tmp_path / "swarm.key"
+    key.write_text(os.urandom(32).hex())
+    key.chmod(0o600)
+    mesh = free_udp_ports(2)
+    base = [sys.executable, "-m", "companion", "--agent", "0", "--scenario", "odcas-head-on", "--mesh",
+            f"udp://127.0.0.1:{mesh[0]}?peers={mesh[1]}", "--swarm-key", str(key), "--duration", "1", "--quiet",
+            "--sensor-port", str(free_udp_ports(1)[0]), "--sensor-host", "0.0.0.0"]
+    env = {k: v for k, v in os.environ.items() if k != "SWARM_SITL_ALLOW_REMOTE"}
+    r = subprocess.run([*base, "--sensor-from", "127.0.0.1:15491"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "SWARM_SITL_ALLOW_REMOTE=1" in r.stderr, r.stderr
+    r = subprocess.run(base, cwd=ROOT, env={**env, "SWARM_SITL_ALLOW_REMOTE": "1"}, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "needs --sensor-from" in r.stderr, r.stderr

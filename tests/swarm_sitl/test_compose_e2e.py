@@ -15,6 +15,7 @@ import os
 import subprocess
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -144,3 +145,54 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
         assert (st.st_uid, st.st_gid) == (owner.st_uid, owner.st_gid) and st.st_mode & 0o444 == 0o444, p
     # The enforcement's reasons are in the FMU container's own log (docker-compose logs).
     assert '"event":"detection"' in logs and "RPM_MISMATCH" in logs
+
+
+ODCAS_DURATION_S = 34.0  # the tracks meet a few seconds after the 16 s retask
+
+
+def test_head_on_under_compose_the_world_feeds_every_companions_proximity_sensor(tmp_path: Path) -> None:
+    """odcas-head-on with the reactive layer alone, 2 agents in 7 containers: the world service plays both
+    proximity sensors on the telemetry it relays and sends each scan over the compose network to the agent's
+    companion, which takes it (from the world's address only) and acts on it."""
+    build = subprocess.run([str(DOCKER), "build", "-q", "-f", "docker/Dockerfile", "-t", IMAGE, "."], cwd=REPO,
+                           capture_output=True, text=True, timeout=900, env={**os.environ, "DOCKER_BUILDKIT": "0"})  # fmt: skip
+    assert build.returncode == 0, build.stderr[-2000:]
+    sc = load_scenario("odcas-head-on")
+    sc = with_overrides(replace(sc, name="odcas-head-on-reactive", odcas=replace(sc.odcas, strategic=False)),
+                        duration_s=ODCAS_DURATION_S)
+    generate_keys(tmp_path / "keys", 2)
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (tmp_path / "docker-compose.yml").write_text(render_compose(
+        2, image=IMAGE, scenario=sc.name, scenario_toml=scenario_to_toml(sc), keys_dir=str(tmp_path / "keys"),
+        context=str(REPO), runs_dir=str(runs), host_port_offset=HOST_PORT_OFFSET + 100))  # fmt: skip
+    project = f"swod{uuid.uuid4().hex[:8]}"
+    try:
+        up = _compose(project, tmp_path, "up", "-d", "--no-build")
+        assert up.returncode == 0, up.stderr[-3000:]
+        deadline = time.monotonic() + 240.0  # containers start, the barrier, the scenario, the world's folder
+        while time.monotonic() < deadline and not list(runs.glob("*/summary.json")):
+            time.sleep(1.0)
+        logs = _compose(project, tmp_path, "logs", "--no-color", "gcs-relay", "agent-a-scm", timeout=120).stdout
+    finally:
+        down = _compose(project, tmp_path, "down", "--volumes", "--remove-orphans", timeout=400)
+    assert down.returncode == 0, down.stderr[-2000:]
+    [run] = [p for p in runs.iterdir() if p.is_dir()]
+    summary = read_summary(run)
+    assert summary["complete"] is True, (summary.get("reason"), logs[-4000:])
+    od = summary["odcas"]
+    assert (od["reactive"], od["strategic"]) == (True, False)
+    assert od["reported"] == 2, od
+    assert od["activations"] > 0 and od["tau_od_p50_s"] is not None, (od, logs[-4000:])
+    events = read_events(run / "events.jsonl")
+    assert not any(e["event"] == "odcas_no_sensor" for e in events), logs[-4000:]
+    sensors = {e["agent"]: e for e in events if e["event"] == "odcas_sensor" and e["source"] == "world"}
+    assert sorted(sensors) == [0, 1] and all(e["sent"] > 0 and e["send_errors"] == 0 for e in sensors.values()), sensors
+    for a in "AB":  # each companion took the world's scans, refused none (nothing foreign on the network)
+        exit_line = json.loads(next(x for x in reversed((run / "logs" / f"{a}.companion.log").read_text().splitlines())
+                                    if x.startswith("{")))
+        wire = exit_line["odcas"]["feed"]
+        assert wire["scans"] > 0 and wire["refused"] == 0, (a, wire)
+    [pair] = od["pairs"]
+    print("compose odcas:", json.dumps(od), "sensors:", json.dumps(sensors))
+    assert pair["min_separation_m"] > 3.0, od
