@@ -105,6 +105,8 @@ services:
       - agent-b-sim
       - agent-c-sim
       - agent-d-sim
+    cap_drop:
+      - NET_RAW
     environment:
       SWARM_SITL_AGENT: "0"
       SWARM_SITL_COMPONENT: "scm"
@@ -249,6 +251,8 @@ services:
       - agent-a-sim
       - agent-c-sim
       - agent-d-sim
+    cap_drop:
+      - NET_RAW
     environment:
       SWARM_SITL_AGENT: "1"
       SWARM_SITL_COMPONENT: "scm"
@@ -393,6 +397,8 @@ services:
       - agent-a-sim
       - agent-b-sim
       - agent-d-sim
+    cap_drop:
+      - NET_RAW
     environment:
       SWARM_SITL_AGENT: "2"
       SWARM_SITL_COMPONENT: "scm"
@@ -537,6 +543,8 @@ services:
       - agent-a-sim
       - agent-b-sim
       - agent-c-sim
+    cap_drop:
+      - NET_RAW
     environment:
       SWARM_SITL_AGENT: "3"
       SWARM_SITL_COMPONENT: "scm"

@@ -27,6 +27,7 @@ sends each scan over the ``swarm`` bridge network (it stays on the host) from it
 (``gcs-relay:15491``, Ports.feed) to agent i's namespace, ``agent-x-sim:15505+10i`` (Ports.sensor, the world's
 ``--sensor-to``); the companion binds that port on the namespace's interface (``--sensor-host 0.0.0.0``) and
 takes scans from the world's address alone (``--sensor-from gcs-relay:15491``, resolved when it starts).
+The companion containers run without NET_RAW (``cap_drop``), so none can send from a forged source address.
 
 Ports published on the host's loopback: ``14540+i`` (MAVSDK, ``udpout://127.0.0.1:14540+i``) on agent
 i's sim, and 14550 on ``gcs-relay`` (QGroundControl: a UDP link to server 127.0.0.1:14550).
@@ -202,6 +203,9 @@ def _service(component: str, agent: int, r: _Render) -> list[str]:
         out += [f"    network_mode: {_q('service:agent-' + a + '-sim')}", "    depends_on:", f"      - agent-{a}-{prev}"]
         if component == "scm":  # it resolves its mesh peers' names when it starts: they must exist by then
             out += [f"      - agent-{agent_id(j).lower()}-sim" for j in range(agents) if j != agent]
+            # No raw sockets: a hostile companion cannot forge another's source address on the bridge (the
+            # world's feed address its peers' sensors are pinned to, --sensor-from); it needs none.
+            out += ["    cap_drop:", "      - NET_RAW"]
     out += ["    environment:"] + env_lines
     out += ["    command:"] + [f"      - {_q(c)}" for c in component_command(component, agent, r.scenario, r.reactive)]
     out += ["    secrets:"]

@@ -148,12 +148,37 @@ def test_two_agents_in_containers_fault_enforced_and_run_folder_kept_after_down(
 
 
 ODCAS_DURATION_S = 34.0  # the tracks meet a few seconds after the 16 s retask
+# Run in B's companion container mid-flight: a well-formed empty picture to A's sensor port (blinding A's
+# layer), sent from B's own address; then a raw socket, with which it could forge the world's (refused).
+HOSTILE_PEER = """
+import socket, struct
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.sendto(struct.pack("<4sIdH", b"PXS1", 1, 0.0, 0), ("agent-a-sim", 15505))
+try:
+    socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_UDP)
+    print("raw socket opened")
+except PermissionError:
+    print("raw socket refused")
+"""
+
+
+def _flying(runs: Path, agent: str) -> bool:
+    """The agent's companion has logged an event at t >= 4 s (its layer is running)."""
+    for f in runs.glob(f"*/events/{agent}.scm.jsonl"):
+        for line in f.read_text(errors="replace").splitlines():
+            try:
+                if float(json.loads(line).get("t", 0.0)) >= 4.0:
+                    return True
+            except (ValueError, AttributeError):
+                continue
+    return False
 
 
 def test_head_on_under_compose_the_world_feeds_every_companions_proximity_sensor(tmp_path: Path) -> None:
     """odcas-head-on with the reactive layer alone, 2 agents in 7 containers: the world service plays both
     proximity sensors on the telemetry it relays and sends each scan over the compose network to the agent's
-    companion, which takes it (from the world's address only) and acts on it."""
+    companion, which takes it (from the world's address only) and acts on it; B's companion container sends an
+    empty picture to A's sensor port mid-run (refused: foreign) and cannot open a raw socket to forge the source."""
     build = subprocess.run([str(DOCKER), "build", "-q", "-f", "docker/Dockerfile", "-t", IMAGE, "."], cwd=REPO,
                            capture_output=True, text=True, timeout=900, env={**os.environ, "DOCKER_BUILDKIT": "0"})  # fmt: skip
     assert build.returncode == 0, build.stderr[-2000:]
@@ -171,7 +196,10 @@ def test_head_on_under_compose_the_world_feeds_every_companions_proximity_sensor
         up = _compose(project, tmp_path, "up", "-d", "--no-build")
         assert up.returncode == 0, up.stderr[-3000:]
         deadline = time.monotonic() + 240.0  # containers start, the barrier, the scenario, the world's folder
+        hostile = None
         while time.monotonic() < deadline and not list(runs.glob("*/summary.json")):
+            if hostile is None and _flying(runs, "A"):
+                hostile = _compose(project, tmp_path, "exec", "-T", "agent-b-scm", "python", "-c", HOSTILE_PEER, timeout=60)
             time.sleep(1.0)
         logs = _compose(project, tmp_path, "logs", "--no-color", "gcs-relay", "agent-a-scm", timeout=120).stdout
     finally:
@@ -188,11 +216,14 @@ def test_head_on_under_compose_the_world_feeds_every_companions_proximity_sensor
     assert not any(e["event"] == "odcas_no_sensor" for e in events), logs[-4000:]
     sensors = {e["agent"]: e for e in events if e["event"] == "odcas_sensor" and e["source"] == "world"}
     assert sorted(sensors) == [0, 1] and all(e["sent"] > 0 and e["send_errors"] == 0 for e in sensors.values()), sensors
-    for a in "AB":  # each companion took the world's scans, refused none (nothing foreign on the network)
+    # B's companion container could not open a raw socket, and its empty picture on A's port was refused.
+    assert hostile is not None and hostile.returncode == 0, hostile
+    assert hostile.stdout.strip() == "raw socket refused", hostile.stdout
+    for a, refused in (("A", {"foreign": 1}), ("B", {})):  # each companion took the world's scans, nothing else
         exit_line = json.loads(next(x for x in reversed((run / "logs" / f"{a}.companion.log").read_text().splitlines())
                                     if x.startswith("{")))
         wire = exit_line["odcas"]["feed"]
-        assert wire["scans"] > 0 and wire["refused"] == 0, (a, wire)
+        assert wire["scans"] > 0 and wire["refused_by_kind"] == refused, (a, wire)
     [pair] = od["pairs"]
     print("compose odcas:", json.dumps(od), "sensors:", json.dumps(sensors))
     assert pair["min_separation_m"] > 3.0, od

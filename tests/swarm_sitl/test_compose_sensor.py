@@ -39,6 +39,7 @@ def test_a_reactive_scenarios_companions_get_the_worlds_feed_and_the_world_their
             assert cmd[cmd.index("--sensor-host") + 1] == "0.0.0.0"  # the namespace's interface, not loopback
             assert cmd[cmd.index("--sensor-from") + 1] == f"gcs-relay:{p.feed}"  # the world's address only
             assert str(p.sensor(i)) not in svc[f"agent-{a}-sim"]  # never published on the host
+            assert "cap_drop:\n      - NET_RAW" in svc[f"agent-{a}-scm"]  # no raw socket: no forged source address
         world = _command(svc["gcs-relay"])
         assert world[world.index("--sensor-to") + 1] == f"agent-a-sim:{p.sensor(0)},agent-b-sim:{p.sensor(1)}"
     assert WORLD_SERVICE == "gcs-relay" and sensor_targets(2) == ["agent-a-sim:15505", "agent-b-sim:15515"]
