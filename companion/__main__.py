@@ -32,7 +32,7 @@ from companion.mesh import UdpMeshLink, open_mesh_link, parse_peers
 from companion.scm import SwarmCoordinator
 from sitl_core.clock import Pacer
 from sitl_core.keys import KeyMaterialError
-from sitl_core.links import LinkError, _is_loopback, open_link
+from sitl_core.links import LinkError, _is_loopback, host_port_arg, open_link
 from sitl_core.mav import MavEndpoint, load_key
 
 PRINTED_EVENTS = {"auction", "award", "fsm", "health_change", "agent_lost", "agent_rejoined", "target_found",
@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--sensor-host", default="127.0.0.1",
                     help="where --sensor-port binds (default 127.0.0.1; off loopback only with SWARM_SITL_ALLOW_REMOTE=1 "
                          "and --sensor-from, as under compose: 0.0.0.0)")
-    ap.add_argument("--sensor-from", type=_host_port, metavar="HOST:PORT",
+    ap.add_argument("--sensor-from", type=host_port_arg, metavar="HOST:PORT",
                     help="the sensor's own address (a name is resolved once, at start; one that does not resolve "
                          "leaves the layer without a sensor, said): scans from any other address are refused (foreign)")
     ap.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds")
@@ -69,13 +69,6 @@ def _parser() -> argparse.ArgumentParser:
                                           "(lying_companion, lying_position: swarm_sitl.companion_lie)")
     ap.add_argument("--quiet", action="store_true")
     return ap
-
-
-def _host_port(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected HOST:PORT")
-    return host, int(port)
 
 
 def _agent_index(text: str) -> int:

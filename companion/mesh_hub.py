@@ -100,6 +100,15 @@ def valid_control_tag(key: bytes, data: bytes) -> bool:
     return hmac.compare_digest(tag, hmac.new(key, payload, hashlib.sha256).digest())
 
 
+def control_body(data: bytes) -> Any:
+    """The JSON body of a control datagram whose tag was checked (None if it is not JSON: a ValueError
+    for bad JSON or UTF-8, a RecursionError for an absurdly nested one)."""
+    try:
+        return json.loads(data[len(CONTROL_MAGIC) + TAG_LEN:])
+    except (ValueError, RecursionError):
+        return None
+
+
 def _is_int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -229,10 +238,7 @@ class MeshHub:
         if self.control_key is None or not valid_control_tag(self.control_key, data):
             self.control_stats["control_refused"] += 1
             return
-        try:
-            body = json.loads(data[len(CONTROL_MAGIC) + TAG_LEN:])
-        except (ValueError, RecursionError):  # not JSON (or not UTF-8, a ValueError too), or absurdly nested
-            body = None
+        body = control_body(data)
         if not valid_control_body(body):
             self.stats["control_rejected"] += 1
             return

@@ -21,6 +21,7 @@ is not silent.
 
 from __future__ import annotations
 
+import argparse
 import errno
 import ipaddress
 import logging
@@ -87,6 +88,14 @@ def _is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def host_port_arg(text: str) -> tuple[str, int]:
+    """An argparse `type`: "HOST:PORT" strictly (a host, a port 1..65535), else a one-line error naming it."""
+    host, _, port = text.strip().rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"{text.strip()!r}: expected HOST:PORT")
+    return host, int(port)
 
 
 def udpout_bind_host(dest_host: str, family: int = socket.AF_INET) -> str:

@@ -59,6 +59,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from sitl_core.links import host_port_arg
 from swarm_proto.errors import UserError
 from swarm_sitl.executor import ScenarioExecutor
 from swarm_sitl.gcs_relay import GcsRelay
@@ -94,13 +95,7 @@ def _addr(s: str) -> tuple[str, int]:
 
 
 def _targets(text: str) -> list[tuple[str, int]]:
-    out = []
-    for item in (x.strip() for x in text.split(",") if x.strip()):
-        host, _, port = item.rpartition(":")
-        if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise argparse.ArgumentTypeError(f"{item!r}: expected HOST:PORT")
-        out.append((host, int(port)))
-    return out
+    return [host_port_arg(x) for x in text.split(",") if x.strip()]
 
 
 def _atomic_write(path: Path, text: str) -> None:

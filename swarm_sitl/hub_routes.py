@@ -11,8 +11,8 @@ with `--bound-routes`, learns agent i's route from nothing else.
 
 What is bound: the vehicle's loopback sockets on ports the run does not fix (its udpout links: the radio's
 air socket, the GCS and API links, none of which another process can bind while the vehicle holds them;
-the fixed udpin ports are left out, as they are bound with SO_REUSEADDR, which a second process can
-share). All of them are the vehicle's own, so binding the few that never talk to the hub gives nobody
+the fixed udpin ports are left out: they never transmit to the hub, and the radio's listening port
+takes datagrams from its own companion only, sim_bridge.radio_port). All of them are the vehicle's own, so binding the few that never talk to the hub gives nobody
 else a voice. A vehicle that exits is bound to nothing (its ports are free for anyone again); one that
 is started again (a new pid) is bound anew once its sockets exist. Each binding is resent until the hub
 answers it ("bound"), at most `MAX_TRIES` times per binding.
@@ -21,7 +21,6 @@ answers it ("bound"), at most `MAX_TRIES` times per binding.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import socket
 import struct
@@ -30,7 +29,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from companion.mesh_hub import CONTROL_MAGIC, TAG_LEN, control_datagram, valid_control_tag
+from companion.mesh_hub import CONTROL_MAGIC, control_body, control_datagram, valid_control_tag
 
 Addr = tuple[str, int]
 MAX_TRIES = 50  # per binding; the launcher's housekeeping retries every 0.1 s
@@ -141,8 +140,5 @@ def _answer(key: bytes, data: bytes) -> dict[str, Any] | None:
     """The hub's "bound" answer, authenticated with the control key, else None."""
     if not data.startswith(CONTROL_MAGIC) or not valid_control_tag(key, data):
         return None
-    try:
-        body = json.loads(data[len(CONTROL_MAGIC) + TAG_LEN:])
-    except (ValueError, RecursionError):
-        return None
+    body = control_body(data)
     return body if isinstance(body, dict) and body.get("op") == "bound" else None
