@@ -146,9 +146,7 @@ def _sensor(args: argparse.Namespace, agent: int, cfg: SwarmConfig, scm: SwarmCo
 def _odcas_report(scm: SwarmCoordinator, sensor: Any) -> dict[str, Any]:
     """The reactive layer's end figures (the keys of lockstep's world.odcas_report the layer owns; the
     launcher adds its sensor's scans and detections) and the sensor wire's counters."""
-    od = scm.odcas
-    return {"activations": od.activations, "setpoints": od.setpoints, "bad_contacts": od.bad_contacts,
-            "tau_od_s": list(od.tau_od_s), "feed": None if sensor is None else sensor.report()}
+    return {**scm.odcas.figures(), "feed": None if sensor is None else sensor.report()}
 
 
 def _smi_port(args: argparse.Namespace, agent: int) -> Any:

@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -186,6 +187,8 @@ class ReactiveLayer:
     """The layer's state between setpoints: the last picture, whether it is acting, on what. Pure: the
     caller passes `now` and the inputs, and gets the velocity setpoint and events back."""
 
+    FIGURES = ("activations", "setpoints", "bad_contacts", "tau_od_s")  # what figures() reports
+
     def __init__(self, params: OdcasParams) -> None:
         self.p = params
         self.contacts: list[Contact] = []
@@ -202,6 +205,12 @@ class ReactiveLayer:
         self._act_t = -math.inf  # when the last picture showed a conflict
         self._act_v: Vec2 = (0.0, 0.0)  # the avoiding velocity then
 
+
+    def figures(self) -> dict[str, Any]:
+        """The layer's end figures (summary.json `odcas` per agent, with the sensor's scans and detections):
+        activations, avoiding setpoints, refused contacts, τ_OD per activation."""
+        return {"activations": self.activations, "setpoints": self.setpoints, "bad_contacts": self.bad_contacts,
+                "tau_od_s": list(self.tau_od_s)}
     def _encounter(self, v_pref: Vec2, contacts: Sequence[Contact]) -> int | None:
         """The nearest contact in the vertical band whose straight-line track (against v_pref at the full
         envelope speed, so slowing down does not switch the test off) comes within r_prot in tau_enc_s."""

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.odcas import ReactiveLayer
 from companion.sensor_wire import encode
 from swarm_sitl.proximity import ProximitySensor
 from swarm_sitl.scenario import Scenario
@@ -122,7 +123,7 @@ class SensorFeed:
         self.sock.close()
 
 
-LAYER_KEYS = ("activations", "setpoints", "bad_contacts", "tau_od_s")
+LAYER_KEYS = ReactiveLayer.FIGURES
 
 
 def agent_odcas(layer: Mapping[str, Any] | None, feed: SensorFeed | None, i: int) -> dict[str, Any] | None:

@@ -551,10 +551,8 @@ class AgentGroup:
 def odcas_report(a: Agent, sensor: ProximitySensor | None) -> dict[str, Any]:
     """The reactive layer's figures: its proximity sensor's scans and detections, the layer's activations,
     τ_OD per activation, avoiding setpoints, refused contacts."""
-    od = a.scm.odcas
     return {"scans": sensor.scans if sensor else 0, "detections": sensor.detections if sensor else 0,
-            "activations": od.activations, "setpoints": od.setpoints, "bad_contacts": od.bad_contacts,
-            "tau_od_s": list(od.tau_od_s)}
+            **a.scm.odcas.figures()}
 
 
 def agent_security(a: Agent) -> dict[str, int]:
