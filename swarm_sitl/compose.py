@@ -44,7 +44,8 @@ Public API:
   renders; a scenario whose ``agents.count`` differs from ``--agents`` is refused (ScenarioError).
 - `compose_main(args) -> int`: the `swarm-sitl compose` command (its options are in swarm_sitl/cli.py); with
   `--stack` or `--k8s` the CLI runs `swarm_sitl.deploy.deploy_main` (swarm-mode stack, Kubernetes) instead.
-- `component_command(component, agent, scenario, reactive=False) -> list[str]`,
+- `component_command(component, agent, scenario, reactive=False) -> list[str]`, `sensor_options(agent,
+  feed_host=WORLD_SERVICE) -> list[str]`,
   `world_command(scenario, sensor_to=()) -> list[str]`, `sensor_targets(agents) -> list[str]`,
   `api_port(agent) -> int`, `sim_service(agent) -> str`, `COMPONENTS`, `MESH_PORT`, `GCS_PORT`, `WORLD_SERVICE`.
 - `secret_names(agent) -> dict[str, str]` (secret name -> file name inside /run/secrets).
@@ -114,10 +115,15 @@ def component_command(component: str, agent: int, scenario: str, reactive: bool 
                  "--gcs-url", f"udpout://gcs-relay:{Ports().relay(agent)}"]  # fmt: skip
     if component == "scm":
         base += ["--mesh-bind", f"0.0.0.0:{MESH_PORT}"]
-        if reactive:
-            base += ["--sensor-port", str(Ports().sensor(agent)), "--sensor-host", "0.0.0.0",
-                     "--sensor-from", f"{WORLD_SERVICE}:{Ports().feed}"]  # fmt: skip
+        base += sensor_options(agent) if reactive else []
     return base + ["--runs", RUNS_MOUNT]
+
+
+def sensor_options(agent: int, feed_host: str = WORLD_SERVICE) -> list[str]:
+    """The companion's proximity-sensor wire: its port on its namespace's interface, and the world's feed
+    (`feed_host`, the name its address resolves by; swarm_sitl.deploy gives its own) the one source."""
+    return ["--sensor-port", str(Ports().sensor(agent)), "--sensor-host", "0.0.0.0",
+            "--sensor-from", f"{feed_host}:{Ports().feed}"]  # fmt: skip
 
 
 def world_command(scenario: str, sensor_to: Sequence[str] = ()) -> list[str]:

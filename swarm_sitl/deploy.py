@@ -13,12 +13,24 @@ StatefulSet per agent (a stable pod name `agent-x-0`, DNS `agent-x-0.swarm` thro
 (no key material in any generated file), the world (`gcs-relay`) as a StatefulSet behind a Service with
 its UDP ports, and the run folders on a ReadWriteMany volume that every pod mounts at /runs.
 
+A scenario that flies the reactive OD&CAS layer (``[odcas] reactive``) gets the proximity sensor feed as under
+compose (swarm_sitl.compose): the world plays every agent's sensor and sends each scan from its fixed feed port
+(Ports.feed) to agent i's companion (Ports.sensor(i)), which binds it off loopback and takes scans from the
+world's address alone (--sensor-from). That pin compares the datagram's source address with the resolved name,
+so the name must resolve to the address the world sends from, not to a load balancer's: in swarm mode a
+service name is a virtual IP (no datagram comes from it), so the feed goes between the tasks' own addresses
+(``tasks.gcs-relay``, ``tasks.agent-x``); in Kubernetes the ``gcs-relay`` Service's cluster IP is no pod's
+either, so the world's StatefulSet is governed by a headless Service ``world`` that gives its pod the name
+``gcs-relay-0.world``, and the scans go to ``agent-x-0.swarm``, the pod names the mesh uses.
+
 Public API:
 - `render_stack(agents, image=IMAGE, scenario=DEFAULT_SCENARIO, scenario_toml=None, keys_dir="./keys",
   runs_dir=STACK_RUNS) -> str`
 - `render_k8s(agents, image=IMAGE, scenario=DEFAULT_SCENARIO, scenario_toml=None) -> dict[str, str]`
   (file name -> text: `swarm-sitl.yaml` and `kustomization.yaml`).
 - `agent_secrets(agent, agents) -> dict[str, list[str]]`: per part (vehicle, fmu, companion) the key files.
+- `agent_command(agent, scenario, reactive=False) -> list[str]` (swarm mode), `STACK_FEED`, `K8S_FEED`,
+  `stack_sensor_targets(agents)`, `k8s_sensor_targets(agents)`.
 """
 
 from __future__ import annotations
@@ -36,19 +48,24 @@ from swarm_sitl.compose import (
     RUNS_MOUNT,
     SCENARIO_FILE,
     SECRETS_DIR,
+    WORLD_SERVICE,
     api_port,
     component_command,
     noted_plan,
+    sensor_options,
     world_command,
     write_output,
 )
 from swarm_sitl.realtime import Ports
-from swarm_sitl.scenario import DEFAULT_SCENARIO, agent_id
+from swarm_sitl.scenario import DEFAULT_SCENARIO, agent_id, load_scenario, parse_scenario
 
 STACK_RUNS = "/srv/swarm-sitl/runs"  # the same shared directory (NFS) on every node that runs a task
 PARTS = {"sim": "vehicle", "fmu": "fmu", "scm": "companion"}  # compose component -> trust boundary (HOLDERS)
 RUNS_CLAIM = "swarm-sitl-runs"
 SCENARIO_MAP = "swarm-sitl-scenario"
+WORLD_PODS = "world"  # Kubernetes: the headless Service governing the world's StatefulSet (its pod's DNS name)
+STACK_FEED = f"tasks.{WORLD_SERVICE}"  # swarm mode: the world task's own address (the service name is a VIP)
+K8S_FEED = f"{WORLD_SERVICE}-0.{WORLD_PODS}"  # Kubernetes: the world pod's own address
 
 
 def agent_secrets(agent: int, agents: int) -> dict[str, list[str]]:
@@ -79,18 +96,36 @@ def _flown(scenario: str, scenario_toml: str | None) -> str:
     return SCENARIO_FILE if scenario_toml is not None else scenario
 
 
+def _reactive(scenario: str, scenario_toml: str | None) -> bool:
+    """The scenario flies the reactive OD&CAS layer: the world feeds the companions' proximity sensors."""
+    sc = parse_scenario(scenario_toml) if scenario_toml is not None else load_scenario(scenario)
+    return sc.odcas.reactive
+
+
+def stack_sensor_targets(agents: int) -> list[str]:
+    """Swarm mode: where the world sends agent i's scans, its task's own address (`tasks.agent-x`)."""
+    return [f"tasks.agent-{agent_id(i).lower()}:{Ports().sensor(i)}" for i in range(agents)]
+
+
+def k8s_sensor_targets(agents: int) -> list[str]:
+    """Kubernetes: where the world sends agent i's scans, its pod (`agent-x-0.swarm`, as the mesh's peers)."""
+    return [f"agent-{agent_id(i).lower()}-0.swarm:{Ports().sensor(i)}" for i in range(agents)]
+
+
 # ---------------------------------------------------------------------------- docker swarm mode
-def agent_command(agent: int, scenario: str) -> list[str]:
-    """One container per agent: `swarm-sitl node agent` starts its sim_bridge, fmu_gateway and companion."""
+def agent_command(agent: int, scenario: str, reactive: bool = False) -> list[str]:
+    """One container per agent: `swarm-sitl node agent` starts its sim_bridge, fmu_gateway and companion
+    (which, with `reactive`, takes the world task's proximity scans)."""
     return ["swarm-sitl", "node", "agent", "--agent", str(agent), "--scenario", scenario, "--keys", SECRETS_DIR,
             "--runs", RUNS_MOUNT, "--api-url", f"udpin://0.0.0.0:{api_port(agent)}",
-            "--gcs-url", f"udpout://gcs-relay:{Ports().relay(agent)}", "--mesh-bind", f"0.0.0.0:{MESH_PORT}"]  # fmt: skip
+            "--gcs-url", f"udpout://gcs-relay:{Ports().relay(agent)}", "--mesh-bind", f"0.0.0.0:{MESH_PORT}",
+            *(sensor_options(agent, STACK_FEED) if reactive else [])]  # fmt: skip
 
 
 def render_stack(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENARIO, scenario_toml: str | None = None,
                  keys_dir: str = "./keys", runs_dir: str = STACK_RUNS) -> str:  # fmt: skip
     """`docker stack deploy -c FILE swarm-sitl`: a service per agent and the world, on an overlay network."""
-    flown = _flown(scenario, scenario_toml)
+    flown, reactive = _flown(scenario, scenario_toml), _reactive(scenario, scenario_toml)
     env_scenario = {"SWARM_SITL_SCENARIO_TOML": scenario_toml} if scenario_toml is not None else {}
     runs = {"type": "bind", "source": runs_dir, "target": RUNS_MOUNT}
     services: dict[str, Any] = {}
@@ -99,7 +134,7 @@ def render_stack(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENAR
         files = sorted({f for fs in agent_secrets(i, agents).values() for f in fs})
         every.update({_secret_id(f): {"file": f"{keys_dir}/{f}"} for f in files})
         services[f"agent-{agent_id(i).lower()}"] = {
-            "image": image, "init": True, "command": agent_command(i, flown),
+            "image": image, "init": True, "command": agent_command(i, flown, reactive),
             "environment": {"SWARM_SITL_AGENT": str(i), "SWARM_SITL_COMPONENT": "agent", "SWARM_SITL_SMI": "auto",
                             "SWARM_SITL_MESH_PEERS": _peers(i, agents, "agent-{x}"), **env_scenario},
             "cap_add": ["NET_ADMIN"],
@@ -111,7 +146,8 @@ def render_stack(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENAR
             "stop_grace_period": "20s",
         }  # fmt: skip
     services["gcs-relay"] = {
-        "image": image, "init": True, "command": world_command(flown),
+        "image": image, "init": True,
+        "command": world_command(flown, stack_sensor_targets(agents) if reactive else ()),
         "environment": {"SWARM_SITL_COMPONENT": "world", **env_scenario},
         "networks": ["swarm"], "volumes": [runs],
         "ports": [{"target": GCS_PORT, "published": GCS_PORT, "protocol": "udp"}],
@@ -127,7 +163,8 @@ def render_stack(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENAR
 
 
 # ---------------------------------------------------------------------------- Kubernetes
-def _container(component: str, agent: int, agents: int, image: str, flown: str, embedded: bool) -> dict[str, Any]:
+def _container(component: str, agent: int, agents: int, image: str, flown: str, embedded: bool,
+               reactive: bool) -> dict[str, Any]:  # fmt: skip
     env: list[dict[str, Any]] = [{"name": "SWARM_SITL_AGENT", "value": str(agent)},
            {"name": "SWARM_SITL_COMPONENT", "value": component},
            {"name": "SWARM_SITL_SMI", "value": "auto"}]  # fmt: skip
@@ -137,8 +174,11 @@ def _container(component: str, agent: int, agents: int, image: str, flown: str, 
         env.append({"name": "SWARM_SITL_SCENARIO_TOML",
                     "valueFrom": {"configMapKeyRef": {"name": SCENARIO_MAP, "key": "scenario.toml"}}})
     # The three containers share the pod's namespace, not their keys: a Secret volume each.
+    args = component_command(component, agent, flown)
+    if component == "scm" and reactive:
+        args[-2:-2] = sensor_options(agent, K8S_FEED)  # before --runs, as compose's
     c: dict[str, Any] = {
-        "name": component, "image": image, "args": component_command(component, agent, flown), "env": env,
+        "name": component, "image": image, "args": args, "env": env,
         "volumeMounts": [{"name": f"keys-{PARTS[component]}", "mountPath": SECRETS_DIR, "readOnly": True},
                          {"name": "runs", "mountPath": RUNS_MOUNT}],
     }  # fmt: skip
@@ -147,10 +187,15 @@ def _container(component: str, agent: int, agents: int, image: str, flown: str, 
         c["ports"] = [{"containerPort": api_port(agent), "protocol": "UDP", "name": "api"}]
     if component == "scm":
         c["ports"] = [{"containerPort": MESH_PORT, "protocol": "UDP", "name": "mesh"}]
+        if reactive:
+            c["ports"].append({"containerPort": Ports().sensor(agent), "protocol": "UDP", "name": "sensor"})
+        # No raw socket (compose's cap_drop): a hostile companion cannot forge the world pod's source address,
+        # which its peers' sensors are pinned to; the sim container's NET_ADMIN is that container's alone.
+        c["securityContext"] = {"capabilities": {"drop": ["NET_RAW"]}}
     return c
 
 
-def _agent_set(agent: int, agents: int, image: str, flown: str, embedded: bool) -> dict[str, Any]:
+def _agent_set(agent: int, agents: int, image: str, flown: str, embedded: bool, reactive: bool) -> dict[str, Any]:
     x = agent_id(agent).lower()
     labels = {"app": "swarm-sitl", "role": "agent", "agent": x}
     volumes: list[dict[str, Any]] = [
@@ -164,13 +209,13 @@ def _agent_set(agent: int, agents: int, image: str, flown: str, embedded: bool) 
             "serviceName": "swarm", "replicas": 1, "selector": {"matchLabels": labels},
             "template": {"metadata": {"labels": labels}, "spec": {
                 "terminationGracePeriodSeconds": 20, "restartPolicy": "Always",
-                "containers": [_container(c, agent, agents, image, flown, embedded) for c in PARTS],
+                "containers": [_container(c, agent, agents, image, flown, embedded, reactive) for c in PARTS],
                 "volumes": volumes}},
         },
     }  # fmt: skip
 
 
-def _world(agents: int, image: str, flown: str, embedded: bool) -> list[dict[str, Any]]:
+def _world(agents: int, image: str, flown: str, embedded: bool, reactive: bool) -> list[dict[str, Any]]:
     labels = {"app": "swarm-sitl", "role": "world"}
     env: list[dict[str, Any]] = [{"name": "SWARM_SITL_COMPONENT", "value": "world"}]
     if embedded:
@@ -180,10 +225,11 @@ def _world(agents: int, image: str, flown: str, embedded: bool) -> list[dict[str
         {"name": f"gcs-link-{agent_id(i).lower()}", "port": Ports().relay(i), "protocol": "UDP"} for i in range(agents)]
     world = {
         "apiVersion": "apps/v1", "kind": "StatefulSet", "metadata": {"name": "gcs-relay", "labels": labels},
-        "spec": {"serviceName": "gcs-relay", "replicas": 1, "selector": {"matchLabels": labels},
+        "spec": {"serviceName": WORLD_PODS, "replicas": 1, "selector": {"matchLabels": labels},
                  "template": {"metadata": {"labels": labels}, "spec": {
                      "terminationGracePeriodSeconds": 90,
-                     "containers": [{"name": "world", "image": image, "args": world_command(flown), "env": env,
+                     "containers": [{"name": "world", "image": image, "env": env,
+                                     "args": world_command(flown, k8s_sensor_targets(agents) if reactive else ()),
                                      "ports": [{"containerPort": p["port"], "protocol": "UDP", "name": p["name"]}
                                                for p in ports],
                                      "volumeMounts": [{"name": "runs", "mountPath": RUNS_MOUNT}]}],
@@ -192,14 +238,18 @@ def _world(agents: int, image: str, flown: str, embedded: bool) -> list[dict[str
     service = {"apiVersion": "v1", "kind": "Service", "metadata": {"name": "gcs-relay", "labels": labels},
                "spec": {"type": "NodePort", "selector": labels,
                         "ports": [{**p, "targetPort": p["port"]} for p in ports]}}  # fmt: skip
-    return [world, service]
+    # Headless: the world pod's own name (gcs-relay-0.world), the address its proximity scans come from.
+    pods = {"apiVersion": "v1", "kind": "Service", "metadata": {"name": WORLD_PODS, "labels": labels},
+            "spec": {"clusterIP": "None", "selector": labels,
+                     "ports": [{"name": "feed", "port": Ports().feed, "protocol": "UDP"}]}}  # fmt: skip
+    return [world, service, pods]
 
 
 def render_k8s(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENARIO,
                scenario_toml: str | None = None) -> dict[str, str]:  # fmt: skip
     """`kubectl apply -k DIR` after `cp -r keys DIR/keys`: file name -> text."""
     embedded = scenario_toml is not None
-    flown = _flown(scenario, scenario_toml)
+    flown, reactive = _flown(scenario, scenario_toml), _reactive(scenario, scenario_toml)
     docs: list[dict[str, Any]] = [
         {"apiVersion": "v1", "kind": "Service", "metadata": {"name": "swarm", "labels": {"app": "swarm-sitl"}},
          "spec": {"clusterIP": "None", "selector": {"app": "swarm-sitl", "role": "agent"},
@@ -210,8 +260,8 @@ def render_k8s(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENARIO
     if embedded:
         docs.append({"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": SCENARIO_MAP},
                      "data": {"scenario.toml": scenario_toml}})
-    docs += [_agent_set(i, agents, image, flown, embedded) for i in range(agents)]
-    docs += _world(agents, image, flown, embedded)
+    docs += [_agent_set(i, agents, image, flown, embedded, reactive) for i in range(agents)]
+    docs += _world(agents, image, flown, embedded, reactive)
     head = (f"# Generated by `swarm-sitl compose --k8s` (swarm_sitl/deploy.py): {agents} agents, scenario {scenario};\n"
             "# do not edit by hand. Applied with kustomization.yaml beside it (kubectl apply -k .).\n")  # fmt: skip
     manifest = head + "---\n".join(_dump(d) for d in docs)
