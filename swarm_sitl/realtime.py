@@ -542,12 +542,20 @@ class RealtimeRun:
 
     # ------------------------------------------------------------------ processes and events
     def _process_event(self, ev: dict[str, Any]) -> None:
+        """The supervisor's process_exit (with its code) and process_restart (a spec with restart=True)."""
         name = ev["process"]
-        expected = name in self.killed
         agent = next((i for i in range(self.n) if name.startswith(agent_id(i) + ".")), None)
-        self._emit(agent, "process_exit", process=name, code=ev["code"], expected=expected)
+        if ev.get("event") == "process_restart":
+            self._emit(agent, "process_restart", process=name, restarts=ev.get("restarts"))
+            self.log(f"process {name} restarted ({ev.get('restarts')} restarts)")
+            return
+        expected = name in self.killed
+        spec = self.sup.procs.get(name)
+        restarted = spec is not None and spec.spec.restart and ev.get("code") != 0
+        self._emit(agent, "process_exit", process=name, code=ev.get("code"), expected=expected)
         if not expected:
-            self.log(f"process {name} exited with code {ev['code']} (not restarted; log {ev['log']})")
+            again = "restarting" if restarted else "not restarted"
+            self.log(f"process {name} exited with code {ev.get('code')} ({again}; log {ev.get('log')})")
 
     def _tail_events(self) -> None:
         for tail in self.tails:

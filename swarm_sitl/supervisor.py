@@ -1,7 +1,8 @@
 """Starts and watches the real-time swarm's OS processes, and stops them by their own pids.
 
 A crashed process is reported (event + message), not restarted, unless its spec says `restart=True`:
-a safety engineer wants to see a crash, not have it hidden. Shutdown sends SIGTERM to each child,
+a safety engineer wants to see a crash, not have it hidden. A spec may name a cwd and a uid/gid to run
+under (key custody, sitl_core.custody); no child inherits the launcher's $SWARM_SITL_KEY_* overrides. Shutdown sends SIGTERM to each child,
 waits, then SIGKILLs what is left: every process started here is stopped here, by pid.
 """
 
@@ -17,6 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+KEY_ENV_PREFIX = "SWARM_SITL_KEY_"  # key overrides (sitl_core.keys): a child gets only those its spec names
+
 
 @dataclass
 class ProcSpec:
@@ -25,6 +28,9 @@ class ProcSpec:
     log: Path
     restart: bool = False
     env: dict[str, str] = field(default_factory=dict)
+    cwd: Path | None = None  # None: the launcher's
+    user: int | None = None  # run as this uid/gid with no supplementary groups (the launcher is root)
+    group: int | None = None
 
 
 @dataclass
@@ -44,10 +50,16 @@ class Supervisor:
     def start(self, spec: ProcSpec) -> Proc:
         spec.log.parent.mkdir(parents=True, exist_ok=True)
         logf = open(spec.log, "ab")  # noqa: SIM115 - the child owns it for its lifetime
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **spec.env)
-        popen = subprocess.Popen(spec.argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                 env=env, start_new_session=True)
-        logf.close()
+        env = {k: v for k, v in os.environ.items() if not k.startswith(KEY_ENV_PREFIX)}
+        env.update(PYTHONUNBUFFERED="1", **spec.env)
+        # user/group: set after the chdir to cwd (CPython's child does chdir, setgroups, setregid, setreuid in
+        # that order), so a cwd only the launcher can reach is still the child's; extra_groups=[] drops root's.
+        try:
+            popen = subprocess.Popen(spec.argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     env=env, start_new_session=True, cwd=spec.cwd, user=spec.user,
+                                     group=spec.group, extra_groups=[] if spec.user is not None else None)
+        finally:
+            logf.close()
         proc = Proc(spec, popen, time.monotonic())
         self.procs[spec.name] = proc
         return proc

@@ -526,3 +526,26 @@ def test_lying_position_in_real_time_is_what_the_peers_receive_from_the_companio
         got = (statistics.median(d[0] for d in ds), statistics.median(d[1] for d in ds))
         print(f"reported - true (median of {len(ds)} states): north {got[0]:+.2f} m, east {got[1]:+.2f} m")
         assert abs(got[0] - want[0]) < 3.0 and abs(got[1] - want[1]) < 3.0, (got, want)
+
+
+def test_a_restarted_process_is_a_process_restart_event_not_a_key_error(tmp_path: Path) -> None:
+    """supervisor.py reports a restart=True child that crashed as process_exit then process_restart (no code):
+    the launcher records both as world events."""
+    from swarm_sitl.realtime import RealtimeRun
+    from swarm_sitl.supervisor import ProcSpec
+
+    sc = load_scenario("conops-motor-fault")
+    folder = RunFolder.create(tmp_path / "run", sc.name)
+    lines: list[str] = []
+    run = RealtimeRun(sc, folder, tmp_path / "keys", Ports(_offset() + 77), 1.0, log=lines.append)
+    try:
+        p = run.sup.start(ProcSpec("A.companion", [sys.executable, "-c", "raise SystemExit(5)"],
+                                   folder.path / "logs" / "A.companion.log", restart=True))
+        p.popen.wait(10)
+        run.sup.poll()
+    finally:
+        run.stop()
+    world = [json.loads(x) for x in run.world_file.read_text().splitlines()]
+    got = [(e["event"], e["agent"], e.get("code"), e.get("restarts")) for e in world if e["event"].startswith("process_")]
+    assert got == [("process_exit", 0, 5, None), ("process_restart", 0, None, 1)], world
+    assert any("restarting" in x for x in lines) and any("restarted (1 restarts)" in x for x in lines), lines
