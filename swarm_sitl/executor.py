@@ -7,9 +7,13 @@ the fault to the one port method its kind calls for:
     vehicle fault kinds (swarm_proto FaultKind)     -> port.inject_vehicle_fault(f)
         radio_loss also                             -> port.set_mesh_loss(f)   (the mesh side, both ways)
     mesh_loss (the mesh only, the vehicle's radio up) -> port.set_mesh_loss(f), and at t_s + duration_s
-                                                       port.set_mesh_loss(f with magnitude 0) (restored)
+                                                       port.set_mesh_loss(...) again without it (restored)
     agent_loss, scm_crash, scm_freeze               -> port.silence(f)
     every other kind (attacks, rogue companions)    -> port.start_attack(f)
+
+One agent's mesh can be cut by several faults at once (a radio_loss, a mesh_loss window, an agent_loss):
+the port is always handed the loss of all the cuts active on that agent together, 1 - Π(1 - p), so the end
+of one (a mesh_loss window) restores only its own share and never heals another's (`mesh_cut`).
 
 The ports: `LockstepPort` below (in-process, calls into swarm_sitl.world.World), `RealtimeRun`
 (swarm_sitl/realtime.py: MAV_CMD_INJECT_FAILURE over the GCS link, signals to the processes, the
@@ -69,13 +73,32 @@ class ScenarioExecutor:
         self.port = port
         self.fired: list[FaultSpec] = []
         self.restores: list[tuple[float, FaultSpec]] = []  # (when, fault): mesh_loss ends
+        self.cuts: dict[int, list[FaultSpec]] = {}  # agent -> the active faults that cut its mesh
+
+    def mesh_cut(self, agent: int) -> float:
+        """The loss of every active cut on `agent`'s mesh together: 1 - Π(1 - p) (an agent_loss is 1)."""
+        ps = [1.0 if f.kind == "agent_loss" else min(1.0, max(0.0, f.magnitude)) for f in self.cuts.get(agent, ())]
+        if len(ps) <= 1:  # one cut: its own value, exactly (1 - (1 - p) is not p in floating point)
+            return ps[0] if ps else 0.0
+        keep = 1.0
+        for p in ps:
+            keep *= 1.0 - p
+        return 1.0 - keep
+
+    def _cut(self, f: FaultSpec, on: bool) -> None:
+        active = self.cuts.setdefault(f.agent, [])
+        if on:
+            active.append(f)
+        else:
+            active.remove(f)
+        self.port.set_mesh_loss(replace(f, magnitude=self.mesh_cut(f.agent)))
 
     def step(self, now: float) -> list[FaultSpec]:
         """Fire every fault due at simulated `now`; returns them (in time order)."""
         while self.restores and self.restores[0][0] <= now:
             f = self.restores.pop(0)[1]
             self.port.emit(now, f.agent, "fault_end", kind=f.kind)
-            self.port.set_mesh_loss(replace(f, magnitude=0.0))
+            self._cut(f, on=False)
         due: list[FaultSpec] = []
         while self.pending and self.pending[0].t_s <= now:
             f = self.pending.pop(0)
@@ -89,13 +112,15 @@ class ScenarioExecutor:
         if f.is_vehicle_fault:
             self.port.inject_vehicle_fault(f)
             if f.kind == "radio_loss":
-                self.port.set_mesh_loss(f)
+                self._cut(f, on=True)
         elif f.kind == SwarmFaultKind.MESH_LOSS:
-            self.port.set_mesh_loss(f)
+            self._cut(f, on=True)
             if f.duration_s is not None:
                 self.restores = sorted([*self.restores, (f.t_s + f.duration_s, f)], key=lambda r: r[0])
         elif f.kind in SILENT_KINDS:
-            self.port.silence(f)
+            self.port.silence(f)  # an agent_loss silences the agent's mesh itself (the port's way)
+            if f.kind == "agent_loss":
+                self.cuts.setdefault(f.agent, []).append(f)  # so a later restore keeps it silent
         else:
             self.port.start_attack(f)
 

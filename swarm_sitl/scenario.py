@@ -49,6 +49,9 @@ VEHICLE_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in FaultKind)
 # Faults the swarm world injects itself (the vehicle model knows nothing of them): swarm_proto.faults.
 SWARM_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in SwarmFaultKind)
 FAULT_KINDS: tuple[str, ...] = VEHICLE_FAULT_KINDS + SWARM_FAULT_KINDS
+# Kinds that last to the end of the run: no runtime plays an end for them, so a duration_s is refused.
+ENDLESS_KINDS: frozenset[str] = frozenset(VEHICLE_FAULT_KINDS) | {
+    SwarmFaultKind.AGENT_LOSS.value, SwarmFaultKind.SCM_CRASH.value, SwarmFaultKind.SCM_FREEZE.value}
 HOME_LAYOUTS = ("line", "grid", "circle")
 
 # ---- limits: the same for a value from a file and from the command line
@@ -665,6 +668,9 @@ def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
             t.fail("magnitude", f"{kind} takes a fraction 0..1, got {magnitude:g}")
         dur: float | None = None
         if t.has("duration_s"):
+            if kind in ENDLESS_KINDS:  # no end is played: it would be silently ignored
+                t.fail("duration_s", f"{kind} lasts to the end of the run (only mesh_loss and the attacks and lies "
+                                     "take a duration); remove duration_s")
             dur = t.num("duration_s", 0.0, lo=0.0)
         t.done()
         out.append(FaultSpec(t_s, agent, kind, instance, magnitude, dur))

@@ -75,6 +75,29 @@ def test_every_kind_has_exactly_one_port_method(kind: str) -> None:
     assert methods == [want]
 
 
+def test_the_end_of_a_mesh_loss_window_restores_only_its_own_share_of_the_cut() -> None:
+    # A radio_loss (p 0.5) and a mesh_loss window (p 0.8, 10-20 s) on the same agent: the port always gets
+    # the two together, and the window's end leaves the radio_loss's cut in place (it used to set 0).
+    port = RecordingPort()
+    window = replace(_fault("mesh_loss", 10.0, 1, 0.8), duration_s=10.0)
+    ex = ScenarioExecutor([_fault("radio_loss", 5.0, 1, 0.5), window], port)
+    for t in (5.0, 10.0, 20.0):
+        ex.step(t)
+    cuts = [c for c in port.calls if c[0] == "mesh_loss"]
+    assert cuts == [("mesh_loss", 1, 0.5), ("mesh_loss", 1, pytest.approx(0.9)), ("mesh_loss", 1, 0.5)]
+    assert ("emit", 20.0, 1, "fault_end", "mesh_loss") in port.calls
+
+
+def test_a_lost_agent_stays_silent_when_a_mesh_loss_window_on_it_ends() -> None:
+    port = RecordingPort()
+    ex = ScenarioExecutor([replace(_fault("mesh_loss", 1.0, 2, 0.3), duration_s=5.0), _fault("agent_loss", 2.0, 2)], port)
+    for t in (1.0, 2.0, 6.0):
+        ex.step(t)
+    assert [c for c in port.calls if c[0] in ("mesh_loss", "silence")] == [
+        ("mesh_loss", 2, 0.3), ("silence", 2, "agent_loss"), ("mesh_loss", 2, 1.0)]
+    assert ex.mesh_cut(2) == 1.0 and ex.mesh_cut(0) == 0.0
+
+
 def test_a_node_executor_plays_only_its_own_agents_faults() -> None:
     port = RecordingPort()
     ex = ScenarioExecutor([_fault("motor_off", 1.0, 0), _fault("motor_off", 1.0, 2)], port, agents=[2])

@@ -92,6 +92,8 @@ def _err(text: str, tmp_path: Path) -> ScenarioError:
         (('agent = "B"', 'agent = "Q"'), "faults[0].agent", "agent 'Q' does not exist"),
         (("t_s = 10", "t_s = 500"), "faults[0].t_s", "after the end of the run"),
         (("instance = 2", "instance = 9"), "faults[0].instance", "motor 1..6"),
+        # a motor fault has no end in any runtime: a duration would be silently ignored, so it is refused
+        (("instance = 2", "instance = 2\nduration_s = 5"), "faults[0].duration_s", "motor_off lasts to the end of the run"),
         (("count = 3", "count = 0"), "agents.count", "out of range"),
         (("count = 3", 'count = "three"'), "agents.count", "expected an integer"),
         (("duration_s = 100", "duratoin_s = 100"), "duratoin_s", "unknown key"),
