@@ -22,8 +22,10 @@ step, and counts what it refused; it never raises on what arrives.
 from __future__ import annotations
 
 import math
+import platform
 import socket
 import struct
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,7 +43,10 @@ MAX_REL_M = 1000.0  # beyond the longest range (500 m) plus noise: not a detecti
 MAX_VEL_MS = 100.0
 MAX_DATAGRAM = HEADER.size + MAX_CONTACTS * CONTACT.size
 MAX_DRAIN = 64  # datagrams read per step: a flood cannot hold the companion's loop
-SO_TIMESTAMP: int | None = getattr(socket, "SO_TIMESTAMP", None)  # Linux: the kernel stamps each datagram
+# Linux: the kernel stamps each datagram. CPython's socket module does not export the constant there; its
+# value is asm-generic's 29 (SO_TIMESTAMP_OLD: a struct timeval, 16 bytes on 64 bits) on these machines.
+_LINUX_SO_TIMESTAMP = 29 if sys.platform == "linux" and platform.machine() in ("x86_64", "aarch64") else None
+SO_TIMESTAMP: int | None = getattr(socket, "SO_TIMESTAMP", _LINUX_SO_TIMESTAMP)
 
 
 class SensorWireError(SwarmError, ValueError):

@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import math
 import socket
+import struct
+from types import SimpleNamespace
 
 import pytest
 
+from companion import sensor_wire
 from companion.odcas import Contact
 from companion.sensor_wire import (
     CONTACT,
@@ -89,7 +92,7 @@ def test_the_port_refuses_and_counts_garbage_and_still_takes_the_next_scan_on_it
         assert port.stats.reasons == {"short": 1, "not_finite": 1, "length": 1}
         [(scan_t, contacts)] = sensed
         assert contacts == [C1]
-        assert 100.0 - 0.25 - 1.0 < scan_t <= 100.0 - 0.25  # its age, and the time it waited in the socket
+        assert scan_t <= 100.0 - 0.25  # its age, and the wait in the socket only makes it older (exactly: below)
         assert [(ev, f["refused"]) for _, ev, f in said] == [("odcas_sensor_refused", 3)]
         # An older scan than the one the layer has (a replay, a reordering) is not taken.
         tx.sendto(encode(10, 2.0, [C2]), ("127.0.0.1", port_no))
@@ -103,6 +106,42 @@ def test_the_port_refuses_and_counts_garbage_and_still_takes_the_next_scan_on_it
         tx.close()
         feed.close()
 
+
+
+def test_the_wait_in_the_socket_counts_by_the_kernels_stamp_at_the_callers_speed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """scan_t = now - age - (read - kernel stamp) * speed. The real kernel's SO_TIMESTAMP (peeked at as the
+    port reads it); only the port's wall clock is a fixed reading 0.4 s after that stamp, so the figure is
+    exact (how long scans really wait is a timing: bench/bench_sensor_wire.py)."""
+    if sensor_wire.SO_TIMESTAMP is None:
+        pytest.skip("no SO_TIMESTAMP on this platform: the wait is not counted (0)")
+    port_no = free_udp_port()
+    port = SensorPort(port_no)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx.sendto(encode(3, 0.25, [C1]), ("127.0.0.1", port_no))
+        port.sock.setblocking(True)
+        port.sock.settimeout(30.0)  # a bound on a lost datagram, not on time
+        _, anc, _, _ = port.sock.recvmsg(sensor_wire.MAX_DATAGRAM + 1, socket.CMSG_SPACE(16), socket.MSG_PEEK)
+        port.sock.setblocking(False)
+        [(level, kind, data)] = anc
+        assert (level, kind) == (socket.SOL_SOCKET, sensor_wire.SO_TIMESTAMP)
+        sec, usec = struct.unpack_from("@ll", data)
+        monkeypatch.setattr(sensor_wire, "time", SimpleNamespace(time=lambda: sec + usec / 1e6 + 0.4))
+        got = port.poll(100.0, speed=2.0)
+        assert got is not None and got[0] == pytest.approx(100.0 - 0.25 - 0.4 * 2.0, abs=1e-6)
+        # A stamp "in the future" (the wall clock stepped back) counts no wait, never a negative one.
+        monkeypatch.setattr(sensor_wire, "time", SimpleNamespace(time=lambda: sec + usec / 1e6 - 5.0))
+        tx.sendto(encode(4, 0.1, [C2]), ("127.0.0.1", port_no))
+        got = None
+        for _ in range(200):  # loopback delivery is immediate; poll until it is in
+            got = port.poll(200.0) or got
+            if port.stats.received == 2:
+                break
+        assert got is not None and got[0] == pytest.approx(200.0 - 0.1, abs=1e-9)
+        assert port.stats.scans == 2 and port.stats.refused == 0
+    finally:
+        tx.close()
+        port.close()
 
 
 def test_a_port_pinned_to_its_sensor_refuses_scans_from_any_other_address() -> None:
