@@ -24,6 +24,12 @@ P of Eq. 10. How the market runs (argued in docs/swarm.md):
   FSM's BAT_CRIT_THR, the charge at which it turns home (one parameter, given with the bidder's
   Snapshot). No attested charge: no new work, only what it already holds.
   The charge decides what is bid, not J_ij (Eq. 9-10 stay as the paper has them).
+  The bidder's word is not taken for it: every chunk carries the attestation its bids were made on (its
+  health_seq and the charge in it, `BidChunk.att_seq` / `att_soc`), so every receiver applies the same rule
+  to it with the same inputs: `over_charge` (the bid's own position and charge, the mission, the swarm's
+  reserve) names the tasks the bidder's rule forbade; companion.scm_mesh takes the charge only as far as
+  the bidder's FMU attested it (companion.claims.attested_charge) and puts a bidder over it out of the
+  market.
 
 `Market.step(now, alive, snapshot, inbox) -> outgoing` is pure: no clock, no I/O, no randomness.
 """
@@ -32,18 +38,20 @@ from __future__ import annotations
 
 import math
 import zlib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from companion.health import Health, Sigma
 from companion.mission import RELAY, SEARCH, Point, Task
+from swarm_proto.attestation import SOC_NOT_AVAILABLE
 
 INF = math.inf
 BID_CHUNK = 16  # costs per SWARM_BID frame (dialect array size)
 AWARD_CHUNK = 20  # tasks per SWARM_AWARD frame
 UNASSIGNED = 255
+SOC_NONE = SOC_NOT_AVAILABLE  # BidChunk.att_soc of bids made without an attested charge
 
 
 @dataclass(frozen=True)
@@ -105,6 +113,37 @@ def charge_allows(params: AuctionParams, pos: Point, soc_pct: float | None, task
     return soc_pct - soc_needed(params, pos, task) >= reserve_pct
 
 
+def least_task(task: Task, pos: Point, centres: Sequence[Point]) -> Task:
+    """Task j as the least its bidder's own rule can have charged for it from `pos`, whatever that bidder knew
+    of the coverage: its work resumes at the nearest of its cells (or its entry) and one cell's share of the
+    sweep is left (`bids_for` moves the entry to the next unsearched cell and prorates the work by the cells
+    left, at least one). A receiver that judges a bid on it never refuses a bid the rule allowed."""
+    if task.kind != SEARCH or not task.cells:
+        return task
+    near = min([task.entry] + [centres[c] for c in task.cells], key=lambda p: math.dist(pos, p))
+    return replace(task, entry=near, work_m=task.work_m / len(task.cells))
+
+
+def over_charge(params: AuctionParams, tasks: Mapping[int, Task], centres: Sequence[Point], chunk: BidChunk,
+                soc_pct: float | None, reserve_pct: float, held: Mapping[int, int] | None) -> tuple[int, ...]:
+    """The tasks of a peer's bid chunk that its own rule (`bids_for` with soc_required) forbade: those that
+    `charge_allows` refuses on `soc_pct` (the charge its FMU attested, as the chunk carries it) from the
+    chunk's position with `reserve_pct` (the swarm's BAT_CRIT_THR) to spare, each taken at `least_task`; with
+    no attested charge (None) every task it did not hold in `held` (the last assignment). A task id outside
+    the mission is over too. Pure: every receiver of the chunk gets the same answer."""
+    out = []
+    for t, _ in chunk.costs:
+        task = tasks.get(t)
+        if task is None:
+            out.append(t)
+        elif soc_pct is None:
+            if held is None or held.get(t) != chunk.agent:
+                out.append(t)
+        elif not charge_allows(params, chunk.pos, soc_pct, least_task(task, chunk.pos, centres), reserve_pct):
+            out.append(t)
+    return tuple(out)
+
+
 # ------------------------------------------------------------------------------------ messages
 @dataclass(frozen=True)
 class BidChunk:
@@ -116,6 +155,8 @@ class BidChunk:
     pos: Point
     health: Health
     completed: int  # sectors the bidder knows to be fully searched (bitmask)
+    att_seq: int = 0  # health_seq of the FMU attestation whose charge the bids were made on
+    att_soc: int = SOC_NONE  # the charge (%) in it; SOC_NONE: made without one
 
 
 @dataclass(frozen=True)
@@ -285,7 +326,8 @@ def clear_market(tasks: Mapping[int, Task], bids: Mapping[int, Bid], params: Auc
 def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, health: Health, completed: int,
              params: AuctionParams, entries: Mapping[int, Point] | None = None, able: bool = True,
              held: Mapping[int, int] | None = None, soc_pct: float | None = None, soc_required: bool = False,
-             work_left: Mapping[int, float] | None = None, soc_reserve_pct: float = math.nan) -> list[BidChunk]:
+             work_left: Mapping[int, float] | None = None, soc_reserve_pct: float = math.nan,
+             charge_ref: tuple[int, int] | None = None) -> list[BidChunk]:
     """This agent's sealed bids for an epoch, chunked as they go on the wire (float32 rounded).
 
     `entries` moves a task's p_task_j to where its work resumes as this agent knows it (the next
@@ -295,7 +337,9 @@ def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, heal
     `held` (task -> agent of the last assignment) adds `reassign_penalty` to tasks someone else held.
     `soc_required` (the agent has an FMU): only tasks `charge_allows` on the attested `soc_pct` with
     `soc_reserve_pct` (its BAT_CRIT_THR, %; NaN, the default, allows none) to spare; with no attested
-    charge (None) no new work, only the tasks this agent held in the last assignment."""
+    charge (None) no new work, only the tasks this agent held in the last assignment. `charge_ref`: the
+    (health_seq, SoC %) of the attestation `soc_pct` came from, carried in every chunk for the receivers'
+    check (None: SOC_NONE)."""
     pos32 = (f32(pos[0]), f32(pos[1]))
     costs: list[tuple[int, float]] = []
     if able and can_bid(health):
@@ -314,7 +358,9 @@ def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, heal
             if c < INF:
                 costs.append((t, f32(c)))
     parts = [costs[i : i + BID_CHUNK] for i in range(0, len(costs), BID_CHUNK)] or [[]]
-    return [BidChunk(epoch, agent, k, len(parts), tuple(p), pos32, health, completed) for k, p in enumerate(parts)]
+    seq, soc = charge_ref if charge_ref is not None else (0, SOC_NONE)
+    return [BidChunk(epoch, agent, k, len(parts), tuple(p), pos32, health, completed, seq, soc)
+            for k, p in enumerate(parts)]
 
 
 def award_chunks(agent: int, a: Assignment) -> list[AwardChunk]:
@@ -338,6 +384,7 @@ class Snapshot:
     soc_required: bool = False  # True: bid only within the attested charge (every agent with an FMU)
     work_left: Mapping[int, float] | None = None  # sweep left per task from its entry, m (see bids_for)
     soc_reserve_pct: float = math.nan  # the charge its FSM turns home at (BAT_CRIT_THR, %): kept by every bid
+    charge_ref: tuple[int, int] | None = None  # (health_seq, SoC %) of the attestation soc_pct is from (bids_for)
 
 
 @dataclass
@@ -476,7 +523,7 @@ class Market:
         held = self.assignment.winners() if self.assignment is not None else None
         self._mine = bids_for(self.agent, epoch, self.tasks, snap.pos, snap.health, snap.completed, self.params,
                               snap.entries, snap.able, held, snap.soc_pct, snap.soc_required, snap.work_left,
-                              snap.soc_reserve_pct)
+                              snap.soc_reserve_pct, snap.charge_ref)
         for m in self._mine:
             self._store_own(m)
         self._last_send = now

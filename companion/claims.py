@@ -16,6 +16,11 @@ with no fresh attestation the agent is taken as DEGRADED in propulsion. A peer w
 than its effective health is out of the market (SwarmCoordinator.distrusted) until the two agree again:
 its bids are neither used nor waited for, so the others reallocate its work as for a lost agent.
 
+Charge is checked the same way (FHA F5): a bid names the attestation it was computed on (SWARM_BID att_seq,
+att_soc) and `AttestedCharges.judge` takes that charge only if the bidder's FMU signed it, recently; the
+market rule itself (companion.auction.over_charge) is then a function of the bid alone, so every receiver
+refuses the same bids.
+
 Repeated identical frames (the market re-sends its chunks every step until agreement) are verified
 once, and so is one frame heard by many receivers in one process (lockstep): the verdict of a
 (public key, signed bytes, signature) triple is the same for every receiver, so one cache serves them
@@ -31,13 +36,17 @@ from typing import Any
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from companion.health import Health, Sigma
-from swarm_proto.attestation import Attestation, verified
+from swarm_proto.attestation import SOC_NOT_AVAILABLE, Attestation, verified, verify
 
 DOMAIN = b"swarm-sitl/mesh-claim/v1\x00"
 SIGNED_CLAIMS = frozenset({"SWARM_AGENT_STATE", "SWARM_BID", "SWARM_AWARD", "SWARM_COVERAGE", "SWARM_TARGET_REPORT"})
 SIG_LEN = 64
 ZERO_SIG = [0] * SIG_LEN
 UNATTESTED = Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)  # no agility task without attestation
+CHARGE_SEQS = 64  # attestations of each agent kept to judge bids by (its FMU attests several a second)
+# A bid is made on an attestation at most ATTEST_MAX_AGE_S (1 s) old; its receivers allow it this much more
+# (the mesh's delay, the re-broadcast that first reaches one) before they call its charge stale.
+CHARGE_AGE_SLACK_S = 0.5
 
 
 def _agent(msg: Any) -> int:
@@ -107,3 +116,50 @@ def effective_health(claimed: Health, attested: Attestation | None) -> Health:
     base = UNATTESTED if attested is None else Health(*(Sigma(s) for s in attested.sigmas))
     return Health(*(Sigma(max(int(c), int(b))) for c, b in zip(claimed, base, strict=True)))
 
+
+
+class AttestedCharges:
+    """The recent verified attestations of every agent, by health_seq, to judge the charge a bid names
+    (`judge`). Pure apart from the verification cache: `offer` the attestations heard, judge with `now_unix`."""
+
+    def __init__(self, public_keys: Mapping[int, Ed25519PublicKey], max_age_s: float = 1.0) -> None:
+        self.keys = dict(public_keys)
+        self.max_age_s = max_age_s
+        self.seen: dict[int, dict[int, Attestation]] = {}
+
+    def offer(self, att: Attestation) -> bool:
+        """Keep `att` if it verifies under its agent's FMU key (also one the book holds as old: a bid may
+        name it); the newest by FMU time holds a sequence number (an FMU that restarted counts again)."""
+        key = self.keys.get(att.agent)
+        if key is None:
+            return False
+        seen = self.seen.setdefault(att.agent, {})
+        held = seen.get(att.seq)
+        if held == att:
+            return True  # relayed again (with every state): kept, verified once
+        if not verify(att, key):
+            return False
+        if held is None or held.unix < att.unix:
+            seen[att.seq] = att
+            while len(seen) > CHARGE_SEQS:
+                del seen[min(seen, key=lambda q: seen[q].unix)]
+        return True
+
+    def judge(self, agent: int, seq: int, soc: int, now_unix: float) -> tuple[float | None, str]:
+        """The charge (%) a bid of `agent` naming attestation `seq` with `soc` may be judged on, and why not:
+        "" (its FMU attested it: the charge), "none" (the bid names none), "not_attested" (its FMU attested
+        another charge at that seq: a lie), "stale" (older than max_age_s + CHARGE_AGE_SLACK_S), "unattested"
+        (an attestation this receiver does not hold and will not: older than the newest it holds), "pending"
+        (newer than any it holds: not heard yet). Fail closed: None for all but "" (only held tasks)."""
+        if soc == SOC_NOT_AVAILABLE:
+            return None, "none"
+        seen = self.seen.get(agent, {})
+        att = seen.get(seq)
+        if att is None:
+            newest = max(seen.values(), key=lambda a: a.unix).seq if seen else None
+            return None, "pending" if newest is None or seq > newest else "unattested"
+        if att.soc_pct != soc:
+            return None, "not_attested"
+        if not now_unix - att.unix <= self.max_age_s + CHARGE_AGE_SLACK_S:  # NaN: stale
+            return None, "stale"
+        return float(soc), ""

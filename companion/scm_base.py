@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from companion.auction import Market
+from companion.auction import BidChunk, Market
 from companion.claims import (
+    AttestedCharges,
     ClaimSigner,
     ClaimVerifier,
 )
@@ -72,6 +73,7 @@ class ScmStats:
     rejected_attestation: int = 0  # health attestations that do not verify (or are old / from the future)
     attestations_relayed: int = 0
     attested_overrides: int = 0  # bids or states whose claimed health is better than the FMU attested
+    rejected_charge: int = 0  # peers' bid chunks refused by the charge rule (over the FMU-attested charge)
     commands_sent: int = 0
     commands_refused: int = 0  # COMMAND_ACK other than accepted / in progress
     setpoints_sent: int = 0
@@ -150,6 +152,7 @@ class ScmBase:
         self.signer = ClaimSigner(dialect, identity) if identity is not None and dialect is not None else None
         self.claims = ClaimVerifier(peer_ids) if peer_ids is not None else None
         self.attested = AttestationBook(fmu_keys) if fmu_keys is not None else None
+        self.charges = AttestedCharges(fmu_keys) if fmu_keys is not None else None  # bids judged on (scm_mesh)
         self._epoch_unix = epoch_unix
         self._relayed: Any = None  # the last own attestation put on the mesh
         # FHA F5: with an FMU (an SMI port) the bids go only as far as the charge it attests (never the
@@ -162,6 +165,9 @@ class ScmBase:
         self._charge_at: tuple[float, float | None, bool] | None = None
         self._soc_short_epoch = -1  # the epoch re-opened because the bundle outgrew the attested charge
         self.distrusted: set[int] = set()  # peers whose claimed health contradicts their FMU's attestation
+        self.overbid: set[int] = set()  # peers that bid over their FMU-attested charge: out of the market for good
+        self._charge_judged: dict[tuple[int, int, int], BidChunk | None] = {}  # (peer, epoch, chunk) -> its chunk as used
+        self._charge_pending: dict[tuple[int, int], float] = {}  # (peer, att_seq) not heard yet -> since when
         self._chain_reject()
 
     # ------------------------------------------------------------------ public view
@@ -225,7 +231,7 @@ class ScmBase:
                 "rejected_replay": c.rejected_replay, "rejected_malformed": c.rejected_malformed,
                 "rejected_inconsistent": self.stats.inconsistent, "rejected_identity": self.stats.rejected_identity,
                 "rejected_attestation": self.stats.rejected_attestation,
-                "attested_overrides": self.stats.attested_overrides}
+                "attested_overrides": self.stats.attested_overrides, "rejected_charge": self.stats.rejected_charge}
 
     def summary(self) -> dict[str, Any]:
         return {

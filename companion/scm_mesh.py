@@ -1,17 +1,18 @@
 """The SwarmCoordinator's mesh side: the swarm dialect in and out, with the claim checks.
 
 In: every SWARM_* frame, its identity signature checked (companion.claims), its content checked against
-its sender (companion.wire), health claims taken only as far as the sender's FMU attestation goes; the
-roster (heard, lost, rejoined). Out: own state, coverage and claims, signed with the agent's identity
+its sender (companion.wire), health claims taken only as far as the sender's FMU attestation goes, bids
+only as far as the charge it attested goes (`_charge_checked`); the roster (heard, lost, rejoined). Out: own state, coverage and claims, signed with the agent's identity
 key, and the FMU's attestation relayed unchanged.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 from companion import wire
-from companion.auction import AwardChunk, BidChunk, PeerView
+from companion.auction import AwardChunk, BidChunk, PeerView, over_charge
 from companion.claims import (
     SIGNED_CLAIMS,
     attestation_from_msg,
@@ -55,18 +56,19 @@ class ScmMesh(ScmBase):
                     raise wire.WireError(f"agent {a} from sysid {m.get_srcSystem()}")
                 if kind == "SWARM_AGENT_STATE":
                     self._on_state(now, m)
-                    if a not in self.distrusted:
+                    if not self.out_of_market(a):
                         inbox.append(wire.peer_view(m))
                 elif kind == "SWARM_BID":
                     b = wire.decode_bid(m, sysid_of)
                     eff = self._peer_health(now, a, b.health)
                     self.stats.attested_overrides += eff != b.health
                     self._heard(now, a, health=eff)
-                    if a not in self.distrusted:
-                        inbox.append(b)
+                    used = None if self.out_of_market(a) else self._charge_checked(now, b)
+                    if used is not None:
+                        inbox.append(used)
                 elif kind == "SWARM_AWARD":
                     award = wire.decode_award(m, sysid_of)
-                    if a not in self.distrusted:
+                    if not self.out_of_market(a):
                         inbox.append(award)
                     self._heard(now, a)
                 elif kind == "SWARM_COVERAGE":
@@ -109,6 +111,50 @@ class ScmMesh(ScmBase):
             self._emit("claim_consistent", peer=agent, health=eff.names())
         return eff
 
+    def out_of_market(self, agent: int) -> bool:
+        """A peer whose claims contradict its FMU (health: until they agree again; a bid over its attested
+        charge: for good): its bids are not used nor waited for, its epochs and views make us churn not."""
+        return agent in self.distrusted or agent in self.overbid
+
+    def _charge_checked(self, now: float, b: BidChunk) -> BidChunk | None:
+        """Peer b.agent's bid chunk as the market may use it (FHA F5 at the receiver, companion.auction's
+        "Charge"): judged once per (agent, epoch, chunk) on the charge it names, if its FMU attested it
+        (companion.claims.AttestedCharges), with companion.auction.over_charge. A task over an attested
+        charge (or a charge its FMU did not attest): the bidder is out of the market for good
+        (`overbid`), the chunk unused. Without an attested charge (none named, stale, never heard) only the
+        tasks it holds are used (its own rule); a charge not heard yet is waited for up to the book's
+        max age. Counted (`rejected_charge`) with an event `bid_refused` saying why."""
+        if self.charges is None or b.agent not in self.charges.keys or not b.costs:
+            return b  # no FMU known for it (coordination-only rigs) or nothing bid
+        key = (b.agent, b.epoch, b.chunk)
+        if key in self._charge_judged:
+            return self._charge_judged[key]
+        soc, why = self.charges.judge(b.agent, b.att_seq, b.att_soc, self._epoch_unix + now)
+        if why == "pending":
+            since = self._charge_pending.setdefault((b.agent, b.att_seq), now)
+            if now - since <= self.charges.max_age_s:
+                return None  # its re-broadcast comes back once the attestation is here
+            why = "unattested"
+        held = self.market.assignment.winners() if self.market.assignment is not None else None
+        over = over_charge(self.market.params, self.mission.tasks, self.mission.grid.centres, b, soc,
+                           100.0 * self.config.fsm.bat_crit_thr, held)
+        used: BidChunk | None = b
+        if why == "not_attested" or (over and soc is not None):
+            used = None
+            if b.agent not in self.overbid:
+                self.overbid.add(b.agent)  # the market re-opens without it, as for a lost agent
+        elif over:
+            used = replace(b, costs=tuple((t, c) for t, c in b.costs if t not in over))
+        if used is not b:
+            self.stats.rejected_charge += 1
+            self._emit("bid_refused", peer=b.agent, epoch=b.epoch, chunk=b.chunk, reason=why or "over_charge",
+                       att_seq=b.att_seq, soc=b.att_soc, tasks=list(over), out_of_market=used is None)
+        if len(self._charge_judged) > 1024:
+            self._charge_judged = {k: v for k, v in self._charge_judged.items() if k[1] >= self.market.epoch}
+            self._charge_pending.clear()
+        self._charge_judged[key] = used
+        return used
+
     def _on_attestation(self, now: float, m: Any) -> None:
         if self.attested is None:
             return
@@ -117,6 +163,8 @@ class ScmMesh(ScmBase):
         except (TypeError, ValueError):
             att = None
         reason = "malformed" if att is None else self.attested.offer(att, self._epoch_unix + now)
+        if att is not None and reason in ("", "old") and self.charges is not None:
+            self.charges.offer(att)  # the charges its bids may name
         if reason and reason != "old":
             self.stats.rejected_attestation += 1
             self._emit("rejection", link="mesh", reason=f"attestation_{reason}", claimed=int(m.agent),

@@ -50,7 +50,8 @@ class ScmTasking(ScmMesh):
             entries, work = self._resume()
             self._soc_bid = soc
             return Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission),
-                            entries, self._able(), soc, self.soc_required, work, self._soc_reserve_pct())
+                            entries, self._able(), soc, self.soc_required, work, self._soc_reserve_pct(),
+                            self._charge_ref(now))
 
         if self.soc_required:
             self._charge_triggers(soc)
@@ -58,9 +59,9 @@ class ScmTasking(ScmMesh):
             # Our bundle is done while sectors remain: re-auction so that idle hands take them.
             self._done_epoch = self.market.epoch
             self.market.trigger("bundle done")
-        # A peer whose claims contradict its FMU's attestation is out of the market until they agree again:
+        # A peer whose claims contradict its FMU's attestation (ScmMesh.out_of_market) is out of the market:
         # its bids are not used (nor waited for), and its epochs and views cannot make us churn.
-        out = self.market.step(now, self.alive() - self.distrusted, snap, inbox)
+        out = self.market.step(now, self.alive() - self.distrusted - self.overbid, snap, inbox)
         for ev in self.market.events:
             name = str(ev.pop("event"))
             self._emit(name, **ev)
@@ -91,6 +92,16 @@ class ScmTasking(ScmMesh):
                 self._soc_short_epoch = self.market.epoch
                 self.market.trigger(f"attested SoC {soc:.0f} % short for task {t}")
                 return
+
+    def _charge_ref(self, now: float) -> tuple[int, int] | None:
+        """(health_seq, SoC %) of the attestation `attested_soc` takes the charge from, for the bids to name
+        (the peers judge them on it); None without one."""
+        soc = self.attested_soc(now)
+        if soc is None:
+            return None
+        att = (self.attested.current(self.agent_id, self._epoch_unix + now) if self.attested is not None
+               else getattr(self.smi, "attestation", None))
+        return None if att is None else (int(att.seq), int(soc))
 
     def _soc_reserve_pct(self) -> float:
         """The bids' reserve: the charge at which the FSM turns home (BAT_CRIT_THR), one parameter for both."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from companion.auction import AwardChunk, BidChunk, PeerView
+from companion.auction import SOC_NONE, AwardChunk, BidChunk, PeerView
 from companion.health import Health, Sigma
 from swarm_proto.errors import SwarmError
 
@@ -35,7 +35,7 @@ def encode_bid(mav: Any, b: BidChunk) -> Any:
     h = b.health
     return mav.swarm_bid_encode(
         b.completed, b.epoch, b.pos[0], b.pos[1], costs, ids, b.agent, int(h.nav), int(h.prop), int(h.comm),
-        b.chunk, b.n_chunks, len(b.costs),
+        b.chunk, b.n_chunks, len(b.costs), b.att_seq, b.att_soc,
     )
 
 
@@ -48,8 +48,11 @@ def decode_bid(msg: Any, sysid_of: Any) -> BidChunk:
     if any(math.isnan(c) or c < 0 for _, c in costs):
         raise WireError("bid cost is NaN or negative")
     health = Health(_sigma(msg.sigma_nav), _sigma(msg.sigma_prop), _sigma(msg.sigma_comm))
+    soc = int(msg.att_soc)
+    if soc > 100 and soc != SOC_NONE:
+        raise WireError(f"bid charge {soc} % out of range")
     return BidChunk(int(msg.epoch), int(msg.agent_id), int(msg.chunk), int(msg.n_chunks), costs,
-                    (float(msg.x), float(msg.y)), health, int(msg.completed))
+                    (float(msg.x), float(msg.y)), health, int(msg.completed), int(msg.att_seq), soc)
 
 
 def encode_award(mav: Any, a: AwardChunk) -> Any:

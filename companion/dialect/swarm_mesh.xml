@@ -74,6 +74,8 @@
       <field type="uint8_t" name="n_chunks">Chunks in this agent's bid set (at least 1; a bidder who abstains sends one empty chunk).</field>
       <field type="uint8_t" name="count">Valid entries in this chunk.</field>
       <extensions/>
+      <field type="uint32_t" name="att_seq">health_seq of the bidder's FMU attestation (SWARM_HEALTH_ATTESTATION) whose charge the bids were computed on: every receiver judges the bids against that charge (companion/auction.py over_charge).</field>
+      <field type="uint8_t" name="att_soc" units="%">The state of charge that attestation carries (255: bids made without one, only on tasks the bidder holds).</field>
       <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
     </message>
     <message id="60113" name="SWARM_AWARD">

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from companion.claims import (
+    CHARGE_AGE_SLACK_S,
+    CHARGE_SEQS,
     UNATTESTED,
+    AttestedCharges,
     ClaimSigner,
     ClaimVerifier,
     attestation_from_msg,
@@ -15,6 +20,7 @@ from companion.claims import (
 from companion.dialect import load_dialect
 from companion.health import Health, Sigma
 from swarm_proto import attestation
+from swarm_proto.attestation import SOC_NOT_AVAILABLE
 
 D = load_dialect()
 KEYS = [Ed25519PrivateKey.from_private_bytes(bytes([i]) * 32) for i in range(3)]
@@ -75,3 +81,26 @@ def test_effective_health_is_never_better_than_claim_or_attestation() -> None:
     assert effective_health(nominal, a_deg) == Health(Sigma.NOMINAL, Sigma.DEGRADED, Sigma.NOMINAL)
     assert effective_health(Health(Sigma.FAILED, Sigma.NOMINAL, Sigma.NOMINAL), a_deg).nav is Sigma.FAILED
     assert effective_health(nominal, None) == UNATTESTED  # missing: no agility task
+
+
+def test_a_bid_is_judged_only_on_a_charge_its_fmu_attested_recently() -> None:
+    book = AttestedCharges({0: KEYS[0].public_key()})
+    t0 = 1.8e9
+    att = attestation.make(KEYS[0], 0, (0, 0, 0), 0, 0, 62.0, 5, t0)
+    assert book.judge(0, 5, 62, t0) == (None, "pending")  # not heard yet: the receiver waits for it
+    assert book.offer(att) and book.judge(0, 5, 62, t0 + 0.2) == (62.0, "")
+    assert book.judge(0, 5, 90, t0 + 0.2) == (None, "not_attested")  # a charge its FMU did not sign at that seq
+    assert book.judge(0, 5, 62, t0 + 1.0 + CHARGE_AGE_SLACK_S + 0.01) == (None, "stale")
+    assert book.judge(0, 5, 62, math.nan) == (None, "stale")
+    assert book.judge(0, 4, 62, t0) == (None, "unattested")  # older than what it holds, never heard
+    assert book.judge(0, 6, 62, t0) == (None, "pending")
+    assert book.judge(0, 5, SOC_NOT_AVAILABLE, t0) == (None, "none")
+    # made up or in another's name: not kept
+    forged = attestation.Attestation(**{**att.__dict__, "soc_pct": 95, "seq": 6})
+    assert not book.offer(forged) and book.judge(0, 6, 95, t0) == (None, "pending")
+    assert not book.offer(attestation.make(KEYS[1], 0, (0, 0, 0), 0, 0, 95.0, 7, t0))
+    assert not book.offer(attestation.make(KEYS[1], 1, (0, 0, 0), 0, 0, 95.0, 7, t0))  # no FMU key for agent 1
+    # bounded: the oldest by FMU time go first
+    for k in range(10, 10 + CHARGE_SEQS):
+        book.offer(attestation.make(KEYS[0], 0, (0, 0, 0), 0, 0, 60.0, k, t0 + k))
+    assert len(book.seen[0]) == CHARGE_SEQS and book.judge(0, 5, 62, t0) == (None, "unattested")
