@@ -6,17 +6,21 @@ its only inputs are the agent's own state (its own autopilot's telemetry) and th
 proximity sensor reports; it never reads the mesh. It runs on the mission side (DAL D, untrusted), so
 what it commands is a setpoint like any other and passes the FMU's Lock and Filter.
 
-Law: reciprocal velocity obstacles (RVO, van den Berg, Lin & Manocha 2008), sampled. Each candidate
-horizontal velocity v costs its deviation |v − v_pref| from the planner's velocity, plus, for every contact
-j in the agent's vertical band:
-- outside the protected disc (radius R_PROT around j): W_TIME / t_c when the relative velocity that RVO
-  assumes, 2v − v_i − v_j, reaches the disc within TAU_H (each of the two agents takes half of the
-  avoidance, which keeps two identical agents from mirroring each other into oscillation);
-- inside it: W_IN per m/s of closing speed of v against j's own velocity (plain VO: get out, whatever
-  the other does);
+Law: velocity obstacles (VO, Fiorini & Shiller 1998), sampled. Each candidate horizontal velocity v costs
+its deviation |v − v_pref| from the planner's velocity, plus, for every contact j in the agent's vertical band:
+- outside the protected disc (radius R_PROT around j): W_TIME / t_c when v against j's own velocity,
+  v − v_j, reaches the disc within TAU_H: the layer takes the whole avoidance on itself, since its sensor
+  cannot tell whether j avoids at all (a lost agent flown home by its autopilot does not);
+- inside it: W_IN per m/s by which the range rate of v against v_j falls short of opening at V_EXIT_MS
+  (get out, whatever the other does: holding the range inside the disc is no way out);
 plus W_RIGHT per m/s of turning left of v_pref: the rules of the air (SERA.3210: aircraft approaching
 head-on each alter heading to the right), so two agents pick complementary sides and keep them from one
-setpoint to the next instead of flipping on sensor noise. The cheapest candidate wins (ties to the
+setpoint to the next instead of flipping on sensor noise; this, not reciprocity, keeps two agents that
+both avoid from mirroring each other into oscillation.
+It was reciprocal (RVO, van den Berg, Lin & Manocha 2008: the relative velocity 2v − v_i − v_j, each of
+two agents taking half) until the separation study's odcas-mesh-blackout seeds 35 and 95 (reactive only):
+A took half of the avoidance of a lost agent C that its autopilot flew home at 5.1 m/s straight past A, and
+then, inside R_PROT, ran ahead of C at its own 5 m/s (no closing: no cost) at 2.85-2.95 m (docs/swarm.md). The cheapest candidate wins (ties to the
 first, in a fixed order: deterministic). The layer is ACTIVE only while v_pref itself would bring a
 contact inside R_PROT within TAU_H (or closes on one already inside); otherwise v_pref itself is flown.
 
@@ -49,8 +53,9 @@ R_PROT_M = 6.0  # protected radius around a contact: d_min (3 m) + position/velo
 TAU_H_S = 4.0  # look-ahead horizon: beyond it a predicted conflict is the planner's business
 V_BAND_M = 4.0  # contacts further apart vertically than this are not in conflict (the corridors' V_SEP)
 W_TIME = 30.0  # m/s·s: a conflict at the horizon costs as much as a 7.5 m/s deviation
-W_IN = 10.0  # per m/s of closing speed on a contact already inside R_PROT
+W_IN = 10.0  # per m/s of range rate short of V_EXIT_MS on a contact already inside R_PROT
 W_RIGHT = 1.0  # per m/s of turning left of v_pref (rules of the air: alter to the right)
+V_EXIT_MS = 2.0  # inside R_PROT, the range must open at least this fast: holding it is no way out
 CLOSING_MIN_MS = 0.5  # inside R_PROT, closing slower than this is sensor noise (agents hovering side by side)
 # The speed envelope (docs/swarm.md, "Reactive OD&CAS: the speed envelope"). With the layer on, the companion
 # flies every planner setpoint as a velocity of at most V_CRUISE_MS (PX4's MPC_XY_CRUISE, the search speed):
@@ -131,7 +136,6 @@ def avoid(own_vel: Vec3, v_pref: Vec2, contacts: Sequence[Contact], v_max: float
             near.append(((c.rel_pos[0], c.rel_pos[1]), (c.vel[0], c.vel[1]), c.track))
     if not near:
         return Avoidance(None, None, math.inf)
-    vi = (own_vel[0], own_vel[1])
     threat, t_pref = None, math.inf
     for p, vj, track in near:  # does the planner's velocity conflict? (plain VO: the contact keeps its course)
         u = (v_pref[0] - vj[0], v_pref[1] - vj[1])
@@ -155,9 +159,9 @@ def avoid(own_vel: Vec3, v_pref: Vec2, contacts: Sequence[Contact], v_max: float
             d = math.hypot(*p)
             if d <= r_prot:
                 closing = (p[0] * (v[0] - vj[0]) + p[1] * (v[1] - vj[1])) / max(d, 1e-6)
-                cost += W_IN * max(0.0, closing)
+                cost += W_IN * max(0.0, closing + V_EXIT_MS)
             else:
-                t_c = time_to_collision(p, (2.0 * v[0] - vi[0] - vj[0], 2.0 * v[1] - vi[1] - vj[1]), r_prot)
+                t_c = time_to_collision(p, (v[0] - vj[0], v[1] - vj[1]), r_prot)
                 if t_c <= tau_h:
                     cost += W_TIME / max(t_c, 1e-3)
         if cost < best_cost:

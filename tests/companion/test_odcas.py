@@ -5,6 +5,7 @@ sensor's noise, dropout and latency) over many seeds. Logic tests: the lockstep 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -88,9 +89,12 @@ def test_sensor_range_fov_latency_and_its_own_track_ids() -> None:
 
 # ------------------------------------------------------------------------------- closed loop
 def _fly(starts: list[tuple[float, float]], goals: list[tuple[float, float]], seed: int, reactive: bool,
-         params: ProximityParams | None = None, seconds: float = 20.0) -> float:
-    """Point-mass agents at 10 m flying straight to their goals at 5 m/s; the closest approach of any pair."""
-    dt, tau_v, a_max, cruise, v_max = 0.02, 0.4, 4.0, 5.0, 8.0
+         params: ProximityParams | None = None, seconds: float = 20.0, passive: frozenset[int] = frozenset(),
+         cruise: Sequence[float] = (), v_max: float = 8.0) -> float:
+    """Point-mass agents at 10 m flying straight to their goals at 5 m/s (agent i at `cruise[i]` if given); the
+    closest approach of any pair.
+    The agents in `passive` never avoid (a lost agent's autopilot flying its own return)."""
+    dt, tau_v, a_max = 0.02, 0.4, 4.0
     n = len(starts)
     rng = np.random.default_rng(seed)
     sensors = [ProximitySensor(params or ProximityParams(), np.random.default_rng([seed, i])) for i in range(n)]
@@ -108,9 +112,9 @@ def _fly(starts: list[tuple[float, float]], goals: list[tuple[float, float]], se
             for i in range(n):
                 tn, te = goals[i][0] - pos[i][0], goals[i][1] - pos[i][1]
                 dist = math.hypot(tn, te)
-                f = min(cruise, dist) / dist if dist > 1e-6 else 0.0
+                f = min(cruise[i] if cruise else 5.0, dist) / dist if dist > 1e-6 else 0.0
                 cmd[i] = [tn * f, te * f]
-                if reactive:
+                if reactive and i not in passive:
                     a = avoid((vel[i][0], vel[i][1], 0.0), (cmd[i][0], cmd[i][1]), sensors[i].contacts(now), v_max)
                     if a.velocity is not None:
                         cmd[i] = list(a.velocity)
@@ -143,6 +147,21 @@ def test_without_the_reactive_layer_these_tracks_collide(case: tuple[list, list]
 def test_with_it_separation_holds_over_seeds_despite_noise_dropout_and_latency(case: tuple[list, list]) -> None:
     worst = min(_fly(*case, seed=s, reactive=True) for s in range(12))
     assert worst >= D_MIN_M
+
+
+# The mesh-blackout finding (seeds 35, 95 of the separation study): agent C, lost, is flown home by its autopilot
+# (AUTO_RTL, 5.1 m/s) from a hover 8-12 m off A's track, straight past A: C does not avoid. The layer used to take
+# half of the avoidance (RVO: it counted on C for the other half) and, inside R_PROT, was content to hold the range
+# (running ahead of C at its own 5 m/s): A and C held ~2.9 m for a second.
+# Point-mass geometries (C's start north of A, its track's offset east) where 12 seeds came below 3 m before the fix.
+@pytest.mark.parametrize(("north", "offset"), [(8.0, 0.0), (8.0, 2.0), (10.0, 1.0), (12.0, 2.0)])
+def test_a_contact_that_does_not_avoid_is_avoided_alone(north: float, offset: float) -> None:
+    starts, goals = [(0.0, -2.0), (north, offset)], [(0.0, 30.0), (-40.0, offset)]
+    speeds = (V_ENC_MS, 5.1)  # A slowed for the encounter; C at its autopilot's return speed
+    assert _fly(starts, goals, seed=0, reactive=False, seconds=14.0, cruise=speeds) < D_MIN_M
+    ds = [_fly(starts, goals, seed=s, reactive=True, seconds=14.0, passive=frozenset({1}), cruise=speeds,
+               v_max=V_CRUISE_MS) for s in range(12)]
+    assert min(ds) >= D_MIN_M
 
 
 def test_a_poor_sensor_still_holds_d_min_head_on() -> None:
