@@ -89,10 +89,16 @@ class EncounterOver:
       AUTO_LAND, each under SETTLED_MS; a pair with a descent in it only when its horizontal distance,
       which bounds every later 3D distance from below, is no less than the closest approach seen so far.
 
-    An agent waiting abeam, flying, searching, or lost but not down keeps the run going."""
+    An agent waiting abeam, flying, searching, or lost but not down keeps the run going.
+
+    A scenario that raises the companions' return threshold (`[params.planner] BAT_CRIT_THR`: the mass RTB)
+    has its encounter on the way home, after its re-taskings: there an agent hovering at its last re-tasking
+    point is not still for good and a pair that has passed on the way out may meet again, so only the first
+    and the last rules hold (down; both descending in AUTO_LAND)."""
 
     def __init__(self, sc: Scenario) -> None:
-        self.retasked = bool(sc.retasks)
+        self.returns = "BAT_CRIT_THR" in sc.params.planner
+        self.retasked = bool(sc.retasks) and not self.returns
         self.after = max((r.t_s for r in sc.retasks), default=0.0)
         self.point = {r.agent: r.to for r in sorted(sc.retasks, key=lambda r: r.t_s)}  # the last one wins
         self.flown: set[int] = set()
@@ -130,6 +136,8 @@ class EncounterOver:
             return False
         if s.mode == "AUTO_LAND":
             return True
+        if self.returns:
+            return False
         to = self.point.get(s.agent)
         return s.scm_running and to is not None and math.hypot(s.pos[0] - to[0], s.pos[1] - to[1]) < ARRIVED_M
 

@@ -88,7 +88,11 @@ def test_a_peer_lying_about_its_position_blinds_the_strategic_layer_not_the_reac
 
 def test_mass_rtb_with_one_corridor_every_companion_flies_home_at_once(tmp_path: Path) -> None:
     """Every companion returns at 97 % battery: all four RETURN within a second (in offboard, flying it
-    themselves: no AUTO_RTL) at one return altitude, the layers act on the way home, and the four keep >= 3 m."""
+    themselves: no AUTO_RTL) at one return altitude, from the corner diagonal to their home; with neither layer
+    the tracks cross below 3 m on the way home; with both the layers act on the way home and the four keep >= 3 m."""
+    none, _ = _fly("odcas-mass-rtb", "none", 1, tmp_path)
+    low = [p for p in none["odcas"]["pairs"] if p["min_separation_m"] < MIN_SEPARATION_M]
+    assert len(low) >= 2 and all(p["at_s"] > 20.0 for p in low)  # an encounter, and on the way home
     s, events = _fly("odcas-mass-rtb", "both", 1, tmp_path)
     returns = {e["agent"]: e["t"] for e in events if e["event"] == "fsm" and e["state"] == "RETURN"}
     assert set(returns) == {0, 1, 2, 3} and max(returns.values()) - min(returns.values()) < 1.0

@@ -67,20 +67,23 @@ def test_a_pair_that_has_met_and_flies_apart_is_done_while_still_flying() -> Non
 
 
 def test_the_mass_rtb_is_over_once_every_descent_is_down_or_can_come_no_closer() -> None:
+    """Its encounter is the return, after the re-taskings: hovering at the last re-tasking point is not the end."""
     sc = variant(load_scenario("odcas-mass-rtb"), "both", 1)
-    assert not sc.retasks
+    assert sc.retasks and "BAT_CRIT_THR" in sc.params.planner
+    last = {r.agent: r.to for r in sorted(sc.retasks, key=lambda r: r.t_s)}
     end = EncounterOver(sc)
     homes = sc.homes()
     assert not end(1.0, [snap(i, homes[i], landed=True) for i in range(4)])  # on the ground before take-off
-    assert not end(20.0, [snap(i, (40.0, 10.0 * i), (3.0, 0.0)) for i in range(4)])  # searching: 10 m apart
+    assert not end(20.0, [snap(i, last[i]) for i in range(4)])  # at the diagonal corners: the return is to come
+    assert not end(21.0, [snap(i, last[i]) for i in range(4)])
+    assert not end(24.0, [snap(i, (10.0 + i, 0.0), (3.0, 0.0)) for i in range(4)])  # across the centre, 1 m apart
     down = [snap(i, homes[i], landed=True) for i in range(2)]
-    hover = snap(2, homes[2], mode="OFFBOARD")  # waiting above home (no re-tasking point to be at)
+    hover = snap(2, homes[2], mode="OFFBOARD")  # descending above home in offboard, not yet in AUTO_LAND
     assert not end(40.0, [*down, hover, snap(3, homes[3], mode="AUTO_LAND", alt=4.0)])
-    c, d = snap(2, homes[2], mode="AUTO_LAND"), snap(3, homes[3], mode="AUTO_LAND", alt=4.0)  # 6 m apart
-    assert not end(41.0, [*down, c, d])  # 8.5 m apart now, but the descents may come to 6 m: closer than seen
-    assert end(50.0, [*down, c, snap(3, homes[3], landed=True)])  # landed after flying
+    c, d = snap(2, homes[2], mode="AUTO_LAND"), snap(3, homes[3], mode="AUTO_LAND", alt=4.0)  # 20 m apart
+    assert end(41.0, [*down, c, d])  # the descents stay 20 m apart: no closer than the 1 m seen
     crashed = EncounterOver(sc)
-    crashed(20.0, [snap(i, (40.0, 10.0 * i), (3.0, 0.0)) for i in range(4)])
+    crashed(24.0, [snap(i, (10.0 + i, 0.0), (3.0, 0.0)) for i in range(4)])
     assert crashed(30.0, [*down, snap(2, (30.0, 0.0), crashed=True), snap(3, homes[3], mode="AUTO_LAND")])
 
 
