@@ -50,6 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--no-dashboard", action="store_true", help="plain log lines instead of the live dashboard")
     p.add_argument("--vehicles-only", action="store_true", help="start only the vehicles (no FMU, no SCM)")
+    p.add_argument("--no-isolate", action="store_true", help="as root, run every process under the launcher's uid "
+                   "(each still gets only its own keys' directory); for debugging, docs/realtime.md")
 
     p = sub.add_parser("sim", help="the same scenario in lockstep in one process, faster than real time")
     _scenario_args(p)

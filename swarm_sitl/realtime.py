@@ -18,6 +18,7 @@ at their times and watches the vehicles' ground truth through the GCS relay (swa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -25,6 +26,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +38,8 @@ from companion.mission import build_mission
 from sim_bridge.api import VehicleState
 from sitl_core import keys as keystore
 from sitl_core.clock import START_FILE_ENV
-from sitl_core.keys import KeyMaterialError, key_name
+from sitl_core.custody import HUB, PARTS, Custody, Holder, PartDir, part_files
+from sitl_core.keys import HOLDERS, KeyMaterialError, key_name
 from sitl_core.smi_bus import DEFAULT_GROUP
 from swarm_sitl.companion_lie import COMPANION_LIES, write_lie
 from swarm_sitl.executor import (
@@ -63,6 +66,11 @@ READY_TIMEOUT_S = 90.0  # how long the start barrier waits for every process to 
 ROUTE_BIND_TIMEOUT_S = 5.0  # then how long for the hub to confirm every vehicle's radio (swarm_sitl.hub_routes)
 GCS_PORT, API_PORT_BASE = 14550, 14540  # PX4 SITL conventions
 INTERNAL_BASE, PORTS_PER_AGENT, HUB_PORT = 15500, 10, 15490  # clear of 14540-14559, 14560+, 18570, 4560
+HUB_PROCESS = "mesh_hub"
+# What a part under its own uid must manage (sitl_core.custody probe): the interpreter, the sources, the mesh
+# dialect and the run folder's scenario copy, from the run folder as its cwd.
+PROBE = ("import companion, fmu_gateway, sim_bridge; from companion.dialect import load_dialect; load_dialect(); "
+         "open({!r}, 'rb').close()")
 MAX_AGENTS = 10  # API port 14540+10 would be the GCS port
 GATEWAY_EVENTS = {"filter", "rejection"}  # the fmu_gateway process writes monitor and gateway events to one file
 # FaultSpec.kind -> (FAILURE_UNIT, FAILURE_TYPE) of MAV_CMD_INJECT_FAILURE (sim_bridge/autopilot_commands.py)
@@ -180,45 +188,77 @@ def _fence_arg(sc: Scenario, i: int) -> str:
     return ";".join(f"{n - hn:.2f},{e - he:.2f}" for n, e in sc.geofence_polygon())
 
 
-def agent_specs(sc: Scenario, i: int, folder: RunFolder, keys: Path, ports: Ports, speed: float,
+def run_holders(sc: Scenario, vehicles_only: bool = False) -> list[Holder]:
+    """Every process of a run and the key files its part holds (sitl_core.custody; the hub: swarm + hub-control)."""
+    n = sc.agents.count
+    out = [] if vehicles_only else [Holder(HUB_PROCESS, HUB, None, part_files(HUB, None, n))]
+    for i in range(n):
+        for part in ("vehicle",) if vehicles_only else PARTS:
+            out.append(Holder(f"{agent_id(i)}.{part}", part, i, () if vehicles_only else part_files(part, i, n)))
+    return out
+
+
+def _spec(name: str, argv: list[str], folder: RunFolder, d: PartDir) -> ProcSpec:
+    """A process in the run folder (its files named relative to it: the chdir happens before the uid change,
+    so a folder whose parents only the launcher can pass is still the child's), with its own dir and uid."""
+    env = {START_FILE_ENV: str(d.start_file), "HOME": str(d.path), "PYTHONSAFEPATH": "1"}  # no cwd on sys.path
+    return ProcSpec(name, argv, folder.path / "logs" / f"{name}.log", env=env, cwd=folder.path, user=d.uid,
+                    group=d.gid)
+
+
+def agent_specs(sc: Scenario, i: int, folder: RunFolder, dirs: Mapping[str, PartDir], ports: Ports, speed: float,
                 vehicles_only: bool) -> list[ProcSpec]:
-    ident, ev = agent_id(i), folder.path / "events"
+    """Agent i's processes; each is given only its own key files (`dirs`, sitl_core.custody)."""
+    ident, ev = agent_id(i), Path("events")
+    veh, fmu_d, scm_d = (dirs.get(f"{ident}.{p}") for p in PARTS)
+    assert veh is not None
     bound = str(sc.duration_s + 30.0)  # a safety bound: children end even if the launcher is SIGKILLed
-    k = {kind: str(keys / key_name(kind, i)) for kind in ("smi-core", "smi-scm", "link-scm", "link-ap", "fmu-sign")}
     lat, lon, alt = sc.home_geo(i)
     w = sc.wind
     vehicle = ["--id", str(i), "--speed", f"{speed:g}", "--gcs", f"udpout://127.0.0.1:{ports.relay(i)}",
-               "--api", f"udpout://127.0.0.1:{ports.api(i)}", "--tlog", str(folder.tlog(ident)),
+               "--api", f"udpout://127.0.0.1:{ports.api(i)}", "--tlog", folder.tlog(ident).name,
                f"--home={lat:.7f},{lon:.7f},{alt:.2f}", "--seed", str(sc.seed * 1000 + i),
                f"--wind={w.n:g},{w.e:g},{w.gust:g}", "--duration", bound,
                "--events", str(ev / f"{ident}.vehicle.jsonl")]
     vehicle += [f"--param={k}={v:g}" for k, v in vehicle_params(sc, i).items()]
     if vehicles_only:
-        return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder.path / "logs" / f"{ident}.vehicle.log")]
-    vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", k["link-ap"],
-                "--smi", ports.smi_url(i), "--smi-key", k["smi-core"],
+        return [_spec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder, veh)]
+    assert fmu_d is not None and scm_d is not None
+    vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", veh.key("link-ap", i),
+                "--smi", ports.smi_url(i), "--smi-key", veh.key("smi-core", i),
                 *(f"--fmu-hb-timeout={v:g}" for k, v in sc.params.fmu.items() if k == "FMU_HB_TIMEOUT"),  # as lockstep's
                 # The companion's mesh goes through the vehicle's radio, which reports when it last heard the air.
                 "--radio", f"127.0.0.1:{ports.radio(i)}", "--radio-air", f"127.0.0.1:{ports.hub}"]
     g = sc.geofence
+    k = {kind: fmu_d.key(kind, i) for kind in HOLDERS["fmu"]}
     fmu = ["--agent", str(i), "--smi", ports.smi_url(i), "--key", k["smi-core"], "--scm-key", k["smi-scm"],
            "--attest-key", k["fmu-sign"],
            "--scm-link", f"udpin://127.0.0.1:{ports.gw_scm(i)}", "--ap-link", f"udpout://127.0.0.1:{ports.fmu_ap(i)}",
            "--scm-link-key", k["link-scm"], "--ap-link-key", k["link-ap"], f"--fence-poly={_fence_arg(sc, i)}", f"--fence-alt={g.alt_min_m:g},{g.alt_max_m:g}",
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.fmu.jsonl"),
-           "--capture", str(folder.smi_log(ident))]
+           "--capture", folder.smi_log(ident).name]
     fmu += [x for k, v in sc.params.fmu.items() for x in (f"--param={k}={v:g}",)]
-    scm = ["--agent", str(i), "--scenario", str(folder.scenario_copy), "--mesh", f"hub://127.0.0.1:{ports.radio(i)}",
-           "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(keys), "--smi", ports.smi_url(i),
+    # The companion's directory holds its own kinds and every agent's public keys (sitl_core.custody).
+    scm = ["--agent", str(i), "--scenario", folder.scenario_copy.name, "--mesh", f"hub://127.0.0.1:{ports.radio(i)}",
+           "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(scm_d.keys), "--smi", ports.smi_url(i),
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.scm.jsonl"), "--quiet"]
     if sc.odcas.reactive:  # the launcher plays its proximity sensor (swarm_sitl.sensor_feed)
         scm += ["--sensor-port", str(ports.sensor(i)), "--sensor-from", f"127.0.0.1:{ports.feed}"]
     if any(f.agent == i and f.kind in COMPANION_LIES for f in sc.faults):  # its own lies, switched at run time
-        scm += ["--lie-control", str(lie_control(folder.path, i))]  # told with its own keys and radio
-    logs = folder.path / "logs"
-    return [ProcSpec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), logs / f"{ident}.vehicle.log"),
-            ProcSpec(f"{ident}.fmu", python_module("fmu_gateway", *fmu), logs / f"{ident}.fmu.log"),
-            ProcSpec(f"{ident}.companion", python_module("companion", *scm), logs / f"{ident}.companion.log")]
+        scm += ["--lie-control", str(rt_lie_control(scm_d, i))]  # told with its own keys and radio
+    return [_spec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder, veh),
+            _spec(f"{ident}.fmu", python_module("fmu_gateway", *fmu), folder, fmu_d),
+            _spec(f"{ident}.companion", python_module("companion", *scm), folder, scm_d)]
+
+
+def part_outputs(folder: RunFolder, i: int, vehicles_only: bool) -> dict[str, list[Path]]:
+    """The run-folder files agent i's processes write (pre-created for them: none may write the folder itself)."""
+    ident, ev = agent_id(i), folder.path / "events"
+    out = {f"{ident}.vehicle": [ev / f"{ident}.vehicle.jsonl", folder.tlog(ident)]}
+    if not vehicles_only:
+        out[f"{ident}.fmu"] = [ev / f"{ident}.fmu.jsonl", folder.smi_log(ident)]
+        out[f"{ident}.companion"] = [ev / f"{ident}.scm.jsonl"]
+    return out
 
 
 def lie_control(run_dir: Path, i: int) -> Path:
@@ -226,7 +266,15 @@ def lie_control(run_dir: Path, i: int) -> Path:
     return run_dir / "control" / f"{agent_id(i)}.companion.lie"
 
 
-def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: Path) -> ProcSpec:
+def rt_lie_control(d: PartDir, i: int) -> Path:
+    """In real time the lie control file is in the companion's own directory, which it consumes it from."""
+    return d.path / lie_control(d.path, i).name
+
+
+def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: Path | PartDir) -> ProcSpec:
+    """The Mesh Hub's process; `keys`: its own directory (sitl_core.custody) or one with swarm.key and hub-control.key."""
+    d = keys if isinstance(keys, PartDir) else None
+    keys = keys.keys if isinstance(keys, PartDir) else keys
     # --control-key: the launcher's own hub-control key (no companion holds it): the launcher taps the hub and
     # sets per-node loss for the scenario's attacks and radio_loss; --swarm-key: the hub learns routes and
     # positions only from frames that verify under it (every companion holds it: it commands nothing);
@@ -236,7 +284,9 @@ def hub_spec(sc: Scenario, folder: RunFolder, ports: Ports, speed: float, keys: 
                          "--seed", str(sc.seed + 7919), "--duration", str(sc.duration_s / speed + 60.0),
                          "--control-key", str(keys / key_name("hub-control")), "--swarm-key", str(keys / key_name("swarm")),
                          "--bound-routes")
-    return ProcSpec("mesh_hub", argv, folder.path / "logs" / "mesh_hub.log")
+    if d is None:
+        return ProcSpec(HUB_PROCESS, argv, folder.path / "logs" / "mesh_hub.log")
+    return _spec(HUB_PROCESS, argv, folder, d)
 
 
 # ---------------------------------------------------------------------------- event files
@@ -287,18 +337,17 @@ class RealtimeRun:
     """Starts the processes, plays the `world` (faults, ground truth, trajectory) and writes the folder."""
 
     def __init__(self, sc: Scenario, folder: RunFolder, keys: Path, ports: Ports, speed: float,
-                 vehicles_only: bool = False, log: Any = None) -> None:
-        self.sc, self.folder, self.keys, self.ports = sc, folder, keys, ports
-        self.speed, self.vehicles_only = speed, vehicles_only
+                 vehicles_only: bool = False, log: Any = None, isolate: bool = True) -> None:
+        self.sc, self.folder, self.keys, self.ports = sc, folder, keys, ports  # keys: the source, the launcher's
+        self.speed, self.vehicles_only, self.isolate = speed, vehicles_only, isolate
         self.n = sc.agents.count
         self.log = log or (lambda line: print(line, flush=True))
         self.homes = sc.homes()
         (folder.path / "events").mkdir(exist_ok=True)
         (folder.path / "logs").mkdir(exist_ok=True)
-        # A reused --out folder: the processes append, and an old epoch file would release the barrier at once.
-        (folder.path / "control").mkdir(exist_ok=True)
+        # A reused --out folder: the processes append.
         for old in [*(folder.path / "events").glob("*.jsonl"), *(folder.path / "logs").glob("*"),
-                    *folder.path.glob("agent_*.tlog"), *(folder.path / "control").glob("*")]:
+                    *folder.path.glob("agent_*.tlog")]:
             old.unlink()
         self.world_file = folder.path / "events" / "launcher.world.jsonl"
         self.events = EventLog(self.world_file)
@@ -325,6 +374,8 @@ class RealtimeRun:
         self.attacker: RtAttacker | None = None  # set by start() when the scenario has attacks or radio_loss
         self.feed: SensorFeed | None = None  # set by start() when the scenario flies the reactive layer
         self.routes: RouteBinder | None = None  # set by start(): each agent's radio bound at the hub
+        self.custody: Custody | None = None  # set by start(): each process's own keys (sitl_core.custody)
+        self.outputs: list[Path] = []  # the run-folder files handed to the processes (given back at the end)
 
     def _make_relay(self) -> GcsRelay:
         """The vehicles' GCS links land here (127.0.0.1, a port each); the GCS listens on ports.gcs."""
@@ -348,18 +399,19 @@ class RealtimeRun:
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
-        """Spawn every process, wait until each one's loop is ready (the start barrier), then set the epoch."""
-        start_file = self.folder.path / "logs" / "start_epoch"
-        specs = [] if self.vehicles_only else [hub_spec(self.sc, self.folder, self.ports, self.speed, self.keys)]
+        """Hand each process its own keys, spawn them, wait until each one's loop is ready (the start
+        barrier: a file in each one's own directory), then set the epoch."""
+        custody = self._open_custody()
+        dirs = custody.dirs
+        specs = [] if self.vehicles_only else [hub_spec(self.sc, self.folder, self.ports, self.speed, dirs[HUB_PROCESS])]
         for i in range(self.n):
-            specs += agent_specs(self.sc, i, self.folder, self.keys, self.ports, self.speed, self.vehicles_only)
+            specs += agent_specs(self.sc, i, self.folder, dirs, self.ports, self.speed, self.vehicles_only)
         for s in specs:
-            s.env[START_FILE_ENV] = str(start_file)
             self.sup.start(s)
-        paced = [p for name, p in self.sup.procs.items() if name != "mesh_hub"]  # the hub has no Pacer
+        paced = [p for name, p in self.sup.procs.items() if name != HUB_PROCESS]  # the hub has no Pacer
         t0, deadline = time.monotonic(), time.monotonic() + READY_TIMEOUT_S
         while time.monotonic() < deadline and not self.stop_requested:
-            ready = {int(f.name.rsplit(".", 1)[1]) for f in start_file.parent.glob("start_epoch.ready.*")}
+            ready = custody.ready_pids()
             if all(p.popen.pid in ready or p.popen.poll() is not None for p in paced):
                 break
             self.relay.poll(0.05)
@@ -370,9 +422,7 @@ class RealtimeRun:
                 self.routes.step()
                 self.relay.poll(0.02)
         self.epoch_unix = time.time() + 0.2
-        tmp = start_file.with_suffix(".tmp")
-        tmp.write_text(f"{self.epoch_unix:.6f}")
-        os.replace(tmp, start_file)
+        custody.publish("start_epoch", f"{self.epoch_unix:.6f}")
         self.started = True
         if self.sc.odcas.reactive and not self.vehicles_only:
             self.feed = SensorFeed(self.sc, {i: ("127.0.0.1", self.ports.sensor(i)) for i in range(self.n)},
@@ -383,6 +433,32 @@ class RealtimeRun:
             except (OSError, ValueError, KeyMaterialError) as exc:  # the run goes on; those faults say why
                 self.log(f"attacks disabled: {exc}")
         self.log(f"{len(specs)} processes started and ready in {time.monotonic() - t0:.1f} s; simulated time 0 now")
+
+    def _open_custody(self) -> Custody:
+        """Each process's private key directory (and, as root, its uid), the run-folder files it writes handed
+        to it; said once, as a line and a key_custody event."""
+        from companion.dialect import load_dialect
+
+        load_dialect()  # generated now, by the launcher, if it must be: no part may write the sources
+        self.custody = custody = Custody.open(self.keys, run_holders(self.sc, self.vehicles_only), self.isolate,
+                                              avoid=self.folder.path)
+        if custody.mode == "uid":  # can a part's uid run this interpreter and read the run folder? else say why
+            why = custody.probe(self.folder.path, [sys.executable, "-c", PROBE.format(self.folder.scenario_copy.name)])
+            if why is not None:
+                custody.demote(why)
+        for i in range(self.n):
+            for name, paths in part_outputs(self.folder, i, self.vehicles_only).items():
+                for path in paths:
+                    custody.give(path, name)
+                    self.outputs.append(path)
+        if custody.mode == "uid":
+            uids = sorted(d.uid for d in custody.dirs.values() if d.uid is not None)
+            self.log(f"key custody: a uid per process ({uids[0]}..{uids[-1]}), each with only its part's keys")
+        else:
+            self.log(f"key custody: a directory per process, one uid ({custody.reason}): the boundary between "
+                     "the processes is the code's, not the OS's")
+        self._emit(None, "key_custody", **custody.record())
+        return custody
 
     def _attacker(self) -> RtAttacker:
         import numpy as np
@@ -518,7 +594,8 @@ class RealtimeRun:
 
     def start_attack(self, f: FaultSpec) -> None:
         if f.kind in COMPANION_LIES and not self.vehicles_only:  # the companion process itself lies
-            path = lie_control(self.folder.path, f.agent)
+            assert self.custody is not None
+            path = rt_lie_control(self.custody.dirs[f"{agent_id(f.agent)}.companion"], f.agent)
             write_lie(path, f)
             self._emit(f.agent, "fault_injection", kind=f.kind, via=f"control file {path.name} to {agent_id(f.agent)}.companion",
                        duration_s=f.duration_s)
@@ -623,6 +700,11 @@ class RealtimeRun:
         self.relay.close()
         self.events.close()
         self.recorder.close()
+        if self.custody is not None:  # the keys go; the files the processes wrote are the launcher's again
+            for path in self.outputs:
+                with contextlib.suppress(OSError):
+                    os.chown(path, os.getuid(), os.getgid(), follow_symlinks=False)
+            self.custody.close()
 
 
 # ---------------------------------------------------------------------------- outputs
@@ -728,7 +810,8 @@ def run_main(args: argparse.Namespace) -> int:
     folder = RunFolder.create(args.out, sc.name)
     folder.save_scenario(sc)
     try:
-        run = RealtimeRun(sc, folder, Path(args.keys).resolve(), ports, args.speed, args.vehicles_only)
+        run = RealtimeRun(sc, folder, Path(args.keys).resolve(), ports, args.speed, args.vehicles_only,
+                          isolate=not getattr(args, "no_isolate", False))
     except OSError as exc:
         raise UserError(f"cannot bind the GCS relay ports {ports.relay(0)}..: {exc} (another run? set ${PORT_OFFSET_ENV})") from None
 

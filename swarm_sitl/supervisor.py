@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-KEY_ENV_PREFIX = "SWARM_SITL_KEY_"  # key overrides (sitl_core.keys): a child gets only those its spec names
+from sitl_core.custody import KEY_ENV_PREFIX  # key overrides (sitl_core.keys): a child gets only its spec's
 
 
 @dataclass

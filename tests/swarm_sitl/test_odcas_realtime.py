@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sitl_core.custody import plan
 from swarm_sitl.proximity import ProximitySensor
-from swarm_sitl.realtime import MAX_AGENTS, Ports, agent_specs
+from swarm_sitl.realtime import MAX_AGENTS, Ports, agent_specs, run_holders
 from swarm_sitl.runfolder import RunFolder, read_summary
 from swarm_sitl.scenario import load_scenario, scenario_to_toml
 from swarm_sitl.sensor_feed import SENSOR_SEED, SensorFeed, Truth, agent_odcas
@@ -48,7 +49,8 @@ def test_a_companion_gets_a_sensor_port_exactly_when_its_scenario_flies_the_reac
     reactive = load_scenario("odcas-head-on")
     for sc, want in ((reactive, True), (replace(reactive, odcas=replace(reactive.odcas, reactive=False)), False)):
         for i in range(2):
-            scm = agent_specs(sc, i, folder, tmp_path / "keys", Ports(0), 1.0, vehicles_only=False)[2].argv
+            dirs = plan(tmp_path / "custody", run_holders(sc), None)
+            scm = agent_specs(sc, i, folder, dirs, Ports(0), 1.0, vehicles_only=False)[2].argv
             assert ("--sensor-port" in scm) is want
             if want:
                 assert scm[scm.index("--sensor-port") + 1] == str(Ports(0).sensor(i))

@@ -32,7 +32,7 @@ from swarm_sitl.realtime import (
     merge_events,
 )
 from swarm_sitl.runfolder import RunFolder, read_summary, validate_summary
-from swarm_sitl.scenario import load_scenario
+from swarm_sitl.scenario import agent_id, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SOURCES = {"world", "fmu", "gateway", "vehicle", "scm"}
@@ -66,12 +66,14 @@ def test_the_vehicles_smi_node_gets_the_scenarios_fmu_parameters_as_the_fmu_does
     from dataclasses import replace
 
     from sim_bridge.process import build_parser
-    from swarm_sitl.realtime import agent_specs
+    from sitl_core.custody import plan
+    from swarm_sitl.realtime import agent_specs, run_holders
 
     sc = load_scenario("conops-motor-fault")
     sc = replace(sc, params=replace(sc.params, fmu={"FMU_HB_TIMEOUT": 0.8}))
     folder = RunFolder.create(tmp_path / "run", sc.name)
-    vehicle, fmu, _ = agent_specs(sc, 1, folder, tmp_path / "keys", Ports(0), 1.0, vehicles_only=False)
+    vehicle, fmu, _ = agent_specs(sc, 1, folder, plan(tmp_path / "c", run_holders(sc), None), Ports(0), 1.0,
+                                  vehicles_only=False)
     assert "--fmu-hb-timeout=0.8" in vehicle.argv and "--param=FMU_HB_TIMEOUT=0.8" in fmu.argv
     i = vehicle.argv.index("sim_bridge") + 1
     assert build_parser().parse_args(vehicle.argv[i:]).fmu_hb_timeout == 0.8
@@ -121,20 +123,26 @@ def test_the_liars_companion_process_gets_its_lie_control_file_and_no_hub_key(sc
     agent's name go out on its own mesh link. No companion is given the hub's port or its control key, and the
     hub's control key is the launcher's hub-control key, not the swarm key every companion holds."""
     from companion.__main__ import _parser
-    from swarm_sitl.realtime import agent_specs, hub_spec, lie_control
+    from sitl_core.custody import plan
+    from swarm_sitl.realtime import agent_specs, hub_spec, rt_lie_control, run_holders
 
     sc = load_scenario(scenario)
     folder = RunFolder.create(tmp_path / "run", sc.name)
     ports = Ports(3000)
+    dirs = plan(tmp_path / "custody", run_holders(sc), None)
     for i in range(sc.agents.count):
-        argv = agent_specs(sc, i, folder, tmp_path / "keys", ports, 1.0, False)[2].argv
+        d = dirs[f"{agent_id(i)}.companion"]
+        spec = agent_specs(sc, i, folder, dirs, ports, 1.0, False)[2]
+        argv = spec.argv
         assert argv[:3] == [sys.executable, "-m", "companion"]
         args = _parser().parse_args(argv[3:])
-        assert args.lie_control == (str(lie_control(folder.path, i)) if i == liar else None)
+        assert args.lie_control == (str(rt_lie_control(d, i)) if i == liar else None)
+        assert args.keys == str(d.keys) and "hub-control.key" not in d.holder.files
         assert str(ports.hub) not in argv and not any("hub-control" in a for a in argv), argv
-    hub = hub_spec(sc, folder, ports, 1.0, tmp_path / "keys").argv
-    assert hub[hub.index("--control-key") + 1] == str(tmp_path / "keys" / "hub-control.key")
-    assert hub[hub.index("--swarm-key") + 1] == str(tmp_path / "keys" / "swarm.key")
+        assert spec.cwd == folder.path and (folder.path / args.scenario) == folder.scenario_copy
+    hub = hub_spec(sc, folder, ports, 1.0, dirs["mesh_hub"]).argv
+    assert hub[hub.index("--control-key") + 1] == str(dirs["mesh_hub"].keys / "hub-control.key")
+    assert hub[hub.index("--swarm-key") + 1] == str(dirs["mesh_hub"].keys / "swarm.key")
 
 
 def test_shared_start_epoch_holds_time_at_zero_until_the_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
