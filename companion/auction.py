@@ -24,12 +24,13 @@ P of Eq. 10. How the market runs (argued in docs/swarm.md):
   FSM's BAT_CRIT_THR, the charge at which it turns home (one parameter, given with the bidder's
   Snapshot). No attested charge: no new work, only what it already holds.
   The charge decides what is bid, not J_ij (Eq. 9-10 stay as the paper has them).
-  The bidder's word is not taken for it: every chunk carries the attestation its bids were made on (its
-  health_seq and the charge in it, `BidChunk.att_seq` / `att_soc`), so every receiver applies the same rule
-  to it with the same inputs: `over_charge` (the bid's own position and charge, the mission, the swarm's
-  reserve) names the tasks the bidder's rule forbade; companion.scm_mesh takes the charge only as far as
-  the bidder's FMU attested it (companion.claims.attested_charge) and puts a bidder over it out of the
-  market.
+  The bidder's word is not taken for it: every chunk names the attestation its bids were made on (its
+  health_seq and the charge in it, `BidChunk.att_seq` / `att_soc`), and every receiver applies the rule to
+  it on the same inputs: `over_charge`, charge_allows from the bid's position on that charge, for the
+  mission's task (entry and whole sweep: what every agent knows of it alike, unlike the cells searched),
+  the swarm's reserve. The bidder applies the same check to its own bids (besides its own, which counts the
+  sweep left), so an honest bid is never over. companion.scm_mesh takes the charge only as far as the
+  bidder's FMU attested it (companion.claims.AttestedCharges) and puts a bidder over it out of the market.
 
 `Market.step(now, alive, snapshot, inbox) -> outgoing` is pure: no clock, no I/O, no randomness.
 """
@@ -38,7 +39,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -113,24 +114,14 @@ def charge_allows(params: AuctionParams, pos: Point, soc_pct: float | None, task
     return soc_pct - soc_needed(params, pos, task) >= reserve_pct
 
 
-def least_task(task: Task, pos: Point, centres: Sequence[Point]) -> Task:
-    """Task j as the least its bidder's own rule can have charged for it from `pos`, whatever that bidder knew
-    of the coverage: its work resumes at the nearest of its cells (or its entry) and one cell's share of the
-    sweep is left (`bids_for` moves the entry to the next unsearched cell and prorates the work by the cells
-    left, at least one). A receiver that judges a bid on it never refuses a bid the rule allowed."""
-    if task.kind != SEARCH or not task.cells:
-        return task
-    near = min([task.entry] + [centres[c] for c in task.cells], key=lambda p: math.dist(pos, p))
-    return replace(task, entry=near, work_m=task.work_m / len(task.cells))
-
-
-def over_charge(params: AuctionParams, tasks: Mapping[int, Task], centres: Sequence[Point], chunk: BidChunk,
-                soc_pct: float | None, reserve_pct: float, held: Mapping[int, int] | None) -> tuple[int, ...]:
-    """The tasks of a peer's bid chunk that its own rule (`bids_for` with soc_required) forbade: those that
-    `charge_allows` refuses on `soc_pct` (the charge its FMU attested, as the chunk carries it) from the
-    chunk's position with `reserve_pct` (the swarm's BAT_CRIT_THR) to spare, each taken at `least_task`; with
-    no attested charge (None) every task it did not hold in `held` (the last assignment). A task id outside
-    the mission is over too. Pure: every receiver of the chunk gets the same answer."""
+def over_charge(params: AuctionParams, tasks: Mapping[int, Task], chunk: BidChunk, soc_pct: float | None,
+                reserve_pct: float, held: Mapping[int, int] | None) -> tuple[int, ...]:
+    """The tasks of a peer's bid chunk that the charge rule forbade: those `charge_allows` refuses on `soc_pct`
+    (the charge its FMU attested, as the chunk names it) from the chunk's position, for the mission's task
+    (its entry, its whole sweep), with `reserve_pct` (the swarm's BAT_CRIT_THR) to spare; with no attested
+    charge (None) every task it did not hold in `held` (the last assignment). A task id outside the mission
+    is over too. A function of the chunk and what every agent shares (the mission, the parameters): every
+    receiver gets the same answer, and `bids_for` applies it to its own bids, so no honest bid is over."""
     out = []
     for t, _ in chunk.costs:
         task = tasks.get(t)
@@ -139,7 +130,7 @@ def over_charge(params: AuctionParams, tasks: Mapping[int, Task], centres: Seque
         elif soc_pct is None:
             if held is None or held.get(t) != chunk.agent:
                 out.append(t)
-        elif not charge_allows(params, chunk.pos, soc_pct, least_task(task, chunk.pos, centres), reserve_pct):
+        elif not charge_allows(params, chunk.pos, soc_pct, task, reserve_pct):
             out.append(t)
     return tuple(out)
 
@@ -336,7 +327,9 @@ def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, heal
     `able=False` abstains whatever the health says (the FMU imposes RTB or LAND: no task can be flown).
     `held` (task -> agent of the last assignment) adds `reassign_penalty` to tasks someone else held.
     `soc_required` (the agent has an FMU): only tasks `charge_allows` on the attested `soc_pct` with
-    `soc_reserve_pct` (its BAT_CRIT_THR, %; NaN, the default, allows none) to spare; with no attested
+    `soc_reserve_pct` (its BAT_CRIT_THR, %; NaN, the default, allows none) to spare, both as this agent
+    knows the task (where it resumes, the sweep left) and as its peers judge it (`over_charge`: the
+    mission's entry and whole sweep, all they share of it); with no attested
     charge (None) no new work, only the tasks this agent held in the last assignment. `charge_ref`: the
     (health_seq, SoC %) of the attestation `soc_pct` came from, carried in every chunk for the receivers'
     check (None: SOC_NONE)."""
@@ -345,6 +338,8 @@ def bids_for(agent: int, epoch: int, tasks: Mapping[int, Task], pos: Point, heal
     if able and can_bid(health):
         for t in sorted(tasks):
             task = tasks[t]
+            if soc_required and soc_pct is not None and not charge_allows(params, pos32, soc_pct, task, soc_reserve_pct):
+                continue  # the rule its peers judge the bid by (over_charge): the task's entry and whole sweep
             if entries is not None and t in entries:
                 task = replace(task, entry=entries[t])
             if work_left is not None and t in work_left:

@@ -136,8 +136,7 @@ class ScmMesh(ScmBase):
                 return None  # its re-broadcast comes back once the attestation is here
             why = "unattested"
         held = self.market.assignment.winners() if self.market.assignment is not None else None
-        over = over_charge(self.market.params, self.mission.tasks, self.mission.grid.centres, b, soc,
-                           100.0 * self.config.fsm.bat_crit_thr, held)
+        over = over_charge(self.market.params, self.mission.tasks, b, soc, 100.0 * self.config.fsm.bat_crit_thr, held)
         used: BidChunk | None = b
         if why == "not_attested" or (over and soc is not None):
             used = None

@@ -18,7 +18,6 @@ from companion.auction import (
     charge_allows,
     clear_market,
     cost,
-    least_task,
     over_charge,
     penalty,
     soc_needed,
@@ -193,11 +192,12 @@ def test_receivers_refuse_exactly_the_bids_the_bidders_own_charge_rule_forbids()
     bidder knew of the coverage; one made past the charge is over on exactly the tasks the rule forbade."""
     m = build_mission(MissionSpec(((20.0, -40.0), (20.0, 40.0), (140.0, 40.0), (140.0, -40.0)), 4, footprint_m=10.0))
     centres = m.grid.centres
+    seen = set()
     rng = np.random.default_rng(3)
     caught = 0
     for _ in range(200):
         pos = (float(rng.uniform(-50, 200)), float(rng.uniform(-80, 80)))
-        soc = float(rng.integers(24, 36))  # near the reserve (25 %), where the rule bites
+        soc = float(rng.integers(24, 40))  # near the reserve (25 %), where the rule bites
         # what this bidder knows of the coverage: a random prefix of each sector searched
         entries, work = {}, {}
         for t, task in m.tasks.items():
@@ -208,32 +208,32 @@ def test_receivers_refuse_exactly_the_bids_the_bidders_own_charge_rule_forbids()
         honest = bids_for(0, 1, m.tasks, pos, NOM, 0, P, entries, soc_pct=soc, soc_required=True, work_left=work,
                           soc_reserve_pct=R, charge_ref=(7, int(soc)))
         assert all(ch.att_seq == 7 and ch.att_soc == int(soc) for ch in honest)
-        assert all(over_charge(P, m.tasks, centres, ch, soc, R, None) == () for ch in honest)
+        assert all(over_charge(P, m.tasks, ch, soc, R, None) == () for ch in honest)
         # the same agent ignoring its charge: every task the rule refused at least task is over, none else
         liar = bids_for(0, 1, m.tasks, pos, NOM, 0, P, entries, work_left=work, charge_ref=(7, int(soc)))
-        over = {t for ch in liar for t in over_charge(P, m.tasks, centres, ch, soc, R, None)}
-        assert over == {t for t, task in m.tasks.items()
-                        if not charge_allows(P, liar[0].pos, soc, least_task(task, liar[0].pos, centres), R)}
+        over = {t for ch in liar for t in over_charge(P, m.tasks, ch, soc, R, None)}
+        assert over == {t for t, task in m.tasks.items() if not charge_allows(P, liar[0].pos, soc, task, R)}
         caught += bool(over)
-    assert 50 < caught < 200  # the draws hold both: liars within and past their charge
+        seen |= {t for ch in honest for t, _ in ch.costs}
+    assert 50 < caught < 200 and seen == set(m.tasks)  # the draws hold liars within and past their charge
 
 
 def test_a_bid_past_the_charge_is_over_and_without_a_charge_only_held_tasks_pass() -> None:
     near, far = Task(0, SEARCH, (50.0, 0.0), 100.0), Task(1, SEARCH, (600.0, 0.0), 100.0)
     tasks = {0: near, 1: far, 1000: RELAY_T}
     liar = bids_for(2, 1, tasks, (0.0, 0.0), NOM, 0, P, charge_ref=(9, 40))  # bids on all three on 40 %
-    assert over_charge(P, tasks, [], liar[0], 40.0, R, None) == (1,)  # 600 m at 0.03 %/m: over the 15 % to spare
-    assert over_charge(P, tasks, [], liar[0], 96.0, R, None) == ()
+    assert over_charge(P, tasks, liar[0], 40.0, R, None) == (1,)  # 600 m at 0.03 %/m: over the 15 % to spare
+    assert over_charge(P, tasks, liar[0], 96.0, R, None) == ()
     for bad in (math.nan, math.inf, -1.0, 101.0):  # an impossible charge or reserve: everything over
-        assert over_charge(P, tasks, [], liar[0], bad, R, None) == (0, 1, 1000)
-        assert over_charge(P, tasks, [], liar[0], 96.0, bad, None) == (0, 1, 1000)
+        assert over_charge(P, tasks, liar[0], bad, R, None) == (0, 1, 1000)
+        assert over_charge(P, tasks, liar[0], 96.0, bad, None) == (0, 1, 1000)
     # no attested charge: only the tasks the bidder held in the last assignment, as its own rule says
-    assert over_charge(P, tasks, [], liar[0], None, R, {0: 2, 1: 3}) == (1, 1000)
-    assert over_charge(P, tasks, [], liar[0], None, R, None) == (0, 1, 1000)
+    assert over_charge(P, tasks, liar[0], None, R, {0: 2, 1: 3}) == (1, 1000)
+    assert over_charge(P, tasks, liar[0], None, R, None) == (0, 1, 1000)
     # a task outside the mission, a position the wire cannot carry: over
     odd = BidChunk(1, 2, 0, 1, ((0, 5.0), (77, 5.0)), (0.0, 0.0), NOM, 0, 9, 96)
-    assert over_charge(P, tasks, [], odd, 96.0, R, None) == (77,)
+    assert over_charge(P, tasks, odd, 96.0, R, None) == (77,)
     lost = BidChunk(1, 2, 0, 1, ((0, 5.0),), (math.nan, 0.0), NOM, 0, 9, 96)
-    assert over_charge(P, tasks, [], lost, 96.0, R, None) == (0,)
+    assert over_charge(P, tasks, lost, 96.0, R, None) == (0,)
     # bids made without an attested charge name none
     assert bids_for(2, 1, tasks, (0.0, 0.0), NOM, 0, P)[0].att_soc == SOC_NONE
