@@ -6,6 +6,8 @@
                                 [--sensor-port P --sensor-host 0.0.0.0 --sensor-from gcs-relay:15491]
     swarm-sitl node world       --scenario NAME --runs /runs --gcs-listen 0.0.0.0:14550   (swarm_sitl.compose_world)
     swarm-sitl node agent       --agent I ... (all of the above)   the three as children (swarm mode, swarm_sitl.deploy)
+                                [--no-isolate]    each child only its part's keys from --keys (sitl_core.custody), as
+                                                  compose gives each container its own; as root each its own uid
 
 The three containers of an agent share one network namespace (compose `network_mode: service:…`),
 so the links inside an agent are loopback ports, the same layout as `swarm-sitl run` uses for agent I
@@ -50,6 +52,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from sitl_core.clock import START_FILE_ENV
+from sitl_core.custody import Custody, Holder, part_files
 from sitl_core.keys import key_name
 from swarm_proto.errors import UserError
 from swarm_sitl.companion_lie import COMPANION_LIES
@@ -66,6 +69,7 @@ ECHOED = {"detection", "enforcement", "health_change", "supervisory_applied", "c
 ECHO_PERIOD_S = 0.25
 CONTROL_PERIOD_S = 0.05
 FAULT_PERIOD_S = 0.02  # the vehicle node's executor of its agent's faults (swarm_sitl.node_faults)
+CONTROL_FROM_ENV = "SWARM_SITL_CONTROL_FROM"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -204,18 +208,40 @@ def end_at_scenario_end(start_file: Path, wall_s: float, ordered: set[int] | Non
     return check
 
 
-def obey_control(path: Path, ordered: set[int] | None = None) -> Callable[[], None]:
+def control_from() -> set[int] | None:
+    """$SWARM_SITL_CONTROL_FROM: the uids whose control files this node obeys (set by `node agent` for a child
+    under its own uid); None: any (compose: every container is root)."""
+    raw = os.environ.get(CONTROL_FROM_ENV)
+    if raw is None:
+        return None
+    try:
+        return {int(x) for x in raw.split(",") if x.strip()}
+    except ValueError:
+        return set()  # fail closed: a malformed list obeys nobody
+
+
+def obey_control(path: Path, ordered: set[int] | None = None, owners: set[int] | None = None) -> Callable[[], None]:
     """A check of the world's control file: it names the signal this process is to suffer, SIGKILL or
-    SIGSTOP for a fault, SIGTERM when the world ends the run (docker-compose down reached another node)."""
+    SIGSTOP for a fault, SIGTERM when the world ends the run (docker-compose down reached another node).
+    `owners`: obey only a file one of these uids wrote (`node agent`'s children: the launcher's, and the
+    companion also its vehicle node's), so another part's uid cannot stop this one. A file it cannot consume
+    (a sticky directory: someone else's) is obeyed once."""
+    done: set[tuple[int, int]] = set()
 
     def check() -> None:
         try:
-            name = path.read_text(encoding="ascii").strip()
+            with path.open("rb") as f:
+                st = os.fstat(f.fileno())
+                name = f.read(64).decode("ascii").strip()
         except (OSError, UnicodeDecodeError):
+            return
+        if (st.st_ino, st.st_mtime_ns) in done or (owners is not None and st.st_uid not in owners):
             return
         sig = getattr(signal, name, None)
         if isinstance(sig, signal.Signals) and sig in (signal.SIGKILL, signal.SIGSTOP, signal.SIGTERM):
-            path.unlink(missing_ok=True)
+            done.add((st.st_ino, st.st_mtime_ns))
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
             why = "the world ends the run" if sig is signal.SIGTERM else "the scenario's fault"
             print(f"node: {name} by {why} (world control file)", flush=True)
             if ordered is not None:
@@ -268,23 +294,84 @@ def _load(component: str) -> Callable[[list[str]], int | None]:
     return run
 
 
-def agent_children(a: argparse.Namespace) -> list[list[str]]:
-    """`swarm-sitl node agent`: the argv of its three component nodes (each then is a `node COMPONENT`)."""
-    base = ["--agent", str(a.agent), "--scenario", a.scenario, "--keys", a.keys, "--smi", a.smi, "--speed", f"{a.speed:g}"]
+def agent_children(a: argparse.Namespace, keys: dict[str, str] | None = None) -> list[list[str]]:
+    """`swarm-sitl node agent`: the argv of its three component nodes (each then is a `node COMPONENT`);
+    `keys`: each one's own key directory by component (sitl_core.custody), else --keys for all."""
+    base = ["--agent", str(a.agent), "--scenario", a.scenario, "--smi", a.smi, "--speed", f"{a.speed:g}"]
     base += ["--runs", a.runs] if a.runs else []
     extra = {"sim_bridge": [x for o, v in (("--api-url", a.api_url), ("--gcs-url", a.gcs_url)) if v for x in (o, v)],
              "fmu_gateway": [], "companion": (["--mesh-bind", a.mesh_bind] if a.mesh_bind else []) + sensor_args(a)}  # fmt: skip
-    return [[sys.executable, "-m", "swarm_sitl", "node", c, *base, *extra[c]] for c in COMPONENTS]
+    return [[sys.executable, "-m", "swarm_sitl", "node", c, *base, "--keys", (keys or {}).get(c, a.keys), *extra[c]]
+            for c in COMPONENTS]
+
+
+def agent_custody(a: argparse.Namespace, sc: Scenario, isolate: bool) -> Custody:
+    """Each child's own key directory from the container's secrets (--keys), as compose gives each container
+    its own; as root, each child's own uid (sitl_core.custody), else one uid, said on stdout."""
+    n, ident = sc.agents.count, agent_id(a.agent)
+    holders = [Holder(f"{ident}.{PROCESS[c]}", PROCESS[c], a.agent, part_files(PROCESS[c], a.agent, n)) for c in COMPONENTS]
+    custody = Custody.open(a.keys, holders, isolate, avoid=Path(a.runs) if a.runs else None)
+    if custody.mode == "uid":
+        from companion.dialect import load_dialect
+
+        load_dialect()  # generated by this root process if it must be: no child may write the sources
+        why = custody.probe(Path("/"), [sys.executable, "-c", "import companion, fmu_gateway, sim_bridge; "
+                                        "from companion.dialect import load_dialect; load_dialect()"])
+        if why is not None:
+            custody.demote(why)
+    if custody.mode == "uid":
+        uids = {n: d.uid for n, d in custody.dirs.items()}
+        print(f"node agent: key custody: a uid per component {uids}, each with only its part's keys", flush=True)
+    else:
+        print(f"node agent: key custody: a directory per component, one uid ({custody.reason})", flush=True)
+    return custody
+
+
+def open_run_for_children(a: argparse.Namespace, custody: Custody) -> None:
+    """uid mode with --runs: the children write the world's run folder under their own uids: their event
+    files, tlog and capture pre-created for them; logs/ and control/ sticky and writable (each creates its own
+    files there, none removes another's); the key_custody event in the agent's world events."""
+    from swarm_sitl.compose_world import join_run
+    from swarm_sitl.runfolder import EventLog
+
+    ident = agent_id(a.agent)
+    run = join_run(Path(a.runs), f"{ident}.agent")
+    for sub in ("logs", "control"):
+        (run / sub).mkdir(exist_ok=True)
+        (run / sub).chmod(0o1777)
+    files = {"vehicle": [f"events/{ident}.vehicle.jsonl", f"events/{ident}.world.jsonl", f"agent_{ident}.tlog"],
+             "fmu": [f"events/{ident}.fmu.jsonl", f"smi_{ident}.log"],
+             "companion": [f"events/{ident}.scm.jsonl", f"events/{ident}-scm.world.jsonl"]}
+    for part, names in files.items():
+        for rel in names:
+            custody.give(run / rel, f"{ident}.{part}")
+    log = EventLog(run / "events" / f"{ident}.world.jsonl")
+    log.emit(0.0, a.agent, "key_custody", source="world", **custody.record())
+    log.close()
+
+
+def child_env(custody: Custody, name: str, ident: str) -> dict[str, str]:
+    d = custody.dirs[name]
+    env = {"HOME": str(d.path), "PYTHONSAFEPATH": "1"}
+    if d.uid is not None:  # the launcher's control files; the companion's also its vehicle node's (node_faults)
+        owners = [os.getuid()] + ([custody.dirs[f"{ident}.vehicle"].uid or 0] if name.endswith(".companion") else [])
+        env[CONTROL_FROM_ENV] = ",".join(str(u) for u in owners)
+    return env
 
 
 def agent_main(argv: list[str]) -> int:
     """One container per agent (docker swarm mode, swarm_sitl.deploy): the three components as children,
-    their output on this process's stdout, stopped together by their pids on SIGTERM."""
+    each with only its own keys (and as root its own uid), their output on this process's stdout, stopped
+    together by their pids on SIGTERM."""
     from swarm_sitl.supervisor import ProcSpec, Supervisor
 
     p = _parser()
     p.prog = "swarm-sitl node agent"
+    p.add_argument("--no-isolate", action="store_true", help="as root, every child under this process's uid")
     a = p.parse_args(["sim_bridge", *argv])
+    sc = load_scenario(a.scenario)
+    if not 0 <= a.agent < sc.agents.count:
+        raise UserError(f"--agent {a.agent}: scenario {sc.name} has agents 0..{sc.agents.count - 1}")
     sup = Supervisor()
     stop = {"flag": False}
 
@@ -293,14 +380,22 @@ def agent_main(argv: list[str]) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
-    for c, child in zip(COMPONENTS, agent_children(a), strict=True):
-        sup.start(ProcSpec(f"{agent_id(a.agent)}.{PROCESS[c]}", child, Path("/dev/stdout")))
-    try:
-        while not stop["flag"] and any(proc.exit_code is None for proc in sup.procs.values()):
-            sup.poll()
-            time.sleep(0.5)
-    finally:
-        sup.stop_all(timeout_s=10.0)
+    ident = agent_id(a.agent)
+    with agent_custody(a, sc, not a.no_isolate) as custody:
+        if custody.mode == "uid" and a.runs:
+            open_run_for_children(a, custody)
+        keys = {c: str(custody.dirs[f"{ident}.{PROCESS[c]}"].keys) for c in COMPONENTS}
+        for c, child in zip(COMPONENTS, agent_children(a, keys), strict=True):
+            name = f"{ident}.{PROCESS[c]}"
+            d = custody.dirs[name]
+            sup.start(ProcSpec(name, child, Path("/dev/stdout"), env=child_env(custody, name, ident), user=d.uid,
+                               group=d.gid))
+        try:
+            while not stop["flag"] and any(proc.exit_code is None for proc in sup.procs.values()):
+                sup.poll()
+                time.sleep(0.5)
+        finally:
+            sup.stop_all(timeout_s=10.0)
     codes = [proc.exit_code or 0 for proc in sup.procs.values()]
     return max(codes, default=0) if not stop["flag"] else 0
 
@@ -361,7 +456,7 @@ def _run_component(component: str, args: list[str], name: str, events: Path, run
         sys.stdout, sys.stderr = Tee(real_out, log), Tee(real_err, log)
         start_file = run_dir / "logs" / f"start.{name}"
         os.environ[START_FILE_ENV] = str(start_file)
-        control = obey_control(run_dir / "control" / name, ordered)
+        control = obey_control(run_dir / "control" / name, ordered, control_from())
         end = end_at_scenario_end(start_file, wall_s, ordered)
 
         def checks() -> None:

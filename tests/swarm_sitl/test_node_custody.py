@@ -1,0 +1,224 @@
+"""Key custody in `swarm-sitl node agent` (swarm mode's one container per agent): its three children each
+get only their part's keys from the container's secrets, and as root each runs under its own uid, so the
+companion child cannot read the FMU child's keys; a control file another part's uid wrote is not obeyed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from custody_python import other_user_python
+
+from sitl_core.custody import part_files, part_uid
+from sitl_core.keys import generate_keys
+
+ROOT = Path(__file__).resolve().parents[2]
+AGENT = 3  # D of conops-motor-fault: its loopback ports (15530..) are clear of the other node tests' (B: 15510..)
+COMPONENT_PART = {"sim_bridge": "vehicle", "fmu_gateway": "fmu", "companion": "companion"}
+
+
+def _children(pid: int) -> dict[int, list[str]]:
+    out = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out[int(d.name)] = (d / "cmdline").read_bytes().rstrip(b"\0").decode().split("\0")
+            except (OSError, IndexError, ValueError):
+                continue
+    return out
+
+
+def _uid(pid: int) -> int:
+    return int(next(x for x in Path(f"/proc/{pid}/status").read_text().splitlines() if x.startswith("Uid:")).split()[1])
+
+
+def _agent(python: str, tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
+    generate_keys(tmp_path / "secrets", 4)
+    out = open(tmp_path / "agent.out", "wb")  # noqa: SIM115 - the child owns it
+    cmd = [python, "-m", "swarm_sitl", "node", "agent", "--agent", str(AGENT), "--keys", str(tmp_path / "secrets"),
+           "--smi", "udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:25939", "--mesh-bind", "127.0.0.1:0", *extra]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _three(proc: subprocess.Popen[bytes], tmp_path: Path) -> dict[int, list[str]]:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None:
+        kids = _children(proc.pid)
+        if len(kids) == 3:
+            return kids
+        time.sleep(0.3)
+    raise AssertionError((tmp_path / "agent.out").read_text()[-3000:])
+
+
+def _check(kids: dict[int, list[str]]) -> dict[str, Path]:
+    dirs = {}
+    for argv in kids.values():
+        part = COMPONENT_PART[argv[argv.index("node") + 1]]
+        keydir = Path(argv[argv.index("--keys") + 1])
+        assert sorted(p.name for p in keydir.iterdir()) == sorted(part_files(part, AGENT, 4)), part
+        dirs[part] = keydir
+    assert len(set(dirs.values())) == 3
+    return dirs
+
+
+def _end(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def python_for_parts() -> Iterator[str]:
+    with other_user_python() as py:
+        if py is None:
+            pytest.skip("uid custody needs root and an interpreter other uids can run")
+        yield py
+
+
+def test_as_root_each_child_of_the_agent_has_its_own_uid_and_only_its_keys(tmp_path: Path,
+                                                                           python_for_parts: str) -> None:
+    proc = _agent(python_for_parts, tmp_path)
+    try:
+        kids = _three(proc, tmp_path)
+        dirs = _check(kids)
+        for pid, argv in kids.items():
+            part = COMPONENT_PART[argv[argv.index("node") + 1]]
+            assert _uid(pid) == part_uid(part, AGENT) == dirs[part].stat().st_uid
+        sign = dirs["fmu"] / f"agent{AGENT}.fmu-sign.key"
+        comp = part_uid("companion", AGENT)
+        r = subprocess.run([python_for_parts, "-c", f"open({str(sign)!r}, 'rb')"], user=comp, group=comp,
+                           extra_groups=[], capture_output=True, text=True, cwd="/", timeout=60, check=False)
+        assert r.returncode != 0 and "PermissionError" in r.stderr, r.stderr
+        time.sleep(3.0)  # the children set up (keys read, sockets bound) under their uids and keep running
+        assert len(_children(proc.pid)) == 3, (tmp_path / "agent.out").read_text()[-3000:]
+    finally:
+        _end(proc)
+    out = (tmp_path / "agent.out").read_text()
+    assert "key custody: a uid per component" in out, out[-2000:]
+    assert not dirs["fmu"].parent.parent.exists(), "the keys outlive the agent"
+    for pid in kids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_the_agents_children_get_only_their_own_keys_on_one_uid_too(tmp_path: Path) -> None:
+    proc = _agent(sys.executable, tmp_path, "--no-isolate")
+    try:
+        kids = _three(proc, tmp_path)
+        _check(kids)
+        assert {_uid(pid) for pid in kids} == {os.getuid()}
+    finally:
+        _end(proc)
+    assert "a directory per component, one uid (--no-isolate)" in (tmp_path / "agent.out").read_text()
+
+
+OBEY = """
+import os, signal, sys
+from pathlib import Path
+from swarm_sitl.node import obey_control
+got = []
+signal.signal(signal.SIGTERM, lambda s, f: got.append(s))
+path = Path(sys.argv[1])
+check = obey_control(path, None, {int(x) for x in sys.argv[2].split(",")})
+for _ in range(3):
+    check()
+print(len(got), path.exists())
+"""
+
+
+def _obey(path: Path, owners: str) -> str:
+    return subprocess.run([sys.executable, "-c", OBEY, str(path), owners], capture_output=True, text=True,
+                          timeout=60, check=True).stdout.strip().splitlines()[-1]
+
+
+def test_a_control_file_is_obeyed_once_and_only_from_its_owners(tmp_path: Path) -> None:
+    path = tmp_path / "control" / "D.fmu"
+    path.parent.mkdir()
+    path.write_text("SIGTERM")
+    assert _obey(path, f"{os.getuid()}") == "1 False"  # obeyed and consumed
+    path.write_text("SIGTERM")
+    assert _obey(path, f"{os.getuid() + 1}") == "0 True"  # written by a uid it does not obey: ignored
+
+
+def test_as_root_a_control_file_the_child_cannot_consume_is_obeyed_once(tmp_path: Path, python_for_parts: str) -> None:
+    """logs/ and control/ are sticky for the children (swarm_sitl.node.open_run_for_children): the world's
+    file is not theirs to remove, so the check remembers it rather than obey it again (a SIGSTOP twice)."""
+    path = tmp_path / "control" / "D.fmu"
+    path.parent.mkdir()
+    path.parent.chmod(0o1777)
+    path.write_text("SIGTERM")
+    me = part_uid("fmu", AGENT)
+    os.chmod(tmp_path, 0o755)  # its cwd (entered before the uid change: tmp_path's parents are root's)
+    r = subprocess.run([python_for_parts, "-c", OBEY, "control/D.fmu", "0"], capture_output=True, text=True,
+                       timeout=60, check=False, user=me, group=me, extra_groups=[], cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "1 True", r.stderr
+
+
+@pytest.mark.slow
+def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python_for_parts: str) -> None:
+    """The stack's shape on one host: `node world` and one `node agent` on a shared runs root. The children,
+    each under its own uid, join the world's run, meet its start barrier, write their events, tlog, capture,
+    logs and exit records into its folder, and the world's summary is as before."""
+    import json
+    import shutil
+    import tempfile
+    from dataclasses import replace
+
+    from swarm_sitl.realtime import Ports
+    from swarm_sitl.runfolder import read_summary, validate_summary
+    from swarm_sitl.scenario import load_scenario, scenario_to_toml
+
+    base = Path(tempfile.mkdtemp(prefix="node-custody-", dir="/tmp"))  # the runs root: the children's too
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        base.chmod(0o755)
+        sc = load_scenario("conops-motor-fault")
+        sc = replace(sc, name="custody-one", duration_s=14.0, faults=(), agents=replace(sc.agents, count=1, homes=()))
+        (base / "one.toml").write_text(scenario_to_toml(sc))
+        generate_keys(base / "secrets", 1)
+        (base / "secrets").chmod(0o700)
+        off = 20000 + 100 * (os.getpid() % 80) + 61
+        gcs = 20000 + 100 * (os.getpid() % 80) + 62
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        world = [python_for_parts, "-m", "swarm_sitl", "node", "world", "--scenario", str(base / "one.toml"), "--runs",
+                 str(base / "runs"), "--gcs-listen", f"127.0.0.1:{gcs}", "--bind-host", "127.0.0.1", "--no-report"]
+        agent = [python_for_parts, "-m", "swarm_sitl", "node", "agent", "--agent", "0", "--scenario", str(base / "one.toml"),
+                 "--keys", str(base / "secrets"), "--runs", str(base / "runs"),
+                 "--smi", "udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:25909",
+                 "--gcs-url", f"udpout://127.0.0.1:{Ports(off).relay(0)}", "--mesh-bind", "127.0.0.1:0"]
+        for name, cmd, extra in (("world", world, {"SWARM_SITL_PORT_OFFSET": str(off)}), ("agent", agent, {})):
+            out = open(base / f"{name}.out", "wb")  # noqa: SIM115 - the child owns it
+            procs.append(subprocess.Popen(cmd, cwd=ROOT, env={**env, **extra}, stdout=out, stderr=subprocess.STDOUT,
+                                          start_new_session=True))
+        rc = procs[0].wait(180)
+        procs[1].wait(60)
+        said = (base / "world.out").read_text() + (base / "agent.out").read_text()
+        assert rc == 0, said[-4000:]
+        assert "key custody: a uid per component" in (base / "agent.out").read_text(), said[-3000:]
+        (run,) = [p for p in (base / "runs").iterdir() if p.is_dir()]
+        summary = read_summary(run)
+        validate_summary(summary)
+        table = json.loads((run / "processes.json").read_text())
+        assert sorted((p["process"], p["exit_code"]) for p in table if p["process"] != "world") == [
+            ("A.companion", 0), ("A.fmu", 0), ("A.vehicle", 0)], table
+        events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+        (custody,) = [e for e in events if e["event"] == "key_custody"]
+        assert custody["mode"] == "uid" and custody["processes"]["A.fmu"]["uid"] == part_uid("fmu", 0)
+        assert {e["source"] for e in events} >= {"scm", "gateway", "world"}
+        assert (run / "agent_A.tlog").stat().st_size > 10_000 and (run / "smi_A.log").stat().st_size > 10_000
+        assert not list(run.rglob("*.key"))
+    finally:
+        for p in procs:
+            _end(p)
+        shutil.rmtree(base, ignore_errors=True)
