@@ -7,7 +7,8 @@ Part 1 times, in this process (CPU time, median of 5 batches of --frames):
   - SMI SecOC with a per-boundary keyring: protect + check of one 24-byte frame;
   - the FMU's attestation: Ed25519 sign (FMU side), verify (every receiver);
   - a mesh claim (SWARM_BID): identity signature (sender), verification uncached and cached (receivers);
-  - the gateway's re-signing of one forwarded setpoint (MAVLink 2 signing under the next hop's key).
+  - the gateway's re-signing of one forwarded setpoint (MAVLink 2 signing under the next hop's key);
+  - the receivers' check of a bid against the bidder's attested charge (companion.auction.over_charge).
 Part 2 (with --baseline REV): `swarm-sitl sim` of the ConOps for --duration simulated seconds on this tree
 and on REV (checked out in a temporary git worktree with its own throw-away keys), alternating, --rounds
 each, CPU time of the child; prints both real-time factors and their ratio. Nothing is asserted.
@@ -98,6 +99,26 @@ def part1(n: int) -> None:
 
     aead_us = _per_call_us(seal_open, n)
 
+    from companion.auction import AuctionParams, BidChunk, over_charge
+    from companion.claims import AttestedCharges
+    from companion.health import Health
+    from companion.mission import MissionSpec, build_mission
+
+    mission = build_mission(MissionSpec(((20.0, -40.0), (20.0, 40.0), (140.0, 40.0), (140.0, -40.0)), 16,
+                                        footprint_m=10.0))
+    charges = AttestedCharges({0: sk.public_key()})
+    held_att = attestation.make(sk, 0, (0, 0, 0), 0, 0, 40.0, 3, 1.8e9)
+    charges.offer(held_att)
+    chunk = BidChunk(1, 0, 0, 1, tuple((t, 50.0) for t in sorted(mission.tasks)[:16]), (0.0, 0.0), Health(), 0, 3, 40)
+    params = AuctionParams()
+
+    def charge_check() -> None:
+        soc, _ = charges.judge(0, chunk.att_seq, chunk.att_soc, 1.8e9 + 0.5)
+        over_charge(params, mission.tasks, chunk, soc, 25.0, None)
+
+    charge_us = _per_call_us(charge_check, n)
+    offer_us = _per_call_us(lambda: charges.offer(held_att), n)
+
     rows = [
         ("SMI SecOC, per-boundary keyring: protect + check (24-byte frame)", smi_us),
         ("FMU attestation: Ed25519 sign (FMU, on change and every 250 ms)", sign_us),
@@ -107,6 +128,8 @@ def part1(n: int) -> None:
         ("mesh claim: verification, repeated frame (cache hit)", cached_us),
         ("gateway: re-sign one forwarded frame (MAVLink 2 signing)", resign_us),
         (f"mesh AEAD (optional): seal + open one {len(frame)}-byte frame, ChaCha20-Poly1305", aead_us),
+        ("bid charge: judge + over_charge, a new 16-cost chunk (each receiver)", charge_us),
+        ("bid charge: attestation relayed again, kept (each receiver, each state)", offer_us),
     ]
     print(f"{'check':70s} {'µs/frame':>9s}")
     for name, us in rows:
