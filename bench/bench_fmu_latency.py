@@ -187,7 +187,7 @@ def nominal(seconds: float, seed: int, scheme: str) -> dict[str, float]:
     rng = np.random.default_rng(seed + 99)
     params = PARAMS
     done, spurious, legs = 0.0, 0, 0
-    max_res, min_v, max_hdop, min_snr = 0.0, math.inf, 0.0, math.inf
+    max_res, min_v, max_hdop, min_snr, max_mean = 0.0, math.inf, 0.0, math.inf, 0.0
     # What the persistence filter sees: the smallest of the last N_PERSIST_RPM residuals of a motor.
     n_p = params.N_PERSIST_RPM
     hist: list[list[float]] = [[0.0] * n_p for _ in range(6)]
@@ -218,9 +218,10 @@ def nominal(seconds: float, seed: int, scheme: str) -> dict[str, float]:
             t_leg += 20.0
         spurious += sum(1 for e in a.fmu.events if e["event"] == "enforcement" and e.get("phase") == "commanded")
         max_res = max(max_res, a.fmu.health.max_residual_rpm)
+        max_mean = max(max_mean, getattr(a.fmu.health, "max_mean_rpm", math.nan))
         done += leg
     return {"sim_s": done, "spurious": spurious, "max_residual": max_res, "min_v": min_v, "max_hdop": max_hdop,
-            "min_snr": min_snr, "legs": legs, "max_persistent": max_persistent}
+            "min_snr": min_snr, "legs": legs, "max_persistent": max_persistent, "max_mean": max_mean}
 
 
 def smi_cost(scheme: str, seconds: float = 20.0) -> tuple[float, float]:
@@ -365,6 +366,9 @@ def _print_nominal(nom: dict[str, float], p: FmuParams, wall: float) -> None:
     print(f"  max RPM residual {nom['max_residual']:.1f} rpm vs EPS_RPM {p.EPS_RPM:g} (margin x{p.EPS_RPM / max(nom['max_residual'], 1e-9):.1f})")
     print(f"  max over time of min(last {p.N_PERSIST_RPM} residuals) {nom['max_persistent']:.1f} rpm: what the persistence "
           f"filter compares with EPS_RPM (margin x{p.EPS_RPM / max(nom['max_persistent'], 1e-9):.1f})")
+    if hasattr(p, "EPS_RPM_MEAN"):
+        print(f"  max |mean RPM residual| (TAU_RPM_MEAN {p.TAU_RPM_MEAN:g} s) {nom['max_mean']:.1f} rpm vs EPS_RPM_MEAN "
+              f"{p.EPS_RPM_MEAN:g} (margin x{p.EPS_RPM_MEAN / max(nom['max_mean'], 1e-9):.1f})")
     print(f"  min V_batt {nom['min_v']:.2f} V vs V_CRIT {p.V_CRIT}; max HDOP {nom['max_hdop']:.2f} vs {p.HDOP_MAX}; "
           f"min SNR {nom['min_snr']:.1f} dB vs {p.SNR_MIN}")
 

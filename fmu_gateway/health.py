@@ -7,7 +7,8 @@ Table IV rows, each behind a persistence filter (N consecutive evaluations) so n
 
 | row                     | condition                                   | sigma          |
 |-------------------------|---------------------------------------------|----------------|
-| RPM mismatch (motor i)  | abs(rpm_meas_i - rpm_expected_i) > EPS_RPM  | prop DEGRADED  |
+| RPM mismatch (motor i)  | abs(rpm_meas_i - rpm_expected_i) > EPS_RPM, | prop DEGRADED  |
+|                         | or its signed mean (TAU_RPM_MEAN) > EPS_RPM_MEAN |           |
 | battery voltage         | V_batt <= V_CRIT                            | prop DEGRADED  |
 | GNSS HDOP               | HDOP > HDOP_MAX                             | nav FAILED     |
 | heartbeat timeout       | t - t_last_hb > TAU_TIMEOUT                 | comm FAILED    |
@@ -378,6 +379,9 @@ class HealthDeriver:
         self._scm_fresh = max(p.STALE_MIN_S, p.STALE_PERIODS * self.cycles["scm"])
         self._residual = [0.0] * 6
         self._rpm_counts = [0] * 6  # consecutive samples over EPS_RPM, per motor
+        self._rpm_mean = [0.0] * 6  # the signed residual's mean (TAU_RPM_MEAN), per motor
+        self._mean_dt, self._beta = -1.0, 0.0
+        self.max_mean_rpm = 0.0  # largest abs(mean residual) seen while no motor is declared failed
         self._stuck_counts = [0] * 6  # consecutive samples commanded 0 and above STUCK_RPM, per motor
         self.stuck_motors: set[int] = set()
         self._batt_db = Debounce(p.N_PERSIST_BATT)
@@ -458,7 +462,8 @@ class HealthDeriver:
             return
         if sample_dt != self._alpha_dt:  # samples are evenly spaced: exp() once, not per sample
             self._alpha_dt, self._alpha = sample_dt, 1.0 - math.exp(-sample_dt / p.MOTOR_TAU)
-        alpha = self._alpha
+            self._beta = 1.0 - math.exp(-sample_dt / p.TAU_RPM_MEAN)
+        alpha, beta = self._alpha, self._beta
         # The ESCs cannot exceed an rpm set by the supply voltage, but when the flight core refreshes
         # that limit is its own business (every step, or 10 Hz): so the expected rpm is an interval,
         # from the limit at the highest to the one at the lowest voltage of the last VBUS_WINDOW samples.
@@ -466,8 +471,8 @@ class HealthDeriver:
         k = p.MOTOR_RPM_MAX / p.MOTOR_V_NOM
         top_hi = min(p.MOTOR_RPM_MAX, k * self._v_hi)
         top_lo = min(p.MOTOR_RPM_MAX, k * self._v_lo)
-        exp_, exp_lo, res, counts = self._expected, self._expected_lo, self._residual, self._rpm_counts
-        eps, n_trip = p.EPS_RPM, p.N_PERSIST_RPM
+        exp_, exp_lo, res, counts, mean = self._expected, self._expected_lo, self._residual, self._rpm_counts, self._rpm_mean
+        eps, n_trip, eps_mean = p.EPS_RPM, p.N_PERSIST_RPM, p.EPS_RPM_MEAN
         for i in range(6):  # the 250 Hz inner loop: plain floats, debounce counters inlined
             c = rpm_cmd[i]
             e = exp_[i] + alpha * ((c if c < top_hi else top_hi) - exp_[i])
@@ -475,20 +480,33 @@ class HealthDeriver:
             lo = exp_lo[i] + alpha * ((c if c < top_lo else top_lo) - exp_lo[i])
             exp_lo[i] = lo
             m = rpm_meas[i]
-            r = lo - m if m < lo else (m - e if m > e else 0.0)
+            if m < lo:  # the signed residual: below (< 0) or above the expected interval
+                d = m - lo
+            elif m > e:
+                d = m - e
+            elif m == m and lo == lo:
+                d = 0.0
+            else:  # a NaN rpm (or model) fails closed: no evidence the motor turns as told
+                d = -math.inf
+            r = -d if d < 0.0 else d
             res[i] = r
+            # The mean (TAU_RPM_MEAN) of the signed residual: the jitter averages out, a bias does not.
+            mu = mean[i] + beta * (d - mean[i])
+            mean[i] = mu
             if r > eps:
                 counts[i] += 1
-                if counts[i] >= n_trip and (i + 1) not in self.failed_motors:
-                    self.failed_motors.add(i + 1)
-                    self._pending |= _RPM
-                    # Faster than the fastest its command allows: a runaway or stuck-high motor. Masking it
-                    # leaves it turning (hex-to-quad cannot balance it): it is MOTOR_STUCK_ON at once.
-                    if m > e and (i + 1) not in self.stuck_motors:
-                        self.stuck_motors.add(i + 1)
-                        self._pending |= _STUCK
+                tripped = counts[i] >= n_trip
             else:
                 counts[i] = 0
+                tripped = False
+            if (tripped or not -eps_mean <= mu <= eps_mean) and (i + 1) not in self.failed_motors:
+                self.failed_motors.add(i + 1)
+                self._pending |= _RPM
+                # Faster than the fastest its command allows: a runaway or stuck-high motor. Masking it
+                # leaves it turning (hex-to-quad cannot balance it): it is MOTOR_STUCK_ON at once.
+                if (d > 0.0 if tripped else mu > 0.0) and (i + 1) not in self.stuck_motors:
+                    self.stuck_motors.add(i + 1)
+                    self._pending |= _STUCK
         stuck_rpm, sc = p.STUCK_RPM, self._stuck_counts
         for i in range(6):
             if rpm_cmd[i] <= 0.0 and rpm_meas[i] > stuck_rpm:
@@ -502,6 +520,9 @@ class HealthDeriver:
             m = max(res)
             if m > self.max_residual_rpm:
                 self.max_residual_rpm = m
+            m = max(max(mean), -min(mean))
+            if m > self.max_mean_rpm:
+                self.max_mean_rpm = m
 
     # ------------------------------------------------------------------ body rates (per sample)
     def on_rate_sample(

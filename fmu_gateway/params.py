@@ -20,6 +20,9 @@ class FmuParams:
     # C_prop: RPM mismatch against the lag-model expected rpm
     EPS_RPM: float = 100.0  # rpm; 2.6 % of hover rpm (3840), > 4 sigma of the ESC rpm jitter at full rpm
     N_PERSIST_RPM: int = 3  # consecutive motor samples over EPS_RPM (12 ms at 250 Hz)
+    # ... and its mean: a sustained deviation below EPS_RPM (a 4 % thrust loss: 2 % rpm, 77 rpm at hover)
+    EPS_RPM_MEAN: float = 40.0  # rpm; the signed residual's mean (TAU_RPM_MEAN) beyond it is RPM_MISMATCH too
+    TAU_RPM_MEAN: float = 0.1  # s, time constant of that mean (the jitter's 15 rpm sigma averages to ~1.5)
     MOTOR_TAU: float = 0.05  # s, first-order rpm lag of the ESC/motor (vehicle's SIM_MOTOR_TAU)
     MOTOR_RPM_MAX: float = 6000.0  # rpm at MOTOR_V_NOM: commands above the voltage limit saturate
     MOTOR_V_NOM: float = 25.2  # V
@@ -108,9 +111,9 @@ class FmuParams:
             raise SmiConfigError("persistence counts must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
                                    self.I_STEP, self.T_CORR, self.EPS_CMDMON, self.BAT_CAPACITY_AH,
-                                   self.SOC_DIFF_MAX, self.MON_BIAS_TAU, self.EPS_FROZEN, self.EPS_FROZEN_DRIFT,
+                                   self.SOC_DIFF_MAX, self.MON_BIAS_TAU, self.EPS_RPM_MEAN, self.TAU_RPM_MEAN, self.EPS_FROZEN, self.EPS_FROZEN_DRIFT,
                                    self.EPS_INV, self.H_INV, self.SOC_JUMP, self.V_CRIT_HARD)) or not self.FMU_GF_MARGIN >= 0.0:  # NaN fails too
-            raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, I_STEP, T_CORR, EPS_CMDMON, BAT_CAPACITY_AH and "
+            raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, EPS_RPM_MEAN, TAU_RPM_MEAN, I_STEP, T_CORR, EPS_CMDMON, BAT_CAPACITY_AH and "
                                  "SOC_DIFF_MAX, MON_BIAS_TAU, EPS_FROZEN*, EPS_INV, H_INV, SOC_JUMP and V_CRIT_HARD must be positive, FMU_GF_MARGIN not negative")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")

@@ -51,6 +51,54 @@ def test_motor_off_is_detected_faster_than_a_partial_loss() -> None:
     assert st.report.failed_motors == {2}
 
 
+def test_a_4pct_loss_below_eps_rpm_is_seen_by_the_mean_residual() -> None:
+    # 4 % thrust: rpm x 0.98, 77 rpm short at hover: under EPS_RPM for good, so the instantaneous row never
+    # trips; the residual's mean (TAU_RPM_MEAN) passes EPS_RPM_MEAN ~0.75 TAU_RPM_MEAN after the lag.
+    p = FmuParams()
+    for manoeuvre in (False, True):
+        st = _warm(rpm_noise=15.0, manoeuvre=manoeuvre)
+        onset = st.t
+        st.eff[2] = 0.96
+        st.run(1.0)
+        t = st.first_time(lambda rep, _c: rep.faults & Fault.RPM_MISMATCH)
+        assert t is not None and t - onset <= p.MOTOR_TAU + 1.5 * p.TAU_RPM_MEAN
+        assert st.report.failed_motors == {3} and not st.report.stuck_motors
+    # The same hover with the mean out of reach: the instantaneous row alone does not see it.
+    st = _warm(p=p.with_updates(EPS_RPM_MEAN=1e6), rpm_noise=15.0)
+    st.eff[2] = 0.96
+    st.run(1.0)
+    assert not st.report.faults & Fault.RPM_MISMATCH
+
+
+def test_a_1pct_loss_stays_under_the_mean_residual_threshold() -> None:
+    # 19 rpm at hover: within the tolerance (EPS_RPM_MEAN); 60 s of noisy manoeuvring never trips.
+    st = _warm(rpm_noise=15.0, manoeuvre=True)
+    st.eff[0] = 0.99
+    st.run(60.0)
+    assert not st.report.faults & Fault.RPM_MISMATCH
+    assert st.h.max_mean_rpm < FmuParams().EPS_RPM_MEAN
+
+
+def test_a_motor_held_slightly_fast_is_stuck_on_by_the_mean() -> None:
+    # 60 rpm over its command (a stuck-high motor near its command): the mean sees it, and a motor faster
+    # than its command allows is MOTOR_STUCK_ON at once (masking it would leave it turning).
+    st = _warm(rpm_noise=15.0)
+    onset = st.t
+    st.eff[4] = (1.0 + 60.0 / HOVER_RPM) ** 2
+    st.run(0.5)
+    t = st.first_time(lambda rep, _c: rep.faults & Fault.MOTOR_STUCK_ON)
+    assert t is not None and t - onset <= 0.3
+    assert st.report.failed_motors == {5} and st.report.stuck_motors == {5}
+
+
+def test_a_nan_rpm_fails_closed() -> None:
+    h = HealthDeriver(FmuParams(), 0.0)
+    cmd = [HOVER_RPM] * 6
+    h.on_motor_sample(cmd, cmd, None)
+    h.on_motor_sample(cmd, [HOVER_RPM] * 5 + [float("nan")], 0.004)
+    assert h.failed_motors == {6}
+
+
 def test_commands_beyond_the_voltage_limit_are_not_a_mismatch() -> None:
     st = _warm()
     st.v_batt = 20.0  # top speed 6000*20/25.2 = 4762 rpm
