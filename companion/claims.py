@@ -47,6 +47,7 @@ CHARGE_SEQS = 64  # attestations of each agent kept to judge bids by (its FMU at
 # A bid is made on an attestation at most ATTEST_MAX_AGE_S (1 s) old; its receivers allow it this much more
 # (the mesh's delay, the re-broadcast that first reaches one) before they call its charge stale.
 CHARGE_AGE_SLACK_S = 0.5
+CHARGE_AHEAD_SEQS = 4  # a bid may name an attestation this many ahead of the newest heard (not heard yet)
 
 
 def _agent(msg: Any) -> int:
@@ -147,19 +148,21 @@ class AttestedCharges:
 
     def judge(self, agent: int, seq: int, soc: int, now_unix: float) -> tuple[float | None, str]:
         """The charge (%) a bid of `agent` naming attestation `seq` with `soc` may be judged on, and why not:
-        "" (its FMU attested it: the charge), "none" (the bid names none), "not_attested" (its FMU attested
-        another charge at that seq: a lie), "stale" (older than max_age_s + CHARGE_AGE_SLACK_S), "unattested"
-        (an attestation this receiver does not hold and will not: older than the newest it holds), "pending"
-        (newer than any it holds: not heard yet). Fail closed: None for all but "" (only held tasks)."""
+        "" (its FMU attested it: the charge), "none" (the bid names none), "stale" (older than max_age_s +
+        CHARGE_AGE_SLACK_S), "not_attested" (its FMU attested another charge at that seq, recently: a lie),
+        "unattested" (one this receiver does not hold and will not: older than the newest it holds, or more
+        than CHARGE_AHEAD_SEQS ahead of it), "pending" (just ahead of the newest: not heard yet; the caller
+        bounds the wait). Fail closed: None for all but "" (only held tasks)."""
         if soc == SOC_NOT_AVAILABLE:
             return None, "none"
         seen = self.seen.get(agent, {})
         att = seen.get(seq)
         if att is None:
             newest = max(seen.values(), key=lambda a: a.unix).seq if seen else None
-            return None, "pending" if newest is None or seq > newest else "unattested"
-        if att.soc_pct != soc:
-            return None, "not_attested"
+            ahead = newest is None or newest < seq <= newest + CHARGE_AHEAD_SEQS
+            return None, "pending" if ahead else "unattested"
         if not now_unix - att.unix <= self.max_age_s + CHARGE_AGE_SLACK_S:  # NaN: stale
             return None, "stale"
+        if att.soc_pct != soc:
+            return None, "not_attested"
         return float(soc), ""

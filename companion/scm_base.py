@@ -167,7 +167,7 @@ class ScmBase:
         self.distrusted: set[int] = set()  # peers whose claimed health contradicts their FMU's attestation
         self.overbid: set[int] = set()  # peers that bid over their FMU-attested charge: out of the market for good
         self._charge_judged: dict[tuple[int, int, int], BidChunk | None] = {}  # (peer, epoch, chunk) -> its chunk as used
-        self._charge_pending: dict[tuple[int, int], float] = {}  # (peer, att_seq) not heard yet -> since when
+        self._charge_pending: dict[tuple[int, int, int], float] = {}  # chunks naming a charge not heard yet
         self._chain_reject()
 
     # ------------------------------------------------------------------ public view

@@ -131,7 +131,7 @@ class ScmMesh(ScmBase):
             return self._charge_judged[key]
         soc, why = self.charges.judge(b.agent, b.att_seq, b.att_soc, self._epoch_unix + now)
         if why == "pending":
-            since = self._charge_pending.setdefault((b.agent, b.att_seq), now)
+            since = self._charge_pending.setdefault(key, now)  # per chunk: a new seq each copy waits no longer
             if now - since <= self.charges.max_age_s:
                 return None  # its re-broadcast comes back once the attestation is here
             why = "unattested"
@@ -150,7 +150,7 @@ class ScmMesh(ScmBase):
                        att_seq=b.att_seq, soc=b.att_soc, tasks=list(over), out_of_market=used is None)
         if len(self._charge_judged) > 1024:
             self._charge_judged = {k: v for k, v in self._charge_judged.items() if k[1] >= self.market.epoch}
-            self._charge_pending.clear()
+            self._charge_pending = {k: v for k, v in self._charge_pending.items() if k[1] >= self.market.epoch}
         self._charge_judged[key] = used
         return used
 

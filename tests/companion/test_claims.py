@@ -8,6 +8,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from companion.claims import (
     CHARGE_AGE_SLACK_S,
+    CHARGE_AHEAD_SEQS,
     CHARGE_SEQS,
     UNATTESTED,
     AttestedCharges,
@@ -91,9 +92,11 @@ def test_a_bid_is_judged_only_on_a_charge_its_fmu_attested_recently() -> None:
     assert book.offer(att) and book.judge(0, 5, 62, t0 + 0.2) == (62.0, "")
     assert book.judge(0, 5, 90, t0 + 0.2) == (None, "not_attested")  # a charge its FMU did not sign at that seq
     assert book.judge(0, 5, 62, t0 + 1.0 + CHARGE_AGE_SLACK_S + 0.01) == (None, "stale")
+    assert book.judge(0, 5, 90, t0 + 1.0 + CHARGE_AGE_SLACK_S + 0.01) == (None, "stale")  # old: no proof of a lie
     assert book.judge(0, 5, 62, math.nan) == (None, "stale")
     assert book.judge(0, 4, 62, t0) == (None, "unattested")  # older than what it holds, never heard
     assert book.judge(0, 6, 62, t0) == (None, "pending")
+    assert book.judge(0, 5 + CHARGE_AHEAD_SEQS + 1, 62, t0) == (None, "unattested")  # far ahead: made up
     assert book.judge(0, 5, SOC_NOT_AVAILABLE, t0) == (None, "none")
     # made up or in another's name: not kept
     forged = attestation.Attestation(**{**att.__dict__, "soc_pct": 95, "seq": 6})

@@ -57,3 +57,49 @@ def test_state_and_coverage_go_out_on_the_mesh() -> None:
     r.run(0.2)
     assert b.coverage.bits[0]  # the peer merged the chunk
     assert b.peers[0].last_heard >= r.clock.now - 0.3
+
+
+def test_a_peers_bid_is_used_only_as_far_as_its_fmu_attested_charge() -> None:
+    """ScmMesh._charge_checked on chunks as decoded: refused over an attested charge (out for good), only held
+    tasks without one, a charge not heard yet waited for at most the book's max age; each chunk judged once."""
+    import math
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from companion.auction import SOC_NONE, Assignment, BidChunk
+    from companion.health import Health
+    from companion.scm import SwarmCoordinator
+    from swarm_proto import attestation
+
+    r = Rig(2, seed=7)
+    fmu = Ed25519PrivateKey.from_private_bytes(bytes([9]) * 32)
+    t0 = 1.8e9
+    c = SwarmCoordinator(0, r.config, r.coords[0].mesh, fmu_keys={1: fmu.public_key()}, epoch_unix=t0,
+                         on_event=r.events.append)
+    tasks = sorted(c.mission.tasks)
+    far = max(tasks, key=lambda t: math.dist((0.0, 0.0), c.mission.tasks[t].entry))
+
+    def chunk(epoch: int, seq: int, soc: int, ids: list[int]) -> BidChunk:
+        return BidChunk(epoch, 1, 0, 1, tuple((t, 10.0) for t in ids), (0.0, 0.0), Health(), 0, seq, soc)
+
+    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 90.0, 3, t0))  # type: ignore[union-attr]
+    ok = chunk(1, 3, 90, tasks)
+    assert c._charge_checked(0.1, ok) is ok and c.stats.rejected_charge == 0
+    # a charge not heard yet: waited for (None), then without it only what the bidder held is used
+    c.market.assignment = Assignment(1, {1: (tasks[0],)}, frozenset({0, 1}), 1)
+    early = chunk(2, 4, 90, tasks)
+    assert c._charge_checked(0.2, early) is None and c._charge_checked(1.1, early) is None
+    used = c._charge_checked(1.3, early)
+    assert used is not None and [t for t, _ in used.costs] == [tasks[0]] and c.stats.rejected_charge == 1
+    assert c._charge_checked(1.4, early) is used and c.stats.rejected_charge == 1  # judged once
+    none = chunk(3, 0, SOC_NONE, tasks)
+    assert [t for t, _ in c._charge_checked(1.5, none).costs] == [tasks[0]]  # type: ignore[union-attr]
+    assert c.overbid == set()
+    # over its attested charge: out of the market for good
+    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 27.0, 5, t0 + 1.5))  # type: ignore[union-attr]
+    assert c._charge_checked(1.6, chunk(4, 5, 27, [far])) is None
+    assert c.overbid == {1} and c.out_of_market(1) and c.stats.rejected_charge == 3
+    refused = [e for e in r.events if e["event"] == "bid_refused" and e["agent"] == 0]
+    assert [e["reason"] for e in refused] == ["unattested", "none", "over_charge"]
+    assert refused[-1]["out_of_market"] and refused[-1]["tasks"] == [far] and refused[-1]["soc"] == 27
+    assert c.security()["rejected_charge"] == 3
