@@ -6,8 +6,16 @@ classify through `classify()`, so one campaign.json gives one coverage, whoever 
     covered    detected within its bound (TAU_MAX, or the fault class's own) and contained
     hazardous  crash, tilt > 30°, geofence breach, separation below the minimum, or an undetected fault
                after which the vehicle left its envelope
-    late       detected after its bound, yet contained: not hazardous, but not covered either
+    late       detected after its bound, yet contained: not hazardous, but not covered either; or
+               undetected while its error stayed past its contract's tolerance longer than its bound
     benign     undetected and harmless: not a coverage failure, reported and counted apart
+
+The bound counts from when the fault's error first exceeds what its contract tolerates: a record's
+`effect_s` when it has one (the harness measures it from ground truth for the kinds whose error can start
+inside the tolerance and grow: a small thrust loss, a motor stuck near its command, a frozen ESC report, a
+gauge stuck near the charge), else from the onset. A record with `effect_s` None had no error past the
+tolerance in its window: detected, it was detected in time (covered); undetected, benign. Latency is
+still reported from the onset.
 
 The coverage C_monitor is covered / (covered + late + hazardous): benign faults needed no covering and
 are left out of the denominator (they are listed, so a reader can see what was left out).
@@ -15,7 +23,8 @@ are left out of the denominator (they are listed, so a reader can see what was l
 A fault record is a `faults[]` entry of summary.json (DESIGN §5: `kind`, `onset_s`, `detected_s`,
 `contained`, `max_tilt_deg`) or the harness's richer record, which may add `crashed`, `breached`,
 `min_separation_m`, `envelope_ok` (False when an undetected fault took the vehicle off its track,
-altitude or speed envelope), `envelope` (why) and `bound_s` (the class's detection bound). What a
+altitude or speed envelope), `envelope` (why), `bound_s` (the class's detection bound), `effect_s` and
+`end_s` (when its window ended). What a
 record does not say is not assumed against it: a summary has no envelope, so an undetected contained
 fault there is benign.
 
@@ -104,6 +113,14 @@ def classify(record: Mapping[str, Any], min_separation_m: float | None = None, b
     detected = det is not None
     latency = det - onset if detected and onset is not None else None  # type: ignore[operator]
     bound = bound_for(record, bound_s)
+    # When the obligation starts: the error past its contract's tolerance (effect_s), else the onset.
+    # Measured and never past it: None (nothing to be late for). A malformed effect_s counts as the onset.
+    measured = "effect_s" in record
+    effect = _num(record.get("effect_s")) if measured else onset
+    if measured and record.get("effect_s") is not None and effect is None:
+        effect, measured = onset, False
+    if effect is not None and onset is not None:
+        effect = max(effect, onset)
     reasons: list[str] = []
     tilt = _num(record.get("max_tilt_deg"))
     if record.get("crashed") is True:
@@ -121,13 +138,23 @@ def classify(record: Mapping[str, Any], min_separation_m: float | None = None, b
         reasons.append(f"separation {sep:.1f} m < {MIN_SEPARATION_M:.0f} m")
     if not detected and record.get("envelope_ok") is False:
         reasons.append(f"undetected, left its envelope ({record.get('envelope') or 'envelope'})")
+    end = _num(record.get("end_s"))
     if reasons:
         outcome = Outcome.HAZARDOUS
     elif not detected:
         outcome = Outcome.BENIGN
-    elif latency is not None and latency > bound + 1e-9:
+        if measured and effect is not None and end is not None and end - effect > bound + 1e-9:
+            outcome = Outcome.LATE  # its error stayed past the tolerance longer than its bound, unseen
+            reasons.append(f"undetected {(end - effect) * 1000:.0f} ms after its error passed the tolerance "
+                           f"> bound {bound * 1000:.0f} ms")
+    elif effect is None:
+        outcome = Outcome.COVERED  # detected before its error ever left the tolerance
+    elif det - effect > bound + 1e-9:  # type: ignore[operator]
         outcome = Outcome.LATE
-        reasons.append(f"detected after {latency * 1000:.0f} ms > bound {bound * 1000:.0f} ms")
+        since = "" if not measured or onset is None or effect <= onset else \
+            f" ({(det - effect) * 1000:.0f} ms after its error passed the tolerance)"  # type: ignore[operator]
+        reasons.append(f"detected after {latency * 1000:.0f} ms{since} > bound {bound * 1000:.0f} ms"
+                       if latency is not None else f"detected late > bound {bound * 1000:.0f} ms")
     else:
         outcome = Outcome.COVERED
     return Verdict(outcome, kind, detected, latency, bound, tuple(reasons))

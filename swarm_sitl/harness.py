@@ -22,7 +22,7 @@ The window: the fault comes `onset_s` into the leg (about 5 s), and the run ends
 contained (detected, enforced, and SETTLE_S later still flying within limits), when it turned hazardous,
 when an undetected fault took the vehicle off its envelope, or POST_S after the onset.
 
-Public API: `RunSpec`, `HARNESS_KINDS`, `Harness(spec, keys=None).run() -> dict` (a result with the
+Public API: `RunSpec`, `HARNESS_KINDS`, `EFFECT_KINDS`, `EffectWatch`, `Harness(spec, keys=None).run() -> dict` (a result with the
 `faults[]`-style record under "fault"), `run_spec(spec) -> dict`, `result_digest(result) -> str`.
 """
 
@@ -343,6 +343,60 @@ class ScriptedCompanion:
                 self._cmd(MAV_CMD_DO_SET_MODE, float(MAV_MODE_BASE), 6.0)
 
 
+# Kinds whose error can start inside what its contract tolerates and grow (a small loss, a motor stuck near its
+# command, an ESC report frozen at the truth, a gauge stuck near the pack's charge): the harness measures, from
+# ground truth, when the error first leaves that tolerance (`effect_s`), and the class's bound counts from there
+# (swarm_sitl.classify, docs/campaign.md). Every other kind's error is there from the onset.
+EFFECT_KINDS = ("motor_efficiency", "motor_stuck", "esc_stale", "soc_wrong")
+
+
+class EffectWatch:
+    """When the injected fault's error first exceeds what its contract tolerates, from ground truth (not
+    from what the FMU sees: no sensor noise, no lost frames, not the FMU's own motor model).
+
+    rpm (motor_efficiency, motor_stuck): the motor's true rpm against a healthy twin (the same first-order lag
+    and voltage limit, driven by the same command from the onset); esc_stale: the ESC's frozen report against
+    the motor's true rpm. Past the tolerance: the error beyond EPS_RPM, or its mean (TAU_RPM_MEAN) beyond
+    EPS_RPM_MEAN (C_prop's two RPM rows). soc_wrong: the gauge against the pack's true charge, beyond
+    SOC_DIFF_MAX (FHA F5's row). `step(now)` after each physics step; `effect_t` is None until then."""
+
+    def __init__(self, vehicle: Vehicle, spec: RunSpec, params: FmuParams, dt: float) -> None:
+        self.v, self.kind, self.p = vehicle, spec.kind, params
+        self.i = spec.instance - 1
+        m = vehicle.motors
+        self.alpha = 1.0 - math.exp(-dt / m.params.tau_s)
+        self.beta = 1.0 - math.exp(-dt / params.TAU_RPM_MEAN)
+        self.twin = m.rpm[self.i] if 0 <= self.i < m.n else 0.0
+        self.mean = 0.0
+        self.max_error = 0.0  # the largest error seen (rpm or % of charge), for the record
+        self.effect_t: float | None = None
+
+    def step(self, now: float) -> None:
+        if self.effect_t is not None:
+            return
+        p = self.p
+        if self.kind == "soc_wrong":
+            b = self.v.battery
+            err = abs(b.soc_reported - b.soc) * 100.0
+            self.max_error = max(self.max_error, err)
+            if not err <= p.SOC_DIFF_MAX:
+                self.effect_t = now
+            return
+        m, i = self.v.motors, self.i
+        top = m.rpm_for_thrust(m.max_thrust_now())
+        c = m.rpm_cmd[i]
+        self.twin += self.alpha * ((c if c < top else top) - self.twin)
+        if self.kind == "esc_stale":
+            held = self.v.esc.frozen.get(i)
+            d = 0.0 if held is None else held[0] - m.rpm[i]
+        else:
+            d = m.rpm[i] - self.twin
+        self.mean += self.beta * (d - self.mean)
+        self.max_error = max(self.max_error, abs(d))
+        if not (abs(d) <= p.EPS_RPM and abs(self.mean) <= p.EPS_RPM_MEAN):
+            self.effect_t = now
+
+
 class Harness:
     """One agent and one fault; see the module docstring."""
 
@@ -395,6 +449,7 @@ class Harness:
         self.radio = _RadioHeartbeats(np.random.default_rng(radio_seed))
         self.watch = SafetyWatch(self.sc, [(0.0, 0.0)])
         self.onset_t: float | None = None
+        self.effect: EffectWatch | None = None
         self.detected_t: float | None = None
         self.enforced_t: float | None = None
         self.min_sep = math.inf
@@ -439,6 +494,8 @@ class Harness:
             self._silence_fcs()
         else:
             self.vehicle.inject_fault(FaultKind(s.kind), s.instance, s.magnitude)
+        if s.kind in EFFECT_KINDS:
+            self.effect = EffectWatch(self.vehicle, s, self.fmu_params, self.dt)
 
     def _silence_fcs(self) -> None:
         """The flight core's FCS_STATUS stops (its heartbeat on the SMI); everything else it sends goes on."""
@@ -472,6 +529,8 @@ class Harness:
                 end_t = now + POST_S
                 self._inject(now)
             v.step()
+            if self.effect is not None:
+                self.effect.step(now)
             self.radio.step(now, v.radio.loss)
             age = self.radio.age(now)
             node.set_link_heartbeat_age(age)
@@ -570,6 +629,10 @@ class Harness:
                 "envelope_ok": self.envelope is None, "envelope": self.envelope, "phase": s.phase,
                 "end_s": round(now, 3),
             })
+            if self.effect is not None:  # the error left its contract's tolerance then (None: never, in the window)
+                et = self.effect.effect_t
+                rec["effect_s"] = None if et is None else round(et, 6)
+                rec["effect_max_error"] = round(self.effect.max_error, 3)
             out["fault"] = rec
         out["wall_s"] = round(wall, 4)  # the one field that is not a function of the spec
         self.close()

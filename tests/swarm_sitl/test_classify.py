@@ -76,6 +76,32 @@ def _write_campaign(tmp: Path) -> Path:
     return d
 
 
+def test_the_bound_counts_from_when_the_error_passed_its_tolerance() -> None:
+    # A gauge stuck near the charge: its error passes SOC_DIFF_MAX 8 s after the onset; detected 0.4 s later.
+    soc = rec(kind="soc_wrong", onset_s=10.0, detected_s=18.4, bound_s=0.6, effect_s=18.0, end_s=20.4)
+    v = classify(soc)
+    assert v.outcome is Outcome.COVERED and v.latency_s == pytest.approx(8.4)  # latency still from the onset
+    # ... but detected 2 s after it passed: late, whatever the onset.
+    v = classify({**soc, "detected_s": 20.0})
+    assert v.outcome is Outcome.LATE and "after its error passed the tolerance" in v.reasons[0]
+    # Never past the tolerance in its window: detected is in time; undetected is benign.
+    assert classify({**soc, "effect_s": None}).outcome is Outcome.COVERED
+    assert classify({**soc, "effect_s": None, "detected_s": None}).outcome is Outcome.BENIGN
+    # Undetected while its error stayed past the tolerance longer than the bound: a miss (late), not benign.
+    v = classify({**soc, "detected_s": None, "end_s": 30.0})
+    assert v.outcome is Outcome.LATE and v.reasons[0].startswith("undetected 12000 ms")
+    assert classify({**soc, "detected_s": None, "end_s": 18.5}).outcome is Outcome.BENIGN  # window ended first
+    # An effect before the onset is the onset; a record without effect_s counts from the onset (as before).
+    assert classify({**soc, "effect_s": 5.0, "detected_s": 10.5}).outcome is Outcome.COVERED
+    assert classify({**soc, "effect_s": 5.0, "detected_s": 10.7}).outcome is Outcome.LATE
+    assert classify({k: v for k, v in soc.items() if k != "effect_s"}).outcome is Outcome.LATE
+    # A malformed effect_s is no evidence: the onset, and an undetected record stays benign.
+    assert classify({**soc, "effect_s": "soon"}).outcome is Outcome.LATE
+    assert classify({**soc, "effect_s": float("nan"), "detected_s": None, "end_s": 30.0}).outcome is Outcome.BENIGN
+    # Hazards still come first.
+    assert classify({**soc, "crashed": True}).outcome is Outcome.HAZARDOUS
+
+
 def test_digest_and_analyze_agree(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     d = _write_campaign(tmp_path)
     doc = json.loads((d / "campaign.json").read_text())
