@@ -206,24 +206,27 @@ def _spec(name: str, argv: list[str], folder: RunFolder, d: PartDir) -> ProcSpec
                     group=d.gid)
 
 
+def _rel(folder: RunFolder, path: Path) -> str:
+    return os.path.relpath(path, folder.path)
+
+
 def agent_specs(sc: Scenario, i: int, folder: RunFolder, dirs: Mapping[str, PartDir], ports: Ports, speed: float,
                 vehicles_only: bool) -> list[ProcSpec]:
     """Agent i's processes; each is given only its own key files (`dirs`, sitl_core.custody)."""
     ident, ev = agent_id(i), Path("events")
-    veh, fmu_d, scm_d = (dirs.get(f"{ident}.{p}") for p in PARTS)
-    assert veh is not None
+    veh = dirs[f"{ident}.vehicle"]
     bound = str(sc.duration_s + 30.0)  # a safety bound: children end even if the launcher is SIGKILLed
     lat, lon, alt = sc.home_geo(i)
     w = sc.wind
     vehicle = ["--id", str(i), "--speed", f"{speed:g}", "--gcs", f"udpout://127.0.0.1:{ports.relay(i)}",
-               "--api", f"udpout://127.0.0.1:{ports.api(i)}", "--tlog", folder.tlog(ident).name,
+               "--api", f"udpout://127.0.0.1:{ports.api(i)}", "--tlog", _rel(folder, folder.tlog(ident)),
                f"--home={lat:.7f},{lon:.7f},{alt:.2f}", "--seed", str(sc.seed * 1000 + i),
                f"--wind={w.n:g},{w.e:g},{w.gust:g}", "--duration", bound,
                "--events", str(ev / f"{ident}.vehicle.jsonl")]
     vehicle += [f"--param={k}={v:g}" for k, v in vehicle_params(sc, i).items()]
     if vehicles_only:
         return [_spec(f"{ident}.vehicle", python_module("sim_bridge", *vehicle), folder, veh)]
-    assert fmu_d is not None and scm_d is not None
+    fmu_d, scm_d = dirs[f"{ident}.fmu"], dirs[f"{ident}.companion"]
     vehicle += ["--fmu-link", f"udpin://127.0.0.1:{ports.fmu_ap(i)}", "--fmu-key", veh.key("link-ap", i),
                 "--smi", ports.smi_url(i), "--smi-key", veh.key("smi-core", i),
                 *(f"--fmu-hb-timeout={v:g}" for k, v in sc.params.fmu.items() if k == "FMU_HB_TIMEOUT"),  # as lockstep's
@@ -236,10 +239,10 @@ def agent_specs(sc: Scenario, i: int, folder: RunFolder, dirs: Mapping[str, Part
            "--scm-link", f"udpin://127.0.0.1:{ports.gw_scm(i)}", "--ap-link", f"udpout://127.0.0.1:{ports.fmu_ap(i)}",
            "--scm-link-key", k["link-scm"], "--ap-link-key", k["link-ap"], f"--fence-poly={_fence_arg(sc, i)}", f"--fence-alt={g.alt_min_m:g},{g.alt_max_m:g}",
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.fmu.jsonl"),
-           "--capture", folder.smi_log(ident).name]
+           "--capture", _rel(folder, folder.smi_log(ident))]
     fmu += [x for k, v in sc.params.fmu.items() for x in (f"--param={k}={v:g}",)]
     # The companion's directory holds its own kinds and every agent's public keys (sitl_core.custody).
-    scm = ["--agent", str(i), "--scenario", folder.scenario_copy.name, "--mesh", f"hub://127.0.0.1:{ports.radio(i)}",
+    scm = ["--agent", str(i), "--scenario", _rel(folder, folder.scenario_copy), "--mesh", f"hub://127.0.0.1:{ports.radio(i)}",
            "--fmu-link", f"udpout://127.0.0.1:{ports.gw_scm(i)}", "--keys", str(scm_d.keys), "--smi", ports.smi_url(i),
            "--speed", f"{speed:g}", "--duration", bound, "--events", str(ev / f"{ident}.scm.jsonl"), "--quiet"]
     if sc.odcas.reactive:  # the launcher plays its proximity sensor (swarm_sitl.sensor_feed)
@@ -443,7 +446,7 @@ class RealtimeRun:
         self.custody = custody = Custody.open(self.keys, run_holders(self.sc, self.vehicles_only), self.isolate,
                                               avoid=self.folder.path)
         if custody.mode == "uid":  # can a part's uid run this interpreter and read the run folder? else say why
-            why = custody.probe(self.folder.path, [sys.executable, "-c", PROBE.format(self.folder.scenario_copy.name)])
+            why = custody.probe(self.folder.path, [sys.executable, "-c", PROBE.format(_rel(self.folder, self.folder.scenario_copy))])
             if why is not None:
                 custody.demote(why)
         for i in range(self.n):
