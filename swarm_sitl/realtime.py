@@ -67,10 +67,10 @@ ROUTE_BIND_TIMEOUT_S = 5.0  # then how long for the hub to confirm every vehicle
 GCS_PORT, API_PORT_BASE = 14550, 14540  # PX4 SITL conventions
 INTERNAL_BASE, PORTS_PER_AGENT, HUB_PORT = 15500, 10, 15490  # clear of 14540-14559, 14560+, 18570, 4560
 HUB_PROCESS = "mesh_hub"
-# What a part under its own uid must manage (sitl_core.custody probe): the interpreter, the sources, the mesh
-# dialect and the run folder's scenario copy, from the run folder as its cwd.
-PROBE = ("import companion, fmu_gateway, sim_bridge; from companion.dialect import load_dialect; load_dialect(); "
-         "open({!r}, 'rb').close()")
+# What a part under its own uid must manage (sitl_core.custody probe): the interpreter, the sources, the
+# generated mesh dialect and the run folder's scenario copy, from the run folder as its cwd; cheap (no jsbsim).
+PROBE = ("import companion.dialect as d, fmu_gateway, sim_bridge; open(d.GENERATED_DIR / (d.MODULE_NAME + '.py'), "
+         "'rb').close(); open({!r}, 'rb').close()")
 MAX_AGENTS = 10  # API port 14540+10 would be the GCS port
 GATEWAY_EVENTS = {"filter", "rejection"}  # the fmu_gateway process writes monitor and gateway events to one file
 # FaultSpec.kind -> (FAILURE_UNIT, FAILURE_TYPE) of MAV_CMD_INJECT_FAILURE (sim_bridge/autopilot_commands.py)
