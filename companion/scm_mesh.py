@@ -113,7 +113,7 @@ class ScmMesh(ScmBase):
 
     def out_of_market(self, agent: int) -> bool:
         """A peer whose claims contradict its FMU (health: until they agree again; a bid over its attested
-        charge: for good): its bids are not used nor waited for, its epochs and views make us churn not."""
+        charge: for good): its bids are neither used nor waited for, its epochs and views cannot make us churn."""
         return agent in self.distrusted or agent in self.overbid
 
     def _charge_checked(self, now: float, b: BidChunk) -> BidChunk | None:
@@ -140,8 +140,7 @@ class ScmMesh(ScmBase):
         used: BidChunk | None = b
         if why == "not_attested" or (over and soc is not None):
             used = None
-            if b.agent not in self.overbid:
-                self.overbid.add(b.agent)  # the market re-opens without it, as for a lost agent
+            self.overbid.add(b.agent)  # the market re-opens without it, as for a lost agent
         elif over:
             used = replace(b, costs=tuple((t, c) for t, c in b.costs if t not in over))
         if used is not b:
