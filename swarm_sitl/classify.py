@@ -10,11 +10,14 @@ classify through `classify()`, so one campaign.json gives one coverage, whoever 
                undetected while its error stayed past its contract's tolerance longer than its bound
     benign     undetected and harmless: not a coverage failure, reported and counted apart
 
-The bound counts from when the fault's error first exceeds what its contract tolerates: a record's
-`effect_s` when it has one (the harness measures it from ground truth for the kinds whose error can start
-inside the tolerance and grow: a small thrust loss, a motor stuck near its command, a frozen ESC report, a
-gauge stuck near the charge), else from the onset. A record with `effect_s` None had no error past the
-tolerance in its window: detected, it was detected in time (covered); undetected, benign. Latency is
+The bound counts from when the fault's error exceeds what its contract tolerates: a record's
+`effect_spans` when it has them (the stretches [start, end] its error was past the tolerance, end None:
+to the end of its window `end_s`; the harness measures them from ground truth for the kinds whose error
+can start inside the tolerance and grow, or come and go: a small thrust loss, a motor stuck near its
+command, a frozen ESC report, a gauge stuck near the charge), else from the onset. The monitor is due
+`bound` after the start of the first stretch that lasted longer than `bound`; with no such stretch,
+nothing was due: detected, it was in time (covered); undetected, benign; past its due time, late
+(detected then, or never: a miss, contained). Latency is
 still reported from the onset.
 
 The coverage C_monitor is covered / (covered + late + hazardous): benign faults needed no covering and
@@ -23,8 +26,8 @@ are left out of the denominator (they are listed, so a reader can see what was l
 A fault record is a `faults[]` entry of summary.json (DESIGN §5: `kind`, `onset_s`, `detected_s`,
 `contained`, `max_tilt_deg`) or the harness's richer record, which may add `crashed`, `breached`,
 `min_separation_m`, `envelope_ok` (False when an undetected fault took the vehicle off its track,
-altitude or speed envelope), `envelope` (why), `bound_s` (the class's detection bound), `effect_s` and
-`end_s` (when its window ended). What a
+altitude or speed envelope), `envelope` (why), `bound_s` (the class's detection bound), `effect_spans`
+(and `effect_s`, the first one's start) and `end_s` (when its window ended). What a
 record does not say is not assumed against it: a summary has no envelope, so an undetected contained
 fault there is benign.
 
@@ -113,14 +116,17 @@ def classify(record: Mapping[str, Any], min_separation_m: float | None = None, b
     detected = det is not None
     latency = det - onset if detected and onset is not None else None  # type: ignore[operator]
     bound = bound_for(record, bound_s)
-    # When the obligation starts: the error past its contract's tolerance (effect_s), else the onset.
-    # Measured and never past it: None (nothing to be late for). A malformed effect_s counts as the onset.
-    measured = "effect_s" in record
-    effect = _num(record.get("effect_s")) if measured else onset
-    if measured and record.get("effect_s") is not None and effect is None:
-        effect, measured = onset, False
-    if effect is not None and onset is not None:
-        effect = max(effect, onset)
+    end = _num(record.get("end_s"))
+    # When the monitor is due: `bound` into the first stretch past the contract's tolerance that lasted longer
+    # than `bound` (measured: None if none did), else `bound` after the onset. Malformed spans: the onset.
+    spans = _spans(record.get("effect_spans"), end)
+    measured = spans is not None
+    since: float | None = onset
+    if spans is not None:
+        since = next((a for a, b in spans if b - a > bound + 1e-9), None)
+        if since is not None and onset is not None:
+            since = max(since, onset)
+    due = None if since is None else since + bound
     reasons: list[str] = []
     tilt = _num(record.get("max_tilt_deg"))
     if record.get("crashed") is True:
@@ -138,26 +144,39 @@ def classify(record: Mapping[str, Any], min_separation_m: float | None = None, b
         reasons.append(f"separation {sep:.1f} m < {MIN_SEPARATION_M:.0f} m")
     if not detected and record.get("envelope_ok") is False:
         reasons.append(f"undetected, left its envelope ({record.get('envelope') or 'envelope'})")
-    end = _num(record.get("end_s"))
     if reasons:
         outcome = Outcome.HAZARDOUS
     elif not detected:
         outcome = Outcome.BENIGN
-        if measured and effect is not None and end is not None and end - effect > bound + 1e-9:
+        if measured and since is not None:
             outcome = Outcome.LATE  # its error stayed past the tolerance longer than its bound, unseen
-            reasons.append(f"undetected {(end - effect) * 1000:.0f} ms after its error passed the tolerance "
-                           f"> bound {bound * 1000:.0f} ms")
-    elif effect is None:
-        outcome = Outcome.COVERED  # detected before its error ever left the tolerance
-    elif det - effect > bound + 1e-9:  # type: ignore[operator]
-        outcome = Outcome.LATE
-        since = "" if not measured or onset is None or effect <= onset else \
-            f" ({(det - effect) * 1000:.0f} ms after its error passed the tolerance)"  # type: ignore[operator]
-        reasons.append(f"detected after {latency * 1000:.0f} ms{since} > bound {bound * 1000:.0f} ms"
-                       if latency is not None else f"detected late > bound {bound * 1000:.0f} ms")
+            reasons.append(f"undetected while its error was past the tolerance from {since:.3f} s, longer "
+                           f"than the bound {bound * 1000:.0f} ms")
+    elif due is None or det <= due + 1e-9:  # type: ignore[operator]
+        outcome = Outcome.COVERED  # in time (or nothing was due: its error never stayed past the tolerance)
     else:
-        outcome = Outcome.COVERED
+        outcome = Outcome.LATE
+        after = "" if not measured or since is None or onset is None or since <= onset else \
+            f" ({(det - since) * 1000:.0f} ms after its error passed the tolerance)"  # type: ignore[operator]
+        reasons.append(f"detected after {latency * 1000:.0f} ms{after} > bound {bound * 1000:.0f} ms"
+                       if latency is not None else f"detected late > bound {bound * 1000:.0f} ms")
     return Verdict(outcome, kind, detected, latency, bound, tuple(reasons))
+
+
+def _spans(raw: Any, end: float | None) -> list[tuple[float, float]] | None:
+    """A record's effect_spans as (start, end) pairs (an open end: the window's end), or None if it has
+    none or they are malformed (then the bound counts from the onset, as for a record without them)."""
+    if not isinstance(raw, list):
+        return None
+    out = []
+    for sp in raw:
+        if not isinstance(sp, list | tuple) or len(sp) != 2:
+            return None
+        a, b = _num(sp[0]), (end if sp[1] is None else _num(sp[1]))
+        if a is None or b is None or b < a:
+            return None
+        out.append((a, b))
+    return out
 
 
 # ---------------------------------------------------------------- documents

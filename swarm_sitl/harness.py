@@ -59,7 +59,7 @@ from sitl_core.smi_bus import open_smi_bus
 from swarm_proto import smi
 from swarm_proto.faults import FaultKind
 from swarm_sitl import attack_frames
-from swarm_sitl.classify import MIN_SEPARATION_M
+from swarm_sitl.classify import MIN_SEPARATION_M, TAU_MAX_S
 from swarm_sitl.metrics import SafetyWatch, tilt_deg
 from swarm_sitl.scenario import Agents, Area, Camera, Scenario, Wind, vehicle_params
 from swarm_sitl.scenario import Geofence as FenceSpec
@@ -351,14 +351,19 @@ EFFECT_KINDS = ("motor_efficiency", "motor_stuck", "esc_stale", "soc_wrong")
 
 
 class EffectWatch:
-    """When the injected fault's error first exceeds what its contract tolerates, from ground truth (not
-    from what the FMU sees: no sensor noise, no lost frames, not the FMU's own motor model).
+    """When the injected fault's error is past what its contract tolerates, from ground truth (not from what
+    the FMU sees: no sensor noise, no lost frames, not the FMU's own motor model).
 
     rpm (motor_efficiency, motor_stuck): the motor's true rpm against a healthy twin (the same first-order lag
     and voltage limit, driven by the same command from the onset); esc_stale: the ESC's frozen report against
     the motor's true rpm. Past the tolerance: the error beyond EPS_RPM, or its mean (TAU_RPM_MEAN) beyond
     EPS_RPM_MEAN (C_prop's two RPM rows). soc_wrong: the gauge against the pack's true charge, beyond
-    SOC_DIFF_MAX (FHA F5's row). `step(now)` after each physics step; `effect_t` is None until then."""
+    SOC_DIFF_MAX (FHA F5's row). `step(now)` after each physics step; `spans` are the stretches [start, end]
+    past the tolerance that lasted at least MIN_SPAN_S (end None: still past it at the end), `effect_t` when
+    it was first past it, however briefly."""
+
+    MIN_SPAN_S = TAU_MAX_S  # no class's bound is shorter: a shorter stretch past the tolerance obliges nothing
+    MAX_SPANS = 100
 
     def __init__(self, vehicle: Vehicle, spec: RunSpec, params: FmuParams, dt: float) -> None:
         self.v, self.kind, self.p = vehicle, spec.kind, params
@@ -369,19 +374,18 @@ class EffectWatch:
         self.twin = m.rpm[self.i] if 0 <= self.i < m.n else 0.0
         self.mean = 0.0
         self.max_error = 0.0  # the largest error seen (rpm or % of charge), for the record
-        self.effect_t: float | None = None
+        self.spans: list[list[float | None]] = []
+        self._since: float | None = None  # past the tolerance since
+        self.effect_t: float | None = None  # first past it (however briefly)
 
-    def step(self, now: float) -> None:
-        if self.effect_t is not None:
-            return
+
+    def _past(self, now: float) -> bool:
         p = self.p
         if self.kind == "soc_wrong":
             b = self.v.battery
             err = abs(b.soc_reported - b.soc) * 100.0
             self.max_error = max(self.max_error, err)
-            if not err <= p.SOC_DIFF_MAX:
-                self.effect_t = now
-            return
+            return not err <= p.SOC_DIFF_MAX
         m, i = self.v.motors, self.i
         top = m.rpm_for_thrust(m.max_thrust_now())
         c = m.rpm_cmd[i]
@@ -393,8 +397,25 @@ class EffectWatch:
             d = m.rpm[i] - self.twin
         self.mean += self.beta * (d - self.mean)
         self.max_error = max(self.max_error, abs(d))
-        if not (abs(d) <= p.EPS_RPM and abs(self.mean) <= p.EPS_RPM_MEAN):
-            self.effect_t = now
+        return not (abs(d) <= p.EPS_RPM and abs(self.mean) <= p.EPS_RPM_MEAN)
+
+    def step(self, now: float) -> None:
+        past = self._past(now)
+        if past and self._since is None:
+            self._since = now
+            if self.effect_t is None:
+                self.effect_t = now
+        elif not past and self._since is not None:
+            if now - self._since >= self.MIN_SPAN_S and len(self.spans) < self.MAX_SPANS:
+                self.spans.append([self._since, now])
+            self._since = None
+
+    def close(self, now: float) -> list[list[float | None]]:
+        """The spans, the one still open at the end of the window (`now`) with end None."""
+        if self._since is not None and len(self.spans) < self.MAX_SPANS:
+            self.spans.append([self._since, None])
+            self._since = None
+        return [[round(a, 6) if a is not None else None, round(b, 6) if b is not None else None] for a, b in self.spans]
 
 
 class Harness:
@@ -629,7 +650,8 @@ class Harness:
                 "envelope_ok": self.envelope is None, "envelope": self.envelope, "phase": s.phase,
                 "end_s": round(now, 3),
             })
-            if self.effect is not None:  # the error left its contract's tolerance then (None: never, in the window)
+            if self.effect is not None:  # when its error was past its contract's tolerance (swarm_sitl.classify)
+                rec["effect_spans"] = self.effect.close(now)
                 et = self.effect.effect_t
                 rec["effect_s"] = None if et is None else round(et, 6)
                 rec["effect_max_error"] = round(self.effect.max_error, 3)

@@ -78,26 +78,33 @@ def _write_campaign(tmp: Path) -> Path:
 
 def test_the_bound_counts_from_when_the_error_passed_its_tolerance() -> None:
     # A gauge stuck near the charge: its error passes SOC_DIFF_MAX 8 s after the onset; detected 0.4 s later.
-    soc = rec(kind="soc_wrong", onset_s=10.0, detected_s=18.4, bound_s=0.6, effect_s=18.0, end_s=20.4)
+    soc = rec(kind="soc_wrong", onset_s=10.0, detected_s=18.4, bound_s=0.6, effect_spans=[[18.0, None]], end_s=20.4)
     v = classify(soc)
     assert v.outcome is Outcome.COVERED and v.latency_s == pytest.approx(8.4)  # latency still from the onset
     # ... but detected 2 s after it passed: late, whatever the onset.
     v = classify({**soc, "detected_s": 20.0})
-    assert v.outcome is Outcome.LATE and "after its error passed the tolerance" in v.reasons[0]
+    assert v.outcome is Outcome.LATE and "(2000 ms after its error passed the tolerance)" in v.reasons[0]
     # Never past the tolerance in its window: detected is in time; undetected is benign.
-    assert classify({**soc, "effect_s": None}).outcome is Outcome.COVERED
-    assert classify({**soc, "effect_s": None, "detected_s": None}).outcome is Outcome.BENIGN
+    assert classify({**soc, "effect_spans": []}).outcome is Outcome.COVERED
+    assert classify({**soc, "effect_spans": [], "detected_s": None}).outcome is Outcome.BENIGN
     # Undetected while its error stayed past the tolerance longer than the bound: a miss (late), not benign.
     v = classify({**soc, "detected_s": None, "end_s": 30.0})
-    assert v.outcome is Outcome.LATE and v.reasons[0].startswith("undetected 12000 ms")
+    assert v.outcome is Outcome.LATE and v.reasons[0].startswith("undetected while its error was past")
     assert classify({**soc, "detected_s": None, "end_s": 18.5}).outcome is Outcome.BENIGN  # window ended first
-    # An effect before the onset is the onset; a record without effect_s counts from the onset (as before).
-    assert classify({**soc, "effect_s": 5.0, "detected_s": 10.5}).outcome is Outcome.COVERED
-    assert classify({**soc, "effect_s": 5.0, "detected_s": 10.7}).outcome is Outcome.LATE
-    assert classify({k: v for k, v in soc.items() if k != "effect_s"}).outcome is Outcome.LATE
-    # A malformed effect_s is no evidence: the onset, and an undetected record stays benign.
-    assert classify({**soc, "effect_s": "soon"}).outcome is Outcome.LATE
-    assert classify({**soc, "effect_s": float("nan"), "detected_s": None, "end_s": 30.0}).outcome is Outcome.BENIGN
+    # Stretches shorter than the bound oblige nothing; the first one that lasts sets the due time.
+    spans = [[12.0, 12.3], [14.0, 14.5], [16.0, 17.0]]
+    assert classify({**soc, "effect_spans": spans, "detected_s": None}).outcome is Outcome.LATE
+    assert classify({**soc, "effect_spans": spans[:2], "detected_s": None}).outcome is Outcome.BENIGN
+    assert classify({**soc, "effect_spans": spans, "detected_s": 16.6}).outcome is Outcome.COVERED
+    assert classify({**soc, "effect_spans": spans, "detected_s": 16.7}).outcome is Outcome.LATE
+    # A stretch from before the onset counts from the onset; a record without spans counts from the onset.
+    assert classify({**soc, "effect_spans": [[5.0, None]], "detected_s": 10.5}).outcome is Outcome.COVERED
+    assert classify({**soc, "effect_spans": [[5.0, None]], "detected_s": 10.7}).outcome is Outcome.LATE
+    assert classify({k: v for k, v in soc.items() if k != "effect_spans"}).outcome is Outcome.LATE
+    # Malformed spans are no evidence: the onset, and an undetected record stays benign.
+    for bad in ("soon", [[18.0]], [["x", None]], [[18.0, 17.0]], [[float("nan"), None]]):
+        assert classify({**soc, "effect_spans": bad}).outcome is Outcome.LATE
+        assert classify({**soc, "effect_spans": bad, "detected_s": None, "end_s": 30.0}).outcome is Outcome.BENIGN
     # Hazards still come first.
     assert classify({**soc, "crashed": True}).outcome is Outcome.HAZARDOUS
 

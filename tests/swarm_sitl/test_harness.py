@@ -112,17 +112,18 @@ def test_the_error_past_its_contracts_tolerance_is_measured_from_ground_truth() 
     # mean); the FMU's mean row sees it about then, well inside tau_max (0.87 s).
     f = run_spec(spec("motor_efficiency", 3, 0.04, bound_s=0.87))["fault"]
     assert f["effect_s"] is not None and 0.05 < f["effect_s"] - f["onset_s"] < 0.3
+    assert all(b is not None and b - a < 0.1 for a, b in f["effect_spans"])  # masked at once: ended the error
     assert classify(f).outcome is Outcome.COVERED
     # A 1 % loss stays inside the tolerance (19 rpm): never past it; undetected, it is benign.
     f = run_spec(spec("motor_efficiency", 3, 0.01, bound_s=1.7))["fault"]
-    assert f["effect_s"] is None and f["effect_max_error"] < 40.0 and f["detected_s"] is None
+    assert f["effect_spans"] == [] and f["effect_s"] is None and f["effect_max_error"] < 40.0 and f["detected_s"] is None
     assert classify(f).outcome is Outcome.BENIGN
     # A gauge stuck at the pack's charge: not wrong at the onset, and the drain of a 20 s window does not open
     # a 10 % gap (~0.12 %/s at hover).
     f = run_spec(spec("soc_wrong", 0, 0.9, soc0=0.9))["fault"]
     assert f["effect_s"] is None and f["effect_max_error"] < 10.0
     # Kinds whose error is there from the onset carry no effect_s: the bound counts from the onset.
-    assert "effect_s" not in run_spec(spec("scm_crash", bound_s=2.1))["fault"]
+    assert "effect_spans" not in run_spec(spec("scm_crash", bound_s=2.1))["fault"]
 
 
 def test_scm_crash_is_caught_by_the_watchdog() -> None:
