@@ -62,7 +62,8 @@ KINDS: dict[str, KeyKind] = {k.name: k for k in (
     KeyKind("id-sign", 32, True, True),
     KeyKind("id-pub", 32, True, False),
 )}
-# Which parts of an agent read which kinds (compose secrets, docs, and the trust-boundary test use this).
+# Which parts of an agent read which kinds (compose secrets, real-time key custody: sitl_core.custody, docs,
+# and the trust-boundary test use this).
 HOLDERS: dict[str, tuple[str, ...]] = {
     "vehicle": ("smi-core", "link-ap"),
     "fmu": ("smi-core", "smi-scm", "link-scm", "link-ap", "fmu-sign"),
