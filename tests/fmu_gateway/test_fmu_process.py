@@ -95,8 +95,12 @@ url, key = sys.argv[1], sys.argv[2]
 port = ScmPort(open_smi_bus(url), SmiAuth({"smi-scm": load_key(key)}, 0, freshness_start=wallclock_freshness()), 0)
 print("scm up", flush=True)
 t0 = time.monotonic()
+n = 0
 while time.monotonic() - t0 < 60.0:  # bounded; the test stops or kills us long before
     port.step(time.monotonic() - t0, state=1)
+    n += 1
+    if n == 25:
+        print("scm beating", flush=True)  # 25 heartbeats out: the FMU has heard it (its watchdog is armed)
     time.sleep(0.02)
 """
 
@@ -114,22 +118,26 @@ def _start_fmu(tmp_path: Path, url: str, key_file: Path, *extra: str) -> subproc
     )
 
 
-def _watch_mode(ep: SmiEndpoint, seconds: float) -> list[tuple[float, int]]:
-    """(time, ModeCmd) of every FMU_SUPERVISORY seen within `seconds` (bounded loop)."""
-    out = []
+def _await_mode(ep: SmiEndpoint, want: Action, bound_s: float = 30.0) -> None:
+    """Poll FMU_SUPERVISORY until its ModeCmd is `want`; fail after `bound_s` (a bound for a loaded
+    machine, not a timing: the contract's timing is checked on the FMU's own clock, in its events)."""
+    last = None
     t0 = time.monotonic()
-    while time.monotonic() - t0 < seconds:
+    while time.monotonic() - t0 < bound_s:
         for name, v in ep.poll(0.0):
             if name == smi.FMU_SUPERVISORY:
-                out.append((time.monotonic(), int(v["ModeCmd"])))
+                last = int(v["ModeCmd"])
+        if last == want:
+            return
         time.sleep(0.01)
-    return out
+    raise AssertionError(f"ModeCmd never {want.name} in {bound_s:g} s (last {last})")
 
 
 def test_scm_frozen_then_killed_hold_release_and_return(tmp_path: Path) -> None:
     key_file = generate_key_file(tmp_path / "agent0.smi-core.key")
     url = f"udpmc://[{DEFAULT_GROUP}]:{44400 + os.getpid() % 200}"
-    fmu = _start_fmu(tmp_path, url, key_file)
+    events = tmp_path / "fmu.jsonl"
+    fmu = _start_fmu(tmp_path, url, key_file, "--events", str(events))
     scm = subprocess.Popen([sys.executable, "-c", SCM, url, str(tmp_path / "agent0.smi-scm.key")],
                            stdout=subprocess.PIPE, text=True)
     vehicle = SmiEndpoint(open_smi_bus(url), SmiAuth({"smi-core": load_key(key_file)}, 0,
@@ -137,20 +145,16 @@ def test_scm_frozen_then_killed_hold_release_and_return(tmp_path: Path) -> None:
     try:
         assert fmu.stdout is not None and scm.stdout is not None
         assert "monitoring" in fmu.stdout.readline() and "scm up" in scm.stdout.readline()
-        modes = _watch_mode(vehicle, 1.5)
-        assert modes and modes[-1][1] == Action.NONE  # SCM alive
+        assert "scm beating" in scm.stdout.readline()
+        _await_mode(vehicle, Action.NONE)  # SCM alive
         scm.send_signal(signal.SIGSTOP)  # frozen
-        modes = _watch_mode(vehicle, 1.6)
-        assert modes[-1][1] == Action.HOLD
-        scm.send_signal(signal.SIGCONT)  # back within the grace
-        modes = _watch_mode(vehicle, 0.8)
-        assert modes[-1][1] == Action.NONE
+        _await_mode(vehicle, Action.HOLD)
+        scm.send_signal(signal.SIGCONT)  # back within the grace (SCM_GRACE_S = 2 s)
+        _await_mode(vehicle, Action.NONE)
         scm.kill()  # SIGKILL: gone for good
         scm.wait(5)
-        modes = _watch_mode(vehicle, 2.0)
-        assert modes[-1][1] == Action.HOLD
-        modes = _watch_mode(vehicle, 1.6)
-        assert modes[-1][1] == Action.RTB
+        _await_mode(vehicle, Action.HOLD)
+        _await_mode(vehicle, Action.RTB)
         fmu.send_signal(signal.SIGTERM)
         out, err = fmu.communicate(timeout=10)
         assert fmu.returncode == 0, err
@@ -162,6 +166,13 @@ def test_scm_frozen_then_killed_hold_release_and_return(tmp_path: Path) -> None:
                 p.kill()
                 p.wait(5)
         vehicle.close()
+    # The contract's order in the FMU's own events: HOLD (freeze), released (NONE) when it came back
+    # within the grace, HOLD (kill), then RTB, on the FMU's clock in that order. (Its timing, RTB at
+    # SCM_GRACE_S after the heartbeat went silent, is the pure contract's: tests/fmu_gateway/test_contracts.py.)
+    enf = [(e["t"], e["action"]) for e in map(json.loads, events.read_text().splitlines())
+           if e["event"] == "enforcement" and e.get("phase") == "commanded"]
+    assert [a for _, a in enf] == ["HOLD", "NONE", "HOLD", "RTB"]
+    assert [t for t, _ in enf] == sorted(t for t, _ in enf)
 
 
 def test_gateway_process_clamps_and_fences_over_udp(tmp_path: Path) -> None:
