@@ -137,7 +137,9 @@ def render_stack(agents: int, image: str = IMAGE, scenario: str = DEFAULT_SCENAR
             "image": image, "init": True, "command": agent_command(i, flown, reactive),
             "environment": {"SWARM_SITL_AGENT": str(i), "SWARM_SITL_COMPONENT": "agent", "SWARM_SITL_SMI": "auto",
                             "SWARM_SITL_MESH_PEERS": _peers(i, agents, "agent-{x}"), **env_scenario},
-            "cap_add": ["NET_ADMIN"],
+            # No capability added: the entrypoint picks udpmc:// for SWARM_SITL_COMPONENT=agent (never vcan), and
+            # NET_ADMIN would let a hostile agent put the world's address on its interface and pass the pins.
+            "cap_drop": ["NET_ADMIN", "NET_RAW"],
             "sysctls": {"net.ipv6.conf.all.disable_ipv6": "0", "net.ipv6.conf.lo.disable_ipv6": "0"},
             "networks": ["swarm"], "volumes": [runs],
             "ports": [{"target": api_port(i), "published": api_port(i), "protocol": "udp", "mode": "host"}],

@@ -604,6 +604,9 @@ def test_stack_file_runs_one_container_per_agent_on_an_overlay_network() -> None
         assert targets == {f for fs in agent_secrets(i, 3).values() for f in fs}
         assert all(s["mode"] == 0o400 and s["source"] in doc["secrets"] for s in svc["secrets"])
         assert svc["deploy"]["replicas"] == 1 and svc["volumes"][0]["target"] == RUNS_MOUNT
+        # The one-container agent needs no capability (udpmc:// SMI, never vcan): without NET_ADMIN and NET_RAW
+        # a hostile agent cannot put the world's address on its interface or forge it to pass a peer's pin.
+        assert "cap_add" not in svc and set(svc["cap_drop"]) == {"NET_ADMIN", "NET_RAW"}
     assert doc["services"]["gcs-relay"]["command"][:3] == ["swarm-sitl", "node", "world"]
     assert all(v["file"].startswith("./keys/") for v in doc["secrets"].values())
     assert not re.search(r"[0-9a-f]{32}", text)
