@@ -185,7 +185,9 @@ def paths(n: int, seed: int, scheme: str) -> list[tuple[str, str, float | None, 
 def nominal(seconds: float, seed: int, scheme: str) -> dict[str, float]:
     """Repositions every 20 s within 150 m, 8 m/s mean wind with 3 m/s gusts, fresh pack per 20 min."""
     rng = np.random.default_rng(seed + 99)
-    params = PARAMS
+    # The FMU counts the charge against the pack it is told of: the 50 Ah pack below, not the default 16 Ah
+    # (told 16 Ah, its SOC_MISMATCH row saw a 10 % gap after ~2 min of every leg: 2 spurious enforcements each).
+    params = PARAMS.with_updates(BAT_CAPACITY_AH=50.0)
     done, spurious, legs = 0.0, 0, 0
     max_res, min_v, max_hdop, min_snr, max_mean = 0.0, math.inf, 0.0, math.inf, 0.0
     # What the persistence filter sees: the smallest of the last N_PERSIST_RPM residuals of a motor.
