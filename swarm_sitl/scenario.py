@@ -732,6 +732,7 @@ PLANNER_PARAMS: dict[str, tuple[float, float]] = {
 # from a scenario file by a persistence of a day or a threshold of 1e300. The bounds are wide enough to explore.
 FMU_PARAM_RANGES: dict[str, tuple[float, float]] = {
     "FMU_RATE_HZ": (1.0, 1000.0), "TAU_MAX": (0.001, 10.0), "EPS_RPM": (1.0, 10_000.0),
+    "EPS_RPM_MEAN": (1.0, 10_000.0), "TAU_RPM_MEAN": (0.004, 10.0),  # the RPM row's mean (its threshold, its time constant)
     "N_PERSIST_RPM": (1, 100_000), "MOTOR_TAU": (0.001, 10.0), "MOTOR_RPM_MAX": (100.0, 100_000.0),
     "MOTOR_V_NOM": (1.0, 100.0), "V_CRIT": (0.0, 100.0), "N_PERSIST_BATT": (1, 100_000),
     "HDOP_MAX": (0.1, 100.0), "GNSS_MIN_FIX": (0, 6), "N_PERSIST_GNSS": (1, 100_000),
