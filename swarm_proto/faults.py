@@ -95,6 +95,12 @@ class SwarmFaultKind(enum.StrEnum):
     #                          `duration_s` (then restored); the vehicle's radio, and so sigma_comm, untouched
 
 
+
+# The kinds that silence an agent's companion (or the whole agent): no runtime plays an end for them, and the
+# FMU sees them only as a heartbeat that stops (its τ_timeout, not the §V-D signal budgets).
+SILENT_KINDS: tuple[str, ...] = (SwarmFaultKind.AGENT_LOSS.value, SwarmFaultKind.SCM_CRASH.value,
+                                 SwarmFaultKind.SCM_FREEZE.value)
+
 class Cause(enum.StrEnum):
     """The fixed causes of the FMU's contracts (fmu_gateway.contracts)."""
 

@@ -27,6 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch, Polygon, Rectangle  # noqa: E402
 
+from swarm_proto.faults import SILENT_KINDS  # noqa: E402
 from swarm_sitl.runfolder import RunFolder, read_coverage, read_events, read_trajectory  # noqa: E402
 from swarm_sitl.scenario import agent_id  # noqa: E402
 
@@ -274,7 +275,6 @@ def _ms(v: float | None) -> str:
 
 
 ATTACK_KINDS = ("forged_health", "forged_bid", "replay")
-TIMEOUT_KINDS = ("agent_loss", "scm_crash", "scm_freeze")
 
 
 def _kind_note(f: dict[str, Any], tilt_limit: float = 30.0) -> str:
@@ -284,7 +284,7 @@ def _kind_note(f: dict[str, Any], tilt_limit: float = 30.0) -> str:
     if kind in ATTACK_KINDS:
         why.append("An attack on the mesh, not a vehicle fault: nothing should be detected, enforced or reallocated; "
                    "see the rejection counters under Security.")  # fmt: skip
-    elif kind in TIMEOUT_KINDS:
+    elif kind in SILENT_KINDS:
         why.append("Noticed by a heartbeat timeout (TAU_TIMEOUT), so detection is expected to exceed the 50 ms budget "
                    "written for faults the FMU sees in its signals.")  # fmt: skip
     if not f.get("contained") and float(f.get("max_tilt_deg", 0)) >= tilt_limit:

@@ -40,7 +40,7 @@ from typing import Any
 
 from sitl_core.geometry import point_in_polygon
 from swarm_proto.errors import UserError
-from swarm_proto.faults import GNSS_BIAS_INSTANCE_MAX, FaultKind, SwarmFaultKind
+from swarm_proto.faults import GNSS_BIAS_INSTANCE_MAX, SILENT_KINDS, FaultKind, SwarmFaultKind
 from swarm_proto.geo import latlon_to_ne, ne_to_latlon
 from swarm_sitl.proximity import RANGES, ProximityParams
 
@@ -50,8 +50,7 @@ VEHICLE_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in FaultKind)
 SWARM_FAULT_KINDS: tuple[str, ...] = tuple(k.value for k in SwarmFaultKind)
 FAULT_KINDS: tuple[str, ...] = VEHICLE_FAULT_KINDS + SWARM_FAULT_KINDS
 # Kinds that last to the end of the run: no runtime plays an end for them, so a duration_s is refused.
-ENDLESS_KINDS: frozenset[str] = frozenset(VEHICLE_FAULT_KINDS) | {
-    SwarmFaultKind.AGENT_LOSS.value, SwarmFaultKind.SCM_CRASH.value, SwarmFaultKind.SCM_FREEZE.value}
+ENDLESS_KINDS: frozenset[str] = frozenset(VEHICLE_FAULT_KINDS) | frozenset(SILENT_KINDS)
 HOME_LAYOUTS = ("line", "grid", "circle")
 
 # ---- limits: the same for a value from a file and from the command line

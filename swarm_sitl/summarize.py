@@ -23,10 +23,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from swarm_proto.faults import SILENT_KINDS
+
 NOMINAL_H = ["NOMINAL", "NOMINAL", "NOMINAL"]
 LOST_H = ["FAILED", "FAILED", "FAILED"]
 MAX_TILT_DEG = 30.0
-SILENT_KINDS = ("agent_loss", "scm_crash", "scm_freeze")
 
 Event = dict[str, Any]
 
