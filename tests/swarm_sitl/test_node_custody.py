@@ -5,7 +5,6 @@ companion child cannot read the FMU child's keys; a control file another part's 
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from custody_python import other_user_python
+from procs import stop
 
 from sitl_core.custody import part_files, part_uid
 from sitl_core.keys import generate_keys
@@ -68,16 +68,6 @@ def _check(kids: dict[int, list[str]]) -> dict[str, Path]:
     return dirs
 
 
-def _end(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
 @pytest.fixture(scope="module")
 def python_for_parts() -> Iterator[str]:
     with other_user_python() as py:
@@ -103,7 +93,7 @@ def test_as_root_each_child_of_the_agent_has_its_own_uid_and_only_its_keys(tmp_p
         time.sleep(3.0)  # the children set up (keys read, sockets bound) under their uids and keep running
         assert len(_children(proc.pid)) == 3, (tmp_path / "agent.out").read_text()[-3000:]
     finally:
-        _end(proc)
+        stop(proc, 30.0, group=True)
     out = (tmp_path / "agent.out").read_text()
     assert "key custody: a uid per component" in out, out[-2000:]
     assert not dirs["fmu"].parent.parent.exists(), "the keys outlive the agent"
@@ -119,7 +109,7 @@ def test_the_agents_children_get_only_their_own_keys_on_one_uid_too(tmp_path: Pa
         _check(kids)
         assert {_uid(pid) for pid in kids} == {os.getuid()}
     finally:
-        _end(proc)
+        stop(proc, 30.0, group=True)
     assert "a directory per component, one uid (--no-isolate)" in (tmp_path / "agent.out").read_text()
 
 
@@ -220,5 +210,5 @@ def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python
         assert not list(run.rglob("*.key"))
     finally:
         for p in procs:
-            _end(p)
+            stop(p, 30.0, group=True)
         shutil.rmtree(base, ignore_errors=True)

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from procs import stop
 
 from sitl_core.clock import START_ENV, START_FILE_ENV, Pacer
 from swarm_sitl.realtime import (
@@ -203,16 +204,6 @@ def _launch(tmp_path: Path, offset: int, *args: str) -> subprocess.Popen[bytes]:
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def _stop(p: subprocess.Popen[bytes]) -> None:
-    if p.poll() is None:
-        os.kill(p.pid, signal.SIGTERM)
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait()
-
-
 class GcsListener(threading.Thread):
     """A pymavlink GCS on the run's GCS port: which sysids sent a HEARTBEAT, and which answered its
     PARAM_REQUEST_READ addressed to them (the relay's way back to each vehicle); bounded by `until`."""
@@ -303,7 +294,7 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
         _send_unsigned_setpoints(ports.gw_scm(0))
         rc = proc.wait(100)
     finally:
-        _stop(proc)
+        stop(proc)
     gcs.join(5)
     log = (tmp_path / "launcher.out").read_text()
     assert rc == 0, log[-3000:]
@@ -379,7 +370,7 @@ def test_sigint_mid_run_stops_every_process_and_still_writes_the_run_folder(tmp_
         os.kill(proc.pid, signal.SIGINT)
         rc = proc.wait(40)
     finally:
-        _stop(proc)
+        stop(proc)
     log = (tmp_path / "launcher.out").read_text()
     assert rc == 130, log[-3000:]
     summary = read_summary(folder)
@@ -421,7 +412,7 @@ def test_mesh_loss_in_real_time_cuts_the_agent_off_the_hub_and_its_end_restores_
     try:
         rc = proc.wait(200)
     finally:
-        _stop(proc)
+        stop(proc)
     folder = tmp_path / "run"
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
@@ -506,7 +497,7 @@ def test_lying_position_in_real_time_is_what_the_peers_receive_from_the_companio
     try:
         rc = proc.wait(200)
     finally:
-        _stop(proc)
+        stop(proc)
         tap.until = 0.0
         tap.join(5)
     folder = tmp_path / "run"

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ from typing import Any
 
 import pytest
 from custody_python import other_user_python
+from procs import stop
 
 from sitl_core.custody import HUB, part_files, part_uid
 from swarm_sitl.runfolder import read_summary, validate_summary
@@ -36,16 +36,6 @@ def _launch(python: str, tmp_path: Path, *args: str) -> subprocess.Popen[bytes]:
     cmd = [python, "-m", "swarm_sitl", "run", "--no-dashboard", "--agents", str(AGENTS), "--out",
            str(tmp_path / "run"), "--keys", str(tmp_path / "keys"), *args]
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def _stop(p: subprocess.Popen[bytes]) -> None:
-    if p.poll() is None:
-        os.kill(p.pid, signal.SIGTERM)
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def _children(pid: int) -> dict[int, list[str]]:
@@ -160,7 +150,7 @@ def test_as_root_each_process_runs_as_its_own_uid_and_the_companion_cannot_open_
     finally:
         if proc.poll() is None:
             proc.wait(120)
-        _stop(proc)
+        stop(proc)
     custody = _check_run(proc, tmp_path, "uid")
     assert custody["processes"]["A.companion"]["uid"] == part_uid("companion", 0)
     assert not root.exists(), "the key directories outlive the run"
@@ -178,7 +168,7 @@ def test_with_no_isolate_each_process_still_gets_only_its_own_keys(tmp_path: Pat
     finally:
         if proc.poll() is None:
             proc.wait(120)
-        _stop(proc)
+        stop(proc)
     custody = _check_run(proc, tmp_path, "dir")
     assert custody["reason"] in ("--no-isolate",) or "not root" in custody["reason"]
     assert "key custody: a directory per process" in (tmp_path / "launcher.out").read_text()
