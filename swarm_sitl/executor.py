@@ -78,7 +78,7 @@ class ScenarioExecutor:
 
     def mesh_cut(self, agent: int) -> float:
         """The loss of every active cut on `agent`'s mesh together: 1 - Π(1 - p) (an agent_loss is 1)."""
-        ps = [1.0 if f.kind == "agent_loss" else min(1.0, max(0.0, f.magnitude)) for f in self.cuts.get(agent, ())]
+        ps = [1.0 if f.kind == SwarmFaultKind.AGENT_LOSS else min(1.0, max(0.0, f.magnitude)) for f in self.cuts.get(agent, ())]
         if len(ps) <= 1:  # one cut: its own value, exactly (1 - (1 - p) is not p in floating point)
             return ps[0] if ps else 0.0
         keep = 1.0
@@ -120,7 +120,7 @@ class ScenarioExecutor:
                 self.restores = sorted([*self.restores, (f.t_s + f.duration_s, f)], key=lambda r: r[0])
         elif f.kind in SILENT_KINDS:
             self.port.silence(f)  # an agent_loss silences the agent's mesh itself (the port's way)
-            if f.kind == "agent_loss":
+            if f.kind == SwarmFaultKind.AGENT_LOSS:
                 self.cuts.setdefault(f.agent, []).append(f)  # so a later restore keeps it silent
         else:
             self.port.start_attack(f)
