@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from procs import stop
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import SwarmConfig
@@ -34,7 +35,7 @@ from swarm_sitl.attack_frames import FAR_M
 from swarm_sitl.rt_attacks import ROGUE_LINK_ID, RtAttacker
 from swarm_sitl.runfolder import read_summary, validate_summary
 from swarm_sitl.scenario import FaultSpec, load_scenario
-from tests.swarm_sitl.test_realtime import _launch, _offset, _stop
+from tests.swarm_sitl.test_realtime import _launch, _offset
 
 D = load_dialect()
 CFG = SwarmConfig.from_scenario(load_scenario("mesh-attacks"))
@@ -465,7 +466,7 @@ def test_run_with_every_attack_counts_rejections_and_changes_nothing(tmp_path: P
     try:
         rc = proc.wait(120)
     finally:
-        _stop(proc)
+        stop(proc)
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     _check_attack_run(tmp_path / "run", _scenario(tmp_path))
 
