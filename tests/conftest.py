@@ -1,6 +1,7 @@
 """Shared test fixtures: free loopback ports and a vehicle running as its own OS process.
 
 - `free_udp_port()`: a UDP port on 127.0.0.1 nobody is bound to right now.
+- `python_for_parts`: an interpreter other uids can run (custody_python), or the test is skipped.
 - `VehicleProcess` / `start_vehicle(...)`: starts `python -m sim_bridge` with the given options, waits
   for its "ready" line, and stops it by its pid (SIGTERM, then SIGKILL after 5 s). Use it in a `with`
   block or through the `vehicle_process` fixture factory, so the process dies even when a test fails.
@@ -19,6 +20,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from custody_python import other_user_python
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,3 +98,12 @@ def wait_until(pred: Callable[[], object], timeout_s: float, period_s: float = 0
             return True
         time.sleep(period_s)
     return bool(pred())
+
+
+@pytest.fixture(scope="module")
+def python_for_parts() -> Iterator[str]:
+    """The key-custody tests' interpreter for parts under their own uids (needs root)."""
+    with other_user_python() as py:
+        if py is None:
+            pytest.skip("uid custody needs root and an interpreter other uids can run")
+        yield py

@@ -64,3 +64,9 @@ def other_user_python() -> Iterator[str | None]:
         yield python if runs_as_other_user(python) else None
     finally:
         shutil.rmtree(base, ignore_errors=True)
+
+
+def run_as(uid: int, python: str, code: str, cwd: str = "/") -> subprocess.CompletedProcess[str]:
+    """`python -c code` under `uid` (its own gid, no supplementary groups), a minimal environment."""
+    return subprocess.run([python, "-c", code], user=uid, group=uid, extra_groups=[], capture_output=True,
+                          text=True, cwd=cwd, timeout=60, env={"PATH": "/usr/bin:/bin", "HOME": "/"}, check=False)

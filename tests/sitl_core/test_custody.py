@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import os
 import stat
-import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from custody_python import other_user_python
+from custody_python import run_as
 
 from sitl_core import keys
 from sitl_core.custody import (
@@ -154,19 +153,6 @@ def test_without_root_the_mode_is_dir_and_says_why(source: Path, private_tmp: Pa
 
 
 # ------------------------------------------------------------------------------ as root: the kernel keeps them apart
-@pytest.fixture(scope="module")
-def python_for_parts() -> Iterator[str]:
-    with other_user_python() as py:
-        if py is None:
-            pytest.skip("needs root and an interpreter other uids can run (uid custody)")
-        yield py
-
-
-def _as(uid: int, python: str, code: str, cwd: str = "/") -> subprocess.CompletedProcess[str]:
-    return subprocess.run([python, "-c", code], user=uid, group=uid, extra_groups=[], capture_output=True,
-                          text=True, cwd=cwd, timeout=60, env={"PATH": "/usr/bin:/bin", "HOME": "/"}, check=False)
-
-
 def test_as_root_each_part_owns_its_directory_and_the_companion_cannot_open_the_fmus_key(
         source: Path, python_for_parts: str) -> None:  # fmt: skip
     with Custody.open(source, _holders(2), isolate=True) as c:
@@ -178,13 +164,13 @@ def test_as_root_each_part_owns_its_directory_and_the_companion_cannot_open_the_
             for p in (d.path, d.keys, *(d.keys / f for f in d.holder.files)):
                 assert (p.stat().st_uid, p.stat().st_gid) == (d.uid, d.gid)
         sign = fmu.key("fmu-sign", 0)
-        denied = _as(comp.uid or 0, python_for_parts, f"open({sign!r}, 'rb')")
+        denied = run_as(comp.uid or 0, python_for_parts, f"open({sign!r}, 'rb')")
         assert denied.returncode != 0 and "PermissionError" in denied.stderr, denied.stderr
-        listing = _as(comp.uid or 0, python_for_parts, f"import os; os.listdir({str(c.root)!r})")
+        listing = run_as(comp.uid or 0, python_for_parts, f"import os; os.listdir({str(c.root)!r})")
         assert "PermissionError" in listing.stderr, "a part can list the other parts' directories"
-        other = _as(c.dirs["1.companion"].uid or 0, python_for_parts, f"open({comp.key('id-sign', 0)!r}, 'rb')")
+        other = run_as(c.dirs["1.companion"].uid or 0, python_for_parts, f"open({comp.key('id-sign', 0)!r}, 'rb')")
         assert "PermissionError" in other.stderr, "one companion reads another's identity key"
-        own = _as(fmu.uid or 0, python_for_parts,
+        own = run_as(fmu.uid or 0, python_for_parts,
                   f"from sitl_core import keys; print(len(keys.load({str(fmu.keys)!r}, 'fmu-sign', 0)))")
         assert own.returncode == 0 and own.stdout.strip() == "32", own.stderr
         assert c.probe(Path("/"), [python_for_parts, "-c", "pass"]) is None

@@ -8,11 +8,10 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from custody_python import other_user_python
+from custody_python import run_as
 from procs import stop
 
 from sitl_core.custody import part_files, part_uid
@@ -68,14 +67,6 @@ def _check(kids: dict[int, list[str]]) -> dict[str, Path]:
     return dirs
 
 
-@pytest.fixture(scope="module")
-def python_for_parts() -> Iterator[str]:
-    with other_user_python() as py:
-        if py is None:
-            pytest.skip("uid custody needs root and an interpreter other uids can run")
-        yield py
-
-
 def test_as_root_each_child_of_the_agent_has_its_own_uid_and_only_its_keys(tmp_path: Path,
                                                                            python_for_parts: str) -> None:
     proc = _agent(python_for_parts, tmp_path)
@@ -87,8 +78,7 @@ def test_as_root_each_child_of_the_agent_has_its_own_uid_and_only_its_keys(tmp_p
             assert _uid(pid) == part_uid(part, AGENT) == dirs[part].stat().st_uid
         sign = dirs["fmu"] / f"agent{AGENT}.fmu-sign.key"
         comp = part_uid("companion", AGENT)
-        r = subprocess.run([python_for_parts, "-c", f"open({str(sign)!r}, 'rb')"], user=comp, group=comp,
-                           extra_groups=[], capture_output=True, text=True, cwd="/", timeout=60, check=False)
+        r = run_as(comp, python_for_parts, f"open({str(sign)!r}, 'rb')")
         assert r.returncode != 0 and "PermissionError" in r.stderr, r.stderr
         time.sleep(3.0)  # the children set up (keys read, sockets bound) under their uids and keep running
         assert len(_children(proc.pid)) == 3, (tmp_path / "agent.out").read_text()[-3000:]

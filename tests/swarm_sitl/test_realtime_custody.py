@@ -10,12 +10,11 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from custody_python import other_user_python
+from custody_python import run_as
 from procs import stop
 
 from sitl_core.custody import HUB, part_files, part_uid
@@ -117,14 +116,6 @@ def _check_run(proc: subprocess.Popen[bytes], tmp_path: Path, mode: str) -> dict
     return custody
 
 
-@pytest.fixture(scope="module")
-def python_for_parts() -> Iterator[str]:
-    with other_user_python() as py:
-        if py is None:
-            pytest.skip("uid custody needs root and an interpreter other uids can run")
-        yield py
-
-
 @pytest.mark.slow
 def test_as_root_each_process_runs_as_its_own_uid_and_the_companion_cannot_open_the_fmus_key(
         tmp_path: Path, python_for_parts: str) -> None:  # fmt: skip
@@ -139,12 +130,9 @@ def test_as_root_each_process_runs_as_its_own_uid_and_the_companion_cannot_open_
         sign = dirs[("fmu", 0)] / "agent0.fmu-sign.key"
         for who in (("companion", 0), ("vehicle", 0), ("companion", 1), (HUB, None)):
             uid = part_uid(*who)
-            r = subprocess.run([python_for_parts, "-c", f"open({str(sign)!r}, 'rb')"], user=uid, group=uid,
-                               extra_groups=[], capture_output=True, text=True, cwd="/", timeout=60, check=False)
+            r = run_as(uid, python_for_parts, f"open({str(sign)!r}, 'rb')")
             assert r.returncode != 0 and "PermissionError" in r.stderr, (who, r.stderr)
-        own = subprocess.run([python_for_parts, "-c", f"open({str(sign)!r}, 'rb')"], user=part_uid("fmu", 0),
-                             group=part_uid("fmu", 0), extra_groups=[], capture_output=True, cwd="/", timeout=60,
-                             check=False)
+        own = run_as(part_uid("fmu", 0), python_for_parts, f"open({str(sign)!r}, 'rb')")
         assert own.returncode == 0, "the FMU cannot read its own key"
         root = dirs[("fmu", 0)].parents[1]
     finally:
