@@ -54,6 +54,21 @@ def ack_for(ep: MavEndpoint, command: int, timeout_s: float = 3.0, seen: list[An
     return found[0] if found else None
 
 
+def command_answered(ep: MavEndpoint, command: int, param1: float = 0.0, tries: int = 5, target: int = 1,
+                     seen: list[Any] | None = None) -> Any:
+    """Send COMMAND_LONG `command` as a GCS does, re-sending (confirmation 1, 2, ...) until its ACK comes back:
+    on a loaded machine a socket not drained for a second overflows and drops the ACK, and a GCS retries.
+    Returns the first ACK, or None after `tries` sends; what else arrives meanwhile goes into `seen`."""
+    for confirmation in range(tries):
+        backlog = ep.recv()  # drained, so the ACK is not queued behind (or dropped after) a full buffer
+        if seen is not None:
+            seen.extend(backlog)
+        ep.send(ep.mav.command_long_encode(target, 1, command, confirmation, param1, 0, 0, 0, 0, 0, 0))
+        if (ack := ack_for(ep, command, 2.0, seen)) is not None:
+            return ack
+    return None
+
+
 def test_signed_gcs_link_unsigned_api_link_and_fmu_profile(tmp_path: Path) -> None:
     key = os.urandom(32)
     keyfile = tmp_path / "gcs.key"
@@ -81,11 +96,9 @@ def test_signed_gcs_link_unsigned_api_link_and_fmu_profile(tmp_path: Path) -> No
         raw = MavEndpoint(gcs.link, 255, 190)
         raw.send(raw.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
         assert ack_for(gcs, M.MAV_CMD_REQUEST_MESSAGE, 1.0) is None
-        gcs.send(gcs.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
-        assert ack_for(gcs, M.MAV_CMD_REQUEST_MESSAGE).result == M.MAV_RESULT_ACCEPTED
+        assert command_answered(gcs, M.MAV_CMD_REQUEST_MESSAGE, 148).result == M.MAV_RESULT_ACCEPTED
         # the API link takes unsigned commands
-        api.send(api.mav.command_long_encode(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0))
-        assert ack_for(api, 31999).result == M.MAV_RESULT_UNSUPPORTED
+        assert command_answered(api, 31999).result == M.MAV_RESULT_UNSUPPORTED
         # FMU link: low rate (ATTITUDE 10 Hz vs 50 Hz on the GCS link)
         time.sleep(1.0)
         fmu_msgs += fmu_peer.recv()
@@ -113,13 +126,8 @@ def test_garbage_on_the_wire_is_survived(tmp_path: Path) -> None:
         seen: list[Any] = []
         assert ack_for(api, M.MAV_CMD_COMPONENT_ARM_DISARM, seen=seen) is None  # for sysid 1, not us: silence
         # A flood may use up a poll's receive budget (frames over it are dropped and counted), so the command
-        # is retried as a GCS does (MAVSDK: 3 tries); the vehicle must answer once the flood is over.
-        ack = None
-        for _ in range(3):
-            api.send(api.mav.command_long_encode(3, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
-            ack = ack_for(api, M.MAV_CMD_COMPONENT_ARM_DISARM, seen=seen)
-            if ack is not None:
-                break
+        # is retried as a GCS does; the vehicle must answer once the flood is over.
+        ack = command_answered(api, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=3, seen=seen)
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
         later = seen + collect(api, 0.5)
         assert any(m.get_type() == "HEARTBEAT" for m in later)
