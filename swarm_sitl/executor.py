@@ -155,7 +155,7 @@ class LockstepPort:
     def silence(self, f: FaultSpec) -> None:
         a = self.world.agents[f.agent]
         a.scm_running = False  # in one process a crash and a freeze look the same: nothing more comes
-        if f.kind == "agent_loss":
+        if f.kind == SwarmFaultKind.AGENT_LOSS:
             a.silent = True
             self.world.mesh.set_node_loss(f.agent, 1.0)
 
