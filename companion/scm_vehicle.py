@@ -102,7 +102,8 @@ class ScmVehicle(ScmBase):
             return sp
         peers = [(p.agent, (p.pos[0], p.pos[1], -p.pos[2]), (p.vel[0], p.vel[1]))
                  for p in self.peers.values() if not p.lost and now - p.last_heard < 1.0 and -p.pos[2] > 1.0]
-        out, yielded = deconflict(self.agent_id, self.telemetry.pos, sp, peers)
+        vel = self.telemetry.vel
+        out, yielded = deconflict(self.agent_id, self.telemetry.pos, sp, peers, vel=(vel[0], vel[1]))
         if yielded != self._yielding:
             if yielded is not None:
                 self._emit("yield", peer=yielded)

@@ -24,7 +24,7 @@ passed). The reactive OD&CAS (`companion.odcas`) is the other, independent layer
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 Vec3 = tuple[float, float, float]  # north, east, altitude up
 Vel2 = tuple[float, float]  # north, east m/s
@@ -38,14 +38,73 @@ MOVING_MS = 1.0
 V_NOMINAL_MS = 12.0  # our own speed in the prediction: the autopilot's MPC_XY_VEL_MAX under a position setpoint
 LEVEL_LOOKAHEAD_S = 6.0  # level encounters: 22 m/s closing -> the conflict is seen 130 m out
 LEVEL_OFFSET_M = 15.0  # how far abeam of a lower id's track line the higher id waits (1.5 H_SEP)
+# Our braking, as the vehicle flies it (odcas-mass-rtb seed 2, strategic only: B yielded at 5.8 m/s, kept
+# accelerating 0.4 s, then braked at ~4.7 m/s^2 and stopped 7.6 m on): stopping distance
+# v T_BRAKE_S + v^2 / (2 A_BRAKE_MS2) (8.3 m from 5.8 m/s).
+T_BRAKE_S = 0.7
+A_BRAKE_MS2 = 4.0
+A_ACCEL_MS2 = 4.5  # how fast we gather speed towards a setpoint (the same tilt limit)
+R_HOLD_M = 5.0  # a yield whose stop lies nearer than this to the peer's track does not complete short of it
+DT_PREDICT_S = 0.1
+
+
+def _peer_velocity(v: Vel2) -> Vel2:
+    """A moving peer's velocity in the prediction: its direction, at no less than V_NOMINAL_MS. A peer that
+    has just left a hover (a mass RTB) is still accelerating towards the cruise speed of the same autopilot;
+    its reported speed then puts it metres short of where it will be, and the conflict is seen too late."""
+    sp = math.hypot(*v)
+    k = max(sp, V_NOMINAL_MS) / sp
+    return (v[0] * k, v[1] * k)
+
+
+def stopping_distance(speed: float) -> float:
+    """How far we fly on from `speed` (m/s) once a yield's setpoint goes out: T_BRAKE_S at speed, then
+    A_BRAKE_MS2."""
+    return speed * T_BRAKE_S + speed * speed / (2.0 * A_BRAKE_MS2)
+
+
+def _braking(pos: Vec3, vel: Vel2, t: float) -> tuple[float, float]:
+    """Where we are t seconds after a yield's setpoint went out: on at `vel` for T_BRAKE_S, then braking."""
+    sp = math.hypot(*vel)
+    if sp < 1e-6:
+        return (pos[0], pos[1])
+    t_stop = T_BRAKE_S + sp / A_BRAKE_MS2
+    tb = min(t, t_stop) - T_BRAKE_S
+    s = sp * min(t, T_BRAKE_S) + (sp * tb - 0.5 * A_BRAKE_MS2 * tb * tb if tb > 0.0 else 0.0)
+    return (pos[0] + vel[0] / sp * s, pos[1] + vel[1] / sp * s)
+
+
+def _carrying_on(pos: Vec3, vel: Vel2, setpoint: Vec3, t: float) -> tuple[float, float]:
+    """Where we are t seconds on if we keep flying towards `setpoint`: from our speed along it, gathering
+    speed at A_ACCEL_MS2 up to V_NOMINAL_MS, never past the setpoint."""
+    dn, de = setpoint[0] - pos[0], setpoint[1] - pos[1]
+    d = math.hypot(dn, de)
+    if d < 1e-6:
+        return (pos[0], pos[1])
+    u0 = min(max(0.0, (vel[0] * dn + vel[1] * de) / d), V_NOMINAL_MS)
+    ta = (V_NOMINAL_MS - u0) / A_ACCEL_MS2
+    s = u0 * t + 0.5 * A_ACCEL_MS2 * t * t if t < ta else u0 * ta + 0.5 * A_ACCEL_MS2 * ta * ta + V_NOMINAL_MS * (t - ta)
+    s = min(s, d)
+    return (pos[0] + dn / d * s, pos[1] + de / d * s)
+
+
+def _closest(path: Callable[[float], tuple[float, float]], p: Vec3, v: Vel2, horizon: float) -> float:
+    """The smallest horizontal distance, over `horizon` s, between `path(t)` and a peer at p flying v."""
+    best = math.inf
+    for k in range(int(round(horizon / DT_PREDICT_S)) + 1):
+        t = k * DT_PREDICT_S
+        x = path(t)
+        best = min(best, math.hypot(x[0] - p[0] - v[0] * t, x[1] - p[1] - v[1] * t))
+    return best
 
 
 def _level_conflict(pos: Vec3, setpoint: Vec3, p: Vec3, v: Vel2, h_sep: float, lookahead_s: float) -> float | None:
-    """Predicted closest approach (m) of our track towards `setpoint` at V_NOMINAL_MS and a peer's at `v`, if
-    the two are closing and it comes within h_sep in lookahead_s; else None."""
+    """Predicted closest approach (m) of our track towards `setpoint` at V_NOMINAL_MS and a peer's at `v`
+    (`_peer_velocity`), if the two are closing and it comes within h_sep in lookahead_s; else None."""
     dn, de = setpoint[0] - pos[0], setpoint[1] - pos[1]
     d = math.hypot(dn, de)
     mine = (dn / d * V_NOMINAL_MS, de / d * V_NOMINAL_MS) if d > 1.0 else (0.0, 0.0)
+    v = _peer_velocity(v)
     r = (p[0] - pos[0], p[1] - pos[1])
     u = (v[0] - mine[0], v[1] - mine[1])
     ru, uu = r[0] * u[0] + r[1] * u[1], u[0] * u[0] + u[1] * u[1]
@@ -83,11 +142,30 @@ def _dist_to_track(x: Sequence[float], a: tuple[float, float], b: tuple[float, f
     return math.dist(x[:2], (a[0] + t * dn, a[1] + t * de))
 
 
+def _level_yield(pos: Vec3, setpoint: Vec3, vel: Vel2 | None, pid: int, p: Vec3, v: Vel2) -> tuple[Vec3, int | None]:
+    """Yield to lower id `pid` (at p, flying v) in a level encounter: wait abeam of its track (`_abeam`) if
+    our braking (`stopping_distance`) stops us at least R_HOLD_M off its track ahead of it. Otherwise the
+    yield would only carry us onto its track: of braking and carrying on, fly the one whose predicted
+    closest approach to the peer is the wider."""
+    hold = _abeam(pos, p, v, LEVEL_OFFSET_M)
+    if vel is None or not all(math.isfinite(x) for x in vel) or math.hypot(*vel) <= MOVING_MS:
+        return hold, pid
+    pv = _peer_velocity(v)
+    a, b = _track(p, pv, LEVEL_LOOKAHEAD_S)
+    if _dist_to_track(_braking(pos, vel, math.inf), a, b) >= R_HOLD_M:
+        return hold, pid
+    brake = _closest(lambda t: _braking(pos, vel, t), p, pv, LEVEL_LOOKAHEAD_S)
+    on = _closest(lambda t: _carrying_on(pos, vel, setpoint, t), p, pv, LEVEL_LOOKAHEAD_S)
+    return (setpoint, None) if on > brake else (hold, pid)
+
+
 def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep: float = H_SEP_M,
                v_sep: float = V_SEP_M, h_sep_still: float = H_SEP_STILL_M,
-               lookahead_s: float = LOOKAHEAD_S) -> tuple[Vec3, int | None]:
+               lookahead_s: float = LOOKAHEAD_S, vel: Vel2 | None = None) -> tuple[Vec3, int | None]:
     """(setpoint to fly, id of the peer yielded to or None). A peer is (id, position) or (id, position,
-    horizontal velocity); without a velocity it is taken as moving, with no known direction."""
+    horizontal velocity); without a velocity it is taken as moving, with no known direction. `vel`, our own
+    horizontal velocity, tells whether a level yield can still complete short of the peer's track
+    (`stopping_distance`); without it (or not finite) we are taken as able to stop where we are."""
     lo = min(pos[2], setpoint[2]) - v_sep
     hi = max(pos[2], setpoint[2]) + v_sep
     me_moving = math.dist(pos[:2], setpoint[:2]) > 1.0  # the small radius only when both go straight up/down
@@ -109,7 +187,7 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
             if cpa is not None and (level is None or cpa < level[0]):
                 level = (cpa, peer[0], peer[1], pv)
     if level is not None:
-        return _abeam(pos, level[2], level[3], LEVEL_OFFSET_M), level[1]
+        return _level_yield(pos, setpoint, vel, level[1], level[2], level[3])
     worst: tuple[float, int, Vec3, bool] | None = None
     for pid, p, moving, (a, b) in tracks:
         if pid >= me:

@@ -5,7 +5,7 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.separation import H_SEP_M, LEVEL_OFFSET_M, deconflict
+from companion.separation import H_SEP_M, LEVEL_OFFSET_M, R_HOLD_M, deconflict, stopping_distance
 
 
 def test_higher_id_holds_altitude_and_backs_away() -> None:
@@ -72,6 +72,48 @@ def test_level_crossing_the_higher_id_holds_until_the_lower_id_has_passed() -> N
     assert deconflict(1, me, sp, [(0, (40.0, -30.0, 16.0), (0.0, 10.0))])[1] is None  # 6 m above: not level
 
 
+# odcas-mass-rtb seed 2, strategic only (tree fa5760a, 0.20 m): the return at one altitude, as the
+# autopilots' tlogs have it at 21.26 s. B (agent 1) left its hover for home (0, 10) 0.5 s before A (agent 0)
+# left its own for (0, -10); their tracks cross at ~(10.4, -1.8), B 10 m off A's track line.
+MASS_RTB_B, MASS_RTB_B_VEL, MASS_RTB_HOME_B = (17.2, -9.2, 10.0), (-2.0, 2.3), (0.0, 10.0, 10.0)
+MASS_RTB_A = (0, (21.1, 6.6, 10.0), (-1.2, -0.9))  # 1.5 m/s, still accelerating towards its cruise speed
+
+
+def _off_track(x: tuple[float, float], p: tuple[float, float, float], v: tuple[float, float]) -> float:
+    """Distance from x to the line through p along v."""
+    s = math.hypot(*v)
+    return abs((x[0] - p[0]) * v[1] / s - (x[1] - p[1]) * v[0] / s)
+
+
+def test_mass_rtb_the_yield_is_decided_while_it_can_still_complete_short_of_the_track() -> None:
+    # the fa5760a layer took A at its 1.5 m/s and saw no conflict until 21.62 s, B then at 4.7 m/s:
+    # braking carried B 7.6 m on, onto A's track. A peer just off a hover flies at the autopilot's cruise
+    # speed in the prediction, so B yields now, at 3 m/s, and its stop is short of A's track.
+    sp, who = deconflict(1, MASS_RTB_B, MASS_RTB_HOME_B, [MASS_RTB_A], vel=MASS_RTB_B_VEL)
+    assert who == 0 and sp[2] == MASS_RTB_B[2]
+    speed = math.hypot(*MASS_RTB_B_VEL)
+    stop = (MASS_RTB_B[0] + MASS_RTB_B_VEL[0] / speed * stopping_distance(speed),
+            MASS_RTB_B[1] + MASS_RTB_B_VEL[1] / speed * stopping_distance(speed))
+    assert _off_track(stop, MASS_RTB_A[1], MASS_RTB_A[2]) >= R_HOLD_M
+    assert _off_track((sp[0], sp[1]), MASS_RTB_A[1], MASS_RTB_A[2]) >= LEVEL_OFFSET_M - 1e-9  # it waits abeam
+
+
+def test_stopping_distance_covers_the_measured_stop() -> None:
+    # seed 2: B's yield went out at 5.8 m/s and it stopped 7.6 m on (0.4 s more thrust, then ~4.7 m/s^2)
+    assert stopping_distance(5.8) >= 7.6
+    assert stopping_distance(0.0) == 0.0
+
+
+def test_a_yield_that_would_stop_on_the_track_carries_on_instead() -> None:
+    # B 3 m short of A's track at 2 m/s, A 15 m up it at 12 m/s: braking stops B 1 m from A's track line
+    # as A comes by; carrying on, B is further across when A passes: it carries on
+    me, sp = (-3.0, 0.0, 10.0), (40.0, 0.0, 10.0)
+    peer = (0, (0.0, -15.0, 10.0), (0.0, 12.0))
+    assert deconflict(1, me, sp, [peer], vel=(2.0, 0.0)) == (sp, None)
+    assert deconflict(1, me, sp, [peer])[1] == 0  # without our velocity: the stop-where-we-are yield
+    assert deconflict(1, me, sp, [peer], vel=(math.nan, 0.0))[1] == 0  # not finite: fails closed to the yield
+
+
 coord = st.floats(-50, 50)
 alt = st.floats(0, 60)
 vel = st.tuples(st.floats(-8, 8), st.floats(-8, 8))
@@ -79,9 +121,10 @@ vel = st.tuples(st.floats(-8, 8), st.floats(-8, 8))
 
 @settings(max_examples=300, deadline=None)
 @given(me=st.integers(0, 7), pos=st.tuples(coord, coord, alt), sp=st.tuples(coord, coord, alt),
-       peers=st.lists(st.tuples(st.integers(0, 7), st.tuples(coord, coord, alt), vel), max_size=7))
-def test_deconflict_always_returns_a_finite_setpoint(me, pos, sp, peers) -> None:  # type: ignore[no-untyped-def]
-    out, who = deconflict(me, pos, sp, peers)
+       peers=st.lists(st.tuples(st.integers(0, 7), st.tuples(coord, coord, alt), vel), max_size=7),
+       v=st.none() | vel)
+def test_deconflict_always_returns_a_finite_setpoint(me, pos, sp, peers, v) -> None:  # type: ignore[no-untyped-def]
+    out, who = deconflict(me, pos, sp, peers, vel=v)
     assert all(math.isfinite(x) for x in out)
     assert who is None or who < me  # only lower ids are yielded to
     if who is not None:
