@@ -6,6 +6,7 @@ that share one host (`swarm-sitl run`) or one container (`swarm-sitl node agent`
 key directory, one private directory per process, holding copies of its part's key files only
 
   <root>/                 0711 (uid mode) or 0700, the launcher's, in the system temp dir, never in a run folder
+    owner                 0600: who made it (pid, its start time, boot id, pid namespace), for the next start
     <process>/            0700, the part's: its start barrier and control files
       keys/               0700, the part's: HOLDERS[part] of its agent (the companion also every fmu-pub and
                           id-pub; the hub swarm + hub-control), each file 0600 (keys.py refuses wider)
@@ -16,6 +17,11 @@ directory, so the kernel keeps a companion out of its FMU's keys ("uid" mode); o
 the launcher's uid and only the directories differ ("dir" mode: the boundary is the code's). The
 launcher keeps the source directory (its fault injector and the hub's route binder use it).
 
+A launcher killed with SIGKILL cannot remove its root. So every `Custody.open` first removes the roots in
+the temp dir whose launcher is gone (`sweep`): its own uid's, whose `owner` names a pid that now runs no
+process started at that time (pid reuse), or an earlier boot. A root made in another pid namespace (a
+temp dir shared with a container) is left alone: its pids are not ours to look up.
+
 `plan` is pure (names, paths, uids); `Custody.open` does the I/O.
 """
 
@@ -25,6 +31,7 @@ import contextlib
 import os
 import pwd
 import shutil
+import stat
 import subprocess
 import tempfile
 from dataclasses import dataclass
@@ -40,6 +47,8 @@ BASE_UID = 61000  # below 65536, so it maps inside a user namespace too; $SWARM_
 BASE_UID_ENV = "SWARM_SITL_PART_UID_BASE"
 MAX_SLOTS = 1 + len(PARTS) * keystore.MAX_AGENTS
 KEY_ENV_PREFIX = "SWARM_SITL_KEY_"  # sitl_core.keys.env_name: overrides no part inherits from its launcher
+ROOT_PREFIX = "swarm-sitl-keys-"
+OWNER_FILE = "owner"
 
 
 class CustodyError(KeyMaterialError):
@@ -115,6 +124,82 @@ def plan(root: Path, holders: list[Holder], uid_base: int | None) -> dict[str, P
     return out
 
 
+@dataclass(frozen=True)
+class Owner:
+    """The process that made a custody root: its pid, that pid's start time (clock ticks after boot, so a
+    reused pid is told apart), the boot and the pid namespace the pid means something in."""
+
+    pid: int
+    start: int
+    boot: str
+    pidns: int
+
+    def text(self) -> str:
+        return f"{self.pid} {self.start} {self.boot} {self.pidns}\n"
+
+    @classmethod
+    def parse(cls, text: str) -> Owner | None:
+        parts = text.split()
+        if len(parts) != 4:
+            return None
+        try:
+            return cls(int(parts[0]), int(parts[1]), parts[2], int(parts[3]))
+        except ValueError:
+            return None
+
+
+def orphaned(owner: Owner, here: Owner, start_of_pid: int | None) -> bool:
+    """Whether `owner`'s launcher is gone, judged from `here` (this process) and the start time of the
+    process that now has owner's pid (None: no such process). An earlier boot: gone. Another pid
+    namespace: not judged (False). Else gone unless that pid runs the very process (same start time)."""
+    if owner.boot != here.boot:
+        return True
+    if owner.pidns != here.pidns:
+        return False
+    return start_of_pid != owner.start
+
+
+def _start_time(pid: int) -> int | None:
+    """Field 22 of /proc/<pid>/stat (starttime); None if no such process."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def this_process() -> Owner | None:
+    """This process as an Owner; None where /proc does not say (then nothing is swept, nor recorded)."""
+    start = _start_time(os.getpid())
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        pidns = os.stat("/proc/self/ns/pid").st_ino
+    except OSError:
+        return None
+    return None if start is None or not boot else Owner(os.getpid(), start, boot, pidns)
+
+
+def sweep(tmp: Path | None = None) -> list[Path]:
+    """Remove the custody roots in `tmp` (the system temp dir) left by launchers that are gone (SIGKILL):
+    only real directories of this uid with an owner record `orphaned` says is gone. Returns them."""
+    here = this_process()
+    if here is None:
+        return []
+    removed = []
+    for root in Path(tmp or tempfile.gettempdir()).glob(ROOT_PREFIX + "*"):
+        try:
+            st = root.lstat()
+            if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.geteuid():
+                continue
+            owner = Owner.parse((root / OWNER_FILE).read_text(encoding="ascii"))
+        except (OSError, UnicodeDecodeError):
+            continue  # no record (yet): a launcher between mkdtemp and its owner line, or not ours
+        if owner is not None and orphaned(owner, here, _start_time(owner.pid)):
+            shutil.rmtree(root, ignore_errors=True)
+            removed.append(root)
+    return removed
+
+
 def uid_base_from_env() -> int:
     raw = os.environ.get(BASE_UID_ENV, str(BASE_UID))
     try:
@@ -142,8 +227,9 @@ class Custody:
 
     `mode` is "uid" (root: a uid per part) or "dir" (one uid: per-directory only); `reason` says why dir."""
 
-    def __init__(self, root: Path, dirs: dict[str, PartDir], mode: str, reason: str) -> None:
+    def __init__(self, root: Path, dirs: dict[str, PartDir], mode: str, reason: str, swept: int = 0) -> None:
         self.root, self.dirs, self.mode, self.reason = root, dirs, mode, reason
+        self.swept = swept  # roots of launchers that are gone, removed at this open (sweep)
 
     @classmethod
     def open(cls, source: str | Path, holders: list[Holder], isolate: bool = True,
@@ -157,8 +243,14 @@ class Custody:
         elif os.geteuid() != 0:
             reason = f"the launcher is not root (uid {os.geteuid()}): every part has its uid"
         base = uid_base_from_env() if not reason else None
-        root = Path(tempfile.mkdtemp(prefix="swarm-sitl-keys-")).resolve()
+        swept = sweep()
+        root = Path(tempfile.mkdtemp(prefix=ROOT_PREFIX)).resolve()
         try:
+            me = this_process()
+            if me is not None:  # before any key: a root with keys always says whose it is
+                fd = os.open(root / OWNER_FILE, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+                with os.fdopen(fd, "w", encoding="ascii") as f:
+                    f.write(me.text())
             if avoid is not None and root.is_relative_to(Path(avoid).resolve()):
                 raise CustodyError(f"key custody directory {root} is inside {avoid}: set TMPDIR elsewhere "
                                    "(a run folder is shared evidence, never a place for keys)")
@@ -171,7 +263,7 @@ class Custody:
         except BaseException:
             shutil.rmtree(root, ignore_errors=True)
             raise
-        return cls(root, dirs, "dir" if reason else "uid", reason)
+        return cls(root, dirs, "dir" if reason else "uid", reason, len(swept))
 
     def __enter__(self) -> Custody:
         return self
@@ -243,8 +335,9 @@ class Custody:
             os.chown(path, d.uid, d.gid if d.gid is not None else -1, follow_symlinks=False)
 
     def record(self) -> dict[str, object]:
-        """The `key_custody` event's fields: the mode, why, and each process's uid and key files."""
-        return {"mode": self.mode, "reason": self.reason or None,
+        """The `key_custody` event's fields: the mode, why, how many orphaned roots this start removed, and
+        each process's uid and key files."""
+        return {"mode": self.mode, "reason": self.reason or None, "swept": self.swept,
                 "processes": {n: {"uid": d.uid, "files": list(d.holder.files)} for n, d in self.dirs.items()}}
 
 

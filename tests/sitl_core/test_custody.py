@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import stat
+import subprocess
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,13 +17,18 @@ from custody_python import run_as
 from sitl_core import keys
 from sitl_core.custody import (
     HUB,
+    OWNER_FILE,
     PARTS,
     Custody,
     CustodyError,
     Holder,
+    Owner,
+    orphaned,
     part_files,
     part_uid,
     plan,
+    sweep,
+    this_process,
 )
 from sitl_core.keys import HOLDERS, KINDS, key_name
 
@@ -193,6 +201,72 @@ def test_a_uid_that_belongs_to_a_user_is_refused(source: Path, private_tmp: Path
     with pytest.raises(CustodyError, match="belongs to user"):
         Custody.open(source, _holders(1), isolate=True)
     assert list(private_tmp.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------ a launcher killed with SIGKILL
+def test_a_root_is_orphaned_when_its_pid_runs_no_process_started_then_or_the_boot_is_another() -> None:
+    here = Owner(100, 5000, "boot-a", 7)
+    mine = Owner(42, 1234, "boot-a", 7)
+    assert not orphaned(mine, here, 1234)  # the very process: alive
+    assert orphaned(mine, here, None)  # no process has pid 42
+    assert orphaned(mine, here, 9999)  # pid 42 reused by a process started later
+    assert orphaned(Owner(42, 1234, "boot-b", 7), here, 1234)  # an earlier boot: every process of it is gone
+    assert not orphaned(Owner(42, 1234, "boot-a", 8), here, None)  # another pid namespace: not ours to judge
+    assert Owner.parse(mine.text()) == mine
+    assert Owner.parse("42 x boot 7") is None and Owner.parse("") is None
+
+
+LAUNCHER = """
+import sys
+from pathlib import Path
+from sitl_core.custody import Custody, Holder, part_files
+holders = [Holder("0.fmu", "fmu", 0, part_files("fmu", 0, 1)), Holder("0.companion", "companion", 0, part_files("companion", 0, 1))]
+with Custody.open(Path(sys.argv[1]), holders, isolate=False) as c:
+    print(c.root, flush=True)
+    sys.stdin.read()  # until killed, or told to end (stdin closed)
+"""
+
+
+def _keys_under(root: Path) -> int:
+    return len(list(root.rglob("*.key")))
+
+
+def test_a_sigkilled_launchers_keys_are_gone_after_the_next_start(source: Path, private_tmp: Path) -> None:
+    """A launcher (Custody.open in its own process) killed with SIGKILL leaves its root; the next open
+    removes it and says so (swept), and leaves alone a live launcher's, one not yet recorded and another pid
+    namespace's."""
+    env = dict(os.environ, TMPDIR=str(private_tmp))
+    procs = [subprocess.Popen([sys.executable, "-c", LAUNCHER, str(source)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    try:
+        killed, live = (Path((p.stdout.readline() if p.stdout else "").strip()) for p in procs)
+        assert killed.parent == live.parent == private_tmp.resolve()
+        assert _keys_under(killed) == _keys_under(live) == len(part_files("fmu", 0, 1)) + len(part_files("companion", 0, 1))
+        os.kill(procs[0].pid, signal.SIGKILL)
+        assert procs[0].wait(60) == -signal.SIGKILL
+        assert _keys_under(killed) > 0, "SIGKILL removed nothing: the test shows nothing"
+        here = this_process()
+        assert here is not None
+        foreign = private_tmp / "swarm-sitl-keys-foreign"  # another pid namespace's launcher (a shared /tmp)
+        (foreign / "x").mkdir(parents=True)
+        (foreign / OWNER_FILE).write_text(Owner(procs[0].pid, 1, here.boot, here.pidns + 1).text())
+        unrecorded = private_tmp / "swarm-sitl-keys-new"  # a launcher between mkdtemp and its owner line
+        unrecorded.mkdir()
+        with Custody.open(source, _holders(1), isolate=False) as c:
+            assert c.swept == 1 and c.record()["swept"] == 1
+            assert not killed.exists() and _keys_under(live) > 0 and foreign.exists() and unrecorded.exists()
+            assert (c.root / OWNER_FILE).read_text() == here.text()
+            assert stat.S_IMODE((c.root / OWNER_FILE).stat().st_mode) == 0o600
+        assert sweep(private_tmp) == []  # the live one stays while its launcher runs
+        assert procs[1].stdin is not None
+        procs[1].stdin.close()
+        assert procs[1].wait(60) == 0
+        assert not live.exists(), "a launcher that ends removes its own root"
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
 
 
 def test_every_kind_is_held_by_someone() -> None:
