@@ -56,6 +56,21 @@ def _three(proc: subprocess.Popen[bytes], tmp_path: Path) -> dict[int, list[str]
     raise AssertionError((tmp_path / "agent.out").read_text()[-3000:])
 
 
+# What each child says once it has read its keys and bound its sockets (the companion: its first auction,
+# held over its signed mesh link).
+SET_UP = (f"fmu {AGENT} monitoring", f"vehicle {AGENT} sysid {AGENT + 1} ready", '"event": "auction"')
+
+
+def _wait_said(proc: subprocess.Popen[bytes], tmp_path: Path, lines: tuple[str, ...], timeout_s: float = 90) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        out = (tmp_path / "agent.out").read_text(errors="replace")
+        if all(x in out for x in lines):
+            return
+        time.sleep(0.2)
+    raise AssertionError((tmp_path / "agent.out").read_text(errors="replace")[-3000:])
+
+
 def _check(kids: dict[int, list[str]]) -> dict[str, Path]:
     dirs = {}
     for argv in kids.values():
@@ -80,8 +95,8 @@ def test_as_root_each_child_of_the_agent_has_its_own_uid_and_only_its_keys(tmp_p
         comp = part_uid("companion", AGENT)
         r = run_as(comp, python_for_parts, f"open({str(sign)!r}, 'rb')")
         assert r.returncode != 0 and "PermissionError" in r.stderr, r.stderr
-        time.sleep(3.0)  # the children set up (keys read, sockets bound) under their uids and keep running
-        assert len(_children(proc.pid)) == 3, (tmp_path / "agent.out").read_text()[-3000:]
+        _wait_said(proc, tmp_path, SET_UP)  # the children set up under their uids (keys read, sockets bound)
+        assert len(_children(proc.pid)) == 3, (tmp_path / "agent.out").read_text()[-3000:]  # and keep running
     finally:
         stop(proc, 30.0, group=True)
     out = (tmp_path / "agent.out").read_text()
