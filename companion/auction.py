@@ -31,6 +31,13 @@ P of Eq. 10. How the market runs (argued in docs/swarm.md):
   the swarm's reserve. The bidder applies the same check to its own bids (besides its own, which counts the
   sweep left), so an honest bid is never over. companion.scm_mesh takes the charge only as far as the
   bidder's FMU attested it (companion.claims.AttestedCharges) and puts a bidder over it out of the market.
+- Position (trust boundaries): the position a bid is made from (its J_ij and its charge) is not the bidder's
+  word either. The attestation it names carries the FMU's own navigation solution (the one it fences on);
+  `position_off` refuses a bid farther from it than `position_tolerance_m` (POS_SPEED_MS x the attestation's
+  age + POS_NAV_ERR_M: the motion since and the error between the two solutions), and `over_charge` charges
+  the distance from the attested position (less the largest tolerance, POS_TOL_MAX_M, so an honest bid,
+  whose own rule charges from where it is, is never over). A bid whose position is off puts the bidder out
+  of the market like an over-charge (companion.scm_mesh, counter `rejected_position`).
 
 `Market.step(now, alive, snapshot, inbox) -> outgoing` is pure: no clock, no I/O, no randomness.
 """
@@ -114,14 +121,52 @@ def charge_allows(params: AuctionParams, pos: Point, soc_pct: float | None, task
     return soc_pct - soc_needed(params, pos, task) >= reserve_pct
 
 
+# A bid's position against its FMU's (module doc, "Position").
+POS_SPEED_MS = 15.0  # fastest horizontal motion: the gateway's GW_V_MAX (12 m/s, fmu_gateway.gateway) + 25 % (gusts, overshoot)
+# Between the bid's position (the autopilot's GLOBAL_POSITION_INT from the mission origin) and the FMU's NAV
+# placed by the agent's home in the mission (home set from GNSS, the flat-earth frame, cm quantisation).
+POS_NAV_ERR_M = 3.0
+POS_AGE_MAX_S = 1.5  # the oldest attestation a bid is judged on (companion.claims: 1 s + CHARGE_AGE_SLACK_S)
+
+
+def position_tolerance_m(age_s: float) -> float:
+    """How far from the position its FMU attested `age_s` ago a bidder can be: POS_SPEED_MS x age +
+    POS_NAV_ERR_M (a negative age, the receiver's clock behind the FMU's, counts as 0); NaN for NaN."""
+    return POS_SPEED_MS * max(0.0, age_s) + POS_NAV_ERR_M if not math.isnan(age_s) else math.nan
+
+
+POS_TOL_MAX_M = position_tolerance_m(POS_AGE_MAX_S)
+
+
+def position_off(pos: Point, attested: Point | None, age_s: float) -> bool:
+    """True when a bid's position `pos` is farther from the `attested` one (the FMU's, in the mission frame)
+    than `position_tolerance_m(age_s)`. Fail closed: no attested position, anything non-finite, an age past
+    POS_AGE_MAX_S is off."""
+    if attested is None or not (age_s <= POS_AGE_MAX_S) or not all(math.isfinite(v) for v in (*pos, *attested)):
+        return True
+    return not math.dist(pos, attested) <= position_tolerance_m(age_s)
+
+
+def _charged_from(attested: Point, task: Task) -> Point:
+    """Where the charge of a bid is charged from: the attested position moved POS_TOL_MAX_M towards the
+    task's entry (onto it when nearer), so the distance charged is max(0, dist - POS_TOL_MAX_M)."""
+    d = math.dist(attested, task.entry)
+    if d <= POS_TOL_MAX_M:
+        return task.entry
+    k = POS_TOL_MAX_M / d
+    return (attested[0] + k * (task.entry[0] - attested[0]), attested[1] + k * (task.entry[1] - attested[1]))
+
+
 def over_charge(params: AuctionParams, tasks: Mapping[int, Task], chunk: BidChunk, soc_pct: float | None,
-                reserve_pct: float, held: Mapping[int, int] | None) -> tuple[int, ...]:
+                reserve_pct: float, held: Mapping[int, int] | None, attested: Point | None = None) -> tuple[int, ...]:
     """The tasks of a peer's bid chunk that the charge rule forbade: those `charge_allows` refuses on `soc_pct`
-    (the charge its FMU attested, as the chunk names it) from the chunk's position, for the mission's task
-    (its entry, its whole sweep), with `reserve_pct` (the swarm's BAT_CRIT_THR) to spare; with no attested
-    charge (None) every task it did not hold in `held` (the last assignment). A task id outside the mission
-    is over too. A function of the chunk and what every agent shares (the mission, the parameters): every
-    receiver gets the same answer, and `bids_for` applies it to its own bids, so no honest bid is over."""
+    (the charge its FMU attested, as the chunk names it) from the position its FMU attested (`attested`, the
+    mission frame; less POS_TOL_MAX_M, `_charged_from`; None: the chunk's own position, coordination-only
+    rigs), for the mission's task (its entry, its whole sweep), with `reserve_pct` (the swarm's BAT_CRIT_THR)
+    to spare; with no attested charge (None) every task it did not hold in `held` (the last assignment). A task
+    id outside the mission is over too. A function of the chunk, the attestation it names and what every agent
+    shares (the mission, the parameters): every receiver gets the same answer; `bids_for` applies the rule
+    from the bidder's own position, within POS_TOL_MAX_M of the attested one, so no honest bid is over."""
     out = []
     for t, _ in chunk.costs:
         task = tasks.get(t)
@@ -130,7 +175,8 @@ def over_charge(params: AuctionParams, tasks: Mapping[int, Task], chunk: BidChun
         elif soc_pct is None:
             if held is None or held.get(t) != chunk.agent:
                 out.append(t)
-        elif not charge_allows(params, chunk.pos, soc_pct, task, reserve_pct):
+        elif not charge_allows(params, chunk.pos if attested is None else _charged_from(attested, task), soc_pct,
+                               task, reserve_pct):
             out.append(t)
     return tuple(out)
 

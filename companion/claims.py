@@ -19,7 +19,9 @@ its bids are neither used nor waited for, so the others reallocate its work as f
 Charge is checked the same way (FHA F5): a bid names the attestation it was computed on (SWARM_BID att_seq,
 att_soc) and `AttestedCharges.judge` takes that charge only if the bidder's FMU signed it, recently; the
 market rule itself (companion.auction.over_charge) is then a function of the bid alone, so every receiver
-refuses the same bids.
+refuses the same bids. So is position: the attestation a bid names carries its FMU's navigation
+solution, which `attested_position` places in the mission frame by the agent's home, and the bid's position
+is judged against it (companion.auction.position_off, in companion.scm_mesh).
 
 Repeated identical frames (the market re-sends its chunks every step until agreement) are verified
 once, and so is one frame heard by many receivers in one process (lockstep): the verdict of a
@@ -30,6 +32,7 @@ all (`swarm_proto.attestation.verified`).
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -104,12 +107,13 @@ def signed_bytes(msg: Any, frame: bytes) -> bytes:
 def attestation_from_msg(m: Any) -> Attestation:
     return Attestation(int(m.agent), int(m.sigma_nav), int(m.sigma_prop), int(m.sigma_comm), int(m.mode),
                        int(m.failed_motor), int(m.soc), int(m.health_seq), int(m.time_s), int(m.time_ms),
-                       bytes(m.signature))
+                       int(m.pos_n), int(m.pos_e), bytes(m.signature))
 
 
 def attestation_msg(mav: Any, a: Attestation) -> Any:
     return mav.swarm_health_attestation_encode(a.seq, a.time_s, a.agent, a.time_ms, a.sigma_nav, a.sigma_prop,
-                                               a.sigma_comm, a.mode, a.failed_motor, a.soc_pct, list(a.signature))
+                                               a.sigma_comm, a.mode, a.failed_motor, a.soc_pct, a.pos_n_cm,
+                                               a.pos_e_cm, list(a.signature))
 
 
 def effective_health(claimed: Health, attested: Attestation | None) -> Health:
@@ -117,6 +121,16 @@ def effective_health(claimed: Health, attested: Attestation | None) -> Health:
     base = UNATTESTED if attested is None else Health(*(Sigma(s) for s in attested.sigmas))
     return Health(*(Sigma(max(int(c), int(b))) for c, b in zip(claimed, base, strict=True)))
 
+
+
+def attested_position(att: Attestation, home: tuple[float, float] | None) -> tuple[float, float] | None:
+    """Where agent att.agent's FMU says it was, in the mission frame: its navigation solution (north, east m
+    of the vehicle's home) from `home`, the agent's home in the mission (companion.config homes, what every
+    agent shares). None (fail closed) without an attested position or a known, finite home."""
+    pos = att.position
+    if pos is None or home is None or not all(math.isfinite(v) for v in home):
+        return None
+    return (home[0] + pos[0], home[1] + pos[1])
 
 
 class AttestedCharges:
@@ -145,6 +159,10 @@ class AttestedCharges:
             while len(seen) > CHARGE_SEQS:
                 del seen[min(seen, key=lambda q: seen[q].unix)]
         return True
+
+    def named(self, agent: int, seq: int) -> Attestation | None:
+        """The verified attestation of `agent` at `seq` this receiver holds (the one a bid names), or None."""
+        return self.seen.get(agent, {}).get(seq)
 
     def judge(self, agent: int, seq: int, soc: int, now_unix: float) -> tuple[float | None, str]:
         """The charge (%) a bid of `agent` naming attestation `seq` with `soc` may be judged on, and why not:

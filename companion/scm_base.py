@@ -74,6 +74,7 @@ class ScmStats:
     attestations_relayed: int = 0
     attested_overrides: int = 0  # bids or states whose claimed health is better than the FMU attested
     rejected_charge: int = 0  # peers' bid chunks refused by the charge rule (over the FMU-attested charge)
+    rejected_position: int = 0  # peers' bid chunks from a position off the one their FMU attested
     commands_sent: int = 0
     commands_refused: int = 0  # COMMAND_ACK other than accepted / in progress
     setpoints_sent: int = 0
@@ -231,7 +232,8 @@ class ScmBase:
                 "rejected_replay": c.rejected_replay, "rejected_malformed": c.rejected_malformed,
                 "rejected_inconsistent": self.stats.inconsistent, "rejected_identity": self.stats.rejected_identity,
                 "rejected_attestation": self.stats.rejected_attestation,
-                "attested_overrides": self.stats.attested_overrides, "rejected_charge": self.stats.rejected_charge}
+                "attested_overrides": self.stats.attested_overrides, "rejected_charge": self.stats.rejected_charge,
+                "rejected_position": self.stats.rejected_position}
 
     def summary(self) -> dict[str, Any]:
         return {

@@ -2,21 +2,23 @@
 
 In: every SWARM_* frame, its identity signature checked (companion.claims), its content checked against
 its sender (companion.wire), health claims taken only as far as the sender's FMU attestation goes, bids
-only as far as the charge it attested goes (`_charge_checked`); the roster (heard, lost, rejoined). Out: own state, coverage and claims, signed with the agent's identity
+only as far as the charge and the position it attested go (`_charge_checked`); the roster (heard, lost, rejoined). Out: own state, coverage and claims, signed with the agent's identity
 key, and the FMU's attestation relayed unchanged.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
 from companion import wire
-from companion.auction import AwardChunk, BidChunk, PeerView, over_charge
+from companion.auction import AwardChunk, BidChunk, PeerView, over_charge, position_off, position_tolerance_m
 from companion.claims import (
     SIGNED_CLAIMS,
     attestation_from_msg,
     attestation_msg,
+    attested_position,
     effective_health,
 )
 from companion.config import SwarmConfig
@@ -123,30 +125,50 @@ class ScmMesh(ScmBase):
         charge (or a charge its FMU did not attest): the bidder is out of the market for good
         (`overbid`), the chunk unused. Without an attested charge (none named, stale, never heard) only the
         tasks it holds are used (its own rule); a charge not heard yet is waited for up to the book's
-        max age. Counted (`rejected_charge`) with an event `bid_refused` saying why."""
+        max age. The position too (companion.auction "Position"): with an attested charge, the attestation must
+        carry a position (else only the tasks it holds: "no_position"), and the bid's must be within
+        `position_tolerance_m` of it (else "position_off": out of the market for good, as an over-charge);
+        the charge is then charged from the attested position. Counted (`rejected_charge`, `rejected_position`)
+        with an event `bid_refused` saying why."""
         if self.charges is None or b.agent not in self.charges.keys or not b.costs:
             return b  # no FMU known for it (coordination-only rigs) or nothing bid
         key = (b.agent, b.epoch, b.chunk)
         if key in self._charge_judged:
             return self._charge_judged[key]
-        soc, why = self.charges.judge(b.agent, b.att_seq, b.att_soc, self._epoch_unix + now)
+        now_unix = self._epoch_unix + now
+        soc, why = self.charges.judge(b.agent, b.att_seq, b.att_soc, now_unix)
         if why == "pending":
             since = self._charge_pending.setdefault(key, now)  # per chunk: a new seq each copy waits no longer
             if now - since <= self.charges.max_age_s:
                 return None  # its re-broadcast comes back once the attestation is here
             why = "unattested"
+        where, place = None, {}
+        if why == "":  # the charge is attested: so must the position be, and the bid's within reach of it
+            att = self.charges.named(b.agent, b.att_seq)
+            where = None if att is None else attested_position(att, self.config.homes.get(b.agent))
+            age = now_unix - att.unix if att is not None else math.nan
+            if where is None:
+                soc, why = None, "no_position"  # as without an attested charge: only what it holds
+            elif position_off(b.pos, where, age):
+                why = "position_off"
+                place = {"off_m": round(math.dist(b.pos, where), 2), "tol_m": round(position_tolerance_m(age), 2)}
         held = self.market.assignment.winners() if self.market.assignment is not None else None
-        over = over_charge(self.market.params, self.mission.tasks, b, soc, 100.0 * self.config.fsm.bat_crit_thr, held)
+        over = over_charge(self.market.params, self.mission.tasks, b, soc, 100.0 * self.config.fsm.bat_crit_thr, held,
+                           where)
         used: BidChunk | None = b
-        if why == "not_attested" or (over and soc is not None):
+        if why in ("not_attested", "position_off") or (over and soc is not None):
             used = None
             self.overbid.add(b.agent)  # the market re-opens without it, as for a lost agent
         elif over:
             used = replace(b, costs=tuple((t, c) for t, c in b.costs if t not in over))
         if used is not b:
-            self.stats.rejected_charge += 1
+            if why == "position_off":
+                self.stats.rejected_position += 1
+            else:
+                self.stats.rejected_charge += 1
             self._emit("bid_refused", peer=b.agent, epoch=b.epoch, chunk=b.chunk, reason=why or "over_charge",
-                       att_seq=b.att_seq, soc=b.att_soc, tasks=list(over), out_of_market=used is None)
+                       att_seq=b.att_seq, soc=b.att_soc, tasks=list(over) if why != "position_off" else
+                       [t for t, _ in b.costs], out_of_market=used is None, pos=[round(v, 2) for v in b.pos], **place)
         if len(self._charge_judged) > 1024:
             self._charge_judged = {k: v for k, v in self._charge_judged.items() if k[1] >= self.market.epoch}
             self._charge_pending = {k: v for k, v in self._charge_pending.items() if k[1] >= self.market.epoch}

@@ -71,7 +71,7 @@ class ScmPort:
                     self.attestation = attestation.Attestation(
                         int(a["Agent"]), int(a["SigmaNav"]), int(a["SigmaProp"]), int(a["SigmaComm"]), int(a["ModeCmd"]),
                         int(a["FailedMotor"]), int(a["SocPct"]), int(a["HealthSeq"]), int(a["TimeS"]), int(a["TimeMs"]),
-                        attestation.from_words(words))
+                        int(v["PosN"]), int(v["PosE"]), attestation.from_words(words))
 
     def _status(self, now: float, v: dict[str, float]) -> None:
         vec = HealthVector(Sigma(int(v["SigmaNav"])), Sigma(int(v["SigmaProp"])), Sigma(int(v["SigmaComm"])))

@@ -351,13 +351,21 @@ class SafetyMonitor:
             self.attestation = attestation.make(
                 self._attest_key, self.agent_id, (int(vec.nav), int(vec.prop), int(vec.comm)), int(sup.mode),
                 rep.failed_motor, attestation.lower_soc(self.signals.soc, self.health.soc_estimate), self._attest_seq,
-                self._epoch_unix + now)
+                self._epoch_unix + now, self._attested_position(now))
         att = self.attestation
         if att is not None and (fresh or repeat):
             words = attestation.sig_words(att.signature)
             self.ep.send_seq(smi.FMU_ATTEST_A, [att.agent, *att.sigmas, att.mode, att.failed_motor, att.soc_pct,
                                                 att.seq, att.time_s, att.time_ms, *words[:8]], now)
-            self.ep.send_seq(smi.FMU_ATTEST_B, [att.seq & 0xFFFF, *words[8:]], now)
+            self.ep.send_seq(smi.FMU_ATTEST_B, [att.seq & 0xFFFF, *words[8:], att.pos_n_cm, att.pos_e_cm], now)
+
+    def _attested_position(self, now: float) -> tuple[float, float] | None:
+        """The navigation solution the FMU fences on (the NAV frame: north, east m of home), if one came within
+        attestation.POS_MAX_AGE_S; else None (the attestation says POS_NOT_AVAILABLE: fail closed)."""
+        s = self.signals
+        if s.nav_t is None or not now - s.nav_t <= attestation.POS_MAX_AGE_S:
+            return None
+        return (s.pos_n, s.pos_e)
 
     # -------------------------------------------------------------------------- events
     def _on_reject(self, reason: str, can_id: int) -> None:

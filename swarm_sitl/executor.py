@@ -46,7 +46,7 @@ Event = dict[str, Any]
 SECURITY_LINK_COUNTERS = ("rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_timestamp",
                           "rejected_malformed")
 SECURITY_SCM_COUNTERS = ("rejected_identity", "rejected_attestation", "attested_overrides", "rejected_inconsistent",
-                         "rejected_charge")
+                         "rejected_charge", "rejected_position")
 SECURITY_KEYS = SECURITY_LINK_COUNTERS + ("rejected_smi_auth", "rejected_aead") + SECURITY_SCM_COUNTERS
 
 

@@ -113,7 +113,7 @@
       <field type="uint8_t[64]" name="id_sig">Ed25519 signature of the sender's own identity key (agent&lt;i&gt;.id-sign.key) over this message with id_sig zero (companion/claims.py): only agent i can make a claim in agent i's name.</field>
     </message>
     <message id="60116" name="SWARM_HEALTH_ATTESTATION">
-      <description>An FMU's signed health vector (swarm_proto/attestation.py), relayed unchanged by its companion: receivers verify it with that agent's FMU public key and use only attested health in J_ij and clearing.</description>
+      <description>An FMU's signed health vector (swarm_proto/attestation.py), relayed unchanged by its companion: receivers verify it with that agent's FMU public key and use only attested health in J_ij and clearing, only an attested charge and position in judging its bids.</description>
       <field type="uint32_t" name="health_seq">FMU attestation sequence number.</field>
       <field type="uint32_t" name="time_s" units="s">FMU time, seconds since 2015-01-01.</field>
       <field type="uint16_t" name="agent">Agent the FMU belongs to.</field>
@@ -124,6 +124,8 @@
       <field type="uint8_t" name="mode">Supervisory action the FMU imposes (fmu_gateway.contracts.Action).</field>
       <field type="uint8_t" name="failed_motor">Failed motor 1..6, 0 = none.</field>
       <field type="uint8_t" name="soc" units="%">Battery state of charge the FMU read.</field>
+      <field type="int32_t" name="pos_n" units="cm">The FMU's navigation solution (the one it fences on), north of the vehicle's home; INT32_MIN = not available. Receivers place it in the mission frame by the agent's home and police the position of its bids against it (companion/auction.py position_off).</field>
+      <field type="int32_t" name="pos_e" units="cm">The FMU's navigation solution, east of the vehicle's home; INT32_MIN = not available.</field>
       <field type="uint8_t[64]" name="signature">Ed25519 signature by the FMU's own key.</field>
     </message>
   </messages>

@@ -82,7 +82,9 @@ def test_a_peers_bid_is_used_only_as_far_as_its_fmu_attested_charge() -> None:
     def chunk(epoch: int, seq: int, soc: int, ids: list[int]) -> BidChunk:
         return BidChunk(epoch, 1, 0, 1, tuple((t, 10.0) for t in ids), (0.0, 0.0), Health(), 0, seq, soc)
 
-    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 90.0, 3, t0))  # type: ignore[union-attr]
+    home = r.config.homes[1]
+    at = (-home[0], -home[1])  # the FMU's NAV (m of its home) where the chunks say it is: the mission's (0, 0)
+    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 90.0, 3, t0, at))  # type: ignore[union-attr]
     ok = chunk(1, 3, 90, tasks)
     assert c._charge_checked(0.1, ok) is ok and c.stats.rejected_charge == 0
     # a charge not heard yet: waited for (None), then without it only what the bidder held is used
@@ -96,10 +98,51 @@ def test_a_peers_bid_is_used_only_as_far_as_its_fmu_attested_charge() -> None:
     assert [t for t, _ in c._charge_checked(1.5, none).costs] == [tasks[0]]  # type: ignore[union-attr]
     assert c.overbid == set()
     # over its attested charge: out of the market for good
-    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 27.0, 5, t0 + 1.5))  # type: ignore[union-attr]
+    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 27.0, 5, t0 + 1.5, at))  # type: ignore[union-attr]
     assert c._charge_checked(1.6, chunk(4, 5, 27, [far])) is None
     assert c.overbid == {1} and c.out_of_market(1) and c.stats.rejected_charge == 3
     refused = [e for e in r.events if e["event"] == "bid_refused" and e["agent"] == 0]
     assert [e["reason"] for e in refused] == ["unattested", "none", "over_charge"]
     assert refused[-1]["out_of_market"] and refused[-1]["tasks"] == [far] and refused[-1]["soc"] == 27
     assert c.security()["rejected_charge"] == 3
+
+
+def test_a_peers_bid_is_used_only_from_where_its_fmu_attested_it_was() -> None:
+    """ScmMesh._charge_checked on the position: an attestation without one counts as no attested charge (only
+    the held tasks, not out of the market); a bid within position_tolerance_m of the attested position (the
+    FMU's NAV from the agent's home) is used; one farther is refused and puts the bidder out for good
+    (`rejected_position`, not `rejected_charge`), and the event says how far off it was."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from companion.auction import POS_NAV_ERR_M, POS_SPEED_MS, Assignment, BidChunk
+    from companion.health import Health
+    from companion.scm import SwarmCoordinator
+    from swarm_proto import attestation
+
+    r = Rig(2, seed=8)
+    fmu = Ed25519PrivateKey.from_private_bytes(bytes([9]) * 32)
+    t0 = 1.8e9
+    c = SwarmCoordinator(0, r.config, r.coords[0].mesh, fmu_keys={1: fmu.public_key()}, epoch_unix=t0,
+                         on_event=r.events.append)
+    tasks = sorted(c.mission.tasks)
+    home = r.config.homes[1]
+    c.market.assignment = Assignment(1, {1: (tasks[0],)}, frozenset({0, 1}), 1)
+
+    def chunk(epoch: int, seq: int, pos: tuple[float, float]) -> BidChunk:
+        return BidChunk(epoch, 1, 0, 1, tuple((t, 10.0) for t in tasks), pos, Health(), 0, seq, 90)
+
+    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 90.0, 3, t0))  # type: ignore[union-attr]
+    used = c._charge_checked(0.1, chunk(2, 3, home))  # no position attested: only what it held
+    assert used is not None and [t for t, _ in used.costs] == [tasks[0]] and c.overbid == set()
+    c.charges.offer(attestation.make(fmu, 1, (0, 0, 0), 0, 0, 90.0, 4, t0 + 0.5, (2.0, 0.0)))  # type: ignore[union-attr]
+    # 0.5 s after the attestation: within 15 m/s x 0.5 s + 3 m of it
+    near = chunk(3, 4, (home[0] + 2.0 + 0.9 * (POS_SPEED_MS * 0.5 + POS_NAV_ERR_M), home[1]))
+    assert c._charge_checked(1.0, near) is near and c.stats.rejected_position == 0
+    off = chunk(4, 4, (home[0] + 2.0 + 1.1 * (POS_SPEED_MS * 0.5 + POS_NAV_ERR_M), home[1]))
+    assert c._charge_checked(1.0, off) is None
+    assert c.overbid == {1} and c.out_of_market(1) and c.stats.rejected_position == 1
+    assert c.stats.rejected_charge == 1 and c.security()["rejected_position"] == 1  # the first, held-only one
+    refused = [e for e in r.events if e["event"] == "bid_refused" and e["agent"] == 0]
+    assert [e["reason"] for e in refused] == ["no_position", "position_off"]
+    assert refused[-1]["out_of_market"] and refused[-1]["tol_m"] == POS_SPEED_MS * 0.5 + POS_NAV_ERR_M
+    assert refused[-1]["off_m"] > refused[-1]["tol_m"] and refused[-1]["tasks"] == tasks
