@@ -62,6 +62,7 @@ from swarm_sitl.sensor_feed import SensorFeed, Truth, agent_odcas
 from swarm_sitl.supervisor import ProcSpec, Supervisor, python_module
 
 PORT_OFFSET_ENV = "SWARM_SITL_PORT_OFFSET"  # shifts EVERY port (also 14550/14540+i): runs beside a live swarm
+EPHEMERAL_RANGE_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
 READY_TIMEOUT_S = 90.0  # how long the start barrier waits for every process to finish setting up
 ROUTE_BIND_TIMEOUT_S = 5.0  # then how long for the hub to confirm every vehicle's radio (swarm_sitl.hub_routes)
 GCS_PORT, API_PORT_BASE = 14550, 14540  # PX4 SITL conventions
@@ -134,14 +135,35 @@ class Ports:
         return f"udpmc://[{DEFAULT_GROUP}]:{self.smi(i)}"
 
 
+def ephemeral_ports() -> tuple[int, int]:
+    """The ports the kernel hands a socket bound to port 0 or sending unbound (Linux's setting; IANA's range
+    where it cannot be read)."""
+    try:
+        lo, hi = (int(x) for x in EPHEMERAL_RANGE_FILE.read_text().split())
+    except (OSError, ValueError):
+        return 49152, 65535
+    return lo, hi
+
+
+def max_port_offset() -> int:
+    """The largest offset whose every port (14540+N .. 15599+N) lies below the ephemeral range. Above it the
+    OS may hand one of the run's fixed ports, e.g. the API link's 14540+i, which the vehicle streams to whether
+    or not a client is bound there, to any socket as its source port (the run's own udpout links too): that
+    socket then takes the stream (a signed link counted a vehicle's whole API stream as rejected_unsigned)."""
+    return ephemeral_ports()[0] - 1 - (INTERNAL_BASE + PORTS_PER_AGENT * MAX_AGENTS - 1)
+
+
 def ports_from_env() -> Ports:
     raw = os.environ.get(PORT_OFFSET_ENV, "0")
     try:
         off = int(raw)
     except ValueError:
         raise ValueError(f"${PORT_OFFSET_ENV}={raw!r}: expected an integer port offset") from None
-    if not 0 <= off <= 40000:
-        raise ValueError(f"${PORT_OFFSET_ENV}={off}: expected 0..40000")
+    top = max_port_offset()
+    if not 0 <= off <= top:
+        lo, hi = ephemeral_ports()
+        raise ValueError(f"${PORT_OFFSET_ENV}={off}: expected 0..{top} (ports from {lo} to {hi} are the kernel's "
+                         "ephemeral range, which it hands any socket as its source port mid-run)")
     return Ports(off)
 
 
@@ -809,7 +831,10 @@ def run_main(args: argparse.Namespace) -> int:
     if not 0.05 <= args.speed <= 20:
         raise UserError(f"--speed {args.speed}: expected 0.05..20")
     key_loader(args.keys, sc.agents.count)  # generates missing keys in --keys (0600)
-    ports = ports_from_env()
+    try:
+        ports = ports_from_env()
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     folder = RunFolder.create(args.out, sc.name)
     folder.save_scenario(sc)
     try:

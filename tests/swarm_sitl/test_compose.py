@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
+from rt_ports import claim_port_offset
 
 from swarm_sitl.cli import main as cli_main
 from swarm_sitl.compose import RUNS_MOUNT, SCENARIO_FILE, api_port, plan_compose, render_compose
@@ -353,7 +354,7 @@ def test_world_command_publishes_its_session_and_keeps_a_valid_run_folder_on_sig
     p = subprocess.Popen([sys.executable, "-m", "swarm_sitl", "node", "world", "--scenario", "conops-motor-fault",
                           "--runs", str(runs), "--gcs-listen", "127.0.0.1:0", "--bind-host", "127.0.0.1",
                           "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         env={**os.environ, "SWARM_SITL_PORT_OFFSET": "23170"})  # fmt: skip
+                         env={**os.environ, "SWARM_SITL_PORT_OFFSET": str(claim_port_offset())})  # fmt: skip
     try:
         deadline = time.monotonic() + 60.0
         while not (runs / SESSION).exists() and time.monotonic() < deadline and p.poll() is None:
@@ -418,7 +419,7 @@ def test_a_node_stopped_from_outside_makes_the_world_stop_every_other_node(
     from swarm_sitl.node import SignalWatch, request_stop
     from swarm_sitl.runfolder import RunFolder
 
-    monkeypatch.setenv("SWARM_SITL_PORT_OFFSET", "23270")
+    monkeypatch.setenv("SWARM_SITL_PORT_OFFSET", str(claim_port_offset()))
     sc = with_agents(load_scenario("conops-motor-fault"), 2)
     folder = RunFolder.create(None, sc.name, root=tmp_path)
     world = ComposeWorld(sc, folder, tmp_path, ("127.0.0.1", 0), bind_host="127.0.0.1")

@@ -10,6 +10,7 @@ import socket
 from pathlib import Path
 
 import pytest
+from rt_ports import claim_port_offset
 
 from companion.sensor_wire import SensorPort
 from swarm_sitl.compose import WORLD_SERVICE, component_command, render_compose, sensor_targets, world_command
@@ -78,9 +79,9 @@ def test_the_world_feeds_each_resolved_companion_from_its_feed_port_and_skips_on
     """Both sensors of odcas-head-on on loopback (the world bound on 127.0.0.1): A's companion port, pinned to
     the feed's address by name (localhost, resolved as the companion does), takes the world's scans; B's name
     does not resolve, so B's sensor is not run and the world says why."""
-    monkeypatch.setenv("SWARM_SITL_PORT_OFFSET", "23370")
+    ports = Ports(claim_port_offset())
+    monkeypatch.setenv("SWARM_SITL_PORT_OFFSET", str(ports.offset))
     sc = load_scenario("odcas-head-on")
-    ports = Ports(23370)
     rx = SensorPort(0, "127.0.0.1", only_from=(socket.gethostbyname("localhost"), ports.feed))
     runs = tmp_path / "runs"
     folder = RunFolder.create(None, sc.name, root=runs)

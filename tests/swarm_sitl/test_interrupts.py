@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from rt_ports import claim_port_offset
 
 from swarm_sitl.runfolder import read_events, read_summary, validate_summary
 from swarm_sitl.scenario import parse_scenario
@@ -238,7 +239,7 @@ def test_a_bad_key_is_refused_before_a_run_folder_exists(tmp_path: Path) -> None
 # ------------------------------------------------------------------------------ real time
 @pytest.mark.slow
 def test_sigterm_during_a_real_time_run_says_incomplete(tmp_path: Path) -> None:
-    off = 21000 + 100 * (os.getpid() % 80)
+    off = claim_port_offset()
     (tmp_path / "one.toml").write_text(ONE_AGENT)
     proc = subprocess.Popen([sys.executable, "-m", "swarm_sitl", "run", "--scenario", "one.toml", "--vehicles-only",
                              "--no-dashboard", "--out", "run", "--keys", "k", "--duration", "120"],

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from rt_ports import claim_port_offset
 
 from sitl_core.keys import generate_keys
 from swarm_sitl.compose import component_command
@@ -167,7 +168,6 @@ def test_the_companion_node_plays_its_own_agents_rogue_setpoints_to_its_gateway_
     """swarm_sitl.node_faults.CompanionNodeFaults: B's scm_rogue_setpoint from B's companion node, signed with
     B's link-scm key on the rogue's own stream, at 10 Hz for its 1 s (10 ticks), to B's gateway SCM port
     (a verifying endpoint with the gateway's key); the vehicle node leaves it alone."""
-    import os
     import time
 
     from sitl_core import keys as keystore
@@ -183,7 +183,7 @@ def test_the_companion_node_plays_its_own_agents_rogue_setpoints_to_its_gateway_
                         "duration_s = 1.0\n")  # fmt: skip
     assert not VehicleNodeFaults.wanted(sc, 1) and CompanionNodeFaults.wanted(sc, 1)
     generate_keys(tmp_path / "keys", 2)
-    ports = Ports(20000 + 100 * (os.getpid() % 80) + 90)
+    ports = Ports(claim_port_offset())
     gw = UdpLink(f"udpin://127.0.0.1:{ports.gw_scm(1)}")
     gw_ep = MavEndpoint(gw, 2, 1, key=keystore.load(tmp_path / "keys", "link-scm", 1), clock=time.time)
     run = tmp_path / "run"

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from custody_python import run_as
 from procs import stop
+from rt_ports import claim_port_offset
 
 from sitl_core.custody import part_files, part_uid
 from sitl_core.keys import generate_keys
@@ -183,7 +184,7 @@ def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python
         (base / "one.toml").write_text(scenario_to_toml(sc))
         generate_keys(base / "secrets", 1)
         (base / "secrets").chmod(0o700)
-        off = 20000 + 100 * (os.getpid() % 80) + 61
+        off = claim_port_offset()
         gcs = 20000 + 100 * (os.getpid() % 80) + 62
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         world = [python_for_parts, "-m", "swarm_sitl", "node", "world", "--scenario", str(base / "one.toml"), "--runs",

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -17,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import stop
+from rt_ports import claim_port_offset
 
 from sitl_core.custody import plan
 from swarm_sitl.proximity import ProximitySensor
@@ -94,10 +95,6 @@ def test_the_launchers_sensor_is_lockstep_s_sensor_and_each_scan_reaches_the_com
 
 
 # ------------------------------------------------------------------------------ slow: real processes
-def _offset() -> int:
-    return 20000 + 100 * (os.getpid() % 80) + 30  # test_realtime takes +0, +50, +70, +80
-
-
 def _events(path: Path) -> list[dict]:
     try:
         return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
@@ -108,7 +105,7 @@ def _events(path: Path) -> list[dict]:
 @pytest.mark.slow
 def test_head_on_in_real_time_with_the_reactive_layer_alone_keeps_d_min_and_refuses_garbage(tmp_path: Path) -> None:
     scenario = _reactive_only(tmp_path)
-    off = _offset()
+    off = claim_port_offset()
     env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(off), PYTHONUNBUFFERED="1")
     out = open(tmp_path / "launcher.out", "wb")  # noqa: SIM115 - the child owns it
     folder = tmp_path / "run"
@@ -127,13 +124,7 @@ def test_head_on_in_real_time_with_the_reactive_layer_alone_keeps_d_min_and_refu
                 s.sendto(g, ("127.0.0.1", Ports(off).sensor(0)))
         rc = proc.wait(200)
     finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                os.kill(proc.pid, signal.SIGKILL)
-                proc.wait()
+        stop(proc, 20.0, group=True)
         out.close()
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     od = read_summary(folder)["odcas"]

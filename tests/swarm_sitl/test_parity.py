@@ -4,20 +4,21 @@ timing, within the real-time jitter for the fault latencies, and the security co
 loss of the interface-local multicast SMI. `EXEMPT` says which fields are not compared and why.
 
 The real-time run is `swarm-sitl run` at speed 1 in its own session (stopped by its pid whatever
-happens), every port shifted by $SWARM_SITL_PORT_OFFSET.
+happens), every port shifted by $SWARM_SITL_PORT_OFFSET (a slot of its own: tests/rt_ports.py).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
+from procs import stop
+from rt_ports import claim_port_offset
 
 from swarm_sitl.runfolder import read_summary
 from swarm_sitl.runner import run_lockstep
@@ -137,14 +138,14 @@ def test_compare_holds_a_summary_to_itself_and_names_each_disagreement() -> None
                                  "security.rejected_smi_auth: 98 vs 40"]
 
 
-def _both(tmp_path: Path, text: str, offset: int) -> tuple[dict[str, Any], dict[str, Any]]:
+def _both(tmp_path: Path, text: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """The lockstep and the real-time (speed 1) summaries of scenario `text`."""
     path = tmp_path / "parity.toml"
     path.write_text(text)
     keys = tmp_path / "keys"
     ls = run_lockstep(load_scenario(path), tmp_path / "lockstep", keys_dir=keys, report=False, capture=False,
                       workers=1)
-    env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(offset + 100 * (os.getpid() % 40)), PYTHONUNBUFFERED="1")
+    env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(claim_port_offset()), PYTHONUNBUFFERED="1")
     with open(tmp_path / "launcher.out", "wb") as out:
         proc = subprocess.Popen([sys.executable, "-m", "swarm_sitl", "run", "--no-dashboard", "--scenario", str(path),
                                  "--speed", "1", "--out", str(tmp_path / "realtime"), "--keys", str(keys)],
@@ -152,13 +153,7 @@ def _both(tmp_path: Path, text: str, offset: int) -> tuple[dict[str, Any], dict[
         try:
             rc = proc.wait(180)
         finally:
-            if proc.poll() is None:
-                os.kill(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    os.kill(proc.pid, signal.SIGKILL)
-                    proc.wait()
+            stop(proc, 20.0, group=True)  # its children too, if it will not end
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     return ls, read_summary(tmp_path / "realtime")
 
@@ -169,7 +164,7 @@ def _events(folder: Path) -> list[dict[str, Any]]:
 
 @pytest.mark.slow
 def test_lockstep_and_real_time_at_speed_1_give_the_same_summary(tmp_path: Path) -> None:
-    ls, rt = _both(tmp_path, SCENARIO, 31000)
+    ls, rt = _both(tmp_path, SCENARIO)
     assert rt["mode"] == "realtime" and ls["mode"] == "lockstep"
     # The attack and the fault really happened in both (not two empty summaries agreeing).
     assert ls["security"]["rejected_smi_auth"] > 50 and ls["faults"][1]["detected_s"] is not None
@@ -188,7 +183,7 @@ def test_the_lying_companion_in_lockstep_and_in_real_time(tmp_path: Path) -> Non
     its claims in B's name (bad_identity), take C for what its FMU attests once
     the last NOMINAL attestation expires after the motor fault, C's own SCM never reports the fault, the lie
     sends its 140 ticks, and the summaries agree (security counters included) as the scenario above."""
-    ls, rt = _both(tmp_path, LYING, 33000)
+    ls, rt = _both(tmp_path, LYING)
     for mode, folder in (("lockstep", tmp_path / "lockstep"), ("realtime", tmp_path / "realtime")):
         ev = _events(folder)
         world = [(e["agent"], e["event"]) for e in ev if e["source"] == "world" and e.get("kind") == "lying_companion"]

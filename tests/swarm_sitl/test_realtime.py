@@ -21,6 +21,7 @@ from typing import Any
 
 import pytest
 from procs import stop
+from rt_ports import claim_port_offset
 
 from sitl_core.clock import START_ENV, START_FILE_ENV, Pacer
 from swarm_sitl.realtime import (
@@ -192,10 +193,6 @@ def test_start_barrier_waits_for_the_launchers_epoch_after_the_process_says_read
 
 
 # ------------------------------------------------------------------------------ slow: real processes
-def _offset() -> int:
-    return 20000 + 100 * (os.getpid() % 80)  # < 65535 for every port; differs between concurrent runs
-
-
 def _launch(tmp_path: Path, offset: int, *args: str) -> subprocess.Popen[bytes]:
     env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(offset), PYTHONUNBUFFERED="1")
     out = open(tmp_path / "launcher.out", "wb")  # noqa: SIM115 - the child owns it
@@ -282,7 +279,7 @@ def _send_unsigned_setpoints(port: int, n: int = 5) -> None:
 
 @pytest.mark.slow
 def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_path: Path) -> None:
-    off = _offset()
+    off = claim_port_offset()
     ports = Ports(off)
     gcs = GcsListener(ports.gcs, time.monotonic() + 60)
     gcs.start()
@@ -358,7 +355,7 @@ def _link_hb_ages(capture: Path) -> list[float]:
 
 @pytest.mark.slow
 def test_sigint_mid_run_stops_every_process_and_still_writes_the_run_folder(tmp_path: Path) -> None:
-    off = _offset() + 50
+    off = claim_port_offset()
     proc = _launch(tmp_path, off, "--agents", "2", "--duration", "300", "--speed", "1")
     folder = tmp_path / "run"
     try:
@@ -407,7 +404,7 @@ def test_mesh_loss_in_real_time_cuts_the_agent_off_the_hub_and_its_end_restores_
     scenario = tmp_path / "mesh-loss.toml"
     base = scenario_to_toml(with_agents(load_scenario("conops-motor-fault"), 2)).split("[[faults]]")[0]
     scenario.write_text(base.replace('name = "conops-motor-fault"', 'name = "rt-mesh-loss"') + MESH_LOSS)
-    off = _offset() + 70
+    off = claim_port_offset()
     proc = _launch(tmp_path, off, "--scenario", str(scenario), "--duration", "30", "--speed", "1")
     try:
         rc = proc.wait(200)
@@ -490,7 +487,7 @@ def test_lying_position_in_real_time_is_what_the_peers_receive_from_the_companio
     text = text.replace("duration_s = 60.0", "duration_s = 24.0", 1).replace("duration_s = 55.0", "duration_s = 10.0")
     scenario = tmp_path / "rt-lying-position.toml"
     scenario.write_text(text.replace('name = "odcas-lying-peer"', 'name = "rt-lying-position"'))
-    off = _offset() + 80
+    off = claim_port_offset()
     tap = _AirTap(tmp_path / "keys", Ports(off).hub, time.monotonic() + 200)
     tap.start()
     proc = _launch(tmp_path, off, "--scenario", str(scenario), "--speed", "1")
@@ -536,7 +533,7 @@ def test_a_restarted_process_is_a_process_restart_event_not_a_key_error(tmp_path
     sc = load_scenario("conops-motor-fault")
     folder = RunFolder.create(tmp_path / "run", sc.name)
     lines: list[str] = []
-    run = RealtimeRun(sc, folder, tmp_path / "keys", Ports(_offset() + 77), 1.0, log=lines.append)
+    run = RealtimeRun(sc, folder, tmp_path / "keys", Ports(claim_port_offset()), 1.0, log=lines.append)
     try:
         p = run.sup.start(ProcSpec("A.companion", [sys.executable, "-c", "raise SystemExit(5)"],
                                    folder.path / "logs" / "A.companion.log", restart=True))

@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 from custody_python import run_as
 from procs import stop
+from rt_ports import claim_port_offset
 
 from sitl_core.custody import HUB, part_files, part_uid
 from swarm_sitl.runfolder import read_summary, validate_summary
@@ -26,11 +27,11 @@ MODULE_PART = {"sim_bridge": "vehicle", "fmu_gateway": "fmu", "companion": "comp
 
 
 def _offset() -> int:
-    return 21000 + 100 * (os.getpid() % 80)
+    return claim_port_offset()
 
 
 def _launch(python: str, tmp_path: Path, *args: str) -> subprocess.Popen[bytes]:
-    env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(_offset() + 30), PYTHONUNBUFFERED="1")
+    env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(_offset()), PYTHONUNBUFFERED="1")
     out = open(tmp_path / "launcher.out", "wb")  # noqa: SIM115 - the child owns it
     cmd = [python, "-m", "swarm_sitl", "run", "--no-dashboard", "--agents", str(AGENTS), "--out",
            str(tmp_path / "run"), "--keys", str(tmp_path / "keys"), *args]

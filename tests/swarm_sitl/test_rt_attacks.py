@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from procs import stop
 from pymavlink.dialects.v20 import common as M
+from rt_ports import claim_port_offset
 
 from companion.config import SwarmConfig
 from companion.dialect import load_dialect
@@ -35,7 +36,7 @@ from swarm_sitl.attack_frames import FAR_M
 from swarm_sitl.rt_attacks import ROGUE_LINK_ID, RtAttacker
 from swarm_sitl.runfolder import read_summary, validate_summary
 from swarm_sitl.scenario import FaultSpec, load_scenario
-from tests.swarm_sitl.test_realtime import _launch, _offset
+from tests.swarm_sitl.test_realtime import _launch
 
 D = load_dialect()
 CFG = SwarmConfig.from_scenario(load_scenario("mesh-attacks"))
@@ -461,7 +462,7 @@ def _scenario(tmp_path: Path) -> Path:
 
 @pytest.mark.slow
 def test_run_with_every_attack_counts_rejections_and_changes_nothing(tmp_path: Path) -> None:
-    off = _offset() + 30
+    off = claim_port_offset()
     proc = _launch(tmp_path, off, "--scenario", str(_scenario(tmp_path)), "--duration", "29", "--speed", "1")
     try:
         rc = proc.wait(120)
