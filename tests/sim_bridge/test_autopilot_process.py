@@ -54,6 +54,12 @@ def ack_for(ep: MavEndpoint, command: int, timeout_s: float = 3.0, seen: list[An
     return found[0] if found else None
 
 
+def attitude_hz(msgs: list[Any]) -> float:
+    """How often ATTITUDE came, per second of the vehicle's time_boot_ms (not of the wall clock)."""
+    t = [m.time_boot_ms for m in msgs if m.get_type() == "ATTITUDE"]
+    return (len(t) - 1) / max((t[-1] - t[0]) / 1000.0, 1e-9)
+
+
 def command_answered(ep: MavEndpoint, command: int, param1: float = 0.0, tries: int = 5, target: int = 1,
                      seen: list[Any] | None = None) -> Any:
     """Send COMMAND_LONG `command` as a GCS does, re-sending (confirmation 1, 2, ...) until its ACK comes back:
@@ -83,10 +89,16 @@ def test_signed_gcs_link_unsigned_api_link_and_fmu_profile(tmp_path: Path) -> No
             "--tlog", str(tlog), "--speed", "2"]
     with VehicleProcess(args) as vp:
         assert "(signed)" in vp.ready_line
-        fmu_peer.send(fmu_peer.mav.heartbeat_encode(18, 8, 0, 0, 0, 3))  # the vehicle learns where the FMU is
-        gcs_msgs = collect(gcs, 2.0)
-        collect(api, 0.1)  # fills the API endpoint's counters
-        fmu_msgs = fmu_peer.recv()
+        fmu_msgs: list[Any] = []
+
+        def fmu_heard(n: int) -> bool:  # as an FMU does, it keeps sending heartbeats: the vehicle learns it from them
+            fmu_peer.send(fmu_peer.mav.heartbeat_encode(18, 8, 0, 0, 0, 3))
+            fmu_msgs.extend(fmu_peer.recv())
+            return sum(m.get_type() == "ATTITUDE" for m in fmu_msgs) >= n
+
+        gcs_msgs: list[Any] = []
+        assert wait_until(lambda: (gcs_msgs.extend(gcs.recv()), gcs.counters.received)[1] > 50, 20.0)
+        assert wait_until(lambda: (api.recv(), api.counters.accepted_unsigned)[1] > 50, 20.0)
         # GCS link: every frame signed, and they pass our signature check
         assert gcs_msgs and gcs.counters.rejected_bad_signature == 0
         assert gcs.counters.accepted_signed == gcs.counters.received > 50
@@ -99,12 +111,9 @@ def test_signed_gcs_link_unsigned_api_link_and_fmu_profile(tmp_path: Path) -> No
         assert command_answered(gcs, M.MAV_CMD_REQUEST_MESSAGE, 148).result == M.MAV_RESULT_ACCEPTED
         # the API link takes unsigned commands
         assert command_answered(api, 31999).result == M.MAV_RESULT_UNSUPPORTED
-        # FMU link: low rate (ATTITUDE 10 Hz vs 50 Hz on the GCS link)
-        time.sleep(1.0)
-        fmu_msgs += fmu_peer.recv()
-        att_fmu = sum(m.get_type() == "ATTITUDE" for m in fmu_msgs)
-        att_gcs = sum(m.get_type() == "ATTITUDE" for m in gcs_msgs)
-        assert 0 < att_fmu < att_gcs / 2
+        # FMU link: low rate (ATTITUDE 10 Hz vs 50 Hz on the GCS link), in the vehicle's own (simulated) time
+        assert wait_until(lambda: fmu_heard(10), 20.0, 0.2)
+        assert 0 < attitude_hz(fmu_msgs) < attitude_hz(gcs_msgs) / 2
     assert vp.proc.returncode == 0 and "stopped" in vp.stdout
     log: Any = mavutil.mavlink_connection(str(tlog))
     types = set()

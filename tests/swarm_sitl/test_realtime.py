@@ -150,21 +150,34 @@ def test_the_liars_companion_process_gets_its_lie_control_file_and_no_hub_key(sc
 def test_shared_start_epoch_holds_time_at_zero_until_the_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
     start = time.time() + 0.4
     monkeypatch.setenv(START_ENV, f"{start:.6f}")
+    mapping = time.time()
     p = Pacer(100.0, speed=2.0)
+    mapped = time.time() - mapping  # the Pacer read both clocks in this span
     assert p.now == 0.0 and p.epoch_unix == pytest.approx(start)
     p.wait()  # the barrier: the first tick comes after the epoch
     assert time.time() >= start
-    _assert_now_is_speed_times_wall_since(p, start)
+    _assert_now_is_speed_times_wall_since(p, start, mapped)
 
 
-def _assert_now_is_speed_times_wall_since(p: Pacer, epoch: float) -> None:
-    """`now` = speed x (wall - epoch), bracketed by wall readings on either side (no bound on how late the
-    tick came: a loaded machine only widens the bracket). Slack: the Pacer maps Unix to monotonic time with two reads."""
+def _assert_now_is_speed_times_wall_since(p: Pacer, epoch: float, mapped_within_s: float) -> None:
+    """`now` = speed x (wall - epoch). Its origin: bracketed by wall readings on either side, give or take how
+    long the Pacer took to map Unix onto monotonic time (two reads, somewhere in `mapped_within_s` of wall
+    time: a loaded machine that preempts it there widens that span, and the bound with it). Its rate: exactly
+    speed x the monotonic time between two readings, each bracketed by monotonic readings (the Pacer's clock)."""
     before = time.time()
     now = p.now
     after = time.time()
     assert now > 0.0
-    assert p.speed * (before - epoch) - 0.05 <= now <= p.speed * (after - epoch) + 0.05
+    slack = p.speed * mapped_within_s
+    assert p.speed * (before - epoch) - slack <= now <= p.speed * (after - epoch) + slack
+    m0 = time.monotonic()
+    n0 = p.now
+    m1 = time.monotonic()
+    time.sleep(0.05)
+    m2 = time.monotonic()
+    n1 = p.now
+    m3 = time.monotonic()
+    assert p.speed * (m2 - m1) - 1e-9 <= n1 - n0 <= p.speed * (m3 - m0) + 1e-9
 
 
 def test_start_barrier_waits_for_the_launchers_epoch_after_the_process_says_ready(
@@ -175,21 +188,24 @@ def test_start_barrier_waits_for_the_launchers_epoch_after_the_process_says_read
     p = Pacer(100.0)
     assert p.now == 0.0
     epoch: list[float] = []
+    written: list[float] = []
 
     def launcher() -> None:  # sees the ready marker, then announces the epoch
         while not list(tmp_path.glob("start_epoch.ready.*")):
             time.sleep(0.01)
         time.sleep(0.2)
         epoch.append(time.time() + 0.1)
+        written.append(time.time())  # the Pacer maps its clocks after it reads the file, so after this
         start_file.write_text(f"{epoch[0]:.6f}")
 
     th = threading.Thread(target=launcher)
     th.start()
     p.wait()
+    passed = time.time()
     th.join()
-    assert time.time() >= epoch[0] and p.epoch_unix == pytest.approx(epoch[0])
+    assert passed >= epoch[0] and p.epoch_unix == pytest.approx(epoch[0])
     assert (tmp_path / f"start_epoch.ready.{os.getpid()}").exists()
-    _assert_now_is_speed_times_wall_since(p, epoch[0])
+    _assert_now_is_speed_times_wall_since(p, epoch[0], passed - written[0])
 
 
 # ------------------------------------------------------------------------------ slow: real processes
