@@ -341,6 +341,18 @@ class Custody:
                 "processes": {n: {"uid": d.uid, "files": list(d.holder.files)} for n, d in self.dirs.items()}}
 
 
+def seal(path: Path) -> None:
+    """uid mode: no part may write what the launcher writes, whatever umask it was started with: this
+    process's umask gains 022 (the files it makes from now on) and `path` and everything under it that
+    is the launcher's loses group and other write (what it made before)."""
+    os.umask(os.umask(0o022) | 0o022)
+    for p in (path, *path.rglob("*")):
+        with contextlib.suppress(OSError):
+            st = p.lstat()
+            if not stat.S_ISLNK(st.st_mode) and st.st_uid == os.geteuid() and st.st_mode & 0o022:
+                os.chmod(p, stat.S_IMODE(st.st_mode) & ~0o022)
+
+
 def _materialise(source: Path, d: PartDir) -> None:
     d.path.mkdir(mode=0o700)
     d.keys.mkdir(mode=0o700)

@@ -48,12 +48,14 @@ mesh peers.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
 import socket
 import stat
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -69,6 +71,7 @@ from swarm_sitl.realtime import (
     finish,
     launcher_record,
     log_figures,
+    part_folder,
     ports_from_env,
 )
 from swarm_sitl.runfolder import RunFolder
@@ -99,9 +102,18 @@ def _targets(text: str) -> list[tuple[str, int]]:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    """Whole or not at all, 0644; the temporary file made new (O_EXCL), never opened through a link a part
+    put in its own folder (the stack: logs/<name>/, swarm_sitl.realtime.part_folder)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            os.fchmod(f.fileno(), 0o644)
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 # ---------------------------------------------------------------------------- the node's side
@@ -173,12 +185,12 @@ class ComposeWorld(RealtimeRun):
         except (OSError, ValueError):
             pass
 
-    def _logs(self) -> Path:
-        return self.folder.path / "logs"
+    def _logs(self, name: str) -> Path:
+        return part_folder(self.folder.path, "logs", name)
 
     def _arrived(self, name: str) -> bool:
         """Ready at the barrier, or already ended (it will not come)."""
-        logs = self._logs()
+        logs = self._logs(name)
         return any(logs.glob(f"start.{name}.ready.*")) or (logs / f"{name}.exit.json").exists()
 
     def start(self) -> None:
@@ -195,7 +207,7 @@ class ComposeWorld(RealtimeRun):
             self.log(f"start barrier: {', '.join(waiting)} not ready after {time.monotonic() - t0:.0f} s; starting without")
         self.epoch_unix = time.time() + 0.2
         for n in self.names:
-            _atomic_write(self._logs() / f"start.{n}", f"{self.epoch_unix:.6f}")
+            _atomic_write(self._logs(n) / f"start.{n}", f"{self.epoch_unix:.6f}")
         self.started = True
         self.log(f"{len(self.names) - len(waiting)} of {len(self.names)} processes ready in "
                  f"{time.monotonic() - t0:.1f} s; simulated time 0 now (run folder {self.folder.path})")
@@ -231,13 +243,19 @@ class ComposeWorld(RealtimeRun):
         """A node stopped from outside (down stops containers one after another): stop every other node
         now, through its control file, rather than let the FMUs outlive their companions (an SCM-lost
         HOLD) and the vehicles their FMUs (a LAND) while compose works through the list."""
-        stop = self.folder.path / "control" / "stop"
-        if self.stop_requested or not stop.exists():
+        control = self.folder.path / "control"
+        if self.stop_requested:
             return
-        who = stop.read_text(encoding="utf-8", errors="replace").strip()
+        asked = [n for n in self.names if (control / n).is_dir() and (control / n / "stop").exists()]
+        if asked:  # in its own folder (the stack, part_folder): who asked is the folder's, not what it says
+            who = ", ".join(asked)
+        elif (control / "stop").exists():
+            who = (control / "stop").read_text(encoding="utf-8", errors="replace").strip()
+        else:
+            return
         for n in self.names:
-            if n not in self.killed and not (self._logs() / f"{n}.exit.json").exists():
-                _atomic_write(self.folder.path / "control" / n, "SIGTERM")
+            if n not in self.killed and not (self._logs(n) / f"{n}.exit.json").exists():
+                _atomic_write(part_folder(self.folder.path, "control", n) / n, "SIGTERM")
         self.end_reason = f"SIGTERM to {who} (docker-compose down or stop)"
         self.stop_requested = True
 
@@ -248,7 +266,7 @@ class ComposeWorld(RealtimeRun):
         while missing and time.monotonic() < deadline:
             self.relay.poll(0.1)
             self.refresh()
-            missing = [n for n in missing if not (self._logs() / f"{n}.exit.json").exists()]
+            missing = [n for n in missing if not (self._logs(n) / f"{n}.exit.json").exists()]
         return missing
 
     def _remember(self, e: dict[str, Any]) -> None:
@@ -258,19 +276,19 @@ class ComposeWorld(RealtimeRun):
 
     # ------------------------------------------------------------------ outputs
     def process_logs(self) -> dict[str, Path]:
-        return {n: self._logs() / f"{n}.log" for n in self.names}
+        return {n: self._logs(n) / f"{n}.log" for n in self.names}
 
     def process_report(self, wall_s: float) -> list[dict[str, Any]]:
         out = []
         for n in self.names:
             try:
-                ended = json.loads((self._logs() / f"{n}.exit.json").read_text(encoding="utf-8"))
+                ended = json.loads((self._logs(n) / f"{n}.exit.json").read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 ended = {"exit_code": None}
             cpu = float(ended.get("cpu_s") or 0.0)
             out.append({"process": n, "pid": ended.get("pid"), "host": ended.get("host"), "exit_code": ended.get("exit_code"),
                         "killed_by_fault": n in self.killed, "cpu_s": round(cpu, 2),
-                        "cpu_pct": round(100 * cpu / max(wall_s, 1e-9), 1), **log_figures(self._logs() / f"{n}.log")})  # fmt: skip
+                        "cpu_pct": round(100 * cpu / max(wall_s, 1e-9), 1), **log_figures(self._logs(n) / f"{n}.log")})  # fmt: skip
         return [*out, launcher_record(wall_s, "world")]
 
 

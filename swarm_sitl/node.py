@@ -52,11 +52,11 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from sitl_core.clock import START_FILE_ENV
-from sitl_core.custody import Custody, Holder, part_files
+from sitl_core.custody import Custody, Holder, part_files, seal
 from sitl_core.keys import key_name
 from swarm_proto.errors import UserError
 from swarm_sitl.companion_lie import COMPANION_LIES
-from swarm_sitl.realtime import PROBE, EventTail, Ports, _fence_arg, lie_control
+from swarm_sitl.realtime import PROBE, EventTail, Ports, _fence_arg, lie_control, part_folder
 from swarm_sitl.scenario import Scenario, agent_id, load_scenario, vehicle_params
 
 COMPONENTS = ("sim_bridge", "fmu_gateway", "companion")
@@ -278,10 +278,11 @@ class SignalWatch:
 def request_stop(run_dir: Path, name: str) -> None:
     """control/stop: this node was stopped from outside (docker-compose down stops containers one after
     the other); the world then stops every other node at once, as `swarm-sitl run` stops its children."""
-    tmp = run_dir / "control" / f".stop.{os.getpid()}.tmp"
+    folder = part_folder(run_dir, "control", name)
+    tmp = folder / f".stop.{os.getpid()}.tmp"
     with contextlib.suppress(OSError):
         tmp.write_text(name, encoding="utf-8")
-        os.replace(tmp, run_dir / "control" / "stop")
+        os.replace(tmp, folder / "stop")
 
 
 def _load(component: str) -> Callable[[list[str]], int | None]:
@@ -327,9 +328,11 @@ def agent_custody(a: argparse.Namespace, sc: Scenario, isolate: bool) -> Custody
 
 
 def open_run_for_children(a: argparse.Namespace, custody: Custody) -> None:
-    """uid mode with --runs: the children write the world's run folder under their own uids: their event
-    files, tlog and capture pre-created for them; logs/ and control/ sticky and writable (each creates its own
-    files there, none removes another's); the key_custody event in the agent's world events."""
+    """uid mode with --runs: the children write the world's run folder under their own uids, each only its
+    own files: their event files, tlog and capture pre-created for them, and each its own folders
+    logs/<name>/ and control/<name>/ (part_folder: its log, start barrier and exit record; its stop
+    request, the vehicle its companion's signals, the companion its lies); the rest of the folder no part
+    may write (sealed); the key_custody event in the agent's world events."""
     from swarm_sitl.compose_world import join_run
     from swarm_sitl.runfolder import EventLog
 
@@ -337,7 +340,12 @@ def open_run_for_children(a: argparse.Namespace, custody: Custody) -> None:
     run = join_run(Path(a.runs), f"{ident}.agent")
     for sub in ("logs", "control"):
         (run / sub).mkdir(exist_ok=True)
-        (run / sub).chmod(0o1777)
+    seal(run)
+    for name, d in custody.dirs.items():
+        for sub in ("logs", "control"):
+            (run / sub / name).mkdir(mode=0o755, exist_ok=True)
+            os.chown(run / sub / name, d.uid if d.uid is not None else -1, d.gid if d.gid is not None else -1,
+                     follow_symlinks=False)
     files = {"vehicle": [f"events/{ident}.vehicle.jsonl", f"events/{ident}.world.jsonl", f"agent_{ident}.tlog"],
              "fmu": [f"events/{ident}.fmu.jsonl", f"smi_{ident}.log"],
              "companion": [f"events/{ident}.scm.jsonl", f"events/{ident}-scm.world.jsonl"]}
@@ -435,7 +443,7 @@ def node_main(argv: Sequence[str]) -> int:
     if run_dir is not None and a.component in ("sim_bridge", "companion"):
         from swarm_sitl.node_faults import CompanionNodeFaults, VehicleNodeFaults
 
-        start = run_dir / "logs" / f"start.{name}"
+        start = part_folder(run_dir, "logs", name) / f"start.{name}"
         if a.component == "sim_bridge" and VehicleNodeFaults.wanted(sc, a.agent):
             faults = VehicleNodeFaults(sc, a.agent, run_dir, start, a.speed, a.api_url)
         elif a.component == "companion" and CompanionNodeFaults.wanted(sc, a.agent):
@@ -451,15 +459,17 @@ def _run_component(component: str, args: list[str], name: str, events: Path, run
     ordered: set[int] = set()  # signals this node sent itself (the end, the world's control file)
     watch = SignalWatch() if run_dir is not None else None
     if run_dir is not None:
-        log = open(run_dir / "logs" / f"{name}.log", "a", encoding="utf-8", buffering=1)  # noqa: SIM115
+        logs = part_folder(run_dir, "logs", name)
+        log = open(logs / f"{name}.log", "a", encoding="utf-8", buffering=1)  # noqa: SIM115
         sys.stdout, sys.stderr = Tee(real_out, log), Tee(real_err, log)
-        start_file = run_dir / "logs" / f"start.{name}"
+        start_file = logs / f"start.{name}"
         os.environ[START_FILE_ENV] = str(start_file)
-        control = obey_control(run_dir / "control" / name, ordered, control_from())
+        controls = [obey_control(path, ordered, control_from()) for path in control_files(run_dir, name)]
         end = end_at_scenario_end(start_file, wall_s, ordered)
 
         def checks() -> None:
-            control()
+            for control in controls:
+                control()
             end()
 
         _every(CONTROL_PERIOD_S, stop, checks)
@@ -491,12 +501,24 @@ def _run_component(component: str, args: list[str], name: str, events: Path, run
             events.unlink(missing_ok=True)
 
 
+def control_files(run_dir: Path, name: str) -> list[Path]:
+    """The control files process `name` obeys: the world's (in its own control folder, or control/ itself),
+    and a companion also the one its vehicle node writes for its agent's faults (in the vehicle's folder)."""
+    out = [part_folder(run_dir, "control", name) / name]
+    if name.endswith(".companion"):
+        vehicle = name.removesuffix(".companion") + ".vehicle"
+        out.append(part_folder(run_dir, "control", vehicle) / name)
+    return list(dict.fromkeys(out))
+
+
 def _write_exit(run_dir: Path, name: str, code: int | None) -> None:
-    """logs/<name>.exit.json: how the process ended, for the world's processes.json."""
+    """logs/<name>.exit.json (or logs/<name>/ in the stack, part_folder): how the process ended, for the
+    world's processes.json."""
     me = resource.getrusage(resource.RUSAGE_SELF)
     rec: dict[str, Any] = {"process": name, "pid": os.getpid(), "host": socket.gethostname(), "exit_code": code,
                            "cpu_s": round(me.ru_utime + me.ru_stime, 2)}
-    tmp = run_dir / "logs" / f".{name}.exit.json.tmp"
+    logs = part_folder(run_dir, "logs", name)
+    tmp = logs / f".{name}.exit.json.tmp"
     with contextlib.suppress(OSError):
         tmp.write_text(json.dumps(rec), encoding="utf-8")
-        os.replace(tmp, run_dir / "logs" / f"{name}.exit.json")
+        os.replace(tmp, logs / f"{name}.exit.json")

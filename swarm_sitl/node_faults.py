@@ -57,7 +57,15 @@ from swarm_sitl.gcs_relay import (
     inject_failure_msg,
     note_reply,
 )
-from swarm_sitl.realtime import INJECT, SIGNAL_FAULTS, InjectionRetry, Ports, failure_args, lie_control
+from swarm_sitl.realtime import (
+    INJECT,
+    SIGNAL_FAULTS,
+    InjectionRetry,
+    Ports,
+    failure_args,
+    lie_control,
+    part_folder,
+)
 from swarm_sitl.rt_attacks import GATEWAY_ATTACKS
 from swarm_sitl.runfolder import EventLog
 from swarm_sitl.scenario import FaultSpec, Scenario, agent_id
@@ -222,7 +230,7 @@ class VehicleNodeFaults(NodeFaults):
 
     def silence(self, f: FaultSpec) -> None:
         name, sig = f"{agent_id(f.agent)}.companion", SIGNAL_FAULTS[f.kind]
-        control = self.run_dir / "control" / name
+        control = part_folder(self.run_dir, "control", f"{agent_id(f.agent)}.vehicle") / name  # node.control_files
         tmp = control.with_name(f".{name}.fault.tmp")
         tmp.write_text(sig.name, encoding="ascii")
         tmp.replace(control)

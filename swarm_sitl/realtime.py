@@ -38,7 +38,7 @@ from companion.mission import build_mission
 from sim_bridge.api import VehicleState
 from sitl_core import keys as keystore
 from sitl_core.clock import START_FILE_ENV
-from sitl_core.custody import HUB, PARTS, Custody, Holder, PartDir, part_files
+from sitl_core.custody import HUB, PARTS, Custody, Holder, PartDir, part_files, seal
 from sitl_core.keys import HOLDERS, KeyMaterialError, key_name
 from sitl_core.smi_bus import DEFAULT_GROUP
 from swarm_sitl.companion_lie import COMPANION_LIES, write_lie
@@ -286,9 +286,18 @@ def part_outputs(folder: RunFolder, i: int, vehicles_only: bool) -> dict[str, li
     return out
 
 
+def part_folder(run_dir: Path, sub: str, name: str) -> Path:
+    """Where process `name` of a compose or stack run writes its files under <run>/<sub> (logs, control): its
+    own folder <sub>/<name>/ when its agent made one for its uid (the stack's one-container agent as root,
+    swarm_sitl.node.open_run_for_children), else <sub> itself (compose: a container per part, flat names)."""
+    own = run_dir / sub / name
+    return own if own.is_dir() else run_dir / sub
+
+
 def lie_control(run_dir: Path, i: int) -> Path:
     """The control file that switches agent i's companion process to a scenario's lie (swarm_sitl.companion_lie)."""
-    return run_dir / "control" / f"{agent_id(i)}.companion.lie"
+    name = f"{agent_id(i)}.companion"
+    return part_folder(run_dir, "control", name) / f"{name}.lie"
 
 
 def rt_lie_control(d: PartDir, i: int) -> Path:
@@ -471,6 +480,8 @@ class RealtimeRun:
             why = custody.probe(self.folder.path, [sys.executable, "-c", PROBE.format(_rel(self.folder, self.folder.scenario_copy))])
             if why is not None:
                 custody.demote(why)
+        if custody.mode == "uid":  # a part writes only the files handed to it, whatever this process's umask
+            seal(self.folder.path)
         for i in range(self.n):
             for name, paths in part_outputs(self.folder, i, self.vehicles_only).items():
                 for path in paths:

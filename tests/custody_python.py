@@ -70,3 +70,33 @@ def run_as(uid: int, python: str, code: str, cwd: str = "/") -> subprocess.Compl
     """`python -c code` under `uid` (its own gid, no supplementary groups), a minimal environment."""
     return subprocess.run([python, "-c", code], user=uid, group=uid, extra_groups=[], capture_output=True,
                           text=True, cwd=cwd, timeout=60, env={"PATH": "/usr/bin:/bin", "HOME": "/"}, check=False)
+
+
+WRITES = """
+import errno, json, os
+out = []
+for op, path, target in json.loads({ops!r}):
+    try:
+        if op == "append":
+            open(path, "a").close()
+        elif op == "create":
+            open(path, "x").close()
+        elif op == "replace":
+            os.replace(path, target)
+        else:
+            os.unlink(path)
+        out.append("ok")
+    except OSError as exc:
+        out.append(errno.errorcode.get(exc.errno or 0, str(exc.errno)))
+print(json.dumps(out))
+"""
+
+
+def try_writes(uid: int, python: str, ops: list[tuple[str, str, str | None]]) -> list[str]:
+    """Each (op, path, target) under `uid`, in order: append to, create (kept), replace `target` with, or
+    unlink `path`; "ok" or the errno's name (e.g. "EACCES") for each."""
+    import json
+
+    r = run_as(uid, python, WRITES.format(ops=json.dumps(ops)))
+    assert r.returncode == 0, r.stderr
+    return list(json.loads(r.stdout.strip().splitlines()[-1]))

@@ -1,6 +1,8 @@
 """Key custody in `swarm-sitl node agent` (swarm mode's one container per agent): its three children each
 get only their part's keys from the container's secrets, and as root each runs under its own uid, so the
-companion child cannot read the FMU child's keys; a control file another part's uid wrote is not obeyed."""
+companion child cannot read the FMU child's keys; a control file another part's uid wrote is not obeyed; in a
+world's run each child writes only its own files (its own logs/ and control/ folders), so the companion's uid
+cannot create, forge or replace the FMU's (EACCES) and the run still completes with its record."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from custody_python import run_as
+from custody_python import run_as, try_writes
 from procs import stop
 from rt_ports import claim_port_offset
 
@@ -138,6 +140,21 @@ def _obey(path: Path, owners: str) -> str:
                           timeout=60, check=True).stdout.strip().splitlines()[-1]
 
 
+def test_a_part_folder_when_its_agent_made_one_else_the_flat_folder(tmp_path: Path) -> None:
+    from swarm_sitl.node import control_files
+    from swarm_sitl.realtime import part_folder
+
+    (tmp_path / "control").mkdir()
+    assert part_folder(tmp_path, "control", "D.fmu") == tmp_path / "control"  # compose: flat names
+    assert control_files(tmp_path, "D.companion") == [tmp_path / "control" / "D.companion"]
+    for name in ("D.companion", "D.vehicle"):
+        (tmp_path / "control" / name).mkdir()
+    assert part_folder(tmp_path, "control", "D.vehicle") == tmp_path / "control" / "D.vehicle"
+    assert control_files(tmp_path, "D.companion") == [tmp_path / "control" / "D.companion" / "D.companion",
+                                                      tmp_path / "control" / "D.vehicle" / "D.companion"]
+    assert control_files(tmp_path, "D.fmu") == [tmp_path / "control" / "D.fmu"]
+
+
 def test_a_control_file_is_obeyed_once_and_only_from_its_owners(tmp_path: Path) -> None:
     path = tmp_path / "control" / "D.fmu"
     path.parent.mkdir()
@@ -148,11 +165,12 @@ def test_a_control_file_is_obeyed_once_and_only_from_its_owners(tmp_path: Path) 
 
 
 def test_as_root_a_control_file_the_child_cannot_consume_is_obeyed_once(tmp_path: Path, python_for_parts: str) -> None:
-    """logs/ and control/ are sticky for the children (swarm_sitl.node.open_run_for_children): the world's
-    file is not theirs to remove, so the check remembers it rather than obey it again (a SIGSTOP twice)."""
+    """In the stack a vehicle node's signal to its companion is in the vehicle's own control folder
+    (swarm_sitl.node.control_files), not the companion's to remove, so the check remembers it rather than
+    obey it again (a SIGSTOP twice)."""
     path = tmp_path / "control" / "D.fmu"
     path.parent.mkdir()
-    path.parent.chmod(0o1777)
+    path.parent.chmod(0o755)
     path.write_text("SIGTERM")
     me = part_uid("fmu", AGENT)
     os.chmod(tmp_path, 0o755)  # its cwd (entered before the uid change: tmp_path's parents are root's)
@@ -197,12 +215,17 @@ def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python
             out = open(base / f"{name}.out", "wb")  # noqa: SIM115 - the child owns it
             procs.append(subprocess.Popen(cmd, cwd=ROOT, env={**env, **extra}, stdout=out, stderr=subprocess.STDOUT,
                                           start_new_session=True))
+        run = _flying_run(base, procs)
+        _companion_cannot_write_the_fmus_files(run, python_for_parts)
         rc = procs[0].wait(180)
         procs[1].wait(60)
         said = (base / "world.out").read_text() + (base / "agent.out").read_text()
         assert rc == 0, said[-4000:]
         assert "key custody: a uid per component" in (base / "agent.out").read_text(), said[-3000:]
-        (run,) = [p for p in (base / "runs").iterdir() if p.is_dir()]
+        assert [p for p in (base / "runs").iterdir() if p.is_dir()] == [run]
+        for part in ("vehicle", "fmu", "companion"):  # each one's log and exit record in its own folder
+            assert (run / "logs" / f"A.{part}" / f"A.{part}.exit.json").exists()
+            assert (run / "logs" / f"A.{part}" / f"A.{part}.log").stat().st_size > 0
         summary = read_summary(run)
         validate_summary(summary)
         table = json.loads((run / "processes.json").read_text())
@@ -218,3 +241,39 @@ def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python
         for p in procs:
             stop(p, 30.0, group=True)
         shutil.rmtree(base, ignore_errors=True)
+
+
+def _flying_run(base: Path, procs: list[subprocess.Popen[bytes]]) -> Path:
+    """The world's run folder once the agent's FMU child is at the start barrier in its own folder."""
+    deadline = time.monotonic() + 150
+    while time.monotonic() < deadline and all(p.poll() is None for p in procs):
+        runs = [p for p in (base / "runs").glob("*") if p.is_dir()]
+        if runs and list((runs[0] / "logs" / "A.fmu").glob("start.A.fmu.ready.*")):
+            return runs[0]
+        time.sleep(0.2)
+    raise AssertionError(((base / "world.out").read_text() + (base / "agent.out").read_text())[-4000:])
+
+
+def _companion_cannot_write_the_fmus_files(run: Path, python: str) -> None:
+    """Under the companion's uid: every way to write, forge or replace the FMU's files of the run (its log,
+    exit record, start barrier, control file, events, capture) or to stop the run in another's name fails
+    with EACCES; its own folder it can write (so the refusals are the folders', not a broken probe)."""
+    logs, control, own = run / "logs" / "A.fmu", run / "control", run / "logs" / "A.companion"
+    hostile: list[tuple[str, str, str | None]] = [
+        ("append", str(logs / "A.fmu.log"), None),
+        ("create", str(logs / "A.fmu.exit.json"), None),
+        ("create", str(run / "logs" / "A.fmu.exit.json"), None),  # where the world looks in compose
+        ("create", str(run / "logs" / "start.A.fmu.ready.1"), None),
+        ("unlink", str(logs / "A.fmu.log"), None),
+        ("create", str(control / "stop"), None),
+        ("create", str(control / "A.fmu" / "stop"), None),
+        ("create", str(control / "A.fmu" / "A.fmu"), None),
+        ("create", str(control / "A.vehicle" / "A.companion"), None),  # a signal in its vehicle's name
+        ("append", str(run / "events" / "A.fmu.jsonl"), None),
+        ("create", str(run / "events" / "A.gateway.jsonl"), None),
+        ("append", str(run / "smi_A.log"), None),
+    ]
+    ops = [*hostile, ("create", str(own / "probe"), None), ("replace", str(own / "probe"), str(logs / "start.A.fmu"))]
+    got = try_writes(part_uid("companion", 0), python, ops)
+    assert got[:len(hostile)] == ["EACCES"] * len(hostile), list(zip(hostile, got, strict=False))
+    assert got[len(hostile):] == ["ok", "EACCES"], got
