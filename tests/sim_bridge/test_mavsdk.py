@@ -205,9 +205,9 @@ def test_offboard_velocity_setpoints() -> None:
             await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 3.0, 0.0, 90.0))  # east at 3 m/s
             v = await d.until(d.telemetry.subscribe_velocity_ned, lambda v: abs(v.east_m_s - 3.0) < 0.3, 10.0)
             assert abs(v.north_m_s) < 0.5
-            await asyncio.sleep(1.0)
-            n1, e1, alt1 = await d.position_ned()
-            assert e1 - e0 > 5.0 and abs(n1 - n0) < 1.5 and abs(alt1 - 5.0) < 1.0
+            # 5 m east, however long the (maybe starved) vehicle takes to fly them, north and height held
+            n1, e1, alt1 = ned(await d.until(d.telemetry.subscribe_position, lambda p: ned(p)[1] - e0 > 5.0, 30.0))
+            assert abs(n1 - n0) < 1.5 and abs(alt1 - 5.0) < 1.0
             await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -1.0, 90.0))  # climb
             await d.until(d.telemetry.subscribe_position, lambda p: p.relative_altitude_m > 7.0, 10.0)
             await d.offboard.stop()
@@ -223,14 +223,22 @@ def test_failure_plugin_injects_a_motor_failure() -> None:
                 await d.failure.inject(FailureUnit.SYSTEM_MOTOR, FailureType.WRONG, 3)
             await d.param.set_param_int("SYS_FAILURE_EN", 1)
             assert await d.param.get_param_int("SYS_FAILURE_EN") == 1
-            # MAVSDK reads SYS_FAILURE_EN once, when the plugin is enabled: a fresh plugin sees the 1.
+            # MAVSDK reads SYS_FAILURE_EN once, when the plugin is enabled: a fresh plugin sees the 1 (once it
+            # has read it: until then it refuses, DISABLED). The vehicle announces each injection in one
+            # STATUSTEXT over UDP; the same injection said again (idempotent) until it is heard, as a GCS would.
             failure = FailureAsync(d.system)
-            await asyncio.sleep(0.5)
             seen = asyncio.create_task(_text_containing(d.telemetry.subscribe_status_text(), "motor_efficiency"))
-            await asyncio.sleep(0.2)  # the subscription is live before the fault is announced
-            await failure.inject(FailureUnit.SYSTEM_MOTOR, FailureType.WRONG, 3)
-            msg = await asyncio.wait_for(seen, 5.0)
-            assert "3" in msg
+            for _ in range(20):
+                try:
+                    await failure.inject(FailureUnit.SYSTEM_MOTOR, FailureType.WRONG, 3)
+                except Exception as exc:  # mavsdk's FailureError: only DISABLED is waited out
+                    assert "DISABLED" in str(exc), exc
+                    await asyncio.sleep(0.5)
+                    continue
+                if (await asyncio.wait({seen}, timeout=2.0))[0]:
+                    break
+            assert seen.done(), "the injection was never announced"
+            assert "3" in seen.result()
             for _ in range(10):  # 40 % loss of one of six rotors: flown through, altitude held
                 _, _, alt = await d.position_ned()
                 assert abs(alt - 8.0) < 1.5
