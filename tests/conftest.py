@@ -1,6 +1,8 @@
 """Shared test fixtures: free loopback ports and a vehicle running as its own OS process.
 
-- `free_udp_port()`: a UDP port on 127.0.0.1 nobody is bound to right now.
+- `free_udp_port()`: a UDP port on 127.0.0.1 nobody is bound to right now; `free_udp6_port()` the same for
+  UDP6 (an interface-local multicast SMI's port): both handed out by the OS, so two test processes at
+  once do not pick the same one as a formula of their pids can.
 - `python_for_parts`: an interpreter other uids can run (custody_python), or the test is skipped.
 - `VehicleProcess` / `start_vehicle(...)`: starts `python -m sim_bridge` with the given options, waits
   for its "ready" line, and stops it by its pid (SIGTERM, then SIGKILL after 5 s). Use it in a `with`
@@ -28,6 +30,12 @@ ROOT = Path(__file__).resolve().parents[1]
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_udp6_port() -> int:
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+        s.bind(("::", 0))
         return int(s.getsockname()[1])
 
 

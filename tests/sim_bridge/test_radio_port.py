@@ -9,9 +9,13 @@ from sitl_core.links import UdpLink
 
 
 def _pump(radio: RadioPort, now: float, seconds: float = 0.2) -> None:
+    """Polls the radio for `seconds` of wall time, and at least once: a test preempted past the whole span
+    still has the radio read what was sent to it before (loopback UDP is queued by the time sendto returns)."""
     end = time.monotonic() + seconds  # bounded
-    while time.monotonic() < end:
+    while True:
         radio.poll(now)
+        if time.monotonic() >= end:
+            return
         time.sleep(0.01)
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -11,6 +10,7 @@ from pathlib import Path
 import can
 import cantools
 import pytest
+from conftest import free_udp6_port, wait_until
 
 from sitl_core.secoc import SmiAuth
 from sitl_core.smi_bus import DEFAULT_GROUP, check_multicast_group, open_smi_bus
@@ -84,15 +84,12 @@ def test_virtual_bus_rejects_unknown_ids_and_forgeries() -> None:
 
 
 def test_udp_multicast_drops_own_frames_in_process() -> None:
-    url = f"udpmc://[{DEFAULT_GROUP}]:{43900 + os.getpid() % 50}"
+    url = f"udpmc://[{DEFAULT_GROUP}]:{free_udp6_port()}"
     a, b = _pair(url, url)
     try:
         a.send(smi.GNSS, {"Hdop": 0.9, "Satellites": 12, "FixType": 3}, 0.0)
-        deadline = time.monotonic() + 2.0
         got: list[tuple[str, dict[str, float]]] = []
-        while not got and time.monotonic() < deadline:
-            got = b.poll(0.0)
-            time.sleep(0.005)
+        assert wait_until(lambda: got.extend(b.poll(0.0)) or got, 20.0, 0.005)
         assert got and got[0][0] == smi.GNSS
         assert a.poll(0.0) == [] and a.bus.dropped_own == 1
     finally:
@@ -118,16 +115,15 @@ ep.close()
 
 
 def test_udp_multicast_between_two_processes_is_authenticated_end_to_end() -> None:
-    url = f"udpmc://[{DEFAULT_GROUP}]:{43950 + os.getpid() % 40}"
+    url = f"udpmc://[{DEFAULT_GROUP}]:{free_udp6_port()}"
     rx = SmiEndpoint(open_smi_bus(url), SmiAuth(KEY, 0))
     proc = subprocess.Popen([sys.executable, "-c", SENDER, url, "300"], stdin=subprocess.PIPE, text=True)
     try:
-        time.sleep(0.5)  # let the sender import and join the group
         assert proc.stdin is not None
-        proc.stdin.write("go\n")
+        proc.stdin.write("go\n")  # read once the sender has imported: it sends only after
         proc.stdin.flush()
         volts: list[float] = []
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + 60.0  # ends when the sender has ended and its last frame is in
         while time.monotonic() < deadline:
             volts += [v["Voltage"] for _, v in rx.poll(0.0)]
             if proc.poll() is not None and rx.rejected["bad_mac"]:

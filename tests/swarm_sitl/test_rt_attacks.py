@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import free_udp6_port
 from procs import stop
 from pymavlink.dialects.v20 import common as M
 from rt_ports import claim_port_offset
@@ -57,7 +58,7 @@ class Rig:
         self.links = [open_mesh_link(f"hub://127.0.0.1:{self.hub.port}") for _ in range(2)]
         self.eps = [MavEndpoint(lk, i + 1, 191, dialect=D, key=self.swarm_key, clock=time.time)
                     for i, lk in enumerate(self.links)]
-        self.smi_url = f"udpmc://[{DEFAULT_GROUP}]:{41000 + os.getpid() % 8000}"
+        self.smi_url = f"udpmc://[{DEFAULT_GROUP}]:{free_udp6_port()}"
         self.port = ScmPort(open_smi_bus(self.smi_url, 0), SmiAuth({"smi-scm": keystore.load(self.keys, "smi-scm", 0)}, 0,
                                                                     freshness_start=wallclock_freshness()), 0)
         self.gw = UdpLink("udpin://127.0.0.1:0")
