@@ -92,11 +92,12 @@ print(json.dumps(out))
 """
 
 
-def try_writes(uid: int, python: str, ops: list[tuple[str, str, str | None]]) -> list[str]:
-    """Each (op, path, target) under `uid`, in order: append to, create (kept), replace `target` with, or
-    unlink `path`; "ok" or the errno's name (e.g. "EACCES") for each."""
+def try_writes(uid: int, python: str, ops: list[tuple[str, str, str | None]], cwd: str = "/") -> list[str]:
+    """Each (op, path, target) under `uid` in `cwd` (entered before the uid change, as a part's), in order:
+    append to, create (kept), replace `target` with, or unlink `path`; "ok" or the errno's name (e.g.
+    "EACCES") for each."""
     import json
 
-    r = run_as(uid, python, WRITES.format(ops=json.dumps(ops)))
+    r = run_as(uid, python, WRITES.format(ops=json.dumps(ops)), cwd=cwd)
     assert r.returncode == 0, r.stderr
     return list(json.loads(r.stdout.strip().splitlines()[-1]))

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from custody_python import run_as
+from custody_python import run_as, try_writes
 from procs import stop
 from rt_ports import claim_port_offset
 
@@ -30,12 +30,13 @@ def _offset() -> int:
     return claim_port_offset()
 
 
-def _launch(python: str, tmp_path: Path, *args: str) -> subprocess.Popen[bytes]:
+def _launch(python: str, tmp_path: Path, *args: str, umask: int = -1) -> subprocess.Popen[bytes]:
     env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(_offset()), PYTHONUNBUFFERED="1")
     out = open(tmp_path / "launcher.out", "wb")  # noqa: SIM115 - the child owns it
     cmd = [python, "-m", "swarm_sitl", "run", "--no-dashboard", "--agents", str(AGENTS), "--out",
            str(tmp_path / "run"), "--keys", str(tmp_path / "keys"), *args]
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                            umask=umask)
 
 
 def _children(pid: int) -> dict[int, list[str]]:
@@ -117,10 +118,30 @@ def _check_run(proc: subprocess.Popen[bytes], tmp_path: Path, mode: str) -> dict
     return custody
 
 
+def _companion_cannot_write_the_fmus_files(run: Path, python: str) -> None:
+    """Under A's companion's uid, in the run folder as the companion runs (its parents are root's, 0700):
+    writing, creating, unlinking or replacing A's FMU's files of the run (its events, capture, log), the
+    launcher's world events, or any new file in the folder fails with EACCES; its own event file it can
+    append to (so the refusals are the files', not a folder it cannot reach)."""
+    hostile: list[tuple[str, str, str | None]] = [
+        ("append", "events/A.fmu.jsonl", None),
+        ("append", "smi_A.log", None),
+        ("append", "logs/A.fmu.log", None),
+        ("append", "events/launcher.world.jsonl", None),
+        ("unlink", "events/A.fmu.jsonl", None),
+        ("replace", "events/A.scm.jsonl", "events/A.fmu.jsonl"),
+        ("create", "events/A.gateway.jsonl", None),
+        ("create", "logs/A.fmu.exit.json", None),
+        ("create", "control", None),
+    ]
+    got = try_writes(part_uid("companion", 0), python, [*hostile, ("append", "events/A.scm.jsonl", None)], cwd=str(run))
+    assert got == ["EACCES"] * len(hostile) + ["ok"], list(zip(hostile, got, strict=False))
+
+
 @pytest.mark.slow
 def test_as_root_each_process_runs_as_its_own_uid_and_the_companion_cannot_open_the_fmus_key(
         tmp_path: Path, python_for_parts: str) -> None:  # fmt: skip
-    proc = _launch(python_for_parts, tmp_path, "--duration", "18")
+    proc = _launch(python_for_parts, tmp_path, "--duration", "18", umask=0)  # the folder must not rely on it
     try:
         kids = _watch_children(proc, tmp_path)
         dirs = _check_key_files(kids, tmp_path / "run")
@@ -135,6 +156,7 @@ def test_as_root_each_process_runs_as_its_own_uid_and_the_companion_cannot_open_
             assert r.returncode != 0 and "PermissionError" in r.stderr, (who, r.stderr)
         own = run_as(part_uid("fmu", 0), python_for_parts, f"open({str(sign)!r}, 'rb')")
         assert own.returncode == 0, "the FMU cannot read its own key"
+        _companion_cannot_write_the_fmus_files(tmp_path / "run", python_for_parts)
         root = dirs[("fmu", 0)].parents[1]
     finally:
         if proc.poll() is None:
