@@ -9,7 +9,7 @@ targets its camera model detects.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 
 from companion import wire
@@ -23,6 +23,10 @@ SOC_REBID_RISE = 5.0  # % : an attested charge this much above the one bid on re
 
 class ScmTasking(ScmMesh):
     """The auction's triggers and traffic, the role's goal, cell marking and target detection."""
+
+    # A lying (hostile) companion: what it does to its own bids' snapshot (fault kinds lying_charge,
+    # lying_bid_position: swarm_sitl.companion_lie); None in every honest run.
+    bid_lie: Callable[[Snapshot], Snapshot] | None = None
 
     # ------------------------------------------------------------------ market
     def _bundle_done_with_work_left(self) -> bool:
@@ -49,9 +53,10 @@ class ScmTasking(ScmMesh):
             pos = self._position()
             entries, work = self._resume()
             self._soc_bid = soc
-            return Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission),
-                            entries, self._able(), soc, self.soc_required, work, self._soc_reserve_pct(),
-                            self._charge_ref(now))
+            own = Snapshot((pos[0], pos[1]), self.health, self.coverage.completed_mask(self.mission),
+                           entries, self._able(), soc, self.soc_required, work, self._soc_reserve_pct(),
+                           self._charge_ref(now))
+            return own if self.bid_lie is None else self.bid_lie(own)
 
         if self.soc_required:
             self._charge_triggers(soc)

@@ -91,6 +91,10 @@ class SwarmFaultKind(enum.StrEnum):
     # OD&CAS encounters (issue 13): what the strategic layer (mesh-fed) cannot see through, the reactive must.
     LYING_POSITION = "lying_position"  # `agent`'s SCM reports its position `magnitude` m off towards instance x
     #                                    10 deg (0..35) in its SWARM_AGENT_STATE; it flies where it really is
+    # The hostile companion's bids (trust boundaries): its peers judge them on its FMU's attestation.
+    LYING_CHARGE = "lying_charge"  # `agent`'s SCM bids as though its FMU attested `magnitude` (0..1) x 100 % charge
+    LYING_BID_POSITION = "lying_bid_position"  # `agent`'s SCM bids from `magnitude` m towards instance x 10 deg
+    #                                            (0..35) of where it is (its SWARM_AGENT_STATE left true)
     MESH_LOSS = "mesh_loss"  # `agent`'s mesh radio loses `magnitude` (0..1) of its frames both ways for
     #                          `duration_s` (then restored); the vehicle's radio, and so sigma_comm, untouched
 

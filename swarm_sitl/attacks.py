@@ -14,6 +14,10 @@
 - lying_position: X's companion reports its position `magnitude` m off (towards `instance` x 10 deg) in
   its SWARM_AGENT_STATE for `duration_s`; what its peers' strategic separation plans against is not where
   it flies (their reactive OD&CAS senses where it is).
+- lying_charge: X's companion bids as though its FMU attested `magnitude` x 100 % (its peers judge the bids
+  on the charge its FMU did attest);
+- lying_bid_position: X's companion bids from `magnitude` m towards `instance` x 10 deg of where it is (its
+  peers judge the position against its FMU's).
 Every attack runs for `duration_s` (default 5 s) at 10 Hz: bounded in count and time. The defences are
 the components' own; the world only counts what they reject.
 """
@@ -47,7 +51,7 @@ from swarm_sitl.attack_frames import (
     shifted_clock,
     tick_due,
 )
-from swarm_sitl.companion_lie import CompanionLie
+from swarm_sitl.companion_lie import BID_LIES, CompanionLie
 from swarm_sitl.scenario import FaultSpec
 
 
@@ -121,7 +125,7 @@ class Attacker:
                 getattr(self, "_" + r.fault.kind)(now, r)
         for r in self.running:
             if now >= r.until:  # as the real-time attacker: how many ticks the attack sent
-                if r.fault.kind == "lying_position":
+                if r.fault.kind in ("lying_position", *BID_LIES):
                     self._lie(r.fault.agent).end(r.fault)
                 self.world.events.emit(now, r.fault.agent, "attack_end", source="world", kind=r.fault.kind,
                                        sent=r.sent)
@@ -177,6 +181,14 @@ class Attacker:
 
     def _lying_position(self, now: float, r: _Running) -> None:
         """X's SCM adds the lie to the position of every SWARM_AGENT_STATE it sends (re-set every tick)."""
+        self._lie(r.fault.agent).tick(now, r.fault, r.sent)
+
+    def _lying_charge(self, now: float, r: _Running) -> None:
+        """X's SCM bids on a charge its FMU did not attest (swarm_sitl.companion_lie)."""
+        self._lie(r.fault.agent).tick(now, r.fault, r.sent)
+
+    def _lying_bid_position(self, now: float, r: _Running) -> None:
+        """X's SCM bids from a position it is not at (swarm_sitl.companion_lie)."""
         self._lie(r.fault.agent).tick(now, r.fault, r.sent)
 
     def _lie(self, agent: int) -> Any:

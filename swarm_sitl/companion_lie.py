@@ -1,6 +1,7 @@
-"""The companion's own lies (lying_companion, lying_position): one class, whoever hosts the companion.
+"""The companion's own lies (lying_companion, lying_position, lying_charge, lying_bid_position): one class,
+whoever hosts the companion.
 
-Both kinds change what a companion itself sends, so `CompanionLie` does them to one SCM, one tick of the
+Every kind changes what a companion itself sends, so `CompanionLie` does them to one SCM, one tick of the
 attack's 10 Hz grid (attack_frames.attack_ticks, tick_due) at a time, in every mode:
 
 - lockstep: the world's Attacker (swarm_sitl/attacks.py) calls it for its in-process companion;
@@ -13,6 +14,15 @@ Per tick:
 
 - lying_position: the SCM's `report_offset` is `magnitude` m towards `instance` x 10 deg (every
   SWARM_AGENT_STATE it sends carries it); (0, 0) again at the end;
+- lying_charge: its market bids as though its FMU attested `magnitude` x 100 % (0..1; 1: a full pack), naming
+  the attestation its FMU did sign (it cannot sign another): the SCM's `bid_lie` raises the Snapshot's charge
+  (its own charge rule then lets every task through); its peers judge the bids on the attested charge
+  (companion.auction.over_charge) and put it out of the market;
+- lying_bid_position: its bids are made from `magnitude` m towards `instance` x 10 deg of where it is (its J_ij
+  and the charge its own rule takes): `bid_lie` moves the Snapshot's position; its SWARM_AGENT_STATE is left
+  alone (that is lying_position); its peers judge the position against its FMU's attested one
+  (companion.auction.position_off). Both re-open the market at their first tick (the lie is in the bids of
+  the next epoch) and take `bid_lie` away again at the end;
 - lying_companion: the SCM's SMI port is wrapped in attack_frames.LyingPort (it claims NOMINAL and relays only the
   last NOMINAL attestation; for the rest of the run, as lockstep's), and a SWARM_BID and a SWARM_AGENT_STATE
   in agent Y's name (Y = `instance`, A = 1; 0: the next agent), signed with its own swarm and identity keys,
@@ -37,10 +47,11 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from companion.auction import Snapshot
 from swarm_sitl.attack_frames import (
     DEFAULT_ATTACK_S,
     LyingPort,
@@ -51,8 +62,9 @@ from swarm_sitl.attack_frames import (
 )
 from swarm_sitl.scenario import FaultSpec
 
-COMPANION_LIES = {"lying_companion", "lying_position"}
-BEARING_STEPS = 36  # lying_position's instance: 0..35 x 10 deg
+COMPANION_LIES = {"lying_companion", "lying_position", "lying_charge", "lying_bid_position"}
+BID_LIES = {"lying_charge", "lying_bid_position"}  # lies in its own bids (the SCM's bid_lie)
+BEARING_STEPS = 36  # lying_position's and lying_bid_position's instance: 0..35 x 10 deg
 
 
 class LieAir:
@@ -95,9 +107,18 @@ class _Speaker:
 
 
 def lie_offset(f: FaultSpec) -> tuple[float, float]:
-    """lying_position's (north, east) offset in metres."""
+    """lying_position's and lying_bid_position's (north, east) offset in metres."""
     bearing = math.radians(10.0 * f.instance)
     return (f.magnitude * math.cos(bearing), f.magnitude * math.sin(bearing))
+
+
+def bid_lie(f: FaultSpec) -> Callable[[Snapshot], Snapshot]:
+    """What lie `f` (lying_charge, lying_bid_position) does to the snapshot the SCM bids from."""
+    if f.kind == "lying_charge":
+        soc = 100.0 * min(1.0, max(0.0, f.magnitude))
+        return lambda s: replace(s, soc_pct=soc) if s.soc_required else s
+    on, oe = lie_offset(f)
+    return lambda s: replace(s, pos=(s.pos[0] + on, s.pos[1] + oe))
 
 
 def lie_victim(f: FaultSpec, agents: int) -> int:
@@ -120,6 +141,11 @@ class CompanionLie:
         if f.kind == "lying_position":  # re-set every tick
             self.scm.report_offset = lie_offset(f)
             return
+        if f.kind in BID_LIES:
+            self.scm.bid_lie = bid_lie(f)
+            if k == 1 and self.scm.market.epoch > 0:
+                self.scm.market.trigger(f"{f.kind}")  # its next bids carry the lie
+            return
         if self.scm.smi is not None and not isinstance(self.scm.smi, LyingPort):
             self.scm.smi = LyingPort(self.scm.smi)
         victim = lie_victim(f, self.agents)
@@ -133,6 +159,8 @@ class CompanionLie:
     def end(self, f: FaultSpec) -> None:
         if f.kind == "lying_position":
             self.scm.report_offset = (0.0, 0.0)
+        elif f.kind in BID_LIES:
+            self.scm.bid_lie = None
 
 
 # ---------------------------------------------------------------------------- the control file

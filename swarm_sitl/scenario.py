@@ -661,9 +661,9 @@ def _faults(root: _Table, count: int, duration: float) -> tuple[FaultSpec, ...]:
         if kind in (FaultKind.MOTOR_EFFICIENCY.value, FaultKind.MOTOR_OFF.value) and not 1 <= instance <= 6:
             t.fail("instance", f"motor faults need instance = motor 1..6, got {instance}")
         magnitude = t.num("magnitude", 1.0, lo=0.0, hi=1000.0)
-        if kind == "lying_position" and instance > 35:
-            t.fail("instance", f"lying_position takes a direction 0..35 (x 10 deg), got {instance}")
-        if kind in ("motor_efficiency", "battery_sag", "radio_loss", "mesh_loss") and magnitude > 1.0:
+        if kind in ("lying_position", "lying_bid_position") and instance > 35:
+            t.fail("instance", f"{kind} takes a direction 0..35 (x 10 deg), got {instance}")
+        if kind in ("motor_efficiency", "battery_sag", "radio_loss", "mesh_loss", "lying_charge") and magnitude > 1.0:
             t.fail("magnitude", f"{kind} takes a fraction 0..1, got {magnitude:g}")
         dur: float | None = None
         if t.has("duration_s"):
