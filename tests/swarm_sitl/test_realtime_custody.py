@@ -5,8 +5,10 @@ its FMU's fmu-sign file; the run still flies and leaves its folder as before, an
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -30,8 +32,10 @@ def _offset() -> int:
     return claim_port_offset()
 
 
-def _launch(python: str, tmp_path: Path, *args: str, umask: int = -1) -> subprocess.Popen[bytes]:
+def _launch(python: str, tmp_path: Path, *args: str, umask: int = -1, tmpdir: Path | None = None) -> subprocess.Popen[bytes]:
     env = dict(os.environ, SWARM_SITL_PORT_OFFSET=str(_offset()), PYTHONUNBUFFERED="1")
+    if tmpdir is not None:  # where its key custody directories go (tempfile: $TMPDIR)
+        env["TMPDIR"] = str(tmpdir)
     out = open(tmp_path / "launcher.out", "wb")  # noqa: SIM115 - the child owns it
     cmd = [python, "-m", "swarm_sitl", "run", "--no-dashboard", "--agents", str(AGENTS), "--out",
            str(tmp_path / "run"), "--keys", str(tmp_path / "keys"), *args]
@@ -184,3 +188,49 @@ def test_with_no_isolate_each_process_still_gets_only_its_own_keys(tmp_path: Pat
     assert custody["reason"] in ("--no-isolate",) or "not root" in custody["reason"]
     assert "key custody: a directory per process" in (tmp_path / "launcher.out").read_text()
     assert not root.exists()
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+@pytest.mark.slow
+def test_a_sigkilled_launchers_keys_are_removed_by_the_next_start(tmp_path: Path) -> None:
+    """`swarm-sitl run` killed with SIGKILL cannot remove its key directories; the next run's start does
+    (sitl_core.custody.sweep) and says so in its key_custody event (swept 1); no key is left."""
+    keys_tmp = tmp_path / "tmp"
+    keys_tmp.mkdir()
+    (tmp_path / "first").mkdir()
+    proc = _launch(sys.executable, tmp_path / "first", "--duration", "60", "--no-isolate", tmpdir=keys_tmp)
+    kids: dict[int, list[str]] = {}
+    try:
+        kids = _watch_children(proc, tmp_path / "first")
+        (root,) = list(keys_tmp.iterdir())
+        held = len(list(root.rglob("*.key")))
+        assert held == sum(len(part_files(*_part(argv), AGENTS)) for argv in kids.values())
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(60) == -signal.SIGKILL
+    finally:
+        stop(proc)
+        for pid in kids:  # its children, orphaned (each leads its own session): stopped by their pids
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 30
+    while not all(_gone(pid) for pid in kids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(list(root.rglob("*.key"))) == held, "the SIGKILLed launcher's keys are in the temp dir"
+    (tmp_path / "second").mkdir()
+    nxt = _launch(sys.executable, tmp_path / "second", "--duration", "3", "--no-isolate", "--vehicles-only",
+                  tmpdir=keys_tmp)
+    try:
+        rc = nxt.wait(120)
+    finally:
+        stop(nxt)
+    assert rc == 0, (tmp_path / "second" / "launcher.out").read_text()[-3000:]
+    assert not root.exists() and list(keys_tmp.rglob("*.key")) == [] and list(keys_tmp.iterdir()) == []
+    events = [json.loads(x) for x in (tmp_path / "second" / "run" / "events.jsonl").read_text().splitlines()]
+    (custody,) = [e for e in events if e["event"] == "key_custody"]
+    assert custody["swept"] == 1, custody
