@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from companion.dialect import load_dialect
 from companion.mesh import open_mesh_link
@@ -59,15 +60,24 @@ def _wait_for(p: subprocess.Popen[str], event: str, timeout_s: float = 90.0) -> 
     raise AssertionError(f"no {event} event from the companion: {seen[-500:]}")
 
 
+def _last_award(seen: str) -> tuple[int, str]:
+    """The (epoch, digest) of the last award event among a companion's printed lines."""
+    e = json.loads([x for x in seen.splitlines() if '"event": "award"' in x][-1])
+    return int(e["epoch"]), str(e["digest"])
+
+
 def test_two_processes_agree_and_stop_on_sigterm(tmp_path: Path) -> None:
     key = tmp_path / "swarm.key"
     key.write_text(os.urandom(32).hex())
     key.chmod(0o600)  # a key file must not be group/world-readable
     ports = free_udp_ports(2)
     procs = [_spawn(0, key, ports, 120.0, quiet=False), _spawn(1, key, ports, 120.0, quiet=False)]
-    # start-up (imports) + roster grace (2 of the 4 agents never come) + one auction, however loaded
+    # start-up (imports) + roster grace (2 of the 4 agents never come) + one auction, however loaded; then
+    # until both have cleared the same epoch (the one behind reads on: its award comes when the frames cross)
     heads = [_wait_for(p, "award") for p in procs]
-    time.sleep(0.5)  # let the awards cross
+    while (epochs := [_last_award(h)[0] for h in heads])[0] != epochs[1]:
+        behind = epochs.index(min(epochs))
+        heads[behind] += _wait_for(procs[behind], "award")
     for p in procs:
         os.kill(p.pid, signal.SIGTERM)
     s0, s1 = (_summary(p, h) for p, h in zip(procs, heads, strict=True))
@@ -182,15 +192,29 @@ def test_the_companion_process_tells_the_lie_its_control_file_asks_for(tmp_path:
            "--lie-control", str(control), "--events", str(events), "--quiet"]
     peer = _Peer(ports[1], raw)
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+
+    def own() -> list[Any]:  # A's own states, as heard
+        return [m for m in peer.heard if m.get_type() == "SWARM_AGENT_STATE" and m.get_srcSystem() == 1]
+
+    def changes() -> int:
+        xy = [(round(m.x, 3), round(m.y, 3)) for m in own()]
+        return sum(a != b for a, b in zip(xy, xy[1:], strict=False))
+
+    def ended() -> int:
+        return sum('"attack_end"' in line for line in events.read_text().splitlines()) if events.exists() else 0
+
+    def listen_until(done: Any) -> None:  # each step waits on what it is for, however loaded (bounded)
         deadline = time.monotonic() + 60
-        while not events.exists() and time.monotonic() < deadline:  # its loop runs: the first assignment event
+        while not done() and time.monotonic() < deadline:
             peer.listen(0.1)
-        peer.listen(1.0)
+
+    try:
+        listen_until(lambda: events.exists() and len(own()) >= 10)  # its loop runs; where it is, heard
         write_lie(control, FaultSpec(1.0, 0, "lying_position", 9, 20.0, 2.0))
-        peer.listen(4.0)
+        listen_until(lambda: changes() >= 2 and ended() >= 1)  # east for the lie, then home again
         write_lie(control, FaultSpec(5.0, 0, "lying_companion", 3, 1.0, 1.0))
-        peer.listen(2.5)
+        listen_until(lambda: ended() >= 2)
+        peer.listen(0.3)  # the lie's last frames, sent before its end was written
     finally:
         p.send_signal(signal.SIGTERM)
         p.communicate(timeout=30)
@@ -198,13 +222,14 @@ def test_the_companion_process_tells_the_lie_its_control_file_asks_for(tmp_path:
     heard = peer.heard
     assert p.returncode == 0
     assert not list(tmp_path.glob("A.companion.lie*"))  # each consumed
-    own = [(round(m.x, 3), round(m.y, 3)) for m in heard if m.get_type() == "SWARM_AGENT_STATE"
-           and m.get_srcSystem() == 1]
-    home = own[0]
+    states = own()
+    xy = [(round(m.x, 3), round(m.y, 3)) for m in states]
+    home = xy[0]
     lied = (home[0], round(home[1] + 20.0, 3))
-    runs = [k for k, (a, b) in enumerate(zip(own, own[1:], strict=False)) if a != b]  # where the report changes
-    assert set(own) == {home, lied} and len(runs) == 2, own  # home, 20 m east for the lie, home again
-    assert 15 <= runs[1] - runs[0] <= 25, runs  # the 2 s lie at the 10 Hz state rate
+    runs = [k for k, (a, b) in enumerate(zip(xy, xy[1:], strict=False)) if a != b]  # where the report changes
+    assert set(xy) == {home, lied} and len(runs) == 2, xy  # home, 20 m east for the lie, home again
+    lie_ms = states[runs[1] + 1].time_ms - states[runs[0] + 1].time_ms  # in the sender's own time
+    assert 1500 <= lie_ms <= 2500, lie_ms  # the 2 s lie (was 15..25 states at 10 Hz: fewer when one is dropped)
     in_c = [m for m in heard if m.get_srcSystem() == 3]
     assert {m.get_type() for m in in_c} == {"SWARM_BID", "SWARM_AGENT_STATE"}
     assert all(m.agent_id == 2 for m in in_c)  # claims in C's name, on A's link
