@@ -7,6 +7,10 @@ import pytest
 
 from companion.auction import (
     INF,
+    POS_AGE_MAX_S,
+    POS_NAV_ERR_M,
+    POS_SPEED_MS,
+    POS_TOL_MAX_M,
     SOC_NONE,
     AuctionParams,
     Bid,
@@ -20,6 +24,8 @@ from companion.auction import (
     cost,
     over_charge,
     penalty,
+    position_off,
+    position_tolerance_m,
     soc_needed,
 )
 from companion.fsm import FsmParams
@@ -237,3 +243,42 @@ def test_a_bid_past_the_charge_is_over_and_without_a_charge_only_held_tasks_pass
     assert over_charge(P, tasks, lost, 96.0, R, None) == (0,)
     # bids made without an attested charge name none
     assert bids_for(2, 1, tasks, (0.0, 0.0), NOM, 0, P)[0].att_soc == SOC_NONE
+
+
+def test_a_bids_position_is_judged_against_the_attested_one_within_motion_and_error_and_fails_closed() -> None:
+    """position_off: within POS_SPEED_MS x age + POS_NAV_ERR_M of the FMU's position passes, past it is off;
+    no attested position, anything non-finite, an age past POS_AGE_MAX_S (or NaN) is off."""
+    at = (100.0, -20.0)
+    for age in (0.0, 0.25, 1.0, POS_AGE_MAX_S):
+        tol = position_tolerance_m(age)
+        assert tol == POS_SPEED_MS * age + POS_NAV_ERR_M
+        assert not position_off((at[0] + 0.99 * tol, at[1]), at, age)
+        assert position_off((at[0], at[1] - 1.01 * tol), at, age)
+    assert position_tolerance_m(-0.2) == POS_NAV_ERR_M  # the receiver's clock behind the FMU's: no motion yet
+    assert math.isnan(position_tolerance_m(math.nan))
+    assert position_off(at, None, 0.1)
+    assert position_off(at, at, POS_AGE_MAX_S + 0.01) and position_off(at, at, math.nan)
+    for bad in ((math.nan, 0.0), (0.0, math.inf)):
+        assert position_off(bad, at, 0.1) and position_off(at, bad, 0.1)
+
+
+def test_the_charge_is_charged_from_the_attested_position_and_an_honest_bid_is_never_over() -> None:
+    """over_charge with the FMU's position: the distance from it, less POS_TOL_MAX_M, whatever the bid says;
+    an honest bid (its own rule from where it is, within the tolerance of the attested position) never over."""
+    near, far = Task(0, SEARCH, (50.0, 0.0), 100.0), Task(1, SEARCH, (600.0, 0.0), 100.0)
+    tasks = {0: near, 1: far}
+    # a bid claiming to be at the far task's entry, on 40 %: from there it would fit
+    lie = bids_for(2, 1, tasks, (600.0, 0.0), NOM, 0, P, soc_pct=40.0, soc_required=True, soc_reserve_pct=R,
+                   charge_ref=(9, 40))
+    assert {t for t, _ in lie[0].costs} == {1} and over_charge(P, tasks, lie[0], 40.0, R, None) == ()
+    assert over_charge(P, tasks, lie[0], 40.0, R, None, attested=(0.0, 0.0)) == (1,)  # its FMU: 600 m away
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        at = (float(rng.uniform(-100, 700)), float(rng.uniform(-100, 100)))
+        a = float(rng.uniform(0, 2 * math.pi))
+        r = POS_TOL_MAX_M * float(rng.uniform(0, 1))
+        pos = (at[0] + r * math.cos(a), at[1] + r * math.sin(a))
+        soc = float(rng.integers(26, 60))
+        honest = bids_for(2, 1, tasks, pos, NOM, 0, P, soc_pct=soc, soc_required=True, soc_reserve_pct=R,
+                          charge_ref=(9, int(soc)))
+        assert over_charge(P, tasks, honest[0], soc, R, None, attested=at) == ()

@@ -16,6 +16,7 @@ from companion.claims import (
     ClaimVerifier,
     attestation_from_msg,
     attestation_msg,
+    attested_position,
     effective_health,
 )
 from companion.dialect import load_dialect
@@ -70,10 +71,21 @@ def test_repeated_frames_are_verified_once_and_still_judged_alike() -> None:
 
 
 def test_attestation_round_trips_through_the_mesh_message_unchanged() -> None:
-    att = attestation.make(KEYS[2], 2, (0, 1, 0), 0, 5, 77.0, 9, 1.8e9 + 0.25)
     mav = D.MAVLink(None, 3, 191)
-    back = attestation_from_msg(_received(attestation_msg(mav, att), sysid=3))
-    assert back == att and attestation.verify(back, KEYS[2].public_key())
+    for pos in ((-1234.56, 98765.43), None):  # the FMU's position, or none (INT32_MIN on the wire)
+        att = attestation.make(KEYS[2], 2, (0, 1, 0), 0, 5, 77.0, 9, 1.8e9 + 0.25, pos)
+        back = attestation_from_msg(_received(attestation_msg(mav, att), sysid=3))
+        assert back == att and attestation.verify(back, KEYS[2].public_key())
+        assert back.position == (None if pos is None else (-1234.56, 98765.43))
+
+
+def test_the_attested_position_is_placed_in_the_mission_by_the_agents_home_and_fails_closed() -> None:
+    att = attestation.make(KEYS[0], 0, (0, 0, 0), 0, 0, 60.0, 1, 1.8e9, (10.0, -2.5))
+    assert attested_position(att, (0.0, 9.0)) == (10.0, 6.5)
+    assert attested_position(att, None) is None and attested_position(att, (math.nan, 0.0)) is None
+    assert attested_position(attestation.make(KEYS[0], 0, (0, 0, 0), 0, 0, 60.0, 1, 1.8e9), (0.0, 9.0)) is None
+    book = AttestedCharges({0: KEYS[0].public_key()})
+    assert book.named(0, 1) is None and book.offer(att) and book.named(0, 1) == att and book.named(1, 1) is None
 
 
 def test_effective_health_is_never_better_than_claim_or_attestation() -> None:

@@ -121,6 +121,26 @@ def test_the_scm_receives_a_verifiable_attestation_that_follows_the_fmu() -> Non
     rig.close()
 
 
+def test_the_attestation_carries_the_fmus_own_navigation_solution_signed() -> None:
+    """PosN/PosE (FMU_ATTEST_B): the NAV solution the FMU fences on, to the cm, signed with the rest; a companion
+    that moves it (to bid from elsewhere) breaks the signature; no NAV frame, or a non-finite one: none attested."""
+    rig = Rig().fly()
+    att = rig.scm.attestation
+    assert att is not None and attestation.verify(att, FMU_PUB) and att.position is not None
+    s = rig.fmu.signals
+    assert s.nav_t is not None and abs(att.position[0] - s.pos_n) < 0.5 and abs(att.position[1] - s.pos_e) < 0.5
+    assert rig.fmu.attestation == att  # the SCM got over the SMI exactly what the FMU signed (both frames)
+    moved = dataclasses.replace(att, pos_n_cm=att.pos_n_cm + 5000)
+    assert not attestation.verify(moved, FMU_PUB)
+    rig.close()
+    t = 1.8e9
+    for pos in (None, (float("nan"), 0.0), (0.0, float("inf")), (3e7, 0.0)):
+        none = attestation.make(ATTEST_KEY, 0, (0, 0, 0), 0, 0, 80.0, 1, t, pos)
+        assert none.position is None and none.pos_n_cm == attestation.POS_NOT_AVAILABLE
+        assert attestation.verify(none, FMU_PUB)
+    assert attestation.make(ATTEST_KEY, 0, (0, 0, 0), 0, 0, 80.0, 1, t, (-12.344, 678.9)).position == (-12.34, 678.9)
+
+
 def test_attestation_book_rules() -> None:
     other = Ed25519PrivateKey.generate()
     t = 1.8e9
