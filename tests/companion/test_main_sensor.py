@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+from conftest import wait_until
+
 from companion.odcas import Contact
 from companion.sensor_wire import encode
 from tests.companion.test_main import free_udp_ports
@@ -37,6 +39,10 @@ def _events(tmp_path: Path) -> list[dict]:
         return []
 
 
+def _refusals(tmp_path: Path) -> list[dict]:
+    return [e for e in _events(tmp_path) if e["event"] == "odcas_sensor_refused"]
+
+
 def _exit_record(p: subprocess.Popen[str]) -> dict:
     os.kill(p.pid, signal.SIGTERM)
     out, err = p.communicate(timeout=30)
@@ -58,10 +64,13 @@ def test_the_process_takes_scans_refuses_garbage_and_keeps_running(tmp_path: Pat
         for k in range(10):
             tx.sendto(b"\x00" * 3 if k == 4 else scan, ("127.0.0.1", sensor))
             time.sleep(0.05)
-        tx.sendto(b"PXS1" + b"\x00" * 13, ("127.0.0.1", sensor))
-        time.sleep(1.5)  # past the 1 s between two odcas_sensor_refused events
+        # Each step waits on the event it is for, however late the companion reads (a loaded machine): the
+        # second garbage only once the first is said, so the two are never refused in one read; the scan
+        # before it, so it is in (read in order) once the second is said, REFUSAL_EVENT_S after the first.
+        assert wait_until(lambda: len(_refusals(tmp_path)) >= 1, 60.0, 0.05), _events(tmp_path)
         tx.sendto(encode(2, 0.1, []), ("127.0.0.1", sensor))
-        time.sleep(0.5)
+        tx.sendto(b"PXS1" + b"\x00" * 13, ("127.0.0.1", sensor))
+        assert wait_until(lambda: len(_refusals(tmp_path)) >= 2, 60.0, 0.05), _events(tmp_path)
         assert p.poll() is None, "garbage on the sensor port stopped the companion"
         record = _exit_record(p)
     finally:
@@ -73,7 +82,7 @@ def test_the_process_takes_scans_refuses_garbage_and_keeps_running(tmp_path: Pat
     assert (wire["refused"], wire["refused_by_kind"]) == (2, {"short": 2}), wire
     assert wire["received"] == 12 and wire["scans"] >= 2 and wire["stale"] == 0, wire
     assert set(record["odcas"]) == {"activations", "setpoints", "bad_contacts", "tau_od_s", "feed"}
-    said = [e for e in _events(tmp_path) if e["event"] == "odcas_sensor_refused"]
+    said = _refusals(tmp_path)
     assert [(e["refused"], e["total"]) for e in said] == [(1, 1), (1, 2)], said
 
 
@@ -110,7 +119,8 @@ def test_a_sensor_from_name_is_resolved_at_start_and_scans_from_elsewhere_are_re
             feed.sendto(encode(k + 1, 0.1, []), ("127.0.0.1", sensor))
             time.sleep(0.05)
         other.sendto(encode(9, 0.1, []), ("127.0.0.1", sensor))
-        time.sleep(0.3)
+        # its refusal said: the feed's five, sent before it, are read (in order) too, however loaded
+        assert wait_until(lambda: _refusals(tmp_path), 60.0, 0.05), _events(tmp_path)
         record = _exit_record(p)
     finally:
         feed.close()
