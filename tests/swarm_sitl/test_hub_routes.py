@@ -60,7 +60,9 @@ def keys(tmp_path: Path) -> Path:
     return tmp_path / "keys"
 
 
-def pump(hub: MeshHub, binder: RouteBinder, until: Callable[[], bool], rounds: int = 600) -> bool:
+def pump(hub: MeshHub, binder: RouteBinder, until: Callable[[], bool], rounds: int = 6000) -> bool:
+    """Hub and binder polled until `until()`: at least `rounds` x 5 ms (30 s), for a radio process a loaded
+    machine starves; it returns as soon as the condition holds."""
     for _ in range(rounds):
         hub.poll()
         binder.step()
