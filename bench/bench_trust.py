@@ -8,7 +8,12 @@ Part 1 times, in this process (CPU time, median of 5 batches of --frames):
   - the FMU's attestation: Ed25519 sign (FMU side), verify (every receiver);
   - a mesh claim (SWARM_BID): identity signature (sender), verification uncached and cached (receivers);
   - the gateway's re-signing of one forwarded setpoint (MAVLink 2 signing under the next hop's key);
-  - the receivers' check of a bid against the bidder's attested charge (companion.auction.over_charge).
+  - the receivers' check of a bid against the bidder's attested charge (companion.auction.over_charge) and
+    against its attested position (companion.auction.position_off, then over_charge from that position).
+Part 0 prints the SMI's cyclic load from the DBC (each frame's CAN FD length at its GenMsgCycleTime; the
+attestation's two frames, 4 Hz each, with FMU_ATTEST_B at 48 bytes as before the position and at its DBC
+length now), in bytes/s and as the bus time of CAN FD at 1 Mbit/s arbitration, 5 Mbit/s data (a frame's
+time: 30 bits of arbitration phase + (8 x length + 28 CRC/ACK/stuff) bits of data phase, an estimate).
 Part 2 (with --baseline REV): `swarm-sitl sim` of the ConOps for --duration simulated seconds on this tree
 and on REV (checked out in a temporary git worktree with its own throw-away keys), alternating, --rounds
 each, CPU time of the child; prints both real-time factors and their ratio. Nothing is asserted.
@@ -40,6 +45,36 @@ def _per_call_us(fn: Callable[[], object], n: int) -> float:
             fn()
         runs.append((time.process_time() - t0) / n * 1e6)
     return statistics.median(runs)
+
+
+ARB_BPS, DATA_BPS = 1_000_000, 5_000_000  # CAN FD nominal and data bit rates of the estimate (part 0)
+
+
+def _frame_s(length: int) -> float:
+    return 30 / ARB_BPS + (8 * length + 28) / DATA_BPS
+
+
+def part0() -> None:
+    from swarm_proto import smi
+
+    lays = [lay for lay in smi.SmiCodec().layouts.values() if lay.cycle_s > 0]
+    before = {smi.FMU_ATTEST_B: 48}
+
+    def load(old: bool) -> tuple[float, float, float, float]:
+        total_b = total_s = att_b = att_s = 0.0
+        for lay in lays:
+            n = before.get(lay.name, lay.length) if old else lay.length
+            b, t = n / lay.cycle_s, _frame_s(n) / lay.cycle_s
+            total_b, total_s = total_b + b, total_s + t
+            if lay.name in (smi.FMU_ATTEST_A, smi.FMU_ATTEST_B):
+                att_b, att_s = att_b + b, att_s + t
+        return total_b, total_s, att_b, att_s
+
+    print(f"{'SMI cyclic load per agent (DBC)':44s} {'bytes/s':>9s} {'bus %':>7s} {'attest B/s':>10s} {'attest %':>8s}")
+    for name, old in (("before: FMU_ATTEST_B 48 bytes", True), (f"after: FMU_ATTEST_B {smi.SmiCodec().layout(smi.FMU_ATTEST_B).length} bytes (PosN, PosE)", False)):
+        tb, ts, ab, at = load(old)
+        print(f"{name:44s} {tb:9.0f} {100 * ts:7.2f} {ab:10.0f} {100 * at:8.3f}")
+    print()
 
 
 def part1(n: int) -> None:
@@ -117,6 +152,22 @@ def part1(n: int) -> None:
         over_charge(params, mission.tasks, chunk, soc, 25.0, None)
 
     charge_us = _per_call_us(charge_check, n)
+
+    from companion.auction import position_off
+    from companion.claims import attested_position
+
+    placed_att = attestation.make(sk, 0, (0, 0, 0), 0, 0, 40.0, 4, 1.8e9, (1.0, 2.0))
+    charges.offer(placed_att)
+    placed = dataclasses.replace(chunk, att_seq=4, pos=(1.0, 5.0))
+
+    def position_check() -> None:
+        soc, _ = charges.judge(0, placed.att_seq, placed.att_soc, 1.8e9 + 0.5)
+        att = charges.named(0, placed.att_seq)
+        where = attested_position(att, (0.0, 3.0)) if att is not None else None
+        if not position_off(placed.pos, where, 0.5):
+            over_charge(params, mission.tasks, placed, soc, 25.0, None, where)
+
+    position_us = _per_call_us(position_check, n)
     offer_us = _per_call_us(lambda: charges.offer(held_att), n)
 
     rows = [
@@ -130,6 +181,7 @@ def part1(n: int) -> None:
         (f"mesh AEAD (optional): seal + open one {len(frame)}-byte frame, ChaCha20-Poly1305", aead_us),
         ("bid charge: judge + over_charge, a new 16-cost chunk (each receiver)", charge_us),
         ("bid charge: attestation relayed again, kept (each receiver, each state)", offer_us),
+        ("bid charge + position: judge, position_off, over_charge from the FMU's", position_us),
     ]
     print(f"{'check':70s} {'µs/frame':>9s}")
     for name, us in rows:
@@ -181,6 +233,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--duration", type=float, default=20.0)
     a = p.parse_args()
+    part0()
     part1(a.frames)
     if a.baseline:
         part2(a.baseline, a.rounds, a.duration)
