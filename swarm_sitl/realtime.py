@@ -349,8 +349,9 @@ def _parse(line: bytes, source: str) -> dict[str, Any] | None:
         return None
     if not isinstance(e, dict) or "event" not in e or "t" not in e:
         return None
-    if "source" not in e:
-        e["source"] = "gateway" if source == "fmu" and e["event"] in GATEWAY_EVENTS else source
+    # The file says whose an event is, never the line: each part writes only its own file (key custody), and
+    # a companion's line that says "gateway" would be the FMU's evidence forged.
+    e["source"] = "gateway" if source == "fmu" and e["event"] in GATEWAY_EVENTS else source
     return e
 
 

@@ -21,7 +21,8 @@ from procs import stop
 from rt_ports import claim_port_offset
 
 from sitl_core.custody import HUB, part_files, part_uid
-from swarm_sitl.runfolder import read_summary, validate_summary
+from swarm_sitl.realtime import merge_events
+from swarm_sitl.runfolder import RunFolder, read_summary, validate_summary
 
 ROOT = Path(__file__).resolve().parents[2]
 AGENTS = 2
@@ -188,6 +189,18 @@ def test_with_no_isolate_each_process_still_gets_only_its_own_keys(tmp_path: Pat
     assert custody["reason"] in ("--no-isolate",) or "not root" in custody["reason"]
     assert "key custody: a directory per process" in (tmp_path / "launcher.out").read_text()
     assert not root.exists()
+
+
+def test_an_event_is_the_files_source_whatever_its_line_says(tmp_path: Path) -> None:
+    """A companion writes only its own event file, but a line in it that names the gateway as its source
+    (a forged detection) is merged as the companion's: the merge takes the source from the file."""
+    folder = RunFolder.create(tmp_path / "run", "x")
+    (folder.path / "events").mkdir()
+    (folder.path / "events" / "A.scm.jsonl").write_text(
+        '{"t": 1.0, "agent": 0, "event": "detection", "source": "gateway"}\n{"t": 2.0, "agent": 0, "event": "award"}\n')
+    (folder.path / "events" / "A.fmu.jsonl").write_text('{"t": 3.0, "agent": 0, "event": "detection", "source": "scm"}\n')
+    got = [(e["event"], e["source"]) for e in merge_events(folder)]
+    assert got == [("detection", "scm"), ("award", "scm"), ("detection", "fmu")]
 
 
 def _gone(pid: int) -> bool:
