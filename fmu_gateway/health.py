@@ -15,6 +15,13 @@ Table IV rows, each behind a persistence filter (N consecutive evaluations) so n
 | SNR                     | SNR < SNR_MIN                               | comm FAILED    |
 | GNSS channel lost       | one receiver excluded / no fix (nav_consistency) | nav DEGRADED |
 | no consistent channel   | both lost, or inconsistent and unresolved   | nav FAILED     |
+| SoC mismatch (FHA F5)   | abs(SoC - SoC_count) > SOC_DIFF_MAX (or     | prop DEGRADED  |
+|                         | SOC_JUMP), SoC_count = SoC_0 - int I dt / C |                |
+|                         | (BAT_CAPACITY_AH); or the open-circuit      |                |
+|                         | voltage V_batt + I BAT_R_INT off            |                |
+|                         | BAT_CELLS x OCV_CELL_CURVE(any SoC between  |                |
+|                         | SoC and SoC_count) by > EPS_OCV +           |                |
+|                         | EPS_R_INT abs(I) for TAU_OCV (NaN: off)     |                |
 
 plus: GNSS fix below 3D → nav FAILED; FCS self-check false → prop DEGRADED; and a module whose frames
 stop (no authentic frame for max(STALE_MIN_S, STALE_PERIODS × its DBC cycle)) is itself a fault of its
@@ -42,7 +49,7 @@ from fmu_gateway.nav_consistency import (
     NavConsistencyState,
     nav_consistency,
 )
-from fmu_gateway.params import FmuParams
+from fmu_gateway.params import OCV_CELL_CURVE, FmuParams
 from swarm_proto import smi as smi_facts
 from swarm_proto.health import Fault, HealthVector
 from swarm_proto.smi import FCS_RATES, Sigma  # Sigma: the DBC's SigmaNav/Prop/Comm table (re-exported)
@@ -142,6 +149,21 @@ class HealthReport:
     def failed_motor(self) -> int:
         """The first failed motor (1..6), 0 if none: FMU_HEALTH.FailedMotor."""
         return min(self.failed_motors) if self.failed_motors else 0
+
+
+def pack_ocv(soc_pct: float, cells: int) -> float:
+    """Open-circuit voltage (V) of `cells` in series at `soc_pct` (%) on OCV_CELL_CURVE; NaN stays NaN."""
+    if math.isnan(soc_pct):
+        return math.nan
+    x = soc_pct / 100.0
+    s0, v0 = OCV_CELL_CURVE[0]
+    if x <= s0:
+        return cells * v0
+    for s1, v1 in OCV_CELL_CURVE[1:]:
+        if x <= s1:
+            return cells * (v0 + (v1 - v0) * (x - s0) / (s1 - s0))
+        s0, v0 = s1, v1
+    return cells * v0
 
 
 VBUS_WINDOW = 64  # motor samples (256 ms at 250 Hz): covers a flight core refreshing its limit at 10 Hz
@@ -414,6 +436,13 @@ class HealthDeriver:
         self._i_prev = math.nan
         self._soc_db = Debounce(p.N_PERSIST_SOC)
         self._soc_jump_db = Debounce(p.N_PERSIST_SOC_JUMP)
+        self._ocv_t: float | None = None  # the BATTERY sample the open-circuit check last saw
+        self._ocv_since: float | None = None  # when its disagreement began (sample time)
+        self.ocv_residual = 0.0  # V: the open-circuit estimate's distance from the curve at the last sample ...
+        self.ocv_tolerance = 0.0  # V: ... and what it was allowed there (EPS_OCV + EPS_R_INT |I|)
+        self.max_ocv_residual = 0.0  # largest residual while the check had not tripped (inf: a non-finite input)
+        self.max_ocv_ratio = 0.0  # largest residual / tolerance while it had not tripped: 1 / the margin
+        self.ocv_tripped = False  # SOC_MISMATCH came from the open-circuit check (not the charge count)
         self._gf_db = Debounce(p.N_PERSIST_GF)
         self._fence_outside = False
         self.fence_margin = math.inf  # m, at the last NAV sample
@@ -711,6 +740,11 @@ class HealthDeriver:
             diff = abs(s.soc - self.soc_estimate) if not low else 0.0
             if self._soc_db.update(not diff <= p.SOC_DIFF_MAX) | self._soc_jump_db.update(not diff <= p.SOC_JUMP):
                 active |= _SOC
+            if s.battery_t != self._ocv_t:  # the open-circuit check: once per BATTERY sample
+                self._ocv_t = s.battery_t
+                if self._ocv_disagrees(s.battery_t, s, low) and not self._latched_i & _SOC:
+                    self.ocv_tripped = True
+                    active |= _SOC
         if s.gnss_t is not None:
             if self._hdop_db.update(not s.hdop <= p.HDOP_MAX):  # NaN HDOP counts as bad
                 active |= _HDOP
@@ -741,6 +775,40 @@ class HealthDeriver:
             Fault(missing), self._unisolated, frozenset(self.stuck_motors), self._fence_outside,
         )
         return self._report
+
+    def _ocv_disagrees(self, t: float, s: Signals, low: bool) -> bool:
+        """The pack's voltage against the charge the gauge and the FMU's own count report (a BMS's check).
+
+        The open-circuit voltage the FMU measures, V_batt + I BAT_R_INT, must lie on BAT_CELLS x OCV_CELL_CURVE
+        at some charge between the gauge's and the count's (their disagreement is the SoC row's business): a
+        shorted cell, a pack whose resistance rose (a sag) or a gauge and count both wrong (a gauge already wrong
+        at the first sample) leave it off. Off by more than EPS_OCV + EPS_R_INT |I| (the ohmic model's error
+        grows with the current) in every sample for TAU_OCV is a disagreement; a non-finite voltage, current or
+        charge is off (fail closed). While the pack is below V_CRIT the V_CRIT row speaks for it: such a sample
+        neither counts nor restarts the persistence. True when the disagreement has lasted TAU_OCV."""
+        if low:
+            return False
+        p, i = self.p, s.i_batt
+        ocv = s.v_batt + i * p.BAT_R_INT
+        a, b = s.soc, self.soc_estimate  # the gauge's charge (%) and the count's
+        lo, hi = (a, b) if a <= b else (b, a)  # NaN: hi is NaN
+        e_lo, e_hi = pack_ocv(lo, p.BAT_CELLS), pack_ocv(hi, p.BAT_CELLS)
+        tol = p.EPS_OCV + p.EPS_R_INT * abs(i)
+        if math.isfinite(ocv) and math.isfinite(e_lo) and math.isfinite(e_hi) and math.isfinite(tol):
+            r = e_lo - ocv if ocv < e_lo else (ocv - e_hi if ocv > e_hi else 0.0)
+            on_curve = r <= tol
+        else:  # an infinite current would widen the tolerance to infinity too: no evidence, off
+            r, on_curve = math.inf, False
+        self.ocv_residual, self.ocv_tolerance = r, tol
+        if on_curve:
+            self._ocv_since = None
+            if not self._latched_i & _SOC:
+                self.max_ocv_residual = max(self.max_ocv_residual, r)
+                self.max_ocv_ratio = max(self.max_ocv_ratio, r / tol)
+            return False
+        if self._ocv_since is None:
+            self._ocv_since = t
+        return t - self._ocv_since >= p.TAU_OCV - 0.5 * p.dt  # half a tick: the sample clock's rounding
 
     def _heartbeat_timed_out(self, now: float, s: Signals) -> bool:
         tau = self.p.TAU_TIMEOUT

@@ -12,6 +12,14 @@ from dataclasses import dataclass, fields
 
 from swarm_proto.errors import SmiConfigError
 
+# The pack's open-circuit voltage of one cell (V) against its state of charge (fraction 0..1), piecewise
+# linear: the FMU's own configuration, as a BMS is configured with its cells' datasheet curve (a monitor
+# shares no code with what it polices; the numbers are the modelled pack's, sim_bridge.models).
+OCV_CELL_CURVE: tuple[tuple[float, float], ...] = (
+    (0.0, 3.00), (0.05, 3.45), (0.10, 3.61), (0.20, 3.69), (0.30, 3.74), (0.40, 3.78),
+    (0.50, 3.82), (0.60, 3.87), (0.70, 3.93), (0.80, 4.00), (0.90, 4.08), (1.00, 4.20),
+)
+
 
 @dataclass(frozen=True)
 class FmuParams:
@@ -68,6 +76,12 @@ class FmuParams:
     N_PERSIST_SOC: int = 100  # ticks (0.4 s, four 10 Hz BATTERY samples): the difference is integrated, not noisy
     SOC_JUMP: float = 25.0  # % of capacity: a gauge this far from the integrated charge jumped (no drift does) ...
     N_PERSIST_SOC_JUMP: int = 50  # ticks (0.2 s): ... two 10 Hz BATTERY samples confirm it
+    # ... and the pack's voltage against the open-circuit curve (OCV_CELL_CURVE) at the charge both report
+    BAT_CELLS: int = 6  # cells in series
+    BAT_R_INT: float = 0.018  # ohm, the pack's internal resistance: OCV = V_batt + I * BAT_R_INT
+    EPS_OCV: float = 0.6  # V (0.1 V/cell): curve, gauge rounding and sensors, at zero current ...
+    EPS_R_INT: float = 0.009  # ohm: ... plus |I| x this (BAT_R_INT known within 50 %: age, temperature)
+    TAU_OCV: float = 0.3  # s the disagreement lasts (15 BATTERY samples at 50 Hz) before it is SOC_MISMATCH
     # C_nav
     HDOP_MAX: float = 5.0  # EPH = 3 m with the receiver's 0.6 m/HDOP (PX4 fails position at 5 m)
     GNSS_MIN_FIX: int = 3  # 3D fix required
@@ -107,14 +121,16 @@ class FmuParams:
         if min(self.N_PERSIST_RPM, self.N_PERSIST_BATT, self.N_PERSIST_GNSS, self.N_PERSIST_SNR,
                self.N_PERSIST_ALPHA, self.N_ALPHA_ALONE, self.ALPHA_WINDOW, self.N_PERSIST_CMDMON,
                self.N_PERSIST_FROZEN, self.N_PERSIST_STUCK, self.N_PERSIST_SOC, self.N_PERSIST_GF,
-               self.N_PERSIST_BATT_HARD, self.N_PERSIST_SOC_JUMP, self.N_PERSIST_HOLD) < 1:
-            raise SmiConfigError("persistence counts must be at least 1")
+               self.N_PERSIST_BATT_HARD, self.N_PERSIST_SOC_JUMP, self.N_PERSIST_HOLD, self.BAT_CELLS) < 1:
+            raise SmiConfigError("persistence counts and BAT_CELLS must be at least 1")
         if not all(x > 0 for x in (self.VEH_IXX, self.VEH_IYY, self.VEH_IZZ, self.MOTOR_THRUST_MAX, self.EPS_ALPHA,
                                    self.I_STEP, self.T_CORR, self.EPS_CMDMON, self.BAT_CAPACITY_AH,
                                    self.SOC_DIFF_MAX, self.MON_BIAS_TAU, self.EPS_RPM_MEAN, self.TAU_RPM_MEAN, self.EPS_FROZEN, self.EPS_FROZEN_DRIFT,
-                                   self.EPS_INV, self.H_INV, self.SOC_JUMP, self.V_CRIT_HARD)) or not self.FMU_GF_MARGIN >= 0.0:  # NaN fails too
+                                   self.EPS_INV, self.H_INV, self.SOC_JUMP, self.V_CRIT_HARD, self.EPS_OCV, self.TAU_OCV)) \
+                or not all(x >= 0.0 for x in (self.FMU_GF_MARGIN, self.BAT_R_INT, self.EPS_R_INT)):  # NaN fails too
             raise SmiConfigError("VEH_I*, MOTOR_THRUST_MAX, EPS_ALPHA, EPS_RPM_MEAN, TAU_RPM_MEAN, I_STEP, T_CORR, EPS_CMDMON, BAT_CAPACITY_AH and "
-                                 "SOC_DIFF_MAX, MON_BIAS_TAU, EPS_FROZEN*, EPS_INV, H_INV, SOC_JUMP and V_CRIT_HARD must be positive, FMU_GF_MARGIN not negative")
+                                 "SOC_DIFF_MAX, MON_BIAS_TAU, EPS_FROZEN*, EPS_INV, H_INV, SOC_JUMP, V_CRIT_HARD, EPS_OCV and TAU_OCV must be "
+                                 "positive, FMU_GF_MARGIN, BAT_R_INT and EPS_R_INT not negative")
         if self.V_SAFE <= 0:
             raise SmiConfigError("V_SAFE must be positive")
         if not 0.0 <= self.MOTOR_RPM_IDLE < self.MOTOR_RPM_MAX:  # NaN fails too

@@ -754,6 +754,9 @@ FMU_PARAM_RANGES: dict[str, tuple[float, float]] = {
     "N_PERSIST_BATT_HARD": (1, 25_000), "BAT_CAPACITY_AH": (0.1, 1000.0), "SOC_DIFF_MAX": (0.1, 100.0),
     "N_PERSIST_SOC": (1, 25_000), "SOC_JUMP": (0.1, 100.0), "N_PERSIST_SOC_JUMP": (1, 25_000),
     "FMU_GF_MARGIN": (0.0, 1000.0), "N_PERSIST_GF": (1, 25_000),
+    # the open-circuit cross-check of the pack (its cells, resistance, tolerance and persistence)
+    "BAT_CELLS": (1, 32), "BAT_R_INT": (0.0, 1.0), "EPS_OCV": (0.01, 20.0), "EPS_R_INT": (0.0, 0.5),
+    "TAU_OCV": (0.004, 10.0),
 }  # fmt: skip
 
 

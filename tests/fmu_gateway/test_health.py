@@ -314,3 +314,66 @@ def test_a_sag_that_takes_charge_and_voltage_together_is_v_crit_not_an_soc_misma
     rep = h.evaluate(t2, s)
     assert first is not None and rep.faults & Fault.V_CRIT and not rep.faults & Fault.SOC_MISMATCH
     assert first - t <= p.N_PERSIST_BATT * p.dt + 0.1
+
+
+def _ocv_story(p: FmuParams, h: HealthDeriver, s: Signals, t0: float, seconds: float) -> float | None:
+    """50 Hz BATTERY (smi.dbc's cycle) with every other module fresh; when SOC_MISMATCH first tripped."""
+    t = t0
+    while t < t0 + seconds:
+        t = round(t + p.dt, 6)
+        if round(t / p.dt) % 5 == 0:
+            s.battery_t = t
+        for name in ("motors_t", "gnss_t", "link_t", "fcs_t", "rates_t"):
+            setattr(s, name, t)
+        s.hdop, s.fix_type, s.snr_db = 0.8, 3, 30.0
+        if h.evaluate(t, s).faults & Fault.SOC_MISMATCH:
+            return t
+    return None
+
+
+def test_a_non_finite_pack_voltage_or_current_fails_the_open_circuit_check_closed() -> None:
+    p = FmuParams()
+    for field_, bad in (("v_batt", float("nan")), ("i_batt", float("nan")), ("v_batt", float("inf")),
+                        ("i_batt", float("-inf"))):
+        h = HealthDeriver(p, 0.0)
+        # 80 % at 40 A: V = 6 x 4.00 - 40 x 0.018 = 23.28 V, on the curve
+        s = Signals(v_batt=23.28, i_batt=40.0, soc=80.0)
+        assert _ocv_story(p, h, s, 0.0, 3.0) is None
+        setattr(s, field_, bad)
+        first = _ocv_story(p, h, s, 3.0, 1.0)
+        assert first is not None and first - 3.0 <= p.TAU_OCV + 0.02 + p.dt, (field_, bad, first)
+        assert h.ocv_tripped and h.evaluate(first, s).vector.prop == Sigma.DEGRADED
+
+
+def test_an_open_circuit_disagreement_shorter_than_tau_ocv_is_filtered() -> None:
+    p = FmuParams()
+    h = HealthDeriver(p, 0.0)
+    s = Signals(v_batt=23.28, i_batt=40.0, soc=80.0)
+    assert _ocv_story(p, h, s, 0.0, 3.0) is None
+    s.v_batt = 23.28 - 2.0  # 2 V short: past EPS_OCV + EPS_R_INT x 40 A = 0.96 V ...
+    assert _ocv_story(p, h, s, 3.0, p.TAU_OCV - 0.05) is None  # ... for less than TAU_OCV
+    s.v_batt = 23.28
+    t = 3.0 + p.TAU_OCV - 0.05
+    assert _ocv_story(p, h, s, t, 1.0) is None and not h.ocv_tripped
+    assert h.max_ocv_ratio < 0.05  # on the curve
+    s.v_batt = 23.28 - 2.0
+    first = _ocv_story(p, h, s, t + 1.0, 1.0)
+    assert first is not None and h.ocv_tripped
+
+
+def test_samples_below_v_crit_neither_count_nor_restart_the_open_circuit_check() -> None:
+    # Below V_CRIT the V_CRIT row speaks; a pack dipping in and out of it (a lost cell at mid charge under a
+    # varying load) must not reset the open-circuit persistence each time, or neither row would ever trip.
+    p = FmuParams()
+    h = HealthDeriver(p, 0.0)
+    s = Signals(v_batt=6 * 3.82 - 70 * 0.018, i_batt=70.0, soc=50.0)
+    assert _ocv_story(p, h, s, 0.0, 3.0) is None
+    t, first = 3.0, None
+    for k in range(20):  # 5 cells: ~19.1-19.3 V at 70 A, alternating 0.1 s above and below V_CRIT
+        s.v_batt = p.V_CRIT + (0.1 if k % 2 == 0 else -0.1)
+        first = _ocv_story(p, h, s, t, 0.1)
+        t = round(t + 0.1, 6)
+        if first is not None:
+            break
+    assert first is not None and first - 3.0 <= p.TAU_OCV + 0.1 + 0.02, first
+    assert h.ocv_tripped and not h.latched & Fault.V_CRIT
