@@ -14,17 +14,20 @@ deadlock.
 Level encounters (one corridor, re-taskings: both agents at one altitude, neither changing it): against a
 lower-id peer moving within V_SEP of our altitude, the straight-line tracks of both (ours towards the
 setpoint at V_NOMINAL_MS, the speed the autopilot flies a position setpoint, whatever we fly now; the
-peer's from its reported velocity) are projected LEVEL_LOOKAHEAD_S ahead; if they close to within H_SEP at
-their closest point of approach, the higher id yields: it leaves the peer's track line to LEVEL_OFFSET_M
-abeam of it (perpendicular, on the side it already is) and holds there, or holds where it is when it
-already is that far off the line, until the predicted approach no longer comes within H_SEP (the peer has
-passed). The reactive OD&CAS (`companion.odcas`) is the other, independent layer: it never reads the mesh.
+peer's along its reported velocity at no less than V_NOMINAL_MS: a peer just off a hover is still
+gathering speed, and taken at its reported speed it is seen too late) are projected LEVEL_LOOKAHEAD_S
+ahead; if they close to within H_SEP at their closest point of approach, the higher id yields: it waits
+LEVEL_OFFSET_M abeam of the peer's track line (perpendicular, on the side where its own braking ends,
+`stopping_distance`: beyond the line when it can no longer stop short of it) or where its braking ends
+when that is already that far off the line, until the predicted approach no longer comes within H_SEP
+(the peer has passed). Against several lower ids at once it takes, of their abeam points, the one
+farthest from all their tracks. The reactive OD&CAS (`companion.odcas`) is the other, independent layer: it never reads the mesh.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 Vec3 = tuple[float, float, float]  # north, east, altitude up
 Vel2 = tuple[float, float]  # north, east m/s
@@ -43,9 +46,6 @@ LEVEL_OFFSET_M = 15.0  # how far abeam of a lower id's track line the higher id 
 # v T_BRAKE_S + v^2 / (2 A_BRAKE_MS2) (8.3 m from 5.8 m/s).
 T_BRAKE_S = 0.7
 A_BRAKE_MS2 = 4.0
-A_ACCEL_MS2 = 4.5  # how fast we gather speed towards a setpoint (the same tilt limit)
-R_HOLD_M = 5.0  # a yield whose stop lies nearer than this to the peer's track does not complete short of it
-DT_PREDICT_S = 0.1
 
 
 def _peer_velocity(v: Vel2) -> Vel2:
@@ -61,41 +61,6 @@ def stopping_distance(speed: float) -> float:
     """How far we fly on from `speed` (m/s) once a yield's setpoint goes out: T_BRAKE_S at speed, then
     A_BRAKE_MS2."""
     return speed * T_BRAKE_S + speed * speed / (2.0 * A_BRAKE_MS2)
-
-
-def _braking(pos: Vec3, vel: Vel2, t: float) -> tuple[float, float]:
-    """Where we are t seconds after a yield's setpoint went out: on at `vel` for T_BRAKE_S, then braking."""
-    sp = math.hypot(*vel)
-    if sp < 1e-6:
-        return (pos[0], pos[1])
-    t_stop = T_BRAKE_S + sp / A_BRAKE_MS2
-    tb = min(t, t_stop) - T_BRAKE_S
-    s = sp * min(t, T_BRAKE_S) + (sp * tb - 0.5 * A_BRAKE_MS2 * tb * tb if tb > 0.0 else 0.0)
-    return (pos[0] + vel[0] / sp * s, pos[1] + vel[1] / sp * s)
-
-
-def _carrying_on(pos: Vec3, vel: Vel2, setpoint: Vec3, t: float) -> tuple[float, float]:
-    """Where we are t seconds on if we keep flying towards `setpoint`: from our speed along it, gathering
-    speed at A_ACCEL_MS2 up to V_NOMINAL_MS, never past the setpoint."""
-    dn, de = setpoint[0] - pos[0], setpoint[1] - pos[1]
-    d = math.hypot(dn, de)
-    if d < 1e-6:
-        return (pos[0], pos[1])
-    u0 = min(max(0.0, (vel[0] * dn + vel[1] * de) / d), V_NOMINAL_MS)
-    ta = (V_NOMINAL_MS - u0) / A_ACCEL_MS2
-    s = u0 * t + 0.5 * A_ACCEL_MS2 * t * t if t < ta else u0 * ta + 0.5 * A_ACCEL_MS2 * ta * ta + V_NOMINAL_MS * (t - ta)
-    s = min(s, d)
-    return (pos[0] + dn / d * s, pos[1] + de / d * s)
-
-
-def _closest(path: Callable[[float], tuple[float, float]], p: Vec3, v: Vel2, horizon: float) -> float:
-    """The smallest horizontal distance, over `horizon` s, between `path(t)` and a peer at p flying v."""
-    best = math.inf
-    for k in range(int(round(horizon / DT_PREDICT_S)) + 1):
-        t = k * DT_PREDICT_S
-        x = path(t)
-        best = min(best, math.hypot(x[0] - p[0] - v[0] * t, x[1] - p[1] - v[1] * t))
-    return best
 
 
 def _level_conflict(pos: Vec3, setpoint: Vec3, p: Vec3, v: Vel2, h_sep: float, lookahead_s: float) -> float | None:
@@ -115,19 +80,22 @@ def _level_conflict(pos: Vec3, setpoint: Vec3, p: Vec3, v: Vel2, h_sep: float, l
     return cpa if cpa < h_sep else None
 
 
-def _abeam(pos: Vec3, p: Vec3, v: Vel2, offset: float) -> Vec3:
-    """Where to wait for a peer at `p` flying `v` to pass: LEVEL_OFFSET_M abeam of its track line on our side
-    (its right when we are on the line), or here if we already are that far off it."""
+def _abeam(pos: Vec3, p: Vec3, v: Vel2, offset: float, stop: tuple[float, float] | None = None) -> Vec3:
+    """Where to wait for a peer at `p` flying `v` to pass: `offset` abeam of its track line on the side where
+    our braking ends (`stop`, default here; its right when that is on the line), or at the stop itself if it
+    already is that far off it. A stop across the line is the far side: a yield that cannot end short of the
+    track ends beyond it, not on it and back."""
+    x = (pos[0], pos[1]) if stop is None else stop
     sp = math.hypot(*v)
     ux, uy = v[0] / sp, v[1] / sp
-    rx, ry = pos[0] - p[0], pos[1] - p[1]
+    rx, ry = x[0] - p[0], x[1] - p[1]
     side = ux * ry - uy * rx  # > 0: we are right of its track (NED: east of a northbound peer)
     off = abs(side)
     if off >= offset:
-        return (pos[0], pos[1], pos[2])
+        return (x[0], x[1], pos[2])
     sign = 1.0 if side >= 0.0 else -1.0
     nx, ny = -uy * sign, ux * sign  # the unit normal from its line towards our side
-    return (pos[0] + nx * (offset - off), pos[1] + ny * (offset - off), pos[2])
+    return (x[0] + nx * (offset - off), x[1] + ny * (offset - off), pos[2])
 
 
 def _track(p: Vec3, v: Vel2, horizon: float) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -142,21 +110,24 @@ def _dist_to_track(x: Sequence[float], a: tuple[float, float], b: tuple[float, f
     return math.dist(x[:2], (a[0] + t * dn, a[1] + t * de))
 
 
-def _level_yield(pos: Vec3, setpoint: Vec3, vel: Vel2 | None, pid: int, p: Vec3, v: Vel2) -> tuple[Vec3, int | None]:
-    """Yield to lower id `pid` (at p, flying v) in a level encounter: wait abeam of its track (`_abeam`) if
-    our braking (`stopping_distance`) stops us at least R_HOLD_M off its track ahead of it. Otherwise the
-    yield would only carry us onto its track: of braking and carrying on, fly the one whose predicted
-    closest approach to the peer is the wider."""
-    hold = _abeam(pos, p, v, LEVEL_OFFSET_M)
+def _stop(pos: Vec3, vel: Vel2 | None) -> tuple[float, float]:
+    """Where our braking ends (`stopping_distance` along our velocity); here without a (finite) velocity."""
     if vel is None or not all(math.isfinite(x) for x in vel) or math.hypot(*vel) <= MOVING_MS:
-        return hold, pid
-    pv = _peer_velocity(v)
-    a, b = _track(p, pv, LEVEL_LOOKAHEAD_S)
-    if _dist_to_track(_braking(pos, vel, math.inf), a, b) >= R_HOLD_M:
-        return hold, pid
-    brake = _closest(lambda t: _braking(pos, vel, t), p, pv, LEVEL_LOOKAHEAD_S)
-    on = _closest(lambda t: _carrying_on(pos, vel, setpoint, t), p, pv, LEVEL_LOOKAHEAD_S)
-    return (setpoint, None) if on > brake else (hold, pid)
+        return (pos[0], pos[1])
+    sp = math.hypot(*vel)
+    d = stopping_distance(sp)
+    return (pos[0] + vel[0] / sp * d, pos[1] + vel[1] / sp * d)
+
+
+def _level_yield(pos: Vec3, vel: Vel2 | None, conflicts: Sequence[tuple[float, int, Vec3, Vel2]]) -> Vec3:
+    """The wait point of a level yield to the lower ids in `conflicts` ((cpa, id, position, velocity), the
+    closest first): of the points LEVEL_OFFSET_M abeam of each one's track from where our braking ends
+    (`_abeam`), the one farthest from every one of their predicted tracks (the first of equals), so that
+    a yield to two peers is one wait point, not a setpoint that jumps between two."""
+    stop = _stop(pos, vel)
+    tracks = [_track(p, _peer_velocity(v), LEVEL_LOOKAHEAD_S) for _, _, p, v in conflicts]
+    options = [_abeam(pos, p, v, LEVEL_OFFSET_M, stop) for _, _, p, v in conflicts]
+    return max(options, key=lambda c: min(_dist_to_track(c, a, b) for a, b in tracks))
 
 
 def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep: float = H_SEP_M,
@@ -164,8 +135,8 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
                lookahead_s: float = LOOKAHEAD_S, vel: Vel2 | None = None) -> tuple[Vec3, int | None]:
     """(setpoint to fly, id of the peer yielded to or None). A peer is (id, position) or (id, position,
     horizontal velocity); without a velocity it is taken as moving, with no known direction. `vel`, our own
-    horizontal velocity, tells whether a level yield can still complete short of the peer's track
-    (`stopping_distance`); without it (or not finite) we are taken as able to stop where we are."""
+    horizontal velocity, tells where a level yield's braking ends (`stopping_distance`); without it (or not
+    finite) we are taken as able to stop where we are."""
     lo = min(pos[2], setpoint[2]) - v_sep
     hi = max(pos[2], setpoint[2]) + v_sep
     me_moving = math.dist(pos[:2], setpoint[:2]) > 1.0  # the small radius only when both go straight up/down
@@ -175,7 +146,7 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
         v: Vel2 = peer[2] if len(peer) > 2 else (0.0, 0.0)
         moving = len(peer) < 3 or math.hypot(*v) > MOVING_MS
         tracks.append((pid, p, moving, _track(p, v, lookahead_s)))
-    level: tuple[float, int, Vec3, Vel2] | None = None
+    level: list[tuple[float, int, Vec3, Vel2]] = []
     if abs(setpoint[2] - pos[2]) < v_sep:
         for peer in peers:
             if peer[0] >= me or len(peer) < 3 or abs(peer[1][2] - pos[2]) >= v_sep:
@@ -184,10 +155,11 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
             if math.hypot(*pv) <= MOVING_MS:
                 continue
             cpa = _level_conflict(pos, setpoint, peer[1], pv, h_sep, LEVEL_LOOKAHEAD_S)
-            if cpa is not None and (level is None or cpa < level[0]):
-                level = (cpa, peer[0], peer[1], pv)
-    if level is not None:
-        return _level_yield(pos, setpoint, vel, level[1], level[2], level[3])
+            if cpa is not None:
+                level.append((cpa, peer[0], peer[1], pv))
+    if level:
+        level.sort(key=lambda c: (c[0], c[1]))
+        return _level_yield(pos, vel, level), level[0][1]
     worst: tuple[float, int, Vec3, bool] | None = None
     for pid, p, moving, (a, b) in tracks:
         if pid >= me:

@@ -5,7 +5,7 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.separation import H_SEP_M, LEVEL_OFFSET_M, R_HOLD_M, deconflict, stopping_distance
+from companion.separation import H_SEP_M, LEVEL_OFFSET_M, deconflict, stopping_distance
 
 
 def test_higher_id_holds_altitude_and_backs_away() -> None:
@@ -94,7 +94,7 @@ def test_mass_rtb_the_yield_is_decided_while_it_can_still_complete_short_of_the_
     speed = math.hypot(*MASS_RTB_B_VEL)
     stop = (MASS_RTB_B[0] + MASS_RTB_B_VEL[0] / speed * stopping_distance(speed),
             MASS_RTB_B[1] + MASS_RTB_B_VEL[1] / speed * stopping_distance(speed))
-    assert _off_track(stop, MASS_RTB_A[1], MASS_RTB_A[2]) >= R_HOLD_M
+    assert _off_track(stop, MASS_RTB_A[1], MASS_RTB_A[2]) >= 5.0  # half H_SEP short of it
     assert _off_track((sp[0], sp[1]), MASS_RTB_A[1], MASS_RTB_A[2]) >= LEVEL_OFFSET_M - 1e-9  # it waits abeam
 
 
@@ -104,15 +104,25 @@ def test_stopping_distance_covers_the_measured_stop() -> None:
     assert stopping_distance(0.0) == 0.0
 
 
-def test_a_yield_that_would_stop_on_the_track_carries_on_instead() -> None:
-    # B 3 m short of A's track at 2 m/s, A 15 m up it at 12 m/s: braking stops B 1 m from A's track line
-    # as A comes by; carrying on, B is further across when A passes: it carries on
+def test_a_yield_whose_braking_ends_across_the_track_waits_beyond_it() -> None:
+    # B 3 m short of A's track (eastbound along north 0) at 6 m/s north: its braking ends 5.7 m across it.
+    # Waiting on the near side would stop it there and bring it back across, in front of A; it waits
+    # LEVEL_OFFSET_M beyond the track instead. Not moving (or no velocity), it waits on its own side.
     me, sp = (-3.0, 0.0, 10.0), (40.0, 0.0, 10.0)
     peer = (0, (0.0, -15.0, 10.0), (0.0, 12.0))
-    assert deconflict(1, me, sp, [peer], vel=(2.0, 0.0)) == (sp, None)
-    assert deconflict(1, me, sp, [peer])[1] == 0  # without our velocity: the stop-where-we-are yield
-    assert deconflict(1, me, sp, [peer], vel=(math.nan, 0.0))[1] == 0  # not finite: fails closed to the yield
+    assert stopping_distance(6.0) > 3.0
+    assert deconflict(1, me, sp, [peer], vel=(6.0, 0.0)) == ((LEVEL_OFFSET_M, 0.0, 10.0), 0)
+    assert deconflict(1, me, sp, [peer]) == ((-LEVEL_OFFSET_M, 0.0, 10.0), 0)
+    assert deconflict(1, me, sp, [peer], vel=(math.nan, 0.0)) == ((-LEVEL_OFFSET_M, 0.0, 10.0), 0)  # fails closed
 
+
+def test_a_yield_to_two_lower_ids_waits_clear_of_both_tracks() -> None:
+    # holding where it is would be 15 m off agent 0's track but 3.6 m off agent 1's: one wait point for both
+    peers = [(0, (15.0, 38.0, 10.0), (8.5, -8.5)), (1, (42.0, 13.0, 10.0), (-11.7, -2.6))]
+    sp, who = deconflict(2, (0.0, 0.0, 10.0), (60.0, 0.0, 10.0), peers)
+    assert who == 0
+    for _, p, v in peers:
+        assert _off_track((sp[0], sp[1]), p, v) >= H_SEP_M
 
 coord = st.floats(-50, 50)
 alt = st.floats(0, 60)
