@@ -41,13 +41,13 @@ class ScmTasking(ScmMesh):
             return
         if not self._first_trigger_done:
             everyone = set(self.config.agents) <= self.alive()
-            charged = not self.soc_required or self.attested_soc(now) is not None  # bids need the charge
+            charged = not self.soc_required or self._bid_soc(now) is not None  # bids need the charge
             if not (everyone and charged) and now - (self._t0 or 0.0) < self.config.roster_grace_s:
                 return
             self._first_trigger_done = True
             if self.market.epoch == 0:
                 self.market.trigger("mission start")
-        soc = self.attested_soc(now) if self.soc_required else None
+        soc = self._bid_soc(now) if self.soc_required else None
 
         def snap() -> Snapshot:  # built only when the market opens or joins an epoch
             pos = self._position()
@@ -98,15 +98,22 @@ class ScmTasking(ScmMesh):
                 self.market.trigger(f"attested SoC {soc:.0f} % short for task {t}")
                 return
 
+    def _bid_soc(self, now: float) -> float | None:
+        """The attested charge the bids go on: `attested_soc` when its attestation also carries the FMU's
+        position (the peers judge a bid's position against it, and without one take only the tasks it held:
+        companion.scm_mesh `no_position`), else None: no new work, as without an attested charge."""
+        soc = self.attested_soc(now)
+        return soc if soc is not None and self._charge_ref(now) is not None else None
+
     def _charge_ref(self, now: float) -> tuple[int, int] | None:
         """(health_seq, SoC %) of the attestation `attested_soc` takes the charge from, for the bids to name
-        (the peers judge them on it); None without one."""
+        (the peers judge them on it); None without one, or one without the FMU's position."""
         soc = self.attested_soc(now)
         if soc is None:
             return None
         att = (self.attested.current(self.agent_id, self._epoch_unix + now) if self.attested is not None
                else getattr(self.smi, "attestation", None))
-        return None if att is None else (int(att.seq), int(soc))
+        return None if att is None or att.position is None else (int(att.seq), int(soc))
 
     def _soc_reserve_pct(self) -> float:
         """The bids' reserve: the charge at which the FSM turns home (BAT_CRIT_THR), one parameter for both."""
