@@ -19,7 +19,9 @@ opts in to traffic beyond loopback, so this command allows non-loopback link hos
 With `--runs DIR` (the bind-mounted `./runs`) the node joins the run of the `world` node there
 (swarm_sitl.compose_world): it waits for the world's session, writes its events, tlog (vehicle) and SMI
 capture (FMU) into the run folder under the same names as `swarm-sitl run`, tees its output into
-`logs/<A>.<vehicle|fmu|companion>.log`, starts its clock at the world's start barrier, ends at the
+`logs/<A>.<vehicle|fmu|companion>.log` (a child of the stack's agent as root: into its own folders
+`logs/<A.part>/`, with its barrier and exit record, and `control/<A.part>/`: realtime.part_folder),
+starts its clock at the world's start barrier, ends at the
 scenario's duration, and obeys the control file for the faults a process suffers (scm_crash,
 scm_freeze, agent_loss). Agent X's nodes also play X's own `[[faults]]` through the one scenario
 executor, on the run's clock (swarm_sitl.node_faults): the vehicle node every kind but the companion's
