@@ -180,10 +180,12 @@ def test_as_root_a_control_file_the_child_cannot_consume_is_obeyed_once(tmp_path
 
 
 @pytest.mark.slow
-def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python_for_parts: str) -> None:
+@pytest.mark.parametrize("fault", ["none", "scm_crash"])
+def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python_for_parts: str, fault: str) -> None:
     """The stack's shape on one host: `node world` and one `node agent` on a shared runs root. The children,
     each under its own uid, join the world's run, meet its start barrier, write their events, tlog, capture,
-    logs and exit records into its folder, and the world's summary is as before."""
+    logs and exit records into their own folders of it, and the world's summary is as before. With an
+    scm_crash the vehicle node's signal, in its own control folder, is what kills its companion."""
     import json
     import shutil
     import tempfile
@@ -191,14 +193,15 @@ def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python
 
     from swarm_sitl.realtime import Ports
     from swarm_sitl.runfolder import read_summary, validate_summary
-    from swarm_sitl.scenario import load_scenario, scenario_to_toml
+    from swarm_sitl.scenario import FaultSpec, load_scenario, scenario_to_toml
 
     base = Path(tempfile.mkdtemp(prefix="node-custody-", dir="/tmp"))  # the runs root: the children's too
     procs: list[subprocess.Popen[bytes]] = []
     try:
         base.chmod(0o755)
         sc = load_scenario("conops-motor-fault")
-        sc = replace(sc, name="custody-one", duration_s=14.0, faults=(), agents=replace(sc.agents, count=1, homes=()))
+        faults = () if fault == "none" else (FaultSpec(5.0, 0, fault),)
+        sc = replace(sc, name="custody-one", duration_s=14.0, faults=faults, agents=replace(sc.agents, count=1, homes=()))
         (base / "one.toml").write_text(scenario_to_toml(sc))
         generate_keys(base / "secrets", 1)
         (base / "secrets").chmod(0o700)
@@ -216,22 +219,31 @@ def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python
             procs.append(subprocess.Popen(cmd, cwd=ROOT, env={**env, **extra}, stdout=out, stderr=subprocess.STDOUT,
                                           start_new_session=True))
         run = _flying_run(base, procs)
-        _companion_cannot_write_the_fmus_files(run, python_for_parts)
+        if fault == "none":
+            _companion_cannot_write_the_fmus_files(run, python_for_parts)
         rc = procs[0].wait(180)
         procs[1].wait(60)
         said = (base / "world.out").read_text() + (base / "agent.out").read_text()
         assert rc == 0, said[-4000:]
         assert "key custody: a uid per component" in (base / "agent.out").read_text(), said[-3000:]
         assert [p for p in (base / "runs").iterdir() if p.is_dir()] == [run]
-        for part in ("vehicle", "fmu", "companion"):  # each one's log and exit record in its own folder
+        ended = {"vehicle", "fmu"} | ({"companion"} if fault == "none" else set())  # SIGKILL: no exit record
+        for part in ended:  # each one's log and exit record in its own folder
             assert (run / "logs" / f"A.{part}" / f"A.{part}.exit.json").exists()
+        for part in ("vehicle", "fmu", "companion"):
             assert (run / "logs" / f"A.{part}" / f"A.{part}.log").stat().st_size > 0
         summary = read_summary(run)
         validate_summary(summary)
         table = json.loads((run / "processes.json").read_text())
-        assert sorted((p["process"], p["exit_code"]) for p in table if p["process"] != "world") == [
-            ("A.companion", 0), ("A.fmu", 0), ("A.vehicle", 0)], table
+        assert sorted((p["process"], p["exit_code"], p["killed_by_fault"]) for p in table if p["process"] != "world") == [
+            ("A.companion", 0 if fault == "none" else None, fault != "none"), ("A.fmu", 0, False),
+            ("A.vehicle", 0, False)], table
         events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+        if fault != "none":
+            (inj,) = [e for e in events if e["event"] == "fault_injection"]
+            assert inj["process"] == "A.companion" and "control file" in inj["via"], inj
+            log = (run / "logs" / "A.companion" / "A.companion.log").read_text()
+            assert "SIGKILL by the scenario's fault" in log, log[-2000:]
         (custody,) = [e for e in events if e["event"] == "key_custody"]
         assert custody["mode"] == "uid" and custody["processes"]["A.fmu"]["uid"] == part_uid("fmu", 0)
         assert {e["source"] for e in events} >= {"scm", "gateway", "world"}
