@@ -294,19 +294,32 @@ class ComposeWorld(RealtimeRun):
 
 def hand_over(path: Path, uid: int, gid: int) -> int:
     """Give every file under `path` to uid:gid and make it readable by all (root in a container writes the
-    host's bind mount); returns how many entries changed owner. Does nothing unless running as root."""
+    host's bind mount); returns how many entries changed owner. Does nothing unless running as root.
+
+    The folders under `path` include parts' own (logs/<name>/, control/<name>/), where a hostile part can
+    plant a symbolic link, or swap a file or folder for one while this runs, to have root chown its target:
+    so the walk holds each folder open (os.fwalk, which never follows a link) and every entry is changed
+    through a descriptor opened relative to it with O_NOFOLLOW. A link is never followed, never changed."""
     if os.geteuid() != 0:
         return 0
     changed = 0
-    for root, dirs, files in os.walk(path):
-        for p in [root, *(os.path.join(root, d) for d in dirs), *(os.path.join(root, f) for f in files)]:
-            st = os.lstat(p)
-            if stat.S_ISLNK(st.st_mode):
+    flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_NOCTTY | getattr(os, "O_CLOEXEC", 0)
+    for _root, dirs, files, dir_fd in os.fwalk(path, follow_symlinks=False):
+        for name in [".", *dirs, *files]:
+            try:
+                fd = os.open(name, flags, dir_fd=dir_fd)
+            except OSError:  # ELOOP: a link; or gone since the listing
                 continue
-            os.chmod(p, stat.S_IMODE(st.st_mode) | (0o755 if stat.S_ISDIR(st.st_mode) else 0o644))
-            if (st.st_uid, st.st_gid) != (uid, gid):
-                os.lchown(p, uid, gid)
-                changed += 1
+            try:
+                st = os.fstat(fd)
+                if not (stat.S_ISREG(st.st_mode) or stat.S_ISDIR(st.st_mode)):
+                    continue  # a fifo or a socket a part left: not the record's
+                os.fchmod(fd, stat.S_IMODE(st.st_mode) | (0o755 if stat.S_ISDIR(st.st_mode) else 0o644))
+                if (st.st_uid, st.st_gid) != (uid, gid):
+                    os.fchown(fd, uid, gid)
+                    changed += 1
+            finally:
+                os.close(fd)
     return changed
 
 

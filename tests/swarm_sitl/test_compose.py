@@ -457,6 +457,28 @@ def test_the_world_hands_the_run_folder_to_the_owner_of_the_runs_root(tmp_path: 
     assert f.stat().st_mode & 0o444 == 0o444 and hand_over(run, 12345, 23456) == 0
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason="hand_over changes owners: needs root, as in the world container")
+def test_the_hand_over_never_follows_a_link_a_part_planted(tmp_path: Path) -> None:
+    """A hostile part's folder holds links to a file and a folder outside the run: root's hand-over changes
+    neither target (owner, mode), nor the link, and still hands over the part's real files."""
+    secret_dir = tmp_path / "outside"
+    secret_dir.mkdir(mode=0o700)
+    secret = secret_dir / "hub-control.key"
+    secret.write_text("k")
+    secret.chmod(0o600)
+    run = tmp_path / "run"
+    part = run / "logs" / "A.companion"
+    part.mkdir(parents=True)
+    (part / "A.companion.log").write_text("x")
+    (part / "key").symlink_to(secret)
+    (part / "dir").symlink_to(secret_dir, target_is_directory=True)
+    os.mkfifo(part / "fifo")
+    before = [(p.stat().st_uid, p.stat().st_gid, p.stat().st_mode) for p in (secret, secret_dir)]
+    assert hand_over(run, 12345, 23456) == 4  # run, logs, the part's folder and its log; no link, no fifo
+    assert [(p.stat().st_uid, p.stat().st_gid, p.stat().st_mode) for p in (secret, secret_dir)] == before
+    assert (part / "key").lstat().st_uid == 0 and (part / "A.companion.log").stat().st_uid == 12345
+
+
 def test_every_container_mounts_the_runs_root_and_the_world_is_stopped_last() -> None:
     text = render_compose(2)
     svc = _services(text)
