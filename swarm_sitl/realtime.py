@@ -746,9 +746,13 @@ class RealtimeRun:
 
 # ---------------------------------------------------------------------------- outputs
 def _last_json(log: Path) -> dict[str, Any]:
-    """The JSON summary line a process prints on exit (its last line that parses)."""
+    """The JSON summary line a process prints on exit (its last line that parses). The log is in its part's
+    own folder (part_folder), so it is opened O_NOFOLLOW: a link the part put there in its place (to another
+    part's record, a key) is read as no record, never through."""
     try:
-        lines = log.read_text(errors="replace").splitlines()
+        fd = os.open(log, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+        with os.fdopen(fd, "r", encoding="utf-8", errors="replace") as f:
+            lines = f.read().splitlines()
     except OSError:
         return {}
     for line in reversed(lines):

@@ -715,3 +715,15 @@ def test_compose_k8s_and_stack_write_their_files(tmp_path: Path, capsys: pytest.
     assert rc == 0 and '"agent-b"' in stack.read_text() and "docker stack deploy" in text
     with pytest.raises(SystemExit):
         cli_main(["compose", "--stack", "--k8s"])  # one kind of file at a time
+
+
+def test_a_part_log_that_is_a_link_is_read_as_no_record(tmp_path: Path) -> None:
+    """The world reads each part's exit line from the part's own folder: a link planted there in place of
+    the log (here to another part's record) is not read through."""
+    from swarm_sitl.realtime import log_figures
+
+    other = tmp_path / "A.fmu.log"
+    other.write_text('{"sim_s": 36.0, "late_ticks": 0}\n')
+    planted = tmp_path / "A.companion.log"
+    planted.symlink_to(other)
+    assert log_figures(other) == {"sim_s": 36.0, "late_ticks": 0} and log_figures(planted) == {}
