@@ -119,14 +119,16 @@ def _stop(pos: Vec3, vel: Vel2 | None) -> tuple[float, float]:
     return (pos[0] + vel[0] / sp * d, pos[1] + vel[1] / sp * d)
 
 
-def _level_yield(pos: Vec3, vel: Vel2 | None, conflicts: Sequence[tuple[float, int, Vec3, Vel2]]) -> Vec3:
+def _level_yield(pos: Vec3, vel: Vel2 | None, conflicts: Sequence[tuple[float, int, Vec3, Vel2]],
+                 others: Sequence[tuple[tuple[float, float], tuple[float, float]]]) -> Vec3:
     """The wait point of a level yield to the lower ids in `conflicts` ((cpa, id, position, velocity), the
     closest first): of the points LEVEL_OFFSET_M abeam of each one's track from where our braking ends
-    (`_abeam`), the one farthest from every one of their predicted tracks (the first of equals), so that
-    a yield to two peers is one wait point, not a setpoint that jumps between two."""
+    (`_abeam`) and that end itself, the one farthest from their predicted tracks and from `others` (every other peer at our
+    altitude: its track, or where it hovers), the first of equals. A yield to two peers is one wait point,
+    not a setpoint that jumps between two, and it is not where a third agent waits."""
     stop = _stop(pos, vel)
-    tracks = [_track(p, _peer_velocity(v), LEVEL_LOOKAHEAD_S) for _, _, p, v in conflicts]
-    options = [_abeam(pos, p, v, LEVEL_OFFSET_M, stop) for _, _, p, v in conflicts]
+    tracks = [_track(p, _peer_velocity(v), LEVEL_LOOKAHEAD_S) for _, _, p, v in conflicts] + list(others)
+    options = [_abeam(pos, p, v, LEVEL_OFFSET_M, stop) for _, _, p, v in conflicts] + [(*stop, pos[2])]
     return max(options, key=lambda c: min(_dist_to_track(c, a, b) for a, b in tracks))
 
 
@@ -141,11 +143,14 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
     hi = max(pos[2], setpoint[2]) + v_sep
     me_moving = math.dist(pos[:2], setpoint[:2]) > 1.0  # the small radius only when both go straight up/down
     tracks = []
+    levelled: list[tuple[int, Vec3, bool, Vel2]] = []  # every peer at our altitude (the level yield's wait point)
     for peer in peers:
         pid, p = peer[0], peer[1]
         v: Vel2 = peer[2] if len(peer) > 2 else (0.0, 0.0)
         moving = len(peer) < 3 or math.hypot(*v) > MOVING_MS
         tracks.append((pid, p, moving, _track(p, v, lookahead_s)))
+        if pid != me and abs(p[2] - pos[2]) < v_sep:
+            levelled.append((pid, p, moving, v))
     level: list[tuple[float, int, Vec3, Vel2]] = []
     if abs(setpoint[2] - pos[2]) < v_sep:
         for peer in peers:
@@ -159,7 +164,11 @@ def deconflict(me: int, pos: Vec3, setpoint: Vec3, peers: Iterable[Peer], h_sep:
                 level.append((cpa, peer[0], peer[1], pv))
     if level:
         level.sort(key=lambda c: (c[0], c[1]))
-        return _level_yield(pos, vel, level), level[0][1]
+        yielded = {c[1] for c in level}
+        others = [_track(p, _peer_velocity(v), LEVEL_LOOKAHEAD_S) if moving and math.hypot(*v) > MOVING_MS
+                  else ((p[0], p[1]), (p[0], p[1]))
+                  for pid, p, moving, v in levelled if pid not in yielded]
+        return _level_yield(pos, vel, level, others), level[0][1]
     worst: tuple[float, int, Vec3, bool] | None = None
     for pid, p, moving, (a, b) in tracks:
         if pid >= me:

@@ -124,6 +124,15 @@ def test_a_yield_to_two_lower_ids_waits_clear_of_both_tracks() -> None:
     for _, p, v in peers:
         assert _off_track((sp[0], sp[1]), p, v) >= H_SEP_M
 
+
+def test_a_level_yield_does_not_wait_where_a_third_agent_hovers() -> None:
+    # mass RTB seed 1 (07745ec): C's wait point abeam of A's track was where B hovered (3.5 m). Agent 0
+    # flies east along north 10; agent 2, 10 m south of that line, would wait 5 m further south, where
+    # agent 3 hovers: it holds where it is instead (10 m off agent 0's track, 5 m from agent 3)
+    peers = [(0, (10.0, -15.0, 10.0), (0.0, 12.0)), (3, (-5.0, 0.5, 10.0), (0.0, 0.0))]
+    assert deconflict(2, (0.0, 0.0, 10.0), (60.0, 0.0, 10.0), peers) == ((0.0, 0.0, 10.0), 0)
+    assert deconflict(2, (0.0, 0.0, 10.0), (60.0, 0.0, 10.0), peers[:1]) == ((-5.0, 0.0, 10.0), 0)
+
 coord = st.floats(-50, 50)
 alt = st.floats(0, 60)
 vel = st.tuples(st.floats(-8, 8), st.floats(-8, 8))
