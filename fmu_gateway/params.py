@@ -69,13 +69,13 @@ class FmuParams:
     V_CRIT: float = 19.2  # V, 3.2 V/cell under load (6S)
     N_PERSIST_BATT: int = 125  # ticks (0.5 s): a thrust transient may dip below briefly
     V_CRIT_HARD: float = 1.0  # V below V_CRIT (3.03 V/cell): no transient of a healthy pack reaches it ...
-    N_PERSIST_BATT_HARD: int = 50  # ticks (0.2 s): ... so two 10 Hz BATTERY samples there confirm the sag
+    N_PERSIST_BATT_HARD: int = 50  # ticks (0.2 s): ... so ten 50 Hz BATTERY samples there confirm the sag
     # FHA F5: the gauge's state of charge against the charge the FMU integrates from BATTERY.Current
     BAT_CAPACITY_AH: float = 16.0  # the pack (sim_bridge.models.BatteryParams)
     SOC_DIFF_MAX: float = 10.0  # % of capacity; the integration drifts by the current's error only
-    N_PERSIST_SOC: int = 100  # ticks (0.4 s, four 10 Hz BATTERY samples): the difference is integrated, not noisy
+    N_PERSIST_SOC: int = 100  # ticks (0.4 s, 20 BATTERY samples at 50 Hz): the difference is integrated, not noisy
     SOC_JUMP: float = 25.0  # % of capacity: a gauge this far from the integrated charge jumped (no drift does) ...
-    N_PERSIST_SOC_JUMP: int = 50  # ticks (0.2 s): ... two 10 Hz BATTERY samples confirm it
+    N_PERSIST_SOC_JUMP: int = 50  # ticks (0.2 s): ... ten 50 Hz BATTERY samples confirm it
     # ... and the pack's voltage against the open-circuit curve (OCV_CELL_CURVE) at the charge both report
     BAT_CELLS: int = 6  # cells in series
     BAT_R_INT: float = 0.018  # ohm, the pack's internal resistance: OCV = V_batt + I * BAT_R_INT
