@@ -186,8 +186,12 @@ def test_the_lying_companion_in_lockstep_and_in_real_time(tmp_path: Path) -> Non
     ls, rt = _both(tmp_path, LYING)
     for mode, folder in (("lockstep", tmp_path / "lockstep"), ("realtime", tmp_path / "realtime")):
         ev = _events(folder)
-        world = [(e["agent"], e["event"]) for e in ev if e["source"] == "world" and e.get("kind") == "lying_companion"]
-        assert world[0] == (2, "fault_onset") and world[-1] == (2, "attack_end"), (mode, world)
+        # The world starts the lie; its end is said by who told it: lockstep's world, in real time C's companion
+        # process itself (the merge names an event's source by the file it is in: 013eb71)
+        told = [(e["agent"], e["source"], e["event"]) for e in ev if e.get("kind") == "lying_companion"
+                and e["event"] in ("fault_onset", "attack_end")]  # fmt: skip
+        teller = "world" if mode == "lockstep" else "scm"
+        assert told == [(2, "world", "fault_onset"), (2, teller, "attack_end")], (mode, told)
         lie = next(e["t"] for e in ev if e["event"] == "fault_onset" and e.get("kind") == "lying_companion")
         motor = next(e["t"] for e in ev if e["event"] == "fault_onset" and e.get("kind") == "motor_efficiency")
         assert [e["sent"] for e in ev if e["event"] == "attack_end"] == [140], mode

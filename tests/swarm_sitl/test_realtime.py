@@ -516,8 +516,10 @@ def test_lying_position_in_real_time_is_what_the_peers_receive_from_the_companio
     folder = tmp_path / "run"
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
-    world = [e for e in events if e["source"] == "world" and e.get("kind") == "lying_position"]
-    assert [(e["agent"], e["event"]) for e in world] == [(0, "fault_onset"), (0, "fault_injection"), (0, "attack_end")]
+    # the launcher starts the lie; A's companion process, which tells it, says its end (source: its own file)
+    world = [e for e in events if e.get("kind") == "lying_position"]
+    assert [(e["agent"], e["source"], e["event"]) for e in world] == [
+        (0, "world", "fault_onset"), (0, "world", "fault_injection"), (0, "scm", "attack_end")], world
     assert world[1]["via"] == "control file A.companion.lie to A.companion" and world[2]["sent"] == 100
     onset, end = world[0]["t"], world[2]["t"]
     assert onset >= 5.0 and end >= onset + 10.0  # simulated time
