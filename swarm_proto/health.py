@@ -33,7 +33,8 @@ class Fault(enum.IntFlag):
     ROTOR_DIVERGENCE = 1 << 13  # rotation the reported rotor speeds do not explain, with a current step
     FC_OUTPUT = 1 << 14  # the flight computer's motor outputs disagree with its own rate law (CMD/MON)
     MOTOR_STUCK_ON = 1 << 15  # a motor above its command (runaway), or commanded off (masked) and still turning
-    SOC_MISMATCH = 1 << 16  # FHA F5: the gauge's SoC disagrees with the charge drawn since the first report
+    SOC_MISMATCH = 1 << 16  # FHA F5: the gauge's SoC disagrees with the charge drawn since the first report,
+    # or the pack's open-circuit voltage (V + I R_int) with every charge between the gauge's and that count's
     GEOFENCE = 1 << 17  # H-01: the NAV solution within FMU_GF_MARGIN of the fence's edge or beyond it
     GNSS_CHANNEL = 1 << 18  # F2: one GNSS channel lost (excluded or no fix), flying on the other (nav_consistency)
     NAV_INCONSISTENT = 1 << 19  # F2: no consistent GNSS channel left (both lost, or a disagreement not resolved)
