@@ -307,7 +307,7 @@ def test_run_in_real_processes_mavsdk_watches_agent_a_and_a_gcs_sees_all(tmp_pat
         _send_unsigned_setpoints(ports.gw_scm(0))
         rc = proc.wait(100)
     finally:
-        stop(proc)
+        stop(proc, group=True)  # the launcher leads its session: its children too, if it will not end
     gcs.join(5)
     log = (tmp_path / "launcher.out").read_text()
     assert rc == 0, log[-3000:]
@@ -383,7 +383,7 @@ def test_sigint_mid_run_stops_every_process_and_still_writes_the_run_folder(tmp_
         os.kill(proc.pid, signal.SIGINT)
         rc = proc.wait(40)
     finally:
-        stop(proc)
+        stop(proc, group=True)  # the launcher leads its session: its children too, if it will not end
     log = (tmp_path / "launcher.out").read_text()
     assert rc == 130, log[-3000:]
     summary = read_summary(folder)
@@ -425,7 +425,7 @@ def test_mesh_loss_in_real_time_cuts_the_agent_off_the_hub_and_its_end_restores_
     try:
         rc = proc.wait(200)
     finally:
-        stop(proc)
+        stop(proc, group=True)  # the launcher leads its session: its children too, if it will not end
     folder = tmp_path / "run"
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
@@ -510,7 +510,7 @@ def test_lying_position_in_real_time_is_what_the_peers_receive_from_the_companio
     try:
         rc = proc.wait(200)
     finally:
-        stop(proc)
+        stop(proc, group=True)  # the launcher leads its session: its children too, if it will not end
         tap.until = 0.0
         tap.join(5)
     folder = tmp_path / "run"

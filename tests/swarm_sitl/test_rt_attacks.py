@@ -468,7 +468,7 @@ def test_run_with_every_attack_counts_rejections_and_changes_nothing(tmp_path: P
     try:
         rc = proc.wait(120)
     finally:
-        stop(proc)
+        stop(proc, group=True)  # the launcher leads its session: its children too, if it will not end
     assert rc == 0, (tmp_path / "launcher.out").read_text()[-3000:]
     _check_attack_run(tmp_path / "run", _scenario(tmp_path))
 
