@@ -22,7 +22,7 @@ The window: the fault comes `onset_s` into the leg (about 5 s), and the run ends
 contained (detected, enforced, and SETTLE_S later still flying within limits), when it turned hazardous,
 when an undetected fault took the vehicle off its envelope, or POST_S after the onset.
 
-Public API: `RunSpec`, `HARNESS_KINDS`, `EFFECT_KINDS`, `EffectWatch`, `Harness(spec, keys=None).run() -> dict` (a result with the
+Public API: `RunSpec`, `HARNESS_KINDS`, `EFFECT_KINDS`, `BATTERY_EFFECT_KINDS`, `EffectWatch`, `Harness(spec, keys=None).run() -> dict` (a result with the
 `faults[]`-style record under "fault"), `run_spec(spec) -> dict`, `result_digest(result) -> str`.
 """
 
@@ -48,6 +48,7 @@ from fmu_gateway.monitor import SafetyMonitor
 from fmu_gateway.params import FmuParams
 from sim_bridge.api import GeoPoint
 from sim_bridge.autopilot import Autopilot
+from sim_bridge.models import cell_ocv
 from sim_bridge.smi_node import SmiNode
 from sim_bridge.vehicle import Vehicle
 from sitl_core import keys as keyfiles
@@ -344,10 +345,13 @@ class ScriptedCompanion:
 
 
 # Kinds whose error can start inside what its contract tolerates and grow (a small loss, a motor stuck near its
-# command, an ESC report frozen at the truth, a gauge stuck near the pack's charge): the harness measures, from
-# ground truth, when the error first leaves that tolerance (`effect_s`), and the class's bound counts from there
-# (swarm_sitl.classify, docs/campaign.md). Every other kind's error is there from the onset.
-EFFECT_KINDS = ("motor_efficiency", "motor_stuck", "esc_stale", "soc_wrong")
+# command, an ESC report frozen at the truth, a gauge stuck near the pack's charge, a sag whose added resistance
+# shows only at a high current): the harness measures, from ground truth, when the error first leaves that
+# tolerance (`effect_s`), and the class's bound counts from there (swarm_sitl.classify, docs/campaign.md).
+# battery_cell_loss is measured too (its error is past the tolerance from the onset: measured, not argued).
+# Every other kind's error is there from the onset.
+BATTERY_EFFECT_KINDS = ("battery_sag", "battery_cell_loss")
+EFFECT_KINDS = ("motor_efficiency", "motor_stuck", "esc_stale", "soc_wrong", *BATTERY_EFFECT_KINDS)
 
 
 class EffectWatch:
@@ -358,29 +362,70 @@ class EffectWatch:
     and voltage limit, driven by the same command from the onset); esc_stale: the ESC's frozen report against
     the motor's true rpm. Past the tolerance: the error beyond EPS_RPM, or its mean (TAU_RPM_MEAN) beyond
     EPS_RPM_MEAN (C_prop's two RPM rows). soc_wrong: the gauge against the pack's true charge, beyond
-    SOC_DIFF_MAX (FHA F5's row). `step(now)` after each physics step; `spans` are the stretches [start, end]
-    past the tolerance that lasted at least MIN_SPAN_S (end None: still past it at the end), `effect_t` when
-    it was first past it, however briefly."""
+    SOC_DIFF_MAX (FHA F5's row). battery_sag, battery_cell_loss: past whichever of the three rows that must
+    see a bad pack first applies (`BATTERY_ROWS`), from the pack's truth (its terminal voltage V = OCV - I R,
+    its true charge, the current I) and `charge0` = (the true charge, mAh drawn) just before the injection:
+    V_CRIT, V <= V_CRIT; SOC_MISMATCH's count, the gauge against the count of the true current from the true
+    charge before the injection (what the sag took) beyond SOC_DIFF_MAX; the OCV witness, V against a healthy
+    pack's (BatteryParams: its cells, its curve, its resistance) at the same current and any charge between
+    the gauge's and that count, off by more than EPS_OCV + EPS_R_INT |I| (a sag: I x the added resistance; a
+    lost cell: its open-circuit voltage). A non-finite truth is past (fail closed). `step(now)` after each
+    physics step; `spans` are the stretches [start, end] past the tolerance that lasted at least MIN_SPAN_S
+    (end None: still past it at the end), `effect_t` when it was first past it, however briefly (and, for the
+    battery kinds, `effect_rows` the rows past then)."""
 
     MIN_SPAN_S = TAU_MAX_S  # no class's bound is shorter: a shorter stretch past the tolerance obliges nothing
     MAX_SPANS = 100
 
-    def __init__(self, vehicle: Vehicle, spec: RunSpec, params: FmuParams, dt: float) -> None:
+    BATTERY_ROWS = ("V_CRIT", "SOC_MISMATCH count", "SOC_MISMATCH OCV witness")
+
+    def __init__(self, vehicle: Vehicle, spec: RunSpec, params: FmuParams, dt: float,
+                 charge0: tuple[float, float] | None = None) -> None:
         self.v, self.kind, self.p = vehicle, spec.kind, params
+        b = vehicle.battery
+        self.soc0, self.mah0 = (b.soc, b.consumed_mah) if charge0 is None else charge0
+        self.effect_rows: tuple[str, ...] = ()  # battery kinds: the rows past at effect_t
         self.i = spec.instance - 1
-        m = vehicle.motors
-        self.alpha = 1.0 - math.exp(-dt / m.params.tau_s)
-        self.beta = 1.0 - math.exp(-dt / params.TAU_RPM_MEAN)
-        self.twin = m.rpm[self.i] if 0 <= self.i < m.n else 0.0
-        self.mean = 0.0
-        self.max_error = 0.0  # the largest error seen (rpm or % of charge), for the record
+        self.alpha = self.beta = self.twin = self.mean = 0.0  # the rpm kinds' healthy twin and mean
+        if self.kind not in BATTERY_EFFECT_KINDS and self.kind != "soc_wrong":
+            m = vehicle.motors
+            self.alpha = 1.0 - math.exp(-dt / m.params.tau_s)
+            self.beta = 1.0 - math.exp(-dt / params.TAU_RPM_MEAN)
+            self.twin = m.rpm[self.i] if 0 <= self.i < m.n else 0.0
+        self.max_error = 0.0  # the largest error seen (rpm, % of charge, or V: the OCV witness's), for the record
         self.spans: list[list[float | None]] = []
         self._since: float | None = None  # past the tolerance since
         self.effect_t: float | None = None  # first past it (however briefly)
 
+    def _battery_rows(self) -> tuple[str, ...]:
+        """The rows (BATTERY_ROWS) whose tolerance the pack's truth is past now; all of them if it is not finite."""
+        b, p = self.v.battery, self.p
+        bp = b.params
+        v, i, gauge = b.voltage, b.current, b.soc_reported
+        count = self.soc0 - (b.consumed_mah - self.mah0) / bp.capacity_mah
+        if not all(math.isfinite(x) for x in (v, i, gauge, count)):
+            return self.BATTERY_ROWS
+        lo, hi = (gauge, count) if gauge <= count else (count, gauge)
+        e_lo = bp.cells * cell_ocv(lo) - i * bp.r_internal_ohm  # a healthy pack's terminal voltage there
+        e_hi = bp.cells * cell_ocv(hi) - i * bp.r_internal_ohm
+        r = e_lo - v if v < e_lo else (v - e_hi if v > e_hi else 0.0)
+        self.max_error = max(self.max_error, r)  # V, the OCV witness's error
+        rows = []
+        if not v > p.V_CRIT:
+            rows.append(self.BATTERY_ROWS[0])
+        if not abs(gauge - count) * 100.0 <= p.SOC_DIFF_MAX:
+            rows.append(self.BATTERY_ROWS[1])
+        if not r <= p.EPS_OCV + p.EPS_R_INT * abs(i):
+            rows.append(self.BATTERY_ROWS[2])
+        return tuple(rows)
 
     def _past(self, now: float) -> bool:
         p = self.p
+        if self.kind in BATTERY_EFFECT_KINDS:
+            rows = self._battery_rows()
+            if rows and self.effect_t is None:
+                self.effect_rows = rows
+            return bool(rows)
         if self.kind == "soc_wrong":
             b = self.v.battery
             err = abs(b.soc_reported - b.soc) * 100.0
@@ -505,6 +550,8 @@ class Harness:
         self.events.append({"t": round(now, 6), "agent": 0, "event": "fault_onset", "source": "world", "kind": s.kind,
                             "instance": s.instance, "magnitude": s.magnitude})
         c = self.companion
+        b = self.vehicle.battery
+        charge0 = (b.soc, b.consumed_mah)  # the true charge before the injection (a sag takes some at once)
         if s.kind == "scm_crash":
             c.alive = False
         elif s.kind == "scm_freeze":
@@ -516,7 +563,7 @@ class Harness:
         else:
             self.vehicle.inject_fault(FaultKind(s.kind), s.instance, s.magnitude)
         if s.kind in EFFECT_KINDS:
-            self.effect = EffectWatch(self.vehicle, s, self.fmu_params, self.dt)
+            self.effect = EffectWatch(self.vehicle, s, self.fmu_params, self.dt, charge0)
 
     def _silence_fcs(self) -> None:
         """The flight core's FCS_STATUS stops (its heartbeat on the SMI); everything else it sends goes on."""
@@ -655,6 +702,8 @@ class Harness:
                 et = self.effect.effect_t
                 rec["effect_s"] = None if et is None else round(et, 6)
                 rec["effect_max_error"] = round(self.effect.max_error, 3)
+                if s.kind in BATTERY_EFFECT_KINDS:
+                    rec["effect_rows"] = list(self.effect.effect_rows)
             out["fault"] = rec
         out["wall_s"] = round(wall, 4)  # the one field that is not a function of the spec
         self.close()
