@@ -5,9 +5,12 @@ faults and GNSS drift go undetected)."""
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import pytest
 
+from fmu_gateway.params import FmuParams
+from sim_bridge.models import Battery, BatteryParams
 from sim_bridge.vehicle import Vehicle
 from swarm_proto.faults import FaultKind
 from swarm_sitl.classify import Outcome, classify
@@ -16,12 +19,14 @@ from swarm_sitl.harness import (
     PRIME_S,
     SETTLE_S,
     WARM_SPINUP_S,
+    EffectWatch,
     Harness,
     Leg,
     RunSpec,
     result_digest,
     run_spec,
 )
+from swarm_sitl.world import PHYSICS_HZ
 
 
 def spec(kind: str, instance: int = 0, magnitude: float = 1.0, **kw: object) -> RunSpec:
@@ -218,3 +223,123 @@ def test_fc_faults_reach_the_motors_and_the_rpm_report_agrees() -> None:
         v.inject_fault(FaultKind.FC_OUTPUT_SATURATED, 7, 1.0)
     v.inject_fault(FaultKind.CLEAR, 10)
     assert v._fc_fault is None
+
+
+# ------------------------------------------------ a bad pack's error, from ground truth (battery effect kinds)
+
+_BAT_DT = 1.0 / PHYSICS_HZ
+
+
+def _pack(kind: str, soc: float, instance: int = 0, magnitude: float = 0.0) -> tuple[Battery, EffectWatch]:
+    """A real pack model (sim_bridge's Battery) suffering `kind`, and the harness's watch on its truth."""
+    b = Battery(BatteryParams(), _BAT_DT, soc)
+    charge0 = (b.soc, b.consumed_mah)  # as the harness takes it: just before the injection
+    if kind == "battery_sag":
+        b.set_sag(magnitude)
+    else:
+        b.set_cells_lost(instance)
+    w = EffectWatch(SimpleNamespace(battery=b), spec(kind, instance, magnitude, bound_s=0.6),  # type: ignore[arg-type]
+                    FmuParams(), _BAT_DT, charge0)
+    return b, w
+
+
+def _draw(b: Battery, w: EffectWatch, t0: float, seconds: float, motor_a: float) -> float:
+    n = round(seconds / _BAT_DT)
+    for k in range(1, n + 1):
+        b.update(motor_a)
+        w.step(t0 + k * _BAT_DT)
+    return t0 + n * _BAT_DT
+
+
+def test_a_sag_at_the_tolerances_edge_counts_from_when_its_current_shows_it() -> None:
+    # m = 0.245 adds 17.6 mOhm: I x 17.6 mOhm passes 0.6 V + 9 mOhm x I above ~69 A, not at 51.5 A (0.91 V of
+    # 1.06 V); it took 12 % of 31 % (3.8 %, inside SOC_DIFF_MAX).
+    b, w = _pack("battery_sag", 0.307, magnitude=0.245)
+    t = _draw(b, w, 10.0, 1.0, 50.0)
+    assert w.effect_t is None and w.spans == [] and 0.85 < w.max_error < 0.95
+    t_rise = t + _BAT_DT
+    _draw(b, w, t, 1.0, 80.0)  # 81.5 A: 1.44 V of 1.33 V (and 19.5 V, above V_CRIT)
+    assert w.effect_t == pytest.approx(t_rise) and w.effect_rows == ("SOC_MISMATCH OCV witness",)
+    spans = w.close(12.0)
+    assert spans == [[round(t_rise, 6), None]]
+    f = {"kind": "battery_sag", "onset_s": 10.0, "bound_s": 0.6, "contained": True, "max_tilt_deg": 2.0,
+         "end_s": 12.0, "effect_spans": spans}
+    assert classify({**f, "detected_s": t_rise + 0.55}).outcome is Outcome.COVERED  # 1.55 s after the onset
+    assert classify({**f, "detected_s": t_rise + 0.65}).outcome is Outcome.LATE
+    # Seen at 51.5 A already (the monitor's own margin): nothing was due, covered; never seen: benign.
+    assert classify({**f, "effect_spans": [], "detected_s": 10.4}).outcome is Outcome.COVERED
+    assert classify({**f, "effect_spans": [], "detected_s": None}).outcome is Outcome.BENIGN
+
+
+def test_a_bad_pack_well_past_the_tolerance_counts_from_the_onset() -> None:
+    # A sag of 0.6 at 90 %: 27 % of the charge gone (the count's row) and I x 43 mOhm (the OCV witness), from the
+    # first step; a lost cell: its 4 V, at any current; a sag at 12 % under 140 A: V_CRIT (the other rows inside).
+    for kind, soc, inst, m, amps, rows in (
+            ("battery_sag", 0.9, 0, 0.6, 60.0, ("SOC_MISMATCH count", "SOC_MISMATCH OCV witness")),
+            ("battery_cell_loss", 0.9, 1, 1.0, 0.0, ("SOC_MISMATCH OCV witness",)),
+            ("battery_sag", 0.12, 0, 0.05, 140.0, ("V_CRIT",))):
+        b, w = _pack(kind, soc, inst, m)
+        _draw(b, w, 10.0, 1.0, amps)
+        assert w.effect_t == pytest.approx(10.0 + _BAT_DT) and w.effect_rows == rows, kind
+        spans = w.close(11.0)
+        assert spans == [[round(10.0 + _BAT_DT, 6), None]]
+        # The harness injects and takes the first truth on the same tick: the onset is the span's start.
+        f = {"kind": kind, "onset_s": 10.0 + _BAT_DT, "bound_s": 0.6, "contained": True, "max_tilt_deg": 2.0,
+             "end_s": 11.0}
+        for det in (10.3, 10.604, 10.61, 10.9):  # detected: the onset rule's verdict
+            assert classify({**f, "effect_spans": spans, "detected_s": det}) == classify({**f, "detected_s": det})
+        assert classify({**f, "effect_spans": spans, "detected_s": 10.604}).outcome is Outcome.COVERED
+        # undetected: a miss (its error stayed past the tolerance longer than the bound), no longer benign
+        assert classify({**f, "effect_spans": spans, "detected_s": None}).outcome is Outcome.LATE
+
+
+def test_a_small_sag_stays_inside_every_tolerance_and_a_non_finite_truth_is_past() -> None:
+    b, w = _pack("battery_sag", 0.9, magnitude=0.05)  # 3.6 mOhm, 2.25 % of the charge
+    _draw(b, w, 10.0, 2.0, 100.0)
+    assert w.effect_t is None and w.close(12.0) == [] and w.max_error < 0.4
+    for attr in ("voltage", "current"):
+        b, w = _pack("battery_sag", 0.9, magnitude=0.05)
+        b.update(60.0)
+        setattr(b, attr, math.nan)
+        w.step(10.0)
+        assert w.effect_t == 10.0 and w.effect_rows == EffectWatch.BATTERY_ROWS, attr
+
+
+# The targeted battery campaign's two sags at the tolerance's edge (docs/campaign.md: `swarm-sitl campaign --runs 400
+# --seed 1 --classes soc_wrong,battery_cell_loss,battery_sag`, late from the onset: 784 and 1704 ms).
+_EDGE_SAGS = {
+    3422194593828723700: {"fault_class": "battery_sag", "kind": "battery_sag", "instance": 0, "magnitude": 0.2463,
+                          "onset_s": 4.534, "phase": "cruise", "speed_ms": 4.39, "heading_deg": 19.0, "altitude_m": 22.9,
+                          "wind_n": 3.51, "wind_e": -4.56, "gust": 1.54, "soc0": 0.307, "lane_side": 1, "bound_s": 0.6},
+    7529137703852804322: {"fault_class": "battery_sag", "kind": "battery_sag", "instance": 0, "magnitude": 0.2431,
+                          "onset_s": 3.581, "phase": "cruise", "speed_ms": 4.96, "heading_deg": 93.8, "altitude_m": 29.0,
+                          "wind_n": 3.9, "wind_e": -1.06, "gust": 1.26, "soc0": 0.742, "lane_side": -1, "bound_s": 0.6},
+}
+
+
+def test_the_campaigns_two_edge_sags_on_their_measured_error() -> None:
+    # 0.2431 at 74 %: past the OCV witness's tolerance 16 ms after the onset for 140 ms only (nothing due), then
+    # from 1.4 s on, as the current rose; seen 268 ms after that: covered (late 1704 ms on the onset rule).
+    f = run_spec(RunSpec(seed=7529137703852804322, **_EDGE_SAGS[7529137703852804322]))["fault"]  # type: ignore[arg-type]
+    spans = f["effect_spans"]
+    assert f["effect_rows"] == ["SOC_MISMATCH OCV witness"] and len(spans) == 2
+    assert spans[0][1] - spans[0][0] < 0.6 and 1.3 < spans[1][0] - f["onset_s"] < 1.5
+    assert 0.2 < f["detected_s"] - spans[1][0] < 0.35
+    assert classify(f).outcome is Outcome.COVERED
+    # 0.2463 at 31 %: past it from the onset's tick on, by ~1 % (1.24 V of 1.23 V at 70 A), for 1.3 s; the FMU,
+    # its gauge in 0.5 % steps, sat at its tolerance until the current rose: seen 780 ms later, late as before.
+    f = run_spec(RunSpec(seed=3422194593828723700, **_EDGE_SAGS[3422194593828723700]))["fault"]  # type: ignore[arg-type]
+    spans = f["effect_spans"]
+    assert f["effect_rows"] == ["SOC_MISMATCH OCV witness"] and spans[0][0] - f["onset_s"] < 0.01
+    assert spans[0][1] is not None and spans[0][1] - spans[0][0] > 1.0
+    v = classify(f)
+    assert v.outcome is Outcome.LATE and "(780 ms after its error passed the tolerance)" in v.reasons[0]
+
+
+def test_a_bad_pack_past_the_tolerance_at_the_onset_keeps_the_onset_rules_verdict() -> None:
+    for kind, inst, m in (("battery_sag", 0, 0.6), ("battery_cell_loss", 1, 1.0)):
+        f = run_spec(spec(kind, inst, m, soc0=0.9, bound_s=0.6))["fault"]
+        assert f["effect_s"] == f["onset_s"] and f["effect_spans"][0][0] == f["onset_s"], kind
+        assert f["detected_s"] is not None
+        plain = {k: v for k, v in f.items() if k not in ("effect_spans", "effect_s")}
+        assert classify(f) == classify(plain) and classify(f).outcome is Outcome.COVERED, kind
