@@ -14,7 +14,8 @@ The bound counts from when the fault's error exceeds what its contract tolerates
 `effect_spans` when it has them (the stretches [start, end] its error was past the tolerance, end None:
 to the end of its window `end_s`; the harness measures them from ground truth for the kinds whose error
 can start inside the tolerance and grow, or come and go: a small thrust loss, a motor stuck near its
-command, a frozen ESC report, a gauge stuck near the charge), else from the onset. The monitor is due
+command, a frozen ESC report, a gauge stuck near the charge, a battery sag or a lost cell against whichever
+of V_CRIT, SOC_MISMATCH's count and its open-circuit witness first applies), else from the onset. The monitor is due
 `bound` after the start of the first stretch that lasted longer than `bound`; with no such stretch,
 nothing was due: detected, it was in time (covered); undetected, benign; past its due time, late
 (detected then, or never: a miss, contained). Latency is
