@@ -363,9 +363,9 @@ class EffectWatch:
     the motor's true rpm. Past the tolerance: the error beyond EPS_RPM, or its mean (TAU_RPM_MEAN) beyond
     EPS_RPM_MEAN (C_prop's two RPM rows). soc_wrong: the gauge against the pack's true charge, beyond
     SOC_DIFF_MAX (FHA F5's row). battery_sag, battery_cell_loss: past whichever of the three rows that must
-    see a bad pack first applies (`BATTERY_ROWS`), from the pack's truth (its terminal voltage V = OCV - I R,
-    its true charge, the current I) and `charge0` = (the true charge, mAh drawn) just before the injection:
-    V_CRIT, V <= V_CRIT; SOC_MISMATCH's count, the gauge against the count of the true current from the true
+    see a bad pack first applies (`BATTERY_ROWS`), from the pack's truth (V = OCV - I R from its open-circuit
+    voltage and resistance as the model holds them, its true charge, the current I) and `charge0` = (the true
+    charge, mAh drawn) just before the injection: V_CRIT, V <= V_CRIT; SOC_MISMATCH's count, the gauge against the count of the true current from the true
     charge before the injection (what the sag took) beyond SOC_DIFF_MAX; the OCV witness, V against a healthy
     pack's (BatteryParams: its cells, its curve, its resistance) at the same current and any charge between
     the gauge's and that count, off by more than EPS_OCV + EPS_R_INT |I| (a sag: I x the added resistance; a
@@ -401,7 +401,10 @@ class EffectWatch:
         """The rows (BATTERY_ROWS) whose tolerance the pack's truth is past now; all of them if it is not finite."""
         b, p = self.v.battery, self.p
         bp = b.params
-        v, i, gauge = b.voltage, b.current, b.soc_reported
+        # The pack's own open-circuit voltage and resistance (set at the injection: its terminal voltage is
+        # recomputed only with the 50 Hz current), under the present current; an empty pack gives nothing.
+        i, gauge = b.current, b.soc_reported
+        v = 0.0 if b.cutoff else b._ocv - i * b._r
         count = self.soc0 - (b.consumed_mah - self.mah0) / bp.capacity_mah
         if not all(math.isfinite(x) for x in (v, i, gauge, count)):
             return self.BATTERY_ROWS

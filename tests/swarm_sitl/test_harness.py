@@ -297,7 +297,7 @@ def test_a_small_sag_stays_inside_every_tolerance_and_a_non_finite_truth_is_past
     b, w = _pack("battery_sag", 0.9, magnitude=0.05)  # 3.6 mOhm, 2.25 % of the charge
     _draw(b, w, 10.0, 2.0, 100.0)
     assert w.effect_t is None and w.close(12.0) == [] and w.max_error < 0.4
-    for attr in ("voltage", "current"):
+    for attr in ("current", "soc"):  # the current, or the charge (the gauge's and the count's)
         b, w = _pack("battery_sag", 0.9, magnitude=0.05)
         b.update(60.0)
         setattr(b, attr, math.nan)
@@ -318,7 +318,7 @@ _EDGE_SAGS = {
 
 
 def test_the_campaigns_two_edge_sags_on_their_measured_error() -> None:
-    # 0.2431 at 74 %: past the OCV witness's tolerance 16 ms after the onset for 140 ms only (nothing due), then
+    # 0.2431 at 74 %: past the OCV witness's tolerance from the onset for 156 ms only (nothing due), then
     # from 1.4 s on, as the current rose; seen 268 ms after that: covered (late 1704 ms on the onset rule).
     f = run_spec(RunSpec(seed=7529137703852804322, **_EDGE_SAGS[7529137703852804322]))["fault"]  # type: ignore[arg-type]
     spans = f["effect_spans"]
@@ -327,13 +327,13 @@ def test_the_campaigns_two_edge_sags_on_their_measured_error() -> None:
     assert 0.2 < f["detected_s"] - spans[1][0] < 0.35
     assert classify(f).outcome is Outcome.COVERED
     # 0.2463 at 31 %: past it from the onset's tick on, by ~1 % (1.24 V of 1.23 V at 70 A), for 1.3 s; the FMU,
-    # its gauge in 0.5 % steps, sat at its tolerance until the current rose: seen 780 ms later, late as before.
+    # its gauge in 0.5 % steps, sat at its tolerance until the current rose: seen 784 ms later, late as before.
     f = run_spec(RunSpec(seed=3422194593828723700, **_EDGE_SAGS[3422194593828723700]))["fault"]  # type: ignore[arg-type]
     spans = f["effect_spans"]
-    assert f["effect_rows"] == ["SOC_MISMATCH OCV witness"] and spans[0][0] - f["onset_s"] < 0.01
+    assert f["effect_rows"] == ["SOC_MISMATCH OCV witness"] and spans[0][0] == f["onset_s"]
     assert spans[0][1] is not None and spans[0][1] - spans[0][0] > 1.0
     v = classify(f)
-    assert v.outcome is Outcome.LATE and "(780 ms after its error passed the tolerance)" in v.reasons[0]
+    assert v.outcome is Outcome.LATE and v.reasons == ("detected after 784 ms > bound 600 ms",)  # as from the onset
 
 
 def test_a_bad_pack_past_the_tolerance_at_the_onset_keeps_the_onset_rules_verdict() -> None:
