@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import free_udp6_port
 from rt_ports import claim_port_offset
 
 from sitl_core.keys import generate_keys
@@ -56,7 +57,7 @@ def test_unknown_agent_is_refused():
 def test_fmu_node_starts_and_stops_on_sigterm(tmp_path):
     generate_keys(tmp_path, 4)
     p = subprocess.Popen([sys.executable, "-m", "swarm_sitl", "node", "fmu_gateway", "--agent", "1", "--keys",
-                          str(tmp_path), "--smi", "udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:25999"],
+                          str(tmp_path), "--smi", f"udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:{free_udp6_port()}"],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         import time
