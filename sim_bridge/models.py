@@ -297,6 +297,12 @@ class Battery:
         self.cells_lost = max(0, min(self.params.cells - 1, int(cells)))
         self._ocv = cell_ocv(self.soc) * (self.params.cells - self.cells_lost)
 
+    def terminal_voltage(self, current_a: float) -> float:
+        """The pack's terminal voltage (V) at `current_a` now: its open-circuit voltage (cells lost count
+        nothing) less the drop across its present resistance (a sag raises it); 0 once the BMS cut it off.
+        The ground truth a monitor's battery checks are judged against."""
+        return 0.0 if self.cutoff else self._ocv - current_a * self._r
+
     @property
     def soc_reported(self) -> float:
         """The gauge's state of charge (the truth unless SOC_WRONG)."""

@@ -404,7 +404,7 @@ class EffectWatch:
         # The pack's own open-circuit voltage and resistance (set at the injection: its terminal voltage is
         # recomputed only with the 50 Hz current), under the present current; an empty pack gives nothing.
         i, gauge = b.current, b.soc_reported
-        v = 0.0 if b.cutoff else b._ocv - i * b._r
+        v = b.terminal_voltage(i)
         count = self.soc0 - (b.consumed_mah - self.mah0) / bp.capacity_mah
         if not all(math.isfinite(x) for x in (v, i, gauge, count)):
             return self.BATTERY_ROWS
