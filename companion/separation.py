@@ -81,21 +81,22 @@ def _level_conflict(pos: Vec3, setpoint: Vec3, p: Vec3, v: Vel2, h_sep: float, l
 
 
 def _abeam(pos: Vec3, p: Vec3, v: Vel2, offset: float, stop: tuple[float, float] | None = None) -> Vec3:
-    """Where to wait for a peer at `p` flying `v` to pass: `offset` abeam of its track line on the side where
-    our braking ends (`stop`, default here; its right when that is on the line), or at the stop itself if it
-    already is that far off it. A stop across the line is the far side: a yield that cannot end short of the
-    track ends beyond it, not on it and back."""
+    """Where to wait for a peer at `p` flying `v` to pass: `offset` abeam of its track line, level with where
+    we are, on the side where our braking ends (`stop`, default here; its right when that is on the line),
+    or here if we already are that far off it on that side. A stop across the line is the far side: a yield
+    that cannot end short of the track ends beyond it, not on it and back. Placed from where we are, not
+    from the stop, so the wait point does not run ahead of us as we fly towards it."""
     x = (pos[0], pos[1]) if stop is None else stop
     sp = math.hypot(*v)
     ux, uy = v[0] / sp, v[1] / sp
-    rx, ry = x[0] - p[0], x[1] - p[1]
-    side = ux * ry - uy * rx  # > 0: we are right of its track (NED: east of a northbound peer)
-    off = abs(side)
-    if off >= offset:
-        return (x[0], x[1], pos[2])
+    side = ux * (x[1] - p[1]) - uy * (x[0] - p[0])  # > 0: right of its track (NED: east of a northbound peer)
+    here = ux * (pos[1] - p[1]) - uy * (pos[0] - p[0])
     sign = 1.0 if side >= 0.0 else -1.0
-    nx, ny = -uy * sign, ux * sign  # the unit normal from its line towards our side
-    return (x[0] + nx * (offset - off), x[1] + ny * (offset - off), pos[2])
+    off = here * sign  # how far we are off the line on that side (< 0: on the other side of it)
+    if off >= offset:
+        return (pos[0], pos[1], pos[2])
+    nx, ny = -uy * sign, ux * sign  # the unit normal from its line towards that side
+    return (pos[0] + nx * (offset - off), pos[1] + ny * (offset - off), pos[2])
 
 
 def _track(p: Vec3, v: Vel2, horizon: float) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -122,13 +123,13 @@ def _stop(pos: Vec3, vel: Vel2 | None) -> tuple[float, float]:
 def _level_yield(pos: Vec3, vel: Vel2 | None, conflicts: Sequence[tuple[float, int, Vec3, Vel2]],
                  others: Sequence[tuple[tuple[float, float], tuple[float, float]]]) -> Vec3:
     """The wait point of a level yield to the lower ids in `conflicts` ((cpa, id, position, velocity), the
-    closest first): of the points LEVEL_OFFSET_M abeam of each one's track from where our braking ends
-    (`_abeam`) and that end itself, the one farthest from their predicted tracks and from `others` (every other peer at our
+    closest first): of the points LEVEL_OFFSET_M abeam of each one's track on the side where our braking
+    ends (`_abeam`) and here, the one farthest from their predicted tracks and from `others` (every other peer at our
     altitude: its track, or where it hovers), the first of equals. A yield to two peers is one wait point,
     not a setpoint that jumps between two, and it is not where a third agent waits."""
     stop = _stop(pos, vel)
     tracks = [_track(p, _peer_velocity(v), LEVEL_LOOKAHEAD_S) for _, _, p, v in conflicts] + list(others)
-    options = [_abeam(pos, p, v, LEVEL_OFFSET_M, stop) for _, _, p, v in conflicts] + [(*stop, pos[2])]
+    options = [_abeam(pos, p, v, LEVEL_OFFSET_M, stop) for _, _, p, v in conflicts] + [pos]
     return max(options, key=lambda c: min(_dist_to_track(c, a, b) for a, b in tracks))
 
 

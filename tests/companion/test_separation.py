@@ -133,6 +133,15 @@ def test_a_level_yield_does_not_wait_where_a_third_agent_hovers() -> None:
     assert deconflict(2, (0.0, 0.0, 10.0), (60.0, 0.0, 10.0), peers) == ((0.0, 0.0, 10.0), 0)
     assert deconflict(2, (0.0, 0.0, 10.0), (60.0, 0.0, 10.0), peers[:1]) == ((-5.0, 0.0, 10.0), 0)
 
+
+def test_the_wait_point_does_not_run_ahead_of_a_yielder_flying_along_the_track() -> None:
+    # mass RTB seed 21, both layers (07745ec..8697dbe placed it from where the braking ends): C, flying
+    # along a track, had its wait point a stopping distance ahead of it, flew after it 27 m south to the
+    # geofence and the FMU imposed RTB. B flies east beside agent 0's track: it waits abeam, level with
+    # where it is, not 8 m further east
+    sp, who = deconflict(1, (-5.0, 0.0, 10.0), (20.0, 10.0, 10.0), [(0, (0.0, -20.0, 10.0), (0.0, 12.0))], vel=(0.0, 6.0))
+    assert who == 0 and sp == (-LEVEL_OFFSET_M, 0.0, 10.0)
+
 coord = st.floats(-50, 50)
 alt = st.floats(0, 60)
 vel = st.tuples(st.floats(-8, 8), st.floats(-8, 8))
