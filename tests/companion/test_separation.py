@@ -140,7 +140,7 @@ def test_the_wait_point_does_not_run_ahead_of_a_yielder_flying_along_the_track()
     # geofence and the FMU imposed RTB. B flies east beside agent 0's track: it waits abeam, level with
     # where it is, not 8 m further east
     sp, who = deconflict(1, (-5.0, 0.0, 10.0), (20.0, 10.0, 10.0), [(0, (0.0, -20.0, 10.0), (0.0, 12.0))], vel=(0.0, 6.0))
-    assert who == 0 and sp == (-LEVEL_OFFSET_M, 0.0, 10.0)
+    assert who == 0 and sp[0] == -LEVEL_OFFSET_M and abs(sp[1]) < 1e-9 and sp[2] == 10.0
 
 coord = st.floats(-50, 50)
 alt = st.floats(0, 60)
