@@ -234,8 +234,11 @@ class UdpLink(UdpSocketLink):
         super().__init__(sock, [] if parts.scheme == "udpin" else [dest], learn_peers=parts.scheme == "udpin")
         self._pin_first = pin_first and parts.scheme == "udpin"
         self.name = url
-        if parts.scheme == "udpout" and not _is_loopback(dest[0]):
-            # Bound to the wildcard: reachable from the network, so listen only to the peer we send to.
+        if parts.scheme == "udpout":
+            # Listen only to the peer we send to. Off the host the socket is bound to the wildcard and so
+            # reachable from the network; on the loopback any local process can write to its port (and the
+            # OS picks that port from the ephemeral range, where another link's fixed destination may lie:
+            # a vehicle's unsigned API stream once landed on a signed link that way). Dropped and counted.
             self._only_from = {dest}
 
 

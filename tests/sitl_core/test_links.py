@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import time
 import uuid
 from pathlib import Path
 
@@ -149,3 +150,28 @@ def test_in_a_namespace_loopback_bound_sends_fail_and_wildcard_bound_ones_arrive
         assert lines["recv"] == "reply"
     finally:
         subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def test_a_loopback_udpout_link_hears_only_the_peer_it_sends_to() -> None:
+    """Any local process can write to a udpout socket's port (one the OS picked): only the peer's datagrams
+    are taken, the rest dropped and counted (`foreign`)."""
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    link = UdpLink(f"udpout://127.0.0.1:{peer.getsockname()[1]}")
+    try:
+        link.send(b"hello")
+        peer.settimeout(5.0)
+        _, where = peer.recvfrom(64)
+        other.sendto(b"forged", where)
+        peer.sendto(b"answer", where)
+        got: list[bytes] = []
+        end = time.monotonic() + 5.0
+        while len(got) < 1 and time.monotonic() < end:
+            got += link.recv()
+            time.sleep(0.01)
+        assert got == [b"answer"] and link.foreign == 1  # the forged datagram came first: already counted
+    finally:
+        link.close()
+        peer.close()
+        other.close()
