@@ -340,6 +340,10 @@ def _parser() -> argparse.ArgumentParser:
 def world_main(argv: list[str]) -> int:
     a = _parser().parse_args(argv)
     sc = load_scenario(a.scenario)
+    try:
+        ports_from_env()  # a refused $SWARM_SITL_PORT_OFFSET: one line, before any run folder is made
+    except ValueError as exc:
+        raise WorldError(str(exc)) from None
     runs = Path(a.runs)
     runs.mkdir(parents=True, exist_ok=True)
     owner = runs.stat()

@@ -727,3 +727,13 @@ def test_a_part_log_that_is_a_link_is_read_as_no_record(tmp_path: Path) -> None:
     planted = tmp_path / "A.companion.log"
     planted.symlink_to(other)
     assert log_figures(other) == {"sim_s": 36.0, "late_ticks": 0} and log_figures(planted) == {}
+
+
+def test_the_world_refuses_a_port_offset_in_the_ephemeral_range_in_one_line(tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    from swarm_sitl.compose_world import world_main
+
+    monkeypatch.setenv("SWARM_SITL_PORT_OFFSET", "40000")
+    with pytest.raises(WorldError, match=r"SWARM_SITL_PORT_OFFSET=40000: expected 0\.\."):
+        world_main(["--scenario", "conops-motor-fault", "--runs", str(tmp_path / "runs")])
+    assert not (tmp_path / "runs").exists()  # refused before any run folder is made
