@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import free_udp6_port
 from custody_python import run_as, try_writes
 from procs import stop
 from rt_ports import claim_port_offset
@@ -45,7 +46,7 @@ def _agent(python: str, tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
     generate_keys(tmp_path / "secrets", 4)
     out = open(tmp_path / "agent.out", "wb")  # noqa: SIM115 - the child owns it
     cmd = [python, "-m", "swarm_sitl", "node", "agent", "--agent", str(AGENT), "--keys", str(tmp_path / "secrets"),
-           "--smi", "udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:25939", "--mesh-bind", "127.0.0.1:0", *extra]
+           "--smi", f"udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:{free_udp6_port()}", "--mesh-bind", "127.0.0.1:0", *extra]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -212,7 +213,7 @@ def test_as_root_the_agents_children_fly_a_world_run_under_their_own_uids(python
                  str(base / "runs"), "--gcs-listen", f"127.0.0.1:{gcs}", "--bind-host", "127.0.0.1", "--no-report"]
         agent = [python_for_parts, "-m", "swarm_sitl", "node", "agent", "--agent", "0", "--scenario", str(base / "one.toml"),
                  "--keys", str(base / "secrets"), "--runs", str(base / "runs"),
-                 "--smi", "udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:25909",
+                 "--smi", f"udpmc://[ff11:7079:7468:6f6e:6465:6d6f:6d63:6173]:{free_udp6_port()}",
                  "--gcs-url", f"udpout://127.0.0.1:{Ports(off).relay(0)}", "--mesh-bind", "127.0.0.1:0"]
         for name, cmd, extra in (("world", world, {"SWARM_SITL_PORT_OFFSET": str(off)}), ("agent", agent, {})):
             out = open(base / f"{name}.out", "wb")  # noqa: SIM115 - the child owns it
