@@ -5,7 +5,8 @@ counts 0, ≈ 195.5 frames/s, one vehicle's GCS-profile stream, × 32 s, the run
 put every port inside the ephemeral range (32768..60999 here). The vehicle streams its API link to 14540+N+i
 whether or not a client is bound there, and the OS hands ports of that range to any socket as its source port,
 a run's own udpout links too (the companion's FMU link, the gateway's autopilot link): the one given 14540+N+i
-took the vehicle's whole unsigned stream on a signed link. The first test shows that with the real parts.
+took the vehicle's whole unsigned stream on a signed link. The first test shows, with the real parts, that
+a udpout link now drops such a stream as foreign.
 """
 
 from __future__ import annotations
@@ -26,18 +27,20 @@ from swarm_sitl.realtime import PORT_OFFSET_ENV, ephemeral_ports, max_port_offse
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_a_signed_link_given_the_api_port_by_the_os_takes_the_vehicles_stream() -> None:
+def test_a_signed_link_given_the_api_port_by_the_os_drops_the_vehicles_stream_as_foreign() -> None:
     """A signed udpout link (as the companion's FMU link is) on the source port the OS chose; a real vehicle
-    whose API port happens to be that number: its unsigned stream lands on the signed link, counted."""
+    whose API port happens to be that number streams into it. Its unsigned stream used to land on the signed
+    link (counted rejected_unsigned: the parity run's 6277); a udpout link now hears only the peer it sends
+    to (sitl_core.links), so the stream is dropped before any parsing, counted as foreign."""
     link = MavEndpoint(UdpLink(f"udpout://127.0.0.1:{free_udp_port()}"), 1, 191, key=os.urandom(32))
     given = link.link._sock.getsockname()[1]  # type: ignore[attr-defined]
     try:
         with VehicleProcess(["--id", "0", "--gcs", f"udpout://127.0.0.1:{free_udp_port()}",
                              "--api", f"udpout://127.0.0.1:{given}", "--speed", "1"]):
-            assert wait_until(lambda: (link.recv(), link.counters.rejected_unsigned)[1] > 50, 20.0, 0.05)
+            assert wait_until(lambda: (link.recv(), link.link.foreign)[1] > 50, 20.0, 0.05)  # type: ignore[attr-defined]
     finally:
         link.link.close()
-    assert link.counters.accepted_signed == 0
+    assert link.counters.received == link.counters.rejected_unsigned == link.counters.accepted_signed == 0
 
 
 def test_an_offset_that_reaches_the_ephemeral_range_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
