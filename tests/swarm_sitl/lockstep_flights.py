@@ -211,7 +211,9 @@ FLIGHTS: dict[str, Callable[[], Scenario]] = {
     # nominal: the agent-loss built-in (calm, loss-free mesh) without its fault; every built-in file
     # injects something (tests/swarm_sitl/test_scenario.py), so the nominal runs are variants, not files
     "nominal8": lambda: variant("agent-loss", 115.0, name="nominal-8", agents=8, description=NOMINAL_TEXT),
-    "nominal4": lambda: variant("agent-loss", 100.0, name="nominal-4", description=NOMINAL_TEXT),
+    # nominal4's search completes at 100.9 s (93.4 s before 6e5e82e..62f3f25: the strategic layer predicts a
+    # moving peer at no less than cruise speed and yields earlier, 12 yields in the search instead of 6)
+    "nominal4": lambda: variant("agent-loss", 110.0, name="nominal-4", description=NOMINAL_TEXT),
     # B and D silent at 50 s; by 110 s A and C have been searching in both lost sectors for a while
     "double_loss": lambda: shortened("double-loss", 110.0),
     "lossy10": lambda: variant("conops-motor-fault", 56.0, name="conops-lossy-10", mesh_loss=0.10,
