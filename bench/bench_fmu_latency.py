@@ -20,6 +20,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,46 +183,65 @@ def paths(n: int, seed: int, scheme: str) -> list[tuple[str, str, float | None, 
     return out
 
 
-def nominal(seconds: float, seed: int, scheme: str) -> dict[str, float]:
-    """Repositions every 20 s within 150 m, 8 m/s mean wind with 3 m/s gusts, fresh pack per 20 min."""
+def fly_nominal(seconds: float, seed: int, scheme: str, name: str, on_tick: Callable[[Agent, int], None],
+                on_leg: Callable[[Agent], None]) -> tuple[float, int]:
+    """The nominal legs: a fresh agent and 50 Ah pack per 20 min (the FMU told so), repositions every 20 s
+    within 150 m and 10-40 m, wind up to 8.5 m/s with 3 m/s gusts; `on_tick(agent, i)` after every step,
+    `on_leg(agent)` at each leg's end. Returns the simulated seconds and the legs flown. The same draws for
+    the same seed (bench_ocv_nominal flies these legs too)."""
     rng = np.random.default_rng(seed + 99)
     # The FMU counts the charge against the pack it is told of: the 50 Ah pack below, not the default 16 Ah
     # (told 16 Ah, its SOC_MISMATCH row saw a 10 % gap after ~2 min of every leg: 2 spurious enforcements each).
     params = PARAMS.with_updates(BAT_CAPACITY_AH=50.0)
-    done, spurious, legs = 0.0, 0, 0
-    max_res, min_v, max_hdop, min_snr, max_mean = 0.0, math.inf, 0.0, math.inf, 0.0
-    # What the persistence filter sees: the smallest of the last N_PERSIST_RPM residuals of a motor.
-    n_p = params.N_PERSIST_RPM
-    hist: list[list[float]] = [[0.0] * n_p for _ in range(6)]
-    max_persistent = 0.0
+    done, legs = 0.0, 0
     while done < seconds:
         legs += 1
-        a = Agent(f"{scheme}://bench-nominal-{legs}", seed + 1000 + legs, params, {"SIM_BAT_CAP": 50000.0})
+        a = Agent(f"{scheme}://{name}-{legs}", seed + 1000 + legs, params, {"SIM_BAT_CAP": 50000.0})
         a.v.set_wind(float(rng.uniform(-6, 6)), float(rng.uniform(-6, 6)), 3.0)
         a.fly(20.0)
         a.fresh_fmu()
-        leg = min(1200.0, seconds - done)
-        t_leg = 0.0
+        leg, t_leg = min(1200.0, seconds - done), 0.0
         while t_leg < leg:
             a.v.reposition(float(rng.uniform(-150, 150)), float(rng.uniform(-150, 150)), float(rng.uniform(10, 40)))
             for i in range(int(20.0 / a.v.dt)):
                 a.tick()
-                res = a.fmu.health.residual_rpm
-                for m in range(6):
-                    hist[m][i % n_p] = res[m]
-                    low = min(hist[m])
-                    if low > max_persistent:
-                        max_persistent = low
-                st = a.v.state
-                if st.t % 0.1 < a.v.dt:
-                    min_v = min(min_v, st.battery.voltage_v)
-                    max_hdop = max(max_hdop, st.gnss.hdop)
-                    min_snr = min(min_snr, st.radio.snr_db)
+                on_tick(a, i)
             t_leg += 20.0
+        on_leg(a)
+        done += leg
+    return done, legs
+
+
+def nominal(seconds: float, seed: int, scheme: str) -> dict[str, float]:
+    """fly_nominal's legs: spurious enforcements and the nominal residuals' extremes."""
+    spurious = 0
+    max_res, min_v, max_hdop, min_snr, max_mean = 0.0, math.inf, 0.0, math.inf, 0.0
+    # What the persistence filter sees: the smallest of the last N_PERSIST_RPM residuals of a motor.
+    n_p = PARAMS.N_PERSIST_RPM
+    hist: list[list[float]] = [[0.0] * n_p for _ in range(6)]
+    max_persistent = 0.0
+
+    def tick(a: Agent, i: int) -> None:
+        nonlocal max_persistent, min_v, max_hdop, min_snr
+        res = a.fmu.health.residual_rpm
+        for m in range(6):
+            hist[m][i % n_p] = res[m]
+            low = min(hist[m])
+            if low > max_persistent:
+                max_persistent = low
+        st = a.v.state
+        if st.t % 0.1 < a.v.dt:
+            min_v = min(min_v, st.battery.voltage_v)
+            max_hdop = max(max_hdop, st.gnss.hdop)
+            min_snr = min(min_snr, st.radio.snr_db)
+
+    def leg_end(a: Agent) -> None:
+        nonlocal spurious, max_res, max_mean
         spurious += sum(1 for e in a.fmu.events if e["event"] == "enforcement" and e.get("phase") == "commanded")
         max_res = max(max_res, a.fmu.health.max_residual_rpm)
         max_mean = max(max_mean, getattr(a.fmu.health, "max_mean_rpm", math.nan))
-        done += leg
+
+    done, legs = fly_nominal(seconds, seed, scheme, "bench-nominal", tick, leg_end)
     return {"sim_s": done, "spurious": spurious, "max_residual": max_res, "min_v": min_v, "max_hdop": max_hdop,
             "min_snr": min_snr, "legs": legs, "max_persistent": max_persistent, "max_mean": max_mean}
 

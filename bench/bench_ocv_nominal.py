@@ -23,12 +23,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_fmu_latency import Agent  # noqa: E402
+from bench_fmu_latency import Agent, fly_nominal  # noqa: E402
 
 from fmu_gateway.params import FmuParams  # noqa: E402
 
@@ -69,25 +67,9 @@ class Watch:
 
 
 def nominal(seconds: float, seed: int, w: Watch) -> float:
-    """bench_fmu_latency.nominal's legs (the same rng draws and agent seeds)."""
-    rng = np.random.default_rng(seed + 99)
-    params = FmuParams().with_updates(BAT_CAPACITY_AH=50.0)
-    done, legs = 0.0, 0
-    while done < seconds:
-        legs += 1
-        a = Agent(f"local://bench-ocv-{legs}", seed + 1000 + legs, params, {"SIM_BAT_CAP": 50000.0})
-        a.v.set_wind(float(rng.uniform(-6, 6)), float(rng.uniform(-6, 6)), 3.0)
-        a.fly(20.0)
-        a.fresh_fmu()
-        leg, t_leg = min(1200.0, seconds - done), 0.0
-        while t_leg < leg:
-            a.v.reposition(float(rng.uniform(-150, 150)), float(rng.uniform(-150, 150)), float(rng.uniform(10, 40)))
-            for _ in range(int(20.0 / a.v.dt)):
-                a.tick()
-                w.see(a, f"nominal leg {legs}")
-            t_leg += 20.0
-        w.done(a, f"nominal leg {legs}")
-        done += leg
+    """bench_fmu_latency's nominal legs (fly_nominal: the same rng draws and agent seeds)."""
+    done, _ = fly_nominal(seconds, seed, "local", "bench-ocv", lambda a, _i: w.see(a, "nominal"),
+                          lambda a: w.done(a, "nominal"))
     return done
 
 
