@@ -24,15 +24,20 @@ def _first(rig: Rig, fault: str) -> float | None:
     return next((d.detected_s for d in rig.fmu.detections if d.fault == fault), None)
 
 
-def test_a_cell_lost_at_full_charge_is_detected_within_the_class_bound() -> None:
-    rig = Rig().fly()  # a full pack
-    onset = rig.t
-    rig.v.inject_fault(FaultKind.BATTERY_CELL_LOSS, 1, 0.0)
-    v_min = 99.0  # the pack's voltage until the FMU acted
+def _fly_a_second(rig: Rig) -> float:
+    """One simulated second; the pack's lowest voltage until the FMU detected anything."""
+    v_min = 99.0
     for _ in range(int(round(1.0 / rig.v.dt))):
         rig.tick()
         if not rig.fmu.detections:
             v_min = min(v_min, rig.v.battery.voltage)
+    return v_min
+
+def test_a_cell_lost_at_full_charge_is_detected_within_the_class_bound() -> None:
+    rig = Rig().fly()  # a full pack
+    onset = rig.t
+    rig.v.inject_fault(FaultKind.BATTERY_CELL_LOSS, 1, 0.0)
+    v_min = _fly_a_second(rig)
     detected = _first(rig, "SOC_MISMATCH")
     assert detected is not None and detected - onset <= BOUND["battery_cell_loss"], rig.fmu.detections
     assert rig.fmu.health.ocv_tripped  # the voltage, not the charge count (the gauge and the count agree)
@@ -50,11 +55,7 @@ def test_a_sag_that_keeps_the_pack_above_v_crit_is_detected_within_the_class_bou
     rig.fly()
     onset = rig.t
     rig.v.inject_fault(FaultKind.BATTERY_SAG, 0, 0.33)
-    v_min = 99.0
-    for _ in range(int(round(1.0 / rig.v.dt))):
-        rig.tick()
-        if not rig.fmu.detections:
-            v_min = min(v_min, rig.v.battery.voltage)
+    v_min = _fly_a_second(rig)
     detected = _first(rig, "SOC_MISMATCH")
     assert detected is not None and detected - onset <= BOUND["battery_sag"], rig.fmu.detections
     assert rig.fmu.health.ocv_tripped and v_min > P.V_CRIT
