@@ -73,6 +73,7 @@ from swarm_sitl.realtime import (
     log_figures,
     part_folder,
     ports_from_env,
+    read_part_file,
 )
 from swarm_sitl.runfolder import RunFolder
 from swarm_sitl.scenario import Scenario, agent_id, load_scenario
@@ -282,7 +283,7 @@ class ComposeWorld(RealtimeRun):
         out = []
         for n in self.names:
             try:
-                ended = json.loads((self._logs(n) / f"{n}.exit.json").read_text(encoding="utf-8"))
+                ended = json.loads(read_part_file(self._logs(n) / f"{n}.exit.json"))
             except (OSError, ValueError):
                 ended = {"exit_code": None}
             cpu = float(ended.get("cpu_s") or 0.0)

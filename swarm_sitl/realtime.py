@@ -745,14 +745,19 @@ class RealtimeRun:
 
 
 # ---------------------------------------------------------------------------- outputs
+def read_part_file(path: Path) -> str:
+    """A file from a part's own folder (part_folder: its log, its exit record), opened O_NOFOLLOW: a link the
+    part put there in its place (to another part's record, a key) raises OSError (ELOOP), never read through."""
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    with os.fdopen(fd, "r", encoding="utf-8", errors="replace") as f:
+        return f.read()
+
+
 def _last_json(log: Path) -> dict[str, Any]:
-    """The JSON summary line a process prints on exit (its last line that parses). The log is in its part's
-    own folder (part_folder), so it is opened O_NOFOLLOW: a link the part put there in its place (to another
-    part's record, a key) is read as no record, never through."""
+    """The JSON summary line a process prints on exit (its last line that parses); none from a link
+    (read_part_file)."""
     try:
-        fd = os.open(log, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-        with os.fdopen(fd, "r", encoding="utf-8", errors="replace") as f:
-            lines = f.read().splitlines()
+        lines = read_part_file(log).splitlines()
     except OSError:
         return {}
     for line in reversed(lines):
