@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from swarm_rig import Rig
 
 from companion import wire
 from companion.config import SwarmConfig
+from companion.scm import SwarmCoordinator
 from sitl_core.mav import MavEndpoint
 
 
@@ -59,23 +61,27 @@ def test_state_and_coverage_go_out_on_the_mesh() -> None:
     assert b.peers[0].last_heard >= r.clock.now - 0.3
 
 
+def _judge(seed: int) -> tuple[Rig, Ed25519PrivateKey, float, SwarmCoordinator]:
+    """A two-agent rig, agent 1's FMU key, the epoch and agent 0's coordinator, which judges agent 1's bids
+    on attestations signed with that key."""
+    r = Rig(2, seed=seed)
+    fmu = Ed25519PrivateKey.from_private_bytes(bytes([9]) * 32)
+    t0 = 1.8e9
+    c = SwarmCoordinator(0, r.config, r.coords[0].mesh, fmu_keys={1: fmu.public_key()}, epoch_unix=t0,
+                         on_event=r.events.append)
+    return r, fmu, t0, c
+
+
 def test_a_peers_bid_is_used_only_as_far_as_its_fmu_attested_charge() -> None:
     """ScmMesh._charge_checked on chunks as decoded: refused over an attested charge (out for good), only held
     tasks without one, a charge not heard yet waited for at most the book's max age; each chunk judged once."""
     import math
 
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-
     from companion.auction import SOC_NONE, Assignment, BidChunk
     from companion.health import Health
-    from companion.scm import SwarmCoordinator
     from swarm_proto import attestation
 
-    r = Rig(2, seed=7)
-    fmu = Ed25519PrivateKey.from_private_bytes(bytes([9]) * 32)
-    t0 = 1.8e9
-    c = SwarmCoordinator(0, r.config, r.coords[0].mesh, fmu_keys={1: fmu.public_key()}, epoch_unix=t0,
-                         on_event=r.events.append)
+    r, fmu, t0, c = _judge(7)
     tasks = sorted(c.mission.tasks)
     far = max(tasks, key=lambda t: math.dist((0.0, 0.0), c.mission.tasks[t].entry))
 
@@ -112,18 +118,11 @@ def test_a_peers_bid_is_used_only_from_where_its_fmu_attested_it_was() -> None:
     the held tasks, not out of the market); a bid within position_tolerance_m of the attested position (the
     FMU's NAV from the agent's home) is used; one farther is refused and puts the bidder out for good
     (`rejected_position`, not `rejected_charge`), and the event says how far off it was."""
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-
     from companion.auction import POS_NAV_ERR_M, POS_SPEED_MS, Assignment, BidChunk
     from companion.health import Health
-    from companion.scm import SwarmCoordinator
     from swarm_proto import attestation
 
-    r = Rig(2, seed=8)
-    fmu = Ed25519PrivateKey.from_private_bytes(bytes([9]) * 32)
-    t0 = 1.8e9
-    c = SwarmCoordinator(0, r.config, r.coords[0].mesh, fmu_keys={1: fmu.public_key()}, epoch_unix=t0,
-                         on_event=r.events.append)
+    r, fmu, t0, c = _judge(8)
     tasks = sorted(c.mission.tasks)
     home = r.config.homes[1]
     c.market.assignment = Assignment(1, {1: (tasks[0],)}, frozenset({0, 1}), 1)
