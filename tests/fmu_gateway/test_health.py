@@ -266,20 +266,22 @@ def test_a_gauge_that_keeps_reporting_full_while_the_pack_depletes_is_caught() -
 
 
 def _battery_story(p: FmuParams, soc: float, v: float, until: float, s: Signals | None = None,
-                   h: HealthDeriver | None = None, t0: float = 0.0) -> tuple[HealthDeriver, Signals, float | None, float]:
-    """10 Hz BATTERY (as the SMI sends it) with every other module fresh; returns when SOC/V_CRIT first tripped."""
+                   h: HealthDeriver | None = None, t0: float = 0.0, every: int = 25,
+                   rows: Fault = Fault.SOC_MISMATCH | Fault.V_CRIT) -> tuple[HealthDeriver, Signals, float | None, float]:
+    """A BATTERY sample every `every` ticks (25: 10 Hz; smi.dbc's cycle is 5, 50 Hz) with every other module
+    fresh; returns when one of `rows` first tripped."""
     h = HealthDeriver(p, 0.0) if h is None else h
     s = Signals(v_batt=v, i_batt=40.0, soc=soc) if s is None else s
     s.soc, s.v_batt = soc, v
     t, first = t0, None
     while t < until and first is None:
         t = round(t + p.dt, 6)
-        if round(t / p.dt) % 25 == 0:
+        if round(t / p.dt) % every == 0:
             s.battery_t = t
         for name in ("motors_t", "gnss_t", "link_t", "fcs_t", "rates_t"):
             setattr(s, name, t)
         s.hdop, s.fix_type, s.snr_db = 0.8, 3, 30.0
-        if h.evaluate(t, s).faults & (Fault.SOC_MISMATCH | Fault.V_CRIT):
+        if h.evaluate(t, s).faults & rows:
             first = t
     return h, s, first, t
 
@@ -318,17 +320,7 @@ def test_a_sag_that_takes_charge_and_voltage_together_is_v_crit_not_an_soc_misma
 
 def _ocv_story(p: FmuParams, h: HealthDeriver, s: Signals, t0: float, seconds: float) -> float | None:
     """50 Hz BATTERY (smi.dbc's cycle) with every other module fresh; when SOC_MISMATCH first tripped."""
-    t = t0
-    while t < t0 + seconds:
-        t = round(t + p.dt, 6)
-        if round(t / p.dt) % 5 == 0:
-            s.battery_t = t
-        for name in ("motors_t", "gnss_t", "link_t", "fcs_t", "rates_t"):
-            setattr(s, name, t)
-        s.hdop, s.fix_type, s.snr_db = 0.8, 3, 30.0
-        if h.evaluate(t, s).faults & Fault.SOC_MISMATCH:
-            return t
-    return None
+    return _battery_story(p, s.soc, s.v_batt, t0 + seconds, s=s, h=h, t0=t0, every=5, rows=Fault.SOC_MISMATCH)[2]
 
 
 def test_a_non_finite_pack_voltage_or_current_fails_the_open_circuit_check_closed() -> None:
